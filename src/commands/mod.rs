@@ -1,0 +1,82 @@
+//! Subcommand implementations: the glue between the command line and the library stages.
+//!
+//! Each submodule turns parsed arguments into calls on the pure stages and the IO edges, and maps
+//! their errors to the exit codes of DESIGN §7 through `Failure`. They may use `anyhow`; the stages
+//! may not. Nothing here holds pipeline logic of its own.
+
+use std::path::PathBuf;
+
+use crate::config::{Config, Override};
+
+pub mod demo;
+pub mod ingest;
+pub mod inspect;
+pub mod preprocess;
+pub mod simulate;
+pub mod status;
+pub mod validate;
+
+/// Exit codes of the command-line contract.
+pub mod exit {
+    pub const FAILED: u8 = 1;
+    pub const USAGE: u8 = 2;
+    pub const BAD_INPUT: u8 = 3;
+}
+
+/// Flags every subcommand accepts.
+#[derive(Clone, Debug, Default)]
+pub struct Globals {
+    pub config: Option<PathBuf>,
+    pub state_dir: Option<PathBuf>,
+    pub output_dir: Option<PathBuf>,
+    pub drop_dirs: Vec<PathBuf>,
+    pub overrides: Vec<String>,
+}
+
+/// A failed command: the exit code and what to tell the operator.
+#[derive(Debug)]
+pub struct Failure {
+    pub code: u8,
+    pub error: anyhow::Error,
+    /// The command already printed its own per-item reasons (e.g. `inspect`).
+    pub already_reported: bool,
+}
+
+impl Failure {
+    pub fn failed(error: impl Into<anyhow::Error>) -> Self {
+        Failure { code: exit::FAILED, error: error.into(), already_reported: false }
+    }
+
+    pub fn usage(error: impl Into<anyhow::Error>) -> Self {
+        Failure { code: exit::USAGE, error: error.into(), already_reported: false }
+    }
+
+    pub fn bad_input(error: impl Into<anyhow::Error>) -> Self {
+        Failure { code: exit::BAD_INPUT, error: error.into(), already_reported: false }
+    }
+
+    /// A subcommand of the contract whose stage has not been built yet: says so and exits 1.
+    pub fn not_yet(command: &str, what: &str) -> Self {
+        Failure::failed(anyhow::anyhow!("{command} is not implemented yet: it needs {what}"))
+    }
+
+    pub fn reported(mut self) -> Self {
+        self.already_reported = true;
+        self
+    }
+}
+
+impl From<anyhow::Error> for Failure {
+    fn from(error: anyhow::Error) -> Self {
+        Failure::failed(error)
+    }
+}
+
+/// Loads the configuration the global flags point at, with `--set` and path overrides applied.
+/// Configuration problems exit 2.
+pub fn load_config(globals: &Globals) -> Result<Config, Failure> {
+    let overrides = globals.overrides.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(Failure::usage)?;
+    let path = Config::locate(globals.config.as_deref()).map_err(Failure::usage)?;
+    let config = Config::load(&path, &overrides).map_err(Failure::usage)?;
+    Ok(config.with_paths(globals.state_dir.clone(), globals.output_dir.clone(), &globals.drop_dirs))
+}

@@ -1,0 +1,540 @@
+//! Intake: files and folders in, catalogued frames and regrouped passes out; bad files to quarantine.
+//!
+//! [`ingest_paths`] walks its paths (recursively, in sorted order, so two runs over the same tree
+//! do the same thing in the same order), skips files the catalog already holds with the same size
+//! and modification time, hashes and decodes the rest in parallel (rayon; decoding is the cost),
+//! and writes the results from this one thread in one transaction per batch of files. A file that
+//! cannot be read is recorded with its reason and *moved* into the quarantine folder with a
+//! `<name>.reason` file beside it (DESIGN §4); every other input file is only ever read. Finally
+//! the whole catalog is regrouped, so passes reflect every frame ever seen.
+//!
+//! This module deliberately does not watch folders or decide when a file being written is
+//! complete (the daemon does, with `check_complete` and a settle time): everything handed to it is
+//! taken to be finished, and a truncated file is a bad file.
+
+use std::collections::HashSet;
+use std::fs;
+use std::io::{self, Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use rayon::prelude::*;
+use sha2::{Digest, Sha256};
+
+use crate::catalog::{
+    hex, Catalog, CatalogError, FileStamp, FrameChange, FrameRow, PassRow, PassUpdate,
+};
+use crate::group::{GroupConfig, RejectReason};
+use crate::ingest::{is_candidate, raw, read_frames, ReaderConfig};
+use crate::time::UtcTime;
+
+/// Files decoded in parallel before their results are written in one transaction: enough to keep
+/// every core busy and amortise the commit, few enough that decoded metadata stays small.
+const BATCH_FILES: usize = 64;
+
+/// Read buffer for hashing; files are streamed, never held whole just to hash them.
+const HASH_BUF: usize = 1 << 20;
+
+/// Settings of one intake run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct IntakeOptions {
+    /// How frames and their headers are read.
+    pub reader: ReaderConfig,
+    /// How frames are grouped into passes after intake.
+    pub group: GroupConfig,
+    /// Where unreadable files are moved, each with a `<name>.reason` file. Created if missing, and
+    /// never walked even when it lies inside an input folder.
+    pub quarantine_dir: PathBuf,
+}
+
+/// A file rejected in this run.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct IntakeRejection {
+    pub path: PathBuf,
+    pub reason: String,
+    /// Where it was moved; `None` if moving failed (then see `IntakeSummary::warnings`).
+    pub quarantined_to: Option<PathBuf>,
+}
+
+/// What one intake run did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct IntakeSummary {
+    /// Candidate frame files found under the given paths.
+    pub n_seen: usize,
+    /// Frames recorded as new, or as new content of a changed file.
+    pub n_new_frames: usize,
+    /// Files skipped because the catalog holds them with the same size, mtime (and hash).
+    pub n_unchanged: usize,
+    /// Files that could not be read and were rejected.
+    pub n_rejected: usize,
+    /// Frames of this run that grouping found to duplicate an earlier frame's content.
+    pub n_duplicates: usize,
+    /// Every current pass after regrouping (what `satd status` would show).
+    pub passes: Vec<PassRow>,
+    /// The passes this run's regrouping touched.
+    pub pass_updates: Vec<PassUpdate>,
+    /// This run's rejected files.
+    pub rejected: Vec<IntakeRejection>,
+    /// Problems that did not stop the run: unreadable sub-folders, files that changed while being
+    /// read (left for the next run), non-candidate files named explicitly, failed moves.
+    pub warnings: Vec<String>,
+    /// Where the time went, for the stage's log event and the throughput benchmark.
+    pub timings: IntakeTimings,
+}
+
+/// Wall-clock seconds per intake step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct IntakeTimings {
+    /// Listing folders and the size+mtime test against the catalog.
+    pub scan_s: f64,
+    /// Hashing and decoding, in parallel.
+    pub read_s: f64,
+    /// Quarantine moves and catalog transactions.
+    pub write_s: f64,
+    /// Regrouping the whole catalog.
+    pub regroup_s: f64,
+}
+
+/// Why an intake run stopped. Bad *files* never stop a run; they are rejected and quarantined.
+#[derive(Debug, thiserror::Error)]
+pub enum IntakeError {
+    #[error(transparent)]
+    Catalog(#[from] CatalogError),
+    #[error("{}: cannot ingest: {source}", .path.display())]
+    Input { path: PathBuf, source: io::Error },
+    #[error("quarantine folder {}: {source}", .path.display())]
+    Quarantine { path: PathBuf, source: io::Error },
+}
+
+/// The outcome of reading one file, computed in parallel.
+enum FileOutcome {
+    Frames {
+        path: PathBuf,
+        rows: Vec<FrameRow>,
+    },
+    Bad {
+        path: PathBuf,
+        stamp: FileStamp,
+        reason: String,
+    },
+    /// Size or mtime moved while we read it: still being written; the next run takes it.
+    Changed {
+        path: PathBuf,
+    },
+}
+
+/// Ingests files and folders into the catalog, then regroups; see the module documentation.
+pub fn ingest_paths(
+    catalog: &mut Catalog,
+    paths: &[PathBuf],
+    opts: &IntakeOptions,
+) -> Result<IntakeSummary, IntakeError> {
+    fs::create_dir_all(&opts.quarantine_dir).map_err(|source| IntakeError::Quarantine {
+        path: opts.quarantine_dir.clone(),
+        source,
+    })?;
+    let quarantine =
+        fs::canonicalize(&opts.quarantine_dir).map_err(|source| IntakeError::Quarantine {
+            path: opts.quarantine_dir.clone(),
+            source,
+        })?;
+
+    let mut timings = IntakeTimings::default();
+    let t_scan = Instant::now();
+    let mut warnings = Vec::new();
+    let files = collect_files(paths, &quarantine, &mut warnings)?;
+    let mut summary = IntakeSummary {
+        n_seen: files.len(),
+        n_new_frames: 0,
+        n_unchanged: 0,
+        n_rejected: 0,
+        n_duplicates: 0,
+        passes: Vec::new(),
+        pass_updates: Vec::new(),
+        rejected: Vec::new(),
+        warnings: Vec::new(),
+        timings: IntakeTimings::default(),
+    };
+
+    // The cheap test first: a file with the catalogued size and mtime is not opened at all.
+    let mut todo = Vec::new();
+    for path in files {
+        match fs::metadata(&path) {
+            Ok(md) => {
+                let stamp = stamp_with_sidecar(&path, &md);
+                if path.to_str().is_some() && catalog.file_stamp(&path)? == Some(stamp) {
+                    summary.n_unchanged += 1;
+                } else {
+                    todo.push((path, stamp));
+                }
+            }
+            // Vanished between listing and stat (a camera's temp file): nothing to ingest.
+            Err(e) => warnings.push(format!("{}: skipped: {e}", path.display())),
+        }
+    }
+
+    timings.scan_s = t_scan.elapsed().as_secs_f64();
+
+    let mut new_ids = HashSet::new();
+    for batch in todo.chunks(BATCH_FILES) {
+        let t_read = Instant::now();
+        let outcomes: Vec<FileOutcome> = batch
+            .par_iter()
+            .map(|(path, stamp)| read_file(path, *stamp, &opts.reader))
+            .collect();
+        timings.read_s += t_read.elapsed().as_secs_f64();
+        let t_write = Instant::now();
+        // Moves happen before the transaction so the catalog records where each file went.
+        let mut bad = Vec::new();
+        let mut good = Vec::new();
+        for outcome in outcomes {
+            match outcome {
+                FileOutcome::Frames { path, rows } => good.push((path, rows)),
+                FileOutcome::Bad {
+                    path,
+                    stamp,
+                    reason,
+                } => {
+                    let moved = match quarantine_file(&path, &reason, &opts.quarantine_dir) {
+                        Ok(dest) => Some(dest),
+                        Err(e) => {
+                            warnings.push(format!(
+                                "{}: rejected ({reason}) but not moved to quarantine: {e}",
+                                path.display()
+                            ));
+                            None
+                        }
+                    };
+                    bad.push((path, stamp, reason, moved));
+                }
+                FileOutcome::Changed { path } => warnings.push(format!(
+                    "{}: changed while being read; left for the next run",
+                    path.display()
+                )),
+            }
+        }
+        catalog.write(|w| {
+            for (path, rows) in &good {
+                let mut all_unchanged = true;
+                for row in rows {
+                    let rec = w.record_frame(row)?;
+                    if rec.change != FrameChange::Unchanged {
+                        all_unchanged = false;
+                        summary.n_new_frames += 1;
+                        new_ids.insert(rec.id);
+                    }
+                }
+                // A multi-frame file rewritten shorter must not keep its old tail.
+                w.retain_frames_of_file(path, u32::try_from(rows.len()).unwrap_or(u32::MAX))?;
+                if all_unchanged {
+                    // Touched but identical content (same hash): nothing new.
+                    summary.n_unchanged += 1;
+                }
+            }
+            for (path, stamp, reason, moved) in &bad {
+                w.record_rejected(
+                    path,
+                    (moved.is_none()).then_some(*stamp),
+                    reason,
+                    moved.as_deref(),
+                )?;
+            }
+            Ok(())
+        })?;
+        summary.n_rejected += bad.len();
+        summary
+            .rejected
+            .extend(
+                bad.into_iter()
+                    .map(|(path, _, reason, quarantined_to)| IntakeRejection {
+                        path,
+                        reason,
+                        quarantined_to,
+                    }),
+            );
+        timings.write_s += t_write.elapsed().as_secs_f64();
+    }
+
+    let t_regroup = Instant::now();
+    let regrouped = catalog.regroup(&opts.group, now())?;
+    summary.n_duplicates = regrouped
+        .rejected
+        .iter()
+        .filter(|r| {
+            matches!(r.reason, RejectReason::Duplicate { .. }) && new_ids.contains(&r.frame_id)
+        })
+        .count();
+    summary.pass_updates = regrouped.updates;
+    summary.passes = catalog.passes()?;
+    summary.warnings = warnings;
+    timings.regroup_s = t_regroup.elapsed().as_secs_f64();
+    summary.timings = timings;
+    Ok(summary)
+}
+
+fn now() -> UtcTime {
+    let us = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros());
+    UtcTime::from_unix_us(i64::try_from(us).unwrap_or(i64::MAX))
+}
+
+/// A file's stamp; for frames described by a sidecar (`.raw`, optionally PNG/TIFF) the later of
+/// the two modification times, so editing a sidecar gets the frame read again.
+fn stamp_with_sidecar(path: &Path, md: &fs::Metadata) -> FileStamp {
+    let mut stamp = FileStamp::of(md);
+    if let Some(sidecar) = raw::find_sidecar(path) {
+        if let Ok(smd) = fs::metadata(sidecar) {
+            stamp.mtime_ns = stamp.mtime_ns.max(FileStamp::of(&smd).mtime_ns);
+        }
+    }
+    stamp
+}
+
+/// Candidate files under `paths`, sorted and without repeats. A path that does not exist is an
+/// error (an operator typo should not pass silently); trouble below it is a warning.
+fn collect_files(
+    paths: &[PathBuf],
+    quarantine: &Path,
+    warnings: &mut Vec<String>,
+) -> Result<Vec<PathBuf>, IntakeError> {
+    let mut files = Vec::new();
+    for path in paths {
+        let md = fs::metadata(path).map_err(|source| IntakeError::Input {
+            path: path.clone(),
+            source,
+        })?;
+        if md.is_dir() {
+            walk(path, quarantine, &mut files, warnings);
+        } else if is_candidate(path) {
+            files.push(path.clone());
+        } else {
+            warnings.push(format!(
+                "{}: not a frame file name (see `satd inspect`); skipped",
+                path.display()
+            ));
+        }
+    }
+    files.sort();
+    files.dedup();
+    Ok(files)
+}
+
+fn walk(dir: &Path, quarantine: &Path, files: &mut Vec<PathBuf>, warnings: &mut Vec<String>) {
+    if fs::canonicalize(dir).is_ok_and(|c| c == quarantine) {
+        return;
+    }
+    let entries = match fs::read_dir(dir) {
+        Ok(rd) => rd,
+        Err(e) => {
+            warnings.push(format!("{}: cannot list folder: {e}", dir.display()));
+            return;
+        }
+    };
+    let mut entries: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    entries.sort();
+    for path in entries {
+        // Symbolic links to files are followed; links to folders are not, so a link loop cannot
+        // make the walk endless.
+        let Ok(lmd) = fs::symlink_metadata(&path) else {
+            continue;
+        };
+        if lmd.is_dir() {
+            let hidden = path
+                .file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with('.'));
+            if !hidden {
+                walk(&path, quarantine, files, warnings);
+            }
+        } else if is_candidate(&path) && fs::metadata(&path).is_ok_and(|m| m.is_file()) {
+            files.push(path);
+        }
+    }
+}
+
+/// Hashes and decodes one file. Runs on a rayon worker; touches nothing but the file.
+fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcome {
+    let bad = |reason: String| FileOutcome::Bad {
+        path: path.to_path_buf(),
+        stamp,
+        reason,
+    };
+    if path.to_str().is_none() {
+        return bad("file name is not valid UTF-8".to_string());
+    }
+    let sha256 = match hash_file(path) {
+        Ok(h) => h,
+        Err(e) => return bad(format!("cannot read file: {e}")),
+    };
+    let frames = match read_frames(path, reader) {
+        Ok(frames) if frames.is_empty() => return bad("no frames in file".to_string()),
+        Ok(frames) => frames,
+        Err(e) => return bad(e.reason()),
+    };
+    // A file still being written would be recorded with a hash of bytes it no longer has.
+    match fs::metadata(path) {
+        Ok(md) if stamp_with_sidecar(path, &md) == stamp => {}
+        _ => {
+            return FileOutcome::Changed {
+                path: path.to_path_buf(),
+            }
+        }
+    }
+    let rows = frames
+        .iter()
+        .map(|f| {
+            let mut row = FrameRow::from_frame(f, stamp, &sha256);
+            // The catalog's key is the path we were given, whatever the reader put in the meta.
+            row.path = path.to_path_buf();
+            row
+        })
+        .collect();
+    FileOutcome::Frames {
+        path: path.to_path_buf(),
+        rows,
+    }
+}
+
+/// SHA-256 of a file, streamed.
+pub fn hash_file(path: &Path) -> io::Result<String> {
+    let mut file = fs::File::open(path)?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; HASH_BUF];
+    loop {
+        let n = match file.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        };
+        hasher.update(&buf[..n]);
+    }
+    Ok(hex(&hasher.finalize()))
+}
+
+/// Moves a bad file into `dir` under a free name, with `<name>.reason` beside it holding the
+/// reason, the original path and the time. Returns where the file went.
+///
+/// The `.reason` file is created first with `create_new`, which reserves the name even against
+/// another satd process quarantining a file of the same name at the same moment. Across
+/// filesystems (`EXDEV`) the file is copied, fsynced and only then removed.
+pub fn quarantine_file(file: &Path, reason: &str, dir: &Path) -> io::Result<PathBuf> {
+    fs::create_dir_all(dir)?;
+    let name = file
+        .file_name()
+        .map_or_else(|| "file".into(), |n| n.to_string_lossy().into_owned());
+    let (stem, ext) = match name.rfind('.') {
+        Some(i) if i > 0 => (&name[..i], &name[i..]),
+        _ => (name.as_str(), ""),
+    };
+    let mut n = 0u32;
+    let (dest, reason_path, mut reason_file) = loop {
+        let candidate = if n == 0 {
+            name.clone()
+        } else {
+            format!("{stem}.{n}{ext}")
+        };
+        let dest = dir.join(&candidate);
+        let reason_path = dir.join(format!("{candidate}.reason"));
+        n += 1;
+        if fs::symlink_metadata(&dest).is_ok() {
+            continue;
+        }
+        match fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&reason_path)
+        {
+            Ok(f) => break (dest, reason_path, f),
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists && n < 100_000 => continue,
+            Err(e) => return Err(e),
+        }
+    };
+    let text = format!(
+        "reason: {reason}\noriginal: {}\nat: {}\n",
+        file.display(),
+        now().to_iso()
+    );
+    let moved = reason_file
+        .write_all(text.as_bytes())
+        .and_then(|()| reason_file.sync_all())
+        .and_then(|()| move_file(file, &dest));
+    if let Err(e) = moved {
+        let _ = fs::remove_file(&reason_path);
+        return Err(e);
+    }
+    if let Ok(d) = fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(dest)
+}
+
+fn move_file(from: &Path, to: &Path) -> io::Result<()> {
+    match fs::rename(from, to) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == io::ErrorKind::CrossesDevices => {
+            let copied = fs::copy(from, to).and_then(|_| fs::File::open(to)?.sync_all());
+            if let Err(e) = copied {
+                let _ = fs::remove_file(to);
+                return Err(e);
+            }
+            fs::remove_file(from)
+        }
+        Err(e) => Err(e),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quarantine_picks_free_names_and_writes_reasons() {
+        let drop = tempfile::tempdir().unwrap();
+        let q = drop.path().join("quarantine");
+        for i in 0..3 {
+            let f = drop.path().join("bad.fits");
+            fs::write(&f, format!("junk {i}")).unwrap();
+            let dest = quarantine_file(&f, "zero-length file", &q).unwrap();
+            let want = ["bad.fits", "bad.1.fits", "bad.2.fits"][i];
+            assert_eq!(dest, q.join(want));
+            assert!(!f.exists());
+            assert_eq!(fs::read_to_string(&dest).unwrap(), format!("junk {i}"));
+            let reason = fs::read_to_string(q.join(format!("{want}.reason"))).unwrap();
+            assert!(
+                reason.starts_with(&format!(
+                    "reason: zero-length file\noriginal: {}\nat: ",
+                    f.display()
+                )),
+                "{reason}"
+            );
+        }
+    }
+
+    #[test]
+    fn quarantine_across_filesystems_copies_then_removes() {
+        // /dev/shm is a tmpfs on Linux, a different filesystem from the temporary folder; where it
+        // is not, this still checks the plain rename.
+        let Ok(shm) = tempfile::tempdir_in("/dev/shm") else {
+            return;
+        };
+        let drop = tempfile::tempdir().unwrap();
+        let f = drop.path().join("x.ser");
+        fs::write(&f, b"not a SER file").unwrap();
+        let dest = quarantine_file(&f, "bad magic", shm.path()).unwrap();
+        assert!(!f.exists());
+        assert_eq!(fs::read(&dest).unwrap(), b"not a SER file");
+    }
+
+    #[test]
+    fn hash_matches_a_known_digest() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("abc");
+        fs::write(&f, b"abc").unwrap();
+        // FIPS 180-2 example.
+        assert_eq!(
+            hash_file(&f).unwrap(),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+    }
+}

@@ -1,0 +1,28 @@
+//! satd: telescope frames of a satellite pass in; a radiance model, novel views and depth maps out.
+//!
+//! Modules in pipeline order. The pure core (`group`, `preprocess`, `train`, `render`, `metrics`)
+//! never touches the filesystem, clocks or threads beyond rayon; IO lives in `ingest`, `catalog`,
+//! `publish` and `daemon`.
+
+/// Calendar and time-scale arithmetic for header timestamps.
+pub mod time;
+/// The in-memory frame: f32 pixels, validity mask, parsed metadata.
+pub mod frame;
+/// Configuration: the TOML file, its validation, and the per-stage settings.
+pub mod config;
+/// Frame readers (FITS, SER, raw + sidecar, 16-bit PNG/TIFF), header metadata, format writers.
+pub mod ingest;
+/// Frames into passes: by target, by time, with safe pass ids.
+pub mod group;
+/// The SQLite catalog of frames, passes and rejected files.
+pub mod catalog;
+/// The pass simulator: a procedural satellite seen by a telescope and a real sensor, with truth.
+pub mod sim;
+/// Calibration, crop + center + resize, the paper's transforms, denoise and blur.
+pub mod preprocess;
+/// NeRF-- training: cameras, fields, compositing, optimisers, checkpoints.
+pub mod train;
+/// Subcommand glue between the command line and the stages.
+pub mod commands;
+/// Image quality metrics: PSNR and SSIM.
+pub mod metrics;

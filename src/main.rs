@@ -1,0 +1,179 @@
+//! The satd command line: parses the contract of DESIGN §7 and hands each subcommand to
+//! `satd::commands`. Exit codes: 0 done, 1 failed, 2 usage or configuration error, 3 bad input data.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+use satd::commands::{self, Failure, Globals};
+
+#[derive(Parser, Debug)]
+#[command(name = "satd", version, about = "Telescope frames of satellite passes in; radiance models, novel views and depth maps out")]
+struct Cli {
+    /// Configuration file [default: $SATD_CONFIG, then /etc/satd/satd.toml, then config/satd.toml].
+    #[arg(long, global = true, value_name = "F")]
+    config: Option<PathBuf>,
+    /// Overrides paths.state_dir (catalog, quarantine, staging).
+    #[arg(long, global = true, value_name = "DIR")]
+    state_dir: Option<PathBuf>,
+    /// Overrides paths.output_dir (the published tree).
+    #[arg(long, global = true, value_name = "DIR")]
+    output_dir: Option<PathBuf>,
+    /// Replaces the configured drop directories (repeatable).
+    #[arg(long = "drop-dir", global = true, value_name = "DIR")]
+    drop_dirs: Vec<PathBuf>,
+    /// Overrides one configuration value, e.g. --set group.max_gap_s=120 (repeatable).
+    #[arg(long = "set", global = true, value_name = "SECTION.KEY=VALUE")]
+    overrides: Vec<String>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// The daemon: watch, ingest, group, process, publish.
+    Run,
+    /// One-shot ingest of files or folders into the catalog, then grouping.
+    Ingest {
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+    },
+    /// Passes, jobs and rejected files in the catalog.
+    Status {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Process one pass now, in the foreground.
+    Reprocess {
+        pass_id: String,
+        /// Process even when inputs and configuration are unchanged since the last version.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Check a configuration file and exit.
+    Validate,
+    /// Metadata and pixel statistics of frame files; exit 3 on bad input.
+    Inspect {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a simulated pass (frames + truth/).
+    Simulate(SimulateArgs),
+    /// Run a preprocessing chain over frames, writing float32 FITS and 16-bit PNG previews.
+    Preprocess {
+        /// Chain steps, e.g. "calibrate,crop_center_resize(size=512),denoise,gaussian_blur(sigma=1.5)".
+        #[arg(long)]
+        chain: Option<String>,
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        /// Output size of crop_center_resize (overrides the chain's and the config's).
+        #[arg(long)]
+        size: Option<usize>,
+    },
+    /// Train one pass from files, without the catalog; same outputs as a publish.
+    Train {
+        #[arg(required = true)]
+        frames: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Fit held-out frames' poses with the field frozen; write renders, targets and metrics.
+    Eval {
+        model: PathBuf,
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Render novel views and depth from a model.
+    Render {
+        model: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        trajectory: Option<String>,
+    },
+    /// Simulate a pass and process it end to end.
+    Demo {
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Run time against error: train configurations and write CSV + plots.
+    Bench {
+        #[arg(long)]
+        quick: bool,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// The paper's preprocessing study on simulated or given passes.
+    Study {
+        #[arg(long)]
+        preset: Option<String>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Preprocess + train one catalogued pass into its staging folder (what a Slurm job runs).
+    TrainPass {
+        #[arg(long)]
+        pass: String,
+    },
+}
+
+#[derive(Args, Debug)]
+struct SimulateArgs {
+    /// reference | wide | dim | tiny
+    #[arg(long)]
+    preset: String,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// fits | ser | raw
+    #[arg(long, default_value = "fits")]
+    format: String,
+    /// Target name written into the headers (OBJECT); the default is the preset's.
+    #[arg(long)]
+    target: Option<String>,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let globals = Globals {
+        config: cli.config,
+        state_dir: cli.state_dir,
+        output_dir: cli.output_dir,
+        drop_dirs: cli.drop_dirs,
+        overrides: cli.overrides,
+    };
+    let result = match cli.command {
+        Command::Validate => commands::validate::run(&globals),
+        Command::Inspect { files, json } => commands::inspect::run(&globals, &files, json),
+        Command::Simulate(a) => commands::simulate::run(&a.preset, &a.out, a.seed, &a.format, a.target.as_deref()),
+        Command::Ingest { paths } => commands::ingest::run(&globals, &paths),
+        Command::Status { json } => commands::status::run(&globals, json),
+        Command::Demo { out } => commands::demo::run(&globals, out.as_deref()),
+        Command::Preprocess { .. } => Err(Failure::not_yet("satd preprocess", "wiring (in progress)")), // PENDING-WIRE
+        Command::Run => Err(Failure::not_yet("satd run", "the daemon (issue 5)")),
+        Command::Reprocess { .. } => Err(Failure::not_yet("satd reprocess", "the daemon's job runner (issue 5)")),
+        Command::Train { .. } => Err(Failure::not_yet("satd train", "the reconstruction (issue 4)")),
+        Command::Eval { .. } => Err(Failure::not_yet("satd eval", "the reconstruction (issue 4)")),
+        Command::Render { .. } => Err(Failure::not_yet("satd render", "the reconstruction (issue 4)")),
+        Command::Bench { .. } => Err(Failure::not_yet("satd bench", "the benchmarks (issue 7)")),
+        Command::Study { .. } => Err(Failure::not_yet("satd study", "the preprocessing study (issue 7)")),
+        Command::TrainPass { .. } => Err(Failure::not_yet("satd train-pass", "the Slurm executor (issue 8)")),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(failure) => {
+            if !failure.already_reported {
+                eprintln!("satd: {:#}", failure.error);
+            }
+            ExitCode::from(failure.code)
+        }
+    }
+}

@@ -1,0 +1,351 @@
+//! Finding the satellite in a frame, and the geometric steps built on it: crop + center + resize
+//! (the paper's "control"), plain crop, center, resize — all one resampler.
+//!
+//! Detection: a robust sky level and σ (κσ-clipped sample), a binned copy of the frame (so single hot
+//! pixels and noise do not form objects), 8-connected components above `detect_sigma`, streak-like
+//! components (elongation above `max_elongation`) skipped, the component with the most flux taken;
+//! then the flux-weighted centroid of its full-resolution pixels above 3σ. Coordinates are
+//! continuous with pixel i spanning [i, i+1), so a pixel centre is at i + 0.5; a `CropRecord` maps
+//! output to source as source = x0 + out · scale in the same convention.
+//!
+//! Resampling is separable and mask-aware: area averaging when shrinking, bilinear when enlarging;
+//! an output pixel is the weighted mean of the valid source pixels under it and is valid when at
+//! least half its weight came from valid, in-frame pixels (outside the frame counts as invalid and
+//! reads as 0, the subtracted sky). This module does not decide the window for a pass; `run_pass`
+//! does, from every frame's `ObjectInfo`.
+
+use rayon::prelude::*;
+
+use super::calibrate::clipped_stats;
+use super::PreprocessConfig;
+use crate::frame::{CropRecord, Frame};
+
+/// Where the object is in one frame, in source pixel coordinates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ObjectInfo {
+    pub cx: f64,
+    pub cy: f64,
+    /// Largest side of the object's bounding box above the detection threshold, in pixels.
+    pub extent: f64,
+    /// Summed excess over the sky, in data units.
+    pub flux: f64,
+    pub n_pixels: usize,
+    pub touches_border: bool,
+    pub sky: f64,
+    pub sky_sigma: f64,
+}
+
+/// Find the object. `Err(reason)` when there is none (flat frame, nothing above threshold).
+pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo, String> {
+    let (w, h) = (frame.width, frame.height);
+    let stride = ((w * h) / 200_000).max(1);
+    let mut sample: Vec<f32> = frame.pixels.iter().zip(&frame.valid).step_by(stride).filter(|(_, &v)| v).map(|(&p, _)| p).collect();
+    let (sky, sigma) = clipped_stats(&mut sample, cfg.sigma_clip, cfg.sigma_clip_iters).ok_or("fewer than 8 valid pixels")?;
+    let peak = frame.pixels.iter().zip(&frame.valid).filter(|(_, &v)| v).map(|(&p, _)| p as f64).fold(f64::NEG_INFINITY, f64::max);
+    if !(peak > sky) {
+        return Err(format!("no object: frame is flat at {sky:.3}"));
+    }
+    // A noiseless frame (σ = 0) still needs a threshold above the sky: 1 % of the peak excess.
+    let floor = 0.01 * (peak - sky);
+    let bin = (w.min(h) / 128).clamp(1, 4);
+    let (bw, bh) = (w.div_ceil(bin), h.div_ceil(bin));
+    let mut binned = vec![0.0f32; bw * bh];
+    let mut counts = vec![0u16; bw * bh];
+    for y in 0..h {
+        let row = &frame.pixels[y * w..(y + 1) * w];
+        let vrow = &frame.valid[y * w..(y + 1) * w];
+        let brow = (y / bin) * bw;
+        for x in 0..w {
+            if vrow[x] {
+                binned[brow + x / bin] += row[x];
+                counts[brow + x / bin] += 1;
+            }
+        }
+    }
+    let bin_threshold = (cfg.detect_sigma * sigma / bin as f64).max(floor) as f32;
+    let above: Vec<bool> = binned
+        .iter_mut()
+        .zip(&counts)
+        .map(|(b, &c)| {
+            *b = if c > 0 { *b / c as f32 - sky as f32 } else { 0.0 };
+            c > 0 && *b > bin_threshold
+        })
+        .collect();
+    // 8-connected components on the binned mask; keep the brightest compact one.
+    let mut label = vec![u32::MAX; bw * bh];
+    let mut best: Option<(f64, Vec<usize>)> = None;
+    let mut n_streaks = 0;
+    let mut stack = Vec::new();
+    for start in 0..bw * bh {
+        if !above[start] || label[start] != u32::MAX {
+            continue;
+        }
+        let mut members = Vec::new();
+        label[start] = start as u32;
+        stack.push(start);
+        while let Some(i) = stack.pop() {
+            members.push(i);
+            let (x, y) = ((i % bw) as isize, (i / bw) as isize);
+            for dy in -1..=1isize {
+                for dx in -1..=1isize {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx < 0 || ny < 0 || nx >= bw as isize || ny >= bh as isize {
+                        continue;
+                    }
+                    let j = ny as usize * bw + nx as usize;
+                    if above[j] && label[j] == u32::MAX {
+                        label[j] = start as u32;
+                        stack.push(j);
+                    }
+                }
+            }
+        }
+        if members.len() < cfg.min_object_bins {
+            continue;
+        }
+        if elongation(&members, bw) > cfg.max_elongation {
+            n_streaks += 1;
+            continue;
+        }
+        let flux: f64 = members.iter().map(|&i| binned[i] as f64).sum();
+        if best.as_ref().is_none_or(|(f, _)| flux > *f) {
+            best = Some((flux, members));
+        }
+    }
+    let Some((_, members)) = best else {
+        return Err(format!(
+            "no object above {:.1}σ (sky {sky:.2}, σ {sigma:.3}){}",
+            cfg.detect_sigma,
+            if n_streaks > 0 { format!("; {n_streaks} streak-like source(s) ignored") } else { String::new() }
+        ));
+    };
+    // Refine at full resolution inside the component's bins (dilated by one bin).
+    let mut in_region = vec![false; bw * bh];
+    for &i in &members {
+        let (x, y) = ((i % bw) as isize, (i / bw) as isize);
+        for dy in -1..=1isize {
+            for dx in -1..=1isize {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx >= 0 && ny >= 0 && nx < bw as isize && ny < bh as isize {
+                    in_region[ny as usize * bw + nx as usize] = true;
+                }
+            }
+        }
+    }
+    let pix_threshold = (3.0 * sigma).max(floor);
+    let (mut sx, mut sy, mut sf, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    let (mut xmin, mut xmax, mut ymin, mut ymax) = (usize::MAX, 0usize, usize::MAX, 0usize);
+    for y in 0..h {
+        for x in 0..w {
+            if !in_region[(y / bin) * bw + x / bin] {
+                continue;
+            }
+            let i = y * w + x;
+            let e = frame.pixels[i] as f64 - sky;
+            if !frame.valid[i] || e <= pix_threshold {
+                continue;
+            }
+            sx += e * (x as f64 + 0.5);
+            sy += e * (y as f64 + 0.5);
+            sf += e;
+            n += 1;
+            (xmin, xmax, ymin, ymax) = (xmin.min(x), xmax.max(x), ymin.min(y), ymax.max(y));
+        }
+    }
+    if n == 0 || !(sf > 0.0) {
+        return Err("no object: detection did not survive full-resolution refinement".into());
+    }
+    let extent = ((xmax - xmin + 1).max(ymax - ymin + 1)) as f64;
+    let touches_border = xmin == 0 || ymin == 0 || xmax + 1 == w || ymax + 1 == h;
+    Ok(ObjectInfo { cx: sx / sf, cy: sy / sf, extent, flux: sf, n_pixels: n, touches_border, sky, sky_sigma: sigma })
+}
+
+/// √(λmax/λmin) of a component's second moments (1 for a disc, large for a streak).
+fn elongation(members: &[usize], bw: usize) -> f64 {
+    let n = members.len() as f64;
+    let (mx, my) = members.iter().fold((0.0, 0.0), |(a, b), &i| (a + (i % bw) as f64, b + (i / bw) as f64));
+    let (mx, my) = (mx / n, my / n);
+    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+    for &i in members {
+        let (dx, dy) = ((i % bw) as f64 - mx, (i / bw) as f64 - my);
+        sxx += dx * dx;
+        syy += dy * dy;
+        sxy += dx * dy;
+    }
+    // Each bin is a unit square: add its own variance (1/12) so a one-bin-wide line stays finite.
+    let (a, b, c) = (sxx / n + 1.0 / 12.0, syy / n + 1.0 / 12.0, sxy / n);
+    let disc = ((a - b).powi(2) / 4.0 + c * c).sqrt();
+    let (l1, l2) = ((a + b) / 2.0 + disc, (a + b) / 2.0 - disc);
+    (l1 / l2.max(1e-9)).sqrt()
+}
+
+/// Per-axis resampling weights: for each output index, (source index, weight), weights summing to 1
+/// (indices may fall outside 0..n; they then count as invalid).
+fn axis_weights(origin: f64, window: f64, n_out: usize) -> Vec<Vec<(isize, f32)>> {
+    let s = window / n_out as f64;
+    (0..n_out)
+        .map(|j| {
+            if s > 1.0 {
+                // Area: overlap of [a, b) with each source pixel [i, i+1).
+                let (a, b) = (origin + j as f64 * s, origin + (j + 1) as f64 * s);
+                let mut w = Vec::with_capacity(s.ceil() as usize + 2);
+                let mut i = a.floor();
+                while i < b {
+                    let overlap = (b.min(i + 1.0) - a.max(i)) / s;
+                    if overlap > 1e-9 {
+                        w.push((i as isize, overlap as f32));
+                    }
+                    i += 1.0;
+                }
+                w
+            } else {
+                // Bilinear between the two source pixel centres around the output pixel centre;
+                // at s = 1 with an integer origin this is an exact copy.
+                let c = origin + (j as f64 + 0.5) * s - 0.5;
+                let i0 = c.floor();
+                let f = (c - i0) as f32;
+                if f < 1e-6 {
+                    vec![(i0 as isize, 1.0)]
+                } else {
+                    vec![(i0 as isize, 1.0 - f), (i0 as isize + 1, f)]
+                }
+            }
+        })
+        .collect()
+}
+
+/// Resample the source window [x0, x0 + win_w) × [y0, y0 + win_h) into `out_w × out_h`.
+pub fn resample(
+    frame: &Frame,
+    x0: f64,
+    y0: f64,
+    win_w: f64,
+    win_h: f64,
+    out_w: usize,
+    out_h: usize,
+) -> (Vec<f32>, Vec<bool>) {
+    let (w, h) = (frame.width as isize, frame.height as isize);
+    let wx = axis_weights(x0, win_w, out_w);
+    let wy = axis_weights(y0, win_h, out_h);
+    let row_lo = wy.iter().flatten().map(|e| e.0).min().unwrap_or(0).max(0);
+    let row_hi = wy.iter().flatten().map(|e| e.0).max().unwrap_or(-1).min(h - 1);
+    let n_rows = (row_hi - row_lo + 1).max(0) as usize;
+    // Horizontal pass on the rows the vertical weights touch: weighted values and valid weight.
+    let mut hv = vec![0.0f32; n_rows * out_w];
+    let mut hm = vec![0.0f32; n_rows * out_w];
+    hv.par_chunks_mut(out_w.max(1)).zip(hm.par_chunks_mut(out_w.max(1))).enumerate().for_each(|(r, (vrow, mrow))| {
+        let y = (row_lo + r as isize) as usize;
+        let src = &frame.pixels[y * frame.width..(y + 1) * frame.width];
+        let ok = &frame.valid[y * frame.width..(y + 1) * frame.width];
+        for (j, weights) in wx.iter().enumerate() {
+            let (mut v, mut m) = (0.0f32, 0.0f32);
+            for &(i, wt) in weights {
+                if i >= 0 && i < w && ok[i as usize] {
+                    v += wt * src[i as usize];
+                    m += wt;
+                }
+            }
+            vrow[j] = v;
+            mrow[j] = m;
+        }
+    });
+    let mut out = vec![0.0f32; out_w * out_h];
+    let mut valid = vec![false; out_w * out_h];
+    out.par_chunks_mut(out_w.max(1)).zip(valid.par_chunks_mut(out_w.max(1))).enumerate().for_each(|(j, (orow, vrow))| {
+        let mut v = vec![0.0f32; out_w];
+        let mut m = vec![0.0f32; out_w];
+        for &(i, wt) in &wy[j] {
+            if i < row_lo || i > row_hi {
+                continue;
+            }
+            let r = (i - row_lo) as usize;
+            for x in 0..out_w {
+                v[x] += wt * hv[r * out_w + x];
+                m[x] += wt * hm[r * out_w + x];
+            }
+        }
+        for x in 0..out_w {
+            if m[x] > 1e-6 {
+                orow[x] = v[x] / m[x];
+            }
+            vrow[x] = m[x] >= 0.5;
+        }
+    });
+    (out, valid)
+}
+
+/// Apply a resampling to the frame in place and compose its `CropRecord` (continuous coordinates).
+pub fn apply_window(frame: &mut Frame, x0: f64, y0: f64, win_w: f64, win_h: f64, out_w: usize, out_h: usize) {
+    let (pixels, valid) = resample(frame, x0, y0, win_w, win_h, out_w, out_h);
+    let scale = win_w / out_w as f64;
+    let record = match frame.meta.crop {
+        None => CropRecord { x0, y0, window: win_w.round() as usize, scale },
+        Some(prev) => CropRecord {
+            x0: prev.x0 + x0 * prev.scale,
+            y0: prev.y0 + y0 * prev.scale,
+            window: (win_w * prev.scale).round() as usize,
+            scale: prev.scale * scale,
+        },
+    };
+    if (win_h / out_h as f64 - scale).abs() > 1e-9 * scale.max(1.0) {
+        frame.meta.warnings.push(format!(
+            "anisotropic resize ({:.4} × {:.4}): crop record holds the x scale only",
+            scale,
+            win_h / out_h as f64
+        ));
+    }
+    frame.meta.crop = Some(record);
+    frame.width = out_w;
+    frame.height = out_h;
+    frame.pixels = pixels;
+    frame.valid = valid;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::FrameMeta;
+
+    fn blob(w: usize, h: usize, cx: f64, cy: f64, sigma: f64) -> Frame {
+        let px = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                (1000.0 * (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * sigma * sigma)).exp()) as f32
+                    + ((i * 7919 % 13) as f32 - 6.0) // deterministic ±6 "noise"
+            })
+            .collect();
+        Frame::new(w, h, px, FrameMeta::default())
+    }
+
+    #[test]
+    fn detects_a_blob_centroid() {
+        let f = blob(300, 200, 123.3, 77.8, 4.0);
+        let o = detect_object(&f, &PreprocessConfig::default()).unwrap();
+        assert!((o.cx - 123.3).abs() < 0.1 && (o.cy - 77.8).abs() < 0.1, "{o:?}");
+        assert!(!o.touches_border);
+    }
+
+    #[test]
+    fn flat_frame_has_no_object() {
+        let f = Frame::new(64, 64, vec![0.0; 64 * 64], FrameMeta::default());
+        assert!(detect_object(&f, &PreprocessConfig::default()).is_err());
+    }
+
+    #[test]
+    fn area_resample_preserves_mean_and_maps_coordinates() {
+        let f = blob(200, 200, 100.0, 100.0, 10.0);
+        let mut g = f.clone();
+        // A 128-px window centred on (100, 100), shrunk to 64: the blob lands at the centre.
+        apply_window(&mut g, 36.0, 36.0, 128.0, 128.0, 64, 64);
+        let o = detect_object(&g, &PreprocessConfig::default()).unwrap();
+        assert!((o.cx - 32.0).abs() < 0.05 && (o.cy - 32.0).abs() < 0.05, "{o:?}");
+        let rec = g.meta.crop.unwrap();
+        assert_eq!((rec.x0, rec.scale, rec.window), (36.0, 2.0, 128));
+        // source = x0 + out·scale
+        assert!((rec.x0 + o.cx * rec.scale - 100.0).abs() < 0.1);
+        // Outside the frame: invalid.
+        let mut e = f.clone();
+        apply_window(&mut e, -50.0, 0.0, 100.0, 100.0, 100, 100);
+        assert!(!e.valid[0] && e.valid[60]);
+    }
+}

@@ -1,0 +1,438 @@
+//! Preprocessing of one pass: calibration, the paper's crop + center + resize "control", and the
+//! 16 transforms it evaluates, run as a configured chain of named steps.
+//!
+//! `run_pass` takes the frames of a pass and returns the processed frames, the frames it rejected
+//! (with the reason), a `Decision` for every step on every frame (ran / skipped / rejected / warning,
+//! why, and the numbers behind it) and the wall time per step. Per-frame steps run in parallel over
+//! frames with rayon; `crop_center_resize` is the one pass-level step (one window size for the whole
+//! pass, so apparent size stays consistent from frame to frame).
+//!
+//! Output units: pixels stay linear and in the input's units (ADU after calibration), background
+//! subtracted when `calibrate` ran — no normalisation; the trainer normalises. Masked pixels keep
+//! `valid = false` and hold a neighbourhood fill, never NaN. Each output's `meta.crop` maps its
+//! pixels back to the source frame.
+//!
+//! Pure: no filesystem, no logging; the only clock read is the per-step wall time reported in
+//! `timings`, which never influences a result. The `satd preprocess` command
+//! (`commands::preprocess`) does the IO.
+
+pub mod calibrate;
+pub mod chain;
+pub mod crop;
+pub mod filters;
+pub mod nlm;
+pub mod noise;
+pub mod transforms;
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+pub use calibrate::Calibration;
+pub use chain::{Chain, Step, RECOMMENDED_CHAIN, STEP_NAMES};
+pub use crop::ObjectInfo;
+
+use crate::frame::Frame;
+
+/// Preprocessing settings. Every field is documented as it appears in `[preprocess]` of satd.toml.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PreprocessConfig {
+    /// The chain, one step per entry (`name` or `name(key=value, ...)`). Default: the paper's
+    /// recommendation, `["calibrate", "crop_center_resize", "denoise", "gaussian_blur"]`.
+    pub chain: Vec<String>,
+    /// Output side in pixels of `crop_center_resize` and `resize` when the step gives none (the
+    /// paper's control resolution, 512).
+    pub size: usize,
+    /// Run `denoise` only on frames whose estimated noise σ (Immerkær) exceeds this, in data units
+    /// (ADU after calibration; 8-bit LSB for 8-bit sources). Default 1.0.
+    pub denoise_noise_threshold: f64,
+    /// `denoise` without an explicit `h` uses h = this × the frame's estimated noise σ. Default 1.0.
+    pub denoise_h_factor: f64,
+    /// Background mesh cell side in pixels (Source Extractor's BACK_SIZE). Default 64.
+    pub background_mesh: usize,
+    /// Median filter over the background mesh, in cells (BACK_FILTERSIZE). Default 3.
+    pub background_filter: usize,
+    /// κ of the κσ clipping of background cells and sky statistics. Default 3.0.
+    pub sigma_clip: f64,
+    /// Iterations of κσ clipping. Default 5.
+    pub sigma_clip_iters: usize,
+    /// A cosmic ray / hot pixel exceeds its 3×3 median by this many local σ. Default 5.0.
+    pub cosmic_sigma: f64,
+    /// ...and its excess is this many times the local fine structure (L.A.Cosmic's objlim). Default 2.0.
+    pub cosmic_objlim: f64,
+    /// Detect-and-repair iterations for cosmic rays. Default 3.
+    pub cosmic_iters: usize,
+    /// Reject a frame when more than this fraction of its pixels is saturated. Default 0.5.
+    pub max_saturated_fraction: f64,
+    /// Object detection threshold, in sky σ of the binned frame. Default 5.0.
+    pub detect_sigma: f64,
+    /// Smallest object, in detection bins (up to 4×4 pixels each). Default 2.
+    pub min_object_bins: usize,
+    /// Components more elongated than this (√ of the moment eigenvalue ratio) are streaks. Default 8.
+    pub max_elongation: f64,
+    /// Warn when object extents in one pass differ by more than this factor. Default 2.0.
+    pub size_ratio_warn: f64,
+}
+
+impl Default for PreprocessConfig {
+    fn default() -> Self {
+        PreprocessConfig {
+            chain: RECOMMENDED_CHAIN.iter().map(|s| s.to_string()).collect(),
+            size: 512,
+            denoise_noise_threshold: 1.0,
+            denoise_h_factor: 1.0,
+            background_mesh: 64,
+            background_filter: 3,
+            sigma_clip: 3.0,
+            sigma_clip_iters: 5,
+            cosmic_sigma: 5.0,
+            cosmic_objlim: 2.0,
+            cosmic_iters: 3,
+            max_saturated_fraction: 0.5,
+            detect_sigma: 5.0,
+            min_object_bins: 2,
+            max_elongation: 8.0,
+            size_ratio_warn: 2.0,
+        }
+    }
+}
+
+/// Errors of the preprocessing stage. Bad frames are not errors: they are rejected with a reason.
+#[derive(Debug, thiserror::Error)]
+pub enum PreprocessError {
+    #[error("unknown preprocessing step `{name}`; valid steps: {valid}")]
+    UnknownStep { name: String, valid: String },
+    #[error("unknown parameter `{key}` for step `{step}`; valid parameters: {valid}")]
+    UnknownParameter { step: String, key: String, valid: String },
+    #[error("bad value for `{key}` of step `{step}`: {reason}")]
+    BadParameter { step: String, key: String, reason: String },
+    #[error("cannot parse chain `{text}`: {reason}")]
+    ChainSyntax { text: String, reason: String },
+    #[error("every frame of the pass was rejected ({n_frames} frames); first reason: {first_reason}")]
+    NoFramesLeft { n_frames: usize, first_reason: String },
+}
+
+/// What happened to one frame at one step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Outcome {
+    Ran,
+    Skipped,
+    /// The frame was dropped from the pass here.
+    Rejected,
+    /// Processed, with something the operator should know.
+    Warning,
+}
+
+/// One entry of the decision log, shown in the pass manifest.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Decision {
+    /// Index of the frame in the input list; `None` for pass-level decisions.
+    pub frame_idx: Option<usize>,
+    /// Step name, with a sub-step after a dot where one step makes several decisions
+    /// (e.g. `calibrate.dark`).
+    pub step: String,
+    pub outcome: Outcome,
+    pub reason: String,
+    pub numbers: Vec<(String, f64)>,
+}
+
+impl Decision {
+    fn new(frame_idx: Option<usize>, step: &str, outcome: Outcome, reason: impl Into<String>, numbers: Vec<(&str, f64)>) -> Self {
+        Decision {
+            frame_idx,
+            step: step.to_string(),
+            outcome,
+            reason: reason.into(),
+            numbers: numbers.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+        }
+    }
+}
+
+/// Wall time of one chain step over the whole pass.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StepTiming {
+    pub step: String,
+    pub seconds: f64,
+}
+
+/// The result of `run_pass`.
+#[derive(Clone, Debug)]
+pub struct PreprocessedPass {
+    /// Processed frames, in input order, rejected ones left out.
+    pub frames: Vec<Frame>,
+    /// For each processed frame, its index in the input list.
+    pub frame_idx: Vec<usize>,
+    /// (input index, reason) of every rejected frame.
+    pub rejected: Vec<(usize, String)>,
+    pub decisions: Vec<Decision>,
+    pub timings: Vec<StepTiming>,
+}
+
+/// One frame travelling through the chain.
+struct Work {
+    idx: usize,
+    frame: Frame,
+    rejected: Option<String>,
+    decisions: Vec<Decision>,
+}
+
+impl Work {
+    fn decide(&mut self, step: &str, outcome: Outcome, reason: impl Into<String>, numbers: Vec<(&str, f64)>) {
+        self.decisions.push(Decision::new(Some(self.idx), step, outcome, reason, numbers));
+    }
+
+    fn reject(&mut self, step: &str, reason: String) {
+        self.decide(step, Outcome::Rejected, reason.clone(), vec![]);
+        self.rejected = Some(reason);
+    }
+}
+
+/// Run `chain` over the frames of one pass. Fails only when no frame survives.
+pub fn run_pass(
+    frames: Vec<Frame>,
+    chain: &Chain,
+    calib: &Calibration,
+    cfg: &PreprocessConfig,
+) -> Result<PreprocessedPass, PreprocessError> {
+    let n_frames = frames.len();
+    let mut works: Vec<Work> = frames
+        .into_iter()
+        .enumerate()
+        .map(|(idx, frame)| Work { idx, frame, rejected: None, decisions: Vec::new() })
+        .collect();
+    let mut pass_decisions = Vec::new();
+    let mut timings = Vec::new();
+
+    let t = Instant::now();
+    works.par_iter_mut().for_each(sanitize);
+    timings.push(StepTiming { step: "sanitize".into(), seconds: t.elapsed().as_secs_f64() });
+
+    for step in &chain.steps {
+        let t = Instant::now();
+        if let Step::CropCenterResize { size, window, margin } = step {
+            crop_center_resize(&mut works, size.unwrap_or(cfg.size), *window, *margin, cfg, &mut pass_decisions);
+        } else {
+            works.par_iter_mut().filter(|w| w.rejected.is_none()).for_each(|w| apply_step(w, step, calib, cfg));
+        }
+        timings.push(StepTiming { step: step.to_string(), seconds: t.elapsed().as_secs_f64() });
+    }
+
+    // Last line of defence for "never NaN in an output": any non-finite value is masked and zeroed.
+    for w in works.iter_mut().filter(|w| w.rejected.is_none()) {
+        let mut n_bad = 0;
+        for (p, v) in w.frame.pixels.iter_mut().zip(w.frame.valid.iter_mut()) {
+            if !p.is_finite() {
+                *p = 0.0;
+                *v = false;
+                n_bad += 1;
+            }
+        }
+        if n_bad > 0 {
+            w.decide("output", Outcome::Warning, "non-finite values masked", vec![("n_pixels", n_bad as f64)]);
+        }
+    }
+
+    let mut out = PreprocessedPass { frames: Vec::new(), frame_idx: Vec::new(), rejected: Vec::new(), decisions: pass_decisions, timings };
+    for w in works {
+        out.decisions.extend(w.decisions);
+        match w.rejected {
+            Some(reason) => out.rejected.push((w.idx, reason)),
+            None => {
+                out.frame_idx.push(w.idx);
+                out.frames.push(w.frame);
+            }
+        }
+    }
+    if out.frames.is_empty() {
+        let first_reason = out.rejected.first().map(|r| r.1.clone()).unwrap_or_else(|| "no frames given".into());
+        return Err(PreprocessError::NoFramesLeft { n_frames, first_reason });
+    }
+    Ok(out)
+}
+
+/// Mask NaN/±inf and fill masked pixels; reject frames that are empty, inconsistent or all masked.
+fn sanitize(w: &mut Work) {
+    let f = &mut w.frame;
+    if f.width == 0 || f.height == 0 || f.pixels.len() != f.width * f.height || f.valid.len() != f.pixels.len() {
+        let reason = format!("inconsistent frame: {}×{} with {} pixels", f.width, f.height, f.pixels.len());
+        return w.reject("sanitize", reason);
+    }
+    let mut n_nan = 0;
+    for (p, v) in f.pixels.iter_mut().zip(f.valid.iter_mut()) {
+        if !p.is_finite() {
+            *v = false;
+            n_nan += 1;
+        }
+    }
+    let n_masked = f.n_masked();
+    if n_masked == f.pixels.len() {
+        return w.reject("sanitize", "no valid pixel (all masked or NaN)".into());
+    }
+    calibrate::fill_masked(&mut f.pixels, &f.valid, f.width, f.height);
+    if n_nan > 0 {
+        w.decide("sanitize", Outcome::Warning, "non-finite pixels masked and filled", vec![("n_nonfinite", n_nan as f64)]);
+    }
+}
+
+/// Run one per-frame step on one frame and record the decision.
+fn apply_step(w: &mut Work, step: &Step, calib: &Calibration, cfg: &PreprocessConfig) {
+    match frame_step(&mut w.frame, w.idx, step, calib, cfg) {
+        Ok(decisions) => w.decisions.extend(decisions),
+        Err(reason) => w.reject(step.name(), reason),
+    }
+}
+
+/// One per-frame step: the decisions it made, or `Err(reason)` to reject the frame.
+fn frame_step(f: &mut Frame, idx: usize, step: &Step, calib: &Calibration, cfg: &PreprocessConfig) -> Result<Vec<Decision>, String> {
+    let name = step.name();
+    let (width, height) = (f.width, f.height);
+    let one = |outcome, why: &str, numbers: Vec<(&str, f64)>| Ok(vec![Decision::new(Some(idx), name, outcome, why, numbers)]);
+    match step {
+        Step::Calibrate => {
+            let report = calibrate::calibrate_frame(f, calib, cfg)?;
+            let decisions = report.entries.into_iter().map(|(sub, ran, why, numbers)| {
+                let outcome = if ran { Outcome::Ran } else { Outcome::Skipped };
+                Decision { frame_idx: Some(idx), step: format!("calibrate.{sub}"), outcome, reason: why, numbers }
+            });
+            return Ok(decisions.collect());
+        }
+        // Pass-level: `run_pass` runs it over all frames at once and never sends it here.
+        Step::CropCenterResize { .. } => return Ok(vec![]),
+        Step::Rotate { angle } => {
+            let (p, v) = transforms::rotate(&f.pixels, &f.valid, width, height, *angle);
+            (f.pixels, f.valid) = (p, v);
+            calibrate::fill_masked(&mut f.pixels, &f.valid, width, height);
+            let why = if f.meta.crop.is_some() { "rotated; the crop record does not include the rotation" } else { "rotated" };
+            return one(if f.meta.crop.is_some() { Outcome::Warning } else { Outcome::Ran }, why, vec![("angle_deg", *angle)]);
+        }
+        Step::Crop { width: cw, height: ch, x, y } => {
+            let x0 = x.unwrap_or((width as f64 - *cw as f64) / 2.0);
+            let y0 = y.unwrap_or((height as f64 - *ch as f64) / 2.0);
+            crop::apply_window(f, x0, y0, *cw as f64, *ch as f64, *cw, *ch);
+            return one(Outcome::Ran, "cropped", vec![("x0", x0), ("y0", y0)]);
+        }
+        Step::Center => {
+            let o = crop::detect_object(f, cfg)?;
+            let (x0, y0) = (o.cx - width as f64 / 2.0, o.cy - height as f64 / 2.0);
+            crop::apply_window(f, x0, y0, width as f64, height as f64, width, height);
+            calibrate::fill_masked(&mut f.pixels, &f.valid, width, height);
+            return one(Outcome::Ran, "object centred", vec![("cx", o.cx), ("cy", o.cy)]);
+        }
+        Step::Resize { width: rw, height: rh } => {
+            let (ow, oh) = (rw.unwrap_or(cfg.size), rh.or(*rw).unwrap_or(cfg.size));
+            crop::apply_window(f, 0.0, 0.0, width as f64, height as f64, ow, oh);
+            return one(Outcome::Ran, "resized", vec![("width", ow as f64), ("height", oh as f64)]);
+        }
+        Step::Denoise { h, template, search, force } => {
+            let sigma = noise::immerkaer_sigma(&f.pixels, &f.valid, width, height).unwrap_or(0.0);
+            if !force && sigma <= cfg.denoise_noise_threshold {
+                let why = format!("noise σ {sigma:.3} ≤ threshold {}", cfg.denoise_noise_threshold);
+                return one(Outcome::Skipped, &why, vec![("noise_sigma", sigma)]);
+            }
+            let h = h.unwrap_or(cfg.denoise_h_factor * sigma);
+            if !(h > 0.0) {
+                return one(Outcome::Skipped, "h = 0 (noise-free frame)", vec![("noise_sigma", sigma)]);
+            }
+            let p = nlm::NlmParams { h, template: *template, search: *search };
+            f.pixels = nlm::nlm_denoise(&f.pixels, width, height, &p);
+            return one(Outcome::Ran, "noise above threshold", vec![("noise_sigma", sigma), ("h", h)]);
+        }
+        Step::Exposure { gamma, gain } => {
+            let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
+            transforms::exposure(&mut f.pixels, *gamma, *gain, s);
+        }
+        Step::EdgeEnhance => f.pixels = filters::kernel3x3(&f.pixels, width, height, &filters::EDGE_ENHANCE.0, filters::EDGE_ENHANCE.1),
+        Step::Sharpen => f.pixels = filters::kernel3x3(&f.pixels, width, height, &filters::SHARPEN.0, filters::SHARPEN.1),
+        Step::Smooth => f.pixels = filters::kernel3x3(&f.pixels, width, height, &filters::SMOOTH.0, filters::SMOOTH.1),
+        Step::Negative => {
+            let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
+            transforms::negative(&mut f.pixels, s);
+        }
+        Step::ContrastStretch { low, high } => {
+            let lo = transforms::percentile(&f.pixels, &f.valid, *low);
+            let hi = transforms::percentile(&f.pixels, &f.valid, *high);
+            let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
+            match (lo, hi) {
+                (Some(lo), Some(hi)) if transforms::contrast_stretch(&mut f.pixels, lo, hi, s).is_some() => {
+                    return one(Outcome::Ran, "stretched", vec![("in_low", lo), ("in_high", hi), ("out_max", s as f64)]);
+                }
+                _ => return one(Outcome::Skipped, "flat frame: percentiles coincide", vec![]),
+            }
+        }
+        Step::LogTransform { gain } => {
+            let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
+            transforms::log_transform(&mut f.pixels, *gain, s);
+        }
+        Step::ModeFilter { size } => f.pixels = filters::mode_filter(&f.pixels, width, height, *size),
+        Step::MinFilter { size } => f.pixels = filters::min_filter(&f.pixels, width, height, *size),
+        Step::MaxFilter { size } => f.pixels = filters::max_filter(&f.pixels, width, height, *size),
+        Step::MedianFilter { size } => f.pixels = filters::median_filter(&f.pixels, width, height, *size),
+        Step::GaussianBlur { sigma } => f.pixels = filters::gaussian_blur(&f.pixels, width, height, *sigma),
+        Step::PepperNoise { amount, seed } => {
+            // One stream per frame, so frames do not share a noise pattern.
+            let n = transforms::pepper_noise(&mut f.pixels, *amount, seed.wrapping_add(idx as u64), 0.0);
+            return one(Outcome::Ran, "pepper noise added", vec![("n_pixels", n as f64)]);
+        }
+    }
+    one(Outcome::Ran, "applied", vec![])
+}
+
+/// The pass-level crop + center + resize: detect every frame's object, pick one window side for
+/// the pass, crop each frame around its own centroid and resize to `size`.
+fn crop_center_resize(
+    works: &mut [Work],
+    size: usize,
+    window: Option<usize>,
+    margin: f64,
+    cfg: &PreprocessConfig,
+    pass_decisions: &mut Vec<Decision>,
+) {
+    const NAME: &str = "crop_center_resize";
+    let objects: Vec<Option<ObjectInfo>> = works
+        .par_iter_mut()
+        .map(|w| {
+            if w.rejected.is_some() {
+                return None;
+            }
+            match crop::detect_object(&w.frame, cfg) {
+                Ok(o) => Some(o),
+                Err(reason) => {
+                    w.reject(NAME, reason);
+                    None
+                }
+            }
+        })
+        .collect();
+    let extents: Vec<f64> = objects.iter().flatten().map(|o| o.extent).collect();
+    if extents.is_empty() {
+        return;
+    }
+    let (min_e, max_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
+    if max_e > cfg.size_ratio_warn * min_e {
+        pass_decisions.push(Decision::new(
+            None,
+            NAME,
+            Outcome::Warning,
+            format!("object extents differ {:.1}× across the pass; window sized for the largest", max_e / min_e),
+            vec![("min_extent", min_e), ("max_extent", max_e)],
+        ));
+    }
+    // One window for the pass: the largest object plus a margin on each side, at least 16 px.
+    let side = window.map(|w| w as f64).unwrap_or_else(|| (max_e * (1.0 + 2.0 * margin)).ceil().max(16.0));
+    pass_decisions.push(Decision::new(None, NAME, Outcome::Ran, "window side for the pass", vec![("window", side), ("size", size as f64)]));
+    works.par_iter_mut().zip(objects.par_iter()).for_each(|(w, o)| {
+        let Some(o) = o else { return };
+        let (x0, y0) = (o.cx - side / 2.0, o.cy - side / 2.0);
+        crop::apply_window(&mut w.frame, x0, y0, side, side, size, size);
+        let numbers = vec![("cx", o.cx), ("cy", o.cy), ("extent", o.extent), ("x0", x0), ("y0", y0), ("scale", side / size as f64)];
+        if o.touches_border {
+            w.decide(NAME, Outcome::Warning, "object touches the frame border; outside pixels are masked", numbers);
+        } else {
+            w.decide(NAME, Outcome::Ran, "cropped around the object centroid", numbers);
+        }
+        calibrate::fill_masked(&mut w.frame.pixels, &w.frame.valid, size, size);
+    });
+}

@@ -1,0 +1,191 @@
+//! The named passes of `satd simulate --preset`: reference, wide, dim and tiny.
+//!
+//! The reference pass is the acceptance scene of DESIGN §8; the others change one thing each
+//! (sweep, flux, size) so a benchmark can attribute a difference to it. Every number a preset sets
+//! is in the spec and therefore in `truth.json`. This module only builds specs; it renders nothing.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use super::camera::sun_direction;
+use super::scene::{SatelliteShape, Scene};
+use super::{
+    DriftSpec, LightingSpec, OpticsSpec, PassSpec, Projection, SensorSpec, SimError, SimSpec, SiteSpec, TargetSpec,
+};
+use crate::time::UtcTime;
+
+/// A named simulated pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// 32 frames of 320×256, 30° aspect sweep, high SNR (peak ~20 000 e-).
+    Reference,
+    /// The reference pass with a 90° sweep (a lower, closer flyby: the image scale changes ~30%)
+    /// and the sun higher, so the phase stays between 40° and 57°.
+    Wide,
+    /// The reference geometry with 15× fewer object electrons (shorter exposure, fainter target)
+    /// over a bright twilight sky: peak SNR ≈ 20.
+    Dim,
+    /// 8 frames of 32×32 for unit tests.
+    Tiny,
+}
+
+impl Preset {
+    pub const ALL: [Preset; 4] = [Preset::Reference, Preset::Wide, Preset::Dim, Preset::Tiny];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Reference => "reference",
+            Preset::Wide => "wide",
+            Preset::Dim => "dim",
+            Preset::Tiny => "tiny",
+        }
+    }
+}
+
+impl fmt::Display for Preset {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Preset {
+    type Err = SimError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Preset::ALL
+            .into_iter()
+            .find(|p| p.name().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| SimError::UnknownPreset(s.to_string()))
+    }
+}
+
+/// The fixed start of every preset pass (DATE-OBS of frame 0).
+pub fn epoch() -> UtcTime {
+    // 2026-03-14T02:10:00Z: a fixed, valid civil time.
+    UtcTime::from_unix_us(1_773_454_200_000_000)
+}
+
+/// The seed of everything that is truth rather than noise (drift, seeing, hot-pixel layout),
+/// fixed per preset so that changing `--seed` changes only the noise.
+const SCENE_SEED: u64 = 0x5A7D_0001;
+
+/// The spec of a preset pass with noise seed `seed`.
+pub fn spec(preset: Preset, seed: u64) -> SimSpec {
+    let mut s = reference_spec(seed);
+    match preset {
+        Preset::Reference => {}
+        Preset::Wide => {
+            s.name = "wide".into();
+            s.pass.sweep_start_deg = -40.0;
+            s.pass.sweep_end_deg = 50.0;
+            // Sun high above the sweep plane at mid-pass: the phase goes 57° → 40° → 57°, so the
+            // wide pass tests pose coverage rather than a crescent-lit end.
+            s.pass.sun_azimuth_deg = 7.0;
+            s.pass.sun_elevation_deg = 40.0;
+        }
+        Preset::Dim => {
+            s.name = "dim".into();
+            // A fainter target at twilight: a 2.5× shorter exposure of a 6× fainter target
+            // (15× fewer object electrons) over a bright sky (3000 e-/px per frame), which puts
+            // the brightest object pixels at SNR ≈ 20 and the median ones near 5.
+            s.sensor.exposure_s = 0.02;
+            s.sensor.flux_e_per_s = REFERENCE_FLUX_E_PER_S / 6.0;
+            s.sensor.sky_e_per_s = 150_000.0;
+        }
+        Preset::Tiny => {
+            s.name = "tiny".into();
+            s.n_frames = 8;
+            s.width = 32;
+            s.height = 32;
+            s.optics.pixels_per_metre = 0.4 * 32.0 / SatelliteShape::default().span();
+            s.optics.supersample = 3;
+            s.optics.psf_fwhm_px = 1.5;
+            s.pass.drift = DriftSpec { linear_px: [2.0, -1.0], walk_px: 0.02 };
+            s.sensor.n_hot_pixels = 2;
+            s.sensor.cosmic_rays_per_frame = 0.5;
+        }
+    }
+    s.scene = Scene::satellite(&sun_tracking_shape(&s.pass));
+    s
+}
+
+/// The default satellite with its wings turned about their axis to face the sun at mid-pass, as
+/// a sun-tracking array would.
+fn sun_tracking_shape(pass: &PassSpec) -> SatelliteShape {
+    let sun = sun_direction(pass, 0.5);
+    SatelliteShape { wing_tilt_deg: sun.z.atan2(-sun.y).to_degrees(), ..SatelliteShape::default() }
+}
+
+/// Electrons per pixel per second for unit radiance in the reference pass: sets the brightest
+/// bus pixels near 20 000 e- in a 0.05 s exposure.
+const REFERENCE_FLUX_E_PER_S: f64 = 1.6e6;
+
+fn reference_spec(seed: u64) -> SimSpec {
+    let shape = SatelliteShape::default();
+    let (width, height) = (320, 256);
+    SimSpec {
+        name: "reference".into(),
+        seed,
+        scene_seed: SCENE_SEED,
+        n_frames: 32,
+        width,
+        height,
+        start_time: epoch(),
+        cadence_s: 2.0,
+        heldout_every: 8,
+        heldout_offset: 4,
+        target: TargetSpec { object: "SATD-SIM-1".into(), norad_id: Some(99001) },
+        site: SiteSpec {
+            // Haleakalā, where the AMOS telescopes of the paper's real passes stand.
+            lat_deg: 20.7083,
+            lon_deg: -156.2571,
+            elev_m: 3058.0,
+            telescope: "SATD-SIM 3.6m AO".into(),
+            instrument: "SATD-SIM sCMOS".into(),
+        },
+        // Replaced by the sun-tracking satellite once the pass is final.
+        scene: Scene::default(),
+        pass: PassSpec {
+            // The telescope looks along +y and down onto the top face.
+            view_dir_ref: [0.0, 1.0, -0.4],
+            sweep_axis: [0.1, 0.35, 1.0],
+            // Deliberately not symmetric about the face-on view, so no frame pair is a mirror image.
+            sweep_start_deg: -10.0,
+            sweep_end_deg: 20.0,
+            closest_approach_deg: 5.0,
+            range_min_km: 800.0,
+            roll_start_deg: -2.0,
+            roll_end_deg: 2.5,
+            // Upper left in the image; the phase grows from 40° to 70° as the view swings away.
+            sun_azimuth_deg: -45.0,
+            sun_elevation_deg: 20.0,
+            // A nadir-pointing satellite turns about 4° in a minute.
+            sun_rotation_deg: -4.0,
+            drift: DriftSpec { linear_px: [28.0, -16.0], walk_px: 0.12 },
+        },
+        optics: OpticsSpec {
+            projection: Projection::Orthographic,
+            // The 5.2 m span covers 40% of the frame width at closest approach.
+            pixels_per_metre: 0.4 * width as f64 / shape.span(),
+            supersample: 4,
+            psf_fwhm_px: 2.5,
+            psf_fwhm_jitter: 0.08,
+        },
+        lighting: LightingSpec { sun_irradiance: 1.0, earthshine_irradiance: 0.02, shadows: true },
+        sensor: SensorSpec {
+            exposure_s: 0.05,
+            flux_e_per_s: REFERENCE_FLUX_E_PER_S,
+            sky_e_per_s: 4000.0,
+            read_noise_e: 7.0,
+            gain_e_per_adu: 1.5,
+            bias_adu: 1000.0,
+            saturation_adu: 65535,
+            n_hot_pixels: 40,
+            hot_dark_e_per_s: [2.0e4, 5.0e5],
+            cosmic_rays_per_frame: 4.0,
+            cosmic_ray_e: [800.0, 6000.0],
+        },
+    }
+}

@@ -1,0 +1,120 @@
+//! Volume compositing along one ray and its exact backward pass, plus the per-frame photometric
+//! gain/offset applied to the composited intensity.
+//!
+//! Transmittance is computed from the running optical depth, T_k = exp(−Σ_{j<k} σ_j δ_j), never as
+//! a running product of (1 − α): the product underflows and loses digits after many nearly-opaque
+//! samples, the sum does not. α_k = −expm1(−σ_k δ_k) keeps thin samples accurate. Compositing stops
+//! after the first sample that leaves T below the termination threshold (instant-ngp's 1e-4); the
+//! backward pass sees exactly the same truncated sum, so the gradient is that of the function the
+//! forward pass computed. This module knows nothing of fields or cameras: samples in, sums out.
+
+/// What one ray composites to. Background is black (the preprocessed sky is ~0), so there is no
+/// background term.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Composite {
+    /// Σ w_k c_k.
+    pub intensity: f32,
+    /// Σ w_k z_k (expected depth, not divided by alpha).
+    pub depth: f32,
+    /// Σ w_k = 1 − T after the last used sample.
+    pub alpha: f32,
+    /// Number of samples used before early termination.
+    pub n_used: usize,
+}
+
+/// Per-sample weights and transmittances the backward pass reuses.
+#[derive(Clone, Debug, Default)]
+pub struct CompositeScratch {
+    pub weight: Vec<f32>,
+    /// T_{k+1}: transmittance just after sample k.
+    pub t_after: Vec<f32>,
+}
+
+/// Composite samples in front-to-back order. `t_min` ends the ray once transmittance drops below it.
+pub fn composite_forward(
+    sigma: &[f32],
+    radiance: &[f32],
+    delta: &[f32],
+    z: &[f32],
+    t_min: f32,
+    scratch: &mut CompositeScratch,
+) -> Composite {
+    scratch.weight.clear();
+    scratch.t_after.clear();
+    let mut optical_depth = 0.0f32;
+    let mut t = 1.0f32;
+    let mut out = Composite::default();
+    for k in 0..sigma.len() {
+        let tau = sigma[k].max(0.0) * delta[k];
+        let alpha = -(-tau).exp_m1();
+        let w = t * alpha;
+        optical_depth += tau;
+        let t_next = (-optical_depth).exp();
+        scratch.weight.push(w);
+        scratch.t_after.push(t_next);
+        out.intensity += w * radiance[k];
+        out.depth += w * z[k];
+        t = t_next;
+        out.n_used = k + 1;
+        if t < t_min {
+            break;
+        }
+    }
+    out.alpha = 1.0 - t;
+    out
+}
+
+/// Gradients of a loss with respect to each used sample's density and radiance, given ∂L/∂C,
+/// ∂L/∂D and ∂L/∂A of the composited intensity, depth and alpha. Samples past `fwd.n_used` get 0.
+///
+/// With τ_m = σ_m δ_m: ∂C/∂τ_m = T_{m+1} c_m − Σ_{k>m} w_k c_k, ∂D/∂τ_m likewise with z, and
+/// ∂A/∂τ_m = T_N (the final transmittance). Suffix sums are accumulated back to front so no
+/// difference of two large sums is ever taken.
+#[allow(clippy::too_many_arguments)]
+pub fn composite_backward(
+    sigma: &[f32],
+    radiance: &[f32],
+    delta: &[f32],
+    z: &[f32],
+    fwd: &Composite,
+    scratch: &CompositeScratch,
+    d_intensity: f32,
+    d_depth: f32,
+    d_alpha: f32,
+    d_sigma: &mut [f32],
+    d_radiance: &mut [f32],
+) {
+    let n = fwd.n_used;
+    let t_final = 1.0 - fwd.alpha;
+    let mut suffix_c = 0.0f32;
+    let mut suffix_z = 0.0f32;
+    for k in (0..n).rev() {
+        let w = scratch.weight[k];
+        let ta = scratch.t_after[k];
+        let dc_dtau = ta * radiance[k] - suffix_c;
+        let dz_dtau = ta * z[k] - suffix_z;
+        let d_tau = d_intensity * dc_dtau + d_depth * dz_dtau + d_alpha * t_final;
+        // σ was clamped at 0 in the forward pass; the clamp's gradient is 0 below it.
+        d_sigma[k] = if sigma[k] > 0.0 { d_tau * delta[k] } else { 0.0 };
+        d_radiance[k] = d_intensity * w;
+        suffix_c += w * radiance[k];
+        suffix_z += w * z[k];
+    }
+    for k in n..sigma.len() {
+        d_sigma[k] = 0.0;
+        d_radiance[k] = 0.0;
+    }
+}
+
+/// The per-frame photometric model: observed = exp(log_gain) · C + offset.
+#[inline]
+pub fn apply_appearance(intensity: f32, log_gain: f32, offset: f32) -> f32 {
+    log_gain.exp() * intensity + offset
+}
+
+/// Backward of `apply_appearance`: (∂L/∂C, ∂L/∂log_gain, ∂L/∂offset) from ∂L/∂observed.
+#[inline]
+pub fn appearance_backward(intensity: f32, log_gain: f32, d_observed: f32) -> (f32, f32, f32) {
+    let g = log_gain.exp();
+    (g * d_observed, g * intensity * d_observed, d_observed)
+}

@@ -1,0 +1,340 @@
+//! The CPU backend's kernels: march a chunk of rays through the box, evaluate the field, composite,
+//! and (for training) run the whole chain backward to field records and camera gradients. This is
+//! the reference every other backend is checked against (STYLE #7, #10): each public function here
+//! is what a GPU kernel of the same name must reproduce.
+//!
+//! Samples sit on a lattice fixed per ray, z_k = z_near + (k + jitter)·step, which does not depend
+//! on the pose, so the camera gradient is exact; samples outside the box or in empty occupancy cells
+//! are skipped (their α is below the threshold by construction). A chunk writes only its own output
+//! (`ChunkOut`); the trainer merges chunks in index order, so the result is independent of how rayon
+//! schedules them. No allocation is shared between threads.
+
+use super::camera::{dot, Camera, CameraGrad, Ray};
+use super::composite::{appearance_backward, apply_appearance, composite_backward, composite_forward, Composite, CompositeScratch};
+use super::field::grid::{DenseGrid, GridEval, GridGradRecord, GridLoc};
+use super::field::mlp::{Mlp, MlpCache};
+use super::field::Field;
+use super::model::Appearance;
+use super::occupancy::Occupancy;
+
+/// One training or rendering ray: a pixel of a frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RayTask {
+    pub frame: u32,
+    pub u: u32,
+    pub v: u32,
+    /// Normalised observed intensity (training only).
+    pub target: f32,
+    /// Offset of the sample lattice in [0, 1) (0.5 for renders).
+    pub jitter: f32,
+}
+
+/// Marching settings for one step or render.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MarchParams {
+    /// Sample spacing in box units.
+    pub step: f32,
+    /// Early-termination transmittance.
+    pub t_min: f32,
+    /// Frame size the pixels refer to.
+    pub width: usize,
+    pub height: usize,
+    /// BARF window weights of the MLP's position encoding (empty for the grid).
+    pub c2f: Vec<f32>,
+    /// Whether camera gradients are wanted (false when the poses are frozen).
+    pub camera_grads: bool,
+}
+
+/// A camera gradient from one ray, with the appearance gradient of its frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CamRecord {
+    pub frame: u32,
+    pub grad: CameraGrad,
+    pub d_log_gain: f64,
+    pub d_offset: f64,
+}
+
+/// What one training chunk produces.
+#[derive(Clone, Debug, Default)]
+pub struct ChunkOut {
+    /// Σ over rays of the squared error.
+    pub sq_err: f64,
+    pub grid: Vec<GridGradRecord>,
+    /// Dense MLP gradient (empty for the grid).
+    pub mlp_grad: Vec<f32>,
+    pub cam: Vec<CamRecord>,
+    pub n_samples: u64,
+}
+
+/// Ray parameter interval inside the box [-1, 1]³ (slab test), intersected with the ray's own range.
+pub fn box_interval(ray: &Ray) -> Option<(f64, f64)> {
+    let (mut t0, mut t1) = (ray.z_near, ray.z_far);
+    for a in 0..3 {
+        if ray.d[a].abs() < 1e-12 {
+            if ray.o[a].abs() > 1.0 {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / ray.d[a];
+        let (mut lo, mut hi) = ((-1.0 - ray.o[a]) * inv, (1.0 - ray.o[a]) * inv);
+        if lo > hi {
+            std::mem::swap(&mut lo, &mut hi);
+        }
+        t0 = t0.max(lo);
+        t1 = t1.min(hi);
+    }
+    (t0 < t1).then_some((t0, t1))
+}
+
+/// Lattice indices k whose z_k = z_near + (k + jitter)·step fall inside the box.
+#[inline]
+fn lattice_range(ray: &Ray, step: f32, jitter: f32) -> std::ops::Range<i64> {
+    match box_interval(ray) {
+        Some((t0, t1)) => {
+            let s = step as f64;
+            let j = jitter as f64;
+            let k0 = ((t0 - ray.z_near) / s - j).ceil().max(0.0) as i64;
+            let k1 = ((t1 - ray.z_near) / s - j).floor() as i64 + 1;
+            k0..k1.max(k0)
+        }
+        None => 0..0,
+    }
+}
+
+#[inline]
+fn point(ray: &Ray, z: f64) -> [f32; 3] {
+    [(ray.o[0] + z * ray.d[0]) as f32, (ray.o[1] + z * ray.d[1]) as f32, (ray.o[2] + z * ray.d[2]) as f32]
+}
+
+/// Reusable per-thread buffers for one ray.
+#[derive(Default)]
+struct RayBuf {
+    sigma: Vec<f32>,
+    radiance: Vec<f32>,
+    delta: Vec<f32>,
+    z: Vec<f32>,
+    evals: Vec<(GridLoc, GridEval)>,
+    d_sigma: Vec<f32>,
+    d_radiance: Vec<f32>,
+    scratch: CompositeScratch,
+}
+
+impl RayBuf {
+    fn clear(&mut self) {
+        self.sigma.clear();
+        self.radiance.clear();
+        self.delta.clear();
+        self.z.clear();
+        self.evals.clear();
+    }
+}
+
+/// March one ray through the grid, stopping at the termination threshold; fills `buf`.
+fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchParams, jitter: f32, buf: &mut RayBuf) {
+    buf.clear();
+    let mut optical_depth = 0.0f32;
+    let ln_t_min = -mp.t_min.ln();
+    for k in lattice_range(ray, mp.step, jitter) {
+        let z = ray.z_near + (k as f64 + jitter as f64) * mp.step as f64;
+        let x = point(ray, z);
+        if let Some(o) = occ {
+            if !o.occupied(x) {
+                continue;
+            }
+        }
+        let Some((loc, e)) = grid.eval(x) else { continue };
+        buf.sigma.push(e.sigma);
+        buf.radiance.push(e.radiance);
+        buf.delta.push(mp.step);
+        buf.z.push(z as f32);
+        buf.evals.push((loc, e));
+        optical_depth += e.sigma.max(0.0) * mp.step;
+        if optical_depth > ln_t_min {
+            break;
+        }
+    }
+}
+
+/// Forward and backward of a chunk of training rays through a grid field.
+pub fn grid_train_chunk(
+    grid: &DenseGrid,
+    occ: Option<&Occupancy>,
+    cams: &[Camera],
+    appearance: &[Appearance],
+    tasks: &[RayTask],
+    mp: &MarchParams,
+    inv_n_rays: f32,
+) -> ChunkOut {
+    let mut out = ChunkOut::default();
+    let mut buf = RayBuf::default();
+    for task in tasks {
+        let f = task.frame as usize;
+        let cam = &cams[f];
+        let (u, v) = (task.u as f64, task.v as f64);
+        let ray = cam.ray(u, v, mp.width, mp.height);
+        march_grid(grid, occ, &ray, mp, task.jitter, &mut buf);
+        out.n_samples += buf.sigma.len() as u64;
+        let comp = composite_forward(&buf.sigma, &buf.radiance, &buf.delta, &buf.z, mp.t_min, &mut buf.scratch);
+        let app = appearance[f];
+        let pred = apply_appearance(comp.intensity, app.log_gain as f32, app.offset as f32);
+        let err = pred - task.target;
+        out.sq_err += (err as f64) * (err as f64);
+        let d_pred = 2.0 * err * inv_n_rays;
+        let (d_c, d_lg, d_off) = appearance_backward(comp.intensity, app.log_gain as f32, d_pred);
+        let n = buf.sigma.len();
+        buf.d_sigma.resize(n, 0.0);
+        buf.d_radiance.resize(n, 0.0);
+        composite_backward(
+            &buf.sigma, &buf.radiance, &buf.delta, &buf.z, &comp, &buf.scratch, d_c, 0.0, 0.0,
+            &mut buf.d_sigma, &mut buf.d_radiance,
+        );
+        let mut g0 = [0.0f64; 3];
+        let mut g1 = [0.0f64; 3];
+        for k in 0..comp.n_used {
+            let (loc, e) = buf.evals[k];
+            let (ds, dc) = (buf.d_sigma[k], buf.d_radiance[k]);
+            out.grid.push(GridGradRecord { loc, d_raw: [ds * e.d_sigma_draw, dc * e.d_radiance_draw] });
+            if mp.camera_grads {
+                let z = buf.z[k] as f64;
+                for a in 0..3 {
+                    let gx = (ds * e.d_sigma_dx[a] + dc * e.d_radiance_dx[a]) as f64;
+                    g0[a] += gx;
+                    g1[a] += z * gx;
+                }
+            }
+        }
+        let grad = if mp.camera_grads { cam.ray_backward(u, v, mp.width, mp.height, g0, g1) } else { CameraGrad::default() };
+        out.cam.push(CamRecord { frame: task.frame, grad, d_log_gain: d_lg as f64, d_offset: d_off as f64 });
+    }
+    out
+}
+
+/// Render a chunk of rays through any field (forward only, no appearance applied).
+pub fn render_chunk(field: &Field, occ: Option<&Occupancy>, cams: &[Camera], tasks: &[RayTask], mp: &MarchParams) -> Vec<Composite> {
+    match field {
+        Field::Grid(grid) => {
+            let mut buf = RayBuf::default();
+            tasks
+                .iter()
+                .map(|t| {
+                    let ray = cams[t.frame as usize].ray(t.u as f64, t.v as f64, mp.width, mp.height);
+                    march_grid(grid, occ, &ray, mp, t.jitter, &mut buf);
+                    composite_forward(&buf.sigma, &buf.radiance, &buf.delta, &buf.z, mp.t_min, &mut buf.scratch)
+                })
+                .collect()
+        }
+        Field::Mlp(mlp) => {
+            let batch = MlpBatch::gather(occ, cams, tasks, mp);
+            let mut cache = MlpCache::default();
+            let (sigma, radiance) = mlp.forward(&batch.x, &batch.dir, &mp.c2f, &mut cache);
+            let mut scratch = CompositeScratch::default();
+            (0..tasks.len())
+                .map(|r| {
+                    let s = batch.ranges[r].clone();
+                    let delta = vec![mp.step; s.len()];
+                    composite_forward(&sigma[s.clone()], &radiance[s.clone()], &delta, &batch.z[s], mp.t_min, &mut scratch)
+                })
+                .collect()
+        }
+    }
+}
+
+/// The samples of a chunk of rays, flattened for a batched MLP evaluation.
+struct MlpBatch {
+    rays: Vec<Ray>,
+    x: Vec<[f32; 3]>,
+    dir: Vec<[f32; 3]>,
+    z: Vec<f32>,
+    ranges: Vec<std::ops::Range<usize>>,
+}
+
+impl MlpBatch {
+    fn gather(occ: Option<&Occupancy>, cams: &[Camera], tasks: &[RayTask], mp: &MarchParams) -> MlpBatch {
+        let mut b = MlpBatch { rays: Vec::new(), x: Vec::new(), dir: Vec::new(), z: Vec::new(), ranges: Vec::new() };
+        for t in tasks {
+            let ray = cams[t.frame as usize].ray(t.u as f64, t.v as f64, mp.width, mp.height);
+            let dn = dot(ray.d, ray.d).sqrt();
+            let dir = [(ray.d[0] / dn) as f32, (ray.d[1] / dn) as f32, (ray.d[2] / dn) as f32];
+            let start = b.x.len();
+            for k in lattice_range(&ray, mp.step, t.jitter) {
+                let z = ray.z_near + (k as f64 + t.jitter as f64) * mp.step as f64;
+                let x = point(&ray, z);
+                if occ.is_some_and(|o| !o.occupied(x)) {
+                    continue;
+                }
+                b.x.push(x);
+                b.dir.push(dir);
+                b.z.push(z as f32);
+            }
+            b.ranges.push(start..b.x.len());
+            b.rays.push(ray);
+        }
+        b
+    }
+}
+
+/// Forward and backward of a chunk of training rays through the MLP field.
+pub fn mlp_train_chunk(
+    mlp: &Mlp,
+    occ: Option<&Occupancy>,
+    cams: &[Camera],
+    appearance: &[Appearance],
+    tasks: &[RayTask],
+    mp: &MarchParams,
+    inv_n_rays: f32,
+) -> ChunkOut {
+    let batch = MlpBatch::gather(occ, cams, tasks, mp);
+    let mut cache = MlpCache::default();
+    let (sigma, radiance) = mlp.forward(&batch.x, &batch.dir, &mp.c2f, &mut cache);
+    let n = sigma.len();
+    let mut d_sigma = vec![0.0f32; n];
+    let mut d_radiance = vec![0.0f32; n];
+    let mut out = ChunkOut { n_samples: n as u64, ..Default::default() };
+    let mut scratch = CompositeScratch::default();
+    let mut d_app = Vec::with_capacity(tasks.len());
+    for (r, task) in tasks.iter().enumerate() {
+        let s = batch.ranges[r].clone();
+        let delta = vec![mp.step; s.len()];
+        let comp = composite_forward(&sigma[s.clone()], &radiance[s.clone()], &delta, &batch.z[s.clone()], mp.t_min, &mut scratch);
+        let app = appearance[task.frame as usize];
+        let pred = apply_appearance(comp.intensity, app.log_gain as f32, app.offset as f32);
+        let err = pred - task.target;
+        out.sq_err += (err as f64) * (err as f64);
+        let (d_c, d_lg, d_off) = appearance_backward(comp.intensity, app.log_gain as f32, 2.0 * err * inv_n_rays);
+        d_app.push((d_lg as f64, d_off as f64));
+        composite_backward(
+            &sigma[s.clone()], &radiance[s.clone()], &delta, &batch.z[s.clone()], &comp, &scratch, d_c, 0.0, 0.0,
+            &mut d_sigma[s.clone()], &mut d_radiance[s],
+        );
+    }
+    out.mlp_grad = vec![0.0f32; mlp.n_params()];
+    let (dx, ddir) = mlp.backward(&cache, &mp.c2f, &d_sigma, &d_radiance, &mut out.mlp_grad);
+    for (r, task) in tasks.iter().enumerate() {
+        let ray = &batch.rays[r];
+        let mut grad = CameraGrad::default();
+        if mp.camera_grads {
+            let mut g0 = [0.0f64; 3];
+            let mut g1 = [0.0f64; 3];
+            let mut gdir = [0.0f64; 3];
+            for k in batch.ranges[r].clone() {
+                let z = batch.z[k] as f64;
+                for a in 0..3 {
+                    g0[a] += dx[k][a] as f64;
+                    g1[a] += z * dx[k][a] as f64;
+                    gdir[a] += ddir[k][a] as f64;
+                }
+            }
+            // The network sees d/|d|: ∂L/∂d = (I − n nᵀ) ∂L/∂n / |d|.
+            let dn = dot(ray.d, ray.d).sqrt();
+            let nrm = [ray.d[0] / dn, ray.d[1] / dn, ray.d[2] / dn];
+            let proj = dot(nrm, gdir);
+            for a in 0..3 {
+                g1[a] += (gdir[a] - nrm[a] * proj) / dn;
+            }
+            grad = cams[task.frame as usize].ray_backward(task.u as f64, task.v as f64, mp.width, mp.height, g0, g1);
+        }
+        out.cam.push(CamRecord { frame: task.frame, grad, d_log_gain: d_app[r].0, d_offset: d_app[r].1 });
+    }
+    out
+}

@@ -1,0 +1,350 @@
+//! NeRF-- training: a radiance field optimised jointly with every frame's camera from the
+//! preprocessed frames of one pass.
+//!
+//! `train` takes frames in memory and returns a `Model` (field, cameras, appearance, optimiser
+//! state) and the training curve; it never touches the filesystem (checkpoints are handed to the
+//! caller through `Progress` as a `&Model`, which `Model::to_safetensors_bytes` serialises). The
+//! frames held out for evaluation never steer training: early stopping watches a validation split
+//! of the *training* pixels. Randomness is a pure function of (seed, step), and gradient chunks are
+//! merged in a fixed order, so a run is bit-identical for a seed whatever the thread count, and a
+//! resumed run continues the same curve. Submodules:
+//! `camera` (pixel → ray and back), `field` (grid, MLP), `encoding` (positional + BARF window),
+//! `composite` (volume rendering), `adam`, `occupancy`, `cpu` (the reference kernels), `backend`
+//! (the closed backend enum), `trainer` (the loop), `checkpoint` (safetensors), `eval` (held-out pose
+//! fit and metrics), `render` (images from a model).
+
+pub mod adam;
+pub mod backend;
+pub mod camera;
+pub mod checkpoint;
+pub mod composite;
+pub mod cpu;
+pub mod encoding;
+pub mod eval;
+pub mod field;
+pub mod model;
+pub mod occupancy;
+pub mod render;
+pub mod rng;
+mod trainer;
+
+use serde::{Deserialize, Serialize};
+
+use crate::frame::Frame;
+
+pub use backend::Backend;
+pub use camera::{Camera, CameraKind};
+pub use field::{Field, FieldKind};
+pub use model::{Appearance, CameraSet, Model};
+
+/// The `camera` setting.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraChoice {
+    /// Telescope model: per-frame rotation about the object centre, image offset and scale.
+    Orthographic,
+    /// NeRF-- as published: shared learned focal, per-frame rotation + translation.
+    Pinhole,
+    /// Orthographic when the header's field of view is below 1°, else pinhole.
+    Auto,
+}
+
+/// The `pose_init` setting.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PoseInit {
+    /// Every camera at identity (NeRF--); no shared sweep.
+    Identity,
+    /// Identity plus one learned sweep vector (axis × rate) shared by the pass.
+    Sweep,
+}
+
+/// Settings of the training stage. Every field has a default that meets the acceptance numbers on
+/// the reference pass on 2 CPU cores.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Camera model: "orthographic", "pinhole" (NeRF--) or "auto" (from the header's FOV).
+    pub camera: CameraChoice,
+    /// Field: "grid" (dense voxel grid, fast, default) or "mlp" (the paper's 8×256 network).
+    pub field: FieldKind,
+    /// Pose start: "identity" (NeRF--) or "sweep" (identity + a learned uniform rotation).
+    pub pose_init: PoseInit,
+    /// Frames are downsampled (area average) so their width is at most this many pixels.
+    pub train_resolution: usize,
+    /// Rays (pixels) per optimisation step.
+    pub rays_per_step: usize,
+    /// Samples across the box's diagonal at the final grid resolution; sets the sample spacing
+    /// (coarser grid stages use proportionally fewer).
+    pub samples_per_ray: usize,
+    /// Vertices per axis of the final grid (grid field); growth is final/4 → final/2 → final.
+    pub grid_resolution: usize,
+    /// Step budget; the coarse-to-fine schedule is laid out over it.
+    pub max_steps: u64,
+    /// Wall-clock budget in seconds (training stops at the first step past it).
+    pub time_budget_s: f64,
+    /// Field learning rate; `None` takes the field's default (grid 0.1, mlp 5e-4 as in NeRF).
+    pub lr_field: Option<f64>,
+    /// Camera learning rate (rotation in radians, offsets in frame half-widths).
+    pub lr_camera: f64,
+    /// Learning rate of the per-frame gain (log) and offset.
+    pub lr_appearance: f64,
+    /// Learning rates decay exponentially to this fraction of their start by `max_steps`.
+    pub lr_final_fraction: f64,
+    /// Skip samples in cells the occupancy grid marks empty.
+    pub occupancy: bool,
+    /// A cell is occupied when some sample there has α above this (instant-ngp: 0.01).
+    pub occupancy_threshold: f32,
+    /// Steps between occupancy refreshes.
+    pub occupancy_every: u64,
+    /// Fraction of `max_steps` before the first refresh (every cell counts as occupied until then).
+    pub occupancy_warmup: f64,
+    /// Rays stop when transmittance falls below this.
+    pub early_termination: f32,
+    /// Fraction of training pixels set aside for validation (early stopping).
+    pub val_fraction: f64,
+    /// Steps between validation renders.
+    pub val_every: u64,
+    /// Stop after this many validations without improvement (after the coarse-to-fine schedule).
+    pub patience: u32,
+    /// Relative validation-MSE improvement that counts as progress.
+    pub min_improvement: f64,
+    /// Weight of the second-difference smoothness prior on poses over time.
+    pub smoothness_weight: f64,
+    /// Coarse-to-fine schedule (fractions of `max_steps`): BARF's frequency window for the MLP
+    /// opens between these; the grid grows to half resolution at the start and full at the end.
+    pub c2f_start: f64,
+    pub c2f_end: f64,
+    /// Total-variation weights on the grid's raw density and radiance.
+    pub tv_density: f64,
+    pub tv_radiance: f64,
+    /// Maximum L2 norm of each parameter group's gradient (field, cameras).
+    pub grad_clip: f64,
+    /// NaN/Inf recoveries (roll back, halve learning rates) before giving up.
+    pub max_rollbacks: u32,
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Worker threads; 0 means one per core.
+    pub threads: usize,
+    /// Steps between checkpoints offered to the caller (0: only at the end).
+    pub checkpoint_every: u64,
+    /// Test hook: poison the gradient at this step to exercise the NaN rollback.
+    #[serde(skip)]
+    #[doc(hidden)]
+    pub inject_nan_at_step: Option<u64>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            camera: CameraChoice::Auto,
+            field: FieldKind::Grid,
+            pose_init: PoseInit::Sweep,
+            train_resolution: 96,
+            rays_per_step: 4096,
+            samples_per_ray: 192,
+            grid_resolution: 96,
+            max_steps: 3000,
+            time_budget_s: 170.0,
+            lr_field: None,
+            lr_camera: 2e-3,
+            lr_appearance: 2e-3,
+            lr_final_fraction: 0.1,
+            occupancy: true,
+            occupancy_threshold: 0.01,
+            occupancy_every: 16,
+            occupancy_warmup: 0.05,
+            early_termination: 1e-4,
+            val_fraction: 1.0 / 32.0,
+            val_every: 100,
+            patience: 4,
+            min_improvement: 2e-3,
+            smoothness_weight: 1e-2,
+            c2f_start: 0.1,
+            c2f_end: 0.5,
+            tv_density: 1e-5,
+            tv_radiance: 1e-5,
+            grad_clip: 10.0,
+            max_rollbacks: 5,
+            seed: 0,
+            threads: 0,
+            checkpoint_every: 500,
+            inject_nan_at_step: None,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The paper's configuration: NeRF-- (pinhole, identity start, MLP with PE, 1e-3 for both
+    /// optimisers as nerfmm), with the ray and sample counts nerfmm's CPU peer measurements used.
+    pub fn paper() -> TrainConfig {
+        TrainConfig {
+            camera: CameraChoice::Pinhole,
+            field: FieldKind::Mlp,
+            pose_init: PoseInit::Identity,
+            rays_per_step: 256,
+            samples_per_ray: 64,
+            lr_field: Some(1e-3),
+            lr_camera: 1e-3,
+            occupancy: false,
+            smoothness_weight: 0.0,
+            ..TrainConfig::default()
+        }
+    }
+
+    pub fn lr_field_or_default(&self) -> f64 {
+        self.lr_field.unwrap_or(match self.field {
+            FieldKind::Grid => 0.1,
+            FieldKind::Mlp => 5e-4,
+        })
+    }
+
+    /// Resolve `camera = "auto"` from a field of view in degrees.
+    pub fn camera_kind(&self, fov_deg: Option<f64>) -> CameraKind {
+        match self.camera {
+            CameraChoice::Orthographic => CameraKind::Orthographic,
+            CameraChoice::Pinhole => CameraKind::Pinhole,
+            CameraChoice::Auto => match fov_deg {
+                Some(f) if f >= 1.0 => CameraKind::Pinhole,
+                _ => CameraKind::Orthographic,
+            },
+        }
+    }
+
+    /// Range checks, so a bad config fails before any work.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |what: &str| Err(TrainError::Config(what.to_string()));
+        if self.train_resolution < 8 {
+            return bad("train_resolution must be at least 8");
+        }
+        if self.rays_per_step == 0 || self.samples_per_ray < 4 {
+            return bad("rays_per_step must be > 0 and samples_per_ray >= 4");
+        }
+        if self.field == FieldKind::Grid && self.grid_resolution < 8 {
+            return bad("grid_resolution must be at least 8");
+        }
+        if !(0.0..=1.0).contains(&self.c2f_start) || !(0.0..=1.0).contains(&self.c2f_end) || self.c2f_end < self.c2f_start {
+            return bad("c2f_start and c2f_end must satisfy 0 <= start <= end <= 1");
+        }
+        if !(0.0..0.5).contains(&self.val_fraction) {
+            return bad("val_fraction must be in [0, 0.5)");
+        }
+        if !(self.early_termination > 0.0 && self.early_termination < 1.0) {
+            return bad("early_termination must be in (0, 1)");
+        }
+        if !(self.grad_clip > 0.0) || !(self.time_budget_s > 0.0) {
+            return bad("grad_clip and time_budget_s must be positive");
+        }
+        for (name, v) in [("lr_camera", self.lr_camera), ("lr_appearance", self.lr_appearance), ("lr_field", self.lr_field_or_default())] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(TrainError::Config(format!("{name} must be a finite non-negative number")));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The frames of one pass, preprocessed (background ≈ 0, object positive, linear units, all the
+/// same size).
+#[derive(Clone, Debug)]
+pub struct TrainInput {
+    pub frames: Vec<Frame>,
+    /// Indices of frames held out for evaluation (never trained on).
+    pub heldout: Vec<usize>,
+    /// Seconds from the pass start, per frame (smoothness prior and sweep).
+    pub times: Vec<f64>,
+    /// Field of view from the header, degrees (for camera = "auto").
+    pub fov_deg: Option<f64>,
+}
+
+/// Hold out one frame in eight (the pose-free literature's split): frames 4, 12, 20, … so held-out
+/// frames sit between training frames and never at the ends of the pass.
+pub fn heldout_one_in_eight(n_frames: usize) -> Vec<usize> {
+    if n_frames < 8 {
+        return Vec::new();
+    }
+    (0..n_frames).filter(|i| i % 8 == 4).collect()
+}
+
+/// What the caller hears after each step, and answers with `Control`.
+pub struct Progress<'a> {
+    pub step: u64,
+    pub max_steps: u64,
+    pub wall_s: f64,
+    /// Training loss (MSE on normalised intensities) of this step.
+    pub loss: f64,
+    /// Validation PSNR when this step validated.
+    pub val_psnr: Option<f64>,
+    /// Set every `checkpoint_every` steps: the model to save (then resume from with `train`).
+    pub checkpoint: Option<&'a Model>,
+}
+
+/// The caller's answer to a `Progress`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Control {
+    Continue,
+    /// Stop now (e.g. SIGTERM): `train` returns the model as it is, with `stopped_by_caller` set.
+    Stop,
+}
+
+/// One point of the training curve.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    pub step: u64,
+    pub wall_s: f64,
+    pub loss: f64,
+    pub val_psnr: Option<f64>,
+}
+
+/// Why training ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    MaxSteps,
+    TimeBudget,
+    EarlyStopping,
+    Caller,
+}
+
+/// The result of a training run.
+#[derive(Clone, Debug)]
+pub struct TrainOutcome {
+    pub model: Model,
+    pub curve: Vec<CurvePoint>,
+    pub stop_reason: StopReason,
+    /// NaN/Inf events recovered from by rolling back.
+    pub rollbacks: u32,
+    /// Mean samples evaluated per ray over the run (what occupancy and termination bought).
+    pub mean_samples_per_ray: f64,
+    pub wall_s: f64,
+}
+
+/// Training failures. `InsufficientData` is the expected answer for degenerate passes.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("insufficient data: {0}")]
+    InsufficientData(String),
+    #[error("invalid training input: {0}")]
+    BadInput(String),
+    #[error("invalid training configuration: {0}")]
+    Config(String),
+    #[error("training diverged: {0}")]
+    Diverged(String),
+    #[error("cannot resume: {0}")]
+    Resume(String),
+    #[error("thread pool: {0}")]
+    ThreadPool(String),
+}
+
+/// Train a model of one pass. `resume` continues a checkpointed run of the same input and config.
+/// `progress` is called after every step and may stop the run.
+pub fn train(
+    input: &TrainInput,
+    cfg: &TrainConfig,
+    resume: Option<Model>,
+    progress: &mut dyn FnMut(&Progress) -> Control,
+) -> Result<TrainOutcome, TrainError> {
+    trainer::run(input, cfg, resume, progress, Backend::Cpu)
+}
+
+pub use trainer::{prepare_frames, PreparedFrames};

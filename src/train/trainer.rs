@@ -1,0 +1,691 @@
+//! The training loop: input checks and normalisation, the coarse-to-fine schedule, ray sampling,
+//! gradient merging, regularisers, clipping, NaN rollback, occupancy refresh, validation, early
+//! stopping and the caller's progress/checkpoint hook. The per-ray math is in `cpu` behind
+//! `Backend`; this module only orchestrates it and owns no numerics beyond sums of gradients.
+
+use std::time::Instant;
+
+use super::adam::{clip_norm_f32, clip_norm_f64, AdamParams, AdamState};
+use super::backend::{flush_denormals, Backend, DenormalGuard};
+use super::camera::{Camera, CameraKind, BOX_HALF_DIAGONAL};
+use super::cpu::{MarchParams, RayTask};
+use super::encoding::c2f_weights;
+use super::field::grid::DenseGrid;
+use super::field::mlp::{Mlp, MlpSpec};
+use super::field::{Field, FieldKind};
+use super::model::{Appearance, CameraSet, Model, OptimState, CAMERA_PARAMS_PER_FRAME};
+use super::occupancy::Occupancy;
+use super::rng::{mix, Rng};
+use super::{Control, CurvePoint, PoseInit, Progress, StopReason, TrainConfig, TrainError, TrainInput, TrainOutcome};
+use crate::frame::Frame;
+
+/// Occupancy resolution (cells per axis) for the MLP field, whose refresh costs one network
+/// evaluation per cell: 16³ keeps a refresh near half a second on 2 cores.
+const MLP_OCCUPANCY_RES: usize = 16;
+/// Steps between in-memory snapshots that a NaN rolls back to.
+const SNAPSHOT_EVERY: u64 = 50;
+/// Weight of the prior that keeps per-frame gain and offset near identity (fixes the gauge between
+/// field brightness and gains without fighting real exposure changes).
+const APPEARANCE_PRIOR: f64 = 1e-4;
+
+/// Training frames after downsampling and normalisation.
+#[derive(Clone, Debug)]
+pub struct PreparedFrames {
+    pub width: usize,
+    pub height: usize,
+    /// Normalised intensities per frame (raw / scale), row-major.
+    pub pixels: Vec<Vec<f32>>,
+    pub valid: Vec<Vec<bool>>,
+    /// Raw intensity mapped to 1.0.
+    pub scale: f64,
+}
+
+/// Area-average resample of one frame to `w` × `h`, counting only valid, finite pixels. An output
+/// pixel is valid when at least half of its footprint was.
+pub fn resample_frame(frame: &Frame, w: usize, h: usize) -> (Vec<f32>, Vec<bool>) {
+    let (sw, sh) = (frame.width, frame.height);
+    if sw == w && sh == h {
+        let valid: Vec<bool> = frame.pixels.iter().zip(&frame.valid).map(|(p, &ok)| ok && p.is_finite()).collect();
+        let pixels = frame.pixels.iter().zip(&valid).map(|(&p, &ok)| if ok { p } else { 0.0 }).collect();
+        return (pixels, valid);
+    }
+    let weights = |n_src: usize, n_dst: usize| -> Vec<Vec<(usize, f64)>> {
+        let s = n_src as f64 / n_dst as f64;
+        (0..n_dst)
+            .map(|i| {
+                let (a, b) = (i as f64 * s, (i + 1) as f64 * s);
+                let mut out = Vec::new();
+                let mut j = a.floor() as usize;
+                while (j as f64) < b && j < n_src {
+                    let ov = (b.min(j as f64 + 1.0) - a.max(j as f64)).max(0.0);
+                    if ov > 0.0 {
+                        out.push((j, ov));
+                    }
+                    j += 1;
+                }
+                out
+            })
+            .collect()
+    };
+    let (wx, wy) = (weights(sw, w), weights(sh, h));
+    let mut pixels = vec![0.0f32; w * h];
+    let mut valid = vec![false; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let (mut sum, mut wsum, mut total) = (0.0f64, 0.0f64, 0.0f64);
+            for &(sy, ky) in &wy[y] {
+                for &(sx, kx) in &wx[x] {
+                    let i = sy * sw + sx;
+                    let k = kx * ky;
+                    total += k;
+                    let p = frame.pixels[i];
+                    if frame.valid[i] && p.is_finite() {
+                        sum += k * p as f64;
+                        wsum += k;
+                    }
+                }
+            }
+            if wsum >= 0.5 * total && wsum > 0.0 {
+                pixels[y * w + x] = (sum / wsum) as f32;
+                valid[y * w + x] = true;
+            }
+        }
+    }
+    (pixels, valid)
+}
+
+/// Downsample every frame to the training resolution and normalise intensities by the robust
+/// pass-wide peak (99.9th percentile of valid pixels of the training frames).
+pub fn prepare_frames(frames: &[Frame], train_resolution: usize, training: &[usize]) -> Result<PreparedFrames, TrainError> {
+    let first = frames.first().ok_or_else(|| TrainError::InsufficientData("no frames".into()))?;
+    let (fw, fh) = (first.width, first.height);
+    if fw == 0 || fh == 0 {
+        return Err(TrainError::BadInput("frames have zero size".into()));
+    }
+    for (i, f) in frames.iter().enumerate() {
+        if f.width != fw || f.height != fh || f.pixels.len() != fw * fh || f.valid.len() != fw * fh {
+            return Err(TrainError::BadInput(format!(
+                "frame {i} ({}) is {}×{} but frame 0 is {fw}×{fh}; preprocess frames to one size",
+                f.meta.path.display(),
+                f.width,
+                f.height
+            )));
+        }
+    }
+    let w = fw.min(train_resolution);
+    let h = ((fh as f64 * w as f64 / fw as f64).round() as usize).max(1);
+    let mut pixels = Vec::with_capacity(frames.len());
+    let mut valid = Vec::with_capacity(frames.len());
+    for f in frames {
+        let (p, v) = resample_frame(f, w, h);
+        pixels.push(p);
+        valid.push(v);
+    }
+    let mut sample: Vec<f32> = training
+        .iter()
+        .flat_map(|&i| pixels[i].iter().zip(&valid[i]).filter(|(_, &ok)| ok).map(|(&p, _)| p))
+        .collect();
+    let n_total = training.len() * w * h;
+    if sample.len() < (n_total / 100).max(16) {
+        return Err(TrainError::InsufficientData(format!(
+            "only {} of {} training pixels are valid (NaN, masked or saturated)",
+            sample.len(),
+            n_total
+        )));
+    }
+    let k = ((sample.len() - 1) as f64 * 0.999).round() as usize;
+    let (_, peak, _) = sample.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    let peak = *peak as f64;
+    let max_abs = sample.iter().fold(0.0f64, |m, &p| m.max((p as f64).abs()));
+    if !(peak > 0.0) || !peak.is_finite() || peak <= 1e-9 * max_abs.max(f64::MIN_POSITIVE) {
+        return Err(TrainError::InsufficientData(
+            "no signal above the background in the training frames (all black)".into(),
+        ));
+    }
+    // Outliers (hot pixels, cosmic rays) beyond twice the peak are clamped so one pixel cannot own
+    // the loss; negative noise is kept down to −1 so the background stays unbiased.
+    let inv = 1.0 / peak;
+    for p in pixels.iter_mut().flatten() {
+        *p = ((*p as f64 * inv) as f32).clamp(-1.0, 2.0);
+    }
+    Ok(PreparedFrames { width: w, height: h, pixels, valid, scale: peak })
+}
+
+/// τ_i: frame times centred and scaled to [−½, ½] (frame index when the times carry no spread).
+fn normalised_times(times: &[f64], n: usize) -> Vec<f64> {
+    let (lo, hi) = times.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| (a.min(t), b.max(t)));
+    if times.len() == n && hi > lo && hi.is_finite() && lo.is_finite() {
+        times.iter().map(|&t| (t - 0.5 * (lo + hi)) / (hi - lo)).collect()
+    } else if n > 1 {
+        (0..n).map(|i| i as f64 / (n - 1) as f64 - 0.5).collect()
+    } else {
+        vec![0.0; n]
+    }
+}
+
+/// Grid resolution at training progress p: final/4, then final/2 from c2f_start, final from c2f_end.
+fn grid_res_at(cfg: &TrainConfig, p: f64) -> usize {
+    let r = cfg.grid_resolution;
+    if p < cfg.c2f_start {
+        (r / 4).max(8)
+    } else if p < cfg.c2f_end {
+        (r / 2).max(8)
+    } else {
+        r
+    }
+}
+
+/// Sample spacing for a field at grid resolution `res` (coarser grids take proportionally larger steps).
+fn sample_step(cfg: &TrainConfig, res: Option<usize>) -> f32 {
+    let base = 2.0 * BOX_HALF_DIAGONAL / cfg.samples_per_ray as f64;
+    match res {
+        Some(r) => (base * (cfg.grid_resolution as f64 / r as f64)) as f32,
+        None => base as f32,
+    }
+}
+
+fn new_model(cfg: &TrainConfig, kind: CameraKind, prep: &PreparedFrames, tau: Vec<f64>, heldout: &[usize]) -> Model {
+    let n_frames = prep.pixels.len();
+    let field = match cfg.field {
+        FieldKind::Grid => Field::Grid(DenseGrid::new(grid_res_at(cfg, 0.0))),
+        FieldKind::Mlp => Field::Mlp(Mlp::new(MlpSpec::default(), cfg.seed)),
+    };
+    let cameras = CameraSet::identity(kind, n_frames, tau, prep.width);
+    let n_cam = cameras.n_params() + 2 * n_frames;
+    let occ_res = occupancy_res(&field);
+    Model {
+        optim: OptimState {
+            field: AdamState::new(field.n_params()),
+            camera: AdamState::new(n_cam),
+            step: 0,
+            lr_scale: 1.0,
+            n_rollbacks: 0,
+            best_val_mse: f64::INFINITY,
+            evals_since_best: 0,
+        },
+        field,
+        cameras,
+        appearance: vec![Appearance::default(); n_frames],
+        occupancy: Occupancy::full(occ_res),
+        width: prep.width,
+        height: prep.height,
+        intensity_scale: prep.scale,
+        heldout: heldout.to_vec(),
+        config: cfg.clone(),
+    }
+}
+
+pub(crate) fn occupancy_res(field: &Field) -> usize {
+    match field {
+        Field::Grid(g) => g.res - 1,
+        Field::Mlp(_) => MLP_OCCUPANCY_RES,
+    }
+}
+
+/// Rebuild the occupancy bitfield from the field. For the grid the test is exact: trilinear
+/// interpolation cannot exceed the largest corner, and softplus is monotone, so a voxel whose
+/// corners all have α below the threshold has no sample above it. The result is dilated by one cell.
+pub(crate) fn refresh_occupancy(field: &Field, threshold: f32, step: f32, backend: Backend) -> Occupancy {
+    let sigma_min = -(1.0 - threshold).ln() / step;
+    match field {
+        Field::Grid(g) => {
+            let r = g.res;
+            let hot: Vec<bool> = g.values.iter().map(|v| super::field::grid::softplus(v[0]) * super::field::grid::DENSITY_SCALE > sigma_min).collect();
+            let cells = r - 1;
+            let mut occ = Occupancy::empty(cells);
+            for k in 0..cells {
+                for j in 0..cells {
+                    for i in 0..cells {
+                        let any = (0..8).any(|c| hot[(i + (c & 1)) + r * ((j + (c >> 1 & 1)) + r * (k + (c >> 2)))]);
+                        if any {
+                            let cell = (k * cells + j) * cells + i;
+                            occ.bits[cell >> 6] |= 1 << (cell & 63);
+                        }
+                    }
+                }
+            }
+            occ.dilated()
+        }
+        Field::Mlp(m) => {
+            let r = MLP_OCCUPANCY_RES;
+            let mut pts = Vec::with_capacity(r * r * r);
+            for k in 0..r {
+                for j in 0..r {
+                    for i in 0..r {
+                        let c = |a: usize| -1.0 + (a as f32 + 0.5) * 2.0 / r as f32;
+                        pts.push([c(i), c(j), c(k)]);
+                    }
+                }
+            }
+            let dirs = vec![[0.0f32, 0.0, 1.0]; pts.len()];
+            let c2f = vec![1.0f32; m.spec.pos_freqs];
+            let _ = backend;
+            let mut cache = super::field::mlp::MlpCache::default();
+            let (sigma, _) = m.forward(&pts, &dirs, &c2f, &mut cache);
+            let mut occ = Occupancy::empty(r);
+            for (x, s) in pts.iter().zip(&sigma) {
+                if *s > sigma_min {
+                    occ.mark(*x);
+                }
+            }
+            occ.dilated()
+        }
+    }
+}
+
+/// Gradient of the pose smoothness prior λ Σ |a_i|² (a_i the time-aware second difference of each
+/// training frame's effective rotation and offset, made dimensionless by the mean frame spacing)
+/// added into the flat camera gradient; returns the prior's value.
+fn smoothness_prior(cams: &CameraSet, order: &[usize], times: &[f64], weight: f64, grad: &mut [f64]) -> f64 {
+    if weight <= 0.0 || order.len() < 3 {
+        return 0.0;
+    }
+    let span = times[order[order.len() - 1]] - times[order[0]];
+    let mean_dt = if span > 0.0 { span / (order.len() - 1) as f64 } else { 1.0 };
+    let mut value = 0.0;
+    // Effective rotation ω_i = δ_i + a τ_i: the sweep is linear in time and has no second
+    // difference, so only the per-frame parameters δ and the offsets feel the prior.
+    let param = |i: usize, c: usize| cams.per_frame[i][c];
+    for w in order.windows(3) {
+        let (a, b, c) = (w[0], w[1], w[2]);
+        let (mut h1, mut h2) = (times[b] - times[a], times[c] - times[b]);
+        if !(h1 > 0.0 && h2 > 0.0) {
+            h1 = mean_dt;
+            h2 = mean_dt;
+        }
+        // Second derivative on a non-uniform grid, scaled by mean_dt² to stay dimensionless.
+        let k = 2.0 * mean_dt * mean_dt / (h1 + h2);
+        let (ka, kb, kc) = (k / h1, -k * (1.0 / h1 + 1.0 / h2), k / h2);
+        for comp in 0..CAMERA_PARAMS_PER_FRAME {
+            let acc = ka * param(a, comp) + kb * param(b, comp) + kc * param(c, comp);
+            value += weight * acc * acc;
+            let g = 2.0 * weight * acc;
+            grad[a * 6 + comp] += g * ka;
+            grad[b * 6 + comp] += g * kb;
+            grad[c * 6 + comp] += g * kc;
+        }
+    }
+    value
+}
+
+/// Everything fixed for the run, derived from the input.
+struct Setup {
+    prep: PreparedFrames,
+    training: Vec<usize>,
+    time_order: Vec<usize>,
+    times: Vec<f64>,
+    train_px: Vec<(u32, u32)>,
+    val_px: Vec<(u32, u32)>,
+}
+
+fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
+    let n = input.frames.len();
+    if input.times.len() != n {
+        return Err(TrainError::BadInput(format!("{} frames but {} times", n, input.times.len())));
+    }
+    if let Some(&bad) = input.heldout.iter().find(|&&i| i >= n) {
+        return Err(TrainError::BadInput(format!("held-out index {bad} is out of range for {n} frames")));
+    }
+    let training: Vec<usize> = (0..n).filter(|i| !input.heldout.contains(i)).collect();
+    if training.len() < 2 {
+        return Err(TrainError::InsufficientData(format!(
+            "{} training frame(s) after holding out {}; at least 2 are needed",
+            training.len(),
+            input.heldout.len()
+        )));
+    }
+    let prep = prepare_frames(&input.frames, cfg.train_resolution, &training)?;
+    let times: Vec<f64> = input.times.iter().map(|&t| if t.is_finite() { t } else { 0.0 }).collect();
+    let mut time_order = training.clone();
+    time_order.sort_by(|&a, &b| times[a].total_cmp(&times[b]).then(a.cmp(&b)));
+    let val_cut = (cfg.val_fraction * u64::MAX as f64) as u64;
+    let (mut train_px, mut val_px) = (Vec::new(), Vec::new());
+    for &f in &training {
+        for (p, &ok) in prep.valid[f].iter().enumerate() {
+            if !ok {
+                continue;
+            }
+            let h = mix(cfg.seed ^ mix(((f as u64) << 32) | p as u64));
+            if h < val_cut {
+                val_px.push((f as u32, p as u32));
+            } else {
+                train_px.push((f as u32, p as u32));
+            }
+        }
+    }
+    if train_px.is_empty() {
+        return Err(TrainError::InsufficientData("no valid training pixels".into()));
+    }
+    Ok(Setup { prep, training, time_order, times, train_px, val_px })
+}
+
+/// The learning-rate vector of the camera optimiser: cameras, sweep, focal, then appearance.
+fn camera_lrs(cfg: &TrainConfig, cams: &CameraSet, n_frames: usize, factor: f64) -> Vec<f64> {
+    let mut lr = vec![cfg.lr_camera * factor; cams.n_params()];
+    let n = cams.per_frame.len();
+    if cfg.pose_init == PoseInit::Identity {
+        for v in &mut lr[n * 6..n * 6 + 3] {
+            *v = 0.0;
+        }
+    }
+    if cams.kind == CameraKind::Orthographic {
+        lr[n * 6 + 3] = 0.0;
+    }
+    lr.extend(std::iter::repeat_n(cfg.lr_appearance * factor, 2 * n_frames));
+    lr
+}
+
+fn march_params(cfg: &TrainConfig, model: &Model, p: f64, camera_grads: bool) -> MarchParams {
+    let (step, c2f) = match &model.field {
+        Field::Grid(g) => (sample_step(cfg, Some(g.res)), Vec::new()),
+        Field::Mlp(m) => (sample_step(cfg, None), c2f_weights(m.spec.pos_freqs, p, cfg.c2f_start, cfg.c2f_end)),
+    };
+    MarchParams { step, t_min: cfg.early_termination, width: model.width, height: model.height, c2f, camera_grads }
+}
+
+/// Mean squared error of the model on a pixel list (appearance applied), rendered without jitter.
+fn pixel_mse(model: &Model, prep: &PreparedFrames, px: &[(u32, u32)], mp: &MarchParams, backend: Backend) -> f64 {
+    if px.is_empty() {
+        return f64::NAN;
+    }
+    let w = prep.width as u32;
+    let tasks: Vec<RayTask> =
+        px.iter().map(|&(f, p)| RayTask { frame: f, u: p % w, v: p / w, target: 0.0, jitter: 0.5 }).collect();
+    let cams: Vec<Camera> = (0..model.cameras.n_frames()).map(|i| model.camera(i)).collect();
+    let occ = model.config.occupancy.then_some(&model.occupancy);
+    let comps = backend.render_rays(&model.field, occ, &cams, &tasks, mp);
+    let mut se = 0.0;
+    for (t, c) in tasks.iter().zip(&comps) {
+        let a = model.appearance[t.frame as usize];
+        let pred = super::composite::apply_appearance(c.intensity, a.log_gain as f32, a.offset as f32);
+        let target = prep.pixels[t.frame as usize][(t.v * w + t.u) as usize];
+        se += ((pred - target) as f64).powi(2);
+    }
+    se / px.len() as f64
+}
+
+pub(crate) fn psnr_from_mse(mse: f64) -> f64 {
+    -10.0 * mse.max(1e-20).log10()
+}
+
+/// Dense gradient buffer of the field with the list of entries a step touched.
+struct FieldGrad {
+    grad: Vec<f32>,
+    stamp: Vec<u64>,
+    touched_vertices: Vec<u32>,
+    touched_params: Vec<u32>,
+}
+
+impl FieldGrad {
+    fn new(n_params: usize, n_vertices: usize) -> FieldGrad {
+        FieldGrad { grad: vec![0.0; n_params], stamp: vec![u64::MAX; n_vertices], touched_vertices: Vec::new(), touched_params: Vec::new() }
+    }
+
+    fn clear(&mut self) {
+        for &i in &self.touched_params {
+            self.grad[i as usize] = 0.0;
+        }
+        self.touched_vertices.clear();
+        self.touched_params.clear();
+    }
+}
+
+pub(crate) fn build_pool(threads: usize) -> Result<rayon::ThreadPool, TrainError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .start_handler(|_| flush_denormals())
+        .build()
+        .map_err(|e| TrainError::ThreadPool(e.to_string()))
+}
+
+pub(crate) fn run(
+    input: &TrainInput,
+    cfg: &TrainConfig,
+    resume: Option<Model>,
+    progress: &mut dyn FnMut(&Progress) -> Control,
+    backend: Backend,
+) -> Result<TrainOutcome, TrainError> {
+    cfg.validate()?;
+    let pool = build_pool(cfg.threads)?;
+    // The loop itself runs on the caller's thread (the progress callback need not be Send); only
+    // the per-ray work goes to the pool. Denormals are flushed here too, and restored on return.
+    let _ftz = DenormalGuard::new();
+    run_in_pool(input, cfg, resume, progress, backend, &pool)
+}
+
+fn run_in_pool(
+    input: &TrainInput,
+    cfg: &TrainConfig,
+    resume: Option<Model>,
+    progress: &mut dyn FnMut(&Progress) -> Control,
+    backend: Backend,
+    pool: &rayon::ThreadPool,
+) -> Result<TrainOutcome, TrainError> {
+    let start = Instant::now();
+    let s = setup(input, cfg)?;
+    let kind = cfg.camera_kind(input.fov_deg);
+    let n_frames = input.frames.len();
+    let mut model = match resume {
+        Some(m) => {
+            if m.field.kind() != cfg.field || m.cameras.kind != kind {
+                return Err(TrainError::Resume("checkpoint has a different field or camera model".into()));
+            }
+            if m.width != s.prep.width || m.height != s.prep.height || m.cameras.n_frames() != n_frames {
+                return Err(TrainError::Resume(format!(
+                    "checkpoint is {}×{} with {} frames, input is {}×{} with {n_frames}",
+                    m.width,
+                    m.height,
+                    m.cameras.n_frames(),
+                    s.prep.width,
+                    s.prep.height
+                )));
+            }
+            m
+        }
+        None => new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout),
+    };
+    // The runtime settings (budgets, threads, hooks) come from the caller; the model keeps its own
+    // record of what it was trained with.
+    model.config = cfg.clone();
+    let hp = AdamParams::default();
+    let mut fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
+    let n_cam = model.optim.camera.m.len();
+    let mut curve = Vec::new();
+    let mut snapshot = model.clone();
+    let mut injected = false;
+    let mut total_samples = 0u64;
+    let mut total_rays = 0u64;
+    let mut stop_reason = StopReason::MaxSteps;
+
+    while model.optim.step < cfg.max_steps {
+        let step = model.optim.step;
+        let p = step as f64 / cfg.max_steps as f64;
+        // Coarse-to-fine growth of the grid (the schedule is a function of the step, so a resumed
+        // run grows at the same steps).
+        if let Field::Grid(g) = &model.field {
+            let want = grid_res_at(cfg, p);
+            if g.res != want {
+                let finer = g.resampled(want);
+                model.field = Field::Grid(finer);
+                model.optim.field = AdamState::new(model.field.n_params());
+                fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
+                let mp = march_params(cfg, &model, p, false);
+                model.occupancy = if p >= cfg.occupancy_warmup {
+                    refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, backend)
+                } else {
+                    Occupancy::full(occupancy_res(&model.field))
+                };
+                snapshot = model.clone();
+            }
+        }
+        let lr_factor = cfg.lr_final_fraction.powf(p) * model.optim.lr_scale;
+        let mp = march_params(cfg, &model, p, true);
+        let mut rng = Rng::for_step(cfg.seed, step, 1);
+        let w = s.prep.width as u32;
+        let tasks: Vec<RayTask> = (0..cfg.rays_per_step)
+            .map(|_| {
+                let (f, px) = s.train_px[rng.below(s.train_px.len())];
+                RayTask { frame: f, u: px % w, v: px / w, target: s.prep.pixels[f as usize][px as usize], jitter: rng.next_f32() }
+            })
+            .collect();
+        let cams: Vec<Camera> = (0..n_frames).map(|i| model.camera(i)).collect();
+        let occ = cfg.occupancy.then_some(&model.occupancy);
+        let chunks = pool.install(|| backend.train_rays(&model.field, occ, &cams, &model.appearance, &tasks, &mp));
+
+        // Merge in chunk order: the sum does not depend on scheduling.
+        let mut sq_err = 0.0;
+        let mut cam_grad = vec![0.0f64; n_cam];
+        let n_cam_params = model.cameras.n_params();
+        for c in &chunks {
+            sq_err += c.sq_err;
+            total_samples += c.n_samples;
+            for r in &c.cam {
+                let f = r.frame as usize;
+                model.cameras.accumulate_grad(f, &r.grad, &mut cam_grad);
+                cam_grad[n_cam_params + 2 * f] += r.d_log_gain;
+                cam_grad[n_cam_params + 2 * f + 1] += r.d_offset;
+            }
+        }
+        total_rays += tasks.len() as u64;
+        match &model.field {
+            Field::Grid(g) => {
+                let FieldGrad { grad, stamp, touched_vertices, touched_params } = &mut fgrad;
+                for c in &chunks {
+                    for rec in &c.grid {
+                        g.scatter(rec, grad, |v| {
+                            if stamp[v as usize] != step {
+                                stamp[v as usize] = step;
+                                touched_vertices.push(v);
+                            }
+                        });
+                    }
+                }
+                g.add_tv_grad(touched_vertices, grad, cfg.tv_density as f32, cfg.tv_radiance as f32);
+                touched_params.extend(touched_vertices.iter().flat_map(|&v| [2 * v, 2 * v + 1]));
+            }
+            Field::Mlp(_) => {
+                for c in &chunks {
+                    for (g, d) in fgrad.grad.iter_mut().zip(&c.mlp_grad) {
+                        *g += d;
+                    }
+                }
+            }
+        }
+        let mut loss = sq_err / tasks.len() as f64;
+        let prior = smoothness_prior(&model.cameras, &s.time_order, &s.times, cfg.smoothness_weight, &mut cam_grad);
+        for (f, a) in model.appearance.iter().enumerate() {
+            cam_grad[n_cam_params + 2 * f] += 2.0 * APPEARANCE_PRIOR * a.log_gain;
+            cam_grad[n_cam_params + 2 * f + 1] += 2.0 * APPEARANCE_PRIOR * a.offset;
+        }
+        // Held-out frames' cameras and appearance are never moved by training.
+        for &f in &input.heldout {
+            cam_grad[f * 6..f * 6 + 6].iter_mut().for_each(|g| *g = 0.0);
+            cam_grad[n_cam_params + 2 * f] = 0.0;
+            cam_grad[n_cam_params + 2 * f + 1] = 0.0;
+        }
+        if cfg.inject_nan_at_step == Some(step) && !injected {
+            injected = true;
+            loss = f64::NAN;
+            if let Some(g) = fgrad.grad.first_mut() {
+                *g = f32::NAN;
+            }
+        }
+        let field_is_grid = matches!(model.field, Field::Grid(_));
+        let idx = field_is_grid.then_some(fgrad.touched_params.as_slice());
+        let field_norm = clip_norm_f32(&mut fgrad.grad, idx, cfg.grad_clip);
+        let cam_norm = clip_norm_f64(&mut cam_grad, cfg.grad_clip);
+        if !(loss.is_finite() && field_norm.is_finite() && cam_norm.is_finite() && prior.is_finite()) {
+            // Roll back to the last good state with half the learning rate instead of publishing
+            // garbage. The snapshot's own step counter makes the schedule continue from there.
+            let n_rollbacks = model.optim.n_rollbacks + 1;
+            let lr_scale = model.optim.lr_scale * 0.5;
+            if n_rollbacks > cfg.max_rollbacks {
+                return Err(TrainError::Diverged(format!("non-finite loss or gradient at step {step} after {} rollbacks", n_rollbacks - 1)));
+            }
+            model = snapshot.clone();
+            model.optim.n_rollbacks = n_rollbacks;
+            model.optim.lr_scale = lr_scale;
+            fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
+            tracing::warn!(step, n_rollbacks, lr_scale, "non-finite gradient: rolled back to the last good state");
+            continue;
+        }
+        let lr_field = cfg.lr_field_or_default() * lr_factor;
+        {
+            let Model { field, optim, .. } = &mut model;
+            let params = field.params_mut();
+            if field_is_grid {
+                optim.field.step_sparse(&hp, lr_field, params, &fgrad.grad, &fgrad.touched_params);
+            } else {
+                optim.field.step(&hp, lr_field, params, &fgrad.grad);
+            }
+        }
+        if field_is_grid {
+            fgrad.clear();
+        } else {
+            fgrad.grad.iter_mut().for_each(|g| *g = 0.0);
+        }
+        let lrs = camera_lrs(cfg, &model.cameras, n_frames, lr_factor);
+        let mut flat = Vec::with_capacity(n_cam);
+        model.cameras.pack(&mut flat);
+        for a in &model.appearance {
+            flat.push(a.log_gain);
+            flat.push(a.offset);
+        }
+        model.optim.camera.step(&hp, &lrs, &mut flat, &cam_grad);
+        model.cameras.unpack(&flat[..n_cam_params]);
+        for (f, a) in model.appearance.iter_mut().enumerate() {
+            a.log_gain = flat[n_cam_params + 2 * f].clamp(-5.0, 5.0);
+            a.offset = flat[n_cam_params + 2 * f + 1];
+        }
+        model.optim.step += 1;
+        let step = model.optim.step;
+        let p = step as f64 / cfg.max_steps as f64;
+
+        if cfg.occupancy && p >= cfg.occupancy_warmup && step % cfg.occupancy_every.max(1) == 0 {
+            let mp = march_params(cfg, &model, p, false);
+            model.occupancy = pool.install(|| refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, backend));
+        }
+        let mut val_psnr = None;
+        let mut stop_early = false;
+        if cfg.val_every > 0 && (step % cfg.val_every == 0 || step == cfg.max_steps) && !s.val_px.is_empty() {
+            let mp = march_params(cfg, &model, p, false);
+            let mse = pool.install(|| pixel_mse(&model, &s.prep, &s.val_px, &mp, backend));
+            val_psnr = Some(psnr_from_mse(mse));
+            if mse < model.optim.best_val_mse * (1.0 - cfg.min_improvement) {
+                model.optim.best_val_mse = mse;
+                model.optim.evals_since_best = 0;
+            } else if p >= cfg.c2f_end {
+                model.optim.evals_since_best += 1;
+                stop_early = model.optim.evals_since_best >= cfg.patience;
+            }
+        }
+        let wall_s = start.elapsed().as_secs_f64();
+        curve.push(CurvePoint { step, wall_s, loss, val_psnr });
+        if step % SNAPSHOT_EVERY == 0 {
+            snapshot = model.clone();
+        }
+        let checkpoint = (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0).then_some(&model);
+        let ctl = progress(&Progress { step, max_steps: cfg.max_steps, wall_s, loss, val_psnr, checkpoint });
+        if ctl == Control::Stop {
+            stop_reason = StopReason::Caller;
+            break;
+        }
+        if stop_early {
+            stop_reason = StopReason::EarlyStopping;
+            break;
+        }
+        if wall_s >= cfg.time_budget_s {
+            stop_reason = StopReason::TimeBudget;
+            break;
+        }
+    }
+    let _ = &s.training;
+    Ok(TrainOutcome {
+        rollbacks: model.optim.n_rollbacks,
+        model,
+        curve,
+        stop_reason,
+        mean_samples_per_ray: total_samples as f64 / total_rays.max(1) as f64,
+        wall_s: start.elapsed().as_secs_f64(),
+    })
+}

@@ -1,0 +1,704 @@
+//! Hostile and broken inputs: a corpus of handcrafted bad files (each must give an error whose
+//! reason names the problem, quickly, without panicking) and a seeded random-mutation harness over
+//! valid small FITS / compressed FITS / SER / raw / PNG files (byte flips, truncations, header-card
+//! edits) asserting that no reader panics or hangs.
+//!
+//! The long mutation run is `#[ignore]`d; run it with
+//! `SATD_FUZZ_SECONDS=600 cargo test --release --test bad_input -- --ignored --test-threads 1`.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use satd::ingest::fits::{self, FitsCompression};
+use satd::ingest::raw::RawSidecar;
+use satd::ingest::ser::{self, SerInfo};
+use satd::ingest::{self, image16, raw, HeaderCard, HeaderValue, IngestError, ReaderConfig};
+
+/// Longest any single bad file may take to be refused.
+const FAST: Duration = Duration::from_secs(2);
+
+fn card(text: &str) -> String {
+    format!("{text:<80}")
+}
+
+/// A primary header from card texts (END appended unless `end` is false), padded to 2880.
+fn fits_header<S: AsRef<str>>(cards: &[S], end: bool) -> Vec<u8> {
+    let mut s: String = cards.iter().map(|c| card(c.as_ref())).collect();
+    if end {
+        s.push_str(&card("END"));
+    }
+    let mut bytes = s.into_bytes();
+    let padded = bytes.len().div_ceil(2880) * 2880;
+    bytes.resize(padded, b' ');
+    bytes
+}
+
+/// A valid 4x3 BITPIX 16 image with pixel values 0, 100, ..., 1100 and extra header cards.
+fn small_fits(extra: &[&str]) -> Vec<u8> {
+    let mut cards: Vec<&str> = vec![
+        "SIMPLE  =                    T",
+        "BITPIX  =                   16",
+        "NAXIS   =                    2",
+        "NAXIS1  =                    4",
+        "NAXIS2  =                    3",
+    ];
+    cards.extend_from_slice(extra);
+    let mut bytes = fits_header(&cards, true);
+    let mut data: Vec<u8> = (0..12i16).flat_map(|v| (v * 100).to_be_bytes()).collect();
+    data.resize(2880, 0);
+    bytes.extend(data);
+    bytes
+}
+
+/// Reads `path`, requiring an error, within FAST, whose reason contains every `needles` string.
+fn expect_rejected(path: &Path, needles: &[&str]) -> IngestError {
+    let cfg = ReaderConfig::default();
+    let start = Instant::now();
+    let result = ingest::read_frames(path, &cfg);
+    let took = start.elapsed();
+    assert!(took < FAST, "{}: took {took:?}", path.display());
+    let err = match result {
+        Ok(frames) => panic!("{} was accepted ({} frames)", path.display(), frames.len()),
+        Err(e) => e,
+    };
+    let reason = err.reason();
+    for n in needles {
+        assert!(
+            reason.contains(n),
+            "{}: reason '{reason}' lacks '{n}'",
+            path.display()
+        );
+    }
+    assert_eq!(err.path(), path);
+    assert!(err.to_string().starts_with(&path.display().to_string()));
+    let report = ingest::inspect(path, &cfg);
+    assert!(!report.ok && report.reason.as_deref() == Some(reason.as_str()));
+    err
+}
+
+struct Corpus {
+    dir: tempfile::TempDir,
+}
+
+impl Corpus {
+    fn new() -> Self {
+        Corpus {
+            dir: tempfile::tempdir().unwrap(),
+        }
+    }
+    fn write(&self, name: &str, bytes: &[u8]) -> PathBuf {
+        let p = self.dir.path().join(name);
+        std::fs::write(&p, bytes).unwrap();
+        p
+    }
+}
+
+#[test]
+fn truncated_mid_data_says_how_much_is_missing() {
+    let c = Corpus::new();
+    let path = c.dir.path().join("cut.fits");
+    fits::write_u16(&path, 512, 512, &vec![1000u16; 512 * 512], &[], None).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = c.write("cut.fits", &bytes[..100_000]);
+    let e = expect_rejected(
+        &cut,
+        &["truncated: header says 512x512 BITPIX 16 = 524288 data bytes, file has 97120"],
+    );
+    assert!(matches!(e, IngestError::Truncated { .. }));
+    assert!(ingest::check_complete(&cut).is_err());
+    // Missing only the final padding: readable, but not complete.
+    let unpadded = c.write("unpadded.fits", &bytes[..2880 + 524288]);
+    assert!(ingest::read_frames(&unpadded, &ReaderConfig::default()).is_ok());
+    assert!(ingest::check_complete(&unpadded).is_err());
+}
+
+#[test]
+fn header_without_end() {
+    let c = Corpus::new();
+    let mut bytes = small_fits(&[]);
+    bytes.truncate(2880);
+    // Blank out END, leaving a header block that never ends.
+    let end = bytes
+        .chunks(80)
+        .position(|c| c.starts_with(b"END "))
+        .unwrap()
+        * 80;
+    bytes[end..end + 3].copy_from_slice(b"   ");
+    let p = c.write("noend.fits", &bytes);
+    expect_rejected(&p, &["no END card"]);
+    assert!(ingest::check_complete(&p).is_err());
+}
+
+#[test]
+fn random_bytes_named_fits() {
+    let c = Corpus::new();
+    let mut state = 0x1234_5678_9abc_def0u64;
+    let bytes: Vec<u8> = (0..5000)
+        .map(|_| (splitmix(&mut state) >> 24) as u8)
+        .collect();
+    let p = c.write("noise.fits", &bytes);
+    expect_rejected(&p, &["not a FITS file"]);
+    let p = c.write("noise.fits.gz", &bytes);
+    expect_rejected(&p, &["gzip"]);
+    let p = c.write("noise.ser", &bytes);
+    expect_rejected(&p, &["not a SER file"]);
+    let p = c.write("noise.png", &bytes);
+    expect_rejected(&p, &["Png cannot be decoded"]);
+}
+
+#[test]
+fn zero_length_files_of_every_kind() {
+    let c = Corpus::new();
+    for name in [
+        "e.fits",
+        "e.fits.fz",
+        "e.fits.gz",
+        "e.ser",
+        "e.png",
+        "e.tif",
+    ] {
+        let p = c.write(name, b"");
+        let e = expect_rejected(&p, &["zero-length file"]);
+        assert!(matches!(e, IngestError::Empty { .. }), "{name}: {e:?}");
+        assert!(ingest::check_complete(&p).is_err());
+    }
+    c.write("e.toml", b"width = 4\nheight = 4\n");
+    expect_rejected(&c.write("e.raw", b""), &["zero-length file"]);
+}
+
+#[test]
+fn huge_naxis_on_a_tiny_file() {
+    let c = Corpus::new();
+    let mut bytes = fits_header(
+        &[
+            "SIMPLE  =                    T",
+            "BITPIX  =                   16",
+            "NAXIS   =                    2",
+            "NAXIS1  =               100000",
+            "NAXIS2  =               100000",
+        ],
+        true,
+    );
+    bytes.extend(vec![0u8; 2880]);
+    let p = c.write("huge.fits", &bytes);
+    expect_rejected(
+        &p,
+        &["header says 100000x100000 BITPIX 16 = 20000000000 data bytes, file has 2880"],
+    );
+    // Dimensions whose product overflows 64 bits.
+    let bytes = fits_header(
+        &[
+            "SIMPLE  =                    T",
+            "BITPIX  =                  -64",
+            "NAXIS   =                    3",
+            "NAXIS1  =  9000000000000000000",
+            "NAXIS2  =  9000000000000000000",
+            "NAXIS3  =                    9",
+        ],
+        true,
+    );
+    expect_rejected(&c.write("overflow.fits", &bytes), &["overflow"]);
+    let bytes = fits_header(
+        &[
+            "SIMPLE  =                    T",
+            "BITPIX  =                   12",
+            "NAXIS   =                    0",
+        ],
+        true,
+    );
+    expect_rejected(&c.write("bitpix.fits", &bytes), &["BITPIX = 12"]);
+    let bytes = fits_header(
+        &[
+            "SIMPLE  =                    T",
+            "BITPIX  =                   16",
+            "NAXIS   =                    2",
+            "NAXIS1  =                   -4",
+            "NAXIS2  =                    4",
+        ],
+        true,
+    );
+    expect_rejected(
+        &c.write("negative.fits", &bytes),
+        &["NAXIS1 = -4 is negative"],
+    );
+    let bytes = fits_header(
+        &[
+            "SIMPLE  =                    T",
+            "BITPIX  =                   16",
+            "NAXIS   =                    0",
+        ],
+        true,
+    );
+    expect_rejected(&c.write("nodata.fits", &bytes), &["no image HDU with data"]);
+}
+
+#[test]
+fn non_ascii_header_bytes() {
+    let c = Corpus::new();
+    let mut bytes = small_fits(&["OBJECT  = 'cafe'"]);
+    let at = bytes.windows(5).position(|w| w == b"cafe'").unwrap() + 3;
+    bytes[at] = 0xE9; // Latin-1 é
+    let p = c.write("latin.fits", &bytes);
+    expect_rejected(&p, &["non-ASCII byte 0xE9", "keyword 'OBJECT'"]);
+}
+
+#[test]
+fn object_with_path_separators_is_just_a_string() {
+    let c = Corpus::new();
+    let p = c.write(
+        "evil.fits",
+        &small_fits(&["OBJECT  = '../../etc'", "DATE-OBS= '2026-12-15T03:00:00'"]),
+    );
+    let frames = ingest::read_frames(&p, &ReaderConfig::default()).unwrap();
+    assert_eq!(frames[0].meta.target.as_deref(), Some("../../etc"));
+    assert_eq!(frames[0].pixels[..4], [0.0, 100.0, 200.0, 300.0]);
+    ingest::check_complete(&p).unwrap();
+}
+
+#[test]
+fn ser_with_wrong_frame_count() {
+    let c = Corpus::new();
+    let p = c.dir.path().join("v.ser");
+    let frames: Vec<Vec<u16>> = (0..12).map(|k| vec![k as u16 * 10; 64 * 64]).collect();
+    ser::write(&p, 64, 64, &frames, None, &SerInfo::default()).unwrap();
+    let mut bytes = std::fs::read(&p).unwrap();
+    bytes[38..42].copy_from_slice(&40i32.to_le_bytes());
+    let p = c.write("v.ser", &bytes);
+    expect_rejected(
+        &p,
+        &["SER header claims 40 frames of 64x64x2 bytes, file holds 12"],
+    );
+    assert!(ingest::check_complete(&p).is_err());
+    bytes[38..42].copy_from_slice(&(-3i32).to_le_bytes());
+    expect_rejected(&c.write("neg.ser", &bytes), &["FrameCount = -3"]);
+    expect_rejected(
+        &c.write("short.ser", &bytes[..100]),
+        &["a SER header needs 178"],
+    );
+}
+
+#[test]
+fn raw_without_sidecar_and_of_wrong_size() {
+    let c = Corpus::new();
+    let p = c.write("lonely.raw", &[0u8; 128]);
+    expect_rejected(&p, &["no sidecar", "lonely.toml"]);
+    assert!(ingest::check_complete(&p).is_err());
+
+    let p = c.dir.path().join("f.raw");
+    raw::write(&p, 64, 64, &vec![7u16; 64 * 64], &RawSidecar::new(64, 64)).unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    let p = c.write("f.raw", &bytes[..5000]);
+    expect_rejected(
+        &p,
+        &["sidecar says 64x64 at 2 bytes per sample = 8192 bytes, file has 5000"],
+    );
+    assert!(ingest::check_complete(&p).is_err());
+    c.write("g.raw.toml", b"width = 8\n");
+    expect_rejected(
+        &c.write("g.raw", &[0u8; 128]),
+        &["sidecar g.raw.toml: missing key 'height'"],
+    );
+    c.write("h.toml", b"width = [");
+    expect_rejected(
+        &c.write("h.raw", &[0u8; 128]),
+        &["sidecar h.toml: not valid TOML"],
+    );
+}
+
+#[test]
+fn png_truncated() {
+    let c = Corpus::new();
+    let p = c.dir.path().join("t.png");
+    let px: Vec<u16> = (0..64 * 64).map(|i| (i * 37 % 65536) as u16).collect();
+    image16::write_png16(&p, 64, 64, &px).unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    let p = c.write("t.png", &bytes[..bytes.len() * 2 / 3]);
+    let e = expect_rejected(&p, &["Png cannot be decoded"]);
+    assert!(matches!(e, IngestError::Decode { .. }));
+    assert!(ingest::check_complete(&p).is_err());
+}
+
+#[test]
+fn corrupted_compressed_tiles_fail_cleanly() {
+    let c = Corpus::new();
+    let p = c.dir.path().join("r.fits.fz");
+    let px: Vec<u16> = (0..128 * 64).map(|i| (1000 + i % 97) as u16).collect();
+    fits::write_u16(&p, 128, 64, &px, &[], Some(FitsCompression::Rice)).unwrap();
+    let mut bytes = std::fs::read(&p).unwrap();
+    let layout = fits::scan(&bytes, &p).unwrap();
+    let heap_start = layout.hdus[1].data_start as usize + 64 * 8; // after the tile descriptors
+    for b in &mut bytes[heap_start..heap_start + 200] {
+        *b = 0xFF;
+    }
+    let p = c.write("r.fits.fz", &bytes);
+    let start = Instant::now();
+    // cfitsio may or may not notice corruption inside a Rice stream; it must not crash or hang.
+    let _ = ingest::read_frames(&p, &ReaderConfig::default());
+    assert!(start.elapsed() < FAST);
+}
+
+fn splitmix(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Valid small files of every kind, as (file name, bytes, optional sidecar text).
+fn seeds(dir: &Path) -> Vec<(String, Vec<u8>, Option<String>)> {
+    let cards = vec![
+        HeaderCard::new("DATE-OBS", HeaderValue::Str("2026-12-15T03:00:00.5".into())),
+        HeaderCard::new("MJD-OBS", HeaderValue::Float(61389.125)),
+        HeaderCard::new("OBJECT", HeaderValue::Str("ISS".into())),
+        HeaderCard::new("SITELAT", HeaderValue::Str("-32:22:46".into())),
+        HeaderCard::new("SITELONG", HeaderValue::Str("+20 42 30".into())),
+        HeaderCard::new("EXPTIME", HeaderValue::Float(0.5)),
+        HeaderCard::new("CDELT1", HeaderValue::Float(1e-4)),
+    ];
+    let (w, h) = (24, 16);
+    let px: Vec<u16> = (0..w * h).map(|i| (500 + (i * 31) % 700) as u16).collect();
+    let pf: Vec<f32> = px.iter().map(|&p| p as f32 * 0.5 - 3.0).collect();
+    let mut out = Vec::new();
+    let mut add = |name: &str, write: &dyn Fn(&Path)| {
+        let p = dir.join(format!("seed-{name}"));
+        write(&p);
+        out.push((name.to_string(), std::fs::read(&p).unwrap(), None));
+    };
+    add("u16.fits", &|p| {
+        fits::write_u16(p, w, h, &px, &cards, None).unwrap()
+    });
+    add("rice.fits.fz", &|p| {
+        fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Rice)).unwrap()
+    });
+    add("gzip.fits.fz", &|p| {
+        fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Gzip)).unwrap()
+    });
+    add("hcomp.fits.fz", &|p| {
+        fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Hcompress)).unwrap()
+    });
+    add("f32.fits", &|p| {
+        fits::write_f32(p, w, h, &pf, &cards).unwrap()
+    });
+    let frames: Vec<Vec<u16>> = (0..3)
+        .map(|k| px.iter().map(|&p| p + k).collect())
+        .collect();
+    let t0 = satd::time::UtcTime::parse_iso("2026-12-15T03:00:00Z").unwrap();
+    let times = [t0, t0.plus_seconds(0.1), t0.plus_seconds(0.2)];
+    add("video.ser", &|p| {
+        ser::write(p, w, h, &frames, Some(&times), &SerInfo::default()).unwrap()
+    });
+    add("frame.png", &|p| {
+        image16::write_png16(p, w, h, &px).unwrap()
+    });
+    let mut gz = Vec::new();
+    {
+        use std::io::Write;
+        let mut enc = flate2_free_gzip(&mut gz);
+        enc.write_all(&out[0].1).unwrap();
+    }
+    out.push(("plain.fits.gz".to_string(), gz, None));
+    let raw_bytes: Vec<u8> = px.iter().flat_map(|p| p.to_le_bytes()).collect();
+    let sidecar = RawSidecar {
+        target: Some("25544".into()),
+        ..RawSidecar::new(w, h)
+    }
+    .to_toml();
+    out.push(("frame.raw".to_string(), raw_bytes, Some(sidecar)));
+    out
+}
+
+/// A stored (uncompressed) gzip stream, so the harness needs no gzip encoder dependency: deflate
+/// "stored" blocks plus the CRC-32 trailer.
+fn flate2_free_gzip(out: &mut Vec<u8>) -> StoredGzip<'_> {
+    StoredGzip {
+        out,
+        data: Vec::new(),
+    }
+}
+
+struct StoredGzip<'a> {
+    out: &'a mut Vec<u8>,
+    data: Vec<u8>,
+}
+
+impl std::io::Write for StoredGzip<'_> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.data.extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Drop for StoredGzip<'_> {
+    fn drop(&mut self) {
+        self.out
+            .extend_from_slice(&[0x1f, 0x8b, 8, 0, 0, 0, 0, 0, 0, 255]);
+        let chunks: Vec<&[u8]> = self.data.chunks(65535).collect();
+        for (i, chunk) in chunks.iter().enumerate() {
+            self.out.push(u8::from(i + 1 == chunks.len()));
+            let n = chunk.len() as u16;
+            self.out.extend_from_slice(&n.to_le_bytes());
+            self.out.extend_from_slice(&(!n).to_le_bytes());
+            self.out.extend_from_slice(chunk);
+        }
+        self.out.extend_from_slice(&crc32(&self.data).to_le_bytes());
+        self.out
+            .extend_from_slice(&(self.data.len() as u32).to_le_bytes());
+    }
+}
+
+fn crc32(data: &[u8]) -> u32 {
+    let mut crc = 0xFFFF_FFFFu32;
+    for &b in data {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+/// Values a header edit puts into a card: boundaries and garbage.
+const EVIL_VALUES: &[&str] = &[
+    "0",
+    "-1",
+    "1",
+    "2",
+    "3",
+    "7",
+    "8",
+    "16",
+    "-32",
+    "-64",
+    "64",
+    "999",
+    "1000",
+    "65536",
+    "2147483647",
+    "-2147483648",
+    "9223372036854775807",
+    "1E300",
+    "NaN",
+    "'abc'",
+    "T",
+    "F",
+    "",
+    "'",
+    "4294967296",
+    "100000",
+    "1.5",
+    "-0",
+];
+const EVIL_KEYS: &[&str] = &[
+    "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "PCOUNT", "GCOUNT", "BZERO", "BSCALE", "BLANK",
+    "ZBITPIX", "ZNAXIS", "ZNAXIS1", "ZNAXIS2", "ZTILE1", "ZTILE2", "ZCMPTYPE", "TFORM1", "NAXIS3",
+    "EXTEND", "SIMPLE", "XTENSION", "DATE-OBS", "MJD-OBS", "SITELAT", "ZVAL1", "ZVAL2", "THEAP",
+    "GROUPS", "ZBLANK", "ZQUANTIZ",
+];
+
+/// One deterministic mutation of `bytes`.
+fn mutate(name: &str, bytes: &[u8], state: &mut u64) -> Vec<u8> {
+    let mut b = bytes.to_vec();
+    let r = splitmix(state);
+    let pick = |s: &mut u64, n: usize| {
+        if n == 0 {
+            0
+        } else {
+            (splitmix(s) % n as u64) as usize
+        }
+    };
+    match r % 6 {
+        // Flip a few bytes, mostly near the start where headers live.
+        0 | 1 => {
+            for _ in 0..1 + pick(state, 8) {
+                let limit = if splitmix(state) % 2 == 0 {
+                    b.len().min(3000)
+                } else {
+                    b.len()
+                };
+                let i = pick(state, limit);
+                if let Some(x) = b.get_mut(i) {
+                    *x ^= 1 << pick(state, 8);
+                }
+            }
+        }
+        // Truncate anywhere.
+        2 => {
+            let n = pick(state, b.len() + 1);
+            b.truncate(n);
+        }
+        // Overwrite a random byte range with random bytes.
+        3 => {
+            let i = pick(state, b.len());
+            let n = 1 + pick(state, 64);
+            for k in i..(i + n).min(b.len()) {
+                b[k] = splitmix(state) as u8;
+            }
+        }
+        // Edit a header card (FITS) or a header field (SER).
+        _ => {
+            if name.ends_with(".ser") && b.len() >= 178 {
+                let field = [14, 18, 22, 26, 30, 34, 38][pick(state, 7)];
+                let v = [
+                    0i32,
+                    -1,
+                    1,
+                    8,
+                    16,
+                    17,
+                    100,
+                    101,
+                    65535,
+                    i32::MAX,
+                    i32::MIN,
+                    3,
+                    4,
+                ][pick(state, 13)];
+                b[field..field + 4].copy_from_slice(&v.to_le_bytes());
+            } else {
+                let key = EVIL_KEYS[pick(state, EVIL_KEYS.len())];
+                let value = EVIL_VALUES[pick(state, EVIL_VALUES.len())];
+                let header_len = b.len().min(2880 * 4);
+                let pattern = format!("{key:<8}=");
+                let mut starts: Vec<usize> = (0..header_len / 80)
+                    .map(|i| i * 80)
+                    .filter(|&s| b[s..].starts_with(pattern.as_bytes()))
+                    .collect();
+                if starts.is_empty() {
+                    starts.push(80 * pick(state, header_len / 80));
+                }
+                let s = starts[pick(state, starts.len())];
+                let text = format!("{key:<8}= {value:>20}");
+                let text = format!("{text:<80}");
+                if s + 80 <= b.len() {
+                    b[s..s + 80].copy_from_slice(text.as_bytes());
+                }
+            }
+        }
+    }
+    b
+}
+
+/// Runs the harness for `iterations` (or until `deadline`), returning (iterations, accepted).
+fn run_mutations(seed: u64, iterations: u64, deadline: Option<Instant>) -> (u64, u64) {
+    let dir = tempfile::tempdir().unwrap();
+    let seeds = seeds(dir.path());
+    let cfg = ReaderConfig::default();
+    let mut state = seed;
+    let (mut n, mut accepted) = (0u64, 0u64);
+    while n < iterations && deadline.is_none_or(|d| Instant::now() < d) {
+        let (name, bytes, sidecar) = &seeds[(splitmix(&mut state) % seeds.len() as u64) as usize];
+        let mut mutated = mutate(name, bytes, &mut state);
+        if splitmix(&mut state) % 4 == 0 {
+            mutated = mutate(name, &mutated, &mut state);
+        }
+        let path = dir.path().join(format!("m{}-{name}", n % 4));
+        std::fs::write(&path, &mutated).unwrap();
+        if let Some(sc) = sidecar {
+            let sc_bytes = if splitmix(&mut state) % 3 == 0 {
+                mutate("sidecar.toml", sc.as_bytes(), &mut state)
+            } else {
+                sc.clone().into_bytes()
+            };
+            std::fs::write(path.with_extension("toml"), sc_bytes).unwrap();
+        }
+        if std::env::var_os("SATD_FUZZ_TRACE").is_some() {
+            // A crash inside C code (cfitsio) cannot be caught: keep the input that is running.
+            eprintln!("iteration {n}: {name}");
+            let _ = std::fs::write(
+                std::env::temp_dir().join(format!("satd-fuzz-current-{name}")),
+                &mutated,
+            );
+        }
+        if let Some(dump) = std::env::var_os("SATD_FUZZ_DUMP") {
+            // Every input, for replaying one per process when C code corrupts memory silently.
+            let _ = std::fs::write(Path::new(&dump).join(format!("{n:06}-{name}")), &mutated);
+        }
+        let start = Instant::now();
+        let outcome = catch_unwind(AssertUnwindSafe(|| {
+            let frames = ingest::read_frames(&path, &cfg);
+            let _ = ingest::check_complete(&path);
+            let report = ingest::inspect(&path, &cfg);
+            // Whatever was accepted must be internally consistent.
+            if let Ok(frames) = &frames {
+                for f in frames {
+                    assert_eq!(f.pixels.len(), f.width * f.height);
+                    assert_eq!(f.valid.len(), f.pixels.len());
+                    assert!(f
+                        .pixels
+                        .iter()
+                        .zip(&f.valid)
+                        .all(|(p, &v)| !v || p.is_finite()));
+                }
+                assert!(report.ok);
+            }
+            frames.is_ok()
+        }));
+        let took = start.elapsed();
+        match outcome {
+            Ok(ok) => accepted += u64::from(ok),
+            Err(_) => {
+                let keep =
+                    std::env::temp_dir().join(format!("satd-ingest-crash-{seed}-{n}-{name}"));
+                let _ = std::fs::write(&keep, &mutated);
+                panic!(
+                    "iteration {n} ({name}) panicked; input saved to {}",
+                    keep.display()
+                );
+            }
+        }
+        assert!(
+            took < Duration::from_secs(5),
+            "iteration {n} ({name}) took {took:?}"
+        );
+        n += 1;
+    }
+    (n, accepted)
+}
+
+#[test]
+fn seeded_mutations_never_panic() {
+    let start = Instant::now();
+    let (n, accepted) = run_mutations(0x5A7D_2026, 2000, None);
+    assert_eq!(n, 2000);
+    // Some mutations are harmless (pixel bytes, comments): the readers must still accept those.
+    assert!(
+        accepted > 100 && accepted < 1900,
+        "accepted {accepted} of {n}"
+    );
+    eprintln!(
+        "2000 mutations in {:?}, {accepted} still readable",
+        start.elapsed()
+    );
+}
+
+#[test]
+#[ignore = "long fuzz-style run: SATD_FUZZ_SECONDS (default 600)"]
+fn long_mutation_run() {
+    let secs: u64 = std::env::var("SATD_FUZZ_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(600);
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    let mut total = 0;
+    let mut round = 0u64;
+    while Instant::now() < deadline {
+        let (n, accepted) = run_mutations(
+            0xF0F0_0000 + round,
+            u64::MAX,
+            Some(deadline.min(Instant::now() + Duration::from_secs(60))),
+        );
+        total += n;
+        eprintln!("round {round}: {n} iterations, {accepted} accepted");
+        round += 1;
+    }
+    eprintln!("long mutation run: {total} iterations in {secs} s, no panic");
+}

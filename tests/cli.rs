@@ -1,0 +1,134 @@
+//! The command-line contract, exercised through the real binary on temporary directories:
+//! validate, inspect, simulate, ingest and status, with their exit codes (DESIGN §7).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn satd(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_satd"))
+        .args(args)
+        .env_remove("SATD_CONFIG")
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("the satd binary runs")
+}
+
+fn text(o: &Output) -> String {
+    format!("stdout:\n{}\nstderr:\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn shipped_config() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("config/satd.toml")
+}
+
+#[test]
+fn validate_accepts_the_shipped_config() {
+    let cfg = shipped_config();
+    let o = satd(&["validate", "--config", cfg.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("ok"));
+}
+
+#[test]
+fn validate_rejects_unknown_keys_and_ranges_with_line_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad_key = dir.path().join("bad_key.toml");
+    std::fs::write(&bad_key, "[group]\nmax_gap_s = 60\nquiet_perod_s = 10\n").unwrap();
+    let o = satd(&["validate", "--config", bad_key.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("quiet_perod_s") && err.contains("line 3"), "{err}");
+
+    let bad_range = dir.path().join("bad_range.toml");
+    std::fs::write(&bad_range, "[daemon]\nmax_attempts = 0\n").unwrap();
+    let o = satd(&["validate", "--config", bad_range.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("daemon.max_attempts") && err.contains("line 2"), "{err}");
+
+    let cfg = shipped_config();
+    let o = satd(&["validate", "--config", cfg.to_str().unwrap(), "--set", "group.max_gap_s=0"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--set"));
+}
+
+#[test]
+fn unbuilt_subcommands_say_so_and_exit_1() {
+    let o = satd(&["bench", "--quick"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not implemented yet"));
+}
+
+#[test]
+fn usage_errors_exit_2() {
+    let o = satd(&["simulate"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let o = satd(&["no-such-command"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+}
+
+#[test]
+fn inspect_reports_bad_files_with_exit_3() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.fits");
+    std::fs::write(&junk, b"this is not a FITS file at all").unwrap();
+    let o = satd(&["inspect", junk.to_str().unwrap(), "--json"]);
+    assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+    let reports: serde_json::Value = serde_json::from_slice(&o.stdout).expect("inspect --json prints JSON");
+    assert_eq!(reports[0]["ok"], false);
+    assert!(reports[0]["reason"].as_str().unwrap().len() > 5);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("junk.fits"), "{stderr}");
+}
+
+#[test]
+fn simulate_inspect_ingest_status_two_targets_two_passes() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a");
+    let b = dir.path().join("b");
+    let state = dir.path().join("state");
+    let o = satd(&["simulate", "--preset", "tiny", "--out", a.to_str().unwrap(), "--seed", "3"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let o = satd(&["simulate", "--preset", "tiny", "--out", b.to_str().unwrap(), "--seed", "4", "--target", "OTHER-SAT"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(a.join("truth/truth.json").is_file());
+
+    let first = std::fs::read_dir(&a)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "fits"))
+        .min()
+        .expect("simulate wrote FITS frames");
+    let o = satd(&["inspect", first.to_str().unwrap(), "--json"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r[0]["ok"], true);
+    assert_eq!(r[0]["width"], 32);
+
+    let cfg = shipped_config();
+    let common = ["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap()];
+    let mut ingest = common.to_vec();
+    ingest.extend(["ingest", a.to_str().unwrap(), b.to_str().unwrap()]);
+    let o = satd(&ingest);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+
+    let mut status = common.to_vec();
+    status.extend(["status", "--json"]);
+    let o = satd(&status);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).expect("status --json prints JSON");
+    let passes = s["passes"].as_array().expect("passes array");
+    assert_eq!(passes.len(), 2, "{s}");
+    for p in passes {
+        assert_eq!(p["n_frames"], 8, "{p}");
+        for key in ["id", "target", "start", "end", "status", "version"] {
+            assert!(p.get(key).is_some(), "status pass lacks {key}: {p}");
+        }
+    }
+    // Ingesting the same folders again changes nothing.
+    let o = satd(&ingest);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let o = satd(&status);
+    let s2: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(s2["passes"], s["passes"]);
+}
