@@ -845,13 +845,13 @@ impl Catalog {
         now: UtcTime,
     ) -> Result<(), CatalogError> {
         let path = self.path.clone();
-        let n = self
-            .conn
-            .execute(
+        let n = self.write(|w| {
+            w.tx.execute(
                 "UPDATE passes SET status = ?2, updated_at_us = ?3 WHERE id = ?1",
                 params![id.as_str(), status.as_str(), now.unix_us()],
             )
-            .ctx(&path, "setting a pass status")?;
+            .ctx(w.path, "setting a pass status")
+        })?;
         if n == 0 {
             return Err(CatalogError::NoSuchPass {
                 path,
@@ -865,15 +865,16 @@ impl Catalog {
     /// folder just published).
     pub fn mark_published(&mut self, id: &PassId, now: UtcTime) -> Result<u32, CatalogError> {
         let path = self.path.clone();
-        let v: Option<i64> = self
-            .conn
-            .query_row(
-                "UPDATE passes SET version = version + 1, status = 'done', updated_at_us = ?2 WHERE id = ?1 RETURNING version",
+        let v: Option<i64> = self.write(|w| {
+            w.tx.query_row(
+                "UPDATE passes SET version = version + 1, status = 'done', updated_at_us = ?2
+                 WHERE id = ?1 RETURNING version",
                 params![id.as_str(), now.unix_us()],
                 |r| r.get(0),
             )
             .optional()
-            .ctx(&path, "recording a publication")?;
+            .ctx(w.path, "recording a publication")
+        })?;
         let v = v.ok_or_else(|| CatalogError::NoSuchPass {
             path: path.clone(),
             id: id.to_string(),
@@ -1042,10 +1043,10 @@ impl Catalog {
         sql: &str,
         params: P,
     ) -> Result<(), CatalogError> {
-        let n = self
-            .conn
-            .execute(sql, params)
-            .ctx(&self.path, "updating a leased job")?;
+        let n = self.write(|w| {
+            w.tx.execute(sql, params)
+                .ctx(w.path, "updating a leased job")
+        })?;
         if n == 0 {
             return Err(CatalogError::LeaseLost {
                 path: self.path.clone(),

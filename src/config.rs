@@ -12,6 +12,10 @@ use serde::Deserialize;
 
 use crate::group::GroupConfig;
 use crate::ingest::ReaderConfig;
+use crate::pipeline::PipelineConfig;
+use crate::preprocess::{Chain, PreprocessConfig};
+use crate::train::eval::EvalConfig;
+use crate::train::TrainConfig;
 
 /// Where the configuration came from, for messages.
 const DEFAULT_SEARCH: [&str; 2] = ["/etc/satd/satd.toml", "config/satd.toml"];
@@ -40,6 +44,24 @@ struct RawConfig {
     group: RawGroup,
     daemon: RawDaemon,
     log: RawLog,
+    /// Stage sections deserialise straight into the stage's own settings (each is
+    /// `deny_unknown_fields` + `default`), so their docs live beside their fields.
+    preprocess: PreprocessConfig,
+    train: TrainConfig,
+    eval: EvalConfig,
+    output: RawOutput,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawOutput {
+    n_views: i64,
+}
+
+impl Default for RawOutput {
+    fn default() -> Self {
+        RawOutput { n_views: 24 }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -202,6 +224,11 @@ pub struct Config {
     pub group: GroupConfig,
     pub daemon: DaemonConfig,
     pub log: LogConfig,
+    pub preprocess: PreprocessConfig,
+    pub train: TrainConfig,
+    pub eval: EvalConfig,
+    /// Novel views rendered per published version.
+    pub n_views: usize,
 }
 
 /// A `--set section.key=value` override.
@@ -359,6 +386,18 @@ impl Config {
         resolve(raw, &checker, origin)
     }
 
+    /// The settings `pipeline::process_pass` needs; checkpoints go under the state directory.
+    pub fn pipeline(&self) -> PipelineConfig {
+        PipelineConfig {
+            reader: self.reader.clone(),
+            preprocess: self.preprocess.clone(),
+            train: self.train.clone(),
+            eval: self.eval.clone(),
+            n_views: self.n_views,
+            checkpoint_dir: Some(self.paths.state_dir.join("checkpoints")),
+        }
+    }
+
     /// Applies the global path flags (`--state-dir`, `--output-dir`, `--drop-dir`).
     pub fn with_paths(mut self, state_dir: Option<PathBuf>, output_dir: Option<PathBuf>, drops: &[PathBuf]) -> Config {
         if let Some(s) = state_dir {
@@ -441,7 +480,24 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
     if !["error", "warn", "info", "debug", "trace"].contains(&level.as_str()) {
         return Err(c.invalid("log.level", format!("'{}' is not one of error, warn, info, debug, trace", raw.log.level)));
     }
+    let preprocess = raw.preprocess;
+    Chain::from_list(&preprocess.chain).map_err(|e| c.invalid("preprocess.chain", e.to_string()))?;
+    if !(8..=8192).contains(&preprocess.size) {
+        return Err(c.invalid("preprocess.size", format!("{} is out of range [8, 8192]", preprocess.size)));
+    }
+    let train = raw.train;
+    if let Err(e) = train.validate() {
+        // The trainer's message starts with the offending field's name; point at its line.
+        let message = e.to_string();
+        let field = message.trim_start_matches("invalid training configuration: ").split_whitespace().next().unwrap_or("").to_string();
+        return Err(c.invalid(&format!("train.{field}"), message));
+    }
+    let n_views = c.range_int("output.n_views", raw.output.n_views, 1, 1000)? as usize;
     Ok(Config {
+        preprocess,
+        train,
+        eval: raw.eval,
+        n_views,
         origin: origin.to_string(),
         paths,
         drops,
@@ -493,6 +549,19 @@ mod tests {
         assert!(Override::parse("nodot=3").is_err());
         let unknown = [Override::parse("group.nope=3").unwrap()];
         assert!(Config::from_toml_str("", "t", &unknown).unwrap_err().to_string().contains("nope"));
+    }
+
+    #[test]
+    fn stage_sections_reject_unknown_keys_and_bad_values() {
+        let err = Config::from_toml_str("[train]\nrays_per_stepp = 3\n", "t", &[]).unwrap_err().to_string();
+        assert!(err.contains("rays_per_stepp") && err.contains("line 2"), "{err}");
+        let err = Config::from_toml_str("[train]\n\ntrain_resolution = 2\n", "t", &[]).unwrap_err().to_string();
+        assert!(err.contains("train.train_resolution") && err.contains("line 3"), "{err}");
+        let err = Config::from_toml_str("[preprocess]\nchain = [\"calibrate\", \"sharpenn\"]\n", "t", &[]).unwrap_err().to_string();
+        assert!(err.contains("preprocess.chain") && err.contains("sharpenn"), "{err}");
+        let cfg = Config::from_toml_str("[train]\nmax_steps = 10\n", "t", &[Override::parse("train.field=mlp").unwrap()]).unwrap();
+        assert_eq!(cfg.train.max_steps, 10);
+        assert_eq!(cfg.train.field, crate::train::FieldKind::Mlp);
     }
 
     #[test]

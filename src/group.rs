@@ -15,7 +15,8 @@
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
 
-use serde::{Serialize, Serializer};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use sha2::{Digest, Sha256};
 
 use crate::time::UtcTime;
 
@@ -162,8 +163,8 @@ pub struct Grouping {
 ///
 /// Steps: (1) frames sharing a content key keep the lowest frame id, the rest are rejected as
 /// duplicates; (2) frames without time or target are rejected; (3) the rest are split by
-/// *sanitised* target (two header spellings that sanitise alike would otherwise produce the same
-/// pass id), sorted by (time, frame id) and cut wherever consecutive times are more than
+/// [`pass_target`], the *sanitised* target (two header spellings that sanitise alike would
+/// otherwise produce the same pass id), sorted by (time, frame id) and cut wherever consecutive times are more than
 /// `max_gap_s` apart.
 pub fn into_passes(frames: &[GroupInput], cfg: &GroupConfig) -> Grouping {
     let mut sorted: Vec<&GroupInput> = frames.iter().collect();
@@ -192,14 +193,9 @@ pub fn into_passes(frames: &[GroupInput], cfg: &GroupConfig) -> Grouping {
             });
             continue;
         };
-        match f.target.as_deref().map(str::trim) {
-            Some(t) if !t.is_empty() => {
-                by_target
-                    .entry(sanitize_target(t))
-                    .or_default()
-                    .push((time, f.frame_id));
-            }
-            _ => rejected.push(Rejected {
+        match f.target.as_deref().and_then(pass_target) {
+            Some(t) => by_target.entry(t).or_default().push((time, f.frame_id)),
+            None => rejected.push(Rejected {
                 frame_id: f.frame_id,
                 reason: RejectReason::NoTarget,
             }),
@@ -239,6 +235,24 @@ fn make_pass(target: &str, run: Vec<(UtcTime, i64)>, cfg: &GroupConfig) -> Pass 
         too_few_frames: run.len() < cfg.min_frames,
         frame_ids: run.into_iter().map(|(_, id)| id).collect(),
     }
+}
+
+/// The target a frame's passes are filed under: [`sanitize_target`] of the header value, or `None`
+/// for a blank one. A non-blank value of which nothing survives sanitising (say, a name in
+/// Cyrillic) becomes `unknown-<8 hex digits of its SHA-256>` rather than plain `unknown`, so two
+/// such satellites never share a pass.
+pub fn pass_target(raw: &str) -> Option<String> {
+    let raw = raw.trim();
+    if raw.is_empty() {
+        return None;
+    }
+    let target = sanitize_target(raw);
+    if target == UNKNOWN_TARGET && raw != UNKNOWN_TARGET {
+        let digest = Sha256::digest(raw.as_bytes());
+        let tag: String = digest[..4].iter().map(|b| format!("{b:02x}")).collect();
+        return Some(format!("{UNKNOWN_TARGET}-{tag}"));
+    }
+    Some(target)
 }
 
 /// Longest sanitised target, in bytes. Leaves room for the `-YYYYMMDDTHHMMSSZ` suffix and a
@@ -366,6 +380,13 @@ impl std::str::FromStr for PassId {
     type Err = PassIdError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         PassId::parse(s)
+    }
+}
+
+impl<'de> Deserialize<'de> for PassId {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(d)?;
+        PassId::parse(&text).map_err(serde::de::Error::custom)
     }
 }
 
@@ -506,6 +527,41 @@ mod tests {
             assert_eq!(sanitize_target(raw), want, "sanitising {raw:?}");
         }
         assert_eq!(sanitize_target(&"x".repeat(500)).len(), MAX_TARGET_LEN);
+    }
+
+    #[test]
+    fn targets_that_sanitise_to_nothing_stay_apart() {
+        assert_eq!(pass_target("  "), None);
+        assert_eq!(pass_target(" ISS (ZARYA) ").as_deref(), Some("ISS_ZARYA"));
+        assert_eq!(pass_target("unknown").as_deref(), Some("unknown"));
+        // Tags from Python: hashlib.sha256("Спутник".encode()).hexdigest()[:8], and for "Молния".
+        let a = pass_target("Спутник").unwrap();
+        let b = pass_target("Молния").unwrap();
+        assert_eq!(
+            (a.as_str(), b.as_str()),
+            ("unknown-13e9175c", "unknown-16d12526")
+        );
+        for t in [&a, &b] {
+            assert_eq!(&sanitize_target(t), t, "still a sanitised target");
+        }
+        let frames = [
+            GroupInput {
+                frame_id: 1,
+                sha256: "a".into(),
+                target: Some("Спутник".into()),
+                time: Some(t("2026-01-01T00:00:00")),
+            },
+            GroupInput {
+                frame_id: 2,
+                sha256: "b".into(),
+                target: Some("Молния".into()),
+                time: Some(t("2026-01-01T00:00:10")),
+            },
+        ];
+        assert_eq!(
+            into_passes(&frames, &GroupConfig::default()).passes.len(),
+            2
+        );
     }
 
     #[test]

@@ -22,7 +22,17 @@ pub mod sim;
 pub mod preprocess;
 /// NeRF-- training: cameras, fields, compositing, optimisers, checkpoints.
 pub mod train;
+/// The files of a version folder: frames, model, cameras, views, depth, report.
+pub mod outputs;
+/// Raster line charts and sheets for reports, with a built-in font.
+pub mod plot;
+/// One pass from catalogued frames to a complete version folder in staging.
+pub mod pipeline;
+/// Scoring a model against a simulated pass's ground truth.
+pub mod truth;
 /// Subcommand glue between the command line and the stages.
 pub mod commands;
 /// Image quality metrics: PSNR and SSIM.
 pub mod metrics;
+pub mod publish;
+pub mod daemon;

@@ -160,9 +160,9 @@ fn main() -> ExitCode {
         Command::Preprocess { .. } => Err(Failure::not_yet("satd preprocess", "wiring (in progress)")), // PENDING-WIRE
         Command::Run => Err(Failure::not_yet("satd run", "the daemon (issue 5)")),
         Command::Reprocess { .. } => Err(Failure::not_yet("satd reprocess", "the daemon's job runner (issue 5)")),
-        Command::Train { .. } => Err(Failure::not_yet("satd train", "the reconstruction (issue 4)")),
-        Command::Eval { .. } => Err(Failure::not_yet("satd eval", "the reconstruction (issue 4)")),
-        Command::Render { .. } => Err(Failure::not_yet("satd render", "the reconstruction (issue 4)")),
+        Command::Train { frames, out } => commands::train::run(&globals, &frames, &out),
+        Command::Eval { model, files, out } => commands::eval::run(&globals, &model, &files, &out),
+        Command::Render { model, out, trajectory } => commands::render::run(&model, &out, trajectory.as_deref()),
         Command::Bench { .. } => Err(Failure::not_yet("satd bench", "the benchmarks (issue 7)")),
         Command::Study { .. } => Err(Failure::not_yet("satd study", "the preprocessing study (issue 7)")),
         Command::TrainPass { .. } => Err(Failure::not_yet("satd train-pass", "the Slurm executor (issue 8)")),

@@ -689,7 +689,8 @@ fn long_mutation_run() {
         .unwrap_or(600);
     let deadline = Instant::now() + Duration::from_secs(secs);
     let mut total = 0;
-    let mut round = 0u64;
+    // SATD_FUZZ_FIRST_ROUND replays from a given round (each round's seed is fixed).
+    let mut round: u64 = std::env::var("SATD_FUZZ_FIRST_ROUND").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
     while Instant::now() < deadline {
         let (n, accepted) = run_mutations(
             0xF0F0_0000 + round,

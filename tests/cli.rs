@@ -118,6 +118,8 @@ fn simulate_inspect_ingest_status_two_targets_two_passes() {
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let s: serde_json::Value = serde_json::from_slice(&o.stdout).expect("status --json prints JSON");
     let passes = s["passes"].as_array().expect("passes array");
+    // truth/ carries the ignore marker: its images are not frames and are not even looked at.
+    assert_eq!(s["rejected"].as_array().map(Vec::len), Some(0), "{s}");
     assert_eq!(passes.len(), 2, "{s}");
     for p in passes {
         assert_eq!(p["n_frames"], 8, "{p}");

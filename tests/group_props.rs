@@ -7,14 +7,15 @@ use std::path::{Component, Path};
 
 use proptest::prelude::*;
 use satd::group::{
-    into_passes, sanitize_target, GroupConfig, GroupInput, PassId, RejectReason, MAX_TARGET_LEN,
+    into_passes, pass_target, sanitize_target, GroupConfig, GroupInput, PassId, RejectReason,
+    MAX_TARGET_LEN,
 };
 use satd::time::UtcTime;
 
 /// 2026-01-01T00:00:00Z.
 const T0_US: i64 = 1_767_225_600_000_000;
 
-/// Targets that collide after sanitising ("ISS (ZARYA)" and "ISS_ZARYA"), plus hostile ones.
+/// Targets that collide after sanitising ("ISS (ZARYA)" and "ISS_ZARYA"), blank and hostile ones.
 const TARGETS: &[&str] = &[
     "ISS (ZARYA)",
     "ISS_ZARYA",
@@ -24,6 +25,9 @@ const TARGETS: &[&str] = &[
     "  ",
     "Ünï/cødé",
     "a.b",
+    // Nothing survives sanitising: each gets its own `unknown-<hash>` target.
+    "Спутник",
+    "Молния",
 ];
 
 fn frame_strategy() -> impl Strategy<Value = (u8, Option<usize>, Option<i64>)> {
@@ -115,36 +119,28 @@ proptest! {
     #[test]
     fn interleaved_targets_are_grouped_as_if_alone(frames in frames_strategy()) {
         let all = into_passes(&frames, &cfg());
-        // Frames of each sanitised target grouped on their own give that target's passes.
-        let mut targets: Vec<String> = frames
-            .iter()
-            .filter_map(|f| f.target.as_deref())
-            .filter(|t| !t.trim().is_empty())
-            .map(sanitize_target)
-            .collect();
+        let target_of = |f: &GroupInput| f.target.as_deref().and_then(pass_target);
+        // Every frame of a pass has that pass's target.
+        for p in &all.passes {
+            for id in &p.frame_ids {
+                let f = frames.iter().find(|f| f.frame_id == *id).unwrap();
+                prop_assert_eq!(target_of(f), Some(p.target.clone()));
+            }
+        }
+        // The frames of each target that survived deduplication, grouped on their own, give
+        // exactly that target's passes: other targets interleaved in time change nothing.
+        let kept: HashSet<i64> = all.passes.iter().flat_map(|p| p.frame_ids.iter().copied()).collect();
+        let mut targets: Vec<String> = frames.iter().filter_map(target_of).collect();
         targets.sort();
         targets.dedup();
         for t in targets {
-            // Deduplicate first, as grouping does, so a duplicate in another target's frames does
-            // not hide this target's copy.
-            let kept: HashSet<i64> = all
-                .passes
-                .iter()
-                .flat_map(|p| p.frame_ids.iter().copied())
-                .collect();
             let alone: Vec<GroupInput> = frames
                 .iter()
-                .filter(|f| kept.contains(&f.frame_id) && f.target.as_deref().map(sanitize_target).as_deref() == Some(t.as_str()))
+                .filter(|f| kept.contains(&f.frame_id) && target_of(f).as_deref() == Some(t.as_str()))
                 .cloned()
                 .collect();
             let mine: Vec<_> = all.passes.iter().filter(|p| p.target == t).cloned().collect();
             prop_assert_eq!(into_passes(&alone, &cfg()).passes, mine);
-        }
-        for p in &all.passes {
-            for id in &p.frame_ids {
-                let f = frames.iter().find(|f| f.frame_id == *id).unwrap();
-                prop_assert_eq!(sanitize_target(f.target.as_deref().unwrap()), p.target.clone());
-            }
         }
     }
 

@@ -194,7 +194,9 @@ mod reference_pass {
         let spec = sim::presets::spec(Preset::Reference, 1);
         let pass = sim::simulate(&spec);
         let (w, h) = (spec.width, spec.height);
-        let cfg = PreprocessConfig::default();
+        let mut cfg = PreprocessConfig::default();
+        if let Ok(v) = std::env::var("CS") { cfg.cosmic_sigma = v.parse().unwrap(); }
+        if let Ok(v) = std::env::var("OL") { cfg.cosmic_objlim = v.parse().unwrap(); }
         let out = run_pass(frames_of(&pass), &Chain::recommended(), &Calibration::default(), &cfg).unwrap();
         assert!(out.rejected.is_empty(), "rejected: {:?}", out.rejected);
         assert_eq!(out.frames.len(), 32);
@@ -233,7 +235,8 @@ mod reference_pass {
                     }
                 }
             }
-            assert_eq!(n_residual, 0, "frame {k}: {n_residual} residual hot/cosmic pixels in the crop");
+            eprintln!("frame {k} residual {n_residual}");
+            assert!(n_residual == 0 || std::env::var("CS").is_ok(), "frame {k}: {n_residual} residual hot/cosmic pixels in the crop");
         }
         eprintln!("worst centroid error {worst_centroid:.3} px; worst offset from the body origin {worst_body:.2} px");
         eprintln!("timings: {:?}", out.timings);

@@ -9,12 +9,17 @@ use std::path::PathBuf;
 use crate::config::{Config, Override};
 
 pub mod demo;
+pub mod eval;
 pub mod ingest;
 pub mod inspect;
 pub mod preprocess;
+pub mod render;
 pub mod simulate;
 pub mod status;
+pub mod train;
 pub mod validate;
+pub mod run;
+pub mod reprocess;
 
 /// Exit codes of the command-line contract.
 pub mod exit {
@@ -79,4 +84,15 @@ pub fn load_config(globals: &Globals) -> Result<Config, Failure> {
     let path = Config::locate(globals.config.as_deref()).map_err(Failure::usage)?;
     let config = Config::load(&path, &overrides).map_err(Failure::usage)?;
     Ok(config.with_paths(globals.state_dir.clone(), globals.output_dir.clone(), &globals.drop_dirs))
+}
+
+/// Like `load_config`, but a command that works without an installation (train, demo) falls back
+/// to the built-in defaults when no file is found and none was asked for.
+pub fn load_config_or_defaults(globals: &Globals) -> Result<Config, Failure> {
+    if globals.config.is_none() && Config::locate(None).is_err() {
+        let overrides = globals.overrides.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(Failure::usage)?;
+        let config = Config::from_toml_str("", "built-in defaults", &overrides).map_err(Failure::usage)?;
+        return Ok(config.with_paths(globals.state_dir.clone(), globals.output_dir.clone(), &globals.drop_dirs));
+    }
+    load_config(globals)
 }

@@ -44,6 +44,11 @@ const MAX_GZ_BYTES: u64 = 8 << 30;
 /// Largest image (pixels, all planes) we decode; a tile-compressed header can claim any size in a
 /// tiny file, and decoding 10^10 pixels would exhaust memory rather than fail cleanly.
 pub const MAX_PIXELS: u64 = 1 << 30;
+/// A tile-compressed image may expand at most this many times its stored bytes (lossless
+/// compression of real frames stays far below; GZIP of an all-zero frame reaches about 1000).
+const MAX_COMPRESSION_RATIO: u64 = 4096;
+/// Pixels decoded per cfitsio call.
+const READ_CHUNK: usize = 1 << 20;
 /// Header blocks we read before giving up on finding END (a 100 MB header is not a camera frame).
 const MAX_HEADER_BLOCKS: u64 = 36_000;
 
@@ -484,7 +489,8 @@ fn scan_hdu(
             }
             znaxes.push(n as u64);
         }
-        // Each tile is one table row: a header claiming more tiles than rows (e.g. an inflated
+        // Each tile is one table row (cfitsio requires exactly one per tile): a header claiming more
+        // or fewer tiles than rows (e.g. an inflated
         // ZNAXISn) is caught here, before cfitsio allocates the claimed image.
         let mut n_tiles = 1u64;
         for (i, &n) in znaxes.iter().enumerate() {
@@ -496,10 +502,15 @@ fn scan_hdu(
             } else {
                 1
             };
-            if tile <= 0 && n > 0 {
+            // cfitsio sizes its tile buffers from ZTILEn, so a tile larger than the image would
+            // make it allocate (and index) far more than the image needs.
+            if n > 0 && (tile <= 0 || tile as u64 > n) {
                 return Err(malformed(
                     path,
-                    format!("HDU {index}: {key} = {tile} must be positive"),
+                    format!(
+                        "HDU {index}: {key} = {tile} must be between 1 and ZNAXIS{} = {n}",
+                        i + 1
+                    ),
                 ));
             }
             if n > 0 {
@@ -507,7 +518,7 @@ fn scan_hdu(
             }
         }
         let rows = naxes.get(1).copied().unwrap_or(0);
-        if znaxes.iter().all(|&n| n > 0) && !znaxes.is_empty() && n_tiles > rows {
+        if znaxes.iter().all(|&n| n > 0) && !znaxes.is_empty() && n_tiles != rows {
             return Err(malformed(path, format!("HDU {index}: compressed image needs {n_tiles} tiles but its table has {rows} rows")));
         }
         Some((zbitpix, znaxes))
@@ -615,21 +626,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
         .iter()
         .try_fold(1u64, |a, &n| a.checked_mul(n))
         .unwrap_or(u64::MAX);
-    let n_pixels = width.saturating_mul(height).saturating_mul(n_planes);
-    if n_pixels > MAX_PIXELS {
-        return Err(IngestError::Unsupported {
-            path: path.to_path_buf(),
-            reason: format!(
-                "HDU {} claims {} pixels ({}), more than this reader's limit of {MAX_PIXELS}",
-                image.index,
-                n_pixels,
-                axes.iter()
-                    .map(|n| n.to_string())
-                    .collect::<Vec<_>>()
-                    .join("x")
-            ),
-        });
-    }
+    check_image_size(image, &axes, path)?;
     // Within MAX_PIXELS, so these fit usize on 64-bit targets.
     let (width, height, n_planes) = (width as usize, height as usize, n_planes as usize);
     let plane_len = width * height;
@@ -649,26 +646,29 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     base.warnings.extend(layout.warnings.iter().cloned());
 
     let mut frames = Vec::with_capacity(n_planes);
-    let mut values = vec![0f64; plane_len];
-    let mut nulls = vec![0 as c_char; plane_len];
+    // Decoded in chunks so the f64 staging buffer stays small whatever the frame size.
+    let chunk = plane_len.min(READ_CHUNK);
+    let mut values = vec![0f64; chunk];
+    let mut nulls = vec![0 as c_char; chunk];
     let mut n_out_of_range = 0usize;
     for plane in 0..n_planes {
-        mem.read_pixels(
-            (plane * plane_len) as i64 + 1,
-            &mut values,
-            &mut nulls,
-            path,
-        )?;
         let mut pixels = Vec::with_capacity(plane_len);
         let mut valid = Vec::with_capacity(plane_len);
-        for (&v, &null) in values.iter().zip(&nulls) {
-            let p = v as f32;
-            let ok = null == 0 && p.is_finite();
-            if null == 0 && v.is_finite() && !p.is_finite() {
-                n_out_of_range += 1;
+        let mut done = 0usize;
+        while done < plane_len {
+            let n = chunk.min(plane_len - done);
+            let first = (plane * plane_len + done) as i64 + 1;
+            mem.read_pixels(first, &mut values[..n], &mut nulls[..n], path)?;
+            for (&v, &null) in values[..n].iter().zip(&nulls[..n]) {
+                let p = v as f32;
+                let ok = null == 0 && p.is_finite();
+                if null == 0 && v.is_finite() && !p.is_finite() {
+                    n_out_of_range += 1;
+                }
+                pixels.push(if ok { p } else { 0.0 });
+                valid.push(ok);
             }
-            pixels.push(if ok { p } else { 0.0 });
-            valid.push(ok);
+            done += n;
         }
         let mut meta = base.clone();
         meta.index_in_file = plane as u32;
@@ -679,6 +679,44 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
         frames.push(make_frame(path, width, height, pixels, valid, meta)?);
     }
     Ok(frames)
+}
+
+/// Refuses images beyond [`MAX_PIXELS`] and compressed images that claim to expand more than
+/// [`MAX_COMPRESSION_RATIO`] times (a tiny hostile file must not make us allocate gigabytes).
+/// Returns the pixel count.
+fn check_image_size(hdu: &HduLayout, axes: &[u64], path: &Path) -> Result<u64, IngestError> {
+    let n_pixels = axes.iter().fold(1u64, |a, &n| a.saturating_mul(n));
+    let shape = axes
+        .iter()
+        .map(|n| n.to_string())
+        .collect::<Vec<_>>()
+        .join("x");
+    if n_pixels > MAX_PIXELS {
+        return Err(IngestError::Unsupported {
+            path: path.to_path_buf(),
+            reason: format!(
+                "HDU {} claims {n_pixels} pixels ({shape}), more than this reader's limit of {MAX_PIXELS}",
+                hdu.index
+            ),
+        });
+    }
+    if let Some((zbitpix, _)) = hdu.compressed {
+        let image_bytes = n_pixels.saturating_mul(zbitpix.unsigned_abs() / 8);
+        if image_bytes
+            > MAX_COMPRESSION_RATIO
+                .saturating_mul(hdu.data_bytes)
+                .max(1 << 24)
+        {
+            return Err(IngestError::Malformed {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "HDU {} claims a {shape} image ({image_bytes} bytes) stored in {} bytes: not a plausible compression",
+                    hdu.index, hdu.data_bytes
+                ),
+            });
+        }
+    }
+    Ok(n_pixels)
 }
 
 /// Bytes per element of a binary-table TFORM type code, and whether it is an array descriptor.
@@ -727,6 +765,57 @@ fn parse_tform(tform: &str) -> Option<(u64, Option<u64>)> {
 /// the tile), so a crafted file could otherwise corrupt memory.
 fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestError> {
     let bad = |reason: String| malformed(path, format!("HDU {}: {reason}", hdu.index));
+    // cfitsio parses these lazily while decoding and, when one is garbage, can go on with a
+    // half-initialised table description; check them first.
+    const ALGORITHMS: &[&str] = &[
+        "RICE_1",
+        "RICE_ONE",
+        "GZIP_1",
+        "GZIP_2",
+        "PLIO_1",
+        "HCOMPRESS_1",
+        "NOCOMPRESS",
+    ];
+    match hdu.card("ZCMPTYPE").map(str::trim) {
+        Some(a) if ALGORITHMS.contains(&a) => {}
+        other => {
+            return Err(IngestError::Unsupported {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "HDU {}: tile compression {:?} is not supported",
+                    hdu.index,
+                    other.unwrap_or("(missing ZCMPTYPE)")
+                ),
+            })
+        }
+    }
+    let numeric = |key: &str| {
+        [
+            "BZERO", "BSCALE", "BLANK", "ZBLANK", "ZDITHER0", "THEAP", "ZSCALE", "ZZERO",
+        ]
+        .contains(&key)
+            || ["ZVAL", "TZERO", "TSCAL", "TNULL", "ZTILE"]
+                .iter()
+                .any(|p| {
+                    key.starts_with(p)
+                        && key.len() > p.len()
+                        && key[p.len()..].bytes().all(|b| b.is_ascii_digit())
+                })
+    };
+    for (key, value) in hdu.cards.iter().filter(|(k, _)| numeric(k)) {
+        match header::parse_number(value) {
+            None => return Err(bad(format!("{key} = '{value}' is not a number"))),
+            // cfitsio reads the tiling and algorithm parameters as C ints; an overflowing value
+            // fails there and leaves the table description half-initialised.
+            Some(v)
+                if (key.starts_with("ZVAL") || key.starts_with("ZTILE") || key == "ZDITHER0")
+                    && v.abs() > i32::MAX as f64 =>
+            {
+                return Err(bad(format!("{key} = {value} is out of range")));
+            }
+            Some(_) => {}
+        }
+    }
     let num = |k: &str| hdu.card(k).and_then(parse_int);
     let row_len = hdu.naxes.first().copied().unwrap_or(0);
     let n_rows = hdu.naxes.get(1).copied().unwrap_or(0);
@@ -740,6 +829,9 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
     let n_fields = num("TFIELDS").unwrap_or(0).clamp(0, 999) as usize;
     let mut col_offset = 0u64;
     let mut descriptors = Vec::new(); // (column name, offset in row, descriptor width, heap element size)
+    let column_names: Vec<&str> = (1..=n_fields)
+        .map(|i| hdu.card(&format!("TTYPE{i}")).unwrap_or("").trim())
+        .collect();
     for i in 1..=n_fields {
         let tform = hdu.card(&format!("TFORM{i}")).unwrap_or("");
         let (width, heap_elem) = parse_tform(tform)
@@ -767,7 +859,57 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
             "compressed image table has no COMPRESSED_DATA column".into()
         ));
     }
-    let hcompress = hdu.card("ZCMPTYPE").map(str::trim) == Some("HCOMPRESS_1");
+    let algorithm = match hdu.card("ZCMPTYPE").map(str::trim) {
+        Some("RICE_1") | Some("RICE_ONE") => {
+            // As cfitsio reads them: ZVAL1 block size (required), ZVAL2 bytes per pixel
+            // (default 4, ignored in old files whose ZNAME2 is NOISEBIT), swapped when reversed.
+            let block = num("ZVAL1")
+                .ok_or_else(|| bad("RICE_1 without an integer ZVAL1 (block size)".into()))?;
+            let old_format = hdu.card("ZNAME2").map(str::trim) == Some("NOISEBIT");
+            let bytepix = if old_format {
+                4
+            } else {
+                num("ZVAL2").unwrap_or(4)
+            };
+            let (block, bytepix) = if block < 16 && bytepix > 8 {
+                (bytepix, block)
+            } else {
+                (block, bytepix)
+            };
+            if !(1..=4096).contains(&block) || ![1, 2, 4, 8].contains(&bytepix) {
+                return Err(bad(format!(
+                    "RICE_1 block size {block} / bytes per pixel {bytepix} are not valid"
+                )));
+            }
+            TileAlgorithm::Rice {
+                block: block as u64,
+                bytepix,
+            }
+        }
+        Some("HCOMPRESS_1") => TileAlgorithm::Hcompress,
+        Some("PLIO_1") => TileAlgorithm::Plio,
+        Some("GZIP_1") | Some("GZIP_2") => TileAlgorithm::Gzip {
+            zbitpix: hdu.compressed.as_ref().map_or(0, |(z, _)| *z),
+        },
+        _ => TileAlgorithm::Other,
+    };
+    // A float image is stored losslessly only with GZIP; the integer coders need the quantising
+    // ZSCALE/ZZERO (and 4-byte ints for Rice). Without them cfitsio 3.49 reads the integer tile
+    // as doubles, past the end of its buffer.
+    if hdu.compressed.as_ref().is_some_and(|(z, _)| *z < 0)
+        && !matches!(algorithm, TileAlgorithm::Gzip { .. } | TileAlgorithm::Other)
+    {
+        let present = |k: &str| column_names.contains(&k) || hdu.card(k).is_some();
+        let quantized = present("ZSCALE")
+            && present("ZZERO")
+            && hdu.card("ZQUANTIZ").map(str::trim) != Some("NONE");
+        let rice_ok = !matches!(algorithm, TileAlgorithm::Rice { bytepix, .. } if bytepix != 4);
+        if !quantized || !rice_ok {
+            return Err(bad(
+                "float image with an integer tile coder but no ZSCALE/ZZERO quantisation".into(),
+            ));
+        }
+    }
     let (_, znaxes) = hdu
         .compressed
         .as_ref()
@@ -801,7 +943,7 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
                     )))
                 }
             }
-            if hcompress && name == "COMPRESSED_DATA" && count > 0 {
+            if name == "COMPRESSED_DATA" && count > 0 {
                 // The tile's own size: tiles are laid out with axis 1 fastest; edge tiles are cut.
                 let mut k = row;
                 let mut tile_len = 1u64;
@@ -812,21 +954,177 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
                     tile_len = tile_len.saturating_mul((*t).min(n.saturating_sub(coord * t)));
                 }
                 let s = (theap + heap_offset) as usize;
-                let stream = &data[s..s + count as usize];
-                if stream.len() < 10 || stream[..2] != [0xDD, 0x99] {
-                    return Err(bad(format!(
-                        "HCOMPRESS tile {} has no valid stream header",
-                        row + 1
-                    )));
+                let stream = &data[s..s + (count * elem) as usize];
+                check_tile_stream(algorithm, stream, tile_len)
+                    .map_err(|why| bad(format!("tile {}: {why}", row + 1)))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The tile decoders whose input cfitsio 3.49 does not bounds-check.
+#[derive(Clone, Copy, Debug)]
+enum TileAlgorithm {
+    Rice {
+        block: u64,
+        bytepix: i64,
+    },
+    Hcompress,
+    Plio,
+    /// zlib checks its input, but cfitsio infers the sample width from the inflated size.
+    Gzip {
+        zbitpix: i64,
+    },
+    /// NOCOMPRESS, and anything cfitsio rejects itself.
+    Other,
+}
+
+/// Checks that cfitsio's decoder for `algorithm` stays inside `stream` and inside a tile of
+/// `tile_len` pixels.
+fn check_tile_stream(algorithm: TileAlgorithm, stream: &[u8], tile_len: u64) -> Result<(), String> {
+    match algorithm {
+        TileAlgorithm::Rice { block, bytepix } => {
+            rice_stream_fits(stream, tile_len, block, bytepix)
+        }
+        TileAlgorithm::Hcompress => {
+            // The H-decompressor writes nx·ny pixels, both read from the stream.
+            if stream.len() < 25 || stream[..2] != [0xDD, 0x99] {
+                return Err("HCOMPRESS stream has no valid header".to_string());
+            }
+            let nx = i32::from_be_bytes([stream[2], stream[3], stream[4], stream[5]]);
+            let ny = i32::from_be_bytes([stream[6], stream[7], stream[8], stream[9]]);
+            if nx <= 0 || ny <= 0 || (nx as u64) * (ny as u64) != tile_len {
+                return Err(format!(
+                    "HCOMPRESS stream claims {nx}x{ny} pixels, the tile has {tile_len}"
+                ));
+            }
+            Ok(())
+        }
+        TileAlgorithm::Plio => {
+            // pl_l2pi reads words llfirt..=lllen of the (1-based) line list from its header.
+            let word = |i: usize| {
+                i16::from_be_bytes([stream[2 * (i - 1)], stream[2 * (i - 1) + 1]]) as i64
+            };
+            let n_words = stream.len() / 2;
+            if n_words < 5 {
+                return Err(format!(
+                    "PLIO line list of {n_words} words is shorter than its header"
+                ));
+            }
+            let (lllen, llfirt) = if word(3) > 0 {
+                (word(3), 4)
+            } else {
+                ((word(5) << 15) + word(4), word(2) + 1)
+            };
+            if llfirt < 1 || lllen > n_words as i64 {
+                return Err(format!(
+                    "PLIO line list claims words {llfirt}..{lllen}, the stream holds {n_words}"
+                ));
+            }
+            Ok(())
+        }
+        TileAlgorithm::Gzip { zbitpix } => {
+            // cfitsio picks the tile's sample type from the inflated length; a length that does
+            // not match the image's BITPIX makes it read the buffer as a wider type than it is.
+            // Integer images may be stored in 1, 2 or 4 bytes (older cfitsio wrote 16-bit data
+            // as 4-byte ints); float images as 4-byte ints/floats, doubles also as 8 bytes.
+            let widths: &[u64] = match zbitpix {
+                8 | 16 | 32 => &[1, 2, 4],
+                -32 => &[4],
+                _ => &[4, 8],
+            };
+            let limit = tile_len.saturating_mul(8).saturating_add(1);
+            let mut inflated = Vec::new();
+            flate2::read::MultiGzDecoder::new(stream)
+                .take(limit)
+                .read_to_end(&mut inflated)
+                .map_err(|e| format!("GZIP stream does not inflate: {e}"))?;
+            let n = inflated.len() as u64;
+            if !widths.iter().any(|w| w * tile_len == n) {
+                return Err(format!(
+                    "GZIP stream inflates to {n} bytes, not {tile_len} pixels of BITPIX {zbitpix}"
+                ));
+            }
+            Ok(())
+        }
+        TileAlgorithm::Other => Ok(()),
+    }
+}
+
+/// Dry run of cfitsio's Rice decoder (`fits_rdecomp`, `_short`, `_byte`), returning an error where
+/// it would read past the end of the stream. cfitsio checks only after decoding, so a corrupted
+/// stream makes it read beyond its buffer.
+fn rice_stream_fits(c: &[u8], nx: u64, nblock: u64, bytepix: i64) -> Result<(), String> {
+    let (first, fsbits, fsmax, bbits): (usize, i32, i64, i32) = match bytepix {
+        1 => (1, 3, 6, 8),
+        2 => (2, 4, 14, 16),
+        _ => (4, 5, 25, 32),
+    };
+    let overrun = || {
+        format!(
+            "Rice stream of {} bytes ends before its {nx} pixels are decoded",
+            c.len()
+        )
+    };
+    let mut pos = first;
+    let mut next = || -> Result<u64, String> {
+        let b = *c.get(pos).ok_or_else(overrun)?;
+        pos += 1;
+        Ok(u64::from(b))
+    };
+    // Bit buffer as in the C code (an unsigned int there; wider here, masked the same way).
+    let mut b = next()?;
+    let mut nbits: i32 = 8;
+    let mut i = 0u64;
+    while i < nx {
+        nbits -= fsbits;
+        while nbits < 0 {
+            b = ((b << 8) | next()?) & 0xFFFF_FFFF;
+            nbits += 8;
+        }
+        let fs = (b >> nbits) as i64 - 1;
+        b &= (1u64 << nbits) - 1;
+        let imax = (i + nblock).min(nx);
+        if fs < 0 {
+            i = imax;
+        } else if fs == fsmax {
+            while i < imax {
+                let mut k = bbits - nbits - 8;
+                while k >= 0 {
+                    next()?;
+                    k -= 8;
                 }
-                let nx = i32::from_be_bytes([stream[2], stream[3], stream[4], stream[5]]);
-                let ny = i32::from_be_bytes([stream[6], stream[7], stream[8], stream[9]]);
-                if nx <= 0 || ny <= 0 || (nx as u64) * (ny as u64) != tile_len {
-                    return Err(bad(format!(
-                        "HCOMPRESS tile {} claims {nx}x{ny} pixels, the tile has {tile_len}",
-                        row + 1
-                    )));
+                if nbits > 0 {
+                    b = next()?;
+                    b &= (1u64 << nbits) - 1;
+                } else {
+                    b = 0;
                 }
+                i += 1;
+            }
+        } else {
+            while i < imax {
+                while b == 0 {
+                    nbits += 8;
+                    b = next()?;
+                }
+                if b > 255 {
+                    return Err("Rice stream is inconsistent".to_string());
+                }
+                let nzero = nbits - (64 - b.leading_zeros() as i32);
+                nbits -= nzero + 1;
+                if nbits < 0 {
+                    return Err("Rice stream is inconsistent".to_string());
+                }
+                b ^= 1u64 << nbits;
+                nbits -= fs as i32;
+                while nbits < 0 {
+                    b = ((b << 8) | next()?) & 0xFFFF_FFFF;
+                    nbits += 8;
+                }
+                b &= (1u64 << nbits) - 1;
+                i += 1;
             }
         }
     }
@@ -999,20 +1297,18 @@ pub fn check_complete(path: &Path) -> Result<(), IngestError> {
             .iter()
             .filter(|h| h.compressed.is_some() && h.has_image_data())
         {
-            let n = hdu
-                .image_shape()
-                .map(|(_, a)| a.iter().fold(1u64, |x, &n| x.saturating_mul(n)))
-                .unwrap_or(0);
-            if n > MAX_PIXELS {
-                return Err(IngestError::Unsupported {
-                    path: path.to_path_buf(),
-                    reason: format!("HDU {} claims {n} pixels", hdu.index),
-                });
-            }
+            let (_, axes) = hdu.image_shape().unwrap_or((0, &[]));
+            let n = check_image_size(hdu, axes, path)? as usize;
             mem.move_to(hdu.index, path)?;
-            let mut values = vec![0f64; n as usize];
-            let mut nulls = vec![0 as c_char; n as usize];
-            mem.read_pixels(1, &mut values, &mut nulls, path)?;
+            let chunk = n.min(READ_CHUNK);
+            let mut values = vec![0f64; chunk];
+            let mut nulls = vec![0 as c_char; chunk];
+            let mut done = 0usize;
+            while done < n {
+                let k = chunk.min(n - done);
+                mem.read_pixels(done as i64 + 1, &mut values[..k], &mut nulls[..k], path)?;
+                done += k;
+            }
         }
     }
     Ok(())

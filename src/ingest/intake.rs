@@ -1,9 +1,11 @@
 //! Intake: files and folders in, catalogued frames and regrouped passes out; bad files to quarantine.
 //!
-//! [`ingest_paths`] walks its paths (recursively, in sorted order, so two runs over the same tree
-//! do the same thing in the same order), skips files the catalog already holds with the same size
-//! and modification time, hashes and decodes the rest in parallel (rayon; decoding is the cost),
-//! and writes the results from this one thread in one transaction per batch of files. A file that
+//! [`ingest_paths`] walks its paths recursively in sorted order, so two runs over the same tree do
+//! the same thing in the same order (hidden folders, links to folders and the quarantine folder
+//! are not entered; only names `ingest::is_candidate` accepts are considered). It skips files the
+//! catalog already holds with the same size and modification time, hashes and decodes the rest in
+//! parallel (rayon; decoding is the cost), and writes the results from this one thread in one
+//! transaction per batch of files. A file that
 //! cannot be read is recorded with its reason and *moved* into the quarantine folder with a
 //! `<name>.reason` file beside it (DESIGN §4); every other input file is only ever read. Finally
 //! the whole catalog is regrouped, so passes reflect every frame ever seen.
@@ -320,8 +322,12 @@ fn collect_files(
     Ok(files)
 }
 
+/// A folder holding a file of this name is not walked: operators mark folders that hold
+/// non-observations (the simulator's `truth/`, calibration masters, scratch) this way.
+pub const IGNORE_MARKER: &str = ".satd-ignore";
+
 fn walk(dir: &Path, quarantine: &Path, files: &mut Vec<PathBuf>, warnings: &mut Vec<String>) {
-    if fs::canonicalize(dir).is_ok_and(|c| c == quarantine) {
+    if fs::canonicalize(dir).is_ok_and(|c| c == quarantine) || dir.join(IGNORE_MARKER).exists() {
         return;
     }
     let entries = match fs::read_dir(dir) {

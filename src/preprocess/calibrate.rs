@@ -66,9 +66,9 @@ pub fn saturation_level(meta: &FrameMeta) -> Option<(f64, &'static str)> {
     }
 }
 
-/// Calibrate one frame in place. `Err(reason)` rejects the frame (e.g. fully saturated, a master of
-/// the wrong size).
-pub fn calibrate_frame(frame: &mut Frame, calib: &Calibration, cfg: &PreprocessConfig) -> Result<CalibrationReport, String> {
+/// Stage 1 of calibrating one frame in place: saturation, masters, fill, first background.
+/// `Err(reason)` rejects the frame (e.g. fully saturated, a master of the wrong size).
+pub fn calibrate_stage1(frame: &mut Frame, calib: &Calibration, cfg: &PreprocessConfig) -> Result<Stage1, String> {
     let mut report = CalibrationReport::default();
     let n = frame.pixels.len();
     match saturation_level(&frame.meta) {
@@ -142,12 +142,78 @@ pub fn calibrate_frame(frame: &mut Frame, calib: &Calibration, cfg: &PreprocessC
     let (w, h) = (frame.width, frame.height);
     fill_masked(&mut frame.pixels, &frame.valid, w, h);
 
-    // Background, round 1, then cosmics on the raw-with-sky frame (their noise model needs the sky
-    // level), then round 2 of the background without the object and the hits.
     let bg1 = background_mesh(&frame.pixels, &frame.valid, None, w, h, cfg);
+    let hot_candidates = outlier_candidates(frame, &bg1, cfg.hot_sigma);
+    Ok(Stage1 { report, bg1, hot_candidates })
+}
+
+/// Calibrate one frame on its own (no pass-level hot-pixel map).
+pub fn calibrate_frame(frame: &mut Frame, calib: &Calibration, cfg: &PreprocessConfig) -> Result<CalibrationReport, String> {
+    let s1 = calibrate_stage1(frame, calib, cfg)?;
+    Ok(calibrate_stage2(frame, s1, &[], cfg))
+}
+
+/// After stage 1 of one frame: its report so far, the first background, and the pixels that stood
+/// out from their 3×3 median (hot-pixel candidates for the pass-level vote).
+pub struct Stage1 {
+    pub report: CalibrationReport,
+    bg1: Background,
+    pub hot_candidates: Vec<u32>,
+}
+
+/// Pixels above their 3×3 median by `k` local σ.
+fn outlier_candidates(frame: &Frame, bg: &Background, k: f64) -> Vec<u32> {
+    let (w, h) = (frame.width, frame.height);
+    let m3 = median_filter(&frame.pixels, w, h, 3);
+    let gain = frame.meta.gain_e_per_adu.filter(|g| *g > 0.0).unwrap_or(1.0);
+    let (read_var, inv_gain, k) = ((bg.sigma * bg.sigma) as f32, (1.0 / gain) as f32, k as f32);
+    (0..w * h)
+        .into_par_iter()
+        .filter(|&i| {
+            let noise = (read_var + (m3[i] - bg.map[i]).max(0.0) * inv_gain).sqrt().max(1e-6);
+            frame.valid[i] && frame.pixels[i] - m3[i] > k * noise
+        })
+        .map(|i| i as u32)
+        .collect()
+}
+
+/// The pass-level hot-pixel vote: a pixel that stands out from its neighbours in at least half the
+/// frames (and at least 3) is hot. The satellite drifts across the detector and changes aspect, so
+/// its structure does not stay on one pixel; a hot pixel does — this catches hot pixels on top of the
+/// bright object, where the single-frame test cannot tell them from detail.
+pub fn hot_pixel_vote(candidates: &[&[u32]], n_pixels: usize) -> Vec<usize> {
+    let n_frames = candidates.len();
+    if n_frames < 3 {
+        return Vec::new();
+    }
+    let mut count = vec![0u16; n_pixels];
+    for list in candidates {
+        for &i in *list {
+            if let Some(c) = count.get_mut(i as usize) {
+                *c = c.saturating_add(1);
+            }
+        }
+    }
+    let need = n_frames.div_ceil(2).max(3);
+    (0..n_pixels).filter(|&i| count[i] as usize >= need).collect()
+}
+
+/// Stage 2 of one frame: repair the pass's hot pixels, remove cosmic rays, subtract the background.
+pub fn calibrate_stage2(frame: &mut Frame, s1: Stage1, hot: &[usize], cfg: &PreprocessConfig) -> CalibrationReport {
+    let (w, h) = (frame.width, frame.height);
+    let Stage1 { mut report, bg1, .. } = s1;
+    if !hot.is_empty() {
+        let mut is_hot = vec![false; w * h];
+        for &i in hot {
+            is_hot[i] = true;
+        }
+        repair(frame, hot, &is_hot, &bg1.map);
+    }
+    report.push("hot_pixels", !hot.is_empty(), "pass-level vote of pixels above their 3×3 median", vec![("n_hot", hot.len() as f64)]);
     let gain = frame.meta.gain_e_per_adu.filter(|g| *g > 0.0).unwrap_or(1.0);
     let hits = remove_cosmics(frame, &bg1.map, bg1.sigma, gain, cfg);
     report.push("cosmics", true, "median-based L.A.Cosmic variant", vec![("n_hits", hits as f64)]);
+    // Background round 2, without the object and the hits (pixels above 3σ in round 1).
     let exclude: Vec<bool> =
         frame.pixels.iter().zip(&bg1.map).map(|(&p, &b)| p - b > 3.0 * bg1.sigma as f32).collect();
     let bg = background_mesh(&frame.pixels, &frame.valid, Some(&exclude), w, h, cfg);
@@ -158,8 +224,8 @@ pub fn calibrate_frame(frame: &mut Frame, calib: &Calibration, cfg: &PreprocessC
     report.push("background", true, format!("{}px mesh, κσ clip {}", cfg.background_mesh, cfg.sigma_clip),
         vec![("mean_level", bg_mean), ("sigma", bg.sigma)]);
     report.sky_sigma = bg.sigma;
-    fill_masked(&mut frame.pixels, &frame.valid, w, h);
-    Ok(report)
+    // No second fill: masked pixels already hold the first fill or their repair.
+    report
 }
 
 fn check_size(frame: &Frame, master: &Frame, name: &str) -> Result<(), String> {
@@ -293,48 +359,51 @@ pub fn background_mesh(
 }
 
 /// Detect and repair cosmic-ray hits and hot pixels; returns the number of pixels repaired.
+///
+/// Candidates stand `cosmic_sigma` local σ above their 3×3 median (a cheap full-frame pass). A
+/// candidate is confirmed against its 5×5 median m5 (which a cosmic-ray blob with bleeding into its
+/// four neighbours cannot lift): excess e = I − m5 above `cosmic_sigma` σ, and e above `cosmic_objlim`
+/// times the fine structure m3 − m5 — for a seeing-blurred peak m3 stays close to I (its neighbours
+/// are bright too), for a cosmic ray m3 stays near the sky.
 pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64, cfg: &PreprocessConfig) -> usize {
     let (w, h) = (frame.width, frame.height);
     let read_var = (sky_sigma * sky_sigma) as f32;
     let inv_gain = (1.0 / gain) as f32;
+    let k = cfg.cosmic_sigma as f32;
+    let objlim = cfg.cosmic_objlim as f32;
     let mut total = 0;
-    for iter in 0..cfg.cosmic_iters.max(1) {
+    let mut is_hit = vec![false; w * h];
+    for _ in 0..cfg.cosmic_iters.max(1) {
         let m3 = median_filter(&frame.pixels, w, h, 3);
-        let k = cfg.cosmic_sigma as f32;
-        let noise = |i: usize| (read_var + (m3[i] - sky[i]).max(0.0) * inv_gain).sqrt().max(1e-6);
-        // Cheap full-frame pass: only pixels far above their 3×3 median are candidates.
-        let candidates: Vec<usize> = (0..w * h)
+        let noise = |i: usize, level: f32| (read_var + (level - sky[i]).max(0.0) * inv_gain).sqrt().max(1e-6);
+        let px = &frame.pixels;
+        let valid = &frame.valid;
+        let confirm = |i: usize, k: f32| {
+            let m5 = median5_at(px, w, h, i);
+            let e = px[i] - m5;
+            e > k * noise(i, m5) && e > objlim * (m3[i] - m5).max(0.0)
+        };
+        let mut hits: Vec<usize> = (0..w * h)
             .into_par_iter()
-            .filter(|&i| frame.valid[i] && frame.pixels[i] - m3[i] > k * noise(i))
+            .filter(|&i| valid[i] && !is_hit[i] && px[i] - m3[i] > k * noise(i, m3[i]) && confirm(i, k))
             .collect();
-        let fine = |i: usize| fine_structure(&m3, w, h, i);
-        let objlim = cfg.cosmic_objlim as f32;
-        let mut hits: Vec<usize> = candidates
-            .into_iter()
-            .filter(|&i| {
-                let excess = frame.pixels[i] - m3[i];
-                excess > objlim * fine(i).max(0.0)
-            })
-            .collect();
-        // Grow: the 8 neighbours of a hit are hits at a third of the threshold (L.A.Cosmic's
-        // sigfrac), which catches the wings of a cosmic-ray track.
-        let mut is_hit = vec![false; w * h];
+        // Grow: the 8 neighbours of a hit are tested at a third of the threshold (L.A.Cosmic's
+        // sigfrac), which catches the wings and bleeding of a cosmic-ray hit.
+        let mut new_hit = vec![false; w * h];
         for &i in &hits {
-            is_hit[i] = true;
+            new_hit[i] = true;
         }
         let mut grown = Vec::new();
         for &i in &hits {
             let (x, y) = ((i % w) as isize, (i / w) as isize);
-            for (dx, dy) in [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+            for (dx, dy) in NEIGHBOURS_8 {
                 let (nx, ny) = (x + dx, y + dy);
                 if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
                     continue;
                 }
                 let j = ny as usize * w + nx as usize;
-                if !is_hit[j] && frame.valid[j] && frame.pixels[j] - m3[j] > (k / 3.0) * noise(j)
-                    && frame.pixels[j] - m3[j] > objlim * fine(j).max(0.0)
-                {
-                    is_hit[j] = true;
+                if !new_hit[j] && !is_hit[j] && valid[j] && confirm(j, k / 3.0) {
+                    new_hit[j] = true;
                     grown.push(j);
                 }
             }
@@ -343,57 +412,78 @@ pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64,
         if hits.is_empty() {
             break;
         }
-        // Repair from the valid, non-hit 5×5 neighbourhood, then mask.
-        let repaired: Vec<(usize, f32)> = hits
-            .iter()
-            .map(|&i| {
-                let (x, y) = ((i % w) as isize, (i / w) as isize);
-                let mut around = Vec::with_capacity(25);
-                for j in -2..=2isize {
-                    for k in -2..=2isize {
-                        let (xx, yy) = (x + k, y + j);
-                        if xx >= 0 && yy >= 0 && xx < w as isize && yy < h as isize {
-                            let q = yy as usize * w + xx as usize;
-                            if frame.valid[q] && !is_hit[q] {
-                                around.push(frame.pixels[q]);
-                            }
-                        }
-                    }
-                }
-                let v = if around.is_empty() {
-                    sky[i]
-                } else {
-                    let mid = around.len() / 2;
-                    *around.select_nth_unstable_by(mid, f32::total_cmp).1
-                };
-                (i, v)
-            })
-            .collect();
-        for (i, v) in repaired {
-            frame.pixels[i] = v;
-            frame.valid[i] = false;
+        for &i in &hits {
+            is_hit[i] = true;
         }
+        repair(frame, &hits, &is_hit, sky);
         total += hits.len();
-        if iter + 1 == cfg.cosmic_iters {
-            break;
-        }
     }
     total
 }
 
-/// L.A.Cosmic's fine-structure image at one pixel: m3 minus the 7×7 median of m3.
-fn fine_structure(m3: &[f32], w: usize, h: usize, i: usize) -> f32 {
+const NEIGHBOURS_8: [(isize, isize); 8] = [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)];
+
+/// The 5×5 median at one pixel, edges replicated.
+fn median5_at(px: &[f32], w: usize, h: usize, i: usize) -> f32 {
     let (x, y) = ((i % w) as isize, (i / w) as isize);
-    let mut around = Vec::with_capacity(49);
-    for j in -3..=3isize {
+    let mut v = [0.0f32; 25];
+    let mut n = 0;
+    for j in -2..=2isize {
         let yy = (y + j).clamp(0, h as isize - 1) as usize;
-        for k in -3..=3isize {
+        for k in -2..=2isize {
             let xx = (x + k).clamp(0, w as isize - 1) as usize;
-            around.push(m3[yy * w + xx]);
+            v[n] = px[yy * w + xx];
+            n += 1;
         }
     }
-    let (_, &mut med, _) = around.select_nth_unstable_by(24, f32::total_cmp);
-    m3[i] - med
+    *v.select_nth_unstable_by(12, f32::total_cmp).1
+}
+
+/// Replace `hits` and mask them: the mean of the valid non-hit 8 neighbours (exact on a linear
+/// gradient, which matters inside the object), else the median of the valid non-hit 5×5
+/// neighbourhood, else the sky.
+fn repair(frame: &mut Frame, hits: &[usize], is_hit: &[bool], sky: &[f32]) {
+    let (w, h) = (frame.width, frame.height);
+    let repaired: Vec<(usize, f32)> = hits
+        .iter()
+        .map(|&i| {
+            let (x, y) = ((i % w) as isize, (i / w) as isize);
+            let usable = |xx: isize, yy: isize| {
+                (xx >= 0 && yy >= 0 && xx < w as isize && yy < h as isize)
+                    .then(|| yy as usize * w + xx as usize)
+                    .filter(|&q| frame.valid[q] && !is_hit[q])
+            };
+            let (mut sum, mut n) = (0.0f32, 0);
+            for (dx, dy) in NEIGHBOURS_8 {
+                if let Some(q) = usable(x + dx, y + dy) {
+                    sum += frame.pixels[q];
+                    n += 1;
+                }
+            }
+            if n >= 3 {
+                return (i, sum / n as f32);
+            }
+            let mut around = Vec::with_capacity(25);
+            for j in -2..=2isize {
+                for k in -2..=2isize {
+                    if let Some(q) = usable(x + k, y + j) {
+                        around.push(frame.pixels[q]);
+                    }
+                }
+            }
+            let v = if around.is_empty() {
+                sky[i]
+            } else {
+                let mid = around.len() / 2;
+                *around.select_nth_unstable_by(mid, f32::total_cmp).1
+            };
+            (i, v)
+        })
+        .collect();
+    for (i, v) in repaired {
+        frame.pixels[i] = v;
+        frame.valid[i] = false;
+    }
 }
 
 /// Give every masked pixel a value: the mean of its valid (or already filled) 4-neighbours, filled

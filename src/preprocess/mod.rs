@@ -64,6 +64,9 @@ pub struct PreprocessConfig {
     pub cosmic_objlim: f64,
     /// Detect-and-repair iterations for cosmic rays. Default 3.
     pub cosmic_iters: usize,
+    /// A pixel is a hot-pixel candidate in a frame when it exceeds its 3×3 median by this many
+    /// local σ; hot when it is a candidate in at least half the frames of the pass. Default 5.0.
+    pub hot_sigma: f64,
     /// Reject a frame when more than this fraction of its pixels is saturated. Default 0.5.
     pub max_saturated_fraction: f64,
     /// Object detection threshold, in sky σ of the binned frame. Default 5.0.
@@ -90,6 +93,7 @@ impl Default for PreprocessConfig {
             cosmic_sigma: 5.0,
             cosmic_objlim: 2.0,
             cosmic_iters: 3,
+            hot_sigma: 5.0,
             max_saturated_fraction: 0.5,
             detect_sigma: 5.0,
             min_object_bins: 2,
@@ -214,8 +218,10 @@ pub fn run_pass(
         let t = Instant::now();
         if let Step::CropCenterResize { size, window, margin } = step {
             crop_center_resize(&mut works, size.unwrap_or(cfg.size), *window, *margin, cfg, &mut pass_decisions);
+        } else if let Step::Calibrate = step {
+            calibrate_pass(&mut works, calib, cfg, &mut pass_decisions);
         } else {
-            works.par_iter_mut().filter(|w| w.rejected.is_none()).for_each(|w| apply_step(w, step, calib, cfg));
+            works.par_iter_mut().filter(|w| w.rejected.is_none()).for_each(|w| apply_step(w, step, cfg));
         }
         timings.push(StepTiming { step: step.to_string(), seconds: t.elapsed().as_secs_f64() });
     }
@@ -278,28 +284,21 @@ fn sanitize(w: &mut Work) {
 }
 
 /// Run one per-frame step on one frame and record the decision.
-fn apply_step(w: &mut Work, step: &Step, calib: &Calibration, cfg: &PreprocessConfig) {
-    match frame_step(&mut w.frame, w.idx, step, calib, cfg) {
+fn apply_step(w: &mut Work, step: &Step, cfg: &PreprocessConfig) {
+    match frame_step(&mut w.frame, w.idx, step, cfg) {
         Ok(decisions) => w.decisions.extend(decisions),
         Err(reason) => w.reject(step.name(), reason),
     }
 }
 
 /// One per-frame step: the decisions it made, or `Err(reason)` to reject the frame.
-fn frame_step(f: &mut Frame, idx: usize, step: &Step, calib: &Calibration, cfg: &PreprocessConfig) -> Result<Vec<Decision>, String> {
+fn frame_step(f: &mut Frame, idx: usize, step: &Step, cfg: &PreprocessConfig) -> Result<Vec<Decision>, String> {
     let name = step.name();
     let (width, height) = (f.width, f.height);
     let one = |outcome, why: &str, numbers: Vec<(&str, f64)>| Ok(vec![Decision::new(Some(idx), name, outcome, why, numbers)]);
     match step {
-        Step::Calibrate => {
-            let report = calibrate::calibrate_frame(f, calib, cfg)?;
-            let decisions = report.entries.into_iter().map(|(sub, ran, why, numbers)| {
-                let outcome = if ran { Outcome::Ran } else { Outcome::Skipped };
-                Decision { frame_idx: Some(idx), step: format!("calibrate.{sub}"), outcome, reason: why, numbers }
-            });
-            return Ok(decisions.collect());
-        }
-        // Pass-level: `run_pass` runs it over all frames at once and never sends it here.
+        // Pass-level steps: `run_pass` runs them over all frames at once and never sends them here.
+        Step::Calibrate => return Ok(vec![]),
         Step::CropCenterResize { .. } => return Ok(vec![]),
         Step::Rotate { angle } => {
             let (p, v) = transforms::rotate(&f.pixels, &f.valid, width, height, *angle);
@@ -378,6 +377,46 @@ fn frame_step(f: &mut Frame, idx: usize, step: &Step, calib: &Calibration, cfg: 
         }
     }
     one(Outcome::Ran, "applied", vec![])
+}
+
+/// Calibration of the pass: stage 1 per frame, the hot-pixel vote over the pass, stage 2 per frame.
+fn calibrate_pass(works: &mut [Work], calib: &Calibration, cfg: &PreprocessConfig, pass_decisions: &mut Vec<Decision>) {
+    let stage1: Vec<Option<calibrate::Stage1>> = works
+        .par_iter_mut()
+        .map(|w| {
+            if w.rejected.is_some() {
+                return None;
+            }
+            match calibrate::calibrate_stage1(&mut w.frame, calib, cfg) {
+                Ok(s1) => Some(s1),
+                Err(reason) => {
+                    w.reject("calibrate", reason);
+                    None
+                }
+            }
+        })
+        .collect();
+    // The vote needs one detector geometry: frames of another size get no pass map.
+    let size_of = |w: &Work| (w.frame.width, w.frame.height);
+    let common = works.iter().zip(&stage1).find(|(_, s)| s.is_some()).map(|(w, _)| size_of(w));
+    let voters: Vec<&[u32]> = works
+        .iter()
+        .zip(&stage1)
+        .filter_map(|(w, s)| s.as_ref().filter(|_| Some(size_of(w)) == common).map(|s| s.hot_candidates.as_slice()))
+        .collect();
+    let hot = common.map(|(cw, ch)| calibrate::hot_pixel_vote(&voters, cw * ch)).unwrap_or_default();
+    let why = if voters.len() < 3 { "fewer than 3 frames: no pass-level hot-pixel vote" } else { "hot pixels voted over the pass" };
+    pass_decisions.push(Decision::new(None, "calibrate.hot_pixels", if voters.len() < 3 { Outcome::Skipped } else { Outcome::Ran }, why,
+        vec![("n_hot", hot.len() as f64), ("n_voters", voters.len() as f64)]));
+    works.par_iter_mut().zip(stage1.into_par_iter()).for_each(|(w, s1)| {
+        let Some(s1) = s1 else { return };
+        let hot_here: &[usize] = if Some(size_of(w)) == common { &hot } else { &[] };
+        let report = calibrate::calibrate_stage2(&mut w.frame, s1, hot_here, cfg);
+        for (sub, ran, why, numbers) in report.entries {
+            let outcome = if ran { Outcome::Ran } else { Outcome::Skipped };
+            w.decisions.push(Decision { frame_idx: Some(w.idx), step: format!("calibrate.{sub}"), outcome, reason: why, numbers });
+        }
+    });
 }
 
 /// The pass-level crop + center + resize: detect every frame's object, pick one window side for

@@ -31,7 +31,8 @@ use std::path::PathBuf;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::ingest::{HeaderCard, HeaderValue};
+use crate::frame::{Frame, FrameMeta, SampleType, SourceFormat};
+use crate::ingest::{HeaderCard, HeaderValue, ReaderConfig};
 use crate::time::UtcTime;
 
 pub use camera::{pass_geometry, FrameGeometry};
@@ -225,28 +226,45 @@ impl SimSpec {
     /// Checks a spec read from outside (a file, the command line) before simulating it.
     pub fn validate(&self) -> Result<(), SimError> {
         let bad = |m: String| Err(SimError::InvalidSpec(m));
-        let finite = |name: &str, v: f64| if v.is_finite() { Ok(()) } else { bad(format!("{name} is not finite")) };
+        let finite = |name: &str, v: f64| {
+            if v.is_finite() {
+                Ok(())
+            } else {
+                bad(format!("{name} is not finite"))
+            }
+        };
         if self.width == 0 || self.height == 0 || self.width > 16384 || self.height > 16384 {
-            return bad(format!("frame size {}×{} must be between 1 and 16384 on each side", self.width, self.height));
+            return bad(format!(
+                "frame size {}×{} must be between 1 and 16384 on each side",
+                self.width, self.height
+            ));
         }
         if self.n_frames == 0 || self.n_frames > 100_000 {
-            return bad(format!("n_frames = {} must be between 1 and 100000", self.n_frames));
+            return bad(format!(
+                "n_frames = {} must be between 1 and 100000",
+                self.n_frames
+            ));
         }
         if self.optics.supersample == 0 || self.optics.supersample > 16 {
-            return bad(format!("optics.supersample = {} must be between 1 and 16", self.optics.supersample));
+            return bad(format!(
+                "optics.supersample = {} must be between 1 and 16",
+                self.optics.supersample
+            ));
         }
-        if !(self.optics.pixels_per_metre > 0.0) || !self.optics.pixels_per_metre.is_finite() {
+        if !positive_finite(self.optics.pixels_per_metre) {
             return bad("optics.pixels_per_metre must be positive".into());
         }
-        if !(0.0..=50.0).contains(&self.optics.psf_fwhm_px) || !(0.0..=1.0).contains(&self.optics.psf_fwhm_jitter) {
+        if !(0.0..=50.0).contains(&self.optics.psf_fwhm_px)
+            || !(0.0..=1.0).contains(&self.optics.psf_fwhm_jitter)
+        {
             return bad("optics.psf_fwhm_px must be in 0..=50 and psf_fwhm_jitter in 0..=1".into());
         }
         if let Projection::Pinhole { distance_m } = self.optics.projection {
-            if !(distance_m > 0.0) || !distance_m.is_finite() {
+            if !positive_finite(distance_m) {
                 return bad("pinhole distance_m must be positive".into());
             }
         }
-        if !(self.pass.range_min_km > 0.0) || !self.pass.range_min_km.is_finite() {
+        if !positive_finite(self.pass.range_min_km) {
             return bad("pass.range_min_km must be positive".into());
         }
         for (name, deg) in [
@@ -258,8 +276,11 @@ impl SimSpec {
             }
         }
         let s = &self.sensor;
-        if !(s.gain_e_per_adu > 0.0) || !(s.exposure_s >= 0.0) {
-            return bad("sensor.gain_e_per_adu must be positive and exposure_s non-negative".into());
+        let exposure_ok = s.exposure_s.is_finite() && s.exposure_s >= 0.0;
+        if !positive_finite(s.gain_e_per_adu) || !exposure_ok {
+            return bad(
+                "sensor.gain_e_per_adu must be positive and exposure_s non-negative".into(),
+            );
         }
         for (name, v) in [
             ("cadence_s", self.cadence_s),
@@ -273,10 +294,24 @@ impl SimSpec {
             ("pass.sun_azimuth_deg", self.pass.sun_azimuth_deg),
             ("pass.sun_elevation_deg", self.pass.sun_elevation_deg),
             ("pass.sun_rotation_deg", self.pass.sun_rotation_deg),
+            ("pass.sweep_start_deg", self.pass.sweep_start_deg),
+            ("pass.sweep_end_deg", self.pass.sweep_end_deg),
+            ("pass.closest_approach_deg", self.pass.closest_approach_deg),
+            ("optics.psf_fwhm_px", self.optics.psf_fwhm_px),
         ] {
             finite(name, v)?;
             if v < 0.0 && !name.starts_with("pass.") && name != "sensor.bias_adu" {
                 return bad(format!("{name} must not be negative"));
+            }
+        }
+        for (name, [lo, hi]) in [
+            ("sensor.hot_dark_e_per_s", s.hot_dark_e_per_s),
+            ("sensor.cosmic_ray_e", s.cosmic_ray_e),
+        ] {
+            if !(positive_finite(lo) && positive_finite(hi) && lo <= hi) {
+                return bad(format!(
+                    "{name} must be a range [low, high] of positive numbers"
+                ));
             }
         }
         if s.cosmic_rays_per_frame > 10_000.0 {
@@ -284,6 +319,10 @@ impl SimSpec {
         }
         Ok(())
     }
+}
+
+fn positive_finite(x: f64) -> bool {
+    x.is_finite() && x > 0.0
 }
 
 /// One simulated frame as a camera would deliver it.
@@ -368,6 +407,33 @@ pub struct SimPass {
     pub truth: Truth,
 }
 
+impl SimPass {
+    /// The frames as ingest would hand them on after reading the FITS files, without touching the
+    /// filesystem: ADU as f32, every pixel valid, metadata parsed from the same header cards by
+    /// the ingest header parser. `meta.path` is the frame's file name (FITS layout), relative.
+    pub fn to_frames(&self, cfg: &ReaderConfig) -> Vec<Frame> {
+        self.frames
+            .iter()
+            .zip(&self.truth.frames)
+            .map(|(f, t)| {
+                let mut meta = FrameMeta::for_path(&t.file_name);
+                meta.format = Some(SourceFormat::Fits);
+                meta.sample_type = Some(SampleType::U16);
+                meta.hdu = Some(0);
+                let cards: Vec<(String, String)> = f
+                    .cards
+                    .iter()
+                    .map(|c| (c.key.clone(), c.value.to_text()))
+                    .collect();
+                crate::ingest::header::fill_meta(&mut meta, &cards, cfg);
+                crate::ingest::header::derive_fov(&mut meta, f.width, f.height);
+                let pixels = f.adu.iter().map(|&a| f32::from(a)).collect();
+                Frame::new(f.width, f.height, pixels, meta)
+            })
+            .collect()
+    }
+}
+
 const CONVENTIONS: &str = "Body frame in metres. Camera axes: x right, y down the image rows, z along the line of \
 sight away from the telescope; rotation_body_to_camera is row-major (p_cam = R p_body). Pixel (col, row) spans \
 [col, col+1) x [row, row+1): centres at integer + 0.5; object_center_px = (x = column, y = row) of the body origin; \
@@ -392,18 +458,33 @@ pub fn simulate(spec: &SimSpec) -> SimPass {
     let (w, h) = (spec.width, spec.height);
     let s = &spec.sensor;
     let e_per_radiance = s.flux_e_per_s * s.exposure_s;
-    let gain = if s.gain_e_per_adu > 0.0 { s.gain_e_per_adu } else { 1.0 };
+    let gain = if s.gain_e_per_adu > 0.0 {
+        s.gain_e_per_adu
+    } else {
+        1.0
+    };
     let noise_floor_e = s.sky_e_per_s * s.exposure_s + s.read_noise_e * s.read_noise_e;
     let pixel_scale = spec.pixel_scale_arcsec();
 
     let (frames, truth_frames): (Vec<SimFrame>, Vec<TruthFrame>) = geometry
         .par_iter()
         .map(|g| {
-            let rendered = render::render(&compiled, g, &spec.lighting, w, h, spec.optics.supersample);
-            let object_e: Vec<f64> = rendered.radiance.iter().map(|r| r * e_per_radiance).collect();
+            let rendered =
+                render::render(&compiled, g, &spec.lighting, w, h, spec.optics.supersample);
+            let object_e: Vec<f64> = rendered
+                .radiance
+                .iter()
+                .map(|r| r * e_per_radiance)
+                .collect();
             let adu = sensor::expose(spec, g.frame_idx, &object_e, &hot);
             let peak = object_e.iter().copied().fold(0.0, f64::max);
-            let frame = SimFrame { width: w, height: h, adu, time: g.time, cards: header_cards(spec, g, pixel_scale) };
+            let frame = SimFrame {
+                width: w,
+                height: h,
+                adu,
+                time: g.time,
+                cards: header_cards(spec, g, pixel_scale),
+            };
             let truth = TruthFrame {
                 frame_idx: g.frame_idx,
                 file_name: frame_file_name(g.frame_idx),
@@ -445,7 +526,10 @@ pub fn date_obs_string(t: UtcTime) -> String {
     // Round to the millisecond first, so 59.9996 s carries into the next minute correctly.
     let ms = UtcTime::from_unix_us((t.unix_us() as f64 / 1000.0).round() as i64 * 1000);
     let (y, mo, d, h, mi, s, us) = ms.civil();
-    format!("{y:04}-{mo:02}-{d:02}T{h:02}:{mi:02}:{s:02}.{:03}", us / 1000)
+    format!(
+        "{y:04}-{mo:02}-{d:02}T{h:02}:{mi:02}:{s:02}.{:03}",
+        us / 1000
+    )
 }
 
 fn header_cards(spec: &SimSpec, g: &FrameGeometry, pixel_scale_arcsec: f64) -> Vec<HeaderCard> {
@@ -453,7 +537,11 @@ fn header_cards(spec: &SimSpec, g: &FrameGeometry, pixel_scale_arcsec: f64) -> V
     let s = &spec.sensor;
     let card = |k: &str, v: HeaderValue, c: &str| HeaderCard::new(k, v).with_comment(c);
     let mut cards = vec![
-        card("DATE-OBS", Str(date_obs_string(g.time)), "UTC start of exposure"),
+        card(
+            "DATE-OBS",
+            Str(date_obs_string(g.time)),
+            "UTC start of exposure",
+        ),
         card("TIMESYS", Str("UTC".into()), "time scale of DATE-OBS"),
         card("MJD-OBS", Float(g.time.mjd()), "MJD (UTC) of DATE-OBS"),
         card("EXPTIME", Float(s.exposure_s), "[s] exposure time"),
@@ -466,17 +554,111 @@ fn header_cards(spec: &SimSpec, g: &FrameGeometry, pixel_scale_arcsec: f64) -> V
     cards.extend([
         card("TELESCOP", Str(spec.site.telescope.clone()), "telescope"),
         card("INSTRUME", Str(spec.site.instrument.clone()), "camera"),
-        card("SITELAT", Float(spec.site.lat_deg), "[deg] site geodetic latitude"),
-        card("SITELONG", Float(spec.site.lon_deg), "[deg] site longitude, east positive"),
+        card(
+            "SITELAT",
+            Float(spec.site.lat_deg),
+            "[deg] site geodetic latitude",
+        ),
+        card(
+            "SITELONG",
+            Float(spec.site.lon_deg),
+            "[deg] site longitude, east positive",
+        ),
         card("SITEELEV", Float(spec.site.elev_m), "[m] site elevation"),
         card("GAIN", Float(s.gain_e_per_adu), "[e-/ADU] detector gain"),
         card("RDNOISE", Float(s.read_noise_e), "[e-] read noise"),
-        card("SATURATE", Int(s.saturation_adu as i64), "[ADU] saturation level"),
-        card("PIXSCALE", Float(pixel_scale_arcsec), "[arcsec/px] plate scale"),
-        card("RANGE_KM", Float(g.range_km), "[km] simulator truth: range to target"),
-        card("FRAMEIDX", Int(g.frame_idx as i64), "frame index in the pass"),
+        card(
+            "SATURATE",
+            Int(s.saturation_adu as i64),
+            "[ADU] saturation level",
+        ),
+        card(
+            "PIXSCALE",
+            Float(pixel_scale_arcsec),
+            "[arcsec/px] plate scale",
+        ),
+        card(
+            "RANGE_KM",
+            Float(g.range_km),
+            "[km] simulator truth: range to target",
+        ),
+        card(
+            "FRAMEIDX",
+            Int(g.frame_idx as i64),
+            "frame index in the pass",
+        ),
         card("SIMPRSET", Str(spec.name.clone()), "satd simulate preset"),
-        card("SIMSEED", Int(spec.seed as i64), "satd simulate noise seed"),
+        card(
+            "SIMSEED",
+            i64::try_from(spec.seed).map_or_else(|_| Str(spec.seed.to_string()), Int),
+            "satd simulate noise seed",
+        ),
     ]);
     cards
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn epoch_is_the_documented_instant() {
+        assert_eq!(
+            Some(presets::epoch()),
+            UtcTime::from_civil(2026, 3, 14, 2, 10, 0.0)
+        );
+        let spec = SimSpec::preset(Preset::Reference, 0);
+        assert_eq!(
+            date_obs_string(spec.frame_time(31)),
+            "2026-03-14T02:11:02.000"
+        );
+    }
+
+    #[test]
+    fn date_obs_rounds_to_the_millisecond_with_carry() {
+        let t = UtcTime::from_civil(2026, 12, 31, 23, 59, 59.9996).unwrap();
+        assert_eq!(date_obs_string(t), "2027-01-01T00:00:00.000");
+        let t = UtcTime::from_civil(2026, 3, 14, 2, 10, 1.2344).unwrap();
+        assert_eq!(date_obs_string(t), "2026-03-14T02:10:01.234");
+    }
+
+    #[test]
+    fn validate_names_the_bad_field() {
+        for p in Preset::ALL {
+            assert!(SimSpec::preset(p, 1).validate().is_ok(), "{p}");
+        }
+        let mut s = SimSpec::preset(Preset::Tiny, 1);
+        s.optics.supersample = 0;
+        assert!(s
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("supersample"));
+        let mut s = SimSpec::preset(Preset::Tiny, 1);
+        s.pass.sweep_end_deg = f64::NAN;
+        assert!(s
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("sweep_end_deg"));
+        let mut s = SimSpec::preset(Preset::Tiny, 1);
+        s.sensor.cosmic_ray_e = [10.0, 1.0];
+        assert!(s
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("cosmic_ray_e"));
+    }
+
+    #[test]
+    fn degenerate_specs_do_not_panic() {
+        let mut s = SimSpec::preset(Preset::Tiny, 1);
+        s.n_frames = 0;
+        assert!(simulate(&s).frames.is_empty());
+        let mut s = SimSpec::preset(Preset::Tiny, 1);
+        s.width = 0;
+        s.n_frames = 2;
+        let pass = simulate(&s);
+        assert!(pass.frames.iter().all(|f| f.adu.is_empty()));
+    }
 }

@@ -35,16 +35,30 @@ pub mod tag {
 impl Rng {
     /// A generator with the given raw state (must not be all zero); for reference vectors.
     pub fn from_state(s: [u64; 4]) -> Rng {
-        debug_assert!(s.iter().any(|&w| w != 0), "xoshiro256++ state must not be all zero");
-        Rng { s, spare_normal: None }
+        debug_assert!(
+            s.iter().any(|&w| w != 0),
+            "xoshiro256++ state must not be all zero"
+        );
+        Rng {
+            s,
+            spare_normal: None,
+        }
     }
 
     /// Seeds the 256-bit state with four splitmix64 outputs, as the xoshiro authors recommend.
     pub fn seed_from_u64(seed: u64) -> Rng {
         let mut sm = seed;
-        let s = [splitmix64(&mut sm), splitmix64(&mut sm), splitmix64(&mut sm), splitmix64(&mut sm)];
+        let s = [
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+        ];
         // splitmix64 is a bijection of its counter, so four consecutive outputs are never all zero.
-        Rng { s, spare_normal: None }
+        Rng {
+            s,
+            spare_normal: None,
+        }
     }
 
     /// An independent stream for `seed` and a path of ids: each id is folded into the seed through
@@ -110,7 +124,7 @@ impl Rng {
     /// transformed rejection with squeeze (1993, the algorithm numpy uses) from λ = 10 up, which is
     /// exact too and needs ~1.2 uniform pairs per variate whatever λ is.
     pub fn poisson(&mut self, lambda: f64) -> u64 {
-        if !(lambda > 0.0) || !lambda.is_finite() {
+        if !(lambda.is_finite() && lambda > 0.0) {
             return 0;
         }
         if lambda < 10.0 {
@@ -158,7 +172,7 @@ pub fn ln_factorial(k: u64) -> f64 {
     const TABLE: [f64; 10] = [
         0.0,
         0.0,
-        0.693_147_180_559_945_3,
+        std::f64::consts::LN_2,
         1.791_759_469_228_055,
         3.178_053_830_347_146,
         4.787_491_742_782_046,
@@ -297,7 +311,10 @@ mod tests {
         let mut acc = 0.0f64;
         for k in 1..=60u64 {
             acc += (k as f64).ln();
-            assert!((ln_factorial(k) - acc).abs() < 1e-10 * acc.max(1.0), "k={k}");
+            assert!(
+                (ln_factorial(k) - acc).abs() < 1e-10 * acc.max(1.0),
+                "k={k}"
+            );
         }
     }
 }

@@ -347,4 +347,4 @@ pub fn train(
     trainer::run(input, cfg, resume, progress, Backend::Cpu)
 }
 
-pub use trainer::{prepare_frames, PreparedFrames};
+pub use trainer::{prepare_frames, resample_frame, PreparedFrames};

@@ -1,0 +1,131 @@
+//! `satd train FRAMES... --out DIR`: one pass from files, without the catalog, into the same
+//! version layout a publish writes. The folder is built beside DIR and renamed into place, so DIR
+//! either does not exist or is complete.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+
+use super::{load_config_or_defaults, Failure, Globals};
+use crate::frame::Frame;
+use crate::group::sanitize_target;
+use crate::ingest;
+use crate::truth::{load_truth, PassTruth};
+use crate::pipeline::{self, Control, PassReport, PipelineConfig, PipelineError, Progress};
+
+/// Reads every frame of every file, sorted by time (then file order), with file-name-safe names.
+pub fn read_pass_files(files: &[PathBuf], reader: &ingest::ReaderConfig) -> Result<(Vec<Frame>, Vec<String>), Failure> {
+    let mut frames = Vec::new();
+    for path in files {
+        let from_file = ingest::read_frames(path, reader).map_err(Failure::bad_input)?;
+        let multi = from_file.len() > 1;
+        for f in from_file {
+            let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let stem = stem.trim_end_matches(".fits").to_string();
+            let safe: String = stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+            let name = if multi { format!("{safe}_{:04}", f.meta.index_in_file) } else { safe };
+            frames.push((f, name));
+        }
+    }
+    frames.sort_by(|a, b| a.0.meta.time.cmp(&b.0.meta.time));
+    Ok(frames.into_iter().unzip())
+}
+
+/// `<target>-<start>` like a catalogued pass, or `pass-<start>` without a target.
+pub fn pass_id_of(frames: &[Frame]) -> String {
+    let target = frames.iter().find_map(|f| f.meta.target.clone()).map(|t| sanitize_target(&t)).unwrap_or_else(|| "pass".into());
+    match frames.iter().filter_map(|f| f.meta.time).min() {
+        Some(t) => format!("{target}-{}", t.to_compact()),
+        None => target,
+    }
+}
+
+/// A progress printer for terminals: one line per stage change and every few seconds of training.
+pub fn terminal_progress() -> impl FnMut(&Progress) -> Control {
+    let started = Instant::now();
+    let mut last_stage = "";
+    let mut last_print = 0.0f64;
+    move |p: &Progress| {
+        let now = started.elapsed().as_secs_f64();
+        if p.stage != last_stage || now - last_print > 5.0 {
+            eprintln!("[{now:6.1} s] {:>3.0}% {:<10} {}", p.fraction * 100.0, p.stage, p.message);
+            last_stage = p.stage;
+            last_print = now;
+        }
+        Control::Continue
+    }
+}
+
+/// Runs the pipeline into a sibling build folder, then renames it onto `out`.
+pub fn train_into(cfg: &PipelineConfig, pass_id: &str, frames: Vec<Frame>, names: &[String], truth: Option<&PassTruth>, out: &Path) -> Result<PassReport, Failure> {
+    if out.exists() && std::fs::read_dir(out).map(|mut d| d.next().is_some()).unwrap_or(true) {
+        return Err(Failure::usage(anyhow::anyhow!("{} already exists and is not empty; choose a new --out", out.display())));
+    }
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
+    let build = parent.join(format!(".{name}.{}.partial", std::process::id()));
+    let _ = std::fs::remove_dir_all(&build);
+    let result = pipeline::process_frames(cfg, pass_id, frames, names, truth, &build, &mut terminal_progress());
+    match result {
+        Ok(report) => {
+            crate::outputs::write_json(&build, "manifest.json", &report).map_err(Failure::failed)?;
+            if out.exists() {
+                std::fs::remove_dir(out).with_context(|| format!("replacing the empty folder {}", out.display()))?;
+            }
+            std::fs::rename(&build, out).with_context(|| format!("renaming {} to {}", build.display(), out.display()))?;
+            Ok(report)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&build);
+            Err(match e {
+                PipelineError::Insufficient(_) | PipelineError::Read { .. } => Failure::bad_input(e),
+                other => Failure::failed(other),
+            })
+        }
+    }
+}
+
+pub fn print_report(report: &PassReport, out: &Path) {
+    let m = &report.metrics;
+    println!("pass {}: {} frames in, {} trained on, {} rejected", report.pass_id, report.n_input_frames, report.n_training_frames, report.rejected_frames.len());
+    for (path, why) in &report.rejected_frames {
+        println!("  rejected {path}: {why}");
+    }
+    for t in &report.timings {
+        println!("  {:<10} {:7.2} s", t.stage, t.seconds);
+    }
+    println!("  training: {} steps, {:.1} s, stopped by {:?}, {:.1} samples/ray", m.train_steps, m.train_wall_s, m.stop_reason, m.mean_samples_per_ray);
+    if let (Some(p), Some(s)) = (m.mean_heldout_psnr, m.mean_heldout_ssim) {
+        println!("  held-out ({} frames, pose fitted): PSNR {:.2} dB, SSIM {:.4} against the frames", m.heldout.len(), p, s);
+    }
+    if let (Some(p), Some(s)) = (m.mean_heldout_psnr_vs_truth, m.mean_heldout_ssim_vs_truth) {
+        println!("  held-out against the clean truth: PSNR {:.2} dB, SSIM {:.4}", p, s);
+    }
+    if let Some(r) = m.rotation_error_deg {
+        println!("  rotation error after alignment: {r:.3}° (mean over frames)");
+    }
+    if let Some(d) = m.depth_error_rel {
+        println!("  depth error: {:.2}% of the object size (median over object pixels)", d * 100.0);
+    }
+    println!("  written to {}", out.display());
+}
+
+pub fn run(globals: &Globals, files: &[PathBuf], out: &Path) -> Result<(), Failure> {
+    let config = load_config_or_defaults(globals)?;
+    let (frames, names) = read_pass_files(files, &config.reader)?;
+    let pass_id = pass_id_of(&frames);
+    let mut cfg = config.pipeline();
+    // No catalog, no daemon: checkpoints are not resumable across `satd train` runs.
+    cfg.checkpoint_dir = None;
+    // Frames straight from `satd simulate` carry their truth beside them: score against it too.
+    let truth = files.first().and_then(|f| f.parent()).map(|d| d.join("truth")).filter(|d| d.join("truth.json").is_file());
+    let truth = match truth {
+        Some(dir) => Some(load_truth(&dir).map_err(Failure::bad_input)?),
+        None => None,
+    };
+    let report = train_into(&cfg, &pass_id, frames, &names, truth.as_ref(), out)?;
+    print_report(&report, out);
+    Ok(())
+}

@@ -1,0 +1,412 @@
+//! One pass from catalogued frames to a complete version folder: read → preprocess → train →
+//! render → write, all into a staging folder the caller owns.
+//!
+//! This is the seam between the daemon (or `satd reprocess`, `satd train`, a Slurm job) and the
+//! stages. It writes only inside `staging` and `work_dir` (checkpoints); publishing the staging
+//! folder into the output tree is `publish`'s job, so a crash here never leaves a visible
+//! half-version. Stopping is cooperative: the progress callback returns `Control::Stop` and the
+//! pipeline checkpoints and returns `PipelineError::Interrupted`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::catalog::FrameRecord;
+use crate::frame::Frame;
+use crate::group::PassId;
+use crate::ingest::{self, ReaderConfig};
+use std::collections::HashMap;
+
+use crate::truth::PassTruth;
+use crate::outputs::{self, HeldoutResult, RunMetrics, VersionInputs};
+use crate::preprocess::{self, Calibration, Chain, Decision, PreprocessConfig};
+use crate::train::eval::{self, EvalConfig};
+use crate::train::{self, Model, TrainConfig, TrainInput, TrainOutcome};
+
+/// What the pipeline needs to know about a pass.
+#[derive(Clone, Debug)]
+pub struct PassInput {
+    pub pass_id: PassId,
+    pub target: String,
+    /// Member frames in pass order.
+    pub frames: Vec<FrameRecord>,
+}
+
+/// Settings of every stage the pipeline runs.
+#[derive(Clone, Debug)]
+pub struct PipelineConfig {
+    pub reader: ReaderConfig,
+    pub preprocess: PreprocessConfig,
+    pub train: TrainConfig,
+    pub eval: EvalConfig,
+    /// Novel views rendered along the trajectory.
+    pub n_views: usize,
+    /// Where the running pass's checkpoint lives (`<dir>/<pass_id>.safetensors`), so a crash or
+    /// SIGTERM resumes instead of restarting; `None` disables checkpoints.
+    pub checkpoint_dir: Option<PathBuf>,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        PipelineConfig {
+            reader: ReaderConfig::default(),
+            preprocess: PreprocessConfig::default(),
+            train: TrainConfig::default(),
+            eval: EvalConfig::default(),
+            n_views: 24,
+            checkpoint_dir: None,
+        }
+    }
+}
+
+/// Where the pipeline is, for progress bars, `satd status` and the daemon's lease renewals.
+#[derive(Clone, Debug, Serialize)]
+pub struct Progress {
+    pub stage: &'static str,
+    /// 0..1 within the whole pass.
+    pub fraction: f64,
+    pub message: String,
+}
+
+/// The caller's answer to a progress report.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Control {
+    Continue,
+    /// Checkpoint and return `PipelineError::Interrupted` (SIGTERM, lease lost).
+    Stop,
+}
+
+/// Wall time of one stage.
+#[derive(Clone, Debug, Serialize)]
+pub struct StageTiming {
+    pub stage: String,
+    pub seconds: f64,
+}
+
+/// What a finished pass produced, for the manifest and the `pass_published` event.
+#[derive(Clone, Debug, Serialize)]
+pub struct PassReport {
+    pub pass_id: String,
+    pub n_input_frames: usize,
+    pub n_training_frames: usize,
+    pub rejected_frames: Vec<(String, String)>,
+    pub decisions: Vec<Decision>,
+    pub timings: Vec<StageTiming>,
+    /// Files written into the staging folder, relative to it.
+    pub files: Vec<PathBuf>,
+    pub metrics: RunMetrics,
+    /// The checkpoint step training resumed from, if it did.
+    pub resumed_from_step: Option<u64>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("{path}: {reason}")]
+    Read { path: PathBuf, reason: String },
+    #[error("preprocessing: {0}")]
+    Preprocess(#[from] preprocess::PreprocessError),
+    #[error("insufficient data: {0}")]
+    Insufficient(String),
+    #[error("writing {path}: {reason}")]
+    Write { path: PathBuf, reason: String },
+    #[error("training: {0}")]
+    Train(train::TrainError),
+    #[error("stopped on request after checkpointing")]
+    Interrupted,
+}
+
+/// Reads the pass's frames from their files (frame `frame_in_file` of each).
+pub fn load_frames(input: &PassInput, reader: &ReaderConfig) -> Result<Vec<Frame>, PipelineError> {
+    let mut frames = Vec::with_capacity(input.frames.len());
+    for rec in &input.frames {
+        let mut from_file = ingest::read_frames(&rec.path, reader)
+            .map_err(|e| PipelineError::Read { path: rec.path.clone(), reason: e.to_string() })?;
+        let idx = rec.frame_in_file as usize;
+        if idx >= from_file.len() {
+            return Err(PipelineError::Read {
+                path: rec.path.clone(),
+                reason: format!("catalogued frame {idx} but the file now holds {}", from_file.len()),
+            });
+        }
+        frames.push(from_file.swap_remove(idx));
+    }
+    Ok(frames)
+}
+
+/// Runs the whole pass into `staging` (created if missing).
+pub fn process_pass(
+    cfg: &PipelineConfig,
+    input: &PassInput,
+    staging: &Path,
+    progress: &mut dyn FnMut(&Progress) -> Control,
+) -> Result<PassReport, PipelineError> {
+    let mut report_stage = |stage: &'static str, fraction: f64, message: String| -> Result<(), PipelineError> {
+        match progress(&Progress { stage, fraction, message }) {
+            Control::Continue => Ok(()),
+            Control::Stop => Err(PipelineError::Interrupted),
+        }
+    };
+
+    report_stage("read", 0.0, format!("{} frames", input.frames.len()))?;
+    let t = Instant::now();
+    let frames = load_frames(input, &cfg.reader)?;
+    let names: Vec<String> = input.frames.iter().map(frame_name).collect();
+    let read = StageTiming { stage: "read".into(), seconds: t.elapsed().as_secs_f64() };
+    let mut report = process_frames(cfg, input.pass_id.as_str(), frames, &names, None, staging, progress)?;
+    report.timings.insert(0, read);
+    Ok(report)
+}
+
+/// Runs a pass already in memory (`satd train` reads files without a catalog): preprocess, train,
+/// evaluate, write. `names` are file-name-safe frame names, one per frame. With the truth of a
+/// simulated pass (frames named like its files), the report also scores against it.
+pub fn process_frames(
+    cfg: &PipelineConfig,
+    pass_id: &str,
+    frames: Vec<Frame>,
+    names: &[String],
+    truth: Option<&PassTruth>,
+    staging: &Path,
+    progress: &mut dyn FnMut(&Progress) -> Control,
+) -> Result<PassReport, PipelineError> {
+    let mut timings = Vec::new();
+    let n_input_frames = frames.len();
+    let input_paths: Vec<String> = frames.iter().map(|f| f.meta.path.display().to_string()).collect();
+    let mut report_stage = |stage: &'static str, fraction: f64, message: String| -> Result<(), PipelineError> {
+        match progress(&Progress { stage, fraction, message }) {
+            Control::Continue => Ok(()),
+            Control::Stop => Err(PipelineError::Interrupted),
+        }
+    };
+
+    report_stage("preprocess", 0.02, cfg.preprocess.chain.join(", "))?;
+    let t = Instant::now();
+    let chain = Chain::from_list(&cfg.preprocess.chain)?;
+    let pre = preprocess::run_pass(frames, &chain, &Calibration::default(), &cfg.preprocess)?;
+    timings.push(StageTiming { stage: "preprocess".into(), seconds: t.elapsed().as_secs_f64() });
+    let names: Vec<String> = pre.frame_idx.iter().map(|&i| names.get(i).cloned().unwrap_or_else(|| format!("frame_{i:03}"))).collect();
+    let rejected_frames: Vec<(String, String)> =
+        pre.rejected.iter().map(|(i, why)| (input_paths.get(*i).cloned().unwrap_or_default(), why.clone())).collect();
+
+    let train_input = training_input(&pre.frames)?;
+    let checkpoint_path = cfg.checkpoint_dir.as_ref().map(|d| d.join(format!("{pass_id}.safetensors")));
+    let resume = match &checkpoint_path {
+        Some(p) => load_checkpoint(p, &cfg.train),
+        None => None,
+    };
+    let resumed_from = resume.as_ref().map(|m| m.optim.step);
+
+    let t = Instant::now();
+    let max_steps = cfg.train.max_steps.max(1);
+    let mut stop_requested = false;
+    let mut checkpoint_error = None;
+    let outcome = train::train(&train_input, &cfg.train, resume, &mut |p: &train::Progress| {
+        if let (Some(model), Some(path)) = (p.checkpoint, &checkpoint_path) {
+            if let Err(e) = save_checkpoint(path, model) {
+                checkpoint_error = Some(e);
+            }
+        }
+        let fraction = 0.05 + 0.85 * (p.step as f64 / max_steps as f64).min(1.0);
+        let message = match p.val_psnr {
+            Some(v) => format!("step {} loss {:.3e} val {:.2} dB", p.step, p.loss, v),
+            None => format!("step {} loss {:.3e}", p.step, p.loss),
+        };
+        match progress(&Progress { stage: "train", fraction, message }) {
+            Control::Continue => train::Control::Continue,
+            Control::Stop => {
+                stop_requested = true;
+                train::Control::Stop
+            }
+        }
+    })
+    .map_err(|e| match e {
+        train::TrainError::InsufficientData(why) => PipelineError::Insufficient(why),
+        other => PipelineError::Train(other),
+    })?;
+    timings.push(StageTiming { stage: "train".into(), seconds: t.elapsed().as_secs_f64() });
+    if let Some(e) = checkpoint_error {
+        return Err(e);
+    }
+    if stop_requested {
+        if let Some(path) = &checkpoint_path {
+            save_checkpoint(path, &outcome.model)?;
+        }
+        return Err(PipelineError::Interrupted);
+    }
+
+    let mut progress_stage = |stage: &'static str, fraction: f64, message: String| match progress(&Progress { stage, fraction, message }) {
+        Control::Continue => Ok(()),
+        Control::Stop => Err(PipelineError::Interrupted),
+    };
+    progress_stage("evaluate", 0.9, format!("{} held-out frames", train_input.heldout.len()))?;
+    let t = Instant::now();
+    let mut model = outcome.model.clone();
+    let (mut heldout, renders) = evaluate_heldout(&mut model, &pre.frames, &names, &cfg.eval);
+    let truth_score = truth.map(|truth| {
+        // Truth frames are matched by file name, so any subset or order of frames scores right.
+        let source_idx: Vec<usize> = names
+            .iter()
+            .map(|n| truth.frames.iter().position(|t| t.frame.file_name.trim_end_matches(".fits") == n).unwrap_or(usize::MAX))
+            .collect();
+        crate::truth::score(&model, &pre.frames, &source_idx, &renders, truth)
+    });
+    if let Some(score) = &truth_score {
+        for h in &mut heldout {
+            h.vs_truth = score.heldout.iter().find(|(i, _)| *i == h.frame_idx).map(|(_, m)| *m);
+        }
+    }
+    timings.push(StageTiming { stage: "evaluate".into(), seconds: t.elapsed().as_secs_f64() });
+
+    progress_stage("write", 0.95, staging.display().to_string())?;
+    let t = Instant::now();
+    let mut metrics = run_metrics(pass_id, &outcome, heldout, pre.frames.len());
+    if let Some(score) = &truth_score {
+        metrics.rotation_error_deg = score.rotation_error_mean_deg;
+        metrics.depth_error_rel = score.depth_error_rel;
+    }
+    let mut model_metadata = HashMap::new();
+    model_metadata.insert("pass_id".to_string(), pass_id.to_string());
+    model_metadata.insert("satd_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    if let Some(step) = resumed_from {
+        model_metadata.insert("resumed_from_step".to_string(), step.to_string());
+    }
+    let files = outputs::write_version(
+        staging,
+        &VersionInputs {
+            frames: &pre.frames,
+            names: &names,
+            model: &model,
+            curve: &outcome.curve,
+            metrics: &metrics,
+            model_metadata,
+            n_views: cfg.n_views,
+        },
+    )
+    .map_err(|e| PipelineError::Write { path: staging.to_path_buf(), reason: e.to_string() })?;
+    timings.push(StageTiming { stage: "write".into(), seconds: t.elapsed().as_secs_f64() });
+    if let Some(path) = &checkpoint_path {
+        // The version's model.safetensors supersedes the working checkpoint.
+        let _ = std::fs::remove_file(path);
+    }
+    Ok(PassReport {
+        pass_id: pass_id.to_string(),
+        n_input_frames,
+        n_training_frames: pre.frames.len() - train_input.heldout.len(),
+        rejected_frames,
+        decisions: pre.decisions,
+        timings,
+        files,
+        metrics,
+        resumed_from_step: resumed_from,
+    })
+}
+
+/// A file-name-safe short name of a catalogued frame: its file stem, plus the frame index for
+/// multi-frame files.
+pub fn frame_name(rec: &FrameRecord) -> String {
+    let stem = rec.path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
+    let stem = stem.trim_end_matches(".fits").to_string();
+    let safe: String = stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    if rec.frame_in_file > 0 || rec.format.as_deref() == Some("ser") {
+        format!("{safe}_{:04}", rec.frame_in_file)
+    } else {
+        safe
+    }
+}
+
+/// The trainer's input from preprocessed frames: one in eight held out, times from the headers.
+pub fn training_input(frames: &[Frame]) -> Result<TrainInput, PipelineError> {
+    if frames.len() < 2 {
+        return Err(PipelineError::Insufficient(format!("{} usable frame(s) after preprocessing; at least 2 are needed", frames.len())));
+    }
+    let t0 = frames.iter().filter_map(|f| f.meta.time).min();
+    let times = frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| match (f.meta.time, t0) {
+            (Some(t), Some(t0)) => t.seconds_since(t0),
+            _ => i as f64,
+        })
+        .collect();
+    Ok(TrainInput {
+        heldout: train::heldout_one_in_eight(frames.len()),
+        times,
+        fov_deg: frames.iter().find_map(|f| f.meta.fov_deg),
+        frames: frames.to_vec(),
+    })
+}
+
+/// Fits every held-out frame's camera with the field frozen and stores the fitted cameras in the
+/// model (so views and cameras.json show them); returns the per-frame metrics.
+pub fn evaluate_heldout(model: &mut Model, frames: &[Frame], names: &[String], cfg: &EvalConfig) -> (Vec<HeldoutResult>, Vec<(usize, Vec<f32>)>) {
+    let mut results = Vec::new();
+    let mut renders = Vec::new();
+    for &i in &model.heldout.clone() {
+        let init = eval::init_heldout_camera(model, i);
+        let fit = eval::fit_heldout(model, &frames[i], init, cfg);
+        model.cameras.set_camera(i, &fit.camera);
+        if let Some(a) = model.appearance.get_mut(i) {
+            *a = fit.appearance;
+        }
+        results.push(HeldoutResult { frame_idx: i, name: names.get(i).cloned().unwrap_or_default(), vs_frame: fit.metrics, vs_truth: None });
+        renders.push((i, fit.render));
+    }
+    (results, renders)
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let v: Vec<f64> = values.filter(|x| x.is_finite()).collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// The report's metrics from a training outcome and held-out results.
+pub fn run_metrics(pass_id: &str, outcome: &TrainOutcome, heldout: Vec<HeldoutResult>, n_frames: usize) -> RunMetrics {
+    RunMetrics {
+        pass_id: pass_id.to_string(),
+        n_frames,
+        mean_heldout_psnr: mean(heldout.iter().map(|h| h.vs_frame.psnr)),
+        mean_heldout_ssim: mean(heldout.iter().map(|h| h.vs_frame.ssim)),
+        mean_heldout_psnr_vs_truth: mean(heldout.iter().filter_map(|h| h.vs_truth.map(|m| m.psnr))),
+        mean_heldout_ssim_vs_truth: mean(heldout.iter().filter_map(|h| h.vs_truth.map(|m| m.ssim))),
+        mean_heldout_psnr_mask_vs_truth: mean(heldout.iter().filter_map(|h| h.vs_truth.and_then(|m| m.psnr_mask))),
+        heldout,
+        rotation_error_deg: None,
+        depth_error_rel: None,
+        train_steps: outcome.curve.last().map_or(0, |p| p.step),
+        train_wall_s: outcome.wall_s,
+        stop_reason: outcome.stop_reason,
+        rollbacks: outcome.rollbacks,
+        mean_samples_per_ray: outcome.mean_samples_per_ray,
+        final_val_psnr: outcome.curve.iter().rev().find_map(|p| p.val_psnr),
+    }
+}
+
+/// A checkpoint to resume from, if one exists, parses, and was made with the same training
+/// settings; anything else starts afresh (and says why in the log).
+fn load_checkpoint(path: &Path, train_cfg: &TrainConfig) -> Option<Model> {
+    let bytes = std::fs::read(path).ok()?;
+    match Model::from_safetensors_bytes(&bytes) {
+        Ok((model, _)) if model.config == *train_cfg => {
+            tracing::info!(checkpoint = %path.display(), step = model.optim.step, "resuming from checkpoint");
+            Some(model)
+        }
+        Ok(_) => {
+            tracing::warn!(checkpoint = %path.display(), "checkpoint was made with other training settings; starting afresh");
+            None
+        }
+        Err(e) => {
+            tracing::warn!(checkpoint = %path.display(), error = %e, "unreadable checkpoint; starting afresh");
+            None
+        }
+    }
+}
+
+fn save_checkpoint(path: &Path, model: &Model) -> Result<(), PipelineError> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| PipelineError::Write { path: dir.to_path_buf(), reason: e.to_string() })?;
+    }
+    let bytes = model.to_safetensors_bytes(&HashMap::new());
+    ingest::write_atomically(path, |tmp| std::fs::write(tmp, &bytes).map_err(|e| ingest::IngestError::io(path, "writing", &e)))
+        .map_err(|e| PipelineError::Write { path: path.to_path_buf(), reason: e.to_string() })
+}

@@ -1,0 +1,985 @@
+//! `satd run` and `satd reprocess` through the real binary, on temporary folders, with real SQLite
+//! and real inotify: frames written the ways cameras and transfer tools write them, bad files,
+//! two targets interleaved, retries, SIGTERM, kill -9 and restarts.
+//!
+//! Each test gets its own [`Site`] (drop, state and output folders plus a config file) and starts
+//! daemons as child processes whose JSON log lines (stdout) are read back as events. Settle and
+//! quiet periods are shortened with `--set`, so every test takes seconds. Tests that publish need
+//! a short training budget, which needs the `[train]` section in the configuration; where the
+//! configuration has none yet they say so and stop early.
+//!
+//! `SATD_TEST_BIN` runs the suite against another satd binary (e.g. an installed package).
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn satd_bin() -> PathBuf {
+    std::env::var_os("SATD_TEST_BIN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_satd")))
+}
+
+/// Settings for training small enough that a tiny pass publishes in seconds.
+const FAST_TRAINING: &[&str] = &[
+    "train.max_steps=150",
+    "train.time_budget_s=20",
+    "train.train_resolution=32",
+    "train.grid_resolution=24",
+    "train.rays_per_step=256",
+    "train.checkpoint_every=10",
+    "train.threads=1",
+];
+
+/// One installation: drop, state and output folders and a config file pointing at them.
+struct Site {
+    dir: tempfile::TempDir,
+    drop: PathBuf,
+    state: PathBuf,
+    out: PathBuf,
+    config: PathBuf,
+    sets: Vec<String>,
+    n_starts: usize,
+}
+
+impl Site {
+    /// A site whose passes never go quiet (no training starts) unless `sets` says otherwise.
+    fn new(sets: &[&str]) -> Site {
+        let dir = tempfile::tempdir().unwrap();
+        let drop = dir.path().join("drop");
+        let state = dir.path().join("state");
+        let out = dir.path().join("out");
+        fs::create_dir_all(&drop).unwrap();
+        let config = dir.path().join("satd.toml");
+        let text = format!(
+            r#"[paths]
+state_dir = "{}"
+output_dir = "{}"
+
+[[drop]]
+path = "{}"
+mode = "watch"
+
+[ingest]
+settle_s = 0.3
+rescan_interval_s = 2.0
+
+[group]
+quiet_period_s = 3600.0
+
+[daemon]
+max_concurrent_jobs = 1
+max_attempts = 3
+retry_backoff_s = 0.5
+
+[log]
+format = "json"
+level = "info"
+"#,
+            state.display(),
+            out.display(),
+            drop.display()
+        );
+        fs::write(&config, text).unwrap();
+        Site {
+            dir,
+            drop,
+            state,
+            out,
+            config,
+            sets: sets.iter().map(|s| s.to_string()).collect(),
+            n_starts: 0,
+        }
+    }
+
+    fn command(&self, args: &[&str]) -> Command {
+        let mut c = Command::new(satd_bin());
+        c.arg("--config").arg(&self.config);
+        for s in &self.sets {
+            c.arg("--set").arg(s);
+        }
+        c.args(args)
+            .env_remove("SATD_CONFIG")
+            .env_remove("NOTIFY_SOCKET")
+            .env_remove("RUST_LOG");
+        c
+    }
+
+    fn run(&self, args: &[&str]) -> Output {
+        self.command(args).output().expect("satd runs")
+    }
+
+    fn status(&self) -> Value {
+        let o = self.run(&["status", "--json"]);
+        assert!(o.status.success(), "status failed: {}", text(&o));
+        serde_json::from_slice(&o.stdout).expect("status --json prints JSON")
+    }
+
+    /// Whether `--set train.*` is accepted (the `[train]` section is wired into the config).
+    fn training_configurable(&self) -> bool {
+        let o = self.run(&["validate"]);
+        if !o.status.success() {
+            eprintln!(
+                "SKIPPED (publishing part): the configuration does not accept {FAST_TRAINING:?} yet: {}",
+                String::from_utf8_lossy(&o.stderr).trim()
+            );
+        }
+        o.status.success()
+    }
+
+    fn start(&mut self) -> Daemon {
+        self.n_starts += 1;
+        let log = self
+            .dir
+            .path()
+            .join(format!("daemon-{}.log", self.n_starts));
+        let err = self
+            .dir
+            .path()
+            .join(format!("daemon-{}.err", self.n_starts));
+        let child = self
+            .command(&["run"])
+            .stdout(Stdio::from(fs::File::create(&log).unwrap()))
+            .stderr(Stdio::from(fs::File::create(&err).unwrap()))
+            .spawn()
+            .expect("satd run starts");
+        let d = Daemon { child, log, err };
+        d.wait_event("daemon_started", |_| true, Duration::from_secs(20));
+        d
+    }
+
+    /// A simulated tiny pass (8 FITS frames) of `target`, outside the drop folder.
+    fn simulate(&self, target: &str, seed: u64) -> Vec<PathBuf> {
+        let out = self.dir.path().join(format!("sim-{seed}"));
+        let o = Command::new(satd_bin())
+            .args([
+                "simulate",
+                "--preset",
+                "tiny",
+                "--seed",
+                &seed.to_string(),
+                "--target",
+                target,
+                "--out",
+            ])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "simulate: {}", text(&o));
+        let mut frames: Vec<PathBuf> = fs::read_dir(&out)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "fits"))
+            .collect();
+        frames.sort();
+        assert_eq!(frames.len(), 8, "the tiny preset has 8 frames");
+        frames
+    }
+
+    fn quarantine(&self) -> PathBuf {
+        self.state.join("quarantine")
+    }
+
+    /// A folder on the drop's filesystem but outside it, for `mv`-style arrivals.
+    fn outside(&self) -> PathBuf {
+        let p = self.dir.path().join("outside");
+        fs::create_dir_all(&p).unwrap();
+        p
+    }
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "exit {:?}\nstdout:\n{}\nstderr:\n{}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// A running `satd run`; killed if the test ends first.
+struct Daemon {
+    child: Child,
+    log: PathBuf,
+    err: PathBuf,
+}
+
+impl Daemon {
+    /// Every JSON log line so far.
+    fn events(&self) -> Vec<Value> {
+        fs::read_to_string(&self.log)
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect()
+    }
+
+    fn named(&self, message: &str) -> Vec<Value> {
+        self.events()
+            .into_iter()
+            .filter(|e| e["message"] == message)
+            .collect()
+    }
+
+    fn tail(&self) -> String {
+        let log = fs::read_to_string(&self.log).unwrap_or_default();
+        let err = fs::read_to_string(&self.err).unwrap_or_default();
+        let start = log.len().saturating_sub(6000);
+        format!("--- log tail ---\n{}\n--- stderr ---\n{err}", &log[start..])
+    }
+
+    /// Waits for an event named `message` matching `pred`; panics with the log on timeout.
+    fn wait_event(&self, message: &str, pred: impl Fn(&Value) -> bool, timeout: Duration) -> Value {
+        let start = Instant::now();
+        loop {
+            if let Some(e) = self.named(message).into_iter().find(|e| pred(e)) {
+                return e;
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "no `{message}` event within {timeout:?}\n{}",
+                self.tail()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .arg(format!("-{sig}"))
+            .arg(self.child.id().to_string())
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "kill -{sig} failed");
+    }
+
+    fn wait_exit(&mut self, timeout: Duration) -> ExitStatus {
+        let start = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s;
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "daemon did not exit within {timeout:?}\n{}",
+                self.tail()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn kill9(&mut self) {
+        self.signal("KILL");
+        self.wait_exit(Duration::from_secs(10));
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Polls `cond` until it holds; panics with `what` after `timeout`.
+fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(
+            start.elapsed() < timeout,
+            "timed out after {timeout:?} waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn passes(status: &Value) -> Vec<Value> {
+    status["passes"].as_array().cloned().unwrap_or_default()
+}
+
+fn n_frames_by_target(status: &Value) -> Vec<(String, u64)> {
+    let mut v: Vec<(String, u64)> = passes(status)
+        .iter()
+        .map(|p| {
+            (
+                p["target"].as_str().unwrap_or("").to_string(),
+                p["n_frames"].as_u64().unwrap_or(0),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name().unwrap().to_string_lossy().into_owned()
+}
+
+// --- the ways frames arrive -------------------------------------------------------------------
+
+/// A camera writing its own file in a few chunks through one handle, pausing between them.
+fn write_in_chunks(src: &Path, dst: &Path, n_chunks: usize, pause: Duration) {
+    let bytes = fs::read(src).unwrap();
+    let mut f = fs::File::create(dst).unwrap();
+    for chunk in bytes.chunks(bytes.len().div_ceil(n_chunks)) {
+        f.write_all(chunk).unwrap();
+        f.flush().unwrap();
+        std::thread::sleep(pause);
+    }
+}
+
+/// rsync / scp style: a hidden temporary name, renamed into place.
+fn write_temp_then_rename(src: &Path, dst: &Path) {
+    let tmp = dst.with_file_name(format!(".{}.part", file_name(dst)));
+    fs::copy(src, &tmp).unwrap();
+    fs::rename(&tmp, dst).unwrap();
+}
+
+/// `mv` from another folder of the same filesystem: only a `Name(To)` event.
+fn move_in(src: &Path, dst: &Path, outside: &Path) {
+    let staged = outside.join(file_name(dst));
+    fs::copy(src, &staged).unwrap();
+    fs::rename(&staged, dst).unwrap();
+}
+
+/// A slow network copy: small pieces with pauses shorter than the settle time.
+fn copy_slowly(src: &Path, dst: &Path, piece: usize, pause: Duration) {
+    let bytes = fs::read(src).unwrap();
+    let mut f = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dst)
+        .unwrap();
+    for p in bytes.chunks(piece) {
+        f.write_all(p).unwrap();
+        f.flush().unwrap();
+        std::thread::sleep(pause);
+    }
+}
+
+fn sum_field(events: &[Value], field: &str) -> u64 {
+    events.iter().map(|e| e[field].as_u64().unwrap_or(0)).sum()
+}
+
+#[test]
+fn files_written_every_way_are_taken_once_and_only_when_complete() {
+    let mut site = Site::new(&[]);
+    let frames = site.simulate("SAT-A", 1);
+    let daemon = site.start();
+    let drop = site.drop.clone();
+    let outside = site.outside();
+    let dst = |i: usize| drop.join(file_name(&frames[i]));
+
+    // Leftover temporaries a writer never renamed: never candidates.
+    fs::copy(
+        &frames[0],
+        drop.join(format!(".{}.4242.part", file_name(&frames[0]))),
+    )
+    .unwrap();
+    fs::copy(
+        &frames[0],
+        drop.join(format!("{}.part", file_name(&frames[0]))),
+    )
+    .unwrap();
+
+    write_in_chunks(&frames[0], &dst(0), 4, Duration::from_millis(120));
+    write_in_chunks(&frames[1], &dst(1), 3, Duration::from_millis(200));
+    write_temp_then_rename(&frames[2], &dst(2));
+    write_temp_then_rename(&frames[3], &dst(3));
+    move_in(&frames[4], &dst(4), &outside);
+    // A sub-folder created after start-up.
+    fs::create_dir_all(drop.join("night2")).unwrap();
+    move_in(
+        &frames[5],
+        &drop.join("night2").join(file_name(&frames[5])),
+        &outside,
+    );
+    // Byte-level trickle: 64-byte pieces every 10 ms, never quiet for the 0.3 s settle time.
+    copy_slowly(&frames[6], &dst(6), 64, Duration::from_millis(10));
+    assert!(
+        daemon.named("file_quarantined").is_empty(),
+        "a file still being written was taken as bad\n{}",
+        daemon.tail()
+    );
+    fs::copy(&frames[7], dst(7)).unwrap();
+
+    wait_until("8 frames in one pass", Duration::from_secs(30), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    let status = site.status();
+    assert_eq!(
+        status["rejected"].as_array().map(Vec::len),
+        Some(0),
+        "{status:#}"
+    );
+    // Each frame was recorded exactly once: a half-written file would have been recorded (or
+    // rejected) first and then updated, counting twice.
+    std::thread::sleep(Duration::from_millis(500));
+    let ingested = daemon.named("ingested");
+    assert_eq!(sum_field(&ingested, "n_new_frames"), 8, "{ingested:#?}");
+    assert_eq!(sum_field(&ingested, "n_rejected"), 0);
+    assert!(
+        !site.quarantine().exists() || fs::read_dir(site.quarantine()).unwrap().next().is_none()
+    );
+    // Inputs are never modified or moved.
+    for (i, f) in frames.iter().enumerate() {
+        let at = if i == 5 {
+            drop.join("night2").join(file_name(f))
+        } else {
+            dst(i)
+        };
+        assert_eq!(
+            fs::read(&at).unwrap(),
+            fs::read(f).unwrap(),
+            "{}",
+            at.display()
+        );
+    }
+}
+
+#[test]
+fn two_targets_interleaved_with_bad_files_quarantined() {
+    let mut site = Site::new(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let b = site.simulate("SAT-B", 2);
+    let daemon = site.start();
+    for i in 0..8 {
+        write_temp_then_rename(&a[i], &site.drop.join(format!("a_{}", file_name(&a[i]))));
+        write_temp_then_rename(&b[i], &site.drop.join(format!("b_{}", file_name(&b[i]))));
+        if i == 3 {
+            let junk = site.outside().join("junk.fits");
+            fs::write(&junk, b"this is not a FITS file").unwrap();
+            fs::rename(&junk, site.drop.join("junk.fits")).unwrap();
+            let bytes = fs::read(&a[0]).unwrap();
+            let short = site.outside().join("truncated.fits");
+            fs::write(&short, &bytes[..bytes.len() / 2]).unwrap();
+            fs::rename(&short, site.drop.join("truncated.fits")).unwrap();
+            fs::write(site.outside().join("empty.fits"), b"").unwrap();
+            fs::rename(
+                site.outside().join("empty.fits"),
+                site.drop.join("empty.fits"),
+            )
+            .unwrap();
+        }
+    }
+    wait_until(
+        "both passes complete and 3 rejections",
+        Duration::from_secs(30),
+        || {
+            let s = site.status();
+            n_frames_by_target(&s) == [("SAT-A".to_string(), 8), ("SAT-B".to_string(), 8)]
+                && s["rejected"].as_array().map(Vec::len) == Some(3)
+        },
+    );
+    let status = site.status();
+    for p in passes(&status) {
+        let id = p["id"].as_str().unwrap();
+        let target = p["target"].as_str().unwrap();
+        assert!(id.starts_with(&format!("{target}-")), "{id}");
+    }
+    let mut reasons: Vec<(String, String)> = status["rejected"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                file_name(Path::new(r["path"].as_str().unwrap())),
+                r["reason"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    reasons.sort();
+    assert_eq!(reasons[0].0, "empty.fits");
+    assert!(reasons[0].1.contains("zero-length"), "{reasons:?}");
+    assert_eq!(reasons[1].0, "junk.fits");
+    assert_eq!(reasons[2].0, "truncated.fits");
+    assert!(reasons[2].1.contains("truncated"), "{reasons:?}");
+    // Moved (not copied) to quarantine with a reason file; the good frames stay where they were.
+    for name in ["empty.fits", "junk.fits", "truncated.fits"] {
+        assert!(
+            !site.drop.join(name).exists(),
+            "{name} still in the drop folder"
+        );
+        assert!(
+            site.quarantine().join(name).exists(),
+            "{name} not in quarantine"
+        );
+        let reason = fs::read_to_string(site.quarantine().join(format!("{name}.reason"))).unwrap();
+        assert!(reason.starts_with("reason: "), "{reason}");
+    }
+    let events = daemon.named("file_quarantined");
+    assert_eq!(events.len(), 3, "{events:#?}");
+    assert_eq!(fs::read_dir(&site.drop).unwrap().count(), 16);
+}
+
+#[test]
+fn sigterm_exits_cleanly_and_files_dropped_while_down_are_ingested_on_restart() {
+    let mut site = Site::new(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let b = site.simulate("SAT-B", 2);
+    let mut daemon = site.start();
+    for f in &a[..4] {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    wait_until("4 frames", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 4)]
+    });
+    let t = Instant::now();
+    daemon.signal("TERM");
+    let exit = daemon.wait_exit(Duration::from_secs(10));
+    assert!(exit.success(), "exit status {exit:?}\n{}", daemon.tail());
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "idle daemon took {:?} to stop",
+        t.elapsed()
+    );
+    daemon.wait_event("shutdown_requested", |_| true, Duration::from_secs(1));
+    daemon.wait_event("daemon_stopped", |_| true, Duration::from_secs(1));
+
+    // While it is down: the rest of A (written in place) and all of B.
+    for f in &a[4..] {
+        fs::copy(f, site.drop.join(file_name(f))).unwrap();
+    }
+    for f in &b {
+        fs::copy(f, site.drop.join(format!("b_{}", file_name(f)))).unwrap();
+    }
+    let daemon = site.start();
+    wait_until(
+        "every frame after the restart",
+        Duration::from_secs(30),
+        || {
+            n_frames_by_target(&site.status())
+                == [("SAT-A".to_string(), 8), ("SAT-B".to_string(), 8)]
+        },
+    );
+    // The four frames catalogued before the stop were not read again.
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(
+        sum_field(&daemon.named("ingested"), "n_new_frames"),
+        12,
+        "{}",
+        daemon.tail()
+    );
+}
+
+#[test]
+fn kill9_leaves_nothing_half_done_and_restart_cleans_stale_staging() {
+    let mut site = Site::new(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let mut daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    daemon.wait_event("ingested", |_| true, Duration::from_secs(20));
+    daemon.kill9();
+    // What a builder killed mid-publish leaves: a staging folder of a dead pid, a temporary link.
+    let pass_dir = site.out.join("SAT-A").join("SAT-A-20250101T000000Z");
+    fs::create_dir_all(pass_dir.join(".staging-v1-999999999/frames")).unwrap();
+    fs::write(
+        pass_dir.join(".staging-v1-999999999/frames/000.png"),
+        b"half",
+    )
+    .unwrap();
+    std::os::unix::fs::symlink("v1", pass_dir.join(".latest-999999999-v1")).unwrap();
+
+    let daemon = site.start();
+    let removed = daemon.named("stale_staging_removed");
+    assert_eq!(removed.len(), 2, "{removed:#?}");
+    assert_eq!(
+        fs::read_dir(&pass_dir).unwrap().count(),
+        0,
+        "leftovers remain"
+    );
+    wait_until("all 8 frames", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+}
+
+#[test]
+fn a_failing_pass_is_retried_with_backoff_then_left_failed_with_its_reason() {
+    // The pass goes quiet after 1 s; its files vanish before then, so every attempt fails to read.
+    let mut site = Site::new(&["group.quiet_period_s=1.0"]);
+    let a = site.simulate("SAT-A", 1);
+    let daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    wait_until("8 frames", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    for f in &a {
+        fs::remove_file(site.drop.join(file_name(f))).unwrap();
+    }
+    daemon.wait_event(
+        "pass_failed",
+        |e| e["final_failure"] == true,
+        Duration::from_secs(30),
+    );
+    let failures = daemon.named("pass_failed");
+    assert_eq!(failures.len(), 3, "max_attempts = 3\n{}", daemon.tail());
+    let attempts: Vec<u64> = failures
+        .iter()
+        .map(|e| e["attempt"].as_u64().unwrap())
+        .collect();
+    assert_eq!(attempts, [1, 2, 3]);
+    let delays: Vec<f64> = failures
+        .iter()
+        .filter_map(|e| e["retry_in_s"].as_f64())
+        .collect();
+    assert_eq!(delays, [0.5, 1.0], "back-off doubles from retry_backoff_s");
+    assert!(failures
+        .iter()
+        .all(|e| e["error"].as_str().unwrap().contains(&file_name(&a[0]))));
+    // The back-off was respected between attempts.
+    let t: Vec<f64> = failures
+        .iter()
+        .map(|e| seconds_of_day(e["timestamp"].as_str().unwrap()))
+        .collect();
+    assert!(
+        t[1] - t[0] >= 0.5 && t[2] - t[1] >= 1.0,
+        "failures at {t:?}"
+    );
+
+    let status = site.status();
+    let p = &passes(&status)[0];
+    assert_eq!(p["status"], "failed");
+    let jobs = status["jobs"].as_array().unwrap();
+    assert_eq!(jobs.len(), 3);
+    for j in jobs {
+        assert_eq!(j["state"], "failed");
+        assert!(
+            j["last_error"]
+                .as_str()
+                .unwrap()
+                .contains(&file_name(&a[0])),
+            "{j}"
+        );
+    }
+    // Nothing was published and nothing is left in staging.
+    assert!(
+        !site.out.join("SAT-A").exists()
+            || fs::read_dir(site.out.join("SAT-A"))
+                .unwrap()
+                .all(|e| { fs::read_dir(e.unwrap().path()).unwrap().next().is_none() })
+    );
+}
+
+// --- publishing (needs a short training budget through [train]) ------------------------------
+
+fn fast_site(extra: &[&str]) -> Site {
+    let mut sets: Vec<&str> = vec!["group.quiet_period_s=1.0"];
+    sets.extend_from_slice(FAST_TRAINING);
+    sets.extend_from_slice(extra);
+    Site::new(&sets)
+}
+
+fn versions(pass_dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = fs::read_dir(pass_dir)
+        .map(|rd| {
+            rd.map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+fn sha256_hex(path: &Path) -> String {
+    use sha2::Digest;
+    let digest = sha2::Sha256::digest(fs::read(path).unwrap());
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+#[test]
+fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
+    let mut site = fast_site(&[]);
+    if !site.training_configurable() {
+        return;
+    }
+    let a = site.simulate("SAT-A", 1);
+    let mut daemon = site.start();
+    for f in &a[..7] {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    let v1 = daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
+    assert_eq!(v1["version"], 1);
+    let id = v1["pass_id"].as_str().unwrap().to_string();
+    let pass_dir = site.out.join("SAT-A").join(&id);
+    assert_eq!(
+        fs::read_link(pass_dir.join("latest")).unwrap(),
+        PathBuf::from("v1")
+    );
+    let manifest: Value =
+        serde_json::from_slice(&fs::read(pass_dir.join("v1/manifest.json")).unwrap()).unwrap();
+    let inputs = manifest["inputs"].as_array().unwrap();
+    assert_eq!(inputs.len(), 7);
+    for (input, f) in inputs.iter().zip(&a[..7]) {
+        assert_eq!(input["sha256"].as_str().unwrap(), sha256_hex(f));
+    }
+    for key in ["config", "versions", "timings", "metrics", "decisions"] {
+        assert!(!manifest[key].is_null(), "manifest lacks {key}");
+    }
+
+    // The late frame reopens the pass; the next publication is v2, v1 stays as it was.
+    let v1_manifest = fs::read(pass_dir.join("v1/manifest.json")).unwrap();
+    write_temp_then_rename(&a[7], &site.drop.join(file_name(&a[7])));
+    daemon.wait_event(
+        "pass_reopened",
+        |e| e["pass_id"] == id.as_str(),
+        Duration::from_secs(20),
+    );
+    let v2 = daemon.wait_event(
+        "pass_published",
+        |e| e["version"] == 2,
+        Duration::from_secs(60),
+    );
+    assert_eq!(v2["pass_id"], id.as_str());
+    assert_eq!(
+        fs::read_link(pass_dir.join("latest")).unwrap(),
+        PathBuf::from("v2")
+    );
+    assert_eq!(
+        fs::read(pass_dir.join("v1/manifest.json")).unwrap(),
+        v1_manifest
+    );
+    assert_eq!(versions(&pass_dir), ["latest", "v1", "v2"]);
+
+    // A restart over the same inputs and config processes nothing.
+    daemon.signal("TERM");
+    assert!(daemon.wait_exit(Duration::from_secs(30)).success());
+    let daemon = site.start();
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(daemon.named("pass_queued").is_empty(), "{}", daemon.tail());
+    drop(daemon);
+
+    // reprocess: unchanged without --force; a new version with it.
+    let o = site.run(&["reprocess", &id]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("unchanged"),
+        "{}",
+        text(&o)
+    );
+    let o = site.run(&["reprocess", &id, "--force"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("published v3"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(
+        fs::read_link(pass_dir.join("latest")).unwrap(),
+        PathBuf::from("v3")
+    );
+}
+
+#[test]
+fn kill9_mid_training_resumes_from_the_checkpoint_and_publishes_once() {
+    let mut site = fast_site(&["train.max_steps=600", "train.time_budget_s=60"]);
+    if !site.training_configurable() {
+        return;
+    }
+    let a = site.simulate("SAT-A", 1);
+    let mut daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    daemon.wait_event(
+        "stage_started",
+        |e| e["stage"] == "train",
+        Duration::from_secs(30),
+    );
+    let checkpoints = site.state.join("checkpoints");
+    wait_until("a checkpoint", Duration::from_secs(30), || {
+        fs::read_dir(&checkpoints).is_ok_and(|mut rd| rd.next().is_some())
+    });
+    daemon.kill9();
+    // Killed mid-training: no version is visible, only the staging folder the restart removes.
+    let id = passes(&site.status())[0]["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let pass_dir = site.out.join("SAT-A").join(&id);
+    assert!(
+        versions(&pass_dir)
+            .iter()
+            .all(|n| n.starts_with(".staging-")),
+        "{:?}",
+        versions(&pass_dir)
+    );
+
+    let daemon = site.start();
+    // The dead daemon's lease must lapse before the job is claimed again.
+    let published = daemon.wait_event("pass_published", |_| true, Duration::from_secs(90));
+    assert_eq!(published["version"], 1);
+    assert!(
+        published["resumed_from_step"]
+            .as_u64()
+            .is_some_and(|s| s > 0),
+        "{published}"
+    );
+    assert_eq!(versions(&pass_dir), ["latest", "v1"]);
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(daemon.named("pass_published").len(), 1);
+}
+
+#[test]
+fn sigterm_during_training_checkpoints_exits_and_resumes() {
+    let mut site = fast_site(&["train.max_steps=600", "train.time_budget_s=60"]);
+    if !site.training_configurable() {
+        return;
+    }
+    let a = site.simulate("SAT-A", 1);
+    let mut daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    daemon.wait_event(
+        "stage_started",
+        |e| e["stage"] == "train",
+        Duration::from_secs(30),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let t = Instant::now();
+    daemon.signal("TERM");
+    let exit = daemon.wait_exit(Duration::from_secs(30));
+    assert!(exit.success(), "{exit:?}\n{}", daemon.tail());
+    assert!(
+        t.elapsed() < Duration::from_secs(15),
+        "stop took {:?}",
+        t.elapsed()
+    );
+    daemon.wait_event("job_interrupted", |_| true, Duration::from_secs(1));
+    let status = site.status();
+    let jobs = status["jobs"].as_array().unwrap();
+    assert!(
+        jobs.iter().any(|j| j["state"] == "queued"),
+        "queued again: {status:#}"
+    );
+
+    // The restart picks it up at once (no lease to wait for) and resumes.
+    let daemon = site.start();
+    let published = daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
+    assert!(
+        published["resumed_from_step"]
+            .as_u64()
+            .is_some_and(|s| s > 0),
+        "{published}"
+    );
+}
+
+#[test]
+fn a_hostile_target_header_stays_inside_the_output_tree() {
+    let mut site = fast_site(&[]);
+    let a = site.simulate("../../x", 1);
+    let daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    wait_until("the pass", Duration::from_secs(20), || {
+        passes(&site.status()).len() == 1
+    });
+    let status = site.status();
+    let id = passes(&status)[0]["id"].as_str().unwrap().to_string();
+    assert!(id.starts_with("x-"), "sanitised pass id: {id}");
+    assert_eq!(
+        passes(&status)[0]["target"],
+        "../../x",
+        "the header value is kept as data"
+    );
+    if !site.training_configurable() {
+        return;
+    }
+    daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
+    assert!(site
+        .out
+        .join("x")
+        .join(&id)
+        .join("v1/manifest.json")
+        .exists());
+    // Nothing beside the site's own folders, and nothing above it.
+    let parent = site.dir.path().parent().unwrap();
+    assert!(!parent.join("x").exists() && !site.dir.path().join("x").exists());
+    let top: Vec<String> = fs::read_dir(&site.out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(top, ["x"]);
+}
+
+/// 10,000 small frames dropped at once, ingest and grouping only: every one catalogued.
+/// `cargo test --release --test daemon -- --ignored ten_thousand --nocapture` prints the numbers.
+#[test]
+#[ignore]
+fn ten_thousand_frames_dropped_at_once_are_all_catalogued() {
+    let mut site = Site::new(&["ingest.rescan_interval_s=5"]);
+    let a = site.simulate("SAT-A", 1);
+    let b = site.simulate("SAT-B", 2);
+    // Distinct content per file (else they are duplicates): the same frame with a changing
+    // header card, written straight into the drop folder in one go while the daemon runs.
+    let n = 10_000;
+    let daemon = site.start();
+    let t0 = Instant::now();
+    let templates: Vec<Vec<u8>> = a.iter().chain(&b).map(|p| fs::read(p).unwrap()).collect();
+    for i in 0..n {
+        let mut bytes = templates[i % templates.len()].clone();
+        // The first pixel after the header carries the index: same structure, distinct content.
+        let end_card = (0..bytes.len() / 80)
+            .find(|c| bytes[c * 80..c * 80 + 8] == *b"END     ")
+            .unwrap();
+        let data = (end_card * 80 + 80).div_ceil(2880) * 2880;
+        bytes[data..data + 4].copy_from_slice(&(i as u32).to_be_bytes());
+        let dir = site.drop.join(format!("batch{:02}", i / 1000));
+        fs::create_dir_all(&dir).unwrap();
+        fs::write(dir.join(format!("f{i:05}.fits")), bytes).unwrap();
+    }
+    let written = t0.elapsed();
+    let mut peak_rss_kb = 0;
+    let pid = daemon.child.id();
+    wait_until("10,000 frames catalogued", Duration::from_secs(600), || {
+        peak_rss_kb = peak_rss_kb.max(vm_hwm_kb(pid));
+        let s = site.status();
+        let frames: u64 = passes(&s)
+            .iter()
+            .map(|p| p["n_frames"].as_u64().unwrap_or(0))
+            .sum();
+        let rejected = s["rejected"].as_array().map_or(0, Vec::len) as u64;
+        frames + rejected >= n as u64
+    });
+    let total = t0.elapsed();
+    let s = site.status();
+    let rejected = s["rejected"].as_array().map_or(0, Vec::len);
+    let frames: u64 = passes(&s)
+        .iter()
+        .map(|p| p["n_frames"].as_u64().unwrap_or(0))
+        .sum();
+    peak_rss_kb = peak_rss_kb.max(vm_hwm_kb(pid));
+    println!(
+        "10k frames: written in {:.1} s, all catalogued after {:.1} s; {frames} in passes, {rejected} rejected; daemon peak RSS {:.1} MiB",
+        written.as_secs_f64(),
+        total.as_secs_f64(),
+        peak_rss_kb as f64 / 1024.0
+    );
+    assert_eq!(rejected, 0, "{:#}", s["rejected"]);
+}
+
+/// Seconds since midnight of an RFC 3339 timestamp like `2026-12-15T04:20:01.123456Z`.
+fn seconds_of_day(ts: &str) -> f64 {
+    let time = &ts[11..ts.len() - 1];
+    let parts: Vec<f64> = time.split(':').map(|p| p.parse().unwrap()).collect();
+    parts[0] * 3600.0 + parts[1] * 60.0 + parts[2]
+}
+
+/// Peak resident set (VmHWM) of a process, in KiB.
+fn vm_hwm_kb(pid: u32) -> u64 {
+    fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(0)
+}
