@@ -564,6 +564,35 @@ mod tests {
         assert_eq!(cfg.train.field, crate::train::FieldKind::Mlp);
     }
 
+    /// The shipped file parses, and documents every key of every stage section (as a setting or a
+    /// commented-out default), so a new field cannot ship undocumented.
+    #[test]
+    fn shipped_config_parses_and_documents_every_key() {
+        let src = include_str!("../config/satd.toml");
+        Config::from_toml_str(src, "config/satd.toml", &[]).unwrap();
+        let sections = [
+            ("preprocess", toml::Value::try_from(PreprocessConfig::default()).unwrap()),
+            ("train", toml::Value::try_from(TrainConfig::default()).unwrap()),
+            ("eval", toml::Value::try_from(EvalConfig::default()).unwrap()),
+        ];
+        for (section, value) in sections {
+            let mut keys: Vec<String> = value.as_table().unwrap().keys().cloned().collect();
+            if section == "train" {
+                keys.push("lr_field".into()); // an Option, absent from the serialised defaults
+                keys.retain(|k| k != "inject_nan_at_step");
+            }
+            let body = src.split(&format!("[{section}]")).nth(1).unwrap_or_else(|| panic!("no [{section}] in satd.toml"));
+            let body = body.split("\n[").next().unwrap();
+            for key in keys {
+                let documented = body.lines().any(|l| {
+                    let l = l.trim_start_matches('#').trim();
+                    l.starts_with(&format!("{key} =")) || l.starts_with(&format!("{key}="))
+                });
+                assert!(documented, "config/satd.toml [{section}] does not document `{key}`");
+            }
+        }
+    }
+
     #[test]
     fn defaults_are_valid() {
         let cfg = Config::defaults();

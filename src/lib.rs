@@ -28,6 +28,8 @@ pub mod outputs;
 pub mod plot;
 /// One pass from catalogued frames to a complete version folder in staging.
 pub mod pipeline;
+/// Benchmarks: time against error, the paper's preprocessing study, the numerical stress suite.
+pub mod bench;
 /// Scoring a model against a simulated pass's ground truth.
 pub mod truth;
 /// Subcommand glue between the command line and the stages.

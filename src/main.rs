@@ -158,8 +158,8 @@ fn main() -> ExitCode {
         Command::Status { json } => commands::status::run(&globals, json),
         Command::Demo { out } => commands::demo::run(&globals, out.as_deref()),
         Command::Preprocess { .. } => Err(Failure::not_yet("satd preprocess", "wiring (in progress)")), // PENDING-WIRE
-        Command::Run => Err(Failure::not_yet("satd run", "the daemon (issue 5)")),
-        Command::Reprocess { .. } => Err(Failure::not_yet("satd reprocess", "the daemon's job runner (issue 5)")),
+        Command::Run => commands::run::run(&globals),
+        Command::Reprocess { pass_id, force } => commands::reprocess::run(&globals, &pass_id, force),
         Command::Train { frames, out } => commands::train::run(&globals, &frames, &out),
         Command::Eval { model, files, out } => commands::eval::run(&globals, &model, &files, &out),
         Command::Render { model, out, trajectory } => commands::render::run(&model, &out, trajectory.as_deref()),

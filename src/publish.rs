@@ -94,7 +94,7 @@ pub struct ManifestInput {
 pub struct Manifest {
     pub schema: u32,
     pub pass_id: String,
-    /// The target as the headers gave it (the folder name is its sanitised form).
+    /// The pass's target, in the sanitised form that names its folder.
     pub target: String,
     pub version: u32,
     /// `published`, or `insufficient` for a pass too poor to model.

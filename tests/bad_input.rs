@@ -690,7 +690,10 @@ fn long_mutation_run() {
     let deadline = Instant::now() + Duration::from_secs(secs);
     let mut total = 0;
     // SATD_FUZZ_FIRST_ROUND replays from a given round (each round's seed is fixed).
-    let mut round: u64 = std::env::var("SATD_FUZZ_FIRST_ROUND").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
+    let mut round: u64 = std::env::var("SATD_FUZZ_FIRST_ROUND")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
     while Instant::now() < deadline {
         let (n, accepted) = run_mutations(
             0xF0F0_0000 + round,
@@ -702,4 +705,93 @@ fn long_mutation_run() {
         round += 1;
     }
     eprintln!("long mutation run: {total} iterations in {secs} s, no panic");
+}
+
+/// Replaces the value of the first card `key` in a FITS byte stream.
+fn set_card(bytes: &mut [u8], key: &str, value: &str) {
+    let pattern = format!("{key:<8}=");
+    let at = (0..bytes.len() / 80)
+        .map(|i| i * 80)
+        .find(|&s| bytes[s..].starts_with(pattern.as_bytes()))
+        .unwrap_or_else(|| panic!("no {key} card"));
+    let card = format!("{:<80}", format!("{key:<8}= {value:>20}"));
+    bytes[at..at + 80].copy_from_slice(card.as_bytes());
+}
+
+/// Inputs the mutation harness found to corrupt or overrun memory inside cfitsio 3.49 (seen under
+/// valgrind, or as glibc heap-corruption aborts), now refused before cfitsio decodes anything.
+#[test]
+fn cfitsio_traps_are_refused_before_decoding() {
+    let c = Corpus::new();
+    let px: Vec<u16> = (0..24 * 16).map(|i| (500 + i % 300) as u16).collect();
+    let compressed = |comp: FitsCompression| {
+        let p = c.dir.path().join("seed.fits.fz");
+        fits::write_u16(&p, 24, 16, &px, &[], Some(comp)).unwrap();
+        std::fs::read(&p).unwrap()
+    };
+    let cases: Vec<(&str, FitsCompression, &str, &str, &str)> = vec![
+        (
+            "tile-too-big",
+            FitsCompression::Rice,
+            "ZTILE1",
+            "2147483647",
+            "ZTILE1 = 2147483647 must be between 1 and ZNAXIS1 = 24",
+        ),
+        (
+            "rows-vs-tiles",
+            FitsCompression::Gzip,
+            "ZTILE2",
+            "7",
+            "needs 3 tiles but its table has 16 rows",
+        ),
+        (
+            "zval-overflow",
+            FitsCompression::Rice,
+            "ZVAL1",
+            "9223372036854775807",
+            "ZVAL1 = 9223372036854775807 is out of range",
+        ),
+        (
+            "rice-as-double",
+            FitsCompression::Rice,
+            "ZBITPIX",
+            "-64",
+            "float image with an integer tile coder",
+        ),
+        (
+            "gzip-width",
+            FitsCompression::Gzip,
+            "ZBITPIX",
+            "-32",
+            "GZIP stream inflates to 48 bytes, not 24 pixels of BITPIX -32",
+        ),
+        (
+            "zval-garbage",
+            FitsCompression::Hcompress,
+            "ZVAL1",
+            "`0.0E+00",
+            "ZVAL1 = '`0.0E+00' is not a number",
+        ),
+        (
+            "unknown-coder",
+            FitsCompression::Rice,
+            "ZCMPTYPE",
+            "'LZW_9'",
+            "tile compression \"LZW_9\" is not supported",
+        ),
+    ];
+    for (name, comp, key, value, reason) in cases {
+        let mut bytes = compressed(comp);
+        set_card(&mut bytes, key, value);
+        let p = c.write(&format!("{name}.fits.fz"), &bytes);
+        expect_rejected(&p, &[reason]);
+        assert!(ingest::check_complete(&p).is_err(), "{name}");
+    }
+    // An HCOMPRESS stream whose own header claims a bigger tile than the table describes (the
+    // decoder would write nx*ny pixels into the tile's buffer).
+    let mut bytes = compressed(FitsCompression::Hcompress);
+    let at = bytes.windows(2).rposition(|w| w == [0xDD, 0x99]).unwrap();
+    bytes[at + 2..at + 6].copy_from_slice(&1000i32.to_be_bytes());
+    let p = c.write("hcomp-size.fits.fz", &bytes);
+    expect_rejected(&p, &["HCOMPRESS stream claims 1000x"]);
 }

@@ -134,3 +134,23 @@ fn simulate_inspect_ingest_status_two_targets_two_passes() {
     let s2: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(s2["passes"], s["passes"]);
 }
+
+#[test]
+fn ser_and_raw_simulations_ingest_into_one_pass_each() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = shipped_config();
+    for format in ["ser", "raw"] {
+        let out = dir.path().join(format);
+        let state = dir.path().join(format!("state-{format}"));
+        let o = satd(&["simulate", "--preset", "tiny", "--format", format, "--out", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let o = satd(&["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap(), "ingest", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let o = satd(&["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap(), "status", "--json"]);
+        let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let passes = s["passes"].as_array().unwrap();
+        assert_eq!(passes.len(), 1, "{format}: {s}");
+        assert_eq!(passes[0]["n_frames"], 8, "{format}: {s}");
+        assert_eq!(passes[0]["target"], "99001", "{format}: {s}");
+    }
+}

@@ -4,9 +4,8 @@
 //!
 //! Each test gets its own [`Site`] (drop, state and output folders plus a config file) and starts
 //! daemons as child processes whose JSON log lines (stdout) are read back as events. Settle and
-//! quiet periods are shortened with `--set`, so every test takes seconds. Tests that publish need
-//! a short training budget, which needs the `[train]` section in the configuration; where the
-//! configuration has none yet they say so and stop early.
+//! quiet periods are shortened with `--set`, and tests that publish train for a few hundred steps
+//! on 32×32 frames ([`FAST_TRAINING`]), so every test takes seconds.
 //!
 //! `SATD_TEST_BIN` runs the suite against another satd binary (e.g. an installed package).
 
@@ -119,18 +118,6 @@ level = "info"
         serde_json::from_slice(&o.stdout).expect("status --json prints JSON")
     }
 
-    /// Whether `--set train.*` is accepted (the `[train]` section is wired into the config).
-    fn training_configurable(&self) -> bool {
-        let o = self.run(&["validate"]);
-        if !o.status.success() {
-            eprintln!(
-                "SKIPPED (publishing part): the configuration does not accept {FAST_TRAINING:?} yet: {}",
-                String::from_utf8_lossy(&o.stderr).trim()
-            );
-        }
-        o.status.success()
-    }
-
     fn start(&mut self) -> Daemon {
         self.n_starts += 1;
         let log = self
@@ -147,8 +134,19 @@ level = "info"
             .stderr(Stdio::from(fs::File::create(&err).unwrap()))
             .spawn()
             .expect("satd run starts");
-        let d = Daemon { child, log, err };
-        d.wait_event("daemon_started", |_| true, Duration::from_secs(20));
+        let mut d = Daemon { child, log, err };
+        let start = Instant::now();
+        while d.named("daemon_started").is_empty() {
+            if let Ok(Some(status)) = d.child.try_wait() {
+                panic!("satd run exited at start-up with {status}\n{}", d.tail());
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "no daemon_started\n{}",
+                d.tail()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
         d
     }
 
@@ -442,8 +440,8 @@ fn files_written_every_way_are_taken_once_and_only_when_complete() {
 }
 
 #[test]
-fn two_targets_interleaved_with_bad_files_quarantined() {
-    let mut site = Site::new(&[]);
+fn two_targets_interleaved_with_bad_files_quarantined_while_good_passes_publish() {
+    let mut site = fast_site(&[]);
     let a = site.simulate("SAT-A", 1);
     let b = site.simulate("SAT-B", 2);
     let daemon = site.start();
@@ -514,6 +512,24 @@ fn two_targets_interleaved_with_bad_files_quarantined() {
     let events = daemon.named("file_quarantined");
     assert_eq!(events.len(), 3, "{events:#?}");
     assert_eq!(fs::read_dir(&site.drop).unwrap().count(), 16);
+    // Both good passes publish, one version each.
+    wait_until("two publications", Duration::from_secs(90), || {
+        daemon.named("pass_published").len() == 2
+    });
+    let mut published: Vec<String> = daemon
+        .named("pass_published")
+        .iter()
+        .map(|e| e["target"].as_str().unwrap().to_string())
+        .collect();
+    published.sort();
+    assert_eq!(published, ["SAT-A", "SAT-B"]);
+    for p in passes(&site.status()) {
+        assert_eq!(
+            (p["status"].as_str(), p["version"].as_u64()),
+            (Some("done"), Some(1)),
+            "{p}"
+        );
+    }
 }
 
 #[test]
@@ -697,9 +713,6 @@ fn sha256_hex(path: &Path) -> String {
 #[test]
 fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
     let mut site = fast_site(&[]);
-    if !site.training_configurable() {
-        return;
-    }
     let a = site.simulate("SAT-A", 1);
     let mut daemon = site.start();
     for f in &a[..7] {
@@ -780,9 +793,6 @@ fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
 #[test]
 fn kill9_mid_training_resumes_from_the_checkpoint_and_publishes_once() {
     let mut site = fast_site(&["train.max_steps=600", "train.time_budget_s=60"]);
-    if !site.training_configurable() {
-        return;
-    }
     let a = site.simulate("SAT-A", 1);
     let mut daemon = site.start();
     for f in &a {
@@ -830,9 +840,6 @@ fn kill9_mid_training_resumes_from_the_checkpoint_and_publishes_once() {
 #[test]
 fn sigterm_during_training_checkpoints_exits_and_resumes() {
     let mut site = fast_site(&["train.max_steps=600", "train.time_budget_s=60"]);
-    if !site.training_configurable() {
-        return;
-    }
     let a = site.simulate("SAT-A", 1);
     let mut daemon = site.start();
     for f in &a {
@@ -875,6 +882,11 @@ fn sigterm_during_training_checkpoints_exits_and_resumes() {
 #[test]
 fn a_hostile_target_header_stays_inside_the_output_tree() {
     let mut site = fast_site(&[]);
+    // Deep enough that a naive join of `<out>/../../x` would land inside the site, where it
+    // can be checked: <site>/deep/x.
+    site.out = site.dir.path().join("deep/er/out");
+    let out = format!("paths.output_dir=\"{}\"", site.out.display());
+    site.sets.push(out);
     let a = site.simulate("../../x", 1);
     let daemon = site.start();
     for f in &a {
@@ -886,14 +898,7 @@ fn a_hostile_target_header_stays_inside_the_output_tree() {
     let status = site.status();
     let id = passes(&status)[0]["id"].as_str().unwrap().to_string();
     assert!(id.starts_with("x-"), "sanitised pass id: {id}");
-    assert_eq!(
-        passes(&status)[0]["target"],
-        "../../x",
-        "the header value is kept as data"
-    );
-    if !site.training_configurable() {
-        return;
-    }
+    assert_eq!(passes(&status)[0]["target"], "x");
     daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
     assert!(site
         .out
@@ -901,9 +906,15 @@ fn a_hostile_target_header_stays_inside_the_output_tree() {
         .join(&id)
         .join("v1/manifest.json")
         .exists());
-    // Nothing beside the site's own folders, and nothing above it.
-    let parent = site.dir.path().parent().unwrap();
-    assert!(!parent.join("x").exists() && !site.dir.path().join("x").exists());
+    // Nothing outside the output folder.
+    assert!(!site.dir.path().join("deep/x").exists());
+    assert!(!site.dir.path().join("deep/er/x").exists());
+    let mut under_deep: Vec<String> = fs::read_dir(site.dir.path().join("deep/er"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    under_deep.sort();
+    assert_eq!(under_deep, ["out"]);
     let top: Vec<String> = fs::read_dir(&site.out)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
@@ -982,4 +993,100 @@ fn vm_hwm_kb(pid: u32) -> u64 {
         .find_map(|l| l.strip_prefix("VmHWM:"))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
         .unwrap_or(0)
+}
+
+#[test]
+fn tells_systemd_ready_status_watchdog_and_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    let mut site = Site::new(&[]);
+    let socket_path = site.dir.path().join("notify.sock");
+    let socket = UnixDatagram::bind(&socket_path).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    site.n_starts += 1;
+    let log = site.dir.path().join("notify.log");
+    let child = site
+        .command(&["run"])
+        .env("NOTIFY_SOCKET", &socket_path)
+        .env("WATCHDOG_USEC", "2000000")
+        .stdout(Stdio::from(fs::File::create(&log).unwrap()))
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut daemon = Daemon {
+        child,
+        log,
+        err: site.dir.path().join("none"),
+    };
+    let mut seen = Vec::new();
+    let mut buf = [0u8; 4096];
+    let want = |seen: &[String], s: &str| seen.iter().any(|m| m.lines().any(|l| l.starts_with(s)));
+    let start = Instant::now();
+    while !(want(&seen, "READY=1") && want(&seen, "WATCHDOG=1") && want(&seen, "STATUS=")) {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "got only {seen:?}"
+        );
+        let n = socket.recv(&mut buf).expect("a notification within 10 s");
+        seen.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+    }
+    // READY first (start-up is done before the loop beats), then the watchdog keeps beating
+    // well within WATCHDOG_USEC.
+    assert!(seen[0].contains("READY=1"), "{seen:?}");
+    let t = Instant::now();
+    loop {
+        let n = socket.recv(&mut buf).expect("watchdog beats continue");
+        if String::from_utf8_lossy(&buf[..n]).contains("WATCHDOG=1") {
+            break;
+        }
+    }
+    assert!(
+        t.elapsed() < Duration::from_secs(2),
+        "watchdog gap {:?}",
+        t.elapsed()
+    );
+    daemon.signal("TERM");
+    let mut stopping = false;
+    while let Ok(n) = socket.recv(&mut buf) {
+        if String::from_utf8_lossy(&buf[..n]).contains("STOPPING=1") {
+            stopping = true;
+            break;
+        }
+    }
+    assert!(stopping, "no STOPPING=1 after SIGTERM");
+    assert!(daemon.wait_exit(Duration::from_secs(10)).success());
+}
+
+#[test]
+fn reprocess_follows_the_daemons_running_job_instead_of_running_it_twice() {
+    let mut site = fast_site(&["train.max_steps=3000", "train.time_budget_s=60"]);
+    let a = site.simulate("SAT-A", 1);
+    let daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    let started = daemon.wait_event(
+        "stage_started",
+        |e| e["stage"] == "train",
+        Duration::from_secs(30),
+    );
+    let id = started["pass_id"].as_str().unwrap().to_string();
+    let o = site.run(&["reprocess", &id, "--force"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("done") && stdout.contains("version 1"),
+        "{}",
+        text(&o)
+    );
+    daemon.wait_event("pass_published", |_| true, Duration::from_secs(10));
+    let pass_dir = site.out.join("SAT-A").join(&id);
+    assert_eq!(versions(&pass_dir), ["latest", "v1"]);
+    let status = site.status();
+    assert_eq!(
+        status["jobs"].as_array().map(Vec::len),
+        Some(1),
+        "one job, run once: {status:#}"
+    );
 }

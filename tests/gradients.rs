@@ -353,14 +353,14 @@ fn blob_grid(res: usize) -> DenseGrid {
 fn whole_ray_chain_camera_gradient_matches_finite_differences() {
     let grid = blob_grid(24);
     let (w, h) = (32, 32);
-    let mp = MarchParams { step: 0.01, t_min: 1e-4, width: w, height: h, c2f: Vec::new(), camera_grads: true };
+    let mp = MarchParams { step: 0.01, t_min: 1e-4, width: w, height: h, c2f: Vec::new(), camera_grads: true, bg_alpha_weight: 0.3, bg_threshold: 0.2 };
     let tasks: Vec<RayTask> = [(14u32, 15u32, 0.4f32), (18, 12, 0.1), (16, 19, 0.7)]
         .iter()
         .map(|&(u, v, t)| RayTask { frame: 0, u, v, target: t, jitter: 0.37 })
         .collect();
     let app = [Appearance { log_gain: 0.1, offset: 0.02 }];
     let base = Orthographic { rot: [0.2, -0.3, 0.1], offset: [0.02, -0.01], log_scale: 0.1 };
-    let loss = |o: Orthographic| grid_train_chunk(&grid, None, &[Camera::Orthographic(o)], &app, &tasks, &mp, 1.0).sq_err;
+    let loss = |o: Orthographic| grid_train_chunk(&grid, None, &[Camera::Orthographic(o)], &app, &tasks, &mp, 1.0).total();
     let out = grid_train_chunk(&grid, None, &[Camera::Orthographic(base)], &app, &tasks, &mp, 1.0);
     let mut g = [0.0f64; 6];
     for r in &out.cam {
@@ -392,7 +392,7 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
     mp.c2f = vec![1.0, 1.0];
     mp.step = 0.02;
     let base = Pinhole { rot: [0.05, -0.1, 0.02], trans: [0.02, 0.0, 0.1], focal_px: 30.0 };
-    let loss = |o: Pinhole| mlp_train_chunk(&mlp, None, &[Camera::Pinhole(o)], &app, &tasks, &mp, 1.0).sq_err;
+    let loss = |o: Pinhole| mlp_train_chunk(&mlp, None, &[Camera::Pinhole(o)], &app, &tasks, &mp, 1.0).total();
     let out = mlp_train_chunk(&mlp, None, &[Camera::Pinhole(base)], &app, &tasks, &mp, 1.0);
     let mut g = [0.0f64; 6];
     for r in &out.cam {

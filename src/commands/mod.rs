@@ -20,6 +20,8 @@ pub mod train;
 pub mod validate;
 pub mod run;
 pub mod reprocess;
+pub mod bench;
+pub mod study;
 
 /// Exit codes of the command-line contract.
 pub mod exit {

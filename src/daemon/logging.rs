@@ -37,6 +37,8 @@ pub fn init_logging(cfg: &LogConfig) {
             .json()
             // Fields at the top level: {"timestamp","level","message":"pass_published","pass_id",...}.
             .flatten_event(true)
+            // The module path would take the `target` key, which our events use for the satellite.
+            .with_target(false)
             .with_current_span(false)
             .with_span_list(false)
             .try_init()

@@ -17,7 +17,7 @@
 //! This module deliberately does not decide when a pass is ready or how many jobs run at once
 //! (the daemon's loop does), and holds no state between jobs.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -56,14 +56,10 @@ pub fn owner_name(role: &str) -> String {
     format!("{role}@{host}:{}", std::process::id())
 }
 
-/// The pipeline settings a job runs with. Checkpoints live in `<state_dir>/checkpoints`, which
-/// survives restarts (staging folders do not).
+/// The pipeline settings a job runs with (checkpoints in `<state_dir>/checkpoints`, which
+/// survives restarts; staging folders do not).
 pub fn pipeline_config(cfg: &Config) -> PipelineConfig {
-    PipelineConfig {
-        reader: cfg.reader.clone(),
-        checkpoint_dir: Some(cfg.paths.state_dir.join("checkpoints")),
-        ..PipelineConfig::default()
-    }
+    cfg.pipeline()
 }
 
 /// The unchanged-pass key: SHA-256 over the pass's frame-content hash and every pipeline setting.
@@ -239,6 +235,7 @@ fn try_run_job(
             // Either unchanged, or published just before a crash and not yet recorded.
             let version = record_publication(&mut catalog, id, pass.version, latest.version)?;
             catalog.finish_job(job.id, &ctx.owner, now_utc())?;
+            reopen_if_changed(&mut catalog, id, &job.inputs_hash)?;
             return Ok(Outcome::Unchanged { version });
         }
     }
@@ -320,6 +317,7 @@ fn try_run_job(
         publish::publish_version(&ctx.output_dir, id.target(), id, &staging, &manifest)?;
     let version = record_publication(&mut catalog, id, pass.version, published.version)?;
     catalog.finish_job(job.id, &ctx.owner, now_utc())?;
+    reopen_if_changed(&mut catalog, id, &job.inputs_hash)?;
     Ok(Outcome::Published(Published {
         version,
         path: published.path,
@@ -349,6 +347,22 @@ fn record_publication(
         catalog.set_pass_status(id, PassStatus::Done, now)?;
     }
     Ok(v)
+}
+
+/// A late frame that arrived while the job ran reopened the pass, but recording the publication
+/// marked it `done`: open it again, so its quiet period queues the next version.
+fn reopen_if_changed(
+    catalog: &mut Catalog,
+    id: &PassId,
+    job_hash: &str,
+) -> Result<(), CatalogError> {
+    match catalog.pass(id)? {
+        Some(p) if p.inputs_hash != job_hash && p.status == PassStatus::Done => {
+            tracing::info!(pass_id = %id, "pass_changed_while_running");
+            catalog.set_pass_status(id, PassStatus::Open, now_utc())
+        }
+        _ => Ok(()),
+    }
 }
 
 /// Renews the lease every [`RENEW_EVERY`] until the job ends, on its own connection, so a long
@@ -428,14 +442,6 @@ fn build_manifest(
         rejected_frames: report.rejected_frames.clone(),
         files: report.files.clone(),
     }
-}
-
-/// Where the work of a pass lives between attempts, for operators reading the code: the
-/// pipeline's checkpoint `<state_dir>/checkpoints/<pass_id>.safetensors`.
-pub fn checkpoint_path(state_dir: &Path, id: &PassId) -> PathBuf {
-    state_dir
-        .join("checkpoints")
-        .join(format!("{}.safetensors", id.as_str()))
 }
 
 #[cfg(test)]

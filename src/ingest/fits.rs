@@ -19,6 +19,16 @@
 //! rejected with their reason. We use `fitsio-sys` directly rather than the `fitsio` wrapper because
 //! the wrapper panics on some legal headers (e.g. unsigned 64-bit images) and on non-UTF-8 paths.
 //!
+//! **Tile-compressed input is checked before cfitsio decodes it** (`check_tiles`): the seeded
+//! mutation harness (tests/bad_input.rs) run under valgrind showed that cfitsio 3.49's tile
+//! decoders trust the file: the H-decompressor writes as many pixels as its stream claims, the
+//! Rice decoder reads past its buffer on a corrupt stream, a GZIP tile of the wrong width is read
+//! as doubles, and a bad tiling keyword (missing, non-numeric or overflowing ZVALn, ZTILEn larger
+//! than the image, table rows not matching the tile count) leaves its table description
+//! half-initialised and later dereferences it. Each of those is refused here with a reason. What
+//! remains is the H-decompressor reading (never writing) past the end of a corrupt stream; there is
+//! no cheap way to bound it short of reimplementing the decoder.
+//!
 //! Not done here: WCS beyond the pixel scale (see `header`), tables, writing anything but 2-D
 //! images.
 
@@ -472,19 +482,20 @@ fn scan_hdu(
             ));
         }
         let znaxis = int("ZNAXIS")?;
-        if !(0..=999).contains(&znaxis) {
+        // cfitsio decompresses at most 6 dimensions.
+        if !(0..=6).contains(&znaxis) {
             return Err(malformed(
                 path,
-                format!("HDU {index}: ZNAXIS = {znaxis} is out of range 0..999"),
+                format!("HDU {index}: ZNAXIS = {znaxis} is out of range 0..6"),
             ));
         }
         let mut znaxes = Vec::new();
         for i in 1..=znaxis {
             let n = int(&format!("ZNAXIS{i}"))?;
-            if n < 0 {
+            if !(0..=i64::from(i32::MAX)).contains(&n) {
                 return Err(malformed(
                     path,
-                    format!("HDU {index}: ZNAXIS{i} = {n} is negative"),
+                    format!("HDU {index}: ZNAXIS{i} = {n} is out of range"),
                 ));
             }
             znaxes.push(n as u64);
@@ -808,7 +819,9 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
             // cfitsio reads the tiling and algorithm parameters as C ints; an overflowing value
             // fails there and leaves the table description half-initialised.
             Some(v)
-                if (key.starts_with("ZVAL") || key.starts_with("ZTILE") || key == "ZDITHER0")
+                if (key.starts_with("ZVAL")
+                    || key.starts_with("ZTILE")
+                    || ["ZDITHER0", "ZBLANK", "BLANK"].contains(&key.as_str()))
                     && v.abs() > i32::MAX as f64 =>
             {
                 return Err(bad(format!("{key} = {value} is out of range")));
@@ -886,7 +899,12 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
                 bytepix,
             }
         }
-        Some("HCOMPRESS_1") => TileAlgorithm::Hcompress,
+        Some("HCOMPRESS_1") => {
+            if hdu.card("ZVAL1").is_none() {
+                return Err(bad("HCOMPRESS_1 without ZVAL1 (scale)".into()));
+            }
+            TileAlgorithm::Hcompress
+        }
         Some("PLIO_1") => TileAlgorithm::Plio,
         Some("GZIP_1") | Some("GZIP_2") => TileAlgorithm::Gzip {
             zbitpix: hdu.compressed.as_ref().map_or(0, |(z, _)| *z),
@@ -1772,19 +1790,17 @@ mod tests {
     }
 
     #[test]
-    fn plio_round_trip_for_small_integers() {
-        // PLIO stores non-negative integers below 2^24 only; with BZERO 32768 the stored values of
-        // small unsigned samples are negative, which cfitsio refuses or mangles: report, don't hide.
+    fn plio_round_trip_high_and_low_samples() {
+        // PLIO codes integers in 0..2^24; cfitsio handles the BZERO 32768 offset of unsigned
+        // shorts, so samples on both sides of 32768 must come back exactly.
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("plio.fits.fz");
-        let px: Vec<u16> = (0..64 * 8).map(|i| (i % 50) as u16 + 40000).collect();
-        match write_u16(&path, 64, 8, &px, &[], Some(FitsCompression::Plio)) {
-            Ok(()) => {
-                let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
-                let back: Vec<u16> = f.pixels.iter().map(|&p| p as u16).collect();
-                assert_eq!(back, px);
-            }
-            Err(e) => assert!(matches!(e, IngestError::Write { .. }), "{e}"),
+        for (name, base) in [("high.fits.fz", 40000u16), ("low.fits.fz", 100)] {
+            let path = dir.path().join(name);
+            let px: Vec<u16> = (0..64 * 8).map(|i| (i % 50) as u16 + base).collect();
+            write_u16(&path, 64, 8, &px, &[], Some(FitsCompression::Plio)).unwrap();
+            let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
+            let back: Vec<u16> = f.pixels.iter().map(|&p| p as u16).collect();
+            assert_eq!(back, px, "{name}");
         }
     }
 
@@ -1799,15 +1815,90 @@ mod tests {
         write_f32(&path, w, h, &px, &cards()).unwrap();
         let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
         assert_eq!(f.meta.sample_type, Some(SampleType::F32));
-        for i in 0..w * h {
-            if i == 7 {
-                assert!(!f.valid[i]);
-            } else {
-                assert!(f.valid[i]);
-                assert_eq!(f.pixels[i].to_bits(), px[i].to_bits(), "pixel {i}");
+        for (i, (&want, (&got, &valid))) in px.iter().zip(f.pixels.iter().zip(&f.valid)).enumerate()
+        {
+            assert_eq!(valid, i != 7, "pixel {i}");
+            if valid {
+                assert_eq!(got.to_bits(), want.to_bits(), "pixel {i}");
             }
         }
         assert_eq!(f.n_masked(), 1);
+    }
+
+    /// A hand-built primary HDU: cards, then big-endian i16 samples, both padded to 2880.
+    fn handmade(cards: &[&str], samples: &[i16]) -> Vec<u8> {
+        let mut text: String = cards.iter().map(|c| format!("{c:<80}")).collect();
+        text.push_str(&format!("{:<80}", "END"));
+        let mut bytes = text.into_bytes();
+        bytes.resize(bytes.len().div_ceil(2880) * 2880, b' ');
+        let start = bytes.len();
+        bytes.extend(samples.iter().flat_map(|v| v.to_be_bytes()));
+        bytes.resize(start + (bytes.len() - start).div_ceil(2880) * 2880, 0);
+        bytes
+    }
+
+    #[test]
+    fn cube_planes_become_frames() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cube.fits");
+        let samples: Vec<i16> = (0..3 * 2 * 4).map(|i| i as i16).collect();
+        let cards = [
+            "SIMPLE  =                    T",
+            "BITPIX  =                   16",
+            "NAXIS   =                    3",
+            "NAXIS1  =                    3",
+            "NAXIS2  =                    2",
+            "NAXIS3  =                    4",
+            "OBJECT  = 'cube'",
+        ];
+        std::fs::write(&path, handmade(&cards, &samples)).unwrap();
+        let frames = read(&path, &ReaderConfig::default()).unwrap();
+        assert_eq!(frames.len(), 4);
+        for (k, f) in frames.iter().enumerate() {
+            assert_eq!((f.width, f.height, f.meta.index_in_file), (3, 2, k as u32));
+            let want: Vec<f32> = (0..6).map(|i| (k * 6 + i) as f32).collect();
+            assert_eq!(f.pixels, want);
+        }
+        check_complete(&path).unwrap();
+    }
+
+    #[test]
+    fn blank_compares_raw_integers_before_scaling() {
+        // Unsigned 16-bit convention: raw -32768 is physical 0, and it is the BLANK value.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("blank16.fits");
+        let cards = [
+            "SIMPLE  =                    T",
+            "BITPIX  =                   16",
+            "NAXIS   =                    2",
+            "NAXIS1  =                    2",
+            "NAXIS2  =                    2",
+            "BZERO   =                32768",
+            "BSCALE  =                    1",
+            "BLANK   =               -32768",
+        ];
+        std::fs::write(&path, handmade(&cards, &[-32768, -32767, 0, 32767])).unwrap();
+        let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
+        assert_eq!(f.valid, vec![false, true, true, true]);
+        assert_eq!(f.pixels[1..], [1.0, 32768.0, 65535.0]);
+        assert_eq!(f.meta.sample_type, Some(SampleType::U16));
+        // With BSCALE 2 the physical value of a BLANK pixel would be -32768: still masked by raw.
+        let path = dir.path().join("blank_scaled.fits");
+        let cards = [
+            "SIMPLE  =                    T",
+            "BITPIX  =                   16",
+            "NAXIS   =                    2",
+            "NAXIS1  =                    2",
+            "NAXIS2  =                    1",
+            "BZERO   =                32768",
+            "BSCALE  =                    2",
+            "BLANK   =                  -99",
+        ];
+        std::fs::write(&path, handmade(&cards, &[-99, -98])).unwrap();
+        let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
+        assert_eq!(f.valid, vec![false, true]);
+        assert_eq!(f.pixels[1], (32768 - 196) as f32);
+        assert_eq!(f.meta.sample_type, Some(SampleType::I16));
     }
 
     #[test]

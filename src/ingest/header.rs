@@ -54,12 +54,10 @@ pub fn fill_meta(meta: &mut FrameMeta, cards: &[(String, String)], cfg: &ReaderC
 
     let lat = h.angle_of(
         &["SITELAT", "LAT-OBS", "OBS-LAT", "LATITUDE"],
-        false,
         &mut warnings,
     );
     let lon = h.angle_of(
         &["SITELONG", "LONG-OBS", "OBS-LONG", "LONGITUD"],
-        false,
         &mut warnings,
     );
     let elev = h.number_of(&["SITEELEV", "OBSGEO-H", "ALT-OBS"], &mut warnings);
@@ -93,9 +91,9 @@ pub fn fill_meta(meta: &mut FrameMeta, cards: &[(String, String)], cfg: &ReaderC
 
     let pointing = Pointing {
         ra_deg: h.right_ascension(&["RA", "OBJCTRA"], &mut warnings),
-        dec_deg: h.angle_of(&["DEC", "OBJCTDEC"], false, &mut warnings),
-        az_deg: h.angle_of(&["AZ", "AZIMUTH"], false, &mut warnings),
-        alt_deg: h.angle_of(&["ALT", "ELEVAT", "ALTITUDE"], false, &mut warnings),
+        dec_deg: h.angle_of(&["DEC", "OBJCTDEC"], &mut warnings),
+        az_deg: h.angle_of(&["AZ", "AZIMUTH"], &mut warnings),
+        alt_deg: h.angle_of(&["ALT", "ELEVAT", "ALTITUDE"], &mut warnings),
     };
     meta.pointing = (pointing != Pointing::default()).then_some(pointing);
 
@@ -329,7 +327,7 @@ impl Cards<'_> {
         )
     }
 
-    fn angle_of(&self, keys: &[&str], _hours: bool, warnings: &mut Vec<String>) -> Option<f64> {
+    fn angle_of(&self, keys: &[&str], warnings: &mut Vec<String>) -> Option<f64> {
         self.first_of(
             keys,
             |t| parse_angle(t).map(|(v, _)| v),

@@ -414,7 +414,7 @@ pub(crate) fn make_frame(
     mut meta: FrameMeta,
 ) -> Result<Frame, IngestError> {
     header::derive_fov(&mut meta, width, height);
-    let n = width.checked_mul(height).unwrap_or(usize::MAX);
+    let n = width.saturating_mul(height);
     if pixels.len() != n || valid.len() != n {
         return Err(IngestError::Decode {
             path: path.to_path_buf(),

@@ -220,7 +220,9 @@ pub fn ticks_to_utc(ticks: i64) -> Option<UtcTime> {
 }
 
 pub fn utc_to_ticks(t: UtcTime) -> i64 {
-    t.unix_us() * 10 + TICKS_AT_UNIX_EPOCH
+    t.unix_us()
+        .saturating_mul(10)
+        .saturating_add(TICKS_AT_UNIX_EPOCH)
 }
 
 /// Scores one byte order on a frame: (samples above 2^depth, mean |horizontal difference|).
@@ -377,6 +379,16 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     header::fill_meta(&mut base, &cards, cfg);
     if header_time.is_some() {
         base.time_source = Some("SER DateTimeUTC".to_string());
+    }
+    // SER has no field for the target or the exposure: a `<stem>.toml` sidecar (the raw format's)
+    // supplies them. Times stay the SER's own (header and per-frame trailer).
+    if let Some(sc) = super::raw::optional_sidecar(path)? {
+        if let Some(target) = sc.target.as_ref().filter(|t| !t.trim().is_empty()) {
+            header::set_target(&mut base, target.trim(), "sidecar target");
+        }
+        if sc.exposure_s.is_some() {
+            base.exposure_s = sc.exposure_s;
+        }
     }
     base.warnings.extend(warnings);
 

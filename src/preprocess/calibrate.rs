@@ -363,8 +363,8 @@ pub fn background_mesh(
 /// Candidates stand `cosmic_sigma` local σ above their 3×3 median (a cheap full-frame pass). A
 /// candidate is confirmed against its 5×5 median m5 (which a cosmic-ray blob with bleeding into its
 /// four neighbours cannot lift): excess e = I − m5 above `cosmic_sigma` σ, and e above `cosmic_objlim`
-/// times the fine structure m3 − m5 — for a seeing-blurred peak m3 stays close to I (its neighbours
-/// are bright too), for a cosmic ray m3 stays near the sky.
+/// times the fine structure max(m3 − med7(m3), m3 − m5) — on a seeing-blurred peak, line or edge of
+/// the satellite m3 stays close to I (its neighbours are bright too), on a cosmic ray near the sky.
 pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64, cfg: &PreprocessConfig) -> usize {
     let (w, h) = (frame.width, frame.height);
     let read_var = (sky_sigma * sky_sigma) as f32;
@@ -379,16 +379,22 @@ pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64,
         let px = &frame.pixels;
         let valid = &frame.valid;
         let confirm = |i: usize, k: f32| {
-            let m5 = median5_at(px, w, h, i);
+            let m5 = median_at::<25>(px, w, h, i);
             let e = px[i] - m5;
-            e > k * noise(i, m5) && e > objlim * (m3[i] - m5).max(0.0)
+            if !(e > k * noise(i, m5)) {
+                return false;
+            }
+            // Fine structure: L.A.Cosmic's m3 − med7(m3) (large on lines and edges of the object),
+            // and m3 − m5 (large on seeing-blurred peaks); a cosmic ray has little of either.
+            let fine = (m3[i] - median_at::<49>(&m3, w, h, i)).max(m3[i] - m5).max(0.0);
+            e > objlim * fine
         };
         let mut hits: Vec<usize> = (0..w * h)
             .into_par_iter()
             .filter(|&i| valid[i] && !is_hit[i] && px[i] - m3[i] > k * noise(i, m3[i]) && confirm(i, k))
             .collect();
-        // Grow: the 8 neighbours of a hit are tested at a third of the threshold (L.A.Cosmic's
-        // sigfrac), which catches the wings and bleeding of a cosmic-ray hit.
+        // Grow: the 8 neighbours of a hit are tested at half the threshold (L.A.Cosmic's sigfrac;
+        // a third, or no fine-structure test, masked too much satellite texture).
         let mut new_hit = vec![false; w * h];
         for &i in &hits {
             new_hit[i] = true;
@@ -402,7 +408,7 @@ pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64,
                     continue;
                 }
                 let j = ny as usize * w + nx as usize;
-                if !new_hit[j] && !is_hit[j] && valid[j] && confirm(j, k / 3.0) {
+                if !new_hit[j] && !is_hit[j] && valid[j] && confirm(j, k / 2.0) {
                     new_hit[j] = true;
                     grown.push(j);
                 }
@@ -423,20 +429,21 @@ pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64,
 
 const NEIGHBOURS_8: [(isize, isize); 8] = [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)];
 
-/// The 5×5 median at one pixel, edges replicated.
-fn median5_at(px: &[f32], w: usize, h: usize, i: usize) -> f32 {
+/// The median of the N = n×n window (n = 5 or 7) around one pixel, edges replicated.
+fn median_at<const N: usize>(px: &[f32], w: usize, h: usize, i: usize) -> f32 {
+    let r = ((N as f64).sqrt() as isize) / 2;
     let (x, y) = ((i % w) as isize, (i / w) as isize);
-    let mut v = [0.0f32; 25];
+    let mut v = [0.0f32; N];
     let mut n = 0;
-    for j in -2..=2isize {
+    for j in -r..=r {
         let yy = (y + j).clamp(0, h as isize - 1) as usize;
-        for k in -2..=2isize {
+        for k in -r..=r {
             let xx = (x + k).clamp(0, w as isize - 1) as usize;
             v[n] = px[yy * w + xx];
             n += 1;
         }
     }
-    *v.select_nth_unstable_by(12, f32::total_cmp).1
+    *v.select_nth_unstable_by(N / 2, f32::total_cmp).1
 }
 
 /// Replace `hits` and mask them: the mean of the valid non-hit 8 neighbours (exact on a linear

@@ -58,9 +58,10 @@ pub struct PreprocessConfig {
     pub sigma_clip: f64,
     /// Iterations of κσ clipping. Default 5.
     pub sigma_clip_iters: usize,
-    /// A cosmic ray / hot pixel exceeds its 3×3 median by this many local σ. Default 5.0.
+    /// A cosmic ray / hot pixel exceeds its 3×3 and 5×5 medians by this many local σ (read + sky +
+    /// Poisson). Default 6.0 (tuned on the reference pass: 5 masks ~2× more satellite texture).
     pub cosmic_sigma: f64,
-    /// ...and its excess is this many times the local fine structure (L.A.Cosmic's objlim). Default 2.0.
+    /// ...and its excess is this many times the local fine structure (L.A.Cosmic's objlim). Default 3.0.
     pub cosmic_objlim: f64,
     /// Detect-and-repair iterations for cosmic rays. Default 3.
     pub cosmic_iters: usize,
@@ -90,8 +91,8 @@ impl Default for PreprocessConfig {
             background_filter: 3,
             sigma_clip: 3.0,
             sigma_clip_iters: 5,
-            cosmic_sigma: 5.0,
-            cosmic_objlim: 2.0,
+            cosmic_sigma: 6.0,
+            cosmic_objlim: 3.0,
             cosmic_iters: 3,
             hot_sigma: 5.0,
             max_saturated_fraction: 0.5,

@@ -43,6 +43,9 @@ pub struct MarchParams {
     pub c2f: Vec<f32>,
     /// Whether camera gradients are wanted (false when the poses are frozen).
     pub camera_grads: bool,
+    /// Silhouette prior: rays whose target is below `bg_threshold` add `bg_alpha_weight · α²`.
+    pub bg_alpha_weight: f32,
+    pub bg_threshold: f32,
 }
 
 /// A camera gradient from one ray, with the appearance gradient of its frame.
@@ -59,11 +62,20 @@ pub struct CamRecord {
 pub struct ChunkOut {
     /// Σ over rays of the squared error.
     pub sq_err: f64,
+    /// Σ over rays of the silhouette prior (the gradient is that of (sq_err + prior) / n_rays).
+    pub prior: f64,
     pub grid: Vec<GridGradRecord>,
     /// Dense MLP gradient (empty for the grid).
     pub mlp_grad: Vec<f32>,
     pub cam: Vec<CamRecord>,
     pub n_samples: u64,
+}
+
+impl ChunkOut {
+    /// The loss the chunk's gradients are the gradient of (times n_rays).
+    pub fn total(&self) -> f64 {
+        self.sq_err + self.prior
+    }
 }
 
 /// Ray parameter interval inside the box [-1, 1]³ (slab test), intersected with the ray's own range.
@@ -156,6 +168,17 @@ fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchPa
     }
 }
 
+/// ∂/∂α of the silhouette prior: sky pixels (target below the threshold) should see no matter.
+/// Without it a semi-transparent fog explains the frames from wrong poses and the poses never move.
+#[inline]
+fn silhouette_grad(comp: &Composite, target: f32, mp: &MarchParams, inv_n_rays: f32) -> f32 {
+    if mp.bg_alpha_weight > 0.0 && target < mp.bg_threshold {
+        2.0 * mp.bg_alpha_weight * comp.alpha * inv_n_rays
+    } else {
+        0.0
+    }
+}
+
 /// Forward and backward of a chunk of training rays through a grid field.
 pub fn grid_train_chunk(
     grid: &DenseGrid,
@@ -182,11 +205,15 @@ pub fn grid_train_chunk(
         out.sq_err += (err as f64) * (err as f64);
         let d_pred = 2.0 * err * inv_n_rays;
         let (d_c, d_lg, d_off) = appearance_backward(comp.intensity, app.log_gain as f32, d_pred);
+        let d_alpha = silhouette_grad(&comp, task.target, mp, inv_n_rays);
+        if d_alpha != 0.0 {
+            out.prior += (mp.bg_alpha_weight * comp.alpha * comp.alpha) as f64;
+        }
         let n = buf.sigma.len();
         buf.d_sigma.resize(n, 0.0);
         buf.d_radiance.resize(n, 0.0);
         composite_backward(
-            &buf.sigma, &buf.radiance, &buf.delta, &buf.z, &comp, &buf.scratch, d_c, 0.0, 0.0,
+            &buf.sigma, &buf.radiance, &buf.delta, &buf.z, &comp, &buf.scratch, d_c, 0.0, d_alpha,
             &mut buf.d_sigma, &mut buf.d_radiance,
         );
         let mut g0 = [0.0f64; 3];
@@ -303,8 +330,12 @@ pub fn mlp_train_chunk(
         out.sq_err += (err as f64) * (err as f64);
         let (d_c, d_lg, d_off) = appearance_backward(comp.intensity, app.log_gain as f32, 2.0 * err * inv_n_rays);
         d_app.push((d_lg as f64, d_off as f64));
+        let d_alpha = silhouette_grad(&comp, task.target, mp, inv_n_rays);
+        if d_alpha != 0.0 {
+            out.prior += (mp.bg_alpha_weight * comp.alpha * comp.alpha) as f64;
+        }
         composite_backward(
-            &sigma[s.clone()], &radiance[s.clone()], &delta, &batch.z[s.clone()], &comp, &scratch, d_c, 0.0, 0.0,
+            &sigma[s.clone()], &radiance[s.clone()], &delta, &batch.z[s.clone()], &comp, &scratch, d_c, 0.0, d_alpha,
             &mut d_sigma[s.clone()], &mut d_radiance[s],
         );
     }

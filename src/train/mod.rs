@@ -72,6 +72,14 @@ pub struct TrainConfig {
     pub pose_init: PoseInit,
     /// Frames are downsampled (area average) so their width is at most this many pixels.
     pub train_resolution: usize,
+    /// Sweep start search (pose_init = "sweep"): total rotations over the pass, in degrees, tried
+    /// about 8 in-plane axes (plus no sweep) in short coarse runs; the lowest training loss starts
+    /// the real run. Gradient descent alone stays in the basin of its start (the field absorbs the
+    /// rest); empty = off (the default: on the reference pass the coarse-stage loss did not pick
+    /// the true sweep and the search cost ~55 s).
+    pub sweep_search_deg: Vec<f64>,
+    /// Steps of each search run.
+    pub sweep_search_steps: u64,
     /// Rays (pixels) per optimisation step.
     pub rays_per_step: usize,
     /// Samples across the box's diagonal at the final grid resolution; sets the sample spacing
@@ -109,13 +117,19 @@ pub struct TrainConfig {
     pub patience: u32,
     /// Relative validation-MSE improvement that counts as progress.
     pub min_improvement: f64,
+    /// Silhouette prior: weight of α² on pixels whose normalised target is below
+    /// `background_threshold` (the sky must be empty; 0 = off).
+    pub background_alpha_weight: f64,
+    pub background_threshold: f64,
     /// Weight of the second-difference smoothness prior on poses over time.
     pub smoothness_weight: f64,
     /// Coarse-to-fine schedule (fractions of `max_steps`): BARF's frequency window for the MLP
     /// opens between these; the grid grows to half resolution at the start and full at the end.
     pub c2f_start: f64,
     pub c2f_end: f64,
-    /// Total-variation weights on the grid's raw density and radiance.
+    /// Total-variation weights on the grid's raw density and radiance (0 = off). Adam normalises
+    /// the summed gradient, so even 1e-5 outweighs the per-ray data term and blurs the field
+    /// (measured: 40 → 21 dB on the tiny scene); keep these ≤ 1e-7 when used.
     pub tv_density: f64,
     pub tv_radiance: f64,
     /// Maximum L2 norm of each parameter group's gradient (field, cameras).
@@ -141,6 +155,8 @@ impl Default for TrainConfig {
             field: FieldKind::Grid,
             pose_init: PoseInit::Sweep,
             train_resolution: 96,
+            sweep_search_deg: Vec::new(),
+            sweep_search_steps: 150,
             rays_per_step: 4096,
             samples_per_ray: 192,
             grid_resolution: 96,
@@ -159,11 +175,13 @@ impl Default for TrainConfig {
             val_every: 100,
             patience: 4,
             min_improvement: 2e-3,
+            background_alpha_weight: 0.1,
+            background_threshold: 0.01,
             smoothness_weight: 1e-2,
             c2f_start: 0.1,
             c2f_end: 0.5,
-            tv_density: 1e-5,
-            tv_radiance: 1e-5,
+            tv_density: 0.0,
+            tv_radiance: 0.0,
             grad_clip: 10.0,
             max_rollbacks: 5,
             seed: 0,

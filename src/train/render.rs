@@ -34,7 +34,7 @@ pub fn render_params(model: &Model, width: usize, height: usize) -> MarchParams 
         Field::Grid(g) => ((base * cfg.grid_resolution as f64 / g.res as f64) as f32, Vec::new()),
         Field::Mlp(m) => (base as f32, c2f_weights(m.spec.pos_freqs, 1.0, 0.0, 0.0)),
     };
-    MarchParams { step, t_min: cfg.early_termination, width, height, c2f, camera_grads: false }
+    MarchParams { step, t_min: cfg.early_termination, width, height, c2f, camera_grads: false, bg_alpha_weight: 0.0, bg_threshold: 0.0 }
 }
 
 /// Render the field through `camera` at `width` × `height` (no per-frame appearance applied).

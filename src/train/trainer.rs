@@ -308,6 +308,46 @@ fn smoothness_prior(cams: &CameraSet, order: &[usize], times: &[f64], weight: f6
     value
 }
 
+/// Try sweep starts in short runs at the coarsest grid and return the one with the lowest mean
+/// training loss over the last quarter of its run.
+fn search_sweep(input: &TrainInput, cfg: &TrainConfig, base: &Model, backend: Backend, pool: &rayon::ThreadPool) -> Result<[f64; 3], TrainError> {
+    let mut candidates = vec![[0.0; 3]];
+    for &deg in &cfg.sweep_search_deg {
+        let r = deg.to_radians();
+        for k in 0..8 {
+            let phi = k as f64 * std::f64::consts::FRAC_PI_4;
+            candidates.push([r * phi.cos(), r * phi.sin(), 0.0]);
+        }
+    }
+    let trial_cfg = TrainConfig {
+        max_steps: cfg.sweep_search_steps.max(8),
+        // Stay at the coarse stage (the whole trial is "before c2f_start") and keep it cheap.
+        c2f_start: 1.0,
+        c2f_end: 1.0,
+        occupancy: false,
+        val_every: 0,
+        checkpoint_every: 0,
+        sweep_search_deg: Vec::new(),
+        time_budget_s: f64::INFINITY,
+        inject_nan_at_step: None,
+        ..cfg.clone()
+    };
+    let mut best = ([0.0; 3], f64::INFINITY);
+    for a in candidates {
+        let mut m = base.clone();
+        m.cameras.sweep = a;
+        m.config = trial_cfg.clone();
+        let out = run_in_pool(input, &trial_cfg, Some(m), &mut |_| Control::Continue, backend, pool)?;
+        let tail = &out.curve[out.curve.len() * 3 / 4..];
+        let loss = tail.iter().map(|c| c.loss).sum::<f64>() / tail.len().max(1) as f64;
+        tracing::debug!(?a, loss, "sweep start trial");
+        if loss < best.1 {
+            best = (out.model.cameras.sweep, loss);
+        }
+    }
+    Ok(best.0)
+}
+
 /// Everything fixed for the run, derived from the input.
 struct Setup {
     prep: PreparedFrames,
@@ -380,7 +420,16 @@ fn march_params(cfg: &TrainConfig, model: &Model, p: f64, camera_grads: bool) ->
         Field::Grid(g) => (sample_step(cfg, Some(g.res)), Vec::new()),
         Field::Mlp(m) => (sample_step(cfg, None), c2f_weights(m.spec.pos_freqs, p, cfg.c2f_start, cfg.c2f_end)),
     };
-    MarchParams { step, t_min: cfg.early_termination, width: model.width, height: model.height, c2f, camera_grads }
+    MarchParams {
+        step,
+        t_min: cfg.early_termination,
+        width: model.width,
+        height: model.height,
+        c2f,
+        camera_grads,
+        bg_alpha_weight: cfg.background_alpha_weight as f32,
+        bg_threshold: cfg.background_threshold as f32,
+    }
 }
 
 /// Mean squared error of the model on a pixel list (appearance applied), rendered without jitter.
@@ -482,7 +531,13 @@ fn run_in_pool(
             }
             m
         }
-        None => new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout),
+        None => {
+            let mut m = new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout);
+            if cfg.pose_init == PoseInit::Sweep && !cfg.sweep_search_deg.is_empty() {
+                m.cameras.sweep = search_sweep(input, cfg, &m, backend, pool)?;
+            }
+            m
+        }
     };
     // The runtime settings (budgets, threads, hooks) come from the caller; the model keeps its own
     // record of what it was trained with.
