@@ -9,6 +9,7 @@
 //! issue asks for): SATD_BENCH_FIELD=grid|mlp, SATD_BENCH_CAMERA=orthographic|pinhole|auto,
 //! SATD_BENCH_OCCUPANCY=0|1, SATD_BENCH_STEPS=N, SATD_BENCH_BUDGET_S=S, SATD_BENCH_THREADS=N,
 //! SATD_BENCH_SNAPSHOTS=N (held-out PSNR evaluated at N points of the run), SATD_BENCH_CSV=path,
+//! SATD_BENCH_NO_EVAL=1 (training curve only),
 //! SATD_BENCH_CONFIG='{"json": "overrides"}'.
 //!
 //! The crop uses the truth centre instead of `crate::preprocess` so this measures the trainer alone.
@@ -19,7 +20,9 @@ use std::time::Instant;
 use satd::frame::{Frame, FrameMeta};
 use satd::sim::{simulate, Preset, SimSpec};
 use satd::train::camera::Camera;
-use satd::train::eval::{align_rotations, depth_error, fit_heldout, image_metrics, init_heldout_camera, EvalConfig};
+use satd::train::eval::{
+    align_rotations, depth_error, fit_heldout, image_metrics, init_heldout_camera, EvalConfig,
+};
 use satd::train::render::render_view;
 use satd::train::{resample_frame, train, Control, Model, TrainConfig, TrainInput};
 
@@ -53,7 +56,13 @@ fn crop(src: &[f32], w: usize, h: usize, cx: f64, cy: f64) -> Frame {
             }
         }
     }
-    Frame { width: WINDOW, height: WINDOW, pixels, valid, meta: FrameMeta::default() }
+    Frame {
+        width: WINDOW,
+        height: WINDOW,
+        pixels,
+        valid,
+        meta: FrameMeta::default(),
+    }
 }
 
 fn median3(img: &[f32], w: usize, h: usize) -> Vec<f32> {
@@ -98,7 +107,13 @@ fn main() {
         let mut c = crop(&sub, w, h, cx, cy);
         c.pixels = median3(&c.pixels, WINDOW, WINDOW);
         let (p, v) = resample_frame(&c, TRAIN_RES, TRAIN_RES);
-        frames.push(Frame { width: TRAIN_RES, height: TRAIN_RES, pixels: p, valid: v, meta: FrameMeta::default() });
+        frames.push(Frame {
+            width: TRAIN_RES,
+            height: TRAIN_RES,
+            pixels: p,
+            valid: v,
+            meta: FrameMeta::default(),
+        });
         let clean = crop(&tf.clean, w, h, cx, cy);
         let (clean, _) = resample_frame(&clean, TRAIN_RES, TRAIN_RES);
         let mask_src: Vec<f32> = tf.mask.iter().map(|&m| m as f32).collect();
@@ -111,7 +126,11 @@ fn main() {
         truths.push(Truth {
             clean,
             depth_px: depth_m.iter().map(|d| (*d as f64 * ppm) as f32).collect(),
-            mask: mask.iter().zip(&dvalid).map(|(&m, &v)| m > 0.5 && v).collect(),
+            mask: mask
+                .iter()
+                .zip(&dvalid)
+                .map(|(&m, &v)| m > 0.5 && v)
+                .collect(),
             rotation: tf.rotation_body_to_camera,
         });
         times.push(tf.time.seconds_since(t0));
@@ -129,10 +148,18 @@ fn main() {
         heldout
     );
 
-    let mut cfg = TrainConfig { train_resolution: TRAIN_RES, threads: env("SATD_BENCH_THREADS").unwrap_or(2), ..TrainConfig::default() };
+    let mut cfg = TrainConfig {
+        train_resolution: TRAIN_RES,
+        threads: env("SATD_BENCH_THREADS").unwrap_or(2),
+        ..TrainConfig::default()
+    };
     if let Ok(f) = std::env::var("SATD_BENCH_FIELD") {
         if f == "mlp" {
-            cfg = TrainConfig { train_resolution: TRAIN_RES, threads: cfg.threads, ..TrainConfig::paper() };
+            cfg = TrainConfig {
+                train_resolution: TRAIN_RES,
+                threads: cfg.threads,
+                ..TrainConfig::paper()
+            };
         }
     }
     if let Ok(c) = std::env::var("SATD_BENCH_CAMERA") {
@@ -157,16 +184,30 @@ fn main() {
     }
     let n_snap = env::<u64>("SATD_BENCH_SNAPSHOTS").unwrap_or(6);
     cfg.checkpoint_every = (cfg.max_steps / n_snap.max(1)).max(1);
-    eprintln!("config: {}", serde_json::to_string(&cfg).unwrap_or_default());
+    eprintln!(
+        "config: {}",
+        serde_json::to_string(&cfg).unwrap_or_default()
+    );
 
-    let input = TrainInput { frames: frames.clone(), heldout: heldout.clone(), times, fov_deg: Some(0.01) };
+    let input = TrainInput {
+        frames: frames.clone(),
+        heldout: heldout.clone(),
+        times,
+        fov_deg: Some(0.01),
+    };
     let mut snapshots: Vec<(f64, Model)> = Vec::new();
     let out = train(&input, &cfg, None, &mut |p| {
         if let Some(m) = p.checkpoint {
             snapshots.push((p.wall_s, m.clone()));
         }
         if p.step % 250 == 0 {
-            eprintln!("  step {} {:.1} s loss {:.2e} val {:?}", p.step, p.wall_s, p.loss, p.val_psnr.map(|v| (v * 10.0).round() / 10.0));
+            eprintln!(
+                "  step {} {:.1} s loss {:.2e} val {:?}",
+                p.step,
+                p.wall_s,
+                p.loss,
+                p.val_psnr.map(|v| (v * 10.0).round() / 10.0)
+            );
         }
         Control::Continue
     })
@@ -176,6 +217,13 @@ fn main() {
         out.model.optim.step, out.wall_s, out.stop_reason, out.mean_samples_per_ray, out.rollbacks
     );
     snapshots.push((out.wall_s, out.model.clone()));
+    if std::env::var("SATD_BENCH_NO_EVAL").is_ok() {
+        // The MLP's held-out fit costs minutes per frame on 2 cores: report the curve only.
+        for c in out.curve.iter().filter(|c| c.val_psnr.is_some()) {
+            println!("step {:5} {:7.1} s  val PSNR {:.2} dB (training-pixel validation split)", c.step, c.wall_s, c.val_psnr.unwrap_or(0.0));
+        }
+        return;
+    }
 
     let eval_cfg = EvalConfig::default();
     let evaluate = |model: &Model| {
@@ -184,14 +232,26 @@ fn main() {
         for &i in &heldout {
             let fit = fit_heldout(model, &frames[i], init_heldout_camera(model, i), &eval_cfg);
             let clean: Vec<f32> = truths[i].clean.iter().map(|c| c / scale).collect();
-            let vs_clean = image_metrics(&fit.render, &clean, Some(&truths[i].mask), TRAIN_RES, TRAIN_RES);
+            let vs_clean = image_metrics(
+                &fit.render,
+                &clean,
+                Some(&truths[i].mask),
+                TRAIN_RES,
+                TRAIN_RES,
+            );
             rows.push((i, fit, vs_clean));
         }
         rows
     };
     let mut csv = String::from("kind,step_or_frame,wall_s,loss,val_psnr,heldout_psnr_clean\n");
     for c in &out.curve {
-        csv += &format!("curve,{},{:.3},{:.6e},{},\n", c.step, c.wall_s, c.loss, c.val_psnr.map(|v| format!("{v:.3}")).unwrap_or_default());
+        csv += &format!(
+            "curve,{},{:.3},{:.6e},{},\n",
+            c.step,
+            c.wall_s,
+            c.loss,
+            c.val_psnr.map(|v| format!("{v:.3}")).unwrap_or_default()
+        );
     }
     eprintln!("held-out PSNR vs clean truth against training time:");
     let mut time_to_30 = None;
@@ -217,8 +277,18 @@ fn main() {
             Camera::Orthographic(o) => o.log_scale.exp(),
             Camera::Pinhole(_) => 1.0,
         };
-        let ours_px: Vec<f32> = view.depth.iter().map(|d| (*d as f64 * s * TRAIN_RES as f64 / 2.0) as f32).collect();
-        let de = depth_error(&ours_px, &view.alpha, &truths[*i].depth_px, &truths[*i].mask, object_size_px);
+        let ours_px: Vec<f32> = view
+            .depth
+            .iter()
+            .map(|d| (*d as f64 * s * TRAIN_RES as f64 / 2.0) as f32)
+            .collect();
+        let de = depth_error(
+            &ours_px,
+            &view.alpha,
+            &truths[*i].depth_px,
+            &truths[*i].mask,
+            object_size_px,
+        );
         if let Some(d) = de {
             depth_errs.push(d);
         }
@@ -231,7 +301,8 @@ fn main() {
             m.ssim_mask.unwrap_or(f64::NAN),
             fit.metrics.psnr,
             fit.metrics.ssim,
-            de.map(|d| format!("{:.2}%", 100.0 * d)).unwrap_or_else(|| "-".into())
+            de.map(|d| format!("{:.2}%", 100.0 * d))
+                .unwrap_or_else(|| "-".into())
         );
         learned.push(cam.rotation_body_to_camera());
         truth_r.push(truths[*i].rotation);
@@ -244,10 +315,20 @@ fn main() {
     {
         use satd::train::camera::{mat_mul, rotation_angle_deg, transpose};
         let n = frames.len() - 1;
-        let rel = |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| rotation_angle_deg(&mat_mul(&transpose(a), b));
-        let (l0, l1) = (model.camera(0).rotation_body_to_camera(), model.camera(n).rotation_body_to_camera());
-        let axis = |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| satd::train::camera::so3_log(&mat_mul(b, &transpose(a)));
-        println!("camera-frame axis-angle first→last: learned {:?}, truth {:?}", axis(&l0, &l1), axis(&truths[0].rotation, &truths[n].rotation));
+        let rel =
+            |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| rotation_angle_deg(&mat_mul(&transpose(a), b));
+        let (l0, l1) = (
+            model.camera(0).rotation_body_to_camera(),
+            model.camera(n).rotation_body_to_camera(),
+        );
+        let axis = |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| {
+            satd::train::camera::so3_log(&mat_mul(b, &transpose(a)))
+        };
+        println!(
+            "camera-frame axis-angle first→last: learned {:?}, truth {:?}",
+            axis(&l0, &l1),
+            axis(&truths[0].rotation, &truths[n].rotation)
+        );
         println!(
             "first→last frame rotation: learned {:.2}°, truth {:.2}°; sweep vector {:?}",
             rel(&l0, &l1),
@@ -260,8 +341,14 @@ fn main() {
         "mean held-out vs clean: PSNR {:.2} dB, SSIM {:.4}, in mask PSNR {:.2} dB SSIM {:.4}",
         rows.iter().map(|r| r.2.psnr).sum::<f64>() / n,
         rows.iter().map(|r| r.2.ssim).sum::<f64>() / n,
-        rows.iter().map(|r| r.2.psnr_mask.unwrap_or(0.0)).sum::<f64>() / n,
-        rows.iter().map(|r| r.2.ssim_mask.unwrap_or(0.0)).sum::<f64>() / n,
+        rows.iter()
+            .map(|r| r.2.psnr_mask.unwrap_or(0.0))
+            .sum::<f64>()
+            / n,
+        rows.iter()
+            .map(|r| r.2.ssim_mask.unwrap_or(0.0))
+            .sum::<f64>()
+            / n,
     );
     println!(
         "rotation error after alignment (all {} frames): mean {:.2}°, max {:.2}° (depth-reversed: {})",

@@ -2,7 +2,7 @@
 //!
 //! Modules in pipeline order. The pure core (`group`, `preprocess`, `train`, `render`, `metrics`)
 //! never touches the filesystem, clocks or threads beyond rayon; IO lives in `ingest`, `catalog`,
-//! `publish` and `daemon`.
+//! `outputs`, `publish` and `daemon`, with `commands` as the glue of the command line.
 
 /// Calendar and time-scale arithmetic for header timestamps.
 pub mod time;
@@ -34,7 +34,12 @@ pub mod bench;
 pub mod truth;
 /// Subcommand glue between the command line and the stages.
 pub mod commands;
-/// Image quality metrics: PSNR and SSIM.
+/// Image quality metrics: PSNR and SSIM (checked against scikit-image).
 pub mod metrics;
+/// Atomic publication of version folders into the output tree.
 pub mod publish;
+/// The daemon: watching drop folders, settling files, scheduling jobs, systemd, logging.
 pub mod daemon;
+
+/// Rendering lives beside the trainer it shares kernels with; this is its public path.
+pub use train::render;

@@ -157,7 +157,10 @@ fn main() -> ExitCode {
         Command::Ingest { paths } => commands::ingest::run(&globals, &paths),
         Command::Status { json } => commands::status::run(&globals, json),
         Command::Demo { out } => commands::demo::run(&globals, out.as_deref()),
-        Command::Preprocess { .. } => Err(Failure::not_yet("satd preprocess", "wiring (in progress)")), // PENDING-WIRE
+        Command::Preprocess { chain, files, out, size } => {
+            let args = commands::preprocess::PreprocessArgs { chain, files, out, size };
+            commands::load_config_or_defaults(&globals).and_then(|c| commands::preprocess::run_with(args, c.preprocess).map_err(Failure::from))
+        }
         Command::Run => commands::run::run(&globals),
         Command::Reprocess { pass_id, force } => commands::reprocess::run(&globals, &pass_id, force),
         Command::Train { frames, out } => commands::train::run(&globals, &frames, &out),

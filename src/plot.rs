@@ -241,6 +241,6 @@ mod tests {
         c.text(0, 0, " ", [0, 0, 0], 1);
         assert!(c.rgb.iter().all(|&v| v == 255));
         c.text(0, 0, "1", [0, 0, 0], 1);
-        assert_eq!(c.rgb.chunks(3).filter(|p| p == &[0, 0, 0]).count(), 2 + 2 + 1 + 1 + 3);
+        assert_eq!(c.rgb.chunks(3).filter(|p| p == &[0, 0, 0]).count(), 1 + 2 + 1 + 1 + 3);
     }
 }

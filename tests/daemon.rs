@@ -792,7 +792,7 @@ fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
 
 #[test]
 fn kill9_mid_training_resumes_from_the_checkpoint_and_publishes_once() {
-    let mut site = fast_site(&["train.max_steps=600", "train.time_budget_s=60"]);
+    let mut site = fast_site(&["train.max_steps=3000", "train.time_budget_s=60"]);
     let a = site.simulate("SAT-A", 1);
     let mut daemon = site.start();
     for f in &a {
@@ -839,7 +839,7 @@ fn kill9_mid_training_resumes_from_the_checkpoint_and_publishes_once() {
 
 #[test]
 fn sigterm_during_training_checkpoints_exits_and_resumes() {
-    let mut site = fast_site(&["train.max_steps=600", "train.time_budget_s=60"]);
+    let mut site = fast_site(&["train.max_steps=3000", "train.time_budget_s=60"]);
     let a = site.simulate("SAT-A", 1);
     let mut daemon = site.start();
     for f in &a {

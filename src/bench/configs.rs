@@ -18,7 +18,12 @@ pub enum BenchConfigError {
     #[error("{origin}: {reason}")]
     Parse { origin: String, reason: String },
     #[error("{origin}: configuration {name:?}: [{section}] {reason}")]
-    Patch { origin: String, name: String, section: &'static str, reason: String },
+    Patch {
+        origin: String,
+        name: String,
+        section: &'static str,
+        reason: String,
+    },
 }
 
 /// Compute backend a configuration asks for.
@@ -79,6 +84,10 @@ pub struct BenchEntry {
     /// off, so the pair shows the time the skip saves and the error it costs.
     #[serde(default)]
     pub skip_of: Option<String>,
+    /// Evaluations along training for this entry (default `[bench].samples`); 0 = only at the end,
+    /// for slow configurations whose pose fits would dominate the run.
+    #[serde(default)]
+    pub samples: Option<u64>,
     #[serde(default)]
     pub skip: Option<String>,
 }
@@ -96,18 +105,30 @@ pub struct BenchFile {
 impl BenchFile {
     /// Parses a list; `origin` names it in errors (a path or "built-in quick list").
     pub fn parse(text: &str, origin: &str) -> Result<BenchFile, BenchConfigError> {
-        let file: BenchFile = toml::from_str(text).map_err(|e| BenchConfigError::Parse { origin: origin.to_string(), reason: e.to_string() })?;
+        let file: BenchFile = toml::from_str(text).map_err(|e| BenchConfigError::Parse {
+            origin: origin.to_string(),
+            reason: e.to_string(),
+        })?;
         if file.configs.is_empty() {
-            return Err(BenchConfigError::Parse { origin: origin.to_string(), reason: "no [[config]] entries".into() });
+            return Err(BenchConfigError::Parse {
+                origin: origin.to_string(),
+                reason: "no [[config]] entries".into(),
+            });
         }
         let mut seen = std::collections::HashSet::new();
         for c in &file.configs {
             if !seen.insert(c.name.as_str()) {
-                return Err(BenchConfigError::Parse { origin: origin.to_string(), reason: format!("configuration {:?} appears twice", c.name) });
+                return Err(BenchConfigError::Parse {
+                    origin: origin.to_string(),
+                    reason: format!("configuration {:?} appears twice", c.name),
+                });
             }
             if let Some(base) = &c.skip_of {
                 if !file.configs.iter().any(|o| &o.name == base) {
-                    return Err(BenchConfigError::Parse { origin: origin.to_string(), reason: format!("{:?}: skip_of names no configuration {base:?}", c.name) });
+                    return Err(BenchConfigError::Parse {
+                        origin: origin.to_string(),
+                        reason: format!("{:?}: skip_of names no configuration {base:?}", c.name),
+                    });
                 }
             }
         }
@@ -119,24 +140,54 @@ impl BenchFile {
     }
 
     /// `base` with the shared patches and then the entry's own applied.
-    pub fn pipeline_for(&self, entry: &BenchEntry, base: &PipelineConfig, origin: &str) -> Result<PipelineConfig, BenchConfigError> {
+    pub fn pipeline_for(
+        &self,
+        entry: &BenchEntry,
+        base: &PipelineConfig,
+        origin: &str,
+    ) -> Result<PipelineConfig, BenchConfigError> {
         let err = |section: &'static str| {
             let name = entry.name.clone();
-            move |reason: String| BenchConfigError::Patch { origin: origin.to_string(), name: name.clone(), section, reason }
+            move |reason: String| BenchConfigError::Patch {
+                origin: origin.to_string(),
+                name: name.clone(),
+                section,
+                reason,
+            }
         };
         let mut cfg = base.clone();
-        cfg.train = patched(&patched(&cfg.train, &self.bench.train).map_err(err("train"))?, &entry.train).map_err(err("train"))?;
-        cfg.preprocess = patched(&patched(&cfg.preprocess, &self.bench.preprocess).map_err(err("preprocess"))?, &entry.preprocess).map_err(err("preprocess"))?;
-        cfg.eval = patched(&patched(&cfg.eval, &self.bench.eval).map_err(err("eval"))?, &entry.eval).map_err(err("eval"))?;
-        cfg.train.validate().map_err(|e| err("train")(e.to_string()))?;
+        cfg.train = patched(
+            &patched(&cfg.train, &self.bench.train).map_err(err("train"))?,
+            &entry.train,
+        )
+        .map_err(err("train"))?;
+        cfg.preprocess = patched(
+            &patched(&cfg.preprocess, &self.bench.preprocess).map_err(err("preprocess"))?,
+            &entry.preprocess,
+        )
+        .map_err(err("preprocess"))?;
+        cfg.eval = patched(
+            &patched(&cfg.eval, &self.bench.eval).map_err(err("eval"))?,
+            &entry.eval,
+        )
+        .map_err(err("eval"))?;
+        cfg.train
+            .validate()
+            .map_err(|e| err("train")(e.to_string()))?;
         Ok(cfg)
     }
 }
 
 /// `value` with the keys of `patch` overwritten, through the type's own deserialiser.
-pub fn patched<T: Serialize + DeserializeOwned>(value: &T, patch: &toml::Table) -> Result<T, String> {
+pub fn patched<T: Serialize + DeserializeOwned>(
+    value: &T,
+    patch: &toml::Table,
+) -> Result<T, String> {
     if patch.is_empty() {
-        return toml::Value::try_from(value).map_err(|e| e.to_string())?.try_into().map_err(|e: toml::de::Error| e.to_string());
+        return toml::Value::try_from(value)
+            .map_err(|e| e.to_string())?
+            .try_into()
+            .map_err(|e: toml::de::Error| e.to_string());
     }
     let mut table = match toml::Value::try_from(value).map_err(|e| e.to_string())? {
         toml::Value::Table(t) => t,
@@ -145,7 +196,9 @@ pub fn patched<T: Serialize + DeserializeOwned>(value: &T, patch: &toml::Table) 
     for (k, v) in patch {
         table.insert(k.clone(), v.clone());
     }
-    toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| e.message().to_string())
+    toml::Value::Table(table)
+        .try_into()
+        .map_err(|e: toml::de::Error| e.message().to_string())
 }
 
 #[cfg(test)]
@@ -161,14 +214,29 @@ mod tests {
         let p: TrainConfig = patched(&TrainConfig::default(), &patch).unwrap();
         assert_eq!(p.field, FieldKind::Mlp);
         assert_eq!(p.max_steps, 7);
-        assert_eq!(TrainConfig { field: FieldKind::Mlp, max_steps: 7, ..TrainConfig::default() }, p);
+        assert_eq!(
+            TrainConfig {
+                field: FieldKind::Mlp,
+                max_steps: 7,
+                ..TrainConfig::default()
+            },
+            p
+        );
         patch.insert("max_stpes".into(), toml::Value::Integer(7));
-        assert!(patched(&TrainConfig::default(), &patch).unwrap_err().contains("max_stpes"));
+        assert!(patched(&TrainConfig::default(), &patch)
+            .unwrap_err()
+            .contains("max_stpes"));
     }
 
     #[test]
     fn the_shipped_lists_parse() {
-        for (text, origin) in [(include_str!("../../config/bench.toml"), "bench.toml"), (include_str!("../../config/bench-quick.toml"), "bench-quick.toml")] {
+        for (text, origin) in [
+            (include_str!("../../config/bench.toml"), "bench.toml"),
+            (
+                include_str!("../../config/bench-quick.toml"),
+                "bench-quick.toml",
+            ),
+        ] {
             let f = BenchFile::parse(text, origin).unwrap();
             assert!(f.configs.len() >= 2, "{origin}");
         }

@@ -38,23 +38,35 @@ pub struct BenchArgs {
 }
 
 /// `--set section.key=value` for the stage sections, as patches applied after the list's.
-pub(crate) fn stage_overrides(globals: &Globals) -> Result<Vec<(String, String, toml::Value)>, Failure> {
+pub(crate) fn stage_overrides(
+    globals: &Globals,
+) -> Result<Vec<(String, String, toml::Value)>, Failure> {
     let mut out = Vec::new();
     for text in &globals.overrides {
-        let (key, value) = text.split_once('=').ok_or_else(|| Failure::usage(anyhow!("--set {text}: expected section.key=value")))?;
-        let Some((section, field)) = key.trim().split_once('.') else { continue };
+        let (key, value) = text
+            .split_once('=')
+            .ok_or_else(|| Failure::usage(anyhow!("--set {text}: expected section.key=value")))?;
+        let Some((section, field)) = key.trim().split_once('.') else {
+            continue;
+        };
         if !matches!(section, "train" | "preprocess" | "eval") {
             continue;
         }
         let v = value.trim();
-        let value = toml::from_str::<toml::Table>(&format!("v = {v}")).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(v.to_string()));
+        let value = toml::from_str::<toml::Table>(&format!("v = {v}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(v.to_string()));
         out.push((section.to_string(), field.trim().to_string(), value));
     }
     Ok(out)
 }
 
 /// Applies `stage_overrides` to a configuration.
-pub(crate) fn apply_overrides(cfg: &mut PipelineConfig, overrides: &[(String, String, toml::Value)]) -> Result<(), Failure> {
+pub(crate) fn apply_overrides(
+    cfg: &mut PipelineConfig,
+    overrides: &[(String, String, toml::Value)],
+) -> Result<(), Failure> {
     use crate::bench::configs::patched;
     for (section, key, value) in overrides {
         let mut t = toml::Table::new();
@@ -70,30 +82,66 @@ pub(crate) fn apply_overrides(cfg: &mut PipelineConfig, overrides: &[(String, St
 }
 
 /// Reads a folder of frames (and its `truth/` when it came from `satd simulate`).
-pub(crate) fn folder_pass(dir: &Path, reader: &crate::ingest::ReaderConfig) -> Result<PassData, Failure> {
+pub(crate) fn folder_pass(
+    dir: &Path,
+    reader: &crate::ingest::ReaderConfig,
+) -> Result<PassData, Failure> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))
         .map_err(Failure::bad_input)?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')))
+        .filter(|p| {
+            p.is_file()
+                && !p
+                    .file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+        })
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Failure::bad_input(anyhow!("{}: no frame files", dir.display())));
+        return Err(Failure::bad_input(anyhow!(
+            "{}: no frame files",
+            dir.display()
+        )));
     }
     let (frames, names) = super::train::read_pass_files(&files, reader)?;
     let truth_dir = dir.join("truth");
-    let truth = if truth_dir.join("truth.json").is_file() { Some(load_truth(&truth_dir).map_err(Failure::bad_input)?) } else { None };
-    let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "frames".into());
-    Ok(PassData { label, frames, names, truth })
+    let truth = if truth_dir.join("truth.json").is_file() {
+        Some(load_truth(&truth_dir).map_err(Failure::bad_input)?)
+    } else {
+        None
+    };
+    let label = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "frames".into());
+    Ok(PassData {
+        label,
+        frames,
+        names,
+        truth,
+    })
 }
 
 pub fn run(globals: &Globals, quick: bool, out: Option<PathBuf>) -> Result<(), Failure> {
-    run_with(globals, &BenchArgs { quick, out, ..BenchArgs::default() })
+    run_with(
+        globals,
+        &BenchArgs {
+            quick,
+            out,
+            ..BenchArgs::default()
+        },
+    )
 }
 
 pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
-    let out = args.out.clone().unwrap_or_else(|| PathBuf::from(if args.stress { "bench-stress" } else { "bench-results" }));
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from(if args.stress {
+            "bench-stress"
+        } else {
+            "bench-results"
+        })
+    });
     if args.stress {
         return run_stress(&out);
     }
@@ -102,9 +150,20 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
     base.checkpoint_dir = None;
     let overrides = stage_overrides(globals)?;
     let (text, origin) = match &args.configs {
-        Some(p) => (std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display())).map_err(Failure::usage)?, p.display().to_string()),
-        None if args.quick => (QUICK_LIST.to_string(), "built-in config/bench-quick.toml".to_string()),
-        None => (FULL_LIST.to_string(), "built-in config/bench.toml".to_string()),
+        Some(p) => (
+            std::fs::read_to_string(p)
+                .with_context(|| format!("reading {}", p.display()))
+                .map_err(Failure::usage)?,
+            p.display().to_string(),
+        ),
+        None if args.quick => (
+            QUICK_LIST.to_string(),
+            "built-in config/bench-quick.toml".to_string(),
+        ),
+        None => (
+            FULL_LIST.to_string(),
+            "built-in config/bench.toml".to_string(),
+        ),
     };
     let list = BenchFile::parse(&text, &origin).map_err(Failure::usage)?;
 
@@ -122,15 +181,27 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
     let mut hash_s = Vec::new();
     for pass in &passes {
         for entry in &list.configs {
-            let mut cfg = list.pipeline_for(entry, &base, &origin).map_err(Failure::usage)?;
+            let mut cfg = list
+                .pipeline_for(entry, &base, &origin)
+                .map_err(Failure::usage)?;
             apply_overrides(&mut cfg, &overrides)?;
-            let row = |status: String, result| BenchRow { pass: pass.label.clone(), config: entry.name.clone(), status, result };
+            let row = |status: String, result| BenchRow {
+                pass: pass.label.clone(),
+                config: entry.name.clone(),
+                status,
+                result,
+            };
             if entry.backend == BackendChoice::Gpu {
-                eprintln!("[{:6.1} s] {} / {}: gpu backend not built, skipped", started.elapsed().as_secs_f64(), pass.label, entry.name);
+                eprintln!(
+                    "[{:6.1} s] {} / {}: gpu backend not built, skipped",
+                    started.elapsed().as_secs_f64(),
+                    pass.label,
+                    entry.name
+                );
                 rows.push(row("not built (gpu backend)".into(), None));
                 continue;
             }
-            match bench::run_case(&cfg, pass, list.bench.samples) {
+            match bench::run_case(&cfg, pass, entry.samples.unwrap_or(list.bench.samples)) {
                 Ok(res) => {
                     let l = res.last().cloned().unwrap_or_default();
                     eprintln!(
@@ -140,48 +211,81 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
                         entry.name,
                         res.steps,
                         res.train_wall_s,
-                        l.psnr_vs_truth.or(l.psnr_vs_frame).map_or("–".into(), |p| format!("{p:.2}"))
+                        l.psnr_vs_truth
+                            .or(l.psnr_vs_frame)
+                            .map_or("–".into(), |p| format!("{p:.2}"))
                     );
                     if entry.name == list.configs[0].name {
-                        hash_s.push((pass.label.clone(), bench::input_hash_seconds(&pass.frames, &cfg), res.preprocess_s + res.train_wall_s));
+                        hash_s.push((
+                            pass.label.clone(),
+                            bench::input_hash_seconds(&pass.frames, &cfg),
+                            res.preprocess_s + res.train_wall_s,
+                        ));
                     }
                     rows.push(row("ok".into(), Some(res)));
                 }
                 Err(e) => {
-                    eprintln!("[{:6.1} s] {} / {}: failed: {e}", started.elapsed().as_secs_f64(), pass.label, entry.name);
+                    eprintln!(
+                        "[{:6.1} s] {} / {}: failed: {e}",
+                        started.elapsed().as_secs_f64(),
+                        pass.label,
+                        entry.name
+                    );
                     rows.push(row(format!("failed: {e}"), None));
                 }
             }
+            write_results(&out, &origin, &list, &passes, &rows, &hash_s)?;
         }
     }
 
+    let md = write_results(&out, &origin, &list, &passes, &rows, &hash_s)?;
+    println!("{md}");
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// Writes every file of the bench from the rows so far (called after each row, so an interrupted
+/// bench still leaves its finished rows); returns the markdown.
+fn write_results(
+    out: &Path,
+    origin: &str,
+    list: &BenchFile,
+    passes: &[PassData],
+    rows: &[BenchRow],
+    hash_s: &[(String, f64, f64)],
+) -> Result<String, Failure> {
     let skips: Vec<SkipRow> = passes
         .iter()
         .flat_map(|p| {
             list.configs.iter().filter_map(move |c| {
-                Some(SkipRow { skip: c.skip.clone().unwrap_or_else(|| c.name.clone()), with: c.skip_of.clone()?, without: c.name.clone(), pass: p.label.clone() })
+                Some(SkipRow {
+                    skip: c.skip.clone().unwrap_or_else(|| c.name.clone()),
+                    with: c.skip_of.clone()?,
+                    without: c.name.clone(),
+                    pass: p.label.clone(),
+                })
             })
         })
         .collect();
-    let results = report::results_markdown(&rows);
-    let skips_md = report::skips_markdown(&skips, &rows, &hash_s);
+    let results = report::results_markdown(rows);
+    let skips_md = report::skips_markdown(&skips, rows, hash_s);
     let md = format!(
         "# satd bench ({origin})\n\nTimes are training wall time with held-out evaluations excluded; PSNR/SSIM are held-out \
          frames after the test-time pose fit, against the clean truth (\"truth\") and the noisy frame (\"frame\").\n\n\
          ## Results\n\n{results}\n## Skips (DESIGN §3)\n\nTime saved = (preprocess + train) without the skip − with it; error cost = PSNR without − PSNR with.\n\n{skips_md}"
     );
-    let json = serde_json::to_string_pretty(&rows).map_err(|e| Failure::failed(anyhow!(e)))?;
-    let files = report::write_all(
-        &out,
-        &[("samples.csv", report::samples_csv(&rows)), ("results.md", md.clone()), ("results.json", json)],
-        &report::charts(&rows),
+    let json = serde_json::to_string_pretty(rows).map_err(|e| Failure::failed(anyhow!(e)))?;
+    report::write_all(
+        out,
+        &[
+            ("samples.csv", report::samples_csv(rows)),
+            ("results.md", md.clone()),
+            ("results.json", json),
+        ],
+        &report::charts(rows),
     )
     .map_err(Failure::failed)?;
-    println!("{md}");
-    for f in files {
-        println!("wrote {}", f.display());
-    }
-    Ok(())
+    Ok(md)
 }
 
 /// The stress suite, long cases included: a table on stdout and `stress.md` in `out`.
@@ -192,7 +296,11 @@ fn run_stress(out: &Path) -> Result<(), Failure> {
     for case in stress::cases(true) {
         let (outcome, seconds) = stress::run(&case, &scratch);
         broken += usize::from(!outcome.is_acceptable());
-        let line = format!("| {} | {} | {seconds:.1} |\n", case.name, stress::describe(&outcome).replace('|', "/"));
+        let line = format!(
+            "| {} | {} | {seconds:.1} |\n",
+            case.name,
+            stress::describe(&outcome).replace('|', "/")
+        );
         eprint!("{line}");
         md.push_str(&line);
     }
@@ -203,4 +311,48 @@ fn run_stress(out: &Path) -> Result<(), Failure> {
         return Err(Failure::failed(anyhow!("{broken} stress case(s) broke")));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The whole quick bench (about 3 minutes): `cargo test --release --lib quick_bench -- --ignored`.
+    /// `SATD_BENCH_OUT` picks the output folder.
+    #[test]
+    #[ignore]
+    fn quick_bench() {
+        let out = std::env::var_os("SATD_BENCH_OUT")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| std::env::temp_dir().join("satd-bench-quick"));
+        let _ = std::fs::remove_dir_all(&out);
+        run(&Globals::default(), true, Some(out.clone()))
+            .map_err(|f| f.error)
+            .unwrap();
+        for f in ["samples.csv", "results.md", "reference_psnr_truth.png"] {
+            assert!(out.join(f).is_file(), "{f}");
+        }
+    }
+
+    #[test]
+    fn set_overrides_win_over_the_list_and_typos_are_usage_errors() {
+        let globals = Globals {
+            overrides: vec!["train.max_steps=17".into(), "log.format=json".into()],
+            ..Globals::default()
+        };
+        let list = BenchFile::parse(QUICK_LIST, "quick").unwrap();
+        let mut cfg = list
+            .pipeline_for(&list.configs[0], &PipelineConfig::default(), "quick")
+            .unwrap();
+        apply_overrides(&mut cfg, &stage_overrides(&globals).unwrap()).unwrap();
+        assert_eq!(cfg.train.max_steps, 17);
+        let bad = Globals {
+            overrides: vec!["train.max_stpes=17".into()],
+            ..Globals::default()
+        };
+        let err = apply_overrides(&mut cfg, &stage_overrides(&bad).unwrap())
+            .err()
+            .unwrap();
+        assert_eq!(err.code, crate::commands::exit::USAGE);
+    }
 }

@@ -1,6 +1,8 @@
 //! `satd demo [--out DIR]`: the embedded default job. Simulates the reference pass into a drop
-//! folder and runs it through the pipeline with a configuration rooted in DIR, so it needs no
-//! installation and touches nothing outside DIR (default `./satd-demo`).
+//! folder, ingests it, and processes the pass exactly as the daemon would (preprocess, train,
+//! evaluate, publish), with a configuration rooted in DIR, so it needs no installation and touches
+//! nothing outside DIR (default `./satd-demo`). Run it twice and the second run finds the pass
+//! unchanged and skips it.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -32,6 +34,12 @@ pub fn run(globals: &Globals, out: Option<&Path>) -> Result<(), Failure> {
     if n_passes != 1 {
         return Err(Failure::failed(anyhow::anyhow!("demo: expected one pass from the simulated frames, found {n_passes}")));
     }
-    println!("demo: done in {:.1} s (catalog in {})", started.elapsed().as_secs_f64(), config.paths.state_dir.display());
+    // The same path the daemon and `satd reprocess` take: a job in the catalog, preprocess, train,
+    // evaluate, publish atomically into the output tree.
+    let pass = &summary.passes[0];
+    super::reprocess::run_with_config(&config, &pass.id, false)?;
+    let latest = config.paths.output_dir.join(pass.id.target()).join(pass.id.as_str()).join("latest");
+    println!("demo: done in {:.1} s; the published version is {}", started.elapsed().as_secs_f64(), latest.display());
+    println!("demo: views in {0}/views, depth maps in {0}/depth, report in {0}/report", latest.display());
     Ok(())
 }

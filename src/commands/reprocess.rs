@@ -31,6 +31,12 @@ const BAR_LEN: u64 = 1000;
 pub fn run(globals: &Globals, pass_id: &str, force: bool) -> Result<(), Failure> {
     let id = PassId::parse(pass_id).map_err(Failure::usage)?;
     let config = load_config(globals)?;
+    run_with_config(&config, &id, force)
+}
+
+/// `reprocess` with an already resolved configuration (the demo's, rooted in its own folder).
+pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool) -> Result<(), Failure> {
+    let id = id.clone();
     // Warnings only: info lines would tear the progress bar; the daemon's log has the detail.
     init_logging(&LogConfig {
         format: config.log.format,

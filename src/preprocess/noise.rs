@@ -23,7 +23,9 @@ pub fn immerkaer_sigma(img: &[f32], valid: &[bool], width: usize, height: usize)
             }
             let v = img[a + x - 1] - 2.0 * img[a + x] + img[a + x + 1]
                 - 2.0 * (img[b + x - 1] - 2.0 * img[b + x] + img[b + x + 1])
-                + img[c + x - 1] - 2.0 * img[c + x] + img[c + x + 1];
+                + img[c + x - 1]
+                - 2.0 * img[c + x]
+                + img[c + x + 1];
             sum += (v as f64).abs();
             n += 1;
         }
@@ -38,7 +40,9 @@ mod tests {
     #[test]
     fn linear_ramps_have_no_noise() {
         let (w, h) = (20, 10);
-        let img: Vec<f32> = (0..w * h).map(|i| (i % w) as f32 * 3.0 + (i / w) as f32 * 0.5).collect();
+        let img: Vec<f32> = (0..w * h)
+            .map(|i| (i % w) as f32 * 3.0 + (i / w) as f32 * 0.5)
+            .collect();
         assert_eq!(immerkaer_sigma(&img, &vec![true; w * h], w, h), Some(0.0));
         assert_eq!(immerkaer_sigma(&img, &vec![false; w * h], w, h), None);
     }
@@ -55,7 +59,10 @@ mod tests {
             ((s >> 11) as f64 + 0.5) / (1u64 << 53) as f64
         };
         let img: Vec<f32> = (0..w * h)
-            .map(|_| (5.0 * (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos()) as f32)
+            .map(|_| {
+                (5.0 * (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos())
+                    as f32
+            })
             .collect();
         let sigma = immerkaer_sigma(&img, &vec![true; w * h], w, h).unwrap();
         assert!((sigma - 5.0).abs() < 0.15, "σ estimate {sigma}");

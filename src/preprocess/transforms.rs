@@ -19,8 +19,17 @@ pub fn full_scale(meta: &FrameMeta, pixels: &[f32], valid: &[bool]) -> f32 {
         Some(SampleType::U16) => 65535.0,
         Some(SampleType::I16) => 32767.0,
         _ => {
-            let max = pixels.iter().zip(valid).filter(|(_, &ok)| ok).map(|(&p, _)| p).fold(0.0f32, f32::max);
-            if max > 0.0 { max } else { 1.0 }
+            let max = pixels
+                .iter()
+                .zip(valid)
+                .filter(|(_, &ok)| ok)
+                .map(|(&p, _)| p)
+                .fold(0.0f32, f32::max);
+            if max > 0.0 {
+                max
+            } else {
+                1.0
+            }
         }
     }
 }
@@ -52,7 +61,12 @@ pub fn negative(img: &mut [f32], scale: f32) {
 
 /// numpy's default ("linear") percentile of the valid pixels; `None` when none is valid.
 pub fn percentile(pixels: &[f32], valid: &[bool], pct: f64) -> Option<f64> {
-    let mut v: Vec<f32> = pixels.iter().zip(valid).filter(|(_, &ok)| ok).map(|(&p, _)| p).collect();
+    let mut v: Vec<f32> = pixels
+        .iter()
+        .zip(valid)
+        .filter(|(_, &ok)| ok)
+        .map(|(&p, _)| p)
+        .collect();
     if v.is_empty() {
         return None;
     }
@@ -60,7 +74,11 @@ pub fn percentile(pixels: &[f32], valid: &[bool], pct: f64) -> Option<f64> {
     let lo = pos.floor() as usize;
     let hi = (lo + 1).min(v.len() - 1);
     let (_, &mut a, upper) = v.select_nth_unstable_by(lo, f32::total_cmp);
-    let b = if hi > lo { upper.iter().copied().fold(f32::INFINITY, f32::min) } else { a };
+    let b = if hi > lo {
+        upper.iter().copied().fold(f32::INFINITY, f32::min)
+    } else {
+        a
+    };
     Some(a as f64 + (pos - lo as f64) * (b as f64 - a as f64))
 }
 
@@ -143,7 +161,14 @@ pub fn rotate(
 }
 
 /// Bilinear sample at pixel-index coordinates (pixel i's centre at i); `None` outside the image.
-pub fn bilinear(img: &[f32], valid: &[bool], width: usize, height: usize, x: f64, y: f64) -> Option<(f32, bool)> {
+pub fn bilinear(
+    img: &[f32],
+    valid: &[bool],
+    width: usize,
+    height: usize,
+    x: f64,
+    y: f64,
+) -> Option<(f32, bool)> {
     if !(x > -0.5 && y > -0.5 && x < width as f64 - 0.5 && y < height as f64 - 0.5) {
         return None;
     }
@@ -182,7 +207,10 @@ mod tests {
         for y in 0..h {
             for x in 0..w {
                 assert!(ok[y * w + x]);
-                assert!((out[y * w + x] - img[x * w + (w - 1 - y)]).abs() < 1e-4, "({x},{y})");
+                assert!(
+                    (out[y * w + x] - img[x * w + (w - 1 - y)]).abs() < 1e-4,
+                    "({x},{y})"
+                );
             }
         }
     }

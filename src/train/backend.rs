@@ -45,15 +45,26 @@ impl Backend {
             Backend::Cpu => tasks
                 .par_chunks(CHUNK_RAYS)
                 .map(|chunk| match field {
-                    Field::Grid(g) => cpu::grid_train_chunk(g, occ, cams, appearance, chunk, mp, inv_n),
-                    Field::Mlp(m) => cpu::mlp_train_chunk(m, occ, cams, appearance, chunk, mp, inv_n),
+                    Field::Grid(g) => {
+                        cpu::grid_train_chunk(g, occ, cams, appearance, chunk, mp, inv_n)
+                    }
+                    Field::Mlp(m) => {
+                        cpu::mlp_train_chunk(m, occ, cams, appearance, chunk, mp, inv_n)
+                    }
                 })
                 .collect(),
         }
     }
 
     /// Composite a batch of rays (no appearance applied), in task order.
-    pub fn render_rays(&self, field: &Field, occ: Option<&Occupancy>, cams: &[Camera], tasks: &[RayTask], mp: &MarchParams) -> Vec<Composite> {
+    pub fn render_rays(
+        &self,
+        field: &Field,
+        occ: Option<&Occupancy>,
+        cams: &[Camera],
+        tasks: &[RayTask],
+        mp: &MarchParams,
+    ) -> Vec<Composite> {
         match self {
             Backend::Cpu => tasks
                 .par_chunks(CHUNK_RAYS)

@@ -93,12 +93,16 @@ impl Camera {
     /// its initial distance with focal f = W (a = 1).
     pub fn identity(kind: CameraKind, width: usize) -> Camera {
         match kind {
-            CameraKind::Orthographic => {
-                Camera::Orthographic(Orthographic { rot: [0.0; 3], offset: [0.0; 2], log_scale: 0.0 })
-            }
-            CameraKind::Pinhole => {
-                Camera::Pinhole(Pinhole { rot: [0.0; 3], trans: [0.0; 3], focal_px: width as f64 })
-            }
+            CameraKind::Orthographic => Camera::Orthographic(Orthographic {
+                rot: [0.0; 3],
+                offset: [0.0; 2],
+                log_scale: 0.0,
+            }),
+            CameraKind::Pinhole => Camera::Pinhole(Pinhole {
+                rot: [0.0; 3],
+                trans: [0.0; 3],
+                focal_px: width as f64,
+            }),
         }
     }
 
@@ -142,7 +146,12 @@ impl Camera {
                 let p = [(q[0] - c.offset[0]) / s, (q[1] - c.offset[1]) / s, 0.0];
                 let o = mat_t_vec(&r, p);
                 let d = [r[2][0], r[2][1], r[2][2]];
-                Ray { o, d, z_near: -BOX_HALF_DIAGONAL, z_far: BOX_HALF_DIAGONAL }
+                Ray {
+                    o,
+                    d,
+                    z_near: -BOX_HALF_DIAGONAL,
+                    z_far: BOX_HALF_DIAGONAL,
+                }
             }
             Camera::Pinhole(c) => {
                 let r = so3_exp(c.rot);
@@ -200,7 +209,11 @@ impl Camera {
                 let rot = mat_t_vec(&right_jacobian(c.rot), cross(dc, rtg));
                 let f = c.focal_px;
                 let scale = rtg[0] * (-dc[0] / f) + rtg[1] * (-dc[1] / f);
-                CameraGrad { rot, trans: grad_o, scale }
+                CameraGrad {
+                    rot,
+                    trans: grad_o,
+                    scale,
+                }
             }
         }
     }
@@ -352,7 +365,11 @@ pub fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 #[inline]
 pub fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 #[inline]
@@ -395,7 +412,8 @@ pub fn project_to_so3(m: &Mat3) -> Mat3 {
 }
 
 pub fn det(m: &Mat3) -> f64 {
-    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
         + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
 }
 

@@ -16,6 +16,7 @@ use super::rng::Rng;
 use super::trainer::resample_frame;
 use super::Backend;
 use crate::frame::Frame;
+use crate::metrics;
 
 /// Settings of the held-out pose fit.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -33,7 +34,13 @@ pub struct EvalConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { steps: 200, rays_per_step: 2048, lr_camera: 3e-3, lr_appearance: 3e-3, seed: 7 }
+        EvalConfig {
+            steps: 200,
+            rays_per_step: 2048,
+            lr_camera: 3e-3,
+            lr_appearance: 3e-3,
+            seed: 7,
+        }
     }
 }
 
@@ -65,9 +72,19 @@ pub struct HeldoutFit {
 pub fn init_heldout_camera(model: &Model, frame_idx: usize) -> Camera {
     let cams = &model.cameras;
     let t = cams.tau[frame_idx];
-    let training: Vec<usize> = (0..cams.n_frames()).filter(|i| !model.heldout.contains(i)).collect();
-    let before = training.iter().copied().filter(|&i| cams.tau[i] <= t).max_by(|&a, &b| cams.tau[a].total_cmp(&cams.tau[b]));
-    let after = training.iter().copied().filter(|&i| cams.tau[i] >= t).min_by(|&a, &b| cams.tau[a].total_cmp(&cams.tau[b]));
+    let training: Vec<usize> = (0..cams.n_frames())
+        .filter(|i| !model.heldout.contains(i))
+        .collect();
+    let before = training
+        .iter()
+        .copied()
+        .filter(|&i| cams.tau[i] <= t)
+        .max_by(|&a, &b| cams.tau[a].total_cmp(&cams.tau[b]));
+    let after = training
+        .iter()
+        .copied()
+        .filter(|&i| cams.tau[i] >= t)
+        .min_by(|&a, &b| cams.tau[a].total_cmp(&cams.tau[b]));
     let mut set = cams.clone();
     let p = match (before, after) {
         (Some(a), Some(b)) if cams.tau[b] > cams.tau[a] => {
@@ -92,7 +109,10 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
     let (w, h) = (model.width, model.height);
     let (pixels, valid) = resample_frame(target, w, h);
     let inv = 1.0 / model.intensity_scale;
-    let target_px: Vec<f32> = pixels.iter().map(|&p| ((p as f64 * inv) as f32).clamp(-1.0, 2.0)).collect();
+    let target_px: Vec<f32> = pixels
+        .iter()
+        .map(|&p| ((p as f64 * inv) as f32).clamp(-1.0, 2.0))
+        .collect();
     let px: Vec<u32> = (0..(w * h) as u32).filter(|&i| valid[i as usize]).collect();
     let mut cam = init;
     let mut app = Appearance::default();
@@ -102,8 +122,14 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
     let mut state = AdamState::<f64>::new(8);
     let occ = model.config.occupancy.then_some(&model.occupancy);
     let lrs = [
-        cfg.lr_camera, cfg.lr_camera, cfg.lr_camera, cfg.lr_camera, cfg.lr_camera, cfg.lr_camera,
-        cfg.lr_appearance, cfg.lr_appearance,
+        cfg.lr_camera,
+        cfg.lr_camera,
+        cfg.lr_camera,
+        cfg.lr_camera,
+        cfg.lr_camera,
+        cfg.lr_camera,
+        cfg.lr_appearance,
+        cfg.lr_appearance,
     ];
     if !px.is_empty() {
         for step in 0..cfg.steps {
@@ -112,10 +138,23 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
             let tasks: Vec<RayTask> = (0..n)
                 .map(|_| {
                     let p = px[rng.below(px.len())];
-                    RayTask { frame: 0, u: p % w as u32, v: p / w as u32, target: target_px[p as usize], jitter: rng.next_f32() }
+                    RayTask {
+                        frame: 0,
+                        u: p % w as u32,
+                        v: p / w as u32,
+                        target: target_px[p as usize],
+                        jitter: rng.next_f32(),
+                    }
                 })
                 .collect();
-            let chunks = Backend::Cpu.train_rays(&model.field, occ, std::slice::from_ref(&cam), &[app], &tasks, &mp);
+            let chunks = Backend::Cpu.train_rays(
+                &model.field,
+                occ,
+                std::slice::from_ref(&cam),
+                &[app],
+                &tasks,
+                &mp,
+            );
             let mut g = [0.0f64; 8];
             for c in &chunks {
                 for r in &c.cam {
@@ -145,24 +184,47 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
             flat.push(app.log_gain);
             flat.push(app.offset);
             // Later steps refine: a cosine decay to 10% keeps the fit from rattling at the end.
-            let k = 0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / cfg.steps as f64).cos());
+            let k = 0.1
+                + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / cfg.steps as f64).cos());
             let lr: Vec<f64> = lrs.iter().map(|l| l * k).collect();
             state.step(&hp, &lr, &mut flat, &g);
             cam = camera_from_flat(&cam, &flat);
-            app = Appearance { log_gain: flat[6].clamp(-5.0, 5.0), offset: flat[7] };
+            app = Appearance {
+                log_gain: flat[6].clamp(-5.0, 5.0),
+                offset: flat[7],
+            };
         }
     }
     let view = render_view(model, &cam, w, h);
     let g = app.log_gain.exp() as f32;
-    let render: Vec<f32> = view.intensity.iter().map(|&c| g * c + app.offset as f32).collect();
+    let render: Vec<f32> = view
+        .intensity
+        .iter()
+        .map(|&c| g * c + app.offset as f32)
+        .collect();
     let metrics = image_metrics(&render, &target_px, None, w, h);
-    HeldoutFit { camera: cam, appearance: app, metrics, render, target: target_px }
+    HeldoutFit {
+        camera: cam,
+        appearance: app,
+        metrics,
+        render,
+        target: target_px,
+    }
 }
 
 fn camera_to_flat(cam: &Camera) -> Vec<f64> {
     match cam {
-        Camera::Orthographic(c) => vec![c.rot[0], c.rot[1], c.rot[2], c.offset[0], c.offset[1], c.log_scale],
-        Camera::Pinhole(c) => vec![c.rot[0], c.rot[1], c.rot[2], c.trans[0], c.trans[1], c.trans[2]],
+        Camera::Orthographic(c) => vec![
+            c.rot[0],
+            c.rot[1],
+            c.rot[2],
+            c.offset[0],
+            c.offset[1],
+            c.log_scale,
+        ],
+        Camera::Pinhole(c) => vec![
+            c.rot[0], c.rot[1], c.rot[2], c.trans[0], c.trans[1], c.trans[2],
+        ],
     }
 }
 
@@ -184,78 +246,32 @@ fn camera_from_flat(like: &Camera, f: &[f64]) -> Camera {
     }
 }
 
-/// PSNR with peak 1: 10 log10(1 / MSE) over pixels where `mask` is true (all when None).
+/// PSNR with peak 1 over pixels where `mask` is true (all when None); NaN when none is selected.
+/// A thin view of `crate::metrics`, the implementation checked against scikit-image.
 pub fn psnr(a: &[f32], b: &[f32], mask: Option<&[bool]>) -> f64 {
-    let (mut se, mut n) = (0.0f64, 0usize);
-    for i in 0..a.len().min(b.len()) {
-        if mask.is_none_or(|m| m[i]) {
-            se += ((a[i] - b[i]) as f64).powi(2);
-            n += 1;
-        }
+    match mask {
+        None => metrics::psnr(a, b, 1.0),
+        Some(m) => metrics::psnr_masked(a, b, m, 1.0).unwrap_or(f64::NAN),
     }
-    if n == 0 {
-        return f64::NAN;
-    }
-    -10.0 * (se / n as f64).max(1e-20).log10()
 }
 
-/// The SSIM map over 'valid' window positions (each 11×11 window fully inside the image), with the
-/// window centre's index; data range 1.
-pub fn ssim_map(a: &[f32], b: &[f32], w: usize, h: usize) -> Vec<(usize, f64)> {
-    const R: usize = 5;
-    if w < 2 * R + 1 || h < 2 * R + 1 {
-        return Vec::new();
-    }
-    let g: Vec<f64> = (0..=2 * R).map(|i| (-((i as f64 - R as f64).powi(2)) / (2.0 * 1.5 * 1.5)).exp()).collect();
-    let gs: f64 = g.iter().sum();
-    let g: Vec<f64> = g.iter().map(|v| v / gs).collect();
-    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
-    // Separable filtering of the five moment images, horizontally then vertically.
-    let moments = |f: &dyn Fn(usize) -> f64| -> Vec<f64> {
-        let mut tmp = vec![0.0; (w - 2 * R) * h];
-        for y in 0..h {
-            for x in 0..w - 2 * R {
-                tmp[y * (w - 2 * R) + x] = (0..=2 * R).map(|k| g[k] * f(y * w + x + k)).sum();
-            }
-        }
-        let ow = w - 2 * R;
-        let mut out = vec![0.0; ow * (h - 2 * R)];
-        for y in 0..h - 2 * R {
-            for x in 0..ow {
-                out[y * ow + x] = (0..=2 * R).map(|k| g[k] * tmp[(y + k) * ow + x]).sum();
-            }
-        }
-        out
-    };
-    let mu_a = moments(&|i| a[i] as f64);
-    let mu_b = moments(&|i| b[i] as f64);
-    let aa = moments(&|i| (a[i] as f64).powi(2));
-    let bb = moments(&|i| (b[i] as f64).powi(2));
-    let ab = moments(&|i| a[i] as f64 * b[i] as f64);
-    let ow = w - 2 * R;
-    (0..mu_a.len())
-        .map(|i| {
-            let (ma, mb) = (mu_a[i], mu_b[i]);
-            let (va, vb, cov) = (aa[i] - ma * ma, bb[i] - mb * mb, ab[i] - ma * mb);
-            let s = ((2.0 * ma * mb + c1) * (2.0 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2));
-            let (x, y) = (i % ow + R, i / ow + R);
-            (y * w + x, s)
-        })
-        .collect()
-}
-
-/// Mean SSIM over windows whose centre is in `mask` (all when None).
+/// SSIM with data range 1 (Wang 2004, 11×11 Gaussian σ = 1.5), averaged over the frame or over
+/// the pixels in `mask`; see `crate::metrics`.
 pub fn ssim(a: &[f32], b: &[f32], w: usize, h: usize, mask: Option<&[bool]>) -> f64 {
-    let map = ssim_map(a, b, w, h);
-    let vals: Vec<f64> = map.iter().filter(|(c, _)| mask.is_none_or(|m| m[*c])).map(|(_, s)| *s).collect();
-    if vals.is_empty() {
-        return f64::NAN;
+    match mask {
+        None => metrics::ssim(a, b, w, h, 1.0),
+        Some(m) => metrics::ssim_masked(a, b, m, w, h, 1.0).unwrap_or(f64::NAN),
     }
-    vals.iter().sum::<f64>() / vals.len() as f64
 }
 
 /// PSNR and SSIM on the whole frame and (with a mask) inside it.
-pub fn image_metrics(render: &[f32], reference: &[f32], mask: Option<&[bool]>, w: usize, h: usize) -> ImageMetrics {
+pub fn image_metrics(
+    render: &[f32],
+    reference: &[f32],
+    mask: Option<&[bool]>,
+    w: usize,
+    h: usize,
+) -> ImageMetrics {
     ImageMetrics {
         psnr: psnr(render, reference, None),
         ssim: ssim(render, reference, w, h, None),
@@ -300,10 +316,17 @@ pub fn align_rotations(learned: &[Mat3], truth: &[Mat3]) -> RotationAlignment {
         (g, errs)
     };
     let (g0, e0) = solve(truth);
-    let reversed: Vec<Mat3> = truth.iter().map(|t| mat_mul(&flip, &mat_mul(t, &flip))).collect();
+    let reversed: Vec<Mat3> = truth
+        .iter()
+        .map(|t| mat_mul(&flip, &mat_mul(t, &flip)))
+        .collect();
     let (g1, e1) = solve(&reversed);
     let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len().max(1) as f64;
-    let (g, errs, depth_reversed) = if mean(&e1) < mean(&e0) { (g1, e1, true) } else { (g0, e0, false) };
+    let (g, errs, depth_reversed) = if mean(&e1) < mean(&e0) {
+        (g1, e1, true)
+    } else {
+        (g0, e0, false)
+    };
     RotationAlignment {
         body_rotation: g,
         depth_reversed,
@@ -316,7 +339,13 @@ pub fn align_rotations(learned: &[Mat3], truth: &[Mat3]) -> RotationAlignment {
 /// Median depth error over object pixels, relative to the object's size. Both depths are in the
 /// same length unit (the caller converts: box units × scale, metres × pixels per metre); the
 /// unknown depth origin is removed by the median difference. Returns None without object pixels.
-pub fn depth_error(depth: &[f32], alpha: &[f32], truth: &[f32], mask: &[bool], object_size: f64) -> Option<f64> {
+pub fn depth_error(
+    depth: &[f32],
+    alpha: &[f32],
+    truth: &[f32],
+    mask: &[bool],
+    object_size: f64,
+) -> Option<f64> {
     let pairs: Vec<(f64, f64)> = (0..depth.len())
         .filter(|&i| mask[i] && alpha[i] > 0.5 && truth[i].is_finite())
         .map(|i| (depth[i] as f64, truth[i] as f64))

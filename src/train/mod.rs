@@ -241,7 +241,10 @@ impl TrainConfig {
         if self.field == FieldKind::Grid && self.grid_resolution < 8 {
             return bad("grid_resolution must be at least 8");
         }
-        if !(0.0..=1.0).contains(&self.c2f_start) || !(0.0..=1.0).contains(&self.c2f_end) || self.c2f_end < self.c2f_start {
+        if !(0.0..=1.0).contains(&self.c2f_start)
+            || !(0.0..=1.0).contains(&self.c2f_end)
+            || self.c2f_end < self.c2f_start
+        {
             return bad("c2f_start and c2f_end must satisfy 0 <= start <= end <= 1");
         }
         if !(0.0..0.5).contains(&self.val_fraction) {
@@ -253,9 +256,15 @@ impl TrainConfig {
         if !(self.grad_clip > 0.0) || !(self.time_budget_s > 0.0) {
             return bad("grad_clip and time_budget_s must be positive");
         }
-        for (name, v) in [("lr_camera", self.lr_camera), ("lr_appearance", self.lr_appearance), ("lr_field", self.lr_field_or_default())] {
+        for (name, v) in [
+            ("lr_camera", self.lr_camera),
+            ("lr_appearance", self.lr_appearance),
+            ("lr_field", self.lr_field_or_default()),
+        ] {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(TrainError::Config(format!("{name} must be a finite non-negative number")));
+                return Err(TrainError::Config(format!(
+                    "{name} must be a finite non-negative number"
+                )));
             }
         }
         Ok(())

@@ -1,0 +1,59 @@
+//! The numerical stress suite's fast cases (DESIGN §8 robustness): degenerate passes, extreme
+//! learning rates and f32 edge values through the whole pipeline with a small budget. Each must
+//! end in a model whose every written float is finite, or a clear insufficient-data /
+//! preprocessing refusal; never NaN, never a panic. Run with `--nocapture` for the table.
+//! The long cases (10× the default steps) are in `satd bench --stress`.
+
+use std::time::Instant;
+
+use satd::bench::stress::{self, StressOutcome};
+
+#[test]
+fn degenerate_passes_end_in_a_finite_model_or_a_clear_refusal() {
+    let scratch = std::env::temp_dir().join(format!("satd-stress-{}", std::process::id()));
+    let started = Instant::now();
+    let mut table = String::from("| case | outcome | time s |\n|---|---|---:|\n");
+    let mut broken = Vec::new();
+    let mut outcomes = Vec::new();
+    for case in stress::cases(false) {
+        let (outcome, seconds) = stress::run(&case, &scratch);
+        table.push_str(&format!(
+            "| {} | {} | {seconds:.1} |\n",
+            case.name,
+            stress::describe(&outcome)
+        ));
+        if !outcome.is_acceptable() {
+            broken.push(format!("{}: {}", case.name, stress::describe(&outcome)));
+        }
+        outcomes.push((case.name, outcome));
+    }
+    let _ = std::fs::remove_dir_all(&scratch);
+    println!("{table}total {:.1} s", started.elapsed().as_secs_f64());
+    assert!(broken.is_empty(), "broken cases:\n{}", broken.join("\n"));
+
+    // The suite would pass vacuously if everything were refused: the untouched pass must train,
+    // and a refusal must say why.
+    let get = |name: &str| {
+        outcomes
+            .iter()
+            .find(|(n, _)| n.starts_with(name))
+            .map(|(_, o)| o.clone())
+            .unwrap()
+    };
+    assert!(
+        matches!(get("baseline"), StressOutcome::Model { steps, .. } if steps > 0),
+        "{:?}",
+        get("baseline")
+    );
+    for (name, o) in &outcomes {
+        if let StressOutcome::Refused(why) = o {
+            assert!(why.len() > 20, "{name}: refusal without a reason: {why:?}");
+        }
+    }
+    // A pass with no finite pixel holds nothing to learn.
+    assert!(
+        matches!(get("NaN-filled"), StressOutcome::Refused(_)),
+        "{:?}",
+        get("NaN-filled")
+    );
+}
