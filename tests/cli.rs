@@ -54,7 +54,7 @@ fn validate_rejects_unknown_keys_and_ranges_with_line_numbers() {
 
 #[test]
 fn unbuilt_subcommands_say_so_and_exit_1() {
-    let o = satd(&["bench", "--quick"]);
+    let o = satd(&["train-pass", "--pass", "x-20260101T000000Z"]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     assert!(String::from_utf8_lossy(&o.stderr).contains("not implemented yet"));
 }

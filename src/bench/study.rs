@@ -107,16 +107,19 @@ pub fn runs() -> Vec<StudyRun> {
 }
 
 /// The table in the paper's layout: transformation, then PSNR and SSIM per dataset (against the
-/// clean truth where the pass has one, else against the noisy held-out frame), then time.
+/// clean truth where the pass has one, else against the noisy held-out frame), PSNR inside the
+/// object mask, then PSNR/SSIM against the *preprocessed* held-out frame (the paper's protocol:
+/// a photometric transform such as `negative` changes the target itself, so only this pair is
+/// comparable with the paper; the truth columns say whether the satellite was learned), then time.
 /// `rows` are keyed by `config` = run label and `pass` = dataset.
 pub fn table_markdown(runs: &[StudyRun], datasets: &[String], rows: &[BenchRow]) -> String {
     let mut s = String::from("| group | transformation |");
     let mut rule = String::from("|---|---|");
     for d in datasets {
         s.push_str(&format!(
-            " {d} PSNR | {d} SSIM | {d} PSNR in mask | {d} time s |"
+            " {d} PSNR | {d} SSIM | {d} PSNR in mask | {d} PSNR vs frame | {d} SSIM vs frame | {d} time s |"
         ));
-        rule.push_str("---:|---:|---:|---:|");
+        rule.push_str("---:|---:|---:|---:|---:|---:|");
     }
     s.push('\n');
     s.push_str(&rule);
@@ -134,16 +137,18 @@ pub fn table_markdown(runs: &[StudyRun], datasets: &[String], rows: &[BenchRow])
                     let psnr = l.psnr_vs_truth.or(l.psnr_vs_frame);
                     let ssim = l.ssim_vs_truth.or(l.ssim_vs_frame);
                     s.push_str(&format!(
-                        " {} | {} | {} | {:.1} |",
+                        " {} | {} | {} | {} | {} | {:.1} |",
                         psnr.map_or("–".into(), |v| format!("{v:.2}")),
                         ssim.map_or("–".into(), |v| format!("{v:.4}")),
                         l.psnr_mask_vs_truth
                             .map_or("–".into(), |v| format!("{v:.2}")),
+                        l.psnr_vs_frame.map_or("–".into(), |v| format!("{v:.2}")),
+                        l.ssim_vs_frame.map_or("–".into(), |v| format!("{v:.4}")),
                         res.preprocess_s + res.train_wall_s
                     ));
                 }
                 None => s.push_str(&format!(
-                    " {} | | | |",
+                    " {} | | | | | |",
                     r.map_or("–", |r| r.status.as_str())
                 )),
             }

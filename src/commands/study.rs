@@ -194,7 +194,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&out);
         assert!(
             md.contains(
-                "| transformation | tiny PSNR | tiny SSIM | tiny PSNR in mask | tiny time s |"
+                "| transformation | tiny PSNR | tiny SSIM | tiny PSNR in mask | tiny PSNR vs frame | tiny SSIM vs frame | tiny time s |"
             ),
             "{md}"
         );
