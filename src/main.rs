@@ -105,17 +105,32 @@ enum Command {
     },
     /// Run time against error: train configurations and write CSV + plots.
     Bench {
+        /// The short list (config/bench-quick.toml): under 3 minutes on 2 cores.
         #[arg(long)]
         quick: bool,
         #[arg(long)]
         out: Option<PathBuf>,
+        /// A configuration list of your own instead of the built-in one.
+        #[arg(long, value_name = "FILE")]
+        configs: Option<PathBuf>,
+        /// A folder of frames to benchmark on besides the simulated presets (repeatable); its
+        /// `truth/` is used when present.
+        #[arg(long, value_name = "DIR")]
+        frames: Vec<PathBuf>,
+        /// Run the numerical stress suite, long cases included, instead of the configurations.
+        #[arg(long)]
+        stress: bool,
     },
     /// The paper's preprocessing study on simulated or given passes.
     Study {
+        /// reference | wide | dim | tiny
         #[arg(long)]
         preset: Option<String>,
         #[arg(long)]
         out: Option<PathBuf>,
+        /// A folder of frames to study besides (or instead of) the preset (repeatable).
+        #[arg(long, value_name = "DIR")]
+        frames: Vec<PathBuf>,
     },
     /// Preprocess + train one catalogued pass into its staging folder (what a Slurm job runs).
     TrainPass {
@@ -166,8 +181,10 @@ fn main() -> ExitCode {
         Command::Train { frames, out } => commands::train::run(&globals, &frames, &out),
         Command::Eval { model, files, out } => commands::eval::run(&globals, &model, &files, &out),
         Command::Render { model, out, trajectory } => commands::render::run(&model, &out, trajectory.as_deref()),
-        Command::Bench { .. } => Err(Failure::not_yet("satd bench", "the benchmarks (issue 7)")),
-        Command::Study { .. } => Err(Failure::not_yet("satd study", "the preprocessing study (issue 7)")),
+        Command::Bench { quick, out, configs, frames, stress } => {
+            commands::bench::run_with(&globals, &commands::bench::BenchArgs { quick, out, configs, frames, stress })
+        }
+        Command::Study { preset, out, frames } => commands::study::run_with(&globals, preset, &frames, out),
         Command::TrainPass { .. } => Err(Failure::not_yet("satd train-pass", "the Slurm executor (issue 8)")),
     };
     match result {
