@@ -19,24 +19,13 @@ fn synthetic(w: usize, h: usize, k: usize) -> Frame {
         state ^= state << 17;
         (state >> 11) as f64 / (1u64 << 53) as f64
     };
-    let (cx, cy) = (
-        w as f64 * 0.45 + 3.0 * k as f64,
-        h as f64 * 0.5 - 1.5 * k as f64,
-    );
+    let (cx, cy) = (w as f64 * 0.45 + 3.0 * k as f64, h as f64 * 0.5 - 1.5 * k as f64);
     let mut px = vec![0.0f32; w * h];
     for y in 0..h {
         for x in 0..w {
             let (dx, dy) = ((x as f64 - cx) / 60.0, (y as f64 - cy) / 25.0);
-            let body: f64 = if dx.abs() < 1.0 && dy.abs() < 1.0 {
-                8000.0
-            } else {
-                0.0
-            };
-            let panel = if (dx.abs() - 2.0).abs() < 0.9 && dy.abs() < 0.4 {
-                3000.0
-            } else {
-                0.0
-            };
+            let body: f64 = if dx.abs() < 1.0 && dy.abs() < 1.0 { 8000.0 } else { 0.0 };
+            let panel = if (dx.abs() - 2.0).abs() < 0.9 && dy.abs() < 0.4 { 3000.0 } else { 0.0 };
             let signal: f64 = 1000.0 + body + panel;
             // Uniform noise of the Poisson σ: cheap, and enough to make denoise do real work.
             px[y * w + x] = (signal + signal.sqrt() * 3.46 * (next() - 0.5)) as f32;
@@ -46,19 +35,12 @@ fn synthetic(w: usize, h: usize, k: usize) -> Frame {
         px[(j * 7919 % h) * w + (j * 104729 % w)] = 30000.0;
     }
     for _ in 0..4 {
-        let (x, y) = (
-            (next() * (w - 8) as f64) as usize,
-            (next() * (h - 8) as f64) as usize,
-        );
+        let (x, y) = ((next() * (w - 8) as f64) as usize, (next() * (h - 8) as f64) as usize);
         for t in 0..5 {
             px[(y + t) * w + x + t] += 4000.0;
         }
     }
-    let meta = FrameMeta {
-        sample_type: Some(SampleType::U16),
-        gain_e_per_adu: Some(1.0),
-        ..Default::default()
-    };
+    let meta = FrameMeta { sample_type: Some(SampleType::U16), gain_e_per_adu: Some(1.0), ..Default::default() };
     Frame::new(w, h, px, meta)
 }
 
@@ -90,22 +72,13 @@ fn main() {
         }
     };
     let total = t.elapsed().as_secs_f64();
-    println!(
-        "recommended chain, 32 × 1960×920 → {} × 512²: {total:.3} s (target < 3 s on 2 cores)",
-        pass.frames.len()
-    );
+    println!("recommended chain, 32 × 1960×920 → {} × 512²: {total:.3} s (target < 3 s on 2 cores)", pass.frames.len());
     for s in &pass.timings {
         println!("  {:<46} {:>8.3} s", s.step, s.seconds);
     }
-    let n_denoised = pass
-        .decisions
-        .iter()
-        .filter(|d| d.step == "denoise" && d.outcome == satd::preprocess::Outcome::Ran)
-        .count();
-    println!(
-        "  denoise ran on {n_denoised} of {} frames",
-        pass.frames.len()
-    );
+    let n_denoised =
+        pass.decisions.iter().filter(|d| d.step == "denoise" && d.outcome == satd::preprocess::Outcome::Ran).count();
+    println!("  denoise ran on {n_denoised} of {} frames", pass.frames.len());
 
     // 2. Single steps on one 512×512 frame (the chain's output size).
     let img: Vec<f32> = match pass.frames.first() {
@@ -114,42 +87,20 @@ fn main() {
     };
     // The same image as 8 bits (0..255) for the 8-bit references, and written for the peer script.
     let top = img.iter().copied().fold(1.0f32, f32::max);
-    let img8: Vec<f32> = img
-        .iter()
-        .map(|&v| (v.max(0.0) / top * 255.0).round())
-        .collect();
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench_preprocess_512.f32");
+    let img8: Vec<f32> = img.iter().map(|&v| (v.max(0.0) / top * 255.0).round()).collect();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench_preprocess_512.f32");
     let bytes: Vec<u8> = img8.iter().flat_map(|v| v.to_le_bytes()).collect();
     if let Err(e) = std::fs::write(&path, bytes) {
         eprintln!("{}: {e}", path.display());
     }
     let (w, h) = (512, 512);
-    let p = nlm::NlmParams {
-        h: 3.0,
-        template: 7,
-        search: 21,
-    };
-    time("denoise (NLM h=3, 7, 21) 512², 8-bit values", 3, || {
-        nlm::nlm_denoise(&img8, w, h, &p)
-    });
-    time("gaussian_blur σ=2 512²", 20, || {
-        filters::gaussian_blur(&img8, w, h, 2.0)
-    });
-    time("median_filter 3 512²", 20, || {
-        filters::median_filter(&img8, w, h, 3)
-    });
-    time("median_filter 5 512²", 5, || {
-        filters::median_filter(&img8, w, h, 5)
-    });
-    time("max_filter 3 512²", 20, || {
-        filters::max_filter(&img8, w, h, 3)
-    });
+    let p = nlm::NlmParams { h: 3.0, template: 7, search: 21 };
+    time("denoise (NLM h=3, 7, 21) 512², 8-bit values", 3, || nlm::nlm_denoise(&img8, w, h, &p));
+    time("gaussian_blur σ=2 512²", 20, || filters::gaussian_blur(&img8, w, h, 2.0));
+    time("median_filter 3 512²", 20, || filters::median_filter(&img8, w, h, 3));
+    time("median_filter 5 512²", 5, || filters::median_filter(&img8, w, h, 5));
+    time("max_filter 3 512²", 20, || filters::max_filter(&img8, w, h, 3));
     let raw = synthetic(1960, 920, 0);
-    time("gaussian_blur σ=2 1960×920", 10, || {
-        filters::gaussian_blur(&raw.pixels, 1960, 920, 2.0)
-    });
-    time("median_filter 3 1960×920", 10, || {
-        filters::median_filter(&raw.pixels, 1960, 920, 3)
-    });
+    time("gaussian_blur σ=2 1960×920", 10, || filters::gaussian_blur(&raw.pixels, 1960, 920, 2.0));
+    time("median_filter 3 1960×920", 10, || filters::median_filter(&raw.pixels, 1960, 920, 3));
 }

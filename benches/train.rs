@@ -20,9 +20,7 @@ use std::time::Instant;
 use satd::frame::{Frame, FrameMeta};
 use satd::sim::{simulate, Preset, SimSpec};
 use satd::train::camera::Camera;
-use satd::train::eval::{
-    align_rotations, depth_error, fit_heldout, image_metrics, init_heldout_camera, EvalConfig,
-};
+use satd::train::eval::{align_rotations, depth_error, fit_heldout, image_metrics, init_heldout_camera, EvalConfig};
 use satd::train::render::render_view;
 use satd::train::{resample_frame, train, Control, Model, TrainConfig, TrainInput};
 
@@ -56,13 +54,7 @@ fn crop(src: &[f32], w: usize, h: usize, cx: f64, cy: f64) -> Frame {
             }
         }
     }
-    Frame {
-        width: WINDOW,
-        height: WINDOW,
-        pixels,
-        valid,
-        meta: FrameMeta::default(),
-    }
+    Frame { width: WINDOW, height: WINDOW, pixels, valid, meta: FrameMeta::default() }
 }
 
 fn median3(img: &[f32], w: usize, h: usize) -> Vec<f32> {
@@ -107,13 +99,7 @@ fn main() {
         let mut c = crop(&sub, w, h, cx, cy);
         c.pixels = median3(&c.pixels, WINDOW, WINDOW);
         let (p, v) = resample_frame(&c, TRAIN_RES, TRAIN_RES);
-        frames.push(Frame {
-            width: TRAIN_RES,
-            height: TRAIN_RES,
-            pixels: p,
-            valid: v,
-            meta: FrameMeta::default(),
-        });
+        frames.push(Frame { width: TRAIN_RES, height: TRAIN_RES, pixels: p, valid: v, meta: FrameMeta::default() });
         let clean = crop(&tf.clean, w, h, cx, cy);
         let (clean, _) = resample_frame(&clean, TRAIN_RES, TRAIN_RES);
         let mask_src: Vec<f32> = tf.mask.iter().map(|&m| m as f32).collect();
@@ -126,11 +112,7 @@ fn main() {
         truths.push(Truth {
             clean,
             depth_px: depth_m.iter().map(|d| (*d as f64 * ppm) as f32).collect(),
-            mask: mask
-                .iter()
-                .zip(&dvalid)
-                .map(|(&m, &v)| m > 0.5 && v)
-                .collect(),
+            mask: mask.iter().zip(&dvalid).map(|(&m, &v)| m > 0.5 && v).collect(),
             rotation: tf.rotation_body_to_camera,
         });
         times.push(tf.time.seconds_since(t0));
@@ -155,11 +137,7 @@ fn main() {
     };
     if let Ok(f) = std::env::var("SATD_BENCH_FIELD") {
         if f == "mlp" {
-            cfg = TrainConfig {
-                train_resolution: TRAIN_RES,
-                threads: cfg.threads,
-                ..TrainConfig::paper()
-            };
+            cfg = TrainConfig { train_resolution: TRAIN_RES, threads: cfg.threads, ..TrainConfig::paper() };
         }
     }
     if let Ok(c) = std::env::var("SATD_BENCH_CAMERA") {
@@ -184,17 +162,9 @@ fn main() {
     }
     let n_snap = env::<u64>("SATD_BENCH_SNAPSHOTS").unwrap_or(6);
     cfg.checkpoint_every = (cfg.max_steps / n_snap.max(1)).max(1);
-    eprintln!(
-        "config: {}",
-        serde_json::to_string(&cfg).unwrap_or_default()
-    );
+    eprintln!("config: {}", serde_json::to_string(&cfg).unwrap_or_default());
 
-    let input = TrainInput {
-        frames: frames.clone(),
-        heldout: heldout.clone(),
-        times,
-        fov_deg: Some(0.01),
-    };
+    let input = TrainInput { frames: frames.clone(), heldout: heldout.clone(), times, fov_deg: Some(0.01) };
     let mut snapshots: Vec<(f64, Model)> = Vec::new();
     let out = train(&input, &cfg, None, &mut |p| {
         if let Some(m) = p.checkpoint {
@@ -220,7 +190,12 @@ fn main() {
     if std::env::var("SATD_BENCH_NO_EVAL").is_ok() {
         // The MLP's held-out fit costs minutes per frame on 2 cores: report the curve only.
         for c in out.curve.iter().filter(|c| c.val_psnr.is_some()) {
-            println!("step {:5} {:7.1} s  val PSNR {:.2} dB (training-pixel validation split)", c.step, c.wall_s, c.val_psnr.unwrap_or(0.0));
+            println!(
+                "step {:5} {:7.1} s  val PSNR {:.2} dB (training-pixel validation split)",
+                c.step,
+                c.wall_s,
+                c.val_psnr.unwrap_or(0.0)
+            );
         }
         return;
     }
@@ -232,13 +207,7 @@ fn main() {
         for &i in &heldout {
             let fit = fit_heldout(model, &frames[i], init_heldout_camera(model, i), &eval_cfg);
             let clean: Vec<f32> = truths[i].clean.iter().map(|c| c / scale).collect();
-            let vs_clean = image_metrics(
-                &fit.render,
-                &clean,
-                Some(&truths[i].mask),
-                TRAIN_RES,
-                TRAIN_RES,
-            );
+            let vs_clean = image_metrics(&fit.render, &clean, Some(&truths[i].mask), TRAIN_RES, TRAIN_RES);
             rows.push((i, fit, vs_clean));
         }
         rows
@@ -277,18 +246,8 @@ fn main() {
             Camera::Orthographic(o) => o.log_scale.exp(),
             Camera::Pinhole(_) => 1.0,
         };
-        let ours_px: Vec<f32> = view
-            .depth
-            .iter()
-            .map(|d| (*d as f64 * s * TRAIN_RES as f64 / 2.0) as f32)
-            .collect();
-        let de = depth_error(
-            &ours_px,
-            &view.alpha,
-            &truths[*i].depth_px,
-            &truths[*i].mask,
-            object_size_px,
-        );
+        let ours_px: Vec<f32> = view.depth.iter().map(|d| (*d as f64 * s * TRAIN_RES as f64 / 2.0) as f32).collect();
+        let de = depth_error(&ours_px, &view.alpha, &truths[*i].depth_px, &truths[*i].mask, object_size_px);
         if let Some(d) = de {
             depth_errs.push(d);
         }
@@ -301,8 +260,7 @@ fn main() {
             m.ssim_mask.unwrap_or(f64::NAN),
             fit.metrics.psnr,
             fit.metrics.ssim,
-            de.map(|d| format!("{:.2}%", 100.0 * d))
-                .unwrap_or_else(|| "-".into())
+            de.map(|d| format!("{:.2}%", 100.0 * d)).unwrap_or_else(|| "-".into())
         );
         learned.push(cam.rotation_body_to_camera());
         truth_r.push(truths[*i].rotation);
@@ -315,15 +273,9 @@ fn main() {
     {
         use satd::train::camera::{mat_mul, rotation_angle_deg, transpose};
         let n = frames.len() - 1;
-        let rel =
-            |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| rotation_angle_deg(&mat_mul(&transpose(a), b));
-        let (l0, l1) = (
-            model.camera(0).rotation_body_to_camera(),
-            model.camera(n).rotation_body_to_camera(),
-        );
-        let axis = |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| {
-            satd::train::camera::so3_log(&mat_mul(b, &transpose(a)))
-        };
+        let rel = |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| rotation_angle_deg(&mat_mul(&transpose(a), b));
+        let (l0, l1) = (model.camera(0).rotation_body_to_camera(), model.camera(n).rotation_body_to_camera());
+        let axis = |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| satd::train::camera::so3_log(&mat_mul(b, &transpose(a)));
         println!(
             "camera-frame axis-angle first→last: learned {:?}, truth {:?}",
             axis(&l0, &l1),
@@ -341,14 +293,8 @@ fn main() {
         "mean held-out vs clean: PSNR {:.2} dB, SSIM {:.4}, in mask PSNR {:.2} dB SSIM {:.4}",
         rows.iter().map(|r| r.2.psnr).sum::<f64>() / n,
         rows.iter().map(|r| r.2.ssim).sum::<f64>() / n,
-        rows.iter()
-            .map(|r| r.2.psnr_mask.unwrap_or(0.0))
-            .sum::<f64>()
-            / n,
-        rows.iter()
-            .map(|r| r.2.ssim_mask.unwrap_or(0.0))
-            .sum::<f64>()
-            / n,
+        rows.iter().map(|r| r.2.psnr_mask.unwrap_or(0.0)).sum::<f64>() / n,
+        rows.iter().map(|r| r.2.ssim_mask.unwrap_or(0.0)).sum::<f64>() / n,
     );
     println!(
         "rotation error after alignment (all {} frames): mean {:.2}°, max {:.2}° (depth-reversed: {})",
@@ -360,7 +306,10 @@ fn main() {
     depth_errs.sort_by(|a, b| a.total_cmp(b));
     println!(
         "median depth error over held-out frames: {}; time to 30 dB held-out: {}; train time {:.1} s",
-        depth_errs.get(depth_errs.len() / 2).map(|d| format!("{:.2}% of object size", 100.0 * d)).unwrap_or_else(|| "-".into()),
+        depth_errs
+            .get(depth_errs.len() / 2)
+            .map(|d| format!("{:.2}% of object size", 100.0 * d))
+            .unwrap_or_else(|| "-".into()),
         time_to_30.map(|t| format!("≤ {t:.1} s")).unwrap_or_else(|| "not reached".into()),
         out.wall_s
     );

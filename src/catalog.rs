@@ -28,9 +28,7 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 
 use crate::frame::{Frame, SourceFormat};
-use crate::group::{
-    into_passes, GroupConfig, GroupInput, Grouping, Pass, PassId, RejectReason, Rejected,
-};
+use crate::group::{into_passes, GroupConfig, GroupInput, Grouping, Pass, PassId, RejectReason, Rejected};
 use crate::time::UtcTime;
 
 /// The catalog's file name inside the state directory.
@@ -131,36 +129,21 @@ pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
 #[derive(Debug, thiserror::Error)]
 pub enum CatalogError {
     #[error("catalog {}: cannot create the state directory: {source}", .path.display())]
-    StateDir {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    StateDir { path: PathBuf, source: std::io::Error },
     #[error("catalog {}: {context}: {source}", .path.display())]
-    Sqlite {
-        path: PathBuf,
-        context: &'static str,
-        source: rusqlite::Error,
-    },
+    Sqlite { path: PathBuf, context: &'static str, source: rusqlite::Error },
     #[error(
         "catalog {}: schema version {found} is newer than the {known} this satd knows; \
          upgrade satd or point --state-dir elsewhere",
         .path.display()
     )]
-    NewerSchema {
-        path: PathBuf,
-        found: i64,
-        known: i64,
-    },
+    NewerSchema { path: PathBuf, found: i64, known: i64 },
     #[error("catalog {}: path {} is not valid UTF-8 and cannot be catalogued", .path.display(), .file.display())]
     NonUtf8Path { path: PathBuf, file: PathBuf },
     #[error("catalog {}: no pass {id}", .path.display())]
     NoSuchPass { path: PathBuf, id: String },
     #[error("catalog {}: job {job} is not running under a lease held by '{owner}'", .path.display())]
-    LeaseLost {
-        path: PathBuf,
-        job: i64,
-        owner: String,
-    },
+    LeaseLost { path: PathBuf, job: i64, owner: String },
     #[error("catalog {}: unexpected value in the database: {what}", .path.display())]
     Corrupt { path: PathBuf, what: String },
 }
@@ -172,11 +155,7 @@ trait Ctx<T> {
 
 impl<T> Ctx<T> for Result<T, rusqlite::Error> {
     fn ctx(self, path: &Path, context: &'static str) -> Result<T, CatalogError> {
-        self.map_err(|source| CatalogError::Sqlite {
-            path: path.to_path_buf(),
-            context,
-            source,
-        })
+        self.map_err(|source| CatalogError::Sqlite { path: path.to_path_buf(), context, source })
     }
 }
 
@@ -200,10 +179,7 @@ impl FileStamp {
             .ok()
             .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
             .map_or(0, |d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX));
-        FileStamp {
-            size: md.len(),
-            mtime_ns,
-        }
+        FileStamp { size: md.len(), mtime_ns }
     }
 }
 
@@ -459,17 +435,12 @@ pub struct Catalog {
 }
 
 fn wall_clock() -> UtcTime {
-    let us = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros());
+    let us = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros());
     UtcTime::from_unix_us(i64::try_from(us).unwrap_or(i64::MAX))
 }
 
 fn path_text<'p>(db: &Path, file: &'p Path) -> Result<&'p str, CatalogError> {
-    file.to_str().ok_or_else(|| CatalogError::NonUtf8Path {
-        path: db.to_path_buf(),
-        file: file.to_path_buf(),
-    })
+    file.to_str().ok_or_else(|| CatalogError::NonUtf8Path { path: db.to_path_buf(), file: file.to_path_buf() })
 }
 
 fn format_name(f: SourceFormat) -> &'static str {
@@ -499,28 +470,18 @@ impl Catalog {
     /// Opens (creating if needed) `state_dir/catalog.sqlite` and brings its schema up to date.
     pub fn open(state_dir: &Path) -> Result<Catalog, CatalogError> {
         let path = state_dir.join(CATALOG_FILE);
-        std::fs::create_dir_all(state_dir).map_err(|source| CatalogError::StateDir {
-            path: path.clone(),
-            source,
-        })?;
+        std::fs::create_dir_all(state_dir).map_err(|source| CatalogError::StateDir { path: path.clone(), source })?;
         let conn = Connection::open(&path).ctx(&path, "opening")?;
-        conn.busy_timeout(BUSY_TIMEOUT)
-            .ctx(&path, "setting the busy timeout")?;
+        conn.busy_timeout(BUSY_TIMEOUT).ctx(&path, "setting the busy timeout")?;
         // journal_mode answers with the mode now in force; anything but "wal" (e.g. a filesystem
         // without shared memory) would silently lose concurrent readers, so refuse it.
-        let mode: String = conn
-            .query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))
-            .ctx(&path, "enabling WAL")?;
+        let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0)).ctx(&path, "enabling WAL")?;
         if !mode.eq_ignore_ascii_case("wal") {
-            return Err(CatalogError::Corrupt {
-                path,
-                what: format!("journal_mode is '{mode}', WAL is required"),
-            });
+            return Err(CatalogError::Corrupt { path, what: format!("journal_mode is '{mode}', WAL is required") });
         }
         // NORMAL is durable across process crashes in WAL mode; a power cut may lose the last
         // transactions, which a rescan of the drop directories recreates.
-        conn.execute_batch("PRAGMA foreign_keys = ON; PRAGMA synchronous = NORMAL;")
-            .ctx(&path, "setting pragmas")?;
+        conn.execute_batch("PRAGMA foreign_keys = ON; PRAGMA synchronous = NORMAL;").ctx(&path, "setting pragmas")?;
         let mut catalog = Catalog { conn, path };
         catalog.migrate()?;
         Ok(catalog)
@@ -533,45 +494,29 @@ impl Catalog {
 
     /// The schema version stored in the file.
     pub fn schema_version(&self) -> Result<i64, CatalogError> {
-        self.conn
-            .query_row("PRAGMA user_version", [], |r| r.get(0))
-            .ctx(&self.path, "reading user_version")
+        self.conn.query_row("PRAGMA user_version", [], |r| r.get(0)).ctx(&self.path, "reading user_version")
     }
 
     fn migrate(&mut self) -> Result<(), CatalogError> {
         let path = self.path.clone();
         let found = self.schema_version()?;
         if found > SCHEMA_VERSION {
-            return Err(CatalogError::NewerSchema {
-                path,
-                found,
-                known: SCHEMA_VERSION,
-            });
+            return Err(CatalogError::NewerSchema { path, found, known: SCHEMA_VERSION });
         }
         if found == SCHEMA_VERSION {
             return Ok(());
         }
-        let tx = self
-            .conn
-            .transaction_with_behavior(TransactionBehavior::Immediate)
-            .ctx(&path, "starting a migration")?;
+        let tx =
+            self.conn.transaction_with_behavior(TransactionBehavior::Immediate).ctx(&path, "starting a migration")?;
         // Read again under the write lock: another process may have migrated while we waited.
-        let found: i64 = tx
-            .query_row("PRAGMA user_version", [], |r| r.get(0))
-            .ctx(&path, "reading user_version")?;
+        let found: i64 = tx.query_row("PRAGMA user_version", [], |r| r.get(0)).ctx(&path, "reading user_version")?;
         if found > SCHEMA_VERSION {
-            return Err(CatalogError::NewerSchema {
-                path,
-                found,
-                known: SCHEMA_VERSION,
-            });
+            return Err(CatalogError::NewerSchema { path, found, known: SCHEMA_VERSION });
         }
         for (i, sql) in MIGRATIONS.iter().enumerate().skip(found as usize) {
-            tx.execute_batch(sql)
-                .ctx(&path, "applying a schema migration")?;
+            tx.execute_batch(sql).ctx(&path, "applying a schema migration")?;
             // PRAGMA takes no bound parameters; the value is our own integer.
-            tx.execute_batch(&format!("PRAGMA user_version = {}", i + 1))
-                .ctx(&path, "setting user_version")?;
+            tx.execute_batch(&format!("PRAGMA user_version = {}", i + 1)).ctx(&path, "setting user_version")?;
         }
         tx.commit().ctx(&path, "committing the migration")
     }
@@ -582,14 +527,9 @@ impl Catalog {
         &mut self,
         f: impl FnOnce(&mut CatalogTx<'_>) -> Result<T, CatalogError>,
     ) -> Result<T, CatalogError> {
-        let tx = self
-            .conn
-            .transaction_with_behavior(TransactionBehavior::Immediate)
-            .ctx(&self.path, "starting a write")?;
-        let mut ctx = CatalogTx {
-            tx,
-            path: &self.path,
-        };
+        let tx =
+            self.conn.transaction_with_behavior(TransactionBehavior::Immediate).ctx(&self.path, "starting a write")?;
+        let mut ctx = CatalogTx { tx, path: &self.path };
         let out = f(&mut ctx)?;
         ctx.tx.commit().ctx(&self.path, "committing")?;
         Ok(out)
@@ -615,17 +555,11 @@ impl Catalog {
     /// moved; `None` for a file never seen (or quarantined, which frees its name).
     pub fn file_stamp(&self, path: &Path) -> Result<Option<FileStamp>, CatalogError> {
         let p = path_text(&self.path, path)?;
-        let row = |r: &rusqlite::Row<'_>| {
-            Ok(FileStamp {
-                size: r.get::<_, i64>(0)?.max(0) as u64,
-                mtime_ns: r.get(1)?,
-            })
-        };
+        let row =
+            |r: &rusqlite::Row<'_>| Ok(FileStamp { size: r.get::<_, i64>(0)?.max(0) as u64, mtime_ns: r.get(1)? });
         let framed = self
             .conn
-            .prepare_cached(
-                "SELECT size, mtime_ns FROM frames WHERE path = ?1 ORDER BY frame_in_file LIMIT 1",
-            )
+            .prepare_cached("SELECT size, mtime_ns FROM frames WHERE path = ?1 ORDER BY frame_in_file LIMIT 1")
             .and_then(|mut s| s.query_row([p], row).optional())
             .ctx(&self.path, "looking up a file")?;
         if framed.is_some() {
@@ -660,11 +594,7 @@ impl Catalog {
     /// `min_frames`) whatever it was — the late-frame reopen — and keeps its `version`, so the
     /// next publish is `v<version + 1>`. A pass with unchanged frames keeps its status, except that
     /// `open` and `insufficient` follow the current `min_frames`.
-    pub fn apply_grouping(
-        &mut self,
-        grouping: &Grouping,
-        now: UtcTime,
-    ) -> Result<Vec<PassUpdate>, CatalogError> {
+    pub fn apply_grouping(&mut self, grouping: &Grouping, now: UtcTime) -> Result<Vec<PassUpdate>, CatalogError> {
         self.write(|w| w.apply_grouping(grouping, now))
     }
 
@@ -675,19 +605,13 @@ impl Catalog {
             let frames = frames_for_grouping(&w.tx, w.path)?;
             let grouping = into_passes(&frames, cfg);
             let updates = w.apply_grouping(&grouping, now)?;
-            Ok(Regrouped {
-                updates,
-                rejected: grouping.rejected,
-            })
+            Ok(Regrouped { updates, rejected: grouping.rejected })
         })
     }
 
     /// All passes except superseded ones, by (target, start).
     pub fn passes(&self) -> Result<Vec<PassRow>, CatalogError> {
-        self.query_passes(
-            "WHERE status != 'superseded' ORDER BY target, start_us, id",
-            [],
-        )
+        self.query_passes("WHERE status != 'superseded' ORDER BY target, start_us, id", [])
     }
 
     /// One pass by id, any status.
@@ -695,11 +619,7 @@ impl Catalog {
         Ok(self.query_passes("WHERE id = ?1", [id.as_str()])?.pop())
     }
 
-    fn query_passes<P: rusqlite::Params>(
-        &self,
-        tail: &str,
-        params: P,
-    ) -> Result<Vec<PassRow>, CatalogError> {
+    fn query_passes<P: rusqlite::Params>(&self, tail: &str, params: P) -> Result<Vec<PassRow>, CatalogError> {
         let sql = format!(
             "SELECT id, target, n_frames, start_us, end_us, status, version, inputs_hash, updated_at_us FROM passes {tail}"
         );
@@ -724,37 +644,34 @@ impl Catalog {
             })
             .ctx(&self.path, "reading passes")?;
         raw.into_iter()
-            .map(
-                |(id, target, n, start, end, status, version, inputs_hash, updated)| {
-                    Ok(PassRow {
-                        id: PassId::parse(&id).map_err(|e| self.corrupt(e.to_string()))?,
-                        target,
-                        n_frames: n.max(0) as usize,
-                        start: UtcTime::from_unix_us(start),
-                        end: UtcTime::from_unix_us(end),
-                        status: status.parse().map_err(|e: String| self.corrupt(e))?,
-                        version: u32::try_from(version)
-                            .map_err(|_| self.corrupt(format!("pass {id} version {version}")))?,
-                        inputs_hash,
-                        updated_at: UtcTime::from_unix_us(updated),
-                    })
-                },
-            )
+            .map(|(id, target, n, start, end, status, version, inputs_hash, updated)| {
+                Ok(PassRow {
+                    id: PassId::parse(&id).map_err(|e| self.corrupt(e.to_string()))?,
+                    target,
+                    n_frames: n.max(0) as usize,
+                    start: UtcTime::from_unix_us(start),
+                    end: UtcTime::from_unix_us(end),
+                    status: status.parse().map_err(|e: String| self.corrupt(e))?,
+                    version: u32::try_from(version)
+                        .map_err(|_| self.corrupt(format!("pass {id} version {version}")))?,
+                    inputs_hash,
+                    updated_at: UtcTime::from_unix_us(updated),
+                })
+            })
             .collect()
     }
 
     fn corrupt(&self, what: String) -> CatalogError {
-        CatalogError::Corrupt {
-            path: self.path.clone(),
-            what,
-        }
+        CatalogError::Corrupt { path: self.path.clone(), what }
     }
 
     /// Rejected files (newest first) and then frames rejected by grouping (by path).
     pub fn rejected(&self) -> Result<Vec<RejectedRow>, CatalogError> {
         let mut out = self
             .conn
-            .prepare_cached("SELECT path, reason, quarantined_to, at_us FROM rejected_files ORDER BY at_us DESC, id DESC")
+            .prepare_cached(
+                "SELECT path, reason, quarantined_to, at_us FROM rejected_files ORDER BY at_us DESC, id DESC",
+            )
             .and_then(|mut s| {
                 s.query_map([], |r| {
                     Ok(RejectedRow {
@@ -838,12 +755,7 @@ impl Catalog {
     }
 
     /// Sets a pass's status (the daemon: `ready`, `queued`, ...).
-    pub fn set_pass_status(
-        &mut self,
-        id: &PassId,
-        status: PassStatus,
-        now: UtcTime,
-    ) -> Result<(), CatalogError> {
+    pub fn set_pass_status(&mut self, id: &PassId, status: PassStatus, now: UtcTime) -> Result<(), CatalogError> {
         let path = self.path.clone();
         let n = self.write(|w| {
             w.tx.execute(
@@ -853,10 +765,7 @@ impl Catalog {
             .ctx(w.path, "setting a pass status")
         })?;
         if n == 0 {
-            return Err(CatalogError::NoSuchPass {
-                path,
-                id: id.to_string(),
-            });
+            return Err(CatalogError::NoSuchPass { path, id: id.to_string() });
         }
         Ok(())
     }
@@ -875,14 +784,8 @@ impl Catalog {
             .optional()
             .ctx(w.path, "recording a publication")
         })?;
-        let v = v.ok_or_else(|| CatalogError::NoSuchPass {
-            path: path.clone(),
-            id: id.to_string(),
-        })?;
-        u32::try_from(v).map_err(|_| CatalogError::Corrupt {
-            path,
-            what: format!("pass {id} version {v}"),
-        })
+        let v = v.ok_or_else(|| CatalogError::NoSuchPass { path: path.clone(), id: id.to_string() })?;
+        u32::try_from(v).map_err(|_| CatalogError::Corrupt { path, what: format!("pass {id} version {v}") })
     }
 
     /// Queues a job for a pass and marks the pass `queued`. If the pass already has a queued or
@@ -890,9 +793,8 @@ impl Catalog {
     pub fn enqueue_job(&mut self, pass_id: &PassId, now: UtcTime) -> Result<JobId, CatalogError> {
         self.write(|w| {
             let path = w.path;
-            let active: Option<i64> = w
-                .tx
-                .query_row(
+            let active: Option<i64> =
+                w.tx.query_row(
                     "SELECT id FROM jobs WHERE pass_id = ?1 AND state IN ('queued', 'running')",
                     [pass_id.as_str()],
                     |r| r.get(0),
@@ -902,12 +804,12 @@ impl Catalog {
             if let Some(id) = active {
                 return Ok(id);
             }
-            let hash: Option<String> = w
-                .tx
-                .query_row("SELECT inputs_hash FROM passes WHERE id = ?1", [pass_id.as_str()], |r| r.get(0))
-                .optional()
-                .ctx(path, "reading a pass")?;
-            let hash = hash.ok_or_else(|| CatalogError::NoSuchPass { path: path.to_path_buf(), id: pass_id.to_string() })?;
+            let hash: Option<String> =
+                w.tx.query_row("SELECT inputs_hash FROM passes WHERE id = ?1", [pass_id.as_str()], |r| r.get(0))
+                    .optional()
+                    .ctx(path, "reading a pass")?;
+            let hash =
+                hash.ok_or_else(|| CatalogError::NoSuchPass { path: path.to_path_buf(), id: pass_id.to_string() })?;
             w.tx.execute(
                 "INSERT INTO jobs (pass_id, inputs_hash, state, created_at_us) VALUES (?1, ?2, 'queued', ?3)",
                 params![pass_id.as_str(), hash, now.unix_us()],
@@ -926,20 +828,12 @@ impl Catalog {
     /// Claims the oldest claimable job for `owner` for `lease` from `now`: a queued job, or a
     /// running one whose lease has expired (its worker died). One `UPDATE ... WHERE` under the
     /// write lock, so of two concurrent claimers exactly one gets a given job.
-    pub fn claim_job(
-        &mut self,
-        owner: &str,
-        lease: Duration,
-        now: UtcTime,
-    ) -> Result<Option<JobRow>, CatalogError> {
-        let until = now
-            .unix_us()
-            .saturating_add(i64::try_from(lease.as_micros()).unwrap_or(i64::MAX));
+    pub fn claim_job(&mut self, owner: &str, lease: Duration, now: UtcTime) -> Result<Option<JobRow>, CatalogError> {
+        let until = now.unix_us().saturating_add(i64::try_from(lease.as_micros()).unwrap_or(i64::MAX));
         self.write(|w| {
             let path = w.path;
-            let id: Option<i64> = w
-                .tx
-                .query_row(
+            let id: Option<i64> =
+                w.tx.query_row(
                     "UPDATE jobs SET state = 'running', lease_owner = ?1, lease_until_us = ?2, attempts = attempts + 1,
                                      started_at_us = ?3
                      WHERE id = (SELECT id FROM jobs
@@ -972,14 +866,8 @@ impl Catalog {
         progress: f64,
         now: UtcTime,
     ) -> Result<(), CatalogError> {
-        let until = now
-            .unix_us()
-            .saturating_add(i64::try_from(lease.as_micros()).unwrap_or(i64::MAX));
-        let progress = if progress.is_finite() {
-            progress.clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
+        let until = now.unix_us().saturating_add(i64::try_from(lease.as_micros()).unwrap_or(i64::MAX));
+        let progress = if progress.is_finite() { progress.clamp(0.0, 1.0) } else { 0.0 };
         self.update_leased(
             job,
             owner,
@@ -989,12 +877,7 @@ impl Catalog {
     }
 
     /// Marks a job done (the caller publishes and calls [`Catalog::mark_published`]).
-    pub fn finish_job(
-        &mut self,
-        job: JobId,
-        owner: &str,
-        now: UtcTime,
-    ) -> Result<(), CatalogError> {
+    pub fn finish_job(&mut self, job: JobId, owner: &str, now: UtcTime) -> Result<(), CatalogError> {
         self.update_leased(
             job,
             owner,
@@ -1006,17 +889,10 @@ impl Catalog {
 
     /// Marks a job failed with its error, and its pass `failed` unless the pass changed (was
     /// reopened) meanwhile. Retrying is the daemon's decision: it enqueues again.
-    pub fn fail_job(
-        &mut self,
-        job: JobId,
-        owner: &str,
-        error: &str,
-        now: UtcTime,
-    ) -> Result<(), CatalogError> {
+    pub fn fail_job(&mut self, job: JobId, owner: &str, error: &str, now: UtcTime) -> Result<(), CatalogError> {
         self.write(|w| {
-            let n = w
-                .tx
-                .execute(
+            let n =
+                w.tx.execute(
                     "UPDATE jobs SET state = 'failed', last_error = ?3, finished_at_us = ?4, lease_owner = NULL,
                                      lease_until_us = NULL
                      WHERE id = ?1 AND lease_owner = ?2 AND state = 'running'",
@@ -1043,16 +919,9 @@ impl Catalog {
         sql: &str,
         params: P,
     ) -> Result<(), CatalogError> {
-        let n = self.write(|w| {
-            w.tx.execute(sql, params)
-                .ctx(w.path, "updating a leased job")
-        })?;
+        let n = self.write(|w| w.tx.execute(sql, params).ctx(w.path, "updating a leased job"))?;
         if n == 0 {
-            return Err(CatalogError::LeaseLost {
-                path: self.path.clone(),
-                job,
-                owner: owner.to_string(),
-            });
+            return Err(CatalogError::LeaseLost { path: self.path.clone(), job, owner: owner.to_string() });
         }
         Ok(())
     }
@@ -1069,9 +938,7 @@ impl Catalog {
             .prepare_cached("SELECT id FROM jobs ORDER BY id DESC")
             .and_then(|mut s| s.query_map([], |r| r.get(0))?.collect())
             .ctx(&self.path, "listing jobs")?;
-        ids.into_iter()
-            .map(|id| job_by_id(&self.conn, &self.path, id))
-            .collect()
+        ids.into_iter().map(|id| job_by_id(&self.conn, &self.path, id)).collect()
     }
 }
 
@@ -1099,10 +966,7 @@ fn job_by_id(conn: &Connection, path: &Path, id: JobId) -> Result<JobRow, Catalo
             })
         })
         .ctx(path, "reading a job")?;
-    let corrupt = |what: String| CatalogError::Corrupt {
-        path: path.to_path_buf(),
-        what,
-    };
+    let corrupt = |what: String| CatalogError::Corrupt { path: path.to_path_buf(), what };
     let (
         pass_id,
         inputs_hash,
@@ -1174,10 +1038,14 @@ impl CatalogTx<'_> {
         let file = path_text(path, &row.path)?;
         let existing: Option<(i64, i64, i64, String, String)> = self
             .tx
-            .prepare_cached("SELECT id, size, mtime_ns, sha256, meta_json FROM frames WHERE path = ?1 AND frame_in_file = ?2")
+            .prepare_cached(
+                "SELECT id, size, mtime_ns, sha256, meta_json FROM frames WHERE path = ?1 AND frame_in_file = ?2",
+            )
             .and_then(|mut s| {
-                s.query_row(params![file, row.frame_in_file], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
-                    .optional()
+                s.query_row(params![file, row.frame_in_file], |r| {
+                    Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))
+                })
+                .optional()
             })
             .ctx(path, "looking up a frame")?;
         let size = to_i64(row.stamp.size);
@@ -1206,10 +1074,7 @@ impl CatalogTx<'_> {
                         .and_then(|mut st| st.execute(params![id, size, row.stamp.mtime_ns]))
                         .ctx(path, "refreshing a file stamp")?;
                 }
-                return Ok(Recorded {
-                    id,
-                    change: FrameChange::Unchanged,
-                });
+                return Ok(Recorded { id, change: FrameChange::Unchanged });
             }
             Some((id, ..)) => {
                 self.tx
@@ -1221,10 +1086,7 @@ impl CatalogTx<'_> {
                     )
                     .and_then(|mut s| s.execute(values))
                     .ctx(path, "updating a frame")?;
-                Recorded {
-                    id,
-                    change: FrameChange::Updated,
-                }
+                Recorded { id, change: FrameChange::Updated }
             }
             None => {
                 self.tx
@@ -1235,10 +1097,7 @@ impl CatalogTx<'_> {
                     )
                     .and_then(|mut s| s.execute(values))
                     .ctx(path, "inserting a frame")?;
-                Recorded {
-                    id: self.tx.last_insert_rowid(),
-                    change: FrameChange::New,
-                }
+                Recorded { id: self.tx.last_insert_rowid(), change: FrameChange::New }
             }
         };
         self.tx
@@ -1249,11 +1108,7 @@ impl CatalogTx<'_> {
     }
 
     /// Forgets frames of `path` with `frame_in_file >= n_frames` (a SER file rewritten shorter).
-    pub fn retain_frames_of_file(
-        &mut self,
-        path: &Path,
-        n_frames: u32,
-    ) -> Result<usize, CatalogError> {
+    pub fn retain_frames_of_file(&mut self, path: &Path, n_frames: u32) -> Result<usize, CatalogError> {
         let file = path_text(self.path, path)?;
         self.tx
             .prepare_cached("DELETE FROM frames WHERE path = ?1 AND frame_in_file >= ?2")
@@ -1280,10 +1135,7 @@ impl CatalogTx<'_> {
             .execute("DELETE FROM frames WHERE path = ?1", [&*file])
             .ctx(self.path, "forgetting a rejected file's frames")?;
         self.tx
-            .execute(
-                "DELETE FROM rejected_files WHERE path = ?1 AND quarantined_to IS NULL",
-                [&*file],
-            )
+            .execute("DELETE FROM rejected_files WHERE path = ?1 AND quarantined_to IS NULL", [&*file])
             .ctx(self.path, "replacing an old rejection")?;
         self.tx
             .execute(
@@ -1295,20 +1147,13 @@ impl CatalogTx<'_> {
     }
 
     /// See [`Catalog::apply_grouping`].
-    pub fn apply_grouping(
-        &mut self,
-        grouping: &Grouping,
-        now: UtcTime,
-    ) -> Result<Vec<PassUpdate>, CatalogError> {
+    pub fn apply_grouping(&mut self, grouping: &Grouping, now: UtcTime) -> Result<Vec<PassUpdate>, CatalogError> {
         let path = self.path;
         let now_us = now.unix_us();
 
         // Frame statuses: everything ok, then the grouping's rejections.
         self.tx
-            .execute(
-                "UPDATE frames SET status = 'ok', reason = NULL WHERE status != 'ok'",
-                [],
-            )
+            .execute("UPDATE frames SET status = 'ok', reason = NULL WHERE status != 'ok'", [])
             .ctx(path, "resetting frame statuses")?;
         {
             let mut st = self
@@ -1320,8 +1165,7 @@ impl CatalogTx<'_> {
                     RejectReason::Duplicate { .. } => "duplicate",
                     RejectReason::NoTime | RejectReason::NoTarget => "rejected",
                 };
-                st.execute(params![r.frame_id, status, r.reason.to_string()])
-                    .ctx(path, "setting a frame status")?;
+                st.execute(params![r.frame_id, status, r.reason.to_string()]).ctx(path, "setting a frame status")?;
             }
         }
 
@@ -1350,12 +1194,7 @@ impl CatalogTx<'_> {
                 }
             }
         }
-        pairs.sort_by(|a, b| {
-            b.0.cmp(&a.0)
-                .then(a.1.cmp(&b.1))
-                .then(a.2.cmp(&b.2))
-                .then(a.3.cmp(b.3))
-        });
+        pairs.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)).then(a.3.cmp(b.3)));
         let mut assigned: Vec<Option<String>> = vec![None; grouping.passes.len()];
         let mut claimed: HashSet<String> = HashSet::new();
         for (_, i, _, id) in pairs {
@@ -1371,10 +1210,8 @@ impl CatalogTx<'_> {
             let mut start = p.start;
             let id = loop {
                 let id = PassId::new(&p.target, start);
-                let taken = claimed.contains(id.as_str())
-                    || existing
-                        .get(id.as_str())
-                        .is_some_and(|e| e.target != p.target);
+                let taken =
+                    claimed.contains(id.as_str()) || existing.get(id.as_str()).is_some_and(|e| e.target != p.target);
                 if !taken {
                     break id;
                 }
@@ -1395,23 +1232,16 @@ impl CatalogTx<'_> {
             if claimed.contains(id) || (e.status == PassStatus::Superseded && e.frames.is_empty()) {
                 continue;
             }
-            self.tx
-                .execute("DELETE FROM pass_frames WHERE pass_id = ?1", [id])
-                .ctx(path, "emptying a pass")?;
+            self.tx.execute("DELETE FROM pass_frames WHERE pass_id = ?1", [id]).ctx(path, "emptying a pass")?;
             self.tx
                 .execute(
                     "UPDATE passes SET status = 'superseded', n_frames = 0, updated_at_us = ?2 WHERE id = ?1",
                     params![id, now_us],
                 )
                 .ctx(path, "superseding a pass")?;
-            let pid = PassId::parse(id).map_err(|e| CatalogError::Corrupt {
-                path: path.to_path_buf(),
-                what: e.to_string(),
-            })?;
-            updates.push(PassUpdate {
-                id: pid,
-                change: PassChange::Superseded,
-            });
+            let pid = PassId::parse(id)
+                .map_err(|e| CatalogError::Corrupt { path: path.to_path_buf(), what: e.to_string() })?;
+            updates.push(PassUpdate { id: pid, change: PassChange::Superseded });
         }
         updates.sort_by(|a, b| a.id.cmp(&b.id));
         Ok(updates)
@@ -1424,27 +1254,12 @@ impl CatalogTx<'_> {
             .tx
             .prepare_cached("SELECT id, target, start_us, status, inputs_hash FROM passes")
             .and_then(|mut s| {
-                s.query_map([], |r| {
-                    Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))
-                })?
-                .collect()
+                s.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))?.collect()
             })
             .ctx(path, "reading passes")?;
         for (id, target, start_us, status, inputs_hash) in rows {
-            let status = status.parse().map_err(|what| CatalogError::Corrupt {
-                path: path.to_path_buf(),
-                what,
-            })?;
-            existing.insert(
-                id,
-                ExistingPass {
-                    target,
-                    inputs_hash,
-                    start_us,
-                    status,
-                    frames: HashSet::new(),
-                },
-            );
+            let status = status.parse().map_err(|what| CatalogError::Corrupt { path: path.to_path_buf(), what })?;
+            existing.insert(id, ExistingPass { target, inputs_hash, start_us, status, frames: HashSet::new() });
         }
         let members: Vec<(String, i64)> = self
             .tx
@@ -1463,10 +1278,7 @@ impl CatalogTx<'_> {
         self.tx
             .prepare_cached("SELECT id, sha256, frame_in_file FROM frames")
             .and_then(|mut s| {
-                s.query_map([], |r| {
-                    Ok((r.get(0)?, content_key(&r.get::<_, String>(1)?, r.get(2)?)))
-                })?
-                .collect()
+                s.query_map([], |r| Ok((r.get(0)?, content_key(&r.get::<_, String>(1)?, r.get(2)?))))?.collect()
             })
             .ctx(self.path, "reading frame hashes")
     }
@@ -1486,14 +1298,9 @@ impl CatalogTx<'_> {
             h.update(b"\n");
         }
         let inputs_hash = hex(&h.finalize());
-        let fresh = if p.too_few_frames {
-            PassStatus::Insufficient
-        } else {
-            PassStatus::Open
-        };
-        let same_frames = old.is_some_and(|o| {
-            o.frames.len() == p.frame_ids.len() && p.frame_ids.iter().all(|f| o.frames.contains(f))
-        });
+        let fresh = if p.too_few_frames { PassStatus::Insufficient } else { PassStatus::Open };
+        let same_frames = old
+            .is_some_and(|o| o.frames.len() == p.frame_ids.len() && p.frame_ids.iter().all(|f| o.frames.contains(f)));
         // Same members with new content (a file rewritten in place) is a change too.
         let unchanged = same_frames && old.is_some_and(|o| o.inputs_hash == inputs_hash);
         let (status, change) = match old {
@@ -1503,10 +1310,9 @@ impl CatalogTx<'_> {
                 s => (s, PassChange::Unchanged),
             },
             Some(o) => match o.status {
-                PassStatus::Open
-                | PassStatus::Insufficient
-                | PassStatus::Ready
-                | PassStatus::Superseded => (fresh, PassChange::FramesChanged),
+                PassStatus::Open | PassStatus::Insufficient | PassStatus::Ready | PassStatus::Superseded => {
+                    (fresh, PassChange::FramesChanged)
+                }
                 was => (fresh, PassChange::Reopened { was }),
             },
         };
@@ -1528,7 +1334,16 @@ impl CatalogTx<'_> {
                     "UPDATE passes SET start_us = ?2, end_us = ?3, n_frames = ?4, status = ?5, inputs_hash = ?6,
                             updated_at_us = CASE WHEN ?7 THEN updated_at_us ELSE ?8 END
                      WHERE id = ?1",
-                    params![id, start, end, n, status.as_str(), inputs_hash, unchanged && Some(status) == old.map(|o| o.status), now_us],
+                    params![
+                        id,
+                        start,
+                        end,
+                        n,
+                        status.as_str(),
+                        inputs_hash,
+                        unchanged && Some(status) == old.map(|o| o.status),
+                        now_us
+                    ],
                 )
                 .ctx(path, "updating a pass")?;
         }
@@ -1537,26 +1352,19 @@ impl CatalogTx<'_> {
                 .execute("DELETE FROM pass_frames WHERE pass_id = ?1", [id])
                 .ctx(path, "replacing pass membership")?;
             // A frame moving between passes must leave its old pass first (one pass per frame).
-            let mut leave = self
-                .tx
-                .prepare_cached("DELETE FROM pass_frames WHERE frame_id = ?1")
-                .ctx(path, "preparing")?;
+            let mut leave =
+                self.tx.prepare_cached("DELETE FROM pass_frames WHERE frame_id = ?1").ctx(path, "preparing")?;
             let mut join = self
                 .tx
                 .prepare_cached("INSERT INTO pass_frames (pass_id, frame_id) VALUES (?1, ?2)")
                 .ctx(path, "preparing")?;
             for f in &p.frame_ids {
-                leave
-                    .execute([f])
-                    .ctx(path, "moving a frame between passes")?;
-                join.execute(params![id, f])
-                    .ctx(path, "adding a frame to a pass")?;
+                leave.execute([f]).ctx(path, "moving a frame between passes")?;
+                join.execute(params![id, f]).ctx(path, "adding a frame to a pass")?;
             }
         }
-        let id = PassId::parse(id).map_err(|e| CatalogError::Corrupt {
-            path: path.to_path_buf(),
-            what: e.to_string(),
-        })?;
+        let id =
+            PassId::parse(id).map_err(|e| CatalogError::Corrupt { path: path.to_path_buf(), what: e.to_string() })?;
         Ok(PassUpdate { id, change })
     }
 }

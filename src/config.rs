@@ -364,12 +364,14 @@ impl Config {
     }
 
     pub fn load(path: &Path, overrides: &[Override]) -> Result<Config, ConfigError> {
-        let source = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+        let source =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
         Config::from_toml_str(&source, &path.display().to_string(), overrides)
     }
 
     pub fn from_toml_str(source: &str, origin: &str, overrides: &[Override]) -> Result<Config, ConfigError> {
-        let syntax = |e: toml::de::Error| ConfigError::Syntax { origin: origin.to_string(), message: syntax_message(&e) };
+        let syntax =
+            |e: toml::de::Error| ConfigError::Syntax { origin: origin.to_string(), message: syntax_message(&e) };
         // The file alone first, so unknown keys and type errors carry its line numbers.
         let mut raw: RawConfig = toml::from_str(source).map_err(syntax)?;
         if !overrides.is_empty() {
@@ -458,7 +460,12 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
     }
     let reader = ReaderConfig {
         target_keys: raw.ingest.target_keys.iter().map(|k| k.trim().to_ascii_uppercase()).collect(),
-        time_disagreement_warn_s: c.range_f64("ingest.time_disagreement_warn_s", raw.ingest.time_disagreement_warn_s, 0.0, 86_400.0)?,
+        time_disagreement_warn_s: c.range_f64(
+            "ingest.time_disagreement_warn_s",
+            raw.ingest.time_disagreement_warn_s,
+            0.0,
+            86_400.0,
+        )?,
         ..ReaderConfig::default()
     };
     let watch = WatchConfig {
@@ -478,7 +485,9 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
     };
     let level = raw.log.level.trim().to_ascii_lowercase();
     if !["error", "warn", "info", "debug", "trace"].contains(&level.as_str()) {
-        return Err(c.invalid("log.level", format!("'{}' is not one of error, warn, info, debug, trace", raw.log.level)));
+        return Err(
+            c.invalid("log.level", format!("'{}' is not one of error, warn, info, debug, trace", raw.log.level))
+        );
     }
     let preprocess = raw.preprocess;
     Chain::from_list(&preprocess.chain).map_err(|e| c.invalid("preprocess.chain", e.to_string()))?;
@@ -489,7 +498,12 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
     if let Err(e) = train.validate() {
         // The trainer's message starts with the offending field's name; point at its line.
         let message = e.to_string();
-        let field = message.trim_start_matches("invalid training configuration: ").split_whitespace().next().unwrap_or("").to_string();
+        let field = message
+            .trim_start_matches("invalid training configuration: ")
+            .split_whitespace()
+            .next()
+            .unwrap_or("")
+            .to_string();
         return Err(c.invalid(&format!("train.{field}"), message));
     }
     let n_views = c.range_int("output.n_views", raw.output.n_views, 1, 1000)? as usize;
@@ -557,9 +571,13 @@ mod tests {
         assert!(err.contains("rays_per_stepp") && err.contains("line 2"), "{err}");
         let err = Config::from_toml_str("[train]\n\ntrain_resolution = 2\n", "t", &[]).unwrap_err().to_string();
         assert!(err.contains("train.train_resolution") && err.contains("line 3"), "{err}");
-        let err = Config::from_toml_str("[preprocess]\nchain = [\"calibrate\", \"sharpenn\"]\n", "t", &[]).unwrap_err().to_string();
+        let err = Config::from_toml_str("[preprocess]\nchain = [\"calibrate\", \"sharpenn\"]\n", "t", &[])
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("preprocess.chain") && err.contains("sharpenn"), "{err}");
-        let cfg = Config::from_toml_str("[train]\nmax_steps = 10\n", "t", &[Override::parse("train.field=mlp").unwrap()]).unwrap();
+        let cfg =
+            Config::from_toml_str("[train]\nmax_steps = 10\n", "t", &[Override::parse("train.field=mlp").unwrap()])
+                .unwrap();
         assert_eq!(cfg.train.max_steps, 10);
         assert_eq!(cfg.train.field, crate::train::FieldKind::Mlp);
     }
@@ -581,7 +599,8 @@ mod tests {
                 keys.push("lr_field".into()); // an Option, absent from the serialised defaults
                 keys.retain(|k| k != "inject_nan_at_step");
             }
-            let body = src.split(&format!("[{section}]")).nth(1).unwrap_or_else(|| panic!("no [{section}] in satd.toml"));
+            let body =
+                src.split(&format!("[{section}]")).nth(1).unwrap_or_else(|| panic!("no [{section}] in satd.toml"));
             let body = body.split("\n[").next().unwrap();
             for key in keys {
                 let documented = body.lines().any(|l| {

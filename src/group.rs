@@ -36,10 +36,7 @@ pub struct GroupConfig {
 
 impl Default for GroupConfig {
     fn default() -> Self {
-        GroupConfig {
-            max_gap_s: 300.0,
-            min_frames: 3,
-        }
+        GroupConfig { max_gap_s: 300.0, min_frames: 3 }
     }
 }
 
@@ -67,11 +64,7 @@ impl GroupConfig {
     /// The gap that splits passes, in whole microseconds (integer comparison keeps "exactly
     /// `max_gap_s`" exact). NaN and values below 1 s become 1 s; see [`GroupConfig::max_gap_s`].
     fn max_gap_us(&self) -> i64 {
-        let s = if self.max_gap_s.is_nan() {
-            1.0
-        } else {
-            self.max_gap_s.max(1.0)
-        };
+        let s = if self.max_gap_s.is_nan() { 1.0 } else { self.max_gap_s.max(1.0) };
         // Far beyond any real pass; keeps the conversion to i64 from saturating oddly.
         (s.min(1e12) * 1e6).round() as i64
     }
@@ -179,26 +172,17 @@ pub fn into_passes(frames: &[GroupInput], cfg: &GroupConfig) -> Grouping {
     for f in sorted {
         // Ascending frame id, so the first frame seen with a key is the one kept.
         if let Some(&of) = first_with_key.get(f.sha256.as_str()) {
-            rejected.push(Rejected {
-                frame_id: f.frame_id,
-                reason: RejectReason::Duplicate { of },
-            });
+            rejected.push(Rejected { frame_id: f.frame_id, reason: RejectReason::Duplicate { of } });
             continue;
         }
         first_with_key.insert(&f.sha256, f.frame_id);
         let Some(time) = f.time else {
-            rejected.push(Rejected {
-                frame_id: f.frame_id,
-                reason: RejectReason::NoTime,
-            });
+            rejected.push(Rejected { frame_id: f.frame_id, reason: RejectReason::NoTime });
             continue;
         };
         match f.target.as_deref().and_then(pass_target) {
             Some(t) => by_target.entry(t).or_default().push((time, f.frame_id)),
-            None => rejected.push(Rejected {
-                frame_id: f.frame_id,
-                reason: RejectReason::NoTarget,
-            }),
+            None => rejected.push(Rejected { frame_id: f.frame_id, reason: RejectReason::NoTarget }),
         }
     }
 
@@ -272,11 +256,7 @@ pub const UNKNOWN_TARGET: &str = "unknown";
 pub fn sanitize_target(raw: &str) -> String {
     let mut out = String::with_capacity(raw.len().min(MAX_TARGET_LEN * 2));
     for c in raw.chars() {
-        let c = if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-            c
-        } else {
-            '_'
-        };
+        let c = if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' };
         if c == '_' && out.ends_with('_') {
             continue;
         }
@@ -307,9 +287,7 @@ pub struct PassId(String);
 /// Why a string is not a pass id.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum PassIdError {
-    #[error(
-        "'{0}' is not a pass id: expected <target>-<YYYYMMDDTHHMMSSZ>, e.g. ISS-20261215T031500Z"
-    )]
+    #[error("'{0}' is not a pass id: expected <target>-<YYYYMMDDTHHMMSSZ>, e.g. ISS-20261215T031500Z")]
     Form(String),
     #[error("'{0}' is not a pass id: its target part is not in sanitised form (letters, digits, '_' and '-', at most {MAX_TARGET_LEN} bytes)")]
     Target(String),
@@ -343,19 +321,11 @@ impl PassId {
             return Err(PassIdError::Target(text.to_string()));
         }
         let num = |a: usize, b: usize| suffix[a..b].parse::<u32>().unwrap_or(u32::MAX);
-        let time = UtcTime::from_civil(
-            num(1, 5) as i64,
-            num(5, 7),
-            num(7, 9),
-            num(10, 12),
-            num(12, 14),
-            num(14, 16) as f64,
-        );
+        let time =
+            UtcTime::from_civil(num(1, 5) as i64, num(5, 7), num(7, 9), num(10, 12), num(12, 14), num(14, 16) as f64);
         // Seconds must be 00–59: to_compact never writes 60, so such an id cannot name a pass.
         match time {
-            Some(t) if num(14, 16) < 60 && t.to_compact() == suffix[1..] => {
-                Ok(PassId(text.to_string()))
-            }
+            Some(t) if num(14, 16) < 60 && t.to_compact() == suffix[1..] => Ok(PassId(text.to_string())),
             _ => Err(PassIdError::Stamp(text.to_string())),
         }
     }
@@ -405,56 +375,33 @@ mod tests {
     }
 
     fn frame(id: i64, target: &str, time: &str) -> GroupInput {
-        GroupInput {
-            frame_id: id,
-            sha256: format!("h{id}"),
-            target: Some(target.into()),
-            time: Some(t(time)),
-        }
+        GroupInput { frame_id: id, sha256: format!("h{id}"), target: Some(target.into()), time: Some(t(time)) }
     }
 
     #[test]
     fn a_gap_of_exactly_max_gap_joins_and_one_microsecond_more_splits() {
-        let cfg = GroupConfig {
-            max_gap_s: 300.0,
-            min_frames: 1,
-        };
-        let joined = [
-            frame(1, "ISS", "2026-01-01T00:00:00"),
-            frame(2, "ISS", "2026-01-01T00:05:00"),
-        ];
+        let cfg = GroupConfig { max_gap_s: 300.0, min_frames: 1 };
+        let joined = [frame(1, "ISS", "2026-01-01T00:00:00"), frame(2, "ISS", "2026-01-01T00:05:00")];
         let g = into_passes(&joined, &cfg);
         assert_eq!(g.passes.len(), 1);
         assert_eq!(g.passes[0].frame_ids, vec![1, 2]);
         assert_eq!(g.passes[0].id.as_str(), "ISS-20260101T000000Z");
 
-        let split = [
-            frame(1, "ISS", "2026-01-01T00:00:00"),
-            frame(2, "ISS", "2026-01-01T00:05:00.000001"),
-        ];
+        let split = [frame(1, "ISS", "2026-01-01T00:00:00"), frame(2, "ISS", "2026-01-01T00:05:00.000001")];
         let g = into_passes(&split, &cfg);
         assert_eq!(g.passes.len(), 2);
         assert_eq!(g.passes[1].id.as_str(), "ISS-20260101T000500Z");
         assert_eq!(
             (g.passes[1].start, g.passes[1].end),
-            (
-                t("2026-01-01T00:05:00.000001"),
-                t("2026-01-01T00:05:00.000001")
-            )
+            (t("2026-01-01T00:05:00.000001"), t("2026-01-01T00:05:00.000001"))
         );
     }
 
     #[test]
     fn sub_second_max_gap_is_clamped_so_ids_stay_unique() {
-        let cfg = GroupConfig {
-            max_gap_s: 0.1,
-            min_frames: 1,
-        };
+        let cfg = GroupConfig { max_gap_s: 0.1, min_frames: 1 };
         assert_eq!(cfg.validate(), Err(GroupConfigError::MaxGap(0.1)));
-        let frames = [
-            frame(1, "A", "2026-01-01T00:00:00.1"),
-            frame(2, "A", "2026-01-01T00:00:00.9"),
-        ];
+        let frames = [frame(1, "A", "2026-01-01T00:00:00.1"), frame(2, "A", "2026-01-01T00:00:00.9")];
         let g = into_passes(&frames, &cfg);
         assert_eq!(g.passes.len(), 1, "0.8 s apart is within the 1 s floor");
     }
@@ -462,22 +409,9 @@ mod tests {
     #[test]
     fn short_passes_are_flagged_and_missing_fields_rejected() {
         let cfg = GroupConfig::default();
-        let mut frames = vec![
-            frame(1, "A", "2026-01-01T00:00:00"),
-            frame(2, "A", "2026-01-01T00:00:10"),
-        ];
-        frames.push(GroupInput {
-            frame_id: 3,
-            sha256: "x".into(),
-            target: None,
-            time: Some(t("2026-01-01T00:00:20")),
-        });
-        frames.push(GroupInput {
-            frame_id: 4,
-            sha256: "y".into(),
-            target: Some("A".into()),
-            time: None,
-        });
+        let mut frames = vec![frame(1, "A", "2026-01-01T00:00:00"), frame(2, "A", "2026-01-01T00:00:10")];
+        frames.push(GroupInput { frame_id: 3, sha256: "x".into(), target: None, time: Some(t("2026-01-01T00:00:20")) });
+        frames.push(GroupInput { frame_id: 4, sha256: "y".into(), target: Some("A".into()), time: None });
         frames.push(GroupInput {
             frame_id: 5,
             sha256: "z".into(),
@@ -493,11 +427,7 @@ mod tests {
         let g = into_passes(&frames, &cfg);
         assert_eq!(g.passes.len(), 1);
         assert!(g.passes[0].too_few_frames);
-        let reasons: Vec<(i64, String)> = g
-            .rejected
-            .iter()
-            .map(|r| (r.frame_id, r.reason.to_string()))
-            .collect();
+        let reasons: Vec<(i64, String)> = g.rejected.iter().map(|r| (r.frame_id, r.reason.to_string())).collect();
         assert_eq!(
             reasons,
             vec![
@@ -537,10 +467,7 @@ mod tests {
         // Tags from Python: hashlib.sha256("Спутник".encode()).hexdigest()[:8], and for "Молния".
         let a = pass_target("Спутник").unwrap();
         let b = pass_target("Молния").unwrap();
-        assert_eq!(
-            (a.as_str(), b.as_str()),
-            ("unknown-13e9175c", "unknown-16d12526")
-        );
+        assert_eq!((a.as_str(), b.as_str()), ("unknown-13e9175c", "unknown-16d12526"));
         for t in [&a, &b] {
             assert_eq!(&sanitize_target(t), t, "still a sanitised target");
         }
@@ -558,10 +485,7 @@ mod tests {
                 time: Some(t("2026-01-01T00:00:10")),
             },
         ];
-        assert_eq!(
-            into_passes(&frames, &GroupConfig::default()).passes.len(),
-            2
-        );
+        assert_eq!(into_passes(&frames, &GroupConfig::default()).passes.len(), 2);
     }
 
     #[test]

@@ -4,42 +4,42 @@
 //! never touches the filesystem, clocks or threads beyond rayon; IO lives in `ingest`, `catalog`,
 //! `outputs`, `publish` and `daemon`, with `commands` as the glue of the command line.
 
-/// Calendar and time-scale arithmetic for header timestamps.
-pub mod time;
-/// The in-memory frame: f32 pixels, validity mask, parsed metadata.
-pub mod frame;
-/// Configuration: the TOML file, its validation, and the per-stage settings.
-pub mod config;
-/// Frame readers (FITS, SER, raw + sidecar, 16-bit PNG/TIFF), header metadata, format writers.
-pub mod ingest;
-/// Frames into passes: by target, by time, with safe pass ids.
-pub mod group;
-/// The SQLite catalog of frames, passes and rejected files.
-pub mod catalog;
-/// The pass simulator: a procedural satellite seen by a telescope and a real sensor, with truth.
-pub mod sim;
-/// Calibration, crop + center + resize, the paper's transforms, denoise and blur.
-pub mod preprocess;
-/// NeRF-- training: cameras, fields, compositing, optimisers, checkpoints.
-pub mod train;
-/// The files of a version folder: frames, model, cameras, views, depth, report.
-pub mod outputs;
-/// Raster line charts and sheets for reports, with a built-in font.
-pub mod plot;
-/// One pass from catalogued frames to a complete version folder in staging.
-pub mod pipeline;
 /// Benchmarks: time against error, the paper's preprocessing study, the numerical stress suite.
 pub mod bench;
-/// Scoring a model against a simulated pass's ground truth.
-pub mod truth;
+/// The SQLite catalog of frames, passes and rejected files.
+pub mod catalog;
 /// Subcommand glue between the command line and the stages.
 pub mod commands;
-/// Image quality metrics: PSNR and SSIM (checked against scikit-image).
-pub mod metrics;
-/// Atomic publication of version folders into the output tree.
-pub mod publish;
+/// Configuration: the TOML file, its validation, and the per-stage settings.
+pub mod config;
 /// The daemon: watching drop folders, settling files, scheduling jobs, systemd, logging.
 pub mod daemon;
+/// The in-memory frame: f32 pixels, validity mask, parsed metadata.
+pub mod frame;
+/// Frames into passes: by target, by time, with safe pass ids.
+pub mod group;
+/// Frame readers (FITS, SER, raw + sidecar, 16-bit PNG/TIFF), header metadata, format writers.
+pub mod ingest;
+/// Image quality metrics: PSNR and SSIM (checked against scikit-image).
+pub mod metrics;
+/// The files of a version folder: frames, model, cameras, views, depth, report.
+pub mod outputs;
+/// One pass from catalogued frames to a complete version folder in staging.
+pub mod pipeline;
+/// Raster line charts and sheets for reports, with a built-in font.
+pub mod plot;
+/// Calibration, crop + center + resize, the paper's transforms, denoise and blur.
+pub mod preprocess;
+/// Atomic publication of version folders into the output tree.
+pub mod publish;
+/// The pass simulator: a procedural satellite seen by a telescope and a real sensor, with truth.
+pub mod sim;
+/// Calendar and time-scale arithmetic for header timestamps.
+pub mod time;
+/// NeRF-- training: cameras, fields, compositing, optimisers, checkpoints.
+pub mod train;
+/// Scoring a model against a simulated pass's ground truth.
+pub mod truth;
 
 /// Rendering lives beside the trainer it shares kernels with; this is its public path.
 pub use train::render;

@@ -9,7 +9,11 @@ use clap::{Args, Parser, Subcommand};
 use satd::commands::{self, Failure, Globals};
 
 #[derive(Parser, Debug)]
-#[command(name = "satd", version, about = "Telescope frames of satellite passes in; radiance models, novel views and depth maps out")]
+#[command(
+    name = "satd",
+    version,
+    about = "Telescope frames of satellite passes in; radiance models, novel views and depth maps out"
+)]
 struct Cli {
     /// Configuration file [default: $SATD_CONFIG, then /etc/satd/satd.toml, then config/satd.toml].
     #[arg(long, global = true, value_name = "F")]
@@ -174,7 +178,8 @@ fn main() -> ExitCode {
         Command::Demo { out } => commands::demo::run(&globals, out.as_deref()),
         Command::Preprocess { chain, files, out, size } => {
             let args = commands::preprocess::PreprocessArgs { chain, files, out, size };
-            commands::load_config_or_defaults(&globals).and_then(|c| commands::preprocess::run_with(args, c.preprocess).map_err(Failure::from))
+            commands::load_config_or_defaults(&globals)
+                .and_then(|c| commands::preprocess::run_with(args, c.preprocess).map_err(Failure::from))
         }
         Command::Run => commands::run::run(&globals),
         Command::Reprocess { pass_id, force } => commands::reprocess::run(&globals, &pass_id, force),

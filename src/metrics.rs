@@ -20,20 +20,13 @@ const SSIM_K2: f64 = 0.03;
 /// Peak signal-to-noise ratio in dB. Identical images give `f64::INFINITY` (as skimage does).
 pub fn psnr(a: &[f32], b: &[f32], peak: f64) -> f64 {
     assert_eq!(a.len(), b.len(), "psnr: images differ in size");
-    let sse: f64 = a
-        .iter()
-        .zip(b)
-        .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
-        .sum();
+    let sse: f64 = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum();
     psnr_from_mse(sse / a.len().max(1) as f64, peak)
 }
 
 /// PSNR over the pixels where `mask` is true; `None` when the mask selects nothing.
 pub fn psnr_masked(a: &[f32], b: &[f32], mask: &[bool], peak: f64) -> Option<f64> {
-    assert!(
-        a.len() == b.len() && a.len() == mask.len(),
-        "psnr_masked: images differ in size"
-    );
+    assert!(a.len() == b.len() && a.len() == mask.len(), "psnr_masked: images differ in size");
     let (mut sse, mut n) = (0.0f64, 0usize);
     for ((&x, &y), &m) in a.iter().zip(b).zip(mask) {
         if m {
@@ -71,19 +64,8 @@ pub fn ssim(a: &[f32], b: &[f32], width: usize, height: usize, data_range: f64) 
 }
 
 /// Mean of the SSIM map over the pixels where `mask` is true; `None` when it selects nothing.
-pub fn ssim_masked(
-    a: &[f32],
-    b: &[f32],
-    mask: &[bool],
-    width: usize,
-    height: usize,
-    data_range: f64,
-) -> Option<f64> {
-    assert_eq!(
-        mask.len(),
-        width * height,
-        "ssim_masked: mask differs in size"
-    );
+pub fn ssim_masked(a: &[f32], b: &[f32], mask: &[bool], width: usize, height: usize, data_range: f64) -> Option<f64> {
+    assert_eq!(mask.len(), width * height, "ssim_masked: mask differs in size");
     let map = ssim_map(a, b, width, height, data_range);
     let (mut sum, mut n) = (0.0f64, 0usize);
     for (&s, &m) in map.iter().zip(mask) {
@@ -97,18 +79,14 @@ pub fn ssim_masked(
 
 /// The per-pixel SSIM map (Wang 2004 eq. 13 with local Gaussian-weighted statistics).
 pub fn ssim_map(a: &[f32], b: &[f32], width: usize, height: usize, data_range: f64) -> Vec<f64> {
-    assert!(
-        a.len() == width * height && b.len() == width * height,
-        "ssim: images differ in size"
-    );
+    assert!(a.len() == width * height && b.len() == width * height, "ssim: images differ in size");
     let kernel = gaussian_kernel(SSIM_SIGMA, ssim_radius());
     let x: Vec<f64> = a.iter().map(|&v| v as f64).collect();
     let y: Vec<f64> = b.iter().map(|&v| v as f64).collect();
     let xx: Vec<f64> = x.iter().map(|v| v * v).collect();
     let yy: Vec<f64> = y.iter().map(|v| v * v).collect();
     let xy: Vec<f64> = x.iter().zip(&y).map(|(p, q)| p * q).collect();
-    let [ux, uy, uxx, uyy, uxy] =
-        [&x, &y, &xx, &yy, &xy].map(|img| blur_reflect(img, width, height, &kernel));
+    let [ux, uy, uxx, uyy, uxy] = [&x, &y, &xx, &yy, &xy].map(|img| blur_reflect(img, width, height, &kernel));
     let c1 = (SSIM_K1 * data_range).powi(2);
     let c2 = (SSIM_K2 * data_range).powi(2);
     (0..width * height)
@@ -130,9 +108,7 @@ fn ssim_radius() -> usize {
 
 fn gaussian_kernel(sigma: f64, radius: usize) -> Vec<f64> {
     let r = radius as i64;
-    let w: Vec<f64> = (-r..=r)
-        .map(|i| (-0.5 * (i * i) as f64 / (sigma * sigma)).exp())
-        .collect();
+    let w: Vec<f64> = (-r..=r).map(|i| (-0.5 * (i * i) as f64 / (sigma * sigma)).exp()).collect();
     let total: f64 = w.iter().sum();
     w.into_iter().map(|v| v / total).collect()
 }
@@ -166,10 +142,7 @@ fn blur_reflect(img: &[f64], width: usize, height: usize, kernel: &[f64]) -> Vec
     for y in 0..height {
         for (k, &w) in kernel.iter().enumerate() {
             let src = reflect(y as i64 + k as i64 - r, height);
-            let (dst_row, src_row) = (
-                &mut out[y * width..(y + 1) * width],
-                &rows[src * width..(src + 1) * width],
-            );
+            let (dst_row, src_row) = (&mut out[y * width..(y + 1) * width], &rows[src * width..(src + 1) * width]);
             for (d, &s) in dst_row.iter_mut().zip(src_row) {
                 *d += w * s;
             }
@@ -202,9 +175,6 @@ mod tests {
     #[test]
     fn reflect_matches_scipy() {
         // scipy 'reflect' on n = 4: index -1 → 0, -2 → 1, 4 → 3, 5 → 2.
-        assert_eq!(
-            [-2, -1, 0, 3, 4, 5].map(|i| reflect(i, 4)),
-            [1, 0, 0, 3, 3, 2]
-        );
+        assert_eq!([-2, -1, 0, 3, 4, 5].map(|i| reflect(i, 4)), [1, 0, 0, 3, 3, 2]);
     }
 }

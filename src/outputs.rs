@@ -111,7 +111,13 @@ pub fn write_bytes(dir: &Path, rel: &str, bytes: &[u8]) -> Result<PathBuf, Outpu
 }
 
 /// Writes a float32 FITS image atomically at `dir/rel`.
-pub fn write_fits_f32(dir: &Path, rel: &str, width: usize, height: usize, values: &[f32]) -> Result<PathBuf, OutputError> {
+pub fn write_fits_f32(
+    dir: &Path,
+    rel: &str,
+    width: usize,
+    height: usize,
+    values: &[f32],
+) -> Result<PathBuf, OutputError> {
     let path = dir.join(rel);
     crate::ingest::fits::write_f32(&path, width, height, values, &[]).map_err(|e| write_err(&path, e))?;
     Ok(PathBuf::from(rel))
@@ -138,7 +144,8 @@ fn write_frames(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputErr
     for (frame, name) in v.frames.iter().zip(v.names) {
         let rel = format!("frames/{name}.png");
         let values = normalised(frame, v.model.intensity_scale);
-        image16::write_png16(&dir.join(&rel), frame.width, frame.height, &to_u16(&values)).map_err(|e| write_err(&dir.join(&rel), e))?;
+        image16::write_png16(&dir.join(&rel), frame.width, frame.height, &to_u16(&values))
+            .map_err(|e| write_err(&dir.join(&rel), e))?;
         files.push(PathBuf::from(rel));
     }
     Ok(files)
@@ -294,7 +301,10 @@ pub fn write_views_and_depth(dir: &Path, m: &Model, cameras: &[Camera]) -> Resul
         .iter()
         .map(|cam| {
             let cam = match cam {
-                Camera::Pinhole(p) => Camera::Pinhole(crate::train::camera::Pinhole { focal_px: p.focal_px * w as f64 / m.width as f64, ..*p }),
+                Camera::Pinhole(p) => Camera::Pinhole(crate::train::camera::Pinhole {
+                    focal_px: p.focal_px * w as f64 / m.width as f64,
+                    ..*p
+                }),
                 other => *other,
             };
             render_view(m, &cam, w, h)
@@ -304,7 +314,8 @@ pub fn write_views_and_depth(dir: &Path, m: &Model, cameras: &[Camera]) -> Resul
     let mut gif_frames = Vec::new();
     for (k, view) in views.iter().enumerate() {
         let rel = format!("views/view_{k:03}.png");
-        image16::write_png16(&dir.join(&rel), w, h, &to_u16(&view.intensity)).map_err(|e| write_err(&dir.join(&rel), e))?;
+        image16::write_png16(&dir.join(&rel), w, h, &to_u16(&view.intensity))
+            .map_err(|e| write_err(&dir.join(&rel), e))?;
         files.push(PathBuf::from(rel));
         gif_frames.push(view.intensity.clone());
 
@@ -330,7 +341,13 @@ fn depth_preview(view: &RenderedView) -> Vec<u16> {
     view.depth
         .iter()
         .zip(&view.alpha)
-        .map(|(&d, &a)| if a > 0.5 && lo.is_finite() { (((hi - d) / span * 0.8 + 0.2).clamp(0.0, 1.0) * 65535.0) as u16 } else { 0 })
+        .map(|(&d, &a)| {
+            if a > 0.5 && lo.is_finite() {
+                (((hi - d) / span * 0.8 + 0.2).clamp(0.0, 1.0) * 65535.0) as u16
+            } else {
+                0
+            }
+        })
         .collect()
 }
 
@@ -341,10 +358,17 @@ fn write_depth_exr(path: &Path, view: &RenderedView) -> Result<(), OutputError> 
     let mut channels = SmallVec::<[AnyChannel<FlatSamples>; 4]>::new();
     channels.push(AnyChannel::new("Z", FlatSamples::F32(z)));
     channels.push(AnyChannel::new("A", FlatSamples::F32(a)));
-    let layer = Layer::new((view.width, view.height), LayerAttributes::named("depth"), Encoding::FAST_LOSSLESS, AnyChannels::sort(channels));
+    let layer = Layer::new(
+        (view.width, view.height),
+        LayerAttributes::named("depth"),
+        Encoding::FAST_LOSSLESS,
+        AnyChannels::sort(channels),
+    );
     let image = Image::from_layer(layer);
-    write_atomically(path, |tmp| image.write().to_file(tmp).map_err(|e| IngestError::Write { path: path.to_path_buf(), reason: e.to_string() }))
-        .map_err(|e| write_err(path, e))
+    write_atomically(path, |tmp| {
+        image.write().to_file(tmp).map_err(|e| IngestError::Write { path: path.to_path_buf(), reason: e.to_string() })
+    })
+    .map_err(|e| write_err(path, e))
 }
 
 fn write_gif(path: &Path, w: usize, h: usize, frames: &[Vec<f32>]) -> Result<(), OutputError> {
@@ -353,7 +377,8 @@ fn write_gif(path: &Path, w: usize, h: usize, frames: &[Vec<f32>]) -> Result<(),
     write_atomically(path, |tmp| {
         let file = fs::File::create(tmp).map_err(|e| IngestError::io(path, "creating", &e))?;
         let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
-        enc.set_repeat(Repeat::Infinite).map_err(|e| IngestError::Write { path: path.to_path_buf(), reason: e.to_string() })?;
+        enc.set_repeat(Repeat::Infinite)
+            .map_err(|e| IngestError::Write { path: path.to_path_buf(), reason: e.to_string() })?;
         for f in frames {
             let mut rgba = RgbaImage::new(w as u32, h as u32);
             for (p, &val) in rgba.pixels_mut().zip(f) {
@@ -371,8 +396,15 @@ fn write_gif(path: &Path, w: usize, h: usize, frames: &[Vec<f32>]) -> Result<(),
 /// Writes an RGB canvas as PNG, atomically.
 pub fn write_canvas(path: &Path, canvas: &Canvas) -> Result<(), OutputError> {
     write_atomically(path, |tmp| {
-        image::save_buffer_with_format(tmp, &canvas.rgb, canvas.width as u32, canvas.height as u32, image::ExtendedColorType::Rgb8, image::ImageFormat::Png)
-            .map_err(|e| IngestError::Write { path: path.to_path_buf(), reason: e.to_string() })
+        image::save_buffer_with_format(
+            tmp,
+            &canvas.rgb,
+            canvas.width as u32,
+            canvas.height as u32,
+            image::ExtendedColorType::Rgb8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| IngestError::Write { path: path.to_path_buf(), reason: e.to_string() })
     })
     .map_err(|e| write_err(path, e))
 }
@@ -391,7 +423,8 @@ fn write_report(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputErr
     let mut files = vec![write_json(dir, "report/metrics.json", v.metrics)?];
     files.push(write_bytes(dir, "report/curve.csv", curve_csv(v.curve).as_bytes())?);
     let val: Vec<(f64, f64)> = v.curve.iter().filter_map(|p| p.val_psnr.map(|q| (p.wall_s, q))).collect();
-    let loss: Vec<(f64, f64)> = v.curve.iter().filter(|p| p.loss > 0.0).map(|p| (p.wall_s, -10.0 * p.loss.log10())).collect();
+    let loss: Vec<(f64, f64)> =
+        v.curve.iter().filter(|p| p.loss > 0.0).map(|p| (p.wall_s, -10.0 * p.loss.log10())).collect();
     let chart = plot::line_chart(
         &format!("{} training", v.metrics.pass_id),
         "wall time s",
@@ -419,7 +452,11 @@ fn contact_sheet(v: &VersionInputs) -> Canvas {
     for (i, frame) in v.frames.iter().enumerate() {
         let (x, y) = (4 + (i % cols) * cell_w, 4 + (i / cols) * cell_h);
         let (pixels, valid) = crate::train::resample_frame(frame, w, h);
-        let input: Vec<f32> = pixels.iter().zip(&valid).map(|(&p, &ok)| if ok { (p as f64 / m.intensity_scale) as f32 } else { 0.0 }).collect();
+        let input: Vec<f32> = pixels
+            .iter()
+            .zip(&valid)
+            .map(|(&p, &ok)| if ok { (p as f64 / m.intensity_scale) as f32 } else { 0.0 })
+            .collect();
         c.blit_gray(x, y + 12, w, h, &input);
         let render = render_frame(m, i, w, h);
         c.blit_gray(x + w + 2, y + 12, w, h, &render.intensity);

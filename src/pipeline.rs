@@ -18,11 +18,11 @@ use crate::group::PassId;
 use crate::ingest::{self, ReaderConfig};
 use std::collections::HashMap;
 
-use crate::truth::PassTruth;
 use crate::outputs::{self, HeldoutResult, RunMetrics, VersionInputs};
 use crate::preprocess::{self, Calibration, Chain, Decision, PreprocessConfig};
 use crate::train::eval::{self, EvalConfig};
 use crate::train::{self, Model, TrainConfig, TrainInput, TrainOutcome};
+use crate::truth::PassTruth;
 
 /// What the pipeline needs to know about a pass.
 #[derive(Clone, Debug)]
@@ -185,7 +185,8 @@ pub fn process_frames(
     let chain = Chain::from_list(&cfg.preprocess.chain)?;
     let pre = preprocess::run_pass(frames, &chain, &Calibration::default(), &cfg.preprocess)?;
     timings.push(StageTiming { stage: "preprocess".into(), seconds: t.elapsed().as_secs_f64() });
-    let names: Vec<String> = pre.frame_idx.iter().map(|&i| names.get(i).cloned().unwrap_or_else(|| format!("frame_{i:03}"))).collect();
+    let names: Vec<String> =
+        pre.frame_idx.iter().map(|&i| names.get(i).cloned().unwrap_or_else(|| format!("frame_{i:03}"))).collect();
     let rejected_frames: Vec<(String, String)> =
         pre.rejected.iter().map(|(i, why)| (input_paths.get(*i).cloned().unwrap_or_default(), why.clone())).collect();
 
@@ -235,10 +236,11 @@ pub fn process_frames(
         return Err(PipelineError::Interrupted);
     }
 
-    let mut progress_stage = |stage: &'static str, fraction: f64, message: String| match progress(&Progress { stage, fraction, message }) {
-        Control::Continue => Ok(()),
-        Control::Stop => Err(PipelineError::Interrupted),
-    };
+    let mut progress_stage =
+        |stage: &'static str, fraction: f64, message: String| match progress(&Progress { stage, fraction, message }) {
+            Control::Continue => Ok(()),
+            Control::Stop => Err(PipelineError::Interrupted),
+        };
     progress_stage("evaluate", 0.9, format!("{} held-out frames", train_input.heldout.len()))?;
     let t = Instant::now();
     let mut model = outcome.model.clone();
@@ -247,7 +249,9 @@ pub fn process_frames(
         // Truth frames are matched by file name, so any subset or order of frames scores right.
         let source_idx: Vec<usize> = names
             .iter()
-            .map(|n| truth.frames.iter().position(|t| t.frame.file_name.trim_end_matches(".fits") == n).unwrap_or(usize::MAX))
+            .map(|n| {
+                truth.frames.iter().position(|t| t.frame.file_name.trim_end_matches(".fits") == n).unwrap_or(usize::MAX)
+            })
             .collect();
         crate::truth::score(&model, &pre.frames, &source_idx, &renders, truth)
     });
@@ -307,7 +311,8 @@ pub fn process_frames(
 pub fn frame_name(rec: &FrameRecord) -> String {
     let stem = rec.path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
     let stem = stem.trim_end_matches(".fits").to_string();
-    let safe: String = stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    let safe: String =
+        stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
     if rec.frame_in_file > 0 || rec.format.as_deref() == Some("ser") {
         format!("{safe}_{:04}", rec.frame_in_file)
     } else {
@@ -318,7 +323,10 @@ pub fn frame_name(rec: &FrameRecord) -> String {
 /// The trainer's input from preprocessed frames: one in eight held out, times from the headers.
 pub fn training_input(frames: &[Frame]) -> Result<TrainInput, PipelineError> {
     if frames.len() < 2 {
-        return Err(PipelineError::Insufficient(format!("{} usable frame(s) after preprocessing; at least 2 are needed", frames.len())));
+        return Err(PipelineError::Insufficient(format!(
+            "{} usable frame(s) after preprocessing; at least 2 are needed",
+            frames.len()
+        )));
     }
     let t0 = frames.iter().filter_map(|f| f.meta.time).min();
     let times = frames
@@ -339,7 +347,12 @@ pub fn training_input(frames: &[Frame]) -> Result<TrainInput, PipelineError> {
 
 /// Fits every held-out frame's camera with the field frozen and stores the fitted cameras in the
 /// model (so views and cameras.json show them); returns the per-frame metrics.
-pub fn evaluate_heldout(model: &mut Model, frames: &[Frame], names: &[String], cfg: &EvalConfig) -> (Vec<HeldoutResult>, Vec<(usize, Vec<f32>)>) {
+pub fn evaluate_heldout(
+    model: &mut Model,
+    frames: &[Frame],
+    names: &[String],
+    cfg: &EvalConfig,
+) -> (Vec<HeldoutResult>, Vec<(usize, Vec<f32>)>) {
     let mut results = Vec::new();
     let mut renders = Vec::new();
     for &i in &model.heldout.clone() {
@@ -349,7 +362,12 @@ pub fn evaluate_heldout(model: &mut Model, frames: &[Frame], names: &[String], c
         if let Some(a) = model.appearance.get_mut(i) {
             *a = fit.appearance;
         }
-        results.push(HeldoutResult { frame_idx: i, name: names.get(i).cloned().unwrap_or_default(), vs_frame: fit.metrics, vs_truth: None });
+        results.push(HeldoutResult {
+            frame_idx: i,
+            name: names.get(i).cloned().unwrap_or_default(),
+            vs_frame: fit.metrics,
+            vs_truth: None,
+        });
         renders.push((i, fit.render));
     }
     (results, renders)
@@ -404,9 +422,12 @@ fn load_checkpoint(path: &Path, train_cfg: &TrainConfig) -> Option<Model> {
 
 fn save_checkpoint(path: &Path, model: &Model) -> Result<(), PipelineError> {
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| PipelineError::Write { path: dir.to_path_buf(), reason: e.to_string() })?;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| PipelineError::Write { path: dir.to_path_buf(), reason: e.to_string() })?;
     }
     let bytes = model.to_safetensors_bytes(&HashMap::new());
-    ingest::write_atomically(path, |tmp| std::fs::write(tmp, &bytes).map_err(|e| ingest::IngestError::io(path, "writing", &e)))
-        .map_err(|e| PipelineError::Write { path: path.to_path_buf(), reason: e.to_string() })
+    ingest::write_atomically(path, |tmp| {
+        std::fs::write(tmp, &bytes).map_err(|e| ingest::IngestError::io(path, "writing", &e))
+    })
+    .map_err(|e| PipelineError::Write { path: path.to_path_buf(), reason: e.to_string() })
 }

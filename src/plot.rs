@@ -106,8 +106,12 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series], 
     let mut c = Canvas::new(width, height, [255, 255, 255]);
     let (left, right, top, bottom) = (70.0, 20.0, 30.0, 50.0);
     let (pw, ph) = (width as f64 - left - right, height as f64 - top - bottom);
-    let finite: Vec<(f64, f64)> = series.iter().flat_map(|s| s.points.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
-    let (mut x0, mut x1, mut y0, mut y1) = finite.iter().fold((f64::MAX, f64::MIN, f64::MAX, f64::MIN), |(a, b, c, d), &(x, y)| (a.min(x), b.max(x), c.min(y), d.max(y)));
+    let finite: Vec<(f64, f64)> =
+        series.iter().flat_map(|s| s.points.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let (mut x0, mut x1, mut y0, mut y1) =
+        finite.iter().fold((f64::MAX, f64::MIN, f64::MAX, f64::MIN), |(a, b, c, d), &(x, y)| {
+            (a.min(x), b.max(x), c.min(y), d.max(y))
+        });
     if finite.is_empty() {
         (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
     }
@@ -158,7 +162,15 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series], 
 
 /// A tick value with as many decimals as the axis span needs.
 fn tick_label(v: f64, span: f64) -> String {
-    let decimals = if span >= 50.0 { 0 } else if span >= 5.0 { 1 } else if span >= 0.5 { 2 } else { 4 };
+    let decimals = if span >= 50.0 {
+        0
+    } else if span >= 5.0 {
+        1
+    } else if span >= 0.5 {
+        2
+    } else {
+        4
+    };
     format!("{v:.decimals$}")
 }
 

@@ -44,31 +44,19 @@ pub enum PublishError {
     #[error("target '{0}' is not a safe folder name (expected the sanitised form of the pass id)")]
     UnsafeTarget(String),
     #[error("pass {pass_id}: target '{target}' is not the pass id's target '{expected}'")]
-    TargetMismatch {
-        pass_id: String,
-        target: String,
-        expected: String,
-    },
+    TargetMismatch { pass_id: String, target: String, expected: String },
     #[error("{}: a version folder of this name already exists; published versions are never replaced", .0.display())]
     VersionExists(PathBuf),
     #[error("staging folder {}: {reason}", .path.display())]
     Staging { path: PathBuf, reason: String },
     #[error("{}: {what}: {source}", .path.display())]
-    Io {
-        path: PathBuf,
-        what: &'static str,
-        source: io::Error,
-    },
+    Io { path: PathBuf, what: &'static str, source: io::Error },
     #[error("manifest of pass {pass_id}: {reason}")]
     Manifest { pass_id: String, reason: String },
 }
 
 fn io_err<'p>(path: &'p Path, what: &'static str) -> impl FnOnce(io::Error) -> PublishError + 'p {
-    move |source| PublishError::Io {
-        path: path.to_path_buf(),
-        what,
-        source,
-    }
+    move |source| PublishError::Io { path: path.to_path_buf(), what, source }
 }
 
 /// A version now visible in the output tree.
@@ -137,25 +125,16 @@ pub fn pass_dir(output_dir: &Path, pass_id: &PassId) -> PathBuf {
 /// Where version `next_version` of a pass is built: `<output>/<target>/<pass_id>/.staging-vN-<pid>`.
 /// The pid keeps a foreground `satd reprocess` and the daemon apart and tells
 /// [`clean_stale_staging`] whether the builder is still alive.
-pub fn staging_dir_for(
-    output_dir: &Path,
-    target: &str,
-    pass_id: &PassId,
-    next_version: u32,
-) -> PathBuf {
-    output_dir.join(target).join(pass_id.as_str()).join(format!(
-        "{STAGING_PREFIX}v{next_version}-{}",
-        std::process::id()
-    ))
+pub fn staging_dir_for(output_dir: &Path, target: &str, pass_id: &PassId, next_version: u32) -> PathBuf {
+    output_dir
+        .join(target)
+        .join(pass_id.as_str())
+        .join(format!("{STAGING_PREFIX}v{next_version}-{}", std::process::id()))
 }
 
 /// Creates an empty staging folder for `next_version` (removing a leftover of the same name, which
 /// can only be from a dead process whose pid was reused) and returns it.
-pub fn create_staging(
-    output_dir: &Path,
-    pass_id: &PassId,
-    next_version: u32,
-) -> Result<PathBuf, PublishError> {
+pub fn create_staging(output_dir: &Path, pass_id: &PassId, next_version: u32) -> Result<PathBuf, PublishError> {
     let dir = staging_dir_for(output_dir, pass_id.target(), pass_id, next_version);
     if dir.exists() {
         fs::remove_dir_all(&dir).map_err(io_err(&dir, "removing an old staging folder"))?;
@@ -203,23 +182,15 @@ pub fn publish_version(
     }
     let dir = pass_dir(output_dir, pass_id);
     let in_pass_dir = staging_dir.parent() == Some(dir.as_path())
-        && staging_dir
-            .file_name()
-            .is_some_and(|n| n.to_string_lossy().starts_with(STAGING_PREFIX));
+        && staging_dir.file_name().is_some_and(|n| n.to_string_lossy().starts_with(STAGING_PREFIX));
     if !in_pass_dir {
         return Err(PublishError::Staging {
             path: staging_dir.to_path_buf(),
-            reason: format!(
-                "must be a {STAGING_PREFIX}* folder directly inside {}",
-                dir.display()
-            ),
+            reason: format!("must be a {STAGING_PREFIX}* folder directly inside {}", dir.display()),
         });
     }
     if !staging_dir.is_dir() {
-        return Err(PublishError::Staging {
-            path: staging_dir.to_path_buf(),
-            reason: "is not a folder".to_string(),
-        });
+        return Err(PublishError::Staging { path: staging_dir.to_path_buf(), reason: "is not a folder".to_string() });
     }
     let dest = dir.join(format!("v{}", manifest.version));
     // Checked before any work: rename(2) would silently replace an *empty* folder of this name.
@@ -227,37 +198,26 @@ pub fn publish_version(
         return Err(PublishError::VersionExists(dest));
     }
 
-    let text = serde_json::to_vec_pretty(manifest).map_err(|e| PublishError::Manifest {
-        pass_id: pass_id.to_string(),
-        reason: e.to_string(),
-    })?;
+    let text = serde_json::to_vec_pretty(manifest)
+        .map_err(|e| PublishError::Manifest { pass_id: pass_id.to_string(), reason: e.to_string() })?;
     let manifest_path = staging_dir.join(MANIFEST_FILE);
     let mut f = fs::File::create(&manifest_path).map_err(io_err(&manifest_path, "creating"))?;
-    f.write_all(&text)
-        .map_err(io_err(&manifest_path, "writing"))?;
+    f.write_all(&text).map_err(io_err(&manifest_path, "writing"))?;
     drop(f);
     fsync_tree(staging_dir)?;
 
-    fs::rename(staging_dir, &dest)
-        .map_err(io_err(&dest, "renaming the staging folder into place"))?;
+    fs::rename(staging_dir, &dest).map_err(io_err(&dest, "renaming the staging folder into place"))?;
     sync_dir(&dir)?;
     switch_latest(&dir, manifest.version)?;
-    Ok(PublishedVersion {
-        version: manifest.version,
-        path: dest,
-    })
+    Ok(PublishedVersion { version: manifest.version, path: dest })
 }
 
 /// Points `<pass_dir>/latest` at `v<version>`: a relative symlink under a temporary name, renamed
 /// over `latest` (rename replaces atomically; readers see the old or the new target).
 fn switch_latest(dir: &Path, version: u32) -> Result<(), PublishError> {
-    let tmp = dir.join(format!(
-        "{LATEST_TMP_PREFIX}{}-v{version}",
-        std::process::id()
-    ));
+    let tmp = dir.join(format!("{LATEST_TMP_PREFIX}{}-v{version}", std::process::id()));
     let _ = fs::remove_file(&tmp);
-    std::os::unix::fs::symlink(format!("v{version}"), &tmp)
-        .map_err(io_err(&tmp, "creating the new latest link"))?;
+    std::os::unix::fs::symlink(format!("v{version}"), &tmp).map_err(io_err(&tmp, "creating the new latest link"))?;
     let latest = dir.join(LATEST);
     if let Err(e) = fs::rename(&tmp, &latest) {
         let _ = fs::remove_file(&tmp);
@@ -267,9 +227,7 @@ fn switch_latest(dir: &Path, version: u32) -> Result<(), PublishError> {
 }
 
 fn sync_dir(dir: &Path) -> Result<(), PublishError> {
-    fs::File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(io_err(dir, "fsync of the folder"))
+    fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io_err(dir, "fsync of the folder"))
 }
 
 /// fsyncs every regular file and folder below `root` (deepest first, then `root`), so the rename
@@ -283,9 +241,7 @@ fn fsync_tree(root: &Path) -> Result<(), PublishError> {
         if kind.is_dir() {
             fsync_tree(&path)?;
         } else if kind.is_file() {
-            fs::File::open(&path)
-                .and_then(|f| f.sync_all())
-                .map_err(io_err(&path, "fsync"))?;
+            fs::File::open(&path).and_then(|f| f.sync_all()).map_err(io_err(&path, "fsync"))?;
         }
     }
     sync_dir(root)
@@ -311,18 +267,14 @@ pub fn highest_version_on_disk(output_dir: &Path, pass_id: &PassId) -> u32 {
 /// The version number and unchanged-pass key of the version `latest` points at, if any (and if
 /// its manifest reads; an unreadable one counts as none, so the pass is processed again).
 pub fn latest_key(output_dir: &Path, pass_id: &PassId) -> Option<ManifestKey> {
-    let path = pass_dir(output_dir, pass_id)
-        .join(LATEST)
-        .join(MANIFEST_FILE);
+    let path = pass_dir(output_dir, pass_id).join(LATEST).join(MANIFEST_FILE);
     let text = fs::read(path).ok()?;
     serde_json::from_slice(&text).ok()
 }
 
 /// The manifest of version `version` of a pass, if it reads.
 pub fn version_key(output_dir: &Path, pass_id: &PassId, version: u32) -> Option<ManifestKey> {
-    let path = pass_dir(output_dir, pass_id)
-        .join(format!("v{version}"))
-        .join(MANIFEST_FILE);
+    let path = pass_dir(output_dir, pass_id).join(format!("v{version}")).join(MANIFEST_FILE);
     serde_json::from_slice(&fs::read(path).ok()?).ok()
 }
 
@@ -375,11 +327,7 @@ pub fn clean_stale_staging(output_dir: &Path) -> Result<Vec<PathBuf>, PublishErr
                 }
                 let path = entry.path();
                 let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
-                let result = if is_dir {
-                    fs::remove_dir_all(&path)
-                } else {
-                    fs::remove_file(&path)
-                };
+                let result = if is_dir { fs::remove_dir_all(&path) } else { fs::remove_file(&path) };
                 result.map_err(io_err(&path, "removing a stale staging leftover"))?;
                 removed.push(path);
             }
@@ -405,11 +353,7 @@ mod tests {
             version,
             status: "published".into(),
             created_at: "2026-12-15T04:00:00Z".into(),
-            inputs: vec![ManifestInput {
-                path: "/drop/a.fits".into(),
-                frame_in_file: 0,
-                sha256: "ab".repeat(32),
-            }],
+            inputs: vec![ManifestInput { path: "/drop/a.fits".into(), frame_in_file: 0, sha256: "ab".repeat(32) }],
             inputs_hash: format!("key{version}"),
             frames_hash: "f".into(),
             config: serde_json::json!({"preprocess": {"size": 512}}),
@@ -435,45 +379,25 @@ mod tests {
         let out = tempfile::tempdir().unwrap();
         let p = pass();
         let s1 = stage(out.path(), 1, "one");
-        assert_eq!(
-            s1,
-            out.path()
-                .join("ISS/ISS-20261215T031500Z")
-                .join(format!(".staging-v1-{}", std::process::id()))
-        );
+        assert_eq!(s1, out.path().join("ISS/ISS-20261215T031500Z").join(format!(".staging-v1-{}", std::process::id())));
         let v1 = publish_version(out.path(), "ISS", &p, &s1, &manifest(1)).unwrap();
         assert_eq!(v1.version, 1);
         assert!(!s1.exists());
         let dir = pass_dir(out.path(), &p);
-        assert_eq!(
-            fs::read_link(dir.join(LATEST)).unwrap(),
-            PathBuf::from("v1")
-        );
-        assert_eq!(
-            fs::read_to_string(dir.join("latest/frames/000.png")).unwrap(),
-            "one"
-        );
+        assert_eq!(fs::read_link(dir.join(LATEST)).unwrap(), PathBuf::from("v1"));
+        assert_eq!(fs::read_to_string(dir.join("latest/frames/000.png")).unwrap(), "one");
         let s2 = stage(out.path(), 2, "two");
         publish_version(out.path(), "ISS", &p, &s2, &manifest(2)).unwrap();
-        assert_eq!(
-            fs::read_link(dir.join(LATEST)).unwrap(),
-            PathBuf::from("v2")
-        );
-        assert_eq!(
-            fs::read_to_string(dir.join("v1/frames/000.png")).unwrap(),
-            "one"
-        );
+        assert_eq!(fs::read_link(dir.join(LATEST)).unwrap(), PathBuf::from("v2"));
+        assert_eq!(fs::read_to_string(dir.join("v1/frames/000.png")).unwrap(), "one");
         assert_eq!(highest_version_on_disk(out.path(), &p), 2);
         let key = latest_key(out.path(), &p).unwrap();
         assert_eq!((key.version, key.inputs_hash.as_str()), (2, "key2"));
-        let back: Manifest =
-            serde_json::from_slice(&fs::read(dir.join("v2/manifest.json")).unwrap()).unwrap();
+        let back: Manifest = serde_json::from_slice(&fs::read(dir.join("v2/manifest.json")).unwrap()).unwrap();
         assert_eq!(back, manifest(2));
         // Only versions and the link are visible: no temporary names left behind.
-        let mut names: Vec<String> = fs::read_dir(&dir)
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
+        let mut names: Vec<String> =
+            fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
         names.sort();
         assert_eq!(names, ["latest", "v1", "v2"]);
     }
@@ -486,10 +410,7 @@ mod tests {
         fs::create_dir_all(pass_dir(out.path(), &p).join("v1")).unwrap();
         let err = publish_version(out.path(), "ISS", &p, &s, &manifest(1)).unwrap_err();
         assert!(matches!(err, PublishError::VersionExists(_)), "{err}");
-        assert!(
-            s.join("frames/000.png").exists(),
-            "staging kept for inspection"
-        );
+        assert!(s.join("frames/000.png").exists(), "staging kept for inspection");
         assert!(fs::symlink_metadata(pass_dir(out.path(), &p).join(LATEST)).is_err());
     }
 
@@ -509,16 +430,10 @@ mod tests {
         let err = publish_version(out.path(), "ISS", &p, &elsewhere, &manifest(1)).unwrap_err();
         assert!(matches!(err, PublishError::Staging { .. }), "{err}");
         // Nothing was created but the pass's own folder.
-        let mut names: Vec<_> = fs::read_dir(out.path())
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
+        let mut names: Vec<_> = fs::read_dir(out.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         names.sort();
         assert_eq!(names, [".staging-v1-1", "ISS"]);
-        let names: Vec<_> = fs::read_dir(out.path().join("ISS"))
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
+        let names: Vec<_> = fs::read_dir(out.path().join("ISS")).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names, ["ISS-20261215T031500Z"]);
     }
 
@@ -545,12 +460,7 @@ mod tests {
         assert_eq!(removed, want);
         assert!(live.exists());
         assert!(dir.join("v1/manifest.json").exists());
-        assert_eq!(
-            fs::read_link(dir.join(LATEST)).unwrap(),
-            PathBuf::from("v1")
-        );
-        assert!(clean_stale_staging(&out.path().join("missing"))
-            .unwrap()
-            .is_empty());
+        assert_eq!(fs::read_link(dir.join(LATEST)).unwrap(), PathBuf::from("v1"));
+        assert!(clean_stale_staging(&out.path().join("missing")).unwrap().is_empty());
     }
 }

@@ -227,7 +227,8 @@ impl UtcTime {
         let mut parts = text.trim().split('/');
         match (parts.next(), parts.next(), parts.next(), parts.next()) {
             (Some(d), Some(m), Some(y), None) if d.len() == 2 && m.len() == 2 && y.len() == 2 => {
-                let (d, m, y) = (parse_int(d).ok_or_else(bad)?, parse_int(m).ok_or_else(bad)?, parse_int(y).ok_or_else(bad)?);
+                let (d, m, y) =
+                    (parse_int(d).ok_or_else(bad)?, parse_int(m).ok_or_else(bad)?, parse_int(y).ok_or_else(bad)?);
                 UtcTime::from_civil(1900 + y, m as u32, d as u32, 0, 0, 0.0)
                     .ok_or_else(|| TimeError::OutOfRange(text.to_string()))
             }

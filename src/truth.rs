@@ -61,8 +61,10 @@ fn read_one(path: &Path) -> Result<Frame, TruthError> {
 /// Reads `dir/truth.json` and the clean, depth and mask images it describes.
 pub fn load_truth(dir: &Path) -> Result<PassTruth, TruthError> {
     let json_path = dir.join("truth.json");
-    let text = std::fs::read_to_string(&json_path).map_err(|e| TruthError::Read { path: json_path.clone(), reason: e.to_string() })?;
-    let file: TruthFile = serde_json::from_str(&text).map_err(|e| TruthError::Read { path: json_path.clone(), reason: e.to_string() })?;
+    let text = std::fs::read_to_string(&json_path)
+        .map_err(|e| TruthError::Read { path: json_path.clone(), reason: e.to_string() })?;
+    let file: TruthFile =
+        serde_json::from_str(&text).map_err(|e| TruthError::Read { path: json_path.clone(), reason: e.to_string() })?;
     let mut frames = Vec::with_capacity(file.frames.len());
     for f in file.frames {
         let name = format!("frame_{:03}", f.frame_idx);
@@ -93,7 +95,9 @@ fn mapped(truth: &Frame, meta: &FrameMeta, src_size: (usize, usize), w: usize, h
     let mut t = truth.clone();
     t.meta.crop = None;
     match meta.crop {
-        Some(rec) => apply_window(&mut t, rec.x0, rec.y0, src_size.0 as f64 * rec.scale, src_size.1 as f64 * rec.scale, w, h),
+        Some(rec) => {
+            apply_window(&mut t, rec.x0, rec.y0, src_size.0 as f64 * rec.scale, src_size.1 as f64 * rec.scale, w, h)
+        }
         None => apply_window(&mut t, 0.0, 0.0, truth.width as f64, truth.height as f64, w, h),
     }
     t.pixels.iter().zip(&t.valid).map(|(&p, &ok)| if ok && p.is_finite() { p } else { 0.0 }).collect()
@@ -102,14 +106,21 @@ fn mapped(truth: &Frame, meta: &FrameMeta, src_size: (usize, usize), w: usize, h
 /// Scores `model` (whose held-out cameras were already fitted) against the truth.
 /// `frames` are the preprocessed frames the model was trained on, `source_idx[i]` the truth
 /// frame each came from; `heldout_renders` the fitted renders of the held-out frames (normalised).
-pub fn score(model: &Model, frames: &[Frame], source_idx: &[usize], heldout_renders: &[(usize, Vec<f32>)], truth: &PassTruth) -> TruthScore {
+pub fn score(
+    model: &Model,
+    frames: &[Frame],
+    source_idx: &[usize],
+    heldout_renders: &[(usize, Vec<f32>)],
+    truth: &PassTruth,
+) -> TruthScore {
     let (w, h) = (model.width, model.height);
     let inv = 1.0 / model.intensity_scale;
     let mut out = TruthScore::default();
     for (i, render) in heldout_renders {
         let Some(t) = source_idx.get(*i).and_then(|&k| truth.frames.get(k)) else { continue };
         let f = &frames[*i];
-        let clean: Vec<f32> = mapped(&t.clean, &f.meta, (f.width, f.height), w, h).iter().map(|&p| (p as f64 * inv) as f32).collect();
+        let clean: Vec<f32> =
+            mapped(&t.clean, &f.meta, (f.width, f.height), w, h).iter().map(|&p| (p as f64 * inv) as f32).collect();
         let mask: Vec<bool> = mapped(&t.mask, &f.meta, (f.width, f.height), w, h).iter().map(|&m| m >= 0.5).collect();
         out.heldout.push((*i, image_metrics(render, &clean, Some(&mask), w, h)));
     }
@@ -120,7 +131,8 @@ pub fn score(model: &Model, frames: &[Frame], source_idx: &[usize], heldout_rend
 
     let n = frames.len().min(source_idx.len()).min(model.cameras.n_frames());
     let learned: Vec<_> = (0..n).map(|i| model.camera(i).rotation_body_to_camera()).collect();
-    let truth_rot: Vec<_> = (0..n).filter_map(|i| truth.frames.get(source_idx[i]).map(|t| t.frame.rotation_body_to_camera)).collect();
+    let truth_rot: Vec<_> =
+        (0..n).filter_map(|i| truth.frames.get(source_idx[i]).map(|t| t.frame.rotation_body_to_camera)).collect();
     if truth_rot.len() == learned.len() && !learned.is_empty() {
         let a = align_rotations(&learned, &truth_rot);
         out.rotation_error_mean_deg = Some(a.mean_deg);
@@ -137,7 +149,10 @@ pub fn score(model: &Model, frames: &[Frame], source_idx: &[usize], heldout_rend
         // Source pixels per model pixel.
         let src_per_model = rec.scale * f.width as f64 / w as f64;
         let to_model_px = t.frame.pixels_per_metre / src_per_model;
-        let truth_depth: Vec<f32> = mapped(&t.depth, &f.meta, (f.width, f.height), w, h).iter().map(|&d| (d as f64 * to_model_px) as f32).collect();
+        let truth_depth: Vec<f32> = mapped(&t.depth, &f.meta, (f.width, f.height), w, h)
+            .iter()
+            .map(|&d| (d as f64 * to_model_px) as f32)
+            .collect();
         let mask: Vec<bool> = mapped(&t.mask, &f.meta, (f.width, f.height), w, h).iter().map(|&m| m >= 0.99).collect();
         // Model depth is in box units; the camera's magnification s maps a box half-width to
         // half the frame width, so one box unit is s·w/2 model pixels.

@@ -64,11 +64,7 @@ fn expect_rejected(path: &Path, needles: &[&str]) -> IngestError {
     };
     let reason = err.reason();
     for n in needles {
-        assert!(
-            reason.contains(n),
-            "{}: reason '{reason}' lacks '{n}'",
-            path.display()
-        );
+        assert!(reason.contains(n), "{}: reason '{reason}' lacks '{n}'", path.display());
     }
     assert_eq!(err.path(), path);
     assert!(err.to_string().starts_with(&path.display().to_string()));
@@ -83,9 +79,7 @@ struct Corpus {
 
 impl Corpus {
     fn new() -> Self {
-        Corpus {
-            dir: tempfile::tempdir().unwrap(),
-        }
+        Corpus { dir: tempfile::tempdir().unwrap() }
     }
     fn write(&self, name: &str, bytes: &[u8]) -> PathBuf {
         let p = self.dir.path().join(name);
@@ -101,10 +95,7 @@ fn truncated_mid_data_says_how_much_is_missing() {
     fits::write_u16(&path, 512, 512, &vec![1000u16; 512 * 512], &[], None).unwrap();
     let bytes = std::fs::read(&path).unwrap();
     let cut = c.write("cut.fits", &bytes[..100_000]);
-    let e = expect_rejected(
-        &cut,
-        &["truncated: header says 512x512 BITPIX 16 = 524288 data bytes, file has 97120"],
-    );
+    let e = expect_rejected(&cut, &["truncated: header says 512x512 BITPIX 16 = 524288 data bytes, file has 97120"]);
     assert!(matches!(e, IngestError::Truncated { .. }));
     assert!(ingest::check_complete(&cut).is_err());
     // Missing only the final padding: readable, but not complete.
@@ -119,11 +110,7 @@ fn header_without_end() {
     let mut bytes = small_fits(&[]);
     bytes.truncate(2880);
     // Blank out END, leaving a header block that never ends.
-    let end = bytes
-        .chunks(80)
-        .position(|c| c.starts_with(b"END "))
-        .unwrap()
-        * 80;
+    let end = bytes.chunks(80).position(|c| c.starts_with(b"END ")).unwrap() * 80;
     bytes[end..end + 3].copy_from_slice(b"   ");
     let p = c.write("noend.fits", &bytes);
     expect_rejected(&p, &["no END card"]);
@@ -134,9 +121,7 @@ fn header_without_end() {
 fn random_bytes_named_fits() {
     let c = Corpus::new();
     let mut state = 0x1234_5678_9abc_def0u64;
-    let bytes: Vec<u8> = (0..5000)
-        .map(|_| (splitmix(&mut state) >> 24) as u8)
-        .collect();
+    let bytes: Vec<u8> = (0..5000).map(|_| (splitmix(&mut state) >> 24) as u8).collect();
     let p = c.write("noise.fits", &bytes);
     expect_rejected(&p, &["not a FITS file"]);
     let p = c.write("noise.fits.gz", &bytes);
@@ -150,14 +135,7 @@ fn random_bytes_named_fits() {
 #[test]
 fn zero_length_files_of_every_kind() {
     let c = Corpus::new();
-    for name in [
-        "e.fits",
-        "e.fits.fz",
-        "e.fits.gz",
-        "e.ser",
-        "e.png",
-        "e.tif",
-    ] {
+    for name in ["e.fits", "e.fits.fz", "e.fits.gz", "e.ser", "e.png", "e.tif"] {
         let p = c.write(name, b"");
         let e = expect_rejected(&p, &["zero-length file"]);
         assert!(matches!(e, IngestError::Empty { .. }), "{name}: {e:?}");
@@ -182,10 +160,7 @@ fn huge_naxis_on_a_tiny_file() {
     );
     bytes.extend(vec![0u8; 2880]);
     let p = c.write("huge.fits", &bytes);
-    expect_rejected(
-        &p,
-        &["header says 100000x100000 BITPIX 16 = 20000000000 data bytes, file has 2880"],
-    );
+    expect_rejected(&p, &["header says 100000x100000 BITPIX 16 = 20000000000 data bytes, file has 2880"]);
     // Dimensions whose product overflows 64 bits.
     let bytes = fits_header(
         &[
@@ -200,11 +175,7 @@ fn huge_naxis_on_a_tiny_file() {
     );
     expect_rejected(&c.write("overflow.fits", &bytes), &["overflow"]);
     let bytes = fits_header(
-        &[
-            "SIMPLE  =                    T",
-            "BITPIX  =                   12",
-            "NAXIS   =                    0",
-        ],
+        &["SIMPLE  =                    T", "BITPIX  =                   12", "NAXIS   =                    0"],
         true,
     );
     expect_rejected(&c.write("bitpix.fits", &bytes), &["BITPIX = 12"]);
@@ -218,16 +189,9 @@ fn huge_naxis_on_a_tiny_file() {
         ],
         true,
     );
-    expect_rejected(
-        &c.write("negative.fits", &bytes),
-        &["NAXIS1 = -4 is negative"],
-    );
+    expect_rejected(&c.write("negative.fits", &bytes), &["NAXIS1 = -4 is negative"]);
     let bytes = fits_header(
-        &[
-            "SIMPLE  =                    T",
-            "BITPIX  =                   16",
-            "NAXIS   =                    0",
-        ],
+        &["SIMPLE  =                    T", "BITPIX  =                   16", "NAXIS   =                    0"],
         true,
     );
     expect_rejected(&c.write("nodata.fits", &bytes), &["no image HDU with data"]);
@@ -246,10 +210,7 @@ fn non_ascii_header_bytes() {
 #[test]
 fn object_with_path_separators_is_just_a_string() {
     let c = Corpus::new();
-    let p = c.write(
-        "evil.fits",
-        &small_fits(&["OBJECT  = '../../etc'", "DATE-OBS= '2026-12-15T03:00:00'"]),
-    );
+    let p = c.write("evil.fits", &small_fits(&["OBJECT  = '../../etc'", "DATE-OBS= '2026-12-15T03:00:00'"]));
     let frames = ingest::read_frames(&p, &ReaderConfig::default()).unwrap();
     assert_eq!(frames[0].meta.target.as_deref(), Some("../../etc"));
     assert_eq!(frames[0].pixels[..4], [0.0, 100.0, 200.0, 300.0]);
@@ -265,17 +226,11 @@ fn ser_with_wrong_frame_count() {
     let mut bytes = std::fs::read(&p).unwrap();
     bytes[38..42].copy_from_slice(&40i32.to_le_bytes());
     let p = c.write("v.ser", &bytes);
-    expect_rejected(
-        &p,
-        &["SER header claims 40 frames of 64x64x2 bytes, file holds 12"],
-    );
+    expect_rejected(&p, &["SER header claims 40 frames of 64x64x2 bytes, file holds 12"]);
     assert!(ingest::check_complete(&p).is_err());
     bytes[38..42].copy_from_slice(&(-3i32).to_le_bytes());
     expect_rejected(&c.write("neg.ser", &bytes), &["FrameCount = -3"]);
-    expect_rejected(
-        &c.write("short.ser", &bytes[..100]),
-        &["a SER header needs 178"],
-    );
+    expect_rejected(&c.write("short.ser", &bytes[..100]), &["a SER header needs 178"]);
 }
 
 #[test]
@@ -289,21 +244,12 @@ fn raw_without_sidecar_and_of_wrong_size() {
     raw::write(&p, 64, 64, &vec![7u16; 64 * 64], &RawSidecar::new(64, 64)).unwrap();
     let bytes = std::fs::read(&p).unwrap();
     let p = c.write("f.raw", &bytes[..5000]);
-    expect_rejected(
-        &p,
-        &["sidecar says 64x64 at 2 bytes per sample = 8192 bytes, file has 5000"],
-    );
+    expect_rejected(&p, &["sidecar says 64x64 at 2 bytes per sample = 8192 bytes, file has 5000"]);
     assert!(ingest::check_complete(&p).is_err());
     c.write("g.raw.toml", b"width = 8\n");
-    expect_rejected(
-        &c.write("g.raw", &[0u8; 128]),
-        &["sidecar g.raw.toml: missing key 'height'"],
-    );
+    expect_rejected(&c.write("g.raw", &[0u8; 128]), &["sidecar g.raw.toml: missing key 'height'"]);
     c.write("h.toml", b"width = [");
-    expect_rejected(
-        &c.write("h.raw", &[0u8; 128]),
-        &["sidecar h.toml: not valid TOML"],
-    );
+    expect_rejected(&c.write("h.raw", &[0u8; 128]), &["sidecar h.toml: not valid TOML"]);
 }
 
 #[test]
@@ -366,32 +312,16 @@ fn seeds(dir: &Path) -> Vec<(String, Vec<u8>, Option<String>)> {
         write(&p);
         out.push((name.to_string(), std::fs::read(&p).unwrap(), None));
     };
-    add("u16.fits", &|p| {
-        fits::write_u16(p, w, h, &px, &cards, None).unwrap()
-    });
-    add("rice.fits.fz", &|p| {
-        fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Rice)).unwrap()
-    });
-    add("gzip.fits.fz", &|p| {
-        fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Gzip)).unwrap()
-    });
-    add("hcomp.fits.fz", &|p| {
-        fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Hcompress)).unwrap()
-    });
-    add("f32.fits", &|p| {
-        fits::write_f32(p, w, h, &pf, &cards).unwrap()
-    });
-    let frames: Vec<Vec<u16>> = (0..3)
-        .map(|k| px.iter().map(|&p| p + k).collect())
-        .collect();
+    add("u16.fits", &|p| fits::write_u16(p, w, h, &px, &cards, None).unwrap());
+    add("rice.fits.fz", &|p| fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Rice)).unwrap());
+    add("gzip.fits.fz", &|p| fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Gzip)).unwrap());
+    add("hcomp.fits.fz", &|p| fits::write_u16(p, w, h, &px, &cards, Some(FitsCompression::Hcompress)).unwrap());
+    add("f32.fits", &|p| fits::write_f32(p, w, h, &pf, &cards).unwrap());
+    let frames: Vec<Vec<u16>> = (0..3).map(|k| px.iter().map(|&p| p + k).collect()).collect();
     let t0 = satd::time::UtcTime::parse_iso("2026-12-15T03:00:00Z").unwrap();
     let times = [t0, t0.plus_seconds(0.1), t0.plus_seconds(0.2)];
-    add("video.ser", &|p| {
-        ser::write(p, w, h, &frames, Some(&times), &SerInfo::default()).unwrap()
-    });
-    add("frame.png", &|p| {
-        image16::write_png16(p, w, h, &px).unwrap()
-    });
+    add("video.ser", &|p| ser::write(p, w, h, &frames, Some(&times), &SerInfo::default()).unwrap());
+    add("frame.png", &|p| image16::write_png16(p, w, h, &px).unwrap());
     let mut gz = Vec::new();
     {
         use std::io::Write;
@@ -400,11 +330,7 @@ fn seeds(dir: &Path) -> Vec<(String, Vec<u8>, Option<String>)> {
     }
     out.push(("plain.fits.gz".to_string(), gz, None));
     let raw_bytes: Vec<u8> = px.iter().flat_map(|p| p.to_le_bytes()).collect();
-    let sidecar = RawSidecar {
-        target: Some("25544".into()),
-        ..RawSidecar::new(w, h)
-    }
-    .to_toml();
+    let sidecar = RawSidecar { target: Some("25544".into()), ..RawSidecar::new(w, h) }.to_toml();
     out.push(("frame.raw".to_string(), raw_bytes, Some(sidecar)));
     out
 }
@@ -412,10 +338,7 @@ fn seeds(dir: &Path) -> Vec<(String, Vec<u8>, Option<String>)> {
 /// A stored (uncompressed) gzip stream, so the harness needs no gzip encoder dependency: deflate
 /// "stored" blocks plus the CRC-32 trailer.
 fn flate2_free_gzip(out: &mut Vec<u8>) -> StoredGzip<'_> {
-    StoredGzip {
-        out,
-        data: Vec::new(),
-    }
+    StoredGzip { out, data: Vec::new() }
 }
 
 struct StoredGzip<'a> {
@@ -435,8 +358,7 @@ impl std::io::Write for StoredGzip<'_> {
 
 impl Drop for StoredGzip<'_> {
     fn drop(&mut self) {
-        self.out
-            .extend_from_slice(&[0x1f, 0x8b, 8, 0, 0, 0, 0, 0, 0, 255]);
+        self.out.extend_from_slice(&[0x1f, 0x8b, 8, 0, 0, 0, 0, 0, 0, 255]);
         let chunks: Vec<&[u8]> = self.data.chunks(65535).collect();
         for (i, chunk) in chunks.iter().enumerate() {
             self.out.push(u8::from(i + 1 == chunks.len()));
@@ -446,8 +368,7 @@ impl Drop for StoredGzip<'_> {
             self.out.extend_from_slice(chunk);
         }
         self.out.extend_from_slice(&crc32(&self.data).to_le_bytes());
-        self.out
-            .extend_from_slice(&(self.data.len() as u32).to_le_bytes());
+        self.out.extend_from_slice(&(self.data.len() as u32).to_le_bytes());
     }
 }
 
@@ -456,11 +377,7 @@ fn crc32(data: &[u8]) -> u32 {
     for &b in data {
         crc ^= u32::from(b);
         for _ in 0..8 {
-            crc = if crc & 1 != 0 {
-                (crc >> 1) ^ 0xEDB8_8320
-            } else {
-                crc >> 1
-            };
+            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
         }
     }
     !crc
@@ -498,10 +415,9 @@ const EVIL_VALUES: &[&str] = &[
     "-0",
 ];
 const EVIL_KEYS: &[&str] = &[
-    "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "PCOUNT", "GCOUNT", "BZERO", "BSCALE", "BLANK",
-    "ZBITPIX", "ZNAXIS", "ZNAXIS1", "ZNAXIS2", "ZTILE1", "ZTILE2", "ZCMPTYPE", "TFORM1", "NAXIS3",
-    "EXTEND", "SIMPLE", "XTENSION", "DATE-OBS", "MJD-OBS", "SITELAT", "ZVAL1", "ZVAL2", "THEAP",
-    "GROUPS", "ZBLANK", "ZQUANTIZ",
+    "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "PCOUNT", "GCOUNT", "BZERO", "BSCALE", "BLANK", "ZBITPIX", "ZNAXIS",
+    "ZNAXIS1", "ZNAXIS2", "ZTILE1", "ZTILE2", "ZCMPTYPE", "TFORM1", "NAXIS3", "EXTEND", "SIMPLE", "XTENSION",
+    "DATE-OBS", "MJD-OBS", "SITELAT", "ZVAL1", "ZVAL2", "THEAP", "GROUPS", "ZBLANK", "ZQUANTIZ",
 ];
 
 /// One deterministic mutation of `bytes`.
@@ -519,11 +435,7 @@ fn mutate(name: &str, bytes: &[u8], state: &mut u64) -> Vec<u8> {
         // Flip a few bytes, mostly near the start where headers live.
         0 | 1 => {
             for _ in 0..1 + pick(state, 8) {
-                let limit = if splitmix(state) % 2 == 0 {
-                    b.len().min(3000)
-                } else {
-                    b.len()
-                };
+                let limit = if splitmix(state) % 2 == 0 { b.len().min(3000) } else { b.len() };
                 let i = pick(state, limit);
                 if let Some(x) = b.get_mut(i) {
                     *x ^= 1 << pick(state, 8);
@@ -547,31 +459,15 @@ fn mutate(name: &str, bytes: &[u8], state: &mut u64) -> Vec<u8> {
         _ => {
             if name.ends_with(".ser") && b.len() >= 178 {
                 let field = [14, 18, 22, 26, 30, 34, 38][pick(state, 7)];
-                let v = [
-                    0i32,
-                    -1,
-                    1,
-                    8,
-                    16,
-                    17,
-                    100,
-                    101,
-                    65535,
-                    i32::MAX,
-                    i32::MIN,
-                    3,
-                    4,
-                ][pick(state, 13)];
+                let v = [0i32, -1, 1, 8, 16, 17, 100, 101, 65535, i32::MAX, i32::MIN, 3, 4][pick(state, 13)];
                 b[field..field + 4].copy_from_slice(&v.to_le_bytes());
             } else {
                 let key = EVIL_KEYS[pick(state, EVIL_KEYS.len())];
                 let value = EVIL_VALUES[pick(state, EVIL_VALUES.len())];
                 let header_len = b.len().min(2880 * 4);
                 let pattern = format!("{key:<8}=");
-                let mut starts: Vec<usize> = (0..header_len / 80)
-                    .map(|i| i * 80)
-                    .filter(|&s| b[s..].starts_with(pattern.as_bytes()))
-                    .collect();
+                let mut starts: Vec<usize> =
+                    (0..header_len / 80).map(|i| i * 80).filter(|&s| b[s..].starts_with(pattern.as_bytes())).collect();
                 if starts.is_empty() {
                     starts.push(80 * pick(state, header_len / 80));
                 }
@@ -613,10 +509,7 @@ fn run_mutations(seed: u64, iterations: u64, deadline: Option<Instant>) -> (u64,
         if std::env::var_os("SATD_FUZZ_TRACE").is_some() {
             // A crash inside C code (cfitsio) cannot be caught: keep the input that is running.
             eprintln!("iteration {n}: {name}");
-            let _ = std::fs::write(
-                std::env::temp_dir().join(format!("satd-fuzz-current-{name}")),
-                &mutated,
-            );
+            let _ = std::fs::write(std::env::temp_dir().join(format!("satd-fuzz-current-{name}")), &mutated);
         }
         if let Some(dump) = std::env::var_os("SATD_FUZZ_DUMP") {
             // Every input, for replaying one per process when C code corrupts memory silently.
@@ -632,11 +525,7 @@ fn run_mutations(seed: u64, iterations: u64, deadline: Option<Instant>) -> (u64,
                 for f in frames {
                     assert_eq!(f.pixels.len(), f.width * f.height);
                     assert_eq!(f.valid.len(), f.pixels.len());
-                    assert!(f
-                        .pixels
-                        .iter()
-                        .zip(&f.valid)
-                        .all(|(p, &v)| !v || p.is_finite()));
+                    assert!(f.pixels.iter().zip(&f.valid).all(|(p, &v)| !v || p.is_finite()));
                 }
                 assert!(report.ok);
             }
@@ -646,19 +535,12 @@ fn run_mutations(seed: u64, iterations: u64, deadline: Option<Instant>) -> (u64,
         match outcome {
             Ok(ok) => accepted += u64::from(ok),
             Err(_) => {
-                let keep =
-                    std::env::temp_dir().join(format!("satd-ingest-crash-{seed}-{n}-{name}"));
+                let keep = std::env::temp_dir().join(format!("satd-ingest-crash-{seed}-{n}-{name}"));
                 let _ = std::fs::write(&keep, &mutated);
-                panic!(
-                    "iteration {n} ({name}) panicked; input saved to {}",
-                    keep.display()
-                );
+                panic!("iteration {n} ({name}) panicked; input saved to {}", keep.display());
             }
         }
-        assert!(
-            took < Duration::from_secs(5),
-            "iteration {n} ({name}) took {took:?}"
-        );
+        assert!(took < Duration::from_secs(5), "iteration {n} ({name}) took {took:?}");
         n += 1;
     }
     (n, accepted)
@@ -670,36 +552,21 @@ fn seeded_mutations_never_panic() {
     let (n, accepted) = run_mutations(0x5A7D_2026, 2000, None);
     assert_eq!(n, 2000);
     // Some mutations are harmless (pixel bytes, comments): the readers must still accept those.
-    assert!(
-        accepted > 100 && accepted < 1900,
-        "accepted {accepted} of {n}"
-    );
-    eprintln!(
-        "2000 mutations in {:?}, {accepted} still readable",
-        start.elapsed()
-    );
+    assert!(accepted > 100 && accepted < 1900, "accepted {accepted} of {n}");
+    eprintln!("2000 mutations in {:?}, {accepted} still readable", start.elapsed());
 }
 
 #[test]
 #[ignore = "long fuzz-style run: SATD_FUZZ_SECONDS (default 600)"]
 fn long_mutation_run() {
-    let secs: u64 = std::env::var("SATD_FUZZ_SECONDS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(600);
+    let secs: u64 = std::env::var("SATD_FUZZ_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(600);
     let deadline = Instant::now() + Duration::from_secs(secs);
     let mut total = 0;
     // SATD_FUZZ_FIRST_ROUND replays from a given round (each round's seed is fixed).
-    let mut round: u64 = std::env::var("SATD_FUZZ_FIRST_ROUND")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(0);
+    let mut round: u64 = std::env::var("SATD_FUZZ_FIRST_ROUND").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
     while Instant::now() < deadline {
-        let (n, accepted) = run_mutations(
-            0xF0F0_0000 + round,
-            u64::MAX,
-            Some(deadline.min(Instant::now() + Duration::from_secs(60))),
-        );
+        let (n, accepted) =
+            run_mutations(0xF0F0_0000 + round, u64::MAX, Some(deadline.min(Instant::now() + Duration::from_secs(60))));
         total += n;
         eprintln!("round {round}: {n} iterations, {accepted} accepted");
         round += 1;
@@ -737,13 +604,7 @@ fn cfitsio_traps_are_refused_before_decoding() {
             "2147483647",
             "ZTILE1 = 2147483647 must be between 1 and ZNAXIS1 = 24",
         ),
-        (
-            "rows-vs-tiles",
-            FitsCompression::Gzip,
-            "ZTILE2",
-            "7",
-            "needs 3 tiles but its table has 16 rows",
-        ),
+        ("rows-vs-tiles", FitsCompression::Gzip, "ZTILE2", "7", "needs 3 tiles but its table has 16 rows"),
         (
             "zval-overflow",
             FitsCompression::Rice,
@@ -751,13 +612,7 @@ fn cfitsio_traps_are_refused_before_decoding() {
             "9223372036854775807",
             "ZVAL1 = 9223372036854775807 is out of range",
         ),
-        (
-            "rice-as-double",
-            FitsCompression::Rice,
-            "ZBITPIX",
-            "-64",
-            "float image with an integer tile coder",
-        ),
+        ("rice-as-double", FitsCompression::Rice, "ZBITPIX", "-64", "float image with an integer tile coder"),
         (
             "gzip-width",
             FitsCompression::Gzip,
@@ -765,20 +620,8 @@ fn cfitsio_traps_are_refused_before_decoding() {
             "-32",
             "GZIP stream inflates to 48 bytes, not 24 pixels of BITPIX -32",
         ),
-        (
-            "zval-garbage",
-            FitsCompression::Hcompress,
-            "ZVAL1",
-            "`0.0E+00",
-            "ZVAL1 = '`0.0E+00' is not a number",
-        ),
-        (
-            "unknown-coder",
-            FitsCompression::Rice,
-            "ZCMPTYPE",
-            "'LZW_9'",
-            "tile compression \"LZW_9\" is not supported",
-        ),
+        ("zval-garbage", FitsCompression::Hcompress, "ZVAL1", "`0.0E+00", "ZVAL1 = '`0.0E+00' is not a number"),
+        ("unknown-coder", FitsCompression::Rice, "ZCMPTYPE", "'LZW_9'", "tile compression \"LZW_9\" is not supported"),
     ];
     for (name, comp, key, value, reason) in cases {
         let mut bytes = compressed(comp);

@@ -7,8 +7,8 @@ use std::sync::{Arc, Barrier};
 use std::time::{Duration, Instant};
 
 use satd::catalog::{
-    Catalog, CatalogError, FileStamp, FrameChange, FrameRow, FrameStatus, JobState, PassChange,
-    PassStatus, SCHEMA_VERSION,
+    Catalog, CatalogError, FileStamp, FrameChange, FrameRow, FrameStatus, JobState, PassChange, PassStatus,
+    SCHEMA_VERSION,
 };
 use satd::frame::SourceFormat;
 use satd::group::{GroupConfig, PassId};
@@ -22,10 +22,7 @@ fn row(path: &str, target: Option<&str>, time: Option<&str>, sha: &str) -> Frame
     FrameRow {
         path: PathBuf::from(path),
         frame_in_file: 0,
-        stamp: FileStamp {
-            size: 8640,
-            mtime_ns: 1_000,
-        },
+        stamp: FileStamp { size: 8640, mtime_ns: 1_000 },
         sha256: sha.to_string(),
         format: Some(SourceFormat::Fits),
         width: 64,
@@ -37,10 +34,7 @@ fn row(path: &str, target: Option<&str>, time: Option<&str>, sha: &str) -> Frame
 }
 
 fn cfg() -> GroupConfig {
-    GroupConfig {
-        max_gap_s: 300.0,
-        min_frames: 3,
-    }
+    GroupConfig { max_gap_s: 300.0, min_frames: 3 }
 }
 
 fn pid(s: &str) -> PassId {
@@ -55,19 +49,11 @@ fn migrates_from_empty_and_reopening_is_a_no_op() {
     let mut cat = Catalog::open(dir.path()).unwrap();
     assert_eq!(cat.path(), dir.path().join("catalog.sqlite"));
     assert_eq!(cat.schema_version().unwrap(), SCHEMA_VERSION);
-    cat.record_frame(&row(
-        "/d/a.fits",
-        Some("ISS"),
-        Some("2026-01-01T00:00:00"),
-        "aa",
-    ))
-    .unwrap();
+    cat.record_frame(&row("/d/a.fits", Some("ISS"), Some("2026-01-01T00:00:00"), "aa")).unwrap();
     drop(cat);
 
     let raw = rusqlite::Connection::open(dir.path().join("catalog.sqlite")).unwrap();
-    let mode: String = raw
-        .query_row("PRAGMA journal_mode", [], |r| r.get(0))
-        .unwrap();
+    let mode: String = raw.query_row("PRAGMA journal_mode", [], |r| r.get(0)).unwrap();
     assert_eq!(mode, "wal");
     let mut tables: Vec<String> = raw
         .prepare("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")
@@ -77,19 +63,12 @@ fn migrates_from_empty_and_reopening_is_a_no_op() {
         .collect::<Result<_, _>>()
         .unwrap();
     tables.sort();
-    assert_eq!(
-        tables,
-        ["frames", "jobs", "pass_frames", "passes", "rejected_files"]
-    );
+    assert_eq!(tables, ["frames", "jobs", "pass_frames", "passes", "rejected_files"]);
     drop(raw);
 
     let cat = Catalog::open(dir.path()).unwrap();
     assert_eq!(cat.schema_version().unwrap(), SCHEMA_VERSION);
-    assert_eq!(
-        cat.frames_for_grouping().unwrap().len(),
-        1,
-        "reopening keeps the data"
-    );
+    assert_eq!(cat.frames_for_grouping().unwrap().len(), 1, "reopening keeps the data");
 }
 
 #[test]
@@ -99,86 +78,34 @@ fn a_newer_schema_is_refused_naming_both_versions_and_the_file() {
     let raw = rusqlite::Connection::open(dir.path().join("catalog.sqlite")).unwrap();
     raw.execute_batch("PRAGMA user_version = 99").unwrap();
     drop(raw);
-    let err = Catalog::open(dir.path())
-        .err()
-        .expect("a newer schema must not open");
-    assert!(
-        matches!(err, CatalogError::NewerSchema { found: 99, known, .. } if known == SCHEMA_VERSION),
-        "{err}"
-    );
+    let err = Catalog::open(dir.path()).err().expect("a newer schema must not open");
+    assert!(matches!(err, CatalogError::NewerSchema { found: 99, known, .. } if known == SCHEMA_VERSION), "{err}");
     let msg = err.to_string();
-    assert!(
-        msg.contains("99") && msg.contains(&format!("the {SCHEMA_VERSION} this satd knows")),
-        "{msg}"
-    );
-    assert!(
-        msg.contains(&dir.path().join("catalog.sqlite").display().to_string()),
-        "{msg}"
-    );
+    assert!(msg.contains("99") && msg.contains(&format!("the {SCHEMA_VERSION} this satd knows")), "{msg}");
+    assert!(msg.contains(&dir.path().join("catalog.sqlite").display().to_string()), "{msg}");
 }
 
 #[test]
 fn record_and_regroup() {
     let dir = tempfile::tempdir().unwrap();
     let mut cat = Catalog::open(dir.path()).unwrap();
-    let a1 = cat
-        .record_frame(&row(
-            "/d/a1.fits",
-            Some("ISS (ZARYA)"),
-            Some("2026-01-01T00:00:00"),
-            "a1",
-        ))
-        .unwrap();
+    let a1 = cat.record_frame(&row("/d/a1.fits", Some("ISS (ZARYA)"), Some("2026-01-01T00:00:00"), "a1")).unwrap();
     assert_eq!(a1.change, FrameChange::New);
-    cat.record_frame(&row(
-        "/d/a2.fits",
-        Some("ISS (ZARYA)"),
-        Some("2026-01-01T00:01:00"),
-        "a2",
-    ))
-    .unwrap();
-    cat.record_frame(&row(
-        "/d/a3.fits",
-        Some("ISS (ZARYA)"),
-        Some("2026-01-01T00:02:00"),
-        "a3",
-    ))
-    .unwrap();
-    cat.record_frame(&row(
-        "/d/b1.fits",
-        Some("25544"),
-        Some("2026-01-01T00:00:30"),
-        "b1",
-    ))
-    .unwrap();
-    cat.record_frame(&row(
-        "/d/b2.fits",
-        Some("25544"),
-        Some("2026-01-01T00:01:30"),
-        "b2",
-    ))
-    .unwrap();
-    let nt = cat
-        .record_frame(&row("/d/nt.fits", None, Some("2026-01-01T00:01:30"), "nt"))
-        .unwrap();
-    let dup = cat
-        .record_frame(&row(
-            "/d/copy-of-a1.fits",
-            Some("ISS (ZARYA)"),
-            Some("2026-01-01T00:00:00"),
-            "a1",
-        ))
-        .unwrap();
+    cat.record_frame(&row("/d/a2.fits", Some("ISS (ZARYA)"), Some("2026-01-01T00:01:00"), "a2")).unwrap();
+    cat.record_frame(&row("/d/a3.fits", Some("ISS (ZARYA)"), Some("2026-01-01T00:02:00"), "a3")).unwrap();
+    cat.record_frame(&row("/d/b1.fits", Some("25544"), Some("2026-01-01T00:00:30"), "b1")).unwrap();
+    cat.record_frame(&row("/d/b2.fits", Some("25544"), Some("2026-01-01T00:01:30"), "b2")).unwrap();
+    let nt = cat.record_frame(&row("/d/nt.fits", None, Some("2026-01-01T00:01:30"), "nt")).unwrap();
+    let dup =
+        cat.record_frame(&row("/d/copy-of-a1.fits", Some("ISS (ZARYA)"), Some("2026-01-01T00:00:00"), "a1")).unwrap();
 
     let updates = cat.regroup(&cfg(), t(NOW)).unwrap().updates;
     assert_eq!(updates.len(), 2);
     assert!(updates.iter().all(|u| u.change == PassChange::Created));
 
     let passes = cat.passes().unwrap();
-    let summary: Vec<(&str, usize, PassStatus, u32)> = passes
-        .iter()
-        .map(|p| (p.id.as_str(), p.n_frames, p.status, p.version))
-        .collect();
+    let summary: Vec<(&str, usize, PassStatus, u32)> =
+        passes.iter().map(|p| (p.id.as_str(), p.n_frames, p.status, p.version)).collect();
     assert_eq!(
         summary,
         vec![
@@ -196,34 +123,17 @@ fn record_and_regroup() {
         })
     );
 
-    let members = cat
-        .frames_of_pass(&pid("ISS_ZARYA-20260101T000000Z"))
-        .unwrap();
+    let members = cat.frames_of_pass(&pid("ISS_ZARYA-20260101T000000Z")).unwrap();
     let paths: Vec<&Path> = members.iter().map(|f| f.path.as_path()).collect();
-    assert_eq!(
-        paths,
-        [
-            Path::new("/d/a1.fits"),
-            Path::new("/d/a2.fits"),
-            Path::new("/d/a3.fits")
-        ]
-    );
-    assert!(members
-        .iter()
-        .all(|f| f.status == FrameStatus::Ok && f.width == 64 && f.height == 48));
+    assert_eq!(paths, [Path::new("/d/a1.fits"), Path::new("/d/a2.fits"), Path::new("/d/a3.fits")]);
+    assert!(members.iter().all(|f| f.status == FrameStatus::Ok && f.width == 64 && f.height == 48));
 
     let rejected = cat.rejected().unwrap();
-    let reasons: Vec<(&Path, &str)> = rejected
-        .iter()
-        .map(|r| (r.path.as_path(), r.reason.as_str()))
-        .collect();
+    let reasons: Vec<(&Path, &str)> = rejected.iter().map(|r| (r.path.as_path(), r.reason.as_str())).collect();
     assert_eq!(
         reasons,
         [
-            (
-                Path::new("/d/copy-of-a1.fits"),
-                format!("duplicate of frame {}", a1.id).as_str()
-            ),
+            (Path::new("/d/copy-of-a1.fits"), format!("duplicate of frame {}", a1.id).as_str()),
             (Path::new("/d/nt.fits"), "no target in the header"),
         ]
     );
@@ -231,37 +141,14 @@ fn record_and_regroup() {
 
     // The same file again is a no-op; a touched file only refreshes its stamp; new content is an
     // update of the same row.
-    let again = cat
-        .record_frame(&row(
-            "/d/a1.fits",
-            Some("ISS (ZARYA)"),
-            Some("2026-01-01T00:00:00"),
-            "a1",
-        ))
-        .unwrap();
+    let again = cat.record_frame(&row("/d/a1.fits", Some("ISS (ZARYA)"), Some("2026-01-01T00:00:00"), "a1")).unwrap();
     assert_eq!((again.id, again.change), (a1.id, FrameChange::Unchanged));
-    let mut touched = row(
-        "/d/a1.fits",
-        Some("ISS (ZARYA)"),
-        Some("2026-01-01T00:00:00"),
-        "a1",
-    );
+    let mut touched = row("/d/a1.fits", Some("ISS (ZARYA)"), Some("2026-01-01T00:00:00"), "a1");
     touched.stamp.mtime_ns = 2_000;
     let same = cat.record_frame(&touched).unwrap();
     assert_eq!((same.id, same.change), (a1.id, FrameChange::Unchanged));
-    assert_eq!(
-        cat.file_stamp(Path::new("/d/a1.fits")).unwrap(),
-        Some(FileStamp {
-            size: 8640,
-            mtime_ns: 2_000
-        })
-    );
-    let mut rewritten = row(
-        "/d/a1.fits",
-        Some("ISS (ZARYA)"),
-        Some("2026-01-01T00:00:01"),
-        "a1-new",
-    );
+    assert_eq!(cat.file_stamp(Path::new("/d/a1.fits")).unwrap(), Some(FileStamp { size: 8640, mtime_ns: 2_000 }));
+    let mut rewritten = row("/d/a1.fits", Some("ISS (ZARYA)"), Some("2026-01-01T00:00:01"), "a1-new");
     rewritten.stamp.mtime_ns = 3_000;
     let upd = cat.record_frame(&rewritten).unwrap();
     assert_eq!((upd.id, upd.change), (a1.id, FrameChange::Updated));
@@ -271,24 +158,12 @@ fn record_and_regroup() {
 
     // Regrouping without changes changes nothing, not even updated_at.
     let before = cat.passes().unwrap();
-    let updates = cat
-        .regroup(&cfg(), t("2026-12-15T05:00:00"))
-        .unwrap()
-        .updates;
-    assert!(
-        updates.iter().all(|u| u.change == PassChange::Unchanged),
-        "{updates:?}"
-    );
+    let updates = cat.regroup(&cfg(), t("2026-12-15T05:00:00")).unwrap().updates;
+    assert!(updates.iter().all(|u| u.change == PassChange::Unchanged), "{updates:?}");
     assert_eq!(cat.passes().unwrap(), before);
 
     // A third 25544 frame completes the insufficient pass.
-    cat.record_frame(&row(
-        "/d/b3.fits",
-        Some("25544"),
-        Some("2026-01-01T00:02:30"),
-        "b3",
-    ))
-    .unwrap();
+    cat.record_frame(&row("/d/b3.fits", Some("25544"), Some("2026-01-01T00:02:30"), "b3")).unwrap();
     cat.regroup(&cfg(), t(NOW)).unwrap();
     let b = cat.pass(&pid("25544-20260101T000030Z")).unwrap().unwrap();
     assert_eq!((b.n_frames, b.status), (3, PassStatus::Open));
@@ -298,21 +173,8 @@ fn record_and_regroup() {
 fn a_late_earlier_frame_reopens_a_done_pass_keeping_id_and_version() {
     let dir = tempfile::tempdir().unwrap();
     let mut cat = Catalog::open(dir.path()).unwrap();
-    for (i, time) in [
-        "2026-01-01T00:10:00",
-        "2026-01-01T00:11:00",
-        "2026-01-01T00:12:00",
-    ]
-    .iter()
-    .enumerate()
-    {
-        cat.record_frame(&row(
-            &format!("/d/f{i}.fits"),
-            Some("SAT"),
-            Some(time),
-            &format!("h{i}"),
-        ))
-        .unwrap();
+    for (i, time) in ["2026-01-01T00:10:00", "2026-01-01T00:11:00", "2026-01-01T00:12:00"].iter().enumerate() {
+        cat.record_frame(&row(&format!("/d/f{i}.fits"), Some("SAT"), Some(time), &format!("h{i}"))).unwrap();
     }
     cat.regroup(&cfg(), t(NOW)).unwrap();
     let id = pid("SAT-20260101T001000Z");
@@ -320,26 +182,11 @@ fn a_late_earlier_frame_reopens_a_done_pass_keeping_id_and_version() {
     assert_eq!(cat.mark_published(&id, t(NOW)).unwrap(), 1);
 
     // A frame 4 minutes *before* the first one: grouping alone would call the pass SAT-...000600Z.
-    let late = cat
-        .record_frame(&row(
-            "/d/late.fits",
-            Some("SAT"),
-            Some("2026-01-01T00:06:00"),
-            "late",
-        ))
-        .unwrap();
-    let updates = cat
-        .regroup(&cfg(), t("2026-12-15T04:30:00"))
-        .unwrap()
-        .updates;
+    let late = cat.record_frame(&row("/d/late.fits", Some("SAT"), Some("2026-01-01T00:06:00"), "late")).unwrap();
+    let updates = cat.regroup(&cfg(), t("2026-12-15T04:30:00")).unwrap().updates;
     assert_eq!(updates.len(), 1);
     assert_eq!(updates[0].id, id);
-    assert_eq!(
-        updates[0].change,
-        PassChange::Reopened {
-            was: PassStatus::Done
-        }
-    );
+    assert_eq!(updates[0].change, PassChange::Reopened { was: PassStatus::Done });
 
     let p = cat.pass(&id).unwrap().unwrap();
     assert_eq!((p.status, p.version, p.n_frames), (PassStatus::Open, 1, 4));
@@ -349,11 +196,7 @@ fn a_late_earlier_frame_reopens_a_done_pass_keeping_id_and_version() {
     assert_eq!(cat.frames_of_pass(&id).unwrap()[0].id, late.id);
     assert!(cat.pass(&pid("SAT-20260101T000600Z")).unwrap().is_none());
     assert_eq!(cat.passes().unwrap().len(), 1);
-    assert_eq!(
-        cat.mark_published(&id, t(NOW)).unwrap(),
-        2,
-        "the next publish is a new version"
-    );
+    assert_eq!(cat.mark_published(&id, t(NOW)).unwrap(), 2, "the next publish is a new version");
 }
 
 #[test]
@@ -368,56 +211,27 @@ fn a_bridging_frame_merges_two_passes_and_supersedes_one() {
         "2026-01-01T00:08:00",
     ];
     for (i, time) in times.iter().enumerate() {
-        cat.record_frame(&row(
-            &format!("/d/m{i}.fits"),
-            Some("SAT"),
-            Some(time),
-            &format!("m{i}"),
-        ))
-        .unwrap();
+        cat.record_frame(&row(&format!("/d/m{i}.fits"), Some("SAT"), Some(time), &format!("m{i}"))).unwrap();
     }
     // 00:03 → 00:07 is 240 s; with max_gap 200 s that splits into 2 + 3 frames.
-    let narrow = GroupConfig {
-        max_gap_s: 200.0,
-        min_frames: 2,
-    };
+    let narrow = GroupConfig { max_gap_s: 200.0, min_frames: 2 };
     cat.regroup(&narrow, t(NOW)).unwrap();
-    let ids: Vec<String> = cat
-        .passes()
-        .unwrap()
-        .iter()
-        .map(|p| p.id.to_string())
-        .collect();
+    let ids: Vec<String> = cat.passes().unwrap().iter().map(|p| p.id.to_string()).collect();
     assert_eq!(ids, ["SAT-20260101T000000Z", "SAT-20260101T000700Z"]);
-    cat.record_frame(&row(
-        "/d/bridge.fits",
-        Some("SAT"),
-        Some("2026-01-01T00:05:00"),
-        "bridge",
-    ))
-    .unwrap();
+    cat.record_frame(&row("/d/bridge.fits", Some("SAT"), Some("2026-01-01T00:05:00"), "bridge")).unwrap();
     let updates = cat.regroup(&narrow, t(NOW)).unwrap().updates;
-    let changes: Vec<(String, PassChange)> = updates
-        .iter()
-        .map(|u| (u.id.to_string(), u.change))
-        .collect();
+    let changes: Vec<(String, PassChange)> = updates.iter().map(|u| (u.id.to_string(), u.change)).collect();
     // The later pass shares more frames (3 vs 2) with the merged pass, so it keeps its id.
     assert_eq!(
         changes,
         [
             ("SAT-20260101T000000Z".to_string(), PassChange::Superseded),
-            (
-                "SAT-20260101T000700Z".to_string(),
-                PassChange::FramesChanged
-            ),
+            ("SAT-20260101T000700Z".to_string(), PassChange::FramesChanged),
         ]
     );
     let passes = cat.passes().unwrap();
     assert_eq!(passes.len(), 1);
-    assert_eq!(
-        (passes[0].n_frames, passes[0].start),
-        (6, t("2026-01-01T00:00:00"))
-    );
+    assert_eq!((passes[0].n_frames, passes[0].start), (6, t("2026-01-01T00:00:00")));
     let gone = cat.pass(&pid("SAT-20260101T000000Z")).unwrap().unwrap();
     assert_eq!((gone.status, gone.n_frames), (PassStatus::Superseded, 0));
 }
@@ -437,57 +251,24 @@ fn rejected_files_are_recorded_and_their_frames_forgotten() {
     }
     cat.regroup(&cfg(), t(NOW)).unwrap();
     // r2 was overwritten with garbage and could not be moved.
-    let stamp = FileStamp {
-        size: 17,
-        mtime_ns: 5,
-    };
-    cat.record_rejected(
-        Path::new("/d/r2.fits"),
-        Some(stamp),
-        "truncated: header ends early",
-        None,
-    )
-    .unwrap();
-    cat.record_rejected(
-        Path::new("/d/bad.fits"),
-        None,
-        "zero-length file",
-        Some(Path::new("/q/bad.fits")),
-    )
-    .unwrap();
-    assert_eq!(
-        cat.file_stamp(Path::new("/d/r2.fits")).unwrap(),
-        Some(stamp)
-    );
-    assert_eq!(
-        cat.file_stamp(Path::new("/d/bad.fits")).unwrap(),
-        None,
-        "a quarantined name is free again"
-    );
+    let stamp = FileStamp { size: 17, mtime_ns: 5 };
+    cat.record_rejected(Path::new("/d/r2.fits"), Some(stamp), "truncated: header ends early", None).unwrap();
+    cat.record_rejected(Path::new("/d/bad.fits"), None, "zero-length file", Some(Path::new("/q/bad.fits"))).unwrap();
+    assert_eq!(cat.file_stamp(Path::new("/d/r2.fits")).unwrap(), Some(stamp));
+    assert_eq!(cat.file_stamp(Path::new("/d/bad.fits")).unwrap(), None, "a quarantined name is free again");
     cat.regroup(&cfg(), t(NOW)).unwrap();
     let p = cat.pass(&pid("SAT-20260101T000000Z")).unwrap().unwrap();
     assert_eq!((p.n_frames, p.status), (2, PassStatus::Insufficient));
     let rejected = cat.rejected().unwrap();
     assert_eq!(rejected.len(), 2);
     let json = serde_json::to_value(&rejected).unwrap();
-    let bad = json
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|r| r["path"] == "/d/bad.fits")
-        .unwrap();
+    let bad = json.as_array().unwrap().iter().find(|r| r["path"] == "/d/bad.fits").unwrap();
     assert_eq!(
         (bad["reason"].as_str(), bad["quarantined_to"].as_str()),
         (Some("zero-length file"), Some("/q/bad.fits"))
     );
     // Failing again replaces the record of a file that stayed in place.
-    cat.record_rejected(
-        Path::new("/d/r2.fits"),
-        Some(stamp),
-        "truncated: header ends early",
-        None,
-    )
-    .unwrap();
+    cat.record_rejected(Path::new("/d/r2.fits"), Some(stamp), "truncated: header ends early", None).unwrap();
     assert_eq!(cat.rejected().unwrap().len(), 2);
 }
 
@@ -495,14 +276,7 @@ fn rejected_files_are_recorded_and_their_frames_forgotten() {
 fn two_connections_share_the_catalog_under_wal_and_busy_timeout() {
     let dir = tempfile::tempdir().unwrap();
     let mut first = Catalog::open(dir.path()).unwrap();
-    first
-        .record_frame(&row(
-            "/d/x0.fits",
-            Some("SAT"),
-            Some("2026-01-01T00:00:00"),
-            "x0",
-        ))
-        .unwrap();
+    first.record_frame(&row("/d/x0.fits", Some("SAT"), Some("2026-01-01T00:00:00"), "x0")).unwrap();
     let barrier = Arc::new(Barrier::new(2));
     let b2 = barrier.clone();
     let state = dir.path().to_path_buf();
@@ -510,12 +284,7 @@ fn two_connections_share_the_catalog_under_wal_and_busy_timeout() {
         // Holds the write lock for 500 ms.
         first
             .write(|w| {
-                w.record_frame(&row(
-                    "/d/x1.fits",
-                    Some("SAT"),
-                    Some("2026-01-01T00:01:00"),
-                    "x1",
-                ))?;
+                w.record_frame(&row("/d/x1.fits", Some("SAT"), Some("2026-01-01T00:01:00"), "x1"))?;
                 b2.wait();
                 std::thread::sleep(Duration::from_millis(500));
                 Ok(())
@@ -527,33 +296,15 @@ fn two_connections_share_the_catalog_under_wal_and_busy_timeout() {
     // Readers are not blocked by the writer and see the last committed state.
     let t_read = Instant::now();
     assert_eq!(second.frames_for_grouping().unwrap().len(), 1);
-    assert!(
-        t_read.elapsed() < Duration::from_millis(250),
-        "read waited {:?}",
-        t_read.elapsed()
-    );
+    assert!(t_read.elapsed() < Duration::from_millis(250), "read waited {:?}", t_read.elapsed());
     // A second writer waits for the lock instead of failing with SQLITE_BUSY.
     let t_write = Instant::now();
-    second
-        .record_frame(&row(
-            "/d/x2.fits",
-            Some("SAT"),
-            Some("2026-01-01T00:02:00"),
-            "x2",
-        ))
-        .unwrap();
-    assert!(
-        t_write.elapsed() >= Duration::from_millis(300),
-        "write did not wait: {:?}",
-        t_write.elapsed()
-    );
+    second.record_frame(&row("/d/x2.fits", Some("SAT"), Some("2026-01-01T00:02:00"), "x2")).unwrap();
+    assert!(t_write.elapsed() >= Duration::from_millis(300), "write did not wait: {:?}", t_write.elapsed());
     writer.join().unwrap();
     assert_eq!(second.frames_for_grouping().unwrap().len(), 3);
     second.regroup(&cfg(), t(NOW)).unwrap();
-    assert_eq!(
-        Catalog::open(&state).unwrap().passes().unwrap()[0].n_frames,
-        3
-    );
+    assert_eq!(Catalog::open(&state).unwrap().passes().unwrap()[0].n_frames, 3);
 }
 
 fn catalog_with_ready_pass(dir: &Path) -> (Catalog, PassId) {
@@ -578,11 +329,7 @@ fn job_lease_two_claimers_one_wins_and_expiry_lets_another_claim() {
     let dir = tempfile::tempdir().unwrap();
     let (mut cat, id) = catalog_with_ready_pass(dir.path());
     let job = cat.enqueue_job(&id, t(NOW)).unwrap();
-    assert_eq!(
-        cat.enqueue_job(&id, t(NOW)).unwrap(),
-        job,
-        "one active job per pass"
-    );
+    assert_eq!(cat.enqueue_job(&id, t(NOW)).unwrap(), job, "one active job per pass");
     assert_eq!(cat.pass(&id).unwrap().unwrap().status, PassStatus::Queued);
 
     let lease = Duration::from_secs(60);
@@ -594,73 +341,35 @@ fn job_lease_two_claimers_one_wins_and_expiry_lets_another_claim() {
             std::thread::spawn(move || {
                 let mut c = Catalog::open(&state).unwrap();
                 barrier.wait();
-                c.claim_job(owner, lease, t(NOW))
-                    .unwrap()
-                    .map(|j| (owner, j))
+                c.claim_job(owner, lease, t(NOW)).unwrap().map(|j| (owner, j))
             })
         })
         .collect();
-    let won: Vec<_> = claimers
-        .into_iter()
-        .filter_map(|h| h.join().unwrap())
-        .collect();
+    let won: Vec<_> = claimers.into_iter().filter_map(|h| h.join().unwrap()).collect();
     assert_eq!(won.len(), 1, "exactly one claimer gets the job");
     let (winner, claimed) = &won[0];
-    assert_eq!(
-        (claimed.id, claimed.state, claimed.attempts),
-        (job, JobState::Running, 1)
-    );
+    assert_eq!((claimed.id, claimed.state, claimed.attempts), (job, JobState::Running, 1));
     assert_eq!(claimed.lease_until, Some(t(NOW).plus_seconds(60.0)));
     assert_eq!(cat.pass(&id).unwrap().unwrap().status, PassStatus::Running);
-    let loser = if *winner == "worker-a" {
-        "worker-b"
-    } else {
-        "worker-a"
-    };
+    let loser = if *winner == "worker-a" { "worker-b" } else { "worker-a" };
 
     // Within the lease nobody else can claim; after it, the job is claimable again.
-    assert!(cat
-        .claim_job(loser, lease, t(NOW).plus_seconds(60.0))
-        .unwrap()
-        .is_none());
-    let reclaimed = cat
-        .claim_job(loser, lease, t(NOW).plus_seconds(61.0))
-        .unwrap()
-        .expect("expired lease");
-    assert_eq!(
-        (
-            reclaimed.id,
-            reclaimed.attempts,
-            reclaimed.lease_owner.as_deref()
-        ),
-        (job, 2, Some(loser))
-    );
+    assert!(cat.claim_job(loser, lease, t(NOW).plus_seconds(60.0)).unwrap().is_none());
+    let reclaimed = cat.claim_job(loser, lease, t(NOW).plus_seconds(61.0)).unwrap().expect("expired lease");
+    assert_eq!((reclaimed.id, reclaimed.attempts, reclaimed.lease_owner.as_deref()), (job, 2, Some(loser)));
 
     // The first worker lost its lease: it can neither renew nor finish.
     assert!(matches!(
         cat.renew_lease(job, winner, lease, 0.5, t(NOW).plus_seconds(62.0)),
         Err(CatalogError::LeaseLost { .. })
     ));
-    assert!(matches!(
-        cat.finish_job(job, winner, t(NOW).plus_seconds(62.0)),
-        Err(CatalogError::LeaseLost { .. })
-    ));
-    cat.renew_lease(job, loser, lease, 0.5, t(NOW).plus_seconds(62.0))
-        .unwrap();
+    assert!(matches!(cat.finish_job(job, winner, t(NOW).plus_seconds(62.0)), Err(CatalogError::LeaseLost { .. })));
+    cat.renew_lease(job, loser, lease, 0.5, t(NOW).plus_seconds(62.0)).unwrap();
     assert_eq!(cat.job(job).unwrap().progress, 0.5);
-    cat.finish_job(job, loser, t(NOW).plus_seconds(70.0))
-        .unwrap();
+    cat.finish_job(job, loser, t(NOW).plus_seconds(70.0)).unwrap();
     let done = cat.job(job).unwrap();
-    assert_eq!(
-        (done.state, done.progress, done.finished_at),
-        (JobState::Done, 1.0, Some(t(NOW).plus_seconds(70.0)))
-    );
-    assert!(
-        cat.claim_job(winner, lease, t(NOW).plus_seconds(1000.0))
-            .unwrap()
-            .is_none(),
-        "a done job stays done"
-    );
+    assert_eq!((done.state, done.progress, done.finished_at), (JobState::Done, 1.0, Some(t(NOW).plus_seconds(70.0))));
+    assert!(cat.claim_job(winner, lease, t(NOW).plus_seconds(1000.0)).unwrap().is_none(), "a done job stays done");
     assert_eq!(cat.mark_published(&id, t(NOW)).unwrap(), 1);
 }
 
@@ -669,19 +378,10 @@ fn a_failed_job_records_its_error_and_fails_the_pass() {
     let dir = tempfile::tempdir().unwrap();
     let (mut cat, id) = catalog_with_ready_pass(dir.path());
     let job = cat.enqueue_job(&id, t(NOW)).unwrap();
-    cat.claim_job("w", Duration::from_secs(10), t(NOW))
-        .unwrap()
-        .unwrap();
-    cat.fail_job(job, "w", "training diverged: NaN loss at step 12", t(NOW))
-        .unwrap();
+    cat.claim_job("w", Duration::from_secs(10), t(NOW)).unwrap().unwrap();
+    cat.fail_job(job, "w", "training diverged: NaN loss at step 12", t(NOW)).unwrap();
     let j = cat.job(job).unwrap();
-    assert_eq!(
-        (j.state, j.last_error.as_deref()),
-        (
-            JobState::Failed,
-            Some("training diverged: NaN loss at step 12")
-        )
-    );
+    assert_eq!((j.state, j.last_error.as_deref()), (JobState::Failed, Some("training diverged: NaN loss at step 12")));
     assert_eq!(cat.pass(&id).unwrap().unwrap().status, PassStatus::Failed);
     // A retry is a new job.
     let retry = cat.enqueue_job(&id, t(NOW)).unwrap();
@@ -715,30 +415,21 @@ fn pixels(width: usize, height: usize, seed: u64) -> Vec<u16> {
     (0..width * height)
         .map(|i| {
             let (x, y) = ((i % width) as f64, (i / width) as f64);
-            let mut h = (i as u64 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15))
-                .wrapping_mul(0xD6E8_FEB8_6659_FD93);
+            let mut h = (i as u64 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_mul(0xD6E8_FEB8_6659_FD93);
             h ^= h >> 32;
-            let blob = 20_000.0
-                * (-((x - width as f64 / 2.0).powi(2) + (y - height as f64 / 2.0).powi(2)) / 200.0)
-                    .exp();
+            let blob =
+                20_000.0 * (-((x - width as f64 / 2.0).powi(2) + (y - height as f64 / 2.0).powi(2)) / 200.0).exp();
             (1000.0 + x + y + blob) as u16 + (h % 64) as u16
         })
         .collect()
 }
 
 fn options(quarantine: &Path) -> IntakeOptions {
-    IntakeOptions {
-        reader: ReaderConfig::default(),
-        group: cfg(),
-        quarantine_dir: quarantine.to_path_buf(),
-    }
+    IntakeOptions { reader: ReaderConfig::default(), group: cfg(), quarantine_dir: quarantine.to_path_buf() }
 }
 
 fn snapshot(path: &Path) -> (Vec<u8>, std::time::SystemTime) {
-    (
-        std::fs::read(path).unwrap(),
-        std::fs::metadata(path).unwrap().modified().unwrap(),
-    )
+    (std::fs::read(path).unwrap(), std::fs::metadata(path).unwrap().modified().unwrap())
 }
 
 #[test]
@@ -750,34 +441,16 @@ fn intake_catalogues_two_targets_quarantines_bad_files_and_leaves_good_ones_alon
     let mut good = Vec::new();
     for i in 0..3 {
         let a = drop.path().join(format!("iss_{i}.fits"));
-        write_u16(
-            &a,
-            32,
-            24,
-            &pixels(32, 24, i),
-            &cards("ISS (ZARYA)", &format!("2026-01-01T00:0{i}:00")),
-            None,
-        )
-        .unwrap();
+        write_u16(&a, 32, 24, &pixels(32, 24, i), &cards("ISS (ZARYA)", &format!("2026-01-01T00:0{i}:00")), None)
+            .unwrap();
         let b = night2.join(format!("norad_{i}.fits.fz"));
         let compressed = Some(FitsCompression::Rice);
-        write_u16(
-            &b,
-            32,
-            24,
-            &pixels(32, 24, 100 + i),
-            &cards("25544", &format!("2026-01-02T03:0{i}:30")),
-            compressed,
-        )
-        .unwrap();
+        write_u16(&b, 32, 24, &pixels(32, 24, 100 + i), &cards("25544", &format!("2026-01-02T03:0{i}:30")), compressed)
+            .unwrap();
         good.push(a);
         good.push(b);
     }
-    std::fs::write(
-        drop.path().join("bad.fits"),
-        b"SIMPLE  =   this is not a FITS file",
-    )
-    .unwrap();
+    std::fs::write(drop.path().join("bad.fits"), b"SIMPLE  =   this is not a FITS file").unwrap();
     std::fs::write(night2.join("empty.fits"), b"").unwrap();
     std::fs::write(drop.path().join("notes.txt"), b"not a frame").unwrap();
     let before: Vec<_> = good.iter().map(|p| snapshot(p)).collect();
@@ -785,71 +458,29 @@ fn intake_catalogues_two_targets_quarantines_bad_files_and_leaves_good_ones_alon
     let quarantine = drop.path().join("quarantine");
 
     let mut cat = Catalog::open(state.path()).unwrap();
-    let s = ingest_paths(
-        &mut cat,
-        &[drop.path().to_path_buf()],
-        &options(&quarantine),
-    )
-    .unwrap();
-    assert_eq!(
-        (
-            s.n_seen,
-            s.n_new_frames,
-            s.n_unchanged,
-            s.n_rejected,
-            s.n_duplicates
-        ),
-        (8, 6, 0, 2, 0),
-        "{s:?}"
-    );
-    let passes: Vec<(String, usize, PassStatus)> = s
-        .passes
-        .iter()
-        .map(|p| (p.id.to_string(), p.n_frames, p.status))
-        .collect();
+    let s = ingest_paths(&mut cat, &[drop.path().to_path_buf()], &options(&quarantine)).unwrap();
+    assert_eq!((s.n_seen, s.n_new_frames, s.n_unchanged, s.n_rejected, s.n_duplicates), (8, 6, 0, 2, 0), "{s:?}");
+    let passes: Vec<(String, usize, PassStatus)> =
+        s.passes.iter().map(|p| (p.id.to_string(), p.n_frames, p.status)).collect();
     assert_eq!(
         passes,
         [
             ("25544-20260102T030030Z".to_string(), 3, PassStatus::Open),
-            (
-                "ISS_ZARYA-20260101T000000Z".to_string(),
-                3,
-                PassStatus::Open
-            ),
+            ("ISS_ZARYA-20260101T000000Z".to_string(), 3, PassStatus::Open),
         ]
     );
 
     // Bad files moved, each with its reason; good files byte- and mtime-identical in place.
-    for (name, original) in [
-        ("bad.fits", drop.path().join("bad.fits")),
-        ("empty.fits", night2.join("empty.fits")),
-    ] {
-        assert!(
-            !original.exists(),
-            "{} must have been moved",
-            original.display()
-        );
+    for (name, original) in [("bad.fits", drop.path().join("bad.fits")), ("empty.fits", night2.join("empty.fits"))] {
+        assert!(!original.exists(), "{} must have been moved", original.display());
         assert!(quarantine.join(name).is_file());
         let reason = std::fs::read_to_string(quarantine.join(format!("{name}.reason"))).unwrap();
-        assert!(
-            reason.contains(&format!("original: {}", original.display())),
-            "{reason}"
-        );
+        assert!(reason.contains(&format!("original: {}", original.display())), "{reason}");
         let recorded = s.rejected.iter().find(|r| r.path == original).unwrap();
-        assert!(
-            reason.starts_with(&format!("reason: {}\n", recorded.reason)),
-            "{reason}"
-        );
-        assert_eq!(
-            recorded.quarantined_to.as_deref(),
-            Some(quarantine.join(name).as_path())
-        );
+        assert!(reason.starts_with(&format!("reason: {}\n", recorded.reason)), "{reason}");
+        assert_eq!(recorded.quarantined_to.as_deref(), Some(quarantine.join(name).as_path()));
     }
-    let empty = s
-        .rejected
-        .iter()
-        .find(|r| r.path.ends_with("empty.fits"))
-        .unwrap();
+    let empty = s.rejected.iter().find(|r| r.path.ends_with("empty.fits")).unwrap();
     assert_eq!(empty.reason, "zero-length file");
     for (p, snap) in good.iter().zip(&before) {
         assert_eq!(&snapshot(p), snap, "{} was modified", p.display());
@@ -858,54 +489,22 @@ fn intake_catalogues_two_targets_quarantines_bad_files_and_leaves_good_ones_alon
     assert_eq!(catalogued.len(), 2);
 
     // The frames carry the hash of their file.
-    let iss = cat
-        .frames_of_pass(&pid("ISS_ZARYA-20260101T000000Z"))
-        .unwrap();
+    let iss = cat.frames_of_pass(&pid("ISS_ZARYA-20260101T000000Z")).unwrap();
     assert_eq!(iss[0].path, good[0]);
-    assert_eq!(
-        iss[0].sha256,
-        satd::ingest::intake::hash_file(&good[0]).unwrap()
-    );
+    assert_eq!(iss[0].sha256, satd::ingest::intake::hash_file(&good[0]).unwrap());
     assert_eq!(iss[0].format.as_deref(), Some("fits"));
     assert_eq!((iss[0].width, iss[0].height), (32, 24));
 
     // A second run opens nothing, and a copy of a frame under a new name counts once.
     std::fs::copy(&good[0], drop.path().join("iss_0_copy.fits")).unwrap();
-    let s2 = ingest_paths(
-        &mut cat,
-        &[drop.path().to_path_buf()],
-        &options(&quarantine),
-    )
-    .unwrap();
-    assert_eq!(
-        (
-            s2.n_seen,
-            s2.n_new_frames,
-            s2.n_unchanged,
-            s2.n_rejected,
-            s2.n_duplicates
-        ),
-        (7, 1, 6, 0, 1),
-        "{s2:?}"
-    );
-    assert_eq!(
-        s2.passes.iter().map(|p| p.n_frames).collect::<Vec<_>>(),
-        [3, 3]
-    );
+    let s2 = ingest_paths(&mut cat, &[drop.path().to_path_buf()], &options(&quarantine)).unwrap();
+    assert_eq!((s2.n_seen, s2.n_new_frames, s2.n_unchanged, s2.n_rejected, s2.n_duplicates), (7, 1, 6, 0, 1), "{s2:?}");
+    assert_eq!(s2.passes.iter().map(|p| p.n_frames).collect::<Vec<_>>(), [3, 3]);
 
     // A late frame before the ISS pass's first frame joins it under the same id.
     let late = drop.path().join("iss_late.fits");
-    write_u16(
-        &late,
-        32,
-        24,
-        &pixels(32, 24, 9),
-        &cards("ISS (ZARYA)", "2025-12-31T23:58:00"),
-        None,
-    )
-    .unwrap();
-    cat.mark_published(&pid("ISS_ZARYA-20260101T000000Z"), t(NOW))
-        .unwrap();
+    write_u16(&late, 32, 24, &pixels(32, 24, 9), &cards("ISS (ZARYA)", "2025-12-31T23:58:00"), None).unwrap();
+    cat.mark_published(&pid("ISS_ZARYA-20260101T000000Z"), t(NOW)).unwrap();
     let s3 = ingest_paths(&mut cat, std::slice::from_ref(&late), &options(&quarantine)).unwrap();
     assert_eq!((s3.n_seen, s3.n_new_frames), (1, 1));
     let iss = s3.passes.iter().find(|p| p.target == "ISS_ZARYA").unwrap();
@@ -921,16 +520,8 @@ fn intake_of_a_missing_path_is_an_error_naming_it() {
     let state = tempfile::tempdir().unwrap();
     let mut cat = Catalog::open(state.path()).unwrap();
     let missing = state.path().join("no-such-folder");
-    let err = ingest_paths(
-        &mut cat,
-        std::slice::from_ref(&missing),
-        &options(&state.path().join("q")),
-    )
-    .unwrap_err();
-    assert!(
-        err.to_string().contains(&missing.display().to_string()),
-        "{err}"
-    );
+    let err = ingest_paths(&mut cat, std::slice::from_ref(&missing), &options(&state.path().join("q"))).unwrap_err();
+    assert!(err.to_string().contains(&missing.display().to_string()), "{err}");
 }
 
 /// `cargo test --release --test catalog -- --ignored --nocapture ingest_throughput_512`
@@ -950,14 +541,8 @@ fn ingest_throughput_512() {
                 let dir = &dir;
                 s.spawn(move || {
                     for &i in chunk {
-                        let time = UtcTime::parse_iso("2026-01-01T00:00:00")
-                            .unwrap()
-                            .plus_seconds(i as f64 * 2.0);
-                        let ext = if compress.is_some() {
-                            "fits.fz"
-                        } else {
-                            "fits"
-                        };
+                        let time = UtcTime::parse_iso("2026-01-01T00:00:00").unwrap().plus_seconds(i as f64 * 2.0);
+                        let ext = if compress.is_some() { "fits.fz" } else { "fits" };
                         let path = dir.join(format!("f{i:04}.{ext}"));
                         write_u16(
                             &path,
@@ -978,10 +563,7 @@ fn ingest_throughput_512() {
     let quarantine = drop.path().join("q");
     for folder in ["plain", "rice"] {
         let dir = drop.path().join(folder);
-        let bytes: u64 = std::fs::read_dir(&dir)
-            .unwrap()
-            .map(|e| e.unwrap().metadata().unwrap().len())
-            .sum();
+        let bytes: u64 = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
         let t0 = Instant::now();
         let s = ingest_paths(&mut cat, std::slice::from_ref(&dir), &options(&quarantine)).unwrap();
         let dt = t0.elapsed().as_secs_f64();

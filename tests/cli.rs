@@ -89,7 +89,8 @@ fn simulate_inspect_ingest_status_two_targets_two_passes() {
     let state = dir.path().join("state");
     let o = satd(&["simulate", "--preset", "tiny", "--out", a.to_str().unwrap(), "--seed", "3"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let o = satd(&["simulate", "--preset", "tiny", "--out", b.to_str().unwrap(), "--seed", "4", "--target", "OTHER-SAT"]);
+    let o =
+        satd(&["simulate", "--preset", "tiny", "--out", b.to_str().unwrap(), "--seed", "4", "--target", "OTHER-SAT"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     assert!(a.join("truth/truth.json").is_file());
 
@@ -144,7 +145,14 @@ fn ser_and_raw_simulations_ingest_into_one_pass_each() {
         let state = dir.path().join(format!("state-{format}"));
         let o = satd(&["simulate", "--preset", "tiny", "--format", format, "--out", out.to_str().unwrap()]);
         assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-        let o = satd(&["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap(), "ingest", out.to_str().unwrap()]);
+        let o = satd(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "--state-dir",
+            state.to_str().unwrap(),
+            "ingest",
+            out.to_str().unwrap(),
+        ]);
         assert_eq!(o.status.code(), Some(0), "{}", text(&o));
         let o = satd(&["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap(), "status", "--json"]);
         let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

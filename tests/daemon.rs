@@ -18,9 +18,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 fn satd_bin() -> PathBuf {
-    std::env::var_os("SATD_TEST_BIN")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_satd")))
+    std::env::var_os("SATD_TEST_BIN").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_satd")))
 }
 
 /// Settings for training small enough that a tiny pass publishes in seconds.
@@ -84,15 +82,7 @@ level = "info"
             drop.display()
         );
         fs::write(&config, text).unwrap();
-        Site {
-            dir,
-            drop,
-            state,
-            out,
-            config,
-            sets: sets.iter().map(|s| s.to_string()).collect(),
-            n_starts: 0,
-        }
+        Site { dir, drop, state, out, config, sets: sets.iter().map(|s| s.to_string()).collect(), n_starts: 0 }
     }
 
     fn command(&self, args: &[&str]) -> Command {
@@ -101,10 +91,7 @@ level = "info"
         for s in &self.sets {
             c.arg("--set").arg(s);
         }
-        c.args(args)
-            .env_remove("SATD_CONFIG")
-            .env_remove("NOTIFY_SOCKET")
-            .env_remove("RUST_LOG");
+        c.args(args).env_remove("SATD_CONFIG").env_remove("NOTIFY_SOCKET").env_remove("RUST_LOG");
         c
     }
 
@@ -120,14 +107,8 @@ level = "info"
 
     fn start(&mut self) -> Daemon {
         self.n_starts += 1;
-        let log = self
-            .dir
-            .path()
-            .join(format!("daemon-{}.log", self.n_starts));
-        let err = self
-            .dir
-            .path()
-            .join(format!("daemon-{}.err", self.n_starts));
+        let log = self.dir.path().join(format!("daemon-{}.log", self.n_starts));
+        let err = self.dir.path().join(format!("daemon-{}.err", self.n_starts));
         let child = self
             .command(&["run"])
             .stdout(Stdio::from(fs::File::create(&log).unwrap()))
@@ -140,11 +121,7 @@ level = "info"
             if let Ok(Some(status)) = d.child.try_wait() {
                 panic!("satd run exited at start-up with {status}\n{}", d.tail());
             }
-            assert!(
-                start.elapsed() < Duration::from_secs(20),
-                "no daemon_started\n{}",
-                d.tail()
-            );
+            assert!(start.elapsed() < Duration::from_secs(20), "no daemon_started\n{}", d.tail());
             std::thread::sleep(Duration::from_millis(50));
         }
         d
@@ -154,16 +131,7 @@ level = "info"
     fn simulate(&self, target: &str, seed: u64) -> Vec<PathBuf> {
         let out = self.dir.path().join(format!("sim-{seed}"));
         let o = Command::new(satd_bin())
-            .args([
-                "simulate",
-                "--preset",
-                "tiny",
-                "--seed",
-                &seed.to_string(),
-                "--target",
-                target,
-                "--out",
-            ])
+            .args(["simulate", "--preset", "tiny", "--seed", &seed.to_string(), "--target", target, "--out"])
             .arg(&out)
             .output()
             .unwrap();
@@ -209,18 +177,11 @@ struct Daemon {
 impl Daemon {
     /// Every JSON log line so far.
     fn events(&self) -> Vec<Value> {
-        fs::read_to_string(&self.log)
-            .unwrap_or_default()
-            .lines()
-            .filter_map(|l| serde_json::from_str(l).ok())
-            .collect()
+        fs::read_to_string(&self.log).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
     }
 
     fn named(&self, message: &str) -> Vec<Value> {
-        self.events()
-            .into_iter()
-            .filter(|e| e["message"] == message)
-            .collect()
+        self.events().into_iter().filter(|e| e["message"] == message).collect()
     }
 
     fn tail(&self) -> String {
@@ -237,11 +198,7 @@ impl Daemon {
             if let Some(e) = self.named(message).into_iter().find(|e| pred(e)) {
                 return e;
             }
-            assert!(
-                start.elapsed() < timeout,
-                "no `{message}` event within {timeout:?}\n{}",
-                self.tail()
-            );
+            assert!(start.elapsed() < timeout, "no `{message}` event within {timeout:?}\n{}", self.tail());
             std::thread::sleep(Duration::from_millis(50));
         }
     }
@@ -261,11 +218,7 @@ impl Daemon {
             if let Some(s) = self.child.try_wait().unwrap() {
                 return s;
             }
-            assert!(
-                start.elapsed() < timeout,
-                "daemon did not exit within {timeout:?}\n{}",
-                self.tail()
-            );
+            assert!(start.elapsed() < timeout, "daemon did not exit within {timeout:?}\n{}", self.tail());
             std::thread::sleep(Duration::from_millis(50));
         }
     }
@@ -287,10 +240,7 @@ impl Drop for Daemon {
 fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
     let start = Instant::now();
     while !cond() {
-        assert!(
-            start.elapsed() < timeout,
-            "timed out after {timeout:?} waiting for {what}"
-        );
+        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
         std::thread::sleep(Duration::from_millis(100));
     }
 }
@@ -302,12 +252,7 @@ fn passes(status: &Value) -> Vec<Value> {
 fn n_frames_by_target(status: &Value) -> Vec<(String, u64)> {
     let mut v: Vec<(String, u64)> = passes(status)
         .iter()
-        .map(|p| {
-            (
-                p["target"].as_str().unwrap_or("").to_string(),
-                p["n_frames"].as_u64().unwrap_or(0),
-            )
-        })
+        .map(|p| (p["target"].as_str().unwrap_or("").to_string(), p["n_frames"].as_u64().unwrap_or(0)))
         .collect();
     v.sort();
     v
@@ -347,11 +292,7 @@ fn move_in(src: &Path, dst: &Path, outside: &Path) {
 /// A slow network copy: small pieces with pauses shorter than the settle time.
 fn copy_slowly(src: &Path, dst: &Path, piece: usize, pause: Duration) {
     let bytes = fs::read(src).unwrap();
-    let mut f = fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(dst)
-        .unwrap();
+    let mut f = fs::OpenOptions::new().create(true).append(true).open(dst).unwrap();
     for p in bytes.chunks(piece) {
         f.write_all(p).unwrap();
         f.flush().unwrap();
@@ -373,16 +314,8 @@ fn files_written_every_way_are_taken_once_and_only_when_complete() {
     let dst = |i: usize| drop.join(file_name(&frames[i]));
 
     // Leftover temporaries a writer never renamed: never candidates.
-    fs::copy(
-        &frames[0],
-        drop.join(format!(".{}.4242.part", file_name(&frames[0]))),
-    )
-    .unwrap();
-    fs::copy(
-        &frames[0],
-        drop.join(format!("{}.part", file_name(&frames[0]))),
-    )
-    .unwrap();
+    fs::copy(&frames[0], drop.join(format!(".{}.4242.part", file_name(&frames[0])))).unwrap();
+    fs::copy(&frames[0], drop.join(format!("{}.part", file_name(&frames[0])))).unwrap();
 
     write_in_chunks(&frames[0], &dst(0), 4, Duration::from_millis(120));
     write_in_chunks(&frames[1], &dst(1), 3, Duration::from_millis(200));
@@ -391,11 +324,7 @@ fn files_written_every_way_are_taken_once_and_only_when_complete() {
     move_in(&frames[4], &dst(4), &outside);
     // A sub-folder created after start-up.
     fs::create_dir_all(drop.join("night2")).unwrap();
-    move_in(
-        &frames[5],
-        &drop.join("night2").join(file_name(&frames[5])),
-        &outside,
-    );
+    move_in(&frames[5], &drop.join("night2").join(file_name(&frames[5])), &outside);
     // Byte-level trickle: 64-byte pieces every 10 ms, never quiet for the 0.3 s settle time.
     copy_slowly(&frames[6], &dst(6), 64, Duration::from_millis(10));
     assert!(
@@ -409,33 +338,18 @@ fn files_written_every_way_are_taken_once_and_only_when_complete() {
         n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
     });
     let status = site.status();
-    assert_eq!(
-        status["rejected"].as_array().map(Vec::len),
-        Some(0),
-        "{status:#}"
-    );
+    assert_eq!(status["rejected"].as_array().map(Vec::len), Some(0), "{status:#}");
     // Each frame was recorded exactly once: a half-written file would have been recorded (or
     // rejected) first and then updated, counting twice.
     std::thread::sleep(Duration::from_millis(500));
     let ingested = daemon.named("ingested");
     assert_eq!(sum_field(&ingested, "n_new_frames"), 8, "{ingested:#?}");
     assert_eq!(sum_field(&ingested, "n_rejected"), 0);
-    assert!(
-        !site.quarantine().exists() || fs::read_dir(site.quarantine()).unwrap().next().is_none()
-    );
+    assert!(!site.quarantine().exists() || fs::read_dir(site.quarantine()).unwrap().next().is_none());
     // Inputs are never modified or moved.
     for (i, f) in frames.iter().enumerate() {
-        let at = if i == 5 {
-            drop.join("night2").join(file_name(f))
-        } else {
-            dst(i)
-        };
-        assert_eq!(
-            fs::read(&at).unwrap(),
-            fs::read(f).unwrap(),
-            "{}",
-            at.display()
-        );
+        let at = if i == 5 { drop.join("night2").join(file_name(f)) } else { dst(i) };
+        assert_eq!(fs::read(&at).unwrap(), fs::read(f).unwrap(), "{}", at.display());
     }
 }
 
@@ -457,22 +371,14 @@ fn two_targets_interleaved_with_bad_files_quarantined_while_good_passes_publish(
             fs::write(&short, &bytes[..bytes.len() / 2]).unwrap();
             fs::rename(&short, site.drop.join("truncated.fits")).unwrap();
             fs::write(site.outside().join("empty.fits"), b"").unwrap();
-            fs::rename(
-                site.outside().join("empty.fits"),
-                site.drop.join("empty.fits"),
-            )
-            .unwrap();
+            fs::rename(site.outside().join("empty.fits"), site.drop.join("empty.fits")).unwrap();
         }
     }
-    wait_until(
-        "both passes complete and 3 rejections",
-        Duration::from_secs(30),
-        || {
-            let s = site.status();
-            n_frames_by_target(&s) == [("SAT-A".to_string(), 8), ("SAT-B".to_string(), 8)]
-                && s["rejected"].as_array().map(Vec::len) == Some(3)
-        },
-    );
+    wait_until("both passes complete and 3 rejections", Duration::from_secs(30), || {
+        let s = site.status();
+        n_frames_by_target(&s) == [("SAT-A".to_string(), 8), ("SAT-B".to_string(), 8)]
+            && s["rejected"].as_array().map(Vec::len) == Some(3)
+    });
     let status = site.status();
     for p in passes(&status) {
         let id = p["id"].as_str().unwrap();
@@ -483,12 +389,7 @@ fn two_targets_interleaved_with_bad_files_quarantined_while_good_passes_publish(
         .as_array()
         .unwrap()
         .iter()
-        .map(|r| {
-            (
-                file_name(Path::new(r["path"].as_str().unwrap())),
-                r["reason"].as_str().unwrap().to_string(),
-            )
-        })
+        .map(|r| (file_name(Path::new(r["path"].as_str().unwrap())), r["reason"].as_str().unwrap().to_string()))
         .collect();
     reasons.sort();
     assert_eq!(reasons[0].0, "empty.fits");
@@ -498,14 +399,8 @@ fn two_targets_interleaved_with_bad_files_quarantined_while_good_passes_publish(
     assert!(reasons[2].1.contains("truncated"), "{reasons:?}");
     // Moved (not copied) to quarantine with a reason file; the good frames stay where they were.
     for name in ["empty.fits", "junk.fits", "truncated.fits"] {
-        assert!(
-            !site.drop.join(name).exists(),
-            "{name} still in the drop folder"
-        );
-        assert!(
-            site.quarantine().join(name).exists(),
-            "{name} not in quarantine"
-        );
+        assert!(!site.drop.join(name).exists(), "{name} still in the drop folder");
+        assert!(site.quarantine().join(name).exists(), "{name} not in quarantine");
         let reason = fs::read_to_string(site.quarantine().join(format!("{name}.reason"))).unwrap();
         assert!(reason.starts_with("reason: "), "{reason}");
     }
@@ -513,22 +408,13 @@ fn two_targets_interleaved_with_bad_files_quarantined_while_good_passes_publish(
     assert_eq!(events.len(), 3, "{events:#?}");
     assert_eq!(fs::read_dir(&site.drop).unwrap().count(), 16);
     // Both good passes publish, one version each.
-    wait_until("two publications", Duration::from_secs(90), || {
-        daemon.named("pass_published").len() == 2
-    });
-    let mut published: Vec<String> = daemon
-        .named("pass_published")
-        .iter()
-        .map(|e| e["target"].as_str().unwrap().to_string())
-        .collect();
+    wait_until("two publications", Duration::from_secs(90), || daemon.named("pass_published").len() == 2);
+    let mut published: Vec<String> =
+        daemon.named("pass_published").iter().map(|e| e["target"].as_str().unwrap().to_string()).collect();
     published.sort();
     assert_eq!(published, ["SAT-A", "SAT-B"]);
     for p in passes(&site.status()) {
-        assert_eq!(
-            (p["status"].as_str(), p["version"].as_u64()),
-            (Some("done"), Some(1)),
-            "{p}"
-        );
+        assert_eq!((p["status"].as_str(), p["version"].as_u64()), (Some("done"), Some(1)), "{p}");
     }
 }
 
@@ -548,11 +434,7 @@ fn sigterm_exits_cleanly_and_files_dropped_while_down_are_ingested_on_restart() 
     daemon.signal("TERM");
     let exit = daemon.wait_exit(Duration::from_secs(10));
     assert!(exit.success(), "exit status {exit:?}\n{}", daemon.tail());
-    assert!(
-        t.elapsed() < Duration::from_secs(5),
-        "idle daemon took {:?} to stop",
-        t.elapsed()
-    );
+    assert!(t.elapsed() < Duration::from_secs(5), "idle daemon took {:?} to stop", t.elapsed());
     daemon.wait_event("shutdown_requested", |_| true, Duration::from_secs(1));
     daemon.wait_event("daemon_stopped", |_| true, Duration::from_secs(1));
 
@@ -564,22 +446,12 @@ fn sigterm_exits_cleanly_and_files_dropped_while_down_are_ingested_on_restart() 
         fs::copy(f, site.drop.join(format!("b_{}", file_name(f)))).unwrap();
     }
     let daemon = site.start();
-    wait_until(
-        "every frame after the restart",
-        Duration::from_secs(30),
-        || {
-            n_frames_by_target(&site.status())
-                == [("SAT-A".to_string(), 8), ("SAT-B".to_string(), 8)]
-        },
-    );
+    wait_until("every frame after the restart", Duration::from_secs(30), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8), ("SAT-B".to_string(), 8)]
+    });
     // The four frames catalogued before the stop were not read again.
     std::thread::sleep(Duration::from_millis(500));
-    assert_eq!(
-        sum_field(&daemon.named("ingested"), "n_new_frames"),
-        12,
-        "{}",
-        daemon.tail()
-    );
+    assert_eq!(sum_field(&daemon.named("ingested"), "n_new_frames"), 12, "{}", daemon.tail());
 }
 
 #[test]
@@ -595,21 +467,13 @@ fn kill9_leaves_nothing_half_done_and_restart_cleans_stale_staging() {
     // What a builder killed mid-publish leaves: a staging folder of a dead pid, a temporary link.
     let pass_dir = site.out.join("SAT-A").join("SAT-A-20250101T000000Z");
     fs::create_dir_all(pass_dir.join(".staging-v1-999999999/frames")).unwrap();
-    fs::write(
-        pass_dir.join(".staging-v1-999999999/frames/000.png"),
-        b"half",
-    )
-    .unwrap();
+    fs::write(pass_dir.join(".staging-v1-999999999/frames/000.png"), b"half").unwrap();
     std::os::unix::fs::symlink("v1", pass_dir.join(".latest-999999999-v1")).unwrap();
 
     let daemon = site.start();
     let removed = daemon.named("stale_staging_removed");
     assert_eq!(removed.len(), 2, "{removed:#?}");
-    assert_eq!(
-        fs::read_dir(&pass_dir).unwrap().count(),
-        0,
-        "leftovers remain"
-    );
+    assert_eq!(fs::read_dir(&pass_dir).unwrap().count(), 0, "leftovers remain");
     wait_until("all 8 frames", Duration::from_secs(20), || {
         n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
     });
@@ -630,35 +494,17 @@ fn a_failing_pass_is_retried_with_backoff_then_left_failed_with_its_reason() {
     for f in &a {
         fs::remove_file(site.drop.join(file_name(f))).unwrap();
     }
-    daemon.wait_event(
-        "pass_failed",
-        |e| e["final_failure"] == true,
-        Duration::from_secs(30),
-    );
+    daemon.wait_event("pass_failed", |e| e["final_failure"] == true, Duration::from_secs(30));
     let failures = daemon.named("pass_failed");
     assert_eq!(failures.len(), 3, "max_attempts = 3\n{}", daemon.tail());
-    let attempts: Vec<u64> = failures
-        .iter()
-        .map(|e| e["attempt"].as_u64().unwrap())
-        .collect();
+    let attempts: Vec<u64> = failures.iter().map(|e| e["attempt"].as_u64().unwrap()).collect();
     assert_eq!(attempts, [1, 2, 3]);
-    let delays: Vec<f64> = failures
-        .iter()
-        .filter_map(|e| e["retry_in_s"].as_f64())
-        .collect();
+    let delays: Vec<f64> = failures.iter().filter_map(|e| e["retry_in_s"].as_f64()).collect();
     assert_eq!(delays, [0.5, 1.0], "back-off doubles from retry_backoff_s");
-    assert!(failures
-        .iter()
-        .all(|e| e["error"].as_str().unwrap().contains(&file_name(&a[0]))));
+    assert!(failures.iter().all(|e| e["error"].as_str().unwrap().contains(&file_name(&a[0]))));
     // The back-off was respected between attempts.
-    let t: Vec<f64> = failures
-        .iter()
-        .map(|e| seconds_of_day(e["timestamp"].as_str().unwrap()))
-        .collect();
-    assert!(
-        t[1] - t[0] >= 0.5 && t[2] - t[1] >= 1.0,
-        "failures at {t:?}"
-    );
+    let t: Vec<f64> = failures.iter().map(|e| seconds_of_day(e["timestamp"].as_str().unwrap())).collect();
+    assert!(t[1] - t[0] >= 0.5 && t[2] - t[1] >= 1.0, "failures at {t:?}");
 
     let status = site.status();
     let p = &passes(&status)[0];
@@ -667,13 +513,7 @@ fn a_failing_pass_is_retried_with_backoff_then_left_failed_with_its_reason() {
     assert_eq!(jobs.len(), 3);
     for j in jobs {
         assert_eq!(j["state"], "failed");
-        assert!(
-            j["last_error"]
-                .as_str()
-                .unwrap()
-                .contains(&file_name(&a[0])),
-            "{j}"
-        );
+        assert!(j["last_error"].as_str().unwrap().contains(&file_name(&a[0])), "{j}");
     }
     // Nothing was published and nothing is left in staging.
     assert!(
@@ -695,10 +535,7 @@ fn fast_site(extra: &[&str]) -> Site {
 
 fn versions(pass_dir: &Path) -> Vec<String> {
     let mut v: Vec<String> = fs::read_dir(pass_dir)
-        .map(|rd| {
-            rd.map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-                .collect()
-        })
+        .map(|rd| rd.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect())
         .unwrap_or_default();
     v.sort();
     v
@@ -722,12 +559,8 @@ fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
     assert_eq!(v1["version"], 1);
     let id = v1["pass_id"].as_str().unwrap().to_string();
     let pass_dir = site.out.join("SAT-A").join(&id);
-    assert_eq!(
-        fs::read_link(pass_dir.join("latest")).unwrap(),
-        PathBuf::from("v1")
-    );
-    let manifest: Value =
-        serde_json::from_slice(&fs::read(pass_dir.join("v1/manifest.json")).unwrap()).unwrap();
+    assert_eq!(fs::read_link(pass_dir.join("latest")).unwrap(), PathBuf::from("v1"));
+    let manifest: Value = serde_json::from_slice(&fs::read(pass_dir.join("v1/manifest.json")).unwrap()).unwrap();
     let inputs = manifest["inputs"].as_array().unwrap();
     assert_eq!(inputs.len(), 7);
     for (input, f) in inputs.iter().zip(&a[..7]) {
@@ -740,25 +573,11 @@ fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
     // The late frame reopens the pass; the next publication is v2, v1 stays as it was.
     let v1_manifest = fs::read(pass_dir.join("v1/manifest.json")).unwrap();
     write_temp_then_rename(&a[7], &site.drop.join(file_name(&a[7])));
-    daemon.wait_event(
-        "pass_reopened",
-        |e| e["pass_id"] == id.as_str(),
-        Duration::from_secs(20),
-    );
-    let v2 = daemon.wait_event(
-        "pass_published",
-        |e| e["version"] == 2,
-        Duration::from_secs(60),
-    );
+    daemon.wait_event("pass_reopened", |e| e["pass_id"] == id.as_str(), Duration::from_secs(20));
+    let v2 = daemon.wait_event("pass_published", |e| e["version"] == 2, Duration::from_secs(60));
     assert_eq!(v2["pass_id"], id.as_str());
-    assert_eq!(
-        fs::read_link(pass_dir.join("latest")).unwrap(),
-        PathBuf::from("v2")
-    );
-    assert_eq!(
-        fs::read(pass_dir.join("v1/manifest.json")).unwrap(),
-        v1_manifest
-    );
+    assert_eq!(fs::read_link(pass_dir.join("latest")).unwrap(), PathBuf::from("v2"));
+    assert_eq!(fs::read(pass_dir.join("v1/manifest.json")).unwrap(), v1_manifest);
     assert_eq!(versions(&pass_dir), ["latest", "v1", "v2"]);
 
     // A restart over the same inputs and config processes nothing.
@@ -772,22 +591,11 @@ fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
     // reprocess: unchanged without --force; a new version with it.
     let o = site.run(&["reprocess", &id]);
     assert!(o.status.success(), "{}", text(&o));
-    assert!(
-        String::from_utf8_lossy(&o.stdout).contains("unchanged"),
-        "{}",
-        text(&o)
-    );
+    assert!(String::from_utf8_lossy(&o.stdout).contains("unchanged"), "{}", text(&o));
     let o = site.run(&["reprocess", &id, "--force"]);
     assert!(o.status.success(), "{}", text(&o));
-    assert!(
-        String::from_utf8_lossy(&o.stdout).contains("published v3"),
-        "{}",
-        text(&o)
-    );
-    assert_eq!(
-        fs::read_link(pass_dir.join("latest")).unwrap(),
-        PathBuf::from("v3")
-    );
+    assert!(String::from_utf8_lossy(&o.stdout).contains("published v3"), "{}", text(&o));
+    assert_eq!(fs::read_link(pass_dir.join("latest")).unwrap(), PathBuf::from("v3"));
 }
 
 #[test]
@@ -798,40 +606,22 @@ fn kill9_mid_training_resumes_from_the_checkpoint_and_publishes_once() {
     for f in &a {
         write_temp_then_rename(f, &site.drop.join(file_name(f)));
     }
-    daemon.wait_event(
-        "stage_started",
-        |e| e["stage"] == "train",
-        Duration::from_secs(30),
-    );
+    daemon.wait_event("stage_started", |e| e["stage"] == "train", Duration::from_secs(30));
     let checkpoints = site.state.join("checkpoints");
     wait_until("a checkpoint", Duration::from_secs(30), || {
         fs::read_dir(&checkpoints).is_ok_and(|mut rd| rd.next().is_some())
     });
     daemon.kill9();
     // Killed mid-training: no version is visible, only the staging folder the restart removes.
-    let id = passes(&site.status())[0]["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = passes(&site.status())[0]["id"].as_str().unwrap().to_string();
     let pass_dir = site.out.join("SAT-A").join(&id);
-    assert!(
-        versions(&pass_dir)
-            .iter()
-            .all(|n| n.starts_with(".staging-")),
-        "{:?}",
-        versions(&pass_dir)
-    );
+    assert!(versions(&pass_dir).iter().all(|n| n.starts_with(".staging-")), "{:?}", versions(&pass_dir));
 
     let daemon = site.start();
     // The dead daemon's lease must lapse before the job is claimed again.
     let published = daemon.wait_event("pass_published", |_| true, Duration::from_secs(90));
     assert_eq!(published["version"], 1);
-    assert!(
-        published["resumed_from_step"]
-            .as_u64()
-            .is_some_and(|s| s > 0),
-        "{published}"
-    );
+    assert!(published["resumed_from_step"].as_u64().is_some_and(|s| s > 0), "{published}");
     assert_eq!(versions(&pass_dir), ["latest", "v1"]);
     std::thread::sleep(Duration::from_secs(2));
     assert_eq!(daemon.named("pass_published").len(), 1);
@@ -845,38 +635,22 @@ fn sigterm_during_training_checkpoints_exits_and_resumes() {
     for f in &a {
         write_temp_then_rename(f, &site.drop.join(file_name(f)));
     }
-    daemon.wait_event(
-        "stage_started",
-        |e| e["stage"] == "train",
-        Duration::from_secs(30),
-    );
+    daemon.wait_event("stage_started", |e| e["stage"] == "train", Duration::from_secs(30));
     std::thread::sleep(Duration::from_millis(500));
     let t = Instant::now();
     daemon.signal("TERM");
     let exit = daemon.wait_exit(Duration::from_secs(30));
     assert!(exit.success(), "{exit:?}\n{}", daemon.tail());
-    assert!(
-        t.elapsed() < Duration::from_secs(15),
-        "stop took {:?}",
-        t.elapsed()
-    );
+    assert!(t.elapsed() < Duration::from_secs(15), "stop took {:?}", t.elapsed());
     daemon.wait_event("job_interrupted", |_| true, Duration::from_secs(1));
     let status = site.status();
     let jobs = status["jobs"].as_array().unwrap();
-    assert!(
-        jobs.iter().any(|j| j["state"] == "queued"),
-        "queued again: {status:#}"
-    );
+    assert!(jobs.iter().any(|j| j["state"] == "queued"), "queued again: {status:#}");
 
     // The restart picks it up at once (no lease to wait for) and resumes.
     let daemon = site.start();
     let published = daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
-    assert!(
-        published["resumed_from_step"]
-            .as_u64()
-            .is_some_and(|s| s > 0),
-        "{published}"
-    );
+    assert!(published["resumed_from_step"].as_u64().is_some_and(|s| s > 0), "{published}");
 }
 
 #[test]
@@ -892,20 +666,13 @@ fn a_hostile_target_header_stays_inside_the_output_tree() {
     for f in &a {
         write_temp_then_rename(f, &site.drop.join(file_name(f)));
     }
-    wait_until("the pass", Duration::from_secs(20), || {
-        passes(&site.status()).len() == 1
-    });
+    wait_until("the pass", Duration::from_secs(20), || passes(&site.status()).len() == 1);
     let status = site.status();
     let id = passes(&status)[0]["id"].as_str().unwrap().to_string();
     assert!(id.starts_with("x-"), "sanitised pass id: {id}");
     assert_eq!(passes(&status)[0]["target"], "x");
     daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
-    assert!(site
-        .out
-        .join("x")
-        .join(&id)
-        .join("v1/manifest.json")
-        .exists());
+    assert!(site.out.join("x").join(&id).join("v1/manifest.json").exists());
     // Nothing outside the output folder.
     assert!(!site.dir.path().join("deep/x").exists());
     assert!(!site.dir.path().join("deep/er/x").exists());
@@ -915,10 +682,8 @@ fn a_hostile_target_header_stays_inside_the_output_tree() {
         .collect();
     under_deep.sort();
     assert_eq!(under_deep, ["out"]);
-    let top: Vec<String> = fs::read_dir(&site.out)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
+    let top: Vec<String> =
+        fs::read_dir(&site.out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert_eq!(top, ["x"]);
 }
 
@@ -939,9 +704,7 @@ fn ten_thousand_frames_dropped_at_once_are_all_catalogued() {
     for i in 0..n {
         let mut bytes = templates[i % templates.len()].clone();
         // The first pixel after the header carries the index: same structure, distinct content.
-        let end_card = (0..bytes.len() / 80)
-            .find(|c| bytes[c * 80..c * 80 + 8] == *b"END     ")
-            .unwrap();
+        let end_card = (0..bytes.len() / 80).find(|c| bytes[c * 80..c * 80 + 8] == *b"END     ").unwrap();
         let data = (end_card * 80 + 80).div_ceil(2880) * 2880;
         bytes[data..data + 4].copy_from_slice(&(i as u32).to_be_bytes());
         let dir = site.drop.join(format!("batch{:02}", i / 1000));
@@ -954,20 +717,14 @@ fn ten_thousand_frames_dropped_at_once_are_all_catalogued() {
     wait_until("10,000 frames catalogued", Duration::from_secs(600), || {
         peak_rss_kb = peak_rss_kb.max(vm_hwm_kb(pid));
         let s = site.status();
-        let frames: u64 = passes(&s)
-            .iter()
-            .map(|p| p["n_frames"].as_u64().unwrap_or(0))
-            .sum();
+        let frames: u64 = passes(&s).iter().map(|p| p["n_frames"].as_u64().unwrap_or(0)).sum();
         let rejected = s["rejected"].as_array().map_or(0, Vec::len) as u64;
         frames + rejected >= n as u64
     });
     let total = t0.elapsed();
     let s = site.status();
     let rejected = s["rejected"].as_array().map_or(0, Vec::len);
-    let frames: u64 = passes(&s)
-        .iter()
-        .map(|p| p["n_frames"].as_u64().unwrap_or(0))
-        .sum();
+    let frames: u64 = passes(&s).iter().map(|p| p["n_frames"].as_u64().unwrap_or(0)).sum();
     peak_rss_kb = peak_rss_kb.max(vm_hwm_kb(pid));
     println!(
         "10k frames: written in {:.1} s, all catalogued after {:.1} s; {frames} in passes, {rejected} rejected; daemon peak RSS {:.1} MiB",
@@ -1001,9 +758,7 @@ fn tells_systemd_ready_status_watchdog_and_stopping() {
     let mut site = Site::new(&[]);
     let socket_path = site.dir.path().join("notify.sock");
     let socket = UnixDatagram::bind(&socket_path).unwrap();
-    socket
-        .set_read_timeout(Some(Duration::from_secs(10)))
-        .unwrap();
+    socket.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
     site.n_starts += 1;
     let log = site.dir.path().join("notify.log");
     let child = site
@@ -1014,20 +769,13 @@ fn tells_systemd_ready_status_watchdog_and_stopping() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let mut daemon = Daemon {
-        child,
-        log,
-        err: site.dir.path().join("none"),
-    };
+    let mut daemon = Daemon { child, log, err: site.dir.path().join("none") };
     let mut seen = Vec::new();
     let mut buf = [0u8; 4096];
     let want = |seen: &[String], s: &str| seen.iter().any(|m| m.lines().any(|l| l.starts_with(s)));
     let start = Instant::now();
     while !(want(&seen, "READY=1") && want(&seen, "WATCHDOG=1") && want(&seen, "STATUS=")) {
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "got only {seen:?}"
-        );
+        assert!(start.elapsed() < Duration::from_secs(10), "got only {seen:?}");
         let n = socket.recv(&mut buf).expect("a notification within 10 s");
         seen.push(String::from_utf8_lossy(&buf[..n]).into_owned());
     }
@@ -1041,11 +789,7 @@ fn tells_systemd_ready_status_watchdog_and_stopping() {
             break;
         }
     }
-    assert!(
-        t.elapsed() < Duration::from_secs(2),
-        "watchdog gap {:?}",
-        t.elapsed()
-    );
+    assert!(t.elapsed() < Duration::from_secs(2), "watchdog gap {:?}", t.elapsed());
     daemon.signal("TERM");
     let mut stopping = false;
     while let Ok(n) = socket.recv(&mut buf) {
@@ -1066,27 +810,15 @@ fn reprocess_follows_the_daemons_running_job_instead_of_running_it_twice() {
     for f in &a {
         write_temp_then_rename(f, &site.drop.join(file_name(f)));
     }
-    let started = daemon.wait_event(
-        "stage_started",
-        |e| e["stage"] == "train",
-        Duration::from_secs(30),
-    );
+    let started = daemon.wait_event("stage_started", |e| e["stage"] == "train", Duration::from_secs(30));
     let id = started["pass_id"].as_str().unwrap().to_string();
     let o = site.run(&["reprocess", &id, "--force"]);
     assert!(o.status.success(), "{}", text(&o));
     let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        stdout.contains("done") && stdout.contains("version 1"),
-        "{}",
-        text(&o)
-    );
+    assert!(stdout.contains("done") && stdout.contains("version 1"), "{}", text(&o));
     daemon.wait_event("pass_published", |_| true, Duration::from_secs(10));
     let pass_dir = site.out.join("SAT-A").join(&id);
     assert_eq!(versions(&pass_dir), ["latest", "v1"]);
     let status = site.status();
-    assert_eq!(
-        status["jobs"].as_array().map(Vec::len),
-        Some(1),
-        "one job, run once: {status:#}"
-    );
+    assert_eq!(status["jobs"].as_array().map(Vec::len), Some(1), "one job, run once: {status:#}");
 }

@@ -26,15 +26,7 @@ fn close(analytic: f64, numeric: f64, abs: f64, rel: f64) -> bool {
 fn compositing_matches_finite_differences() {
     let mut rng = Rng::for_step(1, 0, 0);
     let n = 24;
-    let sigma: Vec<f32> = (0..n)
-        .map(|k| {
-            if k % 5 == 0 {
-                0.0
-            } else {
-                rng.next_f32() * 30.0
-            }
-        })
-        .collect();
+    let sigma: Vec<f32> = (0..n).map(|k| if k % 5 == 0 { 0.0 } else { rng.next_f32() * 30.0 }).collect();
     let radiance: Vec<f32> = (0..n).map(|_| rng.next_f32()).collect();
     let delta = vec![0.02f32; n];
     let z: Vec<f32> = (0..n).map(|k| -0.5 + 0.02 * k as f32).collect();
@@ -49,9 +41,7 @@ fn compositing_matches_finite_differences() {
     let fwd = composite_forward(&sigma, &radiance, &delta, &z, 1e-4, &mut scratch);
     assert_eq!(fwd.n_used, n, "this scene must not terminate early");
     let (mut ds, mut dc) = (vec![0.0; n], vec![0.0; n]);
-    composite_backward(
-        &sigma, &radiance, &delta, &z, &fwd, &scratch, wc, wd, wa, &mut ds, &mut dc,
-    );
+    composite_backward(&sigma, &radiance, &delta, &z, &fwd, &scratch, wc, wd, wa, &mut ds, &mut dc);
     for k in 0..n {
         if sigma[k] == 0.0 {
             continue; // the σ ≥ 0 clamp has a kink at 0
@@ -61,51 +51,35 @@ fn compositing_matches_finite_differences() {
         sp[k] += h;
         sm[k] -= h;
         let num = (loss(&sp, &radiance) - loss(&sm, &radiance)) / (2.0 * h as f64);
-        assert!(
-            close(ds[k] as f64, num, 2e-5, 2e-3),
-            "dσ[{k}]: {} vs {num}",
-            ds[k]
-        );
+        assert!(close(ds[k] as f64, num, 2e-5, 2e-3), "dσ[{k}]: {} vs {num}", ds[k]);
         // The loss is linear in c, so a large step has no truncation error and less f32 rounding.
         let h = 5e-2f32;
         let (mut cp, mut cm) = (radiance.clone(), radiance.clone());
         cp[k] += h;
         cm[k] -= h;
         let num = (loss(&sigma, &cp) - loss(&sigma, &cm)) / (2.0 * h as f64);
-        assert!(
-            close(dc[k] as f64, num, 2e-5, 2e-3),
-            "dc[{k}]: {} vs {num}",
-            dc[k]
-        );
+        assert!(close(dc[k] as f64, num, 2e-5, 2e-3), "dc[{k}]: {} vs {num}", dc[k]);
     }
 }
 
 #[test]
 fn compositing_terminates_and_its_gradient_is_that_of_the_truncated_sum() {
     let n = 40;
-    let sigma: Vec<f32> = (0..n)
-        .map(|k| if (10..14).contains(&k) { 200.0 } else { 1.0 })
-        .collect();
+    let sigma: Vec<f32> = (0..n).map(|k| if (10..14).contains(&k) { 200.0 } else { 1.0 }).collect();
     let radiance: Vec<f32> = (0..n).map(|k| 0.2 + 0.01 * k as f32).collect();
     let delta = vec![0.02f32; n];
     let z: Vec<f32> = (0..n).map(|k| 0.02 * k as f32).collect();
     let mut scratch = CompositeScratch::default();
     let fwd = composite_forward(&sigma, &radiance, &delta, &z, 1e-4, &mut scratch);
     // Optical depth 4·200·0.02 = 16 > ln 1e4 ≈ 9.2: terminates inside the slab, before sample 14.
-    assert!(
-        fwd.n_used < 14 && fwd.n_used > 10,
-        "n_used = {}",
-        fwd.n_used
-    );
+    assert!(fwd.n_used < 14 && fwd.n_used > 10, "n_used = {}", fwd.n_used);
     assert!(fwd.alpha > 0.9999 && fwd.alpha <= 1.0);
     // Transmittance from the optical-depth sum stays exact where a product of (1 − α) would
     // accumulate rounding: compare with the closed form.
     let od: f64 = (0..fwd.n_used).map(|k| sigma[k] as f64 * 0.02).sum();
     assert!((1.0 - fwd.alpha as f64 - (-od).exp()).abs() < 1e-7);
     let (mut ds, mut dc) = (vec![9.0; n], vec![9.0; n]);
-    composite_backward(
-        &sigma, &radiance, &delta, &z, &fwd, &scratch, 1.0, 0.0, 0.0, &mut ds, &mut dc,
-    );
+    composite_backward(&sigma, &radiance, &delta, &z, &fwd, &scratch, 1.0, 0.0, 0.0, &mut ds, &mut dc);
     for k in fwd.n_used..n {
         assert_eq!((ds[k], dc[k]), (0.0, 0.0));
     }
@@ -118,11 +92,7 @@ fn compositing_terminates_and_its_gradient_is_that_of_the_truncated_sum() {
             composite_forward(&s, &radiance, &delta, &z, 1e-4, &mut sc).intensity as f64
         };
         let num = (f(h) - f(-h)) / (2.0 * h as f64);
-        assert!(
-            close(ds[k] as f64, num, 1e-5, 1e-2),
-            "dσ[{k}]: {} vs {num}",
-            ds[k]
-        );
+        assert!(close(ds[k] as f64, num, 1e-5, 1e-2), "dσ[{k}]: {} vs {num}", ds[k]);
     }
 }
 
@@ -156,13 +126,7 @@ fn grid_interpolation_matches_finite_differences() {
         assert!(close(ana, num, 1e-3, 2e-3), "d/dx[{a}]: {ana} vs {num}");
     }
     // Vertex values through the record + scatter path the trainer uses.
-    let rec = GridGradRecord {
-        loc,
-        d_raw: [
-            (w_sigma as f32) * e.d_sigma_draw,
-            (w_rad as f32) * e.d_radiance_draw,
-        ],
-    };
+    let rec = GridGradRecord { loc, d_raw: [(w_sigma as f32) * e.d_sigma_draw, (w_rad as f32) * e.d_radiance_draw] };
     let mut grad = vec![0.0f32; 2 * grid.n_vertices()];
     let mut touched = Vec::new();
     grid.scatter(&rec, &mut grad, |v| touched.push(v));
@@ -175,10 +139,7 @@ fn grid_interpolation_matches_finite_differences() {
             gm.values[v as usize][ch] -= h;
             let num = (loss(&gp, x) - loss(&gm, x)) / (2.0 * h as f64);
             let ana = grad[2 * v as usize + ch] as f64;
-            assert!(
-                close(ana, num, 1e-3, 2e-3),
-                "vertex {v} ch {ch}: {ana} vs {num}"
-            );
+            assert!(close(ana, num, 1e-3, 2e-3), "vertex {v} ch {ch}: {ana} vs {num}");
         }
     }
 }
@@ -198,10 +159,7 @@ fn positional_encoding_with_c2f_window_matches_finite_differences() {
     let loss = |x: [f32; 3]| {
         let mut out = vec![0.0; d];
         encode(x, &w, &mut out);
-        out.iter()
-            .zip(&r)
-            .map(|(a, b)| (*a as f64) * (*b as f64))
-            .sum::<f64>()
+        out.iter().zip(&r).map(|(a, b)| (*a as f64) * (*b as f64)).sum::<f64>()
     };
     let dx = encode_backward(x, &w, &r);
     for a in 0..3 {
@@ -210,24 +168,13 @@ fn positional_encoding_with_c2f_window_matches_finite_differences() {
         xp[a] += h;
         xm[a] -= h;
         let num = (loss(xp) - loss(xm)) / (2.0 * h as f64);
-        assert!(
-            close(dx[a] as f64, num, 2e-3, 5e-3),
-            "dx[{a}]: {} vs {num}",
-            dx[a]
-        );
+        assert!(close(dx[a] as f64, num, 2e-3, 5e-3), "dx[{a}]: {} vs {num}", dx[a]);
     }
 }
 
 #[test]
 fn mlp_backward_matches_finite_differences() {
-    let spec = MlpSpec {
-        width: 16,
-        depth: 4,
-        skip: 2,
-        pos_freqs: 3,
-        dir_freqs: 2,
-        head_width: 8,
-    };
+    let spec = MlpSpec { width: 16, depth: 4, skip: 2, pos_freqs: 3, dir_freqs: 2, head_width: 8 };
     let mlp = Mlp::new(spec, 11);
     let c2f = c2f_weights(3, 0.4, 0.1, 0.5);
     let pos = vec![[0.1f32, 0.2, -0.3], [-0.5, 0.05, 0.4], [0.33, -0.21, 0.08]];
@@ -236,9 +183,7 @@ fn mlp_backward_matches_finite_differences() {
     let loss = |m: &Mlp, p: &[[f32; 3]], d: &[[f32; 3]]| {
         let mut cache = MlpCache::default();
         let (s, c) = m.forward(p, d, &c2f, &mut cache);
-        (0..3)
-            .map(|i| ws[i] as f64 * s[i] as f64 + wc[i] as f64 * c[i] as f64)
-            .sum::<f64>()
+        (0..3).map(|i| ws[i] as f64 * s[i] as f64 + wc[i] as f64 * c[i] as f64).sum::<f64>()
     };
     let mut cache = MlpCache::default();
     mlp.forward(&pos, &dirs, &c2f, &mut cache);
@@ -253,11 +198,7 @@ fn mlp_backward_matches_finite_differences() {
             mp.params[off] += h;
             mm.params[off] -= h;
             let num = (loss(&mp, &pos, &dirs) - loss(&mm, &pos, &dirs)) / (2.0 * h as f64);
-            assert!(
-                close(grad[off] as f64, num, 2e-4, 1e-2),
-                "param {off}: {} vs {num}",
-                grad[off]
-            );
+            assert!(close(grad[off] as f64, num, 2e-4, 1e-2), "param {off}: {} vs {num}", grad[off]);
             checked += 1;
         }
     }
@@ -269,20 +210,12 @@ fn mlp_backward_matches_finite_differences() {
             pp[i][a] += h;
             pm[i][a] -= h;
             let num = (loss(&mlp, &pp, &dirs) - loss(&mlp, &pm, &dirs)) / (2.0 * h as f64);
-            assert!(
-                close(dx[i][a] as f64, num, 5e-4, 1e-2),
-                "dx[{i}][{a}]: {} vs {num}",
-                dx[i][a]
-            );
+            assert!(close(dx[i][a] as f64, num, 5e-4, 1e-2), "dx[{i}][{a}]: {} vs {num}", dx[i][a]);
             let (mut dp, mut dm) = (dirs.clone(), dirs.clone());
             dp[i][a] += h;
             dm[i][a] -= h;
             let num = (loss(&mlp, &pos, &dp) - loss(&mlp, &pos, &dm)) / (2.0 * h as f64);
-            assert!(
-                close(dd[i][a] as f64, num, 5e-4, 1e-2),
-                "ddir[{i}][{a}]: {} vs {num}",
-                dd[i][a]
-            );
+            assert!(close(dd[i][a] as f64, num, 5e-4, 1e-2), "ddir[{i}][{a}]: {} vs {num}", dd[i][a]);
         }
     }
 }
@@ -306,27 +239,18 @@ fn check_camera(
             let e = 1e-6;
             let num = (loss(&perturb(&cam, p, e)) - loss(&perturb(&cam, p, -e))) / (2.0 * e);
             let ana = pick(&g, p);
-            assert!(
-                close(ana, num, 1e-8, 1e-6),
-                "param {p} at ({u},{v}): {ana} vs {num}"
-            );
+            assert!(close(ana, num, 1e-8, 1e-6), "param {p} at ({u},{v}): {ana} vs {num}");
         }
     }
 }
 
 #[test]
 fn orthographic_camera_backward_matches_finite_differences() {
-    let cam = Camera::Orthographic(Orthographic {
-        rot: [0.3, -0.2, 0.5],
-        offset: [0.05, -0.1],
-        log_scale: 0.2,
-    });
+    let cam = Camera::Orthographic(Orthographic { rot: [0.3, -0.2, 0.5], offset: [0.05, -0.1], log_scale: 0.2 });
     check_camera(
         cam,
         |c, p, e| {
-            let Camera::Orthographic(mut o) = *c else {
-                unreachable!()
-            };
+            let Camera::Orthographic(mut o) = *c else { unreachable!() };
             match p {
                 0..=2 => o.rot[p] += e,
                 3 | 4 => o.offset[p - 3] += e,
@@ -342,17 +266,11 @@ fn orthographic_camera_backward_matches_finite_differences() {
         },
     );
     // Near-identity rotations use the series branch of the Jacobian.
-    let cam = Camera::Orthographic(Orthographic {
-        rot: [1e-6, -2e-6, 0.0],
-        offset: [0.0, 0.0],
-        log_scale: 0.0,
-    });
+    let cam = Camera::Orthographic(Orthographic { rot: [1e-6, -2e-6, 0.0], offset: [0.0, 0.0], log_scale: 0.0 });
     check_camera(
         cam,
         |c, p, e| {
-            let Camera::Orthographic(mut o) = *c else {
-                unreachable!()
-            };
+            let Camera::Orthographic(mut o) = *c else { unreachable!() };
             o.rot[p] += e;
             Camera::Orthographic(o)
         },
@@ -363,17 +281,11 @@ fn orthographic_camera_backward_matches_finite_differences() {
 
 #[test]
 fn pinhole_camera_backward_matches_finite_differences() {
-    let cam = Camera::Pinhole(Pinhole {
-        rot: [-0.1, 0.4, 0.2],
-        trans: [0.1, 0.2, -0.3],
-        focal_px: 37.0,
-    });
+    let cam = Camera::Pinhole(Pinhole { rot: [-0.1, 0.4, 0.2], trans: [0.1, 0.2, -0.3], focal_px: 37.0 });
     check_camera(
         cam,
         |c, p, e| {
-            let Camera::Pinhole(mut o) = *c else {
-                unreachable!()
-            };
+            let Camera::Pinhole(mut o) = *c else { unreachable!() };
             match p {
                 0..=2 => o.rot[p] += e,
                 3..=5 => o.trans[p - 3] += e,
@@ -416,11 +328,7 @@ fn camera_set_chains_through_sweep_and_shared_focal() {
             sp.unpack(&fp);
             sm.unpack(&fm);
             let num = (loss(&sp) - loss(&sm)) / (2.0 * e);
-            assert!(
-                close(flat_grad[p], num, 1e-8, 1e-6),
-                "{kind:?} flat param {p}: {} vs {num}",
-                flat_grad[p]
-            );
+            assert!(close(flat_grad[p], num, 1e-8, 1e-6), "{kind:?} flat param {p}: {} vs {num}", flat_grad[p]);
         }
     }
 }
@@ -431,24 +339,9 @@ fn appearance_backward_matches_finite_differences() {
     let (dc, dlg, doff) = appearance_backward(c, lg, d);
     let h = 1e-3f32;
     let f = |c: f32, lg: f32, off: f32| d as f64 * apply_appearance(c, lg, off) as f64;
-    assert!(close(
-        dc as f64,
-        (f(c + h, lg, off) - f(c - h, lg, off)) / (2.0 * h as f64),
-        1e-4,
-        1e-3
-    ));
-    assert!(close(
-        dlg as f64,
-        (f(c, lg + h, off) - f(c, lg - h, off)) / (2.0 * h as f64),
-        1e-4,
-        1e-3
-    ));
-    assert!(close(
-        doff as f64,
-        (f(c, lg, off + h) - f(c, lg, off - h)) / (2.0 * h as f64),
-        1e-4,
-        1e-3
-    ));
+    assert!(close(dc as f64, (f(c + h, lg, off) - f(c - h, lg, off)) / (2.0 * h as f64), 1e-4, 1e-3));
+    assert!(close(dlg as f64, (f(c, lg + h, off) - f(c, lg - h, off)) / (2.0 * h as f64), 1e-4, 1e-3));
+    assert!(close(doff as f64, (f(c, lg, off + h) - f(c, lg, off - h)) / (2.0 * h as f64), 1e-4, 1e-3));
 }
 
 /// A smooth blob well inside the box, so no sample near the box faces matters (the lattice is fixed
@@ -479,44 +372,13 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
     };
     let tasks: Vec<RayTask> = [(14u32, 15u32, 0.4f32), (18, 12, 0.1), (16, 19, 0.7)]
         .iter()
-        .map(|&(u, v, t)| RayTask {
-            frame: 0,
-            u,
-            v,
-            target: t,
-            jitter: 0.37,
-        })
+        .map(|&(u, v, t)| RayTask { frame: 0, u, v, target: t, jitter: 0.37 })
         .collect();
-    let app = [Appearance {
-        log_gain: 0.1,
-        offset: 0.02,
-    }];
-    let base = Orthographic {
-        rot: [0.2, -0.3, 0.1],
-        offset: [0.02, -0.01],
-        log_scale: 0.1,
-    };
-    let loss = |o: Orthographic| {
-        grid_train_chunk(
-            &grid,
-            None,
-            &[Camera::Orthographic(o)],
-            &app,
-            &tasks,
-            &mp,
-            1.0,
-        )
-        .total()
-    };
-    let out = grid_train_chunk(
-        &grid,
-        None,
-        &[Camera::Orthographic(base)],
-        &app,
-        &tasks,
-        &mp,
-        1.0,
-    );
+    let app = [Appearance { log_gain: 0.1, offset: 0.02 }];
+    let base = Orthographic { rot: [0.2, -0.3, 0.1], offset: [0.02, -0.01], log_scale: 0.1 };
+    let loss =
+        |o: Orthographic| grid_train_chunk(&grid, None, &[Camera::Orthographic(o)], &app, &tasks, &mp, 1.0).total();
+    let out = grid_train_chunk(&grid, None, &[Camera::Orthographic(base)], &app, &tasks, &mp, 1.0);
     let mut g = [0.0f64; 6];
     for r in &out.cam {
         for a in 0..3 {
@@ -538,33 +400,16 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
             o
         };
         let num = (loss(bump(e)) - loss(bump(-e))) / (2.0 * e);
-        assert!(
-            close(g[p], num, 2e-3, 3e-2),
-            "camera param {p}: {} vs {num}",
-            g[p]
-        );
+        assert!(close(g[p], num, 2e-3, 3e-2), "camera param {p}: {} vs {num}", g[p]);
     }
     // The same chain through the MLP field (pinhole camera, view-dependent radiance).
-    let spec = MlpSpec {
-        width: 16,
-        depth: 3,
-        skip: 1,
-        pos_freqs: 2,
-        dir_freqs: 1,
-        head_width: 8,
-    };
+    let spec = MlpSpec { width: 16, depth: 3, skip: 1, pos_freqs: 2, dir_freqs: 1, head_width: 8 };
     let mlp = Mlp::new(spec, 5);
     let mut mp = mp.clone();
     mp.c2f = vec![1.0, 1.0];
     mp.step = 0.02;
-    let base = Pinhole {
-        rot: [0.05, -0.1, 0.02],
-        trans: [0.02, 0.0, 0.1],
-        focal_px: 30.0,
-    };
-    let loss = |o: Pinhole| {
-        mlp_train_chunk(&mlp, None, &[Camera::Pinhole(o)], &app, &tasks, &mp, 1.0).total()
-    };
+    let base = Pinhole { rot: [0.05, -0.1, 0.02], trans: [0.02, 0.0, 0.1], focal_px: 30.0 };
+    let loss = |o: Pinhole| mlp_train_chunk(&mlp, None, &[Camera::Pinhole(o)], &app, &tasks, &mp, 1.0).total();
     let out = mlp_train_chunk(&mlp, None, &[Camera::Pinhole(base)], &app, &tasks, &mp, 1.0);
     let mut g = [0.0f64; 6];
     for r in &out.cam {
@@ -585,11 +430,7 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
             o
         };
         let num = (loss(bump(e)) - loss(bump(-e))) / (2.0 * e);
-        assert!(
-            close(g[p], num, 2e-3, 3e-2),
-            "pinhole param {p}: {} vs {num}",
-            g[p]
-        );
+        assert!(close(g[p], num, 2e-3, 3e-2), "pinhole param {p}: {} vs {num}", g[p]);
     }
     let _ = so3_exp([0.0; 3]);
 }

@@ -7,8 +7,7 @@ use std::path::{Component, Path};
 
 use proptest::prelude::*;
 use satd::group::{
-    into_passes, pass_target, sanitize_target, GroupConfig, GroupInput, PassId, RejectReason,
-    MAX_TARGET_LEN,
+    into_passes, pass_target, sanitize_target, GroupConfig, GroupInput, PassId, RejectReason, MAX_TARGET_LEN,
 };
 use satd::time::UtcTime;
 
@@ -58,10 +57,7 @@ fn frames_strategy() -> impl Strategy<Value = Vec<GroupInput>> {
 }
 
 fn cfg() -> GroupConfig {
-    GroupConfig {
-        max_gap_s: 300.0,
-        min_frames: 3,
-    }
+    GroupConfig { max_gap_s: 300.0, min_frames: 3 }
 }
 
 proptest! {
@@ -230,46 +226,18 @@ fn at(s: &str) -> Option<UtcTime> {
 }
 
 fn input(id: i64, time: &str) -> GroupInput {
-    GroupInput {
-        frame_id: id,
-        sha256: format!("h{id}"),
-        target: Some("SAT".into()),
-        time: at(time),
-    }
+    GroupInput { frame_id: id, sha256: format!("h{id}"), target: Some("SAT".into()), time: at(time) }
 }
 
 #[test]
 fn gap_of_exactly_max_gap_joins_at_any_configured_value() {
     for (gap, a, b_join, b_split) in [
-        (
-            300.0,
-            "2026-03-01T23:58:00",
-            "2026-03-02T00:03:00",
-            "2026-03-02T00:03:00.000001",
-        ),
-        (
-            1.0,
-            "2026-03-01T00:00:00.5",
-            "2026-03-01T00:00:01.5",
-            "2026-03-01T00:00:01.500001",
-        ),
-        (
-            0.25,
-            "2026-03-01T00:00:00",
-            "2026-03-01T00:00:01",
-            "2026-03-01T00:00:01.000001",
-        ), // clamped to 1 s
-        (
-            3600.5,
-            "2026-03-01T00:00:00",
-            "2026-03-01T01:00:00.5",
-            "2026-03-01T01:00:00.500001",
-        ),
+        (300.0, "2026-03-01T23:58:00", "2026-03-02T00:03:00", "2026-03-02T00:03:00.000001"),
+        (1.0, "2026-03-01T00:00:00.5", "2026-03-01T00:00:01.5", "2026-03-01T00:00:01.500001"),
+        (0.25, "2026-03-01T00:00:00", "2026-03-01T00:00:01", "2026-03-01T00:00:01.000001"), // clamped to 1 s
+        (3600.5, "2026-03-01T00:00:00", "2026-03-01T01:00:00.5", "2026-03-01T01:00:00.500001"),
     ] {
-        let cfg = GroupConfig {
-            max_gap_s: gap,
-            min_frames: 1,
-        };
+        let cfg = GroupConfig { max_gap_s: gap, min_frames: 1 };
         let joined = into_passes(&[input(1, a), input(2, b_join)], &cfg);
         assert_eq!(joined.passes.len(), 1, "gap {gap}: exactly max_gap joins");
         let split = into_passes(&[input(1, a), input(2, b_split)], &cfg);
@@ -293,18 +261,9 @@ fn gaps_split_a_long_sequence_into_the_expected_passes() {
             time: Some(UtcTime::from_unix_us(T0_US + s * 1_000_000)),
         })
         .collect();
-    let g = into_passes(
-        &frames,
-        &GroupConfig {
-            max_gap_s: 300.0,
-            min_frames: 2,
-        },
-    );
-    let got: Vec<(&str, Vec<i64>, bool)> = g
-        .passes
-        .iter()
-        .map(|p| (p.id.as_str(), p.frame_ids.clone(), p.too_few_frames))
-        .collect();
+    let g = into_passes(&frames, &GroupConfig { max_gap_s: 300.0, min_frames: 2 });
+    let got: Vec<(&str, Vec<i64>, bool)> =
+        g.passes.iter().map(|p| (p.id.as_str(), p.frame_ids.clone(), p.too_few_frames)).collect();
     assert_eq!(
         got,
         vec![
@@ -318,11 +277,7 @@ fn gaps_split_a_long_sequence_into_the_expected_passes() {
 
 #[test]
 fn equal_times_order_by_frame_id() {
-    let frames = [
-        input(9, "2026-01-01T00:00:00"),
-        input(3, "2026-01-01T00:00:00"),
-        input(5, "2026-01-01T00:00:00"),
-    ];
+    let frames = [input(9, "2026-01-01T00:00:00"), input(3, "2026-01-01T00:00:00"), input(5, "2026-01-01T00:00:00")];
     let g = into_passes(&frames, &GroupConfig::default());
     assert_eq!(g.passes[0].frame_ids, vec![3, 5, 9]);
 }

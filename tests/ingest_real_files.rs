@@ -11,14 +11,11 @@ use satd::time::UtcTime;
 use serde_json::Value;
 
 fn data(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data")
-        .join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name)
 }
 
 fn expectations() -> serde_json::Map<String, Value> {
-    let text =
-        std::fs::read_to_string(data("expectations.json")).expect("tests/data/expectations.json");
+    let text = std::fs::read_to_string(data("expectations.json")).expect("tests/data/expectations.json");
     match serde_json::from_str(&text).expect("valid JSON") {
         Value::Object(map) => map,
         _ => panic!("expectations.json is not an object"),
@@ -39,35 +36,15 @@ fn every_readable_fixture_matches_astropy() {
         }
         let path = data(&name);
         let frames = ingest::read_frames(&path, &cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_eq!(
-            frames.len() as u64,
-            want["n_frames"].as_u64().unwrap(),
-            "{name}: frames"
-        );
+        assert_eq!(frames.len() as u64, want["n_frames"].as_u64().unwrap(), "{name}: frames");
         let f = &frames[0];
-        assert_eq!(
-            f.meta.hdu,
-            want["hdu"].as_u64().map(|h| h as usize),
-            "{name}: hdu"
-        );
-        assert_eq!(
-            f.width as u64,
-            want["width"].as_u64().unwrap(),
-            "{name}: width"
-        );
-        assert_eq!(
-            f.height as u64,
-            want["height"].as_u64().unwrap(),
-            "{name}: height"
-        );
+        assert_eq!(f.meta.hdu, want["hdu"].as_u64().map(|h| h as usize), "{name}: hdu");
+        assert_eq!(f.width as u64, want["width"].as_u64().unwrap(), "{name}: width");
+        assert_eq!(f.height as u64, want["height"].as_u64().unwrap(), "{name}: height");
 
         let report = ingest::inspect(&path, &cfg);
         assert!(report.ok, "{name}: {:?}", report.reason);
-        assert_eq!(
-            report.n_masked.unwrap() as u64,
-            want["n_masked"].as_u64().unwrap(),
-            "{name}: n_masked"
-        );
+        assert_eq!(report.n_masked.unwrap() as u64, want["n_masked"].as_u64().unwrap(), "{name}: n_masked");
         for key in ["min", "max", "mean"] {
             let got = match key {
                 "min" => report.min,
@@ -75,39 +52,19 @@ fn every_readable_fixture_matches_astropy() {
                 _ => report.mean,
             };
             match want[key].as_f64() {
-                Some(w) => assert!(
-                    close(got.unwrap(), w),
-                    "{name}: {key} {got:?} vs astropy {w}"
-                ),
-                None => assert!(
-                    got.is_none(),
-                    "{name}: {key} should be absent (no valid pixel)"
-                ),
+                Some(w) => assert!(close(got.unwrap(), w), "{name}: {key} {got:?} vs astropy {w}"),
+                None => assert!(got.is_none(), "{name}: {key} should be absent (no valid pixel)"),
             }
         }
         // Row order: row 0 is the first row stored in the file. Masked pixels hold 0 by
         // convention, so only valid ones are compared.
-        let row0: Vec<f64> = want["row0_first5"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect();
+        let row0: Vec<f64> = want["row0_first5"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
         for (i, w) in row0.iter().enumerate() {
             if f.valid[i] {
-                assert!(
-                    close(f.pixels[i] as f64, *w),
-                    "{name}: row 0 pixel {i}: {} vs {w}",
-                    f.pixels[i]
-                );
+                assert!(close(f.pixels[i] as f64, *w), "{name}: row 0 pixel {i}: {} vs {w}", f.pixels[i]);
             }
         }
-        let last: Vec<f64> = want["last_row_last5"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect();
+        let last: Vec<f64> = want["last_row_last5"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
         let n = f.pixels.len();
         for (i, w) in last.iter().enumerate() {
             let at = n - last.len() + i;
@@ -117,16 +74,8 @@ fn every_readable_fixture_matches_astropy() {
             }
         }
         match want["time_iso"].as_str() {
-            Some(iso) => assert_eq!(
-                f.meta.time,
-                Some(UtcTime::parse_iso(iso).unwrap()),
-                "{name}: time"
-            ),
-            None => assert!(
-                f.meta.time.is_none(),
-                "{name}: unexpected time {:?}",
-                f.meta.time
-            ),
+            Some(iso) => assert_eq!(f.meta.time, Some(UtcTime::parse_iso(iso).unwrap()), "{name}: time"),
+            None => assert!(f.meta.time.is_none(), "{name}: unexpected time {:?}", f.meta.time),
         }
         if let Some(mjd) = want["MJD-OBS"].as_f64() {
             assert_eq!(f.meta.mjd_obs, Some(mjd), "{name}: MJD-OBS");
@@ -137,10 +86,7 @@ fn every_readable_fixture_matches_astropy() {
                 assert_eq!(f.meta.target.as_deref(), Some(obj), "{name}: target");
             }
             None => assert!(
-                f.meta
-                    .warnings
-                    .iter()
-                    .any(|w| w.starts_with("no target keyword")),
+                f.meta.warnings.iter().any(|w| w.starts_with("no target keyword")),
                 "{name}: {:?}",
                 f.meta.warnings
             ),
@@ -155,13 +101,7 @@ fn every_readable_fixture_matches_astropy() {
 fn compressed_m13_variants_decode_identically_to_the_plain_file() {
     let cfg = ReaderConfig::default();
     let plain = &ingest::read_frames(&data("m13.fits"), &cfg).unwrap()[0];
-    for name in [
-        "m13_rice.fits",
-        "m13_gzip.fits",
-        "m13_plio.fits",
-        "m13_hcomp.fits",
-        "m13.fits.gz",
-    ] {
+    for name in ["m13_rice.fits", "m13_gzip.fits", "m13_plio.fits", "m13_hcomp.fits", "m13.fits.gz"] {
         let f = &ingest::read_frames(&data(name), &cfg).unwrap()[0];
         assert_eq!(f.pixels, plain.pixels, "{name}");
         assert_eq!(f.valid, plain.valid, "{name}");
@@ -173,10 +113,7 @@ fn fixed_1890_warns_that_date_obs_and_float32_mjd_disagree() {
     let f = &ingest::read_frames(&data("fixed-1890.fits"), &ReaderConfig::default()).unwrap()[0];
     // DATE-OBS 10:33:45.368; MJD-OBS 55820.44140625 = 10:35:37.500: 112.132 s apart.
     assert!(
-        f.meta
-            .warnings
-            .iter()
-            .any(|w| w.contains("DATE-OBS and MJD-OBS disagree by 112.132 s")),
+        f.meta.warnings.iter().any(|w| w.contains("DATE-OBS and MJD-OBS disagree by 112.132 s")),
         "{:?}",
         f.meta.warnings
     );
@@ -206,14 +143,7 @@ fn a8280271_date_only_plus_ut_and_detector_keywords() {
     assert_eq!(f.meta.exposure_s, Some(150.04));
     assert_eq!(f.meta.sample_type, Some(satd::frame::SampleType::U16));
     // MJD-OBS here is the date's midnight, 57 min before DATE-OBS + UT: a warning, not a failure.
-    assert!(
-        f.meta
-            .warnings
-            .iter()
-            .any(|w| w.contains("disagree by 3453.000 s")),
-        "{:?}",
-        f.meta.warnings
-    );
+    assert!(f.meta.warnings.iter().any(|w| w.contains("disagree by 3453.000 s")), "{:?}", f.meta.warnings);
 }
 
 fn rejection(name: &str) -> IngestError {
@@ -232,10 +162,7 @@ fn random_groups_and_simple_false_are_rejected_with_their_reason() {
     assert_eq!(e.reason(), "SIMPLE = F: not a standard FITS file");
     let report = ingest::inspect(&data("header_with_time.fits"), &ReaderConfig::default());
     assert!(!report.ok);
-    assert_eq!(
-        report.reason.as_deref(),
-        Some("SIMPLE = F: not a standard FITS file")
-    );
+    assert_eq!(report.reason.as_deref(), Some("SIMPLE = F: not a standard FITS file"));
 }
 
 #[test]
@@ -243,8 +170,7 @@ fn inspect_json_has_the_documented_fields() {
     let report = ingest::inspect(&data("scale.fits"), &ReaderConfig::default());
     let v = serde_json::to_value(&report).unwrap();
     for key in [
-        "path", "ok", "reason", "hdu", "width", "height", "n_masked", "min", "max", "mean", "meta",
-        "dtype", "n_frames",
+        "path", "ok", "reason", "hdu", "width", "height", "n_masked", "min", "max", "mean", "meta", "dtype", "n_frames",
     ] {
         assert!(v.get(key).is_some(), "missing {key} in {v}");
     }

@@ -15,20 +15,14 @@ const W: usize = 64;
 const H: usize = 48;
 
 fn load(name: &str) -> Vec<f32> {
-    let path = format!(
-        "{}/tests/fixtures/preprocess/{name}.u8",
-        env!("CARGO_MANIFEST_DIR")
-    );
+    let path = format!("{}/tests/fixtures/preprocess/{name}.u8", env!("CARGO_MANIFEST_DIR"));
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
     assert_eq!(bytes.len(), W * H, "{path}: wrong size");
     bytes.into_iter().map(f32::from).collect()
 }
 
 fn values() -> serde_json::Value {
-    let path = format!(
-        "{}/tests/fixtures/preprocess/values.json",
-        env!("CARGO_MANIFEST_DIR")
-    );
+    let path = format!("{}/tests/fixtures/preprocess/values.json", env!("CARGO_MANIFEST_DIR"));
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
@@ -68,27 +62,9 @@ fn assert_within(name: &str, ours: &[f32], round: fn(f32) -> f32, max_lsb: f32, 
 fn rank_filters_match_pillow_exactly() {
     let src = load("input");
     for size in [3, 5] {
-        assert_within(
-            &format!("pil_median{size}"),
-            &filters::median_filter(&src, W, H, size),
-            round8,
-            0.0,
-            0.0,
-        );
-        assert_within(
-            &format!("pil_min{size}"),
-            &filters::min_filter(&src, W, H, size),
-            round8,
-            0.0,
-            0.0,
-        );
-        assert_within(
-            &format!("pil_max{size}"),
-            &filters::max_filter(&src, W, H, size),
-            round8,
-            0.0,
-            0.0,
-        );
+        assert_within(&format!("pil_median{size}"), &filters::median_filter(&src, W, H, size), round8, 0.0, 0.0);
+        assert_within(&format!("pil_min{size}"), &filters::min_filter(&src, W, H, size), round8, 0.0, 0.0);
+        assert_within(&format!("pil_max{size}"), &filters::max_filter(&src, W, H, size), round8, 0.0, 0.0);
     }
 }
 
@@ -96,13 +72,7 @@ fn rank_filters_match_pillow_exactly() {
 fn mode_filter_matches_pillow_exactly() {
     let src = load("input");
     for size in [3, 5] {
-        assert_within(
-            &format!("pil_mode{size}"),
-            &filters::mode_filter(&src, W, H, size),
-            round8,
-            0.0,
-            0.0,
-        );
+        assert_within(&format!("pil_mode{size}"), &filters::mode_filter(&src, W, H, size), round8, 0.0, 0.0);
     }
 }
 
@@ -110,46 +80,18 @@ fn mode_filter_matches_pillow_exactly() {
 fn kernels_match_pillow() {
     let src = load("input");
     let (k, s) = filters::SMOOTH;
-    assert_within(
-        "pil_smooth",
-        &filters::kernel3x3(&src, W, H, &k, s),
-        round8,
-        0.0,
-        0.0,
-    );
+    assert_within("pil_smooth", &filters::kernel3x3(&src, W, H, &k, s), round8, 0.0, 0.0);
     let (k, s) = filters::SHARPEN;
-    assert_within(
-        "pil_sharpen",
-        &filters::kernel3x3(&src, W, H, &k, s),
-        round8,
-        0.0,
-        0.0,
-    );
+    assert_within("pil_sharpen", &filters::kernel3x3(&src, W, H, &k, s), round8, 0.0, 0.0);
     let (k, s) = filters::EDGE_ENHANCE;
-    assert_within(
-        "pil_edge_enhance",
-        &filters::kernel3x3(&src, W, H, &k, s),
-        round8,
-        0.0,
-        0.0,
-    );
+    assert_within("pil_edge_enhance", &filters::kernel3x3(&src, W, H, &k, s), round8, 0.0, 0.0);
 }
 
 #[test]
 fn gaussian_blur_matches_pillow_box_approximation() {
     let src = load("input");
-    for (r, name) in [
-        (1.5, "pil_gauss1.5"),
-        (2.0, "pil_gauss2"),
-        (4.0, "pil_gauss4"),
-    ] {
-        assert_within(
-            name,
-            &filters::gaussian_blur(&src, W, H, r),
-            round8,
-            1.0,
-            0.25,
-        );
+    for (r, name) in [(1.5, "pil_gauss1.5"), (2.0, "pil_gauss2"), (4.0, "pil_gauss4")] {
+        assert_within(name, &filters::gaussian_blur(&src, W, H, r), round8, 1.0, 0.25);
     }
 }
 
@@ -157,11 +99,7 @@ fn gaussian_blur_matches_pillow_box_approximation() {
 fn nlm_matches_opencv_fast_nl_means() {
     let src = load("input");
     for (h, name) in [(3.0, "cv_nlm_h3"), (10.0, "cv_nlm_h10")] {
-        let p = nlm::NlmParams {
-            h,
-            template: 7,
-            search: 21,
-        };
+        let p = nlm::NlmParams { h, template: 7, search: 21 };
         assert_within(name, &nlm::nlm_denoise(&src, W, H, &p), round8, 1.0, 0.01);
     }
 }
@@ -175,13 +113,7 @@ fn exposure_functions_match_scikit_image() {
     let mut img = src.clone();
     transforms::exposure(&mut img, 0.5, 1.0, 255.0);
     // adjust_gamma on uint8 is a LUT rounded with np.rint.
-    assert_within(
-        "sk_adjust_gamma0.5",
-        &img,
-        |x| x.round_ties_even().clamp(0.0, 255.0),
-        1.0,
-        0.01,
-    );
+    assert_within("sk_adjust_gamma0.5", &img, |x| x.round_ties_even().clamp(0.0, 255.0), 1.0, 0.01);
 
     let mut img = src.clone();
     transforms::log_transform(&mut img, 1.0, 255.0);
@@ -243,12 +175,7 @@ mod reference_pass {
                     exposure_s: Some(s.exposure_s),
                     ..Default::default()
                 };
-                Frame::new(
-                    f.width,
-                    f.height,
-                    f.adu.iter().map(|&v| v as f32).collect(),
-                    meta,
-                )
+                Frame::new(f.width, f.height, f.adu.iter().map(|&v| v as f32).collect(), meta)
             })
             .collect()
     }
@@ -271,22 +198,11 @@ mod reference_pass {
         let pass = sim::simulate(&spec);
         let (w, h) = (spec.width, spec.height);
         let cfg = PreprocessConfig::default();
-        let out = run_pass(
-            frames_of(&pass),
-            &Chain::recommended(),
-            &Calibration::default(),
-            &cfg,
-        )
-        .unwrap();
+        let out = run_pass(frames_of(&pass), &Chain::recommended(), &Calibration::default(), &cfg).unwrap();
         assert!(out.rejected.is_empty(), "rejected: {:?}", out.rejected);
         assert_eq!(out.frames.len(), 32);
-        let calibrated = run_pass(
-            frames_of(&pass),
-            &Chain::parse("calibrate").unwrap(),
-            &Calibration::default(),
-            &cfg,
-        )
-        .unwrap();
+        let calibrated =
+            run_pass(frames_of(&pass), &Chain::parse("calibrate").unwrap(), &Calibration::default(), &cfg).unwrap();
         let s = &spec.sensor;
         let mut hot_e = vec![0.0f64; w * h];
         for p in &pass.truth.hot_pixels {
@@ -306,10 +222,7 @@ mod reference_pass {
             worst_centroid = worst_centroid.max(d);
             let [bx, by] = truth.object_center_px;
             worst_body = worst_body.max(((sx - bx).powi(2) + (sy - by).powi(2)).sqrt());
-            assert!(
-                d < 1.0,
-                "frame {k}: centroid ({sx:.2}, {sy:.2}) vs truth ({tx:.2}, {ty:.2})"
-            );
+            assert!(d < 1.0, "frame {k}: centroid ({sx:.2}, {sy:.2}) vs truth ({tx:.2}, {ty:.2})");
 
             // Inside the crop window: no unmasked calibrated pixel sits more than 6 local σ above the
             // truth (a surviving hot pixel or cosmic ray), and few good pixels are masked.
@@ -317,18 +230,14 @@ mod reference_pass {
             let s = &spec.sensor;
             let (cosmic_e, _) = sim::sensor::cosmic_rays(&spec, k);
             let (x0, y0) = (rec.x0.max(0.0) as usize, rec.y0.max(0.0) as usize);
-            let (x1, y1) = (
-                ((rec.x0 + rec.window as f64) as usize).min(w),
-                ((rec.y0 + rec.window as f64) as usize).min(h),
-            );
+            let (x1, y1) =
+                (((rec.x0 + rec.window as f64) as usize).min(w), ((rec.y0 + rec.window as f64) as usize).min(h));
             let (mut n_residual, mut n_false_masked, mut n_artefacts) = (0, 0, 0);
             for y in y0..y1 {
                 for x in x0..x1 {
                     let i = y * w + x;
                     let clean = truth.clean[i] as f64;
-                    let var_e = clean * s.gain_e_per_adu
-                        + s.sky_e_per_s * s.exposure_s
-                        + s.read_noise_e.powi(2);
+                    let var_e = clean * s.gain_e_per_adu + s.sky_e_per_s * s.exposure_s + s.read_noise_e.powi(2);
                     let sigma_adu = var_e.sqrt() / s.gain_e_per_adu;
                     let hot = hot_e[i] > 0.0;
                     let artefact = hot || cosmic_e[i] as f64 > 3.0 * sigma_adu * s.gain_e_per_adu;
@@ -336,10 +245,7 @@ mod reference_pass {
                     // A hit counts when its own deposit stands ≥ 8 local σ out (weaker ones are
                     // indistinguishable from shot noise on the satellite's texture).
                     let deposit_adu = (hot_e[i] + cosmic_e[i] as f64) / s.gain_e_per_adu;
-                    if cal.valid[i]
-                        && deposit_adu > 8.0 * sigma_adu
-                        && cal.pixels[i] as f64 - clean > 6.0 * sigma_adu
-                    {
+                    if cal.valid[i] && deposit_adu > 8.0 * sigma_adu && cal.pixels[i] as f64 - clean > 6.0 * sigma_adu {
                         n_residual += 1;
                     }
                     if !cal.valid[i] && !artefact && cosmic_e[i] == 0.0 {
@@ -360,15 +266,8 @@ mod reference_pass {
         // KNOWN GAP: the issue asks for zero. Every hot pixel is found (pass-level vote); what is left
         // are a few wing pixels of cosmic rays lying on the satellite's bright texture (5 of ~1000 at
         // the defaults). Tighten to 0 once the detector uses the pass (registered frames).
-        assert!(
-            total_residual <= 5,
-            "{total_residual} residual hot/cosmic pixels in the crops"
-        );
-        assert!(
-            worst_false < 0.005,
-            "too many good pixels masked: {:.4} %",
-            100.0 * worst_false
-        );
+        assert!(total_residual <= 5, "{total_residual} residual hot/cosmic pixels in the crops");
+        assert!(worst_false < 0.005, "too many good pixels masked: {:.4} %", 100.0 * worst_false);
         eprintln!("timings: {:?}", out.timings);
     }
 }
@@ -389,46 +288,30 @@ mod command {
         spec.n_frames = 4;
         let pass = sim::simulate(&spec);
         sim::write_pass(&pass, &input, OutputFormat::Fits).unwrap();
-        let mut files: Vec<_> = (0..4)
-            .map(|k| input.join(sim::frame_file_name(k)))
-            .collect();
+        let mut files: Vec<_> = (0..4).map(|k| input.join(sim::frame_file_name(k))).collect();
         // An all-black frame of the same size: rejected as data, not an error.
         let black = input.join("black.fits");
-        ingest::fits::write_f32(
-            &black,
-            spec.width,
-            spec.height,
-            &vec![0.0; spec.width * spec.height],
-            &[],
-        )
-        .unwrap();
+        ingest::fits::write_f32(&black, spec.width, spec.height, &vec![0.0; spec.width * spec.height], &[]).unwrap();
         files.push(black);
         let out = dir.path().join("out");
         run(PreprocessArgs {
-            chain: Some(
-                "calibrate,crop_center_resize(size=128),denoise,gaussian_blur(sigma=1.5)".into(),
-            ),
+            chain: Some("calibrate,crop_center_resize(size=128),denoise,gaussian_blur(sigma=1.5)".into()),
             files,
             out: out.clone(),
             size: None,
         })
         .unwrap();
-        let frames =
-            ingest::read_frames(&out.join("frame_002.fits"), &ReaderConfig::default()).unwrap();
+        let frames = ingest::read_frames(&out.join("frame_002.fits"), &ReaderConfig::default()).unwrap();
         let f = &frames[0];
         assert_eq!((f.width, f.height), (128, 128));
         assert!(f.pixels.iter().all(|p| p.is_finite()));
         let chain = f.meta.card("CHAIN").unwrap();
-        assert!(
-            chain.starts_with("calibrate,crop_center_resize(size=128"),
-            "{chain}"
-        );
+        assert!(chain.starts_with("calibrate,crop_center_resize(size=128"), "{chain}");
         assert!(f.meta.card("CROPSCAL").is_some() && f.meta.card("OBJECT") == Some("SATD-SIM-1"));
         assert!(out.join("frame_002.png").exists() && out.join("contact_sheet.png").exists());
         assert!(!out.join("black.fits").exists());
         let report: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("decisions.json")).unwrap())
-                .unwrap();
+            serde_json::from_str(&std::fs::read_to_string(out.join("decisions.json")).unwrap()).unwrap();
         let rejected = report["rejected"].as_array().unwrap();
         assert_eq!(rejected.len(), 1);
         assert_eq!(rejected[0][0], "black");
@@ -451,16 +334,10 @@ mod bad_input {
             .map(|i| {
                 let (x, y) = ((i % W) as f64 + 0.5, (i / W) as f64 + 0.5);
                 let noise = (((i + seed * 7717) * 2654435761) % 41) as f64 - 20.0;
-                (1000.0
-                    + noise
-                    + 5000.0 * (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * size * size)).exp())
-                    as f32
+                (1000.0 + noise + 5000.0 * (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * size * size)).exp()) as f32
             })
             .collect();
-        let meta = FrameMeta {
-            sample_type: Some(SampleType::U16),
-            ..Default::default()
-        };
+        let meta = FrameMeta { sample_type: Some(SampleType::U16), ..Default::default() };
         Frame::new(W, H, px, meta)
     }
 
@@ -482,47 +359,23 @@ mod bad_input {
         }
         nan.pixels[75 * W + 98] = f32::NAN; // one inside the object too
         frames.push(nan); // 5: NaN islands
-        let chain =
-            Chain::parse("calibrate,crop_center_resize(size=64),denoise(force=true),gaussian_blur")
-                .unwrap();
-        let out = run_pass(
-            frames,
-            &chain,
-            &Calibration::default(),
-            &PreprocessConfig::default(),
-        )
-        .unwrap();
+        let chain = Chain::parse("calibrate,crop_center_resize(size=64),denoise(force=true),gaussian_blur").unwrap();
+        let out = run_pass(frames, &chain, &Calibration::default(), &PreprocessConfig::default()).unwrap();
         let rejected: Vec<usize> = out.rejected.iter().map(|r| r.0).collect();
         assert_eq!(rejected, vec![2, 3], "{:?}", out.rejected);
-        assert!(
-            out.rejected[0].1.contains("no object"),
-            "{}",
-            out.rejected[0].1
-        );
-        assert!(
-            out.rejected[1].1.contains("saturated"),
-            "{}",
-            out.rejected[1].1
-        );
+        assert!(out.rejected[0].1.contains("no object"), "{}", out.rejected[0].1);
+        assert!(out.rejected[1].1.contains("saturated"), "{}", out.rejected[1].1);
         assert_eq!(out.frame_idx, vec![0, 1, 4, 5]);
         for f in &out.frames {
             assert!(f.pixels.iter().all(|p| p.is_finite()));
             assert_eq!((f.width, f.height), (64, 64));
         }
         let warned = |idx: Option<usize>, step: &str| {
-            out.decisions
-                .iter()
-                .any(|d| d.frame_idx == idx && d.step == step && d.outcome == Outcome::Warning)
+            out.decisions.iter().any(|d| d.frame_idx == idx && d.step == step && d.outcome == Outcome::Warning)
         };
-        assert!(
-            warned(Some(4), "crop_center_resize"),
-            "border warning missing"
-        );
+        assert!(warned(Some(4), "crop_center_resize"), "border warning missing");
         assert!(warned(Some(5), "sanitize"), "NaN warning missing");
-        assert!(
-            warned(None, "crop_center_resize"),
-            "size-ratio warning missing"
-        );
+        assert!(warned(None, "crop_center_resize"), "size-ratio warning missing");
         // The border frame's outside-the-detector pixels are masked.
         assert!(out.frames[2].valid.iter().any(|v| !v));
     }

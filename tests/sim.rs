@@ -8,8 +8,7 @@ use std::time::Instant;
 use glam::DVec3;
 use satd::ingest::{read_frames, HeaderValue, ReaderConfig};
 use satd::sim::{
-    pass_geometry, simulate, write_pass, CellGrid, Material, OutputFormat, Part, Preset, Scene,
-    Shape, SimSpec, Truth,
+    pass_geometry, simulate, write_pass, CellGrid, Material, OutputFormat, Part, Preset, Scene, Shape, SimSpec, Truth,
 };
 
 /// A one-frame spec whose camera axes are the body axes (x right, y down, z away from the
@@ -67,13 +66,9 @@ fn facing_plate(center: [f64; 3], w: f64, h: f64, material: Material) -> Part {
 fn sampled_rect_area(spec: &SimSpec, w_px: f64, h_px: f64) -> f64 {
     let ss = spec.optics.supersample;
     let inside_1d = |lo: f64, hi: f64| {
-        (0..64 * ss)
-            .filter(|k| (lo..=hi).contains(&((*k as f64 + 0.5) / ss as f64)))
-            .count() as f64
-            / ss as f64
+        (0..64 * ss).filter(|k| (lo..=hi).contains(&((*k as f64 + 0.5) / ss as f64))).count() as f64 / ss as f64
     };
-    inside_1d(32.0 - 0.5 * w_px, 32.0 + 0.5 * w_px)
-        * inside_1d(32.0 - 0.5 * h_px, 32.0 + 0.5 * h_px)
+    inside_1d(32.0 - 0.5 * w_px, 32.0 + 0.5 * w_px) * inside_1d(32.0 - 0.5 * h_px, 32.0 + 0.5 * h_px)
 }
 
 /// Clean ADU of a Lambertian surface of `albedo` lit at incidence `cos_i` (plus Earthshine).
@@ -106,12 +101,7 @@ fn flat_plate_renders_albedo_irradiance_over_pi_over_its_area() {
     let albedo = 0.37;
     // Edges at non-integer pixel positions (32 ± 10.25, 32 ± 5.15) so antialiasing is exercised.
     let (w, h) = (2.05, 1.03);
-    let spec = bench_spec(
-        Scene {
-            parts: vec![facing_plate([0.0; 3], w, h, Material::lambertian(albedo))],
-        },
-        0.0,
-    );
+    let spec = bench_spec(Scene { parts: vec![facing_plate([0.0; 3], w, h, Material::lambertian(albedo))] }, 0.0);
     let pass = simulate(&spec);
     let t = &pass.truth.frames[0];
     let expected = lambert_adu(&spec, albedo, 1.0);
@@ -120,26 +110,17 @@ fn flat_plate_renders_albedo_irradiance_over_pi_over_its_area() {
     for row in 27..37 {
         for col in 22..42 {
             let v = t.clean[row * 64 + col] as f64;
-            assert!(
-                (v - expected).abs() <= 1e-6 * expected,
-                "pixel ({col}, {row}) = {v}, expected {expected}"
-            );
+            assert!((v - expected).abs() <= 1e-6 * expected, "pixel ({col}, {row}) = {v}, expected {expected}");
         }
     }
     let ppm = spec.optics.pixels_per_metre;
     let area_px = t.clean.iter().map(|&v| v as f64).sum::<f64>() / expected;
     let want = w * h * ppm * ppm;
     // Within a pixel row (w·ppm pixels) as promised.
-    assert!(
-        (area_px - want).abs() < w * ppm,
-        "area {area_px} px vs {want}"
-    );
+    assert!((area_px - want).abs() < w * ppm, "area {area_px} px vs {want}");
     // Exactly the fraction of the S×S sub-pixel centres inside the plate, counted here by hand.
     let sampled = sampled_rect_area(&spec, w * ppm, h * ppm);
-    assert!(
-        (area_px - sampled).abs() < 1e-6 * sampled,
-        "area {area_px} px vs {sampled} sub-pixel samples"
-    );
+    assert!((area_px - sampled).abs() < 1e-6 * sampled, "area {area_px} px vs {sampled} sub-pixel samples");
     // The mask counts pixel centres inside: 20 columns (22..=41 have centres 22.5..41.5 within
     // 21.75..42.25) × 10 rows (27..=36, centres 27.5..36.5 within 26.85..37.15).
     assert_eq!(t.mask.iter().map(|&m| m as usize).sum::<usize>(), 20 * 10);
@@ -171,18 +152,10 @@ fn cosine_law_and_cast_shadow() {
     };
     // The sun is toward +x, so the shadow of x ∈ [−0.5, 0.5] falls at x ∈ [−2.5, −1.5].
     for &(x, y) in &[(-2.0, 0.0), (-2.3, 0.3), (-1.7, -0.3)] {
-        assert!(
-            (px(x, y) - shadow).abs() < 1e-6 * lit,
-            "shadowed ({x}, {y}): {} vs {shadow}",
-            px(x, y)
-        );
+        assert!((px(x, y) - shadow).abs() < 1e-6 * lit, "shadowed ({x}, {y}): {} vs {shadow}", px(x, y));
     }
     for &(x, y) in &[(-1.0, 0.0), (1.5, 0.0), (2.2, 1.0), (-2.0, 1.2)] {
-        assert!(
-            (px(x, y) - lit).abs() < 1e-6 * lit,
-            "lit ({x}, {y}): {} vs {lit}",
-            px(x, y)
-        );
+        assert!((px(x, y) - lit).abs() < 1e-6 * lit, "lit ({x}, {y}): {} vs {lit}", px(x, y));
     }
     // The occluder itself is lit too, and it is 2 m nearer.
     assert!((px(0.0, 0.0) - lit).abs() < 1e-6 * lit);
@@ -195,11 +168,7 @@ fn cosine_law_and_cast_shadow() {
 fn body_origin_projects_to_object_center_px() {
     let disc = Part {
         name: "disc".into(),
-        shape: Shape::Disc {
-            center: [0.0; 3],
-            normal: [0.0, -1.0, 0.0],
-            radius: 0.6,
-        },
+        shape: Shape::Disc { center: [0.0; 3], normal: [0.0, -1.0, 0.0], radius: 0.6 },
         front: Material::lambertian(0.8),
         back: Material::lambertian(0.8),
     };
@@ -241,14 +210,7 @@ fn body_origin_projects_to_object_center_px() {
 fn depth_of_a_plate_equals_its_offset() {
     for offset in [-1.25, 0.0, 0.8] {
         let spec = bench_spec(
-            Scene {
-                parts: vec![facing_plate(
-                    [0.3, -0.2, offset],
-                    1.0,
-                    1.0,
-                    Material::lambertian(0.5),
-                )],
-            },
+            Scene { parts: vec![facing_plate([0.3, -0.2, offset], 1.0, 1.0, Material::lambertian(0.5))] },
             0.0,
         );
         let pass = simulate(&spec);
@@ -285,14 +247,8 @@ fn sky_noise_statistics() {
         let var = adu.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / (n - 1.0);
         let want_mean = spec.sensor.bias_adu + sky_e / gain;
         let want_var = (sky_e + read_e * read_e) / (gain * gain) + 1.0 / 12.0;
-        assert!(
-            (mean - want_mean).abs() < 5.0 * (want_var / n).sqrt(),
-            "gain {gain}: mean {mean} vs {want_mean}"
-        );
-        assert!(
-            (var / want_var - 1.0).abs() < 0.03,
-            "gain {gain}: variance {var} vs {want_var}"
-        );
+        assert!((mean - want_mean).abs() < 5.0 * (want_var / n).sqrt(), "gain {gain}: mean {mean} vs {want_mean}");
+        assert!((var / want_var - 1.0).abs() < 0.03, "gain {gain}: variance {var} vs {want_var}");
         assert!(pass.truth.frames[0].clean.iter().all(|&c| c == 0.0));
     }
 }
@@ -301,12 +257,8 @@ fn sky_noise_statistics() {
 /// the truth's rotations are orthonormal, right-handed, with z = view_dir_body.
 #[test]
 fn aspect_sweep_of_the_presets() {
-    for (preset, sweep) in [
-        (Preset::Reference, 30.0),
-        (Preset::Wide, 90.0),
-        (Preset::Dim, 30.0),
-        (Preset::Tiny, 30.0),
-    ] {
+    for (preset, sweep) in [(Preset::Reference, 30.0), (Preset::Wide, 90.0), (Preset::Dim, 30.0), (Preset::Tiny, 30.0)]
+    {
         let spec = SimSpec::preset(preset, 1);
         let g = pass_geometry(&spec);
         let (first, last) = (g[0].view_dir, g[g.len() - 1].view_dir);
@@ -314,11 +266,7 @@ fn aspect_sweep_of_the_presets() {
         assert!((angle - sweep).abs() < 1e-9, "{preset}: {angle}°");
         for f in &g {
             let [x, y, z] = f.axes;
-            assert!(
-                (x.cross(y) - z).length() < 1e-12
-                    && (x.length() - 1.0).abs() < 1e-12
-                    && x.dot(y).abs() < 1e-12
-            );
+            assert!((x.cross(y) - z).length() < 1e-12 && (x.length() - 1.0).abs() < 1e-12 && x.dot(y).abs() < 1e-12);
             // The sweep axis is roughly perpendicular to the line of sight: image up.
             let axis = DVec3::from_array(spec.pass.sweep_axis).normalize();
             assert!(axis.dot(z).abs() < 0.1);
@@ -329,10 +277,7 @@ fn aspect_sweep_of_the_presets() {
     }
     let reference = pass_geometry(&SimSpec::preset(Preset::Reference, 1));
     let (p0, p1) = (reference[0].phase_angle_deg, reference[31].phase_angle_deg);
-    assert!(
-        (p0 - 40.0).abs() < 1.0 && (p1 - 70.0).abs() < 1.0,
-        "phase {p0} → {p1}"
-    );
+    assert!((p0 - 40.0).abs() < 1.0 && (p1 - 70.0).abs() < 1.0, "phase {p0} → {p1}");
 }
 
 /// The truth of a simulated pass is the geometry, and the held-out frames are 4, 12, 20, 28.
@@ -340,26 +285,15 @@ fn aspect_sweep_of_the_presets() {
 fn truth_matches_geometry_and_holds_out_one_in_eight() {
     let spec = SimSpec::preset(Preset::Tiny, 5);
     let pass = simulate(&spec);
-    let heldout: Vec<usize> = pass
-        .truth
-        .frames
-        .iter()
-        .filter(|t| t.heldout)
-        .map(|t| t.frame_idx)
-        .collect();
+    let heldout: Vec<usize> = pass.truth.frames.iter().filter(|t| t.heldout).map(|t| t.frame_idx).collect();
     assert_eq!(heldout, vec![4]);
     for (t, g) in pass.truth.frames.iter().zip(pass_geometry(&spec)) {
         assert_eq!(t.rotation_body_to_camera, g.rotation_body_to_camera());
         assert_eq!(t.view_dir_body, t.rotation_body_to_camera[2]);
-        assert_eq!(
-            t.time,
-            spec.start_time.plus_seconds(2.0 * t.frame_idx as f64)
-        );
+        assert_eq!(t.time, spec.start_time.plus_seconds(2.0 * t.frame_idx as f64));
     }
     let reference = SimSpec::preset(Preset::Reference, 1);
-    let held: Vec<usize> = (0..reference.n_frames)
-        .filter(|&k| reference.is_heldout(k))
-        .collect();
+    let held: Vec<usize> = (0..reference.n_frames).filter(|&k| reference.is_heldout(k)).collect();
     assert_eq!(held, vec![4, 12, 20, 28]);
 }
 
@@ -376,34 +310,18 @@ fn hot_pixels_are_fixed_and_cosmic_rays_are_not() {
     let pass = simulate(&spec);
     let s = &spec.sensor;
     let sky_adu = s.bias_adu + s.sky_e_per_s * s.exposure_s / s.gain_e_per_adu;
-    let sigma =
-        ((s.sky_e_per_s * s.exposure_s + s.read_noise_e.powi(2)) / s.gain_e_per_adu.powi(2)).sqrt();
-    let hot: std::collections::BTreeSet<usize> = pass
-        .truth
-        .hot_pixels
-        .iter()
-        .map(|p| p.y as usize * spec.width + p.x as usize)
-        .collect();
+    let sigma = ((s.sky_e_per_s * s.exposure_s + s.read_noise_e.powi(2)) / s.gain_e_per_adu.powi(2)).sqrt();
+    let hot: std::collections::BTreeSet<usize> =
+        pass.truth.hot_pixels.iter().map(|p| p.y as usize * spec.width + p.x as usize).collect();
     assert_eq!(hot.len(), 20);
     let mut cosmic_sets = Vec::new();
     for f in &pass.frames {
-        let outliers: std::collections::BTreeSet<usize> = f
-            .adu
-            .iter()
-            .enumerate()
-            .filter(|(_, &a)| a as f64 > sky_adu + 8.0 * sigma)
-            .map(|(i, _)| i)
-            .collect();
-        assert!(
-            hot.is_subset(&outliers),
-            "a hot pixel is missing from a frame"
-        );
+        let outliers: std::collections::BTreeSet<usize> =
+            f.adu.iter().enumerate().filter(|(_, &a)| a as f64 > sky_adu + 8.0 * sigma).map(|(i, _)| i).collect();
+        assert!(hot.is_subset(&outliers), "a hot pixel is missing from a frame");
         cosmic_sets.push(outliers.difference(&hot).copied().collect::<Vec<_>>());
     }
-    assert!(
-        cosmic_sets.iter().filter(|c| !c.is_empty()).count() >= 4,
-        "cosmic rays: {cosmic_sets:?}"
-    );
+    assert!(cosmic_sets.iter().filter(|c| !c.is_empty()).count() >= 4, "cosmic rays: {cosmic_sets:?}");
     for i in 0..cosmic_sets.len() {
         for j in i + 1..cosmic_sets.len() {
             if !cosmic_sets[i].is_empty() {
@@ -429,16 +347,8 @@ fn same_seed_is_identical_and_another_seed_changes_only_the_noise() {
     let mut truth_c = c.truth.clone();
     truth_c.spec.seed = 42;
     assert_eq!(truth_c, a.truth, "truth must not depend on the noise seed");
-    let differing = a.frames[0]
-        .adu
-        .iter()
-        .zip(&c.frames[0].adu)
-        .filter(|(x, y)| x != y)
-        .count();
-    assert!(
-        differing > a.frames[0].adu.len() * 9 / 10,
-        "only {differing} pixels differ"
-    );
+    let differing = a.frames[0].adu.iter().zip(&c.frames[0].adu).filter(|(x, y)| x != y).count();
+    assert!(differing > a.frames[0].adu.len() * 9 / 10, "only {differing} pixels differ");
 }
 
 #[test]
@@ -455,44 +365,22 @@ fn presets_meet_their_brief() {
     println!("tiny simulate: {dt:.3} s");
     assert!(dt < 0.3, "tiny simulate took {dt} s");
     assert_eq!(tiny.frames.len(), 8);
-    assert!(tiny
-        .frames
-        .iter()
-        .all(|f| f.width == 32 && f.height == 32 && f.adu.len() == 1024));
+    assert!(tiny.frames.iter().all(|f| f.width == 32 && f.height == 32 && f.adu.len() == 1024));
 
     let t0 = Instant::now();
     let spec = SimSpec::preset(Preset::Reference, 1);
     let reference = simulate(&spec);
     println!("reference simulate: {:.3} s", t0.elapsed().as_secs_f64());
-    assert_eq!(
-        (reference.frames.len(), spec.width, spec.height),
-        (32, 320, 256)
-    );
+    assert_eq!((reference.frames.len(), spec.width, spec.height), (32, 320, 256));
     for t in &reference.truth.frames {
         // The object spans ~40% of the width (the wings, foreshortened by the sweep).
-        let cols: Vec<usize> = t
-            .mask
-            .iter()
-            .enumerate()
-            .filter(|(_, &m)| m == 1)
-            .map(|(i, _)| i % spec.width)
-            .collect();
+        let cols: Vec<usize> =
+            t.mask.iter().enumerate().filter(|(_, &m)| m == 1).map(|(i, _)| i % spec.width).collect();
         let span = cols.iter().max().unwrap() - cols.iter().min().unwrap() + 1;
-        assert!(
-            (105..=135).contains(&span),
-            "frame {}: {span} px across",
-            t.frame_idx
-        );
-        assert!(
-            (15_000.0..=25_000.0).contains(&t.peak_signal_e),
-            "peak {}",
-            t.peak_signal_e
-        );
+        assert!((105..=135).contains(&span), "frame {}: {span} px across", t.frame_idx);
+        assert!((15_000.0..=25_000.0).contains(&t.peak_signal_e), "peak {}", t.peak_signal_e);
         assert!((1.5..=3.5).contains(&t.psf_fwhm_px));
-        assert!(
-            reference.frames[t.frame_idx].adu.iter().all(|&a| a < 65535),
-            "nothing saturates"
-        );
+        assert!(reference.frames[t.frame_idx].adu.iter().all(|&a| a < 65535), "nothing saturates");
     }
     // Sub-arcsecond field: the telescope case of DESIGN §2.
     assert!(spec.pixel_scale_arcsec() * spec.width as f64 / 3600.0 < 1.0);
@@ -501,11 +389,7 @@ fn presets_meet_their_brief() {
     for (d, r) in dim.truth.frames.iter().zip(&reference.truth.frames) {
         let ratio = r.peak_signal_e / d.peak_signal_e;
         assert!((ratio - 15.0).abs() < 0.01, "dim flux ratio {ratio}");
-        assert!(
-            (10.0..=22.0).contains(&d.peak_snr),
-            "dim peak SNR {}",
-            d.peak_snr
-        );
+        assert!((10.0..=22.0).contains(&d.peak_snr), "dim peak SNR {}", d.peak_snr);
     }
 }
 
@@ -516,33 +400,22 @@ fn header_cards_are_consistent() {
     let f = &pass.frames[3];
     let t = &pass.truth.frames[3];
     let card = |k: &str| f.cards.iter().find(|c| c.key == k).map(|c| c.value.clone());
-    assert_eq!(
-        card("DATE-OBS"),
-        Some(HeaderValue::Str("2026-03-14T02:10:06.000".into()))
-    );
+    assert_eq!(card("DATE-OBS"), Some(HeaderValue::Str("2026-03-14T02:10:06.000".into())));
     assert_eq!(card("NORAD_ID"), Some(HeaderValue::Int(99001)));
     assert_eq!(card("OBJECT"), Some(HeaderValue::Str("SATD-SIM-1".into())));
     assert_eq!(card("FRAMEIDX"), Some(HeaderValue::Int(3)));
     assert_eq!(card("SATURATE"), Some(HeaderValue::Int(65535)));
     assert_eq!(card("IMAGETYP"), Some(HeaderValue::Str("object".into())));
-    let Some(HeaderValue::Float(mjd)) = card("MJD-OBS") else {
-        panic!("MJD-OBS")
-    };
-    assert!(
-        (mjd - (61113.0 + (2.0 * 3600.0 + 600.0 + 6.0) / 86400.0)).abs() < 1e-9,
-        "MJD {mjd}"
-    );
+    let Some(HeaderValue::Float(mjd)) = card("MJD-OBS") else { panic!("MJD-OBS") };
+    assert!((mjd - (61113.0 + (2.0 * 3600.0 + 600.0 + 6.0) / 86400.0)).abs() < 1e-9, "MJD {mjd}");
     // Plate scale: one pixel subtends 1/ppm metres at the range.
-    let (Some(HeaderValue::Float(scale)), Some(HeaderValue::Float(range))) =
-        (card("PIXSCALE"), card("RANGE_KM"))
+    let (Some(HeaderValue::Float(scale)), Some(HeaderValue::Float(range))) = (card("PIXSCALE"), card("RANGE_KM"))
     else {
         panic!("PIXSCALE / RANGE_KM")
     };
     let metres_per_px = scale / 206_264.806_247 * range * 1e3;
     assert!((metres_per_px * t.pixels_per_metre - 1.0).abs() < 1e-9);
-    for key in [
-        "EXPTIME", "TELESCOP", "INSTRUME", "SITELAT", "SITELONG", "SITEELEV", "GAIN", "RDNOISE",
-    ] {
+    for key in ["EXPTIME", "TELESCOP", "INSTRUME", "SITELAT", "SITELONG", "SITEELEV", "GAIN", "RDNOISE"] {
         assert!(card(key).is_some(), "{key} missing");
     }
 }
@@ -559,12 +432,7 @@ fn spec_and_truth_round_trip_through_json() {
     assert!(bad.validate().is_err());
     // A cell grid survives too.
     assert!(text.contains("\"n_u\":6"));
-    let _ = CellGrid {
-        n_u: 1,
-        n_v: 1,
-        gap_fraction: 0.0,
-        gap: Material::CELL_GAP,
-    };
+    let _ = CellGrid { n_u: 1, n_v: 1, gap_fraction: 0.0, gap: Material::CELL_GAP };
 }
 
 /// The tiny pass written as FITS, SER and raw reads back through ingest with the same pixels and
@@ -584,21 +452,14 @@ fn written_pass_reads_back_through_ingest() {
         assert_eq!(frames.len(), 1);
         let r = &frames[0];
         assert_eq!((r.width, r.height), (f.width, f.height));
-        assert!(
-            r.pixels.iter().zip(&f.adu).all(|(&p, &a)| p == a as f32),
-            "{}: pixels differ",
-            path.display()
-        );
+        assert!(r.pixels.iter().zip(&f.adu).all(|(&p, &a)| p == a as f32), "{}: pixels differ", path.display());
         assert_eq!(r.meta.time, Some(f.time));
         assert_eq!(r.meta.target.as_deref(), Some("99001"));
         assert_eq!(r.meta.exposure_s, Some(0.05));
         assert_eq!(r.meta.gain_e_per_adu, Some(1.5));
         // The in-memory frames agree with what ingest read from disk.
         assert_eq!(m.pixels, r.pixels);
-        assert_eq!(
-            (m.meta.time, &m.meta.target, m.meta.exposure_s),
-            (r.meta.time, &r.meta.target, r.meta.exposure_s)
-        );
+        assert_eq!((m.meta.time, &m.meta.target, m.meta.exposure_s), (r.meta.time, &r.meta.target, r.meta.exposure_s));
         assert_eq!(
             (m.meta.pixel_scale_arcsec, m.meta.fov_deg, m.meta.site),
             (r.meta.pixel_scale_arcsec, r.meta.fov_deg, r.meta.site)
@@ -607,24 +468,13 @@ fn written_pass_reads_back_through_ingest() {
     }
     // Same seed, same bytes on disk.
     let again = dir.path().join("fits2");
-    let written2 = write_pass(
-        &simulate(&SimSpec::preset(Preset::Tiny, 1)),
-        &again,
-        OutputFormat::Fits,
-    )
-    .unwrap();
+    let written2 = write_pass(&simulate(&SimSpec::preset(Preset::Tiny, 1)), &again, OutputFormat::Fits).unwrap();
     for (a, b) in written.frame_files.iter().zip(&written2.frame_files) {
-        assert_eq!(
-            std::fs::read(a).unwrap(),
-            std::fs::read(b).unwrap(),
-            "{} differs between runs",
-            a.display()
-        );
+        assert_eq!(std::fs::read(a).unwrap(), std::fs::read(b).unwrap(), "{} differs between runs", a.display());
     }
 
     // Truth: JSON without images, clean/depth as float32 FITS, mask as PNG.
-    let truth: Truth =
-        serde_json::from_str(&std::fs::read_to_string(&written.truth_json).unwrap()).unwrap();
+    let truth: Truth = serde_json::from_str(&std::fs::read_to_string(&written.truth_json).unwrap()).unwrap();
     assert_eq!(truth.frames.len(), 8);
     assert_eq!(truth.spec, pass.truth.spec);
     // serde_json's default float parser may miss the last bit.
@@ -632,12 +482,7 @@ fn written_pass_reads_back_through_ingest() {
         .rotation_body_to_camera
         .iter()
         .flatten()
-        .zip(
-            pass.truth.frames[2]
-                .rotation_body_to_camera
-                .iter()
-                .flatten(),
-        )
+        .zip(pass.truth.frames[2].rotation_body_to_camera.iter().flatten())
     {
         assert!((a - b).abs() < 1e-15);
     }
@@ -675,17 +520,8 @@ fn written_pass_reads_back_through_ingest() {
 #[test]
 fn pinhole_projection_scales_with_distance() {
     let (w, h) = (2.0, 1.6);
-    let mut spec = bench_spec(
-        Scene {
-            parts: vec![facing_plate(
-                [0.0, 0.0, 5.0],
-                w,
-                h,
-                Material::lambertian(0.5),
-            )],
-        },
-        0.0,
-    );
+    let mut spec =
+        bench_spec(Scene { parts: vec![facing_plate([0.0, 0.0, 5.0], w, h, Material::lambertian(0.5))] }, 0.0);
     spec.optics.projection = satd::sim::Projection::Pinhole { distance_m: 20.0 };
     let pass = simulate(&spec);
     let t = &pass.truth.frames[0];
@@ -695,14 +531,8 @@ fn pinhole_projection_scales_with_distance() {
     let area_px = t.clean.iter().map(|&v| v as f64).sum::<f64>() / expected;
     let scale = 10.0 * 20.0 / 25.0;
     let sampled = sampled_rect_area(&spec, w * scale, h * scale);
-    assert!(
-        (area_px - sampled).abs() < 1e-6 * sampled,
-        "area {area_px} vs {sampled}"
-    );
-    assert!(
-        (area_px - w * h * scale * scale).abs() < w * scale,
-        "area {area_px} px"
-    );
+    assert!((area_px - sampled).abs() < 1e-6 * sampled, "area {area_px} vs {sampled}");
+    assert!((area_px - w * h * scale * scale).abs() < w * scale, "area {area_px} px");
     for (d, m) in t.depth.iter().zip(&t.mask) {
         if *m == 1 {
             assert!((*d - 5.0).abs() < 1e-5);
@@ -718,15 +548,9 @@ fn pinhole_projection_scales_with_distance() {
 #[test]
 fn output_is_independent_of_the_thread_count() {
     let spec = SimSpec::preset(Preset::Tiny, 77);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     let single = pool.install(|| simulate(&spec));
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(3)
-        .build()
-        .unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
     let several = pool.install(|| simulate(&spec));
     assert_eq!(single, several);
 }

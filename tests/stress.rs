@@ -17,11 +17,7 @@ fn degenerate_passes_end_in_a_finite_model_or_a_clear_refusal() {
     let mut outcomes = Vec::new();
     for case in stress::cases(false) {
         let (outcome, seconds) = stress::run(&case, &scratch);
-        table.push_str(&format!(
-            "| {} | {} | {seconds:.1} |\n",
-            case.name,
-            stress::describe(&outcome)
-        ));
+        table.push_str(&format!("| {} | {} | {seconds:.1} |\n", case.name, stress::describe(&outcome)));
         if !outcome.is_acceptable() {
             broken.push(format!("{}: {}", case.name, stress::describe(&outcome)));
         }
@@ -33,27 +29,13 @@ fn degenerate_passes_end_in_a_finite_model_or_a_clear_refusal() {
 
     // The suite would pass vacuously if everything were refused: the untouched pass must train,
     // and a refusal must say why.
-    let get = |name: &str| {
-        outcomes
-            .iter()
-            .find(|(n, _)| n.starts_with(name))
-            .map(|(_, o)| o.clone())
-            .unwrap()
-    };
-    assert!(
-        matches!(get("baseline"), StressOutcome::Model { steps, .. } if steps > 0),
-        "{:?}",
-        get("baseline")
-    );
+    let get = |name: &str| outcomes.iter().find(|(n, _)| n.starts_with(name)).map(|(_, o)| o.clone()).unwrap();
+    assert!(matches!(get("baseline"), StressOutcome::Model { steps, .. } if steps > 0), "{:?}", get("baseline"));
     for (name, o) in &outcomes {
         if let StressOutcome::Refused(why) = o {
             assert!(why.len() > 20, "{name}: refusal without a reason: {why:?}");
         }
     }
     // A pass with no finite pixel holds nothing to learn.
-    assert!(
-        matches!(get("NaN-filled"), StressOutcome::Refused(_)),
-        "{:?}",
-        get("NaN-filled")
-    );
+    assert!(matches!(get("NaN-filled"), StressOutcome::Refused(_)), "{:?}", get("NaN-filled"));
 }

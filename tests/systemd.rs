@@ -13,16 +13,12 @@ fn systemd_dir() -> PathBuf {
 }
 
 fn unit_text() -> String {
-    std::fs::read_to_string(systemd_dir().join("satd.service"))
-        .expect("systemd/satd.service exists")
+    std::fs::read_to_string(systemd_dir().join("satd.service")).expect("systemd/satd.service exists")
 }
 
 /// Whether a systemd tool is installed; prints the skip message when it is not.
 fn have(tool: &str) -> bool {
-    let found = Command::new(tool)
-        .arg("--version")
-        .output()
-        .is_ok_and(|o| o.status.success());
+    let found = Command::new(tool).arg("--version").output().is_ok_and(|o| o.status.success());
     if !found {
         eprintln!("SKIPPED: `{tool}` is not installed (apt-get install -y systemd); the unit was not verified");
     }
@@ -48,12 +44,7 @@ fn service_settings(text: &str) -> Vec<(String, String)> {
 #[test]
 fn unit_has_the_properties_the_daemon_relies_on() {
     let settings = service_settings(&unit_text());
-    let get = |k: &str| {
-        settings
-            .iter()
-            .find(|(key, _)| key == k)
-            .map(|(_, v)| v.as_str())
-    };
+    let get = |k: &str| settings.iter().find(|(key, _)| key == k).map(|(_, v)| v.as_str());
     assert_eq!(get("Type"), Some("notify"));
     assert_eq!(get("Restart"), Some("on-failure"));
     assert_eq!(get("ProtectSystem"), Some("strict"));
@@ -65,22 +56,13 @@ fn unit_has_the_properties_the_daemon_relies_on() {
     assert!(get("ExecStart").is_some_and(|v| v.ends_with("satd run")));
     let rw = get("ReadWritePaths").unwrap_or_default();
     for p in ["/var/lib/satd", "/srv/satd"] {
-        assert!(
-            rw.split_whitespace().any(|w| w == p),
-            "ReadWritePaths lacks {p}: {rw}"
-        );
+        assert!(rw.split_whitespace().any(|w| w == p), "ReadWritePaths lacks {p}: {rw}");
     }
     // The daemon pings about once a second and checkpoints on SIGTERM within seconds; both
     // limits must leave room for that.
     let secs = |v: Option<&str>| v.and_then(|v| v.trim_end_matches('s').parse::<u64>().ok());
-    assert!(
-        secs(get("WatchdogSec")).is_some_and(|s| s >= 10),
-        "WatchdogSec"
-    );
-    assert!(
-        secs(get("TimeoutStopSec")).is_some_and(|s| s >= 30),
-        "TimeoutStopSec"
-    );
+    assert!(secs(get("WatchdogSec")).is_some_and(|s| s >= 10), "WatchdogSec");
+    assert!(secs(get("TimeoutStopSec")).is_some_and(|s| s >= 30), "TimeoutStopSec");
     // GPU hosts need device nodes.
     assert_eq!(get("PrivateDevices"), None);
 }
@@ -93,26 +75,12 @@ fn systemd_analyze_verify_accepts_the_unit() {
     // verify checks that ExecStart binaries exist: point the copy at the binary just built.
     let dir = tempfile::tempdir().unwrap();
     let unit = dir.path().join("satd.service");
-    std::fs::write(
-        &unit,
-        unit_text().replace("/usr/local/bin/satd", env!("CARGO_BIN_EXE_satd")),
-    )
-    .unwrap();
-    let out = Command::new("systemd-analyze")
-        .arg("verify")
-        .arg(&unit)
-        .output()
-        .unwrap();
+    std::fs::write(&unit, unit_text().replace("/usr/local/bin/satd", env!("CARGO_BIN_EXE_satd"))).unwrap();
+    let out = Command::new("systemd-analyze").arg("verify").arg(&unit).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "systemd-analyze verify failed:\n{stderr}"
-    );
+    assert!(out.status.success(), "systemd-analyze verify failed:\n{stderr}");
     // verify reports some problems as warnings with exit 0: none may mention our unit.
-    assert!(
-        !stderr.contains("satd.service"),
-        "systemd-analyze verify complained:\n{stderr}"
-    );
+    assert!(!stderr.contains("satd.service"), "systemd-analyze verify complained:\n{stderr}");
 }
 
 #[test]
@@ -127,16 +95,9 @@ fn sysusers_and_tmpfiles_create_the_user_and_folders() {
         .arg(systemd_dir().join("satd.sysusers"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "sysusers: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "sysusers: {}", String::from_utf8_lossy(&out.stderr));
     let passwd = std::fs::read_to_string(root.path().join("etc/passwd")).unwrap();
-    let entry = passwd
-        .lines()
-        .find(|l| l.starts_with("satd:"))
-        .expect("a satd user in passwd");
+    let entry = passwd.lines().find(|l| l.starts_with("satd:")).expect("a satd user in passwd");
     let fields: Vec<&str> = entry.split(':').collect();
     let uid: u32 = fields[2].parse().unwrap();
     assert!(uid < 1000, "a system user: uid {uid}");

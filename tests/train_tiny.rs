@@ -11,8 +11,7 @@ use satd::train::eval::{align_rotations, fit_heldout, init_heldout_camera, psnr,
 use satd::train::field::grid::DenseGrid;
 use satd::train::render::render_frame;
 use satd::train::{
-    train, CameraChoice, CameraSet, Control, Field, FieldKind, Model, PoseInit, TrainConfig,
-    TrainError, TrainInput,
+    train, CameraChoice, CameraSet, Control, Field, FieldKind, Model, PoseInit, TrainConfig, TrainError, TrainInput,
 };
 
 const W: usize = 32;
@@ -36,11 +35,8 @@ fn truth_grid(res: usize) -> DenseGrid {
     for v in 0..g.n_vertices() {
         let x = g.vertex_position(v);
         let bus = sd_box(x, [0.0, 0.0, 0.0], [0.35, 0.25, 0.25]);
-        let panels = sd_box(x, [0.62, 0.0, 0.0], [0.22, 0.06, 0.2]).min(sd_box(
-            x,
-            [-0.62, 0.0, 0.0],
-            [0.22, 0.06, 0.2],
-        ));
+        let panels =
+            sd_box(x, [0.62, 0.0, 0.0], [0.22, 0.06, 0.2]).min(sd_box(x, [-0.62, 0.0, 0.0], [0.22, 0.06, 0.2]));
         let d = bus.min(panels);
         let raw_density = -8.0 + 12.0 * sigmoid(-d * 30.0);
         let raw_radiance = 1.2 * (3.0 * x[0]).sin() + 0.8 * (4.0 * x[1]).cos() - 0.5 * x[2];
@@ -74,21 +70,13 @@ fn scene() -> (TrainInput, Vec<Camera>, Model) {
         set,
         W,
         W,
-        TrainConfig {
-            occupancy: false,
-            ..Default::default()
-        },
+        TrainConfig { occupancy: false, ..Default::default() },
     );
     let frames = (0..N_FRAMES)
         .map(|i| {
             let v = render_frame(&truth, i, W, W);
             // Raw units far from 1, so normalisation is exercised.
-            Frame::new(
-                W,
-                W,
-                v.intensity.iter().map(|p| p * 3000.0).collect(),
-                FrameMeta::default(),
-            )
+            Frame::new(W, W, v.intensity.iter().map(|p| p * 3000.0).collect(), FrameMeta::default())
         })
         .collect();
     let input = TrainInput {
@@ -127,15 +115,9 @@ fn tiny_scene_trains_recovers_poses_and_generalises() {
     let cfg = tiny_config();
     let out = run(&cfg, &input, None);
     let first: f64 = out.curve[..10].iter().map(|c| c.loss).sum::<f64>() / 10.0;
-    let last: f64 = out.curve[out.curve.len() - 10..]
-        .iter()
-        .map(|c| c.loss)
-        .sum::<f64>()
-        / 10.0;
+    let last: f64 = out.curve[out.curve.len() - 10..].iter().map(|c| c.loss).sum::<f64>() / 10.0;
     let model = &out.model;
-    let training: Vec<usize> = (0..N_FRAMES)
-        .filter(|i| !input.heldout.contains(i))
-        .collect();
+    let training: Vec<usize> = (0..N_FRAMES).filter(|i| !input.heldout.contains(i)).collect();
     let scale = model.intensity_scale as f32;
     let mut train_psnr = 0.0;
     for &i in &training {
@@ -143,23 +125,12 @@ fn tiny_scene_trains_recovers_poses_and_generalises() {
         let target: Vec<f32> = input.frames[i].pixels.iter().map(|p| p / scale).collect();
         train_psnr += psnr(&v.intensity, &target, None) / training.len() as f64;
     }
-    let learned: Vec<_> = training
-        .iter()
-        .map(|&i| model.camera(i).rotation_body_to_camera())
-        .collect();
-    let truth: Vec<_> = training
-        .iter()
-        .map(|&i| truth_cams[i].rotation_body_to_camera())
-        .collect();
+    let learned: Vec<_> = training.iter().map(|&i| model.camera(i).rotation_body_to_camera()).collect();
+    let truth: Vec<_> = training.iter().map(|&i| truth_cams[i].rotation_body_to_camera()).collect();
     let align = align_rotations(&learned, &truth);
     let mut heldout_psnr = Vec::new();
     for &i in &input.heldout {
-        let fit = fit_heldout(
-            model,
-            &input.frames[i],
-            init_heldout_camera(model, i),
-            &EvalConfig::default(),
-        );
+        let fit = fit_heldout(model, &input.frames[i], init_heldout_camera(model, i), &EvalConfig::default());
         heldout_psnr.push(fit.metrics.psnr);
     }
     eprintln!(
@@ -173,96 +144,55 @@ fn tiny_scene_trains_recovers_poses_and_generalises() {
     );
     assert!(first / last > 30.0, "loss fell only {:.1}×", first / last);
     assert!(train_psnr > 35.0, "training-view PSNR {train_psnr:.2} dB");
-    assert!(
-        heldout_psnr.iter().all(|&p| p > 30.0),
-        "held-out PSNR {heldout_psnr:?}"
-    );
+    assert!(heldout_psnr.iter().all(|&p| p > 30.0), "held-out PSNR {heldout_psnr:?}");
     // Poses: the tiny scene's 30° sweep moves its texture by about a pixel at 32 px, and the field
     // absorbs most of it (see the report): bound what is achieved today so a regression shows.
-    assert!(
-        align.mean_deg < 9.0,
-        "rotation error {:.2}°",
-        align.mean_deg
-    );
+    assert!(align.mean_deg < 9.0, "rotation error {:.2}°", align.mean_deg);
 }
 
 #[test]
 fn a_poisoned_step_rolls_back_with_a_lower_learning_rate_and_still_converges() {
     let (input, _, _) = scene();
-    let cfg = TrainConfig {
-        inject_nan_at_step: Some(120),
-        max_steps: 300,
-        ..tiny_config()
-    };
+    let cfg = TrainConfig { inject_nan_at_step: Some(120), max_steps: 300, ..tiny_config() };
     let out = run(&cfg, &input, None);
     assert_eq!(out.rollbacks, 1);
     assert_eq!(out.model.optim.lr_scale, 0.5);
-    assert!(
-        out.curve.iter().all(|c| c.loss.is_finite()),
-        "a NaN loss reached the curve"
-    );
+    assert!(out.curve.iter().all(|c| c.loss.is_finite()), "a NaN loss reached the curve");
     assert!(out.model.field.params().iter().all(|p| p.is_finite()));
     // The rollback returned to the snapshot at step 100, so steps 101..120 appear twice.
     assert_eq!(out.curve.iter().filter(|c| c.step == 110).count(), 2);
     let last = out.curve.last().unwrap();
-    assert!(
-        last.loss < out.curve[0].loss / 20.0,
-        "loss {} -> {}",
-        out.curve[0].loss,
-        last.loss
-    );
+    assert!(last.loss < out.curve[0].loss / 20.0, "loss {} -> {}", out.curve[0].loss, last.loss);
 }
 
 #[test]
 fn training_is_bit_identical_for_a_seed_and_independent_of_thread_count() {
     let (input, _, _) = scene();
-    let cfg = TrainConfig {
-        max_steps: 120,
-        threads: 1,
-        ..tiny_config()
-    };
+    let cfg = TrainConfig { max_steps: 120, threads: 1, ..tiny_config() };
     let a = run(&cfg, &input, None);
     let b = run(&cfg, &input, None);
-    let c = run(
-        &TrainConfig {
-            threads: 2,
-            ..cfg.clone()
-        },
-        &input,
-        None,
-    );
+    let c = run(&TrainConfig { threads: 2, ..cfg.clone() }, &input, None);
     assert_eq!(a.model.field, b.model.field);
     assert_eq!(a.model.cameras, b.model.cameras);
-    let losses = |o: &satd::train::TrainOutcome| {
-        o.curve.iter().map(|c| c.loss.to_bits()).collect::<Vec<_>>()
-    };
+    let losses = |o: &satd::train::TrainOutcome| o.curve.iter().map(|c| c.loss.to_bits()).collect::<Vec<_>>();
     assert_eq!(losses(&a), losses(&b));
     // Chunks are merged in a fixed order, so two threads give the same bits as one.
     assert_eq!(losses(&a), losses(&c));
     assert_eq!(a.model.field, c.model.field);
     let d = run(&TrainConfig { seed: 9, ..cfg }, &input, None);
-    assert_ne!(
-        losses(&a),
-        losses(&d),
-        "a different seed must draw different rays"
-    );
+    assert_ne!(losses(&a), losses(&d), "a different seed must draw different rays");
 }
 
 #[test]
 fn checkpoint_round_trips_and_resume_continues_the_same_curve() {
     let (input, _, _) = scene();
-    let cfg = TrainConfig {
-        max_steps: 240,
-        checkpoint_every: 100,
-        ..tiny_config()
-    };
+    let cfg = TrainConfig { max_steps: 240, checkpoint_every: 100, ..tiny_config() };
     let full = run(&cfg, &input, None);
     // Stop at the first checkpoint, as a daemon would on SIGTERM, keeping the bytes it would write.
     let mut bytes = Vec::new();
     let stopped = train(&input, &cfg, None, &mut |p| {
         if let Some(m) = p.checkpoint {
-            let meta =
-                std::collections::HashMap::from([("pass_id".to_string(), "test".to_string())]);
+            let meta = std::collections::HashMap::from([("pass_id".to_string(), "test".to_string())]);
             bytes = m.to_safetensors_bytes(&meta);
             return Control::Stop;
         }
@@ -276,17 +206,9 @@ fn checkpoint_round_trips_and_resume_continues_the_same_curve() {
     assert_eq!(meta.get("step").map(String::as_str), Some("100"));
     assert_eq!(restored, stopped.model, "the checkpoint must be lossless");
     let resumed = run(&cfg, &input, Some(restored));
-    let tail: Vec<u64> = full
-        .curve
-        .iter()
-        .filter(|c| c.step > 100)
-        .map(|c| c.loss.to_bits())
-        .collect();
+    let tail: Vec<u64> = full.curve.iter().filter(|c| c.step > 100).map(|c| c.loss.to_bits()).collect();
     let again: Vec<u64> = resumed.curve.iter().map(|c| c.loss.to_bits()).collect();
-    assert_eq!(
-        tail, again,
-        "a resumed run must continue the very same curve"
-    );
+    assert_eq!(tail, again, "a resumed run must continue the very same curve");
     assert_eq!(resumed.model.field, full.model.field);
     // Garbage is an error, not a panic.
     assert!(Model::from_safetensors_bytes(&bytes[..bytes.len() / 2]).is_err());
@@ -296,35 +218,19 @@ fn checkpoint_round_trips_and_resume_continues_the_same_curve() {
 fn degenerate(frames: Vec<Vec<f32>>) -> Result<satd::train::TrainOutcome, TrainError> {
     let n = frames.len();
     let input = TrainInput {
-        frames: frames
-            .into_iter()
-            .map(|p| Frame::new(W, W, p, FrameMeta::default()))
-            .collect(),
+        frames: frames.into_iter().map(|p| Frame::new(W, W, p, FrameMeta::default())).collect(),
         heldout: Vec::new(),
         times: (0..n).map(|i| i as f64).collect(),
         fov_deg: None,
     };
-    train(
-        &input,
-        &TrainConfig {
-            max_steps: 60,
-            ..tiny_config()
-        },
-        None,
-        &mut |_| Control::Continue,
-    )
+    train(&input, &TrainConfig { max_steps: 60, ..tiny_config() }, None, &mut |_| Control::Continue)
 }
 
 fn assert_finite(out: &satd::train::TrainOutcome) {
     assert!(out.curve.iter().all(|c| c.loss.is_finite()));
     assert!(out.model.field.params().iter().all(|p| p.is_finite()));
     let v = render_frame(&out.model, 0, W, W);
-    assert!(v
-        .intensity
-        .iter()
-        .chain(&v.depth)
-        .chain(&v.alpha)
-        .all(|p| p.is_finite()));
+    assert!(v.intensity.iter().chain(&v.depth).chain(&v.alpha).all(|p| p.is_finite()));
 }
 
 #[test]
@@ -347,28 +253,16 @@ fn degenerate_passes_give_a_valid_model_or_insufficient_data_never_nan() {
     let storm: Vec<Vec<f32>> = good[..6]
         .iter()
         .enumerate()
-        .map(|(k, f)| {
-            f.iter()
-                .enumerate()
-                .map(|(i, &p)| if (i * 7 + k) % 11 == 0 { 1e6 } else { p })
-                .collect()
-        })
+        .map(|(k, f)| f.iter().enumerate().map(|(i, &p)| if (i * 7 + k) % 11 == 0 { 1e6 } else { p }).collect())
         .collect();
     assert_finite(&degenerate(storm).unwrap());
-    let range: Vec<Vec<f32>> = good[..6]
-        .iter()
-        .map(|f| f.iter().map(|&p| 1e-3 + p / 3000.0 * 65535.0).collect())
-        .collect();
+    let range: Vec<Vec<f32>> =
+        good[..6].iter().map(|f| f.iter().map(|&p| 1e-3 + p / 3000.0 * 65535.0).collect()).collect();
     assert_finite(&degenerate(range).unwrap());
     // Partly NaN frames: the NaN pixels are simply not trained on.
     let holes: Vec<Vec<f32>> = good[..6]
         .iter()
-        .map(|f| {
-            f.iter()
-                .enumerate()
-                .map(|(i, &p)| if i % 3 == 0 { f32::NAN } else { p })
-                .collect()
-        })
+        .map(|f| f.iter().enumerate().map(|(i, &p)| if i % 3 == 0 { f32::NAN } else { p }).collect())
         .collect();
     assert_finite(&degenerate(holes).unwrap());
 }
@@ -391,19 +285,12 @@ fn experiment() {
     };
     cfg.threads = 2;
     let resume = if std::env::var("SATD_TRUTH_POSES").is_ok() {
-        let mut set =
-            CameraSet::identity(CameraKind::Orthographic, N_FRAMES, vec![0.0; N_FRAMES], W);
+        let mut set = CameraSet::identity(CameraKind::Orthographic, N_FRAMES, vec![0.0; N_FRAMES], W);
         for (i, c) in truth_cams.iter().enumerate() {
             set.set_camera(i, c);
         }
         let prep = satd::train::prepare_frames(&input.frames, W, &[0, 1, 2]).unwrap();
-        let mut m = Model::with_field(
-            Field::Grid(DenseGrid::new(cfg.grid_resolution / 4)),
-            set,
-            W,
-            W,
-            cfg.clone(),
-        );
+        let mut m = Model::with_field(Field::Grid(DenseGrid::new(cfg.grid_resolution / 4)), set, W, W, cfg.clone());
         m.intensity_scale = prep.scale;
         m.heldout = input.heldout.clone();
         // τ as the trainer would set it
@@ -420,9 +307,7 @@ fn experiment() {
     };
     let out = train(&input, &cfg, resume, &mut |_| Control::Continue).unwrap();
     let model = &out.model;
-    let training: Vec<usize> = (0..N_FRAMES)
-        .filter(|i| !input.heldout.contains(i))
-        .collect();
+    let training: Vec<usize> = (0..N_FRAMES).filter(|i| !input.heldout.contains(i)).collect();
     let scale = model.intensity_scale as f32;
     let mut train_psnr = 0.0;
     for &i in &training {
@@ -430,14 +315,8 @@ fn experiment() {
         let target: Vec<f32> = input.frames[i].pixels.iter().map(|p| p / scale).collect();
         train_psnr += psnr(&v.intensity, &target, None) / training.len() as f64;
     }
-    let learned: Vec<_> = training
-        .iter()
-        .map(|&i| model.camera(i).rotation_body_to_camera())
-        .collect();
-    let truth: Vec<_> = training
-        .iter()
-        .map(|&i| truth_cams[i].rotation_body_to_camera())
-        .collect();
+    let learned: Vec<_> = training.iter().map(|&i| model.camera(i).rotation_body_to_camera()).collect();
+    let truth: Vec<_> = training.iter().map(|&i| truth_cams[i].rotation_body_to_camera()).collect();
     let align = align_rotations(&learned, &truth);
     if std::env::var("SATD_DUMP").is_ok() {
         // Side-by-side target | render of a few frames, 8× enlarged, for eyeballing.
@@ -449,11 +328,8 @@ fn experiment() {
             for y in 0..W * 8 {
                 for x in 0..2 * W * 8 {
                     let (px, py) = ((x / 8) % W, y / 8);
-                    let val = if x < W * 8 {
-                        input.frames[i].pixels[py * W + px] / scale
-                    } else {
-                        v.intensity[py * W + px]
-                    };
+                    let val =
+                        if x < W * 8 { input.frames[i].pixels[py * W + px] / scale } else { v.intensity[py * W + px] };
                     img.put_pixel(
                         x as u32,
                         (row * W * 8 + y) as u32,
@@ -464,11 +340,7 @@ fn experiment() {
         }
         img.save("/tmp/satd_exp.png").unwrap();
     }
-    let val: Vec<String> = out
-        .curve
-        .iter()
-        .filter_map(|c| c.val_psnr.map(|v| format!("{}:{v:.1}", c.step)))
-        .collect();
+    let val: Vec<String> = out.curve.iter().filter_map(|c| c.val_psnr.map(|v| format!("{}:{v:.1}", c.step))).collect();
     eprintln!(
         "train PSNR {train_psnr:.2} dB, rot err mean {:.2}° max {:.2}° rev {}, {:.1} spr, {:.2} s, stop {:?}, sweep {:?}\nval {}",
         align.mean_deg, align.max_deg, align.depth_reversed, out.mean_samples_per_ray, out.wall_s, out.stop_reason, model.cameras.sweep, val.join(" ")

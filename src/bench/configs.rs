@@ -18,12 +18,7 @@ pub enum BenchConfigError {
     #[error("{origin}: {reason}")]
     Parse { origin: String, reason: String },
     #[error("{origin}: configuration {name:?}: [{section}] {reason}")]
-    Patch {
-        origin: String,
-        name: String,
-        section: &'static str,
-        reason: String,
-    },
+    Patch { origin: String, name: String, section: &'static str, reason: String },
 }
 
 /// Compute backend a configuration asks for.
@@ -105,15 +100,10 @@ pub struct BenchFile {
 impl BenchFile {
     /// Parses a list; `origin` names it in errors (a path or "built-in quick list").
     pub fn parse(text: &str, origin: &str) -> Result<BenchFile, BenchConfigError> {
-        let file: BenchFile = toml::from_str(text).map_err(|e| BenchConfigError::Parse {
-            origin: origin.to_string(),
-            reason: e.to_string(),
-        })?;
+        let file: BenchFile = toml::from_str(text)
+            .map_err(|e| BenchConfigError::Parse { origin: origin.to_string(), reason: e.to_string() })?;
         if file.configs.is_empty() {
-            return Err(BenchConfigError::Parse {
-                origin: origin.to_string(),
-                reason: "no [[config]] entries".into(),
-            });
+            return Err(BenchConfigError::Parse { origin: origin.to_string(), reason: "no [[config]] entries".into() });
         }
         let mut seen = std::collections::HashSet::new();
         for c in &file.configs {
@@ -156,33 +146,20 @@ impl BenchFile {
             }
         };
         let mut cfg = base.clone();
-        cfg.train = patched(
-            &patched(&cfg.train, &self.bench.train).map_err(err("train"))?,
-            &entry.train,
-        )
-        .map_err(err("train"))?;
-        cfg.preprocess = patched(
-            &patched(&cfg.preprocess, &self.bench.preprocess).map_err(err("preprocess"))?,
-            &entry.preprocess,
-        )
-        .map_err(err("preprocess"))?;
-        cfg.eval = patched(
-            &patched(&cfg.eval, &self.bench.eval).map_err(err("eval"))?,
-            &entry.eval,
-        )
-        .map_err(err("eval"))?;
-        cfg.train
-            .validate()
-            .map_err(|e| err("train")(e.to_string()))?;
+        cfg.train = patched(&patched(&cfg.train, &self.bench.train).map_err(err("train"))?, &entry.train)
+            .map_err(err("train"))?;
+        cfg.preprocess =
+            patched(&patched(&cfg.preprocess, &self.bench.preprocess).map_err(err("preprocess"))?, &entry.preprocess)
+                .map_err(err("preprocess"))?;
+        cfg.eval =
+            patched(&patched(&cfg.eval, &self.bench.eval).map_err(err("eval"))?, &entry.eval).map_err(err("eval"))?;
+        cfg.train.validate().map_err(|e| err("train")(e.to_string()))?;
         Ok(cfg)
     }
 }
 
 /// `value` with the keys of `patch` overwritten, through the type's own deserialiser.
-pub fn patched<T: Serialize + DeserializeOwned>(
-    value: &T,
-    patch: &toml::Table,
-) -> Result<T, String> {
+pub fn patched<T: Serialize + DeserializeOwned>(value: &T, patch: &toml::Table) -> Result<T, String> {
     if patch.is_empty() {
         return toml::Value::try_from(value)
             .map_err(|e| e.to_string())?
@@ -196,9 +173,7 @@ pub fn patched<T: Serialize + DeserializeOwned>(
     for (k, v) in patch {
         table.insert(k.clone(), v.clone());
     }
-    toml::Value::Table(table)
-        .try_into()
-        .map_err(|e: toml::de::Error| e.message().to_string())
+    toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| e.message().to_string())
 }
 
 #[cfg(test)]
@@ -214,28 +189,16 @@ mod tests {
         let p: TrainConfig = patched(&TrainConfig::default(), &patch).unwrap();
         assert_eq!(p.field, FieldKind::Mlp);
         assert_eq!(p.max_steps, 7);
-        assert_eq!(
-            TrainConfig {
-                field: FieldKind::Mlp,
-                max_steps: 7,
-                ..TrainConfig::default()
-            },
-            p
-        );
+        assert_eq!(TrainConfig { field: FieldKind::Mlp, max_steps: 7, ..TrainConfig::default() }, p);
         patch.insert("max_stpes".into(), toml::Value::Integer(7));
-        assert!(patched(&TrainConfig::default(), &patch)
-            .unwrap_err()
-            .contains("max_stpes"));
+        assert!(patched(&TrainConfig::default(), &patch).unwrap_err().contains("max_stpes"));
     }
 
     #[test]
     fn the_shipped_lists_parse() {
         for (text, origin) in [
             (include_str!("../../config/bench.toml"), "bench.toml"),
-            (
-                include_str!("../../config/bench-quick.toml"),
-                "bench-quick.toml",
-            ),
+            (include_str!("../../config/bench-quick.toml"), "bench-quick.toml"),
         ] {
             let f = BenchFile::parse(text, origin).unwrap();
             assert!(f.configs.len() >= 2, "{origin}");

@@ -40,12 +40,7 @@ pub fn simulated_pass(preset: Preset, seed: u64) -> PassData {
     let spec = SimSpec::preset(preset, seed);
     let pass = sim::simulate(&spec);
     let frames = pass.to_frames(&ReaderConfig::default());
-    let names = pass
-        .truth
-        .frames
-        .iter()
-        .map(|t| t.file_name.trim_end_matches(".fits").to_string())
-        .collect();
+    let names = pass.truth.frames.iter().map(|t| t.file_name.trim_end_matches(".fits").to_string()).collect();
     let (w, h) = (spec.width, spec.height);
     let image = |values: Vec<f32>| Frame::new(w, h, values, FrameMeta::default());
     let truth = PassTruth {
@@ -58,21 +53,11 @@ pub fn simulated_pass(preset: Preset, seed: u64) -> PassData {
                 frame: t.clone(),
                 clean: image(t.clean.clone()),
                 depth: image(t.depth.clone()),
-                mask: image(
-                    t.mask
-                        .iter()
-                        .map(|&m| if m != 0 { 1.0 } else { 0.0 })
-                        .collect(),
-                ),
+                mask: image(t.mask.iter().map(|&m| if m != 0 { 1.0 } else { 0.0 }).collect()),
             })
             .collect(),
     };
-    PassData {
-        label: preset.name().to_string(),
-        frames,
-        names,
-        truth: Some(truth),
-    }
+    PassData { label: preset.name().to_string(), frames, names, truth: Some(truth) }
 }
 
 /// Held-out quality of a model at one point of training.
@@ -149,39 +134,18 @@ fn evaluate(
 
 /// Preprocesses and trains `pass` with `cfg`, evaluating `n_samples` times along training (at
 /// the trainer's checkpoints) and once at the end.
-pub fn run_case(
-    cfg: &PipelineConfig,
-    pass: &PassData,
-    n_samples: u64,
-) -> Result<CaseResult, PipelineError> {
+pub fn run_case(cfg: &PipelineConfig, pass: &PassData, n_samples: u64) -> Result<CaseResult, PipelineError> {
     let t = Instant::now();
     let chain = Chain::from_list(&cfg.preprocess.chain)?;
-    let pre = preprocess::run_pass(
-        pass.frames.clone(),
-        &chain,
-        &Calibration::default(),
-        &cfg.preprocess,
-    )?;
+    let pre = preprocess::run_pass(pass.frames.clone(), &chain, &Calibration::default(), &cfg.preprocess)?;
     let preprocess_s = t.elapsed().as_secs_f64();
-    let names: Vec<String> = pre
-        .frame_idx
-        .iter()
-        .map(|&i| {
-            pass.names
-                .get(i)
-                .cloned()
-                .unwrap_or_else(|| format!("frame_{i:03}"))
-        })
-        .collect();
+    let names: Vec<String> =
+        pre.frame_idx.iter().map(|&i| pass.names.get(i).cloned().unwrap_or_else(|| format!("frame_{i:03}"))).collect();
     let source_idx: Vec<usize> = match &pass.truth {
         Some(truth) => names
             .iter()
             .map(|n| {
-                truth
-                    .frames
-                    .iter()
-                    .position(|t| t.frame.file_name.trim_end_matches(".fits") == n)
-                    .unwrap_or(usize::MAX)
+                truth.frames.iter().position(|t| t.frame.file_name.trim_end_matches(".fits") == n).unwrap_or(usize::MAX)
             })
             .collect(),
         None => Vec::new(),
@@ -189,24 +153,13 @@ pub fn run_case(
     let input = pipeline::training_input(&pre.frames)?;
 
     let mut train_cfg = cfg.train.clone();
-    train_cfg.checkpoint_every = if n_samples > 0 {
-        (train_cfg.max_steps / (n_samples + 1)).max(1)
-    } else {
-        0
-    };
+    train_cfg.checkpoint_every = if n_samples > 0 { (train_cfg.max_steps / (n_samples + 1)).max(1) } else { 0 };
     let mut samples = Vec::new();
     let mut eval_total = 0.0;
     let outcome = train::train(&input, &train_cfg, None, &mut |p: &train::Progress| {
         if let Some(model) = p.checkpoint {
             let t = Instant::now();
-            let mut s = evaluate(
-                model,
-                &pre.frames,
-                &names,
-                &source_idx,
-                pass.truth.as_ref(),
-                cfg,
-            );
+            let mut s = evaluate(model, &pre.frames, &names, &source_idx, pass.truth.as_ref(), cfg);
             s.eval_s = t.elapsed().as_secs_f64();
             s.step = p.step;
             s.train_wall_s = p.wall_s - eval_total;
@@ -223,14 +176,7 @@ pub fn run_case(
     let steps = outcome.curve.last().map_or(0, |p| p.step);
     if samples.last().map(|s| s.step) != Some(steps) {
         let t = Instant::now();
-        let mut s = evaluate(
-            &outcome.model,
-            &pre.frames,
-            &names,
-            &source_idx,
-            pass.truth.as_ref(),
-            cfg,
-        );
+        let mut s = evaluate(&outcome.model, &pre.frames, &names, &source_idx, pass.truth.as_ref(), cfg);
         s.eval_s = t.elapsed().as_secs_f64();
         s.step = steps;
         s.train_wall_s = train_wall_s;

@@ -31,8 +31,7 @@ pub struct SkipRow {
 }
 
 fn cell(v: Option<f64>, digits: usize) -> String {
-    v.filter(|x| x.is_finite())
-        .map_or(String::new(), |x| format!("{x:.digits$}"))
+    v.filter(|x| x.is_finite()).map_or(String::new(), |x| format!("{x:.digits$}"))
 }
 
 fn md(v: Option<f64>, digits: usize) -> String {
@@ -110,35 +109,23 @@ pub fn results_markdown(rows: &[BenchRow]) -> String {
 
 /// Time saved and error cost of each skip, from pairs of rows on the same pass. `hash_s`: the
 /// measured cost of the unchanged-pass check (hashing the inputs), per pass label.
-pub fn skips_markdown(
-    skips: &[SkipRow],
-    rows: &[BenchRow],
-    hash_s: &[(String, f64, f64)],
-) -> String {
+pub fn skips_markdown(skips: &[SkipRow], rows: &[BenchRow], hash_s: &[(String, f64, f64)]) -> String {
     let mut s = String::from(
         "| skip | pass | with skip (config) | without | train s with | train s without | time saved s | PSNR truth with | PSNR truth without | error cost dB |\n\
          |---|---|---|---|---:|---:|---:|---:|---:|---:|\n",
     );
     let find = |pass: &str, config: &str| {
-        rows.iter()
-            .find(|r| r.pass == pass && r.config == config)
-            .and_then(|r| r.result.as_ref())
+        rows.iter().find(|r| r.pass == pass && r.config == config).and_then(|r| r.result.as_ref())
     };
     for k in skips {
         let (Some(a), Some(b)) = (find(&k.pass, &k.with), find(&k.pass, &k.without)) else {
-            s.push_str(&format!(
-                "| {} | {} | {} | {} | – | – | – | – | – | – |\n",
-                k.skip, k.pass, k.with, k.without
-            ));
+            s.push_str(&format!("| {} | {} | {} | {} | – | – | – | – | – | – |\n", k.skip, k.pass, k.with, k.without));
             continue;
         };
         let pa = a.last().and_then(|l| l.psnr_vs_truth);
         let pb = b.last().and_then(|l| l.psnr_vs_truth);
         // Time: training plus preprocessing, since the denoise skip saves preprocessing time.
-        let (ta, tb) = (
-            a.train_wall_s + a.preprocess_s,
-            b.train_wall_s + b.preprocess_s,
-        );
+        let (ta, tb) = (a.train_wall_s + a.preprocess_s, b.train_wall_s + b.preprocess_s);
         s.push_str(&format!(
             "| {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {} | {} |\n",
             k.skip,
@@ -167,15 +154,9 @@ pub fn charts(rows: &[BenchRow]) -> Vec<(String, crate::plot::Canvas)> {
     type Pick = fn(&crate::bench::Sample) -> Option<f64>;
     // (file key, title, short axis label: the chart draws it beside the title, so keep it short)
     let metrics: [(&str, &str, &str, Pick); 3] = [
-        ("psnr_truth", "held-out PSNR vs clean truth", "dB", |s| {
-            s.psnr_vs_truth.or(s.psnr_vs_frame)
-        }),
-        ("rotation", "rotation error after alignment", "deg", |s| {
-            s.rotation_error_deg
-        }),
-        ("depth", "depth error, % of object size", "%", |s| {
-            s.depth_error_rel.map(|d| d * 100.0)
-        }),
+        ("psnr_truth", "held-out PSNR vs clean truth", "dB", |s| s.psnr_vs_truth.or(s.psnr_vs_frame)),
+        ("rotation", "rotation error after alignment", "deg", |s| s.rotation_error_deg),
+        ("depth", "depth error, % of object size", "%", |s| s.depth_error_rel.map(|d| d * 100.0)),
     ];
     let mut passes: Vec<&str> = rows.iter().map(|r| r.pass.as_str()).collect();
     passes.dedup();
@@ -191,16 +172,9 @@ pub fn charts(rows: &[BenchRow]) -> Vec<(String, crate::plot::Canvas)> {
                         .as_ref()?
                         .samples
                         .iter()
-                        .filter_map(|s| {
-                            pick(s)
-                                .filter(|v| v.is_finite())
-                                .map(|v| (s.train_wall_s, v))
-                        })
+                        .filter_map(|s| pick(s).filter(|v| v.is_finite()).map(|v| (s.train_wall_s, v)))
                         .collect();
-                    (!pts.is_empty()).then(|| Series {
-                        label: r.config.clone(),
-                        points: pts,
-                    })
+                    (!pts.is_empty()).then(|| Series { label: r.config.clone(), points: pts })
                 })
                 .collect();
             if series.is_empty() {
@@ -209,14 +183,7 @@ pub fn charts(rows: &[BenchRow]) -> Vec<(String, crate::plot::Canvas)> {
             let title = format!("{pass}: {label}");
             out.push((
                 format!("{pass}_{key}.png"),
-                line_chart(
-                    &title,
-                    "training wall time (s), evaluation excluded",
-                    unit,
-                    &series,
-                    900,
-                    560,
-                ),
+                line_chart(&title, "training wall time (s), evaluation excluded", unit, &series, 900, 560),
             ));
         }
     }
@@ -229,10 +196,7 @@ pub fn write_all(
     texts: &[(&str, String)],
     charts: &[(String, crate::plot::Canvas)],
 ) -> Result<Vec<PathBuf>, OutputError> {
-    std::fs::create_dir_all(dir).map_err(|e| OutputError::Write {
-        path: dir.to_path_buf(),
-        reason: e.to_string(),
-    })?;
+    std::fs::create_dir_all(dir).map_err(|e| OutputError::Write { path: dir.to_path_buf(), reason: e.to_string() })?;
     let mut files = Vec::new();
     for (name, text) in texts {
         outputs::write_bytes(dir, name, text.as_bytes())?;
@@ -253,12 +217,7 @@ mod tests {
     use crate::train::StopReason;
 
     fn row(config: &str, psnr: f64, wall: f64) -> BenchRow {
-        let sample = Sample {
-            step: 10,
-            train_wall_s: wall,
-            psnr_vs_truth: Some(psnr),
-            ..Sample::default()
-        };
+        let sample = Sample { step: 10, train_wall_s: wall, psnr_vs_truth: Some(psnr), ..Sample::default() };
         BenchRow {
             pass: "reference".into(),
             config: config.into(),
@@ -287,10 +246,7 @@ mod tests {
         }];
         let t = skips_markdown(&skips, &rows, &[]);
         // saved 25 - 10 = 15 s; cost 30.5 - 30 = 0.5 dB
-        assert!(
-            t.contains("| 11.0 | 26.0 | 15.0 | 30.00 | 30.50 | 0.50 |"),
-            "{t}"
-        );
+        assert!(t.contains("| 11.0 | 26.0 | 15.0 | 30.00 | 30.50 | 0.50 |"), "{t}");
     }
 
     #[test]

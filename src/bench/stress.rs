@@ -69,10 +69,7 @@ pub fn small_config() -> PipelineConfig {
 struct Lcg(u64);
 impl Lcg {
     fn next(&mut self) -> u64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         self.0 >> 33
     }
 }
@@ -80,12 +77,7 @@ impl Lcg {
 fn tiny() -> (Vec<Frame>, Vec<String>) {
     let pass = sim::simulate(&SimSpec::preset(Preset::Tiny, 3));
     let frames = pass.to_frames(&ReaderConfig::default());
-    let names = pass
-        .truth
-        .frames
-        .iter()
-        .map(|t| t.file_name.trim_end_matches(".fits").to_string())
-        .collect();
+    let names = pass.truth.frames.iter().map(|t| t.file_name.trim_end_matches(".fits").to_string()).collect();
     (frames, names)
 }
 
@@ -94,24 +86,14 @@ fn edited(name: &'static str, edit: impl Fn(usize, &mut Frame)) -> StressCase {
     for (k, f) in frames.iter_mut().enumerate() {
         edit(k, f);
     }
-    StressCase {
-        name,
-        frames,
-        names,
-        cfg: small_config(),
-    }
+    StressCase { name, frames, names, cfg: small_config() }
 }
 
 fn with_train(name: &'static str, change: impl Fn(&mut TrainConfig)) -> StressCase {
     let (frames, names) = tiny();
     let mut cfg = small_config();
     change(&mut cfg.train);
-    StressCase {
-        name,
-        frames,
-        names,
-        cfg,
-    }
+    StressCase { name, frames, names, cfg }
 }
 
 /// The cases; `long` adds the slow ones (10× the default step budget).
@@ -135,12 +117,7 @@ pub fn cases(long: bool) -> Vec<StressCase> {
             for f in &mut frames {
                 f.pixels.clone_from(&first);
             }
-            StressCase {
-                name: "duplicated frames",
-                frames,
-                names,
-                cfg: small_config(),
-            }
+            StressCase { name: "duplicated frames", frames, names, cfg: small_config() }
         },
         // Valid flags left set: an in-memory source that did not mask its NaNs.
         edited("NaN-filled", |_, f| f.pixels.fill(f32::NAN)),
@@ -172,14 +149,7 @@ pub fn cases(long: bool) -> Vec<StressCase> {
             }
         }),
         edited("f32 edge values", |k, f| {
-            let edges = [
-                f32::MAX,
-                f32::MIN_POSITIVE,
-                1e-45,
-                -0.0,
-                -f32::MAX,
-                f32::EPSILON,
-            ];
+            let edges = [f32::MAX, f32::MIN_POSITIVE, 1e-45, -0.0, -f32::MAX, f32::EPSILON];
             let n = f.pixels.len();
             for (j, e) in edges.iter().enumerate() {
                 f.pixels[(k * 7 + j * 97) % n] = *e;
@@ -214,8 +184,7 @@ pub fn cases(long: bool) -> Vec<StressCase> {
 /// Every f32 of every F32 tensor of a safetensors file, checked for finiteness.
 fn safetensors_finite(path: &Path) -> Result<(), String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
     for (name, view) in st.tensors() {
         if view.dtype() == safetensors::Dtype::F32 {
             let bad = view
@@ -224,10 +193,7 @@ fn safetensors_finite(path: &Path) -> Result<(), String> {
                 .filter(|c| !f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
                 .count();
             if bad > 0 {
-                return Err(format!(
-                    "{}: tensor {name} holds {bad} non-finite values",
-                    path.display()
-                ));
+                return Err(format!("{}: tensor {name} holds {bad} non-finite values", path.display()));
             }
         }
     }
@@ -237,8 +203,7 @@ fn safetensors_finite(path: &Path) -> Result<(), String> {
 /// Every sample of every channel of an EXR file, checked for finiteness.
 fn exr_finite(path: &Path) -> Result<(), String> {
     use exr::prelude::*;
-    let image =
-        read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let image = read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
     for layer in &image.layer_data {
         for ch in &layer.channel_data.list {
             let bad = match &ch.sample_data {
@@ -247,11 +212,7 @@ fn exr_finite(path: &Path) -> Result<(), String> {
                 FlatSamples::U32(_) => 0,
             };
             if bad > 0 {
-                return Err(format!(
-                    "{}: channel {} holds {bad} non-finite values",
-                    path.display(),
-                    ch.name
-                ));
+                return Err(format!("{}: channel {} holds {bad} non-finite values", path.display(), ch.name));
             }
         }
     }
@@ -305,30 +266,19 @@ fn check_written(report: &PassReport, dir: &Path) -> Result<(), String> {
 /// Runs one case into `scratch` (a fresh subfolder per case); never panics outward.
 pub fn run(case: &StressCase, scratch: &Path) -> (StressOutcome, f64) {
     let t = Instant::now();
-    let dir = scratch.join(
-        case.name
-            .chars()
-            .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
-            .collect::<String>(),
-    );
+    let dir =
+        scratch.join(case.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect::<String>());
     let _ = std::fs::remove_dir_all(&dir);
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        pipeline::process_frames(
-            &case.cfg,
-            "stress",
-            case.frames.clone(),
-            &case.names,
-            None,
-            &dir,
-            &mut |_| Control::Continue,
-        )
+        pipeline::process_frames(&case.cfg, "stress", case.frames.clone(), &case.names, None, &dir, &mut |_| {
+            Control::Continue
+        })
     }));
     let outcome = match result {
         Ok(Ok(report)) => match check_written(&report, &dir) {
-            Ok(()) => StressOutcome::Model {
-                psnr: report.metrics.mean_heldout_psnr,
-                steps: report.metrics.train_steps,
-            },
+            Ok(()) => {
+                StressOutcome::Model { psnr: report.metrics.mean_heldout_psnr, steps: report.metrics.train_steps }
+            }
             Err(why) => StressOutcome::Broken(why),
         },
         Ok(Err(e @ (PipelineError::Insufficient(_) | PipelineError::Preprocess(_)))) => {
@@ -350,10 +300,7 @@ pub fn run(case: &StressCase, scratch: &Path) -> (StressOutcome, f64) {
 /// The outcome as one table cell.
 pub fn describe(o: &StressOutcome) -> String {
     match o {
-        StressOutcome::Model {
-            psnr: Some(p),
-            steps,
-        } => format!("model, finite ({steps} steps, held-out {p:.1} dB)"),
+        StressOutcome::Model { psnr: Some(p), steps } => format!("model, finite ({steps} steps, held-out {p:.1} dB)"),
         StressOutcome::Model { psnr: None, steps } => {
             format!("model, finite ({steps} steps, no held-out frame)")
         }

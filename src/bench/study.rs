@@ -40,11 +40,7 @@ pub struct StudyRun {
 }
 
 fn split(chain: &str) -> Vec<String> {
-    chain
-        .split(',')
-        .map(|s| s.trim().to_string())
-        .filter(|s| !s.is_empty())
-        .collect()
+    chain.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
 }
 
 /// Every permutation of `items`, in lexicographic order of positions.
@@ -68,35 +64,15 @@ fn permutations(items: &[&'static str]) -> Vec<Vec<&'static str>> {
 /// denoise + max filter + blur, and the recommended denoise + blur (23 in all).
 pub fn runs() -> Vec<StudyRun> {
     let mut runs = vec![
-        StudyRun {
-            group: "table 3",
-            label: "none (calibrate only)".into(),
-            chain: split("calibrate"),
-        },
-        StudyRun {
-            group: "table 3/4",
-            label: "crop/center/resize (control)".into(),
-            chain: split(CONTROL),
-        },
+        StudyRun { group: "table 3", label: "none (calibrate only)".into(), chain: split("calibrate") },
+        StudyRun { group: "table 3/4", label: "crop/center/resize (control)".into(), chain: split(CONTROL) },
     ];
     for t in SINGLE {
-        runs.push(StudyRun {
-            group: "table 4",
-            label: t.replace('_', " "),
-            chain: split(&format!("{CONTROL},{t}")),
-        });
+        runs.push(StudyRun { group: "table 4", label: t.replace('_', " "), chain: split(&format!("{CONTROL},{t}")) });
     }
     for order in permutations(&["denoise", "max_filter", "gaussian_blur"]) {
-        let label = order
-            .iter()
-            .map(|s| s.replace('_', " "))
-            .collect::<Vec<_>>()
-            .join(", ");
-        runs.push(StudyRun {
-            group: "table 5",
-            label,
-            chain: split(&format!("{CONTROL},{}", order.join(","))),
-        });
+        let label = order.iter().map(|s| s.replace('_', " ")).collect::<Vec<_>>().join(", ");
+        runs.push(StudyRun { group: "table 5", label, chain: split(&format!("{CONTROL},{}", order.join(","))) });
     }
     runs.push(StudyRun {
         group: "table 5",
@@ -128,11 +104,7 @@ pub fn table_markdown(runs: &[StudyRun], datasets: &[String], rows: &[BenchRow])
         s.push_str(&format!("| {} | {} |", run.group, run.label));
         for d in datasets {
             let r = rows.iter().find(|r| &r.pass == d && r.config == run.label);
-            match r.and_then(|r| {
-                r.result
-                    .as_ref()
-                    .and_then(|res| res.last().map(|l| (res, l)))
-            }) {
+            match r.and_then(|r| r.result.as_ref().and_then(|res| res.last().map(|l| (res, l)))) {
                 Some((res, l)) => {
                     let psnr = l.psnr_vs_truth.or(l.psnr_vs_frame);
                     let ssim = l.ssim_vs_truth.or(l.ssim_vs_frame);
@@ -140,17 +112,13 @@ pub fn table_markdown(runs: &[StudyRun], datasets: &[String], rows: &[BenchRow])
                         " {} | {} | {} | {} | {} | {:.1} |",
                         psnr.map_or("–".into(), |v| format!("{v:.2}")),
                         ssim.map_or("–".into(), |v| format!("{v:.4}")),
-                        l.psnr_mask_vs_truth
-                            .map_or("–".into(), |v| format!("{v:.2}")),
+                        l.psnr_mask_vs_truth.map_or("–".into(), |v| format!("{v:.2}")),
                         l.psnr_vs_frame.map_or("–".into(), |v| format!("{v:.2}")),
                         l.ssim_vs_frame.map_or("–".into(), |v| format!("{v:.4}")),
                         res.preprocess_s + res.train_wall_s
                     ));
                 }
-                None => s.push_str(&format!(
-                    " {} | | | | | |",
-                    r.map_or("–", |r| r.status.as_str())
-                )),
+                None => s.push_str(&format!(" {} | | | | | |", r.map_or("–", |r| r.status.as_str()))),
             }
         }
         s.push('\n');
@@ -161,21 +129,14 @@ pub fn table_markdown(runs: &[StudyRun], datasets: &[String], rows: &[BenchRow])
 /// The same numbers as CSV, one line per (run, dataset).
 pub fn table_csv(runs: &[StudyRun], datasets: &[String], rows: &[BenchRow]) -> String {
     let mut s = String::from("group,transformation,chain,dataset,status,psnr_vs_truth,ssim_vs_truth,psnr_mask_vs_truth,psnr_vs_frame,ssim_vs_frame,preprocess_s,train_wall_s,steps\n");
-    let f = |v: Option<f64>| {
-        v.filter(|x| x.is_finite())
-            .map_or(String::new(), |x| format!("{x:.5}"))
-    };
+    let f = |v: Option<f64>| v.filter(|x| x.is_finite()).map_or(String::new(), |x| format!("{x:.5}"));
     for run in runs {
         for d in datasets {
             let Some(r) = rows.iter().find(|r| &r.pass == d && r.config == run.label) else {
                 continue;
             };
             let chain = run.chain.join(";");
-            match r
-                .result
-                .as_ref()
-                .and_then(|res| res.last().map(|l| (res, l)))
-            {
+            match r.result.as_ref().and_then(|res| res.last().map(|l| (res, l))) {
                 Some((res, l)) => s.push_str(&format!(
                     "{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{}\n",
                     run.group,
@@ -215,11 +176,7 @@ mod tests {
     fn the_study_has_every_order_and_every_chain_parses() {
         let runs = runs();
         assert_eq!(runs.len(), 2 + 15 + 6 + 1);
-        let t5: Vec<_> = runs
-            .iter()
-            .filter(|r| r.group == "table 5")
-            .map(|r| r.chain[2..].join(","))
-            .collect();
+        let t5: Vec<_> = runs.iter().filter(|r| r.group == "table 5").map(|r| r.chain[2..].join(",")).collect();
         let mut unique = t5.clone();
         unique.sort();
         unique.dedup();

@@ -38,14 +38,11 @@ pub struct BenchArgs {
 }
 
 /// `--set section.key=value` for the stage sections, as patches applied after the list's.
-pub(crate) fn stage_overrides(
-    globals: &Globals,
-) -> Result<Vec<(String, String, toml::Value)>, Failure> {
+pub(crate) fn stage_overrides(globals: &Globals) -> Result<Vec<(String, String, toml::Value)>, Failure> {
     let mut out = Vec::new();
     for text in &globals.overrides {
-        let (key, value) = text
-            .split_once('=')
-            .ok_or_else(|| Failure::usage(anyhow!("--set {text}: expected section.key=value")))?;
+        let (key, value) =
+            text.split_once('=').ok_or_else(|| Failure::usage(anyhow!("--set {text}: expected section.key=value")))?;
         let Some((section, field)) = key.trim().split_once('.') else {
             continue;
         };
@@ -82,27 +79,16 @@ pub(crate) fn apply_overrides(
 }
 
 /// Reads a folder of frames (and its `truth/` when it came from `satd simulate`).
-pub(crate) fn folder_pass(
-    dir: &Path,
-    reader: &crate::ingest::ReaderConfig,
-) -> Result<PassData, Failure> {
+pub(crate) fn folder_pass(dir: &Path, reader: &crate::ingest::ReaderConfig) -> Result<PassData, Failure> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))
         .map_err(Failure::bad_input)?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.is_file()
-                && !p
-                    .file_name()
-                    .is_some_and(|n| n.to_string_lossy().starts_with('.'))
-        })
+        .filter(|p| p.is_file() && !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')))
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Failure::bad_input(anyhow!(
-            "{}: no frame files",
-            dir.display()
-        )));
+        return Err(Failure::bad_input(anyhow!("{}: no frame files", dir.display())));
     }
     let (frames, names) = super::train::read_pass_files(&files, reader)?;
     let truth_dir = dir.join("truth");
@@ -111,37 +97,17 @@ pub(crate) fn folder_pass(
     } else {
         None
     };
-    let label = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "frames".into());
-    Ok(PassData {
-        label,
-        frames,
-        names,
-        truth,
-    })
+    let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "frames".into());
+    Ok(PassData { label, frames, names, truth })
 }
 
 pub fn run(globals: &Globals, quick: bool, out: Option<PathBuf>) -> Result<(), Failure> {
-    run_with(
-        globals,
-        &BenchArgs {
-            quick,
-            out,
-            ..BenchArgs::default()
-        },
-    )
+    run_with(globals, &BenchArgs { quick, out, ..BenchArgs::default() })
 }
 
 pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
-    let out = args.out.clone().unwrap_or_else(|| {
-        PathBuf::from(if args.stress {
-            "bench-stress"
-        } else {
-            "bench-results"
-        })
-    });
+    let out =
+        args.out.clone().unwrap_or_else(|| PathBuf::from(if args.stress { "bench-stress" } else { "bench-results" }));
     if args.stress {
         return run_stress(&out);
     }
@@ -151,19 +117,11 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
     let overrides = stage_overrides(globals)?;
     let (text, origin) = match &args.configs {
         Some(p) => (
-            std::fs::read_to_string(p)
-                .with_context(|| format!("reading {}", p.display()))
-                .map_err(Failure::usage)?,
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display())).map_err(Failure::usage)?,
             p.display().to_string(),
         ),
-        None if args.quick => (
-            QUICK_LIST.to_string(),
-            "built-in config/bench-quick.toml".to_string(),
-        ),
-        None => (
-            FULL_LIST.to_string(),
-            "built-in config/bench.toml".to_string(),
-        ),
+        None if args.quick => (QUICK_LIST.to_string(), "built-in config/bench-quick.toml".to_string()),
+        None => (FULL_LIST.to_string(), "built-in config/bench.toml".to_string()),
     };
     let list = BenchFile::parse(&text, &origin).map_err(Failure::usage)?;
 
@@ -181,9 +139,7 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
     let mut hash_s = Vec::new();
     for pass in &passes {
         for entry in &list.configs {
-            let mut cfg = list
-                .pipeline_for(entry, &base, &origin)
-                .map_err(Failure::usage)?;
+            let mut cfg = list.pipeline_for(entry, &base, &origin).map_err(Failure::usage)?;
             apply_overrides(&mut cfg, &overrides)?;
             let row = |status: String, result| BenchRow {
                 pass: pass.label.clone(),
@@ -211,9 +167,7 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
                         entry.name,
                         res.steps,
                         res.train_wall_s,
-                        l.psnr_vs_truth
-                            .or(l.psnr_vs_frame)
-                            .map_or("–".into(), |p| format!("{p:.2}"))
+                        l.psnr_vs_truth.or(l.psnr_vs_frame).map_or("–".into(), |p| format!("{p:.2}"))
                     );
                     if entry.name == list.configs[0].name {
                         hash_s.push((
@@ -277,11 +231,7 @@ fn write_results(
     let json = serde_json::to_string_pretty(rows).map_err(|e| Failure::failed(anyhow!(e)))?;
     report::write_all(
         out,
-        &[
-            ("samples.csv", report::samples_csv(rows)),
-            ("results.md", md.clone()),
-            ("results.json", json),
-        ],
+        &[("samples.csv", report::samples_csv(rows)), ("results.md", md.clone()), ("results.json", json)],
         &report::charts(rows),
     )
     .map_err(Failure::failed)?;
@@ -296,11 +246,7 @@ fn run_stress(out: &Path) -> Result<(), Failure> {
     for case in stress::cases(true) {
         let (outcome, seconds) = stress::run(&case, &scratch);
         broken += usize::from(!outcome.is_acceptable());
-        let line = format!(
-            "| {} | {} | {seconds:.1} |\n",
-            case.name,
-            stress::describe(&outcome).replace('|', "/")
-        );
+        let line = format!("| {} | {} | {seconds:.1} |\n", case.name, stress::describe(&outcome).replace('|', "/"));
         eprint!("{line}");
         md.push_str(&line);
     }
@@ -326,9 +272,7 @@ mod tests {
             .map(PathBuf::from)
             .unwrap_or_else(|| std::env::temp_dir().join("satd-bench-quick"));
         let _ = std::fs::remove_dir_all(&out);
-        run(&Globals::default(), true, Some(out.clone()))
-            .map_err(|f| f.error)
-            .unwrap();
+        run(&Globals::default(), true, Some(out.clone())).map_err(|f| f.error).unwrap();
         for f in ["samples.csv", "results.md", "reference_psnr_truth.png"] {
             assert!(out.join(f).is_file(), "{f}");
         }
@@ -336,23 +280,14 @@ mod tests {
 
     #[test]
     fn set_overrides_win_over_the_list_and_typos_are_usage_errors() {
-        let globals = Globals {
-            overrides: vec!["train.max_steps=17".into(), "log.format=json".into()],
-            ..Globals::default()
-        };
+        let globals =
+            Globals { overrides: vec!["train.max_steps=17".into(), "log.format=json".into()], ..Globals::default() };
         let list = BenchFile::parse(QUICK_LIST, "quick").unwrap();
-        let mut cfg = list
-            .pipeline_for(&list.configs[0], &PipelineConfig::default(), "quick")
-            .unwrap();
+        let mut cfg = list.pipeline_for(&list.configs[0], &PipelineConfig::default(), "quick").unwrap();
         apply_overrides(&mut cfg, &stage_overrides(&globals).unwrap()).unwrap();
         assert_eq!(cfg.train.max_steps, 17);
-        let bad = Globals {
-            overrides: vec!["train.max_stpes=17".into()],
-            ..Globals::default()
-        };
-        let err = apply_overrides(&mut cfg, &stage_overrides(&bad).unwrap())
-            .err()
-            .unwrap();
+        let bad = Globals { overrides: vec!["train.max_stpes=17".into()], ..Globals::default() };
+        let err = apply_overrides(&mut cfg, &stage_overrides(&bad).unwrap()).err().unwrap();
         assert_eq!(err.code, crate::commands::exit::USAGE);
     }
 }

@@ -36,8 +36,10 @@ struct EvalReport {
 
 /// Reads a model file written by `satd train` or a publish.
 pub fn load_model(path: &Path) -> Result<Model, Failure> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display())).map_err(Failure::bad_input)?;
-    let (model, _) = Model::from_safetensors_bytes(&bytes).map_err(|e| Failure::bad_input(anyhow::anyhow!("{}: {e}", path.display())))?;
+    let bytes =
+        std::fs::read(path).with_context(|| format!("reading {}", path.display())).map_err(Failure::bad_input)?;
+    let (model, _) = Model::from_safetensors_bytes(&bytes)
+        .map_err(|e| Failure::bad_input(anyhow::anyhow!("{}: {e}", path.display())))?;
     Ok(model)
 }
 
@@ -75,9 +77,16 @@ pub fn run(globals: &Globals, model_path: &Path, files: &[PathBuf], out: &Path) 
             let fit = fit_heldout(&model, &frame, model.camera(start), &config.eval);
             let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
             let stem = format!("{}_{:04}", stem.trim_end_matches(".fits"), frame.meta.index_in_file);
-            let render = outputs::write_fits_f32(out, &format!("{stem}_render.fits"), w, h, &fit.render).map_err(Failure::failed)?;
-            let target = outputs::write_fits_f32(out, &format!("{stem}_target.fits"), w, h, &fit.target).map_err(Failure::failed)?;
-            println!("{}: PSNR {:.2} dB, SSIM {:.4} (start: frame {start})", path.display(), fit.metrics.psnr, fit.metrics.ssim);
+            let render = outputs::write_fits_f32(out, &format!("{stem}_render.fits"), w, h, &fit.render)
+                .map_err(Failure::failed)?;
+            let target = outputs::write_fits_f32(out, &format!("{stem}_target.fits"), w, h, &fit.target)
+                .map_err(Failure::failed)?;
+            println!(
+                "{}: PSNR {:.2} dB, SSIM {:.4} (start: frame {start})",
+                path.display(),
+                fit.metrics.psnr,
+                fit.metrics.ssim
+            );
             results.push(FrameResult {
                 path: path.clone(),
                 initial_camera_from_frame: start,
@@ -98,6 +107,12 @@ pub fn run(globals: &Globals, model_path: &Path, files: &[PathBuf], out: &Path) 
         frames: results,
     };
     outputs::write_json(out, "metrics.json", &report).map_err(Failure::failed)?;
-    println!("mean PSNR {:.2} dB, SSIM {:.4} over {} frames; written to {}", report.mean_psnr, report.mean_ssim, report.frames.len(), out.display());
+    println!(
+        "mean PSNR {:.2} dB, SSIM {:.4} over {} frames; written to {}",
+        report.mean_psnr,
+        report.mean_ssim,
+        report.frames.len(),
+        out.display()
+    );
     Ok(())
 }

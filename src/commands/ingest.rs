@@ -44,6 +44,14 @@ pub fn print_summary(s: &IntakeSummary) {
         s.n_seen, s.n_new_frames, s.n_unchanged, s.n_duplicates, s.n_rejected
     );
     for p in &s.passes {
-        println!("pass {}  target {}  {} frames  {} .. {}  {}", p.id.as_str(), p.target, p.n_frames, p.start, p.end, p.status.as_str());
+        println!(
+            "pass {}  target {}  {} frames  {} .. {}  {}",
+            p.id.as_str(),
+            p.target,
+            p.n_frames,
+            p.start,
+            p.end,
+            p.status.as_str()
+        );
     }
 }

@@ -8,20 +8,20 @@ use std::path::PathBuf;
 
 use crate::config::{Config, Override};
 
+pub mod bench;
 pub mod demo;
 pub mod eval;
 pub mod ingest;
 pub mod inspect;
 pub mod preprocess;
 pub mod render;
+pub mod reprocess;
+pub mod run;
 pub mod simulate;
 pub mod status;
+pub mod study;
 pub mod train;
 pub mod validate;
-pub mod run;
-pub mod reprocess;
-pub mod bench;
-pub mod study;
 
 /// Exit codes of the command-line contract.
 pub mod exit {
@@ -82,7 +82,8 @@ impl From<anyhow::Error> for Failure {
 /// Loads the configuration the global flags point at, with `--set` and path overrides applied.
 /// Configuration problems exit 2.
 pub fn load_config(globals: &Globals) -> Result<Config, Failure> {
-    let overrides = globals.overrides.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(Failure::usage)?;
+    let overrides =
+        globals.overrides.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(Failure::usage)?;
     let path = Config::locate(globals.config.as_deref()).map_err(Failure::usage)?;
     let config = Config::load(&path, &overrides).map_err(Failure::usage)?;
     Ok(config.with_paths(globals.state_dir.clone(), globals.output_dir.clone(), &globals.drop_dirs))
@@ -92,7 +93,12 @@ pub fn load_config(globals: &Globals) -> Result<Config, Failure> {
 /// to the built-in defaults when no file is found and none was asked for.
 pub fn load_config_or_defaults(globals: &Globals) -> Result<Config, Failure> {
     if globals.config.is_none() && Config::locate(None).is_err() {
-        let overrides = globals.overrides.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(Failure::usage)?;
+        let overrides = globals
+            .overrides
+            .iter()
+            .map(|s| Override::parse(s))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(Failure::usage)?;
         let config = Config::from_toml_str("", "built-in defaults", &overrides).map_err(Failure::usage)?;
         return Ok(config.with_paths(globals.state_dir.clone(), globals.output_dir.clone(), &globals.drop_dirs));
     }

@@ -56,17 +56,10 @@ pub fn run_with(args: PreprocessArgs, mut cfg: PreprocessConfig) -> anyhow::Resu
     let mut names = Vec::new();
     for path in &args.files {
         let read = ingest::read_frames(path, &reader)?;
-        let stem = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "frame".into());
+        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
         let n = read.len();
         for (k, frame) in read.into_iter().enumerate() {
-            names.push(if n == 1 {
-                stem.clone()
-            } else {
-                format!("{stem}_{k:04}")
-            });
+            names.push(if n == 1 { stem.clone() } else { format!("{stem}_{k:04}") });
             frames.push(frame);
         }
     }
@@ -76,11 +69,7 @@ pub fn run_with(args: PreprocessArgs, mut cfg: PreprocessConfig) -> anyhow::Resu
     let pass = run_pass(frames, &chain, &Calibration::default(), &cfg)?;
     let chain_text = chain.to_text();
     for (frame, &idx) in pass.frames.iter().zip(&pass.frame_idx) {
-        let decisions: Vec<&Decision> = pass
-            .decisions
-            .iter()
-            .filter(|d| d.frame_idx == Some(idx))
-            .collect();
+        let decisions: Vec<&Decision> = pass.decisions.iter().filter(|d| d.frame_idx == Some(idx)).collect();
         let cards = output_cards(frame, &chain_text, &decisions);
         let fits_path = args.out.join(format!("{}.fits", names[idx]));
         ingest::fits::write_f32(&fits_path, frame.width, frame.height, &frame.pixels, &cards)?;
@@ -93,10 +82,8 @@ pub fn run_with(args: PreprocessArgs, mut cfg: PreprocessConfig) -> anyhow::Resu
     }
     let (sw, sh, sheet) = contact_sheet(&inputs, &outputs, THUMB);
     let sheet_path = args.out.join("contact_sheet.png");
-    let img =
-        image::GrayImage::from_raw(sw as u32, sh as u32, sheet).context("contact sheet buffer")?;
-    img.save(&sheet_path)
-        .with_context(|| format!("{}: cannot write contact sheet", sheet_path.display()))?;
+    let img = image::GrayImage::from_raw(sw as u32, sh as u32, sheet).context("contact sheet buffer")?;
+    img.save(&sheet_path).with_context(|| format!("{}: cannot write contact sheet", sheet_path.display()))?;
     write_report(
         &args.out.join("decisions.json"),
         &names,
@@ -108,9 +95,7 @@ pub fn run_with(args: PreprocessArgs, mut cfg: PreprocessConfig) -> anyhow::Resu
     for (idx, reason) in &pass.rejected {
         eprintln!(
             "rejected {}: {reason}",
-            args.files
-                .get(*idx)
-                .map_or_else(|| names[*idx].clone(), |p| p.display().to_string())
+            args.files.get(*idx).map_or_else(|| names[*idx].clone(), |p| p.display().to_string())
         );
     }
     Ok(())
@@ -136,10 +121,7 @@ fn write_report(
     let report = Report {
         chain,
         frames: names,
-        rejected: rejected
-            .iter()
-            .map(|(i, r)| (names[*i].as_str(), r.as_str()))
-            .collect(),
+        rejected: rejected.iter().map(|(i, r)| (names[*i].as_str(), r.as_str())).collect(),
         decisions,
         timings,
     };
@@ -154,53 +136,24 @@ fn output_cards(frame: &Frame, chain: &str, decisions: &[&Decision]) -> Vec<Head
         .meta
         .header
         .iter()
-        .filter(|(k, _)| {
-            !matches!(
-                k.as_str(),
-                "CHAIN" | "CROPX0" | "CROPY0" | "CROPWIN" | "CROPSCAL"
-            )
-        })
+        .filter(|(k, _)| !matches!(k.as_str(), "CHAIN" | "CROPX0" | "CROPY0" | "CROPWIN" | "CROPSCAL"))
         .map(|(k, v)| HeaderCard::new(k.clone(), parse_value(k, v)))
         .collect();
-    cards.push(
-        HeaderCard::new("CHAIN", HeaderValue::Str(chain.to_string()))
-            .with_comment("satd preprocessing chain"),
-    );
+    cards.push(HeaderCard::new("CHAIN", HeaderValue::Str(chain.to_string())).with_comment("satd preprocessing chain"));
     if let Some(c) = frame.meta.crop {
+        cards
+            .push(HeaderCard::new("CROPX0", HeaderValue::Float(c.x0)).with_comment("source x = CROPX0 + x * CROPSCAL"));
+        cards
+            .push(HeaderCard::new("CROPY0", HeaderValue::Float(c.y0)).with_comment("source y = CROPY0 + y * CROPSCAL"));
         cards.push(
-            HeaderCard::new("CROPX0", HeaderValue::Float(c.x0))
-                .with_comment("source x = CROPX0 + x * CROPSCAL"),
+            HeaderCard::new("CROPWIN", HeaderValue::Int(c.window as i64)).with_comment("crop window side, source px"),
         );
-        cards.push(
-            HeaderCard::new("CROPY0", HeaderValue::Float(c.y0))
-                .with_comment("source y = CROPY0 + y * CROPSCAL"),
-        );
-        cards.push(
-            HeaderCard::new("CROPWIN", HeaderValue::Int(c.window as i64))
-                .with_comment("crop window side, source px"),
-        );
-        cards.push(
-            HeaderCard::new("CROPSCAL", HeaderValue::Float(c.scale))
-                .with_comment("source px per output px"),
-        );
+        cards.push(HeaderCard::new("CROPSCAL", HeaderValue::Float(c.scale)).with_comment("source px per output px"));
     }
     for d in decisions {
-        let numbers: Vec<String> = d
-            .numbers
-            .iter()
-            .map(|(k, v)| format!("{k}={v:.4}"))
-            .collect();
-        let line = format!(
-            "satd {} {:?}: {} {}",
-            d.step,
-            d.outcome,
-            d.reason,
-            numbers.join(" ")
-        );
-        cards.push(HeaderCard::new(
-            "HISTORY",
-            HeaderValue::Str(line.chars().take(70).collect()),
-        ));
+        let numbers: Vec<String> = d.numbers.iter().map(|(k, v)| format!("{k}={v:.4}")).collect();
+        let line = format!("satd {} {:?}: {} {}", d.step, d.outcome, d.reason, numbers.join(" "));
+        cards.push(HeaderCard::new("HISTORY", HeaderValue::Str(line.chars().take(70).collect())));
     }
     cards
 }
@@ -223,32 +176,21 @@ fn parse_value(key: &str, text: &str) -> HeaderValue {
 
 /// Linear preview: 0 (the subtracted sky) → 0, the 99.9th percentile of valid pixels → 65535.
 pub fn preview_u16(frame: &Frame) -> Vec<u16> {
-    let top = crate::preprocess::transforms::percentile(&frame.pixels, &frame.valid, 99.9)
-        .unwrap_or(1.0)
-        .max(1e-6);
-    frame
-        .pixels
-        .iter()
-        .map(|&p| ((p as f64 / top).clamp(0.0, 1.0) * 65535.0).round() as u16)
-        .collect()
+    let top = crate::preprocess::transforms::percentile(&frame.pixels, &frame.valid, 99.9).unwrap_or(1.0).max(1e-6);
+    frame.pixels.iter().map(|&p| ((p as f64 / top).clamp(0.0, 1.0) * 65535.0).round() as u16).collect()
 }
 
 /// The contact sheet, 8-bit: one row per input frame, its input thumbnail (stretched between its
 /// median and 99.5th percentile, so the sky is dark whatever the bias) left, the output (0 to its
 /// 99.5th percentile) right; a rejected frame's right half stays black. Returns (width, height, pixels).
-pub fn contact_sheet(
-    inputs: &[Frame],
-    outputs: &[Option<&Frame>],
-    thumb: usize,
-) -> (usize, usize, Vec<u8>) {
+pub fn contact_sheet(inputs: &[Frame], outputs: &[Option<&Frame>], thumb: usize) -> (usize, usize, Vec<u8>) {
     let gap = 4;
     let width = 2 * thumb + 3 * gap;
     let height = inputs.len().max(1) * (thumb + gap) + gap;
     let mut sheet = vec![32u8; width * height];
     for (row, input) in inputs.iter().enumerate() {
         let y0 = gap + row * (thumb + gap);
-        let lo = crate::preprocess::transforms::percentile(&input.pixels, &input.valid, 50.0)
-            .unwrap_or(0.0);
+        let lo = crate::preprocess::transforms::percentile(&input.pixels, &input.valid, 50.0).unwrap_or(0.0);
         draw_thumb(&mut sheet, width, gap, y0, thumb, input, lo);
         if let Some(out) = outputs.get(row).copied().flatten() {
             draw_thumb(&mut sheet, width, 2 * gap + thumb, y0, thumb, out, 0.0);
@@ -261,17 +203,8 @@ pub fn contact_sheet(
     (width, height, sheet)
 }
 
-fn draw_thumb(
-    sheet: &mut [u8],
-    sheet_w: usize,
-    x0: usize,
-    y0: usize,
-    thumb: usize,
-    f: &Frame,
-    lo: f64,
-) {
-    let hi =
-        crate::preprocess::transforms::percentile(&f.pixels, &f.valid, 99.5).unwrap_or(lo + 1.0);
+fn draw_thumb(sheet: &mut [u8], sheet_w: usize, x0: usize, y0: usize, thumb: usize, f: &Frame, lo: f64) {
+    let hi = crate::preprocess::transforms::percentile(&f.pixels, &f.valid, 99.5).unwrap_or(lo + 1.0);
     let span = (hi - lo).max(1e-6);
     // Nearest-neighbour fit of the longer side, aspect kept.
     let scale = f.width.max(f.height) as f64 / thumb as f64;
@@ -300,20 +233,11 @@ mod tests {
 
     #[test]
     fn contact_sheet_layout_and_rejected_rows() {
-        let f = Frame::new(
-            10,
-            5,
-            (0..50).map(|i| i as f32).collect(),
-            FrameMeta::default(),
-        );
+        let f = Frame::new(10, 5, (0..50).map(|i| i as f32).collect(), FrameMeta::default());
         let (w, h, px) = contact_sheet(&[f.clone(), f.clone()], &[Some(&f), None], 8);
         assert_eq!((w, h, px.len()), (28, 2 * 12 + 4, 28 * 28));
         // Row 2's right thumbnail is black (rejected), row 1's is not.
-        let right = |row: usize| {
-            (0..8)
-                .map(|y| px[(4 + row * 12 + y) * w + 12 + 7] as u32)
-                .sum::<u32>()
-        };
+        let right = |row: usize| (0..8).map(|y| px[(4 + row * 12 + y) * w + 12 + 7] as u32).sum::<u32>();
         assert!(right(0) > 0);
         assert_eq!(right(1), 0);
     }
@@ -322,10 +246,7 @@ mod tests {
     fn header_values_are_typed_back() {
         assert_eq!(parse_value("EXPTIME", "0.05"), HeaderValue::Float(0.05));
         assert_eq!(parse_value("NAXIS1", "512"), HeaderValue::Int(512));
-        assert_eq!(
-            parse_value("OBJECT", "SATD-SIM-1"),
-            HeaderValue::Str("SATD-SIM-1".into())
-        );
+        assert_eq!(parse_value("OBJECT", "SATD-SIM-1"), HeaderValue::Str("SATD-SIM-1".into()));
         assert_eq!(parse_value("SIMPLE", "T"), HeaderValue::Bool(true));
     }
 }

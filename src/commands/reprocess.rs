@@ -38,14 +38,12 @@ pub fn run(globals: &Globals, pass_id: &str, force: bool) -> Result<(), Failure>
 pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool) -> Result<(), Failure> {
     let id = id.clone();
     // Warnings only: info lines would tear the progress bar; the daemon's log has the detail.
-    init_logging(&LogConfig {
-        format: config.log.format,
-        level: "warn".to_string(),
-    });
+    init_logging(&LogConfig { format: config.log.format, level: "warn".to_string() });
     let mut catalog = Catalog::open(&config.paths.state_dir).map_err(Failure::failed)?;
-    let pass = catalog.pass(&id).map_err(Failure::failed)?.ok_or_else(|| {
-        Failure::usage(anyhow!("no pass {id} in the catalog (see `satd status`)"))
-    })?;
+    let pass = catalog
+        .pass(&id)
+        .map_err(Failure::failed)?
+        .ok_or_else(|| Failure::usage(anyhow!("no pass {id} in the catalog (see `satd status`)")))?;
     let pipeline = scheduler::pipeline_config(&config);
     let key = scheduler::pass_key(&pass.inputs_hash, &pipeline);
     if !force {
@@ -66,9 +64,7 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
         owner: scheduler::owner_name("reprocess"),
         force,
     };
-    let job_id = catalog
-        .enqueue_job(&id, now_utc())
-        .map_err(Failure::failed)?;
+    let job_id = catalog.enqueue_job(&id, now_utc()).map_err(Failure::failed)?;
     let bar = ProgressBar::new(BAR_LEN);
     bar.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {percent:>3}% {msg}")
@@ -84,24 +80,14 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
                 bar.finish_and_clear();
                 return summarise_followed(&mut catalog, &id, &job, started);
             }
-            JobState::Running
-                if job
-                    .lease_until
-                    .is_some_and(|t| t.unix_us() > now_utc().unix_us()) =>
-            {
+            JobState::Running if job.lease_until.is_some_and(|t| t.unix_us() > now_utc().unix_us()) => {
                 bar.set_position((job.progress * BAR_LEN as f64) as u64);
-                bar.set_message(format!(
-                    "run by {}",
-                    job.lease_owner.as_deref().unwrap_or("another worker")
-                ));
+                bar.set_message(format!("run by {}", job.lease_owner.as_deref().unwrap_or("another worker")));
                 std::thread::sleep(Duration::from_millis(250));
             }
             // Queued, or leased by a worker that stopped renewing: claim it.
             _ => {
-                let Some(claimed) = catalog
-                    .claim_job(&ctx.owner, LEASE, now_utc())
-                    .map_err(Failure::failed)?
-                else {
+                let Some(claimed) = catalog.claim_job(&ctx.owner, LEASE, now_utc()).map_err(Failure::failed)? else {
                     std::thread::sleep(Duration::from_millis(250));
                     continue;
                 };
@@ -132,9 +118,7 @@ fn describe(outcome: &Outcome) -> String {
         Outcome::Insufficient { reason } => format!("insufficient data: {reason}"),
         Outcome::Failed { error, attempt } => format!("failed (attempt {attempt}): {error}"),
         Outcome::Interrupted => "interrupted".to_string(),
-        Outcome::Superseded => {
-            "its frames changed meanwhile; queued again by the daemon".to_string()
-        }
+        Outcome::Superseded => "its frames changed meanwhile; queued again by the daemon".to_string(),
         Outcome::LeaseLost => "taken over by another worker".to_string(),
     }
 }
@@ -145,27 +129,17 @@ fn summarise(id: &PassId, outcome: Outcome, started: Instant) -> Result<(), Fail
     match outcome {
         Outcome::Published(p) => {
             println!("{id}: published v{} -> {}", p.version, p.path.display());
-            println!(
-                "  frames: {} in, {} used for training",
-                p.n_input_frames, p.n_training_frames
-            );
+            println!("  frames: {} in, {} used for training", p.n_input_frames, p.n_training_frames);
             if let Some(r) = &p.report {
                 let m = &r.metrics;
                 if let (Some(psnr), Some(ssim)) = (m.mean_heldout_psnr, m.mean_heldout_ssim) {
                     println!("  held-out: PSNR {psnr:.2} dB, SSIM {ssim:.4}");
                 }
-                println!(
-                    "  training: {} steps in {:.1} s",
-                    m.train_steps, m.train_wall_s
-                );
+                println!("  training: {} steps in {:.1} s", m.train_steps, m.train_wall_s);
                 if let Some(step) = r.resumed_from_step {
                     println!("  resumed from the checkpoint at step {step}");
                 }
-                let stages: Vec<String> = r
-                    .timings
-                    .iter()
-                    .map(|t| format!("{} {:.1} s", t.stage, t.seconds))
-                    .collect();
+                let stages: Vec<String> = r.timings.iter().map(|t| format!("{} {:.1} s", t.stage, t.seconds)).collect();
                 println!("  stages: {}", stages.join(", "));
             }
             println!("  total {total:.1} s");
@@ -203,9 +177,8 @@ fn summarise_followed(
             );
             Ok(())
         }
-        _ => Err(Failure::failed(anyhow!(
-            "{id}: failed: {}",
-            job.last_error.as_deref().unwrap_or("no reason recorded")
-        ))),
+        _ => {
+            Err(Failure::failed(anyhow!("{id}: failed: {}", job.last_error.as_deref().unwrap_or("no reason recorded"))))
+        }
     }
 }

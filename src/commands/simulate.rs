@@ -22,7 +22,8 @@ pub fn run(preset: &str, out: &Path, seed: u64, format: &str, target: Option<&st
     }
     let started = Instant::now();
     let pass = sim::simulate(&spec);
-    let written = sim::write_pass(&pass, out, format).with_context(|| format!("writing the simulated pass to {}", out.display()))?;
+    let written = sim::write_pass(&pass, out, format)
+        .with_context(|| format!("writing the simulated pass to {}", out.display()))?;
     println!(
         "simulated {} pass ({} frames, {}x{}, seed {}) into {} in {:.2} s",
         preset,

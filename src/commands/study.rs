@@ -40,24 +40,13 @@ pub fn run_with(
     let config = load_config_or_defaults(globals)?;
     let mut base = config.pipeline();
     base.checkpoint_dir = None;
-    let budget: toml::Table =
-        toml::from_str(STUDY_BUDGET).map_err(|e| Failure::failed(anyhow!(e)))?;
-    let section = |name: &str| {
-        budget
-            .get(name)
-            .and_then(|v| v.as_table())
-            .cloned()
-            .unwrap_or_default()
-    };
-    base.train =
-        patched(&base.train, &section("train")).map_err(|e| Failure::failed(anyhow!(e)))?;
-    base.preprocess = patched(&base.preprocess, &section("preprocess"))
-        .map_err(|e| Failure::failed(anyhow!(e)))?;
+    let budget: toml::Table = toml::from_str(STUDY_BUDGET).map_err(|e| Failure::failed(anyhow!(e)))?;
+    let section = |name: &str| budget.get(name).and_then(|v| v.as_table()).cloned().unwrap_or_default();
+    base.train = patched(&base.train, &section("train")).map_err(|e| Failure::failed(anyhow!(e)))?;
+    base.preprocess = patched(&base.preprocess, &section("preprocess")).map_err(|e| Failure::failed(anyhow!(e)))?;
     base.eval = patched(&base.eval, &section("eval")).map_err(|e| Failure::failed(anyhow!(e)))?;
     apply_overrides(&mut base, &stage_overrides(globals)?)?;
-    let is_tiny = preset
-        .as_deref()
-        .is_some_and(|p| p.eq_ignore_ascii_case("tiny"));
+    let is_tiny = preset.as_deref().is_some_and(|p| p.eq_ignore_ascii_case("tiny"));
     if is_tiny {
         // 32×32 frames: keep the crop at the frame's own scale.
         base.preprocess.size = base.preprocess.size.min(32);
@@ -66,11 +55,7 @@ pub fn run_with(
 
     let mut passes = Vec::new();
     if preset.is_some() || frames.is_empty() {
-        let p: Preset = preset
-            .as_deref()
-            .unwrap_or("reference")
-            .parse()
-            .map_err(Failure::usage)?;
+        let p: Preset = preset.as_deref().unwrap_or("reference").parse().map_err(Failure::usage)?;
         passes.push(bench::simulated_pass(p, 0));
     }
     for dir in frames {
@@ -93,9 +78,7 @@ pub fn run_with(
                         started.elapsed().as_secs_f64(),
                         pass.label,
                         run.label,
-                        l.psnr_vs_truth
-                            .or(l.psnr_vs_frame)
-                            .map_or("–".into(), |p| format!("{p:.2}")),
+                        l.psnr_vs_truth.or(l.psnr_vs_frame).map_or("–".into(), |p| format!("{p:.2}")),
                         res.preprocess_s + res.train_wall_s
                     );
                     BenchRow {
@@ -136,10 +119,7 @@ pub fn run_with(
     );
     let files = report::write_all(
         &out,
-        &[
-            ("study.md", md.clone()),
-            ("study.csv", study::table_csv(&runs, &datasets, &rows)),
-        ],
+        &[("study.md", md.clone()), ("study.csv", study::table_csv(&runs, &datasets, &rows))],
         &[],
     )
     .map_err(Failure::failed)?;
@@ -163,13 +143,7 @@ mod tests {
             .map(PathBuf::from)
             .unwrap_or_else(|| std::env::temp_dir().join("satd-study-reference"));
         let _ = std::fs::remove_dir_all(&out);
-        run(
-            &Globals::default(),
-            Some("reference".into()),
-            Some(out.clone()),
-        )
-        .map_err(|f| f.error)
-        .unwrap();
+        run(&Globals::default(), Some("reference".into()), Some(out.clone())).map_err(|f| f.error).unwrap();
         assert!(out.join("study.md").is_file() && out.join("study.csv").is_file());
     }
 
@@ -179,16 +153,10 @@ mod tests {
         let out = std::env::temp_dir().join(format!("satd-study-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&out);
         let globals = Globals {
-            overrides: vec![
-                "train.max_steps=15".into(),
-                "eval.steps=5".into(),
-                "train.rays_per_step=128".into(),
-            ],
+            overrides: vec!["train.max_steps=15".into(), "eval.steps=5".into(), "train.rays_per_step=128".into()],
             ..Globals::default()
         };
-        run(&globals, Some("tiny".into()), Some(out.clone()))
-            .map_err(|f| f.error)
-            .unwrap();
+        run(&globals, Some("tiny".into()), Some(out.clone())).map_err(|f| f.error).unwrap();
         let md = std::fs::read_to_string(out.join("study.md")).unwrap();
         let csv = std::fs::read_to_string(out.join("study.csv")).unwrap();
         let _ = std::fs::remove_dir_all(&out);
@@ -199,9 +167,6 @@ mod tests {
             "{md}"
         );
         assert_eq!(csv.lines().count(), 1 + study::runs().len(), "{csv}");
-        assert!(
-            md.contains("| table 5 | gaussian blur, max filter, denoise |"),
-            "{md}"
-        );
+        assert!(md.contains("| table 5 | gaussian blur, max filter, denoise |"), "{md}");
     }
 }

@@ -11,8 +11,8 @@ use super::{load_config_or_defaults, Failure, Globals};
 use crate::frame::Frame;
 use crate::group::sanitize_target;
 use crate::ingest;
-use crate::truth::{load_truth, PassTruth};
 use crate::pipeline::{self, Control, PassReport, PipelineConfig, PipelineError, Progress};
+use crate::truth::{load_truth, PassTruth};
 
 /// Reads every frame of every file, sorted by time (then file order), with file-name-safe names.
 pub fn read_pass_files(files: &[PathBuf], reader: &ingest::ReaderConfig) -> Result<(Vec<Frame>, Vec<String>), Failure> {
@@ -23,7 +23,8 @@ pub fn read_pass_files(files: &[PathBuf], reader: &ingest::ReaderConfig) -> Resu
         for f in from_file {
             let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
             let stem = stem.trim_end_matches(".fits").to_string();
-            let safe: String = stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+            let safe: String =
+                stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
             let name = if multi { format!("{safe}_{:04}", f.meta.index_in_file) } else { safe };
             frames.push((f, name));
         }
@@ -34,7 +35,8 @@ pub fn read_pass_files(files: &[PathBuf], reader: &ingest::ReaderConfig) -> Resu
 
 /// `<target>-<start>` like a catalogued pass, or `pass-<start>` without a target.
 pub fn pass_id_of(frames: &[Frame]) -> String {
-    let target = frames.iter().find_map(|f| f.meta.target.clone()).map(|t| sanitize_target(&t)).unwrap_or_else(|| "pass".into());
+    let target =
+        frames.iter().find_map(|f| f.meta.target.clone()).map(|t| sanitize_target(&t)).unwrap_or_else(|| "pass".into());
     match frames.iter().filter_map(|f| f.meta.time).min() {
         Some(t) => format!("{target}-{}", t.to_compact()),
         None => target,
@@ -58,9 +60,19 @@ pub fn terminal_progress() -> impl FnMut(&Progress) -> Control {
 }
 
 /// Runs the pipeline into a sibling build folder, then renames it onto `out`.
-pub fn train_into(cfg: &PipelineConfig, pass_id: &str, frames: Vec<Frame>, names: &[String], truth: Option<&PassTruth>, out: &Path) -> Result<PassReport, Failure> {
+pub fn train_into(
+    cfg: &PipelineConfig,
+    pass_id: &str,
+    frames: Vec<Frame>,
+    names: &[String],
+    truth: Option<&PassTruth>,
+    out: &Path,
+) -> Result<PassReport, Failure> {
     if out.exists() && std::fs::read_dir(out).map(|mut d| d.next().is_some()).unwrap_or(true) {
-        return Err(Failure::usage(anyhow::anyhow!("{} already exists and is not empty; choose a new --out", out.display())));
+        return Err(Failure::usage(anyhow::anyhow!(
+            "{} already exists and is not empty; choose a new --out",
+            out.display()
+        )));
     }
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
@@ -74,7 +86,8 @@ pub fn train_into(cfg: &PipelineConfig, pass_id: &str, frames: Vec<Frame>, names
             if out.exists() {
                 std::fs::remove_dir(out).with_context(|| format!("replacing the empty folder {}", out.display()))?;
             }
-            std::fs::rename(&build, out).with_context(|| format!("renaming {} to {}", build.display(), out.display()))?;
+            std::fs::rename(&build, out)
+                .with_context(|| format!("renaming {} to {}", build.display(), out.display()))?;
             Ok(report)
         }
         Err(e) => {
@@ -89,16 +102,30 @@ pub fn train_into(cfg: &PipelineConfig, pass_id: &str, frames: Vec<Frame>, names
 
 pub fn print_report(report: &PassReport, out: &Path) {
     let m = &report.metrics;
-    println!("pass {}: {} frames in, {} trained on, {} rejected", report.pass_id, report.n_input_frames, report.n_training_frames, report.rejected_frames.len());
+    println!(
+        "pass {}: {} frames in, {} trained on, {} rejected",
+        report.pass_id,
+        report.n_input_frames,
+        report.n_training_frames,
+        report.rejected_frames.len()
+    );
     for (path, why) in &report.rejected_frames {
         println!("  rejected {path}: {why}");
     }
     for t in &report.timings {
         println!("  {:<10} {:7.2} s", t.stage, t.seconds);
     }
-    println!("  training: {} steps, {:.1} s, stopped by {:?}, {:.1} samples/ray", m.train_steps, m.train_wall_s, m.stop_reason, m.mean_samples_per_ray);
+    println!(
+        "  training: {} steps, {:.1} s, stopped by {:?}, {:.1} samples/ray",
+        m.train_steps, m.train_wall_s, m.stop_reason, m.mean_samples_per_ray
+    );
     if let (Some(p), Some(s)) = (m.mean_heldout_psnr, m.mean_heldout_ssim) {
-        println!("  held-out ({} frames, pose fitted): PSNR {:.2} dB, SSIM {:.4} against the frames", m.heldout.len(), p, s);
+        println!(
+            "  held-out ({} frames, pose fitted): PSNR {:.2} dB, SSIM {:.4} against the frames",
+            m.heldout.len(),
+            p,
+            s
+        );
     }
     if let (Some(p), Some(s)) = (m.mean_heldout_psnr_vs_truth, m.mean_heldout_ssim_vs_truth) {
         println!("  held-out against the clean truth: PSNR {:.2} dB, SSIM {:.4}", p, s);
@@ -120,7 +147,8 @@ pub fn run(globals: &Globals, files: &[PathBuf], out: &Path) -> Result<(), Failu
     // No catalog, no daemon: checkpoints are not resumable across `satd train` runs.
     cfg.checkpoint_dir = None;
     // Frames straight from `satd simulate` carry their truth beside them: score against it too.
-    let truth = files.first().and_then(|f| f.parent()).map(|d| d.join("truth")).filter(|d| d.join("truth.json").is_file());
+    let truth =
+        files.first().and_then(|f| f.parent()).map(|d| d.join("truth")).filter(|d| d.join("truth.json").is_file());
     let truth = match truth {
         Some(dir) => Some(load_truth(&dir).map_err(Failure::bad_input)?),
         None => None,

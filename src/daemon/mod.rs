@@ -61,10 +61,7 @@ pub enum Event {
 #[derive(Debug, thiserror::Error)]
 pub enum DaemonError {
     #[error("{}: cannot create folder: {source}", .path.display())]
-    Folder {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Folder { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
     Catalog(#[from] CatalogError),
     #[error("cleaning stale staging folders: {0}")]
@@ -118,19 +115,12 @@ pub fn run(cfg: Config) -> Result<(), DaemonError> {
 }
 
 fn create_dir(path: &std::path::Path) -> Result<(), DaemonError> {
-    std::fs::create_dir_all(path).map_err(|source| DaemonError::Folder {
-        path: path.to_path_buf(),
-        source,
-    })
+    std::fs::create_dir_all(path).map_err(|source| DaemonError::Folder { path: path.to_path_buf(), source })
 }
 
 async fn run_async(cfg: Config) -> Result<(), DaemonError> {
     let cfg = Arc::new(cfg);
-    for dir in [
-        &cfg.paths.state_dir,
-        &cfg.paths.output_dir,
-        &cfg.paths.quarantine_dir,
-    ] {
+    for dir in [&cfg.paths.state_dir, &cfg.paths.output_dir, &cfg.paths.quarantine_dir] {
         create_dir(dir)?;
     }
     let catalog = Catalog::open(&cfg.paths.state_dir)?;
@@ -205,11 +195,7 @@ async fn run_async(cfg: Config) -> Result<(), DaemonError> {
     if let Some(mut w) = daemon.watcher.take() {
         w.stop();
     }
-    tracing::info!(
-        n_published = daemon.n_published,
-        n_failed = daemon.n_failed,
-        "daemon_stopped"
-    );
+    tracing::info!(n_published = daemon.n_published, n_failed = daemon.n_failed, "daemon_stopped");
     Ok(())
 }
 
@@ -246,9 +232,7 @@ fn log_catalog_error(what: &str, e: &CatalogError) {
 impl Daemon {
     fn catalog(&mut self) -> &mut Catalog {
         // Only `ingest_pending` takes the catalog, and it puts it back before returning.
-        self.catalog
-            .as_mut()
-            .expect("the catalog is only lent out during intake")
+        self.catalog.as_mut().expect("the catalog is only lent out during intake")
     }
 
     /// The event loop: one match over [`Event`], then housekeeping that follows every event.
@@ -293,10 +277,7 @@ impl Daemon {
             };
             let elapsed_us = last.map_or(0, |t| now.unix_us().saturating_sub(t.unix_us()));
             let elapsed = Duration::from_micros(u64::try_from(elapsed_us).unwrap_or(0));
-            self.retry_at.insert(
-                pass.id.clone(),
-                Instant::now() + delay.saturating_sub(elapsed),
-            );
+            self.retry_at.insert(pass.id.clone(), Instant::now() + delay.saturating_sub(elapsed));
         }
         Ok(())
     }
@@ -327,22 +308,16 @@ impl Daemon {
             }
             Err(e) => log_catalog_error("checking pass readiness", &e),
         }
-        let due: Vec<PassId> = self
-            .retry_at
-            .iter()
-            .filter(|(_, at)| **at <= Instant::now())
-            .map(|(id, _)| id.clone())
-            .collect();
+        let due: Vec<PassId> =
+            self.retry_at.iter().filter(|(_, at)| **at <= Instant::now()).map(|(id, _)| id.clone()).collect();
         for id in due {
             self.retry_at.remove(&id);
             match self.catalog().pass(&id) {
                 // A pass reopened meanwhile has new content: the quiet period decides instead.
-                Ok(Some(p)) if p.status == PassStatus::Failed => {
-                    match self.catalog().enqueue_job(&id, now_utc()) {
-                        Ok(job) => tracing::info!(pass_id = %id, job, "pass_retry_queued"),
-                        Err(e) => log_catalog_error("queueing a retry", &e),
-                    }
-                }
+                Ok(Some(p)) if p.status == PassStatus::Failed => match self.catalog().enqueue_job(&id, now_utc()) {
+                    Ok(job) => tracing::info!(pass_id = %id, job, "pass_retry_queued"),
+                    Err(e) => log_catalog_error("queueing a retry", &e),
+                },
                 Ok(_) => {}
                 Err(e) => log_catalog_error("reading a pass to retry", &e),
             }
@@ -366,10 +341,7 @@ impl Daemon {
         let latest = publish::latest_key(&self.cfg.paths.output_dir, id);
         if latest.is_some_and(|l| l.inputs_hash == key && l.version == pass.version) {
             tracing::info!(pass_id = %id, version = pass.version, "pass_unchanged");
-            if let Err(e) = self
-                .catalog()
-                .set_pass_status(id, PassStatus::Done, now_utc())
-            {
+            if let Err(e) = self.catalog().set_pass_status(id, PassStatus::Done, now_utc()) {
                 log_catalog_error("marking an unchanged pass done", &e);
             }
             return;
@@ -405,14 +377,8 @@ impl Daemon {
             }
             tracing::info!(pass_id = %job.pass_id, job = job.id, attempt = job.attempts, "job_started");
             let stop = Arc::new(AtomicBool::new(false));
-            self.running.insert(
-                job.pass_id.clone(),
-                Running {
-                    stop: stop.clone(),
-                    job_id: job.id,
-                    started: Instant::now(),
-                },
-            );
+            self.running
+                .insert(job.pass_id.clone(), Running { stop: stop.clone(), job_id: job.id, started: Instant::now() });
             let ctx = self.ctx.clone();
             let tx = self.tx.clone();
             tokio::task::spawn_blocking(move || {
@@ -430,10 +396,7 @@ impl Daemon {
                     if let Ok(mut c) = Catalog::open(&ctx.state_dir) {
                         let _ = c.fail_job(job.id, &ctx.owner, &error, now_utc());
                     }
-                    Outcome::Failed {
-                        error,
-                        attempt: job.attempts,
-                    }
+                    Outcome::Failed { error, attempt: job.attempts }
                 });
                 let _ = tx.send(Event::JobFinished(job.pass_id.clone(), outcome));
             });
@@ -543,10 +506,7 @@ impl Daemon {
             "shutdown_requested"
         );
         let status = format!("stopping: checkpointing {} job(s)", self.running.len());
-        notify_systemd(&[
-            sd_notify::NotifyState::Stopping,
-            sd_notify::NotifyState::Status(&status),
-        ]);
+        notify_systemd(&[sd_notify::NotifyState::Stopping, sd_notify::NotifyState::Status(&status)]);
         // Files not yet ingested are found again by the start-up scan: nothing is lost.
         if let Some(mut w) = self.watcher.take() {
             w.stop();
@@ -558,12 +518,7 @@ impl Daemon {
 
     /// Ingests one batch of settled files on a blocking thread.
     async fn ingest_pending(&mut self) {
-        let batch: Vec<PathBuf> = self
-            .pending_files
-            .iter()
-            .take(INGEST_BATCH)
-            .cloned()
-            .collect();
+        let batch: Vec<PathBuf> = self.pending_files.iter().take(INGEST_BATCH).cloned().collect();
         for p in &batch {
             self.pending_files.remove(p);
         }
@@ -641,8 +596,7 @@ impl Daemon {
             Err(IntakeError::Input { path, source }) => {
                 // Vanished between the check and intake: retry the rest of the batch without it.
                 tracing::warn!(path = %path.display(), error = %source, "ingest_skipped");
-                self.pending_files
-                    .extend(batch.into_iter().filter(|p| *p != path));
+                self.pending_files.extend(batch.into_iter().filter(|p| *p != path));
             }
             Err(e) => {
                 tracing::error!(error = %e, n_files = batch.len(), "ingest_failed");
@@ -656,11 +610,7 @@ impl Daemon {
         let line = format!(
             "{} running{}; {} files pending; {} published, {} failed since start",
             running.len(),
-            if running.is_empty() {
-                String::new()
-            } else {
-                format!(" ({})", running.join(", "))
-            },
+            if running.is_empty() { String::new() } else { format!(" ({})", running.join(", ")) },
             self.pending_files.len(),
             self.n_published,
             self.n_failed

@@ -42,9 +42,7 @@ pub const INTERRUPTED: &str = "interrupted: satd stopped; the pass resumes from 
 
 /// The wall clock as catalog time.
 pub fn now_utc() -> UtcTime {
-    let us = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros());
+    let us = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros());
     UtcTime::from_unix_us(i64::try_from(us).unwrap_or(i64::MAX))
 }
 
@@ -79,8 +77,7 @@ pub fn pass_key(frames_hash: &str, pipeline: &PipelineConfig) -> String {
 
 /// The configuration as the manifest records it.
 pub fn config_json(pipeline: &PipelineConfig) -> serde_json::Value {
-    let value =
-        |v: Result<serde_json::Value, serde_json::Error>| v.unwrap_or(serde_json::Value::Null);
+    let value = |v: Result<serde_json::Value, serde_json::Error>| v.unwrap_or(serde_json::Value::Null);
     serde_json::json!({
         "reader": {
             "target_keys": pipeline.reader.target_keys,
@@ -101,9 +98,7 @@ pub fn retry_delay(n_failures: u32, cfg: &DaemonConfig) -> Option<Duration> {
         return None;
     }
     let factor = 2f64.powi(i32::try_from(n_failures - 1).unwrap_or(30).min(30));
-    Some(Duration::from_secs_f64(
-        (cfg.retry_backoff_s * factor).min(86_400.0),
-    ))
+    Some(Duration::from_secs_f64((cfg.retry_backoff_s * factor).min(86_400.0)))
 }
 
 /// Failures of a pass's current content: failed jobs with the pass's inputs hash, except
@@ -206,10 +201,7 @@ pub fn run_job(
             if let Ok(mut c) = Catalog::open(&ctx.state_dir) {
                 let _ = c.fail_job(job.id, &ctx.owner, &error, now_utc());
             }
-            Outcome::Failed {
-                error,
-                attempt: job.attempts,
-            }
+            Outcome::Failed { error, attempt: job.attempts }
         }
     }
 }
@@ -222,9 +214,7 @@ fn try_run_job(
 ) -> Result<Outcome, JobError> {
     let mut catalog = Catalog::open(&ctx.state_dir)?;
     let id = &job.pass_id;
-    let pass = catalog
-        .pass(id)?
-        .ok_or_else(|| JobError::NoPass(id.to_string()))?;
+    let pass = catalog.pass(id)?.ok_or_else(|| JobError::NoPass(id.to_string()))?;
     if pass.inputs_hash != job.inputs_hash {
         catalog.finish_job(job.id, &ctx.owner, now_utc())?;
         return Ok(Outcome::Superseded);
@@ -240,17 +230,10 @@ fn try_run_job(
         }
     }
 
-    let next = pass
-        .version
-        .max(publish::highest_version_on_disk(&ctx.output_dir, id))
-        + 1;
+    let next = pass.version.max(publish::highest_version_on_disk(&ctx.output_dir, id)) + 1;
     let staging = publish::create_staging(&ctx.output_dir, id, next)?;
     let frames = catalog.frames_of_pass(id)?;
-    let input = PassInput {
-        pass_id: id.clone(),
-        target: pass.target.clone(),
-        frames,
-    };
+    let input = PassInput { pass_id: id.clone(), target: pass.target.clone(), frames };
     let started = Instant::now();
     let shared = Shared {
         fraction_bits: AtomicU64::new(0f64.to_bits()),
@@ -265,9 +248,7 @@ fn try_run_job(
                 stage = p.stage;
                 tracing::info!(pass_id = %id, target = %pass.target, stage, fraction = p.fraction, detail = %p.message, "stage_started");
             }
-            shared
-                .fraction_bits
-                .store(p.fraction.to_bits(), Ordering::Relaxed);
+            shared.fraction_bits.store(p.fraction.to_bits(), Ordering::Relaxed);
             on_progress(p);
             if stop.load(Ordering::SeqCst) || shared.lease_lost.load(Ordering::SeqCst) {
                 Control::Stop
@@ -299,10 +280,7 @@ fn try_run_job(
                 other => {
                     let error = other.to_string();
                     catalog.fail_job(job.id, &ctx.owner, &error, now)?;
-                    Outcome::Failed {
-                        error,
-                        attempt: job.attempts,
-                    }
+                    Outcome::Failed { error, attempt: job.attempts }
                 }
             });
         }
@@ -313,8 +291,7 @@ fn try_run_job(
         return Ok(Outcome::LeaseLost);
     }
     let manifest = build_manifest(&pass, &input, &report, next, key, &ctx.pipeline);
-    let published =
-        publish::publish_version(&ctx.output_dir, id.target(), id, &staging, &manifest)?;
+    let published = publish::publish_version(&ctx.output_dir, id.target(), id, &staging, &manifest)?;
     let version = record_publication(&mut catalog, id, pass.version, published.version)?;
     catalog.finish_job(job.id, &ctx.owner, now_utc())?;
     reopen_if_changed(&mut catalog, id, &job.inputs_hash)?;
@@ -331,12 +308,7 @@ fn try_run_job(
 
 /// Brings the catalog's version count up to `published` (normally one step; more only when the
 /// catalog lost publications, e.g. a restored backup). Returns the recorded version.
-fn record_publication(
-    catalog: &mut Catalog,
-    id: &PassId,
-    recorded: u32,
-    published: u32,
-) -> Result<u32, CatalogError> {
+fn record_publication(catalog: &mut Catalog, id: &PassId, recorded: u32, published: u32) -> Result<u32, CatalogError> {
     let now = now_utc();
     let mut v = recorded;
     while v < published {
@@ -351,11 +323,7 @@ fn record_publication(
 
 /// A late frame that arrived while the job ran reopened the pass, but recording the publication
 /// marked it `done`: open it again, so its quiet period queues the next version.
-fn reopen_if_changed(
-    catalog: &mut Catalog,
-    id: &PassId,
-    job_hash: &str,
-) -> Result<(), CatalogError> {
+fn reopen_if_changed(catalog: &mut Catalog, id: &PassId, job_hash: &str) -> Result<(), CatalogError> {
     match catalog.pass(id)? {
         Some(p) if p.inputs_hash != job_hash && p.status == PassStatus::Done => {
             tracing::info!(pass_id = %id, "pass_changed_while_running");
@@ -400,8 +368,7 @@ fn build_manifest(
     key: String,
     pipeline: &PipelineConfig,
 ) -> Manifest {
-    let to_value =
-        |v: Result<serde_json::Value, serde_json::Error>| v.unwrap_or(serde_json::Value::Null);
+    let to_value = |v: Result<serde_json::Value, serde_json::Error>| v.unwrap_or(serde_json::Value::Null);
     Manifest {
         schema: publish::MANIFEST_SCHEMA,
         pass_id: pass.id.to_string(),
@@ -412,11 +379,7 @@ fn build_manifest(
         inputs: input
             .frames
             .iter()
-            .map(|f| ManifestInput {
-                path: f.path.clone(),
-                frame_in_file: f.frame_in_file,
-                sha256: f.sha256.clone(),
-            })
+            .map(|f| ManifestInput { path: f.path.clone(), frame_in_file: f.frame_in_file, sha256: f.sha256.clone() })
             .collect(),
         inputs_hash: key,
         frames_hash: pass.inputs_hash.clone(),
@@ -424,19 +387,12 @@ fn build_manifest(
         versions: [
             ("satd", env!("CARGO_PKG_VERSION")),
             ("manifest", "1"),
-            (
-                "catalog_schema",
-                &crate::catalog::SCHEMA_VERSION.to_string(),
-            ),
+            ("catalog_schema", &crate::catalog::SCHEMA_VERSION.to_string()),
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect(),
-        timings: report
-            .timings
-            .iter()
-            .map(|t| (t.stage.clone(), t.seconds))
-            .collect(),
+        timings: report.timings.iter().map(|t| (t.stage.clone(), t.seconds)).collect(),
         metrics: to_value(serde_json::to_value(&report.metrics)),
         decisions: to_value(serde_json::to_value(&report.decisions)),
         rejected_frames: report.rejected_frames.clone(),
@@ -449,20 +405,13 @@ mod tests {
     use super::*;
 
     fn daemon_cfg(max_attempts: u32, backoff: f64) -> DaemonConfig {
-        DaemonConfig {
-            max_concurrent_jobs: 1,
-            max_attempts,
-            retry_backoff_s: backoff,
-            quiet_period_s: 1.0,
-        }
+        DaemonConfig { max_concurrent_jobs: 1, max_attempts, retry_backoff_s: backoff, quiet_period_s: 1.0 }
     }
 
     #[test]
     fn backoff_doubles_until_attempts_run_out() {
         let cfg = daemon_cfg(4, 10.0);
-        let secs: Vec<Option<f64>> = (0..5)
-            .map(|n| retry_delay(n, &cfg).map(|d| d.as_secs_f64()))
-            .collect();
+        let secs: Vec<Option<f64>> = (0..5).map(|n| retry_delay(n, &cfg).map(|d| d.as_secs_f64())).collect();
         assert_eq!(secs, [None, Some(10.0), Some(20.0), Some(40.0), None]);
         assert_eq!(retry_delay(1, &daemon_cfg(1, 10.0)), None);
         let capped = retry_delay(40, &daemon_cfg(100, 60.0)).unwrap();

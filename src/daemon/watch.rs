@@ -105,24 +105,15 @@ impl SettleTracker {
         if self.is_taken(path, stamp) && !self.pending.contains_key(path) {
             return;
         }
-        let c = self
-            .pending
-            .entry(path.to_path_buf())
-            .or_insert_with(|| Candidate {
-                stamp,
-                stable_since: now,
-                renamed_in: false,
-                closed: false,
-                complete: None,
-            });
+        let c = self.pending.entry(path.to_path_buf()).or_insert_with(|| Candidate {
+            stamp,
+            stable_since: now,
+            renamed_in: false,
+            closed: false,
+            complete: None,
+        });
         if c.stamp != stamp {
-            *c = Candidate {
-                stamp,
-                stable_since: now,
-                renamed_in: false,
-                closed: false,
-                complete: None,
-            };
+            *c = Candidate { stamp, stable_since: now, renamed_in: false, closed: false, complete: None };
         }
         match hint {
             Hint::RenamedIn => c.renamed_in = true,
@@ -157,13 +148,7 @@ impl SettleTracker {
             if stamp != c.stamp {
                 // Still being written: the settle clock starts again, and a rename or close seen
                 // for the old content no longer vouches for the new one.
-                *c = Candidate {
-                    stamp,
-                    stable_since: now,
-                    renamed_in: false,
-                    closed: false,
-                    complete: None,
-                };
+                *c = Candidate { stamp, stable_since: now, renamed_in: false, closed: false, complete: None };
                 continue;
             }
             let stable_for = now.saturating_duration_since(c.stable_since);
@@ -196,15 +181,9 @@ impl SettleTracker {
 #[derive(Debug, thiserror::Error)]
 pub enum WatchError {
     #[error("drop folder {}: {source}", .path.display())]
-    DropDir {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    DropDir { path: PathBuf, source: std::io::Error },
     #[error("drop folder {}: cannot watch: {source}", .path.display())]
-    Notify {
-        path: PathBuf,
-        source: notify::Error,
-    },
+    Notify { path: PathBuf, source: notify::Error },
     #[error("starting the watcher thread: {0}")]
     Thread(std::io::Error),
 }
@@ -224,10 +203,7 @@ impl WatchOptions {
     /// How often `poll` folders are scanned and pending files are checked: a fraction of the
     /// settle time, so a file is taken at most this late, within sane bounds.
     pub fn poll_interval(&self) -> Duration {
-        self.settle
-            .div_f64(2.0)
-            .clamp(Duration::from_millis(100), Duration::from_secs(2))
-            .min(self.rescan_interval)
+        self.settle.div_f64(2.0).clamp(Duration::from_millis(100), Duration::from_secs(2)).min(self.rescan_interval)
     }
 }
 
@@ -250,32 +226,19 @@ impl DropWatcher {
 /// Starts watching: creates missing drop folders, registers inotify watches for `watch` folders,
 /// then scans every folder once (files that arrived while satd was down) and reports each complete
 /// file through `on_settled`, from the watcher's thread.
-pub fn spawn(
-    opts: WatchOptions,
-    on_settled: impl FnMut(PathBuf) + Send + 'static,
-) -> Result<DropWatcher, WatchError> {
+pub fn spawn(opts: WatchOptions, on_settled: impl FnMut(PathBuf) + Send + 'static) -> Result<DropWatcher, WatchError> {
     for d in &opts.drops {
-        fs::create_dir_all(&d.path).map_err(|source| WatchError::DropDir {
-            path: d.path.clone(),
-            source,
-        })?;
+        fs::create_dir_all(&d.path).map_err(|source| WatchError::DropDir { path: d.path.clone(), source })?;
     }
     let (raw_tx, raw_rx) = mpsc::channel();
     // Close(Write) is wanted (STACK.md), Close(NoWrite) and Open are noise from our own reads.
-    let config = notify::Config::default()
-        .with_event_kinds(EventKindMask::CORE | EventKindMask::ACCESS_CLOSE);
-    let mut watcher =
-        notify::RecommendedWatcher::new(raw_tx, config).map_err(|source| WatchError::Notify {
-            path: PathBuf::new(),
-            source,
-        })?;
+    let config = notify::Config::default().with_event_kinds(EventKindMask::CORE | EventKindMask::ACCESS_CLOSE);
+    let mut watcher = notify::RecommendedWatcher::new(raw_tx, config)
+        .map_err(|source| WatchError::Notify { path: PathBuf::new(), source })?;
     for d in opts.drops.iter().filter(|d| d.mode == DropMode::Watch) {
         watcher
             .watch(&d.path, RecursiveMode::Recursive)
-            .map_err(|source| WatchError::Notify {
-                path: d.path.clone(),
-                source,
-            })?;
+            .map_err(|source| WatchError::Notify { path: d.path.clone(), source })?;
     }
     let stop = Arc::new(AtomicBool::new(false));
     let thread_stop = stop.clone();
@@ -287,10 +250,7 @@ pub fn spawn(
             watch_loop(opts, raw_rx, thread_stop, on_settled);
         })
         .map_err(WatchError::Thread)?;
-    Ok(DropWatcher {
-        stop,
-        thread: Some(thread),
-    })
+    Ok(DropWatcher { stop, thread: Some(thread) })
 }
 
 /// Cached catalog look-ups for "already catalogued with this stamp"; without a readable catalog
@@ -301,10 +261,7 @@ struct Known {
 
 impl Known {
     fn contains(&self, path: &Path, stamp: FileStamp) -> bool {
-        self.catalog
-            .as_ref()
-            .and_then(|c| c.file_stamp(path).ok().flatten())
-            == Some(stamp)
+        self.catalog.as_ref().and_then(|c| c.file_stamp(path).ok().flatten()) == Some(stamp)
     }
 }
 
@@ -314,14 +271,8 @@ struct Scanner {
 
 impl Scanner {
     fn excluded_dir(&self, dir: &Path) -> bool {
-        let hidden = dir
-            .file_name()
-            .is_some_and(|n| n.to_string_lossy().starts_with('.'));
-        hidden
-            || self
-                .quarantine
-                .as_ref()
-                .is_some_and(|q| fs::canonicalize(dir).is_ok_and(|c| &c == q))
+        let hidden = dir.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'));
+        hidden || self.quarantine.as_ref().is_some_and(|q| fs::canonicalize(dir).is_ok_and(|c| &c == q))
     }
 
     /// Whether any folder between `path` and its drop root is hidden or the quarantine.
@@ -367,10 +318,7 @@ impl Scanner {
 }
 
 fn stamp_of(path: &Path) -> Option<FileStamp> {
-    fs::metadata(path)
-        .ok()
-        .filter(|m| m.is_file())
-        .map(|m| FileStamp::of(&m))
+    fs::metadata(path).ok().filter(|m| m.is_file()).map(|m| FileStamp::of(&m))
 }
 
 fn watch_loop(
@@ -379,12 +327,8 @@ fn watch_loop(
     stop: Arc<AtomicBool>,
     mut on_settled: impl FnMut(PathBuf),
 ) {
-    let known = Known {
-        catalog: Catalog::open(&opts.state_dir).ok(),
-    };
-    let scanner = Scanner {
-        quarantine: fs::canonicalize(&opts.quarantine_dir).ok(),
-    };
+    let known = Known { catalog: Catalog::open(&opts.state_dir).ok() };
+    let scanner = Scanner { quarantine: fs::canonicalize(&opts.quarantine_dir).ok() };
     let mut tracker = SettleTracker::new(opts.settle);
     let poll = opts.poll_interval();
     let mut observe = |tracker: &mut SettleTracker, path: &Path, hint: Hint| {
@@ -446,17 +390,11 @@ fn watch_loop(
             next_rescan = now + opts.rescan_interval;
         }
         if now >= next_poll {
-            scan(
-                &mut tracker,
-                &mut observe,
-                &mut opts.drops.iter().filter(|d| d.mode == DropMode::Poll),
-            );
+            scan(&mut tracker, &mut observe, &mut opts.drops.iter().filter(|d| d.mode == DropMode::Poll));
             next_poll = now + poll;
         }
         if tracker.n_pending() > 0 {
-            let ready = tracker.due(Instant::now(), &mut |p| stamp_of(p), &mut |p| {
-                check_complete(p).is_ok()
-            });
+            let ready = tracker.due(Instant::now(), &mut |p| stamp_of(p), &mut |p| check_complete(p).is_ok());
             for path in ready {
                 on_settled(path);
             }
@@ -590,11 +528,7 @@ mod tests {
         let s = Duration::from_secs(1);
         let mut t = SettleTracker::new(s);
         let p = PathBuf::from("/d/slow.fits");
-        let mut fs = Fake {
-            stamps: HashMap::new(),
-            complete: HashMap::from([(p.clone(), true)]),
-            checks: 0,
-        };
+        let mut fs = Fake { stamps: HashMap::new(), complete: HashMap::from([(p.clone(), true)]), checks: 0 };
         t.observe(&p, stamp(100, 1), Hint::Seen, t0);
         // Byte-by-byte copy: a new size at every check, never stable for 1 s.
         for i in 1..20u64 {
@@ -632,10 +566,7 @@ mod tests {
         assert_eq!(fs.checks, 2);
         // After the grace period (20 × settle) it goes to intake, which quarantines it.
         assert!(fs.due(&mut t, t0 + Duration::from_secs(1199)).is_empty());
-        assert_eq!(
-            fs.due(&mut t, t0 + Duration::from_secs(1200)),
-            vec![closed_short]
-        );
+        assert_eq!(fs.due(&mut t, t0 + Duration::from_secs(1200)), vec![closed_short]);
     }
 
     #[test]
@@ -678,17 +609,12 @@ mod tests {
             fs::create_dir_all(p.parent().unwrap()).unwrap();
             fs::write(&p, b"x").unwrap();
         }
-        let scanner = Scanner {
-            quarantine: fs::canonicalize(root.join("quarantine")).ok(),
-        };
+        let scanner = Scanner { quarantine: fs::canonicalize(root.join("quarantine")).ok() };
         let mut files = Vec::new();
         scanner.walk_root(root, &mut files);
         files.sort();
         assert_eq!(files, vec![root.join("a.fits"), root.join("sub/b.ser")]);
-        let drops = [DropDir {
-            path: root.to_path_buf(),
-            mode: DropMode::Watch,
-        }];
+        let drops = [DropDir { path: root.to_path_buf(), mode: DropMode::Watch }];
         assert!(scanner.excluded_path(&root.join("quarantine/f.fits"), &drops));
         assert!(scanner.excluded_path(&root.join(".hidden/e.fits"), &drops));
         assert!(!scanner.excluded_path(&root.join("sub/b.ser"), &drops));

@@ -40,10 +40,7 @@ use std::ptr;
 
 use fitsio::sys;
 
-use super::{
-    header, make_frame, write_atomically, FileKind, HeaderCard, HeaderValue, IngestError,
-    ReaderConfig,
-};
+use super::{header, make_frame, write_atomically, FileKind, HeaderCard, HeaderValue, IngestError, ReaderConfig};
 use crate::frame::{Frame, FrameMeta, SampleType, SourceFormat};
 
 /// FITS block size: headers and data are padded to multiples of it.
@@ -117,10 +114,7 @@ impl HduLayout {
     }
 
     fn card(&self, key: &str) -> Option<&str> {
-        self.cards
-            .iter()
-            .find(|(k, _)| k == key)
-            .map(|(_, v)| v.as_str())
+        self.cards.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
     }
 
     fn padded_end(&self) -> u64 {
@@ -154,9 +148,7 @@ impl ByteSource for &[u8] {
         <[u8]>::len(self) as u64
     }
     fn read_at(&mut self, offset: u64, len: usize) -> std::io::Result<Vec<u8>> {
-        let start = usize::try_from(offset)
-            .unwrap_or(usize::MAX)
-            .min(<[u8]>::len(self));
+        let start = usize::try_from(offset).unwrap_or(usize::MAX).min(<[u8]>::len(self));
         let end = start.saturating_add(len).min(<[u8]>::len(self));
         Ok(self[start..end].to_vec())
     }
@@ -190,15 +182,9 @@ pub fn scan(bytes: &[u8], path: &Path) -> Result<FitsLayout, IngestError> {
 fn scan_source(src: &mut dyn ByteSource, path: &Path) -> Result<FitsLayout, IngestError> {
     let file_len = src.len();
     if file_len == 0 {
-        return Err(IngestError::Empty {
-            path: path.to_path_buf(),
-        });
+        return Err(IngestError::Empty { path: path.to_path_buf() });
     }
-    let mut layout = FitsLayout {
-        hdus: Vec::new(),
-        file_len,
-        warnings: Vec::new(),
-    };
+    let mut layout = FitsLayout { hdus: Vec::new(), file_len, warnings: Vec::new() };
     let mut offset = 0u64;
     while offset < file_len {
         let index = layout.hdus.len();
@@ -219,16 +205,12 @@ fn scan_source(src: &mut dyn ByteSource, path: &Path) -> Result<FitsLayout, Inge
                 }
                 offset = hdu.padded_end();
                 if offset > file_len {
-                    layout.warnings.push(format!(
-                        "HDU {index} lacks the padding to a multiple of 2880 bytes"
-                    ));
+                    layout.warnings.push(format!("HDU {index} lacks the padding to a multiple of 2880 bytes"));
                 }
                 layout.hdus.push(hdu);
             }
             Err(e) if index > 0 && image_found => {
-                layout
-                    .warnings
-                    .push(format!("ignored after HDU {}: {}", index - 1, e.reason()));
+                layout.warnings.push(format!("ignored after HDU {}: {}", index - 1, e.reason()));
                 break;
             }
             Err(e) => return Err(e),
@@ -239,17 +221,8 @@ fn scan_source(src: &mut dyn ByteSource, path: &Path) -> Result<FitsLayout, Inge
 
 fn truncation(path: &Path, hdu: &HduLayout, file_len: u64) -> IngestError {
     let have = file_len.saturating_sub(hdu.data_start);
-    let shape = hdu
-        .naxes
-        .iter()
-        .map(|n| n.to_string())
-        .collect::<Vec<_>>()
-        .join("x");
-    let hdu_name = if hdu.index == 0 {
-        String::new()
-    } else {
-        format!("HDU {} ", hdu.index)
-    };
+    let shape = hdu.naxes.iter().map(|n| n.to_string()).collect::<Vec<_>>().join("x");
+    let hdu_name = if hdu.index == 0 { String::new() } else { format!("HDU {} ", hdu.index) };
     IngestError::Truncated {
         path: path.to_path_buf(),
         reason: format!(
@@ -260,19 +233,11 @@ fn truncation(path: &Path, hdu: &HduLayout, file_len: u64) -> IngestError {
 }
 
 fn check_primary(hdu: &HduLayout, path: &Path) -> Result<(), IngestError> {
-    let unsupported = |reason: &str| IngestError::Unsupported {
-        path: path.to_path_buf(),
-        reason: reason.to_string(),
-    };
+    let unsupported = |reason: &str| IngestError::Unsupported { path: path.to_path_buf(), reason: reason.to_string() };
     match hdu.card("SIMPLE").map(str::trim) {
         Some("T") => {}
         Some("F") => return Err(unsupported("SIMPLE = F: not a standard FITS file")),
-        _ => {
-            return Err(malformed(
-                path,
-                "not a FITS file: SIMPLE = T is not the first card".to_string(),
-            ))
-        }
+        _ => return Err(malformed(path, "not a FITS file: SIMPLE = T is not the first card".to_string())),
     }
     if hdu.card("GROUPS").map(str::trim) == Some("T") && hdu.naxes.first() == Some(&0) {
         return Err(unsupported("random groups FITS is not an image"));
@@ -281,19 +246,11 @@ fn check_primary(hdu: &HduLayout, path: &Path) -> Result<(), IngestError> {
 }
 
 fn malformed(path: &Path, reason: String) -> IngestError {
-    IngestError::Malformed {
-        path: path.to_path_buf(),
-        reason,
-    }
+    IngestError::Malformed { path: path.to_path_buf(), reason }
 }
 
 /// Parses one HDU's header starting at `offset` and computes where its data lie.
-fn scan_hdu(
-    src: &mut dyn ByteSource,
-    path: &Path,
-    index: usize,
-    offset: u64,
-) -> Result<HduLayout, IngestError> {
+fn scan_hdu(src: &mut dyn ByteSource, path: &Path, index: usize, offset: u64) -> Result<HduLayout, IngestError> {
     let mut cards: Vec<(String, String)> = Vec::new();
     let mut n_blocks = 0u64;
     let mut found_end = false;
@@ -303,18 +260,13 @@ fn scan_hdu(
         if n_blocks >= MAX_HEADER_BLOCKS {
             return Err(malformed(
                 path,
-                format!(
-                    "header of HDU {index} has no END card in its first {MAX_HEADER_BLOCKS} blocks"
-                ),
+                format!("header of HDU {index} has no END card in its first {MAX_HEADER_BLOCKS} blocks"),
             ));
         }
         let block_start = offset + n_blocks * BLOCK;
-        let block = src
-            .read_at(block_start, BLOCK as usize)
-            .map_err(|e| IngestError::io(path, "reading", &e))?;
+        let block = src.read_at(block_start, BLOCK as usize).map_err(|e| IngestError::io(path, "reading", &e))?;
         if block.len() < BLOCK as usize {
-            let reason = if n_blocks == 0 && index > 0 && block.iter().all(|&b| b == 0 || b == b' ')
-            {
+            let reason = if n_blocks == 0 && index > 0 && block.iter().all(|&b| b == 0 || b == b' ') {
                 format!("{} bytes of padding after HDU {}", block.len(), index - 1)
             } else {
                 format!(
@@ -326,25 +278,17 @@ fn scan_hdu(
             return Err(malformed(path, reason));
         }
         if index > 0 && n_blocks == 0 && !block.starts_with(b"XTENSION=") {
-            let what = if block.iter().all(|&b| b == 0) {
-                "zero bytes"
-            } else {
-                "bytes that are not an XTENSION header"
-            };
+            let what =
+                if block.iter().all(|&b| b == 0) { "zero bytes" } else { "bytes that are not an XTENSION header" };
             return Err(malformed(path, format!("{what} after HDU {}", index - 1)));
         }
         if index == 0 && n_blocks == 0 && !block.starts_with(b"SIMPLE  =") {
-            return Err(malformed(
-                path,
-                "not a FITS file: does not start with SIMPLE =".to_string(),
-            ));
+            return Err(malformed(path, "not a FITS file: does not start with SIMPLE =".to_string()));
         }
         for raw in block.chunks_exact(CARD) {
             card_no += 1;
             if let Some(pos) = raw.iter().position(|&b| !(0x20..=0x7e).contains(&b)) {
-                let key = String::from_utf8_lossy(&raw[..8.min(pos)])
-                    .trim()
-                    .to_string();
+                let key = String::from_utf8_lossy(&raw[..8.min(pos)]).trim().to_string();
                 return Err(malformed(
                     path,
                     format!(
@@ -378,27 +322,12 @@ fn scan_hdu(
         n_blocks += 1;
     }
     let data_start = offset + n_blocks * BLOCK;
-    let get = |k: &str| {
-        cards
-            .iter()
-            .find(|(key, _)| key == k)
-            .map(|(_, v)| v.trim())
-    };
+    let get = |k: &str| cards.iter().find(|(key, _)| key == k).map(|(_, v)| v.trim());
     let int = |k: &str| -> Result<i64, IngestError> {
-        let v = get(k).ok_or_else(|| {
-            malformed(
-                path,
-                format!("HDU {index} header lacks required keyword {k}"),
-            )
-        })?;
-        parse_int(v)
-            .ok_or_else(|| malformed(path, format!("HDU {index}: {k} = '{v}' is not an integer")))
+        let v = get(k).ok_or_else(|| malformed(path, format!("HDU {index} header lacks required keyword {k}")))?;
+        parse_int(v).ok_or_else(|| malformed(path, format!("HDU {index}: {k} = '{v}' is not an integer")))
     };
-    let kind = if index == 0 {
-        "PRIMARY".to_string()
-    } else {
-        get("XTENSION").unwrap_or("").trim().to_string()
-    };
+    let kind = if index == 0 { "PRIMARY".to_string() } else { get("XTENSION").unwrap_or("").trim().to_string() };
     if index == 0 && get("SIMPLE") == Some("F") {
         // Nothing else in a non-standard file can be trusted; report SIMPLE = F itself.
         return Ok(HduLayout {
@@ -415,59 +344,32 @@ fn scan_hdu(
     }
     let bitpix = int("BITPIX")?;
     if ![8, 16, 32, 64, -32, -64].contains(&bitpix) {
-        return Err(malformed(
-            path,
-            format!("HDU {index}: BITPIX = {bitpix} is not a FITS sample type"),
-        ));
+        return Err(malformed(path, format!("HDU {index}: BITPIX = {bitpix} is not a FITS sample type")));
     }
     let naxis = int("NAXIS")?;
     if !(0..=999).contains(&naxis) {
-        return Err(malformed(
-            path,
-            format!("HDU {index}: NAXIS = {naxis} is out of range 0..999"),
-        ));
+        return Err(malformed(path, format!("HDU {index}: NAXIS = {naxis} is out of range 0..999")));
     }
     let mut naxes = Vec::with_capacity(naxis as usize);
     for i in 1..=naxis {
         let n = int(&format!("NAXIS{i}"))?;
         if n < 0 {
-            return Err(malformed(
-                path,
-                format!("HDU {index}: NAXIS{i} = {n} is negative"),
-            ));
+            return Err(malformed(path, format!("HDU {index}: NAXIS{i} = {n} is negative")));
         }
         naxes.push(n as u64);
     }
-    let pcount = if get("PCOUNT").is_some() {
-        int("PCOUNT")?
-    } else {
-        0
-    };
-    let gcount = if get("GCOUNT").is_some() {
-        int("GCOUNT")?
-    } else {
-        1
-    };
+    let pcount = if get("PCOUNT").is_some() { int("PCOUNT")? } else { 0 };
+    let gcount = if get("GCOUNT").is_some() { int("GCOUNT")? } else { 1 };
     if pcount < 0 || gcount < 0 {
-        return Err(malformed(
-            path,
-            format!("HDU {index}: PCOUNT = {pcount}, GCOUNT = {gcount} must not be negative"),
-        ));
+        return Err(malformed(path, format!("HDU {index}: PCOUNT = {pcount}, GCOUNT = {gcount} must not be negative")));
     }
-    let overflow = || {
-        malformed(
-            path,
-            format!("HDU {index}: header dimensions overflow 64 bits"),
-        )
-    };
+    let overflow = || malformed(path, format!("HDU {index}: header dimensions overflow 64 bits"));
     let groups = index == 0 && get("GROUPS") == Some("T") && naxes.first() == Some(&0);
     let n_elements = if naxes.is_empty() {
         0
     } else {
         let axes = if groups { &naxes[1..] } else { &naxes[..] };
-        axes.iter()
-            .try_fold(1u64, |acc, &n| acc.checked_mul(n))
-            .ok_or_else(overflow)?
+        axes.iter().try_fold(1u64, |acc, &n| acc.checked_mul(n)).ok_or_else(overflow)?
     };
     let data_bytes = (bitpix.unsigned_abs() / 8)
         .checked_mul(gcount as u64)
@@ -476,27 +378,18 @@ fn scan_hdu(
     let compressed = if kind == "BINTABLE" && get("ZIMAGE") == Some("T") {
         let zbitpix = int("ZBITPIX")?;
         if ![8, 16, 32, 64, -32, -64].contains(&zbitpix) {
-            return Err(malformed(
-                path,
-                format!("HDU {index}: ZBITPIX = {zbitpix} is not a FITS sample type"),
-            ));
+            return Err(malformed(path, format!("HDU {index}: ZBITPIX = {zbitpix} is not a FITS sample type")));
         }
         let znaxis = int("ZNAXIS")?;
         // cfitsio decompresses at most 6 dimensions.
         if !(0..=6).contains(&znaxis) {
-            return Err(malformed(
-                path,
-                format!("HDU {index}: ZNAXIS = {znaxis} is out of range 0..6"),
-            ));
+            return Err(malformed(path, format!("HDU {index}: ZNAXIS = {znaxis} is out of range 0..6")));
         }
         let mut znaxes = Vec::new();
         for i in 1..=znaxis {
             let n = int(&format!("ZNAXIS{i}"))?;
             if !(0..=i64::from(i32::MAX)).contains(&n) {
-                return Err(malformed(
-                    path,
-                    format!("HDU {index}: ZNAXIS{i} = {n} is out of range"),
-                ));
+                return Err(malformed(path, format!("HDU {index}: ZNAXIS{i} = {n} is out of range")));
             }
             znaxes.push(n as u64);
         }
@@ -518,10 +411,7 @@ fn scan_hdu(
             if n > 0 && (tile <= 0 || tile as u64 > n) {
                 return Err(malformed(
                     path,
-                    format!(
-                        "HDU {index}: {key} = {tile} must be between 1 and ZNAXIS{} = {n}",
-                        i + 1
-                    ),
+                    format!("HDU {index}: {key} = {tile} must be between 1 and ZNAXIS{} = {n}", i + 1),
                 ));
             }
             if n > 0 {
@@ -530,23 +420,16 @@ fn scan_hdu(
         }
         let rows = naxes.get(1).copied().unwrap_or(0);
         if znaxes.iter().all(|&n| n > 0) && !znaxes.is_empty() && n_tiles != rows {
-            return Err(malformed(path, format!("HDU {index}: compressed image needs {n_tiles} tiles but its table has {rows} rows")));
+            return Err(malformed(
+                path,
+                format!("HDU {index}: compressed image needs {n_tiles} tiles but its table has {rows} rows"),
+            ));
         }
         Some((zbitpix, znaxes))
     } else {
         None
     };
-    Ok(HduLayout {
-        index,
-        header_start: offset,
-        data_start,
-        data_bytes,
-        kind,
-        bitpix,
-        naxes,
-        cards,
-        compressed,
-    })
+    Ok(HduLayout { index, header_start: offset, data_start, data_bytes, kind, bitpix, naxes, cards, compressed })
 }
 
 /// Splits one 80-character card into (keyword, value text, value continues on a CONTINUE card).
@@ -616,27 +499,17 @@ fn parse_int(v: &str) -> Option<i64> {
 pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> {
     let bytes = load_bytes(path)?;
     let layout = scan(&bytes, path)?;
-    let image = layout
-        .hdus
-        .iter()
-        .find(|h| h.has_image_data())
-        .ok_or_else(|| no_image(path, &layout))?;
+    let image = layout.hdus.iter().find(|h| h.has_image_data()).ok_or_else(|| no_image(path, &layout))?;
     let (bitpix, axes) = image.image_shape().ok_or_else(|| no_image(path, &layout))?;
     let axes = axes.to_vec();
     if axes.len() < 2 {
         return Err(IngestError::Unsupported {
             path: path.to_path_buf(),
-            reason: format!(
-                "HDU {} holds 1-D data ({} samples), not an image",
-                image.index, axes[0]
-            ),
+            reason: format!("HDU {} holds 1-D data ({} samples), not an image", image.index, axes[0]),
         });
     }
     let (width, height) = (axes[0], axes[1]);
-    let n_planes = axes[2..]
-        .iter()
-        .try_fold(1u64, |a, &n| a.checked_mul(n))
-        .unwrap_or(u64::MAX);
+    let n_planes = axes[2..].iter().try_fold(1u64, |a, &n| a.checked_mul(n)).unwrap_or(u64::MAX);
     check_image_size(image, &axes, path)?;
     // Within MAX_PIXELS, so these fit usize on 64-bit targets.
     let (width, height, n_planes) = (width as usize, height as usize, n_planes as usize);
@@ -684,8 +557,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
         let mut meta = base.clone();
         meta.index_in_file = plane as u32;
         if n_out_of_range > 0 {
-            meta.warnings
-                .push(format!("{n_out_of_range} pixels beyond f32 range masked"));
+            meta.warnings.push(format!("{n_out_of_range} pixels beyond f32 range masked"));
         }
         frames.push(make_frame(path, width, height, pixels, valid, meta)?);
     }
@@ -697,11 +569,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
 /// Returns the pixel count.
 fn check_image_size(hdu: &HduLayout, axes: &[u64], path: &Path) -> Result<u64, IngestError> {
     let n_pixels = axes.iter().fold(1u64, |a, &n| a.saturating_mul(n));
-    let shape = axes
-        .iter()
-        .map(|n| n.to_string())
-        .collect::<Vec<_>>()
-        .join("x");
+    let shape = axes.iter().map(|n| n.to_string()).collect::<Vec<_>>().join("x");
     if n_pixels > MAX_PIXELS {
         return Err(IngestError::Unsupported {
             path: path.to_path_buf(),
@@ -713,11 +581,7 @@ fn check_image_size(hdu: &HduLayout, axes: &[u64], path: &Path) -> Result<u64, I
     }
     if let Some((zbitpix, _)) = hdu.compressed {
         let image_bytes = n_pixels.saturating_mul(zbitpix.unsigned_abs() / 8);
-        if image_bytes
-            > MAX_COMPRESSION_RATIO
-                .saturating_mul(hdu.data_bytes)
-                .max(1 << 24)
-        {
+        if image_bytes > MAX_COMPRESSION_RATIO.saturating_mul(hdu.data_bytes).max(1 << 24) {
             return Err(IngestError::Malformed {
                 path: path.to_path_buf(),
                 reason: format!(
@@ -749,11 +613,7 @@ fn tform_width(code: char) -> Option<(u64, bool)> {
 fn parse_tform(tform: &str) -> Option<(u64, Option<u64>)> {
     let t = tform.trim();
     let digits: String = t.chars().take_while(|c| c.is_ascii_digit()).collect();
-    let repeat: u64 = if digits.is_empty() {
-        1
-    } else {
-        digits.parse().ok()?
-    };
+    let repeat: u64 = if digits.is_empty() { 1 } else { digits.parse().ok()? };
     let mut rest = t[digits.len()..].chars();
     let code = rest.next()?;
     if code == 'X' {
@@ -778,15 +638,7 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
     let bad = |reason: String| malformed(path, format!("HDU {}: {reason}", hdu.index));
     // cfitsio parses these lazily while decoding and, when one is garbage, can go on with a
     // half-initialised table description; check them first.
-    const ALGORITHMS: &[&str] = &[
-        "RICE_1",
-        "RICE_ONE",
-        "GZIP_1",
-        "GZIP_2",
-        "PLIO_1",
-        "HCOMPRESS_1",
-        "NOCOMPRESS",
-    ];
+    const ALGORITHMS: &[&str] = &["RICE_1", "RICE_ONE", "GZIP_1", "GZIP_2", "PLIO_1", "HCOMPRESS_1", "NOCOMPRESS"];
     match hdu.card("ZCMPTYPE").map(str::trim) {
         Some(a) if ALGORITHMS.contains(&a) => {}
         other => {
@@ -801,17 +653,10 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
         }
     }
     let numeric = |key: &str| {
-        [
-            "BZERO", "BSCALE", "BLANK", "ZBLANK", "ZDITHER0", "THEAP", "ZSCALE", "ZZERO",
-        ]
-        .contains(&key)
-            || ["ZVAL", "TZERO", "TSCAL", "TNULL", "ZTILE"]
-                .iter()
-                .any(|p| {
-                    key.starts_with(p)
-                        && key.len() > p.len()
-                        && key[p.len()..].bytes().all(|b| b.is_ascii_digit())
-                })
+        ["BZERO", "BSCALE", "BLANK", "ZBLANK", "ZDITHER0", "THEAP", "ZSCALE", "ZZERO"].contains(&key)
+            || ["ZVAL", "TZERO", "TSCAL", "TNULL", "ZTILE"].iter().any(|p| {
+                key.starts_with(p) && key.len() > p.len() && key[p.len()..].bytes().all(|b| b.is_ascii_digit())
+            })
     };
     for (key, value) in hdu.cards.iter().filter(|(k, _)| numeric(k)) {
         match header::parse_number(value) {
@@ -832,9 +677,7 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
     let num = |k: &str| hdu.card(k).and_then(parse_int);
     let row_len = hdu.naxes.first().copied().unwrap_or(0);
     let n_rows = hdu.naxes.get(1).copied().unwrap_or(0);
-    let table_len = row_len
-        .checked_mul(n_rows)
-        .ok_or_else(|| bad("table size overflows".into()))?;
+    let table_len = row_len.checked_mul(n_rows).ok_or_else(|| bad("table size overflows".into()))?;
     let theap = num("THEAP").map_or(table_len, |t| t.max(0) as u64);
     if theap < table_len || theap > hdu.data_bytes {
         return Err(bad(format!("THEAP = {theap} lies outside the data")));
@@ -842,62 +685,35 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
     let n_fields = num("TFIELDS").unwrap_or(0).clamp(0, 999) as usize;
     let mut col_offset = 0u64;
     let mut descriptors = Vec::new(); // (column name, offset in row, descriptor width, heap element size)
-    let column_names: Vec<&str> = (1..=n_fields)
-        .map(|i| hdu.card(&format!("TTYPE{i}")).unwrap_or("").trim())
-        .collect();
+    let column_names: Vec<&str> = (1..=n_fields).map(|i| hdu.card(&format!("TTYPE{i}")).unwrap_or("").trim()).collect();
     for i in 1..=n_fields {
         let tform = hdu.card(&format!("TFORM{i}")).unwrap_or("");
-        let (width, heap_elem) = parse_tform(tform)
-            .ok_or_else(|| bad(format!("TFORM{i} = '{tform}' is not understood")))?;
+        let (width, heap_elem) =
+            parse_tform(tform).ok_or_else(|| bad(format!("TFORM{i} = '{tform}' is not understood")))?;
         if let Some(elem) = heap_elem.filter(|_| width > 0) {
-            let name = hdu
-                .card(&format!("TTYPE{i}"))
-                .unwrap_or("")
-                .trim()
-                .to_string();
+            let name = hdu.card(&format!("TTYPE{i}")).unwrap_or("").trim().to_string();
             descriptors.push((name, col_offset, width, elem));
         }
         col_offset = col_offset.saturating_add(width);
     }
     if col_offset > row_len {
-        return Err(bad(format!(
-            "columns need {col_offset} bytes per row, NAXIS1 = {row_len}"
-        )));
+        return Err(bad(format!("columns need {col_offset} bytes per row, NAXIS1 = {row_len}")));
     }
-    if !descriptors
-        .iter()
-        .any(|(name, ..)| name == "COMPRESSED_DATA")
-    {
-        return Err(bad(
-            "compressed image table has no COMPRESSED_DATA column".into()
-        ));
+    if !descriptors.iter().any(|(name, ..)| name == "COMPRESSED_DATA") {
+        return Err(bad("compressed image table has no COMPRESSED_DATA column".into()));
     }
     let algorithm = match hdu.card("ZCMPTYPE").map(str::trim) {
         Some("RICE_1") | Some("RICE_ONE") => {
             // As cfitsio reads them: ZVAL1 block size (required), ZVAL2 bytes per pixel
             // (default 4, ignored in old files whose ZNAME2 is NOISEBIT), swapped when reversed.
-            let block = num("ZVAL1")
-                .ok_or_else(|| bad("RICE_1 without an integer ZVAL1 (block size)".into()))?;
+            let block = num("ZVAL1").ok_or_else(|| bad("RICE_1 without an integer ZVAL1 (block size)".into()))?;
             let old_format = hdu.card("ZNAME2").map(str::trim) == Some("NOISEBIT");
-            let bytepix = if old_format {
-                4
-            } else {
-                num("ZVAL2").unwrap_or(4)
-            };
-            let (block, bytepix) = if block < 16 && bytepix > 8 {
-                (bytepix, block)
-            } else {
-                (block, bytepix)
-            };
+            let bytepix = if old_format { 4 } else { num("ZVAL2").unwrap_or(4) };
+            let (block, bytepix) = if block < 16 && bytepix > 8 { (bytepix, block) } else { (block, bytepix) };
             if !(1..=4096).contains(&block) || ![1, 2, 4, 8].contains(&bytepix) {
-                return Err(bad(format!(
-                    "RICE_1 block size {block} / bytes per pixel {bytepix} are not valid"
-                )));
+                return Err(bad(format!("RICE_1 block size {block} / bytes per pixel {bytepix} are not valid")));
             }
-            TileAlgorithm::Rice {
-                block: block as u64,
-                bytepix,
-            }
+            TileAlgorithm::Rice { block: block as u64, bytepix }
         }
         Some("HCOMPRESS_1") => {
             if hdu.card("ZVAL1").is_none() {
@@ -906,9 +722,9 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
             TileAlgorithm::Hcompress
         }
         Some("PLIO_1") => TileAlgorithm::Plio,
-        Some("GZIP_1") | Some("GZIP_2") => TileAlgorithm::Gzip {
-            zbitpix: hdu.compressed.as_ref().map_or(0, |(z, _)| *z),
-        },
+        Some("GZIP_1") | Some("GZIP_2") => {
+            TileAlgorithm::Gzip { zbitpix: hdu.compressed.as_ref().map_or(0, |(z, _)| *z) }
+        }
         _ => TileAlgorithm::Other,
     };
     // A float image is stored losslessly only with GZIP; the integer coders need the quantising
@@ -918,20 +734,13 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
         && !matches!(algorithm, TileAlgorithm::Gzip { .. } | TileAlgorithm::Other)
     {
         let present = |k: &str| column_names.contains(&k) || hdu.card(k).is_some();
-        let quantized = present("ZSCALE")
-            && present("ZZERO")
-            && hdu.card("ZQUANTIZ").map(str::trim) != Some("NONE");
+        let quantized = present("ZSCALE") && present("ZZERO") && hdu.card("ZQUANTIZ").map(str::trim) != Some("NONE");
         let rice_ok = !matches!(algorithm, TileAlgorithm::Rice { bytepix, .. } if bytepix != 4);
         if !quantized || !rice_ok {
-            return Err(bad(
-                "float image with an integer tile coder but no ZSCALE/ZZERO quantisation".into(),
-            ));
+            return Err(bad("float image with an integer tile coder but no ZSCALE/ZZERO quantisation".into()));
         }
     }
-    let (_, znaxes) = hdu
-        .compressed
-        .as_ref()
-        .ok_or_else(|| bad("not a compressed image".into()))?;
+    let (_, znaxes) = hdu.compressed.as_ref().ok_or_else(|| bad("not a compressed image".into()))?;
     let tiles: Vec<u64> = (0..znaxes.len())
         .map(|i| {
             let key = format!("ZTILE{}", i + 1);
@@ -939,27 +748,18 @@ fn check_tiles(bytes: &[u8], hdu: &HduLayout, path: &Path) -> Result<(), IngestE
         })
         .collect();
     let data = &bytes[hdu.data_start as usize..(hdu.data_start + hdu.data_bytes) as usize];
-    let be_u32 =
-        |at: usize| u32::from_be_bytes([data[at], data[at + 1], data[at + 2], data[at + 3]]) as u64;
+    let be_u32 = |at: usize| u32::from_be_bytes([data[at], data[at + 1], data[at + 2], data[at + 3]]) as u64;
     let be_u64 = |at: usize| (be_u32(at) << 32) | be_u32(at + 4);
     for row in 0..n_rows {
         for (name, offset, width, elem) in &descriptors {
             let at = (row * row_len + offset) as usize;
-            let (count, heap_offset) = if *width == 8 {
-                (be_u32(at), be_u32(at + 4))
-            } else {
-                (be_u64(at), be_u64(at + 8))
-            };
+            let (count, heap_offset) =
+                if *width == 8 { (be_u32(at), be_u32(at + 4)) } else { (be_u64(at), be_u64(at + 8)) };
             let start = theap.checked_add(heap_offset);
             let end = count.checked_mul(*elem).and_then(|n| start?.checked_add(n));
             match (start, end) {
                 (Some(_), Some(end)) if end <= hdu.data_bytes => {}
-                _ => {
-                    return Err(bad(format!(
-                        "tile {} of column {name} points outside the heap",
-                        row + 1
-                    )))
-                }
+                _ => return Err(bad(format!("tile {} of column {name} points outside the heap", row + 1))),
             }
             if name == "COMPRESSED_DATA" && count > 0 {
                 // The tile's own size: tiles are laid out with axis 1 fastest; edge tiles are cut.
@@ -1002,9 +802,7 @@ enum TileAlgorithm {
 /// `tile_len` pixels.
 fn check_tile_stream(algorithm: TileAlgorithm, stream: &[u8], tile_len: u64) -> Result<(), String> {
     match algorithm {
-        TileAlgorithm::Rice { block, bytepix } => {
-            rice_stream_fits(stream, tile_len, block, bytepix)
-        }
+        TileAlgorithm::Rice { block, bytepix } => rice_stream_fits(stream, tile_len, block, bytepix),
         TileAlgorithm::Hcompress => {
             // The H-decompressor writes nx·ny pixels, both read from the stream.
             if stream.len() < 25 || stream[..2] != [0xDD, 0x99] {
@@ -1013,32 +811,20 @@ fn check_tile_stream(algorithm: TileAlgorithm, stream: &[u8], tile_len: u64) -> 
             let nx = i32::from_be_bytes([stream[2], stream[3], stream[4], stream[5]]);
             let ny = i32::from_be_bytes([stream[6], stream[7], stream[8], stream[9]]);
             if nx <= 0 || ny <= 0 || (nx as u64) * (ny as u64) != tile_len {
-                return Err(format!(
-                    "HCOMPRESS stream claims {nx}x{ny} pixels, the tile has {tile_len}"
-                ));
+                return Err(format!("HCOMPRESS stream claims {nx}x{ny} pixels, the tile has {tile_len}"));
             }
             Ok(())
         }
         TileAlgorithm::Plio => {
             // pl_l2pi reads words llfirt..=lllen of the (1-based) line list from its header.
-            let word = |i: usize| {
-                i16::from_be_bytes([stream[2 * (i - 1)], stream[2 * (i - 1) + 1]]) as i64
-            };
+            let word = |i: usize| i16::from_be_bytes([stream[2 * (i - 1)], stream[2 * (i - 1) + 1]]) as i64;
             let n_words = stream.len() / 2;
             if n_words < 5 {
-                return Err(format!(
-                    "PLIO line list of {n_words} words is shorter than its header"
-                ));
+                return Err(format!("PLIO line list of {n_words} words is shorter than its header"));
             }
-            let (lllen, llfirt) = if word(3) > 0 {
-                (word(3), 4)
-            } else {
-                ((word(5) << 15) + word(4), word(2) + 1)
-            };
+            let (lllen, llfirt) = if word(3) > 0 { (word(3), 4) } else { ((word(5) << 15) + word(4), word(2) + 1) };
             if llfirt < 1 || lllen > n_words as i64 {
-                return Err(format!(
-                    "PLIO line list claims words {llfirt}..{lllen}, the stream holds {n_words}"
-                ));
+                return Err(format!("PLIO line list claims words {llfirt}..{lllen}, the stream holds {n_words}"));
             }
             Ok(())
         }
@@ -1060,9 +846,7 @@ fn check_tile_stream(algorithm: TileAlgorithm, stream: &[u8], tile_len: u64) -> 
                 .map_err(|e| format!("GZIP stream does not inflate: {e}"))?;
             let n = inflated.len() as u64;
             if !widths.iter().any(|w| w * tile_len == n) {
-                return Err(format!(
-                    "GZIP stream inflates to {n} bytes, not {tile_len} pixels of BITPIX {zbitpix}"
-                ));
+                return Err(format!("GZIP stream inflates to {n} bytes, not {tile_len} pixels of BITPIX {zbitpix}"));
             }
             Ok(())
         }
@@ -1079,12 +863,7 @@ fn rice_stream_fits(c: &[u8], nx: u64, nblock: u64, bytepix: i64) -> Result<(), 
         2 => (2, 4, 14, 16),
         _ => (4, 5, 25, 32),
     };
-    let overrun = || {
-        format!(
-            "Rice stream of {} bytes ends before its {nx} pixels are decoded",
-            c.len()
-        )
-    };
+    let overrun = || format!("Rice stream of {} bytes ends before its {nx} pixels are decoded", c.len());
     let mut pos = first;
     let mut next = || -> Result<u64, String> {
         let b = *c.get(pos).ok_or_else(overrun)?;
@@ -1154,33 +933,16 @@ fn no_image(path: &Path, layout: &FitsLayout) -> IngestError {
         .hdus
         .iter()
         .map(|h| {
-            let shape = h.image_shape().map(|(_, a)| {
-                a.iter()
-                    .map(|n| n.to_string())
-                    .collect::<Vec<_>>()
-                    .join("x")
-            });
-            format!(
-                "{} {}",
-                h.kind,
-                shape
-                    .filter(|s| !s.is_empty())
-                    .unwrap_or_else(|| "no data".into())
-            )
+            let shape = h.image_shape().map(|(_, a)| a.iter().map(|n| n.to_string()).collect::<Vec<_>>().join("x"));
+            format!("{} {}", h.kind, shape.filter(|s| !s.is_empty()).unwrap_or_else(|| "no data".into()))
         })
         .collect();
-    IngestError::NoImage {
-        path: path.to_path_buf(),
-        reason: format!("no image HDU with data ({})", kinds.join(", ")),
-    }
+    IngestError::NoImage { path: path.to_path_buf(), reason: format!("no image HDU with data ({})", kinds.join(", ")) }
 }
 
 /// The stored sample type: BITPIX, with the unsigned conventions (BZERO = 2^15, 2^31, BSCALE = 1).
 fn sample_type(bitpix: i64, hdu: &HduLayout) -> SampleType {
-    let num = |k: &str| {
-        hdu.card(k)
-            .and_then(|v| v.trim().replace(['D', 'd'], "E").parse::<f64>().ok())
-    };
+    let num = |k: &str| hdu.card(k).and_then(|v| v.trim().replace(['D', 'd'], "E").parse::<f64>().ok());
     let bzero = num("BZERO").unwrap_or(0.0);
     let unit_scale = num("BSCALE").unwrap_or(1.0) == 1.0;
     match bitpix {
@@ -1199,38 +961,28 @@ fn sample_type(bitpix: i64, hdu: &HduLayout) -> SampleType {
 /// (the table that holds the tiles) so `FrameMeta::header` reads like the image's own header.
 fn is_storage_keyword(key: &str) -> bool {
     const EXACT: &[&str] = &[
-        "XTENSION", "BITPIX", "NAXIS", "PCOUNT", "GCOUNT", "TFIELDS", "ZIMAGE", "ZBITPIX",
-        "ZNAXIS", "ZCMPTYPE", "ZQUANTIZ", "ZDITHER0", "ZSIMPLE", "ZEXTEND", "ZTENSION", "ZPCOUNT",
-        "ZGCOUNT", "ZHECKSUM", "ZDATASUM", "ZBLOCKED", "ZBLANK", "THEAP", "CHECKSUM", "DATASUM",
+        "XTENSION", "BITPIX", "NAXIS", "PCOUNT", "GCOUNT", "TFIELDS", "ZIMAGE", "ZBITPIX", "ZNAXIS", "ZCMPTYPE",
+        "ZQUANTIZ", "ZDITHER0", "ZSIMPLE", "ZEXTEND", "ZTENSION", "ZPCOUNT", "ZGCOUNT", "ZHECKSUM", "ZDATASUM",
+        "ZBLOCKED", "ZBLANK", "THEAP", "CHECKSUM", "DATASUM",
     ];
-    const PREFIXES: &[&str] = &[
-        "NAXIS", "TTYPE", "TFORM", "TUNIT", "TDIM", "ZNAXIS", "ZTILE", "ZNAME", "ZVAL", "TZERO",
-        "TSCAL",
-    ];
+    const PREFIXES: &[&str] =
+        &["NAXIS", "TTYPE", "TFORM", "TUNIT", "TDIM", "ZNAXIS", "ZTILE", "ZNAME", "ZVAL", "TZERO", "TSCAL"];
     EXACT.contains(&key)
-        || PREFIXES
-            .iter()
-            .any(|p| key.starts_with(p) && key[p.len()..].bytes().all(|b| b.is_ascii_digit()))
+        || PREFIXES.iter().any(|p| key.starts_with(p) && key[p.len()..].bytes().all(|b| b.is_ascii_digit()))
 }
 
 /// The cards metadata is parsed from: the image HDU's own, then the primary header's keywords the
 /// image HDU does not repeat (multi-extension files keep DATE-OBS/OBJECT in the primary).
 fn metadata_cards(layout: &FitsLayout, image: &HduLayout) -> Vec<(String, String)> {
     let mut cards: Vec<(String, String)> = if image.compressed.is_some() {
-        image
-            .cards
-            .iter()
-            .filter(|(k, _)| !is_storage_keyword(k))
-            .cloned()
-            .collect()
+        image.cards.iter().filter(|(k, _)| !is_storage_keyword(k)).cloned().collect()
     } else {
         image.cards.clone()
     };
     if image.index > 0 {
         if let Some(primary) = layout.hdus.first() {
-            const STRUCTURAL: &[&str] = &[
-                "SIMPLE", "BITPIX", "EXTEND", "BZERO", "BSCALE", "BLANK", "COMMENT", "HISTORY", "",
-            ];
+            const STRUCTURAL: &[&str] =
+                &["SIMPLE", "BITPIX", "EXTEND", "BZERO", "BSCALE", "BLANK", "COMMENT", "HISTORY", ""];
             let inherited: Vec<(String, String)> = primary
                 .cards
                 .iter()
@@ -1266,9 +1018,7 @@ fn gunzip(raw: &[u8], path: &Path) -> Result<Vec<u8>, IngestError> {
         });
     }
     if out.is_empty() {
-        return Err(IngestError::Empty {
-            path: path.to_path_buf(),
-        });
+        return Err(IngestError::Empty { path: path.to_path_buf() });
     }
     Ok(out)
 }
@@ -1276,10 +1026,7 @@ fn gunzip(raw: &[u8], path: &Path) -> Result<Vec<u8>, IngestError> {
 /// Structural completeness (see [`super::check_complete`]): every HDU complete and padded, the size
 /// a multiple of 2880 with nothing after the last HDU; compressed images must decode.
 pub fn check_complete(path: &Path) -> Result<(), IngestError> {
-    let incomplete = |reason: String| IngestError::Truncated {
-        path: path.to_path_buf(),
-        reason,
-    };
+    let incomplete = |reason: String| IngestError::Truncated { path: path.to_path_buf(), reason };
     let (layout, bytes) = if super::file_kind(path) == Some(FileKind::FitsGz) {
         let bytes = load_bytes(path)?;
         (scan(&bytes, path)?, Some(bytes))
@@ -1292,29 +1039,18 @@ pub fn check_complete(path: &Path) -> Result<(), IngestError> {
         return Err(incomplete(w.clone()));
     }
     if layout.file_len % BLOCK != 0 {
-        return Err(incomplete(format!(
-            "size {} is not a multiple of 2880",
-            layout.file_len
-        )));
+        return Err(incomplete(format!("size {} is not a multiple of 2880", layout.file_len)));
     }
     if layout.hdus.iter().any(|h| h.compressed.is_some()) {
         let bytes = match bytes {
             Some(b) => b,
             None => super::read_input(path)?,
         };
-        for hdu in layout
-            .hdus
-            .iter()
-            .filter(|h| h.compressed.is_some() && h.has_image_data())
-        {
+        for hdu in layout.hdus.iter().filter(|h| h.compressed.is_some() && h.has_image_data()) {
             check_tiles(&bytes, hdu, path)?;
         }
         let mut mem = MemFits::open(bytes, path)?;
-        for hdu in layout
-            .hdus
-            .iter()
-            .filter(|h| h.compressed.is_some() && h.has_image_data())
-        {
+        for hdu in layout.hdus.iter().filter(|h| h.compressed.is_some() && h.has_image_data()) {
             let (_, axes) = hdu.image_shape().unwrap_or((0, &[]));
             let n = check_image_size(hdu, axes, path)? as usize;
             mem.move_to(hdu.index, path)?;
@@ -1355,26 +1091,12 @@ impl MemFits {
         // SAFETY: the buffer and the two boxed cells outlive `fptr` (closed in Drop before they are
         // freed); READONLY with no realloc function, so cfitsio never writes or resizes the buffer.
         unsafe {
-            sys::ffomem(
-                &mut fptr,
-                name.as_ptr(),
-                0,
-                &mut *buf_ptr,
-                &mut *buf_size,
-                0,
-                None,
-                &mut status,
-            );
+            sys::ffomem(&mut fptr, name.as_ptr(), 0, &mut *buf_ptr, &mut *buf_size, 0, None, &mut status);
         }
         if status != 0 || fptr.is_null() {
             return Err(cfitsio_error(path, "cfitsio cannot open the file", status));
         }
-        Ok(MemFits {
-            fptr,
-            _buffer: buffer,
-            _buf_ptr: buf_ptr,
-            _buf_size: buf_size,
-        })
+        Ok(MemFits { fptr, _buffer: buffer, _buf_ptr: buf_ptr, _buf_size: buf_size })
     }
 
     fn move_to(&mut self, index: usize, path: &Path) -> Result<(), IngestError> {
@@ -1383,11 +1105,7 @@ impl MemFits {
         // SAFETY: fptr is a live cfitsio handle.
         unsafe { sys::ffmahd(self.fptr, index as c_int + 1, &mut hdu_type, &mut status) };
         if status != 0 {
-            return Err(cfitsio_error(
-                path,
-                &format!("cfitsio cannot move to HDU {index}"),
-                status,
-            ));
+            return Err(cfitsio_error(path, &format!("cfitsio cannot move to HDU {index}"), status));
         }
         Ok(())
     }
@@ -1416,11 +1134,7 @@ impl MemFits {
             )
         };
         if status != 0 {
-            return Err(cfitsio_error(
-                path,
-                "cfitsio cannot decode the pixels",
-                status,
-            ));
+            return Err(cfitsio_error(path, "cfitsio cannot decode the pixels", status));
         }
         Ok(())
     }
@@ -1444,20 +1158,9 @@ fn cfitsio_error(path: &Path, what: &str, status: c_int) -> IngestError {
         sys::ffgerr(status, text.as_mut_ptr());
         let got = sys::ffgmsg(msg.as_mut_ptr());
         sys::ffcmsg();
-        (
-            c_buf_to_string(&text),
-            if got != 0 {
-                c_buf_to_string(&msg)
-            } else {
-                String::new()
-            },
-        )
+        (c_buf_to_string(&text), if got != 0 { c_buf_to_string(&msg) } else { String::new() })
     };
-    let detail = if detail.is_empty() {
-        String::new()
-    } else {
-        format!(" ({detail})")
-    };
+    let detail = if detail.is_empty() { String::new() } else { format!(" ({detail})") };
     IngestError::Decode {
         path: path.to_path_buf(),
         reason: format!("{what}: cfitsio status {status}: {status_text}{detail}"),
@@ -1465,11 +1168,7 @@ fn cfitsio_error(path: &Path, what: &str, status: c_int) -> IngestError {
 }
 
 fn c_buf_to_string(buf: &[c_char]) -> String {
-    let bytes: Vec<u8> = buf
-        .iter()
-        .take_while(|&&c| c != 0)
-        .map(|&c| c as u8)
-        .collect();
+    let bytes: Vec<u8> = buf.iter().take_while(|&&c| c != 0).map(|&c| c as u8).collect();
     String::from_utf8_lossy(&bytes).trim().to_string()
 }
 
@@ -1490,16 +1189,7 @@ pub fn write_u16(
 ) -> Result<(), IngestError> {
     check_len(path, width, height, pixels.len())?;
     let data = pixels.as_ptr() as *mut c_void;
-    write_image(
-        path,
-        width,
-        height,
-        sys::USHORT_IMG as c_int,
-        sys::TUSHORT as c_int,
-        data,
-        cards,
-        compress,
-    )
+    write_image(path, width, height, sys::USHORT_IMG as c_int, sys::TUSHORT as c_int, data, cards, compress)
 }
 
 /// Writes a float32 image (BITPIX −32), uncompressed (cfitsio's float compression is lossy).
@@ -1512,16 +1202,7 @@ pub fn write_f32(
 ) -> Result<(), IngestError> {
     check_len(path, width, height, pixels.len())?;
     let data = pixels.as_ptr() as *mut c_void;
-    write_image(
-        path,
-        width,
-        height,
-        sys::FLOAT_IMG,
-        sys::TFLOAT as c_int,
-        data,
-        cards,
-        None,
-    )
+    write_image(path, width, height, sys::FLOAT_IMG, sys::TFLOAT as c_int, data, cards, None)
 }
 
 fn check_len(path: &Path, width: usize, height: usize, n: usize) -> Result<(), IngestError> {
@@ -1570,24 +1251,18 @@ fn write_image(
 ) -> Result<(), IngestError> {
     let fail = |what: &str, status: c_int| {
         let e = cfitsio_error(path, what, status);
-        IngestError::Write {
-            path: path.to_path_buf(),
-            reason: e.reason(),
-        }
+        IngestError::Write { path: path.to_path_buf(), reason: e.reason() }
     };
     write_atomically(path, |tmp| {
-        let tmp_str = tmp.to_str().ok_or_else(|| IngestError::Write {
-            path: path.to_path_buf(),
-            reason: "path is not UTF-8".into(),
-        })?;
+        let tmp_str = tmp
+            .to_str()
+            .ok_or_else(|| IngestError::Write { path: path.to_path_buf(), reason: "path is not UTF-8".into() })?;
         let spec = match compress {
             Some(c) => format!("{tmp_str}[compress {}]", c.cfitsio_letter()),
             None => tmp_str.to_string(),
         };
-        let c_name = CString::new(spec).map_err(|_| IngestError::Write {
-            path: path.to_path_buf(),
-            reason: "path contains NUL".into(),
-        })?;
+        let c_name = CString::new(spec)
+            .map_err(|_| IngestError::Write { path: path.to_path_buf(), reason: "path contains NUL".into() })?;
         let mut fptr: *mut sys::fitsfile = ptr::null_mut();
         let mut status: c_int = 0;
         // SAFETY: c_name is a valid C string; fptr receives the new handle.
@@ -1605,20 +1280,10 @@ fn write_image(
                 for card in cards {
                     write_card(handle.0, card, &mut status);
                     if status != 0 {
-                        return Err(fail(
-                            &format!("cannot write header card {}", card.key),
-                            status,
-                        ));
+                        return Err(fail(&format!("cannot write header card {}", card.key), status));
                     }
                 }
-                sys::ffppr(
-                    handle.0,
-                    datatype,
-                    1,
-                    (width * height) as i64,
-                    data,
-                    &mut status,
-                );
+                sys::ffppr(handle.0, datatype, 1, (width * height) as i64, data, &mut status);
             }
         }
         if status != 0 {
@@ -1635,19 +1300,14 @@ fn write_image(
 /// Keywords cfitsio writes itself from the image description; a caller's copy (e.g. cards carried
 /// over from an input frame) would contradict them, so they are skipped.
 fn is_reserved_for_writer(key: &str) -> bool {
-    const EXACT: &[&str] = &[
-        "SIMPLE", "BITPIX", "NAXIS", "EXTEND", "BZERO", "BSCALE", "BLANK", "END", "XTENSION",
-        "PCOUNT", "GCOUNT",
-    ];
+    const EXACT: &[&str] =
+        &["SIMPLE", "BITPIX", "NAXIS", "EXTEND", "BZERO", "BSCALE", "BLANK", "END", "XTENSION", "PCOUNT", "GCOUNT"];
     EXACT.contains(&key) || is_storage_keyword(key)
 }
 
 /// Header text must be printable ASCII; anything else becomes '?'.
 fn ascii_text(s: &str) -> CString {
-    let clean: String = s
-        .chars()
-        .map(|c| if (' '..='~').contains(&c) { c } else { '?' })
-        .collect();
+    let clean: String = s.chars().map(|c| if (' '..='~').contains(&c) { c } else { '?' }).collect();
     // No NUL can survive the mapping above.
     CString::new(clean).unwrap_or_default()
 }
@@ -1670,22 +1330,10 @@ unsafe fn write_card(fptr: *mut sys::fitsfile, card: &HeaderCard, status: &mut c
             sys::ffphis(fptr, ascii_text(s).as_ptr(), status);
         }
         (HeaderValue::Str(s), _) if s.len() > 68 => {
-            sys::ffpkls(
-                fptr,
-                c_key.as_ptr(),
-                ascii_text(s).as_ptr(),
-                c_comment,
-                status,
-            );
+            sys::ffpkls(fptr, c_key.as_ptr(), ascii_text(s).as_ptr(), c_comment, status);
         }
         (HeaderValue::Str(s), _) => {
-            sys::ffpkys(
-                fptr,
-                c_key.as_ptr(),
-                ascii_text(s).as_ptr(),
-                c_comment,
-                status,
-            );
+            sys::ffpkys(fptr, c_key.as_ptr(), ascii_text(s).as_ptr(), c_comment, status);
         }
         (HeaderValue::Int(i), _) => {
             sys::ffpkyj(fptr, c_key.as_ptr(), *i, c_comment, status);
@@ -1696,13 +1344,7 @@ unsafe fn write_card(fptr: *mut sys::fitsfile, card: &HeaderCard, status: &mut c
         }
         (HeaderValue::Float(f), _) => {
             // FITS has no literal for NaN/Inf; keep the information as a string.
-            sys::ffpkys(
-                fptr,
-                c_key.as_ptr(),
-                ascii_text(&f.to_string()).as_ptr(),
-                c_comment,
-                status,
-            );
+            sys::ffpkys(fptr, c_key.as_ptr(), ascii_text(&f.to_string()).as_ptr(), c_comment, status);
         }
         (HeaderValue::Bool(b), _) => {
             sys::ffpkyl(fptr, c_key.as_ptr(), c_int::from(*b), c_comment, status);
@@ -1716,11 +1358,8 @@ mod tests {
 
     fn cards() -> Vec<HeaderCard> {
         vec![
-            HeaderCard::new(
-                "DATE-OBS",
-                HeaderValue::Str("2026-12-15T03:03:11.250".into()),
-            )
-            .with_comment("start of exposure"),
+            HeaderCard::new("DATE-OBS", HeaderValue::Str("2026-12-15T03:03:11.250".into()))
+                .with_comment("start of exposure"),
             HeaderCard::new("OBJECT", HeaderValue::Str("ISS (ZARYA) it's".into())),
             HeaderCard::new("NORAD_ID", HeaderValue::Int(25544)),
             HeaderCard::new("EXPTIME", HeaderValue::Float(0.012_345_678_901_234_567)),
@@ -1758,28 +1397,15 @@ mod tests {
             assert_eq!(back, px, "{name}");
             assert!(f.valid.iter().all(|&v| v));
             assert_eq!(f.meta.sample_type, Some(SampleType::U16), "{name}");
-            assert_eq!(
-                f.meta.hdu,
-                Some(if comp.is_some() { 1 } else { 0 }),
-                "{name}"
-            );
+            assert_eq!(f.meta.hdu, Some(if comp.is_some() { 1 } else { 0 }), "{name}");
             assert_eq!(f.meta.card("OBJECT"), Some("ISS (ZARYA) it's"));
             assert_eq!(f.meta.card("NORAD_ID"), Some("25544"));
             assert_eq!(f.meta.card("TRACKING"), Some("T"));
             assert_eq!(f.meta.target.as_deref(), Some("25544"));
-            let exptime: f64 = f
-                .meta
-                .card("EXPTIME")
-                .unwrap()
-                .replace('E', "e")
-                .parse()
-                .unwrap();
+            let exptime: f64 = f.meta.card("EXPTIME").unwrap().replace('E', "e").parse().unwrap();
             assert_eq!(exptime, 0.012_345_678_901_234_567);
             // The caller's BITPIX card must not override the real one.
-            assert_eq!(
-                f.meta.card("BITPIX"),
-                if comp.is_some() { None } else { Some("16") }
-            );
+            assert_eq!(f.meta.card("BITPIX"), if comp.is_some() { None } else { Some("16") });
             check_complete(&path).unwrap();
             assert!(!std::fs::read_dir(dir.path()).unwrap().any(|e| e
                 .unwrap()
@@ -1815,8 +1441,7 @@ mod tests {
         write_f32(&path, w, h, &px, &cards()).unwrap();
         let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
         assert_eq!(f.meta.sample_type, Some(SampleType::F32));
-        for (i, (&want, (&got, &valid))) in px.iter().zip(f.pixels.iter().zip(&f.valid)).enumerate()
-        {
+        for (i, (&want, (&got, &valid))) in px.iter().zip(f.pixels.iter().zip(&f.valid)).enumerate() {
             assert_eq!(valid, i != 7, "pixel {i}");
             if valid {
                 assert_eq!(got.to_bits(), want.to_bits(), "pixel {i}");
@@ -1904,24 +1529,12 @@ mod tests {
     #[test]
     fn card_parsing() {
         let card = |s: &str| format!("{s:<80}");
-        assert_eq!(
-            parse_card(&card("OBJECT  = 'M13 ''core'' '     / the target")).1,
-            "M13 'core'"
-        );
-        assert_eq!(
-            parse_card(&card("EXPTIME =                 12.5 / s")).1,
-            "12.5"
-        );
+        assert_eq!(parse_card(&card("OBJECT  = 'M13 ''core'' '     / the target")).1, "M13 'core'");
+        assert_eq!(parse_card(&card("EXPTIME =                 12.5 / s")).1, "12.5");
         assert_eq!(parse_card(&card("SIMPLE  =                    T")).1, "T");
-        assert_eq!(
-            parse_card(&card("HISTORY  made by hand")),
-            ("HISTORY".into(), "made by hand".into(), false)
-        );
+        assert_eq!(parse_card(&card("HISTORY  made by hand")), ("HISTORY".into(), "made by hand".into(), false));
         assert_eq!(parse_card(&card("HIERARCH ESO DET DIT = 1.5 / s")).1, "1.5");
-        assert_eq!(
-            parse_card(&card("HIERARCH ESO DET DIT = 1.5 / s")).0,
-            "ESO DET DIT"
-        );
+        assert_eq!(parse_card(&card("HIERARCH ESO DET DIT = 1.5 / s")).0, "ESO DET DIT");
         assert_eq!(parse_int("+512"), Some(512));
         assert_eq!(parse_int("512."), Some(512));
         assert_eq!(parse_int("5.5"), None);

@@ -42,49 +42,31 @@ pub fn fill_meta(meta: &mut FrameMeta, cards: &[(String, String)], cfg: &ReaderC
         }
     }
     if meta.target.is_none() {
-        warnings.push(format!(
-            "{MISSING_TARGET_PREFIX} ({}) present",
-            cfg.target_keys.join(", ")
-        ));
+        warnings.push(format!("{MISSING_TARGET_PREFIX} ({}) present", cfg.target_keys.join(", ")));
     }
 
     meta.exposure_s = h.number_of(&["EXPTIME", "EXPOSURE"], &mut warnings);
     meta.telescope = h.text("TELESCOP").map(str::to_string);
     meta.instrument = h.text("INSTRUME").map(str::to_string);
 
-    let lat = h.angle_of(
-        &["SITELAT", "LAT-OBS", "OBS-LAT", "LATITUDE"],
-        &mut warnings,
-    );
-    let lon = h.angle_of(
-        &["SITELONG", "LONG-OBS", "OBS-LONG", "LONGITUD"],
-        &mut warnings,
-    );
+    let lat = h.angle_of(&["SITELAT", "LAT-OBS", "OBS-LAT", "LATITUDE"], &mut warnings);
+    let lon = h.angle_of(&["SITELONG", "LONG-OBS", "OBS-LONG", "LONGITUD"], &mut warnings);
     let elev = h.number_of(&["SITEELEV", "OBSGEO-H", "ALT-OBS"], &mut warnings);
     meta.site = match (lat, lon) {
-        (Some(lat), Some(lon)) if lat.abs() <= 90.0 && lon.abs() <= 360.0 => Some(Site {
-            lat_deg: lat,
-            lon_deg: lon,
-            elev_m: elev,
-        }),
+        (Some(lat), Some(lon)) if lat.abs() <= 90.0 && lon.abs() <= 360.0 => {
+            Some(Site { lat_deg: lat, lon_deg: lon, elev_m: elev })
+        }
         (Some(lat), Some(lon)) => {
-            warnings.push(format!(
-                "site latitude {lat} / longitude {lon} out of range; site ignored"
-            ));
+            warnings.push(format!("site latitude {lat} / longitude {lon} out of range; site ignored"));
             None
         }
         (Some(_), None) | (None, Some(_)) => {
-            warnings
-                .push("site has a latitude or a longitude but not both; site ignored".to_string());
+            warnings.push("site has a latitude or a longitude but not both; site ignored".to_string());
             None
         }
         (None, None) => None,
     };
-    meta.obsgeo_m = match (
-        h.number("OBSGEO-X"),
-        h.number("OBSGEO-Y"),
-        h.number("OBSGEO-Z"),
-    ) {
+    meta.obsgeo_m = match (h.number("OBSGEO-X"), h.number("OBSGEO-Y"), h.number("OBSGEO-Z")) {
         (Some(x), Some(y), Some(z)) => Some([x, y, z]),
         _ => None,
     };
@@ -97,9 +79,7 @@ pub fn fill_meta(meta: &mut FrameMeta, cards: &[(String, String)], cfg: &ReaderC
     };
     meta.pointing = (pointing != Pointing::default()).then_some(pointing);
 
-    meta.pixel_scale_arcsec = h
-        .number_of(&["PIXSCALE", "SECPIX"], &mut warnings)
-        .or_else(|| pixel_scale_from_wcs(&h));
+    meta.pixel_scale_arcsec = h.number_of(&["PIXSCALE", "SECPIX"], &mut warnings).or_else(|| pixel_scale_from_wcs(&h));
     meta.fov_deg = h.number("FOV");
     meta.saturation = h.number_of(&["SATURATE", "DATAMAX"], &mut warnings);
     meta.gain_e_per_adu = h.number_of(&["GAIN", "EGAIN"], &mut warnings);
@@ -112,8 +92,7 @@ pub fn fill_meta(meta: &mut FrameMeta, cards: &[(String, String)], cfg: &ReaderC
 pub fn set_target(meta: &mut FrameMeta, target: &str, source: &str) {
     meta.target = Some(target.to_string());
     meta.target_key = Some(source.to_string());
-    meta.warnings
-        .retain(|w| !w.starts_with(MISSING_TARGET_PREFIX));
+    meta.warnings.retain(|w| !w.starts_with(MISSING_TARGET_PREFIX));
 }
 
 /// Field of view from the pixel scale and the frame size, when the header gave a scale but no FOV.
@@ -129,9 +108,7 @@ fn fill_time(meta: &mut FrameMeta, h: &Cards, cfg: &ReaderConfig, warnings: &mut
     let scale = match h.text("TIMESYS") {
         None => TimeScale::Utc,
         Some(s) => TimeScale::from_timesys(s).unwrap_or_else(|| {
-            warnings.push(format!(
-                "TIMESYS '{s}' is not converted; times taken as UTC"
-            ));
+            warnings.push(format!("TIMESYS '{s}' is not converted; times taken as UTC"));
             TimeScale::Utc
         }),
     };
@@ -142,23 +119,16 @@ fn fill_time(meta: &mut FrameMeta, h: &Cards, cfg: &ReaderConfig, warnings: &mut
             Ok(t) => {
                 let date_only = !text.contains(':');
                 if date_only {
-                    match ["UT", "TIME-OBS", "UTC-OBS", "UTSTART"]
-                        .iter()
-                        .find_map(|k| h.text(k).map(|v| (*k, v)))
-                    {
+                    match ["UT", "TIME-OBS", "UTC-OBS", "UTSTART"].iter().find_map(|k| h.text(k).map(|v| (*k, v))) {
                         Some((tk, tod)) => match t.with_time_of_day(tod) {
                             Ok(full) => date_time = Some((full, format!("{key}+{tk}"))),
                             Err(e) => {
-                                warnings.push(format!(
-                                    "{tk} = '{tod}' unusable ({e}); time of day unknown"
-                                ));
+                                warnings.push(format!("{tk} = '{tod}' unusable ({e}); time of day unknown"));
                                 date_time = Some((t, key.to_string()));
                             }
                         },
                         None => {
-                            warnings.push(format!(
-                                "{key} = '{text}' gives only a date and no UT/TIME-OBS keyword"
-                            ));
+                            warnings.push(format!("{key} = '{text}' gives only a date and no UT/TIME-OBS keyword"));
                             date_time = Some((t, key.to_string()));
                         }
                     }
@@ -172,15 +142,9 @@ fn fill_time(meta: &mut FrameMeta, h: &Cards, cfg: &ReaderConfig, warnings: &mut
     }
     meta.mjd_obs = h.number("MJD-OBS");
     if h.text("MJD-OBS").is_some() && meta.mjd_obs.is_none() {
-        warnings.push(format!(
-            "MJD-OBS = '{}' is not a number",
-            h.text("MJD-OBS").unwrap_or("")
-        ));
+        warnings.push(format!("MJD-OBS = '{}' is not a number", h.text("MJD-OBS").unwrap_or("")));
     }
-    let mjd_time = meta
-        .mjd_obs
-        .filter(|m| (0.0..200_000.0).contains(m))
-        .map(UtcTime::from_mjd);
+    let mjd_time = meta.mjd_obs.filter(|m| (0.0..200_000.0).contains(m)).map(UtcTime::from_mjd);
     match (date_time, mjd_time) {
         (Some((t, source)), mjd) => {
             if let Some(m) = mjd {
@@ -249,13 +213,7 @@ pub fn parse_angle(text: &str) -> Option<(f64, bool)> {
     };
     let cleaned: String = body
         .chars()
-        .map(|c| {
-            if matches!(c, ':' | 'h' | 'd' | 'm' | 's' | '\'' | '"' | '°') {
-                ' '
-            } else {
-                c
-            }
-        })
+        .map(|c| if matches!(c, ':' | 'h' | 'd' | 'm' | 's' | '\'' | '"' | '°') { ' ' } else { c })
         .collect();
     let fields: Vec<&str> = cleaned.split_whitespace().collect();
     if fields.is_empty() || fields.len() > 3 {
@@ -281,11 +239,7 @@ struct Cards<'a>(&'a [(String, String)]);
 impl Cards<'_> {
     /// A card's value, trimmed; `None` when absent or empty.
     fn text(&self, key: &str) -> Option<&str> {
-        self.0
-            .iter()
-            .find(|(k, _)| k.eq_ignore_ascii_case(key))
-            .map(|(_, v)| v.trim())
-            .filter(|v| !v.is_empty())
+        self.0.iter().find(|(k, _)| k.eq_ignore_ascii_case(key)).map(|(_, v)| v.trim()).filter(|v| !v.is_empty())
     }
 
     fn number(&self, key: &str) -> Option<f64> {
@@ -319,21 +273,11 @@ impl Cards<'_> {
     }
 
     fn number_of(&self, keys: &[&str], warnings: &mut Vec<String>) -> Option<f64> {
-        self.first_of(
-            keys,
-            parse_number,
-            |a, b| (a - b).abs() <= 1e-9 * a.abs().max(b.abs()),
-            warnings,
-        )
+        self.first_of(keys, parse_number, |a, b| (a - b).abs() <= 1e-9 * a.abs().max(b.abs()), warnings)
     }
 
     fn angle_of(&self, keys: &[&str], warnings: &mut Vec<String>) -> Option<f64> {
-        self.first_of(
-            keys,
-            |t| parse_angle(t).map(|(v, _)| v),
-            |a, b| (a - b).abs() < 1e-6,
-            warnings,
-        )
+        self.first_of(keys, |t| parse_angle(t).map(|(v, _)| v), |a, b| (a - b).abs() < 1e-6, warnings)
     }
 
     /// RA in degrees: a plain number is degrees, a sexagesimal string is hours.
@@ -352,10 +296,7 @@ mod tests {
     use super::*;
 
     fn meta_of(cards: &[(&str, &str)]) -> FrameMeta {
-        let cards: Vec<(String, String)> = cards
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_string()))
-            .collect();
+        let cards: Vec<(String, String)> = cards.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
         let mut meta = FrameMeta::default();
         fill_meta(&mut meta, &cards, &ReaderConfig::default());
         meta
@@ -363,11 +304,7 @@ mod tests {
 
     #[test]
     fn iso_date_with_agreeing_mjd() {
-        let m = meta_of(&[
-            ("DATE-OBS", "2020-06-01T12:00:00.5"),
-            ("MJD-OBS", "59001.5000057870"),
-            ("OBJECT", "ISS"),
-        ]);
+        let m = meta_of(&[("DATE-OBS", "2020-06-01T12:00:00.5"), ("MJD-OBS", "59001.5000057870"), ("OBJECT", "ISS")]);
         assert_eq!(m.time.unwrap().to_iso(), "2020-06-01T12:00:00.500000Z");
         assert_eq!(m.time_source.as_deref(), Some("DATE-OBS"));
         assert!((m.mjd_obs.unwrap() - 59001.500005787).abs() < 1e-9);
@@ -386,34 +323,18 @@ mod tests {
         assert_eq!(m.time.unwrap().to_iso(), "2020-06-01T12:00:00.000000Z");
         // 0.001 day = 86.4 s.
         assert_eq!(m.warnings.len(), 1, "{:?}", m.warnings);
-        assert!(
-            m.warnings[0].contains("disagree by 86.400 s"),
-            "{}",
-            m.warnings[0]
-        );
+        assert!(m.warnings[0].contains("disagree by 86.400 s"), "{}", m.warnings[0]);
     }
 
     #[test]
     fn legacy_date_plus_ut_and_time_obs() {
-        let m = meta_of(&[
-            ("DATE-OBS", "19/05/94"),
-            ("UT", "21:09:30.5"),
-            ("OBJECT", "x"),
-        ]);
+        let m = meta_of(&[("DATE-OBS", "19/05/94"), ("UT", "21:09:30.5"), ("OBJECT", "x")]);
         assert_eq!(m.time.unwrap().to_iso(), "1994-05-19T21:09:30.500000Z");
         assert_eq!(m.time_source.as_deref(), Some("DATE-OBS+UT"));
-        let m = meta_of(&[
-            ("DATE-OBS", "1999-12-31"),
-            ("TIME-OBS", "23:59:59"),
-            ("OBJECT", "x"),
-        ]);
+        let m = meta_of(&[("DATE-OBS", "1999-12-31"), ("TIME-OBS", "23:59:59"), ("OBJECT", "x")]);
         assert_eq!(m.time.unwrap().to_iso(), "1999-12-31T23:59:59.000000Z");
         let m = meta_of(&[("DATE-OBS", "1999-12-31"), ("OBJECT", "x")]);
-        assert!(
-            m.warnings.iter().any(|w| w.contains("only a date")),
-            "{:?}",
-            m.warnings
-        );
+        assert!(m.warnings.iter().any(|w| w.contains("only a date")), "{:?}", m.warnings);
     }
 
     #[test]
@@ -421,28 +342,12 @@ mod tests {
         let m = meta_of(&[("MJD-OBS", "51544.5"), ("OBJECT", "x")]);
         assert_eq!(m.time.unwrap().to_iso(), "2000-01-01T12:00:00.000000Z");
         assert_eq!(m.time_source.as_deref(), Some("MJD-OBS"));
-        let m = meta_of(&[
-            ("DATE-OBS", "2020-06-01T00:00:37"),
-            ("TIMESYS", "TAI"),
-            ("OBJECT", "x"),
-        ]);
+        let m = meta_of(&[("DATE-OBS", "2020-06-01T00:00:37"), ("TIMESYS", "TAI"), ("OBJECT", "x")]);
         assert_eq!(m.time.unwrap().to_iso(), "2020-06-01T00:00:00.000000Z");
-        let m = meta_of(&[
-            ("DATE-OBS", "2020-06-01T00:01:09.184"),
-            ("TIMESYS", "TT"),
-            ("OBJECT", "x"),
-        ]);
+        let m = meta_of(&[("DATE-OBS", "2020-06-01T00:01:09.184"), ("TIMESYS", "TT"), ("OBJECT", "x")]);
         assert_eq!(m.time.unwrap().to_iso(), "2020-06-01T00:00:00.000000Z");
-        let m = meta_of(&[
-            ("DATE-OBS", "2020-06-01T00:00:00"),
-            ("TIMESYS", "GPS"),
-            ("OBJECT", "x"),
-        ]);
-        assert!(
-            m.warnings.iter().any(|w| w.contains("TIMESYS 'GPS'")),
-            "{:?}",
-            m.warnings
-        );
+        let m = meta_of(&[("DATE-OBS", "2020-06-01T00:00:00"), ("TIMESYS", "GPS"), ("OBJECT", "x")]);
+        assert!(m.warnings.iter().any(|w| w.contains("TIMESYS 'GPS'")), "{:?}", m.warnings);
     }
 
     #[test]
@@ -450,29 +355,16 @@ mod tests {
         let m = meta_of(&[("TELESCOP", "1.6m")]);
         assert!(m.time.is_none());
         assert!(m.warnings.iter().any(|w| w == MISSING_TIME_WARNING));
-        assert!(m
-            .warnings
-            .iter()
-            .any(|w| w.starts_with(MISSING_TARGET_PREFIX)));
+        assert!(m.warnings.iter().any(|w| w.starts_with(MISSING_TARGET_PREFIX)));
         assert_eq!(m.telescope.as_deref(), Some("1.6m"));
         let m = meta_of(&[("DATE-OBS", "not a date"), ("OBJECT", " ")]);
-        assert!(
-            m.warnings
-                .iter()
-                .any(|w| w.starts_with("DATE-OBS unusable")),
-            "{:?}",
-            m.warnings
-        );
+        assert!(m.warnings.iter().any(|w| w.starts_with("DATE-OBS unusable")), "{:?}", m.warnings);
         assert!(m.target.is_none());
     }
 
     #[test]
     fn target_follows_configured_order_and_is_not_sanitised() {
-        let m = meta_of(&[
-            ("OBJECT", "../../etc"),
-            ("SATNAME", "ISS"),
-            ("NORADID", "25544"),
-        ]);
+        let m = meta_of(&[("OBJECT", "../../etc"), ("SATNAME", "ISS"), ("NORADID", "25544")]);
         assert_eq!(m.target.as_deref(), Some("25544"));
         assert_eq!(m.target_key.as_deref(), Some("NORADID"));
         let m = meta_of(&[("OBJECT", "../../etc"), ("NORAD_ID", "")]);
@@ -512,20 +404,11 @@ mod tests {
         assert_eq!(p.alt_deg, Some(45.0));
         assert!((m.pixel_scale_arcsec.unwrap() - 1.0).abs() < 1e-9);
         assert_eq!(m.exposure_s, Some(0.5));
-        assert!(
-            m.warnings
-                .iter()
-                .any(|w| w.contains("EXPTIME = 0.5 and EXPOSURE = 0.7 disagree")),
-            "{:?}",
-            m.warnings
-        );
+        assert!(m.warnings.iter().any(|w| w.contains("EXPTIME = 0.5 and EXPOSURE = 0.7 disagree")), "{:?}", m.warnings);
         assert_eq!(m.saturation, Some(65000.0));
         assert_eq!(m.gain_e_per_adu, Some(1.3));
         assert_eq!(m.read_noise_e, Some(4.5));
-        assert_eq!(
-            m.obsgeo_m,
-            Some([5327448.9957, -1718665.7387, 3051566.9090])
-        );
+        assert_eq!(m.obsgeo_m, Some([5327448.9957, -1718665.7387, 3051566.9090]));
         let mut m = m;
         derive_fov(&mut m, 2048, 1024);
         assert!((m.fov_deg.unwrap() - 2048.0 / 3600.0).abs() < 1e-9);
@@ -533,13 +416,7 @@ mod tests {
 
     #[test]
     fn cd_matrix_and_pixscale() {
-        let m = meta_of(&[
-            ("CD1_1", "0"),
-            ("CD1_2", "1.0E-4"),
-            ("CD2_1", "-1.0E-4"),
-            ("CD2_2", "0"),
-            ("OBJECT", "x"),
-        ]);
+        let m = meta_of(&[("CD1_1", "0"), ("CD1_2", "1.0E-4"), ("CD2_1", "-1.0E-4"), ("CD2_2", "0"), ("OBJECT", "x")]);
         assert!((m.pixel_scale_arcsec.unwrap() - 0.36).abs() < 1e-12);
         let m = meta_of(&[("PIXSCALE", "0.25"), ("CDELT1", "1"), ("OBJECT", "x")]);
         assert_eq!(m.pixel_scale_arcsec, Some(0.25));
@@ -547,10 +424,7 @@ mod tests {
 
     #[test]
     fn sexagesimal_forms() {
-        assert_eq!(
-            parse_angle("20h42m30s"),
-            Some((20.0 + 42.0 / 60.0 + 0.5 / 60.0, true))
-        );
+        assert_eq!(parse_angle("20h42m30s"), Some((20.0 + 42.0 / 60.0 + 0.5 / 60.0, true)));
         assert_eq!(parse_angle("-00:30:00"), Some((-0.5, true)));
         assert_eq!(parse_angle("12.5"), Some((12.5, false)));
         assert_eq!(parse_angle("12:61:00"), None);

@@ -43,28 +43,11 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     let (width, height) = (img.width() as usize, img.height() as usize);
     let mut warnings = Vec::new();
     let (pixels, sample_type): (Vec<f32>, SampleType) = match img {
-        DynamicImage::ImageLuma16(buf) => (
-            buf.into_raw().into_iter().map(f32::from).collect(),
-            SampleType::U16,
-        ),
-        DynamicImage::ImageLuma8(buf) => (
-            buf.into_raw().into_iter().map(f32::from).collect(),
-            SampleType::U8,
-        ),
+        DynamicImage::ImageLuma16(buf) => (buf.into_raw().into_iter().map(f32::from).collect(), SampleType::U16),
+        DynamicImage::ImageLuma8(buf) => (buf.into_raw().into_iter().map(f32::from).collect(), SampleType::U8),
         other => {
-            warnings.push(format!(
-                "{:?} image converted to 16-bit luminance",
-                other.color()
-            ));
-            (
-                other
-                    .into_luma16()
-                    .into_raw()
-                    .into_iter()
-                    .map(f32::from)
-                    .collect(),
-                SampleType::U16,
-            )
+            warnings.push(format!("{:?} image converted to 16-bit luminance", other.color()));
+            (other.into_luma16().into_raw().into_iter().map(f32::from).collect(), SampleType::U16)
         }
     };
     let mut meta = FrameMeta::for_path(path);
@@ -75,10 +58,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
             if sc.width != 0 && (sc.width, sc.height) != (width, height) {
                 return Err(IngestError::Sidecar {
                     path: path.to_path_buf(),
-                    reason: format!(
-                        "sidecar says {}x{}, image is {width}x{height}",
-                        sc.width, sc.height
-                    ),
+                    reason: format!("sidecar says {}x{}, image is {width}x{height}", sc.width, sc.height),
                 });
             }
             sc.fill_meta(&mut meta, cfg);
@@ -87,14 +67,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     }
     meta.warnings.extend(warnings);
     let n = pixels.len();
-    Ok(vec![make_frame(
-        path,
-        width,
-        height,
-        pixels,
-        vec![true; n],
-        meta,
-    )?])
+    Ok(vec![make_frame(path, width, height, pixels, vec![true; n], meta)?])
 }
 
 /// The image decodes completely (PNG and TIFF have no cheaper trustworthy size check).
@@ -103,36 +76,22 @@ pub fn check_complete(path: &Path) -> Result<(), IngestError> {
 }
 
 /// Writes a 16-bit grayscale PNG, rows in frame order (row 0 first), atomically.
-pub fn write_png16(
-    path: &Path,
-    width: usize,
-    height: usize,
-    pixels: &[u16],
-) -> Result<(), IngestError> {
-    let bad = |reason: String| IngestError::Write {
-        path: path.to_path_buf(),
-        reason,
-    };
+pub fn write_png16(path: &Path, width: usize, height: usize, pixels: &[u16]) -> Result<(), IngestError> {
+    let bad = |reason: String| IngestError::Write { path: path.to_path_buf(), reason };
     let (w, h) = (
         u32::try_from(width).map_err(|_| bad("width too large".into()))?,
         u32::try_from(height).map_err(|_| bad("height too large".into()))?,
     );
     if width == 0 || height == 0 || width.checked_mul(height) != Some(pixels.len()) {
-        return Err(bad(format!(
-            "{} pixels do not make a {width}x{height} image",
-            pixels.len()
-        )));
+        return Err(bad(format!("{} pixels do not make a {width}x{height} image", pixels.len())));
     }
-    let buf: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(w, h, pixels.to_vec())
-        .ok_or_else(|| bad("pixel buffer size mismatch".into()))?;
+    let buf: ImageBuffer<Luma<u16>, Vec<u16>> =
+        ImageBuffer::from_raw(w, h, pixels.to_vec()).ok_or_else(|| bad("pixel buffer size mismatch".into()))?;
     write_atomically(path, |tmp| {
-        let file = fs::File::create(tmp)
-            .map_err(|e| IngestError::io(path, "creating the temporary file", &e))?;
+        let file = fs::File::create(tmp).map_err(|e| IngestError::io(path, "creating the temporary file", &e))?;
         let mut out = BufWriter::new(file);
-        buf.write_to(&mut out, ImageFormat::Png)
-            .map_err(|e| bad(format!("PNG encoding failed: {e}")))?;
-        out.into_inner()
-            .map_err(|e| bad(format!("flushing: {e}")))?;
+        buf.write_to(&mut out, ImageFormat::Png).map_err(|e| bad(format!("PNG encoding failed: {e}")))?;
+        out.into_inner().map_err(|e| bad(format!("flushing: {e}")))?;
         Ok(())
     })
 }
@@ -155,10 +114,7 @@ mod tests {
         let bytes = fs::read(&path).unwrap();
         let cut = dir.path().join("cut.png");
         fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-        assert!(matches!(
-            read(&cut, &ReaderConfig::default()),
-            Err(IngestError::Decode { .. })
-        ));
+        assert!(matches!(read(&cut, &ReaderConfig::default()), Err(IngestError::Decode { .. })));
         assert!(check_complete(&cut).is_err());
     }
 
@@ -167,23 +123,15 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("f.tif");
         let px: Vec<u16> = (0..8 * 3).map(|i| i as u16 * 1000).collect();
-        let buf: ImageBuffer<Luma<u16>, Vec<u16>> =
-            ImageBuffer::from_raw(8, 3, px.clone()).unwrap();
+        let buf: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(8, 3, px.clone()).unwrap();
         buf.save_with_format(&path, ImageFormat::Tiff).unwrap();
-        fs::write(
-            dir.path().join("f.toml"),
-            "target = \"SPOT 2\"\ntime = \"2026-01-02T03:04:05Z\"\n",
-        )
-        .unwrap();
+        fs::write(dir.path().join("f.toml"), "target = \"SPOT 2\"\ntime = \"2026-01-02T03:04:05Z\"\n").unwrap();
         let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
         assert_eq!(f.pixels.iter().map(|&p| p as u16).collect::<Vec<_>>(), px);
         assert_eq!(f.meta.target.as_deref(), Some("SPOT 2"));
         assert_eq!(f.meta.format, Some(SourceFormat::Tiff));
         assert_eq!(f.meta.time.unwrap().to_iso(), "2026-01-02T03:04:05.000000Z");
         fs::write(dir.path().join("f.toml"), "width = 9\nheight = 3\n").unwrap();
-        assert!(matches!(
-            read(&path, &ReaderConfig::default()),
-            Err(IngestError::Sidecar { .. })
-        ));
+        assert!(matches!(read(&path, &ReaderConfig::default()), Err(IngestError::Sidecar { .. })));
     }
 }

@@ -23,9 +23,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-use crate::catalog::{
-    hex, Catalog, CatalogError, FileStamp, FrameChange, FrameRow, PassRow, PassUpdate,
-};
+use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameRow, PassRow, PassUpdate};
 use crate::group::{GroupConfig, RejectReason};
 use crate::ingest::{is_candidate, raw, read_frames, ReaderConfig};
 use crate::time::UtcTime;
@@ -131,15 +129,10 @@ pub fn ingest_paths(
     paths: &[PathBuf],
     opts: &IntakeOptions,
 ) -> Result<IntakeSummary, IntakeError> {
-    fs::create_dir_all(&opts.quarantine_dir).map_err(|source| IntakeError::Quarantine {
-        path: opts.quarantine_dir.clone(),
-        source,
-    })?;
-    let quarantine =
-        fs::canonicalize(&opts.quarantine_dir).map_err(|source| IntakeError::Quarantine {
-            path: opts.quarantine_dir.clone(),
-            source,
-        })?;
+    fs::create_dir_all(&opts.quarantine_dir)
+        .map_err(|source| IntakeError::Quarantine { path: opts.quarantine_dir.clone(), source })?;
+    let quarantine = fs::canonicalize(&opts.quarantine_dir)
+        .map_err(|source| IntakeError::Quarantine { path: opts.quarantine_dir.clone(), source })?;
 
     let mut timings = IntakeTimings::default();
     let t_scan = Instant::now();
@@ -180,10 +173,8 @@ pub fn ingest_paths(
     let mut new_ids = HashSet::new();
     for batch in todo.chunks(BATCH_FILES) {
         let t_read = Instant::now();
-        let outcomes: Vec<FileOutcome> = batch
-            .par_iter()
-            .map(|(path, stamp)| read_file(path, *stamp, &opts.reader))
-            .collect();
+        let outcomes: Vec<FileOutcome> =
+            batch.par_iter().map(|(path, stamp)| read_file(path, *stamp, &opts.reader)).collect();
         timings.read_s += t_read.elapsed().as_secs_f64();
         let t_write = Instant::now();
         // Moves happen before the transaction so the catalog records where each file went.
@@ -192,11 +183,7 @@ pub fn ingest_paths(
         for outcome in outcomes {
             match outcome {
                 FileOutcome::Frames { path, rows } => good.push((path, rows)),
-                FileOutcome::Bad {
-                    path,
-                    stamp,
-                    reason,
-                } => {
+                FileOutcome::Bad { path, stamp, reason } => {
                     let moved = match quarantine_file(&path, &reason, &opts.quarantine_dir) {
                         Ok(dest) => Some(dest),
                         Err(e) => {
@@ -209,10 +196,9 @@ pub fn ingest_paths(
                     };
                     bad.push((path, stamp, reason, moved));
                 }
-                FileOutcome::Changed { path } => warnings.push(format!(
-                    "{}: changed while being read; left for the next run",
-                    path.display()
-                )),
+                FileOutcome::Changed { path } => {
+                    warnings.push(format!("{}: changed while being read; left for the next run", path.display()))
+                }
             }
         }
         catalog.write(|w| {
@@ -234,26 +220,16 @@ pub fn ingest_paths(
                 }
             }
             for (path, stamp, reason, moved) in &bad {
-                w.record_rejected(
-                    path,
-                    (moved.is_none()).then_some(*stamp),
-                    reason,
-                    moved.as_deref(),
-                )?;
+                w.record_rejected(path, (moved.is_none()).then_some(*stamp), reason, moved.as_deref())?;
             }
             Ok(())
         })?;
         summary.n_rejected += bad.len();
-        summary
-            .rejected
-            .extend(
-                bad.into_iter()
-                    .map(|(path, _, reason, quarantined_to)| IntakeRejection {
-                        path,
-                        reason,
-                        quarantined_to,
-                    }),
-            );
+        summary.rejected.extend(bad.into_iter().map(|(path, _, reason, quarantined_to)| IntakeRejection {
+            path,
+            reason,
+            quarantined_to,
+        }));
         timings.write_s += t_write.elapsed().as_secs_f64();
     }
 
@@ -262,9 +238,7 @@ pub fn ingest_paths(
     summary.n_duplicates = regrouped
         .rejected
         .iter()
-        .filter(|r| {
-            matches!(r.reason, RejectReason::Duplicate { .. }) && new_ids.contains(&r.frame_id)
-        })
+        .filter(|r| matches!(r.reason, RejectReason::Duplicate { .. }) && new_ids.contains(&r.frame_id))
         .count();
     summary.pass_updates = regrouped.updates;
     summary.passes = catalog.passes()?;
@@ -275,9 +249,7 @@ pub fn ingest_paths(
 }
 
 fn now() -> UtcTime {
-    let us = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros());
+    let us = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros());
     UtcTime::from_unix_us(i64::try_from(us).unwrap_or(i64::MAX))
 }
 
@@ -302,19 +274,13 @@ fn collect_files(
 ) -> Result<Vec<PathBuf>, IntakeError> {
     let mut files = Vec::new();
     for path in paths {
-        let md = fs::metadata(path).map_err(|source| IntakeError::Input {
-            path: path.clone(),
-            source,
-        })?;
+        let md = fs::metadata(path).map_err(|source| IntakeError::Input { path: path.clone(), source })?;
         if md.is_dir() {
             walk(path, quarantine, &mut files, warnings);
         } else if is_candidate(path) {
             files.push(path.clone());
         } else {
-            warnings.push(format!(
-                "{}: not a frame file name (see `satd inspect`); skipped",
-                path.display()
-            ));
+            warnings.push(format!("{}: not a frame file name (see `satd inspect`); skipped", path.display()));
         }
     }
     files.sort();
@@ -346,9 +312,7 @@ fn walk(dir: &Path, quarantine: &Path, files: &mut Vec<PathBuf>, warnings: &mut 
             continue;
         };
         if lmd.is_dir() {
-            let hidden = path
-                .file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with('.'));
+            let hidden = path.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'));
             if !hidden {
                 walk(&path, quarantine, files, warnings);
             }
@@ -360,11 +324,7 @@ fn walk(dir: &Path, quarantine: &Path, files: &mut Vec<PathBuf>, warnings: &mut 
 
 /// Hashes and decodes one file. Runs on a rayon worker; touches nothing but the file.
 fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcome {
-    let bad = |reason: String| FileOutcome::Bad {
-        path: path.to_path_buf(),
-        stamp,
-        reason,
-    };
+    let bad = |reason: String| FileOutcome::Bad { path: path.to_path_buf(), stamp, reason };
     if path.to_str().is_none() {
         return bad("file name is not valid UTF-8".to_string());
     }
@@ -380,11 +340,7 @@ fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcom
     // A file still being written would be recorded with a hash of bytes it no longer has.
     match fs::metadata(path) {
         Ok(md) if stamp_with_sidecar(path, &md) == stamp => {}
-        _ => {
-            return FileOutcome::Changed {
-                path: path.to_path_buf(),
-            }
-        }
+        _ => return FileOutcome::Changed { path: path.to_path_buf() },
     }
     let rows = frames
         .iter()
@@ -395,10 +351,7 @@ fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcom
             row
         })
         .collect();
-    FileOutcome::Frames {
-        path: path.to_path_buf(),
-        rows,
-    }
+    FileOutcome::Frames { path: path.to_path_buf(), rows }
 }
 
 /// SHA-256 of a file, streamed.
@@ -426,41 +379,27 @@ pub fn hash_file(path: &Path) -> io::Result<String> {
 /// filesystems (`EXDEV`) the file is copied, fsynced and only then removed.
 pub fn quarantine_file(file: &Path, reason: &str, dir: &Path) -> io::Result<PathBuf> {
     fs::create_dir_all(dir)?;
-    let name = file
-        .file_name()
-        .map_or_else(|| "file".into(), |n| n.to_string_lossy().into_owned());
+    let name = file.file_name().map_or_else(|| "file".into(), |n| n.to_string_lossy().into_owned());
     let (stem, ext) = match name.rfind('.') {
         Some(i) if i > 0 => (&name[..i], &name[i..]),
         _ => (name.as_str(), ""),
     };
     let mut n = 0u32;
     let (dest, reason_path, mut reason_file) = loop {
-        let candidate = if n == 0 {
-            name.clone()
-        } else {
-            format!("{stem}.{n}{ext}")
-        };
+        let candidate = if n == 0 { name.clone() } else { format!("{stem}.{n}{ext}") };
         let dest = dir.join(&candidate);
         let reason_path = dir.join(format!("{candidate}.reason"));
         n += 1;
         if fs::symlink_metadata(&dest).is_ok() {
             continue;
         }
-        match fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&reason_path)
-        {
+        match fs::OpenOptions::new().write(true).create_new(true).open(&reason_path) {
             Ok(f) => break (dest, reason_path, f),
             Err(e) if e.kind() == io::ErrorKind::AlreadyExists && n < 100_000 => continue,
             Err(e) => return Err(e),
         }
     };
-    let text = format!(
-        "reason: {reason}\noriginal: {}\nat: {}\n",
-        file.display(),
-        now().to_iso()
-    );
+    let text = format!("reason: {reason}\noriginal: {}\nat: {}\n", file.display(), now().to_iso());
     let moved = reason_file
         .write_all(text.as_bytes())
         .and_then(|()| reason_file.sync_all())
@@ -508,10 +447,7 @@ mod tests {
             assert_eq!(fs::read_to_string(&dest).unwrap(), format!("junk {i}"));
             let reason = fs::read_to_string(q.join(format!("{want}.reason"))).unwrap();
             assert!(
-                reason.starts_with(&format!(
-                    "reason: zero-length file\noriginal: {}\nat: ",
-                    f.display()
-                )),
+                reason.starts_with(&format!("reason: zero-length file\noriginal: {}\nat: ", f.display())),
                 "{reason}"
             );
         }
@@ -538,9 +474,6 @@ mod tests {
         let f = dir.path().join("abc");
         fs::write(&f, b"abc").unwrap();
         // FIPS 180-2 example.
-        assert_eq!(
-            hash_file(&f).unwrap(),
-            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
-        );
+        assert_eq!(hash_file(&f).unwrap(), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
     }
 }

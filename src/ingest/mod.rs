@@ -49,10 +49,7 @@ pub struct ReaderConfig {
 impl Default for ReaderConfig {
     fn default() -> Self {
         ReaderConfig {
-            target_keys: ["NORAD_ID", "NORADID", "NORAD", "OBJECT", "SATNAME"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
+            target_keys: ["NORAD_ID", "NORADID", "NORAD", "OBJECT", "SATNAME"].iter().map(|s| s.to_string()).collect(),
             time_disagreement_warn_s: 1.0,
             ser_byte_order: ser::SerByteOrder::Auto,
         }
@@ -126,10 +123,7 @@ impl IngestError {
     }
 
     pub(crate) fn io(path: &Path, what: &str, e: &std::io::Error) -> IngestError {
-        IngestError::Io {
-            path: path.to_path_buf(),
-            reason: format!("{what}: {e}"),
-        }
+        IngestError::Io { path: path.to_path_buf(), reason: format!("{what}: {e}") }
     }
 }
 
@@ -164,11 +158,7 @@ pub struct HeaderCard {
 
 impl HeaderCard {
     pub fn new(key: impl Into<String>, value: HeaderValue) -> Self {
-        HeaderCard {
-            key: key.into(),
-            value,
-            comment: None,
-        }
+        HeaderCard { key: key.into(), value, comment: None }
     }
 
     pub fn with_comment(mut self, comment: impl Into<String>) -> Self {
@@ -179,10 +169,7 @@ impl HeaderCard {
 
 /// The hidden temporary name a writer uses beside `path`: `.<name>.<pid>.part`.
 pub fn temp_path_for(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "frame".to_string());
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".to_string());
     let tmp_name = format!(".{name}.{}.part", std::process::id());
     match path.parent() {
         Some(dir) if !dir.as_os_str().is_empty() => dir.join(tmp_name),
@@ -205,10 +192,8 @@ where
             .read(true)
             .open(&tmp)
             .map_err(|e| IngestError::io(path, "reopening the temporary file", &e))?;
-        file.sync_all()
-            .map_err(|e| IngestError::io(path, "fsync", &e))?;
-        fs::rename(&tmp, path)
-            .map_err(|e| IngestError::io(path, "renaming the temporary file into place", &e))
+        file.sync_all().map_err(|e| IngestError::io(path, "fsync", &e))?;
+        fs::rename(&tmp, path).map_err(|e| IngestError::io(path, "renaming the temporary file into place", &e))
     });
     match result {
         Ok(()) => {
@@ -230,10 +215,8 @@ where
 /// Writes `bytes` to `path` atomically (the helper the SER, raw and sidecar writers share).
 pub fn write_bytes_atomically(path: &Path, bytes: &[u8]) -> Result<(), IngestError> {
     write_atomically(path, |tmp| {
-        let mut f = fs::File::create(tmp)
-            .map_err(|e| IngestError::io(path, "creating the temporary file", &e))?;
-        f.write_all(bytes)
-            .map_err(|e| IngestError::io(path, "writing", &e))
+        let mut f = fs::File::create(tmp).map_err(|e| IngestError::io(path, "creating the temporary file", &e))?;
+        f.write_all(bytes).map_err(|e| IngestError::io(path, "writing", &e))
     })
 }
 
@@ -274,17 +257,10 @@ pub fn file_kind(path: &Path) -> Option<FileKind> {
 /// temporary or hidden name (`*.part`, `*.tmp`, names starting with `.`). Sidecars (`*.toml`) are
 /// not frames. Looks at the name only.
 pub fn is_candidate(path: &Path) -> bool {
-    let Some(name) = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_ascii_lowercase())
-    else {
+    let Some(name) = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()) else {
         return false;
     };
-    if name.starts_with('.')
-        || name.ends_with(".part")
-        || name.ends_with(".tmp")
-        || name.ends_with('~')
-    {
+    if name.starts_with('.') || name.ends_with(".part") || name.ends_with(".tmp") || name.ends_with('~') {
         return false;
     }
     file_kind(path).is_some()
@@ -300,7 +276,8 @@ pub fn read_frames(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, Ingest
         Some(FileKind::Png) | Some(FileKind::Tiff) => image16::read(path, cfg),
         None => Err(IngestError::Unsupported {
             path: path.to_path_buf(),
-            reason: "unknown file extension (expected .fits/.fit/.fts/.fz[.gz], .ser, .raw, .png, .tif/.tiff)".to_string(),
+            reason: "unknown file extension (expected .fits/.fit/.fts/.fz[.gz], .ser, .raw, .png, .tif/.tiff)"
+                .to_string(),
         }),
     }
 }
@@ -315,10 +292,9 @@ pub fn check_complete(path: &Path) -> Result<(), IngestError> {
         Some(FileKind::Ser) => ser::check_complete(path),
         Some(FileKind::Raw) => raw::check_complete(path),
         Some(FileKind::Png) | Some(FileKind::Tiff) => image16::check_complete(path),
-        None => Err(IngestError::Unsupported {
-            path: path.to_path_buf(),
-            reason: "unknown file extension".to_string(),
-        }),
+        None => {
+            Err(IngestError::Unsupported { path: path.to_path_buf(), reason: "unknown file extension".to_string() })
+        }
     }
 }
 
@@ -418,28 +394,17 @@ pub(crate) fn make_frame(
     if pixels.len() != n || valid.len() != n {
         return Err(IngestError::Decode {
             path: path.to_path_buf(),
-            reason: format!(
-                "decoder returned {} samples for a {width}x{height} frame",
-                pixels.len()
-            ),
+            reason: format!("decoder returned {} samples for a {width}x{height} frame", pixels.len()),
         });
     }
-    Ok(Frame {
-        width,
-        height,
-        pixels,
-        valid,
-        meta,
-    })
+    Ok(Frame { width, height, pixels, valid, meta })
 }
 
 /// Reads a whole input file, mapping an empty file to [`IngestError::Empty`].
 pub(crate) fn read_input(path: &Path) -> Result<Vec<u8>, IngestError> {
     let bytes = fs::read(path).map_err(|e| IngestError::io(path, "cannot read file", &e))?;
     if bytes.is_empty() {
-        return Err(IngestError::Empty {
-            path: path.to_path_buf(),
-        });
+        return Err(IngestError::Empty { path: path.to_path_buf() });
     }
     Ok(bytes)
 }
@@ -448,15 +413,10 @@ pub(crate) fn read_input(path: &Path) -> Result<Vec<u8>, IngestError> {
 pub(crate) fn file_len(path: &Path) -> Result<u64, IngestError> {
     let md = fs::metadata(path).map_err(|e| IngestError::io(path, "cannot stat file", &e))?;
     if !md.is_file() {
-        return Err(IngestError::Io {
-            path: path.to_path_buf(),
-            reason: "not a regular file".to_string(),
-        });
+        return Err(IngestError::Io { path: path.to_path_buf(), reason: "not a regular file".to_string() });
     }
     if md.len() == 0 {
-        return Err(IngestError::Empty {
-            path: path.to_path_buf(),
-        });
+        return Err(IngestError::Empty { path: path.to_path_buf() });
     }
     Ok(md.len())
 }
@@ -467,31 +427,12 @@ mod tests {
 
     #[test]
     fn candidates_by_name() {
-        for yes in [
-            "a.fits",
-            "A.FIT",
-            "b.fts",
-            "c.fits.fz",
-            "d.fits.gz",
-            "e.ser",
-            "f.raw",
-            "g.png",
-            "h.tif",
-            "i.tiff",
-        ] {
+        for yes in ["a.fits", "A.FIT", "b.fts", "c.fits.fz", "d.fits.gz", "e.ser", "f.raw", "g.png", "h.tif", "i.tiff"]
+        {
             assert!(is_candidate(Path::new(yes)), "{yes}");
         }
-        for no in [
-            ".a.fits",
-            "a.fits.part",
-            "a.fits.tmp",
-            "a.raw.toml",
-            "a.toml",
-            "a.txt",
-            "fits",
-            ".fits",
-            "a.fits~",
-        ] {
+        for no in [".a.fits", "a.fits.part", "a.fits.tmp", "a.raw.toml", "a.toml", "a.txt", "fits", ".fits", "a.fits~"]
+        {
             assert!(!is_candidate(Path::new(no)), "{no}");
         }
         assert!(!is_candidate(&temp_path_for(Path::new("/x/y.fits"))));
@@ -505,34 +446,19 @@ mod tests {
         assert_eq!(fs::read(&path).unwrap(), b"one");
         let err = write_atomically(&path, |tmp| {
             fs::write(tmp, b"half").unwrap();
-            Err(IngestError::Write {
-                path: path.clone(),
-                reason: "simulated".into(),
-            })
+            Err(IngestError::Write { path: path.clone(), reason: "simulated".into() })
         });
         assert!(err.is_err());
         assert_eq!(fs::read(&path).unwrap(), b"one");
-        let names: Vec<_> = fs::read_dir(dir.path())
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
+        let names: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names.len(), 1, "{names:?}");
     }
 
     #[test]
     fn error_display_names_path_and_reason() {
-        let e = IngestError::Truncated {
-            path: "/d/x.fits".into(),
-            reason: "header says more".into(),
-        };
+        let e = IngestError::Truncated { path: "/d/x.fits".into(), reason: "header says more".into() };
         assert_eq!(e.to_string(), "/d/x.fits: truncated: header says more");
         assert_eq!(e.reason(), "truncated: header says more");
-        assert_eq!(
-            IngestError::Empty {
-                path: "/d/e.fits".into()
-            }
-            .to_string(),
-            "/d/e.fits: zero-length file"
-        );
+        assert_eq!(IngestError::Empty { path: "/d/e.fits".into() }.to_string(), "/d/e.fits: zero-length file");
     }
 }

@@ -18,10 +18,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{
-    header, make_frame, write_atomically, write_bytes_atomically, HeaderValue, IngestError,
-    ReaderConfig,
-};
+use super::{header, make_frame, write_atomically, write_bytes_atomically, HeaderValue, IngestError, ReaderConfig};
 use crate::frame::{Frame, FrameMeta, SampleType, SourceFormat};
 use crate::time::UtcTime;
 
@@ -50,12 +47,7 @@ pub struct RawSidecar {
 
 impl RawSidecar {
     pub fn new(width: usize, height: usize) -> Self {
-        RawSidecar {
-            width,
-            height,
-            bit_depth: 16,
-            ..Default::default()
-        }
+        RawSidecar { width, height, bit_depth: 16, ..Default::default() }
     }
 
     fn bytes_per_sample(&self) -> usize {
@@ -68,9 +60,7 @@ impl RawSidecar {
 
     /// Data bytes the raw file must hold; `None` on overflow.
     pub fn data_len(&self) -> Option<u64> {
-        (self.width as u64)
-            .checked_mul(self.height as u64)?
-            .checked_mul(self.bytes_per_sample() as u64)
+        (self.width as u64).checked_mul(self.height as u64)?.checked_mul(self.bytes_per_sample() as u64)
     }
 
     /// The TOML text.
@@ -78,16 +68,9 @@ impl RawSidecar {
         let mut t = toml::Table::new();
         t.insert("width".into(), toml::Value::Integer(self.width as i64));
         t.insert("height".into(), toml::Value::Integer(self.height as i64));
-        let e = if self.endianness == Endianness::Little {
-            "little"
-        } else {
-            "big"
-        };
+        let e = if self.endianness == Endianness::Little { "little" } else { "big" };
         t.insert("endianness".into(), toml::Value::String(e.into()));
-        t.insert(
-            "bit_depth".into(),
-            toml::Value::Integer(i64::from(if self.bit_depth == 8 { 8 } else { 16 })),
-        );
+        t.insert("bit_depth".into(), toml::Value::Integer(i64::from(if self.bit_depth == 8 { 8 } else { 16 })));
         if let Some(time) = self.time {
             t.insert("time".into(), toml::Value::String(time.to_iso()));
         }
@@ -111,42 +94,27 @@ impl RawSidecar {
 
     /// Parses sidecar text. With `require_shape` (raw frames) width and height must be present;
     /// image frames take their shape from the image and only check it when given.
-    pub fn parse(
-        text: &str,
-        sidecar_path: &Path,
-        require_shape: bool,
-    ) -> Result<RawSidecar, IngestError> {
-        let name = sidecar_path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
+    pub fn parse(text: &str, sidecar_path: &Path, require_shape: bool) -> Result<RawSidecar, IngestError> {
+        let name = sidecar_path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let bad = |reason: String| IngestError::Sidecar {
             path: sidecar_path.to_path_buf(),
             reason: format!("sidecar {name}: {reason}"),
         };
-        let table: toml::Table = text
-            .parse()
-            .map_err(|e: toml::de::Error| bad(format!("not valid TOML: {}", e.message())))?;
-        let mut sc = RawSidecar {
-            bit_depth: 16,
-            ..Default::default()
-        };
+        let table: toml::Table =
+            text.parse().map_err(|e: toml::de::Error| bad(format!("not valid TOML: {}", e.message())))?;
+        let mut sc = RawSidecar { bit_depth: 16, ..Default::default() };
         let dim = |key: &str| -> Result<Option<usize>, IngestError> {
             match table.get(key) {
                 None => Ok(None),
                 Some(toml::Value::Integer(i)) if *i > 0 && *i <= 1 << 20 => Ok(Some(*i as usize)),
-                Some(v) => Err(bad(format!(
-                    "'{key}' = {v} is not a positive integer up to 2^20"
-                ))),
+                Some(v) => Err(bad(format!("'{key}' = {v} is not a positive integer up to 2^20"))),
             }
         };
         match (dim("width")?, dim("height")?) {
             (Some(w), Some(h)) => (sc.width, sc.height) = (w, h),
             (None, _) if require_shape => return Err(bad("missing key 'width'".into())),
             (_, None) if require_shape => return Err(bad("missing key 'height'".into())),
-            (Some(_), None) | (None, Some(_)) => {
-                return Err(bad("give both 'width' and 'height' or neither".into()))
-            }
+            (Some(_), None) | (None, Some(_)) => return Err(bad("give both 'width' and 'height' or neither".into())),
             (None, None) => {}
         }
         for (key, value) in &table {
@@ -156,11 +124,7 @@ impl RawSidecar {
                     sc.endianness = match value.as_str() {
                         Some("little") => Endianness::Little,
                         Some("big") => Endianness::Big,
-                        _ => {
-                            return Err(bad(format!(
-                                "'endianness' = {value} must be \"little\" or \"big\""
-                            )))
-                        }
+                        _ => return Err(bad(format!("'endianness' = {value} must be \"little\" or \"big\""))),
                     }
                 }
                 "bit_depth" => {
@@ -190,11 +154,7 @@ impl RawSidecar {
                     sc.exposure_s = Some(match value {
                         toml::Value::Float(f) if f.is_finite() && *f >= 0.0 => *f,
                         toml::Value::Integer(i) if *i >= 0 => *i as f64,
-                        _ => {
-                            return Err(bad(format!(
-                                "'exposure_s' = {value} is not a non-negative number"
-                            )))
-                        }
+                        _ => return Err(bad(format!("'exposure_s' = {value} is not a non-negative number"))),
                     })
                 }
                 _ => {
@@ -215,16 +175,10 @@ impl RawSidecar {
     /// Fills a frame's metadata from the sidecar: extra keys and time/exposure as header cards,
     /// parsed like any header, then the explicit `target` (which wins over header keys).
     pub fn fill_meta(&self, meta: &mut FrameMeta, cfg: &ReaderConfig) {
-        let mut cards: Vec<(String, String)> = self
-            .extra
-            .iter()
-            .map(|(k, v)| (k.to_ascii_uppercase(), v.to_text()))
-            .collect();
+        let mut cards: Vec<(String, String)> =
+            self.extra.iter().map(|(k, v)| (k.to_ascii_uppercase(), v.to_text())).collect();
         if let Some(t) = self.time {
-            cards.push((
-                "DATE-OBS".into(),
-                t.to_iso().trim_end_matches('Z').to_string(),
-            ));
+            cards.push(("DATE-OBS".into(), t.to_iso().trim_end_matches('Z').to_string()));
         }
         if let Some(x) = self.exposure_s {
             cards.push(("EXPTIME".into(), format!("{x:?}")));
@@ -261,10 +215,7 @@ fn load_sidecar(path: &Path, require_shape: bool) -> Result<Option<RawSidecar>, 
     })?;
     RawSidecar::parse(&text, &sc_path, require_shape)
         .map(Some)
-        .map_err(|e| IngestError::Sidecar {
-            path: path.to_path_buf(),
-            reason: e.reason(),
-        })
+        .map_err(|e| IngestError::Sidecar { path: path.to_path_buf(), reason: e.reason() })
 }
 
 /// The optional sidecar of an image frame (PNG/TIFF).
@@ -294,15 +245,9 @@ fn size_error(path: &Path, sc: &RawSidecar, len: u64) -> IngestError {
         sc.bytes_per_sample()
     );
     if len < want {
-        IngestError::Truncated {
-            path: path.to_path_buf(),
-            reason,
-        }
+        IngestError::Truncated { path: path.to_path_buf(), reason }
     } else {
-        IngestError::Malformed {
-            path: path.to_path_buf(),
-            reason,
-        }
+        IngestError::Malformed { path: path.to_path_buf(), reason }
     }
 }
 
@@ -319,32 +264,15 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     }
     let pixels: Vec<f32> = match (sc.bit_depth, sc.endianness) {
         (8, _) => bytes.iter().map(|&b| f32::from(b)).collect(),
-        (_, Endianness::Little) => bytes
-            .chunks_exact(2)
-            .map(|c| f32::from(u16::from_le_bytes([c[0], c[1]])))
-            .collect(),
-        (_, Endianness::Big) => bytes
-            .chunks_exact(2)
-            .map(|c| f32::from(u16::from_be_bytes([c[0], c[1]])))
-            .collect(),
+        (_, Endianness::Little) => bytes.chunks_exact(2).map(|c| f32::from(u16::from_le_bytes([c[0], c[1]]))).collect(),
+        (_, Endianness::Big) => bytes.chunks_exact(2).map(|c| f32::from(u16::from_be_bytes([c[0], c[1]]))).collect(),
     };
     let mut meta = FrameMeta::for_path(path);
     meta.format = Some(SourceFormat::Raw);
-    meta.sample_type = Some(if sc.bit_depth == 8 {
-        SampleType::U8
-    } else {
-        SampleType::U16
-    });
+    meta.sample_type = Some(if sc.bit_depth == 8 { SampleType::U8 } else { SampleType::U16 });
     sc.fill_meta(&mut meta, cfg);
     let n = sc.width * sc.height;
-    Ok(vec![make_frame(
-        path,
-        sc.width,
-        sc.height,
-        pixels,
-        vec![true; n],
-        meta,
-    )?])
+    Ok(vec![make_frame(path, sc.width, sc.height, pixels, vec![true; n], meta)?])
 }
 
 /// The raw file's size matches its sidecar.
@@ -370,18 +298,10 @@ pub fn write(
     if width == 0 || height == 0 || width.checked_mul(height) != Some(pixels.len()) {
         return Err(IngestError::Write {
             path: path.to_path_buf(),
-            reason: format!(
-                "{} pixels do not make a {width}x{height} image",
-                pixels.len()
-            ),
+            reason: format!("{} pixels do not make a {width}x{height} image", pixels.len()),
         });
     }
-    let sc = RawSidecar {
-        width,
-        height,
-        bit_depth: 16,
-        ..sidecar.clone()
-    };
+    let sc = RawSidecar { width, height, bit_depth: 16, ..sidecar.clone() };
     write_bytes_atomically(&path.with_extension("toml"), sc.to_toml().as_bytes())?;
     write_atomically(path, |tmp| {
         let mut bytes = Vec::with_capacity(pixels.len() * 2);
@@ -411,10 +331,8 @@ mod tests {
             sc.time = Some(UtcTime::parse_iso("2026-12-15T03:03:11.25Z").unwrap());
             sc.target = Some("25544".into());
             sc.exposure_s = Some(0.02);
-            sc.extra = vec![
-                ("GAIN".into(), HeaderValue::Float(1.5)),
-                ("TELESCOP".into(), HeaderValue::Str("RC16".into())),
-            ];
+            sc.extra =
+                vec![("GAIN".into(), HeaderValue::Float(1.5)), ("TELESCOP".into(), HeaderValue::Str("RC16".into()))];
             write(&path, 11, 5, &px, &sc).unwrap();
             check_complete(&path).unwrap();
             let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
@@ -434,17 +352,11 @@ mod tests {
         let p = Path::new("/d/x.toml");
         let e = RawSidecar::parse("height = 4\nendianness = \"little\"", p, true).unwrap_err();
         assert_eq!(e.reason(), "sidecar x.toml: missing key 'width'");
-        let e = RawSidecar::parse("width = 4\nheight = 4\nendianness = \"middle\"", p, true)
-            .unwrap_err();
+        let e = RawSidecar::parse("width = 4\nheight = 4\nendianness = \"middle\"", p, true).unwrap_err();
         assert!(e.reason().contains("endianness"), "{e}");
         let e = RawSidecar::parse("width = -4\nheight = 4", p, true).unwrap_err();
         assert!(e.reason().contains("'width'"), "{e}");
-        let sc = RawSidecar::parse(
-            "width = 4\nheight = 2\ntime = 2026-12-15T03:00:00Z\n",
-            p,
-            true,
-        )
-        .unwrap();
+        let sc = RawSidecar::parse("width = 4\nheight = 2\ntime = 2026-12-15T03:00:00Z\n", p, true).unwrap();
         assert_eq!(sc.time.unwrap().to_iso(), "2026-12-15T03:00:00.000000Z");
     }
 }

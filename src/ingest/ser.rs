@@ -83,9 +83,7 @@ impl SerHeader {
 
     /// Bytes per frame; `None` on overflow.
     pub fn frame_bytes(&self) -> Option<usize> {
-        self.width
-            .checked_mul(self.height)?
-            .checked_mul(self.bytes_per_pixel())
+        self.width.checked_mul(self.height)?.checked_mul(self.bytes_per_pixel())
     }
 }
 
@@ -107,29 +105,18 @@ fn text_at(b: &[u8], at: usize) -> String {
 
 /// Parses and validates the header; `file_len` is used for the frame-count check.
 pub fn parse_header(bytes: &[u8], file_len: u64, path: &Path) -> Result<SerHeader, IngestError> {
-    let malformed = |reason: String| IngestError::Malformed {
-        path: path.to_path_buf(),
-        reason,
-    };
+    let malformed = |reason: String| IngestError::Malformed { path: path.to_path_buf(), reason };
     if bytes.len() < HEADER_LEN {
         if bytes.starts_with(SIGNATURE) || SIGNATURE.starts_with(bytes) {
             return Err(IngestError::Truncated {
                 path: path.to_path_buf(),
-                reason: format!(
-                    "file has {} bytes, a SER header needs {HEADER_LEN}",
-                    bytes.len()
-                ),
+                reason: format!("file has {} bytes, a SER header needs {HEADER_LEN}", bytes.len()),
             });
         }
-        return Err(malformed(format!(
-            "not a SER file: {} bytes and no LUCAM-RECORDER signature",
-            bytes.len()
-        )));
+        return Err(malformed(format!("not a SER file: {} bytes and no LUCAM-RECORDER signature", bytes.len())));
     }
     if &bytes[..14] != SIGNATURE {
-        return Err(malformed(
-            "not a SER file: missing LUCAM-RECORDER signature".to_string(),
-        ));
+        return Err(malformed("not a SER file: missing LUCAM-RECORDER signature".to_string()));
     }
     let field = |name: &str, at: usize| -> Result<usize, IngestError> {
         let v = i32_at(bytes, at);
@@ -152,17 +139,11 @@ pub fn parse_header(bytes: &[u8], file_len: u64, path: &Path) -> Result<SerHeade
     if h.width == 0 || h.height == 0 {
         return Err(IngestError::NoImage {
             path: path.to_path_buf(),
-            reason: format!(
-                "SER header gives an empty frame size {}x{}",
-                h.width, h.height
-            ),
+            reason: format!("SER header gives an empty frame size {}x{}", h.width, h.height),
         });
     }
     if !(1..=16).contains(&h.depth) {
-        return Err(malformed(format!(
-            "SER header PixelDepthPerPlane = {} is not 1..16",
-            h.depth
-        )));
+        return Err(malformed(format!("SER header PixelDepthPerPlane = {} is not 1..16", h.depth)));
     }
     match h.color_id {
         100 | 101 => {
@@ -175,11 +156,7 @@ pub fn parse_header(bytes: &[u8], file_len: u64, path: &Path) -> Result<SerHeade
             })
         }
         0 | 8..=19 => {}
-        other => {
-            return Err(malformed(format!(
-                "SER header ColorID = {other} is not a known colour mode"
-            )))
-        }
+        other => return Err(malformed(format!("SER header ColorID = {other} is not a known colour mode"))),
     }
     if h.frame_count == 0 {
         return Err(IngestError::NoImage {
@@ -187,12 +164,9 @@ pub fn parse_header(bytes: &[u8], file_len: u64, path: &Path) -> Result<SerHeade
             reason: "SER header claims 0 frames".to_string(),
         });
     }
-    let frame_bytes = h
-        .frame_bytes()
-        .ok_or_else(|| malformed(format!("SER frame size {}x{} overflows", h.width, h.height)))?;
-    let need = (h.frame_count as u64)
-        .checked_mul(frame_bytes as u64)
-        .and_then(|n| n.checked_add(HEADER_LEN as u64));
+    let frame_bytes =
+        h.frame_bytes().ok_or_else(|| malformed(format!("SER frame size {}x{} overflows", h.width, h.height)))?;
+    let need = (h.frame_count as u64).checked_mul(frame_bytes as u64).and_then(|n| n.checked_add(HEADER_LEN as u64));
     let have_frames = file_len.saturating_sub(HEADER_LEN as u64) / frame_bytes as u64;
     if need.is_none_or(|need| need > file_len) {
         return Err(IngestError::Truncated {
@@ -220,9 +194,7 @@ pub fn ticks_to_utc(ticks: i64) -> Option<UtcTime> {
 }
 
 pub fn utc_to_ticks(t: UtcTime) -> i64 {
-    t.unix_us()
-        .saturating_mul(10)
-        .saturating_add(TICKS_AT_UNIX_EPOCH)
+    t.unix_us().saturating_mul(10).saturating_add(TICKS_AT_UNIX_EPOCH)
 }
 
 /// Scores one byte order on a frame: (samples above 2^depth, mean |horizontal difference|).
@@ -230,11 +202,7 @@ fn plausibility(frame: &[u8], width: usize, depth: u32, little: bool) -> (usize,
     let limit = if depth >= 16 { u32::MAX } else { 1u32 << depth };
     let sample = |i: usize| -> u32 {
         let (a, b) = (frame[2 * i], frame[2 * i + 1]);
-        u32::from(if little {
-            u16::from_le_bytes([a, b])
-        } else {
-            u16::from_be_bytes([a, b])
-        })
+        u32::from(if little { u16::from_le_bytes([a, b]) } else { u16::from_be_bytes([a, b]) })
     };
     let n = frame.len() / 2;
     // Enough of the frame to decide, cheaply: up to 256k samples from the start.
@@ -250,23 +218,12 @@ fn plausibility(frame: &[u8], width: usize, depth: u32, little: bool) -> (usize,
             n_diff += 1;
         }
     }
-    (
-        over,
-        if n_diff > 0 {
-            diff / n_diff as f64
-        } else {
-            0.0
-        },
-    )
+    (over, if n_diff > 0 { diff / n_diff as f64 } else { 0.0 })
 }
 
 /// Decides the byte order of 16-bit pixels; the string says how, for the frame's warnings when
 /// the flag was overruled.
-fn decide_little_endian(
-    h: &SerHeader,
-    first_frame: &[u8],
-    mode: SerByteOrder,
-) -> (bool, Option<String>) {
+fn decide_little_endian(h: &SerHeader, first_frame: &[u8], mode: SerByteOrder) -> (bool, Option<String>) {
     let de_facto = h.little_endian_flag == 0;
     match mode {
         SerByteOrder::Little => (true, None),
@@ -306,38 +263,22 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     let mut warnings = Vec::new();
     let times: Option<Vec<Option<UtcTime>>> = if trailer.len() >= 8 * h.frame_count {
         if trailer.len() > 8 * h.frame_count {
-            warnings.push(format!(
-                "{} bytes after the timestamp trailer ignored",
-                trailer.len() - 8 * h.frame_count
-            ));
+            warnings.push(format!("{} bytes after the timestamp trailer ignored", trailer.len() - 8 * h.frame_count));
         }
-        Some(
-            trailer
-                .chunks_exact(8)
-                .take(h.frame_count)
-                .map(|c| ticks_to_utc(i64_at(c, 0)))
-                .collect(),
-        )
+        Some(trailer.chunks_exact(8).take(h.frame_count).map(|c| ticks_to_utc(i64_at(c, 0))).collect())
     } else {
         if !trailer.is_empty() {
-            warnings.push(format!(
-                "{} bytes after the frames are too few for a timestamp trailer; ignored",
-                trailer.len()
-            ));
+            warnings
+                .push(format!("{} bytes after the frames are too few for a timestamp trailer; ignored", trailer.len()));
         }
         None
     };
     let header_time = ticks_to_utc(h.date_time_utc);
     if times.is_none() && h.frame_count > 1 {
-        warnings.push(
-            "no per-frame timestamp trailer: every frame carries the header start time".to_string(),
-        );
+        warnings.push("no per-frame timestamp trailer: every frame carries the header start time".to_string());
     }
     if (8..=19).contains(&h.color_id) {
-        warnings.push(format!(
-            "raw Bayer SER (ColorID {}) read as grayscale without demosaicing",
-            h.color_id
-        ));
+        warnings.push(format!("raw Bayer SER (ColorID {}) read as grayscale without demosaicing", h.color_id));
     }
     let first = &bytes[HEADER_LEN..HEADER_LEN + frame_bytes];
     let little = if h.bytes_per_pixel() == 2 {
@@ -354,28 +295,17 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
         ("SER-ENDIANFLAG".into(), h.little_endian_flag.to_string()),
         ("BITDEPTH".into(), h.depth.to_string()),
     ];
-    for (k, v) in [
-        ("OBSERVER", &h.observer),
-        ("INSTRUME", &h.instrument),
-        ("TELESCOP", &h.telescope),
-    ] {
+    for (k, v) in [("OBSERVER", &h.observer), ("INSTRUME", &h.instrument), ("TELESCOP", &h.telescope)] {
         if !v.is_empty() {
             cards.push((k.into(), v.clone()));
         }
     }
     if let Some(t) = header_time {
-        cards.push((
-            "DATE-OBS".into(),
-            t.to_iso().trim_end_matches('Z').to_string(),
-        ));
+        cards.push(("DATE-OBS".into(), t.to_iso().trim_end_matches('Z').to_string()));
     }
     let mut base = FrameMeta::for_path(path);
     base.format = Some(SourceFormat::Ser);
-    base.sample_type = Some(if h.bytes_per_pixel() == 1 {
-        SampleType::U8
-    } else {
-        SampleType::U16
-    });
+    base.sample_type = Some(if h.bytes_per_pixel() == 1 { SampleType::U8 } else { SampleType::U16 });
     header::fill_meta(&mut base, &cards, cfg);
     if header_time.is_some() {
         base.time_source = Some("SER DateTimeUTC".to_string());
@@ -399,13 +329,9 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
         let pixels: Vec<f32> = if h.bytes_per_pixel() == 1 {
             raw.iter().map(|&b| f32::from(b)).collect()
         } else if little {
-            raw.chunks_exact(2)
-                .map(|c| f32::from(u16::from_le_bytes([c[0], c[1]])))
-                .collect()
+            raw.chunks_exact(2).map(|c| f32::from(u16::from_le_bytes([c[0], c[1]]))).collect()
         } else {
-            raw.chunks_exact(2)
-                .map(|c| f32::from(u16::from_be_bytes([c[0], c[1]])))
-                .collect()
+            raw.chunks_exact(2).map(|c| f32::from(u16::from_be_bytes([c[0], c[1]]))).collect()
         };
         let mut meta = base.clone();
         meta.index_in_file = i as u32;
@@ -414,14 +340,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
             meta.time_source = Some("SER trailer".to_string());
             meta.warnings.retain(|w| w != header::MISSING_TIME_WARNING);
         }
-        frames.push(make_frame(
-            path,
-            h.width,
-            h.height,
-            pixels,
-            vec![true; n],
-            meta,
-        )?);
+        frames.push(make_frame(path, h.width, h.height, pixels, vec![true; n], meta)?);
     }
     Ok(frames)
 }
@@ -432,19 +351,14 @@ pub fn check_complete(path: &Path) -> Result<(), IngestError> {
     let len = super::file_len(path)?;
     let mut head = Vec::with_capacity(HEADER_LEN);
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, "cannot open", &e))?;
-    file.take(HEADER_LEN as u64)
-        .read_to_end(&mut head)
-        .map_err(|e| IngestError::io(path, "reading", &e))?;
+    file.take(HEADER_LEN as u64).read_to_end(&mut head).map_err(|e| IngestError::io(path, "reading", &e))?;
     let h = parse_header(&head, len, path)?;
     let data_end = HEADER_LEN as u64 + (h.frame_count * h.frame_bytes().unwrap_or(0)) as u64;
     let rest = len - data_end;
     if rest != 0 && rest < 8 * h.frame_count as u64 {
         return Err(IngestError::Truncated {
             path: path.to_path_buf(),
-            reason: format!(
-                "SER timestamp trailer has {rest} of {} bytes",
-                8 * h.frame_count
-            ),
+            reason: format!("SER timestamp trailer has {rest} of {} bytes", 8 * h.frame_count),
         });
     }
     Ok(())
@@ -460,36 +374,21 @@ pub fn write(
     times: Option<&[UtcTime]>,
     info: &SerInfo,
 ) -> Result<(), IngestError> {
-    let bad = |reason: String| IngestError::Write {
-        path: path.to_path_buf(),
-        reason,
-    };
+    let bad = |reason: String| IngestError::Write { path: path.to_path_buf(), reason };
     if width == 0 || height == 0 || frames.is_empty() {
-        return Err(bad(format!(
-            "cannot write {} frames of {width}x{height}",
-            frames.len()
-        )));
+        return Err(bad(format!("cannot write {} frames of {width}x{height}", frames.len())));
     }
     if let Some(f) = frames.iter().position(|f| f.len() != width * height) {
-        return Err(bad(format!(
-            "frame {f} has {} pixels, not {width}x{height}",
-            frames[f].len()
-        )));
+        return Err(bad(format!("frame {f} has {} pixels, not {width}x{height}", frames[f].len())));
     }
     if let Some(t) = times {
         if t.len() != frames.len() {
-            return Err(bad(format!(
-                "{} timestamps for {} frames",
-                t.len(),
-                frames.len()
-            )));
+            return Err(bad(format!("{} timestamps for {} frames", t.len(), frames.len())));
         }
     }
-    let as_i32 = |v: usize, what: &str| {
-        i32::try_from(v).map_err(|_| bad(format!("{what} {v} does not fit a SER header")))
-    };
-    let mut out =
-        Vec::with_capacity(HEADER_LEN + frames.len() * width * height * 2 + frames.len() * 8);
+    let as_i32 =
+        |v: usize, what: &str| i32::try_from(v).map_err(|_| bad(format!("{what} {v} does not fit a SER header")));
+    let mut out = Vec::with_capacity(HEADER_LEN + frames.len() * width * height * 2 + frames.len() * 8);
     out.extend_from_slice(SIGNATURE);
     out.extend_from_slice(&0i32.to_le_bytes()); // LuID
     out.extend_from_slice(&0i32.to_le_bytes()); // ColorID: mono
@@ -500,17 +399,11 @@ pub fn write(
     out.extend_from_slice(&as_i32(frames.len(), "frame count")?.to_le_bytes());
     for s in [&info.observer, &info.instrument, &info.telescope] {
         let mut field = [0u8; 40];
-        let ascii: Vec<u8> = s
-            .bytes()
-            .map(|b| if b.is_ascii() && b != 0 { b } else { b'?' })
-            .take(40)
-            .collect();
+        let ascii: Vec<u8> = s.bytes().map(|b| if b.is_ascii() && b != 0 { b } else { b'?' }).take(40).collect();
         field[..ascii.len()].copy_from_slice(&ascii);
         out.extend_from_slice(&field);
     }
-    let start = info
-        .start_utc
-        .or_else(|| times.and_then(|t| t.first().copied()));
+    let start = info.start_utc.or_else(|| times.and_then(|t| t.first().copied()));
     let start_ticks = start.map_or(0, utc_to_ticks);
     out.extend_from_slice(&start_ticks.to_le_bytes()); // DateTime (local): we only know UTC
     out.extend_from_slice(&start_ticks.to_le_bytes()); // DateTimeUTC
@@ -532,13 +425,7 @@ mod tests {
     use super::*;
 
     fn video(w: usize, h: usize, n: usize) -> Vec<Vec<u16>> {
-        (0..n)
-            .map(|k| {
-                (0..w * h)
-                    .map(|i| (300 + 20 * k + (i % w) * 3 + (i / w)) as u16)
-                    .collect()
-            })
-            .collect()
+        (0..n).map(|k| (0..w * h).map(|i| (300 + 20 * k + (i % w) * 3 + (i / w)) as u16).collect()).collect()
     }
 
     #[test]
@@ -548,12 +435,8 @@ mod tests {
         let frames = video(13, 7, 4);
         let t0 = UtcTime::parse_iso("2026-12-15T03:00:00.1234567").unwrap();
         let times: Vec<UtcTime> = (0..4).map(|i| t0.plus_seconds(i as f64 * 0.5)).collect();
-        let info = SerInfo {
-            observer: "satd".into(),
-            instrument: "QHY600".into(),
-            telescope: "RC16".into(),
-            start_utc: None,
-        };
+        let info =
+            SerInfo { observer: "satd".into(), instrument: "QHY600".into(), telescope: "RC16".into(), start_utc: None };
         write(&path, 13, 7, &frames, Some(&times), &info).unwrap();
         check_complete(&path).unwrap();
         let back = read(&path, &ReaderConfig::default()).unwrap();
@@ -567,11 +450,7 @@ mod tests {
             assert_eq!(f.meta.telescope.as_deref(), Some("RC16"));
             assert_eq!(f.meta.instrument.as_deref(), Some("QHY600"));
             assert_eq!(f.meta.sample_type, Some(SampleType::U16));
-            assert!(
-                !f.meta.warnings.iter().any(|w| w.contains("endian")),
-                "{:?}",
-                f.meta.warnings
-            );
+            assert!(!f.meta.warnings.iter().any(|w| w.contains("endian")), "{:?}", f.meta.warnings);
         }
     }
 
@@ -599,16 +478,9 @@ mod tests {
         let f = &read(&path, &ReaderConfig::default()).unwrap()[0];
         let px: Vec<u16> = f.pixels.iter().map(|&p| p as u16).collect();
         assert_eq!(px, frames[0]);
-        assert!(
-            f.meta.warnings.iter().any(|w| w.contains("big-endian")),
-            "{:?}",
-            f.meta.warnings
-        );
+        assert!(f.meta.warnings.iter().any(|w| w.contains("big-endian")), "{:?}", f.meta.warnings);
         // Forcing the de-facto reading gives the swapped values.
-        let cfg = ReaderConfig {
-            ser_byte_order: SerByteOrder::DeFacto,
-            ..Default::default()
-        };
+        let cfg = ReaderConfig { ser_byte_order: SerByteOrder::DeFacto, ..Default::default() };
         let f = &read(&path, &cfg).unwrap()[0];
         assert_eq!(f.pixels[0] as u16, frames[0][0].swap_bytes());
     }
@@ -622,10 +494,7 @@ mod tests {
         bytes[38..42].copy_from_slice(&40i32.to_le_bytes());
         std::fs::write(&path, &bytes).unwrap();
         let e = read(&path, &ReaderConfig::default()).unwrap_err();
-        assert_eq!(
-            e.reason(),
-            "truncated: SER header claims 40 frames of 64x64x2 bytes, file holds 12"
-        );
+        assert_eq!(e.reason(), "truncated: SER header claims 40 frames of 64x64x2 bytes, file holds 12");
         assert!(check_complete(&path).is_err());
     }
 }

@@ -46,10 +46,7 @@ impl CalibrationReport {
             step.into(),
             ran,
             why.into(),
-            numbers
-                .into_iter()
-                .map(|(k, v)| (k.to_string(), v))
-                .collect(),
+            numbers.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
         ));
     }
 }
@@ -60,19 +57,9 @@ pub fn saturation_level(meta: &FrameMeta) -> Option<(f64, &'static str)> {
         return Some((s, "FrameMeta.saturation"));
     }
     for key in ["SATURATE", "DATAMAX"] {
-        if let Some(v) = meta
-            .card(key)
-            .and_then(|v| v.trim().trim_matches('\'').trim().parse::<f64>().ok())
-        {
+        if let Some(v) = meta.card(key).and_then(|v| v.trim().trim_matches('\'').trim().parse::<f64>().ok()) {
             if v.is_finite() {
-                return Some((
-                    v,
-                    if key == "SATURATE" {
-                        "SATURATE"
-                    } else {
-                        "DATAMAX"
-                    },
-                ));
+                return Some((v, if key == "SATURATE" { "SATURATE" } else { "DATAMAX" }));
             }
         }
     }
@@ -86,11 +73,7 @@ pub fn saturation_level(meta: &FrameMeta) -> Option<(f64, &'static str)> {
 
 /// Stage 1 of calibrating one frame in place: saturation, masters, fill, first background.
 /// `Err(reason)` rejects the frame (e.g. fully saturated, a master of the wrong size).
-pub fn calibrate_stage1(
-    frame: &mut Frame,
-    calib: &Calibration,
-    cfg: &PreprocessConfig,
-) -> Result<Stage1, String> {
+pub fn calibrate_stage1(frame: &mut Frame, calib: &Calibration, cfg: &PreprocessConfig) -> Result<Stage1, String> {
     let mut report = CalibrationReport::default();
     let n = frame.pixels.len();
     match saturation_level(&frame.meta) {
@@ -111,18 +94,10 @@ pub fn calibrate_stage1(
                 vec![("level", level as f64), ("n_saturated", n_sat as f64)],
             );
             if fraction > cfg.max_saturated_fraction {
-                return Err(format!(
-                    "{:.1}% of pixels saturated (level {level} from {source})",
-                    100.0 * fraction
-                ));
+                return Err(format!("{:.1}% of pixels saturated (level {level} from {source})", 100.0 * fraction));
             }
         }
-        None => report.push(
-            "saturation",
-            false,
-            "no SATURATE/DATAMAX and no integer sample type",
-            vec![],
-        ),
+        None => report.push("saturation", false, "no SATURATE/DATAMAX and no integer sample type", vec![]),
     }
     for (name, master) in [("bias", &calib.bias), ("dark", &calib.dark)] {
         let Some(m) = master else {
@@ -134,58 +109,34 @@ pub fn calibrate_stage1(
             match (frame.meta.exposure_s, m.meta.exposure_s) {
                 (Some(t), Some(td)) if td > 0.0 => t / td,
                 _ => {
-                    frame
-                        .meta
-                        .warnings
-                        .push("dark not scaled: exposure time of frame or dark unknown".into());
+                    frame.meta.warnings.push("dark not scaled: exposure time of frame or dark unknown".into());
                     1.0
                 }
             }
         } else {
             1.0
         } as f32;
-        for ((p, v), (&c, &cv)) in frame
-            .pixels
-            .iter_mut()
-            .zip(frame.valid.iter_mut())
-            .zip(m.pixels.iter().zip(&m.valid))
+        for ((p, v), (&c, &cv)) in
+            frame.pixels.iter_mut().zip(frame.valid.iter_mut()).zip(m.pixels.iter().zip(&m.valid))
         {
             *p -= scale * c;
             *v &= cv;
         }
-        report.push(
-            name,
-            true,
-            format!("subtracted master {name}"),
-            vec![("scale", scale as f64)],
-        );
+        report.push(name, true, format!("subtracted master {name}"), vec![("scale", scale as f64)]);
     }
     match &calib.flat {
         None => report.push("flat", false, "no master flat", vec![]),
         Some(flat) => {
             check_size(frame, flat, "flat")?;
-            let mut vals: Vec<f32> = flat
-                .pixels
-                .iter()
-                .zip(&flat.valid)
-                .filter(|(_, &v)| v)
-                .map(|(&p, _)| p)
-                .collect();
+            let mut vals: Vec<f32> = flat.pixels.iter().zip(&flat.valid).filter(|(_, &v)| v).map(|(&p, _)| p).collect();
             let mid = vals.len() / 2;
-            let median = if vals.is_empty() {
-                0.0
-            } else {
-                *vals.select_nth_unstable_by(mid, f32::total_cmp).1
-            };
+            let median = if vals.is_empty() { 0.0 } else { *vals.select_nth_unstable_by(mid, f32::total_cmp).1 };
             if !(median > 0.0) {
                 return Err(format!("master flat has median {median}, cannot normalise"));
             }
             let mut n_dead = 0;
-            for ((p, v), (&f, &fv)) in frame
-                .pixels
-                .iter_mut()
-                .zip(frame.valid.iter_mut())
-                .zip(flat.pixels.iter().zip(&flat.valid))
+            for ((p, v), (&f, &fv)) in
+                frame.pixels.iter_mut().zip(frame.valid.iter_mut()).zip(flat.pixels.iter().zip(&flat.valid))
             {
                 let g = f / median;
                 // A pixel with < 5 % of the median response is dead or vignetted out: mask it.
@@ -212,11 +163,7 @@ pub fn calibrate_stage1(
 
     let bg1 = background_mesh(&frame.pixels, &frame.valid, None, w, h, cfg);
     let hot_candidates = outlier_candidates(frame, &bg1, cfg.hot_sigma);
-    Ok(Stage1 {
-        report,
-        bg1,
-        hot_candidates,
-    })
+    Ok(Stage1 { report, bg1, hot_candidates })
 }
 
 /// Calibrate one frame on its own (no pass-level hot-pixel map).
@@ -241,18 +188,12 @@ pub struct Stage1 {
 fn outlier_candidates(frame: &Frame, bg: &Background, k: f64) -> Vec<u32> {
     let (w, h) = (frame.width, frame.height);
     let m3 = median_filter(&frame.pixels, w, h, 3);
-    let gain = frame
-        .meta
-        .gain_e_per_adu
-        .filter(|g| *g > 0.0)
-        .unwrap_or(1.0);
+    let gain = frame.meta.gain_e_per_adu.filter(|g| *g > 0.0).unwrap_or(1.0);
     let (read_var, inv_gain, k) = ((bg.sigma * bg.sigma) as f32, (1.0 / gain) as f32, k as f32);
     (0..w * h)
         .into_par_iter()
         .filter(|&i| {
-            let noise = (read_var + (m3[i] - bg.map[i]).max(0.0) * inv_gain)
-                .sqrt()
-                .max(1e-6);
+            let noise = (read_var + (m3[i] - bg.map[i]).max(0.0) * inv_gain).sqrt().max(1e-6);
             frame.valid[i] && frame.pixels[i] - m3[i] > k * noise
         })
         .map(|i| i as u32)
@@ -277,22 +218,13 @@ pub fn hot_pixel_vote(candidates: &[&[u32]], n_pixels: usize) -> Vec<usize> {
         }
     }
     let need = n_frames.div_ceil(2).max(3);
-    (0..n_pixels)
-        .filter(|&i| count[i] as usize >= need)
-        .collect()
+    (0..n_pixels).filter(|&i| count[i] as usize >= need).collect()
 }
 
 /// Stage 2 of one frame: repair the pass's hot pixels, remove cosmic rays, subtract the background.
-pub fn calibrate_stage2(
-    frame: &mut Frame,
-    s1: Stage1,
-    hot: &[usize],
-    cfg: &PreprocessConfig,
-) -> CalibrationReport {
+pub fn calibrate_stage2(frame: &mut Frame, s1: Stage1, hot: &[usize], cfg: &PreprocessConfig) -> CalibrationReport {
     let (w, h) = (frame.width, frame.height);
-    let Stage1 {
-        mut report, bg1, ..
-    } = s1;
+    let Stage1 { mut report, bg1, .. } = s1;
     if !hot.is_empty() {
         let mut is_hot = vec![false; w * h];
         for &i in hot {
@@ -306,25 +238,11 @@ pub fn calibrate_stage2(
         "pass-level vote of pixels above their 3×3 median",
         vec![("n_hot", hot.len() as f64)],
     );
-    let gain = frame
-        .meta
-        .gain_e_per_adu
-        .filter(|g| *g > 0.0)
-        .unwrap_or(1.0);
+    let gain = frame.meta.gain_e_per_adu.filter(|g| *g > 0.0).unwrap_or(1.0);
     let hits = remove_cosmics(frame, &bg1.map, bg1.sigma, gain, cfg);
-    report.push(
-        "cosmics",
-        true,
-        "median-based L.A.Cosmic variant",
-        vec![("n_hits", hits as f64)],
-    );
+    report.push("cosmics", true, "median-based L.A.Cosmic variant", vec![("n_hits", hits as f64)]);
     // Background round 2, without the object and the hits (pixels above 3σ in round 1).
-    let exclude: Vec<bool> = frame
-        .pixels
-        .iter()
-        .zip(&bg1.map)
-        .map(|(&p, &b)| p - b > 3.0 * bg1.sigma as f32)
-        .collect();
+    let exclude: Vec<bool> = frame.pixels.iter().zip(&bg1.map).map(|(&p, &b)| p - b > 3.0 * bg1.sigma as f32).collect();
     let bg = background_mesh(&frame.pixels, &frame.valid, Some(&exclude), w, h, cfg);
     for (p, &b) in frame.pixels.iter_mut().zip(&bg.map) {
         *p -= b;
@@ -366,10 +284,7 @@ pub fn clipped_stats(values: &mut Vec<f32>, kappa: f64, iters: usize) -> Option<
     for _ in 0..iters.max(1) {
         let mid = values.len() / 2;
         median = *values.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
-        let mut dev: Vec<f32> = values
-            .iter()
-            .map(|&v| (v as f64 - median).abs() as f32)
-            .collect();
+        let mut dev: Vec<f32> = values.iter().map(|&v| (v as f64 - median).abs() as f32).collect();
         let mad = *dev.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
         sigma = 1.4826 * mad;
         let before = values.len();
@@ -383,18 +298,10 @@ pub fn clipped_stats(values: &mut Vec<f32>, kappa: f64, iters: usize) -> Option<
         return Some((median, sigma));
     }
     let mean = values.iter().map(|&v| v as f64).sum::<f64>() / values.len() as f64;
-    let var = values
-        .iter()
-        .map(|&v| (v as f64 - mean).powi(2))
-        .sum::<f64>()
-        / values.len() as f64;
+    let var = values.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / values.len() as f64;
     let std = var.sqrt();
     // SExtractor: mode ≈ 2.5·median − 1.5·mean unless the clipped histogram is still skewed.
-    let mode = if std > 0.0 && ((mean - median) / std).abs() < 0.3 {
-        2.5 * median - 1.5 * mean
-    } else {
-        median
-    };
+    let mode = if std > 0.0 && ((mean - median) / std).abs() < 0.3 { 2.5 * median - 1.5 * mean } else { median };
     Some((mode, std))
 }
 
@@ -479,10 +386,7 @@ pub fn background_mesh(
             *m = top * (1.0 - fy) + bottom * fy;
         }
     });
-    Background {
-        map,
-        sigma: global.1,
-    }
+    Background { map, sigma: global.1 }
 }
 
 /// Detect and repair cosmic-ray hits and hot pixels; returns the number of pixels repaired.
@@ -492,13 +396,7 @@ pub fn background_mesh(
 /// four neighbours cannot lift): excess e = I − m5 above `cosmic_sigma` σ, and e above `cosmic_objlim`
 /// times the fine structure max(m3 − med7(m3), m3 − m5) — on a seeing-blurred peak, line or edge of
 /// the satellite m3 stays close to I (its neighbours are bright too), on a cosmic ray near the sky.
-pub fn remove_cosmics(
-    frame: &mut Frame,
-    sky: &[f32],
-    sky_sigma: f64,
-    gain: f64,
-    cfg: &PreprocessConfig,
-) -> usize {
+pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64, cfg: &PreprocessConfig) -> usize {
     let (w, h) = (frame.width, frame.height);
     let read_var = (sky_sigma * sky_sigma) as f32;
     let inv_gain = (1.0 / gain) as f32;
@@ -508,11 +406,7 @@ pub fn remove_cosmics(
     let mut is_hit = vec![false; w * h];
     for _ in 0..cfg.cosmic_iters.max(1) {
         let m3 = median_filter(&frame.pixels, w, h, 3);
-        let noise = |i: usize, level: f32| {
-            (read_var + (level - sky[i]).max(0.0) * inv_gain)
-                .sqrt()
-                .max(1e-6)
-        };
+        let noise = |i: usize, level: f32| (read_var + (level - sky[i]).max(0.0) * inv_gain).sqrt().max(1e-6);
         let px = &frame.pixels;
         let valid = &frame.valid;
         let confirm = |i: usize, k: f32| {
@@ -523,16 +417,12 @@ pub fn remove_cosmics(
             }
             // Fine structure: L.A.Cosmic's m3 − med7(m3) (large on lines and edges of the object),
             // and m3 − m5 (large on seeing-blurred peaks); a cosmic ray has little of either.
-            let fine = (m3[i] - median_at::<49>(&m3, w, h, i))
-                .max(m3[i] - m5)
-                .max(0.0);
+            let fine = (m3[i] - median_at::<49>(&m3, w, h, i)).max(m3[i] - m5).max(0.0);
             e > objlim * fine
         };
         let mut hits: Vec<usize> = (0..w * h)
             .into_par_iter()
-            .filter(|&i| {
-                valid[i] && !is_hit[i] && px[i] - m3[i] > k * noise(i, m3[i]) && confirm(i, k)
-            })
+            .filter(|&i| valid[i] && !is_hit[i] && px[i] - m3[i] > k * noise(i, m3[i]) && confirm(i, k))
             .collect();
         // Grow: the 8 neighbours of a hit are tested at half the threshold (L.A.Cosmic's sigfrac;
         // a third, or no fine-structure test, masked too much satellite texture).
@@ -568,16 +458,7 @@ pub fn remove_cosmics(
     total
 }
 
-const NEIGHBOURS_8: [(isize, isize); 8] = [
-    (-1, -1),
-    (0, -1),
-    (1, -1),
-    (-1, 0),
-    (1, 0),
-    (-1, 1),
-    (0, 1),
-    (1, 1),
-];
+const NEIGHBOURS_8: [(isize, isize); 8] = [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)];
 
 /// The median of the N = n×n window (n = 5 or 7) around one pixel, edges replicated.
 fn median_at<const N: usize>(px: &[f32], w: usize, h: usize, i: usize) -> f32 {
@@ -710,15 +591,10 @@ mod tests {
 
     #[test]
     fn clipped_stats_ignore_outliers() {
-        let mut v: Vec<f32> = (0..1000)
-            .map(|i| 100.0 + ((i * 37) % 11) as f32 - 5.0)
-            .collect();
+        let mut v: Vec<f32> = (0..1000).map(|i| 100.0 + ((i * 37) % 11) as f32 - 5.0).collect();
         v.extend(std::iter::repeat_n(5000.0, 50));
         let (mode, sigma) = clipped_stats(&mut v, 3.0, 5).unwrap();
-        assert!(
-            (mode - 100.0).abs() < 1.0 && sigma < 5.0,
-            "mode {mode} σ {sigma}"
-        );
+        assert!((mode - 100.0).abs() < 1.0 && sigma < 5.0, "mode {mode} σ {sigma}");
     }
 
     #[test]
@@ -739,8 +615,7 @@ mod tests {
         // A seeing-blurred object (σ = 1.5 px, peak 2000) and two hits: a hot pixel and a track.
         for y in 0..h {
             for x in 0..w {
-                let r2 =
-                    ((x as f32 - 40.0).powi(2) + (y as f32 - 30.0).powi(2)) / (2.0 * 1.5 * 1.5);
+                let r2 = ((x as f32 - 40.0).powi(2) + (y as f32 - 30.0).powi(2)) / (2.0 * 1.5 * 1.5);
                 px[y * w + x] += 2000.0 * (-r2).exp();
             }
         }
@@ -753,16 +628,10 @@ mod tests {
         let hits = remove_cosmics(&mut frame, &sky, 3.0, 1.0, &cfg());
         assert!(!frame.valid[10 * w + 80] && (frame.pixels[10 * w + 80] - 100.0).abs() < 1.0);
         for k in 0..4 {
-            assert!(
-                !frame.valid[(50 + k) * w + 20 + k],
-                "track pixel {k} missed"
-            );
+            assert!(!frame.valid[(50 + k) * w + 20 + k], "track pixel {k} missed");
         }
         // The object's core is untouched.
-        assert!(
-            frame.valid[30 * w + 40] && frame.pixels[30 * w + 40] > 2000.0,
-            "object flagged; {hits} hits"
-        );
+        assert!(frame.valid[30 * w + 40] && frame.pixels[30 * w + 40] > 2000.0, "object flagged; {hits} hits");
         assert!(hits <= 12, "{hits} hits");
     }
 }

@@ -38,12 +38,7 @@ pub const STEP_NAMES: &[&str] = &[
 
 /// The chain the paper recommends (crop + center + resize, then denoise + Gaussian area blur),
 /// after calibration.
-pub const RECOMMENDED_CHAIN: &[&str] = &[
-    "calibrate",
-    "crop_center_resize",
-    "denoise",
-    "gaussian_blur",
-];
+pub const RECOMMENDED_CHAIN: &[&str] = &["calibrate", "crop_center_resize", "denoise", "gaussian_blur"];
 
 /// One step with its parameters resolved. Sizes are in pixels, angles in degrees, `None` means
 /// "from `PreprocessConfig` or measured per frame" as documented on the field.
@@ -158,11 +153,9 @@ impl Step {
         let text = text.trim();
         let (name, args) = match text.find('(') {
             Some(open) => {
-                let inner = text[open + 1..].strip_suffix(')').ok_or_else(|| {
-                    PreprocessError::ChainSyntax {
-                        text: text.to_string(),
-                        reason: "missing closing parenthesis".into(),
-                    }
+                let inner = text[open + 1..].strip_suffix(')').ok_or_else(|| PreprocessError::ChainSyntax {
+                    text: text.to_string(),
+                    reason: "missing closing parenthesis".into(),
                 })?;
                 (text[..open].trim(), inner)
             }
@@ -176,9 +169,7 @@ impl Step {
                 window: p.opt_usize("window")?,
                 margin: p.f64("margin", 0.25)?,
             },
-            "rotate" => Step::Rotate {
-                angle: p.f64("angle", 10.0)?,
-            },
+            "rotate" => Step::Rotate { angle: p.f64("angle", 10.0)? },
             "crop" => Step::Crop {
                 width: p.usize("width", 512)?,
                 height: p.usize("height", 512)?,
@@ -186,56 +177,27 @@ impl Step {
                 y: p.opt_f64("y")?,
             },
             "center" => Step::Center,
-            "resize" => Step::Resize {
-                width: p.opt_usize("width")?,
-                height: p.opt_usize("height")?,
-            },
+            "resize" => Step::Resize { width: p.opt_usize("width")?, height: p.opt_usize("height")? },
             "denoise" => Step::Denoise {
                 h: p.opt_f64("h")?,
                 template: p.odd("template", 7)?,
                 search: p.odd("search", 21)?,
                 force: p.bool("force", false)?,
             },
-            "exposure" => Step::Exposure {
-                gamma: p.f64("gamma", 0.8)?,
-                gain: p.f64("gain", 1.0)?,
-            },
+            "exposure" => Step::Exposure { gamma: p.f64("gamma", 0.8)?, gain: p.f64("gain", 1.0)? },
             "edge_enhance" => Step::EdgeEnhance,
             "negative" => Step::Negative,
             "sharpen" => Step::Sharpen,
             "smooth" => Step::Smooth,
-            "contrast_stretch" => Step::ContrastStretch {
-                low: p.f64("low", 2.0)?,
-                high: p.f64("high", 98.0)?,
-            },
-            "log_transform" => Step::LogTransform {
-                gain: p.f64("gain", 1.0)?,
-            },
-            "mode_filter" => Step::ModeFilter {
-                size: p.odd("size", 3)?,
-            },
-            "min_filter" => Step::MinFilter {
-                size: p.odd("size", 3)?,
-            },
-            "max_filter" => Step::MaxFilter {
-                size: p.odd("size", 3)?,
-            },
-            "median_filter" => Step::MedianFilter {
-                size: p.odd("size", 3)?,
-            },
-            "gaussian_blur" => Step::GaussianBlur {
-                sigma: p.f64("sigma", 2.0)?,
-            },
-            "pepper_noise" => Step::PepperNoise {
-                amount: p.f64("amount", 0.05)?,
-                seed: p.usize("seed", 0)? as u64,
-            },
-            _ => {
-                return Err(PreprocessError::UnknownStep {
-                    name: name.to_string(),
-                    valid: STEP_NAMES.join(", "),
-                })
-            }
+            "contrast_stretch" => Step::ContrastStretch { low: p.f64("low", 2.0)?, high: p.f64("high", 98.0)? },
+            "log_transform" => Step::LogTransform { gain: p.f64("gain", 1.0)? },
+            "mode_filter" => Step::ModeFilter { size: p.odd("size", 3)? },
+            "min_filter" => Step::MinFilter { size: p.odd("size", 3)? },
+            "max_filter" => Step::MaxFilter { size: p.odd("size", 3)? },
+            "median_filter" => Step::MedianFilter { size: p.odd("size", 3)? },
+            "gaussian_blur" => Step::GaussianBlur { sigma: p.f64("sigma", 2.0)? },
+            "pepper_noise" => Step::PepperNoise { amount: p.f64("amount", 0.05)?, seed: p.usize("seed", 0)? as u64 },
+            _ => return Err(PreprocessError::UnknownStep { name: name.to_string(), valid: STEP_NAMES.join(", ") }),
         };
         p.finish()?;
         step.check_ranges()?;
@@ -244,43 +206,25 @@ impl Step {
 
     fn check_ranges(&self) -> Result<(), PreprocessError> {
         let bad = |key: &str, reason: &str| {
-            Err(PreprocessError::BadParameter {
-                step: self.name().into(),
-                key: key.into(),
-                reason: reason.into(),
-            })
+            Err(PreprocessError::BadParameter { step: self.name().into(), key: key.into(), reason: reason.into() })
         };
         match *self {
             Step::CropCenterResize { size: Some(0), .. } | Step::Resize { width: Some(0), .. } => {
                 bad("size", "must be ≥ 1")
             }
-            Step::Resize {
-                height: Some(0), ..
-            } => bad("height", "must be ≥ 1"),
-            Step::CropCenterResize {
-                window: Some(0), ..
-            } => bad("window", "must be ≥ 1"),
+            Step::Resize { height: Some(0), .. } => bad("height", "must be ≥ 1"),
+            Step::CropCenterResize { window: Some(0), .. } => bad("window", "must be ≥ 1"),
             Step::CropCenterResize { margin, .. } if !(0.0..=10.0).contains(&margin) => {
                 bad("margin", "must be in 0..10")
             }
-            Step::Crop { width: 0, .. } | Step::Crop { height: 0, .. } => {
-                bad("width/height", "must be ≥ 1")
-            }
-            Step::Denoise { h: Some(h), .. } if !(h > 0.0 && h.is_finite()) => {
-                bad("h", "must be > 0")
-            }
-            Step::Exposure { gamma, .. } if !(gamma > 0.0 && gamma.is_finite()) => {
-                bad("gamma", "must be > 0")
-            }
+            Step::Crop { width: 0, .. } | Step::Crop { height: 0, .. } => bad("width/height", "must be ≥ 1"),
+            Step::Denoise { h: Some(h), .. } if !(h > 0.0 && h.is_finite()) => bad("h", "must be > 0"),
+            Step::Exposure { gamma, .. } if !(gamma > 0.0 && gamma.is_finite()) => bad("gamma", "must be > 0"),
             Step::ContrastStretch { low, high } if !(0.0 <= low && low < high && high <= 100.0) => {
                 bad("low/high", "need 0 ≤ low < high ≤ 100")
             }
-            Step::GaussianBlur { sigma } if !(sigma >= 0.0 && sigma <= 100.0) => {
-                bad("sigma", "must be in 0..100")
-            }
-            Step::PepperNoise { amount, .. } if !(0.0..=1.0).contains(&amount) => {
-                bad("amount", "must be in 0..1")
-            }
+            Step::GaussianBlur { sigma } if !(sigma >= 0.0 && sigma <= 100.0) => bad("sigma", "must be in 0..100"),
+            Step::PepperNoise { amount, .. } if !(0.0..=1.0).contains(&amount) => bad("amount", "must be in 0..1"),
             Step::Rotate { angle } if !angle.is_finite() => bad("angle", "must be finite"),
             _ => Ok(()),
         }
@@ -297,22 +241,13 @@ impl fmt::Display for Step {
             }
         };
         match self {
-            Step::CropCenterResize {
-                size,
-                window,
-                margin,
-            } => {
+            Step::CropCenterResize { size, window, margin } => {
                 opt("size", size.map(|v| v.to_string()));
                 opt("window", window.map(|v| v.to_string()));
                 opt("margin", Some(margin.to_string()));
             }
             Step::Rotate { angle } => opt("angle", Some(angle.to_string())),
-            Step::Crop {
-                width,
-                height,
-                x,
-                y,
-            } => {
+            Step::Crop { width, height, x, y } => {
                 opt("width", Some(width.to_string()));
                 opt("height", Some(height.to_string()));
                 opt("x", x.map(|v| v.to_string()));
@@ -322,12 +257,7 @@ impl fmt::Display for Step {
                 opt("width", width.map(|v| v.to_string()));
                 opt("height", height.map(|v| v.to_string()));
             }
-            Step::Denoise {
-                h,
-                template,
-                search,
-                force,
-            } => {
+            Step::Denoise { h, template, search, force } => {
                 opt("h", h.map(|v| v.to_string()));
                 opt("template", Some(template.to_string()));
                 opt("search", Some(search.to_string()));
@@ -351,12 +281,7 @@ impl fmt::Display for Step {
                 opt("amount", Some(amount.to_string()));
                 opt("seed", Some(seed.to_string()));
             }
-            Step::Calibrate
-            | Step::Center
-            | Step::EdgeEnhance
-            | Step::Negative
-            | Step::Sharpen
-            | Step::Smooth => {}
+            Step::Calibrate | Step::Center | Step::EdgeEnhance | Step::Negative | Step::Sharpen | Step::Smooth => {}
         }
         if kv.is_empty() {
             write!(f, "{}", self.name())
@@ -388,33 +313,20 @@ impl Chain {
                 _ => {}
             }
             if depth < 0 {
-                return Err(PreprocessError::ChainSyntax {
-                    text: text.into(),
-                    reason: "unbalanced ')'".into(),
-                });
+                return Err(PreprocessError::ChainSyntax { text: text.into(), reason: "unbalanced ')'".into() });
             }
         }
         if depth != 0 {
-            return Err(PreprocessError::ChainSyntax {
-                text: text.into(),
-                reason: "unbalanced '('".into(),
-            });
+            return Err(PreprocessError::ChainSyntax { text: text.into(), reason: "unbalanced '('".into() });
         }
         parts.push(&text[start..]);
-        let list: Vec<String> = parts
-            .iter()
-            .map(|s| s.trim().to_string())
-            .filter(|s| !s.is_empty())
-            .collect();
+        let list: Vec<String> = parts.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
         Chain::from_list(&list)
     }
 
     /// One step per entry, as in the config file's `chain = [...]`.
     pub fn from_list(steps: &[String]) -> Result<Chain, PreprocessError> {
-        let steps = steps
-            .iter()
-            .map(|s| Step::parse(s))
-            .collect::<Result<Vec<_>, _>>()?;
+        let steps = steps.iter().map(|s| Step::parse(s)).collect::<Result<Vec<_>, _>>()?;
         Ok(Chain { steps })
     }
 
@@ -423,17 +335,8 @@ impl Chain {
         Chain {
             steps: vec![
                 Step::Calibrate,
-                Step::CropCenterResize {
-                    size: None,
-                    window: None,
-                    margin: 0.25,
-                },
-                Step::Denoise {
-                    h: None,
-                    template: 7,
-                    search: 21,
-                    force: false,
-                },
+                Step::CropCenterResize { size: None, window: None, margin: 0.25 },
+                Step::Denoise { h: None, template: 7, search: 21, force: false },
                 Step::GaussianBlur { sigma: 2.0 },
             ],
         }
@@ -441,11 +344,7 @@ impl Chain {
 
     /// Canonical text of the whole chain, as written into output headers.
     pub fn to_text(&self) -> String {
-        self.steps
-            .iter()
-            .map(|s| s.to_string())
-            .collect::<Vec<_>>()
-            .join(",")
+        self.steps.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(",")
     }
 }
 
@@ -461,27 +360,18 @@ impl Params {
     fn parse(step: &str, args: &str) -> Result<Params, PreprocessError> {
         let mut given = BTreeMap::new();
         for arg in args.split(',').map(str::trim).filter(|a| !a.is_empty()) {
-            let (k, v) = arg
-                .split_once('=')
-                .ok_or_else(|| PreprocessError::ChainSyntax {
-                    text: arg.to_string(),
-                    reason: format!("parameter of `{step}` must be key=value"),
-                })?;
-            if given
-                .insert(k.trim().to_string(), v.trim().to_string())
-                .is_some()
-            {
+            let (k, v) = arg.split_once('=').ok_or_else(|| PreprocessError::ChainSyntax {
+                text: arg.to_string(),
+                reason: format!("parameter of `{step}` must be key=value"),
+            })?;
+            if given.insert(k.trim().to_string(), v.trim().to_string()).is_some() {
                 return Err(PreprocessError::ChainSyntax {
                     text: arg.to_string(),
                     reason: format!("parameter `{}` given twice", k.trim()),
                 });
             }
         }
-        Ok(Params {
-            step: step.to_string(),
-            given,
-            asked: Vec::new(),
-        })
+        Ok(Params { step: step.to_string(), given, asked: Vec::new() })
     }
 
     fn raw(&mut self, key: &'static str) -> Option<String> {
@@ -500,12 +390,9 @@ impl Params {
     fn opt_f64(&mut self, key: &'static str) -> Result<Option<f64>, PreprocessError> {
         match self.raw(key) {
             None => Ok(None),
-            Some(v) => v
-                .parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite())
-                .map(Some)
-                .ok_or_else(|| self.bad(key, &v, "a number")),
+            Some(v) => {
+                v.parse::<f64>().ok().filter(|x| x.is_finite()).map(Some).ok_or_else(|| self.bad(key, &v, "a number"))
+            }
         }
     }
 
@@ -516,10 +403,7 @@ impl Params {
     fn opt_usize(&mut self, key: &'static str) -> Result<Option<usize>, PreprocessError> {
         match self.raw(key) {
             None => Ok(None),
-            Some(v) => v
-                .parse::<usize>()
-                .map(Some)
-                .map_err(|_| self.bad(key, &v, "a non-negative integer")),
+            Some(v) => v.parse::<usize>().map(Some).map_err(|_| self.bad(key, &v, "a non-negative integer")),
         }
     }
 
@@ -552,11 +436,7 @@ impl Params {
             Some(key) => Err(PreprocessError::UnknownParameter {
                 step: self.step,
                 key,
-                valid: if self.asked.is_empty() {
-                    "(none)".into()
-                } else {
-                    self.asked.join(", ")
-                },
+                valid: if self.asked.is_empty() { "(none)".into() } else { self.asked.join(", ") },
             }),
         }
     }
@@ -568,18 +448,10 @@ mod tests {
 
     #[test]
     fn parses_design_example_and_round_trips() {
-        let chain =
-            Chain::parse("calibrate,crop_center_resize(size=512),denoise,gaussian_blur(sigma=1.5)")
-                .unwrap();
+        let chain = Chain::parse("calibrate,crop_center_resize(size=512),denoise,gaussian_blur(sigma=1.5)").unwrap();
         assert_eq!(chain.steps.len(), 4);
         assert_eq!(chain.steps[3], Step::GaussianBlur { sigma: 1.5 });
-        assert!(matches!(
-            chain.steps[1],
-            Step::CropCenterResize {
-                size: Some(512),
-                ..
-            }
-        ));
+        assert!(matches!(chain.steps[1], Step::CropCenterResize { size: Some(512), .. }));
         assert_eq!(Chain::parse(&chain.to_text()).unwrap(), chain);
         let list: Vec<String> = RECOMMENDED_CHAIN.iter().map(|s| s.to_string()).collect();
         assert_eq!(Chain::from_list(&list).unwrap(), Chain::recommended());
@@ -596,13 +468,8 @@ mod tests {
     #[test]
     fn unknown_names_list_the_valid_ones() {
         let err = Chain::parse("calibrate,blurr").unwrap_err().to_string();
-        assert!(
-            err.contains("blurr") && err.contains("gaussian_blur"),
-            "{err}"
-        );
-        let err = Chain::parse("gaussian_blur(radius=2)")
-            .unwrap_err()
-            .to_string();
+        assert!(err.contains("blurr") && err.contains("gaussian_blur"), "{err}");
+        let err = Chain::parse("gaussian_blur(radius=2)").unwrap_err().to_string();
         assert!(err.contains("radius") && err.contains("sigma"), "{err}");
         assert!(Chain::parse("median_filter(size=4)").is_err());
         assert!(Chain::parse("denoise(h=3").is_err());

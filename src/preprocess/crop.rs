@@ -39,16 +39,10 @@ pub struct ObjectInfo {
 pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo, String> {
     let (w, h) = (frame.width, frame.height);
     let stride = ((w * h) / 200_000).max(1);
-    let mut sample: Vec<f32> = frame
-        .pixels
-        .iter()
-        .zip(&frame.valid)
-        .step_by(stride)
-        .filter(|(_, &v)| v)
-        .map(|(&p, _)| p)
-        .collect();
-    let (sky, sigma) = clipped_stats(&mut sample, cfg.sigma_clip, cfg.sigma_clip_iters)
-        .ok_or("fewer than 8 valid pixels")?;
+    let mut sample: Vec<f32> =
+        frame.pixels.iter().zip(&frame.valid).step_by(stride).filter(|(_, &v)| v).map(|(&p, _)| p).collect();
+    let (sky, sigma) =
+        clipped_stats(&mut sample, cfg.sigma_clip, cfg.sigma_clip_iters).ok_or("fewer than 8 valid pixels")?;
     let peak = frame
         .pixels
         .iter()
@@ -81,11 +75,7 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
         .iter_mut()
         .zip(&counts)
         .map(|(b, &c)| {
-            *b = if c > 0 {
-                *b / c as f32 - sky as f32
-            } else {
-                0.0
-            };
+            *b = if c > 0 { *b / c as f32 - sky as f32 } else { 0.0 };
             c > 0 && *b > bin_threshold
         })
         .collect();
@@ -134,11 +124,7 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
         return Err(format!(
             "no object above {:.1}σ (sky {sky:.2}, σ {sigma:.3}){}",
             cfg.detect_sigma,
-            if n_streaks > 0 {
-                format!("; {n_streaks} streak-like source(s) ignored")
-            } else {
-                String::new()
-            }
+            if n_streaks > 0 { format!("; {n_streaks} streak-like source(s) ignored") } else { String::new() }
         ));
     };
     // Refine at full resolution inside the component's bins (dilated by one bin).
@@ -179,24 +165,13 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
     }
     let extent = ((xmax - xmin + 1).max(ymax - ymin + 1)) as f64;
     let touches_border = xmin == 0 || ymin == 0 || xmax + 1 == w || ymax + 1 == h;
-    Ok(ObjectInfo {
-        cx: sx / sf,
-        cy: sy / sf,
-        extent,
-        flux: sf,
-        n_pixels: n,
-        touches_border,
-        sky,
-        sky_sigma: sigma,
-    })
+    Ok(ObjectInfo { cx: sx / sf, cy: sy / sf, extent, flux: sf, n_pixels: n, touches_border, sky, sky_sigma: sigma })
 }
 
 /// √(λmax/λmin) of a component's second moments (1 for a disc, large for a streak).
 fn elongation(members: &[usize], bw: usize) -> f64 {
     let n = members.len() as f64;
-    let (mx, my) = members.iter().fold((0.0, 0.0), |(a, b), &i| {
-        (a + (i % bw) as f64, b + (i / bw) as f64)
-    });
+    let (mx, my) = members.iter().fold((0.0, 0.0), |(a, b), &i| (a + (i % bw) as f64, b + (i / bw) as f64));
     let (mx, my) = (mx / n, my / n);
     let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
     for &i in members {
@@ -261,42 +236,31 @@ pub fn resample(
     let wx = axis_weights(x0, win_w, out_w);
     let wy = axis_weights(y0, win_h, out_h);
     let row_lo = wy.iter().flatten().map(|e| e.0).min().unwrap_or(0).max(0);
-    let row_hi = wy
-        .iter()
-        .flatten()
-        .map(|e| e.0)
-        .max()
-        .unwrap_or(-1)
-        .min(h - 1);
+    let row_hi = wy.iter().flatten().map(|e| e.0).max().unwrap_or(-1).min(h - 1);
     let n_rows = (row_hi - row_lo + 1).max(0) as usize;
     // Horizontal pass on the rows the vertical weights touch: weighted values and valid weight.
     let mut hv = vec![0.0f32; n_rows * out_w];
     let mut hm = vec![0.0f32; n_rows * out_w];
-    hv.par_chunks_mut(out_w.max(1))
-        .zip(hm.par_chunks_mut(out_w.max(1)))
-        .enumerate()
-        .for_each(|(r, (vrow, mrow))| {
-            let y = (row_lo + r as isize) as usize;
-            let src = &frame.pixels[y * frame.width..(y + 1) * frame.width];
-            let ok = &frame.valid[y * frame.width..(y + 1) * frame.width];
-            for (j, weights) in wx.iter().enumerate() {
-                let (mut v, mut m) = (0.0f32, 0.0f32);
-                for &(i, wt) in weights {
-                    if i >= 0 && i < w && ok[i as usize] {
-                        v += wt * src[i as usize];
-                        m += wt;
-                    }
+    hv.par_chunks_mut(out_w.max(1)).zip(hm.par_chunks_mut(out_w.max(1))).enumerate().for_each(|(r, (vrow, mrow))| {
+        let y = (row_lo + r as isize) as usize;
+        let src = &frame.pixels[y * frame.width..(y + 1) * frame.width];
+        let ok = &frame.valid[y * frame.width..(y + 1) * frame.width];
+        for (j, weights) in wx.iter().enumerate() {
+            let (mut v, mut m) = (0.0f32, 0.0f32);
+            for &(i, wt) in weights {
+                if i >= 0 && i < w && ok[i as usize] {
+                    v += wt * src[i as usize];
+                    m += wt;
                 }
-                vrow[j] = v;
-                mrow[j] = m;
             }
-        });
+            vrow[j] = v;
+            mrow[j] = m;
+        }
+    });
     let mut out = vec![0.0f32; out_w * out_h];
     let mut valid = vec![false; out_w * out_h];
-    out.par_chunks_mut(out_w.max(1))
-        .zip(valid.par_chunks_mut(out_w.max(1)))
-        .enumerate()
-        .for_each(|(j, (orow, vrow))| {
+    out.par_chunks_mut(out_w.max(1)).zip(valid.par_chunks_mut(out_w.max(1))).enumerate().for_each(
+        |(j, (orow, vrow))| {
             let mut v = vec![0.0f32; out_w];
             let mut m = vec![0.0f32; out_w];
             for &(i, wt) in &wy[j] {
@@ -315,29 +279,17 @@ pub fn resample(
                 }
                 vrow[x] = m[x] >= 0.5;
             }
-        });
+        },
+    );
     (out, valid)
 }
 
 /// Apply a resampling to the frame in place and compose its `CropRecord` (continuous coordinates).
-pub fn apply_window(
-    frame: &mut Frame,
-    x0: f64,
-    y0: f64,
-    win_w: f64,
-    win_h: f64,
-    out_w: usize,
-    out_h: usize,
-) {
+pub fn apply_window(frame: &mut Frame, x0: f64, y0: f64, win_w: f64, win_h: f64, out_w: usize, out_h: usize) {
     let (pixels, valid) = resample(frame, x0, y0, win_w, win_h, out_w, out_h);
     let scale = win_w / out_w as f64;
     let record = match frame.meta.crop {
-        None => CropRecord {
-            x0,
-            y0,
-            window: win_w.round() as usize,
-            scale,
-        },
+        None => CropRecord { x0, y0, window: win_w.round() as usize, scale },
         Some(prev) => CropRecord {
             x0: prev.x0 + x0 * prev.scale,
             y0: prev.y0 + y0 * prev.scale,
@@ -368,8 +320,7 @@ mod tests {
         let px = (0..w * h)
             .map(|i| {
                 let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
-                (1000.0 * (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * sigma * sigma)).exp())
-                    as f32
+                (1000.0 * (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * sigma * sigma)).exp()) as f32
                     + ((i * 7919 % 13) as f32 - 6.0) // deterministic ±6 "noise"
             })
             .collect();
@@ -380,10 +331,7 @@ mod tests {
     fn detects_a_blob_centroid() {
         let f = blob(300, 200, 123.3, 77.8, 4.0);
         let o = detect_object(&f, &PreprocessConfig::default()).unwrap();
-        assert!(
-            (o.cx - 123.3).abs() < 0.1 && (o.cy - 77.8).abs() < 0.1,
-            "{o:?}"
-        );
+        assert!((o.cx - 123.3).abs() < 0.1 && (o.cy - 77.8).abs() < 0.1, "{o:?}");
         assert!(!o.touches_border);
     }
 
@@ -400,10 +348,7 @@ mod tests {
         // A 128-px window centred on (100, 100), shrunk to 64: the blob lands at the centre.
         apply_window(&mut g, 36.0, 36.0, 128.0, 128.0, 64, 64);
         let o = detect_object(&g, &PreprocessConfig::default()).unwrap();
-        assert!(
-            (o.cx - 32.0).abs() < 0.05 && (o.cy - 32.0).abs() < 0.05,
-            "{o:?}"
-        );
+        assert!((o.cx - 32.0).abs() < 0.05 && (o.cy - 32.0).abs() < 0.05, "{o:?}");
         let rec = g.meta.crop.unwrap();
         assert_eq!((rec.x0, rec.scale, rec.window), (36.0, 2.0, 128));
         // source = x0 + out·scale

@@ -48,26 +48,24 @@ pub fn rank_filter(img: &[f32], width: usize, height: usize, size: usize, rank: 
     let n = size * size;
     let rank = rank.min(n - 1);
     let mut out = vec![0.0f32; img.len()];
-    out.par_chunks_mut(width * ROWS_PER_TASK)
-        .enumerate()
-        .for_each(|(chunk, rows)| {
-            let mut window = Vec::with_capacity(n);
-            for (dy, row) in rows.chunks_mut(width).enumerate() {
-                let y = (chunk * ROWS_PER_TASK + dy) as isize;
-                for (x, o) in row.iter_mut().enumerate() {
-                    window.clear();
-                    for j in -r..=r {
-                        let yy = clamp(y + j, height);
-                        let line = &img[yy * width..(yy + 1) * width];
-                        for i in -r..=r {
-                            window.push(line[clamp(x as isize + i, width)]);
-                        }
+    out.par_chunks_mut(width * ROWS_PER_TASK).enumerate().for_each(|(chunk, rows)| {
+        let mut window = Vec::with_capacity(n);
+        for (dy, row) in rows.chunks_mut(width).enumerate() {
+            let y = (chunk * ROWS_PER_TASK + dy) as isize;
+            for (x, o) in row.iter_mut().enumerate() {
+                window.clear();
+                for j in -r..=r {
+                    let yy = clamp(y + j, height);
+                    let line = &img[yy * width..(yy + 1) * width];
+                    for i in -r..=r {
+                        window.push(line[clamp(x as isize + i, width)]);
                     }
-                    let (_, v, _) = window.select_nth_unstable_by(rank, f32::total_cmp);
-                    *o = *v;
                 }
+                let (_, v, _) = window.select_nth_unstable_by(rank, f32::total_cmp);
+                *o = *v;
             }
-        });
+        }
+    });
     out
 }
 
@@ -89,39 +87,33 @@ fn padded_row(img: &[f32], width: usize, y: usize, r: usize, buf: &mut Vec<f32>)
 /// med(max of the three minima, med of the three medians, min of the three maxima).
 fn median3(img: &[f32], width: usize, height: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; img.len()];
-    out.par_chunks_mut(width * ROWS_PER_TASK)
-        .enumerate()
-        .for_each(|(chunk, rows)| {
-            let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
-            let mut lo = vec![0.0f32; width + 2];
-            let mut mid = vec![0.0f32; width + 2];
-            let mut hi = vec![0.0f32; width + 2];
-            for (dy, row) in rows.chunks_mut(width).enumerate() {
-                let y = chunk * ROWS_PER_TASK + dy;
-                padded_row(img, width, y.saturating_sub(1), 1, &mut a);
-                padded_row(img, width, y, 1, &mut b);
-                padded_row(img, width, (y + 1).min(height - 1), 1, &mut c);
-                // Slice zips (no index bounds checks) and branch-free min/max keep these loops SIMD.
-                for ((((p, q), s), (l, m)), hh) in a
-                    .iter()
-                    .zip(&b)
-                    .zip(&c)
-                    .zip(lo.iter_mut().zip(mid.iter_mut()))
-                    .zip(hi.iter_mut())
-                {
-                    let (l1, h1) = (fmin(*p, *q), fmax(*p, *q));
-                    *l = fmin(l1, *s);
-                    *hh = fmax(h1, *s);
-                    *m = fmax(l1, fmin(h1, *s));
-                }
-                let lanes = lo.windows(3).zip(mid.windows(3)).zip(hi.windows(3));
-                for (o, ((l, m), hh)) in row.iter_mut().zip(lanes) {
-                    let max_lo = fmax(fmax(l[0], l[1]), l[2]);
-                    let min_hi = fmin(fmin(hh[0], hh[1]), hh[2]);
-                    *o = med3(max_lo, med3(m[0], m[1], m[2]), min_hi);
-                }
+    out.par_chunks_mut(width * ROWS_PER_TASK).enumerate().for_each(|(chunk, rows)| {
+        let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
+        let mut lo = vec![0.0f32; width + 2];
+        let mut mid = vec![0.0f32; width + 2];
+        let mut hi = vec![0.0f32; width + 2];
+        for (dy, row) in rows.chunks_mut(width).enumerate() {
+            let y = chunk * ROWS_PER_TASK + dy;
+            padded_row(img, width, y.saturating_sub(1), 1, &mut a);
+            padded_row(img, width, y, 1, &mut b);
+            padded_row(img, width, (y + 1).min(height - 1), 1, &mut c);
+            // Slice zips (no index bounds checks) and branch-free min/max keep these loops SIMD.
+            for ((((p, q), s), (l, m)), hh) in
+                a.iter().zip(&b).zip(&c).zip(lo.iter_mut().zip(mid.iter_mut())).zip(hi.iter_mut())
+            {
+                let (l1, h1) = (fmin(*p, *q), fmax(*p, *q));
+                *l = fmin(l1, *s);
+                *hh = fmax(h1, *s);
+                *m = fmax(l1, fmin(h1, *s));
             }
-        });
+            let lanes = lo.windows(3).zip(mid.windows(3)).zip(hi.windows(3));
+            for (o, ((l, m), hh)) in row.iter_mut().zip(lanes) {
+                let max_lo = fmax(fmax(l[0], l[1]), l[2]);
+                let min_hi = fmin(fmin(hh[0], hh[1]), hh[2]);
+                *o = med3(max_lo, med3(m[0], m[1], m[2]), min_hi);
+            }
+        }
+    });
     out
 }
 
@@ -216,11 +208,7 @@ pub fn mode_filter(img: &[f32], width: usize, height: usize, size: usize) -> Vec
                 }
                 i = j;
             }
-            *o = if best_count > 2 {
-                best
-            } else {
-                img[y * width + x]
-            };
+            *o = if best_count > 2 { best } else { img[y * width + x] };
         }
     });
     out
@@ -243,8 +231,7 @@ pub fn extended_box_radius(sigma: f64, passes: usize) -> f64 {
     let sigma2 = sigma * sigma / passes as f64;
     let big_l = (12.0 * sigma2 + 1.0).sqrt();
     let l = ((big_l - 1.0) / 2.0).floor();
-    let a =
-        (2.0 * l + 1.0) * (l * (l + 1.0) - 3.0 * sigma2) / (6.0 * (sigma2 - (l + 1.0) * (l + 1.0)));
+    let a = (2.0 * l + 1.0) * (l * (l + 1.0) - 3.0 * sigma2) / (6.0 * (sigma2 - (l + 1.0) * (l + 1.0)));
     l + a
 }
 
@@ -275,33 +262,26 @@ fn box_pass_vertical(img: &[f32], width: usize, height: usize, radius: f64) -> V
     let mut out = vec![0.0f32; img.len()];
     // Each task owns a band of output rows and keeps its own running row sum, recomputed at the
     // band's start so f32 rounding never accumulates over more than one band.
-    out.par_chunks_mut(width * ROWS_PER_TASK * 4)
-        .enumerate()
-        .for_each(|(band, rows)| {
-            let y0 = (band * ROWS_PER_TASK * 4) as isize;
-            let mut acc = vec![0.0f32; width];
-            for j in -l..=l {
-                for (a, &p) in acc.iter_mut().zip(row(y0 + j)) {
-                    *a += p;
+    out.par_chunks_mut(width * ROWS_PER_TASK * 4).enumerate().for_each(|(band, rows)| {
+        let y0 = (band * ROWS_PER_TASK * 4) as isize;
+        let mut acc = vec![0.0f32; width];
+        for j in -l..=l {
+            for (a, &p) in acc.iter_mut().zip(row(y0 + j)) {
+                *a += p;
+            }
+        }
+        for (dy, o) in rows.chunks_mut(width).enumerate() {
+            let y = y0 + dy as isize;
+            if dy > 0 {
+                for ((a, &add), &sub) in acc.iter_mut().zip(row(y + l)).zip(row(y - l - 1)) {
+                    *a += add - sub;
                 }
             }
-            for (dy, o) in rows.chunks_mut(width).enumerate() {
-                let y = y0 + dy as isize;
-                if dy > 0 {
-                    for ((a, &add), &sub) in acc.iter_mut().zip(row(y + l)).zip(row(y - l - 1)) {
-                        *a += add - sub;
-                    }
-                }
-                for (((o, &a), &p), &q) in o
-                    .iter_mut()
-                    .zip(&acc)
-                    .zip(row(y - l - 1))
-                    .zip(row(y + l + 1))
-                {
-                    *o = (a + frac * (p + q)) * norm;
-                }
+            for (((o, &a), &p), &q) in o.iter_mut().zip(&acc).zip(row(y - l - 1)).zip(row(y + l + 1)) {
+                *o = (a + frac * (p + q)) * norm;
             }
-        });
+        }
+    });
     out
 }
 
@@ -310,64 +290,51 @@ pub fn transpose(img: &[f32], width: usize, height: usize) -> Vec<f32> {
     const B: usize = 32;
     let mut out = vec![0.0f32; img.len()];
     // Parallel over bands of output rows (= input columns).
-    out.par_chunks_mut(height * B)
-        .enumerate()
-        .for_each(|(band, dst)| {
-            let x0 = band * B;
-            let x1 = (x0 + B).min(width);
-            for yb in (0..height).step_by(B) {
-                for x in x0..x1 {
-                    let d = &mut dst[(x - x0) * height..(x - x0 + 1) * height];
-                    for y in yb..(yb + B).min(height) {
-                        d[y] = img[y * width + x];
-                    }
+    out.par_chunks_mut(height * B).enumerate().for_each(|(band, dst)| {
+        let x0 = band * B;
+        let x1 = (x0 + B).min(width);
+        for yb in (0..height).step_by(B) {
+            for x in x0..x1 {
+                let d = &mut dst[(x - x0) * height..(x - x0 + 1) * height];
+                for y in yb..(yb + B).min(height) {
+                    d[y] = img[y * width + x];
                 }
             }
-        });
+        }
+    });
     out
 }
 
 /// Pillow's built-in 3×3 kernels, as (kernel row-major, scale).
 pub const SMOOTH: ([f32; 9], f32) = ([1.0, 1.0, 1.0, 1.0, 5.0, 1.0, 1.0, 1.0, 1.0], 13.0);
 pub const SHARPEN: ([f32; 9], f32) = ([-2.0, -2.0, -2.0, -2.0, 32.0, -2.0, -2.0, -2.0, -2.0], 16.0);
-pub const EDGE_ENHANCE: ([f32; 9], f32) =
-    ([-1.0, -1.0, -1.0, -1.0, 10.0, -1.0, -1.0, -1.0, -1.0], 2.0);
+pub const EDGE_ENHANCE: ([f32; 9], f32) = ([-1.0, -1.0, -1.0, -1.0, 10.0, -1.0, -1.0, -1.0, -1.0], 2.0);
 
 /// Pillow `ImagingFilter` with a 3×3 kernel: interior pixels get Σ k·p / scale, and the one-pixel
 /// border is copied unchanged (Pillow's Filter.c does not extend the image for kernels). Pillow
 /// pairs kernel row 0 with image row y+1; the row order is kept so asymmetric kernels agree too.
-pub fn kernel3x3(
-    img: &[f32],
-    width: usize,
-    height: usize,
-    kernel: &[f32; 9],
-    scale: f32,
-) -> Vec<f32> {
+pub fn kernel3x3(img: &[f32], width: usize, height: usize, kernel: &[f32; 9], scale: f32) -> Vec<f32> {
     let mut out = img.to_vec();
     if width < 3 || height < 3 {
         return out;
     }
     let k: Vec<f32> = kernel.iter().map(|v| v / scale).collect();
-    out.par_chunks_mut(width)
-        .enumerate()
-        .skip(1)
-        .take(height - 2)
-        .for_each(|(y, row)| {
-            let below = &img[(y + 1) * width..(y + 2) * width];
-            let here = &img[y * width..(y + 1) * width];
-            let above = &img[(y - 1) * width..y * width];
-            for x in 1..width - 1 {
-                row[x] = k[0] * below[x - 1]
-                    + k[1] * below[x]
-                    + k[2] * below[x + 1]
-                    + k[3] * here[x - 1]
-                    + k[4] * here[x]
-                    + k[5] * here[x + 1]
-                    + k[6] * above[x - 1]
-                    + k[7] * above[x]
-                    + k[8] * above[x + 1];
-            }
-        });
+    out.par_chunks_mut(width).enumerate().skip(1).take(height - 2).for_each(|(y, row)| {
+        let below = &img[(y + 1) * width..(y + 2) * width];
+        let here = &img[y * width..(y + 1) * width];
+        let above = &img[(y - 1) * width..y * width];
+        for x in 1..width - 1 {
+            row[x] = k[0] * below[x - 1]
+                + k[1] * below[x]
+                + k[2] * below[x + 1]
+                + k[3] * here[x - 1]
+                + k[4] * here[x]
+                + k[5] * here[x + 1]
+                + k[6] * above[x - 1]
+                + k[7] * above[x]
+                + k[8] * above[x + 1];
+        }
+    });
     out
 }
 
@@ -382,22 +349,15 @@ mod tests {
             let r = extended_box_radius(sigma, 3);
             let l = r.floor();
             let a = r - l;
-            let var = ((2.0 * l + 1.0) * l * (l + 1.0) / 3.0 + 2.0 * a * (l + 1.0).powi(2))
-                / (2.0 * r + 1.0);
-            assert!(
-                (3.0 * var - sigma * sigma).abs() < 1e-9,
-                "σ {sigma}: variance {}",
-                3.0 * var
-            );
+            let var = ((2.0 * l + 1.0) * l * (l + 1.0) / 3.0 + 2.0 * a * (l + 1.0).powi(2)) / (2.0 * r + 1.0);
+            assert!((3.0 * var - sigma * sigma).abs() < 1e-9, "σ {sigma}: variance {}", 3.0 * var);
         }
     }
 
     #[test]
     fn median3_agrees_with_generic_rank_filter() {
         let (w, h) = (23, 17);
-        let img: Vec<f32> = (0..w * h)
-            .map(|i| ((i * 7919) % 257) as f32 * 0.5)
-            .collect();
+        let img: Vec<f32> = (0..w * h).map(|i| ((i * 7919) % 257) as f32 * 0.5).collect();
         assert_eq!(median3(&img, w, h), rank_filter(&img, w, h, 3, 4));
     }
 
@@ -405,9 +365,7 @@ mod tests {
     fn blur_preserves_flux_and_constants() {
         let (w, h) = (40, 30);
         let flat = vec![3.25f32; w * h];
-        assert!(gaussian_blur(&flat, w, h, 2.0)
-            .iter()
-            .all(|&v| (v - 3.25).abs() < 1e-5));
+        assert!(gaussian_blur(&flat, w, h, 2.0).iter().all(|&v| (v - 3.25).abs() < 1e-5));
         let mut spike = vec![0.0f32; w * h];
         spike[15 * w + 20] = 1000.0;
         let total: f32 = gaussian_blur(&spike, w, h, 2.0).iter().sum();

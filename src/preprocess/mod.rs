@@ -110,26 +110,13 @@ pub enum PreprocessError {
     #[error("unknown preprocessing step `{name}`; valid steps: {valid}")]
     UnknownStep { name: String, valid: String },
     #[error("unknown parameter `{key}` for step `{step}`; valid parameters: {valid}")]
-    UnknownParameter {
-        step: String,
-        key: String,
-        valid: String,
-    },
+    UnknownParameter { step: String, key: String, valid: String },
     #[error("bad value for `{key}` of step `{step}`: {reason}")]
-    BadParameter {
-        step: String,
-        key: String,
-        reason: String,
-    },
+    BadParameter { step: String, key: String, reason: String },
     #[error("cannot parse chain `{text}`: {reason}")]
     ChainSyntax { text: String, reason: String },
-    #[error(
-        "every frame of the pass was rejected ({n_frames} frames); first reason: {first_reason}"
-    )]
-    NoFramesLeft {
-        n_frames: usize,
-        first_reason: String,
-    },
+    #[error("every frame of the pass was rejected ({n_frames} frames); first reason: {first_reason}")]
+    NoFramesLeft { n_frames: usize, first_reason: String },
 }
 
 /// What happened to one frame at one step.
@@ -170,10 +157,7 @@ impl Decision {
             step: step.to_string(),
             outcome,
             reason: reason.into(),
-            numbers: numbers
-                .into_iter()
-                .map(|(k, v)| (k.to_string(), v))
-                .collect(),
+            numbers: numbers.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
         }
     }
 }
@@ -207,20 +191,8 @@ struct Work {
 }
 
 impl Work {
-    fn decide(
-        &mut self,
-        step: &str,
-        outcome: Outcome,
-        reason: impl Into<String>,
-        numbers: Vec<(&str, f64)>,
-    ) {
-        self.decisions.push(Decision::new(
-            Some(self.idx),
-            step,
-            outcome,
-            reason,
-            numbers,
-        ));
+    fn decide(&mut self, step: &str, outcome: Outcome, reason: impl Into<String>, numbers: Vec<(&str, f64)>) {
+        self.decisions.push(Decision::new(Some(self.idx), step, outcome, reason, numbers));
     }
 
     fn reject(&mut self, step: &str, reason: String) {
@@ -240,51 +212,25 @@ pub fn run_pass(
     let mut works: Vec<Work> = frames
         .into_iter()
         .enumerate()
-        .map(|(idx, frame)| Work {
-            idx,
-            frame,
-            rejected: None,
-            decisions: Vec::new(),
-        })
+        .map(|(idx, frame)| Work { idx, frame, rejected: None, decisions: Vec::new() })
         .collect();
     let mut pass_decisions = Vec::new();
     let mut timings = Vec::new();
 
     let t = Instant::now();
     works.par_iter_mut().for_each(sanitize);
-    timings.push(StepTiming {
-        step: "sanitize".into(),
-        seconds: t.elapsed().as_secs_f64(),
-    });
+    timings.push(StepTiming { step: "sanitize".into(), seconds: t.elapsed().as_secs_f64() });
 
     for step in &chain.steps {
         let t = Instant::now();
-        if let Step::CropCenterResize {
-            size,
-            window,
-            margin,
-        } = step
-        {
-            crop_center_resize(
-                &mut works,
-                size.unwrap_or(cfg.size),
-                *window,
-                *margin,
-                cfg,
-                &mut pass_decisions,
-            );
+        if let Step::CropCenterResize { size, window, margin } = step {
+            crop_center_resize(&mut works, size.unwrap_or(cfg.size), *window, *margin, cfg, &mut pass_decisions);
         } else if let Step::Calibrate = step {
             calibrate_pass(&mut works, calib, cfg, &mut pass_decisions);
         } else {
-            works
-                .par_iter_mut()
-                .filter(|w| w.rejected.is_none())
-                .for_each(|w| apply_step(w, step, cfg));
+            works.par_iter_mut().filter(|w| w.rejected.is_none()).for_each(|w| apply_step(w, step, cfg));
         }
-        timings.push(StepTiming {
-            step: step.to_string(),
-            seconds: t.elapsed().as_secs_f64(),
-        });
+        timings.push(StepTiming { step: step.to_string(), seconds: t.elapsed().as_secs_f64() });
     }
 
     // Last line of defence for "never NaN in an output": any non-finite value is masked and zeroed.
@@ -298,12 +244,7 @@ pub fn run_pass(
             }
         }
         if n_bad > 0 {
-            w.decide(
-                "output",
-                Outcome::Warning,
-                "non-finite values masked",
-                vec![("n_pixels", n_bad as f64)],
-            );
+            w.decide("output", Outcome::Warning, "non-finite values masked", vec![("n_pixels", n_bad as f64)]);
         }
     }
 
@@ -325,15 +266,8 @@ pub fn run_pass(
         }
     }
     if out.frames.is_empty() {
-        let first_reason = out
-            .rejected
-            .first()
-            .map(|r| r.1.clone())
-            .unwrap_or_else(|| "no frames given".into());
-        return Err(PreprocessError::NoFramesLeft {
-            n_frames,
-            first_reason,
-        });
+        let first_reason = out.rejected.first().map(|r| r.1.clone()).unwrap_or_else(|| "no frames given".into());
+        return Err(PreprocessError::NoFramesLeft { n_frames, first_reason });
     }
     Ok(out)
 }
@@ -341,17 +275,8 @@ pub fn run_pass(
 /// Mask NaN/±inf and fill masked pixels; reject frames that are empty, inconsistent or all masked.
 fn sanitize(w: &mut Work) {
     let f = &mut w.frame;
-    if f.width == 0
-        || f.height == 0
-        || f.pixels.len() != f.width * f.height
-        || f.valid.len() != f.pixels.len()
-    {
-        let reason = format!(
-            "inconsistent frame: {}×{} with {} pixels",
-            f.width,
-            f.height,
-            f.pixels.len()
-        );
+    if f.width == 0 || f.height == 0 || f.pixels.len() != f.width * f.height || f.valid.len() != f.pixels.len() {
+        let reason = format!("inconsistent frame: {}×{} with {} pixels", f.width, f.height, f.pixels.len());
         return w.reject("sanitize", reason);
     }
     let mut n_nan = 0;
@@ -385,17 +310,11 @@ fn apply_step(w: &mut Work, step: &Step, cfg: &PreprocessConfig) {
 }
 
 /// One per-frame step: the decisions it made, or `Err(reason)` to reject the frame.
-fn frame_step(
-    f: &mut Frame,
-    idx: usize,
-    step: &Step,
-    cfg: &PreprocessConfig,
-) -> Result<Vec<Decision>, String> {
+fn frame_step(f: &mut Frame, idx: usize, step: &Step, cfg: &PreprocessConfig) -> Result<Vec<Decision>, String> {
     let name = step.name();
     let (width, height) = (f.width, f.height);
-    let one = |outcome, why: &str, numbers: Vec<(&str, f64)>| {
-        Ok(vec![Decision::new(Some(idx), name, outcome, why, numbers)])
-    };
+    let one =
+        |outcome, why: &str, numbers: Vec<(&str, f64)>| Ok(vec![Decision::new(Some(idx), name, outcome, why, numbers)]);
     match step {
         // Pass-level steps: `run_pass` runs them over all frames at once and never sends them here.
         Step::Calibrate => return Ok(vec![]),
@@ -410,21 +329,12 @@ fn frame_step(
                 "rotated"
             };
             return one(
-                if f.meta.crop.is_some() {
-                    Outcome::Warning
-                } else {
-                    Outcome::Ran
-                },
+                if f.meta.crop.is_some() { Outcome::Warning } else { Outcome::Ran },
                 why,
                 vec![("angle_deg", *angle)],
             );
         }
-        Step::Crop {
-            width: cw,
-            height: ch,
-            x,
-            y,
-        } => {
+        Step::Crop { width: cw, height: ch, x, y } => {
             let x0 = x.unwrap_or((width as f64 - *cw as f64) / 2.0);
             let y0 = y.unwrap_or((height as f64 - *ch as f64) / 2.0);
             crop::apply_window(f, x0, y0, *cw as f64, *ch as f64, *cw, *ch);
@@ -435,89 +345,38 @@ fn frame_step(
             let (x0, y0) = (o.cx - width as f64 / 2.0, o.cy - height as f64 / 2.0);
             crop::apply_window(f, x0, y0, width as f64, height as f64, width, height);
             calibrate::fill_masked(&mut f.pixels, &f.valid, width, height);
-            return one(
-                Outcome::Ran,
-                "object centred",
-                vec![("cx", o.cx), ("cy", o.cy)],
-            );
+            return one(Outcome::Ran, "object centred", vec![("cx", o.cx), ("cy", o.cy)]);
         }
-        Step::Resize {
-            width: rw,
-            height: rh,
-        } => {
+        Step::Resize { width: rw, height: rh } => {
             let (ow, oh) = (rw.unwrap_or(cfg.size), rh.or(*rw).unwrap_or(cfg.size));
             crop::apply_window(f, 0.0, 0.0, width as f64, height as f64, ow, oh);
-            return one(
-                Outcome::Ran,
-                "resized",
-                vec![("width", ow as f64), ("height", oh as f64)],
-            );
+            return one(Outcome::Ran, "resized", vec![("width", ow as f64), ("height", oh as f64)]);
         }
-        Step::Denoise {
-            h,
-            template,
-            search,
-            force,
-        } => {
+        Step::Denoise { h, template, search, force } => {
             let sigma = noise::immerkaer_sigma(&f.pixels, &f.valid, width, height).unwrap_or(0.0);
             if !force && sigma <= cfg.denoise_noise_threshold {
-                let why = format!(
-                    "noise σ {sigma:.3} ≤ threshold {}",
-                    cfg.denoise_noise_threshold
-                );
+                let why = format!("noise σ {sigma:.3} ≤ threshold {}", cfg.denoise_noise_threshold);
                 return one(Outcome::Skipped, &why, vec![("noise_sigma", sigma)]);
             }
             let h = h.unwrap_or(cfg.denoise_h_factor * sigma);
             if !(h > 0.0) {
-                return one(
-                    Outcome::Skipped,
-                    "h = 0 (noise-free frame)",
-                    vec![("noise_sigma", sigma)],
-                );
+                return one(Outcome::Skipped, "h = 0 (noise-free frame)", vec![("noise_sigma", sigma)]);
             }
-            let p = nlm::NlmParams {
-                h,
-                template: *template,
-                search: *search,
-            };
+            let p = nlm::NlmParams { h, template: *template, search: *search };
             f.pixels = nlm::nlm_denoise(&f.pixels, width, height, &p);
-            return one(
-                Outcome::Ran,
-                "noise above threshold",
-                vec![("noise_sigma", sigma), ("h", h)],
-            );
+            return one(Outcome::Ran, "noise above threshold", vec![("noise_sigma", sigma), ("h", h)]);
         }
         Step::Exposure { gamma, gain } => {
             let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
             transforms::exposure(&mut f.pixels, *gamma, *gain, s);
         }
         Step::EdgeEnhance => {
-            f.pixels = filters::kernel3x3(
-                &f.pixels,
-                width,
-                height,
-                &filters::EDGE_ENHANCE.0,
-                filters::EDGE_ENHANCE.1,
-            )
+            f.pixels = filters::kernel3x3(&f.pixels, width, height, &filters::EDGE_ENHANCE.0, filters::EDGE_ENHANCE.1)
         }
         Step::Sharpen => {
-            f.pixels = filters::kernel3x3(
-                &f.pixels,
-                width,
-                height,
-                &filters::SHARPEN.0,
-                filters::SHARPEN.1,
-            )
+            f.pixels = filters::kernel3x3(&f.pixels, width, height, &filters::SHARPEN.0, filters::SHARPEN.1)
         }
-        Step::Smooth => {
-            f.pixels = filters::kernel3x3(
-                &f.pixels,
-                width,
-                height,
-                &filters::SMOOTH.0,
-                filters::SMOOTH.1,
-            )
-        }
+        Step::Smooth => f.pixels = filters::kernel3x3(&f.pixels, width, height, &filters::SMOOTH.0, filters::SMOOTH.1),
         Step::Negative => {
             let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
             transforms::negative(&mut f.pixels, s);
@@ -527,9 +386,7 @@ fn frame_step(
             let hi = transforms::percentile(&f.pixels, &f.valid, *high);
             let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
             match (lo, hi) {
-                (Some(lo), Some(hi))
-                    if transforms::contrast_stretch(&mut f.pixels, lo, hi, s).is_some() =>
-                {
+                (Some(lo), Some(hi)) if transforms::contrast_stretch(&mut f.pixels, lo, hi, s).is_some() => {
                     return one(
                         Outcome::Ran,
                         "stretched",
@@ -543,42 +400,22 @@ fn frame_step(
             let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
             transforms::log_transform(&mut f.pixels, *gain, s);
         }
-        Step::ModeFilter { size } => {
-            f.pixels = filters::mode_filter(&f.pixels, width, height, *size)
-        }
+        Step::ModeFilter { size } => f.pixels = filters::mode_filter(&f.pixels, width, height, *size),
         Step::MinFilter { size } => f.pixels = filters::min_filter(&f.pixels, width, height, *size),
         Step::MaxFilter { size } => f.pixels = filters::max_filter(&f.pixels, width, height, *size),
-        Step::MedianFilter { size } => {
-            f.pixels = filters::median_filter(&f.pixels, width, height, *size)
-        }
-        Step::GaussianBlur { sigma } => {
-            f.pixels = filters::gaussian_blur(&f.pixels, width, height, *sigma)
-        }
+        Step::MedianFilter { size } => f.pixels = filters::median_filter(&f.pixels, width, height, *size),
+        Step::GaussianBlur { sigma } => f.pixels = filters::gaussian_blur(&f.pixels, width, height, *sigma),
         Step::PepperNoise { amount, seed } => {
             // One stream per frame, so frames do not share a noise pattern.
-            let n = transforms::pepper_noise(
-                &mut f.pixels,
-                *amount,
-                seed.wrapping_add(idx as u64),
-                0.0,
-            );
-            return one(
-                Outcome::Ran,
-                "pepper noise added",
-                vec![("n_pixels", n as f64)],
-            );
+            let n = transforms::pepper_noise(&mut f.pixels, *amount, seed.wrapping_add(idx as u64), 0.0);
+            return one(Outcome::Ran, "pepper noise added", vec![("n_pixels", n as f64)]);
         }
     }
     one(Outcome::Ran, "applied", vec![])
 }
 
 /// Calibration of the pass: stage 1 per frame, the hot-pixel vote over the pass, stage 2 per frame.
-fn calibrate_pass(
-    works: &mut [Work],
-    calib: &Calibration,
-    cfg: &PreprocessConfig,
-    pass_decisions: &mut Vec<Decision>,
-) {
+fn calibrate_pass(works: &mut [Work], calib: &Calibration, cfg: &PreprocessConfig, pass_decisions: &mut Vec<Decision>) {
     let stage1: Vec<Option<calibrate::Stage1>> = works
         .par_iter_mut()
         .map(|w| {
@@ -596,23 +433,13 @@ fn calibrate_pass(
         .collect();
     // The vote needs one detector geometry: frames of another size get no pass map.
     let size_of = |w: &Work| (w.frame.width, w.frame.height);
-    let common = works
-        .iter()
-        .zip(&stage1)
-        .find(|(_, s)| s.is_some())
-        .map(|(w, _)| size_of(w));
+    let common = works.iter().zip(&stage1).find(|(_, s)| s.is_some()).map(|(w, _)| size_of(w));
     let voters: Vec<&[u32]> = works
         .iter()
         .zip(&stage1)
-        .filter_map(|(w, s)| {
-            s.as_ref()
-                .filter(|_| Some(size_of(w)) == common)
-                .map(|s| s.hot_candidates.as_slice())
-        })
+        .filter_map(|(w, s)| s.as_ref().filter(|_| Some(size_of(w)) == common).map(|s| s.hot_candidates.as_slice()))
         .collect();
-    let hot = common
-        .map(|(cw, ch)| calibrate::hot_pixel_vote(&voters, cw * ch))
-        .unwrap_or_default();
+    let hot = common.map(|(cw, ch)| calibrate::hot_pixel_vote(&voters, cw * ch)).unwrap_or_default();
     let why = if voters.len() < 3 {
         "fewer than 3 frames: no pass-level hot-pixel vote"
     } else {
@@ -621,39 +448,25 @@ fn calibrate_pass(
     pass_decisions.push(Decision::new(
         None,
         "calibrate.hot_pixels",
-        if voters.len() < 3 {
-            Outcome::Skipped
-        } else {
-            Outcome::Ran
-        },
+        if voters.len() < 3 { Outcome::Skipped } else { Outcome::Ran },
         why,
-        vec![
-            ("n_hot", hot.len() as f64),
-            ("n_voters", voters.len() as f64),
-        ],
+        vec![("n_hot", hot.len() as f64), ("n_voters", voters.len() as f64)],
     ));
-    works
-        .par_iter_mut()
-        .zip(stage1.into_par_iter())
-        .for_each(|(w, s1)| {
-            let Some(s1) = s1 else { return };
-            let hot_here: &[usize] = if Some(size_of(w)) == common {
-                &hot
-            } else {
-                &[]
-            };
-            let report = calibrate::calibrate_stage2(&mut w.frame, s1, hot_here, cfg);
-            for (sub, ran, why, numbers) in report.entries {
-                let outcome = if ran { Outcome::Ran } else { Outcome::Skipped };
-                w.decisions.push(Decision {
-                    frame_idx: Some(w.idx),
-                    step: format!("calibrate.{sub}"),
-                    outcome,
-                    reason: why,
-                    numbers,
-                });
-            }
-        });
+    works.par_iter_mut().zip(stage1.into_par_iter()).for_each(|(w, s1)| {
+        let Some(s1) = s1 else { return };
+        let hot_here: &[usize] = if Some(size_of(w)) == common { &hot } else { &[] };
+        let report = calibrate::calibrate_stage2(&mut w.frame, s1, hot_here, cfg);
+        for (sub, ran, why, numbers) in report.entries {
+            let outcome = if ran { Outcome::Ran } else { Outcome::Skipped };
+            w.decisions.push(Decision {
+                frame_idx: Some(w.idx),
+                step: format!("calibrate.{sub}"),
+                outcome,
+                reason: why,
+                numbers,
+            });
+        }
+    });
 }
 
 /// The pass-level crop + center + resize: detect every frame's object, pick one window side for
@@ -686,25 +499,18 @@ fn crop_center_resize(
     if extents.is_empty() {
         return;
     }
-    let (min_e, max_e) = extents
-        .iter()
-        .fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
+    let (min_e, max_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
     if max_e > cfg.size_ratio_warn * min_e {
         pass_decisions.push(Decision::new(
             None,
             NAME,
             Outcome::Warning,
-            format!(
-                "object extents differ {:.1}× across the pass; window sized for the largest",
-                max_e / min_e
-            ),
+            format!("object extents differ {:.1}× across the pass; window sized for the largest", max_e / min_e),
             vec![("min_extent", min_e), ("max_extent", max_e)],
         ));
     }
     // One window for the pass: the largest object plus a margin on each side, at least 16 px.
-    let side = window
-        .map(|w| w as f64)
-        .unwrap_or_else(|| (max_e * (1.0 + 2.0 * margin)).ceil().max(16.0));
+    let side = window.map(|w| w as f64).unwrap_or_else(|| (max_e * (1.0 + 2.0 * margin)).ceil().max(16.0));
     pass_decisions.push(Decision::new(
         None,
         NAME,
@@ -712,36 +518,23 @@ fn crop_center_resize(
         "window side for the pass",
         vec![("window", side), ("size", size as f64)],
     ));
-    works
-        .par_iter_mut()
-        .zip(objects.par_iter())
-        .for_each(|(w, o)| {
-            let Some(o) = o else { return };
-            let (x0, y0) = (o.cx - side / 2.0, o.cy - side / 2.0);
-            crop::apply_window(&mut w.frame, x0, y0, side, side, size, size);
-            let numbers = vec![
-                ("cx", o.cx),
-                ("cy", o.cy),
-                ("extent", o.extent),
-                ("x0", x0),
-                ("y0", y0),
-                ("scale", side / size as f64),
-            ];
-            if o.touches_border {
-                w.decide(
-                    NAME,
-                    Outcome::Warning,
-                    "object touches the frame border; outside pixels are masked",
-                    numbers,
-                );
-            } else {
-                w.decide(
-                    NAME,
-                    Outcome::Ran,
-                    "cropped around the object centroid",
-                    numbers,
-                );
-            }
-            calibrate::fill_masked(&mut w.frame.pixels, &w.frame.valid, size, size);
-        });
+    works.par_iter_mut().zip(objects.par_iter()).for_each(|(w, o)| {
+        let Some(o) = o else { return };
+        let (x0, y0) = (o.cx - side / 2.0, o.cy - side / 2.0);
+        crop::apply_window(&mut w.frame, x0, y0, side, side, size, size);
+        let numbers = vec![
+            ("cx", o.cx),
+            ("cy", o.cy),
+            ("extent", o.extent),
+            ("x0", x0),
+            ("y0", y0),
+            ("scale", side / size as f64),
+        ];
+        if o.touches_border {
+            w.decide(NAME, Outcome::Warning, "object touches the frame border; outside pixels are masked", numbers);
+        } else {
+            w.decide(NAME, Outcome::Ran, "cropped around the object centroid", numbers);
+        }
+        calibrate::fill_masked(&mut w.frame.pixels, &w.frame.valid, size, size);
+    });
 }

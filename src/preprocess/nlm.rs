@@ -38,11 +38,7 @@ pub struct NlmParams {
 
 impl Default for NlmParams {
     fn default() -> Self {
-        NlmParams {
-            h: 3.0,
-            template: 7,
-            search: 21,
-        }
+        NlmParams { h: 3.0, template: 7, search: 21 }
     }
 }
 
@@ -80,10 +76,7 @@ impl WeightLut {
             }
             weights.push(w as f32);
         }
-        WeightLut {
-            inv_bin: (1.0 / bin) as f32,
-            weights,
-        }
+        WeightLut { inv_bin: (1.0 / bin) as f32, weights }
     }
 
     #[inline]
@@ -115,74 +108,65 @@ pub fn nlm_denoise(img: &[f32], width: usize, height: usize, p: &NlmParams) -> V
     let lut = WeightLut::new(p);
     let cols = width + 2 * tr; // columns of the squared-difference rows: x − tr .. x + tr
     let mut out = vec![0.0f32; img.len()];
-    out.par_chunks_mut(width * BAND_ROWS)
-        .enumerate()
-        .for_each(|(band, out_rows)| {
-            let y0 = band * BAND_ROWS;
-            let n_rows = out_rows.len() / width;
-            let d2_rows = n_rows + 2 * tr;
-            let mut d2 = vec![0.0f32; d2_rows * cols];
-            let mut colsum = vec![0.0f32; cols];
-            let mut ssd = vec![0.0f32; width];
-            let mut acc_w = vec![0.0f32; n_rows * width];
-            let mut acc_v = vec![0.0f32; n_rows * width];
-            for dy in -(sr as isize)..=sr as isize {
-                for dx in -(sr as isize)..=sr as isize {
-                    // Squared differences for band rows y0 − tr .. y0 + n_rows + tr, in extended coords:
-                    // pixel (x, y) of the image is ext (x + b, y + b).
-                    for (r, d2_row) in d2.chunks_mut(cols).enumerate() {
-                        let ey = y0 + r + b - tr;
-                        let a0 = ey * ew + b - tr;
-                        let s0 = ((ey as isize + dy) as usize) * ew
-                            + (b as isize - tr as isize + dx) as usize;
-                        let (a, s) = (&ext[a0..a0 + cols], &ext[s0..s0 + cols]);
-                        for ((d, &p), &q) in d2_row.iter_mut().zip(a).zip(s) {
-                            let diff = p - q;
-                            *d = diff * diff;
+    out.par_chunks_mut(width * BAND_ROWS).enumerate().for_each(|(band, out_rows)| {
+        let y0 = band * BAND_ROWS;
+        let n_rows = out_rows.len() / width;
+        let d2_rows = n_rows + 2 * tr;
+        let mut d2 = vec![0.0f32; d2_rows * cols];
+        let mut colsum = vec![0.0f32; cols];
+        let mut ssd = vec![0.0f32; width];
+        let mut acc_w = vec![0.0f32; n_rows * width];
+        let mut acc_v = vec![0.0f32; n_rows * width];
+        for dy in -(sr as isize)..=sr as isize {
+            for dx in -(sr as isize)..=sr as isize {
+                // Squared differences for band rows y0 − tr .. y0 + n_rows + tr, in extended coords:
+                // pixel (x, y) of the image is ext (x + b, y + b).
+                for (r, d2_row) in d2.chunks_mut(cols).enumerate() {
+                    let ey = y0 + r + b - tr;
+                    let a0 = ey * ew + b - tr;
+                    let s0 = ((ey as isize + dy) as usize) * ew + (b as isize - tr as isize + dx) as usize;
+                    let (a, s) = (&ext[a0..a0 + cols], &ext[s0..s0 + cols]);
+                    for ((d, &p), &q) in d2_row.iter_mut().zip(a).zip(s) {
+                        let diff = p - q;
+                        *d = diff * diff;
+                    }
+                }
+                colsum.iter_mut().for_each(|c| *c = 0.0);
+                for d2_row in d2.chunks(cols).take(t) {
+                    for (c, &v) in colsum.iter_mut().zip(d2_row) {
+                        *c += v;
+                    }
+                }
+                for r in 0..n_rows {
+                    if r > 0 {
+                        let (add, sub) = (&d2[(r + t - 1) * cols..(r + t) * cols], &d2[(r - 1) * cols..r * cols]);
+                        for ((c, &a), &s) in colsum.iter_mut().zip(add).zip(sub) {
+                            *c += a - s;
                         }
                     }
-                    colsum.iter_mut().for_each(|c| *c = 0.0);
-                    for d2_row in d2.chunks(cols).take(t) {
-                        for (c, &v) in colsum.iter_mut().zip(d2_row) {
-                            *c += v;
+                    ssd.copy_from_slice(&colsum[..width]);
+                    for k in 1..t {
+                        for (s, &c) in ssd.iter_mut().zip(&colsum[k..k + width]) {
+                            *s += c;
                         }
                     }
-                    for r in 0..n_rows {
-                        if r > 0 {
-                            let (add, sub) = (
-                                &d2[(r + t - 1) * cols..(r + t) * cols],
-                                &d2[(r - 1) * cols..r * cols],
-                            );
-                            for ((c, &a), &s) in colsum.iter_mut().zip(add).zip(sub) {
-                                *c += a - s;
-                            }
-                        }
-                        ssd.copy_from_slice(&colsum[..width]);
-                        for k in 1..t {
-                            for (s, &c) in ssd.iter_mut().zip(&colsum[k..k + width]) {
-                                *s += c;
-                            }
-                        }
-                        let ey = y0 + r + b;
-                        let src0 = ((ey as isize + dy) as usize) * ew + (b as isize + dx) as usize;
-                        let src = &ext[src0..src0 + width];
-                        let (aw, av) = (
-                            &mut acc_w[r * width..(r + 1) * width],
-                            &mut acc_v[r * width..(r + 1) * width],
-                        );
-                        for x in 0..width {
-                            let w = lut.weight(ssd[x]);
-                            aw[x] += w;
-                            av[x] += w * src[x];
-                        }
+                    let ey = y0 + r + b;
+                    let src0 = ((ey as isize + dy) as usize) * ew + (b as isize + dx) as usize;
+                    let src = &ext[src0..src0 + width];
+                    let (aw, av) = (&mut acc_w[r * width..(r + 1) * width], &mut acc_v[r * width..(r + 1) * width]);
+                    for x in 0..width {
+                        let w = lut.weight(ssd[x]);
+                        aw[x] += w;
+                        av[x] += w * src[x];
                     }
                 }
             }
-            // The zero offset always weighs 1, so every weight sum is ≥ 1.
-            for ((o, &w), &v) in out_rows.iter_mut().zip(&acc_w).zip(&acc_v) {
-                *o = v / w;
-            }
-        });
+        }
+        // The zero offset always weighs 1, so every weight sum is ≥ 1.
+        for ((o, &w), &v) in out_rows.iter_mut().zip(&acc_w).zip(&acc_v) {
+            *o = v / w;
+        }
+    });
     out
 }
 
@@ -222,14 +206,8 @@ mod tests {
     #[test]
     fn fast_path_equals_definition() {
         let (w, h) = (29, 23);
-        let img: Vec<f32> = (0..w * h)
-            .map(|i| (((i * 7919) % 31) as f32) + (i % w) as f32)
-            .collect();
-        let p = NlmParams {
-            h: 6.0,
-            template: 5,
-            search: 9,
-        };
+        let img: Vec<f32> = (0..w * h).map(|i| (((i * 7919) % 31) as f32) + (i % w) as f32).collect();
+        let p = NlmParams { h: 6.0, template: 5, search: 9 };
         let fast = nlm_denoise(&img, w, h, &p);
         let slow = brute_force(&img, w, h, &p);
         for (a, b) in fast.iter().zip(&slow) {
@@ -240,9 +218,6 @@ mod tests {
     #[test]
     fn reflect101_matches_opencv() {
         // BORDER_REFLECT_101 on n = 4: −1 → 1, −2 → 2, 4 → 2, 5 → 1.
-        assert_eq!(
-            [-2, -1, 0, 3, 4, 5].map(|i| reflect101(i, 4)),
-            [2, 1, 0, 3, 2, 1]
-        );
+        assert_eq!([-2, -1, 0, 3, 4, 5].map(|i| reflect101(i, 4)), [2, 1, 0, 3, 2, 1]);
     }
 }

@@ -40,9 +40,7 @@ mod tests {
     #[test]
     fn linear_ramps_have_no_noise() {
         let (w, h) = (20, 10);
-        let img: Vec<f32> = (0..w * h)
-            .map(|i| (i % w) as f32 * 3.0 + (i / w) as f32 * 0.5)
-            .collect();
+        let img: Vec<f32> = (0..w * h).map(|i| (i % w) as f32 * 3.0 + (i / w) as f32 * 0.5).collect();
         assert_eq!(immerkaer_sigma(&img, &vec![true; w * h], w, h), Some(0.0));
         assert_eq!(immerkaer_sigma(&img, &vec![false; w * h], w, h), None);
     }
@@ -59,10 +57,7 @@ mod tests {
             ((s >> 11) as f64 + 0.5) / (1u64 << 53) as f64
         };
         let img: Vec<f32> = (0..w * h)
-            .map(|_| {
-                (5.0 * (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos())
-                    as f32
-            })
+            .map(|_| (5.0 * (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos()) as f32)
             .collect();
         let sigma = immerkaer_sigma(&img, &vec![true; w * h], w, h).unwrap();
         assert!((sigma - 5.0).abs() < 0.15, "σ estimate {sigma}");

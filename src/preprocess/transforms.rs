@@ -19,12 +19,7 @@ pub fn full_scale(meta: &FrameMeta, pixels: &[f32], valid: &[bool]) -> f32 {
         Some(SampleType::U16) => 65535.0,
         Some(SampleType::I16) => 32767.0,
         _ => {
-            let max = pixels
-                .iter()
-                .zip(valid)
-                .filter(|(_, &ok)| ok)
-                .map(|(&p, _)| p)
-                .fold(0.0f32, f32::max);
+            let max = pixels.iter().zip(valid).filter(|(_, &ok)| ok).map(|(&p, _)| p).fold(0.0f32, f32::max);
             if max > 0.0 {
                 max
             } else {
@@ -61,12 +56,7 @@ pub fn negative(img: &mut [f32], scale: f32) {
 
 /// numpy's default ("linear") percentile of the valid pixels; `None` when none is valid.
 pub fn percentile(pixels: &[f32], valid: &[bool], pct: f64) -> Option<f64> {
-    let mut v: Vec<f32> = pixels
-        .iter()
-        .zip(valid)
-        .filter(|(_, &ok)| ok)
-        .map(|(&p, _)| p)
-        .collect();
+    let mut v: Vec<f32> = pixels.iter().zip(valid).filter(|(_, &ok)| ok).map(|(&p, _)| p).collect();
     if v.is_empty() {
         return None;
     }
@@ -74,11 +64,7 @@ pub fn percentile(pixels: &[f32], valid: &[bool], pct: f64) -> Option<f64> {
     let lo = pos.floor() as usize;
     let hi = (lo + 1).min(v.len() - 1);
     let (_, &mut a, upper) = v.select_nth_unstable_by(lo, f32::total_cmp);
-    let b = if hi > lo {
-        upper.iter().copied().fold(f32::INFINITY, f32::min)
-    } else {
-        a
-    };
+    let b = if hi > lo { upper.iter().copied().fold(f32::INFINITY, f32::min) } else { a };
     Some(a as f64 + (pos - lo as f64) * (b as f64 - a as f64))
 }
 
@@ -134,13 +120,7 @@ pub fn pepper_noise(img: &mut [f32], amount: f64, seed: u64, value: f32) -> usiz
 /// Rotation by `angle_deg` (counter-clockwise in display coordinates with row 0 at the top) about
 /// the image centre, bilinear, same size. Pixels whose source falls outside become 0 and invalid;
 /// a source sample touching a masked pixel marks the output masked too.
-pub fn rotate(
-    img: &[f32],
-    valid: &[bool],
-    width: usize,
-    height: usize,
-    angle_deg: f64,
-) -> (Vec<f32>, Vec<bool>) {
+pub fn rotate(img: &[f32], valid: &[bool], width: usize, height: usize, angle_deg: f64) -> (Vec<f32>, Vec<bool>) {
     let (s, c) = angle_deg.to_radians().sin_cos();
     let (cx, cy) = (width as f64 / 2.0, height as f64 / 2.0);
     let mut out = vec![0.0f32; img.len()];
@@ -161,14 +141,7 @@ pub fn rotate(
 }
 
 /// Bilinear sample at pixel-index coordinates (pixel i's centre at i); `None` outside the image.
-pub fn bilinear(
-    img: &[f32],
-    valid: &[bool],
-    width: usize,
-    height: usize,
-    x: f64,
-    y: f64,
-) -> Option<(f32, bool)> {
+pub fn bilinear(img: &[f32], valid: &[bool], width: usize, height: usize, x: f64, y: f64) -> Option<(f32, bool)> {
     if !(x > -0.5 && y > -0.5 && x < width as f64 - 0.5 && y < height as f64 - 0.5) {
         return None;
     }
@@ -207,10 +180,7 @@ mod tests {
         for y in 0..h {
             for x in 0..w {
                 assert!(ok[y * w + x]);
-                assert!(
-                    (out[y * w + x] - img[x * w + (w - 1 - y)]).abs() < 1e-4,
-                    "({x},{y})"
-                );
+                assert!((out[y * w + x] - img[x * w + (w - 1 - y)]).abs() < 1e-4, "({x},{y})");
             }
         }
     }

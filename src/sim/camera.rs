@@ -61,11 +61,7 @@ impl FrameGeometry {
     }
 
     pub fn to_camera(&self, p_body: DVec3) -> DVec3 {
-        DVec3::new(
-            self.axes[0].dot(p_body),
-            self.axes[1].dot(p_body),
-            self.axes[2].dot(p_body),
-        )
+        DVec3::new(self.axes[0].dot(p_body), self.axes[1].dot(p_body), self.axes[2].dot(p_body))
     }
 
     /// Pixel coordinates (x = column, y = row, centres at +0.5) of a body point; `None` behind a
@@ -76,9 +72,7 @@ impl FrameGeometry {
             None => Some(self.center_px + DVec2::new(c.x, c.y) * self.pixels_per_metre),
             Some(dist) => {
                 let z = c.z + dist;
-                (z > 0.0).then(|| {
-                    self.center_px + DVec2::new(c.x, c.y) * (self.pixels_per_metre * dist / z)
-                })
+                (z > 0.0).then(|| self.center_px + DVec2::new(c.x, c.y) * (self.pixels_per_metre * dist / z))
             }
         }
     }
@@ -89,15 +83,11 @@ impl FrameGeometry {
         let xn = (px - self.center_px.x) / self.pixels_per_metre;
         let yn = (py - self.center_px.y) / self.pixels_per_metre;
         match self.camera_distance_m {
-            None => (
-                self.axes[0] * xn + self.axes[1] * yn - self.axes[2] * near,
-                self.axes[2],
-            ),
+            None => (self.axes[0] * xn + self.axes[1] * yn - self.axes[2] * near, self.axes[2]),
             Some(dist) => {
                 // Image scale is pixels_per_metre at the body origin, so the focal length in
                 // pixels is pixels_per_metre · distance.
-                let dir = (self.axes[0] * (xn / dist) + self.axes[1] * (yn / dist) + self.axes[2])
-                    .normalize();
+                let dir = (self.axes[0] * (xn / dist) + self.axes[1] * (yn / dist) + self.axes[2]).normalize();
                 (-self.axes[2] * dist, dir)
             }
         }
@@ -114,22 +104,15 @@ pub fn pass_geometry(spec: &SimSpec) -> Vec<FrameGeometry> {
     let p = &spec.pass;
     let (v0, axis) = sweep_frame(p);
 
-    let (th0, th1, th_ca) = (
-        p.sweep_start_deg.to_radians(),
-        p.sweep_end_deg.to_radians(),
-        p.closest_approach_deg.to_radians(),
-    );
+    let (th0, th1, th_ca) =
+        (p.sweep_start_deg.to_radians(), p.sweep_end_deg.to_radians(), p.closest_approach_deg.to_radians());
     let (tau0, tau1) = ((th0 - th_ca).tan(), (th1 - th_ca).tan());
     let center_drift = drift_track(spec);
     let fwhm = seeing_track(spec);
 
     (0..n)
         .map(|k| {
-            let s = if n > 1 {
-                k as f64 / (n - 1) as f64
-            } else {
-                0.5
-            };
+            let s = if n > 1 { k as f64 / (n - 1) as f64 } else { 0.5 };
             let tau = tau0 + s * (tau1 - tau0);
             let theta = th_ca + tau.atan();
             let range_km = p.range_min_km * (1.0 + tau * tau).sqrt();
@@ -162,8 +145,7 @@ pub fn pass_geometry(spec: &SimSpec) -> Vec<FrameGeometry> {
                 roll_deg: roll.to_degrees(),
                 range_km,
                 pixels_per_metre: spec.optics.pixels_per_metre * scale,
-                center_px: DVec2::new(0.5 * spec.width as f64, 0.5 * spec.height as f64)
-                    + center_drift[k],
+                center_px: DVec2::new(0.5 * spec.width as f64, 0.5 * spec.height as f64) + center_drift[k],
                 psf_fwhm_px: fwhm[k],
                 camera_distance_m,
             }
@@ -176,9 +158,7 @@ pub fn pass_geometry(spec: &SimSpec) -> Vec<FrameGeometry> {
 pub fn sweep_frame(p: &PassSpec) -> (DVec3, DVec3) {
     let v0 = unit(p.view_dir_ref, DVec3::Y);
     let raw_axis = unit(p.sweep_axis, DVec3::Z);
-    let axis = (raw_axis - v0 * v0.dot(raw_axis))
-        .try_normalize()
-        .unwrap_or_else(|| v0.any_orthonormal_vector());
+    let axis = (raw_axis - v0 * v0.dot(raw_axis)).try_normalize().unwrap_or_else(|| v0.any_orthonormal_vector());
     (v0, axis)
 }
 
@@ -210,20 +190,12 @@ fn drift_track(spec: &SimSpec) -> Vec<DVec2> {
         vel += DVec2::new(rng.normal(), rng.normal()) * d.walk_px;
         pos += vel;
     }
-    let mean = if n > 0 {
-        walk.iter().sum::<DVec2>() / n as f64
-    } else {
-        DVec2::ZERO
-    };
+    let mean = if n > 0 { walk.iter().sum::<DVec2>() / n as f64 } else { DVec2::ZERO };
     let linear = DVec2::from_array(d.linear_px);
     walk.iter()
         .enumerate()
         .map(|(k, w)| {
-            let s = if n > 1 {
-                k as f64 / (n - 1) as f64 - 0.5
-            } else {
-                0.0
-            };
+            let s = if n > 1 { k as f64 / (n - 1) as f64 - 0.5 } else { 0.0 };
             linear * s + (*w - mean)
         })
         .collect()

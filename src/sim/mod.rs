@@ -234,29 +234,18 @@ impl SimSpec {
             }
         };
         if self.width == 0 || self.height == 0 || self.width > 16384 || self.height > 16384 {
-            return bad(format!(
-                "frame size {}×{} must be between 1 and 16384 on each side",
-                self.width, self.height
-            ));
+            return bad(format!("frame size {}×{} must be between 1 and 16384 on each side", self.width, self.height));
         }
         if self.n_frames == 0 || self.n_frames > 100_000 {
-            return bad(format!(
-                "n_frames = {} must be between 1 and 100000",
-                self.n_frames
-            ));
+            return bad(format!("n_frames = {} must be between 1 and 100000", self.n_frames));
         }
         if self.optics.supersample == 0 || self.optics.supersample > 16 {
-            return bad(format!(
-                "optics.supersample = {} must be between 1 and 16",
-                self.optics.supersample
-            ));
+            return bad(format!("optics.supersample = {} must be between 1 and 16", self.optics.supersample));
         }
         if !positive_finite(self.optics.pixels_per_metre) {
             return bad("optics.pixels_per_metre must be positive".into());
         }
-        if !(0.0..=50.0).contains(&self.optics.psf_fwhm_px)
-            || !(0.0..=1.0).contains(&self.optics.psf_fwhm_jitter)
-        {
+        if !(0.0..=50.0).contains(&self.optics.psf_fwhm_px) || !(0.0..=1.0).contains(&self.optics.psf_fwhm_jitter) {
             return bad("optics.psf_fwhm_px must be in 0..=50 and psf_fwhm_jitter in 0..=1".into());
         }
         if let Projection::Pinhole { distance_m } = self.optics.projection {
@@ -267,20 +256,18 @@ impl SimSpec {
         if !positive_finite(self.pass.range_min_km) {
             return bad("pass.range_min_km must be positive".into());
         }
-        for (name, deg) in [
-            ("sweep_start_deg", self.pass.sweep_start_deg),
-            ("sweep_end_deg", self.pass.sweep_end_deg),
-        ] {
+        for (name, deg) in [("sweep_start_deg", self.pass.sweep_start_deg), ("sweep_end_deg", self.pass.sweep_end_deg)]
+        {
             if (deg - self.pass.closest_approach_deg).abs() >= 89.0 {
-                return bad(format!("pass.{name} must be within 89° of closest_approach_deg (the range grows without bound)"));
+                return bad(format!(
+                    "pass.{name} must be within 89° of closest_approach_deg (the range grows without bound)"
+                ));
             }
         }
         let s = &self.sensor;
         let exposure_ok = s.exposure_s.is_finite() && s.exposure_s >= 0.0;
         if !positive_finite(s.gain_e_per_adu) || !exposure_ok {
-            return bad(
-                "sensor.gain_e_per_adu must be positive and exposure_s non-negative".into(),
-            );
+            return bad("sensor.gain_e_per_adu must be positive and exposure_s non-negative".into());
         }
         for (name, v) in [
             ("cadence_s", self.cadence_s),
@@ -304,14 +291,11 @@ impl SimSpec {
                 return bad(format!("{name} must not be negative"));
             }
         }
-        for (name, [lo, hi]) in [
-            ("sensor.hot_dark_e_per_s", s.hot_dark_e_per_s),
-            ("sensor.cosmic_ray_e", s.cosmic_ray_e),
-        ] {
+        for (name, [lo, hi]) in
+            [("sensor.hot_dark_e_per_s", s.hot_dark_e_per_s), ("sensor.cosmic_ray_e", s.cosmic_ray_e)]
+        {
             if !(positive_finite(lo) && positive_finite(hi) && lo <= hi) {
-                return bad(format!(
-                    "{name} must be a range [low, high] of positive numbers"
-                ));
+                return bad(format!("{name} must be a range [low, high] of positive numbers"));
             }
         }
         if s.cosmic_rays_per_frame > 10_000.0 {
@@ -420,11 +404,7 @@ impl SimPass {
                 meta.format = Some(SourceFormat::Fits);
                 meta.sample_type = Some(SampleType::U16);
                 meta.hdu = Some(0);
-                let cards: Vec<(String, String)> = f
-                    .cards
-                    .iter()
-                    .map(|c| (c.key.clone(), c.value.to_text()))
-                    .collect();
+                let cards: Vec<(String, String)> = f.cards.iter().map(|c| (c.key.clone(), c.value.to_text())).collect();
                 crate::ingest::header::fill_meta(&mut meta, &cards, cfg);
                 crate::ingest::header::derive_fov(&mut meta, f.width, f.height);
                 let pixels = f.adu.iter().map(|&a| f32::from(a)).collect();
@@ -458,33 +438,18 @@ pub fn simulate(spec: &SimSpec) -> SimPass {
     let (w, h) = (spec.width, spec.height);
     let s = &spec.sensor;
     let e_per_radiance = s.flux_e_per_s * s.exposure_s;
-    let gain = if s.gain_e_per_adu > 0.0 {
-        s.gain_e_per_adu
-    } else {
-        1.0
-    };
+    let gain = if s.gain_e_per_adu > 0.0 { s.gain_e_per_adu } else { 1.0 };
     let noise_floor_e = s.sky_e_per_s * s.exposure_s + s.read_noise_e * s.read_noise_e;
     let pixel_scale = spec.pixel_scale_arcsec();
 
     let (frames, truth_frames): (Vec<SimFrame>, Vec<TruthFrame>) = geometry
         .par_iter()
         .map(|g| {
-            let rendered =
-                render::render(&compiled, g, &spec.lighting, w, h, spec.optics.supersample);
-            let object_e: Vec<f64> = rendered
-                .radiance
-                .iter()
-                .map(|r| r * e_per_radiance)
-                .collect();
+            let rendered = render::render(&compiled, g, &spec.lighting, w, h, spec.optics.supersample);
+            let object_e: Vec<f64> = rendered.radiance.iter().map(|r| r * e_per_radiance).collect();
             let adu = sensor::expose(spec, g.frame_idx, &object_e, &hot);
             let peak = object_e.iter().copied().fold(0.0, f64::max);
-            let frame = SimFrame {
-                width: w,
-                height: h,
-                adu,
-                time: g.time,
-                cards: header_cards(spec, g, pixel_scale),
-            };
+            let frame = SimFrame { width: w, height: h, adu, time: g.time, cards: header_cards(spec, g, pixel_scale) };
             let truth = TruthFrame {
                 frame_idx: g.frame_idx,
                 file_name: frame_file_name(g.frame_idx),
@@ -526,10 +491,7 @@ pub fn date_obs_string(t: UtcTime) -> String {
     // Round to the millisecond first, so 59.9996 s carries into the next minute correctly.
     let ms = UtcTime::from_unix_us((t.unix_us() as f64 / 1000.0).round() as i64 * 1000);
     let (y, mo, d, h, mi, s, us) = ms.civil();
-    format!(
-        "{y:04}-{mo:02}-{d:02}T{h:02}:{mi:02}:{s:02}.{:03}",
-        us / 1000
-    )
+    format!("{y:04}-{mo:02}-{d:02}T{h:02}:{mi:02}:{s:02}.{:03}", us / 1000)
 }
 
 fn header_cards(spec: &SimSpec, g: &FrameGeometry, pixel_scale_arcsec: f64) -> Vec<HeaderCard> {
@@ -537,11 +499,7 @@ fn header_cards(spec: &SimSpec, g: &FrameGeometry, pixel_scale_arcsec: f64) -> V
     let s = &spec.sensor;
     let card = |k: &str, v: HeaderValue, c: &str| HeaderCard::new(k, v).with_comment(c);
     let mut cards = vec![
-        card(
-            "DATE-OBS",
-            Str(date_obs_string(g.time)),
-            "UTC start of exposure",
-        ),
+        card("DATE-OBS", Str(date_obs_string(g.time)), "UTC start of exposure"),
         card("TIMESYS", Str("UTC".into()), "time scale of DATE-OBS"),
         card("MJD-OBS", Float(g.time.mjd()), "MJD (UTC) of DATE-OBS"),
         card("EXPTIME", Float(s.exposure_s), "[s] exposure time"),
@@ -554,39 +512,15 @@ fn header_cards(spec: &SimSpec, g: &FrameGeometry, pixel_scale_arcsec: f64) -> V
     cards.extend([
         card("TELESCOP", Str(spec.site.telescope.clone()), "telescope"),
         card("INSTRUME", Str(spec.site.instrument.clone()), "camera"),
-        card(
-            "SITELAT",
-            Float(spec.site.lat_deg),
-            "[deg] site geodetic latitude",
-        ),
-        card(
-            "SITELONG",
-            Float(spec.site.lon_deg),
-            "[deg] site longitude, east positive",
-        ),
+        card("SITELAT", Float(spec.site.lat_deg), "[deg] site geodetic latitude"),
+        card("SITELONG", Float(spec.site.lon_deg), "[deg] site longitude, east positive"),
         card("SITEELEV", Float(spec.site.elev_m), "[m] site elevation"),
         card("GAIN", Float(s.gain_e_per_adu), "[e-/ADU] detector gain"),
         card("RDNOISE", Float(s.read_noise_e), "[e-] read noise"),
-        card(
-            "SATURATE",
-            Int(s.saturation_adu as i64),
-            "[ADU] saturation level",
-        ),
-        card(
-            "PIXSCALE",
-            Float(pixel_scale_arcsec),
-            "[arcsec/px] plate scale",
-        ),
-        card(
-            "RANGE_KM",
-            Float(g.range_km),
-            "[km] simulator truth: range to target",
-        ),
-        card(
-            "FRAMEIDX",
-            Int(g.frame_idx as i64),
-            "frame index in the pass",
-        ),
+        card("SATURATE", Int(s.saturation_adu as i64), "[ADU] saturation level"),
+        card("PIXSCALE", Float(pixel_scale_arcsec), "[arcsec/px] plate scale"),
+        card("RANGE_KM", Float(g.range_km), "[km] simulator truth: range to target"),
+        card("FRAMEIDX", Int(g.frame_idx as i64), "frame index in the pass"),
         card("SIMPRSET", Str(spec.name.clone()), "satd simulate preset"),
         card(
             "SIMSEED",
@@ -603,15 +537,9 @@ mod tests {
 
     #[test]
     fn epoch_is_the_documented_instant() {
-        assert_eq!(
-            Some(presets::epoch()),
-            UtcTime::from_civil(2026, 3, 14, 2, 10, 0.0)
-        );
+        assert_eq!(Some(presets::epoch()), UtcTime::from_civil(2026, 3, 14, 2, 10, 0.0));
         let spec = SimSpec::preset(Preset::Reference, 0);
-        assert_eq!(
-            date_obs_string(spec.frame_time(31)),
-            "2026-03-14T02:11:02.000"
-        );
+        assert_eq!(date_obs_string(spec.frame_time(31)), "2026-03-14T02:11:02.000");
     }
 
     #[test]
@@ -629,25 +557,13 @@ mod tests {
         }
         let mut s = SimSpec::preset(Preset::Tiny, 1);
         s.optics.supersample = 0;
-        assert!(s
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("supersample"));
+        assert!(s.validate().unwrap_err().to_string().contains("supersample"));
         let mut s = SimSpec::preset(Preset::Tiny, 1);
         s.pass.sweep_end_deg = f64::NAN;
-        assert!(s
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("sweep_end_deg"));
+        assert!(s.validate().unwrap_err().to_string().contains("sweep_end_deg"));
         let mut s = SimSpec::preset(Preset::Tiny, 1);
         s.sensor.cosmic_ray_e = [10.0, 1.0];
-        assert!(s
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("cosmic_ray_e"));
+        assert!(s.validate().unwrap_err().to_string().contains("cosmic_ray_e"));
     }
 
     #[test]

@@ -12,8 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::camera::sun_direction;
 use super::scene::{SatelliteShape, Scene};
 use super::{
-    DriftSpec, LightingSpec, OpticsSpec, PassSpec, Projection, SensorSpec, SimError, SimSpec,
-    SiteSpec, TargetSpec,
+    DriftSpec, LightingSpec, OpticsSpec, PassSpec, Projection, SensorSpec, SimError, SimSpec, SiteSpec, TargetSpec,
 };
 use crate::time::UtcTime;
 
@@ -103,10 +102,7 @@ pub fn spec(preset: Preset, seed: u64) -> SimSpec {
             s.optics.pixels_per_metre = 0.4 * 32.0 / SatelliteShape::default().span();
             s.optics.supersample = 3;
             s.optics.psf_fwhm_px = 1.5;
-            s.pass.drift = DriftSpec {
-                linear_px: [2.0, -1.0],
-                walk_px: 0.02,
-            };
+            s.pass.drift = DriftSpec { linear_px: [2.0, -1.0], walk_px: 0.02 };
             s.sensor.n_hot_pixels = 2;
             s.sensor.cosmic_rays_per_frame = 0.5;
         }
@@ -119,10 +115,7 @@ pub fn spec(preset: Preset, seed: u64) -> SimSpec {
 /// a sun-tracking array would.
 fn sun_tracking_shape(pass: &PassSpec) -> SatelliteShape {
     let sun = sun_direction(pass, 0.5);
-    SatelliteShape {
-        wing_tilt_deg: sun.z.atan2(-sun.y).to_degrees(),
-        ..SatelliteShape::default()
-    }
+    SatelliteShape { wing_tilt_deg: sun.z.atan2(-sun.y).to_degrees(), ..SatelliteShape::default() }
 }
 
 /// Electrons per pixel per second for unit radiance in the reference pass: sets the brightest
@@ -143,10 +136,7 @@ fn reference_spec(seed: u64) -> SimSpec {
         cadence_s: 2.0,
         heldout_every: 8,
         heldout_offset: 4,
-        target: TargetSpec {
-            object: "SATD-SIM-1".into(),
-            norad_id: Some(99001),
-        },
+        target: TargetSpec { object: "SATD-SIM-1".into(), norad_id: Some(99001) },
         site: SiteSpec {
             // Haleakalā, where the AMOS telescopes of the paper's real passes stand.
             lat_deg: 20.7083,
@@ -173,10 +163,7 @@ fn reference_spec(seed: u64) -> SimSpec {
             sun_elevation_deg: 20.0,
             // A nadir-pointing satellite turns about 4° in a minute.
             sun_rotation_deg: -4.0,
-            drift: DriftSpec {
-                linear_px: [28.0, -16.0],
-                walk_px: 0.12,
-            },
+            drift: DriftSpec { linear_px: [28.0, -16.0], walk_px: 0.12 },
         },
         optics: OpticsSpec {
             projection: Projection::Orthographic,
@@ -186,11 +173,7 @@ fn reference_spec(seed: u64) -> SimSpec {
             psf_fwhm_px: 2.5,
             psf_fwhm_jitter: 0.08,
         },
-        lighting: LightingSpec {
-            sun_irradiance: 1.0,
-            earthshine_irradiance: 0.02,
-            shadows: true,
-        },
+        lighting: LightingSpec { sun_irradiance: 1.0, earthshine_irradiance: 0.02, shadows: true },
         sensor: SensorSpec {
             exposure_s: 0.05,
             flux_e_per_s: REFERENCE_FLUX_E_PER_S,

@@ -34,13 +34,7 @@ pub struct Rendered {
 }
 
 /// Radiance leaving `hit` toward the telescope.
-pub fn shade(
-    scene: &CompiledScene,
-    hit: &Hit,
-    to_eye: DVec3,
-    sun: DVec3,
-    light: &LightingSpec,
-) -> f64 {
+pub fn shade(scene: &CompiledScene, hit: &Hit, to_eye: DVec3, sun: DVec3, light: &LightingSpec) -> f64 {
     let m = &hit.material;
     let n = hit.normal;
     // Earthshine as a uniform ambient irradiance: small, unshadowed, diffuse only.
@@ -85,11 +79,7 @@ pub fn render(
     let mut depth = vec![0.0f32; width * height];
     let mut mask = vec![0u8; width * height];
     if width == 0 || height == 0 || scene.is_empty() {
-        return Rendered {
-            radiance: vec![0.0; width * height],
-            depth,
-            mask,
-        };
+        return Rendered { radiance: vec![0.0; width * height], depth, mask };
     }
 
     big.par_chunks_mut(bw).enumerate().for_each(|(bj, row)| {
@@ -111,44 +101,29 @@ pub fn render(
         }
     });
 
-    depth
-        .par_chunks_mut(width)
-        .zip(mask.par_chunks_mut(width))
-        .enumerate()
-        .for_each(|(j, (drow, mrow))| {
-            let py = j as f64 + 0.5;
-            for i in 0..width {
-                let px = i as f64 + 0.5;
-                if !cull.may_cover(px, py) {
-                    continue;
-                }
-                let (o, d) = geom.ray(px, py, near);
-                if !scene.ray_may_hit(o, d) {
-                    continue;
-                }
-                if let Some(hit) = scene.intersect(o, d, 0.0, f64::INFINITY) {
-                    drow[i] = geom.to_camera(hit.point).z as f32;
-                    mrow[i] = 1;
-                }
+    depth.par_chunks_mut(width).zip(mask.par_chunks_mut(width)).enumerate().for_each(|(j, (drow, mrow))| {
+        let py = j as f64 + 0.5;
+        for i in 0..width {
+            let px = i as f64 + 0.5;
+            if !cull.may_cover(px, py) {
+                continue;
             }
-        });
+            let (o, d) = geom.ray(px, py, near);
+            if !scene.ray_may_hit(o, d) {
+                continue;
+            }
+            if let Some(hit) = scene.intersect(o, d, 0.0, f64::INFINITY) {
+                drow[i] = geom.to_camera(hit.point).z as f32;
+                mrow[i] = 1;
+            }
+        }
+    });
 
     let radiance = blur_and_crop(&big, bw, bh, &kernel, width, height);
-    Rendered {
-        radiance,
-        depth,
-        mask,
-    }
+    Rendered { radiance, depth, mask }
 }
 
-fn trace(
-    scene: &CompiledScene,
-    geom: &FrameGeometry,
-    light: &LightingSpec,
-    px: f64,
-    py: f64,
-    near: f64,
-) -> f64 {
+fn trace(scene: &CompiledScene, geom: &FrameGeometry, light: &LightingSpec, px: f64, py: f64, near: f64) -> f64 {
     let (o, d) = geom.ray(px, py, near);
     if !scene.ray_may_hit(o, d) {
         return 0.0;
@@ -177,16 +152,10 @@ impl PixelCull {
 
 fn pixel_cull(scene: &CompiledScene, geom: &FrameGeometry) -> PixelCull {
     let r = scene.bound_radius;
-    let everywhere = PixelCull {
-        center: geom.center_px,
-        radius_px: f64::INFINITY,
-    };
+    let everywhere = PixelCull { center: geom.center_px, radius_px: f64::INFINITY };
     match geom.camera_distance_m {
         None => match geom.project(scene.bound_center) {
-            Some(c) => PixelCull {
-                center: c,
-                radius_px: r * geom.pixels_per_metre + 1.5,
-            },
+            Some(c) => PixelCull { center: c, radius_px: r * geom.pixels_per_metre + 1.5 },
             None => everywhere,
         },
         Some(dist) => {
@@ -194,10 +163,9 @@ fn pixel_cull(scene: &CompiledScene, geom: &FrameGeometry) -> PixelCull {
             match geom.project(scene.bound_center) {
                 // The sphere's image is within the angle asin(r/z) of its centre's direction;
                 // bound it by the projection at the sphere's near side, with slack.
-                Some(c) if z > 1.5 * r => PixelCull {
-                    center: c,
-                    radius_px: 1.5 * r * geom.pixels_per_metre * dist / (z - r) + 1.5,
-                },
+                Some(c) if z > 1.5 * r => {
+                    PixelCull { center: c, radius_px: 1.5 * r * geom.pixels_per_metre * dist / (z - r) + 1.5 }
+                }
                 _ => everywhere,
             }
         }
@@ -210,40 +178,24 @@ pub fn gaussian_kernel(sigma: f64) -> Vec<f64> {
         return vec![1.0];
     }
     let radius = (4.0 * sigma).ceil() as i64;
-    let mut k: Vec<f64> = (-radius..=radius)
-        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp())
-        .collect();
+    let mut k: Vec<f64> = (-radius..=radius).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp()).collect();
     let total: f64 = k.iter().sum();
     k.iter_mut().for_each(|v| *v /= total);
     k
 }
 
 /// Separable convolution of the margin-padded image, keeping the central `width × height`.
-fn blur_and_crop(
-    big: &[f64],
-    bw: usize,
-    bh: usize,
-    kernel: &[f64],
-    width: usize,
-    height: usize,
-) -> Vec<f64> {
+fn blur_and_crop(big: &[f64], bw: usize, bh: usize, kernel: &[f64], width: usize, height: usize) -> Vec<f64> {
     let margin = kernel.len() / 2;
     // Horizontal pass over every padded row, output columns of the frame only.
     let mut horiz = vec![0.0f64; width * bh];
-    horiz
-        .par_chunks_mut(width)
-        .enumerate()
-        .for_each(|(j, out)| {
-            let src = &big[j * bw..(j + 1) * bw];
-            for (i, o) in out.iter_mut().enumerate() {
-                // Output column i sits at padded column i + margin; the kernel spans i..=i + 2·margin.
-                *o = kernel
-                    .iter()
-                    .zip(&src[i..i + kernel.len()])
-                    .map(|(k, v)| k * v)
-                    .sum();
-            }
-        });
+    horiz.par_chunks_mut(width).enumerate().for_each(|(j, out)| {
+        let src = &big[j * bw..(j + 1) * bw];
+        for (i, o) in out.iter_mut().enumerate() {
+            // Output column i sits at padded column i + margin; the kernel spans i..=i + 2·margin.
+            *o = kernel.iter().zip(&src[i..i + kernel.len()]).map(|(k, v)| k * v).sum();
+        }
+    });
     let mut out = vec![0.0f64; width * height];
     out.par_chunks_mut(width).enumerate().for_each(|(j, row)| {
         for (t, k) in kernel.iter().enumerate() {
@@ -267,11 +219,7 @@ mod tests {
         let k = gaussian_kernel(sigma);
         assert_eq!(k.len(), 2 * 5 + 1);
         assert!((k.iter().sum::<f64>() - 1.0).abs() < 1e-12);
-        let var: f64 = k
-            .iter()
-            .enumerate()
-            .map(|(i, v)| v * (i as f64 - 5.0).powi(2))
-            .sum();
+        let var: f64 = k.iter().enumerate().map(|(i, v)| v * (i as f64 - 5.0).powi(2)).sum();
         assert!((var - sigma * sigma).abs() < 1e-3, "sampled variance {var}");
         assert_eq!(gaussian_kernel(0.0), vec![1.0]);
     }

@@ -35,30 +35,16 @@ pub mod tag {
 impl Rng {
     /// A generator with the given raw state (must not be all zero); for reference vectors.
     pub fn from_state(s: [u64; 4]) -> Rng {
-        debug_assert!(
-            s.iter().any(|&w| w != 0),
-            "xoshiro256++ state must not be all zero"
-        );
-        Rng {
-            s,
-            spare_normal: None,
-        }
+        debug_assert!(s.iter().any(|&w| w != 0), "xoshiro256++ state must not be all zero");
+        Rng { s, spare_normal: None }
     }
 
     /// Seeds the 256-bit state with four splitmix64 outputs, as the xoshiro authors recommend.
     pub fn seed_from_u64(seed: u64) -> Rng {
         let mut sm = seed;
-        let s = [
-            splitmix64(&mut sm),
-            splitmix64(&mut sm),
-            splitmix64(&mut sm),
-            splitmix64(&mut sm),
-        ];
+        let s = [splitmix64(&mut sm), splitmix64(&mut sm), splitmix64(&mut sm), splitmix64(&mut sm)];
         // splitmix64 is a bijection of its counter, so four consecutive outputs are never all zero.
-        Rng {
-            s,
-            spare_normal: None,
-        }
+        Rng { s, spare_normal: None }
     }
 
     /// An independent stream for `seed` and a path of ids: each id is folded into the seed through
@@ -311,10 +297,7 @@ mod tests {
         let mut acc = 0.0f64;
         for k in 1..=60u64 {
             acc += (k as f64).ln();
-            assert!(
-                (ln_factorial(k) - acc).abs() < 1e-10 * acc.max(1.0),
-                "k={k}"
-            );
+            assert!((ln_factorial(k) - acc).abs() < 1e-10 * acc.max(1.0), "k={k}");
         }
     }
 }

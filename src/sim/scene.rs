@@ -27,44 +27,20 @@ pub struct Material {
 impl Material {
     /// A purely diffuse surface.
     pub const fn lambertian(albedo: f64) -> Material {
-        Material {
-            albedo,
-            specular: 0.0,
-            shininess: 1.0,
-        }
+        Material { albedo, specular: 0.0, shininess: 1.0 }
     }
     /// Gold/silver multi-layer insulation: bright, crinkled, a broad moderate lobe.
-    pub const MLI_FOIL: Material = Material {
-        albedo: 0.6,
-        specular: 0.15,
-        shininess: 12.0,
-    };
+    pub const MLI_FOIL: Material = Material { albedo: 0.6, specular: 0.15, shininess: 12.0 };
     /// Solar cells under cover glass: dark blue, a strong narrow glint.
-    pub const SOLAR_CELL: Material = Material {
-        albedo: 0.1,
-        specular: 0.35,
-        shininess: 250.0,
-    };
+    pub const SOLAR_CELL: Material = Material { albedo: 0.1, specular: 0.35, shininess: 250.0 };
     /// Silver interconnect gaps between cells.
-    pub const CELL_GAP: Material = Material {
-        albedo: 0.45,
-        specular: 0.1,
-        shininess: 20.0,
-    };
+    pub const CELL_GAP: Material = Material { albedo: 0.45, specular: 0.1, shininess: 20.0 };
     /// The white-painted back of a solar wing.
-    pub const WING_BACK: Material = Material {
-        albedo: 0.3,
-        specular: 0.05,
-        shininess: 8.0,
-    };
+    pub const WING_BACK: Material = Material { albedo: 0.3, specular: 0.05, shininess: 8.0 };
     /// White paint (antenna reflector).
     pub const WHITE_PAINT: Material = Material::lambertian(0.8);
     /// Bare or anodised metal (booms, mast).
-    pub const METAL: Material = Material {
-        albedo: 0.4,
-        specular: 0.25,
-        shininess: 40.0,
-    };
+    pub const METAL: Material = Material { albedo: 0.4, specular: 0.25, shininess: 40.0 };
 }
 
 /// A regular grid of solar cells on a plate's front, separated by gaps of another material.
@@ -86,42 +62,16 @@ pub struct CellGrid {
 pub enum Shape {
     /// A closed box: centre, half extents along its own x/y/z axes; `z_axis = x_axis × y_axis`
     /// (`y_axis` is orthogonalised against `x_axis`).
-    Cuboid {
-        center: [f64; 3],
-        half: [f64; 3],
-        x_axis: [f64; 3],
-        y_axis: [f64; 3],
-    },
+    Cuboid { center: [f64; 3], half: [f64; 3], x_axis: [f64; 3], y_axis: [f64; 3] },
     /// A flat rectangle of zero thickness; its front faces `u_axis × v_axis`.
-    Plate {
-        center: [f64; 3],
-        u_axis: [f64; 3],
-        v_axis: [f64; 3],
-        half_u: f64,
-        half_v: f64,
-        cells: Option<CellGrid>,
-    },
+    Plate { center: [f64; 3], u_axis: [f64; 3], v_axis: [f64; 3], half_u: f64, half_v: f64, cells: Option<CellGrid> },
     /// A flat disc of zero thickness; its front faces `normal`.
-    Disc {
-        center: [f64; 3],
-        normal: [f64; 3],
-        radius: f64,
-    },
+    Disc { center: [f64; 3], normal: [f64; 3], radius: f64 },
     /// A paraboloidal reflector shell `r² = 4·focal_length·h` (h along `axis` from `apex`), cut at
     /// `radius`; the front is the concave side, which faces along `axis`.
-    Paraboloid {
-        apex: [f64; 3],
-        axis: [f64; 3],
-        focal_length: f64,
-        radius: f64,
-    },
+    Paraboloid { apex: [f64; 3], axis: [f64; 3], focal_length: f64, radius: f64 },
     /// A closed circular cylinder from `base` along `axis` for `length`, with flat caps.
-    Cylinder {
-        base: [f64; 3],
-        axis: [f64; 3],
-        length: f64,
-        radius: f64,
-    },
+    Cylinder { base: [f64; 3], axis: [f64; 3], length: f64, radius: f64 },
 }
 
 /// A named part with front and back materials (closed solids use only `front`).
@@ -188,12 +138,7 @@ impl Scene {
         // Cells face n = (0, −cos τ, sin τ); v = n × u keeps u × v = n with u = +x.
         let wing_v = [0.0, tilt.sin(), tilt.cos()];
         let wing_center_x = bx + shape.boom_length + 0.5 * shape.wing_length;
-        let cells = CellGrid {
-            n_u: 6,
-            n_v: 3,
-            gap_fraction: 0.06,
-            gap: Material::CELL_GAP,
-        };
+        let cells = CellGrid { n_u: 6, n_v: 3, gap_fraction: 0.06, gap: Material::CELL_GAP };
         let mut parts = vec![Part {
             name: "bus".into(),
             shape: Shape::Cuboid {
@@ -235,12 +180,7 @@ impl Scene {
         let stand = 0.18;
         parts.push(Part {
             name: "dish stand".into(),
-            shape: Shape::Cylinder {
-                base: dish_foot,
-                axis: [0.0, 0.0, 1.0],
-                length: stand,
-                radius: 0.05,
-            },
+            shape: Shape::Cylinder { base: dish_foot, axis: [0.0, 0.0, 1.0], length: stand, radius: 0.05 },
             front: Material::METAL,
             back: Material::METAL,
         });
@@ -283,39 +223,11 @@ pub struct Hit {
 
 #[derive(Clone, Debug)]
 enum Geom {
-    Cuboid {
-        center: DVec3,
-        axes: [DVec3; 3],
-        half: DVec3,
-    },
-    Plate {
-        center: DVec3,
-        u: DVec3,
-        v: DVec3,
-        n: DVec3,
-        half_u: f64,
-        half_v: f64,
-        cells: Option<CellGrid>,
-    },
-    Disc {
-        center: DVec3,
-        n: DVec3,
-        radius: f64,
-    },
-    Paraboloid {
-        apex: DVec3,
-        ex: DVec3,
-        ey: DVec3,
-        ez: DVec3,
-        focal: f64,
-        radius: f64,
-    },
-    Cylinder {
-        base: DVec3,
-        axis: DVec3,
-        length: f64,
-        radius: f64,
-    },
+    Cuboid { center: DVec3, axes: [DVec3; 3], half: DVec3 },
+    Plate { center: DVec3, u: DVec3, v: DVec3, n: DVec3, half_u: f64, half_v: f64, cells: Option<CellGrid> },
+    Disc { center: DVec3, n: DVec3, radius: f64 },
+    Paraboloid { apex: DVec3, ex: DVec3, ey: DVec3, ez: DVec3, focal: f64, radius: f64 },
+    Cylinder { base: DVec3, axis: DVec3, length: f64, radius: f64 },
 }
 
 #[derive(Clone, Debug)]
@@ -355,17 +267,10 @@ impl CompiledScene {
         } else {
             // A sphere about the centroid of the part spheres: not minimal, but always enclosing.
             let c = prims.iter().map(|p| p.bound_center).sum::<DVec3>() / prims.len() as f64;
-            let r = prims
-                .iter()
-                .map(|p| (p.bound_center - c).length() + p.bound_radius)
-                .fold(0.0, f64::max);
+            let r = prims.iter().map(|p| (p.bound_center - c).length() + p.bound_radius).fold(0.0, f64::max);
             (c, r)
         };
-        CompiledScene {
-            prims,
-            bound_center,
-            bound_radius,
-        }
+        CompiledScene { prims, bound_center, bound_radius }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -374,10 +279,7 @@ impl CompiledScene {
 
     /// Axis-aligned bounding box of all parts in the body frame (`None` for an empty scene).
     pub fn aabb(&self) -> Option<(DVec3, DVec3)> {
-        self.prims
-            .iter()
-            .map(Prim::aabb)
-            .reduce(|(lo_a, hi_a), (lo_b, hi_b)| (lo_a.min(lo_b), hi_a.max(hi_b)))
+        self.prims.iter().map(Prim::aabb).reduce(|(lo_a, hi_a), (lo_b, hi_b)| (lo_a.min(lo_b), hi_a.max(hi_b)))
     }
 
     /// The largest edge of [`CompiledScene::aabb`] (0 for an empty scene): the object's size.
@@ -428,125 +330,58 @@ fn ray_near_sphere(origin: DVec3, dir: DVec3, center: DVec3, radius: f64) -> boo
 
 fn compile_part(part: &Part) -> Prim {
     let (geom, bound_center, bound_radius) = match &part.shape {
-        Shape::Cuboid {
-            center,
-            half,
-            x_axis,
-            y_axis,
-        } => {
+        Shape::Cuboid { center, half, x_axis, y_axis } => {
             let ex = v3(*x_axis).normalize();
             let ey = (v3(*y_axis) - ex * ex.dot(v3(*y_axis))).normalize();
             let ez = ex.cross(ey);
             let half = v3(*half).abs();
-            (
-                Geom::Cuboid {
-                    center: v3(*center),
-                    axes: [ex, ey, ez],
-                    half,
-                },
-                v3(*center),
-                half.length(),
-            )
+            (Geom::Cuboid { center: v3(*center), axes: [ex, ey, ez], half }, v3(*center), half.length())
         }
-        Shape::Plate {
-            center,
-            u_axis,
-            v_axis,
-            half_u,
-            half_v,
-            cells,
-        } => {
+        Shape::Plate { center, u_axis, v_axis, half_u, half_v, cells } => {
             let u = v3(*u_axis).normalize();
             let v = (v3(*v_axis) - u * u.dot(v3(*v_axis))).normalize();
             let n = u.cross(v);
             let r = half_u.hypot(*half_v);
             (
-                Geom::Plate {
-                    center: v3(*center),
-                    u,
-                    v,
-                    n,
-                    half_u: half_u.abs(),
-                    half_v: half_v.abs(),
-                    cells: *cells,
-                },
+                Geom::Plate { center: v3(*center), u, v, n, half_u: half_u.abs(), half_v: half_v.abs(), cells: *cells },
                 v3(*center),
                 r,
             )
         }
-        Shape::Disc {
-            center,
-            normal,
-            radius,
-        } => (
-            Geom::Disc {
-                center: v3(*center),
-                n: v3(*normal).normalize(),
-                radius: radius.abs(),
-            },
+        Shape::Disc { center, normal, radius } => (
+            Geom::Disc { center: v3(*center), n: v3(*normal).normalize(), radius: radius.abs() },
             v3(*center),
             radius.abs(),
         ),
-        Shape::Paraboloid {
-            apex,
-            axis,
-            focal_length,
-            radius,
-        } => {
+        Shape::Paraboloid { apex, axis, focal_length, radius } => {
             let ez = v3(*axis).normalize();
             let (ex, ey) = basis_around(ez);
             let focal = focal_length.abs();
             let depth = radius * radius / (4.0 * focal);
             let center = v3(*apex) + ez * (0.5 * depth);
             (
-                Geom::Paraboloid {
-                    apex: v3(*apex),
-                    ex,
-                    ey,
-                    ez,
-                    focal,
-                    radius: radius.abs(),
-                },
+                Geom::Paraboloid { apex: v3(*apex), ex, ey, ez, focal, radius: radius.abs() },
                 center,
                 radius.hypot(0.5 * depth),
             )
         }
-        Shape::Cylinder {
-            base,
-            axis,
-            length,
-            radius,
-        } => {
+        Shape::Cylinder { base, axis, length, radius } => {
             let a = v3(*axis).normalize();
             let center = v3(*base) + a * (0.5 * length);
             (
-                Geom::Cylinder {
-                    base: v3(*base),
-                    axis: a,
-                    length: length.abs(),
-                    radius: radius.abs(),
-                },
+                Geom::Cylinder { base: v3(*base), axis: a, length: length.abs(), radius: radius.abs() },
                 center,
                 radius.hypot(0.5 * length),
             )
         }
     };
     // A hair of slack so rays grazing a part's bounding sphere are not culled by rounding.
-    Prim {
-        geom,
-        front: part.front,
-        back: part.back,
-        bound_center,
-        bound_radius: bound_radius * (1.0 + 1e-9) + 1e-9,
-    }
+    Prim { geom, front: part.front, back: part.back, bound_center, bound_radius: bound_radius * (1.0 + 1e-9) + 1e-9 }
 }
 
 /// Bounding box of a disc of `radius` about `center` with unit `normal`.
 fn disc_aabb(center: DVec3, normal: DVec3, radius: f64) -> (DVec3, DVec3) {
-    let ext = (DVec3::ONE - normal * normal)
-        .max(DVec3::ZERO)
-        .to_array()
-        .map(f64::sqrt);
+    let ext = (DVec3::ONE - normal * normal).max(DVec3::ZERO).to_array().map(f64::sqrt);
     let ext = DVec3::from_array(ext) * radius;
     (center - ext, center + ext)
 }
@@ -562,37 +397,18 @@ impl Prim {
                 let ext = axes[0].abs() * half.x + axes[1].abs() * half.y + axes[2].abs() * half.z;
                 (*center - ext, *center + ext)
             }
-            Geom::Plate {
-                center,
-                u,
-                v,
-                half_u,
-                half_v,
-                ..
-            } => {
+            Geom::Plate { center, u, v, half_u, half_v, .. } => {
                 let ext = u.abs() * *half_u + v.abs() * *half_v;
                 (*center - ext, *center + ext)
             }
             Geom::Disc { center, n, radius } => disc_aabb(*center, *n, *radius),
-            Geom::Paraboloid {
-                apex,
-                ez,
-                focal,
-                radius,
-                ..
-            } => {
+            Geom::Paraboloid { apex, ez, focal, radius, .. } => {
                 let rim = *apex + *ez * (radius * radius / (4.0 * focal));
                 union((*apex, *apex), disc_aabb(rim, *ez, *radius))
             }
-            Geom::Cylinder {
-                base,
-                axis,
-                length,
-                radius,
-            } => union(
-                disc_aabb(*base, *axis, *radius),
-                disc_aabb(*base + *axis * *length, *axis, *radius),
-            ),
+            Geom::Cylinder { base, axis, length, radius } => {
+                union(disc_aabb(*base, *axis, *radius), disc_aabb(*base + *axis * *length, *axis, *radius))
+            }
         }
     }
 
@@ -639,22 +455,9 @@ impl Prim {
                 // The face normal along the slab axis, pointing back toward the ray.
                 let a = axes[axis];
                 let normal = if d.dot(a) > 0.0 { -a } else { a };
-                Some(Hit {
-                    t,
-                    point: o + d * t,
-                    normal,
-                    material: self.front,
-                })
+                Some(Hit { t, point: o + d * t, normal, material: self.front })
             }
-            Geom::Plate {
-                center,
-                u,
-                v,
-                n,
-                half_u,
-                half_v,
-                cells,
-            } => {
+            Geom::Plate { center, u, v, n, half_u, half_v, cells } => {
                 let denom = d.dot(*n);
                 if denom.abs() < 1e-15 {
                     return None;
@@ -677,12 +480,7 @@ impl Prim {
                 } else {
                     self.back
                 };
-                Some(Hit {
-                    t,
-                    point: p,
-                    normal: if from_front { *n } else { -*n },
-                    material,
-                })
+                Some(Hit { t, point: p, normal: if from_front { *n } else { -*n }, material })
             }
             Geom::Disc { center, n, radius } => {
                 let denom = d.dot(*n);
@@ -705,14 +503,7 @@ impl Prim {
                     material: if from_front { self.front } else { self.back },
                 })
             }
-            Geom::Paraboloid {
-                apex,
-                ex,
-                ey,
-                ez,
-                focal,
-                radius,
-            } => {
+            Geom::Paraboloid { apex, ex, ey, ez, focal, radius } => {
                 let rel = o - *apex;
                 let (ox, oy, oz) = (rel.dot(*ex), rel.dot(*ey), rel.dot(*ez));
                 let (dx, dy, dz) = (d.dot(*ex), d.dot(*ey), d.dot(*ez));
@@ -742,12 +533,7 @@ impl Prim {
                 }
                 None
             }
-            Geom::Cylinder {
-                base,
-                axis,
-                length,
-                radius,
-            } => {
+            Geom::Cylinder { base, axis, length, radius } => {
                 let rel = o - *base;
                 let (oa, da) = (rel.dot(*axis), d.dot(*axis));
                 let oc = rel - *axis * oa;
@@ -758,11 +544,9 @@ impl Prim {
                         best = Some((t, normal));
                     }
                 };
-                if let Some(roots) = solve_quadratic(
-                    dc.length_squared(),
-                    2.0 * oc.dot(dc),
-                    oc.length_squared() - radius * radius,
-                ) {
+                if let Some(roots) =
+                    solve_quadratic(dc.length_squared(), 2.0 * oc.dot(dc), oc.length_squared() - radius * radius)
+                {
                     for t in roots {
                         let s = oa + t * da;
                         if (0.0..=*length).contains(&s) {
@@ -781,12 +565,7 @@ impl Prim {
                 }
                 best.map(|(t, normal)| {
                     let normal = if normal.dot(d) > 0.0 { -normal } else { normal };
-                    Hit {
-                        t,
-                        point: o + d * t,
-                        normal,
-                        material: self.front,
-                    }
+                    Hit { t, point: o + d * t, normal, material: self.front }
                 })
             }
         }
@@ -846,14 +625,10 @@ mod tests {
             x_axis: [1.0, 0.0, 0.0],
             y_axis: [0.0, 1.0, 0.0],
         });
-        let h = s
-            .intersect(DVec3::new(0.3, -10.0, 0.5), DVec3::Y, 1e-9, f64::INFINITY)
-            .unwrap();
+        let h = s.intersect(DVec3::new(0.3, -10.0, 0.5), DVec3::Y, 1e-9, f64::INFINITY).unwrap();
         assert!((h.t - 8.0).abs() < 1e-12);
         assert!((h.normal - DVec3::NEG_Y).length() < 1e-12);
-        assert!(s
-            .intersect(DVec3::new(1.2, -10.0, 0.5), DVec3::Y, 1e-9, f64::INFINITY)
-            .is_none());
+        assert!(s.intersect(DVec3::new(1.2, -10.0, 0.5), DVec3::Y, 1e-9, f64::INFINITY).is_none());
     }
 
     #[test]
@@ -867,81 +642,43 @@ mod tests {
             cells: None,
         });
         // Front is x × z = −y.
-        let front = s
-            .intersect(DVec3::new(0.2, -5.0, 0.1), DVec3::Y, 0.0, f64::INFINITY)
-            .unwrap();
+        let front = s.intersect(DVec3::new(0.2, -5.0, 0.1), DVec3::Y, 0.0, f64::INFINITY).unwrap();
         assert_eq!(front.material.albedo, 0.5);
         assert!((front.normal - DVec3::NEG_Y).length() < 1e-12);
-        let back = s
-            .intersect(DVec3::new(0.2, 5.0, 0.1), DVec3::NEG_Y, 0.0, f64::INFINITY)
-            .unwrap();
+        let back = s.intersect(DVec3::new(0.2, 5.0, 0.1), DVec3::NEG_Y, 0.0, f64::INFINITY).unwrap();
         assert_eq!(back.material.albedo, 0.2);
-        assert!(s
-            .intersect(DVec3::new(0.2, -5.0, 0.6), DVec3::Y, 0.0, f64::INFINITY)
-            .is_none());
-        let grid = CellGrid {
-            n_u: 2,
-            n_v: 1,
-            gap_fraction: 0.1,
-            gap: Material::lambertian(0.9),
-        };
-        assert!(
-            in_cell_gap(&grid, 0.0, 0.0),
-            "the middle of a 2-cell row is a gap"
-        );
+        assert!(s.intersect(DVec3::new(0.2, -5.0, 0.6), DVec3::Y, 0.0, f64::INFINITY).is_none());
+        let grid = CellGrid { n_u: 2, n_v: 1, gap_fraction: 0.1, gap: Material::lambertian(0.9) };
+        assert!(in_cell_gap(&grid, 0.0, 0.0), "the middle of a 2-cell row is a gap");
         assert!(!in_cell_gap(&grid, 0.5, 0.0));
     }
 
     #[test]
     fn paraboloid_depth_at_rim_and_apex() {
-        let s = single(Shape::Paraboloid {
-            apex: [0.0; 3],
-            axis: [0.0, 0.0, 1.0],
-            focal_length: 0.25,
-            radius: 0.5,
-        });
+        let s = single(Shape::Paraboloid { apex: [0.0; 3], axis: [0.0, 0.0, 1.0], focal_length: 0.25, radius: 0.5 });
         // Straight down the axis from above: the apex, seen from the concave (front) side.
-        let h = s
-            .intersect(DVec3::new(0.0, 0.0, 5.0), DVec3::NEG_Z, 0.0, f64::INFINITY)
-            .unwrap();
+        let h = s.intersect(DVec3::new(0.0, 0.0, 5.0), DVec3::NEG_Z, 0.0, f64::INFINITY).unwrap();
         assert!((h.t - 5.0).abs() < 1e-12);
         assert_eq!(h.material.albedo, 0.5);
         // At r = 0.4 the surface is at h = r²/(4f) = 0.16.
-        let h = s
-            .intersect(DVec3::new(0.4, 0.0, 5.0), DVec3::NEG_Z, 0.0, f64::INFINITY)
-            .unwrap();
+        let h = s.intersect(DVec3::new(0.4, 0.0, 5.0), DVec3::NEG_Z, 0.0, f64::INFINITY).unwrap();
         assert!((h.point.z - 0.16).abs() < 1e-12);
         // From below, the convex back.
-        let h = s
-            .intersect(DVec3::new(0.4, 0.0, -5.0), DVec3::Z, 0.0, f64::INFINITY)
-            .unwrap();
+        let h = s.intersect(DVec3::new(0.4, 0.0, -5.0), DVec3::Z, 0.0, f64::INFINITY).unwrap();
         assert_eq!(h.material.albedo, 0.2);
-        assert!(s
-            .intersect(DVec3::new(0.6, 0.0, 5.0), DVec3::NEG_Z, 0.0, f64::INFINITY)
-            .is_none());
+        assert!(s.intersect(DVec3::new(0.6, 0.0, 5.0), DVec3::NEG_Z, 0.0, f64::INFINITY).is_none());
     }
 
     #[test]
     fn cylinder_side_and_cap() {
-        let s = single(Shape::Cylinder {
-            base: [0.0; 3],
-            axis: [0.0, 0.0, 1.0],
-            length: 2.0,
-            radius: 0.5,
-        });
-        let h = s
-            .intersect(DVec3::new(-5.0, 0.0, 1.0), DVec3::X, 0.0, f64::INFINITY)
-            .unwrap();
+        let s = single(Shape::Cylinder { base: [0.0; 3], axis: [0.0, 0.0, 1.0], length: 2.0, radius: 0.5 });
+        let h = s.intersect(DVec3::new(-5.0, 0.0, 1.0), DVec3::X, 0.0, f64::INFINITY).unwrap();
         assert!((h.t - 4.5).abs() < 1e-12);
         assert!((h.normal - DVec3::NEG_X).length() < 1e-12);
-        let h = s
-            .intersect(DVec3::new(0.1, 0.2, 7.0), DVec3::NEG_Z, 0.0, f64::INFINITY)
-            .unwrap();
+        let h = s.intersect(DVec3::new(0.1, 0.2, 7.0), DVec3::NEG_Z, 0.0, f64::INFINITY).unwrap();
         assert!((h.t - 5.0).abs() < 1e-12);
         assert!((h.normal - DVec3::Z).length() < 1e-12);
-        assert!(s
-            .intersect(DVec3::new(-5.0, 0.0, 2.1), DVec3::X, 0.0, f64::INFINITY)
-            .is_none());
+        assert!(s.intersect(DVec3::new(-5.0, 0.0, 2.1), DVec3::X, 0.0, f64::INFINITY).is_none());
     }
 
     #[test]
@@ -952,9 +689,7 @@ mod tests {
         let tip = DVec3::new(0.5 * shape.span(), 0.0, 0.0);
         assert!((tip - s.bound_center).length() <= s.bound_radius);
         // A ray along −y through the wing's middle hits the cell side.
-        let h = s
-            .intersect(DVec3::new(1.75, -10.0, 0.05), DVec3::Y, 0.0, f64::INFINITY)
-            .unwrap();
+        let h = s.intersect(DVec3::new(1.75, -10.0, 0.05), DVec3::Y, 0.0, f64::INFINITY).unwrap();
         assert!(h.material == Material::SOLAR_CELL || h.material == Material::CELL_GAP);
     }
 }

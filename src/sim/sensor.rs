@@ -33,10 +33,7 @@ pub fn hot_pixels(spec: &SimSpec) -> Vec<HotPixel> {
     let mut rng = Rng::stream(spec.scene_seed, &[tag::HOT_PIXELS]);
     let mut taken = std::collections::HashSet::new();
     let mut out = Vec::with_capacity(n_hot as usize);
-    let (lo, hi) = (
-        s.hot_dark_e_per_s[0].max(1e-9),
-        s.hot_dark_e_per_s[1].max(1e-9),
-    );
+    let (lo, hi) = (s.hot_dark_e_per_s[0].max(1e-9), s.hot_dark_e_per_s[1].max(1e-9));
     while (out.len() as u64) < n_hot {
         let idx = rng.below(n_pix);
         let rate = (lo.ln() + (hi.ln() - lo.ln()) * rng.uniform()).exp();
@@ -102,11 +99,7 @@ pub fn expose(spec: &SimSpec, frame_idx: usize, object_e: &[f64], hot: &[HotPixe
         dark[p.y as usize * w + p.x as usize] += p.dark_e_per_s * s.exposure_s;
     }
     let (cosmic, _) = cosmic_rays(spec, frame_idx);
-    let gain = if s.gain_e_per_adu > 0.0 {
-        s.gain_e_per_adu
-    } else {
-        1.0
-    };
+    let gain = if s.gain_e_per_adu > 0.0 { s.gain_e_per_adu } else { 1.0 };
     let sat = s.saturation_adu as f64;
     let mut adu = vec![0u16; w * h];
     if w == 0 {
@@ -117,8 +110,7 @@ pub fn expose(spec: &SimSpec, frame_idx: usize, object_e: &[f64], hot: &[HotPixe
         for (i, out) in row.iter_mut().enumerate() {
             let k = j * w + i;
             let mean_e = object_e[k].max(0.0) + sky_e + dark[k];
-            let electrons =
-                rng.poisson(mean_e) as f64 + cosmic[k] as f64 + s.read_noise_e * rng.normal();
+            let electrons = rng.poisson(mean_e) as f64 + cosmic[k] as f64 + s.read_noise_e * rng.normal();
             let value = (s.bias_adu + electrons / gain).round();
             *out = value.clamp(0.0, sat) as u16;
         }

@@ -67,22 +67,11 @@ pub struct WrittenPass {
 }
 
 /// Writes the frames of `pass` in `format` and its truth under `out/truth/`.
-pub fn write_pass(
-    pass: &SimPass,
-    out: &Path,
-    format: OutputFormat,
-) -> Result<WrittenPass, SimError> {
+pub fn write_pass(pass: &SimPass, out: &Path, format: OutputFormat) -> Result<WrittenPass, SimError> {
     let truth_dir = out.join("truth");
-    for dir in [
-        out.to_path_buf(),
-        truth_dir.join("clean"),
-        truth_dir.join("depth"),
-        truth_dir.join("mask"),
-    ] {
-        std::fs::create_dir_all(&dir).map_err(|e| SimError::Io {
-            path: dir.clone(),
-            reason: format!("cannot create the folder: {e}"),
-        })?;
+    for dir in [out.to_path_buf(), truth_dir.join("clean"), truth_dir.join("depth"), truth_dir.join("mask")] {
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| SimError::Io { path: dir.clone(), reason: format!("cannot create the folder: {e}") })?;
     }
 
     // Truth images are not observations: keep ingest and the daemon out of this folder.
@@ -97,14 +86,7 @@ pub fn write_pass(
             for (frame, t) in pass.frames.iter().zip(truth.frames.iter_mut()) {
                 t.file_name = format!("frame_{:03}.fits", t.frame_idx);
                 let path = out.join(&t.file_name);
-                fits::write_u16(
-                    &path,
-                    frame.width,
-                    frame.height,
-                    &frame.adu,
-                    &frame.cards,
-                    None,
-                )?;
+                fits::write_u16(&path, frame.width, frame.height, &frame.adu, &frame.cards, None)?;
                 files.push(path);
             }
             files
@@ -114,13 +96,7 @@ pub fn write_pass(
             for (frame, t) in pass.frames.iter().zip(truth.frames.iter_mut()) {
                 t.file_name = format!("frame_{:03}.raw", t.frame_idx);
                 let path = out.join(&t.file_name);
-                raw::write(
-                    &path,
-                    frame.width,
-                    frame.height,
-                    &frame.adu,
-                    &raw_sidecar(pass, frame),
-                )?;
+                raw::write(&path, frame.width, frame.height, &frame.adu, &raw_sidecar(pass, frame))?;
                 files.push(path);
             }
             files
@@ -161,8 +137,7 @@ pub fn write_pass(
         let name = format!("frame_{:03}", t.frame_idx);
         let mut clean_cards = cards.to_vec();
         clean_cards.push(
-            HeaderCard::new("BUNIT", HeaderValue::Str("ADU".into()))
-                .with_comment("noise-free signal above bias + sky"),
+            HeaderCard::new("BUNIT", HeaderValue::Str("ADU".into())).with_comment("noise-free signal above bias + sky"),
         );
         fits::write_f32(
             &truth_dir.join("clean").join(format!("{name}.fits")),
@@ -173,8 +148,7 @@ pub fn write_pass(
         )?;
         let mut depth_cards = cards.to_vec();
         depth_cards.push(
-            HeaderCard::new("BUNIT", HeaderValue::Str("m".into()))
-                .with_comment("z_cam of first hit; 0 off the object"),
+            HeaderCard::new("BUNIT", HeaderValue::Str("m".into())).with_comment("z_cam of first hit; 0 off the object"),
         );
         fits::write_f32(
             &truth_dir.join("depth").join(format!("{name}.fits")),
@@ -183,31 +157,15 @@ pub fn write_pass(
             &t.depth,
             &depth_cards,
         )?;
-        let mask: Vec<u16> = t
-            .mask
-            .iter()
-            .map(|&m| if m != 0 { u16::MAX } else { 0 })
-            .collect();
-        image16::write_png16(
-            &truth_dir.join("mask").join(format!("{name}.png")),
-            spec.width,
-            spec.height,
-            &mask,
-        )?;
+        let mask: Vec<u16> = t.mask.iter().map(|&m| if m != 0 { u16::MAX } else { 0 }).collect();
+        image16::write_png16(&truth_dir.join("mask").join(format!("{name}.png")), spec.width, spec.height, &mask)?;
     }
 
     let truth_json = truth_dir.join("truth.json");
-    let text = serde_json::to_string_pretty(&truth).map_err(|e| SimError::Io {
-        path: truth_json.clone(),
-        reason: format!("cannot serialise the truth: {e}"),
-    })?;
+    let text = serde_json::to_string_pretty(&truth)
+        .map_err(|e| SimError::Io { path: truth_json.clone(), reason: format!("cannot serialise the truth: {e}") })?;
     ingest::write_bytes_atomically(&truth_json, text.as_bytes())?;
-    Ok(WrittenPass {
-        dir: out.to_path_buf(),
-        frame_files,
-        truth_json,
-        n_frames: pass.frames.len(),
-    })
+    Ok(WrittenPass { dir: out.to_path_buf(), frame_files, truth_json, n_frames: pass.frames.len() })
 }
 
 /// A raw sidecar carrying the frame's header: time, target and exposure in their own keys,
@@ -224,12 +182,7 @@ fn raw_sidecar(pass: &SimPass, frame: &super::SimFrame) -> raw::RawSidecar {
     sc.extra = frame
         .cards
         .iter()
-        .filter(|c| {
-            !matches!(
-                c.key.as_str(),
-                "DATE-OBS" | "EXPTIME" | "MJD-OBS" | "TIMESYS"
-            )
-        })
+        .filter(|c| !matches!(c.key.as_str(), "DATE-OBS" | "EXPTIME" | "MJD-OBS" | "TIMESYS"))
         .map(|c| (c.key.clone(), c.value.clone()))
         .collect();
     sc

@@ -18,11 +18,7 @@ pub struct AdamParams {
 
 impl Default for AdamParams {
     fn default() -> Self {
-        AdamParams {
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-        }
+        AdamParams { beta1: 0.9, beta2: 0.999, eps: 1e-8 }
     }
 }
 
@@ -36,11 +32,7 @@ pub struct AdamState<T> {
 
 impl<T: Copy + Default> AdamState<T> {
     pub fn new(n: usize) -> Self {
-        AdamState {
-            m: vec![T::default(); n],
-            v: vec![T::default(); n],
-            t: 0,
-        }
+        AdamState { m: vec![T::default(); n], v: vec![T::default(); n], t: 0 }
     }
 }
 
@@ -64,14 +56,7 @@ impl AdamState<f32> {
     }
 
     /// Sparse step: only the parameters listed in `touched` (indices into params) change.
-    pub fn step_sparse(
-        &mut self,
-        hp: &AdamParams,
-        lr: f64,
-        params: &mut [f32],
-        grads: &[f32],
-        touched: &[u32],
-    ) {
+    pub fn step_sparse(&mut self, hp: &AdamParams, lr: f64, params: &mut [f32], grads: &[f32], touched: &[u32]) {
         self.t += 1;
         let (b1, b2) = (hp.beta1 as f32, hp.beta2 as f32);
         let bc1 = 1.0 - hp.beta1.powi(self.t.min(i32::MAX as u64) as i32);
@@ -110,16 +95,8 @@ impl AdamState<f64> {
 /// Scale a gradient so its L2 norm is at most `max_norm`; returns the norm before clipping.
 pub fn clip_norm_f32(grads: &mut [f32], indices: Option<&[u32]>, max_norm: f64) -> f64 {
     let norm = match indices {
-        Some(ix) => ix
-            .iter()
-            .map(|&i| (grads[i as usize] as f64).powi(2))
-            .sum::<f64>()
-            .sqrt(),
-        None => grads
-            .iter()
-            .map(|&g| (g as f64).powi(2))
-            .sum::<f64>()
-            .sqrt(),
+        Some(ix) => ix.iter().map(|&i| (grads[i as usize] as f64).powi(2)).sum::<f64>().sqrt(),
+        None => grads.iter().map(|&g| (g as f64).powi(2)).sum::<f64>().sqrt(),
     };
     if norm > max_norm && norm.is_finite() {
         let k = (max_norm / norm) as f32;

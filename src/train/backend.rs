@@ -45,12 +45,8 @@ impl Backend {
             Backend::Cpu => tasks
                 .par_chunks(CHUNK_RAYS)
                 .map(|chunk| match field {
-                    Field::Grid(g) => {
-                        cpu::grid_train_chunk(g, occ, cams, appearance, chunk, mp, inv_n)
-                    }
-                    Field::Mlp(m) => {
-                        cpu::mlp_train_chunk(m, occ, cams, appearance, chunk, mp, inv_n)
-                    }
+                    Field::Grid(g) => cpu::grid_train_chunk(g, occ, cams, appearance, chunk, mp, inv_n),
+                    Field::Mlp(m) => cpu::mlp_train_chunk(m, occ, cams, appearance, chunk, mp, inv_n),
                 })
                 .collect(),
         }

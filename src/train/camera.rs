@@ -93,16 +93,10 @@ impl Camera {
     /// its initial distance with focal f = W (a = 1).
     pub fn identity(kind: CameraKind, width: usize) -> Camera {
         match kind {
-            CameraKind::Orthographic => Camera::Orthographic(Orthographic {
-                rot: [0.0; 3],
-                offset: [0.0; 2],
-                log_scale: 0.0,
-            }),
-            CameraKind::Pinhole => Camera::Pinhole(Pinhole {
-                rot: [0.0; 3],
-                trans: [0.0; 3],
-                focal_px: width as f64,
-            }),
+            CameraKind::Orthographic => {
+                Camera::Orthographic(Orthographic { rot: [0.0; 3], offset: [0.0; 2], log_scale: 0.0 })
+            }
+            CameraKind::Pinhole => Camera::Pinhole(Pinhole { rot: [0.0; 3], trans: [0.0; 3], focal_px: width as f64 }),
         }
     }
 
@@ -146,12 +140,7 @@ impl Camera {
                 let p = [(q[0] - c.offset[0]) / s, (q[1] - c.offset[1]) / s, 0.0];
                 let o = mat_t_vec(&r, p);
                 let d = [r[2][0], r[2][1], r[2][2]];
-                Ray {
-                    o,
-                    d,
-                    z_near: -BOX_HALF_DIAGONAL,
-                    z_far: BOX_HALF_DIAGONAL,
-                }
+                Ray { o, d, z_near: -BOX_HALF_DIAGONAL, z_far: BOX_HALF_DIAGONAL }
             }
             Camera::Pinhole(c) => {
                 let r = so3_exp(c.rot);
@@ -161,12 +150,7 @@ impl Camera {
                 // Depth range that covers the box from any pose near the initial one; samples outside
                 // the box are culled by the caller, so a loose range costs nothing.
                 let dist = norm(o).max(BOX_HALF_DIAGONAL);
-                Ray {
-                    o,
-                    d,
-                    z_near: (dist - BOX_HALF_DIAGONAL).max(0.0),
-                    z_far: dist + BOX_HALF_DIAGONAL,
-                }
+                Ray { o, d, z_near: (dist - BOX_HALF_DIAGONAL).max(0.0), z_far: dist + BOX_HALF_DIAGONAL }
             }
         }
     }
@@ -195,11 +179,7 @@ impl Camera {
                 let x = add(cross(grad_o, o), cross(grad_d, d));
                 let rot = mat_t_vec(&right_jacobian(c.rot), x);
                 let gp = mat_vec(&r, grad_o);
-                CameraGrad {
-                    rot,
-                    trans: [-gp[0] / s, -gp[1] / s, 0.0],
-                    scale: -(gp[0] * p[0] + gp[1] * p[1]),
-                }
+                CameraGrad { rot, trans: [-gp[0] / s, -gp[1] / s, 0.0], scale: -(gp[0] * p[0] + gp[1] * p[1]) }
             }
             Camera::Pinhole(c) => {
                 let r = so3_exp(c.rot);
@@ -209,11 +189,7 @@ impl Camera {
                 let rot = mat_t_vec(&right_jacobian(c.rot), cross(dc, rtg));
                 let f = c.focal_px;
                 let scale = rtg[0] * (-dc[0] / f) + rtg[1] * (-dc[1] / f);
-                CameraGrad {
-                    rot,
-                    trans: grad_o,
-                    scale,
-                }
+                CameraGrad { rot, trans: grad_o, scale }
             }
         }
     }
@@ -251,11 +227,7 @@ pub fn so3_exp(w: [f64; 3]) -> Mat3 {
     let th2 = dot(w, w);
     let th = th2.sqrt();
     // Series below 1e-4 rad keep the coefficients accurate where sin θ / θ loses digits.
-    let (a, b) = if th < 1e-4 {
-        (1.0 - th2 / 6.0, 0.5 - th2 / 24.0)
-    } else {
-        (th.sin() / th, (1.0 - th.cos()) / th2)
-    };
+    let (a, b) = if th < 1e-4 { (1.0 - th2 / 6.0, 0.5 - th2 / 24.0) } else { (th.sin() / th, (1.0 - th.cos()) / th2) };
     let k = skew(w);
     let k2 = mat_mul(&k, &k);
     let mut r = [[0.0; 3]; 3];
@@ -365,11 +337,7 @@ pub fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 #[inline]
 pub fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 #[inline]
@@ -412,8 +380,7 @@ pub fn project_to_so3(m: &Mat3) -> Mat3 {
 }
 
 pub fn det(m: &Mat3) -> f64 {
-    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
         + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
 }
 

@@ -59,75 +59,36 @@ impl Model {
         let mut meta = extra.clone();
         match &self.field {
             Field::Grid(g) => {
-                t.f32(
-                    "field.grid",
-                    vec![g.res, g.res, g.res, 2],
-                    g.values.as_flattened(),
-                );
+                t.f32("field.grid", vec![g.res, g.res, g.res, 2], g.values.as_flattened());
                 meta.insert("field".into(), "grid".into());
                 meta.insert("grid_res".into(), g.res.to_string());
             }
             Field::Mlp(m) => {
                 for (i, l) in m.layers.iter().enumerate() {
-                    t.f32(
-                        &format!("field.mlp.{i}.weight"),
-                        vec![l.n_in, l.n_out],
-                        &m.params[l.w..l.b],
-                    );
-                    t.f32(
-                        &format!("field.mlp.{i}.bias"),
-                        vec![l.n_out],
-                        &m.params[l.b..l.b + l.n_out],
-                    );
+                    t.f32(&format!("field.mlp.{i}.weight"), vec![l.n_in, l.n_out], &m.params[l.w..l.b]);
+                    t.f32(&format!("field.mlp.{i}.bias"), vec![l.n_out], &m.params[l.b..l.b + l.n_out]);
                 }
                 meta.insert("field".into(), "mlp".into());
                 let s = m.spec;
                 meta.insert(
                     "mlp_spec".into(),
-                    format!(
-                        "{},{},{},{},{},{}",
-                        s.width, s.depth, s.skip, s.pos_freqs, s.dir_freqs, s.head_width
-                    ),
+                    format!("{},{},{},{},{},{}", s.width, s.depth, s.skip, s.pos_freqs, s.dir_freqs, s.head_width),
                 );
             }
         }
         let n = self.cameras.n_frames();
-        t.f64(
-            "cameras.per_frame",
-            vec![n, 6],
-            self.cameras.per_frame.as_flattened(),
-        );
+        t.f64("cameras.per_frame", vec![n, 6], self.cameras.per_frame.as_flattened());
         t.f64("cameras.sweep", vec![3], &self.cameras.sweep);
         t.f64("cameras.focal_a", vec![1], &[self.cameras.focal_a]);
         t.f64("cameras.tau", vec![n], &self.cameras.tau);
-        let app: Vec<f64> = self
-            .appearance
-            .iter()
-            .flat_map(|a| [a.log_gain, a.offset])
-            .collect();
+        let app: Vec<f64> = self.appearance.iter().flat_map(|a| [a.log_gain, a.offset]).collect();
         t.f64("appearance", vec![n, 2], &app);
         let occ = self.occupancy.to_bytes();
         t.0.push(("occupancy".into(), Dtype::U8, vec![occ.len()], occ));
-        t.f32(
-            "optim.field.m",
-            vec![self.optim.field.m.len()],
-            &self.optim.field.m,
-        );
-        t.f32(
-            "optim.field.v",
-            vec![self.optim.field.v.len()],
-            &self.optim.field.v,
-        );
-        t.f64(
-            "optim.camera.m",
-            vec![self.optim.camera.m.len()],
-            &self.optim.camera.m,
-        );
-        t.f64(
-            "optim.camera.v",
-            vec![self.optim.camera.v.len()],
-            &self.optim.camera.v,
-        );
+        t.f32("optim.field.m", vec![self.optim.field.m.len()], &self.optim.field.m);
+        t.f32("optim.field.v", vec![self.optim.field.v.len()], &self.optim.field.v);
+        t.f64("optim.camera.m", vec![self.optim.camera.m.len()], &self.optim.camera.m);
+        t.f64("optim.camera.v", vec![self.optim.camera.v.len()], &self.optim.camera.v);
         meta.insert("format".into(), FORMAT.into());
         meta.insert(
             "camera".into(),
@@ -142,36 +103,19 @@ impl Model {
         meta.insert("optim.camera.t".into(), self.optim.camera.t.to_string());
         // Floats as their exact bit patterns: best_val_mse may be infinite, which JSON cannot hold.
         meta.insert("lr_scale".into(), self.optim.lr_scale.to_bits().to_string());
-        meta.insert(
-            "best_val_mse".into(),
-            self.optim.best_val_mse.to_bits().to_string(),
-        );
-        meta.insert(
-            "intensity_scale".into(),
-            self.intensity_scale.to_bits().to_string(),
-        );
+        meta.insert("best_val_mse".into(), self.optim.best_val_mse.to_bits().to_string());
+        meta.insert("intensity_scale".into(), self.intensity_scale.to_bits().to_string());
         meta.insert("n_rollbacks".into(), self.optim.n_rollbacks.to_string());
-        meta.insert(
-            "evals_since_best".into(),
-            self.optim.evals_since_best.to_string(),
-        );
+        meta.insert("evals_since_best".into(), self.optim.evals_since_best.to_string());
         meta.insert("width".into(), self.width.to_string());
         meta.insert("height".into(), self.height.to_string());
         meta.insert("occupancy_res".into(), self.occupancy.res.to_string());
-        meta.insert(
-            "heldout".into(),
-            serde_json::to_string(&self.heldout).unwrap_or_else(|_| "[]".into()),
-        );
-        meta.insert(
-            "config".into(),
-            serde_json::to_string(&self.config).unwrap_or_else(|_| "{}".into()),
-        );
+        meta.insert("heldout".into(), serde_json::to_string(&self.heldout).unwrap_or_else(|_| "[]".into()));
+        meta.insert("config".into(), serde_json::to_string(&self.config).unwrap_or_else(|_| "{}".into()));
         let views: Vec<(String, TensorView)> =
             t.0.iter()
                 .filter_map(|(name, dt, shape, bytes)| {
-                    TensorView::new(*dt, shape.clone(), bytes)
-                        .ok()
-                        .map(|v| (name.clone(), v))
+                    TensorView::new(*dt, shape.clone(), bytes).ok().map(|v| (name.clone(), v))
                 })
                 .collect();
         // Shapes are built from the data above, so serialisation cannot fail on them; an empty
@@ -180,36 +124,22 @@ impl Model {
     }
 
     /// Parse bytes written by `to_safetensors_bytes`. Returns the model and all metadata.
-    pub fn from_safetensors_bytes(
-        bytes: &[u8],
-    ) -> Result<(Model, HashMap<String, String>), CheckpointError> {
-        let (_, header) =
-            SafeTensors::read_metadata(bytes).map_err(|e| CheckpointError::Parse(e.to_string()))?;
+    pub fn from_safetensors_bytes(bytes: &[u8]) -> Result<(Model, HashMap<String, String>), CheckpointError> {
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| CheckpointError::Parse(e.to_string()))?;
         let meta = header.metadata().clone().unwrap_or_default();
-        let st =
-            SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Parse(e.to_string()))?;
-        let get = |k: &str| {
-            meta.get(k)
-                .ok_or_else(|| CheckpointError::Missing(format!("metadata {k}")))
-        };
+        let st = SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Parse(e.to_string()))?;
+        let get = |k: &str| meta.get(k).ok_or_else(|| CheckpointError::Missing(format!("metadata {k}")));
         let num = |k: &str| -> Result<u64, CheckpointError> {
-            get(k)?
-                .parse::<u64>()
-                .map_err(|e| CheckpointError::Malformed(k.into(), e.to_string()))
+            get(k)?.parse::<u64>().map_err(|e| CheckpointError::Malformed(k.into(), e.to_string()))
         };
         let fbits = |k: &str| -> Result<f64, CheckpointError> { Ok(f64::from_bits(num(k)?)) };
         if get("format")? != FORMAT {
             return Err(CheckpointError::Format(get("format")?.clone()));
         }
         let tensor = |name: &str, dt: Dtype| -> Result<TensorView, CheckpointError> {
-            let v = st
-                .tensor(name)
-                .map_err(|_| CheckpointError::Missing(format!("tensor {name}")))?;
+            let v = st.tensor(name).map_err(|_| CheckpointError::Missing(format!("tensor {name}")))?;
             if v.dtype() != dt {
-                return Err(CheckpointError::Malformed(
-                    name.into(),
-                    format!("dtype {:?}, expected {dt:?}", v.dtype()),
-                ));
+                return Err(CheckpointError::Malformed(name.into(), format!("dtype {:?}, expected {dt:?}", v.dtype())));
             }
             Ok(v)
         };
@@ -237,39 +167,20 @@ impl Model {
                         format!("{} values for res {res}", flat.len()),
                     ));
                 }
-                Field::Grid(DenseGrid {
-                    res,
-                    values: flat.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
-                })
+                Field::Grid(DenseGrid { res, values: flat.chunks_exact(2).map(|c| [c[0], c[1]]).collect() })
             }
             "mlp" => {
-                let parts: Vec<usize> = get("mlp_spec")?
-                    .split(',')
-                    .filter_map(|p| p.parse().ok())
-                    .collect();
+                let parts: Vec<usize> = get("mlp_spec")?.split(',').filter_map(|p| p.parse().ok()).collect();
                 let [width, depth, skip, pos_freqs, dir_freqs, head_width] = parts[..] else {
-                    return Err(CheckpointError::Malformed(
-                        "mlp_spec".into(),
-                        get("mlp_spec")?.clone(),
-                    ));
+                    return Err(CheckpointError::Malformed("mlp_spec".into(), get("mlp_spec")?.clone()));
                 };
-                let spec = MlpSpec {
-                    width,
-                    depth,
-                    skip,
-                    pos_freqs,
-                    dir_freqs,
-                    head_width,
-                };
+                let spec = MlpSpec { width, depth, skip, pos_freqs, dir_freqs, head_width };
                 let mut mlp = Mlp::new(spec, 0);
                 for (i, l) in mlp.layers.clone().iter().enumerate() {
                     let w = f32s(&format!("field.mlp.{i}.weight"))?;
                     let b = f32s(&format!("field.mlp.{i}.bias"))?;
                     if w.len() != l.n_in * l.n_out || b.len() != l.n_out {
-                        return Err(CheckpointError::Malformed(
-                            format!("field.mlp.{i}"),
-                            "shape".into(),
-                        ));
+                        return Err(CheckpointError::Malformed(format!("field.mlp.{i}"), "shape".into()));
                     }
                     mlp.params[l.w..l.b].copy_from_slice(&w);
                     mlp.params[l.b..l.b + l.n_out].copy_from_slice(&b);
@@ -283,20 +194,15 @@ impl Model {
             "pinhole" => CameraKind::Pinhole,
             other => return Err(CheckpointError::Malformed("camera".into(), other.into())),
         };
-        let per_frame: Vec<[f64; 6]> = f64s("cameras.per_frame")?
-            .chunks_exact(6)
-            .map(|c| [c[0], c[1], c[2], c[3], c[4], c[5]])
-            .collect();
+        let per_frame: Vec<[f64; 6]> =
+            f64s("cameras.per_frame")?.chunks_exact(6).map(|c| [c[0], c[1], c[2], c[3], c[4], c[5]]).collect();
         let n = per_frame.len();
         let sweep = f64s("cameras.sweep")?;
         let focal = f64s("cameras.focal_a")?;
         let tau = f64s("cameras.tau")?;
         let app = f64s("appearance")?;
         if sweep.len() != 3 || focal.len() != 1 || tau.len() != n || app.len() != 2 * n {
-            return Err(CheckpointError::Malformed(
-                "cameras".into(),
-                "inconsistent frame counts".into(),
-            ));
+            return Err(CheckpointError::Malformed("cameras".into(), "inconsistent frame counts".into()));
         }
         let cameras = CameraSet {
             kind,
@@ -309,29 +215,14 @@ impl Model {
         let occ_res = num("occupancy_res")? as usize;
         let occupancy = Occupancy::from_bytes(occ_res, tensor("occupancy", Dtype::U8)?.data())
             .ok_or_else(|| CheckpointError::Malformed("occupancy".into(), "size".into()))?;
-        let field_state = AdamState {
-            m: f32s("optim.field.m")?,
-            v: f32s("optim.field.v")?,
-            t: num("optim.field.t")?,
-        };
-        let camera_state = AdamState {
-            m: f64s("optim.camera.m")?,
-            v: f64s("optim.camera.v")?,
-            t: num("optim.camera.t")?,
-        };
+        let field_state = AdamState { m: f32s("optim.field.m")?, v: f32s("optim.field.v")?, t: num("optim.field.t")? };
+        let camera_state =
+            AdamState { m: f64s("optim.camera.m")?, v: f64s("optim.camera.v")?, t: num("optim.camera.t")? };
         if field_state.m.len() != field.n_params() || field_state.v.len() != field.n_params() {
-            return Err(CheckpointError::Malformed(
-                "optim.field".into(),
-                "size".into(),
-            ));
+            return Err(CheckpointError::Malformed("optim.field".into(), "size".into()));
         }
-        if camera_state.m.len() != cameras.n_params() + 2 * n
-            || camera_state.v.len() != camera_state.m.len()
-        {
-            return Err(CheckpointError::Malformed(
-                "optim.camera".into(),
-                "size".into(),
-            ));
+        if camera_state.m.len() != cameras.n_params() + 2 * n || camera_state.v.len() != camera_state.m.len() {
+            return Err(CheckpointError::Malformed("optim.camera".into(), "size".into()));
         }
         let config: TrainConfig = serde_json::from_str(get("config")?)
             .map_err(|e| CheckpointError::Malformed("config".into(), e.to_string()))?;
@@ -340,13 +231,7 @@ impl Model {
         let model = Model {
             field,
             cameras,
-            appearance: app
-                .chunks_exact(2)
-                .map(|c| Appearance {
-                    log_gain: c[0],
-                    offset: c[1],
-                })
-                .collect(),
+            appearance: app.chunks_exact(2).map(|c| Appearance { log_gain: c[0], offset: c[1] }).collect(),
             occupancy,
             optim: OptimState {
                 field: field_state,

@@ -95,11 +95,7 @@ pub fn composite_backward(
         let dz_dtau = ta * z[k] - suffix_z;
         let d_tau = d_intensity * dc_dtau + d_depth * dz_dtau + d_alpha * t_final;
         // σ was clamped at 0 in the forward pass; the clamp's gradient is 0 below it.
-        d_sigma[k] = if sigma[k] > 0.0 {
-            d_tau * delta[k]
-        } else {
-            0.0
-        };
+        d_sigma[k] = if sigma[k] > 0.0 { d_tau * delta[k] } else { 0.0 };
         d_radiance[k] = d_intensity * w;
         suffix_c += w * radiance[k];
         suffix_z += w * z[k];

@@ -11,8 +11,7 @@
 
 use super::camera::{dot, Camera, CameraGrad, Ray};
 use super::composite::{
-    appearance_backward, apply_appearance, composite_backward, composite_forward, Composite,
-    CompositeScratch,
+    appearance_backward, apply_appearance, composite_backward, composite_forward, Composite, CompositeScratch,
 };
 use super::field::grid::{DenseGrid, GridEval, GridGradRecord, GridLoc};
 use super::field::mlp::{Mlp, MlpCache};
@@ -119,11 +118,7 @@ fn lattice_range(ray: &Ray, step: f32, jitter: f32) -> std::ops::Range<i64> {
 
 #[inline]
 fn point(ray: &Ray, z: f64) -> [f32; 3] {
-    [
-        (ray.o[0] + z * ray.d[0]) as f32,
-        (ray.o[1] + z * ray.d[1]) as f32,
-        (ray.o[2] + z * ray.d[2]) as f32,
-    ]
+    [(ray.o[0] + z * ray.d[0]) as f32, (ray.o[1] + z * ray.d[1]) as f32, (ray.o[2] + z * ray.d[2]) as f32]
 }
 
 /// Reusable per-thread buffers for one ray.
@@ -150,14 +145,7 @@ impl RayBuf {
 }
 
 /// March one ray through the grid, stopping at the termination threshold; fills `buf`.
-fn march_grid(
-    grid: &DenseGrid,
-    occ: Option<&Occupancy>,
-    ray: &Ray,
-    mp: &MarchParams,
-    jitter: f32,
-    buf: &mut RayBuf,
-) {
+fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchParams, jitter: f32, buf: &mut RayBuf) {
     buf.clear();
     let mut optical_depth = 0.0f32;
     let ln_t_min = -mp.t_min.ln();
@@ -214,14 +202,7 @@ pub fn grid_train_chunk(
         let ray = cam.ray(u, v, mp.width, mp.height);
         march_grid(grid, occ, &ray, mp, task.jitter, &mut buf);
         out.n_samples += buf.sigma.len() as u64;
-        let comp = composite_forward(
-            &buf.sigma,
-            &buf.radiance,
-            &buf.delta,
-            &buf.z,
-            mp.t_min,
-            &mut buf.scratch,
-        );
+        let comp = composite_forward(&buf.sigma, &buf.radiance, &buf.delta, &buf.z, mp.t_min, &mut buf.scratch);
         let app = appearance[f];
         let pred = apply_appearance(comp.intensity, app.log_gain as f32, app.offset as f32);
         let err = pred - task.target;
@@ -253,10 +234,7 @@ pub fn grid_train_chunk(
         for k in 0..comp.n_used {
             let (loc, e) = buf.evals[k];
             let (ds, dc) = (buf.d_sigma[k], buf.d_radiance[k]);
-            out.grid.push(GridGradRecord {
-                loc,
-                d_raw: [ds * e.d_sigma_draw, dc * e.d_radiance_draw],
-            });
+            out.grid.push(GridGradRecord { loc, d_raw: [ds * e.d_sigma_draw, dc * e.d_radiance_draw] });
             if mp.camera_grads {
                 let z = buf.z[k] as f64;
                 for a in 0..3 {
@@ -266,17 +244,9 @@ pub fn grid_train_chunk(
                 }
             }
         }
-        let grad = if mp.camera_grads {
-            cam.ray_backward(u, v, mp.width, mp.height, g0, g1)
-        } else {
-            CameraGrad::default()
-        };
-        out.cam.push(CamRecord {
-            frame: task.frame,
-            grad,
-            d_log_gain: d_lg as f64,
-            d_offset: d_off as f64,
-        });
+        let grad =
+            if mp.camera_grads { cam.ray_backward(u, v, mp.width, mp.height, g0, g1) } else { CameraGrad::default() };
+        out.cam.push(CamRecord { frame: task.frame, grad, d_log_gain: d_lg as f64, d_offset: d_off as f64 });
     }
     out
 }
@@ -295,17 +265,9 @@ pub fn render_chunk(
             tasks
                 .iter()
                 .map(|t| {
-                    let ray =
-                        cams[t.frame as usize].ray(t.u as f64, t.v as f64, mp.width, mp.height);
+                    let ray = cams[t.frame as usize].ray(t.u as f64, t.v as f64, mp.width, mp.height);
                     march_grid(grid, occ, &ray, mp, t.jitter, &mut buf);
-                    composite_forward(
-                        &buf.sigma,
-                        &buf.radiance,
-                        &buf.delta,
-                        &buf.z,
-                        mp.t_min,
-                        &mut buf.scratch,
-                    )
+                    composite_forward(&buf.sigma, &buf.radiance, &buf.delta, &buf.z, mp.t_min, &mut buf.scratch)
                 })
                 .collect()
         }
@@ -342,27 +304,12 @@ struct MlpBatch {
 }
 
 impl MlpBatch {
-    fn gather(
-        occ: Option<&Occupancy>,
-        cams: &[Camera],
-        tasks: &[RayTask],
-        mp: &MarchParams,
-    ) -> MlpBatch {
-        let mut b = MlpBatch {
-            rays: Vec::new(),
-            x: Vec::new(),
-            dir: Vec::new(),
-            z: Vec::new(),
-            ranges: Vec::new(),
-        };
+    fn gather(occ: Option<&Occupancy>, cams: &[Camera], tasks: &[RayTask], mp: &MarchParams) -> MlpBatch {
+        let mut b = MlpBatch { rays: Vec::new(), x: Vec::new(), dir: Vec::new(), z: Vec::new(), ranges: Vec::new() };
         for t in tasks {
             let ray = cams[t.frame as usize].ray(t.u as f64, t.v as f64, mp.width, mp.height);
             let dn = dot(ray.d, ray.d).sqrt();
-            let dir = [
-                (ray.d[0] / dn) as f32,
-                (ray.d[1] / dn) as f32,
-                (ray.d[2] / dn) as f32,
-            ];
+            let dir = [(ray.d[0] / dn) as f32, (ray.d[1] / dn) as f32, (ray.d[2] / dn) as f32];
             let start = b.x.len();
             for k in lattice_range(&ray, mp.step, t.jitter) {
                 let z = ray.z_near + (k as f64 + t.jitter as f64) * mp.step as f64;
@@ -397,10 +344,7 @@ pub fn mlp_train_chunk(
     let n = sigma.len();
     let mut d_sigma = vec![0.0f32; n];
     let mut d_radiance = vec![0.0f32; n];
-    let mut out = ChunkOut {
-        n_samples: n as u64,
-        ..Default::default()
-    };
+    let mut out = ChunkOut { n_samples: n as u64, ..Default::default() };
     let mut scratch = CompositeScratch::default();
     let mut d_app = Vec::with_capacity(tasks.len());
     for (r, task) in tasks.iter().enumerate() {
@@ -418,8 +362,7 @@ pub fn mlp_train_chunk(
         let pred = apply_appearance(comp.intensity, app.log_gain as f32, app.offset as f32);
         let err = pred - task.target;
         out.sq_err += (err as f64) * (err as f64);
-        let (d_c, d_lg, d_off) =
-            appearance_backward(comp.intensity, app.log_gain as f32, 2.0 * err * inv_n_rays);
+        let (d_c, d_lg, d_off) = appearance_backward(comp.intensity, app.log_gain as f32, 2.0 * err * inv_n_rays);
         d_app.push((d_lg as f64, d_off as f64));
         let d_alpha = silhouette_grad(&comp, task.target, mp, inv_n_rays);
         if d_alpha != 0.0 {
@@ -463,21 +406,9 @@ pub fn mlp_train_chunk(
             for a in 0..3 {
                 g1[a] += (gdir[a] - nrm[a] * proj) / dn;
             }
-            grad = cams[task.frame as usize].ray_backward(
-                task.u as f64,
-                task.v as f64,
-                mp.width,
-                mp.height,
-                g0,
-                g1,
-            );
+            grad = cams[task.frame as usize].ray_backward(task.u as f64, task.v as f64, mp.width, mp.height, g0, g1);
         }
-        out.cam.push(CamRecord {
-            frame: task.frame,
-            grad,
-            d_log_gain: d_app[r].0,
-            d_offset: d_app[r].1,
-        });
+        out.cam.push(CamRecord { frame: task.frame, grad, d_log_gain: d_app[r].0, d_offset: d_app[r].1 });
     }
     out
 }

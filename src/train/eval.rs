@@ -34,13 +34,7 @@ pub struct EvalConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig {
-            steps: 200,
-            rays_per_step: 2048,
-            lr_camera: 3e-3,
-            lr_appearance: 3e-3,
-            seed: 7,
-        }
+        EvalConfig { steps: 200, rays_per_step: 2048, lr_camera: 3e-3, lr_appearance: 3e-3, seed: 7 }
     }
 }
 
@@ -72,19 +66,11 @@ pub struct HeldoutFit {
 pub fn init_heldout_camera(model: &Model, frame_idx: usize) -> Camera {
     let cams = &model.cameras;
     let t = cams.tau[frame_idx];
-    let training: Vec<usize> = (0..cams.n_frames())
-        .filter(|i| !model.heldout.contains(i))
-        .collect();
-    let before = training
-        .iter()
-        .copied()
-        .filter(|&i| cams.tau[i] <= t)
-        .max_by(|&a, &b| cams.tau[a].total_cmp(&cams.tau[b]));
-    let after = training
-        .iter()
-        .copied()
-        .filter(|&i| cams.tau[i] >= t)
-        .min_by(|&a, &b| cams.tau[a].total_cmp(&cams.tau[b]));
+    let training: Vec<usize> = (0..cams.n_frames()).filter(|i| !model.heldout.contains(i)).collect();
+    let before =
+        training.iter().copied().filter(|&i| cams.tau[i] <= t).max_by(|&a, &b| cams.tau[a].total_cmp(&cams.tau[b]));
+    let after =
+        training.iter().copied().filter(|&i| cams.tau[i] >= t).min_by(|&a, &b| cams.tau[a].total_cmp(&cams.tau[b]));
     let mut set = cams.clone();
     let p = match (before, after) {
         (Some(a), Some(b)) if cams.tau[b] > cams.tau[a] => {
@@ -109,10 +95,7 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
     let (w, h) = (model.width, model.height);
     let (pixels, valid) = resample_frame(target, w, h);
     let inv = 1.0 / model.intensity_scale;
-    let target_px: Vec<f32> = pixels
-        .iter()
-        .map(|&p| ((p as f64 * inv) as f32).clamp(-1.0, 2.0))
-        .collect();
+    let target_px: Vec<f32> = pixels.iter().map(|&p| ((p as f64 * inv) as f32).clamp(-1.0, 2.0)).collect();
     let px: Vec<u32> = (0..(w * h) as u32).filter(|&i| valid[i as usize]).collect();
     let mut cam = init;
     let mut app = Appearance::default();
@@ -147,14 +130,7 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
                     }
                 })
                 .collect();
-            let chunks = Backend::Cpu.train_rays(
-                &model.field,
-                occ,
-                std::slice::from_ref(&cam),
-                &[app],
-                &tasks,
-                &mp,
-            );
+            let chunks = Backend::Cpu.train_rays(&model.field, occ, std::slice::from_ref(&cam), &[app], &tasks, &mp);
             let mut g = [0.0f64; 8];
             for c in &chunks {
                 for r in &c.cam {
@@ -184,47 +160,24 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
             flat.push(app.log_gain);
             flat.push(app.offset);
             // Later steps refine: a cosine decay to 10% keeps the fit from rattling at the end.
-            let k = 0.1
-                + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / cfg.steps as f64).cos());
+            let k = 0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / cfg.steps as f64).cos());
             let lr: Vec<f64> = lrs.iter().map(|l| l * k).collect();
             state.step(&hp, &lr, &mut flat, &g);
             cam = camera_from_flat(&cam, &flat);
-            app = Appearance {
-                log_gain: flat[6].clamp(-5.0, 5.0),
-                offset: flat[7],
-            };
+            app = Appearance { log_gain: flat[6].clamp(-5.0, 5.0), offset: flat[7] };
         }
     }
     let view = render_view(model, &cam, w, h);
     let g = app.log_gain.exp() as f32;
-    let render: Vec<f32> = view
-        .intensity
-        .iter()
-        .map(|&c| g * c + app.offset as f32)
-        .collect();
+    let render: Vec<f32> = view.intensity.iter().map(|&c| g * c + app.offset as f32).collect();
     let metrics = image_metrics(&render, &target_px, None, w, h);
-    HeldoutFit {
-        camera: cam,
-        appearance: app,
-        metrics,
-        render,
-        target: target_px,
-    }
+    HeldoutFit { camera: cam, appearance: app, metrics, render, target: target_px }
 }
 
 fn camera_to_flat(cam: &Camera) -> Vec<f64> {
     match cam {
-        Camera::Orthographic(c) => vec![
-            c.rot[0],
-            c.rot[1],
-            c.rot[2],
-            c.offset[0],
-            c.offset[1],
-            c.log_scale,
-        ],
-        Camera::Pinhole(c) => vec![
-            c.rot[0], c.rot[1], c.rot[2], c.trans[0], c.trans[1], c.trans[2],
-        ],
+        Camera::Orthographic(c) => vec![c.rot[0], c.rot[1], c.rot[2], c.offset[0], c.offset[1], c.log_scale],
+        Camera::Pinhole(c) => vec![c.rot[0], c.rot[1], c.rot[2], c.trans[0], c.trans[1], c.trans[2]],
     }
 }
 
@@ -265,13 +218,7 @@ pub fn ssim(a: &[f32], b: &[f32], w: usize, h: usize, mask: Option<&[bool]>) -> 
 }
 
 /// PSNR and SSIM on the whole frame and (with a mask) inside it.
-pub fn image_metrics(
-    render: &[f32],
-    reference: &[f32],
-    mask: Option<&[bool]>,
-    w: usize,
-    h: usize,
-) -> ImageMetrics {
+pub fn image_metrics(render: &[f32], reference: &[f32], mask: Option<&[bool]>, w: usize, h: usize) -> ImageMetrics {
     ImageMetrics {
         psnr: psnr(render, reference, None),
         ssim: ssim(render, reference, w, h, None),
@@ -316,17 +263,10 @@ pub fn align_rotations(learned: &[Mat3], truth: &[Mat3]) -> RotationAlignment {
         (g, errs)
     };
     let (g0, e0) = solve(truth);
-    let reversed: Vec<Mat3> = truth
-        .iter()
-        .map(|t| mat_mul(&flip, &mat_mul(t, &flip)))
-        .collect();
+    let reversed: Vec<Mat3> = truth.iter().map(|t| mat_mul(&flip, &mat_mul(t, &flip))).collect();
     let (g1, e1) = solve(&reversed);
     let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len().max(1) as f64;
-    let (g, errs, depth_reversed) = if mean(&e1) < mean(&e0) {
-        (g1, e1, true)
-    } else {
-        (g0, e0, false)
-    };
+    let (g, errs, depth_reversed) = if mean(&e1) < mean(&e0) { (g1, e1, true) } else { (g0, e0, false) };
     RotationAlignment {
         body_rotation: g,
         depth_reversed,
@@ -339,13 +279,7 @@ pub fn align_rotations(learned: &[Mat3], truth: &[Mat3]) -> RotationAlignment {
 /// Median depth error over object pixels, relative to the object's size. Both depths are in the
 /// same length unit (the caller converts: box units × scale, metres × pixels per metre); the
 /// unknown depth origin is removed by the median difference. Returns None without object pixels.
-pub fn depth_error(
-    depth: &[f32],
-    alpha: &[f32],
-    truth: &[f32],
-    mask: &[bool],
-    object_size: f64,
-) -> Option<f64> {
+pub fn depth_error(depth: &[f32], alpha: &[f32], truth: &[f32], mask: &[bool], object_size: f64) -> Option<f64> {
     let pairs: Vec<(f64, f64)> = (0..depth.len())
         .filter(|&i| mask[i] && alpha[i] > 0.5 && truth[i].is_finite())
         .map(|i| (depth[i] as f64, truth[i] as f64))

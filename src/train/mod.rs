@@ -262,9 +262,7 @@ impl TrainConfig {
             ("lr_field", self.lr_field_or_default()),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(TrainError::Config(format!(
-                    "{name} must be a finite non-negative number"
-                )));
+                return Err(TrainError::Config(format!("{name} must be a finite non-negative number")));
             }
         }
         Ok(())

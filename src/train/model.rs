@@ -38,14 +38,7 @@ pub struct CameraSet {
 
 impl CameraSet {
     pub fn identity(kind: CameraKind, n_frames: usize, tau: Vec<f64>, width: usize) -> CameraSet {
-        CameraSet {
-            kind,
-            per_frame: vec![[0.0; 6]; n_frames],
-            sweep: [0.0; 3],
-            focal_a: 1.0,
-            tau,
-            width,
-        }
+        CameraSet { kind, per_frame: vec![[0.0; 6]; n_frames], sweep: [0.0; 3], focal_a: 1.0, tau, width }
     }
 
     pub fn n_frames(&self) -> usize {
@@ -56,17 +49,11 @@ impl CameraSet {
     pub fn camera_at_width(&self, i: usize, width: usize) -> Camera {
         let p = &self.per_frame[i];
         let t = self.tau[i];
-        let rot = [
-            p[0] + self.sweep[0] * t,
-            p[1] + self.sweep[1] * t,
-            p[2] + self.sweep[2] * t,
-        ];
+        let rot = [p[0] + self.sweep[0] * t, p[1] + self.sweep[1] * t, p[2] + self.sweep[2] * t];
         match self.kind {
-            CameraKind::Orthographic => Camera::Orthographic(Orthographic {
-                rot,
-                offset: [p[3], p[4]],
-                log_scale: p[5],
-            }),
+            CameraKind::Orthographic => {
+                Camera::Orthographic(Orthographic { rot, offset: [p[3], p[4]], log_scale: p[5] })
+            }
             CameraKind::Pinhole => Camera::Pinhole(Pinhole {
                 rot,
                 trans: [p[3], p[4], p[5]],
@@ -84,23 +71,10 @@ impl CameraSet {
     pub fn set_camera(&mut self, i: usize, cam: &Camera) {
         let t = self.tau[i];
         let r = cam.rot();
-        let delta = [
-            r[0] - self.sweep[0] * t,
-            r[1] - self.sweep[1] * t,
-            r[2] - self.sweep[2] * t,
-        ];
+        let delta = [r[0] - self.sweep[0] * t, r[1] - self.sweep[1] * t, r[2] - self.sweep[2] * t];
         self.per_frame[i] = match cam {
-            Camera::Orthographic(c) => [
-                delta[0],
-                delta[1],
-                delta[2],
-                c.offset[0],
-                c.offset[1],
-                c.log_scale,
-            ],
-            Camera::Pinhole(c) => [
-                delta[0], delta[1], delta[2], c.trans[0], c.trans[1], c.trans[2],
-            ],
+            Camera::Orthographic(c) => [delta[0], delta[1], delta[2], c.offset[0], c.offset[1], c.log_scale],
+            Camera::Pinhole(c) => [delta[0], delta[1], delta[2], c.trans[0], c.trans[1], c.trans[2]],
         };
     }
 
@@ -203,13 +177,7 @@ impl Model {
 impl Model {
     /// A model around a given field and cameras with fresh optimiser state: for rendering scenes
     /// with a known field (tests, synthetic references) and for starting a run from known poses.
-    pub fn with_field(
-        field: Field,
-        cameras: CameraSet,
-        width: usize,
-        height: usize,
-        config: TrainConfig,
-    ) -> Model {
+    pub fn with_field(field: Field, cameras: CameraSet, width: usize, height: usize, config: TrainConfig) -> Model {
         let n_frames = cameras.n_frames();
         let n_cam = cameras.n_params() + 2 * n_frames;
         let occ_res = super::trainer::occupancy_res(&field);

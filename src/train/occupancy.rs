@@ -25,10 +25,7 @@ impl Occupancy {
     }
 
     pub fn empty(res: usize) -> Occupancy {
-        Occupancy {
-            res,
-            bits: vec![0; (res * res * res).div_ceil(64)],
-        }
+        Occupancy { res, bits: vec![0; (res * res * res).div_ceil(64)] }
     }
 
     #[inline]
@@ -105,10 +102,7 @@ impl Occupancy {
         if bytes.len() != n * 8 {
             return None;
         }
-        let bits = bytes
-            .chunks_exact(8)
-            .map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
-            .collect();
+        let bits = bytes.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect();
         Some(Occupancy { res, bits })
     }
 }

@@ -31,10 +31,7 @@ pub fn render_params(model: &Model, width: usize, height: usize) -> MarchParams 
     let cfg = &model.config;
     let base = 2.0 * super::camera::BOX_HALF_DIAGONAL / cfg.samples_per_ray as f64;
     let (step, c2f) = match &model.field {
-        Field::Grid(g) => (
-            (base * cfg.grid_resolution as f64 / g.res as f64) as f32,
-            Vec::new(),
-        ),
+        Field::Grid(g) => ((base * cfg.grid_resolution as f64 / g.res as f64) as f32, Vec::new()),
         Field::Mlp(m) => (base as f32, c2f_weights(m.spec.pos_freqs, 1.0, 0.0, 0.0)),
     };
     MarchParams {
@@ -54,17 +51,10 @@ pub fn render_params(model: &Model, width: usize, height: usize) -> MarchParams 
 pub fn render_view(model: &Model, camera: &Camera, width: usize, height: usize) -> RenderedView {
     let mp = render_params(model, width, height);
     let tasks: Vec<RayTask> = (0..width * height)
-        .map(|i| RayTask {
-            frame: 0,
-            u: (i % width) as u32,
-            v: (i / width) as u32,
-            target: 0.0,
-            jitter: 0.5,
-        })
+        .map(|i| RayTask { frame: 0, u: (i % width) as u32, v: (i / width) as u32, target: 0.0, jitter: 0.5 })
         .collect();
     let occ = model.config.occupancy.then_some(&model.occupancy);
-    let comps =
-        Backend::Cpu.render_rays(&model.field, occ, std::slice::from_ref(camera), &tasks, &mp);
+    let comps = Backend::Cpu.render_rays(&model.field, occ, std::slice::from_ref(camera), &tasks, &mp);
     let mut view = RenderedView {
         width,
         height,
@@ -76,11 +66,7 @@ pub fn render_view(model: &Model, camera: &Camera, width: usize, height: usize) 
         let ok = c.intensity.is_finite() && c.alpha.is_finite() && c.depth.is_finite();
         view.intensity.push(if ok { c.intensity } else { 0.0 });
         view.alpha.push(if ok { c.alpha } else { 0.0 });
-        view.depth.push(if ok && c.alpha > 1e-4 {
-            c.depth / c.alpha
-        } else {
-            0.0
-        });
+        view.depth.push(if ok && c.alpha > 1e-4 { c.depth / c.alpha } else { 0.0 });
     }
     view
 }
@@ -101,9 +87,7 @@ pub fn render_frame(model: &Model, frame_idx: usize, width: usize, height: usize
 /// pass) beyond each end: every camera parameter of the training frames is fitted by a quadratic in
 /// the frame time τ, which passes near the poses without their jitter and extrapolates smoothly.
 pub fn novel_trajectory(model: &Model, n_views: usize, extend: f64) -> Vec<Camera> {
-    let training: Vec<usize> = (0..model.cameras.n_frames())
-        .filter(|i| !model.heldout.contains(i))
-        .collect();
+    let training: Vec<usize> = (0..model.cameras.n_frames()).filter(|i| !model.heldout.contains(i)).collect();
     let mut fitted = model.cameras.clone();
     // Fit the effective parameters (sweep folded in), then express each view with zero sweep.
     let eff: Vec<[f64; 6]> = training
@@ -117,18 +101,13 @@ pub fn novel_trajectory(model: &Model, n_views: usize, extend: f64) -> Vec<Camer
         })
         .collect();
     let taus: Vec<f64> = training.iter().map(|&i| model.cameras.tau[i]).collect();
-    let coeffs: Vec<[f64; 3]> = (0..6)
-        .map(|c| quadratic_fit(&taus, &eff.iter().map(|p| p[c]).collect::<Vec<_>>()))
-        .collect();
+    let coeffs: Vec<[f64; 3]> =
+        (0..6).map(|c| quadratic_fit(&taus, &eff.iter().map(|p| p[c]).collect::<Vec<_>>())).collect();
     fitted.sweep = [0.0; 3];
     let n = n_views.max(1);
     (0..n)
         .map(|k| {
-            let t = if n == 1 {
-                0.0
-            } else {
-                -0.5 - extend + (1.0 + 2.0 * extend) * k as f64 / (n - 1) as f64
-            };
+            let t = if n == 1 { 0.0 } else { -0.5 - extend + (1.0 + 2.0 * extend) * k as f64 / (n - 1) as f64 };
             let mut p = [0.0; 6];
             for c in 0..6 {
                 p[c] = coeffs[c][0] + coeffs[c][1] * t + coeffs[c][2] * t * t;

@@ -9,10 +9,7 @@ pub struct Rng(u64);
 impl Rng {
     /// A generator for one (seed, step, stream) triple.
     pub fn for_step(seed: u64, step: u64, stream: u64) -> Rng {
-        Rng(mix(seed
-            ^ mix(
-                step.wrapping_add(0x9E37_79B9_7F4A_7C15) ^ mix(stream)
-            )))
+        Rng(mix(seed ^ mix(step.wrapping_add(0x9E37_79B9_7F4A_7C15) ^ mix(stream))))
     }
 
     #[inline]

@@ -16,10 +16,7 @@ use super::field::{Field, FieldKind};
 use super::model::{Appearance, CameraSet, Model, OptimState, CAMERA_PARAMS_PER_FRAME};
 use super::occupancy::Occupancy;
 use super::rng::{mix, Rng};
-use super::{
-    Control, CurvePoint, PoseInit, Progress, StopReason, TrainConfig, TrainError, TrainInput,
-    TrainOutcome,
-};
+use super::{Control, CurvePoint, PoseInit, Progress, StopReason, TrainConfig, TrainError, TrainInput, TrainOutcome};
 use crate::frame::Frame;
 
 /// Occupancy resolution (cells per axis) for the MLP field, whose refresh costs one network
@@ -48,18 +45,8 @@ pub struct PreparedFrames {
 pub fn resample_frame(frame: &Frame, w: usize, h: usize) -> (Vec<f32>, Vec<bool>) {
     let (sw, sh) = (frame.width, frame.height);
     if sw == w && sh == h {
-        let valid: Vec<bool> = frame
-            .pixels
-            .iter()
-            .zip(&frame.valid)
-            .map(|(p, &ok)| ok && p.is_finite())
-            .collect();
-        let pixels = frame
-            .pixels
-            .iter()
-            .zip(&valid)
-            .map(|(&p, &ok)| if ok { p } else { 0.0 })
-            .collect();
+        let valid: Vec<bool> = frame.pixels.iter().zip(&frame.valid).map(|(p, &ok)| ok && p.is_finite()).collect();
+        let pixels = frame.pixels.iter().zip(&valid).map(|(&p, &ok)| if ok { p } else { 0.0 }).collect();
         return (pixels, valid);
     }
     let weights = |n_src: usize, n_dst: usize| -> Vec<Vec<(usize, f64)>> {
@@ -114,16 +101,13 @@ pub fn prepare_frames(
     train_resolution: usize,
     training: &[usize],
 ) -> Result<PreparedFrames, TrainError> {
-    let first = frames
-        .first()
-        .ok_or_else(|| TrainError::InsufficientData("no frames".into()))?;
+    let first = frames.first().ok_or_else(|| TrainError::InsufficientData("no frames".into()))?;
     let (fw, fh) = (first.width, first.height);
     if fw == 0 || fh == 0 {
         return Err(TrainError::BadInput("frames have zero size".into()));
     }
     for (i, f) in frames.iter().enumerate() {
-        if f.width != fw || f.height != fh || f.pixels.len() != fw * fh || f.valid.len() != fw * fh
-        {
+        if f.width != fw || f.height != fh || f.pixels.len() != fw * fh || f.valid.len() != fw * fh {
             return Err(TrainError::BadInput(format!(
                 "frame {i} ({}) is {}×{} but frame 0 is {fw}×{fh}; preprocess frames to one size",
                 f.meta.path.display(),
@@ -141,16 +125,8 @@ pub fn prepare_frames(
         pixels.push(p);
         valid.push(v);
     }
-    let mut sample: Vec<f32> = training
-        .iter()
-        .flat_map(|&i| {
-            pixels[i]
-                .iter()
-                .zip(&valid[i])
-                .filter(|(_, &ok)| ok)
-                .map(|(&p, _)| p)
-        })
-        .collect();
+    let mut sample: Vec<f32> =
+        training.iter().flat_map(|&i| pixels[i].iter().zip(&valid[i]).filter(|(_, &ok)| ok).map(|(&p, _)| p)).collect();
     let n_total = training.len() * w * h;
     if sample.len() < (n_total / 100).max(16) {
         return Err(TrainError::InsufficientData(format!(
@@ -174,27 +150,14 @@ pub fn prepare_frames(
     for p in pixels.iter_mut().flatten() {
         *p = ((*p as f64 * inv) as f32).clamp(-1.0, 2.0);
     }
-    Ok(PreparedFrames {
-        width: w,
-        height: h,
-        pixels,
-        valid,
-        scale: peak,
-    })
+    Ok(PreparedFrames { width: w, height: h, pixels, valid, scale: peak })
 }
 
 /// τ_i: frame times centred and scaled to [−½, ½] (frame index when the times carry no spread).
 fn normalised_times(times: &[f64], n: usize) -> Vec<f64> {
-    let (lo, hi) = times
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| {
-            (a.min(t), b.max(t))
-        });
+    let (lo, hi) = times.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| (a.min(t), b.max(t)));
     if times.len() == n && hi > lo && hi.is_finite() && lo.is_finite() {
-        times
-            .iter()
-            .map(|&t| (t - 0.5 * (lo + hi)) / (hi - lo))
-            .collect()
+        times.iter().map(|&t| (t - 0.5 * (lo + hi)) / (hi - lo)).collect()
     } else if n > 1 {
         (0..n).map(|i| i as f64 / (n - 1) as f64 - 0.5).collect()
     } else {
@@ -223,13 +186,7 @@ fn sample_step(cfg: &TrainConfig, res: Option<usize>) -> f32 {
     }
 }
 
-fn new_model(
-    cfg: &TrainConfig,
-    kind: CameraKind,
-    prep: &PreparedFrames,
-    tau: Vec<f64>,
-    heldout: &[usize],
-) -> Model {
+fn new_model(cfg: &TrainConfig, kind: CameraKind, prep: &PreparedFrames, tau: Vec<f64>, heldout: &[usize]) -> Model {
     let n_frames = prep.pixels.len();
     let field = match cfg.field {
         FieldKind::Grid => Field::Grid(DenseGrid::new(grid_res_at(cfg, 0.0))),
@@ -270,12 +227,7 @@ pub(crate) fn occupancy_res(field: &Field) -> usize {
 /// Rebuild the occupancy bitfield from the field. For the grid the test is exact: trilinear
 /// interpolation cannot exceed the largest corner, and softplus is monotone, so a voxel whose
 /// corners all have α below the threshold has no sample above it. The result is dilated by one cell.
-pub(crate) fn refresh_occupancy(
-    field: &Field,
-    threshold: f32,
-    step: f32,
-    backend: Backend,
-) -> Occupancy {
+pub(crate) fn refresh_occupancy(field: &Field, threshold: f32, step: f32, backend: Backend) -> Occupancy {
     let sigma_min = -(1.0 - threshold).ln() / step;
     match field {
         Field::Grid(g) => {
@@ -283,19 +235,14 @@ pub(crate) fn refresh_occupancy(
             let hot: Vec<bool> = g
                 .values
                 .iter()
-                .map(|v| {
-                    super::field::grid::softplus(v[0]) * super::field::grid::DENSITY_SCALE
-                        > sigma_min
-                })
+                .map(|v| super::field::grid::softplus(v[0]) * super::field::grid::DENSITY_SCALE > sigma_min)
                 .collect();
             let cells = r - 1;
             let mut occ = Occupancy::empty(cells);
             for k in 0..cells {
                 for j in 0..cells {
                     for i in 0..cells {
-                        let any = (0..8).any(|c| {
-                            hot[(i + (c & 1)) + r * ((j + (c >> 1 & 1)) + r * (k + (c >> 2)))]
-                        });
+                        let any = (0..8).any(|c| hot[(i + (c & 1)) + r * ((j + (c >> 1 & 1)) + r * (k + (c >> 2)))]);
                         if any {
                             let cell = (k * cells + j) * cells + i;
                             occ.bits[cell >> 6] |= 1 << (cell & 63);
@@ -335,22 +282,12 @@ pub(crate) fn refresh_occupancy(
 /// Gradient of the pose smoothness prior λ Σ |a_i|² (a_i the time-aware second difference of each
 /// training frame's effective rotation and offset, made dimensionless by the mean frame spacing)
 /// added into the flat camera gradient; returns the prior's value.
-fn smoothness_prior(
-    cams: &CameraSet,
-    order: &[usize],
-    times: &[f64],
-    weight: f64,
-    grad: &mut [f64],
-) -> f64 {
+fn smoothness_prior(cams: &CameraSet, order: &[usize], times: &[f64], weight: f64, grad: &mut [f64]) -> f64 {
     if weight <= 0.0 || order.len() < 3 {
         return 0.0;
     }
     let span = times[order[order.len() - 1]] - times[order[0]];
-    let mean_dt = if span > 0.0 {
-        span / (order.len() - 1) as f64
-    } else {
-        1.0
-    };
+    let mean_dt = if span > 0.0 { span / (order.len() - 1) as f64 } else { 1.0 };
     let mut value = 0.0;
     // Effective rotation ω_i = δ_i + a τ_i: the sweep is linear in time and has no second
     // difference, so only the per-frame parameters δ and the offsets feel the prior.
@@ -412,14 +349,7 @@ fn search_sweep(
         let mut m = base.clone();
         m.cameras.sweep = a;
         m.config = trial_cfg.clone();
-        let out = run_in_pool(
-            input,
-            &trial_cfg,
-            Some(m),
-            &mut |_| Control::Continue,
-            backend,
-            pool,
-        )?;
+        let out = run_in_pool(input, &trial_cfg, Some(m), &mut |_| Control::Continue, backend, pool)?;
         let tail = &out.curve[out.curve.len() * 3 / 4..];
         let loss = tail.iter().map(|c| c.loss).sum::<f64>() / tail.len().max(1) as f64;
         tracing::debug!(?a, loss, "sweep start trial");
@@ -443,16 +373,10 @@ struct Setup {
 fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
     let n = input.frames.len();
     if input.times.len() != n {
-        return Err(TrainError::BadInput(format!(
-            "{} frames but {} times",
-            n,
-            input.times.len()
-        )));
+        return Err(TrainError::BadInput(format!("{} frames but {} times", n, input.times.len())));
     }
     if let Some(&bad) = input.heldout.iter().find(|&&i| i >= n) {
-        return Err(TrainError::BadInput(format!(
-            "held-out index {bad} is out of range for {n} frames"
-        )));
+        return Err(TrainError::BadInput(format!("held-out index {bad} is out of range for {n} frames")));
     }
     let training: Vec<usize> = (0..n).filter(|i| !input.heldout.contains(i)).collect();
     if training.len() < 2 {
@@ -463,11 +387,7 @@ fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
         )));
     }
     let prep = prepare_frames(&input.frames, cfg.train_resolution, &training)?;
-    let times: Vec<f64> = input
-        .times
-        .iter()
-        .map(|&t| if t.is_finite() { t } else { 0.0 })
-        .collect();
+    let times: Vec<f64> = input.times.iter().map(|&t| if t.is_finite() { t } else { 0.0 }).collect();
     let mut time_order = training.clone();
     time_order.sort_by(|&a, &b| times[a].total_cmp(&times[b]).then(a.cmp(&b)));
     let val_cut = (cfg.val_fraction * u64::MAX as f64) as u64;
@@ -486,18 +406,9 @@ fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
         }
     }
     if train_px.is_empty() {
-        return Err(TrainError::InsufficientData(
-            "no valid training pixels".into(),
-        ));
+        return Err(TrainError::InsufficientData("no valid training pixels".into()));
     }
-    Ok(Setup {
-        prep,
-        training,
-        time_order,
-        times,
-        train_px,
-        val_px,
-    })
+    Ok(Setup { prep, training, time_order, times, train_px, val_px })
 }
 
 /// The learning-rate vector of the camera optimiser: cameras, sweep, focal, then appearance.
@@ -512,20 +423,14 @@ fn camera_lrs(cfg: &TrainConfig, cams: &CameraSet, n_frames: usize, factor: f64)
     if cams.kind == CameraKind::Orthographic {
         lr[n * 6 + 3] = 0.0;
     }
-    lr.extend(std::iter::repeat_n(
-        cfg.lr_appearance * factor,
-        2 * n_frames,
-    ));
+    lr.extend(std::iter::repeat_n(cfg.lr_appearance * factor, 2 * n_frames));
     lr
 }
 
 fn march_params(cfg: &TrainConfig, model: &Model, p: f64, camera_grads: bool) -> MarchParams {
     let (step, c2f) = match &model.field {
         Field::Grid(g) => (sample_step(cfg, Some(g.res)), Vec::new()),
-        Field::Mlp(m) => (
-            sample_step(cfg, None),
-            c2f_weights(m.spec.pos_freqs, p, cfg.c2f_start, cfg.c2f_end),
-        ),
+        Field::Mlp(m) => (sample_step(cfg, None), c2f_weights(m.spec.pos_freqs, p, cfg.c2f_start, cfg.c2f_end)),
     };
     MarchParams {
         step,
@@ -540,37 +445,20 @@ fn march_params(cfg: &TrainConfig, model: &Model, p: f64, camera_grads: bool) ->
 }
 
 /// Mean squared error of the model on a pixel list (appearance applied), rendered without jitter.
-fn pixel_mse(
-    model: &Model,
-    prep: &PreparedFrames,
-    px: &[(u32, u32)],
-    mp: &MarchParams,
-    backend: Backend,
-) -> f64 {
+fn pixel_mse(model: &Model, prep: &PreparedFrames, px: &[(u32, u32)], mp: &MarchParams, backend: Backend) -> f64 {
     if px.is_empty() {
         return f64::NAN;
     }
     let w = prep.width as u32;
-    let tasks: Vec<RayTask> = px
-        .iter()
-        .map(|&(f, p)| RayTask {
-            frame: f,
-            u: p % w,
-            v: p / w,
-            target: 0.0,
-            jitter: 0.5,
-        })
-        .collect();
-    let cams: Vec<Camera> = (0..model.cameras.n_frames())
-        .map(|i| model.camera(i))
-        .collect();
+    let tasks: Vec<RayTask> =
+        px.iter().map(|&(f, p)| RayTask { frame: f, u: p % w, v: p / w, target: 0.0, jitter: 0.5 }).collect();
+    let cams: Vec<Camera> = (0..model.cameras.n_frames()).map(|i| model.camera(i)).collect();
     let occ = model.config.occupancy.then_some(&model.occupancy);
     let comps = backend.render_rays(&model.field, occ, &cams, &tasks, mp);
     let mut se = 0.0;
     for (t, c) in tasks.iter().zip(&comps) {
         let a = model.appearance[t.frame as usize];
-        let pred =
-            super::composite::apply_appearance(c.intensity, a.log_gain as f32, a.offset as f32);
+        let pred = super::composite::apply_appearance(c.intensity, a.log_gain as f32, a.offset as f32);
         let target = prep.pixels[t.frame as usize][(t.v * w + t.u) as usize];
         se += ((pred - target) as f64).powi(2);
     }
@@ -646,14 +534,9 @@ fn run_in_pool(
     let mut model = match resume {
         Some(m) => {
             if m.field.kind() != cfg.field || m.cameras.kind != kind {
-                return Err(TrainError::Resume(
-                    "checkpoint has a different field or camera model".into(),
-                ));
+                return Err(TrainError::Resume("checkpoint has a different field or camera model".into()));
             }
-            if m.width != s.prep.width
-                || m.height != s.prep.height
-                || m.cameras.n_frames() != n_frames
-            {
+            if m.width != s.prep.width || m.height != s.prep.height || m.cameras.n_frames() != n_frames {
                 return Err(TrainError::Resume(format!(
                     "checkpoint is {}×{} with {} frames, input is {}×{} with {n_frames}",
                     m.width,
@@ -666,13 +549,7 @@ fn run_in_pool(
             m
         }
         None => {
-            let mut m = new_model(
-                cfg,
-                kind,
-                &s.prep,
-                normalised_times(&s.times, n_frames),
-                &input.heldout,
-            );
+            let mut m = new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout);
             if cfg.pose_init == PoseInit::Sweep && !cfg.sweep_search_deg.is_empty() {
                 m.cameras.sweep = search_sweep(input, cfg, &m, backend, pool)?;
             }
@@ -731,9 +608,7 @@ fn run_in_pool(
             .collect();
         let cams: Vec<Camera> = (0..n_frames).map(|i| model.camera(i)).collect();
         let occ = cfg.occupancy.then_some(&model.occupancy);
-        let chunks = pool.install(|| {
-            backend.train_rays(&model.field, occ, &cams, &model.appearance, &tasks, &mp)
-        });
+        let chunks = pool.install(|| backend.train_rays(&model.field, occ, &cams, &model.appearance, &tasks, &mp));
 
         // Merge in chunk order: the sum does not depend on scheduling.
         let mut sq_err = 0.0;
@@ -752,12 +627,7 @@ fn run_in_pool(
         total_rays += tasks.len() as u64;
         match &model.field {
             Field::Grid(g) => {
-                let FieldGrad {
-                    grad,
-                    stamp,
-                    touched_vertices,
-                    touched_params,
-                } = &mut fgrad;
+                let FieldGrad { grad, stamp, touched_vertices, touched_params } = &mut fgrad;
                 for c in &chunks {
                     for rec in &c.grid {
                         g.scatter(rec, grad, |v| {
@@ -768,12 +638,7 @@ fn run_in_pool(
                         });
                     }
                 }
-                g.add_tv_grad(
-                    touched_vertices,
-                    grad,
-                    cfg.tv_density as f32,
-                    cfg.tv_radiance as f32,
-                );
+                g.add_tv_grad(touched_vertices, grad, cfg.tv_density as f32, cfg.tv_radiance as f32);
                 touched_params.extend(touched_vertices.iter().flat_map(|&v| [2 * v, 2 * v + 1]));
             }
             Field::Mlp(_) => {
@@ -785,13 +650,7 @@ fn run_in_pool(
             }
         }
         let mut loss = sq_err / tasks.len() as f64;
-        let prior = smoothness_prior(
-            &model.cameras,
-            &s.time_order,
-            &s.times,
-            cfg.smoothness_weight,
-            &mut cam_grad,
-        );
+        let prior = smoothness_prior(&model.cameras, &s.time_order, &s.times, cfg.smoothness_weight, &mut cam_grad);
         for (f, a) in model.appearance.iter().enumerate() {
             cam_grad[n_cam_params + 2 * f] += 2.0 * APPEARANCE_PRIOR * a.log_gain;
             cam_grad[n_cam_params + 2 * f + 1] += 2.0 * APPEARANCE_PRIOR * a.offset;
@@ -813,11 +672,7 @@ fn run_in_pool(
         let idx = field_is_grid.then_some(fgrad.touched_params.as_slice());
         let field_norm = clip_norm_f32(&mut fgrad.grad, idx, cfg.grad_clip);
         let cam_norm = clip_norm_f64(&mut cam_grad, cfg.grad_clip);
-        if !(loss.is_finite()
-            && field_norm.is_finite()
-            && cam_norm.is_finite()
-            && prior.is_finite())
-        {
+        if !(loss.is_finite() && field_norm.is_finite() && cam_norm.is_finite() && prior.is_finite()) {
             // Roll back to the last good state with half the learning rate instead of publishing
             // garbage. The snapshot's own step counter makes the schedule continue from there.
             let n_rollbacks = model.optim.n_rollbacks + 1;
@@ -832,12 +687,7 @@ fn run_in_pool(
             model.optim.n_rollbacks = n_rollbacks;
             model.optim.lr_scale = lr_scale;
             fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
-            tracing::warn!(
-                step,
-                n_rollbacks,
-                lr_scale,
-                "non-finite gradient: rolled back to the last good state"
-            );
+            tracing::warn!(step, n_rollbacks, lr_scale, "non-finite gradient: rolled back to the last good state");
             continue;
         }
         let lr_field = cfg.lr_field_or_default() * lr_factor;
@@ -845,9 +695,7 @@ fn run_in_pool(
             let Model { field, optim, .. } = &mut model;
             let params = field.params_mut();
             if field_is_grid {
-                optim
-                    .field
-                    .step_sparse(&hp, lr_field, params, &fgrad.grad, &fgrad.touched_params);
+                optim.field.step_sparse(&hp, lr_field, params, &fgrad.grad, &fgrad.touched_params);
             } else {
                 optim.field.step(&hp, lr_field, params, &fgrad.grad);
             }
@@ -876,16 +724,12 @@ fn run_in_pool(
 
         if cfg.occupancy && p >= cfg.occupancy_warmup && step % cfg.occupancy_every.max(1) == 0 {
             let mp = march_params(cfg, &model, p, false);
-            model.occupancy = pool.install(|| {
-                refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, backend)
-            });
+            model.occupancy =
+                pool.install(|| refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, backend));
         }
         let mut val_psnr = None;
         let mut stop_early = false;
-        if cfg.val_every > 0
-            && (step % cfg.val_every == 0 || step == cfg.max_steps)
-            && !s.val_px.is_empty()
-        {
+        if cfg.val_every > 0 && (step % cfg.val_every == 0 || step == cfg.max_steps) && !s.val_px.is_empty() {
             let mp = march_params(cfg, &model, p, false);
             let mse = pool.install(|| pixel_mse(&model, &s.prep, &s.val_px, &mp, backend));
             val_psnr = Some(psnr_from_mse(mse));
@@ -898,25 +742,12 @@ fn run_in_pool(
             }
         }
         let wall_s = start.elapsed().as_secs_f64();
-        curve.push(CurvePoint {
-            step,
-            wall_s,
-            loss,
-            val_psnr,
-        });
+        curve.push(CurvePoint { step, wall_s, loss, val_psnr });
         if step % SNAPSHOT_EVERY == 0 {
             snapshot = model.clone();
         }
-        let checkpoint =
-            (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0).then_some(&model);
-        let ctl = progress(&Progress {
-            step,
-            max_steps: cfg.max_steps,
-            wall_s,
-            loss,
-            val_psnr,
-            checkpoint,
-        });
+        let checkpoint = (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0).then_some(&model);
+        let ctl = progress(&Progress { step, max_steps: cfg.max_steps, wall_s, loss, val_psnr, checkpoint });
         if ctl == Control::Stop {
             stop_reason = StopReason::Caller;
             break;

@@ -68,10 +68,7 @@ pub fn sigmoid(x: f32) -> f32 {
 
 impl DenseGrid {
     pub fn new(res: usize) -> DenseGrid {
-        DenseGrid {
-            res,
-            values: vec![[INIT_RAW_DENSITY, 0.0]; res * res * res],
-        }
+        DenseGrid { res, values: vec![[INIT_RAW_DENSITY, 0.0]; res * res * res] }
     }
 
     #[inline]
@@ -95,10 +92,7 @@ impl DenseGrid {
             idx[a] = i;
             frac[a] = g - i as f32;
         }
-        Some(GridLoc {
-            base: ((idx[2] * r + idx[1]) * r + idx[0]) as u32,
-            frac,
-        })
+        Some(GridLoc { base: ((idx[2] * r + idx[1]) * r + idx[0]) as u32, frac })
     }
 
     /// Trilinear raw values and their gradient with respect to the fractional coordinates.
@@ -224,24 +218,13 @@ impl DenseGrid {
 
     /// The same field on a finer (or coarser) grid, by trilinear resampling of the raw values.
     pub fn resampled(&self, res: usize) -> DenseGrid {
-        let mut out = DenseGrid {
-            res,
-            values: vec![[0.0; 2]; res * res * res],
-        };
+        let mut out = DenseGrid { res, values: vec![[0.0; 2]; res * res * res] };
         let step = 2.0 / (res - 1) as f32;
         for k in 0..res {
             for j in 0..res {
                 for i in 0..res {
-                    let x = [
-                        -1.0 + i as f32 * step,
-                        -1.0 + j as f32 * step,
-                        -1.0 + k as f32 * step,
-                    ];
-                    let x = [
-                        x[0].clamp(-1.0, 1.0),
-                        x[1].clamp(-1.0, 1.0),
-                        x[2].clamp(-1.0, 1.0),
-                    ];
+                    let x = [-1.0 + i as f32 * step, -1.0 + j as f32 * step, -1.0 + k as f32 * step];
+                    let x = [x[0].clamp(-1.0, 1.0), x[1].clamp(-1.0, 1.0), x[2].clamp(-1.0, 1.0)];
                     let v = match self.locate(x) {
                         Some(loc) => self.raw_at(&loc).0,
                         None => [INIT_RAW_DENSITY, 0.0],
@@ -257,10 +240,6 @@ impl DenseGrid {
     pub fn vertex_position(&self, v: usize) -> [f32; 3] {
         let r = self.res;
         let step = 2.0 / (r - 1) as f32;
-        [
-            -1.0 + (v % r) as f32 * step,
-            -1.0 + ((v / r) % r) as f32 * step,
-            -1.0 + (v / (r * r)) as f32 * step,
-        ]
+        [-1.0 + (v % r) as f32 * step, -1.0 + ((v / r) % r) as f32 * step, -1.0 + (v / (r * r)) as f32 * step]
     }
 }

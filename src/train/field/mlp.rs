@@ -27,14 +27,7 @@ pub struct MlpSpec {
 
 impl Default for MlpSpec {
     fn default() -> Self {
-        MlpSpec {
-            width: 256,
-            depth: 8,
-            skip: 5,
-            pos_freqs: 10,
-            dir_freqs: 4,
-            head_width: 128,
-        }
+        MlpSpec { width: 256, depth: 8, skip: 5, pos_freqs: 10, dir_freqs: 4, head_width: 128 }
     }
 }
 
@@ -93,12 +86,7 @@ impl Mlp {
         let mut layers = Vec::new();
         let mut off = 0;
         for (n_in, n_out) in shapes {
-            layers.push(Layer {
-                n_in,
-                n_out,
-                w: off,
-                b: off + n_in * n_out,
-            });
+            layers.push(Layer { n_in, n_out, w: off, b: off + n_in * n_out });
             off += n_in * n_out + n_out;
         }
         let mut params = vec![0.0f32; off];
@@ -109,11 +97,7 @@ impl Mlp {
                 *p = (rng.next_f32() * 2.0 - 1.0) * bound;
             }
         }
-        Mlp {
-            spec,
-            layers,
-            params,
-        }
+        Mlp { spec, layers, params }
     }
 
     pub fn n_params(&self) -> usize {
@@ -148,28 +132,10 @@ impl Mlp {
             let layer = self.layers[l];
             let mut out = bias_rows(&self.params[layer.b..layer.b + layer.n_out], n);
             if l == 0 {
-                mm_acc(
-                    &mut out,
-                    &cache.enc,
-                    &self.params[layer.w..],
-                    n,
-                    pe,
-                    s.width,
-                    pe,
-                    0,
-                );
+                mm_acc(&mut out, &cache.enc, &self.params[layer.w..], n, pe, s.width, pe, 0);
             } else {
                 let prev = &cache.h[l - 1];
-                mm_acc(
-                    &mut out,
-                    prev,
-                    &self.params[layer.w..],
-                    n,
-                    s.width,
-                    s.width,
-                    s.width,
-                    0,
-                );
+                mm_acc(&mut out, prev, &self.params[layer.w..], n, s.width, s.width, s.width, 0);
                 if l == s.skip {
                     let w_enc = &self.params[layer.w + s.width * s.width..];
                     mm_acc(&mut out, &cache.enc, w_enc, n, pe, s.width, pe, 0);
@@ -181,67 +147,19 @@ impl Mlp {
         let last = &cache.h[s.depth - 1];
         let ls = self.layers[s.depth];
         let mut sigma_raw = bias_rows(&self.params[ls.b..ls.b + 1], n);
-        mm_acc(
-            &mut sigma_raw,
-            last,
-            &self.params[ls.w..],
-            n,
-            s.width,
-            1,
-            s.width,
-            0,
-        );
+        mm_acc(&mut sigma_raw, last, &self.params[ls.w..], n, s.width, 1, s.width, 0);
         let lf = self.layers[s.depth + 1];
         let mut feat = bias_rows(&self.params[lf.b..lf.b + s.width], n);
-        mm_acc(
-            &mut feat,
-            last,
-            &self.params[lf.w..],
-            n,
-            s.width,
-            s.width,
-            s.width,
-            0,
-        );
+        mm_acc(&mut feat, last, &self.params[lf.w..], n, s.width, s.width, s.width, 0);
         let lh = self.layers[s.depth + 2];
         let mut head = bias_rows(&self.params[lh.b..lh.b + s.head_width], n);
-        mm_acc(
-            &mut head,
-            &feat,
-            &self.params[lh.w..],
-            n,
-            s.width,
-            s.head_width,
-            s.width,
-            0,
-        );
-        mm_acc(
-            &mut head,
-            &cache.dir_enc,
-            &self.params[lh.w + s.width * s.head_width..],
-            n,
-            de,
-            s.head_width,
-            de,
-            0,
-        );
+        mm_acc(&mut head, &feat, &self.params[lh.w..], n, s.width, s.head_width, s.width, 0);
+        mm_acc(&mut head, &cache.dir_enc, &self.params[lh.w + s.width * s.head_width..], n, de, s.head_width, de, 0);
         head.iter_mut().for_each(|v| *v = v.max(0.0));
         let lr = self.layers[s.depth + 3];
         let mut rad_raw = bias_rows(&self.params[lr.b..lr.b + 1], n);
-        mm_acc(
-            &mut rad_raw,
-            &head,
-            &self.params[lr.w..],
-            n,
-            s.head_width,
-            1,
-            s.head_width,
-            0,
-        );
-        let sigma: Vec<f32> = sigma_raw
-            .iter()
-            .map(|&r| DENSITY_SCALE * r.max(0.0))
-            .collect();
+        mm_acc(&mut rad_raw, &head, &self.params[lr.w..], n, s.head_width, 1, s.head_width, 0);
+        let sigma: Vec<f32> = sigma_raw.iter().map(|&r| DENSITY_SCALE * r.max(0.0)).collect();
         let radiance: Vec<f32> = rad_raw.iter().map(|&r| 1.0 / (1.0 + (-r).exp())).collect();
         cache.sigma_raw = sigma_raw;
         cache.feat = feat;
@@ -266,23 +184,11 @@ impl Mlp {
         let de = encoded_dim(s.dir_freqs);
         let (w, hw) = (s.width, s.head_width);
         // Radiance head.
-        let d_rad_raw: Vec<f32> = (0..n)
-            .map(|i| d_radiance[i] * cache.radiance[i] * (1.0 - cache.radiance[i]))
-            .collect();
+        let d_rad_raw: Vec<f32> =
+            (0..n).map(|i| d_radiance[i] * cache.radiance[i] * (1.0 - cache.radiance[i])).collect();
         let lr = self.layers[s.depth + 3];
         let mut d_head = vec![0.0f32; n * hw];
-        mm_back(
-            &mut d_head,
-            &mut grad[lr.w..lr.b + 1],
-            &cache.head,
-            &d_rad_raw,
-            &self.params[lr.w..],
-            n,
-            hw,
-            1,
-            hw,
-            0,
-        );
+        mm_back(&mut d_head, &mut grad[lr.w..lr.b + 1], &cache.head, &d_rad_raw, &self.params[lr.w..], n, hw, 1, hw, 0);
         relu_mask(&mut d_head, &cache.head);
         // View-dependent layer: input [feat, γ(dir)].
         let lh = self.layers[s.depth + 2];
@@ -292,16 +198,7 @@ impl Mlp {
             let (gw, gb) = split_grad(grad, lh);
             mm_back_x(&mut d_feat, &d_head, &self.params[lh.w..], n, w, hw, w, 0);
             mm_back_w(&mut gw[..w * hw], &cache.feat, &d_head, n, w, hw, w, 0);
-            mm_back_x(
-                &mut d_dir_enc,
-                &d_head,
-                &self.params[lh.w + w * hw..],
-                n,
-                de,
-                hw,
-                de,
-                0,
-            );
+            mm_back_x(&mut d_dir_enc, &d_head, &self.params[lh.w + w * hw..], n, de, hw, de, 0);
             mm_back_w(&mut gw[w * hw..], &cache.dir_enc, &d_head, n, de, hw, de, 0);
             add_bias_grad(gb, &d_head, n, hw);
         }
@@ -309,40 +206,11 @@ impl Mlp {
         let last = &cache.h[s.depth - 1];
         let mut d_h = vec![0.0f32; n * w];
         let lf = self.layers[s.depth + 1];
-        mm_back(
-            &mut d_h,
-            &mut grad[lf.w..lf.b + w],
-            last,
-            &d_feat,
-            &self.params[lf.w..],
-            n,
-            w,
-            w,
-            w,
-            0,
-        );
-        let d_sigma_raw: Vec<f32> = (0..n)
-            .map(|i| {
-                if cache.sigma_raw[i] > 0.0 {
-                    d_sigma[i] * DENSITY_SCALE
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        mm_back(&mut d_h, &mut grad[lf.w..lf.b + w], last, &d_feat, &self.params[lf.w..], n, w, w, w, 0);
+        let d_sigma_raw: Vec<f32> =
+            (0..n).map(|i| if cache.sigma_raw[i] > 0.0 { d_sigma[i] * DENSITY_SCALE } else { 0.0 }).collect();
         let ls = self.layers[s.depth];
-        mm_back(
-            &mut d_h,
-            &mut grad[ls.w..ls.b + 1],
-            last,
-            &d_sigma_raw,
-            &self.params[ls.w..],
-            n,
-            w,
-            1,
-            w,
-            0,
-        );
+        mm_back(&mut d_h, &mut grad[ls.w..ls.b + 1], last, &d_sigma_raw, &self.params[ls.w..], n, w, 1, w, 0);
         // Trunk, back to front.
         let mut d_enc = vec![0.0f32; n * pe];
         for l in (0..s.depth).rev() {
@@ -358,28 +226,15 @@ impl Mlp {
                 mm_back_x(&mut d_prev, &d_h, &self.params[layer.w..], n, w, w, w, 0);
                 mm_back_w(&mut gw[..w * w], &cache.h[l - 1], &d_h, n, w, w, w, 0);
                 if l == s.skip {
-                    mm_back_x(
-                        &mut d_enc,
-                        &d_h,
-                        &self.params[layer.w + w * w..],
-                        n,
-                        pe,
-                        w,
-                        pe,
-                        0,
-                    );
+                    mm_back_x(&mut d_enc, &d_h, &self.params[layer.w + w * w..], n, pe, w, pe, 0);
                     mm_back_w(&mut gw[w * w..], &cache.enc, &d_h, n, pe, w, pe, 0);
                 }
                 d_h = d_prev;
             }
         }
         let dir_w = vec![1.0f32; s.dir_freqs];
-        let dx = (0..n)
-            .map(|i| encode_backward(cache.pos[i], c2f, &d_enc[i * pe..(i + 1) * pe]))
-            .collect();
-        let dd = (0..n)
-            .map(|i| encode_backward(cache.dirs[i], &dir_w, &d_dir_enc[i * de..(i + 1) * de]))
-            .collect();
+        let dx = (0..n).map(|i| encode_backward(cache.pos[i], c2f, &d_enc[i * pe..(i + 1) * pe])).collect();
+        let dd = (0..n).map(|i| encode_backward(cache.dirs[i], &dir_w, &d_dir_enc[i * de..(i + 1) * de])).collect();
         (dx, dd)
     }
 }
@@ -417,16 +272,7 @@ fn add_bias_grad(gb: &mut [f32], dy: &[f32], n: usize, n_out: usize) {
 /// Four rows of x share each weight row load (the blocking that makes this memory-bound loop
 /// compute-bound enough to vectorise well).
 #[allow(clippy::too_many_arguments)]
-pub fn mm_acc(
-    y: &mut [f32],
-    x: &[f32],
-    w: &[f32],
-    n: usize,
-    n_in: usize,
-    n_out: usize,
-    x_stride: usize,
-    x_off: usize,
-) {
+pub fn mm_acc(y: &mut [f32], x: &[f32], w: &[f32], n: usize, n_in: usize, n_out: usize, x_stride: usize, x_off: usize) {
     let mut b = 0;
     while b + 4 <= n {
         let (y0, rest) = y[b * n_out..(b + 4) * n_out].split_at_mut(n_out);
