@@ -309,12 +309,19 @@ pub fn process_frames(
 /// A file-name-safe short name of a catalogued frame: its file stem, plus the frame index for
 /// multi-frame files.
 pub fn frame_name(rec: &FrameRecord) -> String {
-    let stem = rec.path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
-    let stem = stem.trim_end_matches(".fits").to_string();
+    let multi = rec.frame_in_file > 0 || rec.format.as_deref() == Some("ser");
+    safe_frame_name(&rec.path, rec.frame_in_file, multi)
+}
+
+/// The file stem (without `.fits` of `.fits.gz`/`.fits.fz`) with anything but `[A-Za-z0-9_-]`
+/// replaced, plus `_NNNN` for a frame of a multi-frame file: safe as an output file name.
+pub fn safe_frame_name(path: &Path, frame_in_file: u32, multi_frame_file: bool) -> String {
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
+    let stem = stem.trim_end_matches(".fits");
     let safe: String =
         stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
-    if rec.frame_in_file > 0 || rec.format.as_deref() == Some("ser") {
-        format!("{safe}_{:04}", rec.frame_in_file)
+    if multi_frame_file {
+        format!("{safe}_{frame_in_file:04}")
     } else {
         safe
     }

@@ -21,11 +21,7 @@ pub fn read_pass_files(files: &[PathBuf], reader: &ingest::ReaderConfig) -> Resu
         let from_file = ingest::read_frames(path, reader).map_err(Failure::bad_input)?;
         let multi = from_file.len() > 1;
         for f in from_file {
-            let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-            let stem = stem.trim_end_matches(".fits").to_string();
-            let safe: String =
-                stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
-            let name = if multi { format!("{safe}_{:04}", f.meta.index_in_file) } else { safe };
+            let name = pipeline::safe_frame_name(path, f.meta.index_in_file, multi);
             frames.push((f, name));
         }
     }
