@@ -1,10 +1,11 @@
-//! `satd status [--json]`: passes, jobs and rejected files from the catalog. The JSON shape is a
+//! `satd status [--json]`: passes, what is running now (with progress), queued and failed jobs, and
+//! rejected files, from the catalog. The JSON shape is a
 //! contract for scripts: `{"passes": [...], "rejected": [...], "jobs": [...]}`.
 
 use serde::Serialize;
 
 use super::{load_config, Failure, Globals};
-use crate::catalog::{Catalog, JobRow, PassRow, RejectedRow};
+use crate::catalog::{Catalog, JobRow, JobState, PassRow, RejectedRow};
 
 #[derive(Serialize)]
 struct StatusReport {
@@ -39,10 +40,34 @@ pub fn run(globals: &Globals, json: bool) -> Result<(), Failure> {
             p.version
         );
     }
-    if !report.jobs.is_empty() {
-        println!("{} jobs", report.jobs.len());
-        for j in &report.jobs {
-            println!("  {}", serde_json::to_string(j).unwrap_or_default());
+    let running: Vec<&JobRow> = report.jobs.iter().filter(|j| j.state == JobState::Running).collect();
+    if !running.is_empty() {
+        println!("{} running now", running.len());
+        for j in running {
+            println!(
+                "  {:<40} {:>5.1}%  by {}  since {}  attempt {}",
+                j.pass_id.as_str(),
+                j.progress * 100.0,
+                j.lease_owner.as_deref().unwrap_or("?"),
+                j.started_at.map_or("-".to_string(), |t| t.to_string()),
+                j.attempts
+            );
+        }
+    }
+    let queued = report.jobs.iter().filter(|j| j.state == JobState::Queued).count();
+    if queued > 0 {
+        println!("{queued} queued");
+    }
+    let failed: Vec<&JobRow> = report.jobs.iter().filter(|j| j.state == JobState::Failed).collect();
+    if !failed.is_empty() {
+        println!("{} failed jobs", failed.len());
+        for j in failed {
+            println!(
+                "  {:<40} attempt {}: {}",
+                j.pass_id.as_str(),
+                j.attempts,
+                j.last_error.as_deref().unwrap_or("no error recorded")
+            );
         }
     }
     if !report.rejected.is_empty() {
