@@ -1,6 +1,6 @@
 //! `satd status [--json]`: passes, what is running now (with progress), queued and failed jobs, and
-//! rejected files, from the catalog. The JSON shape is a
-//! contract for scripts: `{"passes": [...], "rejected": [...], "jobs": [...]}`.
+//! rejected files, from the catalog. The JSON shape is a contract for scripts:
+//! `{"passes": [...], "rejected": [...], "jobs": [...]}` (running jobs carry `progress`).
 
 use serde::Serialize;
 
