@@ -28,12 +28,6 @@ pub enum OutputError {
     Write { path: PathBuf, reason: String },
 }
 
-impl From<IngestError> for OutputError {
-    fn from(e: IngestError) -> Self {
-        OutputError::Write { path: PathBuf::new(), reason: e.to_string() }
-    }
-}
-
 fn write_err(path: &Path, reason: impl ToString) -> OutputError {
     OutputError::Write { path: path.to_path_buf(), reason: reason.to_string() }
 }

@@ -134,6 +134,19 @@ pub fn load_frames(input: &PassInput, reader: &ReaderConfig) -> Result<Vec<Frame
     Ok(frames)
 }
 
+/// Tells the caller a stage starts; its `Control::Stop` becomes `PipelineError::Interrupted`.
+fn announce(
+    progress: &mut dyn FnMut(&Progress) -> Control,
+    stage: &'static str,
+    fraction: f64,
+    message: String,
+) -> Result<(), PipelineError> {
+    match progress(&Progress { stage, fraction, message }) {
+        Control::Continue => Ok(()),
+        Control::Stop => Err(PipelineError::Interrupted),
+    }
+}
+
 /// Runs the whole pass into `staging` (created if missing).
 pub fn process_pass(
     cfg: &PipelineConfig,
@@ -141,14 +154,7 @@ pub fn process_pass(
     staging: &Path,
     progress: &mut dyn FnMut(&Progress) -> Control,
 ) -> Result<PassReport, PipelineError> {
-    let mut report_stage = |stage: &'static str, fraction: f64, message: String| -> Result<(), PipelineError> {
-        match progress(&Progress { stage, fraction, message }) {
-            Control::Continue => Ok(()),
-            Control::Stop => Err(PipelineError::Interrupted),
-        }
-    };
-
-    report_stage("read", 0.0, format!("{} frames", input.frames.len()))?;
+    announce(progress, "read", 0.0, format!("{} frames", input.frames.len()))?;
     let t = Instant::now();
     let frames = load_frames(input, &cfg.reader)?;
     let names: Vec<String> = input.frames.iter().map(frame_name).collect();
@@ -173,14 +179,7 @@ pub fn process_frames(
     let mut timings = Vec::new();
     let n_input_frames = frames.len();
     let input_paths: Vec<String> = frames.iter().map(|f| f.meta.path.display().to_string()).collect();
-    let mut report_stage = |stage: &'static str, fraction: f64, message: String| -> Result<(), PipelineError> {
-        match progress(&Progress { stage, fraction, message }) {
-            Control::Continue => Ok(()),
-            Control::Stop => Err(PipelineError::Interrupted),
-        }
-    };
-
-    report_stage("preprocess", 0.02, cfg.preprocess.chain.join(", "))?;
+    announce(progress, "preprocess", 0.02, cfg.preprocess.chain.join(", "))?;
     let t = Instant::now();
     let chain = Chain::from_list(&cfg.preprocess.chain)?;
     let pre = preprocess::run_pass(frames, &chain, &Calibration::default(), &cfg.preprocess)?;
@@ -236,12 +235,7 @@ pub fn process_frames(
         return Err(PipelineError::Interrupted);
     }
 
-    let mut progress_stage =
-        |stage: &'static str, fraction: f64, message: String| match progress(&Progress { stage, fraction, message }) {
-            Control::Continue => Ok(()),
-            Control::Stop => Err(PipelineError::Interrupted),
-        };
-    progress_stage("evaluate", 0.9, format!("{} held-out frames", train_input.heldout.len()))?;
+    announce(progress, "evaluate", 0.9, format!("{} held-out frames", train_input.heldout.len()))?;
     let t = Instant::now();
     let mut model = outcome.model.clone();
     let (mut heldout, renders) = evaluate_heldout(&mut model, &pre.frames, &names, &cfg.eval);
@@ -262,7 +256,7 @@ pub fn process_frames(
     }
     timings.push(StageTiming { stage: "evaluate".into(), seconds: t.elapsed().as_secs_f64() });
 
-    progress_stage("write", 0.95, staging.display().to_string())?;
+    announce(progress, "write", 0.95, staging.display().to_string())?;
     let t = Instant::now();
     let mut metrics = run_metrics(pass_id, &outcome, heldout, pre.frames.len());
     if let Some(score) = &truth_score {

@@ -8,28 +8,19 @@
 //! (`crop_center_resize`, the control), so its "crop/center/resize" row is the control row.
 
 use crate::bench::report::BenchRow;
+use crate::preprocess::STEP_NAMES;
 
 /// The control chain every study row starts from.
 pub const CONTROL: &str = "calibrate,crop_center_resize";
 
-/// The transforms evaluated singly after the control (Table 4's order).
-pub const SINGLE: [&str; 15] = [
-    "rotate",
-    "denoise",
-    "exposure",
-    "edge_enhance",
-    "negative",
-    "sharpen",
-    "smooth",
-    "contrast_stretch",
-    "log_transform",
-    "mode_filter",
-    "min_filter",
-    "max_filter",
-    "median_filter",
-    "gaussian_blur",
-    "pepper_noise",
-];
+/// Steps that make up the control (or are folded into it) and so are not studied singly.
+const CONTROL_STEPS: [&str; 5] = ["calibrate", "crop_center_resize", "crop", "center", "resize"];
+
+/// The transforms evaluated singly after the control: every chain step but the control's, in
+/// `STEP_NAMES` order, which is Table 4's.
+pub fn single_transforms() -> impl Iterator<Item = &'static str> {
+    STEP_NAMES.iter().copied().filter(|s| !CONTROL_STEPS.contains(s))
+}
 
 /// One study run: a label in the paper's words and the chain.
 #[derive(Clone, Debug, PartialEq)]
@@ -67,7 +58,7 @@ pub fn runs() -> Vec<StudyRun> {
         StudyRun { group: "table 3", label: "none (calibrate only)".into(), chain: split("calibrate") },
         StudyRun { group: "table 3/4", label: "crop/center/resize (control)".into(), chain: split(CONTROL) },
     ];
-    for t in SINGLE {
+    for t in single_transforms() {
         runs.push(StudyRun { group: "table 4", label: t.replace('_', " "), chain: split(&format!("{CONTROL},{t}")) });
     }
     for order in permutations(&["denoise", "max_filter", "gaussian_blur"]) {
