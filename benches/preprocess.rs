@@ -7,7 +7,7 @@
 use std::time::Instant;
 
 use satd::frame::{Frame, FrameMeta, SampleType};
-use satd::preprocess::{filters, nlm, run_pass, Calibration, Chain, PreprocessConfig};
+use satd::preprocess::{calibrate, crop, filters, nlm, run_pass, Calibration, Chain, PreprocessConfig};
 
 /// A deterministic frame: sky 1000 ADU with ≈ √(signal) noise, a satellite-sized bright object
 /// drifting with the frame index, a few hot pixels and cosmic-ray hits.
@@ -103,4 +103,31 @@ fn main() {
     let raw = synthetic(1960, 920, 0);
     time("gaussian_blur σ=2 1960×920", 10, || filters::gaussian_blur(&raw.pixels, 1960, 920, 2.0));
     time("median_filter 3 1960×920", 10, || filters::median_filter(&raw.pixels, 1960, 920, 3));
+
+    // 3. Where the pass-level steps spend their time, on one raw frame (all threads on one frame).
+    let calib = Calibration::default();
+    time("calibrate one 1960×920 frame", 5, || {
+        let mut f = raw.clone();
+        calibrate::calibrate_frame(&mut f, &calib, &cfg).map(|r| r.sky_sigma)
+    });
+    let bg = calibrate::background_mesh(&raw.pixels, &raw.valid, None, 1960, 920, &cfg);
+    time("  background_mesh 1960×920", 5, || {
+        calibrate::background_mesh(&raw.pixels, &raw.valid, None, 1960, 920, &cfg)
+    });
+    time("  remove_cosmics 1960×920", 5, || {
+        let mut f = raw.clone();
+        calibrate::remove_cosmics(&mut f, &bg.map, bg.sigma, 1.0, &cfg)
+    });
+    let mut calibrated = raw.clone();
+    if let Err(e) = calibrate::calibrate_frame(&mut calibrated, &calib, &cfg) {
+        eprintln!("calibrate failed: {e}");
+        return;
+    }
+    time("detect_object 1960×920", 5, || crop::detect_object(&calibrated, &cfg).map(|o| o.cx));
+    time("crop + resize 525² window → 512²", 5, || {
+        let mut f = calibrated.clone();
+        crop::apply_window(&mut f, 600.0, 200.0, 525.0, 525.0, 512, 512);
+        calibrate::fill_masked(&mut f.pixels, &f.valid, 512, 512);
+        f.width
+    });
 }

@@ -42,6 +42,7 @@ bench("OpenCV GaussianBlur sigma=2 uint8", 20, lambda: cv2.GaussianBlur(img8, (0
 bench("OpenCV medianBlur 3 float32", 20, lambda: cv2.medianBlur(img32, 3))
 bench("OpenCV medianBlur 3 uint8", 20, lambda: cv2.medianBlur(img8, 3))
 bench("OpenCV medianBlur 5 uint8", 20, lambda: cv2.medianBlur(img8, 5))
+bench("OpenCV medianBlur 5 float32", 20, lambda: cv2.medianBlur(img32, 5))
 bench("OpenCV dilate 3x3 (max filter) float32", 20, lambda: cv2.dilate(img32, np.ones((3, 3), np.uint8)))
 bench("Pillow GaussianBlur(2)", 20, lambda: pil.filter(ImageFilter.GaussianBlur(2)))
 bench("Pillow MedianFilter(3)", 20, lambda: pil.filter(ImageFilter.MedianFilter(3)))

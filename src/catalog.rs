@@ -24,7 +24,7 @@ use std::str::FromStr;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use rusqlite::{params, Connection, OptionalExtension, TransactionBehavior};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::frame::{Frame, SourceFormat};
@@ -57,7 +57,13 @@ pub const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 ///   claim it again (`attempts` counts claims). `inputs_hash` is the pass's at enqueue time, so a
 ///   result computed from frames that changed meanwhile can be recognised. At most one queued or
 ///   running job per pass.
-pub const MIGRATIONS: &[&str] = &[r#"
+///
+/// Version 2 (the Slurm executor) adds to `jobs`: `slurm_job_id`, the batch job running it (set
+/// right after `sbatch`, so a restarted daemon re-attaches instead of submitting twice);
+/// `staging_dir`, the folder that job writes into; and `cancel_requested`, set by `satd cancel`
+/// for a running job, which its worker turns into `scancel` (or a cooperative stop) and records.
+pub const MIGRATIONS: &[&str] = &[
+    r#"
 CREATE TABLE frames (
     id             INTEGER PRIMARY KEY,
     path           TEXT    NOT NULL,
@@ -120,7 +126,13 @@ CREATE TABLE jobs (
 );
 CREATE INDEX jobs_by_state ON jobs(state, id);
 CREATE UNIQUE INDEX jobs_one_active_per_pass ON jobs(pass_id) WHERE state IN ('queued', 'running');
-"#];
+"#,
+    r#"
+ALTER TABLE jobs ADD COLUMN slurm_job_id TEXT;
+ALTER TABLE jobs ADD COLUMN staging_dir TEXT;
+ALTER TABLE jobs ADD COLUMN cancel_requested INTEGER NOT NULL DEFAULT 0;
+"#,
+];
 
 /// The schema version this build writes.
 pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
@@ -239,7 +251,7 @@ pub struct Recorded {
 }
 
 /// A frame's grouping status.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FrameStatus {
     Ok,
@@ -247,8 +259,8 @@ pub enum FrameStatus {
     Duplicate,
 }
 
-/// A catalogued frame, as the pipeline reads it back.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+/// A catalogued frame, as the pipeline reads it back (and a Slurm job's spec file carries it).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FrameRecord {
     pub id: FrameId,
     pub path: PathBuf,
@@ -426,7 +438,27 @@ pub struct JobRow {
     pub created_at: UtcTime,
     pub started_at: Option<UtcTime>,
     pub finished_at: Option<UtcTime>,
+    /// The Slurm batch job running it (executor = "slurm"), once submitted.
+    pub slurm_job_id: Option<String>,
+    /// The staging folder the Slurm job writes into.
+    pub staging_dir: Option<PathBuf>,
+    /// `satd cancel` asked for this running job to stop.
+    pub cancel_requested: bool,
 }
+
+/// What [`Catalog::request_cancel`] did.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum CancelRequest {
+    /// The pass had a queued job: it is failed with [`CANCELLED`] at once.
+    Dequeued(JobId),
+    /// The pass's job is running: its worker stops it (scancel for Slurm) and records it.
+    Requested(JobId),
+    /// Nothing queued or running for this pass.
+    NothingToCancel,
+}
+
+/// The error recorded for a job stopped by `satd cancel`. Not retried.
+pub const CANCELLED: &str = "cancelled by the operator (satd cancel)";
 
 /// An open catalog. Not `Sync`: one per thread; open another for another thread or process.
 pub struct Catalog {
@@ -926,6 +958,81 @@ impl Catalog {
         Ok(())
     }
 
+    /// Records the Slurm job that runs `job` and the staging folder it writes into, under our
+    /// lease. Called right after `sbatch` answers, before anything else can fail.
+    pub fn set_slurm_job(
+        &mut self,
+        job: JobId,
+        owner: &str,
+        slurm_job_id: &str,
+        staging_dir: &Path,
+    ) -> Result<(), CatalogError> {
+        let staging = path_text(&self.path, staging_dir)?.to_string();
+        self.update_leased(
+            job,
+            owner,
+            "UPDATE jobs SET slurm_job_id = ?3, staging_dir = ?4 WHERE id = ?1 AND lease_owner = ?2 AND state = 'running'",
+            params![job, owner, slurm_job_id, staging],
+        )
+    }
+
+    /// Gives up our lease on a running job without ending it (the daemon stops while its Slurm
+    /// job runs on): the next daemon may claim it at once and re-attach.
+    pub fn release_lease(&mut self, job: JobId, owner: &str, now: UtcTime) -> Result<(), CatalogError> {
+        self.update_leased(
+            job,
+            owner,
+            "UPDATE jobs SET lease_until_us = ?3 WHERE id = ?1 AND lease_owner = ?2 AND state = 'running'",
+            params![job, owner, now.unix_us().saturating_sub(1)],
+        )
+    }
+
+    /// Cancels the active job of a pass: a queued one is failed with [`CANCELLED`] here (and the
+    /// pass marked failed); a running one is flagged for its worker, which stops it and records
+    /// the same error.
+    pub fn request_cancel(&mut self, pass_id: &PassId, now: UtcTime) -> Result<CancelRequest, CatalogError> {
+        self.write(|w| {
+            let path = w.path;
+            let active: Option<(i64, String)> =
+                w.tx.query_row(
+                    "SELECT id, state FROM jobs WHERE pass_id = ?1 AND state IN ('queued', 'running')",
+                    [pass_id.as_str()],
+                    |r| Ok((r.get(0)?, r.get(1)?)),
+                )
+                .optional()
+                .ctx(path, "looking up active jobs")?;
+            match active {
+                None => Ok(CancelRequest::NothingToCancel),
+                Some((id, state)) if state == "queued" => {
+                    w.tx.execute(
+                        "UPDATE jobs SET state = 'failed', last_error = ?2, finished_at_us = ?3 WHERE id = ?1",
+                        params![id, CANCELLED, now.unix_us()],
+                    )
+                    .ctx(path, "cancelling a queued job")?;
+                    w.tx.execute(
+                        "UPDATE passes SET status = 'failed', updated_at_us = ?2 WHERE id = ?1 AND status = 'queued'",
+                        params![pass_id.as_str(), now.unix_us()],
+                    )
+                    .ctx(path, "marking a cancelled pass failed")?;
+                    Ok(CancelRequest::Dequeued(id))
+                }
+                Some((id, _)) => {
+                    w.tx.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?1", [id])
+                        .ctx(path, "flagging a job for cancellation")?;
+                    Ok(CancelRequest::Requested(id))
+                }
+            }
+        })
+    }
+
+    /// Whether `satd cancel` flagged this job.
+    pub fn cancel_requested(&self, job: JobId) -> Result<bool, CatalogError> {
+        self.conn
+            .query_row("SELECT cancel_requested FROM jobs WHERE id = ?1", [job], |r| r.get::<_, i64>(0))
+            .map(|v| v != 0)
+            .ctx(&self.path, "reading a cancel request")
+    }
+
     /// One job by id.
     pub fn job(&self, id: JobId) -> Result<JobRow, CatalogError> {
         job_by_id(&self.conn, &self.path, id)
@@ -946,7 +1053,8 @@ fn job_by_id(conn: &Connection, path: &Path, id: JobId) -> Result<JobRow, Catalo
     let raw = conn
         .prepare_cached(
             "SELECT pass_id, inputs_hash, state, attempts, last_error, lease_owner, lease_until_us, progress,
-                    created_at_us, started_at_us, finished_at_us FROM jobs WHERE id = ?1",
+                    created_at_us, started_at_us, finished_at_us, slurm_job_id, staging_dir, cancel_requested
+             FROM jobs WHERE id = ?1",
         )
         .and_then(|mut s| {
             s.query_row([id], |r| {
@@ -962,6 +1070,9 @@ fn job_by_id(conn: &Connection, path: &Path, id: JobId) -> Result<JobRow, Catalo
                     r.get::<_, i64>(8)?,
                     r.get::<_, Option<i64>>(9)?,
                     r.get::<_, Option<i64>>(10)?,
+                    r.get::<_, Option<String>>(11)?,
+                    r.get::<_, Option<String>>(12)?,
+                    r.get::<_, i64>(13)?,
                 ))
             })
         })
@@ -979,6 +1090,9 @@ fn job_by_id(conn: &Connection, path: &Path, id: JobId) -> Result<JobRow, Catalo
         created,
         started,
         finished,
+        slurm_job_id,
+        staging_dir,
+        cancel_requested,
     ) = raw;
     Ok(JobRow {
         id,
@@ -993,6 +1107,9 @@ fn job_by_id(conn: &Connection, path: &Path, id: JobId) -> Result<JobRow, Catalo
         created_at: UtcTime::from_unix_us(created),
         started_at: started.map(UtcTime::from_unix_us),
         finished_at: finished.map(UtcTime::from_unix_us),
+        slurm_job_id,
+        staging_dir: staging_dir.map(PathBuf::from),
+        cancel_requested: cancel_requested != 0,
     })
 }
 
@@ -1377,4 +1494,77 @@ pub fn hex(bytes: &[u8]) -> String {
         let _ = write!(s, "{b:02x}");
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PASS: &str = "SAT-A-20260314T021000Z";
+
+    fn add_pass(conn: &Connection) {
+        conn.execute(
+            "INSERT INTO passes (id, target, start_us, end_us, n_frames, status, inputs_hash, updated_at_us)
+             VALUES (?1, 'SAT-A', 0, 1, 8, 'ready', 'h1', 0)",
+            [PASS],
+        )
+        .unwrap();
+    }
+
+    /// A version-1 catalog with a running job keeps it through the upgrade, with no Slurm job
+    /// and no cancel request.
+    #[test]
+    fn version_1_catalogs_gain_the_slurm_columns_and_keep_their_jobs() {
+        let dir = tempfile::tempdir().unwrap();
+        let conn = Connection::open(dir.path().join(CATALOG_FILE)).unwrap();
+        conn.execute_batch(MIGRATIONS[0]).unwrap();
+        conn.execute_batch("PRAGMA user_version = 1").unwrap();
+        add_pass(&conn);
+        conn.execute(
+            "INSERT INTO jobs (pass_id, inputs_hash, state, attempts, created_at_us) VALUES (?1, 'h1', 'queued', 0, 5)",
+            [PASS],
+        )
+        .unwrap();
+        drop(conn);
+        let cat = Catalog::open(dir.path()).unwrap();
+        assert_eq!(cat.schema_version().unwrap(), 2);
+        let jobs = cat.jobs().unwrap();
+        assert_eq!(jobs.len(), 1);
+        assert_eq!((jobs[0].slurm_job_id.as_deref(), jobs[0].staging_dir.as_deref()), (None, None));
+        assert!(!jobs[0].cancel_requested);
+    }
+
+    #[test]
+    fn slurm_job_lease_release_and_cancel_requests() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cat = Catalog::open(dir.path()).unwrap();
+        add_pass(&cat.conn);
+        let id = PassId::parse(PASS).unwrap();
+        let t = |s: i64| UtcTime::from_unix_us(s * 1_000_000);
+        let lease = Duration::from_secs(15);
+
+        // A queued job is cancelled on the spot.
+        let job = cat.enqueue_job(&id, t(1)).unwrap();
+        assert_eq!(cat.request_cancel(&id, t(2)).unwrap(), CancelRequest::Dequeued(job));
+        let row = cat.job(job).unwrap();
+        assert_eq!((row.state, row.last_error.as_deref()), (JobState::Failed, Some(CANCELLED)));
+        assert_eq!(cat.pass(&id).unwrap().unwrap().status, PassStatus::Failed);
+        assert_eq!(cat.request_cancel(&id, t(3)).unwrap(), CancelRequest::NothingToCancel);
+
+        // A running one records its Slurm job, can be handed over, and is only flagged.
+        let job = cat.enqueue_job(&id, t(4)).unwrap();
+        assert_eq!(cat.claim_job("a", lease, t(5)).unwrap().map(|j| j.id), Some(job));
+        cat.set_slurm_job(job, "a", "4242", Path::new("/out/x/.staging-v1-slurm-j2")).unwrap();
+        assert!(matches!(cat.set_slurm_job(job, "b", "1", Path::new("/x")), Err(CatalogError::LeaseLost { .. })));
+        // Released, another daemon claims it at once (no 15 s wait) and sees the Slurm job.
+        assert!(cat.claim_job("b", lease, t(6)).unwrap().is_none());
+        cat.release_lease(job, "a", t(6)).unwrap();
+        let taken = cat.claim_job("b", lease, t(6)).unwrap().unwrap();
+        assert_eq!((taken.id, taken.slurm_job_id.as_deref()), (job, Some("4242")));
+        assert_eq!(taken.staging_dir.as_deref(), Some(Path::new("/out/x/.staging-v1-slurm-j2")));
+        assert!(!cat.cancel_requested(job).unwrap());
+        assert_eq!(cat.request_cancel(&id, t(7)).unwrap(), CancelRequest::Requested(job));
+        assert!(cat.cancel_requested(job).unwrap());
+        assert_eq!(cat.job(job).unwrap().state, JobState::Running, "the worker records the end, not cancel");
+    }
 }

@@ -10,6 +10,8 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use crate::daemon::slurm::SlurmConfig;
+use crate::ephemeris::EphemerisSettings;
 use crate::group::GroupConfig;
 use crate::ingest::ReaderConfig;
 use crate::pipeline::PipelineConfig;
@@ -50,6 +52,9 @@ struct RawConfig {
     train: TrainConfig,
     eval: EvalConfig,
     output: RawOutput,
+    /// Read only when `daemon.executor = "slurm"`.
+    slurm: SlurmConfig,
+    ephemeris: EphemerisSettings,
 }
 
 #[derive(Debug, Deserialize)]
@@ -143,12 +148,24 @@ struct RawDaemon {
     max_concurrent_jobs: i64,
     max_attempts: i64,
     retry_backoff_s: f64,
+    executor: Executor,
 }
 
 impl Default for RawDaemon {
     fn default() -> Self {
-        RawDaemon { max_concurrent_jobs: 1, max_attempts: 3, retry_backoff_s: 60.0 }
+        RawDaemon { max_concurrent_jobs: 1, max_attempts: 3, retry_backoff_s: 60.0, executor: Executor::Local }
     }
+}
+
+/// Where a pass's preprocess + train runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Executor {
+    /// On the daemon's own worker threads.
+    #[default]
+    Local,
+    /// As a Slurm batch job (`sbatch` of `satd train-pass`, settings in `[slurm]`).
+    Slurm,
 }
 
 #[derive(Debug, Deserialize)]
@@ -204,6 +221,7 @@ pub struct DaemonConfig {
     pub max_attempts: u32,
     pub retry_backoff_s: f64,
     pub quiet_period_s: f64,
+    pub executor: Executor,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -229,6 +247,10 @@ pub struct Config {
     pub eval: EvalConfig,
     /// Novel views rendered per published version.
     pub n_views: usize,
+    /// Batch-job settings for `daemon.executor = "slurm"`.
+    pub slurm: SlurmConfig,
+    /// Cameras from the orbit.
+    pub ephemeris: EphemerisSettings,
 }
 
 /// A `--set section.key=value` override.
@@ -397,6 +419,8 @@ impl Config {
             eval: self.eval.clone(),
             n_views: self.n_views,
             checkpoint_dir: Some(self.paths.state_dir.join("checkpoints")),
+            known_cameras: None,
+            ephemeris: self.ephemeris.clone(),
         }
     }
 
@@ -482,7 +506,11 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
         max_attempts: c.range_int("daemon.max_attempts", raw.daemon.max_attempts, 1, 100)? as u32,
         retry_backoff_s: c.range_f64("daemon.retry_backoff_s", raw.daemon.retry_backoff_s, 0.0, 86_400.0)?,
         quiet_period_s: c.range_f64("group.quiet_period_s", raw.group.quiet_period_s, 0.0, 7.0 * 86_400.0)?,
+        executor: raw.daemon.executor,
     };
+    if let Err((field, message)) = raw.slurm.check() {
+        return Err(c.invalid(&format!("slurm.{field}"), message));
+    }
     let level = raw.log.level.trim().to_ascii_lowercase();
     if !["error", "warn", "info", "debug", "trace"].contains(&level.as_str()) {
         return Err(
@@ -512,6 +540,8 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
         train,
         eval: raw.eval,
         n_views,
+        slurm: raw.slurm,
+        ephemeris: raw.ephemeris,
         origin: origin.to_string(),
         paths,
         drops,
@@ -592,12 +622,17 @@ mod tests {
             ("preprocess", toml::Value::try_from(PreprocessConfig::default()).unwrap()),
             ("train", toml::Value::try_from(TrainConfig::default()).unwrap()),
             ("eval", toml::Value::try_from(EvalConfig::default()).unwrap()),
+            ("slurm", toml::Value::try_from(SlurmConfig::default()).unwrap()),
+            ("ephemeris", toml::Value::try_from(EphemerisSettings::default()).unwrap()),
         ];
         for (section, value) in sections {
             let mut keys: Vec<String> = value.as_table().unwrap().keys().cloned().collect();
             if section == "train" {
                 keys.push("lr_field".into()); // an Option, absent from the serialised defaults
                 keys.retain(|k| k != "inject_nan_at_step");
+            }
+            if section == "ephemeris" {
+                keys.push("tle_catalog".into()); // an Option too
             }
             let body =
                 src.split(&format!("[{section}]")).nth(1).unwrap_or_else(|| panic!("no [{section}] in satd.toml"));
@@ -610,6 +645,18 @@ mod tests {
                 assert!(documented, "config/satd.toml [{section}] does not document `{key}`");
             }
         }
+    }
+
+    #[test]
+    fn executor_is_local_unless_asked_and_slurm_keys_are_checked() {
+        assert_eq!(Config::defaults().daemon.executor, Executor::Local);
+        let src = "[daemon]\nexecutor = \"slurm\"\n[slurm]\npartition = \"gpu\"\ngpus = 1\n";
+        let cfg = Config::from_toml_str(src, "t", &[]).unwrap();
+        assert_eq!((cfg.daemon.executor, cfg.slurm.partition.as_str(), cfg.slurm.gpus), (Executor::Slurm, "gpu", 1));
+        let err = Config::from_toml_str("[daemon]\nexecutor = \"pbs\"\n", "t", &[]).unwrap_err().to_string();
+        assert!(err.contains("pbs") && err.contains("line 2"), "{err}");
+        let err = Config::from_toml_str("[slurm]\n\ntime_limit = \"soon\"\n", "t", &[]).unwrap_err().to_string();
+        assert!(err.contains("slurm.time_limit") && err.contains("line 3"), "{err}");
     }
 
     #[test]

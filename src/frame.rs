@@ -142,6 +142,10 @@ pub struct FrameMeta {
     /// OBSGEO-X/Y/Z in metres (ITRS), when given.
     pub obsgeo_m: Option<[f64; 3]>,
     pub pointing: Option<Pointing>,
+    /// The target's two-line elements from the TLE1/TLE2 cards (trailing blanks removed), when
+    /// both were present and parse; the orbit the ephemeris start propagates.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tle: Option<[String; 2]>,
     pub pixel_scale_arcsec: Option<f64>,
     pub fov_deg: Option<f64>,
     /// Saturation level in physical units (SATURATE / DATAMAX), when given.

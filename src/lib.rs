@@ -14,6 +14,8 @@ pub mod commands;
 pub mod config;
 /// The daemon: watching drop folders, settling files, scheduling jobs, systemd, logging.
 pub mod daemon;
+/// Orbit geometry of a pass: TLE + site + time → per-frame line of sight, sun, camera rotation.
+pub mod ephemeris;
 /// The in-memory frame: f32 pixels, validity mask, parsed metadata.
 pub mod frame;
 /// Frames into passes: by target, by time, with safe pass ids.

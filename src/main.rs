@@ -78,6 +78,15 @@ enum Command {
         /// Output size of crop_center_resize (overrides the chain's and the config's).
         #[arg(long)]
         size: Option<usize>,
+        /// Master bias frame for `calibrate` (subtracted).
+        #[arg(long, value_name = "FILE")]
+        bias: Option<PathBuf>,
+        /// Master dark frame for `calibrate` (scaled by EXPTIME, subtracted).
+        #[arg(long, value_name = "FILE")]
+        dark: Option<PathBuf>,
+        /// Master flat frame for `calibrate` (normalised to its median, divided).
+        #[arg(long, value_name = "FILE")]
+        flat: Option<PathBuf>,
     },
     /// Train one pass from files, without the catalog; same outputs as a publish.
     Train {
@@ -85,6 +94,11 @@ enum Command {
         frames: Vec<PathBuf>,
         #[arg(long)]
         out: PathBuf,
+        /// Known cameras (a `cameras.json` from an earlier run, or a simulated pass's
+        /// `truth/truth.json`): training starts from these rotations; with `train.poses = "fixed"`
+        /// it keeps them.
+        #[arg(long)]
+        cameras: Option<PathBuf>,
     },
     /// Fit held-out frames' poses with the field frozen; write renders, targets and metrics.
     Eval {
@@ -127,7 +141,7 @@ enum Command {
     },
     /// The paper's preprocessing study on simulated or given passes.
     Study {
-        /// reference | wide | dim | tiny
+        /// reference | wide | dim | overhead | tiny
         #[arg(long)]
         preset: Option<String>,
         #[arg(long)]
@@ -136,16 +150,26 @@ enum Command {
         #[arg(long, value_name = "DIR")]
         frames: Vec<PathBuf>,
     },
-    /// Preprocess + train one catalogued pass into its staging folder (what a Slurm job runs).
+    /// Preprocess + train one catalogued pass into its staging folder (what a Slurm job runs);
+    /// the daemon publishes it. Exit 0 ready, 3 insufficient data, 1 failed or stopped.
     TrainPass {
         #[arg(long)]
         pass: String,
+        /// The `.staging-*` folder inside the pass's output folder to fill [default: a new one].
+        #[arg(long, value_name = "DIR")]
+        staging: Option<PathBuf>,
+        /// The daemon's job spec (pass and frames as catalogued at submission) instead of the
+        /// catalog.
+        #[arg(long, value_name = "FILE")]
+        spec: Option<PathBuf>,
     },
+    /// Stop a pass's queued or running job (scancel for a Slurm job); it is not retried.
+    Cancel { pass_id: String },
 }
 
 #[derive(Args, Debug)]
 struct SimulateArgs {
-    /// reference | wide | dim | tiny
+    /// reference | wide | dim | overhead | tiny
     #[arg(long)]
     preset: String,
     #[arg(long)]
@@ -161,6 +185,13 @@ struct SimulateArgs {
 }
 
 fn main() -> ExitCode {
+    // Mesa's Vulkan device-select layer complains on stderr ("XDG_RUNTIME_DIR is invalid") on
+    // headless machines whenever the GPU backend probes for an adapter; the layer adds nothing
+    // for a daemon, so it is switched off unless the operator set it. This runs before any thread
+    // exists, so changing the environment is sound.
+    if std::env::var_os("NODEVICE_SELECT").is_none() {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
     let cli = Cli::parse();
     let globals = Globals {
         config: cli.config,
@@ -176,21 +207,24 @@ fn main() -> ExitCode {
         Command::Ingest { paths } => commands::ingest::run(&globals, &paths),
         Command::Status { json } => commands::status::run(&globals, json),
         Command::Demo { out } => commands::demo::run(&globals, out.as_deref()),
-        Command::Preprocess { chain, files, out, size } => {
-            let args = commands::preprocess::PreprocessArgs { chain, files, out, size };
+        Command::Preprocess { chain, files, out, size, bias, dark, flat } => {
+            let args = commands::preprocess::PreprocessArgs { chain, files, out, size, bias, dark, flat };
             commands::load_config_or_defaults(&globals)
                 .and_then(|c| commands::preprocess::run_with(args, c.preprocess).map_err(Failure::from))
         }
         Command::Run => commands::run::run(&globals),
         Command::Reprocess { pass_id, force } => commands::reprocess::run(&globals, &pass_id, force),
-        Command::Train { frames, out } => commands::train::run(&globals, &frames, &out),
+        Command::Train { frames, out, cameras } => commands::train::run(&globals, &frames, &out, cameras.as_deref()),
         Command::Eval { model, files, out } => commands::eval::run(&globals, &model, &files, &out),
         Command::Render { model, out, trajectory } => commands::render::run(&model, &out, trajectory.as_deref()),
         Command::Bench { quick, out, configs, frames, stress } => {
             commands::bench::run_with(&globals, &commands::bench::BenchArgs { quick, out, configs, frames, stress })
         }
         Command::Study { preset, out, frames } => commands::study::run_with(&globals, preset, &frames, out),
-        Command::TrainPass { .. } => Err(Failure::not_yet("satd train-pass", "the Slurm executor (issue 8)")),
+        Command::TrainPass { pass, staging, spec } => {
+            commands::train_pass::run(&globals, &pass, staging.as_deref(), spec.as_deref())
+        }
+        Command::Cancel { pass_id } => commands::cancel::run(&globals, &pass_id),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

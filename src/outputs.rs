@@ -62,6 +62,11 @@ pub struct RunMetrics {
     pub rollbacks: u32,
     pub mean_samples_per_ray: f64,
     pub final_val_psnr: Option<f64>,
+    /// Where the cameras started: "sweep start", "sweep search", "cameras file …", "ephemeris (…)".
+    pub pose_source: String,
+    /// Per frame, what the ephemeris gave (aspect, phase, range, …), when the cameras started from it.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub geometry: Vec<crate::ephemeris::ViewGeometry>,
 }
 
 /// What a version folder is made from.

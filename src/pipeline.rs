@@ -13,6 +13,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::catalog::FrameRecord;
+use crate::ephemeris::{self, EphemerisError, EphemerisSettings, EphemerisStart, ViewGeometry};
 use crate::frame::Frame;
 use crate::group::PassId;
 use crate::ingest::{self, ReaderConfig};
@@ -45,6 +46,10 @@ pub struct PipelineConfig {
     /// Where the running pass's checkpoint lives (`<dir>/<pass_id>.safetensors`), so a crash or
     /// SIGTERM resumes instead of restarting; `None` disables checkpoints.
     pub checkpoint_dir: Option<PathBuf>,
+    /// Known body-to-camera rotations by frame name (`--cameras`): the training's pose prior.
+    pub known_cameras: Option<KnownCameras>,
+    /// Whether cameras start from the orbit (TLE + site + time) when there are no known cameras.
+    pub ephemeris: EphemerisSettings,
 }
 
 impl Default for PipelineConfig {
@@ -56,6 +61,8 @@ impl Default for PipelineConfig {
             eval: EvalConfig::default(),
             n_views: 24,
             checkpoint_dir: None,
+            known_cameras: None,
+            ephemeris: EphemerisSettings::default(),
         }
     }
 }
@@ -114,6 +121,69 @@ pub enum PipelineError {
     Train(train::TrainError),
     #[error("stopped on request after checkpointing")]
     Interrupted,
+    #[error("ephemeris required but unusable: {0}")]
+    Ephemeris(EphemerisError),
+}
+
+/// Known camera rotations by frame name, read from a `cameras.json` this pipeline wrote (entries
+/// `name` + `rotation_body_to_camera`) or a simulated pass's `truth/truth.json` (`file_name` +
+/// `rotation_body_to_camera`). Both use the same camera axes (x right, y down, z along the line of
+/// sight), so either can start or fix a training run's poses.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct KnownCameras {
+    pub by_name: HashMap<String, train::camera::Mat3>,
+    /// Where they came from, for error messages.
+    pub source: String,
+}
+
+#[derive(serde::Deserialize)]
+struct KnownCamerasFile {
+    frames: Vec<KnownCameraEntry>,
+}
+
+#[derive(serde::Deserialize)]
+struct KnownCameraEntry {
+    name: Option<String>,
+    file_name: Option<String>,
+    rotation_body_to_camera: train::camera::Mat3,
+}
+
+impl KnownCameras {
+    /// Parses the JSON text of a cameras file; `source` names it in errors.
+    pub fn from_json(text: &str, source: &str) -> Result<KnownCameras, PipelineError> {
+        let bad = |reason: String| PipelineError::Read { path: PathBuf::from(source), reason };
+        let file: KnownCamerasFile =
+            serde_json::from_str(text).map_err(|e| bad(format!("not a cameras or truth file: {e}")))?;
+        let mut by_name = HashMap::new();
+        for (k, e) in file.frames.into_iter().enumerate() {
+            let name = match (e.name, e.file_name) {
+                (Some(n), _) => n,
+                (None, Some(f)) => safe_frame_name(Path::new(&f), 0, false),
+                (None, None) => return Err(bad(format!("frame entry {k} has neither `name` nor `file_name`"))),
+            };
+            if e.rotation_body_to_camera.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(bad(format!("frame {name}: rotation has a non-finite entry")));
+            }
+            by_name.insert(name, e.rotation_body_to_camera);
+        }
+        if by_name.is_empty() {
+            return Err(bad("lists no frames".into()));
+        }
+        Ok(KnownCameras { by_name, source: source.to_string() })
+    }
+
+    /// The rotations of `names`, in order; an error names the first frame the file lacks.
+    pub fn for_frames(&self, names: &[String]) -> Result<Vec<train::camera::Mat3>, PipelineError> {
+        names
+            .iter()
+            .map(|n| {
+                self.by_name.get(n).copied().ok_or_else(|| PipelineError::Read {
+                    path: PathBuf::from(&self.source),
+                    reason: format!("has no camera for frame {n}"),
+                })
+            })
+            .collect()
+    }
 }
 
 /// Reads the pass's frames from their files (frame `frame_in_file` of each).
@@ -189,7 +259,20 @@ pub fn process_frames(
     let rejected_frames: Vec<(String, String)> =
         pre.rejected.iter().map(|(i, why)| (input_paths.get(*i).cloned().unwrap_or_default(), why.clone())).collect();
 
-    let train_input = training_input(&pre.frames)?;
+    let mut train_input = training_input(&pre.frames)?;
+    let mut geometry = Vec::new();
+    let pose_source = if let Some(known) = &cfg.known_cameras {
+        train_input.pose_prior = Some(known.for_frames(&names)?);
+        format!("cameras file {}", known.source)
+    } else if let Some((views, source)) = ephemeris_views(&cfg.ephemeris, &pre.frames)? {
+        train_input.pose_prior = Some(views.iter().map(|v| v.rotation_body_to_camera).collect());
+        geometry = views;
+        source
+    } else if cfg.train.pose_init != train::PoseInit::Identity && !cfg.train.sweep_search_deg.is_empty() {
+        "sweep search".to_string()
+    } else {
+        format!("{:?} start", cfg.train.pose_init).to_lowercase()
+    };
     let checkpoint_path = cfg.checkpoint_dir.as_ref().map(|d| d.join(format!("{pass_id}.safetensors")));
     let resume = match &checkpoint_path {
         Some(p) => load_checkpoint(p, &cfg.train),
@@ -259,6 +342,8 @@ pub fn process_frames(
     announce(progress, "write", 0.95, staging.display().to_string())?;
     let t = Instant::now();
     let mut metrics = run_metrics(pass_id, &outcome, heldout, pre.frames.len());
+    metrics.pose_source = pose_source;
+    metrics.geometry = geometry;
     if let Some(score) = &truth_score {
         metrics.rotation_error_deg = score.rotation_error_mean_deg;
         metrics.depth_error_rel = score.depth_error_rel;
@@ -321,6 +406,49 @@ pub fn safe_frame_name(path: &Path, frame_in_file: u32, multi_frame_file: bool) 
     }
 }
 
+/// Every frame's geometry from the orbit, when the settings and the frames allow it, with a
+/// description of where the orbit came from. `Auto` falls back to `None` (logging why) where the
+/// pass has no TLE, site or times; `Required` turns any failure into an error.
+pub fn ephemeris_views(
+    settings: &EphemerisSettings,
+    frames: &[Frame],
+) -> Result<Option<(Vec<ViewGeometry>, String)>, PipelineError> {
+    if settings.start == EphemerisStart::Off {
+        return Ok(None);
+    }
+    let catalog = match &settings.tle_catalog {
+        Some(path) => Some(std::fs::read_to_string(path).map_err(|e| PipelineError::Read {
+            path: path.clone(),
+            reason: format!("cannot read the TLE catalog: {e}"),
+        })?),
+        None => None,
+    };
+    let metas: Vec<_> = frames.iter().map(|f| f.meta.clone()).collect();
+    match ephemeris::pass_ephemeris(&metas, catalog.as_deref(), &settings.geometry()) {
+        Ok(e) => {
+            tracing::info!(
+                source = e.tle_source,
+                aspect_sweep_deg = e.aspect_sweep_deg,
+                "cameras start from the ephemeris"
+            );
+            let source = format!(
+                "ephemeris ({}, NORAD {}, aspect sweep {:.1}°)",
+                e.tle_source, e.tle.norad_id, e.aspect_sweep_deg
+            );
+            Ok(Some((e.views, source)))
+        }
+        Err(e) if settings.start == EphemerisStart::Required => Err(PipelineError::Ephemeris(e)),
+        Err(e @ (EphemerisError::NoTle | EphemerisError::NoSite | EphemerisError::NoTime { .. })) => {
+            tracing::debug!(reason = %e, "no ephemeris for this pass");
+            Ok(None)
+        }
+        Err(e) => {
+            tracing::warn!(reason = %e, "ephemeris unusable; cameras start without it");
+            Ok(None)
+        }
+    }
+}
+
 /// The trainer's input from preprocessed frames: one in eight held out, times from the headers.
 pub fn training_input(frames: &[Frame]) -> Result<TrainInput, PipelineError> {
     if frames.len() < 2 {
@@ -342,6 +470,7 @@ pub fn training_input(frames: &[Frame]) -> Result<TrainInput, PipelineError> {
         heldout: train::heldout_one_in_eight(frames.len()),
         times,
         fov_deg: frames.iter().find_map(|f| f.meta.fov_deg),
+        pose_prior: None,
         frames: frames.to_vec(),
     })
 }
@@ -398,6 +527,8 @@ pub fn run_metrics(pass_id: &str, outcome: &TrainOutcome, heldout: Vec<HeldoutRe
         rollbacks: outcome.rollbacks,
         mean_samples_per_ray: outcome.mean_samples_per_ray,
         final_val_psnr: outcome.curve.iter().rev().find_map(|p| p.val_psnr),
+        pose_source: String::new(),
+        geometry: Vec::new(),
     }
 }
 

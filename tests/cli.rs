@@ -1,5 +1,5 @@
 //! The command-line contract, exercised through the real binary on temporary directories:
-//! validate, inspect, simulate, ingest and status, with their exit codes (DESIGN §7).
+//! validate, inspect, simulate, ingest, status and train-pass, with their exit codes (DESIGN §7).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -53,10 +53,54 @@ fn validate_rejects_unknown_keys_and_ranges_with_line_numbers() {
 }
 
 #[test]
-fn unbuilt_subcommands_say_so_and_exit_1() {
-    let o = satd(&["train-pass", "--pass", "x-20260101T000000Z"]);
-    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("not implemented yet"));
+fn train_pass_fills_only_its_staging_folder_and_refuses_others() {
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, state, out) = (dir.path().join("sim"), dir.path().join("state"), dir.path().join("out"));
+    let o = satd(&["simulate", "--preset", "tiny", "--out", sim.to_str().unwrap(), "--target", "SAT-A"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let cfg = shipped_config();
+    let mut common = vec!["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap()];
+    common.extend(["--output-dir", out.to_str().unwrap()]);
+    for s in ["train.max_steps=60", "train.train_resolution=32", "train.grid_resolution=16", "eval.steps=10"] {
+        common.extend(["--set", s]);
+    }
+    let with = |args: &[&str]| {
+        let mut all = common.clone();
+        all.extend_from_slice(args);
+        satd(&all)
+    };
+
+    let o = with(&["train-pass", "--pass", "SAT-A-20260101T000000Z"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no pass"), "{}", text(&o));
+
+    let o = with(&["ingest", sim.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let o = with(&["status", "--json"]);
+    let status: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let id = status["passes"][0]["id"].as_str().unwrap().to_string();
+    // Anywhere but a .staging-* folder of this very pass is refused before any work.
+    let elsewhere = dir.path().join("elsewhere");
+    let o = with(&["train-pass", "--pass", &id, "--staging", elsewhere.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stderr).contains(".staging-"), "{}", text(&o));
+    assert!(!elsewhere.exists());
+
+    let pass_dir = out.join("SAT-A").join(&id);
+    let staging = pass_dir.join(".staging-v1-manual");
+    let o = with(&["train-pass", "--pass", &id, "--staging", staging.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let result: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(staging.join(".satd-result.json")).unwrap()).unwrap();
+    assert_eq!(result["status"], "ready", "{result:#}");
+    assert_eq!(result["pass_id"], id.as_str());
+    assert_eq!(result["frames_hash"].as_str().map(str::len), Some(64));
+    assert_eq!(result["report"]["n_input_frames"], 8, "{result:#}");
+    assert!(staging.join("model.safetensors").is_file());
+    // Nothing is published: only the staging folder exists in the pass folder.
+    let names: Vec<String> =
+        std::fs::read_dir(&pass_dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert_eq!(names, [".staging-v1-manual"]);
 }
 
 #[test]

@@ -211,6 +211,8 @@ mod reference_pass {
         let (mut worst_false, mut total_artefacts, mut total_residual) = (0.0f64, 0usize, 0usize);
         let mut worst_centroid = 0.0f64;
         let mut worst_body = 0.0f64;
+        let mut residuals = Vec::new();
+        let (mut n_object, mut n_object_masked) = (0usize, 0usize);
         for (k, frame) in out.frames.iter().enumerate() {
             let truth = &pass.truth.frames[k];
             let rec = frame.meta.crop.expect("crop record");
@@ -233,6 +235,7 @@ mod reference_pass {
             let (x1, y1) =
                 (((rec.x0 + rec.window as f64) as usize).min(w), ((rec.y0 + rec.window as f64) as usize).min(h));
             let (mut n_residual, mut n_false_masked, mut n_artefacts) = (0, 0, 0);
+            let sky_sigma_adu = (s.sky_e_per_s * s.exposure_s + s.read_noise_e.powi(2)).sqrt() / s.gain_e_per_adu;
             for y in y0..y1 {
                 for x in x0..x1 {
                     let i = y * w + x;
@@ -247,10 +250,20 @@ mod reference_pass {
                     let deposit_adu = (hot_e[i] + cosmic_e[i] as f64) / s.gain_e_per_adu;
                     if cal.valid[i] && deposit_adu > 8.0 * sigma_adu && cal.pixels[i] as f64 - clean > 6.0 * sigma_adu {
                         n_residual += 1;
+                        residuals.push(format!(
+                            "frame {k} ({x}, {y}): deposit {deposit_adu:.0} ADU ({}), calibrated {:.0}, clean {clean:.0}, σ {sigma_adu:.1}",
+                            if hot { "hot" } else { "cosmic" },
+                            cal.pixels[i]
+                        ));
                     }
                     if !cal.valid[i] && !artefact && cosmic_e[i] == 0.0 {
                         n_false_masked += 1;
+                        // On the satellite (≥ 3 sky σ of signal): real detail taken for an artefact.
+                        if clean > 3.0 * sky_sigma_adu {
+                            n_object_masked += 1;
+                        }
                     }
+                    n_object += (clean > 3.0 * sky_sigma_adu) as usize;
                 }
             }
             let n_crop = (x1 - x0) * (y1 - y0);
@@ -263,10 +276,18 @@ mod reference_pass {
             "{total_artefacts} hot/cosmic pixels inside crops, {total_residual} left; worst good-pixel masking {:.4} %",
             100.0 * worst_false
         );
-        // KNOWN GAP: the issue asks for zero. Every hot pixel is found (pass-level vote); what is left
-        // are a few wing pixels of cosmic rays lying on the satellite's bright texture (5 of ~1000 at
-        // the defaults). Tighten to 0 once the detector uses the pass (registered frames).
-        assert!(total_residual <= 5, "{total_residual} residual hot/cosmic pixels in the crops");
+        eprintln!(
+            "object pixels (≥ 3 sky σ) masked without an artefact: {n_object_masked} of {n_object} ({:.4} %)",
+            100.0 * n_object_masked as f64 / n_object.max(1) as f64
+        );
+        for r in &residuals {
+            eprintln!("  left: {r}");
+        }
+        // Issue 3 asks for zero. Measured: 0 of 780, with 0.12 % of the satellite's pixels masked
+        // without an artefact under them (the median-based detector before: 5 left, 1.25 %).
+        assert_eq!(total_residual, 0, "residual hot/cosmic pixels in the crops");
+        let object_masked = n_object_masked as f64 / n_object.max(1) as f64;
+        assert!(object_masked < 0.003, "satellite pixels masked as artefacts: {:.4} %", 100.0 * object_masked);
         assert!(worst_false < 0.005, "too many good pixels masked: {:.4} %", 100.0 * worst_false);
         eprintln!("timings: {:?}", out.timings);
     }
@@ -293,12 +314,18 @@ mod command {
         let black = input.join("black.fits");
         ingest::fits::write_f32(&black, spec.width, spec.height, &vec![0.0; spec.width * spec.height], &[]).unwrap();
         files.push(black);
+        // A master bias at the simulator's bias level: subtracted and recorded; no dark, no flat.
+        let bias = dir.path().join("bias.fits");
+        let level = spec.sensor.bias_adu as f32;
+        ingest::fits::write_f32(&bias, spec.width, spec.height, &vec![level; spec.width * spec.height], &[]).unwrap();
         let out = dir.path().join("out");
         run(PreprocessArgs {
             chain: Some("calibrate,crop_center_resize(size=128),denoise,gaussian_blur(sigma=1.5)".into()),
             files,
             out: out.clone(),
             size: None,
+            bias: Some(bias),
+            ..Default::default()
         })
         .unwrap();
         let frames = ingest::read_frames(&out.join("frame_002.fits"), &ReaderConfig::default()).unwrap();
@@ -315,6 +342,14 @@ mod command {
         let rejected = report["rejected"].as_array().unwrap();
         assert_eq!(rejected.len(), 1);
         assert_eq!(rejected[0][0], "black");
+        let outcome_of = |step: &str| -> Vec<String> {
+            let decisions = report["decisions"].as_array().unwrap();
+            let of_step = decisions.iter().filter(|d| d["step"] == step && d["frame_idx"] == 0);
+            of_step.map(|d| d["outcome"].as_str().unwrap().to_string()).collect()
+        };
+        assert_eq!(outcome_of("calibrate.bias"), ["ran"]);
+        assert_eq!(outcome_of("calibrate.dark"), ["skipped"]);
+        assert_eq!(outcome_of("calibrate.flat"), ["skipped"]);
     }
 }
 

@@ -11,7 +11,8 @@ use satd::train::eval::{align_rotations, fit_heldout, init_heldout_camera, psnr,
 use satd::train::field::grid::DenseGrid;
 use satd::train::render::render_frame;
 use satd::train::{
-    train, CameraChoice, CameraSet, Control, Field, FieldKind, Model, PoseInit, TrainConfig, TrainError, TrainInput,
+    train, BackendChoice, CameraChoice, CameraSet, Control, Field, FieldKind, Model, PoseInit, PoseMode, TrainConfig,
+    TrainError, TrainInput,
 };
 
 const W: usize = 32;
@@ -84,6 +85,7 @@ fn scene() -> (TrainInput, Vec<Camera>, Model) {
         heldout: vec![4, 12],
         times: (0..N_FRAMES).map(|i| 2.0 * i as f64).collect(),
         fov_deg: Some(0.01),
+        pose_prior: None,
     };
     (input, cams, truth)
 }
@@ -168,7 +170,8 @@ fn a_poisoned_step_rolls_back_with_a_lower_learning_rate_and_still_converges() {
 #[test]
 fn training_is_bit_identical_for_a_seed_and_independent_of_thread_count() {
     let (input, _, _) = scene();
-    let cfg = TrainConfig { max_steps: 120, threads: 1, ..tiny_config() };
+    // The CPU is the deterministic reference; GPU atomics sum in arrival order.
+    let cfg = TrainConfig { max_steps: 120, threads: 1, backend: BackendChoice::Cpu, ..tiny_config() };
     let a = run(&cfg, &input, None);
     let b = run(&cfg, &input, None);
     let c = run(&TrainConfig { threads: 2, ..cfg.clone() }, &input, None);
@@ -222,6 +225,7 @@ fn degenerate(frames: Vec<Vec<f32>>) -> Result<satd::train::TrainOutcome, TrainE
         heldout: Vec::new(),
         times: (0..n).map(|i| i as f64).collect(),
         fov_deg: None,
+        pose_prior: None,
     };
     train(&input, &TrainConfig { max_steps: 60, ..tiny_config() }, None, &mut |_| Control::Continue)
 }
@@ -345,4 +349,63 @@ fn experiment() {
         "train PSNR {train_psnr:.2} dB, rot err mean {:.2}° max {:.2}° rev {}, {:.1} spr, {:.2} s, stop {:?}, sweep {:?}\nval {}",
         align.mean_deg, align.max_deg, align.depth_reversed, out.mean_samples_per_ray, out.wall_s, out.stop_reason, model.cameras.sweep, val.join(" ")
     );
+}
+
+/// `poses = "fixed"` keeps every camera at its prior: rotations relative to the reference frame
+/// stay exactly the prior's, so alignment to the truth is exact, while the field still trains.
+#[test]
+fn fixed_known_poses_keep_the_prior_rotations_and_train_the_field() {
+    let (mut input, truth_cams, _) = scene();
+    let prior: Vec<_> = truth_cams.iter().map(|c| c.rotation_body_to_camera()).collect();
+    input.pose_prior = Some(prior.clone());
+    let cfg = TrainConfig { poses: PoseMode::Fixed, max_steps: 200, ..tiny_config() };
+    let out = run(&cfg, &input, None);
+    let learned: Vec<_> = (0..N_FRAMES).map(|i| out.model.camera(i).rotation_body_to_camera()).collect();
+    let align = align_rotations(&learned, &prior);
+    // Only the axis-angle round trip (log, then exp about the reference) separates them.
+    assert!(align.mean_deg < 1e-4 && align.max_deg < 1e-4, "fixed poses moved: {:.2e}°", align.max_deg);
+    let (first, last) = (out.curve[0].loss, out.curve.last().unwrap().loss);
+    assert!(first / last > 20.0, "loss {first} -> {last}");
+}
+
+/// A known-pose start with learned poses ends nearer the truth than the identity start does.
+#[test]
+fn a_pose_prior_start_beats_the_identity_start() {
+    let (mut input, truth_cams, _) = scene();
+    let prior: Vec<_> = truth_cams.iter().map(|c| c.rotation_body_to_camera()).collect();
+    let training: Vec<usize> = (0..N_FRAMES).filter(|i| !input.heldout.contains(i)).collect();
+    let error = |m: &Model| {
+        let l: Vec<_> = training.iter().map(|&i| m.camera(i).rotation_body_to_camera()).collect();
+        let t: Vec<_> = training.iter().map(|&i| prior[i]).collect();
+        align_rotations(&l, &t).mean_deg
+    };
+    let cfg = TrainConfig { max_steps: 300, camera_warmup: 0.2, residual_lr_factor: 0.1, ..tiny_config() };
+    let from_identity = error(&run(&cfg, &input, None).model);
+    input.pose_prior = Some(prior.clone());
+    let from_prior = error(&run(&cfg, &input, None).model);
+    eprintln!("rotation error: identity start {from_identity:.2}°, prior start {from_prior:.2}°");
+    assert!(from_prior < 1.0, "from the prior: {from_prior:.2}°");
+    assert!(from_prior < from_identity, "prior {from_prior:.2}° vs identity {from_identity:.2}°");
+}
+
+#[test]
+fn fixed_poses_need_a_prior_and_a_prior_must_fit_the_pass() {
+    let (mut input, truth_cams, _) = scene();
+    let fixed = TrainConfig { poses: PoseMode::Fixed, max_steps: 10, ..tiny_config() };
+    match train(&input, &fixed, None, &mut |_| Control::Continue) {
+        Err(TrainError::Config(msg)) => assert!(msg.contains("fixed"), "{msg}"),
+        other => panic!("expected a config error, got {:?}", other.map(|o| o.curve.len())),
+    }
+    input.pose_prior = Some(truth_cams[..3].iter().map(|c| c.rotation_body_to_camera()).collect());
+    match train(&input, &fixed, None, &mut |_| Control::Continue) {
+        Err(TrainError::BadInput(msg)) => assert!(msg.contains("pose prior"), "{msg}"),
+        other => panic!("expected bad input, got {:?}", other.map(|o| o.curve.len())),
+    }
+    let mut not_rotation = truth_cams.iter().map(|c| c.rotation_body_to_camera()).collect::<Vec<_>>();
+    not_rotation[5][0][0] *= 2.0;
+    input.pose_prior = Some(not_rotation);
+    match train(&input, &fixed, None, &mut |_| Control::Continue) {
+        Err(TrainError::BadInput(msg)) => assert!(msg.contains("frame 5"), "{msg}"),
+        other => panic!("expected bad input, got {:?}", other.map(|o| o.curve.len())),
+    }
 }

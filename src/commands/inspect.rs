@@ -1,5 +1,7 @@
 //! `satd inspect FILE... [--json]`: shape, sample type, masked count, statistics of valid pixels and
-//! all parsed metadata per file. Any bad file makes the exit code 3, with a one-line reason each.
+//! all parsed metadata per file, and for a frame whose header carries a TLE, a time and a site, the
+//! geometry the ephemeris start would use (aspect, phase, range, elevation). Any bad file makes the
+//! exit code 3, with a one-line reason each.
 
 use std::path::PathBuf;
 
@@ -72,6 +74,29 @@ fn print_human(r: &InspectReport) {
         field("site", m.site.map(|s| format!("lat {} lon {} elev {:?}", s.lat_deg, s.lon_deg, s.elev_m)));
         field("pixel_scale", m.pixel_scale_arcsec.map(|v| format!("{v} arcsec/px")));
         field("fov_deg", m.fov_deg.map(|v| format!("{v}")));
+        if m.tle.is_some() {
+            // Default attitude (nadir) and mount (alt-az): what a pass would start from.
+            let cfg = crate::ephemeris::EphemerisConfig::default();
+            field(
+                "ephemeris",
+                Some(match crate::ephemeris::pass_ephemeris(std::slice::from_ref(m), None, &cfg) {
+                    Ok(p) => {
+                        let v = &p.views[0];
+                        format!(
+                            "NORAD {} aspect {:.2}° (az {:.1}°) phase {:.2}° range {:.1} km elevation {:.2}°{}",
+                            p.tle.norad_id,
+                            v.aspect_angle_deg,
+                            v.aspect_azimuth_deg,
+                            v.phase_angle_deg,
+                            v.range_km,
+                            v.elevation_deg,
+                            if v.sunlit { "" } else { " (in the Earth's shadow)" }
+                        )
+                    }
+                    Err(e) => format!("unavailable: {e}"),
+                }),
+            );
+        }
         for w in &m.warnings {
             println!("    warning      {w}");
         }

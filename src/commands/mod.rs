@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use crate::config::{Config, Override};
 
 pub mod bench;
+pub mod cancel;
 pub mod demo;
 pub mod eval;
 pub mod ingest;
@@ -21,6 +22,7 @@ pub mod simulate;
 pub mod status;
 pub mod study;
 pub mod train;
+pub mod train_pass;
 pub mod validate;
 
 /// Exit codes of the command-line contract.

@@ -1,5 +1,6 @@
-//! `satd preprocess [--chain LIST] FILE... --out DIR`: run the preprocessing chain over files as one
-//! pass and write what it made.
+//! `satd preprocess [--chain LIST] [--bias F] [--dark F] [--flat F] FILE... --out DIR`: run the
+//! preprocessing chain over files as one pass, with optional master calibration frames, and write
+//! what it made.
 //!
 //! Per processed frame: `<stem>.fits` (float32, the input's header cards carried over, plus a
 //! `CHAIN` card with the canonical chain, `HISTORY` lines with every decision for that frame and the
@@ -27,6 +28,11 @@ pub struct PreprocessArgs {
     pub out: PathBuf,
     /// Output side of crop_center_resize / resize when the chain gives none.
     pub size: Option<usize>,
+    /// Master calibration frames for `calibrate` (bias, dark scaled by exposure, flat); each is
+    /// optional and its sub-step is skipped (and recorded) without it.
+    pub bias: Option<PathBuf>,
+    pub dark: Option<PathBuf>,
+    pub flat: Option<PathBuf>,
 }
 
 /// Thumbnail side in the contact sheet.
@@ -52,6 +58,11 @@ pub fn run_with(args: PreprocessArgs, mut cfg: PreprocessConfig) -> anyhow::Resu
         None => Chain::from_list(&cfg.chain)?,
     };
     let reader = ReaderConfig::default();
+    let calib = Calibration {
+        bias: read_master(args.bias.as_deref(), "bias", &reader)?,
+        dark: read_master(args.dark.as_deref(), "dark", &reader)?,
+        flat: read_master(args.flat.as_deref(), "flat", &reader)?,
+    };
     let mut frames = Vec::new();
     let mut names = Vec::new();
     for path in &args.files {
@@ -66,7 +77,7 @@ pub fn run_with(args: PreprocessArgs, mut cfg: PreprocessConfig) -> anyhow::Resu
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create output folder", args.out.display()))?;
     let inputs = frames.clone();
-    let pass = run_pass(frames, &chain, &Calibration::default(), &cfg)?;
+    let pass = run_pass(frames, &chain, &calib, &cfg)?;
     let chain_text = chain.to_text();
     for (frame, &idx) in pass.frames.iter().zip(&pass.frame_idx) {
         let decisions: Vec<&Decision> = pass.decisions.iter().filter(|d| d.frame_idx == Some(idx)).collect();
@@ -99,6 +110,17 @@ pub fn run_with(args: PreprocessArgs, mut cfg: PreprocessConfig) -> anyhow::Resu
         );
     }
     Ok(())
+}
+
+/// A master calibration frame: the one image of `path` (a file holding several is ambiguous).
+fn read_master(path: Option<&Path>, name: &str, reader: &ReaderConfig) -> anyhow::Result<Option<Frame>> {
+    let Some(path) = path else { return Ok(None) };
+    let mut frames =
+        ingest::read_frames(path, reader).with_context(|| format!("{}: cannot read master {name}", path.display()))?;
+    if frames.len() != 1 {
+        bail!("{}: master {name} must hold exactly one image, it holds {}", path.display(), frames.len());
+    }
+    Ok(frames.pop())
 }
 
 #[derive(Serialize)]

@@ -9,6 +9,8 @@
 //!
 //! Limitation: the catalog claims the oldest claimable job, so when older jobs are queued and no
 //! daemon takes them, this command runs them first (announcing each) before reaching its own pass.
+//! It always runs in the foreground on this machine; a job already handed to Slurm is left to the
+//! daemon that follows it (this command says so and exits 1).
 
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -91,6 +93,15 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
                     std::thread::sleep(Duration::from_millis(250));
                     continue;
                 };
+                if let Some(sid) = &claimed.slurm_job_id {
+                    // Submitted by a Slurm-configured daemon: only a daemon follows batch jobs.
+                    catalog.release_lease(claimed.id, &ctx.owner, now_utc()).map_err(Failure::failed)?;
+                    bar.finish_and_clear();
+                    return Err(Failure::failed(anyhow!(
+                        "pass {} runs as Slurm job {sid}; start `satd run` to follow and publish it, or `satd cancel` it",
+                        claimed.pass_id
+                    )));
+                }
                 if claimed.id != job_id {
                     bar.println(format!(
                         "processing the older queued pass {} first (job {})",
@@ -120,6 +131,8 @@ fn describe(outcome: &Outcome) -> String {
         Outcome::Interrupted => "interrupted".to_string(),
         Outcome::Superseded => "its frames changed meanwhile; queued again by the daemon".to_string(),
         Outcome::LeaseLost => "taken over by another worker".to_string(),
+        Outcome::Cancelled => "cancelled (satd cancel)".to_string(),
+        Outcome::Detached { slurm_job_id } => format!("left running as Slurm job {slurm_job_id}"),
     }
 }
 

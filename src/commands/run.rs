@@ -12,5 +12,9 @@ pub fn run(globals: &Globals) -> Result<(), Failure> {
     if config.drops.is_empty() {
         tracing::warn!("no drop folders configured ([[drop]] or --drop-dir): only jobs queued by `satd reprocess` or `satd ingest` are processed");
     }
-    daemon::run(config).map_err(Failure::failed)
+    // Slurm jobs run `satd train-pass` with this same file and these same overrides.
+    let config_file =
+        crate::config::Config::locate(globals.config.as_deref()).ok().map(|p| std::path::absolute(&p).unwrap_or(p));
+    let invocation = daemon::Invocation { config_file, overrides: globals.overrides.clone() };
+    daemon::run_with(config, invocation).map_err(Failure::failed)
 }

@@ -45,12 +45,13 @@ pub fn run(globals: &Globals, json: bool) -> Result<(), Failure> {
         println!("{} running now", running.len());
         for j in running {
             println!(
-                "  {:<40} {:>5.1}%  by {}  since {}  attempt {}",
+                "  {:<40} {:>5.1}%  by {}  since {}  attempt {}{}",
                 j.pass_id.as_str(),
                 j.progress * 100.0,
                 j.lease_owner.as_deref().unwrap_or("?"),
                 j.started_at.map_or("-".to_string(), |t| t.to_string()),
-                j.attempts
+                j.attempts,
+                j.slurm_job_id.as_ref().map_or(String::new(), |id| format!("  slurm job {id}"))
             );
         }
     }

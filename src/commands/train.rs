@@ -8,6 +8,8 @@ use std::time::Instant;
 use anyhow::Context;
 
 use super::{load_config_or_defaults, Failure, Globals};
+use crate::config::LogConfig;
+use crate::daemon::logging::init_logging;
 use crate::frame::Frame;
 use crate::group::sanitize_target;
 use crate::ingest;
@@ -135,11 +137,20 @@ pub fn print_report(report: &PassReport, out: &Path) {
     println!("  written to {}", out.display());
 }
 
-pub fn run(globals: &Globals, files: &[PathBuf], out: &Path) -> Result<(), Failure> {
+pub fn run(globals: &Globals, files: &[PathBuf], out: &Path, cameras: Option<&Path>) -> Result<(), Failure> {
     let config = load_config_or_defaults(globals)?;
+    // Warnings (NaN rollbacks, unreadable truth) reach the terminal; RUST_LOG=info shows more.
+    init_logging(&LogConfig { format: config.log.format, level: "warn".to_string() });
     let (frames, names) = read_pass_files(files, &config.reader)?;
     let pass_id = pass_id_of(&frames);
     let mut cfg = config.pipeline();
+    if let Some(path) = cameras {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| Failure::bad_input(anyhow::anyhow!("{}: cannot read: {e}", path.display())))?;
+        let known =
+            pipeline::KnownCameras::from_json(&text, &path.display().to_string()).map_err(Failure::bad_input)?;
+        cfg.known_cameras = Some(known);
+    }
     // No catalog, no daemon: checkpoints are not resumable across `satd train` runs.
     cfg.checkpoint_dir = None;
     // Frames straight from `satd simulate` carry their truth beside them: score against it too.

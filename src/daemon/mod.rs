@@ -11,7 +11,9 @@
 //!
 //! CPU-heavy work never runs on the async runtime: a job runs in `spawn_blocking` (at most
 //! `daemon.max_concurrent_jobs` at once), intake of a batch of settled files too. Catalog calls on
-//! the loop itself are single short transactions.
+//! the loop itself are single short transactions. With `daemon.executor = "slurm"` the blocking
+//! task submits the pass as a batch job and follows it (see `slurm`) instead of training here;
+//! everything else in the loop is the same.
 //!
 //! systemd (`Type=notify`): `READY=1` once the catalog is open, stale staging is cleaned and the
 //! watches are in place; `STATUS=` says what runs; `WATCHDOG=1` is sent from the tick, so a loop
@@ -24,6 +26,7 @@
 
 pub mod logging;
 pub mod scheduler;
+pub mod slurm;
 pub mod watch;
 
 use std::collections::{BTreeSet, HashMap};
@@ -35,7 +38,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
 
 use crate::catalog::{Catalog, CatalogError, PassChange, PassStatus};
-use crate::config::Config;
+use crate::config::{Config, Executor};
 use crate::group::PassId;
 use crate::ingest::intake::{ingest_paths, IntakeError, IntakeOptions};
 use crate::publish;
@@ -76,6 +79,8 @@ pub enum DaemonError {
 /// events (shutdown, watchdog) when thousands of files arrive at once.
 const INGEST_BATCH: usize = 256;
 
+pub use slurm::Invocation;
+
 /// A job running on a worker thread.
 struct Running {
     stop: Arc<AtomicBool>,
@@ -87,6 +92,9 @@ struct Running {
 struct Daemon {
     cfg: Arc<Config>,
     ctx: JobContext,
+    /// Submits and follows Slurm jobs: every job when `daemon.executor = "slurm"`, and under the
+    /// local executor the jobs a Slurm-configured run left behind (followed, not run twice).
+    slurm: Arc<slurm::SlurmExecutor>,
     /// `None` only while an intake batch holds it on a blocking thread.
     catalog: Option<Catalog>,
     tx: UnboundedSender<Event>,
@@ -102,8 +110,16 @@ struct Daemon {
     n_failed: u64,
 }
 
-/// Runs the daemon until SIGTERM/SIGINT; see the module docs.
+/// Runs the daemon until SIGTERM/SIGINT; see the module docs. Slurm jobs (if configured) run
+/// `satd train-pass` with the configuration file `cfg.origin` names and no overrides; use
+/// [`run_with`] to hand on the command line's `--set` overrides.
 pub fn run(cfg: Config) -> Result<(), DaemonError> {
+    let config_file = Some(PathBuf::from(&cfg.origin)).filter(|p| p.is_file());
+    run_with(cfg, Invocation { config_file, overrides: Vec::new() })
+}
+
+/// [`run`], with how the daemon itself was configured, so batch jobs get the same configuration.
+pub fn run_with(cfg: Config, invocation: Invocation) -> Result<(), DaemonError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .max_blocking_threads(cfg.daemon.max_concurrent_jobs + 4)
@@ -111,14 +127,14 @@ pub fn run(cfg: Config) -> Result<(), DaemonError> {
         .enable_all()
         .build()
         .map_err(DaemonError::Runtime)?;
-    runtime.block_on(run_async(cfg))
+    runtime.block_on(run_async(cfg, invocation))
 }
 
 fn create_dir(path: &std::path::Path) -> Result<(), DaemonError> {
     std::fs::create_dir_all(path).map_err(|source| DaemonError::Folder { path: path.to_path_buf(), source })
 }
 
-async fn run_async(cfg: Config) -> Result<(), DaemonError> {
+async fn run_async(cfg: Config, invocation: Invocation) -> Result<(), DaemonError> {
     let cfg = Arc::new(cfg);
     for dir in [&cfg.paths.state_dir, &cfg.paths.output_dir, &cfg.paths.quarantine_dir] {
         create_dir(dir)?;
@@ -127,6 +143,11 @@ async fn run_async(cfg: Config) -> Result<(), DaemonError> {
     for removed in publish::clean_stale_staging(&cfg.paths.output_dir)? {
         tracing::warn!(path = %removed.display(), "stale_staging_removed");
     }
+    // Slurm staging folders outlive daemons on purpose; only those of finished jobs go.
+    for removed in slurm::clean_orphan_staging(&cfg.paths.output_dir, &catalog) {
+        tracing::warn!(path = %removed.display(), "stale_staging_removed");
+    }
+    let slurm = Arc::new(slurm::SlurmExecutor::new(&cfg.slurm, invocation));
     let (tx, rx) = unbounded_channel();
     let ctx = JobContext {
         state_dir: cfg.paths.state_dir.clone(),
@@ -138,6 +159,7 @@ async fn run_async(cfg: Config) -> Result<(), DaemonError> {
     let mut daemon = Daemon {
         cfg: cfg.clone(),
         ctx,
+        slurm,
         catalog: Some(catalog),
         tx: tx.clone(),
         pending_files: BTreeSet::new(),
@@ -186,6 +208,7 @@ async fn run_async(cfg: Config) -> Result<(), DaemonError> {
         output_dir = %cfg.paths.output_dir.display(),
         drops = ?cfg.drops.iter().map(|d| format!("{} ({:?})", d.path.display(), d.mode)).collect::<Vec<_>>(),
         max_concurrent_jobs = cfg.daemon.max_concurrent_jobs,
+        executor = ?cfg.daemon.executor,
         settle_s = cfg.watch.settle_s,
         quiet_period_s = cfg.daemon.quiet_period_s,
         "daemon_started"
@@ -271,6 +294,9 @@ impl Daemon {
         let jobs = self.catalog().jobs()?;
         let now = now_utc();
         for pass in passes.iter().filter(|p| p.status == PassStatus::Failed) {
+            if scheduler::cancelled(&jobs, pass) {
+                continue;
+            }
             let (n, last) = scheduler::failures(&jobs, pass);
             let Some(delay) = scheduler::retry_delay(n, &self.cfg.daemon) else {
                 continue;
@@ -381,10 +407,13 @@ impl Daemon {
                 .insert(job.pass_id.clone(), Running { stop: stop.clone(), job_id: job.id, started: Instant::now() });
             let ctx = self.ctx.clone();
             let tx = self.tx.clone();
+            let slurm =
+                (self.cfg.daemon.executor == Executor::Slurm || job.slurm_job_id.is_some()).then(|| self.slurm.clone());
             tokio::task::spawn_blocking(move || {
                 // A panic in a stage is this pass's failure, not the daemon's.
-                let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    scheduler::run_job(&ctx, &job, &stop, &mut |_| {})
+                let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match &slurm {
+                    Some(slurm) => slurm::run_job(&ctx, &job, &stop, slurm),
+                    None => scheduler::run_job(&ctx, &job, &stop, &mut |_| {}),
                 }))
                 .unwrap_or_else(|panic| {
                     let what = panic
@@ -410,11 +439,9 @@ impl Daemon {
         match outcome {
             Outcome::Published(p) => {
                 self.n_published += 1;
-                let m = p.report.as_ref().map(|r| &r.metrics);
-                if let Some(r) = &p.report {
-                    for t in &r.timings {
-                        tracing::info!(pass_id = %id, target = %p.target, stage = %t.stage, duration_s = t.seconds, "stage_done");
-                    }
+                let s = &p.summary;
+                for (stage, seconds) in &s.timings {
+                    tracing::info!(pass_id = %id, target = %p.target, stage = %stage, duration_s = seconds, "stage_done");
                 }
                 tracing::info!(
                     pass_id = %id,
@@ -424,11 +451,12 @@ impl Daemon {
                     n_input_frames = p.n_input_frames,
                     n_training_frames = p.n_training_frames,
                     duration_s = p.wall_s,
-                    heldout_psnr_db = m.and_then(|m| m.mean_heldout_psnr),
-                    heldout_ssim = m.and_then(|m| m.mean_heldout_ssim),
-                    train_steps = m.map(|m| m.train_steps),
-                    train_wall_s = m.map(|m| m.train_wall_s),
-                    resumed_from_step = p.report.as_ref().and_then(|r| r.resumed_from_step),
+                    heldout_psnr_db = s.metric("mean_heldout_psnr"),
+                    heldout_ssim = s.metric("mean_heldout_ssim"),
+                    train_steps = s.metric("train_steps").map(|v| v as u64),
+                    train_wall_s = s.metric("train_wall_s"),
+                    resumed_from_step = s.resumed_from_step,
+                    slurm_job_id = p.slurm_job_id.as_deref(),
                     job,
                     "pass_published"
                 );
@@ -461,6 +489,10 @@ impl Daemon {
             }
             Outcome::Superseded => tracing::info!(pass_id = %id, job, "job_superseded"),
             Outcome::LeaseLost => tracing::warn!(pass_id = %id, job, "job_lease_lost"),
+            Outcome::Cancelled => tracing::info!(pass_id = %id, job, duration_s = secs, "pass_cancelled"),
+            Outcome::Detached { slurm_job_id } => {
+                tracing::info!(pass_id = %id, job, slurm_job_id = %slurm_job_id, "job_detached")
+            }
         }
         self.update_status();
     }
@@ -484,8 +516,9 @@ impl Daemon {
             }
         };
         let (n, _) = scheduler::failures(&jobs, &pass);
-        // A pass reopened meanwhile (status open) is queued by its quiet period instead.
-        if pass.status != PassStatus::Failed {
+        // A pass reopened meanwhile (status open) is queued by its quiet period instead; a
+        // cancelled one waits for the operator.
+        if pass.status != PassStatus::Failed || scheduler::cancelled(&jobs, &pass) {
             return (n, None);
         }
         let delay = scheduler::retry_delay(n, &self.cfg.daemon);

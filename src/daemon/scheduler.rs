@@ -24,7 +24,10 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use sha2::{Digest, Sha256};
 
-use crate::catalog::{hex, Catalog, CatalogError, JobRow, PassRow, PassStatus};
+use serde::{Deserialize, Serialize};
+
+pub use crate::catalog::CANCELLED;
+use crate::catalog::{hex, Catalog, CatalogError, FrameRecord, JobRow, PassRow, PassStatus};
 use crate::config::{Config, DaemonConfig};
 use crate::group::PassId;
 use crate::pipeline::{self, Control, PassInput, PassReport, PipelineConfig, PipelineError};
@@ -119,6 +122,15 @@ pub fn failures(jobs: &[JobRow], pass: &PassRow) -> (u32, Option<UtcTime>) {
     (n, last)
 }
 
+/// Whether the pass's newest job was stopped by `satd cancel`: such a pass is not retried until
+/// something new (frames, `satd reprocess`) queues it again.
+pub fn cancelled(jobs: &[JobRow], pass: &PassRow) -> bool {
+    jobs.iter()
+        .filter(|j| j.pass_id == pass.id)
+        .max_by_key(|j| j.id)
+        .is_some_and(|j| j.state == crate::catalog::JobState::Failed && j.last_error.as_deref() == Some(CANCELLED))
+}
+
 /// Why a job could not even be run or recorded (the catalog or the output tree is in trouble).
 #[derive(Debug, thiserror::Error)]
 pub enum JobError {
@@ -130,6 +142,43 @@ pub enum JobError {
     NoPass(String),
 }
 
+/// What a finished pipeline run reports, in the form the manifest records and a Slurm job hands
+/// back through its result file (so it round-trips through JSON; [`PassReport`] only serialises).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ReportSummary {
+    pub n_input_frames: usize,
+    pub n_training_frames: usize,
+    pub rejected_frames: Vec<(String, String)>,
+    pub decisions: serde_json::Value,
+    /// Wall seconds per stage, in order.
+    pub timings: Vec<(String, f64)>,
+    /// Files written into the staging folder, relative to it.
+    pub files: Vec<PathBuf>,
+    pub metrics: serde_json::Value,
+    pub resumed_from_step: Option<u64>,
+}
+
+impl ReportSummary {
+    pub fn of(report: &PassReport) -> ReportSummary {
+        let to_value = |v: Result<serde_json::Value, serde_json::Error>| v.unwrap_or(serde_json::Value::Null);
+        ReportSummary {
+            n_input_frames: report.n_input_frames,
+            n_training_frames: report.n_training_frames,
+            rejected_frames: report.rejected_frames.clone(),
+            decisions: to_value(serde_json::to_value(&report.decisions)),
+            timings: report.timings.iter().map(|t| (t.stage.clone(), t.seconds)).collect(),
+            files: report.files.clone(),
+            metrics: to_value(serde_json::to_value(&report.metrics)),
+            resumed_from_step: report.resumed_from_step,
+        }
+    }
+
+    /// A number from the metrics (`mean_heldout_psnr`, `train_steps`, ...), if present.
+    pub fn metric(&self, name: &str) -> Option<f64> {
+        self.metrics.get(name).and_then(serde_json::Value::as_f64)
+    }
+}
+
 /// A published version, with what the `pass_published` event reports.
 #[derive(Clone, Debug)]
 pub struct Published {
@@ -139,7 +188,12 @@ pub struct Published {
     pub n_input_frames: usize,
     pub n_training_frames: usize,
     pub wall_s: f64,
+    /// Boxed: the outcome travels in every `Event`, most of which are small.
+    pub summary: Box<ReportSummary>,
+    /// The full report, when the pipeline ran in this process (not for a Slurm job).
     pub report: Option<Box<PassReport>>,
+    /// The Slurm job that built it, if one did.
+    pub slurm_job_id: Option<String>,
 }
 
 /// How a job ended.
@@ -165,6 +219,12 @@ pub enum Outcome {
     Superseded,
     /// Another worker took the job over after our lease expired; nothing recorded by us.
     LeaseLost,
+    /// `satd cancel` stopped it (scancel for a Slurm job); recorded as failed, not retried.
+    Cancelled,
+    /// The daemon stopped while the job's Slurm job runs on; the next daemon re-attaches to it.
+    Detached {
+        slurm_job_id: String,
+    },
 }
 
 /// What a worker needs besides the job.
@@ -178,11 +238,101 @@ pub struct JobContext {
     pub force: bool,
 }
 
-/// Progress as the heartbeat reports it, shared with the pipeline's callback.
-struct Shared {
-    fraction_bits: AtomicU64,
-    lease_lost: AtomicBool,
-    done: AtomicBool,
+/// Progress as the heartbeat reports it, shared with the pipeline's callback (or the Slurm
+/// tracker).
+pub(crate) struct Shared {
+    pub(crate) fraction_bits: AtomicU64,
+    pub(crate) lease_lost: AtomicBool,
+    /// `satd cancel` flagged the job (seen by the heartbeat).
+    pub(crate) cancelled: AtomicBool,
+    pub(crate) done: AtomicBool,
+}
+
+impl Shared {
+    pub(crate) fn new() -> Shared {
+        Shared {
+            fraction_bits: AtomicU64::new(0f64.to_bits()),
+            lease_lost: AtomicBool::new(false),
+            cancelled: AtomicBool::new(false),
+            done: AtomicBool::new(false),
+        }
+    }
+}
+
+/// What a job finds before it runs anything.
+pub(crate) enum Start {
+    /// Run it: the pass as read now and its unchanged-pass key.
+    Ready { pass: PassRow, key: String },
+    /// Nothing to run; already recorded.
+    Done(Outcome),
+}
+
+/// The checks every executor makes first: the pass still exists and still has the frames the job
+/// was queued for (else `Superseded`), and its latest version does not already carry this key
+/// (else `Unchanged`, which also records a publication a crash left unrecorded).
+pub(crate) fn precheck(ctx: &JobContext, catalog: &mut Catalog, job: &JobRow) -> Result<Start, JobError> {
+    let id = &job.pass_id;
+    let pass = catalog.pass(id)?.ok_or_else(|| JobError::NoPass(id.to_string()))?;
+    if pass.inputs_hash != job.inputs_hash {
+        catalog.finish_job(job.id, &ctx.owner, now_utc())?;
+        return Ok(Start::Done(Outcome::Superseded));
+    }
+    let key = pass_key(&pass.inputs_hash, &ctx.pipeline);
+    if let Some(latest) = publish::latest_key(&ctx.output_dir, id).filter(|_| !ctx.force) {
+        if latest.inputs_hash == key {
+            // Either unchanged, or published just before a crash and not yet recorded.
+            let version = record_publication(catalog, id, pass.version, latest.version)?;
+            catalog.finish_job(job.id, &ctx.owner, now_utc())?;
+            reopen_if_changed(catalog, id, &job.inputs_hash)?;
+            return Ok(Start::Done(Outcome::Unchanged { version }));
+        }
+    }
+    Ok(Start::Ready { pass, key })
+}
+
+/// The version number the next publication of `pass` gets: above both the catalog's count and
+/// every folder on disk.
+pub(crate) fn next_version(ctx: &JobContext, pass: &PassRow) -> u32 {
+    pass.version.max(publish::highest_version_on_disk(&ctx.output_dir, &pass.id)) + 1
+}
+
+/// A finished staging folder becomes the next version: manifest, atomic publish, catalog record.
+pub(crate) fn publish_staged(
+    ctx: &JobContext,
+    catalog: &mut Catalog,
+    job: &JobRow,
+    pass: &PassRow,
+    staging: &std::path::Path,
+    key: String,
+    finished: Finished,
+) -> Result<Outcome, JobError> {
+    let id = &job.pass_id;
+    let frames = catalog.frames_of_pass(id)?;
+    let next = next_version(ctx, pass);
+    let manifest = build_manifest(pass, &frames, &finished.summary, next, key, &ctx.pipeline);
+    let published = publish::publish_version(&ctx.output_dir, id.target(), id, staging, &manifest)?;
+    let version = record_publication(catalog, id, pass.version, published.version)?;
+    catalog.finish_job(job.id, &ctx.owner, now_utc())?;
+    reopen_if_changed(catalog, id, &job.inputs_hash)?;
+    Ok(Outcome::Published(Published {
+        version,
+        path: published.path,
+        target: pass.target.clone(),
+        n_input_frames: finished.summary.n_input_frames,
+        n_training_frames: finished.summary.n_training_frames,
+        wall_s: finished.wall_s,
+        summary: Box::new(finished.summary),
+        report: finished.report,
+        slurm_job_id: finished.slurm_job_id,
+    }))
+}
+
+/// What a finished pipeline run hands to [`publish_staged`].
+pub(crate) struct Finished {
+    pub(crate) summary: ReportSummary,
+    pub(crate) report: Option<Box<PassReport>>,
+    pub(crate) wall_s: f64,
+    pub(crate) slurm_job_id: Option<String>,
 }
 
 /// Runs a claimed job to its end and records the outcome; see the module docs. `stop` asks for a
@@ -214,32 +364,15 @@ fn try_run_job(
 ) -> Result<Outcome, JobError> {
     let mut catalog = Catalog::open(&ctx.state_dir)?;
     let id = &job.pass_id;
-    let pass = catalog.pass(id)?.ok_or_else(|| JobError::NoPass(id.to_string()))?;
-    if pass.inputs_hash != job.inputs_hash {
-        catalog.finish_job(job.id, &ctx.owner, now_utc())?;
-        return Ok(Outcome::Superseded);
-    }
-    let key = pass_key(&pass.inputs_hash, &ctx.pipeline);
-    if let Some(latest) = publish::latest_key(&ctx.output_dir, id).filter(|_| !ctx.force) {
-        if latest.inputs_hash == key {
-            // Either unchanged, or published just before a crash and not yet recorded.
-            let version = record_publication(&mut catalog, id, pass.version, latest.version)?;
-            catalog.finish_job(job.id, &ctx.owner, now_utc())?;
-            reopen_if_changed(&mut catalog, id, &job.inputs_hash)?;
-            return Ok(Outcome::Unchanged { version });
-        }
-    }
-
-    let next = pass.version.max(publish::highest_version_on_disk(&ctx.output_dir, id)) + 1;
-    let staging = publish::create_staging(&ctx.output_dir, id, next)?;
+    let (pass, key) = match precheck(ctx, &mut catalog, job)? {
+        Start::Ready { pass, key } => (pass, key),
+        Start::Done(outcome) => return Ok(outcome),
+    };
+    let staging = publish::create_staging(&ctx.output_dir, id, next_version(ctx, &pass))?;
     let frames = catalog.frames_of_pass(id)?;
     let input = PassInput { pass_id: id.clone(), target: pass.target.clone(), frames };
     let started = Instant::now();
-    let shared = Shared {
-        fraction_bits: AtomicU64::new(0f64.to_bits()),
-        lease_lost: AtomicBool::new(false),
-        done: AtomicBool::new(false),
-    };
+    let shared = Shared::new();
     let result = std::thread::scope(|scope| {
         scope.spawn(|| heartbeat(ctx, job, &shared));
         let mut stage = "";
@@ -250,7 +383,10 @@ fn try_run_job(
             }
             shared.fraction_bits.store(p.fraction.to_bits(), Ordering::Relaxed);
             on_progress(p);
-            if stop.load(Ordering::SeqCst) || shared.lease_lost.load(Ordering::SeqCst) {
+            let stopping = stop.load(Ordering::SeqCst)
+                || shared.lease_lost.load(Ordering::SeqCst)
+                || shared.cancelled.load(Ordering::SeqCst);
+            if stopping {
                 Control::Stop
             } else {
                 Control::Continue
@@ -267,6 +403,10 @@ fn try_run_job(
             let _ = std::fs::remove_dir_all(&staging);
             return Ok(match e {
                 PipelineError::Interrupted if lease_lost => Outcome::LeaseLost,
+                PipelineError::Interrupted if shared.cancelled.load(Ordering::SeqCst) => {
+                    catalog.fail_job(job.id, &ctx.owner, CANCELLED, now)?;
+                    Outcome::Cancelled
+                }
                 PipelineError::Interrupted => {
                     catalog.fail_job(job.id, &ctx.owner, INTERRUPTED, now)?;
                     catalog.enqueue_job(id, now)?;
@@ -290,20 +430,13 @@ fn try_run_job(
         let _ = std::fs::remove_dir_all(&staging);
         return Ok(Outcome::LeaseLost);
     }
-    let manifest = build_manifest(&pass, &input, &report, next, key, &ctx.pipeline);
-    let published = publish::publish_version(&ctx.output_dir, id.target(), id, &staging, &manifest)?;
-    let version = record_publication(&mut catalog, id, pass.version, published.version)?;
-    catalog.finish_job(job.id, &ctx.owner, now_utc())?;
-    reopen_if_changed(&mut catalog, id, &job.inputs_hash)?;
-    Ok(Outcome::Published(Published {
-        version,
-        path: published.path,
-        target: pass.target.clone(),
-        n_input_frames: report.n_input_frames,
-        n_training_frames: report.n_training_frames,
-        wall_s: started.elapsed().as_secs_f64(),
+    let finished = Finished {
+        summary: ReportSummary::of(&report),
         report: Some(Box::new(report)),
-    }))
+        wall_s: started.elapsed().as_secs_f64(),
+        slurm_job_id: None,
+    };
+    publish_staged(ctx, &mut catalog, job, &pass, &staging, key, finished)
 }
 
 /// Brings the catalog's version count up to `published` (normally one step; more only when the
@@ -334,8 +467,8 @@ fn reopen_if_changed(catalog: &mut Catalog, id: &PassId, job_hash: &str) -> Resu
 }
 
 /// Renews the lease every [`RENEW_EVERY`] until the job ends, on its own connection, so a long
-/// stage without progress reports cannot let the lease lapse.
-fn heartbeat(ctx: &JobContext, job: &JobRow, shared: &Shared) {
+/// stage without progress reports cannot let the lease lapse; notices `satd cancel` on the way.
+pub(crate) fn heartbeat(ctx: &JobContext, job: &JobRow, shared: &Shared) {
     let Ok(mut catalog) = Catalog::open(&ctx.state_dir) else {
         return;
     };
@@ -347,6 +480,9 @@ fn heartbeat(ctx: &JobContext, job: &JobRow, shared: &Shared) {
         }
         last = Instant::now();
         let fraction = f64::from_bits(shared.fraction_bits.load(Ordering::Relaxed));
+        if catalog.cancel_requested(job.id).unwrap_or(false) && !shared.cancelled.swap(true, Ordering::SeqCst) {
+            tracing::info!(pass_id = %job.pass_id, job = job.id, "job_cancel_requested");
+        }
         match catalog.renew_lease(job.id, &ctx.owner, LEASE, fraction, now_utc()) {
             Ok(()) => {}
             Err(CatalogError::LeaseLost { .. }) => {
@@ -362,13 +498,12 @@ fn heartbeat(ctx: &JobContext, job: &JobRow, shared: &Shared) {
 
 fn build_manifest(
     pass: &PassRow,
-    input: &PassInput,
-    report: &PassReport,
+    frames: &[FrameRecord],
+    report: &ReportSummary,
     version: u32,
     key: String,
     pipeline: &PipelineConfig,
 ) -> Manifest {
-    let to_value = |v: Result<serde_json::Value, serde_json::Error>| v.unwrap_or(serde_json::Value::Null);
     Manifest {
         schema: publish::MANIFEST_SCHEMA,
         pass_id: pass.id.to_string(),
@@ -376,8 +511,7 @@ fn build_manifest(
         version,
         status: "published".to_string(),
         created_at: now_utc().to_iso(),
-        inputs: input
-            .frames
+        inputs: frames
             .iter()
             .map(|f| ManifestInput { path: f.path.clone(), frame_in_file: f.frame_in_file, sha256: f.sha256.clone() })
             .collect(),
@@ -392,9 +526,9 @@ fn build_manifest(
         .into_iter()
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect(),
-        timings: report.timings.iter().map(|t| (t.stage.clone(), t.seconds)).collect(),
-        metrics: to_value(serde_json::to_value(&report.metrics)),
-        decisions: to_value(serde_json::to_value(&report.decisions)),
+        timings: report.timings.clone(),
+        metrics: report.metrics.clone(),
+        decisions: report.decisions.clone(),
         rejected_frames: report.rejected_frames.clone(),
         files: report.files.clone(),
     }
@@ -405,7 +539,13 @@ mod tests {
     use super::*;
 
     fn daemon_cfg(max_attempts: u32, backoff: f64) -> DaemonConfig {
-        DaemonConfig { max_concurrent_jobs: 1, max_attempts, retry_backoff_s: backoff, quiet_period_s: 1.0 }
+        DaemonConfig {
+            max_concurrent_jobs: 1,
+            max_attempts,
+            retry_backoff_s: backoff,
+            quiet_period_s: 1.0,
+            executor: crate::config::Executor::Local,
+        }
     }
 
     #[test]

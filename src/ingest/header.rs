@@ -6,8 +6,9 @@
 //! TIMESYS UTC/TAI/TT converted to UTC), the target (the first non-empty key of
 //! [`ReaderConfig::target_keys`]), exposure, telescope, instrument, site (SITELAT/SITELONG in
 //! degrees or sexagesimal, SITEELEV/OBSGEO-H), OBSGEO-X/Y/Z, pointing (RA/DEC in degrees or
-//! sexagesimal with RA in hours; AZ/ALT or AZIMUTH/ELEVAT), pixel scale (PIXSCALE, SECPIX, or from
-//! CDELT/CD in degrees), field of view (FOV, degrees), saturation, gain and read noise.
+//! sexagesimal with RA in hours; AZ/ALT or AZIMUTH/ELEVAT), the target's TLE (TLE1/TLE2, kept only
+//! when the lines parse), pixel scale (PIXSCALE, SECPIX, or from CDELT/CD in degrees), field of view
+//! (FOV, degrees), saturation, gain and read noise.
 //!
 //! Nothing here fails: a missing time or target, an unparseable value, or two keywords that
 //! disagree become warnings on the frame, because a frame with imperfect metadata is still data and
@@ -70,6 +71,7 @@ pub fn fill_meta(meta: &mut FrameMeta, cards: &[(String, String)], cfg: &ReaderC
         (Some(x), Some(y), Some(z)) => Some([x, y, z]),
         _ => None,
     };
+    meta.tle = tle_of(&h, &mut warnings);
 
     let pointing = Pointing {
         ra_deg: h.right_ascension(&["RA", "OBJCTRA"], &mut warnings),
@@ -85,6 +87,34 @@ pub fn fill_meta(meta: &mut FrameMeta, cards: &[(String, String)], cfg: &ReaderC
     meta.gain_e_per_adu = h.number_of(&["GAIN", "EGAIN"], &mut warnings);
     meta.read_noise_e = h.number_of(&["RDNOISE", "READNOIS", "RDNOISE1"], &mut warnings);
     meta.warnings.extend(warnings);
+}
+
+/// The target's TLE from TLE1/TLE2, kept only when the two lines parse as an element set; when a
+/// NORAD id card names another object than the TLE, the TLE is still kept (the header's lines are
+/// the orbit the observer used) but the frame gets a warning.
+fn tle_of(h: &Cards, warnings: &mut Vec<String>) -> Option<[String; 2]> {
+    match (h.text("TLE1"), h.text("TLE2")) {
+        (Some(l1), Some(l2)) => match crate::ephemeris::Tle::parse(l1, l2) {
+            Ok(tle) => {
+                let named = ["NORAD_ID", "NORAD", "NORADID"].iter().find_map(|k| h.text(k).map(|v| (*k, v)));
+                if let Some((key, id)) = named {
+                    if id.parse::<u64>().ok() != Some(tle.norad_id) {
+                        warnings.push(format!("{key} = {id} but TLE1/TLE2 are for NORAD id {}", tle.norad_id));
+                    }
+                }
+                Some(tle.lines)
+            }
+            Err(e) => {
+                warnings.push(format!("TLE1/TLE2 ignored: {e}"));
+                None
+            }
+        },
+        (Some(_), None) | (None, Some(_)) => {
+            warnings.push("only one of TLE1/TLE2 present; TLE ignored".to_string());
+            None
+        }
+        (None, None) => None,
+    }
 }
 
 /// Sets an explicit target (e.g. a sidecar's `target`), replacing any header one and dropping the
@@ -412,6 +442,25 @@ mod tests {
         let mut m = m;
         derive_fov(&mut m, 2048, 1024);
         assert!((m.fov_deg.unwrap() - 2048.0 / 3600.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn tle_lines_are_kept_when_they_parse() {
+        let l1 = "1 25544U 98067A   08264.51782528 -.00002182  00000-0 -11606-4 0  2927";
+        let l2 = "2 25544  51.6416 247.4627 0006703 130.5360 325.0288 15.72125391563537";
+        let m = meta_of(&[("TLE1", l1), ("TLE2", l2), ("NORAD", "25544"), ("OBJECT", "ISS"), ("MJD-OBS", "54729.5")]);
+        assert_eq!(m.tle, Some([l1.to_string(), l2.to_string()]));
+        assert!(m.warnings.is_empty(), "{:?}", m.warnings);
+        let m = meta_of(&[("TLE1", l1), ("TLE2", l2), ("NORAD_ID", "99001"), ("OBJECT", "x")]);
+        assert!(m.tle.is_some());
+        assert!(m.warnings.iter().any(|w| w.contains("NORAD_ID = 99001 but")), "{:?}", m.warnings);
+        // A corrupted checksum digit: the lines are not trusted.
+        let m = meta_of(&[("TLE1", l1), ("TLE2", &l2.replace("563537", "563538")), ("OBJECT", "x")]);
+        assert_eq!(m.tle, None);
+        assert!(m.warnings.iter().any(|w| w.starts_with("TLE1/TLE2 ignored")), "{:?}", m.warnings);
+        let m = meta_of(&[("TLE1", l1), ("OBJECT", "x")]);
+        assert_eq!(m.tle, None);
+        assert!(m.warnings.iter().any(|w| w.contains("only one of TLE1/TLE2")), "{:?}", m.warnings);
     }
 
     #[test]

@@ -59,14 +59,18 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
     let (bw, bh) = (w.div_ceil(bin), h.div_ceil(bin));
     let mut binned = vec![0.0f32; bw * bh];
     let mut counts = vec![0u16; bw * bh];
+    // Chunks of `bin` columns, not a division per pixel (the same sums in the same order).
     for y in 0..h {
         let row = &frame.pixels[y * w..(y + 1) * w];
         let vrow = &frame.valid[y * w..(y + 1) * w];
         let brow = (y / bin) * bw;
-        for x in 0..w {
-            if vrow[x] {
-                binned[brow + x / bin] += row[x];
-                counts[brow + x / bin] += 1;
+        let cells = binned[brow..brow + bw].iter_mut().zip(&mut counts[brow..brow + bw]);
+        for ((b, c), (px, ok)) in cells.zip(row.chunks(bin).zip(vrow.chunks(bin))) {
+            for (&p, &v) in px.iter().zip(ok) {
+                if v {
+                    *b += p;
+                    *c += 1;
+                }
             }
         }
     }
@@ -143,8 +147,16 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
     let pix_threshold = (3.0 * sigma).max(floor);
     let (mut sx, mut sy, mut sf, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
     let (mut xmin, mut xmax, mut ymin, mut ymax) = (usize::MAX, 0usize, usize::MAX, 0usize);
-    for y in 0..h {
-        for x in 0..w {
+    // Only the region's bounding box is visited (same pixels, same order as a full scan).
+    let (bx0, bx1, by0, by1) = in_region
+        .iter()
+        .enumerate()
+        .filter(|(_, &r)| r)
+        .fold((usize::MAX, 0usize, usize::MAX, 0usize), |(a, b, c, d), (i, _)| {
+            (a.min(i % bw), b.max(i % bw), c.min(i / bw), d.max(i / bw))
+        });
+    for y in (by0 * bin).min(h)..((by1 + 1) * bin).min(h) {
+        for x in (bx0 * bin).min(w)..((bx1 + 1) * bin).min(w) {
             if !in_region[(y / bin) * bw + x / bin] {
                 continue;
             }

@@ -236,22 +236,55 @@ pub fn extended_box_radius(sigma: f64, passes: usize) -> f64 {
 }
 
 /// Pillow `BoxBlur` with a fractional radius: `passes` horizontal passes then `passes` vertical.
+///
+/// The horizontal passes run row by row with the row in L1 (direct taps over shifted slices, which
+/// vectorise; Pillow's running sum is serial), the vertical ones as running sums over whole rows;
+/// two buffers are reused, so no pass allocates. Measured on 512², σ = 2, 2 shared cores: 0.64 ms
+/// (the former transpose-based version 1.35; OpenCV's f32 GaussianBlur 0.43, Pillow's 2.2).
 pub fn box_blur(img: &[f32], width: usize, height: usize, radius: f64, passes: usize) -> Vec<f32> {
-    // Horizontal passes run as vertical passes on the transpose, so every pass is a row-vector loop.
-    let mut t = transpose(img, width, height);
-    for _ in 0..passes {
-        t = box_pass_vertical(&t, height, width, radius);
+    if width == 0 || height == 0 {
+        return img.to_vec();
     }
-    let mut out = transpose(&t, height, width);
+    let l = radius.floor().max(0.0) as usize;
+    let frac = (radius - l as f64) as f32;
+    let norm = (1.0 / (2.0 * radius + 1.0)) as f32;
+    let mut a = img.to_vec();
+    a.par_chunks_mut(width * ROWS_PER_TASK).for_each(|rows| {
+        let mut pad = Vec::with_capacity(width + 2 * (l + 1));
+        for row in rows.chunks_mut(width) {
+            for _ in 0..passes {
+                box_row(row, l, frac, norm, &mut pad);
+            }
+        }
+    });
+    let mut b = vec![0.0f32; img.len()];
     for _ in 0..passes {
-        out = box_pass_vertical(&out, width, height, radius);
+        box_pass_vertical(&a, &mut b, width, height, radius);
+        std::mem::swap(&mut a, &mut b);
     }
-    out
+    a
+}
+
+/// One horizontal extended-box pass over one row in place, edges replicated (`ImagingLineBoxBlur`).
+fn box_row(row: &mut [f32], l: usize, frac: f32, norm: f32, pad: &mut Vec<f32>) {
+    let n = row.len();
+    padded_row(row, n, 0, l + 1, pad);
+    // pad[x + l + 1] is row[x]: the box covers pad[x + 1 ..= x + 2l + 1], the fractional taps
+    // pad[x] and pad[x + 2l + 2].
+    row.copy_from_slice(&pad[1..1 + n]);
+    for k in 2..=2 * l + 1 {
+        for (o, &p) in row.iter_mut().zip(&pad[k..k + n]) {
+            *o += p;
+        }
+    }
+    for ((o, &p), &q) in row.iter_mut().zip(&pad[..n]).zip(&pad[2 * l + 2..2 * l + 2 + n]) {
+        *o = (*o + frac * (p + q)) * norm;
+    }
 }
 
 /// One vertical extended-box pass: weight 1 on the 2l+1 central rows, `a` on the two next ones,
 /// normalised by 2r+1 (r = l + a), edges replicated, as Pillow's `ImagingLineBoxBlur`.
-fn box_pass_vertical(img: &[f32], width: usize, height: usize, radius: f64) -> Vec<f32> {
+fn box_pass_vertical(img: &[f32], out: &mut [f32], width: usize, height: usize, radius: f64) {
     let l = radius.floor() as isize;
     let frac = (radius - l as f64) as f32;
     let norm = (1.0 / (2.0 * radius + 1.0)) as f32;
@@ -259,7 +292,7 @@ fn box_pass_vertical(img: &[f32], width: usize, height: usize, radius: f64) -> V
         let yy = clamp(y, height);
         &img[yy * width..(yy + 1) * width]
     };
-    let mut out = vec![0.0f32; img.len()];
+
     // Each task owns a band of output rows and keeps its own running row sum, recomputed at the
     // band's start so f32 rounding never accumulates over more than one band.
     out.par_chunks_mut(width * ROWS_PER_TASK * 4).enumerate().for_each(|(band, rows)| {
@@ -282,7 +315,6 @@ fn box_pass_vertical(img: &[f32], width: usize, height: usize, radius: f64) -> V
             }
         }
     });
-    out
 }
 
 /// Cache-blocked transpose of a `width × height` image into `height × width`.

@@ -58,11 +58,14 @@ pub struct PreprocessConfig {
     pub sigma_clip: f64,
     /// Iterations of κσ clipping. Default 5.
     pub sigma_clip_iters: usize,
-    /// A cosmic ray / hot pixel exceeds its 3×3 and 5×5 medians by this many local σ (read + sky +
-    /// Poisson). Default 6.0 (tuned on the reference pass: 5 masks ~2× more satellite texture).
+    /// A cosmic ray / hot pixel exceeds its 3×3 median, and the sharpness the PSF allows, by this
+    /// many local σ (read + sky + Poisson); its neighbours by half as many. Default 6.0.
     pub cosmic_sigma: f64,
-    /// ...and its excess is this many times the local fine structure (L.A.Cosmic's objlim). Default 3.0.
-    pub cosmic_objlim: f64,
+    /// FWHM in pixels of the sharpest real detail (the PSF): a cosmic ray or hot pixel is what is
+    /// sharper than this allows (see `calibrate::remove_cosmics`). Below the true PSF is safe (the
+    /// bound only loosens); above it, sharp real detail is taken for hits. Default 2.0 (the
+    /// simulator's reference PSF is 2.5).
+    pub cosmic_psf_fwhm: f64,
     /// Detect-and-repair iterations for cosmic rays. Default 3.
     pub cosmic_iters: usize,
     /// A pixel is a hot-pixel candidate in a frame when it exceeds its 3×3 median by this many
@@ -92,7 +95,7 @@ impl Default for PreprocessConfig {
             sigma_clip: 3.0,
             sigma_clip_iters: 5,
             cosmic_sigma: 6.0,
-            cosmic_objlim: 3.0,
+            cosmic_psf_fwhm: 2.0,
             cosmic_iters: 3,
             hot_sigma: 5.0,
             max_saturated_fraction: 0.5,

@@ -16,11 +16,17 @@
 //! [row, row+1)`, so its centre is at `(col + 0.5, row + 0.5)`. A body point `p` projects
 //! orthographically to `center_px + pixels_per_metre · (x_cam, y_cam)` with
 //! `p_cam = R_body_to_camera · p`.
+//!
+//! An orbit pass ([`SimSpec::orbit`]) replaces the flyby's line of sight, sun, roll and range by
+//! those [`crate::ephemeris`] computes for the TLE and the site at each frame's DATE-OBS, with the
+//! same drift and seeing; so a camera started from the ephemeris of the written headers starts
+//! at the truth.
 
 use glam::{DMat3, DVec2, DVec3};
 
 use super::rng::{tag, Rng};
-use super::{PassSpec, Projection, SimSpec};
+use super::{OrbitSpec, PassSpec, Projection, SimSpec};
+use crate::ephemeris::{self, EphemerisError, ViewGeometry};
 use crate::time::UtcTime;
 
 /// Camera pose, lighting and image placement of one frame.
@@ -98,8 +104,63 @@ fn unit(a: [f64; 3], fallback: DVec3) -> DVec3 {
     DVec3::from_array(a).try_normalize().unwrap_or(fallback)
 }
 
-/// The geometry of every frame of the pass.
+/// The geometry of every frame of the pass: the orbit's when the spec has one (and it computes:
+/// [`SimSpec::validate`] reports one that does not), else the straight-line flyby.
 pub fn pass_geometry(spec: &SimSpec) -> Vec<FrameGeometry> {
+    if let Some(orbit) = &spec.orbit {
+        if let Ok(views) = orbit_views(spec, orbit) {
+            return orbit_geometry(spec, &views);
+        }
+    }
+    flyby_geometry(spec)
+}
+
+/// The ephemeris of every frame of an orbit pass, at DATE-OBS as written (to the millisecond), so
+/// the truth is what a reader of the headers computes.
+pub fn orbit_views(spec: &SimSpec, orbit: &OrbitSpec) -> Result<Vec<ViewGeometry>, EphemerisError> {
+    let tle = ephemeris::Tle::parse(&orbit.tle[0], &orbit.tle[1])?;
+    let site = ephemeris::Observer::from_geodetic(spec.site.lat_deg, spec.site.lon_deg, spec.site.elev_m)?;
+    let times: Vec<UtcTime> = (0..spec.n_frames).map(|k| written_time(spec.frame_time(k))).collect();
+    ephemeris::view_geometry(&ephemeris::Orbit::new(&tle)?, &site, &times, &orbit.ephemeris_config())
+}
+
+/// DATE-OBS as the header carries it: rounded to the millisecond.
+fn written_time(t: UtcTime) -> UtcTime {
+    UtcTime::from_unix_us((t.unix_us() as f64 / 1000.0).round() as i64 * 1000)
+}
+
+fn orbit_geometry(spec: &SimSpec, views: &[ViewGeometry]) -> Vec<FrameGeometry> {
+    let center_drift = drift_track(spec);
+    let fwhm = seeing_track(spec);
+    views
+        .iter()
+        .enumerate()
+        .map(|(k, v)| {
+            let axes = v.rotation_body_to_camera.map(DVec3::from_array);
+            let scale = spec.pass.range_min_km / v.range_km;
+            FrameGeometry {
+                frame_idx: k,
+                time: spec.frame_time(k),
+                axes,
+                view_dir: axes[2],
+                sun_dir: DVec3::from_array(v.sun_dir_body),
+                phase_angle_deg: v.phase_angle_deg,
+                aspect_angle_deg: v.aspect_angle_deg,
+                roll_deg: v.parallactic_angle_deg,
+                range_km: v.range_km,
+                pixels_per_metre: spec.optics.pixels_per_metre * scale,
+                center_px: DVec2::new(0.5 * spec.width as f64, 0.5 * spec.height as f64) + center_drift[k],
+                psf_fwhm_px: fwhm[k],
+                camera_distance_m: match spec.optics.projection {
+                    Projection::Orthographic => None,
+                    Projection::Pinhole { distance_m } => Some(distance_m / scale),
+                },
+            }
+        })
+        .collect()
+}
+
+fn flyby_geometry(spec: &SimSpec) -> Vec<FrameGeometry> {
     let n = spec.n_frames;
     let p = &spec.pass;
     let (v0, axis) = sweep_frame(p);

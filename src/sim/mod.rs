@@ -14,9 +14,15 @@
 //! [`render::render`] (supersampled ray casting with sun shadows, Gaussian seeing) →
 //! [`sensor::expose`] (sky, dark, Poisson, cosmic rays, read noise, gain, bias, clipping).
 //!
+//! Two pass geometries: the straight-line flyby of [`PassSpec`] past an attitude-fixed satellite
+//! (every preset but one), or, when [`SimSpec::orbit`] is set, a real orbit: the line of sight,
+//! the sun, the field rotation and the range of every frame come from [`crate::ephemeris`] for the
+//! spec's TLE seen from its site, and the TLE and the site are written into the headers, so the
+//! truth is exactly what the ephemeris computes from those headers (the `overhead` preset).
+//!
 //! Deliberately not modelled: motion blur within an exposure (the geometry is frozen at
 //! DATE-OBS; exposures are tens of milliseconds), atmospheric extinction and scintillation,
-//! flat-field and nonlinearity, and any real ephemeris (the flyby is a straight line).
+//! flat-field and nonlinearity, and the Earth's shadow (an orbit pass is chosen sunlit).
 
 pub mod camera;
 pub mod presets;
@@ -44,7 +50,7 @@ pub use write::{write_pass, OutputFormat, WrittenPass};
 /// Why a simulation could not be set up or written.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    #[error("unknown preset '{0}' (expected reference, wide, dim or tiny)")]
+    #[error("unknown preset '{0}' (expected reference, wide, dim, tiny or overhead)")]
     UnknownPreset(String),
     #[error("unknown output format '{0}' (expected fits, ser or raw)")]
     UnknownFormat(String),
@@ -65,7 +71,8 @@ pub struct TargetSpec {
     pub norad_id: Option<i64>,
 }
 
-/// The observatory, for header cards only (the flyby geometry does not use it).
+/// The observatory: header cards for every pass, and the observer of an orbit pass (the flyby
+/// geometry does not use it).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SiteSpec {
     pub lat_deg: f64,
@@ -113,6 +120,27 @@ pub struct PassSpec {
     /// one in low orbit). The phase angle follows from the sun and the line of sight.
     pub sun_rotation_deg: f64,
     pub drift: DriftSpec,
+}
+
+/// A pass flown on an orbit: the geometry comes from the ephemeris of `tle` seen from the spec's
+/// site (its latitude, longitude and elevation taken as WGS84 geodetic), not from the flyby
+/// fields of [`PassSpec`] (of which only `range_min_km`, the range the image scale refers to, and
+/// `drift` are used).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OrbitSpec {
+    /// The two TLE lines, written as the TLE1/TLE2 cards.
+    pub tle: [String; 2],
+    /// The satellite's attitude: the simulated body frame is this model's body frame.
+    pub attitude: crate::ephemeris::Attitude,
+    /// How the camera sits on the mount (image up).
+    pub image_up: crate::ephemeris::ImageUp,
+}
+
+impl OrbitSpec {
+    /// The ephemeris settings that reproduce this pass's truth from its headers.
+    pub fn ephemeris_config(&self) -> crate::ephemeris::EphemerisConfig {
+        crate::ephemeris::EphemerisConfig { attitude: self.attitude, image_up: self.image_up, ..Default::default() }
+    }
 }
 
 /// Projection model of the camera.
@@ -196,6 +224,9 @@ pub struct SimSpec {
     pub site: SiteSpec,
     pub scene: Scene,
     pub pass: PassSpec,
+    /// A real orbit instead of the straight-line flyby (absent in specs written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub orbit: Option<OrbitSpec>,
     pub optics: OpticsSpec,
     pub lighting: LightingSpec,
     pub sensor: SensorSpec,
@@ -301,6 +332,10 @@ impl SimSpec {
         if s.cosmic_rays_per_frame > 10_000.0 {
             return bad("sensor.cosmic_rays_per_frame must be at most 10000".into());
         }
+        if let Some(orbit) = &self.orbit {
+            // The geometry must be computable for every frame, or `simulate` would fall back to the flyby.
+            camera::orbit_views(self, orbit).map_err(|e| SimError::InvalidSpec(format!("orbit: {e}")))?;
+        }
         Ok(())
     }
 }
@@ -341,9 +376,11 @@ pub struct TruthFrame {
     /// Unit vector from the satellite toward the sun, body frame.
     pub sun_dir_body: [f64; 3],
     pub phase_angle_deg: f64,
-    /// Sweep angle about `spec.pass.sweep_axis` from `spec.pass.view_dir_ref`.
+    /// Flyby: sweep angle about `spec.pass.sweep_axis` from `spec.pass.view_dir_ref`. Orbit: the
+    /// ephemeris aspect angle (satellite → telescope from body +z, the nadir axis).
     pub aspect_angle_deg: f64,
-    /// Field rotation about the line of sight.
+    /// Field rotation about the line of sight (flyby: from the unrolled camera; orbit: the
+    /// parallactic angle of the ephemeris).
     pub roll_deg: f64,
     pub range_km: f64,
     /// Image scale at the body origin in this frame.
@@ -515,6 +552,19 @@ fn header_cards(spec: &SimSpec, g: &FrameGeometry, pixel_scale_arcsec: f64) -> V
         card("SITELAT", Float(spec.site.lat_deg), "[deg] site geodetic latitude"),
         card("SITELONG", Float(spec.site.lon_deg), "[deg] site longitude, east positive"),
         card("SITEELEV", Float(spec.site.elev_m), "[m] site elevation"),
+    ]);
+    if let Some(orbit) = &spec.orbit {
+        let [x, y, z] =
+            crate::ephemeris::geodetic_to_ecef_m(spec.site.lat_deg, spec.site.lon_deg, spec.site.elev_m).to_array();
+        cards.extend([
+            card("OBSGEO-X", Float(x), "[m] site, Earth-fixed (ITRS) X"),
+            card("OBSGEO-Y", Float(y), "[m] site, Earth-fixed (ITRS) Y"),
+            card("OBSGEO-Z", Float(z), "[m] site, Earth-fixed (ITRS) Z"),
+            card("TLE1", Str(orbit.tle[0].clone()), "target two-line elements, line 1"),
+            card("TLE2", Str(orbit.tle[1].clone()), "target two-line elements, line 2"),
+        ]);
+    }
+    cards.extend([
         card("GAIN", Float(s.gain_e_per_adu), "[e-/ADU] detector gain"),
         card("RDNOISE", Float(s.read_noise_e), "[e-] read noise"),
         card("SATURATE", Int(s.saturation_adu as i64), "[ADU] saturation level"),

@@ -1,19 +1,26 @@
-//! The named passes of `satd simulate --preset`: reference, wide, dim and tiny.
+//! The named passes of `satd simulate --preset`: reference, wide, dim, tiny and overhead.
 //!
-//! The reference pass is the acceptance scene of DESIGN §8; the others change one thing each
-//! (sweep, flux, size) so a benchmark can attribute a difference to it. Every number a preset sets
-//! is in the spec and therefore in `truth.json`. This module only builds specs; it renders nothing.
+//! The reference pass is the acceptance scene of DESIGN §8; wide, dim and tiny change one thing
+//! each (sweep, flux, size) so a benchmark can attribute a difference to it. `overhead` is the
+//! reference satellite, sensor and optics flown on a real orbit ([`OVERHEAD_TLE`]) over the
+//! reference site, with the TLE and the site in the headers: the pass the ephemeris start is for.
+//! Every number a preset sets is in the spec and therefore in `truth.json`. This module only
+//! builds specs; it renders nothing.
 
 use std::fmt;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use super::camera::sun_direction;
+use glam::DVec3;
+
+use super::camera::{self, sun_direction};
 use super::scene::{SatelliteShape, Scene};
 use super::{
-    DriftSpec, LightingSpec, OpticsSpec, PassSpec, Projection, SensorSpec, SimError, SimSpec, SiteSpec, TargetSpec,
+    DriftSpec, LightingSpec, OpticsSpec, OrbitSpec, PassSpec, Projection, SensorSpec, SimError, SimSpec, SiteSpec,
+    TargetSpec,
 };
+use crate::ephemeris::{Attitude, ImageUp};
 use crate::time::UtcTime;
 
 /// A named simulated pass.
@@ -30,10 +37,15 @@ pub enum Preset {
     Dim,
     /// 8 frames of 32×32 for unit tests.
     Tiny,
+    /// 32 frames of 320×256 of a sun-synchronous LEO satellite passing 78° high over the site at
+    /// evening twilight: the nadir-pointing body turns 109° in front of the telescope over 248 s,
+    /// the range goes 1068 → 566 → 1078 km, the phase 67° → 63° → 91°, and the alt-az image rolls
+    /// through 190°. TLE and site in the headers; no flyby sweep.
+    Overhead,
 }
 
 impl Preset {
-    pub const ALL: [Preset; 4] = [Preset::Reference, Preset::Wide, Preset::Dim, Preset::Tiny];
+    pub const ALL: [Preset; 5] = [Preset::Reference, Preset::Wide, Preset::Dim, Preset::Tiny, Preset::Overhead];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -41,6 +53,7 @@ impl Preset {
             Preset::Wide => "wide",
             Preset::Dim => "dim",
             Preset::Tiny => "tiny",
+            Preset::Overhead => "overhead",
         }
     }
 }
@@ -106,15 +119,53 @@ pub fn spec(preset: Preset, seed: u64) -> SimSpec {
             s.sensor.n_hot_pixels = 2;
             s.sensor.cosmic_rays_per_frame = 0.5;
         }
+        Preset::Overhead => {
+            s.name = "overhead".into();
+            s.start_time = overhead_epoch();
+            s.cadence_s = 8.0;
+            s.orbit = Some(OrbitSpec {
+                tle: OVERHEAD_TLE.map(str::to_string),
+                attitude: Attitude::Nadir,
+                image_up: ImageUp::Zenith,
+            });
+            // The image scale refers to the closest approach, as in the flyby presets: the 5.2 m
+            // span covers 40% of the frame width there and 21% at the ends of the pass.
+            if let Some(views) = s.orbit.as_ref().and_then(|o| camera::orbit_views(&s, o).ok()) {
+                s.pass.range_min_km = views.iter().map(|v| v.range_km).fold(f64::INFINITY, f64::min);
+            }
+        }
     }
-    s.scene = Scene::satellite(&sun_tracking_shape(&s.pass));
+    let sun_mid = match &s.orbit {
+        Some(o) => camera::orbit_views(&s, o)
+            .ok()
+            .and_then(|v| v.get(v.len() / 2).map(|g| DVec3::from_array(g.sun_dir_body)))
+            .unwrap_or(DVec3::Z),
+        None => sun_direction(&s.pass, 0.5),
+    };
+    s.scene = Scene::satellite(&sun_tracking_shape(sun_mid));
     s
 }
 
-/// The default satellite with its wings turned about their axis to face the sun at mid-pass, as
-/// a sun-tracking array would.
-fn sun_tracking_shape(pass: &PassSpec) -> SatelliteShape {
-    let sun = sun_direction(pass, 0.5);
+/// The orbit of the `overhead` preset: a sun-synchronous (97.6°, 560 km, near-circular) LEO
+/// satellite whose evening pass over the reference site (Haleakalā) on 2026-03-14 culminates at
+/// 78° elevation at 05:20:03 UTC, sunlit while the site is in nautical twilight (sun 11° below
+/// the horizon). Made for this preset (NORAD id 99001 is the simulator's, not a real object's)
+/// with python-sgp4's `sgp4init` + `export_tle` from elements chosen to put the culmination over
+/// the site; the epoch is 18 minutes before the first frame, as fresh as an operator's TLE.
+pub const OVERHEAD_TLE: [&str; 2] = [
+    "1 99001U 26001A   26073.20833333  .00000000  00000-0  20000-4 0    00",
+    "2 99001  97.6000  99.4809 0007000   0.0000 305.7885 15.02237003    08",
+];
+
+/// DATE-OBS of the first `overhead` frame: 2026-03-14T05:18:00Z, the satellite 27° high in the
+/// south; the last frame (248 s later) sees it 27° high in the north.
+pub fn overhead_epoch() -> UtcTime {
+    UtcTime::from_unix_us(1_773_465_480_000_000)
+}
+
+/// The default satellite with its wings turned about their axis to face the sun (unit vector
+/// `sun`, body frame) at mid-pass, as a sun-tracking array would.
+fn sun_tracking_shape(sun: DVec3) -> SatelliteShape {
     SatelliteShape { wing_tilt_deg: sun.z.atan2(-sun.y).to_degrees(), ..SatelliteShape::default() }
 }
 
@@ -165,6 +216,7 @@ fn reference_spec(seed: u64) -> SimSpec {
             sun_rotation_deg: -4.0,
             drift: DriftSpec { linear_px: [28.0, -16.0], walk_px: 0.12 },
         },
+        orbit: None,
         optics: OpticsSpec {
             projection: Projection::Orthographic,
             // The 5.2 m span covers 40% of the frame width at closest approach.

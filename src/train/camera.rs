@@ -100,6 +100,23 @@ impl Camera {
         }
     }
 
+    /// The camera of a kind whose body-to-camera rotation is `b2c` (x right, y down, z along the
+    /// line of sight), everything else at its identity value. For the pinhole this orbits the
+    /// camera about the box centre at its initial distance, so the box stays in view.
+    pub fn from_rotation(kind: CameraKind, b2c: &Mat3, width: usize) -> Camera {
+        match Camera::identity(kind, width) {
+            Camera::Orthographic(c) => Camera::Orthographic(Orthographic { rot: so3_log(b2c), ..c }),
+            Camera::Pinhole(c) => {
+                // rotation_body_to_camera = flip · c2wᵀ, so c2w = b2cᵀ · flip (flip is its own inverse).
+                let flip = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]];
+                let c2w = mat_mul(&transpose(b2c), &flip);
+                let d = PINHOLE_INIT_DISTANCE;
+                let centre = [c2w[0][2] * d, c2w[1][2] * d, c2w[2][2] * d];
+                Camera::Pinhole(Pinhole { rot: so3_log(&c2w), trans: [centre[0], centre[1], centre[2] - d], ..c })
+            }
+        }
+    }
+
     pub fn kind(&self) -> CameraKind {
         match self {
             Camera::Orthographic(_) => CameraKind::Orthographic,

@@ -18,7 +18,7 @@ use super::occupancy::Occupancy;
 use super::TrainConfig;
 
 /// Value of the `format` metadata key; bumped when the layout changes.
-pub const FORMAT: &str = "satd-model-1";
+pub const FORMAT: &str = "satd-model-2";
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -80,6 +80,8 @@ impl Model {
         t.f64("cameras.per_frame", vec![n, 6], self.cameras.per_frame.as_flattened());
         t.f64("cameras.sweep", vec![3], &self.cameras.sweep);
         t.f64("cameras.focal_a", vec![1], &[self.cameras.focal_a]);
+        let flyby = if self.cameras.flyby { 1.0 } else { 0.0 };
+        t.f64("cameras.flyby", vec![2], &[flyby, self.cameras.closest_tau]);
         t.f64("cameras.tau", vec![n], &self.cameras.tau);
         let app: Vec<f64> = self.appearance.iter().flat_map(|a| [a.log_gain, a.offset]).collect();
         t.f64("appearance", vec![n, 2], &app);
@@ -204,11 +206,18 @@ impl Model {
         if sweep.len() != 3 || focal.len() != 1 || tau.len() != n || app.len() != 2 * n {
             return Err(CheckpointError::Malformed("cameras".into(), "inconsistent frame counts".into()));
         }
+        // [flag, τ_c].
+        let flyby = f64s("cameras.flyby")?;
+        if flyby.len() != 2 {
+            return Err(CheckpointError::Malformed("cameras.flyby".into(), "size".into()));
+        }
         let cameras = CameraSet {
             kind,
             per_frame,
             sweep: [sweep[0], sweep[1], sweep[2]],
             focal_a: focal[0],
+            flyby: flyby[0] != 0.0,
+            closest_tau: flyby[1],
             tau,
             width: num("camera_width")? as usize,
         };

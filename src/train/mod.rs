@@ -22,6 +22,7 @@ pub mod cpu;
 pub mod encoding;
 pub mod eval;
 pub mod field;
+pub mod gpu;
 pub mod model;
 pub mod occupancy;
 pub mod render;
@@ -32,7 +33,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::frame::Frame;
 
-pub use backend::Backend;
+pub use backend::{Backend, BackendChoice};
 pub use camera::{Camera, CameraKind};
 pub use field::{Field, FieldKind};
 pub use model::{Appearance, CameraSet, Model};
@@ -57,6 +58,23 @@ pub enum PoseInit {
     Identity,
     /// Identity plus one learned sweep vector (axis × rate) shared by the pass.
     Sweep,
+    /// Identity plus a learned straight-line flyby (axis, rate, time of closest approach) whose
+    /// range change sets each frame's scale: the geometry of a linear pass of an attitude-stable
+    /// target, and what resolves the depth/rotation ambiguity of orthographic views (see
+    /// `model`'s module doc).
+    Flyby,
+}
+
+/// The `poses` setting: whether camera rotations are optimised.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PoseMode {
+    /// Rotations are learned (NeRF--), starting from the pose prior when the input has one.
+    Learned,
+    /// Rotations stay at the input's pose prior (ephemeris or a cameras file): the plain-NeRF
+    /// control of the paper's Table 1. Image offsets, scale and appearance are still learned, since
+    /// a prior gives directions, not where the crop put the object. Needs a pose prior.
+    Fixed,
 }
 
 /// Settings of the training stage. Every field has a default that meets the acceptance numbers on
@@ -69,7 +87,10 @@ pub struct TrainConfig {
     /// Field: "grid" (dense voxel grid, fast, default) or "mlp" (the paper's 8×256 network).
     pub field: FieldKind,
     /// Pose start: "identity" (NeRF--) or "sweep" (identity + a learned uniform rotation).
+    /// A pose prior (ephemeris, a cameras file) replaces the identity start when the input has one.
     pub pose_init: PoseInit,
+    /// "learned" (default) or "fixed" (rotations kept at the pose prior; needs one).
+    pub poses: PoseMode,
     /// Frames are downsampled (area average) so their width is at most this many pixels.
     pub train_resolution: usize,
     /// Sweep start search (pose_init = "sweep"): total rotations over the pass, in degrees, tried
@@ -95,6 +116,20 @@ pub struct TrainConfig {
     pub lr_field: Option<f64>,
     /// Camera learning rate (rotation in radians, offsets in frame half-widths).
     pub lr_camera: f64,
+    /// Fraction of `max_steps` during which camera rotations (and the shared path) stay put while
+    /// the field forms, when they start from a pose prior or a sweep search: moved against a
+    /// still-blurry field, rotations shrink toward a common view (measured on the reference pass
+    /// from the true poses: 30° of sweep fell to 11° without the warm-up).
+    pub camera_warmup: f64,
+    /// Multiplier on `lr_camera` for each frame's own rotation residual δ_i (the shared sweep or
+    /// flyby keeps the full rate): residuals are meant for small departures from the shared path,
+    /// and at the full rate they let the whole pass drift toward less rotation. Like the warm-up,
+    /// it applies to a start from a pose prior or a sweep search.
+    pub residual_lr_factor: f64,
+    /// With a pose prior (ephemeris, cameras file) and learned poses: weight of the pull of each
+    /// frame's rotation back to its prior, λ Σ |δ_i − δ_i⁰|² (radians). The prior is a measurement,
+    /// so training refines it (attitude error, timing) instead of wandering off it.
+    pub pose_prior_weight: f64,
     /// Learning rate of the per-frame gain (log) and offset.
     pub lr_appearance: f64,
     /// Learning rates decay exponentially to this fraction of their start by `max_steps`.
@@ -123,6 +158,9 @@ pub struct TrainConfig {
     pub background_threshold: f64,
     /// Weight of the second-difference smoothness prior on poses over time.
     pub smoothness_weight: f64,
+    /// pose_init = "flyby": weight of the prior holding each frame's residual ln-scale at the pass
+    /// mean, so the size change along the pass has to come from the flyby geometry.
+    pub flyby_scale_weight: f64,
     /// Coarse-to-fine schedule (fractions of `max_steps`): BARF's frequency window for the MLP
     /// opens between these; the grid grows to half resolution at the start and full at the end.
     pub c2f_start: f64,
@@ -140,6 +178,12 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Worker threads; 0 means one per core.
     pub threads: usize,
+    /// Compute backend: "auto" (a hardware GPU when present and the field is "grid", else the
+    /// CPU), "cpu" (the rayon reference) or "gpu" (fails when no adapter matches).
+    pub backend: BackendChoice,
+    /// Adapter for the GPU backend: a case-insensitive part of its name (e.g. "H100"); unset
+    /// takes the first hardware GPU. Software Vulkan ("llvmpipe", the CI's) runs only when named.
+    pub adapter: Option<String>,
     /// Steps between checkpoints offered to the caller (0: only at the end).
     pub checkpoint_every: u64,
     /// Test hook: poison the gradient at this step to exercise the NaN rollback.
@@ -154,6 +198,7 @@ impl Default for TrainConfig {
             camera: CameraChoice::Auto,
             field: FieldKind::Grid,
             pose_init: PoseInit::Sweep,
+            poses: PoseMode::Learned,
             train_resolution: 96,
             sweep_search_deg: Vec::new(),
             sweep_search_steps: 150,
@@ -164,6 +209,9 @@ impl Default for TrainConfig {
             time_budget_s: 170.0,
             lr_field: None,
             lr_camera: 2e-3,
+            camera_warmup: 0.2,
+            residual_lr_factor: 0.1,
+            pose_prior_weight: 1.0,
             lr_appearance: 2e-3,
             lr_final_fraction: 0.1,
             occupancy: true,
@@ -178,6 +226,7 @@ impl Default for TrainConfig {
             background_alpha_weight: 0.1,
             background_threshold: 0.01,
             smoothness_weight: 1e-2,
+            flyby_scale_weight: 1.0,
             c2f_start: 0.1,
             c2f_end: 0.5,
             tv_density: 0.0,
@@ -186,6 +235,8 @@ impl Default for TrainConfig {
             max_rollbacks: 5,
             seed: 0,
             threads: 0,
+            backend: BackendChoice::Auto,
+            adapter: None,
             checkpoint_every: 500,
             inject_nan_at_step: None,
         }
@@ -247,6 +298,18 @@ impl TrainConfig {
         {
             return bad("c2f_start and c2f_end must satisfy 0 <= start <= end <= 1");
         }
+        if !(self.pose_prior_weight >= 0.0 && self.pose_prior_weight.is_finite()) {
+            return bad("pose_prior_weight must be a finite non-negative number");
+        }
+        if !(self.residual_lr_factor >= 0.0 && self.residual_lr_factor.is_finite()) {
+            return bad("residual_lr_factor must be a finite non-negative number");
+        }
+        if !(0.0..1.0).contains(&self.camera_warmup) {
+            return bad("camera_warmup must be in [0, 1)");
+        }
+        if !(self.flyby_scale_weight >= 0.0 && self.flyby_scale_weight.is_finite()) {
+            return bad("flyby_scale_weight must be a finite non-negative number");
+        }
         if !(0.0..0.5).contains(&self.val_fraction) {
             return bad("val_fraction must be in [0, 0.5)");
         }
@@ -280,6 +343,10 @@ pub struct TrainInput {
     pub times: Vec<f64>,
     /// Field of view from the header, degrees (for camera = "auto").
     pub fov_deg: Option<f64>,
+    /// Known body-to-camera rotations per frame (camera x right, y down, z along the line of sight),
+    /// in any common body frame: from ephemeris or a cameras file. Cameras start here instead of at
+    /// identity; with `poses = "fixed"` they stay.
+    pub pose_prior: Option<Vec<camera::Mat3>>,
 }
 
 /// Hold out one frame in eight (the pose-free literature's split): frames 4, 12, 20, … so held-out
@@ -359,6 +426,8 @@ pub enum TrainError {
     Resume(String),
     #[error("thread pool: {0}")]
     ThreadPool(String),
+    #[error("gpu backend: {0}")]
+    Gpu(#[from] gpu::GpuError),
 }
 
 /// Train a model of one pass. `resume` continues a checkpointed run of the same input and config.
@@ -369,7 +438,7 @@ pub fn train(
     resume: Option<Model>,
     progress: &mut dyn FnMut(&Progress) -> Control,
 ) -> Result<TrainOutcome, TrainError> {
-    trainer::run(input, cfg, resume, progress, Backend::Cpu)
+    trainer::run(input, cfg, resume, progress, Backend::for_config(cfg)?)
 }
 
 pub use trainer::{prepare_frames, resample_frame, PreparedFrames};

@@ -89,21 +89,13 @@ pub fn render_frame(model: &Model, frame_idx: usize, width: usize, height: usize
 pub fn novel_trajectory(model: &Model, n_views: usize, extend: f64) -> Vec<Camera> {
     let training: Vec<usize> = (0..model.cameras.n_frames()).filter(|i| !model.heldout.contains(i)).collect();
     let mut fitted = model.cameras.clone();
-    // Fit the effective parameters (sweep folded in), then express each view with zero sweep.
-    let eff: Vec<[f64; 6]> = training
-        .iter()
-        .map(|&i| {
-            let mut p = model.cameras.per_frame[i];
-            for a in 0..3 {
-                p[a] += model.cameras.sweep[a] * model.cameras.tau[i];
-            }
-            p
-        })
-        .collect();
+    // Fit the effective parameters (path folded in), then express each view with no shared path.
+    let eff: Vec<[f64; 6]> = training.iter().map(|&i| model.cameras.effective_params(i)).collect();
     let taus: Vec<f64> = training.iter().map(|&i| model.cameras.tau[i]).collect();
     let coeffs: Vec<[f64; 3]> =
         (0..6).map(|c| quadratic_fit(&taus, &eff.iter().map(|p| p[c]).collect::<Vec<_>>())).collect();
     fitted.sweep = [0.0; 3];
+    fitted.flyby = false;
     let n = n_views.max(1);
     (0..n)
         .map(|k| {

@@ -7,16 +7,19 @@ use std::time::Instant;
 
 use super::adam::{clip_norm_f32, clip_norm_f64, AdamParams, AdamState};
 use super::backend::{flush_denormals, Backend, DenormalGuard};
-use super::camera::{Camera, CameraKind, BOX_HALF_DIAGONAL};
+use super::camera::{mat_mul, transpose, Camera, CameraKind, Mat3, BOX_HALF_DIAGONAL};
 use super::cpu::{MarchParams, RayTask};
 use super::encoding::c2f_weights;
 use super::field::grid::DenseGrid;
 use super::field::mlp::{Mlp, MlpSpec};
 use super::field::{Field, FieldKind};
+use super::gpu::{FieldStep, GpuSession};
 use super::model::{Appearance, CameraSet, Model, OptimState, CAMERA_PARAMS_PER_FRAME};
 use super::occupancy::Occupancy;
 use super::rng::{mix, Rng};
-use super::{Control, CurvePoint, PoseInit, Progress, StopReason, TrainConfig, TrainError, TrainInput, TrainOutcome};
+use super::{
+    Control, CurvePoint, PoseInit, PoseMode, Progress, StopReason, TrainConfig, TrainError, TrainInput, TrainOutcome,
+};
 use crate::frame::Frame;
 
 /// Occupancy resolution (cells per axis) for the MLP field, whose refresh costs one network
@@ -186,13 +189,25 @@ fn sample_step(cfg: &TrainConfig, res: Option<usize>) -> f32 {
     }
 }
 
-fn new_model(cfg: &TrainConfig, kind: CameraKind, prep: &PreparedFrames, tau: Vec<f64>, heldout: &[usize]) -> Model {
+fn new_model(
+    cfg: &TrainConfig,
+    kind: CameraKind,
+    prep: &PreparedFrames,
+    tau: Vec<f64>,
+    heldout: &[usize],
+    pose_prior: Option<&[Mat3]>,
+    reference_frame: usize,
+) -> Model {
     let n_frames = prep.pixels.len();
     let field = match cfg.field {
         FieldKind::Grid => Field::Grid(DenseGrid::new(grid_res_at(cfg, 0.0))),
         FieldKind::Mlp => Field::Mlp(Mlp::new(MlpSpec::default(), cfg.seed)),
     };
-    let cameras = CameraSet::identity(kind, n_frames, tau, prep.width);
+    let mut cameras = CameraSet::identity(kind, n_frames, tau, prep.width);
+    cameras.flyby = cfg.pose_init == PoseInit::Flyby && kind == CameraKind::Orthographic;
+    if let Some(prior) = pose_prior {
+        apply_pose_prior(&mut cameras, prior, reference_frame);
+    }
     let n_cam = cameras.n_params() + 2 * n_frames;
     let occ_res = occupancy_res(&field);
     Model {
@@ -214,6 +229,17 @@ fn new_model(cfg: &TrainConfig, kind: CameraKind, prep: &PreparedFrames, tau: Ve
         intensity_scale: prep.scale,
         heldout: heldout.to_vec(),
         config: cfg.clone(),
+    }
+}
+
+/// Start every camera at its prior rotation, expressed in the camera frame of `reference_frame`
+/// (which thus sits at identity): the box axes then line up with that frame's view, as they do
+/// for the identity start, so the box's extent and the grid's resolution are used the same way.
+fn apply_pose_prior(cameras: &mut CameraSet, prior: &[Mat3], reference_frame: usize) {
+    let reference_t = transpose(&prior[reference_frame]);
+    for (i, r) in prior.iter().enumerate() {
+        let cam = Camera::from_rotation(cameras.kind, &mat_mul(r, &reference_t), cameras.width);
+        cameras.set_camera(i, &cam);
     }
 }
 
@@ -314,15 +340,80 @@ fn smoothness_prior(cams: &CameraSet, order: &[usize], times: &[f64], weight: f6
     value
 }
 
-/// Try sweep starts in short runs at the coarsest grid and return the one with the lowest mean
-/// training loss over the last quarter of its run.
+/// The per-frame rotation residuals δ⁰ a pose prior starts from (what `apply_pose_prior` sets),
+/// recomputed from the input so a resumed run anchors to the same values.
+fn prior_anchor(input: &TrainInput, cams: &CameraSet, reference_frame: usize) -> Option<Vec<[f64; 3]>> {
+    let prior = input.pose_prior.as_deref()?;
+    let mut start = CameraSet::identity(cams.kind, cams.n_frames(), cams.tau.clone(), cams.width);
+    start.flyby = cams.flyby;
+    apply_pose_prior(&mut start, prior, reference_frame);
+    Some(start.per_frame.iter().map(|p| [p[0], p[1], p[2]]).collect())
+}
+
+/// Gradient of the pose-prior anchor λ Σ |δ_i − δ_i⁰|² over training frames; returns its value.
+fn pose_anchor_prior(cams: &CameraSet, anchor: &[[f64; 3]], training: &[usize], weight: f64, grad: &mut [f64]) -> f64 {
+    if weight <= 0.0 {
+        return 0.0;
+    }
+    let mut value = 0.0;
+    for &i in training {
+        for a in 0..3 {
+            let r = cams.per_frame[i][a] - anchor[i][a];
+            value += weight * r * r;
+            grad[i * 6 + a] += 2.0 * weight * r;
+        }
+    }
+    value
+}
+
+/// Gradient of the flyby scale prior λ Σ (σ_i − σ̄)² over training frames (σ_i the residual ln-scale
+/// of frame i, σ̄ their mean) added into the flat camera gradient; returns the prior's value.
+fn flyby_scale_prior(cams: &CameraSet, training: &[usize], weight: f64, grad: &mut [f64]) -> f64 {
+    if !cams.flyby || weight <= 0.0 || training.is_empty() {
+        return 0.0;
+    }
+    let mean = training.iter().map(|&i| cams.per_frame[i][5]).sum::<f64>() / training.len() as f64;
+    let mut value = 0.0;
+    // Σ (σ_i − σ̄) = 0, so the mean's own derivative drops out of the gradient.
+    for &i in training {
+        let r = cams.per_frame[i][5] - mean;
+        value += weight * r * r;
+        grad[i * 6 + 5] += 2.0 * weight * r;
+    }
+    value
+}
+
+/// Try sweep starts in short runs and return the shared path of the one that best predicts
+/// frames it never saw. Each trial leaves out every fourth training frame in time (the probes),
+/// runs the real schedule compressed into `sweep_search_steps` with rotations frozen for the first
+/// half while the field forms, and then renders each probe from the pose its neighbours imply.
+/// Scoring on left-out *frames* is the point: validation pixels of trained frames reward a start
+/// that lets the field fit every frame on its own (a wrong, large sweep does that best), whereas a
+/// frame between two others is only predicted by a field and path consistent across views.
+/// Candidate axes lie in the image plane (a straight pass turns the line of sight about an axis
+/// perpendicular to it), both senses, 45° apart; the optimiser refines axis and rate afterwards.
 fn search_sweep(
     input: &TrainInput,
     cfg: &TrainConfig,
     base: &Model,
     backend: Backend,
     pool: &rayon::ThreadPool,
-) -> Result<[f64; 3], TrainError> {
+) -> Result<([f64; 3], f64), TrainError> {
+    let mut training: Vec<usize> = (0..input.frames.len()).filter(|i| !input.heldout.contains(i)).collect();
+    training.sort_by(|&a, &b| input.times[a].total_cmp(&input.times[b]).then(a.cmp(&b)));
+    let probes: Vec<usize> = training.iter().copied().enumerate().filter(|(k, _)| k % 4 == 2).map(|(_, f)| f).collect();
+    if training.len() < 8 || probes.len() < 2 {
+        tracing::warn!(n_training = training.len(), "too few frames for a sweep search; starting from no sweep");
+        return Ok(([0.0; 3], 0.0));
+    }
+    let mut probe_input = input.clone();
+    probe_input.heldout.extend(&probes);
+    let kept: Vec<usize> = training.iter().copied().filter(|f| !probes.contains(f)).collect();
+    let targets = prepare_frames(&input.frames, cfg.train_resolution, &kept)?;
+    let mut probe_base = base.clone();
+    probe_base.heldout = probe_input.heldout.clone();
+    let trials = SweepTrials { input: &probe_input, cfg, base: &probe_base, probes: &probes, targets: &targets };
+
     let mut candidates = vec![[0.0; 3]];
     for &deg in &cfg.sweep_search_deg {
         let r = deg.to_radians();
@@ -331,33 +422,104 @@ fn search_sweep(
             candidates.push([r * phi.cos(), r * phi.sin(), 0.0]);
         }
     }
-    let trial_cfg = TrainConfig {
-        max_steps: cfg.sweep_search_steps.max(8),
-        // Stay at the coarse stage (the whole trial is "before c2f_start") and keep it cheap.
-        c2f_start: 1.0,
-        c2f_end: 1.0,
-        occupancy: false,
-        val_every: 0,
-        checkpoint_every: 0,
-        sweep_search_deg: Vec::new(),
-        time_budget_s: f64::INFINITY,
-        inject_nan_at_step: None,
-        ..cfg.clone()
-    };
-    let mut best = ([0.0; 3], f64::INFINITY);
-    for a in candidates {
-        let mut m = base.clone();
-        m.cameras.sweep = a;
-        m.config = trial_cfg.clone();
-        let out = run_in_pool(input, &trial_cfg, Some(m), &mut |_| Control::Continue, backend, pool)?;
-        let tail = &out.curve[out.curve.len() * 3 / 4..];
-        let loss = tail.iter().map(|c| c.loss).sum::<f64>() / tail.len().max(1) as f64;
-        tracing::debug!(?a, loss, "sweep start trial");
-        if loss < best.1 {
-            best = (out.model.cameras.sweep, loss);
+    // Round one tells the basins apart; round two re-runs the best three three times longer,
+    // because the best are usually a start and its mirror image (orthographic views cannot tell a
+    // depth-reversed object turning the other way until self-occlusion and shadows are fitted).
+    let steps = cfg.sweep_search_steps.max(8);
+    let mut scored = trials.run(&candidates, steps, backend, pool)?;
+    scored.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let finalists: Vec<[f64; 3]> = scored.iter().take(3).map(|(start, _, _)| *start).collect();
+    let mut finals = trials.run(&finalists, steps * 3, backend, pool)?;
+    finals.sort_by(|a, b| a.1.total_cmp(&b.1));
+    Ok(finals.first().map(|(_, _, path)| *path).unwrap_or(([0.0; 3], 0.0)))
+}
+
+/// What every sweep trial shares: the input with the probes held out, and the probes' targets.
+struct SweepTrials<'a> {
+    input: &'a TrainInput,
+    cfg: &'a TrainConfig,
+    base: &'a Model,
+    probes: &'a [usize],
+    targets: &'a PreparedFrames,
+}
+
+impl SweepTrials<'_> {
+    /// Short trainings from each start: (start, mean probe MSE, learned (sweep, τ_c)).
+    fn run(
+        &self,
+        starts: &[[f64; 3]],
+        steps: u64,
+        backend: Backend,
+        pool: &rayon::ThreadPool,
+    ) -> Result<Vec<([f64; 3], f64, ([f64; 3], f64))>, TrainError> {
+        let cfg = self.cfg;
+        // Half the final grid resolution and half the rays: a trial has only to tell basins apart.
+        let trial_cfg = TrainConfig {
+            max_steps: steps,
+            camera_warmup: 0.5,
+            grid_resolution: (cfg.grid_resolution / 2).max(16),
+            rays_per_step: (cfg.rays_per_step / 2).max(256),
+            val_every: 0,
+            checkpoint_every: 0,
+            sweep_search_deg: Vec::new(),
+            time_budget_s: f64::INFINITY,
+            inject_nan_at_step: None,
+            ..cfg.clone()
+        };
+        let mut out = Vec::with_capacity(starts.len());
+        for &a in starts {
+            let mut m = self.base.clone();
+            m.cameras.sweep = a;
+            m.config = trial_cfg.clone();
+            let run = run_in_pool(self.input, &trial_cfg, Some(m), &mut |_| Control::Continue, backend, pool)?;
+            let mse = pool.install(|| self.probe_mse(&run.model));
+            let learned = run.model.cameras.sweep;
+            tracing::info!(
+                steps,
+                start_deg = ?a.map(f64::to_degrees),
+                probe_psnr = psnr_from_mse(mse),
+                learned_deg = ?learned.map(f64::to_degrees),
+                "sweep start trial"
+            );
+            out.push((a, if mse.is_finite() { mse } else { f64::INFINITY }, (learned, run.model.cameras.closest_tau)));
         }
+        Ok(out)
     }
-    Ok(best.0)
+
+    /// Mean over probes of the MSE of the render from the pose the neighbours imply, after the
+    /// least-squares gain and offset (a probe's own appearance was never learned).
+    fn probe_mse(&self, model: &Model) -> f64 {
+        let (w, h) = (self.targets.width, self.targets.height);
+        let mut total = 0.0;
+        for &p in self.probes {
+            let cam = super::eval::init_heldout_camera(model, p);
+            let view = super::render::render_view(model, &cam, w, h);
+            let pairs: Vec<(f64, f64)> = view
+                .intensity
+                .iter()
+                .zip(&self.targets.pixels[p])
+                .zip(&self.targets.valid[p])
+                .filter(|(_, &ok)| ok)
+                .map(|((&r, &t), _)| (r as f64, t as f64))
+                .collect();
+            total += affine_fit_mse(&pairs);
+        }
+        total / self.probes.len() as f64
+    }
+}
+
+/// MSE of t ≈ g·r + c with g, c chosen by least squares.
+fn affine_fit_mse(pairs: &[(f64, f64)]) -> f64 {
+    let n = pairs.len() as f64;
+    if pairs.is_empty() {
+        return f64::INFINITY;
+    }
+    let (sr, st) = pairs.iter().fold((0.0, 0.0), |(a, b), &(r, t)| (a + r, b + t));
+    let (mr, mt) = (sr / n, st / n);
+    let (srr, srt) =
+        pairs.iter().fold((0.0, 0.0), |(a, b), &(r, t)| (a + (r - mr) * (r - mr), b + (r - mr) * (t - mt)));
+    let g = if srr > 1e-20 { srt / srr } else { 0.0 };
+    pairs.iter().map(|&(r, t)| (t - mt - g * (r - mr)).powi(2)).sum::<f64>() / n
 }
 
 /// Everything fixed for the run, derived from the input.
@@ -386,6 +548,22 @@ fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
             input.heldout.len()
         )));
     }
+    match &input.pose_prior {
+        Some(prior) if prior.len() != n => {
+            return Err(TrainError::BadInput(format!("{n} frames but a pose prior for {}", prior.len())));
+        }
+        Some(prior) => {
+            if let Some(i) = prior.iter().position(|r| !is_rotation(r)) {
+                return Err(TrainError::BadInput(format!("pose prior of frame {i} is not a rotation matrix")));
+            }
+        }
+        None if cfg.poses == PoseMode::Fixed => {
+            return Err(TrainError::Config(
+                "poses = \"fixed\" needs known cameras (ephemeris or a cameras file), and this pass has none".into(),
+            ));
+        }
+        None => {}
+    }
     let prep = prepare_frames(&input.frames, cfg.train_resolution, &training)?;
     let times: Vec<f64> = input.times.iter().map(|&t| if t.is_finite() { t } else { 0.0 }).collect();
     let mut time_order = training.clone();
@@ -411,14 +589,54 @@ fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
     Ok(Setup { prep, training, time_order, times, train_px, val_px })
 }
 
+/// Orthonormal with determinant +1, to 1e-6.
+fn is_rotation(r: &Mat3) -> bool {
+    let rtr = mat_mul(&transpose(r), r);
+    let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+    let off: f64 = (0..3)
+        .flat_map(|i| (0..3).map(move |j| (i, j)))
+        .map(|(i, j)| (rtr[i][j] - if i == j { 1.0 } else { 0.0 }).abs())
+        .fold(0.0, f64::max);
+    off < 1e-6 && (det - 1.0).abs() < 1e-6
+}
+
 /// The learning-rate vector of the camera optimiser: cameras, sweep, focal, then appearance.
-fn camera_lrs(cfg: &TrainConfig, cams: &CameraSet, n_frames: usize, factor: f64) -> Vec<f64> {
+/// Whether the cameras start somewhere worth keeping (a pose prior or a searched sweep): only then
+/// do the camera warm-up and the slower residuals apply. From the identity there is nothing to
+/// keep, and freezing it only delays the poses (measured: −0.6 dB held-out on the reference pass).
+fn start_is_informed(input: &TrainInput, cfg: &TrainConfig) -> bool {
+    input.pose_prior.is_some() || (cfg.pose_init != PoseInit::Identity && !cfg.sweep_search_deg.is_empty())
+}
+
+/// Rotations (per frame and shared) are frozen when `poses = "fixed"`, and during the camera
+/// warm-up (training progress `p` below `camera_warmup`) of an informed start.
+fn camera_lrs(
+    cfg: &TrainConfig,
+    cams: &CameraSet,
+    n_frames: usize,
+    factor: f64,
+    p: f64,
+    informed: bool,
+    has_prior: bool,
+) -> Vec<f64> {
     let mut lr = vec![cfg.lr_camera * factor; cams.n_params()];
     let n = cams.per_frame.len();
-    if cfg.pose_init == PoseInit::Identity {
+    let rotations_frozen = cfg.poses == PoseMode::Fixed || (informed && p < cfg.camera_warmup);
+    let residual_factor = if informed { cfg.residual_lr_factor } else { 1.0 };
+    // With a pose prior the path is known: a learned shared sweep on top would only let the whole
+    // pass turn less together (the drift the warm-up guards against), so it stays at zero.
+    if cfg.pose_init == PoseInit::Identity || rotations_frozen || has_prior {
         for v in &mut lr[n * 6..n * 6 + 3] {
             *v = 0.0;
         }
+    }
+    if !cams.flyby || rotations_frozen || has_prior {
+        lr[n * 6 + 4] = 0.0;
+    }
+    let residual_lr = if rotations_frozen { 0.0 } else { cfg.lr_camera * factor * residual_factor };
+    for f in 0..n {
+        lr[f * 6..f * 6 + 3].iter_mut().for_each(|v| *v = residual_lr);
     }
     if cams.kind == CameraKind::Orthographic {
         lr[n * 6 + 3] = 0.0;
@@ -445,16 +663,26 @@ fn march_params(cfg: &TrainConfig, model: &Model, p: f64, camera_grads: bool) ->
 }
 
 /// Mean squared error of the model on a pixel list (appearance applied), rendered without jitter.
-fn pixel_mse(model: &Model, prep: &PreparedFrames, px: &[(u32, u32)], mp: &MarchParams, backend: Backend) -> f64 {
+fn pixel_mse(
+    model: &Model,
+    prep: &PreparedFrames,
+    px: &[(u32, u32)],
+    mp: &MarchParams,
+    backend: Backend,
+    device: Option<&mut GpuSession>,
+) -> Result<f64, TrainError> {
     if px.is_empty() {
-        return f64::NAN;
+        return Ok(f64::NAN);
     }
     let w = prep.width as u32;
     let tasks: Vec<RayTask> =
         px.iter().map(|&(f, p)| RayTask { frame: f, u: p % w, v: p / w, target: 0.0, jitter: 0.5 }).collect();
     let cams: Vec<Camera> = (0..model.cameras.n_frames()).map(|i| model.camera(i)).collect();
     let occ = model.config.occupancy.then_some(&model.occupancy);
-    let comps = backend.render_rays(&model.field, occ, &cams, &tasks, mp);
+    let comps = match device {
+        Some(d) => d.render_rays(&cams, &tasks, mp, occ.is_some())?,
+        None => backend.render_rays(&model.field, occ, &cams, &tasks, mp),
+    };
     let mut se = 0.0;
     for (t, c) in tasks.iter().zip(&comps) {
         let a = model.appearance[t.frame as usize];
@@ -462,7 +690,7 @@ fn pixel_mse(model: &Model, prep: &PreparedFrames, px: &[(u32, u32)], mp: &March
         let target = prep.pixels[t.frame as usize][(t.v * w + t.u) as usize];
         se += ((pred - target) as f64).powi(2);
     }
-    se / px.len() as f64
+    Ok(se / px.len() as f64)
 }
 
 pub(crate) fn psnr_from_mse(mse: f64) -> f64 {
@@ -531,6 +759,7 @@ fn run_in_pool(
     let s = setup(input, cfg)?;
     let kind = cfg.camera_kind(input.fov_deg);
     let n_frames = input.frames.len();
+    let reference = s.time_order[s.time_order.len() / 2];
     let mut model = match resume {
         Some(m) => {
             if m.field.kind() != cfg.field || m.cameras.kind != kind {
@@ -549,9 +778,11 @@ fn run_in_pool(
             m
         }
         None => {
-            let mut m = new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout);
-            if cfg.pose_init == PoseInit::Sweep && !cfg.sweep_search_deg.is_empty() {
-                m.cameras.sweep = search_sweep(input, cfg, &m, backend, pool)?;
+            let prior = input.pose_prior.as_deref();
+            let mut m =
+                new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout, prior, reference);
+            if cfg.pose_init != PoseInit::Identity && !cfg.sweep_search_deg.is_empty() && prior.is_none() {
+                (m.cameras.sweep, m.cameras.closest_tau) = search_sweep(input, cfg, &m, backend, pool)?;
             }
             m
         }
@@ -560,10 +791,19 @@ fn run_in_pool(
     // record of what it was trained with.
     model.config = cfg.clone();
     let hp = AdamParams::default();
+    let informed_start = start_is_informed(input, cfg);
+    let anchor = prior_anchor(input, &model.cameras, reference);
     let mut fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
     let n_cam = model.optim.camera.m.len();
     let mut curve = Vec::new();
     let mut snapshot = model.clone();
+    // The GPU keeps the field, its gradient and the Adam moments on the device for the whole run
+    // (`None` on the CPU, whose state is `model` itself); the host model is refreshed from it only
+    // for checkpoints, grid growth and the end of the run.
+    let mut device = backend.session(&model)?;
+    if let Some(d) = device.as_mut() {
+        d.snapshot();
+    }
     let mut injected = false;
     let mut total_samples = 0u64;
     let mut total_rays = 0u64;
@@ -577,7 +817,10 @@ fn run_in_pool(
         if let Field::Grid(g) = &model.field {
             let want = grid_res_at(cfg, p);
             if g.res != want {
-                let finer = g.resampled(want);
+                let finer = match &device {
+                    Some(d) => d.download_grid()?.resampled(want),
+                    None => g.resampled(want),
+                };
                 model.field = Field::Grid(finer);
                 model.optim.field = AdamState::new(model.field.n_params());
                 fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
@@ -587,6 +830,10 @@ fn run_in_pool(
                 } else {
                     Occupancy::full(occupancy_res(&model.field))
                 };
+                if let Some(d) = device.as_mut() {
+                    d.upload(&model)?;
+                    d.snapshot();
+                }
                 snapshot = model.clone();
             }
         }
@@ -608,7 +855,24 @@ fn run_in_pool(
             .collect();
         let cams: Vec<Camera> = (0..n_frames).map(|i| model.camera(i)).collect();
         let occ = cfg.occupancy.then_some(&model.occupancy);
-        let chunks = pool.install(|| backend.train_rays(&model.field, occ, &cams, &model.appearance, &tasks, &mp));
+        let mut device_field_norm = None;
+        let chunks = match device.as_mut() {
+            Some(d) => {
+                // The device runs the whole field step (gradient, TV, clipping, Adam) in place.
+                let fs = FieldStep {
+                    lr: cfg.lr_field_or_default() * lr_factor,
+                    adam_t: model.optim.field.t + 1,
+                    hp,
+                    max_norm: cfg.grad_clip,
+                    tv_density: cfg.tv_density as f32,
+                    tv_radiance: cfg.tv_radiance as f32,
+                };
+                let out = d.train_step(&cams, &model.appearance, &tasks, &mp, cfg.occupancy, &fs)?;
+                device_field_norm = Some(out.field_grad_norm);
+                vec![out.chunk]
+            }
+            None => pool.install(|| backend.train_rays(&model.field, occ, &cams, &model.appearance, &tasks, &mp)),
+        };
 
         // Merge in chunk order: the sum does not depend on scheduling.
         let mut sq_err = 0.0;
@@ -650,7 +914,12 @@ fn run_in_pool(
             }
         }
         let mut loss = sq_err / tasks.len() as f64;
-        let prior = smoothness_prior(&model.cameras, &s.time_order, &s.times, cfg.smoothness_weight, &mut cam_grad);
+        let prior = smoothness_prior(&model.cameras, &s.time_order, &s.times, cfg.smoothness_weight, &mut cam_grad)
+            + flyby_scale_prior(&model.cameras, &s.training, cfg.flyby_scale_weight, &mut cam_grad)
+            + match &anchor {
+                Some(a) => pose_anchor_prior(&model.cameras, a, &s.training, cfg.pose_prior_weight, &mut cam_grad),
+                None => 0.0,
+            };
         for (f, a) in model.appearance.iter().enumerate() {
             cam_grad[n_cam_params + 2 * f] += 2.0 * APPEARANCE_PRIOR * a.log_gain;
             cam_grad[n_cam_params + 2 * f + 1] += 2.0 * APPEARANCE_PRIOR * a.offset;
@@ -670,7 +939,10 @@ fn run_in_pool(
         }
         let field_is_grid = matches!(model.field, Field::Grid(_));
         let idx = field_is_grid.then_some(fgrad.touched_params.as_slice());
-        let field_norm = clip_norm_f32(&mut fgrad.grad, idx, cfg.grad_clip);
+        let field_norm = match device_field_norm {
+            Some(norm) => norm,
+            None => clip_norm_f32(&mut fgrad.grad, idx, cfg.grad_clip),
+        };
         let cam_norm = clip_norm_f64(&mut cam_grad, cfg.grad_clip);
         if !(loss.is_finite() && field_norm.is_finite() && cam_norm.is_finite() && prior.is_finite()) {
             // Roll back to the last good state with half the learning rate instead of publishing
@@ -684,6 +956,9 @@ fn run_in_pool(
                 )));
             }
             model = snapshot.clone();
+            if let Some(d) = device.as_mut() {
+                d.restore_snapshot()?;
+            }
             model.optim.n_rollbacks = n_rollbacks;
             model.optim.lr_scale = lr_scale;
             fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
@@ -691,7 +966,10 @@ fn run_in_pool(
             continue;
         }
         let lr_field = cfg.lr_field_or_default() * lr_factor;
-        {
+        if device.is_some() {
+            // The device already took this step (`step_sparse`); keep the host's step count.
+            model.optim.field.t += 1;
+        } else {
             let Model { field, optim, .. } = &mut model;
             let params = field.params_mut();
             if field_is_grid {
@@ -705,7 +983,7 @@ fn run_in_pool(
         } else {
             fgrad.grad.iter_mut().for_each(|g| *g = 0.0);
         }
-        let lrs = camera_lrs(cfg, &model.cameras, n_frames, lr_factor);
+        let lrs = camera_lrs(cfg, &model.cameras, n_frames, lr_factor, p, informed_start, input.pose_prior.is_some());
         let mut flat = Vec::with_capacity(n_cam);
         model.cameras.pack(&mut flat);
         for a in &model.appearance {
@@ -724,14 +1002,19 @@ fn run_in_pool(
 
         if cfg.occupancy && p >= cfg.occupancy_warmup && step % cfg.occupancy_every.max(1) == 0 {
             let mp = march_params(cfg, &model, p, false);
-            model.occupancy =
-                pool.install(|| refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, backend));
+            match device.as_mut() {
+                Some(d) => d.refresh_occupancy(cfg.occupancy_threshold, mp.step)?,
+                None => {
+                    model.occupancy =
+                        pool.install(|| refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, backend))
+                }
+            }
         }
         let mut val_psnr = None;
         let mut stop_early = false;
         if cfg.val_every > 0 && (step % cfg.val_every == 0 || step == cfg.max_steps) && !s.val_px.is_empty() {
             let mp = march_params(cfg, &model, p, false);
-            let mse = pool.install(|| pixel_mse(&model, &s.prep, &s.val_px, &mp, backend));
+            let mse = pool.install(|| pixel_mse(&model, &s.prep, &s.val_px, &mp, backend, device.as_mut()))?;
             val_psnr = Some(psnr_from_mse(mse));
             if mse < model.optim.best_val_mse * (1.0 - cfg.min_improvement) {
                 model.optim.best_val_mse = mse;
@@ -744,9 +1027,16 @@ fn run_in_pool(
         let wall_s = start.elapsed().as_secs_f64();
         curve.push(CurvePoint { step, wall_s, loss, val_psnr });
         if step % SNAPSHOT_EVERY == 0 {
+            if let Some(d) = device.as_mut() {
+                d.snapshot();
+            }
             snapshot = model.clone();
         }
-        let checkpoint = (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0).then_some(&model);
+        let checkpoint_due = cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0;
+        if let (true, Some(d)) = (checkpoint_due, &device) {
+            d.download_into(&mut model)?;
+        }
+        let checkpoint = checkpoint_due.then_some(&model);
         let ctl = progress(&Progress { step, max_steps: cfg.max_steps, wall_s, loss, val_psnr, checkpoint });
         if ctl == Control::Stop {
             stop_reason = StopReason::Caller;
@@ -761,7 +1051,9 @@ fn run_in_pool(
             break;
         }
     }
-    let _ = &s.training;
+    if let Some(d) = &device {
+        d.download_into(&mut model)?;
+    }
     Ok(TrainOutcome {
         rollbacks: model.optim.n_rollbacks,
         model,

@@ -1,0 +1,53 @@
+// Kernel `clip_norm_f32`: the squared L2 norm of the field gradient over the touched vertices,
+// the reduction half of `adam::clip_norm_f32` (the scaling half is applied inside `step_sparse`,
+// which reads the norm from the same statistics buffer, so no round trip to the host is needed
+// between them). Reduced per workgroup, then one atomic add per workgroup.
+// #include math
+// #include atomics stats
+
+struct Norm {
+    page_vertices: u32,
+    n_vertices: u32,
+    pad0: u32,
+    pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Norm;
+@group(0) @binding(1) var<storage, read> grad_a: array<f32>;
+@group(0) @binding(2) var<storage, read> grad_b: array<f32>;
+@group(0) @binding(3) var<storage, read_write> stats: array<AtomicF32>;
+
+var<workgroup> partial: array<f32, 64>;
+
+@compute @workgroup_size(64)
+fn clip_norm_f32(
+    @builtin(global_invocation_id) gid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let v = flat_index(gid, nwg, 64u);
+    var s = 0.0;
+    if v < p.n_vertices {
+        var g: vec3<f32>;
+        if v < p.page_vertices {
+            g = vec3<f32>(grad_a[3u * v], grad_a[3u * v + 1u], grad_a[3u * v + 2u]);
+        } else {
+            let w = v - p.page_vertices;
+            g = vec3<f32>(grad_b[3u * w], grad_b[3u * w + 1u], grad_b[3u * w + 2u]);
+        }
+        if g.z != 0.0 {
+            s = g.x * g.x + g.y * g.y;
+        }
+    }
+    partial[lid] = s;
+    workgroupBarrier();
+    for (var stride = 32u; stride > 0u; stride >>= 1u) {
+        if lid < stride {
+            partial[lid] += partial[lid + stride];
+        }
+        workgroupBarrier();
+    }
+    if lid == 0u {
+        stats_add(STAT_GRAD_SQ, partial[0]);
+    }
+}

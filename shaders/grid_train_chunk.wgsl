@@ -1,0 +1,195 @@
+// Kernel `grid_train_chunk`: forward and backward of training rays through the dense grid, one
+// invocation per ray, mirroring `cpu::grid_train_chunk` step for step: march the ray's lattice
+// (skipping samples outside the box or in empty occupancy cells, stopping at the termination
+// threshold, `march_grid`), composite front to back (`composite_forward`), apply the frame's
+// gain and offset (`apply_appearance`), then run the chain backward (`appearance_backward`,
+// the silhouette prior, `composite_backward`) and scatter each sample's raw gradient onto its 8
+// corners (`DenseGrid::scatter`) with float atomics, marking the corners touched for the sparse
+// Adam step.
+//
+// What comes back to the host is deliberately small: the loss sums (reduced per workgroup) and,
+// per frame, the sums Σg, Σu·g, Σv·g of the ray-origin and ray-direction gradients. Because a
+// ray is affine in its pixel index, those sums determine the frame's camera gradient exactly; the
+// host finishes it in f64 with `Camera::ray_backward`, where the pass-wide camera optimiser lives.
+// Sums by atomics are order-dependent in the last bits; the CPU's fixed-order merge is not.
+// #include math
+// #include grid
+// #include atomics grad_a grad_b stats
+
+@group(0) @binding(0) var<uniform> p: March;
+@group(0) @binding(1) var<storage, read> frames: array<Frame>;
+@group(0) @binding(2) var<storage, read> rays: array<Ray>;
+@group(0) @binding(3) var<storage, read> occ: array<u32>;
+@group(0) @binding(4) var<storage, read> values_a: array<vec2<f32>>;
+@group(0) @binding(5) var<storage, read> values_b: array<vec2<f32>>;
+@group(0) @binding(6) var<storage, read_write> grad_a: array<AtomicF32>;
+@group(0) @binding(7) var<storage, read_write> grad_b: array<AtomicF32>;
+@group(0) @binding(8) var<storage, read_write> samples: array<Sample>;
+@group(0) @binding(9) var<storage, read_write> stats: array<AtomicF32>;
+
+// What the backward pass needs of a sample besides a re-evaluation of the grid at `loc`.
+struct Sample {
+    base: u32,
+    fx: f32,
+    fy: f32,
+    fz: f32,
+    z: f32,
+    weight: f32,
+    t_after: f32,
+    pad: f32,
+}
+
+// Gradient layout: 3 floats per vertex, [∂raw_density, ∂raw_radiance, touched].
+fn grad_add(v: u32, d_raw: vec2<f32>) {
+    if v < p.page_vertices {
+        grad_a_add(3u * v, d_raw.x);
+        grad_a_add(3u * v + 1u, d_raw.y);
+        grad_a_set(3u * v + 2u, 1.0);
+    } else {
+        let w = v - p.page_vertices;
+        grad_b_add(3u * w, d_raw.x);
+        grad_b_add(3u * w + 1u, d_raw.y);
+        grad_b_set(3u * w + 2u, 1.0);
+    }
+}
+
+// `DenseGrid::scatter`: trilinear weights onto the 8 corners.
+fn scatter(loc: Loc, d_raw: vec2<f32>) {
+    let r = p.res;
+    for (var dz = 0u; dz < 2u; dz++) {
+        let wz = select(1.0 - loc.frac.z, loc.frac.z, dz == 1u);
+        for (var dy = 0u; dy < 2u; dy++) {
+            let wy = select(1.0 - loc.frac.y, loc.frac.y, dy == 1u);
+            for (var dx = 0u; dx < 2u; dx++) {
+                let wx = select(1.0 - loc.frac.x, loc.frac.x, dx == 1u);
+                let w = wx * wy * wz;
+                grad_add(loc.base + dx + r * (dy + r * dz), w * d_raw);
+            }
+        }
+    }
+}
+
+var<workgroup> partial: array<vec3<f32>, 64>;
+
+@compute @workgroup_size(64)
+fn grid_train_chunk(
+    @builtin(global_invocation_id) gid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    // Rays are dispatched in batches that share the sample scratch: this invocation owns scratch
+    // slot `slot` and ray `ray_offset + slot`, valid below `n_rays` (the batch's end).
+    let slot = gid.x;
+    let i = p.ray_offset + slot;
+    var sums = vec3<f32>(0.0);
+    if i < p.n_rays {
+        let ray = rays[i];
+        let first = slot * p.max_samples;
+        // Forward: march and composite together, storing what the backward pass needs.
+        let ln_t_min = -log(p.t_min);
+        var optical_depth = 0.0;
+        var t = 1.0;
+        var intensity = 0.0;
+        var n = 0u;
+        var n_marched = 0u;
+        for (var k = ray.k0; k < ray.k1; k++) {
+            let z = sample_z(ray, k);
+            let x = ray.o.xyz + z * ray.d.xyz;
+            if p.use_occ != 0u && !occupied(x) {
+                continue;
+            }
+            let loc = locate(x);
+            if !loc.ok {
+                continue;
+            }
+            if n >= p.max_samples {
+                break;
+            }
+            let e = grid_eval(loc);
+            n_marched += 1u;
+            let tau = max(e.sigma, 0.0) * p.step;
+            let alpha = -expm1_acc(-tau);
+            let w = t * alpha;
+            optical_depth += tau;
+            let t_next = exp(-optical_depth);
+            samples[first + n] = Sample(loc.base, loc.frac.x, loc.frac.y, loc.frac.z, z, w, t_next, 0.0);
+            intensity += w * e.radiance;
+            t = t_next;
+            n += 1u;
+            if t < p.t_min || optical_depth > ln_t_min {
+                break;
+            }
+        }
+        let alpha_total = 1.0 - t;
+        let f = frames[ray.frame];
+        let gain = exp(f.log_gain);
+        let pred = gain * intensity + f.offset;
+        let err = pred - ray.target_value;
+        let d_pred = 2.0 * err * p.inv_n_rays;
+        let d_c = gain * d_pred;
+        let d_lg = gain * intensity * d_pred;
+        var d_alpha = 0.0;
+        var prior = 0.0;
+        if p.bg_alpha_weight > 0.0 && ray.target_value < p.bg_threshold {
+            d_alpha = 2.0 * p.bg_alpha_weight * alpha_total * p.inv_n_rays;
+        }
+        if d_alpha != 0.0 {
+            prior = p.bg_alpha_weight * alpha_total * alpha_total;
+        }
+        sums = vec3<f32>(err * err, prior, f32(n_marched));
+
+        // Backward, back to front with suffix sums (`composite_backward`).
+        let t_final = 1.0 - alpha_total;
+        var suffix_c = 0.0;
+        var g0 = vec3<f32>(0.0);
+        var g1 = vec3<f32>(0.0);
+        for (var kk = 0u; kk < n; kk++) {
+            let k = n - 1u - kk;
+            let s = samples[first + k];
+            var loc: Loc;
+            loc.ok = true;
+            loc.base = s.base;
+            loc.frac = vec3<f32>(s.fx, s.fy, s.fz);
+            let e = grid_eval(loc);
+            let dc_dtau = s.t_after * e.radiance - suffix_c;
+            let d_tau = d_c * dc_dtau + d_alpha * t_final;
+            let ds = select(0.0, d_tau * p.step, e.sigma > 0.0);
+            let dcr = d_c * s.weight;
+            suffix_c += s.weight * e.radiance;
+            scatter(loc, vec2<f32>(ds * e.d_sigma_draw, dcr * e.d_radiance_draw));
+            if p.camera_grads != 0u {
+                let gx = ds * e.d_sigma_dx + dcr * e.d_radiance_dx;
+                g0 += gx;
+                g1 += s.z * gx;
+            }
+        }
+        let fs = STAT_FRAMES + ray.frame * FRAME_STATS;
+        if p.camera_grads != 0u {
+            let u = f32(ray.u);
+            let v = f32(ray.v);
+            for (var a = 0u; a < 3u; a++) {
+                stats_add(fs + a, g0[a]);
+                stats_add(fs + 3u + a, u * g0[a]);
+                stats_add(fs + 6u + a, v * g0[a]);
+                stats_add(fs + 9u + a, g1[a]);
+                stats_add(fs + 12u + a, u * g1[a]);
+                stats_add(fs + 15u + a, v * g1[a]);
+            }
+        }
+        stats_add(fs + 18u, d_lg);
+        stats_add(fs + 19u, d_pred);
+    }
+    // Loss sums: one atomic per workgroup instead of one per ray.
+    partial[lid] = sums;
+    workgroupBarrier();
+    for (var stride = 32u; stride > 0u; stride >>= 1u) {
+        if lid < stride {
+            partial[lid] += partial[lid + stride];
+        }
+        workgroupBarrier();
+    }
+    if lid == 0u {
+        stats_add(STAT_SQ_ERR, partial[0].x);
+        stats_add(STAT_PRIOR, partial[0].y);
+        stats_add(STAT_N_SAMPLES, partial[0].z);
+    }
+}
