@@ -60,8 +60,7 @@ pub enum PoseInit {
     Sweep,
     /// Identity plus a learned straight-line flyby (axis, rate, time of closest approach) whose
     /// range change sets each frame's scale: the geometry of a linear pass of an attitude-stable
-    /// target, and what resolves the depth/rotation ambiguity of orthographic views (see
-    /// `model`'s module doc).
+    /// target (see `model`'s module doc for what it does and does not achieve).
     Flyby,
 }
 

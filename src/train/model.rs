@@ -12,10 +12,11 @@
 //! a satellite moving at constant velocity past the telescope is seen along a line of sight that
 //! turns by θ_i = atan(ρ (τ_i − τ_c)) about one axis (ρ = |a|, τ_c the time of closest approach),
 //! while its range grows as 1/cos θ_i, so the magnification falls as cos θ_i:
-//! ω_i = δ_i + â θ_i and ln s_i = σ_i − ½ ln(1 + ρ² (τ_i − τ_c)²). Tying scale to rotation is what
-//! breaks the orthographic bas-relief ambiguity (less rotation + a deeper object fits the images
-//! almost as well, so rotation alone drifts toward the identity): the change of the object's size
-//! along the pass, which the images show plainly, fixes ρ.
+//! ω_i = δ_i + â θ_i and ln s_i = σ_i − ½ ln(1 + ρ² (τ_i − τ_c)²). Tying scale to rotation is
+//! meant to weaken the orthographic bas-relief ambiguity (less rotation + a deeper object fits the
+//! images almost as well): the object's size change along the pass then constrains ρ. Measured on
+//! the reference pass it does not, by itself, lead an identity start out of the small-rotation
+//! basin (7.1° error, as without it); it is an option, not the default.
 
 use serde::{Deserialize, Serialize};
 
