@@ -12,14 +12,13 @@
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-fn satd_bin() -> PathBuf {
-    std::env::var_os("SATD_TEST_BIN").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_satd")))
-}
+mod common;
+use common::{satd_bin, text, wait_until, Daemon};
 
 /// Settings for training small enough that a tiny pass publishes in seconds.
 const FAST_TRAINING: &[&str] = &[
@@ -155,93 +154,6 @@ level = "info"
         let p = self.dir.path().join("outside");
         fs::create_dir_all(&p).unwrap();
         p
-    }
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "exit {:?}\nstdout:\n{}\nstderr:\n{}",
-        o.status.code(),
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-/// A running `satd run`; killed if the test ends first.
-struct Daemon {
-    child: Child,
-    log: PathBuf,
-    err: PathBuf,
-}
-
-impl Daemon {
-    /// Every JSON log line so far.
-    fn events(&self) -> Vec<Value> {
-        fs::read_to_string(&self.log).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
-    }
-
-    fn named(&self, message: &str) -> Vec<Value> {
-        self.events().into_iter().filter(|e| e["message"] == message).collect()
-    }
-
-    fn tail(&self) -> String {
-        let log = fs::read_to_string(&self.log).unwrap_or_default();
-        let err = fs::read_to_string(&self.err).unwrap_or_default();
-        let start = log.len().saturating_sub(6000);
-        format!("--- log tail ---\n{}\n--- stderr ---\n{err}", &log[start..])
-    }
-
-    /// Waits for an event named `message` matching `pred`; panics with the log on timeout.
-    fn wait_event(&self, message: &str, pred: impl Fn(&Value) -> bool, timeout: Duration) -> Value {
-        let start = Instant::now();
-        loop {
-            if let Some(e) = self.named(message).into_iter().find(|e| pred(e)) {
-                return e;
-            }
-            assert!(start.elapsed() < timeout, "no `{message}` event within {timeout:?}\n{}", self.tail());
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    fn signal(&self, sig: &str) {
-        let ok = Command::new("kill")
-            .arg(format!("-{sig}"))
-            .arg(self.child.id().to_string())
-            .status()
-            .is_ok_and(|s| s.success());
-        assert!(ok, "kill -{sig} failed");
-    }
-
-    fn wait_exit(&mut self, timeout: Duration) -> ExitStatus {
-        let start = Instant::now();
-        loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                return s;
-            }
-            assert!(start.elapsed() < timeout, "daemon did not exit within {timeout:?}\n{}", self.tail());
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    fn kill9(&mut self) {
-        self.signal("KILL");
-        self.wait_exit(Duration::from_secs(10));
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// Polls `cond` until it holds; panics with `what` after `timeout`.
-fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !cond() {
-        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
-        std::thread::sleep(Duration::from_millis(100));
     }
 }
 

@@ -15,15 +15,14 @@
 
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-fn satd_bin() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_satd"))
-}
+mod common;
+use common::{satd_bin, text, wait_until, Daemon};
 
 fn script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/slurm_cluster.sh")
@@ -226,80 +225,6 @@ level = "info"
                 fs::rename(&tmp, self.drop.join(name)).unwrap();
             }
         }
-    }
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "exit {:?}\nstdout:\n{}\nstderr:\n{}",
-        o.status.code(),
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-/// A running `satd run`; killed if the test ends first.
-struct Daemon {
-    child: Child,
-    log: PathBuf,
-    err: PathBuf,
-}
-
-impl Daemon {
-    fn named(&self, message: &str) -> Vec<Value> {
-        fs::read_to_string(&self.log)
-            .unwrap_or_default()
-            .lines()
-            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-            .filter(|e| e["message"] == message)
-            .collect()
-    }
-
-    fn tail(&self) -> String {
-        let log = fs::read_to_string(&self.log).unwrap_or_default();
-        let err = fs::read_to_string(&self.err).unwrap_or_default();
-        let start = log.len().saturating_sub(8000);
-        format!("--- log tail ---\n{}\n--- stderr ---\n{err}", &log[start..])
-    }
-
-    fn wait_event(&self, message: &str, pred: impl Fn(&Value) -> bool, timeout: Duration) -> Value {
-        let start = Instant::now();
-        loop {
-            if let Some(e) = self.named(message).into_iter().find(|e| pred(e)) {
-                return e;
-            }
-            assert!(start.elapsed() < timeout, "no `{message}` event within {timeout:?}\n{}", self.tail());
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    fn stop(&mut self) {
-        let ok = Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
-        assert!(ok.is_ok_and(|s| s.success()), "kill -TERM failed");
-        let start = Instant::now();
-        loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                assert!(s.success(), "daemon exited with {s}\n{}", self.tail());
-                return;
-            }
-            assert!(start.elapsed() < Duration::from_secs(30), "daemon did not stop\n{}", self.tail());
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !cond() {
-        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
-        std::thread::sleep(Duration::from_millis(100));
     }
 }
 

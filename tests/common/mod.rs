@@ -1,0 +1,113 @@
+//! What the daemon tests (`tests/daemon.rs`, `tests/slurm.rs`) share: the binary under test, a
+//! running `satd run` child whose JSON log lines are read back as events, and polling helpers.
+//! Each test file builds its own site (folders, config, executor) around these.
+
+// Each test crate uses a different subset of these helpers.
+#![allow(dead_code)]
+
+use std::fs;
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus, Output};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// The satd binary under test; `SATD_TEST_BIN` points the suite at another one (e.g. a package).
+pub fn satd_bin() -> PathBuf {
+    std::env::var_os("SATD_TEST_BIN").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_satd")))
+}
+
+/// A finished command's exit code and output, for assertion messages.
+pub fn text(o: &Output) -> String {
+    format!(
+        "exit {:?}\nstdout:\n{}\nstderr:\n{}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// A running `satd run` (stdout to `log`, stderr to `err`); killed if the test ends first.
+pub struct Daemon {
+    pub child: Child,
+    pub log: PathBuf,
+    pub err: PathBuf,
+}
+
+impl Daemon {
+    /// Every JSON log line so far.
+    pub fn events(&self) -> Vec<Value> {
+        fs::read_to_string(&self.log).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+    }
+
+    pub fn named(&self, message: &str) -> Vec<Value> {
+        self.events().into_iter().filter(|e| e["message"] == message).collect()
+    }
+
+    pub fn tail(&self) -> String {
+        let log = fs::read_to_string(&self.log).unwrap_or_default();
+        let err = fs::read_to_string(&self.err).unwrap_or_default();
+        let start = log.len().saturating_sub(8000);
+        format!("--- log tail ---\n{}\n--- stderr ---\n{err}", &log[start..])
+    }
+
+    /// Waits for an event named `message` matching `pred`; panics with the log on timeout.
+    pub fn wait_event(&self, message: &str, pred: impl Fn(&Value) -> bool, timeout: Duration) -> Value {
+        let start = Instant::now();
+        loop {
+            if let Some(e) = self.named(message).into_iter().find(|e| pred(e)) {
+                return e;
+            }
+            assert!(start.elapsed() < timeout, "no `{message}` event within {timeout:?}\n{}", self.tail());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .arg(format!("-{sig}"))
+            .arg(self.child.id().to_string())
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "kill -{sig} failed");
+    }
+
+    pub fn wait_exit(&mut self, timeout: Duration) -> ExitStatus {
+        let start = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s;
+            }
+            assert!(start.elapsed() < timeout, "daemon did not exit within {timeout:?}\n{}", self.tail());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    pub fn kill9(&mut self) {
+        self.signal("KILL");
+        self.wait_exit(Duration::from_secs(10));
+    }
+
+    /// SIGTERM, then a clean exit within 30 s.
+    pub fn stop(&mut self) {
+        self.signal("TERM");
+        let s = self.wait_exit(Duration::from_secs(30));
+        assert!(s.success(), "daemon exited with {s}\n{}", self.tail());
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Polls `cond` until it holds; panics with `what` after `timeout`.
+pub fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
