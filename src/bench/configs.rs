@@ -25,10 +25,11 @@ pub enum BenchConfigError {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BackendChoice {
-    /// The rayon reference kernels (the only backend built today).
+    /// The rayon reference kernels.
     #[default]
     Cpu,
-    /// wgpu compute shaders (DESIGN §3): not built yet; such rows are reported as "not built".
+    /// The wgpu compute shaders (`train.backend = "gpu"`): a hardware GPU, or the adapter the base
+    /// configuration names; without one the row reports why it did not run.
     Gpu,
 }
 

@@ -16,7 +16,7 @@ use crate::plot::{line_chart, Series};
 pub struct BenchRow {
     pub pass: String,
     pub config: String,
-    /// "ok", "not built" (gpu) or "failed: <reason>".
+    /// "ok", "no GPU run: <reason>" (gpu rows without an adapter) or "failed: <reason>".
     pub status: String,
     pub result: Option<CaseResult>,
 }

@@ -147,15 +147,11 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
                 status,
                 result,
             };
-            if entry.backend == BackendChoice::Gpu {
-                eprintln!(
-                    "[{:6.1} s] {} / {}: gpu backend not built, skipped",
-                    started.elapsed().as_secs_f64(),
-                    pass.label,
-                    entry.name
-                );
-                rows.push(row("not built (gpu backend)".into(), None));
-                continue;
+            let gpu_row = entry.backend == BackendChoice::Gpu;
+            if gpu_row {
+                // A hardware GPU, or the adapter the base config names (e.g. llvmpipe); where
+                // there is none the row says so instead of timing the CPU under a GPU label.
+                cfg.train.backend = crate::train::BackendChoice::Gpu;
             }
             match bench::run_case(&cfg, pass, entry.samples.unwrap_or(list.bench.samples)) {
                 Ok(res) => {
@@ -179,13 +175,9 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
                     rows.push(row("ok".into(), Some(res)));
                 }
                 Err(e) => {
-                    eprintln!(
-                        "[{:6.1} s] {} / {}: failed: {e}",
-                        started.elapsed().as_secs_f64(),
-                        pass.label,
-                        entry.name
-                    );
-                    rows.push(row(format!("failed: {e}"), None));
+                    let status = if gpu_row { format!("no GPU run: {e}") } else { format!("failed: {e}") };
+                    eprintln!("[{:6.1} s] {} / {}: {status}", started.elapsed().as_secs_f64(), pass.label, entry.name);
+                    rows.push(row(status, None));
                 }
             }
             write_results(&out, &origin, &list, &passes, &rows, &hash_s)?;
