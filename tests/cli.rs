@@ -2,20 +2,9 @@
 //! validate, inspect, simulate, ingest, status and train-pass, with their exit codes (DESIGN §7).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn satd(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_satd"))
-        .args(args)
-        .env_remove("SATD_CONFIG")
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("the satd binary runs")
-}
-
-fn text(o: &Output) -> String {
-    format!("stdout:\n{}\nstderr:\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
+mod common;
+use common::{satd, text};
 
 fn shipped_config() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("config/satd.toml")

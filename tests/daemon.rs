@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{satd_bin, text, wait_until, Daemon};
+use common::{satd_bin, site_command, status_json, text, wait_until, Daemon};
 
 /// Settings for training small enough that a tiny pass publishes in seconds.
 const FAST_TRAINING: &[&str] = &[
@@ -85,13 +85,7 @@ level = "info"
     }
 
     fn command(&self, args: &[&str]) -> Command {
-        let mut c = Command::new(satd_bin());
-        c.arg("--config").arg(&self.config);
-        for s in &self.sets {
-            c.arg("--set").arg(s);
-        }
-        c.args(args).env_remove("SATD_CONFIG").env_remove("NOTIFY_SOCKET").env_remove("RUST_LOG");
-        c
+        site_command(&self.config, &self.sets, args)
     }
 
     fn run(&self, args: &[&str]) -> Output {
@@ -99,31 +93,12 @@ level = "info"
     }
 
     fn status(&self) -> Value {
-        let o = self.run(&["status", "--json"]);
-        assert!(o.status.success(), "status failed: {}", text(&o));
-        serde_json::from_slice(&o.stdout).expect("status --json prints JSON")
+        status_json(self.command(&["status", "--json"]))
     }
 
     fn start(&mut self) -> Daemon {
         self.n_starts += 1;
-        let log = self.dir.path().join(format!("daemon-{}.log", self.n_starts));
-        let err = self.dir.path().join(format!("daemon-{}.err", self.n_starts));
-        let child = self
-            .command(&["run"])
-            .stdout(Stdio::from(fs::File::create(&log).unwrap()))
-            .stderr(Stdio::from(fs::File::create(&err).unwrap()))
-            .spawn()
-            .expect("satd run starts");
-        let mut d = Daemon { child, log, err };
-        let start = Instant::now();
-        while d.named("daemon_started").is_empty() {
-            if let Ok(Some(status)) = d.child.try_wait() {
-                panic!("satd run exited at start-up with {status}\n{}", d.tail());
-            }
-            assert!(start.elapsed() < Duration::from_secs(20), "no daemon_started\n{}", d.tail());
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        d
+        Daemon::spawn(self.command(&["run"]), self.dir.path(), self.n_starts)
     }
 
     /// A simulated tiny pass (8 FITS frames) of `target`, outside the drop folder.

@@ -3,20 +3,9 @@
 //! cameras file is refused before any work, naming the file and the reason.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn satd(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_satd"))
-        .args(args)
-        .env_remove("SATD_CONFIG")
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("the satd binary runs")
-}
-
-fn text(o: &Output) -> String {
-    format!("stdout:\n{}\nstderr:\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
+mod common;
+use common::{satd, text};
 
 fn simulate_tiny(dir: &Path) -> Vec<String> {
     let sim = dir.join("sim");

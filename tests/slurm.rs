@@ -15,14 +15,14 @@
 
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Output};
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
 mod common;
-use common::{satd_bin, text, wait_until, Daemon};
+use common::{satd_bin, site_command, status_json, text, wait_until, Daemon};
 
 fn script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/slurm_cluster.sh")
@@ -170,12 +170,7 @@ level = "info"
     }
 
     fn command(&self, args: &[&str]) -> Command {
-        let mut c = Command::new(satd_bin());
-        c.arg("--config").arg(&self.config);
-        for s in &self.sets {
-            c.arg("--set").arg(s);
-        }
-        c.args(args).env_remove("SATD_CONFIG").env_remove("NOTIFY_SOCKET").env_remove("RUST_LOG");
+        let mut c = site_command(&self.config, &self.sets, args);
         if let Some(conf) = &self.slurm_conf {
             c.env("SLURM_CONF", conf);
         }
@@ -187,24 +182,12 @@ level = "info"
     }
 
     fn status(&self) -> Value {
-        let o = self.run(&["status", "--json"]);
-        assert!(o.status.success(), "status failed: {}", text(&o));
-        serde_json::from_slice(&o.stdout).expect("status --json prints JSON")
+        status_json(self.command(&["status", "--json"]))
     }
 
     fn start(&mut self) -> Daemon {
         self.n_starts += 1;
-        let log = self.dir.path().join(format!("daemon-{}.log", self.n_starts));
-        let err = self.dir.path().join(format!("daemon-{}.err", self.n_starts));
-        let child = self
-            .command(&["run"])
-            .stdout(Stdio::from(fs::File::create(&log).unwrap()))
-            .stderr(Stdio::from(fs::File::create(&err).unwrap()))
-            .spawn()
-            .expect("satd run starts");
-        let d = Daemon { child, log, err };
-        d.wait_event("daemon_started", |_| true, Duration::from_secs(20));
-        d
+        Daemon::spawn(self.command(&["run"]), self.dir.path(), self.n_starts)
     }
 
     /// A simulated tiny pass of `target` (8 FITS frames), renamed into the drop folder.

@@ -392,15 +392,15 @@ fn flyby_scale_prior(cams: &CameraSet, training: &[usize], weight: f64, grad: &m
 /// frame between two others is only predicted by a field and path consistent across views.
 /// Candidate axes lie in the image plane (a straight pass turns the line of sight about an axis
 /// perpendicular to it), both senses, 45° apart; the optimiser refines axis and rate afterwards.
+/// `training` is the training frames in time order (`Setup::time_order`).
 fn search_sweep(
     input: &TrainInput,
     cfg: &TrainConfig,
     base: &Model,
+    training: &[usize],
     backend: Backend,
     pool: &rayon::ThreadPool,
 ) -> Result<([f64; 3], f64), TrainError> {
-    let mut training: Vec<usize> = (0..input.frames.len()).filter(|i| !input.heldout.contains(i)).collect();
-    training.sort_by(|&a, &b| input.times[a].total_cmp(&input.times[b]).then(a.cmp(&b)));
     let probes: Vec<usize> = training.iter().copied().enumerate().filter(|(k, _)| k % 4 == 2).map(|(_, f)| f).collect();
     if training.len() < 8 || probes.len() < 2 {
         tracing::warn!(n_training = training.len(), "too few frames for a sweep search; starting from no sweep");
@@ -782,7 +782,7 @@ fn run_in_pool(
             let mut m =
                 new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout, prior, reference);
             if cfg.pose_init != PoseInit::Identity && !cfg.sweep_search_deg.is_empty() && prior.is_none() {
-                (m.cameras.sweep, m.cameras.closest_tau) = search_sweep(input, cfg, &m, backend, pool)?;
+                (m.cameras.sweep, m.cameras.closest_tau) = search_sweep(input, cfg, &m, &s.time_order, backend, pool)?;
             }
             m
         }

@@ -6,8 +6,8 @@
 #![allow(dead_code)]
 
 use std::fs;
-use std::path::PathBuf;
-use std::process::{Child, Command, ExitStatus, Output};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -15,6 +15,35 @@ use serde_json::Value;
 /// The satd binary under test; `SATD_TEST_BIN` points the suite at another one (e.g. a package).
 pub fn satd_bin() -> PathBuf {
     std::env::var_os("SATD_TEST_BIN").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_satd")))
+}
+
+/// `satd ARGS` from the crate root, without the caller's SATD_CONFIG, run to completion.
+pub fn satd(args: &[&str]) -> Output {
+    Command::new(satd_bin())
+        .args(args)
+        .env_remove("SATD_CONFIG")
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("the satd binary runs")
+}
+
+/// `satd --config CONFIG [--set S]... ARGS`, isolated from the caller's environment (config,
+/// systemd notify socket, log filter), for a site's own commands.
+pub fn site_command(config: &Path, sets: &[String], args: &[&str]) -> Command {
+    let mut c = Command::new(satd_bin());
+    c.arg("--config").arg(config);
+    for s in sets {
+        c.arg("--set").arg(s);
+    }
+    c.args(args).env_remove("SATD_CONFIG").env_remove("NOTIFY_SOCKET").env_remove("RUST_LOG");
+    c
+}
+
+/// `satd status --json` of a site, parsed.
+pub fn status_json(mut status_command: Command) -> Value {
+    let o = status_command.output().expect("satd runs");
+    assert!(o.status.success(), "status failed: {}", text(&o));
+    serde_json::from_slice(&o.stdout).expect("status --json prints JSON")
 }
 
 /// A finished command's exit code and output, for assertion messages.
@@ -35,6 +64,28 @@ pub struct Daemon {
 }
 
 impl Daemon {
+    /// Spawns `run_command` (a `satd run`) logging to `dir/daemon-N.log` and `.err`, and waits for
+    /// its `daemon_started` event; panics with the log if it exits or stays silent for 20 s.
+    pub fn spawn(mut run_command: Command, dir: &Path, n: usize) -> Daemon {
+        let log = dir.join(format!("daemon-{n}.log"));
+        let err = dir.join(format!("daemon-{n}.err"));
+        let child = run_command
+            .stdout(Stdio::from(fs::File::create(&log).unwrap()))
+            .stderr(Stdio::from(fs::File::create(&err).unwrap()))
+            .spawn()
+            .expect("satd run starts");
+        let mut d = Daemon { child, log, err };
+        let start = Instant::now();
+        while d.named("daemon_started").is_empty() {
+            if let Ok(Some(status)) = d.child.try_wait() {
+                panic!("satd run exited at start-up with {status}\n{}", d.tail());
+            }
+            assert!(start.elapsed() < Duration::from_secs(20), "no daemon_started\n{}", d.tail());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        d
+    }
+
     /// Every JSON log line so far.
     pub fn events(&self) -> Vec<Value> {
         fs::read_to_string(&self.log).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
