@@ -268,7 +268,7 @@ pub fn process_frames(
         train_input.pose_prior = Some(views.iter().map(|v| v.rotation_body_to_camera).collect());
         geometry = views;
         source
-    } else if cfg.train.pose_init != train::PoseInit::Identity && !cfg.train.sweep_search_deg.is_empty() {
+    } else if cfg.train.searches_sweep() {
         "sweep search".to_string()
     } else {
         format!("{:?} start", cfg.train.pose_init).to_lowercase()

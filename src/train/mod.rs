@@ -260,6 +260,11 @@ impl TrainConfig {
         }
     }
 
+    /// Whether the sweep start is searched (`sweep_search_deg` non-empty, a shared path to search).
+    pub fn searches_sweep(&self) -> bool {
+        self.pose_init != PoseInit::Identity && !self.sweep_search_deg.is_empty()
+    }
+
     pub fn lr_field_or_default(&self) -> f64 {
         self.lr_field.unwrap_or(match self.field {
             FieldKind::Grid => 0.1,

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use super::adam::{clip_norm_f32, clip_norm_f64, AdamParams, AdamState};
 use super::backend::{flush_denormals, Backend, DenormalGuard};
-use super::camera::{mat_mul, transpose, Camera, CameraKind, Mat3, BOX_HALF_DIAGONAL};
+use super::camera::{det, mat_mul, transpose, Camera, CameraKind, Mat3, BOX_HALF_DIAGONAL};
 use super::cpu::{MarchParams, RayTask};
 use super::encoding::c2f_weights;
 use super::field::grid::DenseGrid;
@@ -592,23 +592,21 @@ fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
 /// Orthonormal with determinant +1, to 1e-6.
 fn is_rotation(r: &Mat3) -> bool {
     let rtr = mat_mul(&transpose(r), r);
-    let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
-        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
     let off: f64 = (0..3)
         .flat_map(|i| (0..3).map(move |j| (i, j)))
         .map(|(i, j)| (rtr[i][j] - if i == j { 1.0 } else { 0.0 }).abs())
         .fold(0.0, f64::max);
-    off < 1e-6 && (det - 1.0).abs() < 1e-6
+    off < 1e-6 && (det(r) - 1.0).abs() < 1e-6
 }
 
-/// The learning-rate vector of the camera optimiser: cameras, sweep, focal, then appearance.
 /// Whether the cameras start somewhere worth keeping (a pose prior or a searched sweep): only then
 /// do the camera warm-up and the slower residuals apply. From the identity there is nothing to
 /// keep, and freezing it only delays the poses (measured: −0.6 dB held-out on the reference pass).
 fn start_is_informed(input: &TrainInput, cfg: &TrainConfig) -> bool {
-    input.pose_prior.is_some() || (cfg.pose_init != PoseInit::Identity && !cfg.sweep_search_deg.is_empty())
+    input.pose_prior.is_some() || cfg.searches_sweep()
 }
 
+/// The learning-rate vector of the camera optimiser: cameras, sweep, focal, τ_c, then appearance.
 /// Rotations (per frame and shared) are frozen when `poses = "fixed"`, and during the camera
 /// warm-up (training progress `p` below `camera_warmup`) of an informed start.
 fn camera_lrs(
@@ -781,7 +779,7 @@ fn run_in_pool(
             let prior = input.pose_prior.as_deref();
             let mut m =
                 new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout, prior, reference);
-            if cfg.pose_init != PoseInit::Identity && !cfg.sweep_search_deg.is_empty() && prior.is_none() {
+            if cfg.searches_sweep() && prior.is_none() {
                 (m.cameras.sweep, m.cameras.closest_tau) = search_sweep(input, cfg, &m, &s.time_order, backend, pool)?;
             }
             m
