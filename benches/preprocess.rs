@@ -2,7 +2,7 @@
 //! 1960×920, 16-bit values), and the heavy steps one at a time on one 512×512 frame, the image that
 //! `scripts/bench_preprocess_peers.py` times OpenCV and Pillow on (written to
 //! `target/bench_preprocess_512.f32`). Run: `cargo bench --bench preprocess` (RAYON_NUM_THREADS
-//! sets the core count). Prints seconds; asserts nothing — this is a measurement, not a test.
+//! sets the core count; `-- --steps-only` skips the 32-frame chain). Prints seconds; asserts nothing — this is a measurement, not a test.
 
 use std::time::Instant;
 
@@ -44,23 +44,28 @@ fn synthetic(w: usize, h: usize, k: usize) -> Frame {
     Frame::new(w, h, px, meta)
 }
 
+/// The fastest of `reps` runs after a warm-up: on a shared machine the minimum is the figure least
+/// disturbed by other processes (the peer script reports its minimum too).
 fn time<T>(label: &str, reps: usize, mut f: impl FnMut() -> T) -> f64 {
     let _ = f(); // warm-up
-    let t = Instant::now();
+    let mut best = f64::INFINITY;
     for _ in 0..reps {
+        let t = Instant::now();
         std::hint::black_box(f());
+        best = best.min(t.elapsed().as_secs_f64());
     }
-    let s = t.elapsed().as_secs_f64() / reps as f64;
-    println!("{label:<48} {:>9.2} ms", s * 1e3);
-    s
+    println!("{label:<48} {:>9.2} ms", best * 1e3);
+    best
 }
 
 fn main() {
     let threads = rayon::current_num_threads();
     println!("satd preprocess bench, {threads} rayon threads");
 
-    // 1. The recommended chain over 32 frames of 1960×920.
-    let frames: Vec<Frame> = (0..32).map(|k| synthetic(1960, 920, k)).collect();
+    // 1. The recommended chain over 32 frames of 1960×920 (`-- --steps-only`: 2 frames, just to
+    //    make the 512² image the single-step timings use).
+    let steps_only = std::env::args().any(|a| a == "--steps-only");
+    let frames: Vec<Frame> = (0..if steps_only { 2 } else { 32 }).map(|k| synthetic(1960, 920, k)).collect();
     let cfg = PreprocessConfig::default();
     let chain = Chain::recommended();
     let t = Instant::now();
@@ -72,7 +77,11 @@ fn main() {
         }
     };
     let total = t.elapsed().as_secs_f64();
-    println!("recommended chain, 32 × 1960×920 → {} × 512²: {total:.3} s (target < 3 s on 2 cores)", pass.frames.len());
+    println!(
+        "recommended chain, {} × 1960×920 → {} × 512²: {total:.3} s (target < 3 s on 2 cores for 32)",
+        if steps_only { 2 } else { 32 },
+        pass.frames.len()
+    );
     for s in &pass.timings {
         println!("  {:<46} {:>8.3} s", s.step, s.seconds);
     }

@@ -27,12 +27,14 @@ print(f"peers on 512x512, OpenCV {cv2.__version__} with {cv2.getNumThreads()} th
 
 
 def bench(label, reps, fn):
+    """The fastest of `reps` runs after a warm-up, as satd's bench reports."""
     fn()
-    t = time.perf_counter()
+    best = float("inf")
     for _ in range(reps):
+        t = time.perf_counter()
         fn()
-    ms = (time.perf_counter() - t) / reps * 1e3
-    print(f"{label:<48} {ms:9.2f} ms")
+        best = min(best, time.perf_counter() - t)
+    print(f"{label:<48} {best * 1e3:9.2f} ms")
 
 
 bench("OpenCV fastNlMeansDenoising h=3,7,21 uint8", 3,

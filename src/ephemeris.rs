@@ -67,6 +67,24 @@ pub enum EphemerisError {
     Propagation { time: String, reason: String },
 }
 
+impl EphemerisError {
+    /// A stable snake_case name of the variant, for scripts that read `satd inspect --json`
+    /// (the message may be reworded; these names are kept).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            EphemerisError::Tle(_) => "bad_tle",
+            EphemerisError::NotInCatalog(_) => "not_in_catalog",
+            EphemerisError::NoTle => "no_tle",
+            EphemerisError::NoTime { .. } => "no_time",
+            EphemerisError::NoSite => "no_site",
+            EphemerisError::BadSite(_) => "bad_site",
+            EphemerisError::MixedTle { .. } => "mixed_tle",
+            EphemerisError::StaleTle { .. } => "stale_tle",
+            EphemerisError::Propagation { .. } => "propagation",
+        }
+    }
+}
+
 /// One parsed two-line element set, with the name line of a 3LE when there was one.
 #[derive(Clone, Debug)]
 pub struct Tle {

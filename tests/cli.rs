@@ -195,3 +195,159 @@ fn ser_and_raw_simulations_ingest_into_one_pass_each() {
         assert_eq!(passes[0]["target"], "99001", "{format}: {s}");
     }
 }
+
+/// Every frame's `ephemeris` object of an `inspect --json` run, by file name.
+fn inspect_ephemeris(args: &[&str]) -> Vec<(String, serde_json::Value)> {
+    let o = satd(args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let reports: serde_json::Value = serde_json::from_slice(&o.stdout).expect("inspect --json prints JSON");
+    reports
+        .as_array()
+        .expect("one object per file")
+        .iter()
+        .map(|r| {
+            let name = Path::new(r["path"].as_str().unwrap()).file_name().unwrap().to_string_lossy().into_owned();
+            (name, r["ephemeris"].clone())
+        })
+        .collect()
+}
+
+fn num(v: &serde_json::Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+#[test]
+fn inspect_json_gives_the_overhead_pass_geometry_that_pass_ephemeris_computes() {
+    use satd::ephemeris::{pass_ephemeris, EphemerisConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("ovh");
+    let o = satd(&["simulate", "--preset", "overhead", "--out", sim.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&sim)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "fits"))
+        .collect();
+    files.sort();
+    assert_eq!(files.len(), 32);
+
+    // The reference: the library's own chain on the frames' headers, the default geometry (the
+    // shipped config leaves [ephemeris] at its defaults).
+    let metas: Vec<_> = files
+        .iter()
+        .map(|f| satd::ingest::read_frames(f, &satd::ingest::ReaderConfig::default()).unwrap().remove(0).meta)
+        .collect();
+    let want = pass_ephemeris(&metas, None, &EphemerisConfig::default()).unwrap();
+
+    let mut args = vec!["inspect", "--json"];
+    args.extend(files.iter().map(|f| f.to_str().unwrap()));
+    let got = inspect_ephemeris(&args);
+    assert_eq!(got.len(), 32);
+    let (mut min_range, mut max_range) = (f64::INFINITY, f64::NEG_INFINITY);
+    for ((name, e), v) in got.iter().zip(&want.views) {
+        assert_eq!(e["available"], true, "{name}: {e:#}");
+        assert_eq!(e["reason_code"], serde_json::Value::Null, "{name}");
+        assert_eq!((e["tle"]["norad_id"].as_u64(), e["tle"]["source"].as_str()), (Some(99001), Some("TLE1/TLE2")));
+        assert_eq!(e["tle"]["epoch"].as_str(), Some(want.tle.epoch.to_iso().as_str()));
+        assert!(
+            (num(&e["site"]["lat_deg"]) - 20.7083).abs() < 1e-9 && (num(&e["site"]["height_m"]) - 3058.0).abs() < 1e-6
+        );
+        // The 32 files are one pass, as the catalog would group them.
+        let pass = &e["pass"];
+        assert_eq!((pass["id"].as_str(), pass["n_frames"].as_u64()), (Some("99001-20260314T051800Z"), Some(32)));
+        assert!((num(&pass["aspect_sweep_deg"]) - want.aspect_sweep_deg).abs() < 1e-9 && want.aspect_sweep_deg > 100.0);
+        let f = &e["frames"][0];
+        assert_eq!(f["time"].as_str(), Some(v.time.to_iso().as_str()), "{name}");
+        for (key, value) in [
+            ("aspect_angle_deg", v.aspect_angle_deg),
+            ("phase_angle_deg", v.phase_angle_deg),
+            ("range_km", v.range_km),
+            ("elevation_deg", v.elevation_deg),
+            ("tle_age_days", v.tle_age_days),
+        ] {
+            assert!((num(&f[key]) - value).abs() < 1e-9, "{name}: {key} {} vs {value}", f[key]);
+        }
+        // The TLE epoch is 05:00 UTC, the pass 05:18–05:22: 0.0125–0.0154 days.
+        assert!((0.0125..0.0155).contains(&num(&f["tle_age_days"])), "{name}: {f}");
+        assert!(num(&f["elevation_deg"]) > 26.9 && f["sunlit"] == true, "{name}: {f}");
+        min_range = min_range.min(num(&f["range_km"]));
+        max_range = max_range.max(num(&f["range_km"]));
+    }
+    // 1078 km at 27° elevation at both ends, 566 km near culmination (python-sgp4 + astropy).
+    assert!((566.0..567.0).contains(&min_range) && (1077.0..1078.5).contains(&max_range), "{min_range}..{max_range}");
+
+    // One frame alone: the same numbers (nadir attitude is per frame), a pass of one frame.
+    let single = inspect_ephemeris(&["inspect", "--json", files[7].to_str().unwrap()]);
+    let e = &single[0].1;
+    assert_eq!((e["pass"]["n_frames"].as_u64(), num(&e["pass"]["aspect_sweep_deg"])), (Some(1), 0.0));
+    assert!((num(&e["frames"][0]["aspect_angle_deg"]) - want.views[7].aspect_angle_deg).abs() < 1e-9);
+    let human = satd(&["inspect", files[7].to_str().unwrap()]);
+    let human = String::from_utf8_lossy(&human.stdout);
+    let line = format!("aspect {:.2}° ", want.views[7].aspect_angle_deg);
+    assert!(human.contains(&line) && human.contains("NORAD 99001 from TLE1/TLE2"), "{human}");
+
+    // A TLE older than the configured limit: the reason, never a failed inspect.
+    let cfg = shipped_config();
+    let stale = inspect_ephemeris(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--set",
+        "ephemeris.max_tle_age_days=0.01",
+        "inspect",
+        "--json",
+        files[0].to_str().unwrap(),
+    ]);
+    let e = &stale[0].1;
+    assert_eq!((e["available"].as_bool(), e["reason_code"].as_str()), (Some(false), Some("stale_tle")), "{e:#}");
+    assert!(e["reason"].as_str().unwrap().contains("0.0 days from frame time"), "{e:#}");
+    assert_eq!(e["frames"].as_array().map(Vec::len), Some(0));
+}
+
+/// A one-frame uint16 FITS file with these header cards (values as strings).
+fn fits_with(path: &Path, cards: &[(&str, &str)]) {
+    use satd::ingest::{HeaderCard, HeaderValue};
+    let cards: Vec<HeaderCard> =
+        cards.iter().map(|(k, v)| HeaderCard::new(*k, HeaderValue::Str(v.to_string()))).collect();
+    satd::ingest::fits::write_u16(path, 4, 3, &[1000; 12], &cards, None).unwrap();
+}
+
+#[test]
+fn inspect_names_why_there_is_no_geometry_and_uses_the_tle_catalog() {
+    let [l1, l2] = satd::sim::presets::OVERHEAD_TLE;
+    let dir = tempfile::tempdir().unwrap();
+    let time = ("DATE-OBS", "2026-03-14T05:20:00.000");
+    let site = [("SITELAT", "20.7083"), ("SITELONG", "-156.2571"), ("SITEELEV", "3058")];
+    let (no_tle, no_site, no_time) =
+        (dir.path().join("no_tle.fits"), dir.path().join("no_site.fits"), dir.path().join("no_time.fits"));
+    fits_with(&no_tle, &[time, ("NORAD_ID", "99001"), site[0], site[1], site[2]]);
+    fits_with(&no_site, &[time, ("OBJECT", "B"), ("TLE1", l1), ("TLE2", l2)]);
+    fits_with(&no_time, &[("OBJECT", "C"), ("TLE1", l1), ("TLE2", l2), site[0], site[1]]);
+    let paths = [&no_tle, &no_site, &no_time].map(|p| p.to_str().unwrap().to_string());
+    let mut args = vec!["inspect", "--json"];
+    args.extend(paths.iter().map(String::as_str));
+    let got = inspect_ephemeris(&args);
+    let codes: Vec<Option<&str>> = got.iter().map(|(_, e)| e["reason_code"].as_str()).collect();
+    assert_eq!(codes, [Some("no_tle"), Some("no_site"), Some("no_time")], "{got:#?}");
+    assert!(got.iter().all(|(_, e)| e["available"] == false && e["reason"].as_str().is_some_and(|r| r.len() > 10)));
+    assert!(got[2].1["reason"].as_str().unwrap().contains("no_time.fits"));
+
+    // The configured catalog supplies the orbit of a frame that names only its NORAD id ...
+    let catalog = dir.path().join("catalog.tle");
+    std::fs::write(&catalog, format!("0 SATD-SIM-1\n{l1}\n{l2}\n")).unwrap();
+    let config = dir.path().join("satd.toml");
+    std::fs::write(&config, format!("[ephemeris]\ntle_catalog = {:?}\n", catalog.to_str().unwrap())).unwrap();
+    let got = inspect_ephemeris(&["--config", config.to_str().unwrap(), "inspect", "--json", &paths[0]]);
+    let e = &got[0].1;
+    assert_eq!((e["available"].as_bool(), e["tle"]["source"].as_str()), (Some(true), Some("catalog")), "{e:#}");
+    assert_eq!(e["tle"]["name"].as_str(), Some("SATD-SIM-1"));
+    // 05:20:00 is near culmination: 78° high, about 570 km away.
+    let f = &e["frames"][0];
+    assert!(num(&f["elevation_deg"]) > 77.0 && (566.0..580.0).contains(&num(&f["range_km"])), "{f}");
+
+    // ... and an unreadable one is named as the reason.
+    std::fs::remove_file(&catalog).unwrap();
+    let got = inspect_ephemeris(&["--config", config.to_str().unwrap(), "inspect", "--json", &paths[0]]);
+    let e = &got[0].1;
+    assert_eq!(e["reason_code"].as_str(), Some("catalog_unreadable"), "{e:#}");
+    assert!(e["reason"].as_str().unwrap().contains("catalog.tle"), "{e:#}");
+}

@@ -324,3 +324,47 @@ fn wide_preset_sweeps_ninety_degrees_without_an_ephemeris() {
     assert!(metas.iter().all(|m| m.tle.is_none()));
     assert!(matches!(pass_ephemeris(&metas, None, &EphemerisConfig::default()), Err(EphemerisError::NoTle)));
 }
+
+#[test]
+fn overhead_pass_written_as_ser_keeps_its_tle_and_site_and_gives_the_fits_geometry() {
+    // The SER header cannot hold a TLE or a site: the simulator's `pass.toml` sidecar carries them.
+    let mut spec = SimSpec::preset(Preset::Overhead, 5);
+    spec.width = 24;
+    spec.height = 20;
+    spec.optics.supersample = 1;
+    let pass = sim::simulate(&spec);
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = ReaderConfig::default();
+    let fits = sim::write_pass(&pass, &dir.path().join("fits"), sim::OutputFormat::Fits).unwrap();
+    let ser = sim::write_pass(&pass, &dir.path().join("ser"), sim::OutputFormat::Ser).unwrap();
+    assert_eq!(ser.frame_files.len(), 1);
+    let sidecar = std::fs::read_to_string(dir.path().join("ser/pass.toml")).unwrap();
+    // Only cards that hold for every frame of the video are in it.
+    assert!(sidecar.contains("TLE1 = ") && !sidecar.contains("FRAMEIDX") && !sidecar.contains("RANGE_KM"), "{sidecar}");
+
+    let fits_metas: Vec<FrameMeta> =
+        fits.frame_files.iter().map(|f| satd::ingest::read_frames(f, &cfg).unwrap().remove(0).meta).collect();
+    let ser_metas: Vec<FrameMeta> =
+        satd::ingest::read_frames(&ser.frame_files[0], &cfg).unwrap().into_iter().map(|f| f.meta).collect();
+    assert_eq!(ser_metas.len(), 32);
+    for (s, f) in ser_metas.iter().zip(&fits_metas) {
+        assert_eq!(s.tle.as_ref().map(|l| [l[0].as_str(), l[1].as_str()]), Some(sim::presets::OVERHEAD_TLE));
+        assert_eq!((s.tle.as_ref(), s.obsgeo_m, s.site), (f.tle.as_ref(), f.obsgeo_m, f.site));
+        assert_eq!((s.time, s.target.as_deref(), s.exposure_s), (f.time, Some("99001"), f.exposure_s));
+        assert!(s.warnings.is_empty(), "frame {}: {:?}", s.index_in_file, s.warnings);
+    }
+
+    let geometry = spec.orbit.as_ref().unwrap().ephemeris_config();
+    let from_fits = pass_ephemeris(&fits_metas, None, &geometry).unwrap();
+    let from_ser = pass_ephemeris(&ser_metas, None, &geometry).unwrap();
+    assert_eq!((from_ser.tle_source, from_ser.observer), (from_fits.tle_source, from_fits.observer));
+    for ((s, f), t) in from_ser.views.iter().zip(&from_fits.views).zip(&pass.truth.frames) {
+        assert_eq!(s.time, f.time);
+        assert!(rotation_gap_deg(&s.rotation_body_to_camera, &f.rotation_body_to_camera) < 1e-9);
+        assert!(rotation_gap_deg(&s.rotation_body_to_camera, &t.rotation_body_to_camera) < 1e-7, "{}", t.frame_idx);
+        assert!((s.range_km - t.range_km).abs() < 1e-6 && (s.phase_angle_deg - f.phase_angle_deg).abs() < 1e-12);
+    }
+    assert!(
+        (from_ser.aspect_sweep_deg - from_fits.aspect_sweep_deg).abs() < 1e-12 && from_ser.aspect_sweep_deg > 100.0
+    );
+}

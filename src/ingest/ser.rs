@@ -17,6 +17,32 @@
 //!
 //! Mono and raw Bayer SER are read as grayscale (Bayer with a warning; demosaicing is not done
 //! here); RGB/BGR SER is rejected. Each video frame becomes one [`Frame`] with `index_in_file`.
+//!
+//! **Sidecar.** The fixed header has no room for the target, the exposure, the target's orbit or
+//! the observing site, so a TOML sidecar beside the video supplies them: `pass.toml` or
+//! `pass.ser.toml` next to `pass.ser`, the raw format's sidecar (see [`super::raw`]) with every
+//! key optional:
+//! ```toml
+//! target = "99001"                 # the pass's target (wins over NORAD_ID/OBJECT keys)
+//! exposure_s = 0.05
+//! TLE1 = "1 99001U 26001A   26073.20833333  .00000000  00000-0  20000-4 0    00"
+//! TLE2 = "2 99001  97.6000  99.4809 0007000   0.0000 305.7885 15.02237003    08"
+//! OBSGEO-X = -5466009.563          # metres, Earth-fixed; or SITELAT / SITELONG / SITEELEV
+//! OBSGEO-Y = -2404293.336
+//! OBSGEO-Z = 2242296.483
+//! GAIN = 1.2                       # any other key: a header card of every frame
+//! width = 320                      # optional; when given, must match the SER header
+//! height = 256
+//! ```
+//! Every key applies to every frame of the video, so only pass-constant values belong there, and
+//! a sidecar key wins over the SER header's observer/instrument/telescope strings (which are cut
+//! at 40 characters). Times stay the SER's own (header start and per-frame trailer): a sidecar
+//! `time`, DATE-OBS, DATE-BEG, MJD-OBS, UT, TIME-OBS or TIMESYS is ignored with a warning, and
+//! `endianness`/`bit_depth` mean nothing here. A sidecar is a deliberate statement, so unlike a
+//! FITS header (where such values become warnings) a bad one fails the read, naming the sidecar
+//! and the reason: TOML that does not parse, a shape that is not the video's, or TLE1/TLE2 or a
+//! site (OBSGEO-X/Y/Z, SITELAT/SITELONG) that is given but unusable. Editing the sidecar gets the
+//! video read again by the daemon (its modification time counts as the video's).
 
 use std::path::Path;
 
@@ -295,8 +321,14 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
         ("SER-ENDIANFLAG".into(), h.little_endian_flag.to_string()),
         ("BITDEPTH".into(), h.depth.to_string()),
     ];
+    // The sidecar's cards go before the header's strings: the first card of a keyword wins.
+    let sidecar = super::raw::optional_sidecar(path)?;
+    if let Some(sc) = &sidecar {
+        check_sidecar_shape(sc, &h, path)?;
+        cards.extend(sidecar_cards(sc, path, &mut warnings));
+    }
     for (k, v) in [("OBSERVER", &h.observer), ("INSTRUME", &h.instrument), ("TELESCOP", &h.telescope)] {
-        if !v.is_empty() {
+        if !v.is_empty() && !cards.iter().any(|(c, _)| c.eq_ignore_ascii_case(k)) {
             cards.push((k.into(), v.clone()));
         }
     }
@@ -310,9 +342,8 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     if header_time.is_some() {
         base.time_source = Some("SER DateTimeUTC".to_string());
     }
-    // SER has no field for the target or the exposure: a `<stem>.toml` sidecar (the raw format's)
-    // supplies them. Times stay the SER's own (header and per-frame trailer).
-    if let Some(sc) = super::raw::optional_sidecar(path)? {
+    if let Some(sc) = &sidecar {
+        check_sidecar_ephemeris(sc, &base, path)?;
         if let Some(target) = sc.target.as_ref().filter(|t| !t.trim().is_empty()) {
             header::set_target(&mut base, target.trim(), "sidecar target");
         }
@@ -343,6 +374,78 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
         frames.push(make_frame(path, h.width, h.height, pixels, vec![true; n], meta)?);
     }
     Ok(frames)
+}
+
+/// Keys of a sidecar that would set a time: a SER video's times are its own (module docs).
+const SIDECAR_TIME_KEYS: [&str; 6] = ["DATE-OBS", "DATE-BEG", "MJD-OBS", "UT", "TIME-OBS", "TIMESYS"];
+
+/// The sidecar's file name, for messages (the error's path is the video's).
+fn sidecar_name(video: &Path) -> String {
+    super::raw::find_sidecar(video)
+        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .unwrap_or_else(|| "sidecar".to_string())
+}
+
+fn sidecar_error(video: &Path, reason: String) -> IngestError {
+    IngestError::Sidecar { path: video.to_path_buf(), reason: format!("sidecar {}: {reason}", sidecar_name(video)) }
+}
+
+/// A sidecar that names a shape must name the video's: anything else is another video's sidecar.
+fn check_sidecar_shape(sc: &super::raw::RawSidecar, h: &SerHeader, video: &Path) -> Result<(), IngestError> {
+    // The raw parser leaves 0×0 when the sidecar gives no shape (and refuses only one of the two).
+    if sc.width != 0 && (sc.width, sc.height) != (h.width, h.height) {
+        return Err(sidecar_error(
+            video,
+            format!("width x height = {}x{} but the SER header says {}x{}", sc.width, sc.height, h.width, h.height),
+        ));
+    }
+    Ok(())
+}
+
+/// The sidecar's extra keys as header cards, without the time keys (each noted in `warnings`).
+fn sidecar_cards(sc: &super::raw::RawSidecar, video: &Path, warnings: &mut Vec<String>) -> Vec<(String, String)> {
+    let name = sidecar_name(video);
+    if sc.time.is_some() {
+        warnings.push(format!("sidecar {name}: 'time' ignored: the SER header and trailer give the frame times"));
+    }
+    let mut cards = Vec::with_capacity(sc.extra.len());
+    for (key, value) in &sc.extra {
+        let key = key.to_ascii_uppercase();
+        if SIDECAR_TIME_KEYS.contains(&key.as_str()) {
+            warnings.push(format!("sidecar {name}: {key} ignored: the SER header and trailer give the frame times"));
+        } else {
+            cards.push((key, value.to_text()));
+        }
+    }
+    cards
+}
+
+/// TLE1/TLE2 and the site are what a sidecar is written for (the ephemeris start): when it gives
+/// them, they must be usable, rather than end as a warning and a pass without its orbit.
+fn check_sidecar_ephemeris(sc: &super::raw::RawSidecar, meta: &FrameMeta, video: &Path) -> Result<(), IngestError> {
+    let gives = |keys: &[&str]| sc.extra.iter().any(|(k, _)| keys.iter().any(|key| k.eq_ignore_ascii_case(key)));
+    // The header parser's warning says what is wrong; its "ignored" wording is for a frame that is
+    // kept, which this one is not.
+    let why = |word: &str, fallback: &str| {
+        let warning = meta.warnings.iter().find(|w| w.to_ascii_lowercase().contains(word));
+        warning.map_or(fallback.to_string(), |w| {
+            let w = w.trim_start_matches("TLE1/TLE2 ignored: ");
+            w.trim_end_matches("; TLE ignored").trim_end_matches("; site ignored").to_string()
+        })
+    };
+    if gives(&["TLE1", "TLE2"]) && meta.tle.is_none() {
+        return Err(sidecar_error(video, why("tle", "TLE1/TLE2 do not parse")));
+    }
+    if gives(&["OBSGEO-X", "OBSGEO-Y", "OBSGEO-Z"]) && meta.obsgeo_m.is_none() {
+        return Err(sidecar_error(video, "OBSGEO-X, OBSGEO-Y and OBSGEO-Z must all be numbers (metres)".into()));
+    }
+    if gives(&["SITELAT", "SITELONG"]) && meta.site.is_none() && meta.obsgeo_m.is_none() {
+        return Err(sidecar_error(video, why("site", "SITELAT/SITELONG do not give a site")));
+    }
+    if gives(&["OBSGEO-X", "OBSGEO-Y", "OBSGEO-Z", "SITELAT", "SITELONG", "SITEELEV"]) {
+        crate::ephemeris::Observer::from_meta(meta).map_err(|e| sidecar_error(video, e.to_string()))?;
+    }
+    Ok(())
 }
 
 /// Size check only: 178 + N·frame bytes, plus nothing or a complete 8·N-byte trailer.
@@ -451,6 +554,58 @@ mod tests {
             assert_eq!(f.meta.instrument.as_deref(), Some("QHY600"));
             assert_eq!(f.meta.sample_type, Some(SampleType::U16));
             assert!(!f.meta.warnings.iter().any(|w| w.contains("endian")), "{:?}", f.meta.warnings);
+        }
+    }
+
+    #[test]
+    fn sidecar_supplies_orbit_and_site_and_a_bad_one_fails_naming_itself() {
+        let [l1, l2] = crate::sim::presets::OVERHEAD_TLE;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("pass.ser");
+        let t0 = UtcTime::parse_iso("2026-03-14T05:18:00Z").unwrap();
+        let times: Vec<UtcTime> = (0..3).map(|i| t0.plus_seconds(8.0 * i as f64)).collect();
+        let info = SerInfo { telescope: "RC16".into(), ..SerInfo::default() };
+        write(&path, 13, 7, &video(13, 7, 3), Some(&times), &info).unwrap();
+        let sidecar = dir.path().join("pass.ser.toml");
+        let with_sidecar = |text: &str| {
+            std::fs::write(&sidecar, text).unwrap();
+            read(&path, &ReaderConfig::default())
+        };
+
+        let good = format!(
+            "target = \"99001\"\nTLE1 = \"{l1}\"\nTLE2 = \"{l2}\"\nSITELAT = \"20:42:29.88\"\nSITELONG = -156.2571\n\
+             SITEELEV = 3058\nTELESCOP = \"AEOS 3.67 m, Haleakala (a name longer than forty bytes)\"\n\
+             DATE-OBS = \"2030-01-01T00:00:00\"\nwidth = 13\nheight = 7\n"
+        );
+        let frames = with_sidecar(&good).unwrap();
+        for (f, t) in frames.iter().zip(&times) {
+            assert_eq!(f.meta.tle, Some([l1.to_string(), l2.to_string()]));
+            let site = f.meta.site.unwrap();
+            assert!(
+                (site.lat_deg - (20.0 + 42.0 / 60.0 + 29.88 / 3600.0)).abs() < 1e-12 && site.elev_m == Some(3058.0)
+            );
+            // The sidecar's telescope wins over the header's 40-byte string; its DATE-OBS does not
+            // touch the trailer's times.
+            assert!(f.meta.telescope.as_deref().is_some_and(|t| t.ends_with("forty bytes)")));
+            assert_eq!((f.meta.time, f.meta.target.as_deref()), (Some(*t), Some("99001")));
+            assert!(f.meta.warnings.iter().any(|w| w.contains("DATE-OBS ignored")), "{:?}", f.meta.warnings);
+        }
+
+        let bad_checksum = good.replace(l2, &format!("{}9", &l2[..68]));
+        for (text, expect) in [
+            ("target = [unclosed", "not valid TOML"),
+            (bad_checksum.as_str(), "sidecar pass.ser.toml: TLE unusable: "),
+            ("TLE1 = \"1 99001U\"\n", "only one of TLE1/TLE2 present"),
+            ("SITELAT = 20.7\n", "latitude or a longitude but not both"),
+            ("OBSGEO-X = 1.0\nOBSGEO-Y = 2.0\n", "OBSGEO-X, OBSGEO-Y and OBSGEO-Z"),
+            ("OBSGEO-X = 1.0\nOBSGEO-Y = 2.0\nOBSGEO-Z = 3.0\n", "from the Earth's centre"),
+            ("width = 14\nheight = 7\n", "14x7 but the SER header says 13x7"),
+        ] {
+            let e = with_sidecar(text).unwrap_err();
+            let message = e.to_string();
+            assert!(matches!(e, IngestError::Sidecar { .. }), "{text}: {message}");
+            assert!(message.contains("pass.ser: ") && message.contains("sidecar pass.ser.toml: "), "{message}");
+            assert!(message.contains(expect) && !message.contains("ignored"), "{text}: {message} lacks '{expect}'");
         }
     }
 

@@ -403,17 +403,41 @@ pub fn background_mesh(
 /// median against objlim × fine structure) left 5 and masked 1.25 %: on the satellite's texture
 /// the fine structure is large, so faint hits there passed, and sharp texture was taken.
 pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64, cfg: &PreprocessConfig) -> usize {
+    search_cosmics(frame, sky, sky_sigma, gain, cfg, true)
+}
+
+/// `remove_cosmics`, with the rounds after the first searching only near the last repairs
+/// (`local`) or, for the test that shows the two agree, the whole frame again.
+fn search_cosmics(
+    frame: &mut Frame,
+    sky: &[f32],
+    sky_sigma: f64,
+    gain: f64,
+    cfg: &PreprocessConfig,
+    local: bool,
+) -> usize {
     let (w, h) = (frame.width, frame.height);
     let noise = NoiseModel::new(sky_sigma, gain);
     let psf = PsfBound::new(cfg.cosmic_psf_fwhm);
     let k = cfg.cosmic_sigma as f32;
     let mut all_hits = Vec::new();
     let mut is_hit = vec![false; w * h];
+    // Pixels whose test can have changed since the last round (None: the whole frame). A pixel's
+    // test reads its 3×3 median and `sharper`'s pixels, all within 2 px, so a pixel farther than
+    // 2 px from every repaired one gets the same answer as in the round before: the search after
+    // the first round looks only near the last repairs, with exactly the full search's result.
+    let mut region: Option<Vec<usize>> = None;
     for _ in 0..cfg.cosmic_iters.max(1) {
-        let m3 = median_filter(&frame.pixels, w, h, 3);
         let px = &frame.pixels;
         let confirm = |i: usize, k: f32| psf.sharper(px, w, h, i, sky[i], noise, k);
-        let candidates = above_median(px, &frame.valid, &m3, sky, noise, k, w);
+        let candidates = match &region {
+            None => above_median(px, &frame.valid, &median_filter(px, w, h, 3), sky, noise, k, w),
+            Some(near) => near
+                .iter()
+                .copied()
+                .filter(|&i| frame.valid[i] && stands_out(px[i], median3_at(px, w, h, i), sky[i], noise, k * k))
+                .collect(),
+        };
         let mut hits: Vec<usize> = candidates.into_par_iter().filter(|&i| !is_hit[i] && confirm(i, k)).collect();
         for &i in &hits {
             is_hit[i] = true;
@@ -432,6 +456,9 @@ pub fn remove_cosmics(frame: &mut Frame, sky: &[f32], sky_sigma: f64, gain: f64,
             break;
         }
         repair(frame, &hits, &is_hit, sky);
+        if local {
+            region = Some(within_2px(&hits, w, h));
+        }
         all_hits.extend(hits);
     }
     all_hits.len() + complete_tracks(frame, &all_hits, &mut is_hit, sky)
@@ -518,6 +545,39 @@ impl NoiseModel {
     }
 }
 
+/// The pixels within 2 px (Chebyshev) of any of `hits`, in index order.
+fn within_2px(hits: &[usize], w: usize, h: usize) -> Vec<usize> {
+    let mut near = Vec::with_capacity(hits.len() * 25);
+    for &i in hits {
+        let (x, y) = (i % w, i / w);
+        for yy in y.saturating_sub(2)..(y + 3).min(h) {
+            near.extend(yy * w + x.saturating_sub(2)..yy * w + (x + 3).min(w));
+        }
+    }
+    near.sort_unstable();
+    near.dedup();
+    near
+}
+
+/// The 3×3 median at pixel `i`, edges replicated: `median_filter(.., 3)`'s value there.
+fn median3_at(px: &[f32], w: usize, h: usize, i: usize) -> f32 {
+    let (x, y) = ((i % w) as isize, (i / w) as isize);
+    let mut window = [0.0f32; 9];
+    for (k, v) in window.iter_mut().enumerate() {
+        let (dx, dy) = ((k % 3) as isize - 1, (k / 3) as isize - 1);
+        let (xx, yy) = ((x + dx).clamp(0, w as isize - 1), (y + dy).clamp(0, h as isize - 1));
+        *v = px[yy as usize * w + xx as usize];
+    }
+    *window.select_nth_unstable_by(4, f32::total_cmp).1
+}
+
+/// Whether a pixel of value `p` stands out from its 3×3 median `m` by more than √`k2` σ.
+#[inline(always)]
+fn stands_out(p: f32, m: f32, sky: f32, noise: NoiseModel, k2: f32) -> bool {
+    let e = p - m;
+    (e > 0.0) & (e * e > k2 * noise.variance(m, sky).max(1e-12))
+}
+
 /// Valid pixels more than `k` σ above their 3×3 median `m3`, in index order. The test is squared
 /// (e > 0 and e² > k²σ²) so the row loop has no square root and vectorises.
 fn above_median(
@@ -537,8 +597,7 @@ fn above_median(
             let (m, s, v) = (&m3[o..o + row.len()], &sky[o..o + row.len()], &valid[o..o + row.len()]);
             let mut flag = vec![false; row.len()];
             for ((((f, &p), &m), &s), &v) in flag.iter_mut().zip(row).zip(m).zip(s).zip(v) {
-                let e = p - m;
-                *f = v & (e > 0.0) & (e * e > k2 * noise.variance(m, s).max(1e-12));
+                *f = v & stands_out(p, m, s, noise, k2);
             }
             flag.into_iter().enumerate().filter(|&(_, f)| f).map(move |(x, _)| o + x)
         })
@@ -754,6 +813,52 @@ mod tests {
         valid[0] = true;
         fill_masked(&mut px, &valid, w, h);
         assert!(px.iter().all(|&p| p == 4.0));
+    }
+
+    #[test]
+    fn searching_near_repairs_finds_what_the_full_search_finds() {
+        let (w, h) = (160, 120);
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f32 / (1u64 << 53) as f32
+        };
+        let mut px = vec![0.0f32; w * h];
+        for (i, p) in px.iter_mut().enumerate() {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            let r2 = ((x - 80.0).powi(2) + (y - 60.0).powi(2)) / (2.0 * 6.0 * 6.0);
+            *p = 100.0 + 3000.0 * (-r2).exp() + 12.0 * (next() - 0.5);
+        }
+        // Hits of 1–3 px with soft wings (the wings only stand out once the core is repaired), and
+        // slanted tracks, some over the object.
+        for _ in 0..120 {
+            let (x, y) = (2 + (next() * (w - 6) as f32) as usize, 2 + (next() * (h - 6) as f32) as usize);
+            let (size, deposit) = (1 + (next() * 3.0) as usize, 400.0 + 4000.0 * next());
+            for dy in 0..size {
+                for dx in 0..size {
+                    px[(y + dy) * w + x + dx] += deposit;
+                }
+            }
+            px[(y + size) * w + x] += 0.3 * deposit;
+        }
+        for t in 0..12 {
+            px[(70 + t) * w + 75 + t / 2] += 900.0;
+        }
+        let sky = vec![100.0f32; w * h];
+        let run = |local: bool, iters: usize| {
+            let mut frame = Frame::new(w, h, px.clone(), FrameMeta::default());
+            let n =
+                search_cosmics(&mut frame, &sky, 3.5, 1.0, &PreprocessConfig { cosmic_iters: iters, ..cfg() }, local);
+            (n, frame)
+        };
+        let ((n_local, local), (n_full, full)) = (run(true, 4), run(false, 4));
+        assert_eq!((n_local, &local.valid), (n_full, &full.valid));
+        assert!(local.pixels.iter().zip(&full.pixels).all(|(a, b)| a.to_bits() == b.to_bits()));
+        // The later rounds found more, so the comparison covers them.
+        let (n_first_round, _) = run(true, 1);
+        assert!(n_first_round < n_full && n_full > 100, "{n_first_round} after one round, {n_full} after four");
     }
 
     #[test]

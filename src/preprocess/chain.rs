@@ -98,8 +98,11 @@ pub enum Step {
     LogTransform {
         gain: f64,
     },
+    /// Pillow `ModeFilter`, over `levels` equal bins of the frame's range (0: exact values, which
+    /// on float data never repeat, so the filter would change nothing).
     ModeFilter {
         size: usize,
+        levels: usize,
     },
     MinFilter {
         size: usize,
@@ -191,7 +194,7 @@ impl Step {
             "smooth" => Step::Smooth,
             "contrast_stretch" => Step::ContrastStretch { low: p.f64("low", 2.0)?, high: p.f64("high", 98.0)? },
             "log_transform" => Step::LogTransform { gain: p.f64("gain", 1.0)? },
-            "mode_filter" => Step::ModeFilter { size: p.odd("size", 3)? },
+            "mode_filter" => Step::ModeFilter { size: p.odd("size", 3)?, levels: p.usize("levels", 256)? },
             "min_filter" => Step::MinFilter { size: p.odd("size", 3)? },
             "max_filter" => Step::MaxFilter { size: p.odd("size", 3)? },
             "median_filter" => Step::MedianFilter { size: p.odd("size", 3)? },
@@ -272,10 +275,13 @@ impl fmt::Display for Step {
                 opt("high", Some(high.to_string()));
             }
             Step::LogTransform { gain } => opt("gain", Some(gain.to_string())),
-            Step::ModeFilter { size }
-            | Step::MinFilter { size }
-            | Step::MaxFilter { size }
-            | Step::MedianFilter { size } => opt("size", Some(size.to_string())),
+            Step::ModeFilter { size, levels } => {
+                opt("size", Some(size.to_string()));
+                opt("levels", Some(levels.to_string()));
+            }
+            Step::MinFilter { size } | Step::MaxFilter { size } | Step::MedianFilter { size } => {
+                opt("size", Some(size.to_string()))
+            }
             Step::GaussianBlur { sigma } => opt("sigma", Some(sigma.to_string())),
             Step::PepperNoise { amount, seed } => {
                 opt("amount", Some(amount.to_string()));

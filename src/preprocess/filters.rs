@@ -13,36 +13,53 @@
 //! tolerances) and they never lose 16-bit precision. Nothing here looks at the validity mask: the
 //! caller fills masked pixels first (see `calibrate`), so a filter never reads NaN.
 //!
-//! Speed: the 3×3 median, min/max and the box passes are written so that the inner loops run over
-//! whole rows (min/max/add over slices), which the compiler vectorises; rows are split over rayon.
+//! Speed: every inner loop runs over whole rows or fixed-width lane blocks (min/max/add over
+//! slices), which the compiler vectorises, and each band of rows is compiled for AVX-512F/AVX2 when
+//! the CPU has them (`simd::simd_dispatch!`); bands run in parallel with rayon. Medians of 5×5 and
+//! 7×7 windows use a selection network (`MedianNetwork`): columns are sorted once per row and
+//! shared by the neighbouring windows, then a merge network pruned to the middle rank finds the
+//! median — 142 min/max per pixel for 5×5 instead of a sort. The Gaussian runs all six box passes
+//! of a band of rows in cache, with a halo, instead of six sweeps over the image.
 
 use rayon::prelude::*;
 
+use super::median25;
+use super::simd::simd_dispatch;
+
 /// Rows per rayon task: big enough to amortise scheduling, small enough to balance 2–16 cores.
 const ROWS_PER_TASK: usize = 16;
+/// Pixels per block of the selection networks: four AVX-512 registers per step, so the step's
+/// bookkeeping is shared by 64 pixels, and a 5×5 median's 149 values (38 KB) stay in L1.
+const LANES: usize = 64;
+/// Largest window the median network is built for; larger ones select by sorting.
+const MAX_NETWORK_SIZE: usize = 7;
 
 /// Pillow `MedianFilter(size)`: the median of the `size × size` window, edges replicated.
 pub fn median_filter(img: &[f32], width: usize, height: usize, size: usize) -> Vec<f32> {
-    if size <= 1 {
+    if size <= 1 || width == 0 || height == 0 {
         return img.to_vec();
     }
     if size == 3 {
         return median3(img, width, height);
+    }
+    if size <= MAX_NETWORK_SIZE {
+        return median_by_network(img, width, height, size);
     }
     rank_filter(img, width, height, size, size * size / 2)
 }
 
 /// Pillow `MinFilter(size)`: separable, since the minimum of a square is the minimum of row minima.
 pub fn min_filter(img: &[f32], width: usize, height: usize, size: usize) -> Vec<f32> {
-    extremum_filter(img, width, height, size, fmin)
+    extremum_filter(img, width, height, size, false)
 }
 
 /// Pillow `MaxFilter(size)`.
 pub fn max_filter(img: &[f32], width: usize, height: usize, size: usize) -> Vec<f32> {
-    extremum_filter(img, width, height, size, fmax)
+    extremum_filter(img, width, height, size, true)
 }
 
-/// Pillow `RankFilter(size, rank)`: the `rank`-th smallest value of the window (0-based).
+/// Pillow `RankFilter(size, rank)`: the `rank`-th smallest value of the window (0-based), by
+/// selection per pixel — the general case; the median filter has faster paths.
 pub fn rank_filter(img: &[f32], width: usize, height: usize, size: usize, rank: usize) -> Vec<f32> {
     let r = (size / 2) as isize;
     let n = size * size;
@@ -87,13 +104,21 @@ fn padded_row(img: &[f32], width: usize, y: usize, r: usize, buf: &mut Vec<f32>)
 /// med(max of the three minima, med of the three medians, min of the three maxima).
 fn median3(img: &[f32], width: usize, height: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; img.len()];
-    out.par_chunks_mut(width * ROWS_PER_TASK).enumerate().for_each(|(chunk, rows)| {
+    out.par_chunks_mut(width * ROWS_PER_TASK)
+        .enumerate()
+        .for_each(|(chunk, rows)| median3_band(img, width, height, chunk * ROWS_PER_TASK, rows));
+    out
+}
+
+simd_dispatch! {
+    /// Rows `y0..` of the 3×3 median (as many as `rows` holds).
+    fn median3_band(img: &[f32], width: usize, height: usize, y0: usize, rows: &mut [f32]) {
         let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
         let mut lo = vec![0.0f32; width + 2];
         let mut mid = vec![0.0f32; width + 2];
         let mut hi = vec![0.0f32; width + 2];
         for (dy, row) in rows.chunks_mut(width).enumerate() {
-            let y = chunk * ROWS_PER_TASK + dy;
+            let y = y0 + dy;
             padded_row(img, width, y.saturating_sub(1), 1, &mut a);
             padded_row(img, width, y, 1, &mut b);
             padded_row(img, width, (y + 1).min(height - 1), 1, &mut c);
@@ -113,17 +138,16 @@ fn median3(img: &[f32], width: usize, height: usize) -> Vec<f32> {
                 *o = med3(max_lo, med3(m[0], m[1], m[2]), min_hi);
             }
         }
-    });
-    out
+    }
 }
 
-#[inline]
+#[inline(always)]
 fn med3(a: f32, b: f32, c: f32) -> f32 {
     fmax(fmin(a, b), fmin(fmax(a, b), c))
 }
 
 /// min/max without NaN handling (inputs are NaN-free by contract), which compile to minps/maxps.
-#[inline]
+#[inline(always)]
 fn fmin(a: f32, b: f32) -> f32 {
     if a < b {
         a
@@ -132,7 +156,7 @@ fn fmin(a: f32, b: f32) -> f32 {
     }
 }
 
-#[inline]
+#[inline(always)]
 fn fmax(a: f32, b: f32) -> f32 {
     if a > b {
         a
@@ -141,41 +165,348 @@ fn fmax(a: f32, b: f32) -> f32 {
     }
 }
 
+/// One step of a min/max network: value `n_inputs + t` (for step t) is min or max of two earlier
+/// values.
+#[derive(Clone, Copy, Debug)]
+struct NetOp {
+    a: u16,
+    b: u16,
+    max: bool,
+}
+
+/// A network of min/max steps over `n_inputs` values, keeping only the steps its `outputs` need.
+#[derive(Debug)]
+struct Network {
+    n_inputs: usize,
+    /// Step t computes value `n_inputs + t`.
+    ops: Vec<NetOp>,
+    /// Runs of independent steps, in order.
+    levels: Vec<Level>,
+    outputs: Vec<u16>,
+}
+
+/// Steps `start..end` of a network read only values computed before `start`; the first `n_min`
+/// of them are minima, the rest maxima.
+#[derive(Clone, Copy, Debug)]
+struct Level {
+    start: usize,
+    n_min: usize,
+    end: usize,
+}
+
+/// A value while building a network: a real one, or the +∞ that pads a list to a power of two
+/// (comparisons with it are resolved while building and cost nothing).
+#[derive(Clone, Copy, PartialEq)]
+enum Wire {
+    Value(u16),
+    Infinity,
+}
+
+/// Builds networks from Batcher's odd-even merges of sorted lists.
+struct NetworkBuilder {
+    n_inputs: usize,
+    ops: Vec<NetOp>,
+}
+
+impl NetworkBuilder {
+    fn compare_exchange(&mut self, a: Wire, b: Wire) -> (Wire, Wire) {
+        let (Wire::Value(a), Wire::Value(b)) = (a, b) else {
+            // One side is +∞: the other is the minimum, no step needed.
+            return if a == Wire::Infinity { (b, a) } else { (a, b) };
+        };
+        let next = (self.n_inputs + self.ops.len()) as u16;
+        self.ops.push(NetOp { a, b, max: false });
+        self.ops.push(NetOp { a, b, max: true });
+        (Wire::Value(next), Wire::Value(next + 1))
+    }
+
+    /// Merge two sorted lists (Batcher's odd-even merge, both padded to a power of two with +∞).
+    fn merge(&mut self, a: &[Wire], b: &[Wire]) -> Vec<Wire> {
+        let half = a.len().max(b.len()).next_power_of_two();
+        let mut wires = Vec::with_capacity(2 * half);
+        for list in [a, b] {
+            wires.extend_from_slice(list);
+            wires.resize(wires.len() + half - list.len(), Wire::Infinity);
+        }
+        let mut pairs = Vec::new();
+        odd_even_merge_pairs(0, 2 * half - 1, 1, &mut pairs);
+        for (i, j) in pairs {
+            (wires[i], wires[j]) = self.compare_exchange(wires[i], wires[j]);
+        }
+        // The +∞ padding sorts to the end.
+        wires.truncate(a.len() + b.len());
+        wires
+    }
+
+    /// Sort the concatenation of sorted lists by merging halves recursively.
+    fn merge_all(&mut self, lists: &[Vec<Wire>]) -> Vec<Wire> {
+        match lists {
+            [] => Vec::new(),
+            [one] => one.clone(),
+            _ => {
+                let (left, right) = lists.split_at(lists.len().div_ceil(2));
+                let (left, right) = (self.merge_all(left), self.merge_all(right));
+                self.merge(&left, &right)
+            }
+        }
+    }
+
+    /// The network computing `outputs`, with the steps no output depends on removed.
+    fn finish(self, outputs: &[Wire]) -> Network {
+        let n = self.n_inputs;
+        let mut needed = vec![false; self.ops.len()];
+        let mut stack: Vec<u16> =
+            outputs.iter().filter_map(|w| if let Wire::Value(v) = w { Some(*v) } else { None }).collect();
+        while let Some(v) = stack.pop() {
+            let Some(t) = (v as usize).checked_sub(n) else { continue };
+            if !needed[t] {
+                needed[t] = true;
+                stack.extend([self.ops[t].a, self.ops[t].b]);
+            }
+        }
+        // Order the kept steps by depth (a step is one deeper than its deepest operand), and within
+        // a depth all minima before all maxima: steps of one depth are independent, so
+        // `run_network` runs each depth as two branch-free loops.
+        let mut depth = vec![0u16; n + self.ops.len()];
+        for (t, op) in self.ops.iter().enumerate() {
+            depth[n + t] = 1 + depth[op.a as usize].max(depth[op.b as usize]);
+        }
+        let mut order: Vec<usize> = (0..self.ops.len()).filter(|&t| needed[t]).collect();
+        order.sort_by_key(|&t| (depth[n + t], self.ops[t].max));
+        let mut new_id: Vec<u16> = (0..(n + self.ops.len()) as u16).collect();
+        for (k, &t) in order.iter().enumerate() {
+            new_id[n + t] = (n + k) as u16;
+        }
+        let ops: Vec<NetOp> = order
+            .iter()
+            .map(|&t| {
+                let op = self.ops[t];
+                NetOp { a: new_id[op.a as usize], b: new_id[op.b as usize], ..op }
+            })
+            .collect();
+        let mut levels = Vec::new();
+        let mut start = 0;
+        while start < order.len() {
+            let d = depth[n + order[start]];
+            let end = start + order[start..].iter().take_while(|&&t| depth[n + t] == d).count();
+            let n_min = order[start..end].iter().take_while(|&&t| !self.ops[t].max).count();
+            levels.push(Level { start, n_min, end });
+            start = end;
+        }
+        let outputs = outputs
+            .iter()
+            .map(|w| match w {
+                Wire::Value(v) => new_id[*v as usize],
+                Wire::Infinity => unreachable!("a network output is never the padding"),
+            })
+            .collect();
+        Network { n_inputs: n, ops, levels, outputs }
+    }
+}
+
+/// The comparator pairs of Batcher's odd-even merge of wires lo..=hi with stride r.
+fn odd_even_merge_pairs(lo: usize, hi: usize, r: usize, out: &mut Vec<(usize, usize)>) {
+    let step = 2 * r;
+    if step < hi - lo {
+        odd_even_merge_pairs(lo, hi, step, out);
+        odd_even_merge_pairs(lo + r, hi, step, out);
+        out.extend((lo + r..hi - r).step_by(step).map(|i| (i, i + r)));
+    } else {
+        out.push((lo, lo + r));
+    }
+}
+
+/// The two networks of the `size × size` median: one sorts a column of `size` values; the other
+/// takes the `size` sorted columns of a window (input `j·size + k` = rank k of column j) and
+/// returns the median.
+struct MedianNetwork {
+    column_sort: Network,
+    median: Network,
+}
+
+impl MedianNetwork {
+    fn new(size: usize) -> Self {
+        let singletons: Vec<Vec<Wire>> = (0..size as u16).map(|i| vec![Wire::Value(i)]).collect();
+        let mut b = NetworkBuilder { n_inputs: size, ops: Vec::new() };
+        let sorted = b.merge_all(&singletons);
+        let column_sort = b.finish(&sorted);
+        let columns: Vec<Vec<Wire>> =
+            (0..size).map(|j| (0..size).map(|k| Wire::Value((j * size + k) as u16)).collect()).collect();
+        let mut b = NetworkBuilder { n_inputs: size * size, ops: Vec::new() };
+        let all = b.merge_all(&columns);
+        let median = b.finish(&[all[size * size / 2]]);
+        MedianNetwork { column_sort, median }
+    }
+}
+
+/// Run a network on one block of `LANES` pixels: value v of every pixel is `regs[v·LANES..]`;
+/// `regs[..n_inputs·LANES]` hold the inputs and the steps fill the rest. One step is a min or max
+/// over whole blocks, so each compiles to a few vector instructions.
+#[inline(always)]
+fn run_network(net: &Network, regs: &mut [f32]) {
+    for level in &net.levels {
+        // The level's steps write values from n_inputs + start on and read only values before.
+        let (done, rest) = regs.split_at_mut((net.n_inputs + level.start) * LANES);
+        let steps = net.ops[level.start..level.end].iter().zip(rest.chunks_exact_mut(LANES));
+        for (k, (op, out)) in steps.enumerate() {
+            let (a, b) = (op.a as usize * LANES, op.b as usize * LANES);
+            let pairs = out.iter_mut().zip(done[a..a + LANES].iter().zip(&done[b..b + LANES]));
+            if k < level.n_min {
+                pairs.for_each(|(o, (&x, &y))| *o = fmin(x, y));
+            } else {
+                pairs.for_each(|(o, (&x, &y))| *o = fmax(x, y));
+            }
+        }
+    }
+}
+
+/// The `size × size` median (size odd, ≤ `MAX_NETWORK_SIZE`) by `MedianNetwork`.
+fn median_by_network(img: &[f32], width: usize, height: usize, size: usize) -> Vec<f32> {
+    let net = MedianNetwork::new(size);
+    let mut out = vec![0.0f32; img.len()];
+    out.par_chunks_mut(width * ROWS_PER_TASK)
+        .enumerate()
+        .for_each(|(chunk, rows)| median_network_band(img, width, height, &net, chunk * ROWS_PER_TASK, rows));
+    out
+}
+
+simd_dispatch! {
+    /// Rows `y0..` of the network median (as many as `rows` holds).
+    fn median_network_band(img: &[f32], width: usize, height: usize, net: &MedianNetwork, y0: usize, rows: &mut [f32]) {
+        let size = net.column_sort.n_inputs;
+        let r = size / 2;
+        // Output blocks cover ⌈width / LANES⌉·LANES pixels; their windows reach size − 1 further,
+        // and the column sort runs over whole blocks of that span. Positions past the replicated
+        // edge hold the edge value too and only feed outputs that are discarded.
+        let out_span = width.div_ceil(LANES) * LANES;
+        let sort_span = (out_span + size - 1).div_ceil(LANES) * LANES;
+        let mut padded: Vec<Vec<f32>> = vec![Vec::with_capacity(sort_span); size];
+        let mut sorted: Vec<Vec<f32>> = vec![vec![0.0; sort_span]; size];
+        let mut regs = vec![0.0f32; (net.median.n_inputs + net.median.ops.len()) * LANES];
+        let mut col_regs = vec![0.0f32; (size + net.column_sort.ops.len()) * LANES];
+        for (dy, row) in rows.chunks_mut(width).enumerate() {
+            let y = (y0 + dy) as isize;
+            for (i, p) in padded.iter_mut().enumerate() {
+                padded_row(img, width, clamp(y - r as isize + i as isize, height), r, p);
+                let edge = p[p.len() - 1];
+                p.resize(sort_span, edge);
+            }
+            for x in (0..sort_span).step_by(LANES) {
+                for (reg, p) in col_regs.chunks_exact_mut(LANES).zip(&padded) {
+                    reg.copy_from_slice(&p[x..x + LANES]);
+                }
+                run_network(&net.column_sort, &mut col_regs);
+                for (s, &o) in sorted.iter_mut().zip(&net.column_sort.outputs) {
+                    s[x..x + LANES].copy_from_slice(&col_regs[o as usize * LANES..][..LANES]);
+                }
+            }
+            if size == 5 {
+                // The written-out network, 16 pixels at a time (its reads end within out_span).
+                let mut c = [[0.0f32; 16]; 25];
+                for x in (0..width).step_by(16) {
+                    for (j, column) in c.chunks_exact_mut(5).enumerate() {
+                        for (v, s) in column.iter_mut().zip(&sorted) {
+                            v.copy_from_slice(&s[x + j..x + j + 16]);
+                        }
+                    }
+                    let m = median25::median25(&c);
+                    let n = 16.min(width - x);
+                    row[x..x + n].copy_from_slice(&m[..n]);
+                }
+                continue;
+            }
+            for x in (0..out_span).step_by(LANES) {
+                let mut inputs = regs.chunks_exact_mut(LANES);
+                for j in 0..size {
+                    // `sorted` leads the zip, so its end does not take a block from `inputs`.
+                    for (s, reg) in sorted.iter().zip(inputs.by_ref()) {
+                        reg.copy_from_slice(&s[x + j..x + j + LANES]);
+                    }
+                }
+                run_network(&net.median, &mut regs);
+                let m = &regs[net.median.outputs[0] as usize * LANES..][..LANES];
+                let n = LANES.min(width - x);
+                row[x..x + n].copy_from_slice(&m[..n]);
+            }
+        }
+    }
+}
+
 /// Separable min/max with replicated edges: rows first into a scratch image, then columns.
-fn extremum_filter<F: Fn(f32, f32) -> f32 + Sync + Copy>(
-    img: &[f32],
-    width: usize,
-    height: usize,
-    size: usize,
-    op: F,
-) -> Vec<f32> {
-    if size <= 1 {
+fn extremum_filter(img: &[f32], width: usize, height: usize, size: usize, max: bool) -> Vec<f32> {
+    if size <= 1 || width == 0 || height == 0 {
         return img.to_vec();
     }
     let r = size / 2;
     let mut rows = vec![0.0f32; img.len()];
-    rows.par_chunks_mut(width).enumerate().for_each(|(y, row)| {
-        let mut pad = Vec::with_capacity(width + 2 * r);
-        padded_row(img, width, y, r, &mut pad);
+    rows.par_chunks_mut(width * ROWS_PER_TASK)
+        .enumerate()
+        .for_each(|(chunk, band)| extremum_rows_band(img, width, r, max, chunk * ROWS_PER_TASK, band));
+    let mut out = vec![0.0f32; img.len()];
+    out.par_chunks_mut(width * ROWS_PER_TASK)
+        .enumerate()
+        .for_each(|(chunk, band)| extremum_columns_band(&rows, width, height, r, max, chunk * ROWS_PER_TASK, band));
+    out
+}
+
+simd_dispatch! {
+    /// Rows `y0..` of the horizontal min/max pass.
+    fn extremum_rows_band(img: &[f32], width: usize, r: usize, max: bool, y0: usize, band: &mut [f32]) {
+        if max {
+            extremum_rows::<true>(img, width, r, y0, band)
+        } else {
+            extremum_rows::<false>(img, width, r, y0, band)
+        }
+    }
+}
+
+simd_dispatch! {
+    /// Rows `y0..` of the vertical min/max pass over the horizontal pass's output `rows`.
+    fn extremum_columns_band(rows: &[f32], width: usize, height: usize, r: usize, max: bool, y0: usize, band: &mut [f32]) {
+        if max {
+            extremum_columns::<true>(rows, width, height, r, y0, band)
+        } else {
+            extremum_columns::<false>(rows, width, height, r, y0, band)
+        }
+    }
+}
+
+#[inline(always)]
+fn pick<const MAX: bool>(a: f32, b: f32) -> f32 {
+    if MAX {
+        fmax(a, b)
+    } else {
+        fmin(a, b)
+    }
+}
+
+#[inline(always)]
+fn extremum_rows<const MAX: bool>(img: &[f32], width: usize, r: usize, y0: usize, band: &mut [f32]) {
+    let mut pad = Vec::with_capacity(width + 2 * r);
+    for (dy, row) in band.chunks_mut(width).enumerate() {
+        padded_row(img, width, y0 + dy, r, &mut pad);
         row.copy_from_slice(&pad[..width]);
         for k in 1..=2 * r {
             for (o, &p) in row.iter_mut().zip(&pad[k..k + width]) {
-                *o = op(*o, p);
+                *o = pick::<MAX>(*o, p);
             }
         }
-    });
-    let mut out = vec![0.0f32; img.len()];
-    out.par_chunks_mut(width).enumerate().for_each(|(y, row)| {
-        let y0 = y.saturating_sub(r);
-        row.copy_from_slice(&rows[y0 * width..(y0 + 1) * width]);
-        for j in (y as isize - r as isize)..=(y + r) as isize {
+    }
+}
+
+#[inline(always)]
+fn extremum_columns<const MAX: bool>(rows: &[f32], width: usize, height: usize, r: usize, y0: usize, band: &mut [f32]) {
+    for (dy, row) in band.chunks_mut(width).enumerate() {
+        let y = (y0 + dy) as isize;
+        let first = clamp(y - r as isize, height);
+        row.copy_from_slice(&rows[first * width..(first + 1) * width]);
+        for j in (y - r as isize + 1)..=(y + r as isize) {
             let yy = clamp(j, height);
             for (o, &p) in row.iter_mut().zip(&rows[yy * width..(yy + 1) * width]) {
-                *o = op(*o, p);
+                *o = pick::<MAX>(*o, p);
             }
         }
-    });
-    out
+    }
 }
 
 /// Pillow `ModeFilter(size)` (ModeFilter.c): the most frequent value among the in-image pixels of
@@ -214,6 +545,36 @@ pub fn mode_filter(img: &[f32], width: usize, height: usize, size: usize) -> Vec
     out
 }
 
+/// `mode_filter` for data of any precision: values are binned into `levels` equal steps over the
+/// image's range (for 256, what an 8-bit export of the frame holds, which is what the paper's
+/// Pillow filter saw), the mode is taken over bins with Pillow's rules, and a pixel whose window's
+/// mode bin differs from its own takes that bin's centre value; the others keep their exact value.
+/// On float data the exact-value filter is the identity (no value repeats). Returns the image and
+/// how many pixels changed.
+pub fn mode_filter_binned(img: &[f32], width: usize, height: usize, size: usize, levels: usize) -> (Vec<f32>, usize) {
+    let (lo, hi) = img.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    if levels < 2 || !(hi > lo) {
+        return (img.to_vec(), 0);
+    }
+    let step = (hi - lo) / (levels - 1) as f32;
+    let bins: Vec<f32> = img.iter().map(|&v| ((v - lo) / step).round()).collect();
+    let modes = mode_filter(&bins, width, height, size);
+    let mut n_changed = 0;
+    let out = img
+        .iter()
+        .zip(bins.iter().zip(&modes))
+        .map(|(&v, (&own, &mode))| {
+            if mode == own {
+                v
+            } else {
+                n_changed += 1;
+                lo + mode * step
+            }
+        })
+        .collect();
+    (out, n_changed)
+}
+
 /// Pillow `GaussianBlur(radius)`: σ = `radius`, three extended-box passes per axis.
 pub fn gaussian_blur(img: &[f32], width: usize, height: usize, sigma: f64) -> Vec<f32> {
     const PASSES: usize = 3;
@@ -235,37 +596,79 @@ pub fn extended_box_radius(sigma: f64, passes: usize) -> f64 {
     l + a
 }
 
+/// Output rows per band of `box_blur`: its halo (passes·(l + 1) rows each side) stays a small
+/// fraction, and a band's buffers stay in L2.
+const BLUR_BAND_ROWS: usize = 32;
+
 /// Pillow `BoxBlur` with a fractional radius: `passes` horizontal passes then `passes` vertical.
 ///
-/// The horizontal passes run row by row with the row in L1 (direct taps over shifted slices, which
-/// vectorise; Pillow's running sum is serial), the vertical ones as running sums over whole rows;
-/// two buffers are reused, so no pass allocates. Measured on 512², σ = 2, 2 shared cores: 0.64 ms
-/// (the former transpose-based version 1.35; OpenCV's f32 GaussianBlur 0.43, Pillow's 2.2).
+/// Each band of output rows is blurred start to finish in cache: the horizontal passes run over
+/// the band plus a halo of passes·(l + 1) rows on each side (a pass reads l + 1 rows beyond its
+/// output), then each vertical pass shrinks the halo by l + 1. Pillow replicates the edge row of
+/// each pass's own input; a band that reaches an image edge holds that edge row at every pass, so
+/// clamping the row index gives exactly that. Taps are direct sums (2l + 3 per pixel and pass), so
+/// no running-sum rounding accumulates. Measured on 512², σ = 2, 2 cores, against OpenCV's f32
+/// GaussianBlur in the same run: see the README's preprocessing table.
 pub fn box_blur(img: &[f32], width: usize, height: usize, radius: f64, passes: usize) -> Vec<f32> {
-    if width == 0 || height == 0 {
+    if width == 0 || height == 0 || passes == 0 || img.len() != width * height {
         return img.to_vec();
     }
-    let l = radius.floor().max(0.0) as usize;
-    let frac = (radius - l as f64) as f32;
-    let norm = (1.0 / (2.0 * radius + 1.0)) as f32;
-    let mut a = img.to_vec();
-    a.par_chunks_mut(width * ROWS_PER_TASK).for_each(|rows| {
-        let mut pad = Vec::with_capacity(width + 2 * (l + 1));
-        for row in rows.chunks_mut(width) {
+    let mut out = vec![0.0f32; img.len()];
+    out.par_chunks_mut(width * BLUR_BAND_ROWS)
+        .enumerate()
+        .for_each(|(band, rows)| box_blur_band(img, width, height, radius, passes, band * BLUR_BAND_ROWS, rows));
+    out
+}
+
+simd_dispatch! {
+    /// Output rows `y0..` of `box_blur` (as many as `rows` holds).
+    fn box_blur_band(img: &[f32], width: usize, height: usize, radius: f64, passes: usize, y0: usize, rows: &mut [f32]) {
+        let l = radius.floor().max(0.0) as usize;
+        let frac = (radius - l as f64) as f32;
+        let norm = (1.0 / (2.0 * radius + 1.0)) as f32;
+        let reach = l + 1;
+        let n_out = rows.len() / width;
+        // The image rows a pass's output must cover with `halo` rows on each side.
+        let span = |halo: usize| (y0.saturating_sub(halo), (y0 + n_out + halo).min(height));
+        let (mut lo, hi) = span(passes * reach);
+        let mut cur: Vec<f32> = img[lo * width..hi * width].to_vec();
+        let mut pad = Vec::with_capacity(width + 2 * reach);
+        for row in cur.chunks_mut(width) {
             for _ in 0..passes {
                 box_row(row, l, frac, norm, &mut pad);
             }
         }
-    });
-    let mut b = vec![0.0f32; img.len()];
-    for _ in 0..passes {
-        box_pass_vertical(&a, &mut b, width, height, radius);
-        std::mem::swap(&mut a, &mut b);
+        let mut next = Vec::new();
+        for pass in 1..=passes {
+            let (next_lo, next_hi) = span((passes - pass) * reach);
+            next.clear();
+            next.resize((next_hi - next_lo) * width, 0.0f32);
+            let src = |y: isize| {
+                let yy = clamp(y, height) - lo;
+                &cur[yy * width..(yy + 1) * width]
+            };
+            for (i, o) in next.chunks_mut(width).enumerate() {
+                let y = (next_lo + i) as isize;
+                let l = l as isize;
+                o.copy_from_slice(src(y - l));
+                for j in (1 - l)..=l {
+                    for (o, &p) in o.iter_mut().zip(src(y + j)) {
+                        *o += p;
+                    }
+                }
+                for ((o, &p), &q) in o.iter_mut().zip(src(y - l - 1)).zip(src(y + l + 1)) {
+                    *o = (*o + frac * (p + q)) * norm;
+                }
+            }
+            std::mem::swap(&mut cur, &mut next);
+            lo = next_lo;
+        }
+        rows.copy_from_slice(&cur);
     }
-    a
 }
 
 /// One horizontal extended-box pass over one row in place, edges replicated (`ImagingLineBoxBlur`).
+#[inline(always)]
 fn box_row(row: &mut [f32], l: usize, frac: f32, norm: f32, pad: &mut Vec<f32>) {
     let n = row.len();
     padded_row(row, n, 0, l + 1, pad);
@@ -280,61 +683,6 @@ fn box_row(row: &mut [f32], l: usize, frac: f32, norm: f32, pad: &mut Vec<f32>) 
     for ((o, &p), &q) in row.iter_mut().zip(&pad[..n]).zip(&pad[2 * l + 2..2 * l + 2 + n]) {
         *o = (*o + frac * (p + q)) * norm;
     }
-}
-
-/// One vertical extended-box pass: weight 1 on the 2l+1 central rows, `a` on the two next ones,
-/// normalised by 2r+1 (r = l + a), edges replicated, as Pillow's `ImagingLineBoxBlur`.
-fn box_pass_vertical(img: &[f32], out: &mut [f32], width: usize, height: usize, radius: f64) {
-    let l = radius.floor() as isize;
-    let frac = (radius - l as f64) as f32;
-    let norm = (1.0 / (2.0 * radius + 1.0)) as f32;
-    let row = |y: isize| {
-        let yy = clamp(y, height);
-        &img[yy * width..(yy + 1) * width]
-    };
-
-    // Each task owns a band of output rows and keeps its own running row sum, recomputed at the
-    // band's start so f32 rounding never accumulates over more than one band.
-    out.par_chunks_mut(width * ROWS_PER_TASK * 4).enumerate().for_each(|(band, rows)| {
-        let y0 = (band * ROWS_PER_TASK * 4) as isize;
-        let mut acc = vec![0.0f32; width];
-        for j in -l..=l {
-            for (a, &p) in acc.iter_mut().zip(row(y0 + j)) {
-                *a += p;
-            }
-        }
-        for (dy, o) in rows.chunks_mut(width).enumerate() {
-            let y = y0 + dy as isize;
-            if dy > 0 {
-                for ((a, &add), &sub) in acc.iter_mut().zip(row(y + l)).zip(row(y - l - 1)) {
-                    *a += add - sub;
-                }
-            }
-            for (((o, &a), &p), &q) in o.iter_mut().zip(&acc).zip(row(y - l - 1)).zip(row(y + l + 1)) {
-                *o = (a + frac * (p + q)) * norm;
-            }
-        }
-    });
-}
-
-/// Cache-blocked transpose of a `width × height` image into `height × width`.
-pub fn transpose(img: &[f32], width: usize, height: usize) -> Vec<f32> {
-    const B: usize = 32;
-    let mut out = vec![0.0f32; img.len()];
-    // Parallel over bands of output rows (= input columns).
-    out.par_chunks_mut(height * B).enumerate().for_each(|(band, dst)| {
-        let x0 = band * B;
-        let x1 = (x0 + B).min(width);
-        for yb in (0..height).step_by(B) {
-            for x in x0..x1 {
-                let d = &mut dst[(x - x0) * height..(x - x0 + 1) * height];
-                for y in yb..(yb + B).min(height) {
-                    d[y] = img[y * width + x];
-                }
-            }
-        }
-    });
-    out
 }
 
 /// Pillow's built-in 3×3 kernels, as (kernel row-major, scale).
@@ -391,6 +739,115 @@ mod tests {
         let (w, h) = (23, 17);
         let img: Vec<f32> = (0..w * h).map(|i| ((i * 7919) % 257) as f32 * 0.5).collect();
         assert_eq!(median3(&img, w, h), rank_filter(&img, w, h, 3, 4));
+    }
+
+    /// A deterministic test image with repeated values (ties) as well as distinct ones.
+    fn test_image(w: usize, h: usize) -> Vec<f32> {
+        (0..w * h).map(|i| ((i * 7919 + i / 3) % 257) as f32 * 0.5 - 20.0).collect()
+    }
+
+    #[test]
+    fn network_medians_agree_with_selection() {
+        // Sizes cross the lane width (16) and the row band (16 rows), and are smaller than the window.
+        for (w, h) in [(37, 23), (16, 40), (3, 2), (1, 1), (70, 5)] {
+            let img = test_image(w, h);
+            for size in [5, 7] {
+                let got = median_by_network(&img, w, h, size);
+                assert_eq!(got, rank_filter(&img, w, h, size, size * size / 2), "{size}×{size} on {w}×{h}");
+            }
+        }
+    }
+
+    #[test]
+    fn median_networks_are_small() {
+        // 9 + 124 steps for 5×5 (the column sort is shared by 5 windows); a full sort of 25 by
+        // Batcher's network would take 2·191.
+        let net = MedianNetwork::new(5);
+        assert_eq!((net.column_sort.ops.len(), net.median.ops.len()), (18, 124));
+    }
+
+    /// Pillow's box blur as written: whole-image passes, three along rows, then three along
+    /// columns, each replicating its own input's edge.
+    fn box_blur_reference(img: &[f32], w: usize, h: usize, radius: f64) -> Vec<f32> {
+        let l = radius.floor() as isize;
+        let a = radius - l as f64;
+        let line = |src: &[f64], n: usize| -> Vec<f64> {
+            let at = |i: isize| src[i.clamp(0, n as isize - 1) as usize];
+            (0..n as isize)
+                .map(|i| {
+                    let core: f64 = (-l..=l).map(|k| at(i + k)).sum();
+                    (core + a * (at(i - l - 1) + at(i + l + 1))) / (2.0 * radius + 1.0)
+                })
+                .collect()
+        };
+        let mut cur: Vec<f64> = img.iter().map(|&v| v as f64).collect();
+        for _ in 0..3 {
+            cur = cur.chunks(w).flat_map(|r| line(r, w)).collect();
+        }
+        for _ in 0..3 {
+            let mut next = vec![0.0; w * h];
+            for x in 0..w {
+                let col: Vec<f64> = (0..h).map(|y| cur[y * w + x]).collect();
+                for (y, v) in line(&col, h).into_iter().enumerate() {
+                    next[y * w + x] = v;
+                }
+            }
+            cur = next;
+        }
+        cur.into_iter().map(|v| v as f32).collect()
+    }
+
+    #[test]
+    fn banded_blur_matches_whole_image_passes() {
+        // Heights cross the 32-row band with its halo; σ 5 makes the halo 15 rows per side.
+        for (w, h, sigma) in [(29, 100, 2.0), (40, 70, 5.0), (7, 3, 2.0), (1, 45, 1.2)] {
+            let img = test_image(w, h);
+            let got = gaussian_blur(&img, w, h, sigma);
+            let want = box_blur_reference(&img, w, h, extended_box_radius(sigma, 3));
+            let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-3, "{w}×{h} σ {sigma}: max difference {worst}");
+        }
+    }
+
+    #[test]
+    fn binned_mode_acts_on_float_data_and_is_exact_on_8_bit_levels() {
+        // Float data near three levels plus noise: no value repeats, so the exact filter changes
+        // nothing, while the binned one moves the lone outliers to their neighbours' level.
+        let (w, h) = (24, 18);
+        let img: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let level = if (i % w) < 8 {
+                    10.0
+                } else if (i % w) < 16 {
+                    130.0
+                } else {
+                    250.0
+                };
+                let outlier = if i % 37 == 5 { 60.0 } else { 0.0 };
+                level + outlier + (i as f32 * 0.618).fract() * 0.3
+            })
+            .collect();
+        assert_eq!(mode_filter(&img, w, h, 3), img);
+        let (binned, n_changed) = mode_filter_binned(&img, w, h, 3, 256);
+        assert!(n_changed >= 8, "{n_changed} changed");
+        for (i, (&a, &b)) in img.iter().zip(&binned).enumerate() {
+            if i % 37 == 5 && (i % w) % 8 != 0 && (i % w) % 8 != 7 && (i / w) > 0 && (i / w) < h - 1 {
+                assert!((b - (a - 60.0)).abs() < 1.5, "outlier {i}: {a} → {b}");
+            }
+        }
+        // 8-bit levels 0..=255 bin to themselves: the same result as the exact filter.
+        let bytes: Vec<f32> = (0..w * h)
+            .map(|i| {
+                if i == 0 {
+                    0.0
+                } else if i == 1 {
+                    255.0
+                } else {
+                    ((i * 7) % 5) as f32 * 50.0
+                }
+            })
+            .collect();
+        assert_eq!(mode_filter_binned(&bytes, w, h, 3, 256).0, mode_filter(&bytes, w, h, 3));
     }
 
     #[test]

@@ -20,8 +20,10 @@ pub mod calibrate;
 pub mod chain;
 pub mod crop;
 pub mod filters;
+mod median25;
 pub mod nlm;
 pub mod noise;
+mod simd;
 pub mod transforms;
 
 use std::time::Instant;
@@ -403,7 +405,19 @@ fn frame_step(f: &mut Frame, idx: usize, step: &Step, cfg: &PreprocessConfig) ->
             let s = transforms::full_scale(&f.meta, &f.pixels, &f.valid);
             transforms::log_transform(&mut f.pixels, *gain, s);
         }
-        Step::ModeFilter { size } => f.pixels = filters::mode_filter(&f.pixels, width, height, *size),
+        Step::ModeFilter { size, levels } => {
+            if *levels == 0 {
+                f.pixels = filters::mode_filter(&f.pixels, width, height, *size);
+            } else {
+                let (pixels, n_changed) = filters::mode_filter_binned(&f.pixels, width, height, *size, *levels);
+                f.pixels = pixels;
+                return one(
+                    Outcome::Ran,
+                    "mode over equal bins of the frame's range",
+                    vec![("levels", *levels as f64), ("n_changed", n_changed as f64)],
+                );
+            }
+        }
         Step::MinFilter { size } => f.pixels = filters::min_filter(&f.pixels, width, height, *size),
         Step::MaxFilter { size } => f.pixels = filters::max_filter(&f.pixels, width, height, *size),
         Step::MedianFilter { size } => f.pixels = filters::median_filter(&f.pixels, width, height, *size),

@@ -14,12 +14,14 @@
 //! rows; for one offset, squared differences of a band are summed down columns (running sums) and
 //! then across rows (shifted slice adds), all over whole rows so the compiler vectorises them; the
 //! weight table is evaluated in closed form (no gather); each patch pair is computed once and
-//! weighs both of its pixels (half the offsets); the band loop is compiled for AVX2 when the CPU
-//! has it (runtime check, portable fallback); bands run in parallel with rayon. Cost is
+//! weighs both of its pixels (half the offsets); the band loop is compiled for AVX-512F/AVX2 when
+//! the CPU has them (`simd::simd_dispatch!`, portable fallback); bands run in parallel with rayon. Cost is
 //! O(search² · pixels / 2), independent of the template size up to the template-wide adds. This
 //! module does not estimate noise or pick h; the chain does (see `noise`).
 
 use rayon::prelude::*;
+
+use super::simd::simd_dispatch;
 
 /// Rows per band of p rows: its squared differences ((rows + template) × width) and sums ((rows +
 /// search / 2) × width × 2) stay in L2; measured on 512² (32: 80 ms, 64: 75, 96–128: 71 on one core).
@@ -216,46 +218,12 @@ struct Geometry {
     sr: usize,
 }
 
-/// The weight and weighted-value sums that the p rows `y0..y1` contribute, as rows `y0..y1 + sr`.
-fn accumulate_band(ext: &Extended, g: &Geometry, k: WeightKernel, y0: isize, y1: isize) -> (Vec<f32>, Vec<f32>) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F (checked on the line above); see `accumulate_band_avx2`.
-        return unsafe { accumulate_band_avx512(ext, g, k, y0, y1) };
+simd_dispatch! {
+    /// The weight and weighted-value sums that the p rows `y0..y1` contribute, as rows `y0..y1 +
+    /// sr`; compiled for AVX-512F/AVX2 when the CPU has them (about 3× the SSE2 build with AVX2).
+    fn accumulate_band(ext: &Extended, g: &Geometry, k: WeightKernel, y0: isize, y1: isize) -> (Vec<f32>, Vec<f32>) {
+        accumulate_band_portable(ext, g, k, y0, y1)
     }
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2 (checked on the line above); the function is plain safe Rust
-        // compiled with that instruction set enabled.
-        return unsafe { accumulate_band_avx2(ext, g, k, y0, y1) };
-    }
-    accumulate_band_portable(ext, g, k, y0, y1)
-}
-
-/// `accumulate_band_portable` compiled for AVX2 (8 lanes, hardware floor): about 3× the SSE2 build.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn accumulate_band_avx2(
-    ext: &Extended,
-    g: &Geometry,
-    k: WeightKernel,
-    y0: isize,
-    y1: isize,
-) -> (Vec<f32>, Vec<f32>) {
-    accumulate_band_portable(ext, g, k, y0, y1)
-}
-
-/// `accumulate_band_portable` compiled for AVX-512F (16 lanes).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn accumulate_band_avx512(
-    ext: &Extended,
-    g: &Geometry,
-    k: WeightKernel,
-    y0: isize,
-    y1: isize,
-) -> (Vec<f32>, Vec<f32>) {
-    accumulate_band_portable(ext, g, k, y0, y1)
 }
 
 #[inline(always)]

@@ -1,7 +1,8 @@
 //! Puts a simulated pass on disk the way an observatory would deliver it, with its truth beside it.
 //!
 //! Layout under `out/`: the frames (`frame_000.fits`…, or one `pass.ser` video with a UTC
-//! trailer, or `frame_000.raw` + `frame_000.toml`), then `truth/truth.json` (the spec and every
+//! trailer and a `pass.toml` sidecar holding the pass-constant header cards: target, exposure,
+//! TLE, site; or `frame_000.raw` + `frame_000.toml`), then `truth/truth.json` (the spec and every
 //! per-frame quantity except images), `truth/clean/frame_NNN.fits` and `truth/depth/frame_NNN.fits`
 //! (float32) and `truth/mask/frame_NNN.png` (16-bit, 65535 on the object, 0 elsewhere). Every file
 //! goes through the ingest writers, which write atomically, so a watcher pointed at `out/` never
@@ -107,6 +108,18 @@ pub fn write_pass(pass: &SimPass, out: &Path, format: OutputFormat) -> Result<Wr
                 t.file_name = "pass.ser".to_string();
             }
             if let Some(first) = pass.frames.first() {
+                // SER has no place for the target, the exposure, the TLE or the site: the sidecar
+                // `pass.toml` carries every card that is the same in all frames (a sidecar key
+                // applies to the whole video; DATE-OBS is the trailer's, FRAMEIDX and RANGE_KM
+                // change per frame). Written before the video, as for raw frames, so a watcher
+                // that sees the video can already read its description.
+                let mut sc = raw_sidecar(pass, first);
+                sc.time = None;
+                sc.extra.retain(|(key, value)| {
+                    pass.frames.iter().all(|f| f.cards.iter().any(|c| &c.key == key && &c.value == value))
+                });
+                let toml_path = path.with_extension("toml");
+                ingest::write_bytes_atomically(&toml_path, sc.to_toml().as_bytes())?;
                 let adu: Vec<Vec<u16>> = pass.frames.iter().map(|f| f.adu.clone()).collect();
                 let times: Vec<_> = pass.frames.iter().map(|f| f.time).collect();
                 let spec = &pass.truth.spec;
@@ -117,12 +130,6 @@ pub fn write_pass(pass: &SimPass, out: &Path, format: OutputFormat) -> Result<Wr
                     start_utc: Some(first.time),
                 };
                 ser::write(&path, first.width, first.height, &adu, Some(&times), &info)?;
-                // SER has no place for the target; give it the sidecar keys a raw frame would have.
-                let mut sc = raw_sidecar(pass, first);
-                sc.time = None;
-                sc.extra.clear();
-                let toml_path = path.with_extension("toml");
-                ingest::write_bytes_atomically(&toml_path, sc.to_toml().as_bytes())?;
             }
             vec![path]
         }
