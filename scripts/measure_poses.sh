@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Pose accuracy on the simulator: reference (pose-free, true start, fixed), overhead (ephemeris,
-# fixed, pose-free) and wide, with one binary on fresh simulations; prints a markdown table.
-# Usage: cargo build --release && scripts/measure_poses.sh   (about 2.5 minutes on 2 cores)
+# fixed, pose-free) and wide (pose-free from identity, sequential registration, the searched flyby
+# start with and without it), with one binary on fresh simulations; prints a markdown table.
+# Usage: cargo build --release && scripts/measure_poses.sh   (about 6 minutes on 2 cores)
 set -u
 B=${B:-$(cd "$(dirname "$0")/.." && pwd)/target/release/satd}
 W=${W:-/tmp/satd-poses}; rm -rf $W; mkdir -p $W; cd $W
@@ -33,3 +34,8 @@ row overhead_ephemeris ovh
 row overhead_ephemeris_fixed ovh --set 'train.poses="fixed"'
 row overhead_pose_free ovh --set 'ephemeris.start="off"'
 row wide wide
+row wide_sequential wide --set 'train.registration="sequential"'
+row wide_flyby_search90 wide --set 'train.pose_init="flyby"' --set 'train.sweep_search_deg=[90.0]'
+row wide_flyby_search90_sequential wide --set 'train.pose_init="flyby"' --set 'train.sweep_search_deg=[90.0]' \
+  --set 'train.registration="sequential"'
+row wide_flyby_search60_120 wide --set 'train.pose_init="flyby"' --set 'train.sweep_search_deg=[60.0, 120.0]'

@@ -138,6 +138,9 @@ enum Command {
         /// Run the numerical stress suite, long cases included, instead of the configurations.
         #[arg(long)]
         stress: bool,
+        /// Simulated presets instead of the list's, comma-separated (e.g. "reference").
+        #[arg(long, value_delimiter = ',', value_name = "LIST")]
+        presets: Vec<String>,
     },
     /// The paper's preprocessing study on simulated or given passes.
     Study {
@@ -217,9 +220,10 @@ fn main() -> ExitCode {
         Command::Train { frames, out, cameras } => commands::train::run(&globals, &frames, &out, cameras.as_deref()),
         Command::Eval { model, files, out } => commands::eval::run(&globals, &model, &files, &out),
         Command::Render { model, out, trajectory } => commands::render::run(&model, &out, trajectory.as_deref()),
-        Command::Bench { quick, out, configs, frames, stress } => {
-            commands::bench::run_with(&globals, &commands::bench::BenchArgs { quick, out, configs, frames, stress })
-        }
+        Command::Bench { quick, out, configs, frames, stress, presets } => commands::bench::run_with(
+            &globals,
+            &commands::bench::BenchArgs { quick, out, configs, frames, stress, presets },
+        ),
         Command::Study { preset, out, frames } => commands::study::run_with(&globals, preset, &frames, out),
         Command::TrainPass { pass, staging, spec } => {
             commands::train_pass::run(&globals, &pass, staging.as_deref(), spec.as_deref())

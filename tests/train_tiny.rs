@@ -11,8 +11,8 @@ use satd::train::eval::{align_rotations, fit_heldout, init_heldout_camera, psnr,
 use satd::train::field::grid::DenseGrid;
 use satd::train::render::render_frame;
 use satd::train::{
-    train, BackendChoice, CameraChoice, CameraSet, Control, Field, FieldKind, Model, PoseInit, PoseMode, TrainConfig,
-    TrainError, TrainInput,
+    train, BackendChoice, CameraChoice, CameraSet, Control, Field, FieldKind, Model, PoseInit, PoseMode, Registration,
+    TrainConfig, TrainError, TrainInput,
 };
 
 const W: usize = 32;
@@ -408,4 +408,63 @@ fn fixed_poses_need_a_prior_and_a_prior_must_fit_the_pass() {
         Err(TrainError::BadInput(msg)) => assert!(msg.contains("frame 5"), "{msg}"),
         other => panic!("expected bad input, got {:?}", other.map(|o| o.curve.len())),
     }
+}
+
+/// `registration = "sequential"`: the 14 training frames join outward from the middle four, a
+/// pair every 24 steps until step 120. At the step-60 checkpoint the three outermost frames on
+/// each side have not joined yet, so their cameras and gains are exactly where they started (no
+/// rays, no prior touched them) while every registered frame has moved; by the end all have
+/// joined, the loss is finite and has fallen, the views fit, and a run resumed from the
+/// checkpoint continues the very same curve.
+#[test]
+fn sequential_registration_adds_every_frame_and_trains() {
+    let (input, _, _) = scene();
+    let cfg = TrainConfig {
+        registration: Registration::Sequential,
+        registration_seed_frames: 4,
+        registration_end: 0.4,
+        max_steps: 300,
+        checkpoint_every: 60,
+        ..tiny_config()
+    };
+    let training: Vec<usize> = (0..N_FRAMES).filter(|i| !input.heldout.contains(i)).collect();
+    let mut at_60 = None;
+    let out = train(&input, &cfg, None, &mut |p| {
+        if p.step == 60 {
+            at_60 = p.checkpoint.cloned();
+        }
+        Control::Continue
+    })
+    .expect("sequential training of the tiny scene");
+    let at_60 = at_60.expect("a checkpoint at step 60");
+    let untouched = |m: &Model, f: usize| {
+        m.cameras.per_frame[f] == [0.0; 6] && m.appearance[f].log_gain == 0.0 && m.appearance[f].offset == 0.0
+    };
+    for (pos, &f) in training.iter().enumerate() {
+        let waiting = pos < 3 || pos >= training.len() - 3;
+        assert_eq!(untouched(&at_60, f), waiting, "frame {f} (time position {pos}) at step 60");
+        assert!(!untouched(&out.model, f), "frame {f} never joined");
+    }
+    assert!(out.curve.iter().all(|c| c.loss.is_finite()));
+    let first: f64 = out.curve[..10].iter().map(|c| c.loss).sum::<f64>() / 10.0;
+    let last: f64 = out.curve[out.curve.len() - 10..].iter().map(|c| c.loss).sum::<f64>() / 10.0;
+    assert!(first / last > 10.0, "loss {first:.3e} -> {last:.3e}");
+    let scale = out.model.intensity_scale as f32;
+    let psnrs: Vec<f64> = training
+        .iter()
+        .map(|&f| {
+            let v = render_frame(&out.model, f, W, W);
+            let target: Vec<f32> = input.frames[f].pixels.iter().map(|p| p / scale).collect();
+            psnr(&v.intensity, &target, None)
+        })
+        .collect();
+    let worst = psnrs.iter().cloned().fold(f64::INFINITY, f64::min);
+    eprintln!("sequential: training-view PSNR worst {worst:.2} dB, loss {first:.3e} -> {last:.3e}");
+    assert!(worst > 25.0, "worst training view {worst:.2} dB: {psnrs:?}");
+    // The schedule is a function of the step: resumed from step 60, the later joins happen at the
+    // same steps from the same neighbours, and the curve is the very same.
+    let resumed = run(&cfg, &input, Some(at_60));
+    let tail: Vec<u64> = out.curve.iter().filter(|c| c.step > 60).map(|c| c.loss.to_bits()).collect();
+    let again: Vec<u64> = resumed.curve.iter().map(|c| c.loss.to_bits()).collect();
+    assert_eq!(tail, again, "a resumed sequential run must continue the very same curve");
 }

@@ -24,7 +24,7 @@ use crate::truth::load_truth;
 const FULL_LIST: &str = include_str!("../../config/bench.toml");
 const QUICK_LIST: &str = include_str!("../../config/bench-quick.toml");
 
-/// Everything `satd bench` can be asked for (the CLI has `--quick` and `--out` today).
+/// Everything `satd bench` can be asked for.
 #[derive(Clone, Debug, Default)]
 pub struct BenchArgs {
     pub quick: bool,
@@ -35,6 +35,8 @@ pub struct BenchArgs {
     pub frames: Vec<PathBuf>,
     /// Run the stress suite (long cases included) instead of the configurations.
     pub stress: bool,
+    /// Simulated presets to run instead of the list's `[bench].presets` (empty: the list's).
+    pub presets: Vec<String>,
 }
 
 /// `--set section.key=value` for the stage sections, as patches applied after the list's.
@@ -123,7 +125,10 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
         None if args.quick => (QUICK_LIST.to_string(), "built-in config/bench-quick.toml".to_string()),
         None => (FULL_LIST.to_string(), "built-in config/bench.toml".to_string()),
     };
-    let list = BenchFile::parse(&text, &origin).map_err(Failure::usage)?;
+    let mut list = BenchFile::parse(&text, &origin).map_err(Failure::usage)?;
+    if !args.presets.is_empty() {
+        list.bench.presets.clone_from(&args.presets);
+    }
 
     let mut passes = Vec::new();
     for name in &list.bench.presets {

@@ -38,7 +38,9 @@ pub struct ObjectInfo {
 /// Find the object. `Err(reason)` when there is none (flat frame, nothing above threshold).
 pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo, String> {
     let (w, h) = (frame.width, frame.height);
-    let stride = ((w * h) / 200_000).max(1);
+    // 50 000 samples fix the sky level and σ of the detection threshold to ≈ 0.5 % of σ; the
+    // κσ-clip over more (this was 200 000) took most of the detection's time.
+    let stride = ((w * h) / 50_000).max(1);
     let mut sample: Vec<f32> =
         frame.pixels.iter().zip(&frame.valid).step_by(stride).filter(|(_, &v)| v).map(|(&p, _)| p).collect();
     let (sky, sigma) =

@@ -21,6 +21,8 @@
 //! median — 142 min/max per pixel for 5×5 instead of a sort. The Gaussian runs all six box passes
 //! of a band of rows in cache, with a halo, instead of six sweeps over the image.
 
+use std::sync::OnceLock;
+
 use rayon::prelude::*;
 
 use super::median25;
@@ -31,7 +33,7 @@ const ROWS_PER_TASK: usize = 16;
 /// Pixels per block of the selection networks: four AVX-512 registers per step, so the step's
 /// bookkeeping is shared by 64 pixels, and a 5×5 median's 149 values (38 KB) stay in L1.
 const LANES: usize = 64;
-/// Largest window the median network is built for; larger ones select by sorting.
+/// Largest window the median network is built for (5 and 7); larger ones select by sorting.
 const MAX_NETWORK_SIZE: usize = 7;
 
 /// Pillow `MedianFilter(size)`: the median of the `size × size` window, edges replicated.
@@ -119,8 +121,14 @@ simd_dispatch! {
         let mut hi = vec![0.0f32; width + 2];
         for (dy, row) in rows.chunks_mut(width).enumerate() {
             let y = y0 + dy;
-            padded_row(img, width, y.saturating_sub(1), 1, &mut a);
-            padded_row(img, width, y, 1, &mut b);
+            // Rows y − 1 and y are the last row's y and y + 1: pad only the new one.
+            if dy == 0 {
+                padded_row(img, width, y.saturating_sub(1), 1, &mut a);
+                padded_row(img, width, y, 1, &mut b);
+            } else {
+                std::mem::swap(&mut a, &mut b);
+                std::mem::swap(&mut b, &mut c);
+            }
             padded_row(img, width, (y + 1).min(height - 1), 1, &mut c);
             // Slice zips (no index bounds checks) and branch-free min/max keep these loops SIMD.
             for ((((p, q), s), (l, m)), hh) in
@@ -337,6 +345,21 @@ impl MedianNetwork {
         let median = b.finish(&[all[size * size / 2]]);
         MedianNetwork { column_sort, median }
     }
+
+    /// The medians of two horizontally adjacent `size × size` windows, which share `size − 1`
+    /// columns: input `j·size + k` is rank k of column j (0..=size), the left window is columns
+    /// 0..size and the right one 1..=size. The shared columns are merged once, so for 5×5 a pixel
+    /// costs 80.5 steps instead of 124 (`median25::median25_pair` is this network written out).
+    fn adjacent_pair(size: usize) -> Network {
+        let columns: Vec<Vec<Wire>> =
+            (0..=size).map(|j| (0..size).map(|k| Wire::Value((j * size + k) as u16)).collect()).collect();
+        let mut b = NetworkBuilder { n_inputs: (size + 1) * size, ops: Vec::new() };
+        let shared = b.merge_all(&columns[1..size]);
+        let left = b.merge(&shared, &columns[0]);
+        let right = b.merge(&shared, &columns[size]);
+        let mid = size * size / 2;
+        b.finish(&[left[mid], right[mid]])
+    }
 }
 
 /// Run a network on one block of `LANES` pixels: value v of every pixel is `regs[v·LANES..]`;
@@ -362,11 +385,18 @@ fn run_network(net: &Network, regs: &mut [f32]) {
 
 /// The `size × size` median (size odd, ≤ `MAX_NETWORK_SIZE`) by `MedianNetwork`.
 fn median_by_network(img: &[f32], width: usize, height: usize, size: usize) -> Vec<f32> {
-    let net = MedianNetwork::new(size);
+    // Built once per size (building and pruning costs about as much as filtering a 512² image).
+    static FIVE: OnceLock<MedianNetwork> = OnceLock::new();
+    static SEVEN: OnceLock<MedianNetwork> = OnceLock::new();
+    let net = if size == 5 {
+        FIVE.get_or_init(|| MedianNetwork::new(5))
+    } else {
+        SEVEN.get_or_init(|| MedianNetwork::new(7))
+    };
     let mut out = vec![0.0f32; img.len()];
     out.par_chunks_mut(width * ROWS_PER_TASK)
         .enumerate()
-        .for_each(|(chunk, rows)| median_network_band(img, width, height, &net, chunk * ROWS_PER_TASK, rows));
+        .for_each(|(chunk, rows)| median_network_band(img, width, height, net, chunk * ROWS_PER_TASK, rows));
     out
 }
 
@@ -384,9 +414,13 @@ simd_dispatch! {
         let mut sorted: Vec<Vec<f32>> = vec![vec![0.0; sort_span]; size];
         let mut regs = vec![0.0f32; (net.median.n_inputs + net.median.ops.len()) * LANES];
         let mut col_regs = vec![0.0f32; (size + net.column_sort.ops.len()) * LANES];
+        let (mut even, mut odd) = (vec![vec![0.0f32; sort_span / 2]; size], vec![vec![0.0f32; sort_span / 2]; size]);
         for (dy, row) in rows.chunks_mut(width).enumerate() {
             let y = (y0 + dy) as isize;
-            for (i, p) in padded.iter_mut().enumerate() {
+            // Each row after the first shares all but its last padded input row with the one before.
+            let fresh = if dy == 0 { 0 } else { size - 1 };
+            padded.rotate_left(if dy == 0 { 0 } else { 1 });
+            for (i, p) in padded.iter_mut().enumerate().skip(fresh) {
                 padded_row(img, width, clamp(y - r as isize + i as isize, height), r, p);
                 let edge = p[p.len() - 1];
                 p.resize(sort_span, edge);
@@ -401,17 +435,25 @@ simd_dispatch! {
                 }
             }
             if size == 5 {
-                // The written-out network, 16 pixels at a time (its reads end within out_span).
-                let mut c = [[0.0f32; 16]; 25];
-                for x in (0..width).step_by(16) {
+                // The written-out pair network, 16 pairs (2m, 2m + 1) at a time: pair m's window
+                // columns are padded columns 2m..2m + 6, so with the sorted rows split into even
+                // and odd columns every input is a contiguous load. Reads end within sort_span.
+                for ((e, o), s) in even.iter_mut().zip(odd.iter_mut()).zip(&sorted) {
+                    for ((e, o), two) in e.iter_mut().zip(o.iter_mut()).zip(s.chunks_exact(2)) {
+                        (*e, *o) = (two[0], two[1]);
+                    }
+                }
+                let mut c = [[0.0f32; 16]; 30];
+                for m0 in (0..width.div_ceil(2)).step_by(16) {
                     for (j, column) in c.chunks_exact_mut(5).enumerate() {
-                        for (v, s) in column.iter_mut().zip(&sorted) {
-                            v.copy_from_slice(&s[x + j..x + j + 16]);
+                        let half = if j % 2 == 0 { &even } else { &odd };
+                        for (v, s) in column.iter_mut().zip(half) {
+                            v.copy_from_slice(&s[m0 + j / 2..m0 + j / 2 + 16]);
                         }
                     }
-                    let m = median25::median25(&c);
-                    let n = 16.min(width - x);
-                    row[x..x + n].copy_from_slice(&m[..n]);
+                    let (left, right) = median25::median25_pair(&c);
+                    let pixels = row[2 * m0..].iter_mut().zip(left.iter().zip(&right).flat_map(|(a, b)| [*a, *b]));
+                    pixels.for_each(|(o, v)| *o = v);
                 }
                 continue;
             }
@@ -432,41 +474,26 @@ simd_dispatch! {
     }
 }
 
-/// Separable min/max with replicated edges: rows first into a scratch image, then columns.
+/// Separable min/max with replicated edges: per band of output rows, the row pass over the band
+/// and r rows either side into a band buffer, then the column pass from it (one sweep, in cache).
 fn extremum_filter(img: &[f32], width: usize, height: usize, size: usize, max: bool) -> Vec<f32> {
     if size <= 1 || width == 0 || height == 0 {
         return img.to_vec();
     }
-    let r = size / 2;
-    let mut rows = vec![0.0f32; img.len()];
-    rows.par_chunks_mut(width * ROWS_PER_TASK)
-        .enumerate()
-        .for_each(|(chunk, band)| extremum_rows_band(img, width, r, max, chunk * ROWS_PER_TASK, band));
     let mut out = vec![0.0f32; img.len()];
     out.par_chunks_mut(width * ROWS_PER_TASK)
         .enumerate()
-        .for_each(|(chunk, band)| extremum_columns_band(&rows, width, height, r, max, chunk * ROWS_PER_TASK, band));
+        .for_each(|(chunk, band)| extremum_band(img, width, height, size / 2, max, chunk * ROWS_PER_TASK, band));
     out
 }
 
 simd_dispatch! {
-    /// Rows `y0..` of the horizontal min/max pass.
-    fn extremum_rows_band(img: &[f32], width: usize, r: usize, max: bool, y0: usize, band: &mut [f32]) {
+    /// Output rows `y0..` of the min (`max` false) or max filter of radius `r`.
+    fn extremum_band(img: &[f32], width: usize, height: usize, r: usize, max: bool, y0: usize, band: &mut [f32]) {
         if max {
-            extremum_rows::<true>(img, width, r, y0, band)
+            extremum_rows_then_columns::<true>(img, width, height, r, y0, band)
         } else {
-            extremum_rows::<false>(img, width, r, y0, band)
-        }
-    }
-}
-
-simd_dispatch! {
-    /// Rows `y0..` of the vertical min/max pass over the horizontal pass's output `rows`.
-    fn extremum_columns_band(rows: &[f32], width: usize, height: usize, r: usize, max: bool, y0: usize, band: &mut [f32]) {
-        if max {
-            extremum_columns::<true>(rows, width, height, r, y0, band)
-        } else {
-            extremum_columns::<false>(rows, width, height, r, y0, band)
+            extremum_rows_then_columns::<false>(img, width, height, r, y0, band)
         }
     }
 }
@@ -481,28 +508,36 @@ fn pick<const MAX: bool>(a: f32, b: f32) -> f32 {
 }
 
 #[inline(always)]
-fn extremum_rows<const MAX: bool>(img: &[f32], width: usize, r: usize, y0: usize, band: &mut [f32]) {
+fn extremum_rows_then_columns<const MAX: bool>(
+    img: &[f32],
+    width: usize,
+    height: usize,
+    r: usize,
+    y0: usize,
+    band: &mut [f32],
+) {
+    let n_out = band.len() / width;
+    let (lo, hi) = (y0.saturating_sub(r), (y0 + n_out + r).min(height));
+    let mut rows = vec![0.0f32; (hi - lo) * width];
     let mut pad = Vec::with_capacity(width + 2 * r);
-    for (dy, row) in band.chunks_mut(width).enumerate() {
-        padded_row(img, width, y0 + dy, r, &mut pad);
+    for (k, row) in rows.chunks_mut(width).enumerate() {
+        padded_row(img, width, lo + k, r, &mut pad);
         row.copy_from_slice(&pad[..width]);
-        for k in 1..=2 * r {
-            for (o, &p) in row.iter_mut().zip(&pad[k..k + width]) {
+        for t in 1..=2 * r {
+            for (o, &p) in row.iter_mut().zip(&pad[t..t + width]) {
                 *o = pick::<MAX>(*o, p);
             }
         }
     }
-}
-
-#[inline(always)]
-fn extremum_columns<const MAX: bool>(rows: &[f32], width: usize, height: usize, r: usize, y0: usize, band: &mut [f32]) {
-    for (dy, row) in band.chunks_mut(width).enumerate() {
+    let row_of = |y: isize| {
+        let yy = clamp(y, height) - lo;
+        &rows[yy * width..(yy + 1) * width]
+    };
+    for (dy, out) in band.chunks_mut(width).enumerate() {
         let y = (y0 + dy) as isize;
-        let first = clamp(y - r as isize, height);
-        row.copy_from_slice(&rows[first * width..(first + 1) * width]);
+        out.copy_from_slice(row_of(y - r as isize));
         for j in (y - r as isize + 1)..=(y + r as isize) {
-            let yy = clamp(j, height);
-            for (o, &p) in row.iter_mut().zip(&rows[yy * width..(yy + 1) * width]) {
+            for (o, &p) in out.iter_mut().zip(row_of(j)) {
                 *o = pick::<MAX>(*o, p);
             }
         }
@@ -760,10 +795,12 @@ mod tests {
 
     #[test]
     fn median_networks_are_small() {
-        // 9 + 124 steps for 5×5 (the column sort is shared by 5 windows); a full sort of 25 by
+        // 18 + 124 steps for 5×5 (the column sort is shared by 5 windows); a full sort of 25 by
         // Batcher's network would take 2·191.
         let net = MedianNetwork::new(5);
         assert_eq!((net.column_sort.ops.len(), net.median.ops.len()), (18, 124));
+        // Two adjacent windows share four columns: 161 steps for two medians.
+        assert_eq!(MedianNetwork::adjacent_pair(5).ops.len(), 161);
     }
 
     /// Pillow's box blur as written: whole-image passes, three along rows, then three along

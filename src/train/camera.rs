@@ -367,6 +367,22 @@ pub fn norm(a: [f64; 3]) -> f64 {
     dot(a, a).sqrt()
 }
 
+/// Constant-rate extrapolation on SO(3) from two registered rotations: `prev` at time `t_prev`
+/// and `last` at `t_last`, to time `t_new`. The step between them is taken in the body frame,
+/// R_new = R_last · exp(k · log(R_prevᵀ R_last)) with k = (t_new − t_last)/(t_last − t_prev), which
+/// is exact for any constant-rate rotation (a fixed axis at a fixed rate, in the body or the camera
+/// frame alike: one is the other conjugated by R₀); it does not depend on which body frame the
+/// rotations are expressed in. Equal times (no rate to measure) give `last`.
+pub fn extrapolate_rotation(prev: &Mat3, t_prev: f64, last: &Mat3, t_last: f64, t_new: f64) -> Mat3 {
+    let dt = t_last - t_prev;
+    if !(dt.abs() > 0.0) || !dt.is_finite() || !t_new.is_finite() {
+        return *last;
+    }
+    let k = (t_new - t_last) / dt;
+    let step = so3_log(&mat_mul(&transpose(prev), last));
+    mat_mul(last, &so3_exp([k * step[0], k * step[1], k * step[2]]))
+}
+
 /// The rotation in SO(3) nearest (Frobenius) to a 3×3 matrix, by polar decomposition through
 /// Newton iterations (no SVD dependency; converges quadratically for the well-conditioned sums of
 /// rotations that alignment produces).
@@ -429,6 +445,27 @@ mod tests {
                 assert!((back[k] - w[k]).abs() < 1e-9, "{w:?} -> {back:?}");
             }
         }
+    }
+
+    /// Against the closed form R(t) = R₀ exp(t ω) (a body-fixed axis at a constant rate), with
+    /// unequal spacing, extrapolation both forward and backward in time, and a step near π/2.
+    #[test]
+    fn extrapolation_follows_a_constant_rate_rotation() {
+        let r0 = so3_exp([0.4, -1.1, 0.7]);
+        let omega = [0.05, 0.9, -0.3];
+        let at = |t: f64| mat_mul(&r0, &so3_exp([omega[0] * t, omega[1] * t, omega[2] * t]));
+        for (tp, tl, tn) in [(0.0, 1.0, 2.0), (2.0, 2.5, 4.25), (1.0, 0.0, -1.7), (-0.3, 0.2, 1.6)] {
+            let got = extrapolate_rotation(&at(tp), tp, &at(tl), tl, tn);
+            let err = rotation_angle_deg(&mat_mul(&transpose(&got), &at(tn)));
+            assert!(err < 1e-9, "t = {tp}, {tl} -> {tn}: {err:e}°");
+        }
+        // A constant rate about a camera-fixed axis is one about a body-fixed axis too
+        // (exp(ωt) R₀ = R₀ exp(R₀ᵀω t)), so it is followed as exactly.
+        let left = |t: f64| mat_mul(&so3_exp([omega[0] * t, omega[1] * t, omega[2] * t]), &r0);
+        let got = extrapolate_rotation(&left(0.0), 0.0, &left(1.0), 1.0, 2.0);
+        assert!(rotation_angle_deg(&mat_mul(&transpose(&got), &left(2.0))) < 1e-9);
+        let r = so3_exp([0.1, 0.2, 0.3]);
+        assert_eq!(extrapolate_rotation(&r0, 1.0, &r, 1.0, 3.0), r);
     }
 
     #[test]

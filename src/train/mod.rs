@@ -76,6 +76,24 @@ pub enum PoseMode {
     Fixed,
 }
 
+/// The `registration` setting: which frames train from the first step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Registration {
+    /// Every training frame from the first step (NeRF--).
+    Joint,
+    /// Sequential registration for passes without a pose prior: the middle frames in time train
+    /// first, and neighbours join one per side at a time, each starting at the rotation its two
+    /// registered neighbours extrapolate to (constant rate) and at its neighbour's offset, scale and
+    /// appearance. Frames not yet registered contribute no rays. With a pose prior it is ignored.
+    /// Measured on the wide pass (90°, no ephemeris, 2 seeds): from the default start 23.1° / 22.8°
+    /// rotation error against joint's 26.5° / 26.4° (the middle frames settle on a far too small
+    /// rate and the extrapolation carries it outward: orthographic views of a narrow arc cannot
+    /// tell a small rotation of a deep object from a large one of a flat object); from a searched
+    /// flyby start 1.00° / 1.25° against joint's 1.04° / 1.08°. Hence off by default.
+    Sequential,
+}
+
 /// Settings of the training stage. Every field has a default that meets the acceptance numbers on
 /// the reference pass on 2 CPU cores.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -92,13 +110,24 @@ pub struct TrainConfig {
     pub poses: PoseMode,
     /// Frames are downsampled (area average) so their width is at most this many pixels.
     pub train_resolution: usize,
-    /// Sweep start search (pose_init = "sweep"): total rotations over the pass, in degrees, tried
-    /// about 8 in-plane axes (plus no sweep) in short coarse runs; the lowest training loss starts
-    /// the real run. Gradient descent alone stays in the basin of its start (the field absorbs the
-    /// rest); empty = off (the default: on the reference pass the coarse-stage loss did not pick
-    /// the true sweep and the search cost ~55 s).
+    /// "joint" (default: every frame from the start) or "sequential" (middle frames first,
+    /// neighbours added outward from the rate of the registered ones; passes without a pose prior).
+    pub registration: Registration,
+    /// registration = "sequential": training frames registered at the start (the middle ones in time).
+    pub registration_seed_frames: usize,
+    /// registration = "sequential": fraction of `max_steps` by which the last frame has joined;
+    /// frames join in pairs (one per side) at evenly spaced steps until then.
+    pub registration_end: f64,
+    /// Sweep start search (pose_init = "sweep" or "flyby"): total rotations over the pass, in
+    /// degrees, tried about 8 in-plane axes (plus no sweep) in short runs scored on left-out probe
+    /// frames; the best three are rerun 3× longer and the best starts the real run. Gradient descent
+    /// alone stays in the basin of its start (the field absorbs the rest). Empty = off (the default,
+    /// it costs 30–60 s). Measured on the wide pass (90°, no ephemeris) with pose_init = "flyby":
+    /// [90.0] or [60.0, 120.0] gives 1.0–1.2° rotation error and 45.5 dB, against 26.5° from identity.
     pub sweep_search_deg: Vec<f64>,
-    /// Steps of each search run.
+    /// Steps of each first-round search run. Shorter runs cannot tell the axes apart: on the wide
+    /// pass at 150 steps every 90° candidate scored within 0.2 dB and the true axis ranked fourth;
+    /// at 450 it led by 2 dB.
     pub sweep_search_steps: u64,
     /// Rays (pixels) per optimisation step.
     pub rays_per_step: usize,
@@ -199,8 +228,11 @@ impl Default for TrainConfig {
             pose_init: PoseInit::Sweep,
             poses: PoseMode::Learned,
             train_resolution: 96,
+            registration: Registration::Joint,
+            registration_seed_frames: 4,
+            registration_end: 0.4,
             sweep_search_deg: Vec::new(),
-            sweep_search_steps: 150,
+            sweep_search_steps: 450,
             rays_per_step: 4096,
             samples_per_ray: 192,
             grid_resolution: 96,
@@ -307,6 +339,12 @@ impl TrainConfig {
         }
         if !(self.residual_lr_factor >= 0.0 && self.residual_lr_factor.is_finite()) {
             return bad("residual_lr_factor must be a finite non-negative number");
+        }
+        if self.registration_seed_frames < 2 {
+            return bad("registration_seed_frames must be at least 2 (a rate needs two registered frames)");
+        }
+        if !(0.0..1.0).contains(&self.registration_end) {
+            return bad("registration_end must be in [0, 1)");
         }
         if !(0.0..1.0).contains(&self.camera_warmup) {
             return bad("camera_warmup must be in [0, 1)");

@@ -1,4 +1,5 @@
-//! The training loop: input checks and normalisation, the coarse-to-fine schedule, ray sampling,
+//! The training loop: input checks and normalisation, the coarse-to-fine schedule, the sweep start
+//! search and the sequential registration schedule (which frames train yet), ray sampling,
 //! gradient merging, regularisers, clipping, NaN rollback, occupancy refresh, validation, early
 //! stopping and the caller's progress/checkpoint hook. The per-ray math is in `cpu` behind
 //! `Backend`; this module only orchestrates it and owns no numerics beyond sums of gradients.
@@ -7,7 +8,9 @@ use std::time::Instant;
 
 use super::adam::{clip_norm_f32, clip_norm_f64, AdamParams, AdamState};
 use super::backend::{flush_denormals, Backend, DenormalGuard};
-use super::camera::{det, mat_mul, transpose, Camera, CameraKind, Mat3, BOX_HALF_DIAGONAL};
+use super::camera::{
+    det, extrapolate_rotation, mat_mul, so3_exp, so3_log, transpose, Camera, CameraKind, Mat3, BOX_HALF_DIAGONAL,
+};
 use super::cpu::{MarchParams, RayTask};
 use super::encoding::c2f_weights;
 use super::field::grid::DenseGrid;
@@ -18,7 +21,8 @@ use super::model::{Appearance, CameraSet, Model, OptimState, CAMERA_PARAMS_PER_F
 use super::occupancy::Occupancy;
 use super::rng::{mix, Rng};
 use super::{
-    Control, CurvePoint, PoseInit, PoseMode, Progress, StopReason, TrainConfig, TrainError, TrainInput, TrainOutcome,
+    Control, CurvePoint, PoseInit, PoseMode, Progress, Registration, StopReason, TrainConfig, TrainError, TrainInput,
+    TrainOutcome,
 };
 use crate::frame::Frame;
 
@@ -454,14 +458,20 @@ impl SweepTrials<'_> {
     ) -> Result<Vec<([f64; 3], f64, ([f64; 3], f64))>, TrainError> {
         let cfg = self.cfg;
         // Half the final grid resolution and half the rays: a trial has only to tell basins apart.
+        // The occupancy warm-up is stretched to at least 60 steps: at the 5 % default, a 150-step
+        // trial refreshed its occupancy after 7 steps, found no cell occupied yet and culled every
+        // sample for good, so all first-round trials rendered nothing and tied (measured on the wide
+        // pass: every one scored 22.247 dB and the first three candidates went through).
         let trial_cfg = TrainConfig {
             max_steps: steps,
             camera_warmup: 0.5,
+            occupancy_warmup: cfg.occupancy_warmup.max(60.0 / steps as f64).min(0.5),
             grid_resolution: (cfg.grid_resolution / 2).max(16),
             rays_per_step: (cfg.rays_per_step / 2).max(256),
             val_every: 0,
             checkpoint_every: 0,
             sweep_search_deg: Vec::new(),
+            registration: Registration::Joint,
             time_budget_s: f64::INFINITY,
             inject_nan_at_step: None,
             ..cfg.clone()
@@ -520,6 +530,73 @@ fn affine_fit_mse(pairs: &[(f64, f64)]) -> f64 {
         pairs.iter().fold((0.0, 0.0), |(a, b), &(r, t)| (a + (r - mr) * (r - mr), b + (r - mr) * (t - mt)));
     let g = if srr > 1e-20 { srt / srr } else { 0.0 };
     pairs.iter().map(|&(r, t)| (t - mt - g * (r - mr)).powi(2)).sum::<f64>() / n
+}
+
+/// Sequential registration (`registration = "sequential"`): the step at which each training frame
+/// joins, as a function of its place in time only, so a resumed run registers the same frames at
+/// the same steps. The registered frames are always one contiguous run of the time order around
+/// its middle, so a joining frame has two registered neighbours on its inner side to extrapolate
+/// from.
+#[derive(Clone, Debug, PartialEq)]
+struct RegistrationSchedule {
+    /// Per position in `Setup::time_order`: the step at which that frame joins (0 for the seeds).
+    join_step: Vec<u64>,
+    /// The positions of the seed frames.
+    seeds: std::ops::Range<usize>,
+}
+
+impl RegistrationSchedule {
+    /// `n` frames in time order, `seeds` of them (the middle ones) from step 0, the rest in pairs
+    /// (one per side; the longer side alone at the end when the split is uneven) at evenly spaced
+    /// steps, the last at `end_step`.
+    fn new(n: usize, seeds: usize, end_step: u64) -> RegistrationSchedule {
+        let seeds = seeds.clamp(1, n.max(1)).min(n);
+        let lo = (n - seeds) / 2;
+        let hi = lo + seeds;
+        let events = lo.max(n - hi);
+        let mut join_step = vec![0; n];
+        for k in 1..=events {
+            let at = (end_step as f64 * k as f64 / events as f64).round() as u64;
+            if k <= lo {
+                join_step[lo - k] = at;
+            }
+            if hi + k - 1 < n {
+                join_step[hi + k - 1] = at;
+            }
+        }
+        RegistrationSchedule { join_step, seeds: lo..hi }
+    }
+
+    /// The positions in time order registered at `step`, as a range (contiguous by construction).
+    fn active(&self, step: u64) -> std::ops::Range<usize> {
+        let first = self.join_step.iter().position(|&s| s <= step).unwrap_or(0);
+        let last = self.join_step.iter().rposition(|&s| s <= step).map_or(first, |p| p + 1);
+        first..last
+    }
+}
+
+/// Start the frame at `pos` of `order` (which joins now) from its two registered neighbours on the
+/// inner side. Its departure from the shared path (sweep or flyby; none from an identity start) is
+/// extrapolated at the neighbours' constant rate, and its offset, scale residual (pinhole:
+/// translation) and appearance are the nearer one's. Extrapolating the departure rather than the
+/// whole rotation keeps a flyby path's changing rate: measured on the wide pass from a searched
+/// flyby start, chaining whole-rotation extrapolations during the camera warm-up carried the
+/// middle's rate to the ends (2.3° rotation error; this way 1.0–1.25°, as joint training's
+/// 1.04–1.08°). With no shared path the two are the same.
+fn register_frame(model: &mut Model, order: &[usize], times: &[f64], pos: usize, inner_is_later: bool) {
+    let (near, far) =
+        if inner_is_later { (pos + 1, Some(pos + 2)) } else { (pos.saturating_sub(1), pos.checked_sub(2)) };
+    let (f, a) = (order[pos], order[near]);
+    let b = far.and_then(|k| order.get(k)).copied().unwrap_or(a);
+    let departure = |i: usize| {
+        let p = model.cameras.per_frame[i];
+        so3_exp([p[0], p[1], p[2]])
+    };
+    let rot = so3_log(&extrapolate_rotation(&departure(b), times[b], &departure(a), times[a], times[f]));
+    let mut params = model.cameras.per_frame[a];
+    params[..3].copy_from_slice(&rot);
+    model.cameras.per_frame[f] = params;
+    model.appearance[f] = model.appearance[a];
 }
 
 /// Everything fixed for the run, derived from the input.
@@ -791,6 +868,14 @@ fn run_in_pool(
     let hp = AdamParams::default();
     let informed_start = start_is_informed(input, cfg);
     let anchor = prior_anchor(input, &model.cameras, reference);
+    // A pose prior already places every frame; registering them one by one would only discard it.
+    let schedule = (cfg.registration == Registration::Sequential && input.pose_prior.is_none()).then(|| {
+        let end_step = (cfg.registration_end * cfg.max_steps as f64).round() as u64;
+        RegistrationSchedule::new(s.time_order.len(), cfg.registration_seed_frames, end_step)
+    });
+    let mut active_range = usize::MAX..usize::MAX;
+    let mut active_px: Vec<(u32, u32)> = Vec::new();
+    let mut is_active = vec![true; n_frames];
     let mut fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
     let n_cam = model.optim.camera.m.len();
     let mut curve = Vec::new();
@@ -835,13 +920,36 @@ fn run_in_pool(
                 snapshot = model.clone();
             }
         }
+        if let Some(sched) = &schedule {
+            let range = sched.active(step);
+            if range != active_range {
+                // Frames joining now start from their registered neighbours (a resumed run
+                // finds the ones that joined before its step already in the checkpoint), inner
+                // ones first, in case a short schedule lets several join on one side at once.
+                let earlier = (range.start..sched.seeds.start).rev().map(|pos| (pos, true));
+                let later = (sched.seeds.end..range.end).map(|pos| (pos, false));
+                for (pos, inner_is_later) in earlier.chain(later) {
+                    if sched.join_step[pos] == step && step > 0 {
+                        register_frame(&mut model, &s.time_order, &s.times, pos, inner_is_later);
+                    }
+                }
+                is_active = vec![false; n_frames];
+                for &f in &s.time_order[range.clone()] {
+                    is_active[f] = true;
+                }
+                active_px = s.train_px.iter().copied().filter(|&(f, _)| is_active[f as usize]).collect();
+                tracing::debug!(step, first = range.start, end = range.end, "sequential registration");
+                active_range = range;
+            }
+        }
+        let ray_pool: &[(u32, u32)] = if schedule.is_some() { &active_px } else { &s.train_px };
         let lr_factor = cfg.lr_final_fraction.powf(p) * model.optim.lr_scale;
         let mp = march_params(cfg, &model, p, true);
         let mut rng = Rng::for_step(cfg.seed, step, 1);
         let w = s.prep.width as u32;
         let tasks: Vec<RayTask> = (0..cfg.rays_per_step)
             .map(|_| {
-                let (f, px) = s.train_px[rng.below(s.train_px.len())];
+                let (f, px) = ray_pool[rng.below(ray_pool.len())];
                 RayTask {
                     frame: f,
                     u: px % w,
@@ -912,8 +1020,16 @@ fn run_in_pool(
             }
         }
         let mut loss = sq_err / tasks.len() as f64;
-        let prior = smoothness_prior(&model.cameras, &s.time_order, &s.times, cfg.smoothness_weight, &mut cam_grad)
-            + flyby_scale_prior(&model.cameras, &s.training, cfg.flyby_scale_weight, &mut cam_grad)
+        // Frames not yet registered are outside every prior: their cameras wait, untouched, for
+        // the neighbours they will start from.
+        let (registered_order, registered): (&[usize], Vec<usize>) = match &schedule {
+            Some(_) => {
+                (&s.time_order[active_range.clone()], s.training.iter().copied().filter(|&f| is_active[f]).collect())
+            }
+            None => (&s.time_order, s.training.clone()),
+        };
+        let prior = smoothness_prior(&model.cameras, registered_order, &s.times, cfg.smoothness_weight, &mut cam_grad)
+            + flyby_scale_prior(&model.cameras, &registered, cfg.flyby_scale_weight, &mut cam_grad)
             + match &anchor {
                 Some(a) => pose_anchor_prior(&model.cameras, a, &s.training, cfg.pose_prior_weight, &mut cam_grad),
                 None => 0.0,
@@ -922,8 +1038,9 @@ fn run_in_pool(
             cam_grad[n_cam_params + 2 * f] += 2.0 * APPEARANCE_PRIOR * a.log_gain;
             cam_grad[n_cam_params + 2 * f + 1] += 2.0 * APPEARANCE_PRIOR * a.offset;
         }
-        // Held-out frames' cameras and appearance are never moved by training.
-        for &f in &input.heldout {
+        // Held-out frames' cameras and appearance are never moved by training, nor those of
+        // frames not yet registered.
+        for f in input.heldout.iter().copied().chain((0..n_frames).filter(|&f| !is_active[f])) {
             cam_grad[f * 6..f * 6 + 6].iter_mut().for_each(|g| *g = 0.0);
             cam_grad[n_cam_params + 2 * f] = 0.0;
             cam_grad[n_cam_params + 2 * f + 1] = 0.0;
@@ -1060,4 +1177,32 @@ fn run_in_pool(
         mean_samples_per_ray: total_samples as f64 / total_rays.max(1) as f64,
         wall_s: start.elapsed().as_secs_f64(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 14 frames, 4 seeds, last join at step 120: the seeds are the middle four, the others join
+    /// in pairs outward at 24, 48, …, 120, the registered run stays contiguous and grows by one
+    /// per side at each join, and everything is registered from `end_step` on.
+    #[test]
+    fn sequential_schedule_grows_outward_from_the_middle() {
+        let s = RegistrationSchedule::new(14, 4, 120);
+        assert_eq!(s.seeds, 5..9);
+        assert_eq!(s.join_step, vec![120, 96, 72, 48, 24, 0, 0, 0, 0, 24, 48, 72, 96, 120]);
+        assert_eq!(s.active(0), 5..9);
+        assert_eq!(s.active(23), 5..9);
+        assert_eq!(s.active(24), 4..10);
+        assert_eq!(s.active(60), 3..11);
+        assert_eq!(s.active(120), 0..14);
+        assert_eq!(s.active(10_000), 0..14);
+        // An uneven split: the longer (later) side takes the last join alone.
+        let s = RegistrationSchedule::new(7, 2, 90);
+        assert_eq!(s.seeds, 2..4);
+        assert_eq!(s.join_step, vec![60, 30, 0, 0, 30, 60, 90]);
+        assert_eq!((s.active(59), s.active(60)), (1..5, 0..6));
+        // More seeds than frames: everything from the start.
+        assert_eq!(RegistrationSchedule::new(3, 8, 50).active(0), 0..3);
+    }
 }
