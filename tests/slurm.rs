@@ -272,7 +272,10 @@ fn without_sbatch_a_pass_fails_with_the_reason_and_is_retried() {
 #[test]
 fn cancelling_a_local_job_stops_it_and_it_is_not_retried() {
     let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
-    let mut site = Site::new("local", None, &["train.max_steps=5000", "train.time_budget_s=60"]);
+    // Long enough that the cancel always lands during training: the tiny pass early-stops after
+    // about 2 s, so early stopping is off and the step budget is ≈ 15 s of training.
+    let mut site =
+        Site::new("local", None, &["train.max_steps=20000", "train.patience=1000000", "train.time_budget_s=60"]);
     let daemon = site.start();
     site.drop_pass("SAT-A", 1);
     let started = daemon.wait_event("stage_started", |e| e["stage"] == "train", Duration::from_secs(30));

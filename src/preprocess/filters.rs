@@ -350,6 +350,7 @@ impl MedianNetwork {
     /// columns: input `j·size + k` is rank k of column j (0..=size), the left window is columns
     /// 0..size and the right one 1..=size. The shared columns are merged once, so for 5×5 a pixel
     /// costs 80.5 steps instead of 124 (`median25::median25_pair` is this network written out).
+    #[cfg(test)] // Only its written-out form runs; the tests keep the two in step.
     fn adjacent_pair(size: usize) -> Network {
         let columns: Vec<Vec<Wire>> =
             (0..=size).map(|j| (0..size).map(|k| Wire::Value((j * size + k) as u16)).collect()).collect();
