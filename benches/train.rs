@@ -164,8 +164,14 @@ fn main() {
     cfg.checkpoint_every = (cfg.max_steps / n_snap.max(1)).max(1);
     eprintln!("config: {}", serde_json::to_string(&cfg).unwrap_or_default());
 
-    let input =
-        TrainInput { frames: frames.clone(), heldout: heldout.clone(), times, fov_deg: Some(0.01), pose_prior: None };
+    let input = TrainInput {
+        frames: frames.clone(),
+        heldout: heldout.clone(),
+        times,
+        fov_deg: Some(0.01),
+        pose_prior: None,
+        range_prior: None,
+    };
     let mut snapshots: Vec<(f64, Model)> = Vec::new();
     let out = train(&input, &cfg, None, &mut |p| {
         if let Some(m) = p.checkpoint {

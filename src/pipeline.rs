@@ -266,6 +266,7 @@ pub fn process_frames(
         format!("cameras file {}", known.source)
     } else if let Some((views, source)) = ephemeris_views(&cfg.ephemeris, &pre.frames)? {
         train_input.pose_prior = Some(views.iter().map(|v| v.rotation_body_to_camera).collect());
+        train_input.range_prior = Some(views.iter().map(|v| v.range_km).collect());
         geometry = views;
         source
     } else if cfg.train.searches_sweep() {
@@ -471,6 +472,7 @@ pub fn training_input(frames: &[Frame]) -> Result<TrainInput, PipelineError> {
         times,
         fov_deg: frames.iter().find_map(|f| f.meta.fov_deg),
         pose_prior: None,
+        range_prior: None,
         frames: frames.to_vec(),
     })
 }

@@ -464,6 +464,7 @@ mod training {
             times: (0..T_FRAMES).map(|i| i as f64).collect(),
             fov_deg: Some(0.01),
             pose_prior: None,
+            range_prior: None,
         }
     }
 

@@ -86,6 +86,7 @@ fn scene() -> (TrainInput, Vec<Camera>, Model) {
         times: (0..N_FRAMES).map(|i| 2.0 * i as f64).collect(),
         fov_deg: Some(0.01),
         pose_prior: None,
+        range_prior: None,
     };
     (input, cams, truth)
 }
@@ -226,6 +227,7 @@ fn degenerate(frames: Vec<Vec<f32>>) -> Result<satd::train::TrainOutcome, TrainE
         times: (0..n).map(|i| i as f64).collect(),
         fov_deg: None,
         pose_prior: None,
+        range_prior: None,
     };
     train(&input, &TrainConfig { max_steps: 60, ..tiny_config() }, None, &mut |_| Control::Continue)
 }

@@ -389,6 +389,10 @@ pub struct TrainInput {
     /// in any common body frame: from ephemeris or a cameras file. Cameras start here instead of at
     /// identity; with `poses = "fixed"` they stay.
     pub pose_prior: Option<Vec<camera::Mat3>>,
+    /// Range to the target per frame (any unit), from the ephemeris: an orthographic camera starts
+    /// at the magnification it implies, relative to the reference frame (image scale ∝ 1/range;
+    /// preprocessing crops one window size for the whole pass, so the range change survives it).
+    pub range_prior: Option<Vec<f64>>,
 }
 
 /// Hold out one frame in eight (the pose-free literature's split): frames 4, 12, 20, … so held-out

@@ -200,6 +200,7 @@ fn new_model(
     tau: Vec<f64>,
     heldout: &[usize],
     pose_prior: Option<&[Mat3]>,
+    range_prior: Option<&[f64]>,
     reference_frame: usize,
 ) -> Model {
     let n_frames = prep.pixels.len();
@@ -211,6 +212,9 @@ fn new_model(
     cameras.flyby = cfg.pose_init == PoseInit::Flyby && kind == CameraKind::Orthographic;
     if let Some(prior) = pose_prior {
         apply_pose_prior(&mut cameras, prior, reference_frame);
+    }
+    if let Some(ranges) = range_prior {
+        apply_range_prior(&mut cameras, ranges, reference_frame);
     }
     let n_cam = cameras.n_params() + 2 * n_frames;
     let occ_res = occupancy_res(&field);
@@ -244,6 +248,21 @@ fn apply_pose_prior(cameras: &mut CameraSet, prior: &[Mat3], reference_frame: us
     for (i, r) in prior.iter().enumerate() {
         let cam = Camera::from_rotation(cameras.kind, &mat_mul(r, &reference_t), cameras.width);
         cameras.set_camera(i, &cam);
+    }
+}
+
+/// Start each orthographic camera's magnification at range[reference] / range[i] (ln s), so a
+/// pass whose range halves does not have to learn a 2× scale change. Pinhole cameras carry range in
+/// their translation instead and are left alone, as are non-finite or non-positive ranges.
+fn apply_range_prior(cameras: &mut CameraSet, ranges: &[f64], reference_frame: usize) {
+    let Some(&reference) = ranges.get(reference_frame) else { return };
+    if cameras.kind != CameraKind::Orthographic || !(reference > 0.0 && reference.is_finite()) {
+        return;
+    }
+    for (p, &r) in cameras.per_frame.iter_mut().zip(ranges) {
+        if r > 0.0 && r.is_finite() {
+            p[5] += (reference / r).ln();
+        }
     }
 }
 
@@ -854,8 +873,9 @@ fn run_in_pool(
         }
         None => {
             let prior = input.pose_prior.as_deref();
-            let mut m =
-                new_model(cfg, kind, &s.prep, normalised_times(&s.times, n_frames), &input.heldout, prior, reference);
+            let ranges = input.range_prior.as_deref();
+            let times = normalised_times(&s.times, n_frames);
+            let mut m = new_model(cfg, kind, &s.prep, times, &input.heldout, prior, ranges, reference);
             if cfg.searches_sweep() && prior.is_none() {
                 (m.cameras.sweep, m.cameras.closest_tau) = search_sweep(input, cfg, &m, &s.time_order, backend, pool)?;
             }
@@ -1182,6 +1202,21 @@ fn run_in_pool(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn range_prior_sets_orthographic_magnification_relative_to_the_reference() {
+        let mut cams = CameraSet::identity(CameraKind::Orthographic, 4, vec![0.0, 0.3, 0.6, 1.0], 64);
+        cams.per_frame[3][5] = 0.25;
+        // Frame 1 is the reference; a bad range leaves its frame alone.
+        apply_range_prior(&mut cams, &[1000.0, 500.0, 2000.0, f64::NAN], 1);
+        let ln_s: Vec<f64> = cams.per_frame.iter().map(|p| p[5]).collect();
+        let want = [-std::f64::consts::LN_2, 0.0, -2.0 * std::f64::consts::LN_2, 0.25];
+        assert!(ln_s.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-12), "{ln_s:?}");
+        // Pinhole cameras keep range in their translation: untouched.
+        let mut pinhole = CameraSet::identity(CameraKind::Pinhole, 2, vec![0.0, 1.0], 64);
+        apply_range_prior(&mut pinhole, &[1000.0, 500.0], 0);
+        assert!(pinhole.per_frame.iter().all(|p| p[5] == 0.0));
+    }
 
     /// 14 frames, 4 seeds, last join at step 120: the seeds are the middle four, the others join
     /// in pairs outward at 24, 48, …, 120, the registered run stays contiguous and grows by one
