@@ -33,7 +33,7 @@ const ROWS_PER_TASK: usize = 16;
 /// Pixels per block of the selection networks: four AVX-512 registers per step, so the step's
 /// bookkeeping is shared by 64 pixels, and a 5×5 median's 149 values (38 KB) stay in L1.
 const LANES: usize = 64;
-/// Largest window the median network is built for (5 and 7); larger ones select by sorting.
+/// Largest window the median network is built for (5 and 7); other sizes select by sorting.
 const MAX_NETWORK_SIZE: usize = 7;
 
 /// Pillow `MedianFilter(size)`: the median of the `size × size` window, edges replicated.
@@ -44,7 +44,7 @@ pub fn median_filter(img: &[f32], width: usize, height: usize, size: usize) -> V
     if size == 3 {
         return median3(img, width, height);
     }
-    if size <= MAX_NETWORK_SIZE {
+    if size == 5 || size == MAX_NETWORK_SIZE {
         return median_by_network(img, width, height, size);
     }
     rank_filter(img, width, height, size, size * size / 2)
