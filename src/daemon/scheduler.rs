@@ -343,17 +343,16 @@ pub fn run_job(
     stop: &AtomicBool,
     on_progress: &mut dyn FnMut(&pipeline::Progress),
 ) -> Outcome {
-    match try_run_job(ctx, job, stop, on_progress) {
-        Ok(outcome) => outcome,
-        Err(e) => {
-            // The catalog or the output tree failed us; record it if the catalog still answers.
-            let error = e.to_string();
-            if let Ok(mut c) = Catalog::open(&ctx.state_dir) {
-                let _ = c.fail_job(job.id, &ctx.owner, &error, now_utc());
-            }
-            Outcome::Failed { error, attempt: job.attempts }
-        }
+    try_run_job(ctx, job, stop, on_progress).unwrap_or_else(|e| record_failure(ctx, job, e.to_string()))
+}
+
+/// The end of a job whose catalog or output tree failed us (local or Slurm): record the failure
+/// if the catalog still answers, and report it.
+pub(crate) fn record_failure(ctx: &JobContext, job: &JobRow, error: String) -> Outcome {
+    if let Ok(mut c) = Catalog::open(&ctx.state_dir) {
+        let _ = c.fail_job(job.id, &ctx.owner, &error, now_utc());
     }
+    Outcome::Failed { error, attempt: job.attempts }
 }
 
 fn try_run_job(

@@ -491,16 +491,7 @@ pub fn clean_orphan_staging(output_dir: &Path, catalog: &Catalog) -> Vec<PathBuf
 /// Runs a claimed job through Slurm to its end and records the outcome; see the module docs.
 /// `stop` (SIGTERM) detaches: the Slurm job keeps running and the next daemon re-attaches.
 pub fn run_job(ctx: &JobContext, job: &JobRow, stop: &AtomicBool, slurm: &SlurmExecutor) -> Outcome {
-    match try_run_job(ctx, job, stop, slurm) {
-        Ok(outcome) => outcome,
-        Err(e) => {
-            let error = e.to_string();
-            if let Ok(mut c) = Catalog::open(&ctx.state_dir) {
-                let _ = c.fail_job(job.id, &ctx.owner, &error, now_utc());
-            }
-            Outcome::Failed { error, attempt: job.attempts }
-        }
-    }
+    try_run_job(ctx, job, stop, slurm).unwrap_or_else(|e| super::scheduler::record_failure(ctx, job, e.to_string()))
 }
 
 /// Errors of the Slurm path: the catalog/output tree (as for local jobs) or Slurm itself.
