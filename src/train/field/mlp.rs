@@ -2,8 +2,9 @@
 //! encoding concatenated again at the input of layer 5, a ReLU density head, a 256-wide feature that
 //! is joined with the encoded view direction into a 128-wide ReLU layer and a sigmoid radiance
 //! (one channel: our frames are grayscale). Forward and backward are hand-written over batches of
-//! samples with a row-blocked f32 matmul; this is correct and deliberately simple, not fast: it is
-//! kept for reproducing the paper and for comparison with the grid.
+//! samples; every layer's three products go through one strided sgemm (`matrixmultiply`, blocked,
+//! AVX/FMA picked at run time). The network is kept for reproducing the paper and for comparison
+//! with the grid, which is an order of magnitude faster for the same error.
 //!
 //! Units: σ = DENSITY_SCALE · ReLU(raw), the same length unit as the grid (box half-width), so a
 //! sample spacing means the same in both fields. Parameters live in one flat vector (one Adam, one
@@ -268,45 +269,57 @@ fn add_bias_grad(gb: &mut [f32], dy: &[f32], n: usize, n_out: usize) {
     }
 }
 
-/// y[b, o] += Σ_i x[b, x_off + i] · w[i, o] for b < n, i < n_in (x rows of stride `x_stride`).
-/// Four rows of x share each weight row load (the blocking that makes this memory-bound loop
-/// compute-bound enough to vectorise well).
+/// C (m×n, row-major with row stride `rsc`) += A · B, where element (i, k) of A is
+/// `a[i·rsa + k·csa]` and element (k, j) of B is `b[k·rsb + j·csb]`; the strides let one routine
+/// serve all three products of a layer (y = x·W, dx = dy·Wᵀ, dW = xᵀ·dy) without copying a
+/// transpose. Bounds are checked here, so the unsafe call below only ever reads and writes inside
+/// the three slices.
 #[allow(clippy::too_many_arguments)]
-pub fn mm_acc(y: &mut [f32], x: &[f32], w: &[f32], n: usize, n_in: usize, n_out: usize, x_stride: usize, x_off: usize) {
-    let mut b = 0;
-    while b + 4 <= n {
-        let (y0, rest) = y[b * n_out..(b + 4) * n_out].split_at_mut(n_out);
-        let (y1, rest) = rest.split_at_mut(n_out);
-        let (y2, y3) = rest.split_at_mut(n_out);
-        for i in 0..n_in {
-            let wr = &w[i * n_out..(i + 1) * n_out];
-            let x0 = x[b * x_stride + x_off + i];
-            let x1 = x[(b + 1) * x_stride + x_off + i];
-            let x2 = x[(b + 2) * x_stride + x_off + i];
-            let x3 = x[(b + 3) * x_stride + x_off + i];
-            for o in 0..n_out {
-                let wv = wr[o];
-                y0[o] += x0 * wv;
-                y1[o] += x1 * wv;
-                y2[o] += x2 * wv;
-                y3[o] += x3 * wv;
-            }
-        }
-        b += 4;
+fn gemm_acc(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    (rsb, csb): (usize, usize),
+    c: &mut [f32],
+    rsc: usize,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
     }
-    while b < n {
-        let yr = &mut y[b * n_out..(b + 1) * n_out];
-        for i in 0..n_in {
-            let xv = x[b * x_stride + x_off + i];
-            for (yo, &wv) in yr.iter_mut().zip(&w[i * n_out..(i + 1) * n_out]) {
-                *yo += xv * wv;
-            }
-        }
-        b += 1;
+    let last = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs;
+    assert!(last(m, k, rsa, csa) < a.len(), "gemm: A out of bounds");
+    assert!(last(k, n, rsb, csb) < b.len(), "gemm: B out of bounds");
+    assert!(last(m, n, rsc, 1) < c.len(), "gemm: C out of bounds");
+    // SAFETY: every index sgemm touches is (i·rs + j·cs) with i, j below the stated extents, which
+    // the asserts above bound by each slice's length; C does not alias A or B (&mut vs &).
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa as isize,
+            csa as isize,
+            b.as_ptr(),
+            rsb as isize,
+            csb as isize,
+            1.0,
+            c.as_mut_ptr(),
+            rsc as isize,
+            1,
+        );
     }
 }
 
-/// dx[b, i] += Σ_o dy[b, o] · w[i, o].
+/// y[b, o] += Σ_i x[b, x_off + i] · w[i, o] for b < n, i < n_in (x rows of stride `x_stride`).
+#[allow(clippy::too_many_arguments)]
+pub fn mm_acc(y: &mut [f32], x: &[f32], w: &[f32], n: usize, n_in: usize, n_out: usize, x_stride: usize, x_off: usize) {
+    gemm_acc((n, n_in, n_out), x.get(x_off..).unwrap_or(&[]), (x_stride, 1), w, (n_out, 1), y, n_out);
+}
+
+/// dx[b, dx_off + i] += Σ_o dy[b, o] · w[i, o].
 #[allow(clippy::too_many_arguments)]
 pub fn mm_back_x(
     dx: &mut [f32],
@@ -318,15 +331,11 @@ pub fn mm_back_x(
     dx_stride: usize,
     dx_off: usize,
 ) {
-    for b in 0..n {
-        let dyr = &dy[b * n_out..(b + 1) * n_out];
-        for i in 0..n_in {
-            dx[b * dx_stride + dx_off + i] += dot8(dyr, &w[i * n_out..(i + 1) * n_out]);
-        }
-    }
+    let Some(dx) = dx.get_mut(dx_off..) else { return };
+    gemm_acc((n, n_out, n_in), dy, (n_out, 1), w, (1, n_out), dx, dx_stride);
 }
 
-/// dw[i, o] += Σ_b x[b, i] · dy[b, o].
+/// dw[i, o] += Σ_b x[b, x_off + i] · dy[b, o].
 #[allow(clippy::too_many_arguments)]
 pub fn mm_back_w(
     dw: &mut [f32],
@@ -338,18 +347,7 @@ pub fn mm_back_w(
     x_stride: usize,
     x_off: usize,
 ) {
-    for b in 0..n {
-        let dyr = &dy[b * n_out..(b + 1) * n_out];
-        for i in 0..n_in {
-            let xv = x[b * x_stride + x_off + i];
-            if xv == 0.0 {
-                continue; // ReLU outputs are often exactly zero.
-            }
-            for (g, &d) in dw[i * n_out..(i + 1) * n_out].iter_mut().zip(dyr) {
-                *g += xv * d;
-            }
-        }
-    }
+    gemm_acc((n_in, n, n_out), x.get(x_off..).unwrap_or(&[]), (1, x_stride), dy, (n_out, 1), dw, n_out);
 }
 
 /// Both backward products of a layer whose weights and bias are contiguous in `g` (weights then bias).
@@ -372,22 +370,3 @@ fn mm_back(
     add_bias_grad(gb, dy, n, n_out);
 }
 
-/// A dot product with eight independent accumulators, so the compiler may vectorise it without
-/// reassociating a single sum (which it must not do for floats).
-#[inline]
-fn dot8(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let ca = a.chunks_exact(8);
-    let cb = b.chunks_exact(8);
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for k in 0..8 {
-            acc[k] += x[k] * y[k];
-        }
-    }
-    let mut s = acc.iter().sum::<f32>();
-    for (x, y) in ra.iter().zip(rb) {
-        s += x * y;
-    }
-    s
-}
