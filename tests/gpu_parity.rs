@@ -120,6 +120,7 @@ fn march_params(camera_grads: bool) -> MarchParams {
         height: H,
         c2f: Vec::new(),
         camera_grads,
+        field_grads: true,
         bg_alpha_weight: 0.1,
         bg_threshold: 0.05,
     }

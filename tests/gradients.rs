@@ -189,6 +189,8 @@ fn mlp_backward_matches_finite_differences() {
     mlp.forward(&pos, &dirs, &c2f, &mut cache);
     let mut grad = vec![0.0f32; mlp.n_params()];
     let (dx, dd) = mlp.backward(&cache, &c2f, &ws, &wc, &mut grad);
+    // The frozen-network path (held-out pose fits) skips the weight products only: same ∂x, ∂dir.
+    assert_eq!(mlp.backward_inputs(&cache, &c2f, &ws, &wc), (dx.clone(), dd.clone()));
     // A spread of parameters from every layer (first, skip, heads, last).
     let mut checked = 0;
     for layer in &mlp.layers {
@@ -367,6 +369,7 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
         height: h,
         c2f: Vec::new(),
         camera_grads: true,
+        field_grads: true,
         bg_alpha_weight: 0.3,
         bg_threshold: 0.2,
     };

@@ -200,9 +200,22 @@ mod tests {
         for (text, origin) in [
             (include_str!("../../config/bench.toml"), "bench.toml"),
             (include_str!("../../config/bench-quick.toml"), "bench-quick.toml"),
+            (include_str!("../../config/bench-mlp.toml"), "bench-mlp.toml"),
         ] {
             let f = BenchFile::parse(text, origin).unwrap();
             assert!(f.configs.len() >= 2, "{origin}");
         }
+    }
+
+    #[test]
+    fn the_mlp_list_repeats_the_full_lists_rows() {
+        let full = BenchFile::parse(include_str!("../../config/bench.toml"), "bench.toml").unwrap();
+        let mlp = BenchFile::parse(include_str!("../../config/bench-mlp.toml"), "bench-mlp.toml").unwrap();
+        let key = |e: &BenchEntry| format!("{:?}", (&e.backend, &e.train, &e.preprocess, &e.eval, e.samples));
+        for e in &mlp.configs {
+            let twin = full.configs.iter().find(|f| f.name == e.name).expect("row missing from bench.toml");
+            assert_eq!(key(e), key(twin), "row {} differs between the lists", e.name);
+        }
+        assert_eq!(format!("{:?}", mlp.bench), format!("{:?}", full.bench));
     }
 }

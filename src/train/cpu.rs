@@ -45,6 +45,9 @@ pub struct MarchParams {
     pub c2f: Vec<f32>,
     /// Whether camera gradients are wanted (false when the poses are frozen).
     pub camera_grads: bool,
+    /// Whether field gradients are wanted (false when the field is frozen: held-out pose fits).
+    /// Only the MLP uses it to skip work; its chunk then returns an empty `mlp_grad`.
+    pub field_grads: bool,
     /// Silhouette prior: rays whose target is below `bg_threshold` add `bg_alpha_weight · α²`.
     pub bg_alpha_weight: f32,
     pub bg_threshold: f32,
@@ -382,8 +385,12 @@ pub fn mlp_train_chunk(
             &mut d_radiance[s],
         );
     }
-    out.mlp_grad = vec![0.0f32; mlp.n_params()];
-    let (dx, ddir) = mlp.backward(&cache, &mp.c2f, &d_sigma, &d_radiance, &mut out.mlp_grad);
+    let (dx, ddir) = if mp.field_grads {
+        out.mlp_grad = vec![0.0f32; mlp.n_params()];
+        mlp.backward(&cache, &mp.c2f, &d_sigma, &d_radiance, &mut out.mlp_grad)
+    } else {
+        mlp.backward_inputs(&cache, &mp.c2f, &d_sigma, &d_radiance)
+    };
     for (r, task) in tasks.iter().enumerate() {
         let ray = &batch.rays[r];
         let mut grad = CameraGrad::default();

@@ -41,6 +41,7 @@ pub fn render_params(model: &Model, width: usize, height: usize) -> MarchParams 
         height,
         c2f,
         camera_grads: false,
+        field_grads: false,
         bg_alpha_weight: 0.0,
         bg_threshold: 0.0,
     }

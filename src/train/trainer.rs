@@ -751,6 +751,7 @@ fn march_params(cfg: &TrainConfig, model: &Model, p: f64, camera_grads: bool) ->
         height: model.height,
         c2f,
         camera_grads,
+        field_grads: true,
         bg_alpha_weight: cfg.background_alpha_weight as f32,
         bg_threshold: cfg.background_threshold as f32,
     }

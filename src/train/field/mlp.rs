@@ -179,6 +179,29 @@ impl Mlp {
         d_radiance: &[f32],
         grad: &mut [f32],
     ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        self.backward_impl(cache, c2f, d_sigma, d_radiance, Some(grad))
+    }
+
+    /// ∂L/∂x and ∂L/∂dir only, for fits that keep the network frozen (held-out poses): the weight
+    /// products, a third of the backward pass, are skipped.
+    pub fn backward_inputs(
+        &self,
+        cache: &MlpCache,
+        c2f: &[f32],
+        d_sigma: &[f32],
+        d_radiance: &[f32],
+    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        self.backward_impl(cache, c2f, d_sigma, d_radiance, None)
+    }
+
+    fn backward_impl(
+        &self,
+        cache: &MlpCache,
+        c2f: &[f32],
+        d_sigma: &[f32],
+        d_radiance: &[f32],
+        mut grad: Option<&mut [f32]>,
+    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
         let s = &self.spec;
         let n = cache.n;
         let pe = encoded_dim(s.pos_freqs);
@@ -189,17 +212,17 @@ impl Mlp {
             (0..n).map(|i| d_radiance[i] * cache.radiance[i] * (1.0 - cache.radiance[i])).collect();
         let lr = self.layers[s.depth + 3];
         let mut d_head = vec![0.0f32; n * hw];
-        mm_back(&mut d_head, &mut grad[lr.w..lr.b + 1], &cache.head, &d_rad_raw, &self.params[lr.w..], n, hw, 1, hw, 0);
+        mm_back(&mut d_head, grad.as_deref_mut().map(|g| &mut g[lr.w..lr.b + 1]), &cache.head, &d_rad_raw, &self.params[lr.w..], n, hw, 1, hw, 0);
         relu_mask(&mut d_head, &cache.head);
         // View-dependent layer: input [feat, γ(dir)].
         let lh = self.layers[s.depth + 2];
         let mut d_feat = vec![0.0f32; n * w];
         let mut d_dir_enc = vec![0.0f32; n * de];
-        {
+        mm_back_x(&mut d_feat, &d_head, &self.params[lh.w..], n, w, hw, w, 0);
+        mm_back_x(&mut d_dir_enc, &d_head, &self.params[lh.w + w * hw..], n, de, hw, de, 0);
+        if let Some(grad) = grad.as_deref_mut() {
             let (gw, gb) = split_grad(grad, lh);
-            mm_back_x(&mut d_feat, &d_head, &self.params[lh.w..], n, w, hw, w, 0);
             mm_back_w(&mut gw[..w * hw], &cache.feat, &d_head, n, w, hw, w, 0);
-            mm_back_x(&mut d_dir_enc, &d_head, &self.params[lh.w + w * hw..], n, de, hw, de, 0);
             mm_back_w(&mut gw[w * hw..], &cache.dir_enc, &d_head, n, de, hw, de, 0);
             add_bias_grad(gb, &d_head, n, hw);
         }
@@ -207,28 +230,35 @@ impl Mlp {
         let last = &cache.h[s.depth - 1];
         let mut d_h = vec![0.0f32; n * w];
         let lf = self.layers[s.depth + 1];
-        mm_back(&mut d_h, &mut grad[lf.w..lf.b + w], last, &d_feat, &self.params[lf.w..], n, w, w, w, 0);
+        mm_back(&mut d_h, grad.as_deref_mut().map(|g| &mut g[lf.w..lf.b + w]), last, &d_feat, &self.params[lf.w..], n, w, w, w, 0);
         let d_sigma_raw: Vec<f32> =
             (0..n).map(|i| if cache.sigma_raw[i] > 0.0 { d_sigma[i] * DENSITY_SCALE } else { 0.0 }).collect();
         let ls = self.layers[s.depth];
-        mm_back(&mut d_h, &mut grad[ls.w..ls.b + 1], last, &d_sigma_raw, &self.params[ls.w..], n, w, 1, w, 0);
+        mm_back(&mut d_h, grad.as_deref_mut().map(|g| &mut g[ls.w..ls.b + 1]), last, &d_sigma_raw, &self.params[ls.w..], n, w, 1, w, 0);
         // Trunk, back to front.
         let mut d_enc = vec![0.0f32; n * pe];
         for l in (0..s.depth).rev() {
             relu_mask(&mut d_h, &cache.h[l]);
             let layer = self.layers[l];
-            let (gw, gb) = split_grad(grad, layer);
-            add_bias_grad(gb, &d_h, n, w);
+            if let Some(grad) = grad.as_deref_mut() {
+                let (gw, gb) = split_grad(grad, layer);
+                add_bias_grad(gb, &d_h, n, w);
+                if l == 0 {
+                    mm_back_w(gw, &cache.enc, &d_h, n, pe, w, pe, 0);
+                } else {
+                    mm_back_w(&mut gw[..w * w], &cache.h[l - 1], &d_h, n, w, w, w, 0);
+                    if l == s.skip {
+                        mm_back_w(&mut gw[w * w..], &cache.enc, &d_h, n, pe, w, pe, 0);
+                    }
+                }
+            }
             if l == 0 {
                 mm_back_x(&mut d_enc, &d_h, &self.params[layer.w..], n, pe, w, pe, 0);
-                mm_back_w(gw, &cache.enc, &d_h, n, pe, w, pe, 0);
             } else {
                 let mut d_prev = vec![0.0f32; n * w];
                 mm_back_x(&mut d_prev, &d_h, &self.params[layer.w..], n, w, w, w, 0);
-                mm_back_w(&mut gw[..w * w], &cache.h[l - 1], &d_h, n, w, w, w, 0);
                 if l == s.skip {
                     mm_back_x(&mut d_enc, &d_h, &self.params[layer.w + w * w..], n, pe, w, pe, 0);
-                    mm_back_w(&mut gw[w * w..], &cache.enc, &d_h, n, pe, w, pe, 0);
                 }
                 d_h = d_prev;
             }
@@ -350,11 +380,12 @@ pub fn mm_back_w(
     gemm_acc((n_in, n, n_out), x.get(x_off..).unwrap_or(&[]), (1, x_stride), dy, (n_out, 1), dw, n_out);
 }
 
-/// Both backward products of a layer whose weights and bias are contiguous in `g` (weights then bias).
+/// Both backward products of a layer whose weights and bias are contiguous in `g` (weights then
+/// bias); only ∂L/∂x without `g`.
 #[allow(clippy::too_many_arguments)]
 fn mm_back(
     dx: &mut [f32],
-    g: &mut [f32],
+    g: Option<&mut [f32]>,
     x: &[f32],
     dy: &[f32],
     w: &[f32],
@@ -365,8 +396,10 @@ fn mm_back(
     x_off: usize,
 ) {
     mm_back_x(dx, dy, w, n, n_in, n_out, x_stride, x_off);
-    let (gw, gb) = g.split_at_mut(n_in * n_out);
-    mm_back_w(gw, x, dy, n, n_in, n_out, x_stride, x_off);
-    add_bias_grad(gb, dy, n, n_out);
+    if let Some(g) = g {
+        let (gw, gb) = g.split_at_mut(n_in * n_out);
+        mm_back_w(gw, x, dy, n, n_in, n_out, x_stride, x_off);
+        add_bias_grad(gb, dy, n, n_out);
+    }
 }
 
