@@ -2,7 +2,7 @@
 # Pose accuracy on the simulator: reference (pose-free, true start, fixed), overhead (ephemeris,
 # fixed, pose-free) and wide (pose-free from identity, sequential registration, the searched flyby
 # start with and without it), with one binary on fresh simulations; prints a markdown table.
-# Usage: cargo build --release && scripts/measure_poses.sh   (about 6 minutes on 2 cores)
+# Usage: cargo build --release && scripts/measure_poses.sh   (about 12 minutes on 2 cores)
 set -u
 B=${B:-$(cd "$(dirname "$0")/.." && pwd)/target/release/satd}
 W=${W:-/tmp/satd-poses}; rm -rf $W; mkdir -p $W; cd $W
@@ -28,6 +28,8 @@ PY
 echo "| run | PSNR vs truth | SSIM vs truth | PSNR vs frame | rotation err | depth err | train | whole | pose start |"
 echo "|---|---:|---:|---:|---:|---:|---:|---:|---|"
 row reference ref
+row reference_search30 ref --set 'train.sweep_search_deg=[30.0]'
+row reference_flyby_search15_30_60 ref --set 'train.pose_init="flyby"' --set 'train.sweep_search_deg=[15.0, 30.0, 60.0]'
 row reference_true_start ref --cameras ref/truth/truth.json
 row reference_true_fixed ref --cameras ref/truth/truth.json --set 'train.poses="fixed"'
 row overhead_ephemeris ovh

@@ -407,10 +407,18 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
     }
     // The same chain through the MLP field (pinhole camera, view-dependent radiance).
     let spec = MlpSpec { width: 16, depth: 3, skip: 1, pos_freqs: 2, dir_freqs: 1, head_width: 8 };
-    let mlp = Mlp::new(spec, 5);
+    let mut mlp = Mlp::new(spec, 5);
+    // A live density: at this seed's initial density-head bias every sample's ReLU is off, which
+    // would make the checks below compare zeros.
+    let density_bias = mlp.layers[spec.depth].b;
+    mlp.params[density_bias] = 0.3;
     let mut mp = mp.clone();
     mp.c2f = vec![1.0, 1.0];
     mp.step = 0.02;
+    // No early termination here: the network's rays turn opaque, and a ray ending one sample
+    // sooner or later under a ±h bump makes a jump of up to t_min in the loss, which central
+    // differences read as a slope of t_min / 2h (0.05 at h = 1e-3).
+    mp.t_min = 0.0;
     let base = Pinhole { rot: [0.05, -0.1, 0.02], trans: [0.02, 0.0, 0.1], focal_px: 30.0 };
     let loss = |o: Pinhole| mlp_train_chunk(&mlp, None, &[Camera::Pinhole(o)], &app, &tasks, &mp, 1.0).total();
     let out = mlp_train_chunk(&mlp, None, &[Camera::Pinhole(base)], &app, &tasks, &mp, 1.0);
@@ -421,7 +429,10 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
             g[3 + a] += r.grad.trans[a];
         }
     }
-    for p in 0..6 {
+    // Not the translation along the line of sight: this network has density right up to the box
+    // faces, so moving the camera along its axis moves samples across the box boundary, and each
+    // sample entering or leaving is a jump central differences cannot see past.
+    for p in 0..5 {
         let e = 1e-3;
         let bump = |s: f64| {
             let mut o = base;
@@ -434,6 +445,20 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
         };
         let num = (loss(bump(e)) - loss(bump(-e))) / (2.0 * e);
         assert!(close(g[p], num, 2e-3, 3e-2), "pinhole param {p}: {} vs {num}", g[p]);
+    }
+    // And the network's own parameters through the whole chain (compositing, appearance, prior).
+    let cam = [Camera::Pinhole(base)];
+    let field_loss = |m: &Mlp| mlp_train_chunk(m, None, &cam, &app, &tasks, &mp, 1.0).total();
+    for layer in &mlp.layers {
+        for &off in &[layer.w, layer.w + layer.n_in * layer.n_out / 2, layer.b] {
+            let h = 1e-2f32;
+            let (mut plus, mut minus) = (mlp.clone(), mlp.clone());
+            plus.params[off] += h;
+            minus.params[off] -= h;
+            let num = (field_loss(&plus) - field_loss(&minus)) / (2.0 * h as f64);
+            let ana = out.mlp_grad[off] as f64;
+            assert!(close(ana, num, 2e-4, 3e-2), "MLP param {off} through the chain: {ana} vs {num}");
+        }
     }
     let _ = so3_exp([0.0; 3]);
 }

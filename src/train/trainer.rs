@@ -489,7 +489,9 @@ impl SweepTrials<'_> {
             rays_per_step: (cfg.rays_per_step / 2).max(256),
             val_every: 0,
             checkpoint_every: 0,
-            sweep_search_deg: Vec::new(),
+            // `sweep_search_deg` stays as it is: it marks the trial's start as informed, so the
+            // warm-up above and the slower residuals apply (with it cleared, as it once was, a trial
+            // never froze its rotations). A trial resumes from its start model, so it never searches.
             registration: Registration::Joint,
             time_budget_s: f64::INFINITY,
             inject_nan_at_step: None,
