@@ -253,8 +253,8 @@ fn now() -> UtcTime {
     UtcTime::from_unix_us(i64::try_from(us).unwrap_or(i64::MAX))
 }
 
-/// A file's stamp; for frames described by a sidecar (`.raw`, optionally PNG/TIFF) the later of
-/// the two modification times, so editing a sidecar gets the frame read again.
+/// A file's stamp; for frames described by a sidecar (`.raw`, SER videos, optionally PNG/TIFF) the
+/// later of the two modification times, so editing a sidecar gets the frame read again.
 fn stamp_with_sidecar(path: &Path, md: &fs::Metadata) -> FileStamp {
     let mut stamp = FileStamp::of(md);
     if let Some(sidecar) = raw::find_sidecar(path) {

@@ -122,8 +122,9 @@ pub struct TrainConfig {
     /// degrees, tried about 8 in-plane axes (plus no sweep) in short runs scored on left-out probe
     /// frames; the best three are rerun 3× longer and the best starts the real run. Gradient descent
     /// alone stays in the basin of its start (the field absorbs the rest). Empty = off (the default,
-    /// it costs 30–60 s). Measured on the wide pass (90°, no ephemeris) with pose_init = "flyby":
-    /// [90.0] or [60.0, 120.0] gives 1.0–1.2° rotation error and 45.5 dB, against 26.5° from identity.
+    /// it costs 20–60 s). Measured with pose_init = "flyby": on the wide pass (90°, no ephemeris)
+    /// [90.0] gives 0.45–0.52° rotation error and 45.3 dB, against 26.5° from identity; on the
+    /// reference pass (30°) [15.0, 30.0, 60.0] gives 0.60° and 45.7 dB, against 6.9°.
     pub sweep_search_deg: Vec<f64>,
     /// Steps of each first-round search run. Shorter runs cannot tell the axes apart: on the wide
     /// pass at 150 steps every 90° candidate scored within 0.2 dB and the true axis ranked fourth;
