@@ -470,3 +470,31 @@ fn sequential_registration_adds_every_frame_and_trains() {
     let again: Vec<u64> = resumed.curve.iter().map(|c| c.loss.to_bits()).collect();
     assert_eq!(tail, again, "a resumed sequential run must continue the very same curve");
 }
+
+#[test]
+fn the_paper_mlp_forms_the_tiny_scene_from_known_poses() {
+    // The 8×256 network with the rotations held at the truth, so only the field has to form. An
+    // empty render scores 11.8 dB on these validation pixels; from an opaque start (PyTorch's
+    // density-head scale) the density died and every run stayed there, whatever the learning rate.
+    let (mut input, truth_cams, _) = scene();
+    input.pose_prior = Some(truth_cams.iter().map(|c| c.rotation_body_to_camera()).collect());
+    let cfg = TrainConfig {
+        field: FieldKind::Mlp,
+        poses: PoseMode::Fixed,
+        pose_init: PoseInit::Identity,
+        rays_per_step: 256,
+        samples_per_ray: 48,
+        max_steps: 200,
+        val_every: 25,
+        patience: 1000,
+        occupancy: false,
+        ..tiny_config()
+    };
+    let out = run(&cfg, &input, None);
+    let vals: Vec<f64> = out.curve.iter().filter_map(|c| c.val_psnr).collect();
+    eprintln!("MLP validation PSNR along training: {vals:.1?} in {:.1} s", out.wall_s);
+    let (first, last) = (vals[0], *vals.last().expect("validations ran"));
+    // Measured: 12.8 → 23.0 dB at step 125 and 26.7 dB at 300 (NeRF's learning rate, 5e-4).
+    assert!(last > 20.0 && last > first + 6.0, "MLP validation PSNR {first:.2} -> {last:.2} dB");
+    assert!(out.model.field.params().iter().all(|p| p.is_finite()));
+}

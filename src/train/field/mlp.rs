@@ -14,6 +14,10 @@ use super::grid::DENSITY_SCALE;
 use crate::train::encoding::{encode, encode_backward, encoded_dim};
 use crate::train::rng::Rng;
 
+/// Initial pre-activation of the density head: σ = DENSITY_SCALE · 0.01 = 0.64 per box unit, an
+/// optical depth of about 1.3 through the box, so every ray sees into the box at the start.
+const INITIAL_DENSITY_RAW: f32 = 0.01;
+
 /// Shape of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MlpSpec {
@@ -98,6 +102,18 @@ impl Mlp {
                 *p = (rng.next_f32() * 2.0 - 1.0) * bound;
             }
         }
+        // The density head starts translucent. At PyTorch's scale its output is ±0.2, σ up to 13
+        // per box unit after DENSITY_SCALE: the box starts opaque, a saturated ray's composite does
+        // not depend on its densities (∂C/∂τ = c·T_final ≈ 0), and the sky gradients switch every
+        // density ReLU off before the object forms (measured on the reference pass: 20.73 dB, an
+        // empty render, in both MLP bench rows). Scaling the head's weights by 1/DENSITY_SCALE
+        // gives σ within about ±0.2 of INITIAL_DENSITY_RAW · DENSITY_SCALE, as NeRF's own start
+        // is, and Adam's per-parameter steps still reach opaque surfaces.
+        let density_head = layers[spec.depth];
+        for w in &mut params[density_head.w..density_head.b] {
+            *w /= DENSITY_SCALE;
+        }
+        params[density_head.b] = INITIAL_DENSITY_RAW;
         Mlp { spec, layers, params }
     }
 
