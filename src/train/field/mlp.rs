@@ -228,7 +228,8 @@ impl Mlp {
             (0..n).map(|i| d_radiance[i] * cache.radiance[i] * (1.0 - cache.radiance[i])).collect();
         let lr = self.layers[s.depth + 3];
         let mut d_head = vec![0.0f32; n * hw];
-        mm_back(&mut d_head, grad.as_deref_mut().map(|g| &mut g[lr.w..lr.b + 1]), &cache.head, &d_rad_raw, &self.params[lr.w..], n, hw, 1, hw, 0);
+        let g_rad = grad.as_deref_mut().map(|g| &mut g[lr.w..lr.b + 1]);
+        mm_back(&mut d_head, g_rad, &cache.head, &d_rad_raw, &self.params[lr.w..], n, hw, 1, hw, 0);
         relu_mask(&mut d_head, &cache.head);
         // View-dependent layer: input [feat, γ(dir)].
         let lh = self.layers[s.depth + 2];
@@ -246,11 +247,13 @@ impl Mlp {
         let last = &cache.h[s.depth - 1];
         let mut d_h = vec![0.0f32; n * w];
         let lf = self.layers[s.depth + 1];
-        mm_back(&mut d_h, grad.as_deref_mut().map(|g| &mut g[lf.w..lf.b + w]), last, &d_feat, &self.params[lf.w..], n, w, w, w, 0);
+        let g_feat = grad.as_deref_mut().map(|g| &mut g[lf.w..lf.b + w]);
+        mm_back(&mut d_h, g_feat, last, &d_feat, &self.params[lf.w..], n, w, w, w, 0);
         let d_sigma_raw: Vec<f32> =
             (0..n).map(|i| if cache.sigma_raw[i] > 0.0 { d_sigma[i] * DENSITY_SCALE } else { 0.0 }).collect();
         let ls = self.layers[s.depth];
-        mm_back(&mut d_h, grad.as_deref_mut().map(|g| &mut g[ls.w..ls.b + 1]), last, &d_sigma_raw, &self.params[ls.w..], n, w, 1, w, 0);
+        let g_sigma = grad.as_deref_mut().map(|g| &mut g[ls.w..ls.b + 1]);
+        mm_back(&mut d_h, g_sigma, last, &d_sigma_raw, &self.params[ls.w..], n, w, 1, w, 0);
         // Trunk, back to front.
         let mut d_enc = vec![0.0f32; n * pe];
         for l in (0..s.depth).rev() {
@@ -418,4 +421,3 @@ fn mm_back(
         add_bias_grad(gb, dy, n, n_out);
     }
 }
-
