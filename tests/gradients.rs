@@ -22,6 +22,25 @@ fn close(analytic: f64, numeric: f64, abs: f64, rel: f64) -> bool {
     (analytic - numeric).abs() <= abs + rel * numeric.abs().max(analytic.abs())
 }
 
+/// Central differences (h = 1e-2) on a spread of the network's parameters, from every layer
+/// (first, skip, heads, last), against `grad`; returns how many were checked.
+fn check_mlp_params(mlp: &Mlp, grad: &[f32], loss: impl Fn(&Mlp) -> f64, rel: f64, what: &str) -> usize {
+    let mut checked = 0;
+    for layer in &mlp.layers {
+        for &off in &[layer.w, layer.w + layer.n_in * layer.n_out / 2, layer.b] {
+            let h = 1e-2f32;
+            let (mut plus, mut minus) = (mlp.clone(), mlp.clone());
+            plus.params[off] += h;
+            minus.params[off] -= h;
+            let num = (loss(&plus) - loss(&minus)) / (2.0 * h as f64);
+            let ana = grad[off] as f64;
+            assert!(close(ana, num, 2e-4, rel), "MLP param {off} {what}: {ana} vs {num}");
+            checked += 1;
+        }
+    }
+    checked
+}
+
 #[test]
 fn compositing_matches_finite_differences() {
     let mut rng = Rng::for_step(1, 0, 0);
@@ -191,19 +210,7 @@ fn mlp_backward_matches_finite_differences() {
     let (dx, dd) = mlp.backward(&cache, &c2f, &ws, &wc, &mut grad);
     // The frozen-network path (held-out pose fits) skips the weight products only: same ∂x, ∂dir.
     assert_eq!(mlp.backward_inputs(&cache, &c2f, &ws, &wc), (dx.clone(), dd.clone()));
-    // A spread of parameters from every layer (first, skip, heads, last).
-    let mut checked = 0;
-    for layer in &mlp.layers {
-        for &off in &[layer.w, layer.w + layer.n_in * layer.n_out / 2, layer.b] {
-            let h = 1e-2f32;
-            let (mut mp, mut mm) = (mlp.clone(), mlp.clone());
-            mp.params[off] += h;
-            mm.params[off] -= h;
-            let num = (loss(&mp, &pos, &dirs) - loss(&mm, &pos, &dirs)) / (2.0 * h as f64);
-            assert!(close(grad[off] as f64, num, 2e-4, 1e-2), "param {off}: {} vs {num}", grad[off]);
-            checked += 1;
-        }
-    }
+    let checked = check_mlp_params(&mlp, &grad, |m| loss(m, &pos, &dirs), 1e-2, "alone");
     assert_eq!(checked, 3 * mlp.layers.len());
     for i in 0..3 {
         for a in 0..3 {
@@ -449,16 +456,6 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
     // And the network's own parameters through the whole chain (compositing, appearance, prior).
     let cam = [Camera::Pinhole(base)];
     let field_loss = |m: &Mlp| mlp_train_chunk(m, None, &cam, &app, &tasks, &mp, 1.0).total();
-    for layer in &mlp.layers {
-        for &off in &[layer.w, layer.w + layer.n_in * layer.n_out / 2, layer.b] {
-            let h = 1e-2f32;
-            let (mut plus, mut minus) = (mlp.clone(), mlp.clone());
-            plus.params[off] += h;
-            minus.params[off] -= h;
-            let num = (field_loss(&plus) - field_loss(&minus)) / (2.0 * h as f64);
-            let ana = out.mlp_grad[off] as f64;
-            assert!(close(ana, num, 2e-4, 3e-2), "MLP param {off} through the chain: {ana} vs {num}");
-        }
-    }
+    check_mlp_params(&mlp, &out.mlp_grad, field_loss, 3e-2, "through the chain");
     let _ = so3_exp([0.0; 3]);
 }
