@@ -4,7 +4,7 @@
 //! (one channel: our frames are grayscale). Forward and backward are hand-written over batches of
 //! samples; every layer's three products go through one strided sgemm (`matrixmultiply`, blocked,
 //! AVX/FMA picked at run time). The network is kept for reproducing the paper and for comparison
-//! with the grid, which is an order of magnitude faster for the same error.
+//! with the grid; it is far slower per step (README "Benchmarks").
 //!
 //! Units: σ = DENSITY_SCALE · ReLU(raw), the same length unit as the grid (box half-width), so a
 //! sample spacing means the same in both fields. Parameters live in one flat vector (one Adam, one
@@ -105,10 +105,11 @@ impl Mlp {
         // The density head starts translucent. At PyTorch's scale its output is ±0.2, σ up to 13
         // per box unit after DENSITY_SCALE: the box starts opaque, a saturated ray's composite does
         // not depend on its densities (∂C/∂τ = c·T_final ≈ 0), and the sky gradients switch every
-        // density ReLU off before the object forms (measured on the reference pass: 20.73 dB, an
-        // empty render, in both MLP bench rows). Scaling the head's weights by 1/DENSITY_SCALE
-        // gives σ within about ±0.2 of INITIAL_DENSITY_RAW · DENSITY_SCALE, as NeRF's own start
-        // is, and Adam's per-parameter steps still reach opaque surfaces.
+        // density ReLU off before the object forms (measured on the tiny scene from known poses:
+        // validation stayed at the empty render's 11.8 dB at any learning rate; from this start it
+        // reaches 24.8 dB in 200 steps). Scaling the head's weights by 1/DENSITY_SCALE gives σ
+        // within about ±0.2 of INITIAL_DENSITY_RAW · DENSITY_SCALE, and Adam's per-parameter steps
+        // still reach opaque surfaces. On the reference pass this alone is not enough (README).
         let density_head = layers[spec.depth];
         for w in &mut params[density_head.w..density_head.b] {
             *w /= DENSITY_SCALE;
