@@ -476,27 +476,7 @@ impl SweepTrials<'_> {
         pool: &rayon::ThreadPool,
     ) -> Result<Vec<([f64; 3], f64, ([f64; 3], f64))>, TrainError> {
         let cfg = self.cfg;
-        // Half the final grid resolution and half the rays: a trial has only to tell basins apart.
-        // The occupancy warm-up is stretched to at least 60 steps: at the 5 % default, a 150-step
-        // trial refreshed its occupancy after 7 steps, found no cell occupied yet and culled every
-        // sample for good, so all first-round trials rendered nothing and tied (measured on the wide
-        // pass: every one scored 22.247 dB and the first three candidates went through).
-        let trial_cfg = TrainConfig {
-            max_steps: steps,
-            camera_warmup: 0.5,
-            occupancy_warmup: cfg.occupancy_warmup.max(60.0 / steps as f64).min(0.5),
-            grid_resolution: (cfg.grid_resolution / 2).max(16),
-            rays_per_step: (cfg.rays_per_step / 2).max(256),
-            val_every: 0,
-            checkpoint_every: 0,
-            // `sweep_search_deg` stays as it is: it marks the trial's start as informed, so the
-            // warm-up above and the slower residuals apply (with it cleared, as it once was, a trial
-            // never froze its rotations). A trial resumes from its start model, so it never searches.
-            registration: Registration::Joint,
-            time_budget_s: f64::INFINITY,
-            inject_nan_at_step: None,
-            ..cfg.clone()
-        };
+        let trial_cfg = trial_config(cfg, steps);
         let mut out = Vec::with_capacity(starts.len());
         for &a in starts {
             let mut m = self.base.clone();
@@ -536,6 +516,31 @@ impl SweepTrials<'_> {
             total += affine_fit_mse(&pairs);
         }
         total / self.probes.len() as f64
+    }
+}
+
+/// The configuration of one sweep-search trial of `steps` steps, derived from the run's own.
+fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
+    // Half the final grid resolution and half the rays: a trial has only to tell basins apart.
+    // The occupancy warm-up is stretched to at least 60 steps: at the 5 % default, a 150-step
+    // trial refreshed its occupancy after 7 steps, found no cell occupied yet and culled every
+    // sample for good, so all first-round trials rendered nothing and tied (measured on the wide
+    // pass: every one scored 22.247 dB and the first three candidates went through).
+    TrainConfig {
+        max_steps: steps,
+        camera_warmup: 0.5,
+        occupancy_warmup: cfg.occupancy_warmup.max(60.0 / steps as f64).min(0.5),
+        grid_resolution: (cfg.grid_resolution / 2).max(16),
+        rays_per_step: (cfg.rays_per_step / 2).max(256),
+        val_every: 0,
+        checkpoint_every: 0,
+        // `sweep_search_deg` stays as it is: it marks the trial's start as informed, so the
+        // warm-up above and the slower residuals apply (with it cleared, as it once was, a trial
+        // never froze its rotations). A trial resumes from its start model, so it never searches.
+        registration: Registration::Joint,
+        time_budget_s: f64::INFINITY,
+        inject_nan_at_step: None,
+        ..cfg.clone()
     }
 }
 
@@ -1205,6 +1210,31 @@ fn run_in_pool(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sweep_search_trials_freeze_their_rotations_during_the_warm_up() {
+        let cfg = TrainConfig { sweep_search_deg: vec![30.0], ..TrainConfig::default() };
+        let trial = trial_config(&cfg, 450);
+        let input = TrainInput {
+            frames: Vec::new(),
+            heldout: Vec::new(),
+            times: Vec::new(),
+            fov_deg: None,
+            pose_prior: None,
+            range_prior: None,
+        };
+        // The trial's start is a searched one, so the warm-up applies (it once did not).
+        let informed = start_is_informed(&input, &trial);
+        assert!(informed);
+        let n = 4;
+        let cams = CameraSet::identity(CameraKind::Orthographic, n, vec![0.0, 0.3, 0.6, 1.0], 64);
+        let frozen = camera_lrs(&trial, &cams, n, 1.0, 0.25, informed, false);
+        assert!((0..n).all(|f| frozen[f * 6..f * 6 + 3].iter().all(|&v| v == 0.0)));
+        assert!(frozen[n * 6..n * 6 + 3].iter().all(|&v| v == 0.0), "the shared sweep moved during the warm-up");
+        let free = camera_lrs(&trial, &cams, n, 1.0, 0.75, informed, false);
+        assert_eq!(free[0], trial.lr_camera * trial.residual_lr_factor);
+        assert_eq!(free[n * 6], trial.lr_camera);
+    }
 
     #[test]
     fn range_prior_sets_orthographic_magnification_relative_to_the_reference() {
