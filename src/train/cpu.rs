@@ -45,8 +45,9 @@ pub struct MarchParams {
     pub c2f: Vec<f32>,
     /// Whether camera gradients are wanted (false when the poses are frozen).
     pub camera_grads: bool,
-    /// Whether field gradients are wanted (false when the field is frozen: held-out pose fits).
-    /// Only the MLP uses it to skip work; its chunk then returns an empty `mlp_grad`.
+    /// Whether field gradients are wanted (false when the field is frozen: held-out pose fits);
+    /// without them a chunk returns no grid records and an empty `mlp_grad`, and the MLP skips its
+    /// weight products.
     pub field_grads: bool,
     /// Silhouette prior: rays whose target is below `bg_threshold` add `bg_alpha_weight · α²`.
     pub bg_alpha_weight: f32,
@@ -237,7 +238,9 @@ pub fn grid_train_chunk(
         for k in 0..comp.n_used {
             let (loc, e) = buf.evals[k];
             let (ds, dc) = (buf.d_sigma[k], buf.d_radiance[k]);
-            out.grid.push(GridGradRecord { loc, d_raw: [ds * e.d_sigma_draw, dc * e.d_radiance_draw] });
+            if mp.field_grads {
+                out.grid.push(GridGradRecord { loc, d_raw: [ds * e.d_sigma_draw, dc * e.d_radiance_draw] });
+            }
             if mp.camera_grads {
                 let z = buf.z[k] as f64;
                 for a in 0..3 {

@@ -260,26 +260,26 @@ impl Mlp {
         for l in (0..s.depth).rev() {
             relu_mask(&mut d_h, &cache.h[l]);
             let layer = self.layers[l];
+            // Layer 0 reads γ(x); the others read the previous layer, and the skip layer γ(x) too,
+            // through the weight rows after the first w·w.
+            let (x_in, n_in) = if l == 0 { (&cache.enc, pe) } else { (&cache.h[l - 1], w) };
+            let skip = l > 0 && l == s.skip;
             if let Some(grad) = grad.as_deref_mut() {
                 let (gw, gb) = split_grad(grad, layer);
                 add_bias_grad(gb, &d_h, n, w);
-                if l == 0 {
-                    mm_back_w(gw, &cache.enc, &d_h, n, pe, w, pe, 0);
-                } else {
-                    mm_back_w(&mut gw[..w * w], &cache.h[l - 1], &d_h, n, w, w, w, 0);
-                    if l == s.skip {
-                        mm_back_w(&mut gw[w * w..], &cache.enc, &d_h, n, pe, w, pe, 0);
-                    }
+                mm_back_w(&mut gw[..n_in * w], x_in, &d_h, n, n_in, w, n_in, 0);
+                if skip {
+                    mm_back_w(&mut gw[w * w..], &cache.enc, &d_h, n, pe, w, pe, 0);
                 }
+            }
+            if skip {
+                mm_back_x(&mut d_enc, &d_h, &self.params[layer.w + w * w..], n, pe, w, pe, 0);
             }
             if l == 0 {
                 mm_back_x(&mut d_enc, &d_h, &self.params[layer.w..], n, pe, w, pe, 0);
             } else {
                 let mut d_prev = vec![0.0f32; n * w];
                 mm_back_x(&mut d_prev, &d_h, &self.params[layer.w..], n, w, w, w, 0);
-                if l == s.skip {
-                    mm_back_x(&mut d_enc, &d_h, &self.params[layer.w + w * w..], n, pe, w, pe, 0);
-                }
                 d_h = d_prev;
             }
         }
@@ -324,7 +324,6 @@ fn add_bias_grad(gb: &mut [f32], dy: &[f32], n: usize, n_out: usize) {
 /// serve all three products of a layer (y = x·W, dx = dy·Wᵀ, dW = xᵀ·dy) without copying a
 /// transpose. Bounds are checked here, so the unsafe call below only ever reads and writes inside
 /// the three slices.
-#[allow(clippy::too_many_arguments)]
 fn gemm_acc(
     (m, k, n): (usize, usize, usize),
     a: &[f32],
