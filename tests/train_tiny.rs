@@ -273,86 +273,6 @@ fn degenerate_passes_give_a_valid_model_or_insufficient_data_never_nan() {
     assert_finite(&degenerate(holes).unwrap());
 }
 
-/// Scratch experiment (ignored): SATD_EXP='{"max_steps":800}' overrides the tiny config.
-#[test]
-#[ignore]
-fn experiment() {
-    let (input, truth_cams, _) = scene();
-    let mut cfg: TrainConfig = match std::env::var("SATD_EXP") {
-        Ok(s) => {
-            let mut base = serde_json::to_value(tiny_config()).unwrap();
-            let over: serde_json::Value = serde_json::from_str(&s).unwrap();
-            for (k, v) in over.as_object().unwrap() {
-                base[k] = v.clone();
-            }
-            serde_json::from_value(base).unwrap()
-        }
-        Err(_) => tiny_config(),
-    };
-    cfg.threads = 2;
-    let resume = if std::env::var("SATD_TRUTH_POSES").is_ok() {
-        let mut set = CameraSet::identity(CameraKind::Orthographic, N_FRAMES, vec![0.0; N_FRAMES], W);
-        for (i, c) in truth_cams.iter().enumerate() {
-            set.set_camera(i, c);
-        }
-        let prep = satd::train::prepare_frames(&input.frames, W, &[0, 1, 2]).unwrap();
-        let mut m = Model::with_field(Field::Grid(DenseGrid::new(cfg.grid_resolution / 4)), set, W, W, cfg.clone());
-        m.intensity_scale = prep.scale;
-        m.heldout = input.heldout.clone();
-        // τ as the trainer would set it
-        for i in 0..N_FRAMES {
-            m.cameras.tau[i] = i as f64 / (N_FRAMES - 1) as f64 - 0.5;
-        }
-        let c: Vec<Camera> = truth_cams.clone();
-        for (i, cam) in c.iter().enumerate() {
-            m.cameras.set_camera(i, cam);
-        }
-        Some(m)
-    } else {
-        None
-    };
-    let out = train(&input, &cfg, resume, &mut |_| Control::Continue).unwrap();
-    let model = &out.model;
-    let training: Vec<usize> = (0..N_FRAMES).filter(|i| !input.heldout.contains(i)).collect();
-    let scale = model.intensity_scale as f32;
-    let mut train_psnr = 0.0;
-    for &i in &training {
-        let v = render_frame(model, i, W, W);
-        let target: Vec<f32> = input.frames[i].pixels.iter().map(|p| p / scale).collect();
-        train_psnr += psnr(&v.intensity, &target, None) / training.len() as f64;
-    }
-    let learned: Vec<_> = training.iter().map(|&i| model.camera(i).rotation_body_to_camera()).collect();
-    let truth: Vec<_> = training.iter().map(|&i| truth_cams[i].rotation_body_to_camera()).collect();
-    let align = align_rotations(&learned, &truth);
-    if std::env::var("SATD_DUMP").is_ok() {
-        // Side-by-side target | render of a few frames, 8× enlarged, for eyeballing.
-        let frames = [0usize, 7, 15];
-        let (sw, sh) = (2 * W * 8, frames.len() * W * 8);
-        let mut img = image::GrayImage::new(sw as u32, sh as u32);
-        for (row, &i) in frames.iter().enumerate() {
-            let v = render_frame(model, i, W, W);
-            for y in 0..W * 8 {
-                for x in 0..2 * W * 8 {
-                    let (px, py) = ((x / 8) % W, y / 8);
-                    let val =
-                        if x < W * 8 { input.frames[i].pixels[py * W + px] / scale } else { v.intensity[py * W + px] };
-                    img.put_pixel(
-                        x as u32,
-                        (row * W * 8 + y) as u32,
-                        image::Luma([(val.clamp(0.0, 1.0) * 255.0) as u8]),
-                    );
-                }
-            }
-        }
-        img.save("/tmp/satd_exp.png").unwrap();
-    }
-    let val: Vec<String> = out.curve.iter().filter_map(|c| c.val_psnr.map(|v| format!("{}:{v:.1}", c.step))).collect();
-    eprintln!(
-        "train PSNR {train_psnr:.2} dB, rot err mean {:.2}° max {:.2}° rev {}, {:.1} spr, {:.2} s, stop {:?}, sweep {:?}\nval {}",
-        align.mean_deg, align.max_deg, align.depth_reversed, out.mean_samples_per_ray, out.wall_s, out.stop_reason, model.cameras.sweep, val.join(" ")
-    );
-}
-
 /// `poses = "fixed"` keeps every camera at its prior: rotations relative to the reference frame
 /// stay exactly the prior's, so alignment to the truth is exact, while the field still trains.
 #[test]
@@ -476,6 +396,7 @@ fn the_paper_mlp_forms_the_tiny_scene_from_known_poses() {
     // The 8×256 network with the rotations held at the truth, so only the field has to form. An
     // empty render scores 11.8 dB on these validation pixels; from an opaque start (PyTorch's
     // density-head scale) the density died and every run stayed there, whatever the learning rate.
+    // The reference pass needs the gain-free density of `field::mlp` as well (README "Benchmarks").
     let (mut input, truth_cams, _) = scene();
     input.pose_prior = Some(truth_cams.iter().map(|c| c.rotation_body_to_camera()).collect());
     let cfg = TrainConfig {
@@ -494,7 +415,7 @@ fn the_paper_mlp_forms_the_tiny_scene_from_known_poses() {
     let vals: Vec<f64> = out.curve.iter().filter_map(|c| c.val_psnr).collect();
     eprintln!("MLP validation PSNR along training: {vals:.1?} in {:.1} s", out.wall_s);
     let (first, last) = (vals[0], *vals.last().expect("validations ran"));
-    // Measured: 12.8 → 23.0 dB at step 125 and 26.7 dB at 300 (NeRF's learning rate, 5e-4).
+    // Measured: 11.9 → 23.0 dB in 200 steps (NeRF's learning rate, 5e-4; ~50 s on 2 cores).
     assert!(last > 20.0 && last > first + 6.0, "MLP validation PSNR {first:.2} -> {last:.2} dB");
     assert!(out.model.field.params().iter().all(|p| p.is_finite()));
 }

@@ -18,6 +18,12 @@ pub struct Composite {
     pub depth: f32,
     /// Σ w_k = 1 − T after the last used sample.
     pub alpha: f32,
+    /// Depth at which the accumulated weight reaches alpha / 2, interpolated within the sample
+    /// (the median of the ray's termination distribution). The depth maps use it: a surface
+    /// blurred along the ray pulls the expected depth toward the side with the longer tail, the
+    /// median stays at the surface. Not differentiated (no loss reads it); the device's chunk
+    /// kernels serve training and leave it 0.
+    pub median_depth: f32,
     /// Number of samples used before early termination.
     pub n_used: usize,
 }
@@ -61,7 +67,29 @@ pub fn composite_forward(
         }
     }
     out.alpha = 1.0 - t;
+    out.median_depth = weighted_median(&scratch.weight, z, 0.5 * out.alpha);
     out
+}
+
+/// The depth where the running sum of `weight` reaches `half`, linear within the sample that
+/// crosses it (its weight spread evenly over the sample's spacing around z); 0 for an empty ray.
+fn weighted_median(weight: &[f32], z: &[f32], half: f32) -> f32 {
+    if !(half > 0.0) {
+        return 0.0;
+    }
+    let mut acc = 0.0f32;
+    for k in 0..weight.len() {
+        let next = acc + weight[k];
+        if next >= half {
+            let frac = if weight[k] > 0.0 { (half - acc) / weight[k] } else { 0.5 };
+            // Half a spacing either side of z_k: from the midpoints to the neighbours.
+            let lo = if k > 0 { 0.5 * (z[k - 1] + z[k]) } else { z[k] - 0.5 * z.get(1).map_or(0.0, |z1| z1 - z[0]) };
+            let hi = if k + 1 < z.len() { 0.5 * (z[k] + z[k + 1]) } else { z[k] + (z[k] - lo) };
+            return lo + frac * (hi - lo);
+        }
+        acc = next;
+    }
+    z[weight.len().saturating_sub(1)]
 }
 
 /// Gradients of a loss with respect to each used sample's density and radiance, given ∂L/∂C,
@@ -117,4 +145,41 @@ pub fn apply_appearance(intensity: f32, log_gain: f32, offset: f32) -> f32 {
 pub fn appearance_backward(intensity: f32, log_gain: f32, d_observed: f32) -> (f32, f32, f32) {
     let g = log_gain.exp();
     (g * d_observed, g * intensity * d_observed, d_observed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A slab of constant σ over [a, b] inside a ray of fine samples: the termination density is
+    /// σ·exp(−σ(z − a)) on the slab, so the median depth is a − ln(1 − α/2)/σ with α = 1 − e^{−σ(b−a)}
+    /// (closed form), while the expected depth sits elsewhere.
+    #[test]
+    fn median_depth_of_a_uniform_slab_matches_the_closed_form() {
+        let (a, b, sigma0) = (0.3f32, 0.7f32, 6.0f32);
+        let n = 2000;
+        let dz = 2.0 / n as f32;
+        let z: Vec<f32> = (0..n).map(|k| -1.0 + (k as f32 + 0.5) * dz).collect();
+        let sigma: Vec<f32> = z.iter().map(|&z| if (a..b).contains(&z) { sigma0 } else { 0.0 }).collect();
+        let radiance = vec![1.0f32; n];
+        let delta = vec![dz; n];
+        let c = composite_forward(&sigma, &radiance, &delta, &z, 0.0, &mut CompositeScratch::default());
+        let alpha = 1.0 - (-sigma0 * (b - a)).exp();
+        assert!((c.alpha - alpha).abs() < 1e-3, "alpha {} vs {alpha}", c.alpha);
+        let want = a - (1.0 - alpha / 2.0).ln() / sigma0;
+        assert!((c.median_depth - want).abs() < 2.0 * dz, "median {} vs {want}", c.median_depth);
+        assert!((c.depth / c.alpha - want).abs() > 10.0 * dz, "the expected depth should differ here");
+    }
+
+    #[test]
+    fn median_depth_of_one_opaque_sample_is_inside_that_sample_and_an_empty_ray_gives_zero() {
+        let z = [0.0f32, 0.1, 0.2, 0.3];
+        let delta = [0.1f32; 4];
+        let radiance = [0.5f32; 4];
+        let mut s = CompositeScratch::default();
+        let c = composite_forward(&[0.0, 0.0, 1e4, 0.0], &radiance, &delta, &z, 0.0, &mut s);
+        assert!((0.15..=0.25).contains(&c.median_depth), "{}", c.median_depth);
+        let empty = composite_forward(&[0.0; 4], &radiance, &delta, &z, 0.0, &mut s);
+        assert_eq!(empty.median_depth, 0.0);
+    }
 }

@@ -1,9 +1,9 @@
 //! Images from a trained model: intensity, depth and alpha for any camera, a frame's view with its
 //! learned appearance, and a smooth novel-view trajectory through and beyond the learned poses.
-//! Pure: returns buffers; writing PNG/EXR is the publisher's job. (Lives under `train/` until the
-//! lead adds `pub mod render;` to lib.rs; `crate::train::render` is its path meanwhile.)
+//! Pure: returns buffers; writing PNG/EXR is the publisher's job.
 //!
-//! Depth is the expected ray depth divided by alpha (the depth of the surface the ray saw), in box
+//! Depth is the median of the ray's termination distribution (where the accumulated weight reaches
+//! half of alpha: the depth of the surface the ray saw, `Composite::median_depth`), in box
 //! units along the view axis (orthographic: from the plane through the box centre, positive away
 //! from the camera; pinhole: from the camera centre). Where alpha is below 1e-4 depth is 0, never
 //! NaN.
@@ -64,10 +64,10 @@ pub fn render_view(model: &Model, camera: &Camera, width: usize, height: usize) 
         alpha: Vec::with_capacity(comps.len()),
     };
     for c in comps {
-        let ok = c.intensity.is_finite() && c.alpha.is_finite() && c.depth.is_finite();
+        let ok = c.intensity.is_finite() && c.alpha.is_finite() && c.median_depth.is_finite();
         view.intensity.push(if ok { c.intensity } else { 0.0 });
         view.alpha.push(if ok { c.alpha } else { 0.0 });
-        view.depth.push(if ok && c.alpha > 1e-4 { c.depth / c.alpha } else { 0.0 });
+        view.depth.push(if ok && c.alpha > 1e-4 { c.median_depth } else { 0.0 });
     }
     view
 }

@@ -29,6 +29,9 @@ use crate::frame::Frame;
 /// Occupancy resolution (cells per axis) for the MLP field, whose refresh costs one network
 /// evaluation per cell: 16³ keeps a refresh near half a second on 2 cores.
 const MLP_OCCUPANCY_RES: usize = 16;
+
+/// Jittered probes per MLP occupancy cell: a thin panel between cell centres is found by some.
+const MLP_OCCUPANCY_PROBES: usize = 4;
 /// Steps between in-memory snapshots that a NaN rolls back to.
 const SNAPSHOT_EVERY: u64 = 50;
 /// Weight of the prior that keeps per-frame gain and offset near identity (fixes the gauge between
@@ -275,10 +278,22 @@ pub(crate) fn occupancy_res(field: &Field) -> usize {
 
 /// Rebuild the occupancy bitfield from the field. For the grid the test is exact: trilinear
 /// interpolation cannot exceed the largest corner, and softplus is monotone, so a voxel whose
-/// corners all have α below the threshold has no sample above it. The result is dilated by one cell.
-pub(crate) fn refresh_occupancy(field: &Field, threshold: f32, step: f32, backend: Backend) -> Occupancy {
-    let sigma_min = -(1.0 - threshold).ln() / step;
-    match field {
+/// corners all have α below the threshold has no sample above it. The MLP has no such bound, so each
+/// of its cells is probed at `MLP_OCCUPANCY_PROBES` jittered points (drawn from `probe_seed`),
+/// through the encoding window `c2f` that training uses now: the fully open encoding of a network
+/// still trained on low frequencies is not the field being rendered. The result is dilated by one
+/// cell. A field with no cell above the threshold keeps every cell: an empty bitfield evaluates no
+/// sample, so no gradient could ever bring matter back (the paper MLP on the reference pass was
+/// culled to nothing this way 150 steps in, and its loss rose from then on).
+pub(crate) fn refresh_occupancy(
+    field: &Field,
+    threshold: f32,
+    sample_step: f32,
+    c2f: &[f32],
+    probe_seed: u64,
+) -> Occupancy {
+    let sigma_min = -(1.0 - threshold).ln() / sample_step;
+    let occ = match field {
         Field::Grid(g) => {
             let r = g.res;
             let hot: Vec<bool> = g
@@ -299,22 +314,25 @@ pub(crate) fn refresh_occupancy(field: &Field, threshold: f32, step: f32, backen
                     }
                 }
             }
-            occ.dilated()
+            occ
         }
         Field::Mlp(m) => {
             let r = MLP_OCCUPANCY_RES;
-            let mut pts = Vec::with_capacity(r * r * r);
+            let cell = 2.0 / r as f32;
+            let mut rng = Rng::for_step(probe_seed, 0, 0x4F43_43);
+            let mut pts = Vec::with_capacity(r * r * r * MLP_OCCUPANCY_PROBES);
             for k in 0..r {
                 for j in 0..r {
                     for i in 0..r {
-                        let c = |a: usize| -1.0 + (a as f32 + 0.5) * 2.0 / r as f32;
-                        pts.push([c(i), c(j), c(k)]);
+                        for _ in 0..MLP_OCCUPANCY_PROBES {
+                            let mut c = |a: usize| -1.0 + (a as f32 + rng.next_f32()) * cell;
+                            pts.push([c(i), c(j), c(k)]);
+                        }
                     }
                 }
             }
             let dirs = vec![[0.0f32, 0.0, 1.0]; pts.len()];
-            let c2f = vec![1.0f32; m.spec.pos_freqs];
-            let _ = backend;
+            let c2f = if c2f.len() == m.spec.pos_freqs { c2f.to_vec() } else { vec![1.0f32; m.spec.pos_freqs] };
             let mut cache = super::field::mlp::MlpCache::default();
             let (sigma, _) = m.forward(&pts, &dirs, &c2f, &mut cache);
             let mut occ = Occupancy::empty(r);
@@ -323,8 +341,13 @@ pub(crate) fn refresh_occupancy(field: &Field, threshold: f32, step: f32, backen
                     occ.mark(*x);
                 }
             }
-            occ.dilated()
+            occ
         }
+    };
+    if occ.fraction() == 0.0 {
+        Occupancy::full(occ.res)
+    } else {
+        occ.dilated()
     }
 }
 
@@ -937,7 +960,7 @@ fn run_in_pool(
                 fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
                 let mp = march_params(cfg, &model, p, false);
                 model.occupancy = if p >= cfg.occupancy_warmup {
-                    refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, backend)
+                    refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, &mp.c2f, mix(cfg.seed ^ step))
                 } else {
                     Occupancy::full(occupancy_res(&model.field))
                 };
@@ -1148,8 +1171,9 @@ fn run_in_pool(
             match device.as_mut() {
                 Some(d) => d.refresh_occupancy(cfg.occupancy_threshold, mp.step)?,
                 None => {
-                    model.occupancy =
-                        pool.install(|| refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, backend))
+                    model.occupancy = pool.install(|| {
+                        refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, &mp.c2f, mix(cfg.seed ^ step))
+                    })
                 }
             }
         }
@@ -1210,6 +1234,23 @@ fn run_in_pool(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_occupancy_refresh_that_finds_nothing_keeps_every_cell() {
+        // A field with no density anywhere: culling every cell would stop training for good.
+        let mut grid = DenseGrid::new(9);
+        grid.values.iter_mut().for_each(|v| *v = [-20.0, 0.0]);
+        let occ = refresh_occupancy(&Field::Grid(grid.clone()), 0.01, 0.05, &[], 0);
+        assert_eq!(occ, Occupancy::full(8));
+        // One hot vertex: its eight cells, dilated by one (a 4³ block at the corner of the box).
+        grid.values[0] = [5.0, 0.0];
+        let occ = refresh_occupancy(&Field::Grid(grid), 0.01, 0.05, &[], 0);
+        assert!((occ.fraction() - 8.0 / 512.0).abs() < 1e-9, "{}", occ.fraction());
+        // The fresh network is transparent (σ = 0.01 per unit, under the threshold): all kept.
+        let mlp = Mlp::new(MlpSpec { width: 16, depth: 3, skip: 1, pos_freqs: 2, dir_freqs: 1, head_width: 8 }, 3);
+        let occ = refresh_occupancy(&Field::Mlp(mlp), 0.01, 0.05, &[0.0, 0.0], 9);
+        assert_eq!(occ, Occupancy::full(MLP_OCCUPANCY_RES));
+    }
 
     #[test]
     fn sweep_search_trials_freeze_their_rotations_during_the_warm_up() {

@@ -6,17 +6,22 @@
 //! AVX/FMA picked at run time). The network is kept for reproducing the paper and for comparison
 //! with the grid; it is far slower per step (README "Benchmarks").
 //!
-//! Units: σ = DENSITY_SCALE · ReLU(raw), the same length unit as the grid (box half-width), so a
-//! sample spacing means the same in both fields. Parameters live in one flat vector (one Adam, one
-//! safetensors tensor per layer).
+//! Units: σ = ReLU(raw) per box half-width, the grid's length unit, so a sample spacing means the
+//! same in both fields. Unlike the grid (σ = 64·softplus) the network's density has no gain: as in
+//! NeRF--, whose σ = ReLU(raw) is per unit of its [0, 1] NDC depth, Adam's per-parameter steps then
+//! move σ slowly enough for the trunk to tell the object from the sky (see `Mlp::new`). Parameters
+//! live in one flat vector (one Adam, one safetensors tensor per layer).
 
-use super::grid::DENSITY_SCALE;
 use crate::train::encoding::{encode, encode_backward, encoded_dim};
 use crate::train::rng::Rng;
 
-/// Initial pre-activation of the density head: σ = DENSITY_SCALE · 0.01 = 0.64 per box unit, an
-/// optical depth of about 1.3 through the box, so every ray sees into the box at the start.
+/// Initial pre-activation (and σ) of the density head: 0.01 per box unit, an optical depth of 0.02
+/// through the box, so the first renders are nearly black and the sky's error is small.
 const INITIAL_DENSITY_RAW: f32 = 0.01;
+
+/// Factor on PyTorch's initial weights of the density head: σ starts within about ±0.005 of
+/// `INITIAL_DENSITY_RAW` everywhere, every density ReLU on.
+const DENSITY_HEAD_WEIGHT_SCALE: f32 = 1.0 / 64.0;
 
 /// Shape of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -102,17 +107,21 @@ impl Mlp {
                 *p = (rng.next_f32() * 2.0 - 1.0) * bound;
             }
         }
-        // The density head starts translucent. At PyTorch's scale its output is ±0.2, σ up to 13
-        // per box unit after DENSITY_SCALE: the box starts opaque, a saturated ray's composite does
-        // not depend on its densities (∂C/∂τ = c·T_final ≈ 0), and the sky gradients switch every
-        // density ReLU off before the object forms (measured on the tiny scene from known poses:
-        // validation stayed at the empty render's 11.8 dB at any learning rate; from this start it
-        // reaches 24.8 dB in 200 steps). Scaling the head's weights by 1/DENSITY_SCALE gives σ
-        // within about ±0.2 of INITIAL_DENSITY_RAW · DENSITY_SCALE, and Adam's per-parameter steps
-        // still reach opaque surfaces. On the reference pass this alone is not enough (README).
+        // The density head starts transparent and alive. Measured on the tiny scene and the
+        // reference pass from known poses (README "Benchmarks"):
+        // - PyTorch's scale with σ = 64·ReLU(raw): the box starts opaque, a saturated ray's
+        //   composite does not depend on its densities (∂C/∂τ = c·T_final ≈ 0), and the sky's
+        //   gradients switch every density ReLU off; validation stays at the empty render.
+        // - σ = 64·ReLU(0.01 + small): translucent (0.64 per unit) and fine on the tiny scene, but
+        //   on the reference pass (90 % sky) the sky's error dominates, Adam moves the head's bias
+        //   and its weights on non-negative features down in lockstep, and every density ReLU was
+        //   off within ~20 steps: an empty render at 1500 steps.
+        // - σ = ReLU(0.01 + small), no gain: the first renders are nearly black, so the sky's
+        //   error is small and the object's rays dominate the density gradient; the trunk learns
+        //   where the object is before the head could die (reference pass, known poses: see README).
         let density_head = layers[spec.depth];
         for w in &mut params[density_head.w..density_head.b] {
-            *w /= DENSITY_SCALE;
+            *w *= DENSITY_HEAD_WEIGHT_SCALE;
         }
         params[density_head.b] = INITIAL_DENSITY_RAW;
         Mlp { spec, layers, params }
@@ -177,7 +186,7 @@ impl Mlp {
         let lr = self.layers[s.depth + 3];
         let mut rad_raw = bias_rows(&self.params[lr.b..lr.b + 1], n);
         mm_acc(&mut rad_raw, &head, &self.params[lr.w..], n, s.head_width, 1, s.head_width, 0);
-        let sigma: Vec<f32> = sigma_raw.iter().map(|&r| DENSITY_SCALE * r.max(0.0)).collect();
+        let sigma: Vec<f32> = sigma_raw.iter().map(|&r| r.max(0.0)).collect();
         let radiance: Vec<f32> = rad_raw.iter().map(|&r| 1.0 / (1.0 + (-r).exp())).collect();
         cache.sigma_raw = sigma_raw;
         cache.feat = feat;
@@ -250,8 +259,7 @@ impl Mlp {
         let lf = self.layers[s.depth + 1];
         let g_feat = grad.as_deref_mut().map(|g| &mut g[lf.w..lf.b + w]);
         mm_back(&mut d_h, g_feat, last, &d_feat, &self.params[lf.w..], n, w, w, w, 0);
-        let d_sigma_raw: Vec<f32> =
-            (0..n).map(|i| if cache.sigma_raw[i] > 0.0 { d_sigma[i] * DENSITY_SCALE } else { 0.0 }).collect();
+        let d_sigma_raw: Vec<f32> = (0..n).map(|i| if cache.sigma_raw[i] > 0.0 { d_sigma[i] } else { 0.0 }).collect();
         let ls = self.layers[s.depth];
         let g_sigma = grad.as_deref_mut().map(|g| &mut g[ls.w..ls.b + 1]);
         mm_back(&mut d_h, g_sigma, last, &d_sigma_raw, &self.params[ls.w..], n, w, 1, w, 0);

@@ -626,6 +626,7 @@ impl GpuSession {
                 depth: c[1],
                 alpha: c[2],
                 n_used: c[3] as usize,
+                median_depth: 0.0,
             }));
         }
         Ok(out)
@@ -664,7 +665,13 @@ impl GpuSession {
             self.dispatch(&mut pass, pd, &bd, n_words);
         }
         self.ctx.queue.submit([enc.finish()]);
-        check(scope)
+        check(scope)?;
+        // As on the CPU: a field with no occupied cell keeps every cell, or no sample would ever
+        // be evaluated again. One read of the bits per refresh (cells³/8 bytes).
+        if self.occupancy()?.fraction() == 0.0 {
+            self.upload_occupancy(&Occupancy::full(cells));
+        }
+        Ok(())
     }
 
     /// The device's occupancy bitfield.
@@ -856,7 +863,6 @@ mod tests {
     //! The occupancy kernels against the trainer's own refresh (crate-private, hence here rather
     //! than in tests/gpu_parity.rs, which holds the other kernels' parity tests).
     use super::*;
-    use crate::train::backend::Backend;
     use crate::train::camera::{CameraKind, Orthographic};
     use crate::train::gpu::GpuOptions;
     use crate::train::model::CameraSet;
@@ -885,7 +891,7 @@ mod tests {
         set.set_camera(0, &cam);
         let model = Model::with_field(field.clone(), set, 16, 16, TrainConfig::default());
         let (threshold, step) = (0.01f32, 0.05f32);
-        let want = crate::train::trainer::refresh_occupancy(&field, threshold, step, Backend::Cpu);
+        let want = crate::train::trainer::refresh_occupancy(&field, threshold, step, &[], 0);
         assert!((0.05..0.9).contains(&want.fraction()), "the test needs a partly empty box: {}", want.fraction());
         let mut s = GpuSession::new(ctx, &model).unwrap();
         s.refresh_occupancy(threshold, step).unwrap();
