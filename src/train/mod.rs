@@ -170,6 +170,7 @@ pub struct TrainConfig {
     /// Steps between occupancy refreshes.
     pub occupancy_every: u64,
     /// Fraction of `max_steps` before the first refresh (every cell counts as occupied until then).
+    /// The MLP field also waits for `c2f_end` (see `TrainConfig::occupancy_start`).
     pub occupancy_warmup: f64,
     /// Rays stop when transmittance falls below this.
     pub early_termination: f32,
@@ -290,6 +291,18 @@ impl TrainConfig {
             occupancy: false,
             smoothness_weight: 0.0,
             ..TrainConfig::default()
+        }
+    }
+
+    /// Training progress from which the occupancy grid is refreshed. The MLP waits for its
+    /// encoding window to open fully as well: on the reference pass (orthographic, sweep start) a
+    /// refresh at the 5 % default culled the still-faint network to a few cells, and it sat near
+    /// the empty render (21.7 dB after 739 steps); refreshed from c2f_end it reached 32.8 dB
+    /// (README "Benchmarks"). The grid's refresh is exact, so it keeps `occupancy_warmup`.
+    pub fn occupancy_start(&self) -> f64 {
+        match self.field {
+            FieldKind::Grid => self.occupancy_warmup,
+            FieldKind::Mlp => self.occupancy_warmup.max(self.c2f_end),
         }
     }
 

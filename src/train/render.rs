@@ -26,13 +26,20 @@ pub struct RenderedView {
     pub alpha: Vec<f32>,
 }
 
-/// The march settings a finished model renders with (final resolution, all frequencies open).
+/// The march settings a trained model renders with: its grid's resolution, and for the MLP the
+/// encoding window at the step training stopped. A run ended by its time budget or by early
+/// stopping before `c2f_end` never trained its high frequencies, and opening them anyway renders
+/// noise (measured: an MLP at 28.2 dB in validation at step 400 of 3000 scored 20.7 dB, the empty
+/// render, when evaluated fully open).
 pub fn render_params(model: &Model, width: usize, height: usize) -> MarchParams {
     let cfg = &model.config;
     let base = 2.0 * super::camera::BOX_HALF_DIAGONAL / cfg.samples_per_ray as f64;
     let (step, c2f) = match &model.field {
         Field::Grid(g) => ((base * cfg.grid_resolution as f64 / g.res as f64) as f32, Vec::new()),
-        Field::Mlp(m) => (base as f32, c2f_weights(m.spec.pos_freqs, 1.0, 0.0, 0.0)),
+        Field::Mlp(m) => {
+            let progress = (model.optim.step as f64 / cfg.max_steps.max(1) as f64).min(1.0);
+            (base as f32, c2f_weights(m.spec.pos_freqs, progress, cfg.c2f_start, cfg.c2f_end))
+        }
     };
     MarchParams {
         step,
@@ -136,5 +143,31 @@ fn quadratic_fit(t: &[f64], y: &[f64]) -> [f64; 3] {
     match super::camera::inverse(&a) {
         Some(inv) => super::camera::mat_vec(&inv, b),
         None => [mean, 0.0, 0.0],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::camera::CameraKind;
+    use crate::train::field::mlp::{Mlp, MlpSpec};
+    use crate::train::model::CameraSet;
+    use crate::train::TrainConfig;
+
+    #[test]
+    fn an_mlp_renders_through_the_encoding_window_it_was_trained_with() {
+        let spec = MlpSpec { width: 8, depth: 2, skip: 1, pos_freqs: 4, dir_freqs: 1, head_width: 4 };
+        let cfg = TrainConfig { max_steps: 1000, c2f_start: 0.1, c2f_end: 0.5, ..TrainConfig::default() };
+        let cams = CameraSet::identity(CameraKind::Orthographic, 1, vec![0.0], 8);
+        let mut model = Model::with_field(Field::Mlp(Mlp::new(spec, 1)), cams, 8, 8, cfg);
+        // Stopped at step 100 (progress 0.1): only the identity term of the encoding was trained.
+        model.optim.step = 100;
+        assert_eq!(render_params(&model, 8, 8).c2f, vec![0.0; 4]);
+        // Progress 0.3: α = 2, frequencies 0 and 1 open.
+        model.optim.step = 300;
+        assert_eq!(render_params(&model, 8, 8).c2f, vec![1.0, 1.0, 0.0, 0.0]);
+        // Past c2f_end (or a resumed run beyond max_steps): everything open.
+        model.optim.step = 1200;
+        assert_eq!(render_params(&model, 8, 8).c2f, vec![1.0; 4]);
     }
 }

@@ -959,7 +959,7 @@ fn run_in_pool(
                 model.optim.field = AdamState::new(model.field.n_params());
                 fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
                 let mp = march_params(cfg, &model, p, false);
-                model.occupancy = if p >= cfg.occupancy_warmup {
+                model.occupancy = if p >= cfg.occupancy_start() {
                     refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, &mp.c2f, mix(cfg.seed ^ step))
                 } else {
                     Occupancy::full(occupancy_res(&model.field))
@@ -1166,7 +1166,7 @@ fn run_in_pool(
         let step = model.optim.step;
         let p = step as f64 / cfg.max_steps as f64;
 
-        if cfg.occupancy && p >= cfg.occupancy_warmup && step % cfg.occupancy_every.max(1) == 0 {
+        if cfg.occupancy && p >= cfg.occupancy_start() && step % cfg.occupancy_every.max(1) == 0 {
             let mp = march_params(cfg, &model, p, false);
             match device.as_mut() {
                 Some(d) => d.refresh_occupancy(cfg.occupancy_threshold, mp.step)?,
