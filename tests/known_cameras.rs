@@ -35,9 +35,50 @@ fn fixed_truth_cameras_give_exact_rotations_and_a_complete_version() {
     let metrics: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report/metrics.json")).unwrap()).unwrap();
     let rot = metrics["rotation_error_deg"].as_f64().expect("rotation error against the truth");
-    // Training frames keep the truth exactly; the held-out frame's pose is fitted, so the mean
-    // over all frames is small but not zero.
-    assert!(rot < 1.0, "rotation error {rot}° with fixed true cameras");
+    // Training frames keep the truth exactly: every rotation relative to the first training
+    // frame is the truth's, to rounding.
+    let read = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (learned, truth_json) = (read(&out.join("cameras.json")), read(&truth));
+    let matrix = |f: &serde_json::Value| -> [[f64; 3]; 3] {
+        let m = &f["rotation_body_to_camera"];
+        let mut r = [[0.0; 3]; 3];
+        for (i, row) in r.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = m[i][j].as_f64().expect("a 3×3 rotation");
+            }
+        }
+        r
+    };
+    // Angle of A·Bᵀ·(C·Dᵀ)ᵀ: how far relative rotation A·Bᵀ is from C·Dᵀ.
+    let relative_angle = |a: [[f64; 3]; 3], b: [[f64; 3]; 3], c: [[f64; 3]; 3], d: [[f64; 3]; 3]| {
+        let mul_t = |x: [[f64; 3]; 3], y: [[f64; 3]; 3]| {
+            let mut o = [[0.0; 3]; 3];
+            for i in 0..3 {
+                for j in 0..3 {
+                    o[i][j] = (0..3).map(|k| x[i][k] * y[j][k]).sum();
+                }
+            }
+            o
+        };
+        let e = mul_t(mul_t(a, b), mul_t(c, d));
+        (((e[0][0] + e[1][1] + e[2][2] - 1.0) / 2.0).clamp(-1.0, 1.0)).acos().to_degrees()
+    };
+    let frames_l = learned["frames"].as_array().expect("cameras.json frames");
+    let frames_t = truth_json["frames"].as_array().expect("truth.json frames");
+    let training: Vec<usize> = (0..frames_l.len()).filter(|&i| frames_l[i]["heldout"] == false).collect();
+    let r0 = training[0];
+    for &i in &training[1..] {
+        let err =
+            relative_angle(matrix(&frames_l[i]), matrix(&frames_l[r0]), matrix(&frames_t[i]), matrix(&frames_t[r0]));
+        assert!(err < 1e-3, "training frame {i} moved {err}° off its fixed true camera");
+    }
+    // The held-out frame's pose is fitted against this 150-step field of the 32×32 pass (14.6 dB
+    // against the truth), which puts it about 10° off: 1.27° in the mean over the 8 frames.
+    // Before session 5 the occupancy refresh culled this field to nothing, the fit had no
+    // gradient to follow, and the mean was 0.006°.
+    assert!(rot < 2.0, "rotation error {rot}° with fixed true cameras");
     assert!(out.join("cameras.json").is_file() && out.join("model.safetensors").is_file());
 }
 
