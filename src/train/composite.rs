@@ -21,8 +21,8 @@ pub struct Composite {
     /// Depth at which the accumulated weight reaches alpha / 2, interpolated within the sample
     /// (the median of the ray's termination distribution). The depth maps use it: a surface
     /// blurred along the ray pulls the expected depth toward the side with the longer tail, the
-    /// median stays at the surface. Not differentiated (no loss reads it); the device's chunk
-    /// kernels serve training and leave it 0.
+    /// median stays at the surface. Not differentiated (no loss reads it), so only the render path
+    /// fills it (`with_median_depth`); training steps and the device's chunk kernels leave it 0.
     pub median_depth: f32,
     /// Number of samples used before early termination.
     pub n_used: usize,
@@ -67,8 +67,14 @@ pub fn composite_forward(
         }
     }
     out.alpha = 1.0 - t;
-    out.median_depth = weighted_median(&scratch.weight, z, 0.5 * out.alpha);
     out
+}
+
+/// `c` with its median depth filled in, from the weights `composite_forward` left in `scratch`
+/// for the same ray and its sample depths `z`.
+pub fn with_median_depth(mut c: Composite, scratch: &CompositeScratch, z: &[f32]) -> Composite {
+    c.median_depth = weighted_median(&scratch.weight, z, 0.5 * c.alpha);
+    c
 }
 
 /// The depth where the running sum of `weight` reaches `half`, linear within the sample that
@@ -163,7 +169,9 @@ mod tests {
         let sigma: Vec<f32> = z.iter().map(|&z| if (a..b).contains(&z) { sigma0 } else { 0.0 }).collect();
         let radiance = vec![1.0f32; n];
         let delta = vec![dz; n];
-        let c = composite_forward(&sigma, &radiance, &delta, &z, 0.0, &mut CompositeScratch::default());
+        let mut scratch = CompositeScratch::default();
+        let c = composite_forward(&sigma, &radiance, &delta, &z, 0.0, &mut scratch);
+        let c = with_median_depth(c, &scratch, &z);
         let alpha = 1.0 - (-sigma0 * (b - a)).exp();
         assert!((c.alpha - alpha).abs() < 1e-3, "alpha {} vs {alpha}", c.alpha);
         let want = a - (1.0 - alpha / 2.0).ln() / sigma0;
@@ -177,9 +185,9 @@ mod tests {
         let delta = [0.1f32; 4];
         let radiance = [0.5f32; 4];
         let mut s = CompositeScratch::default();
-        let c = composite_forward(&[0.0, 0.0, 1e4, 0.0], &radiance, &delta, &z, 0.0, &mut s);
+        let c = with_median_depth(composite_forward(&[0.0, 0.0, 1e4, 0.0], &radiance, &delta, &z, 0.0, &mut s), &s, &z);
         assert!((0.15..=0.25).contains(&c.median_depth), "{}", c.median_depth);
-        let empty = composite_forward(&[0.0; 4], &radiance, &delta, &z, 0.0, &mut s);
+        let empty = with_median_depth(composite_forward(&[0.0; 4], &radiance, &delta, &z, 0.0, &mut s), &s, &z);
         assert_eq!(empty.median_depth, 0.0);
     }
 }

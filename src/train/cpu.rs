@@ -11,7 +11,8 @@
 
 use super::camera::{dot, Camera, CameraGrad, Ray};
 use super::composite::{
-    appearance_backward, apply_appearance, composite_backward, composite_forward, Composite, CompositeScratch,
+    appearance_backward, apply_appearance, composite_backward, composite_forward, with_median_depth, Composite,
+    CompositeScratch,
 };
 use super::field::grid::{DenseGrid, GridEval, GridGradRecord, GridLoc};
 use super::field::mlp::{Mlp, MlpCache};
@@ -257,7 +258,8 @@ pub fn grid_train_chunk(
     out
 }
 
-/// Render a chunk of rays through any field (forward only, no appearance applied).
+/// Render a chunk of rays through any field (forward only, no appearance applied), with each
+/// ray's median depth filled in (the training chunks skip it: no loss reads it).
 pub fn render_chunk(
     field: &Field,
     occ: Option<&Occupancy>,
@@ -273,7 +275,9 @@ pub fn render_chunk(
                 .map(|t| {
                     let ray = cams[t.frame as usize].ray(t.u as f64, t.v as f64, mp.width, mp.height);
                     march_grid(grid, occ, &ray, mp, t.jitter, &mut buf);
-                    composite_forward(&buf.sigma, &buf.radiance, &buf.delta, &buf.z, mp.t_min, &mut buf.scratch)
+                    let c =
+                        composite_forward(&buf.sigma, &buf.radiance, &buf.delta, &buf.z, mp.t_min, &mut buf.scratch);
+                    with_median_depth(c, &buf.scratch, &buf.z)
                 })
                 .collect()
         }
@@ -286,14 +290,15 @@ pub fn render_chunk(
                 .map(|r| {
                     let s = batch.ranges[r].clone();
                     let delta = vec![mp.step; s.len()];
-                    composite_forward(
+                    let c = composite_forward(
                         &sigma[s.clone()],
                         &radiance[s.clone()],
                         &delta,
-                        &batch.z[s],
+                        &batch.z[s.clone()],
                         mp.t_min,
                         &mut scratch,
-                    )
+                    );
+                    with_median_depth(c, &scratch, &batch.z[s])
                 })
                 .collect()
         }

@@ -548,7 +548,10 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
     // The occupancy warm-up is stretched to at least 60 steps: at the 5 % default, a 150-step
     // trial refreshed its occupancy after 7 steps, found no cell occupied yet and culled every
     // sample for good, so all first-round trials rendered nothing and tied (measured on the wide
-    // pass: every one scored 22.247 dB and the first three candidates went through).
+    // pass: every one scored 22.247 dB and the first three candidates went through). Since
+    // session 5 `refresh_occupancy` itself keeps every cell when it finds none; the stretch stays
+    // because a refresh that early still cuts a barely formed field to a few cells (not re-measured
+    // without it).
     TrainConfig {
         max_steps: steps,
         camera_warmup: 0.5,
