@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
-# Pose accuracy on the simulator: reference (pose-free, true start, fixed), overhead (ephemeris,
-# fixed, pose-free) and wide (pose-free from identity, sequential registration, the searched flyby
-# start with and without it), with one binary on fresh simulations; prints a markdown table.
-# Usage: cargo build --release && scripts/measure_poses.sh   (about 12 minutes on 2 cores)
+# Pose accuracy on the simulator: reference (default pose-free flyby search on three seeds, the
+# sweep start without a search, true start, fixed), overhead (ephemeris, fixed, pose-free) and
+# wide (default, the search over its own 90°, no search), with one binary on fresh simulations;
+# prints a markdown table.
+# Usage: cargo build --release && scripts/measure_poses.sh   (about 10 minutes on 2 cores)
 set -u
 B=${B:-$(cd "$(dirname "$0")/.." && pwd)/target/release/satd}
 W=${W:-/tmp/satd-poses}; rm -rf $W; mkdir -p $W; cd $W
 export NODEVICE_SELECT=1
 $B simulate --preset reference --out ref >/dev/null
+$B simulate --preset reference --seed 2 --out ref2 >/dev/null
+$B simulate --preset reference --seed 3 --out ref3 >/dev/null
 $B simulate --preset overhead --out ovh >/dev/null
 $B simulate --preset wide --out wide >/dev/null
 row() { # name, pass dir, then extra args placed after `train FRAMES --out DIR`
@@ -27,17 +30,16 @@ PY
 }
 echo "| run | PSNR vs truth | SSIM vs truth | PSNR vs frame | rotation err | depth err | train | whole | pose start |"
 echo "|---|---:|---:|---:|---:|---:|---:|---:|---|"
+NOSEARCH=(--set 'train.pose_init="sweep"' --set 'train.sweep_search_deg=[]')
 row reference ref
-row reference_search30 ref --set 'train.sweep_search_deg=[30.0]'
-row reference_flyby_search15_30_60 ref --set 'train.pose_init="flyby"' --set 'train.sweep_search_deg=[15.0, 30.0, 60.0]'
+row reference_seed2 ref2
+row reference_seed3 ref3
+row reference_sweep_start_no_search ref "${NOSEARCH[@]}"
 row reference_true_start ref --cameras ref/truth/truth.json
 row reference_true_fixed ref --cameras ref/truth/truth.json --set 'train.poses="fixed"'
 row overhead_ephemeris ovh
 row overhead_ephemeris_fixed ovh --set 'train.poses="fixed"'
 row overhead_pose_free ovh --set 'ephemeris.start="off"'
 row wide wide
-row wide_sequential wide --set 'train.registration="sequential"'
-row wide_flyby_search90 wide --set 'train.pose_init="flyby"' --set 'train.sweep_search_deg=[90.0]'
-row wide_flyby_search90_sequential wide --set 'train.pose_init="flyby"' --set 'train.sweep_search_deg=[90.0]' \
-  --set 'train.registration="sequential"'
-row wide_flyby_search60_120 wide --set 'train.pose_init="flyby"' --set 'train.sweep_search_deg=[60.0, 120.0]'
+row wide_search90 wide --set 'train.sweep_search_deg=[90.0]'
+row wide_sweep_start_no_search wide "${NOSEARCH[@]}"

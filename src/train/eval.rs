@@ -276,20 +276,33 @@ pub fn align_rotations(learned: &[Mat3], truth: &[Mat3]) -> RotationAlignment {
     }
 }
 
-/// Median depth error over object pixels, relative to the object's size. Both depths are in the
-/// same length unit (the caller converts: box units × scale, metres × pixels per metre); the
-/// unknown depth origin is removed by the median difference. Returns None without object pixels.
+/// Accumulated opacity below which a ray holds no surface: its median depth means nothing.
+pub const MIN_SURFACE_ALPHA: f32 = 0.05;
+
+/// Median depth error over the object's pixels (`mask`, from the truth), relative to the object's
+/// size. Both depths are in the same length unit (the caller converts: box units × scale, metres ×
+/// pixels per metre); the unknown depth origin is removed by the median difference over the pixels
+/// where the model has a surface (α ≥ `MIN_SURFACE_ALPHA`). An object pixel without one counts as
+/// a whole object size wrong, so a model cannot pass by leaving the hard parts empty.
+///
+/// Every object pixel counts, not only the opaque ones: the reference pass's dark solar wings come
+/// out semi-transparent (α 0.1–0.2 over about 80 % of the object), and an α > 0.5 filter scored the
+/// bright bus alone (measured in session 6: known poses 2.16 % either way; a searched flyby start
+/// 5.07 % on the bus, 1.99 % over the object, whose wings carry most of its depth range).
+/// Returns None without object pixels or without any surface on them.
 pub fn depth_error(depth: &[f32], alpha: &[f32], truth: &[f32], mask: &[bool], object_size: f64) -> Option<f64> {
-    let pairs: Vec<(f64, f64)> = (0..depth.len())
-        .filter(|&i| mask[i] && alpha[i] > 0.5 && truth[i].is_finite())
-        .map(|i| (depth[i] as f64, truth[i] as f64))
-        .collect();
-    if pairs.is_empty() || !(object_size > 0.0) {
+    let object: Vec<usize> = (0..depth.len()).filter(|&i| mask[i] && truth[i].is_finite()).collect();
+    let has_surface = |i: usize| alpha[i] >= MIN_SURFACE_ALPHA && depth[i].is_finite();
+    let mut diff: Vec<f64> =
+        object.iter().filter(|&&i| has_surface(i)).map(|&i| depth[i] as f64 - truth[i] as f64).collect();
+    if diff.is_empty() || !(object_size > 0.0) {
         return None;
     }
-    let mut diff: Vec<f64> = pairs.iter().map(|(d, t)| d - t).collect();
     let offset = median(&mut diff);
-    let mut err: Vec<f64> = pairs.iter().map(|(d, t)| (d - t - offset).abs()).collect();
+    let mut err: Vec<f64> = object
+        .iter()
+        .map(|&i| if has_surface(i) { (depth[i] as f64 - truth[i] as f64 - offset).abs() } else { object_size })
+        .collect();
     Some(median(&mut err) / object_size)
 }
 
@@ -300,5 +313,37 @@ fn median(v: &mut [f64]) -> f64 {
         v[n / 2]
     } else {
         0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_error_ignores_the_depth_origin_and_counts_empty_object_pixels_as_wrong() {
+        // Five object pixels and one sky pixel; the model's depths are the truth + 7 (the unknown
+        // origin) except one pixel 2 units off. Object size 10.
+        let truth = [1.0, 2.0, 3.0, 4.0, 5.0, 0.0];
+        let depth = [8.0, 9.0, 10.0, 11.0, 14.0, 0.0];
+        let mask = [true, true, true, true, true, false];
+        let opaque = [1.0; 6];
+        // Errors 0, 0, 0, 0, 2 → median 0.
+        assert_eq!(depth_error(&depth, &opaque, &truth, &mask, 10.0), Some(0.0));
+        // Faint matter still has a surface: α 0.1 counts like α 1.
+        let faint = [0.1; 6];
+        assert_eq!(depth_error(&depth, &faint, &truth, &mask, 10.0), Some(0.0));
+        // Three of five object pixels empty: each counts as one object size, so the median is 1.
+        let holes = [1.0, 0.0, 0.0, 0.0, 1.0, 1.0];
+        let e = depth_error(&depth, &holes, &truth, &mask, 10.0).unwrap();
+        assert!((e - 1.0).abs() < 1e-12, "{e}");
+        // Pixels 1 and 2 empty: the offset comes from pixels 0, 3, 4 (differences 7, 7, 9 → 7), and
+        // the errors are 0, 10, 10, 0, 2 → median 2, a fifth of the object size.
+        let two = [1.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+        let e = depth_error(&depth, &two, &truth, &mask, 10.0).unwrap();
+        assert!((e - 0.2).abs() < 1e-12, "{e}");
+        // No surface anywhere on the object, or no object: no figure.
+        assert_eq!(depth_error(&depth, &[0.0; 6], &truth, &mask, 10.0), None);
+        assert_eq!(depth_error(&depth, &opaque, &truth, &[false; 6], 10.0), None);
     }
 }

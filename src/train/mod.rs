@@ -103,8 +103,9 @@ pub struct TrainConfig {
     pub camera: CameraChoice,
     /// Field: "grid" (dense voxel grid, fast, default) or "mlp" (the paper's 8×256 network).
     pub field: FieldKind,
-    /// Pose start: "identity" (NeRF--) or "sweep" (identity + a learned uniform rotation).
-    /// A pose prior (ephemeris, a cameras file) replaces the identity start when the input has one.
+    /// Pose start: "identity" (NeRF--), "sweep" (identity + a learned uniform rotation) or "flyby"
+    /// (the default: identity + a learned straight-line pass, whose range change also sets the
+    /// scale). A pose prior (ephemeris, a cameras file) replaces it when the input has one.
     pub pose_init: PoseInit,
     /// "learned" (default) or "fixed" (rotations kept at the pose prior; needs one).
     pub poses: PoseMode,
@@ -118,17 +119,19 @@ pub struct TrainConfig {
     /// registration = "sequential": fraction of `max_steps` by which the last frame has joined;
     /// frames join in pairs (one per side) at evenly spaced steps until then.
     pub registration_end: f64,
-    /// Sweep start search (pose_init = "sweep" or "flyby"): total rotations over the pass, in
-    /// degrees, tried about 8 in-plane axes (plus no sweep) in short runs scored on left-out probe
-    /// frames; the best three are rerun 3× longer and the best starts the real run. Gradient descent
-    /// alone stays in the basin of its start (the field absorbs the rest). Empty = off (the default,
-    /// it costs 20–60 s). Measured with pose_init = "flyby": on the wide pass (90°, no ephemeris)
-    /// [90.0] gives 0.45–0.52° rotation error and 45.3 dB, against 26.5° from identity; on the
-    /// reference pass (30°) [15.0, 30.0, 60.0] gives 0.60° and 45.7 dB, against 6.9°.
+    /// Sweep start search (pose_init = "sweep" or "flyby", passes without a pose prior): total
+    /// rotations over the pass, in degrees, tried about 8 in-plane axes (plus no sweep) in short
+    /// runs scored on left-out probe frames; the best three are rerun 3× longer and the best starts
+    /// the real run. Gradient descent alone stays in the basin of its start (the field absorbs the
+    /// rest). Empty = off. On by default since session 6, for about 45 s on the reference pass:
+    /// with the flyby start, [15.0, 30.0, 60.0] gives 0.40–0.46° rotation error and 45.8–45.9 dB
+    /// on three seeds of the reference pass (30°), against 7.1° and 44.3 dB from the sweep start
+    /// without a search; [90.0] gives 0.39° on the wide pass (90°, no ephemeris).
     pub sweep_search_deg: Vec<f64>,
-    /// Steps of each first-round search run. Shorter runs cannot tell the axes apart: on the wide
-    /// pass at 150 steps every 90° candidate scored within 0.2 dB and the true axis ranked fourth;
-    /// at 450 it led by 2 dB.
+    /// Steps of each first-round search run (at most a quarter of `max_steps`, so a short run
+    /// searches in proportion). Shorter runs cannot tell the axes apart: on the wide pass at 150
+    /// steps every 90° candidate scored within 0.2 dB and the true axis ranked fourth; at 450 it
+    /// led by 2 dB.
     pub sweep_search_steps: u64,
     /// Rays (pixels) per optimisation step.
     pub rays_per_step: usize,
@@ -136,6 +139,8 @@ pub struct TrainConfig {
     /// (coarser grid stages use proportionally fewer).
     pub samples_per_ray: usize,
     /// Vertices per axis of the final grid (grid field); growth is final/4 → final/2 → final.
+    /// 128 rather than 96 since session 6: with known poses on the reference pass the median depth
+    /// error fell from 2.14 % to 1.32 % (1.89 % → 1.18 % on a second seed) for 0.6 s more training.
     pub grid_resolution: usize,
     /// Step budget; the coarse-to-fine schedule is laid out over it.
     pub max_steps: u64,
@@ -227,17 +232,17 @@ impl Default for TrainConfig {
         TrainConfig {
             camera: CameraChoice::Auto,
             field: FieldKind::Grid,
-            pose_init: PoseInit::Sweep,
+            pose_init: PoseInit::Flyby,
             poses: PoseMode::Learned,
             train_resolution: 96,
             registration: Registration::Joint,
             registration_seed_frames: 4,
             registration_end: 0.4,
-            sweep_search_deg: Vec::new(),
+            sweep_search_deg: vec![15.0, 30.0, 60.0],
             sweep_search_steps: 450,
             rays_per_step: 4096,
             samples_per_ray: 192,
-            grid_resolution: 96,
+            grid_resolution: 128,
             max_steps: 3000,
             time_budget_s: 170.0,
             lr_field: None,

@@ -212,7 +212,9 @@ fn new_model(
         FieldKind::Mlp => Field::Mlp(Mlp::new(MlpSpec::default(), cfg.seed)),
     };
     let mut cameras = CameraSet::identity(kind, n_frames, tau, prep.width);
-    cameras.flyby = cfg.pose_init == PoseInit::Flyby && kind == CameraKind::Orthographic;
+    // A pose prior gives each frame's rotation and range itself; a flyby path on top would only
+    // pull those ranges toward its own (its scale prior holds residual scales at the pass mean).
+    cameras.flyby = cfg.pose_init == PoseInit::Flyby && kind == CameraKind::Orthographic && pose_prior.is_none();
     if let Some(prior) = pose_prior {
         apply_pose_prior(&mut cameras, prior, reference_frame);
     }
@@ -471,7 +473,7 @@ fn search_sweep(
     // Round one tells the basins apart; round two re-runs the best three three times longer,
     // because the best are usually a start and its mirror image (orthographic views cannot tell a
     // depth-reversed object turning the other way until self-occlusion and shadows are fitted).
-    let steps = cfg.sweep_search_steps.max(8);
+    let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
     let mut scored = trials.run(&candidates, steps, backend, pool)?;
     scored.sort_by(|a, b| a.1.total_cmp(&b.1));
     let finalists: Vec<[f64; 3]> = scored.iter().take(3).map(|(start, _, _)| *start).collect();
@@ -544,7 +546,10 @@ impl SweepTrials<'_> {
 
 /// The configuration of one sweep-search trial of `steps` steps, derived from the run's own.
 fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
-    // Half the final grid resolution and half the rays: a trial has only to tell basins apart.
+    // Half the final grid resolution, at most 48, and half the rays: a trial has only to tell
+    // basins apart. A finer trial grid fits the wrong one too well: with a 128 final grid, trials at
+    // 64 chose a basin 4.4° off on three seeds of the reference pass (flyby, [15, 30, 60]), at 48
+    // the right one (0.40–0.46°; session 6).
     // The occupancy warm-up is stretched to at least 60 steps: at the 5 % default, a 150-step
     // trial refreshed its occupancy after 7 steps, found no cell occupied yet and culled every
     // sample for good, so all first-round trials rendered nothing and tied (measured on the wide
@@ -556,7 +561,7 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
         max_steps: steps,
         camera_warmup: 0.5,
         occupancy_warmup: cfg.occupancy_warmup.max(60.0 / steps as f64).min(0.5),
-        grid_resolution: (cfg.grid_resolution / 2).max(16),
+        grid_resolution: (cfg.grid_resolution / 2).clamp(16, 48),
         rays_per_step: (cfg.rays_per_step / 2).max(256),
         val_every: 0,
         checkpoint_every: 0,
