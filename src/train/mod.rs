@@ -124,9 +124,9 @@ pub struct TrainConfig {
     /// runs scored on left-out probe frames; the best three are rerun 3× longer and the best starts
     /// the real run. Gradient descent alone stays in the basin of its start (the field absorbs the
     /// rest). Empty = off. On by default since session 6, for about 45 s on the reference pass:
-    /// with the flyby start, [15.0, 30.0, 60.0] gives 0.40–0.46° rotation error and 45.8–45.9 dB
+    /// with the flyby start, [15.0, 30.0, 90.0] gives 0.40–0.46° rotation error and 45.8–45.9 dB
     /// on three seeds of the reference pass (30°), against 7.1° and 44.3 dB from the sweep start
-    /// without a search; [90.0] gives 0.39° on the wide pass (90°, no ephemeris).
+    /// without a search, and 0.39° on the wide pass (90°, no ephemeris; 2.8° with [15, 30, 60]).
     pub sweep_search_deg: Vec<f64>,
     /// Steps of each first-round search run (at most a quarter of `max_steps`, so a short run
     /// searches in proportion). Shorter runs cannot tell the axes apart: on the wide pass at 150
@@ -238,7 +238,7 @@ impl Default for TrainConfig {
             registration: Registration::Joint,
             registration_seed_frames: 4,
             registration_end: 0.4,
-            sweep_search_deg: vec![15.0, 30.0, 60.0],
+            sweep_search_deg: vec![15.0, 30.0, 90.0],
             sweep_search_steps: 450,
             rays_per_step: 4096,
             samples_per_ray: 192,
