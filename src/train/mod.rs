@@ -139,8 +139,11 @@ pub struct TrainConfig {
     /// (coarser grid stages use proportionally fewer).
     pub samples_per_ray: usize,
     /// Vertices per axis of the final grid (grid field); growth is final/4 → final/2 → final.
-    /// 128 rather than 96 since session 6: with known poses on the reference pass the median depth
-    /// error fell from 2.14 % to 1.32 % (1.89 % → 1.18 % on a second seed) for 0.6 s more training.
+    /// 128 rather than 96 since session 6 (with the search's trial grids kept at 48): on three seeds
+    /// of the reference pass the searched start's rotation error fell from 0.57–0.61° to
+    /// 0.40–0.46° and PSNR rose from 45.5–45.7 to 45.8–45.9 dB, for a few seconds more training.
+    /// With known poses the bus's depth improved (2.14 % → 1.32 %), the whole object's did not
+    /// (2.14 % → 2.27 %).
     pub grid_resolution: usize,
     /// Step budget; the coarse-to-fine schedule is laid out over it.
     pub max_steps: u64,
