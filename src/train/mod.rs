@@ -205,7 +205,11 @@ pub struct TrainConfig {
     pub c2f_end: f64,
     /// Total-variation weights on the grid's raw density and radiance (0 = off). Adam normalises
     /// the summed gradient, so even 1e-5 outweighs the per-ray data term and blurs the field
-    /// (measured: 40 → 21 dB on the tiny scene); keep these ≤ 1e-7 when used.
+    /// (measured: 40 → 21 dB on the tiny scene); keep these ≤ 1e-7 when used. tv_density = 1e-9
+    /// by default since session 6: the dark wings' faint density is otherwise noisy in depth. On
+    /// the reference pass the median depth error fell from 2.27 % to 1.36 % with known poses and
+    /// from 1.96–2.09 % to 0.96–0.98 % on three seeds by default, PSNR unchanged or higher
+    /// (1e-8: 1.56 % but −0.9 dB; 1e-7: 2.47 %, −3.9 dB). The sweep search's trials run without it.
     pub tv_density: f64,
     pub tv_radiance: f64,
     /// Maximum L2 norm of each parameter group's gradient (field, cameras).
@@ -270,7 +274,7 @@ impl Default for TrainConfig {
             flyby_scale_weight: 1.0,
             c2f_start: 0.1,
             c2f_end: 0.5,
-            tv_density: 0.0,
+            tv_density: 1e-9,
             tv_radiance: 0.0,
             grad_clip: 10.0,
             max_rollbacks: 5,

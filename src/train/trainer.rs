@@ -563,6 +563,10 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
         occupancy_warmup: cfg.occupancy_warmup.max(60.0 / steps as f64).min(0.5),
         grid_resolution: (cfg.grid_resolution / 2).clamp(16, 48),
         rays_per_step: (cfg.rays_per_step / 2).max(256),
+        // No smoothness priors in the trials: with the default tv_density on, the reference pass's
+        // seed 2 chose a basin 3.7° off (seeds 1 and 3 unchanged; session 6).
+        tv_density: 0.0,
+        tv_radiance: 0.0,
         val_every: 0,
         checkpoint_every: 0,
         // `sweep_search_deg` stays as it is: it marks the trial's start as informed, so the
