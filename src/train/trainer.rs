@@ -4,7 +4,7 @@
 //! stopping and the caller's progress/checkpoint hook. The per-ray math is in `cpu` behind
 //! `Backend`; this module only orchestrates it and owns no numerics beyond sums of gradients.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::adam::{clip_norm_f32, clip_norm_f64, AdamParams, AdamState};
 use super::backend::{flush_denormals, Backend, DenormalGuard};
@@ -446,6 +446,7 @@ fn search_sweep(
     cfg: &TrainConfig,
     base: &Model,
     training: &[usize],
+    deadline: Option<Instant>,
     backend: Backend,
     pool: &rayon::ThreadPool,
 ) -> Result<([f64; 3], f64), TrainError> {
@@ -460,7 +461,8 @@ fn search_sweep(
     let targets = prepare_frames(&input.frames, cfg.train_resolution, &kept)?;
     let mut probe_base = base.clone();
     probe_base.heldout = probe_input.heldout.clone();
-    let trials = SweepTrials { input: &probe_input, cfg, base: &probe_base, probes: &probes, targets: &targets };
+    let trials =
+        SweepTrials { input: &probe_input, cfg, base: &probe_base, probes: &probes, targets: &targets, deadline };
 
     let mut candidates = vec![[0.0; 3]];
     for &deg in &cfg.sweep_search_deg {
@@ -479,7 +481,9 @@ fn search_sweep(
     let finalists: Vec<[f64; 3]> = scored.iter().take(3).map(|(start, _, _)| *start).collect();
     let mut finals = trials.run(&finalists, steps * 3, backend, pool)?;
     finals.sort_by(|a, b| a.1.total_cmp(&b.1));
-    Ok(finals.first().map(|(_, _, path)| *path).unwrap_or(([0.0; 3], 0.0)))
+    // Past the deadline the finals may not have run; the best first-round trial stands in.
+    let best = finals.first().or(scored.first());
+    Ok(best.map(|(_, _, path)| *path).unwrap_or(([0.0; 3], 0.0)))
 }
 
 /// What every sweep trial shares: the input with the probes held out, and the probes' targets.
@@ -489,6 +493,8 @@ struct SweepTrials<'a> {
     base: &'a Model,
     probes: &'a [usize],
     targets: &'a PreparedFrames,
+    /// When the search must stop (a share of the run's time budget): later trials are skipped.
+    deadline: Option<Instant>,
 }
 
 impl SweepTrials<'_> {
@@ -504,6 +510,14 @@ impl SweepTrials<'_> {
         let trial_cfg = trial_config(cfg, steps);
         let mut out = Vec::with_capacity(starts.len());
         for &a in starts {
+            if self.deadline.is_some_and(|d| Instant::now() >= d) {
+                tracing::warn!(
+                    tried = out.len(),
+                    skipped = starts.len() - out.len(),
+                    "sweep search stopped at its share of the time budget"
+                );
+                break;
+            }
             let mut m = self.base.clone();
             m.cameras.sweep = a;
             m.config = trial_cfg.clone();
@@ -543,6 +557,12 @@ impl SweepTrials<'_> {
         total / self.probes.len() as f64
     }
 }
+
+/// Share of `time_budget_s` the sweep search may use before it stops starting trials, so the real
+/// run keeps the rest. Before it existed, under a 60 s budget the search took 45–60 s and the real
+/// run got between 1396 steps and one, with the machine's load (session 6 bench). At the default
+/// 170 s budget the reference pass's search (about 45 s) is untouched.
+const SEARCH_BUDGET_SHARE: f64 = 0.5;
 
 /// The configuration of one sweep-search trial of `steps` steps, derived from the run's own.
 fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
@@ -920,7 +940,11 @@ fn run_in_pool(
             let times = normalised_times(&s.times, n_frames);
             let mut m = new_model(cfg, kind, &s.prep, times, &input.heldout, prior, ranges, reference);
             if cfg.searches_sweep() && prior.is_none() {
-                (m.cameras.sweep, m.cameras.closest_tau) = search_sweep(input, cfg, &m, &s.time_order, backend, pool)?;
+                let deadline = Duration::try_from_secs_f64(cfg.time_budget_s * SEARCH_BUDGET_SHARE)
+                    .ok()
+                    .and_then(|d| start.checked_add(d));
+                (m.cameras.sweep, m.cameras.closest_tau) =
+                    search_sweep(input, cfg, &m, &s.time_order, deadline, backend, pool)?;
             }
             m
         }
