@@ -101,12 +101,21 @@ enum Command {
         cameras: Option<PathBuf>,
     },
     /// Fit held-out frames' poses with the field frozen; write renders, targets and metrics.
+    /// Raw frames (as they landed) go through the model's recorded preprocessing first.
     Eval {
         model: PathBuf,
         #[arg(required = true)]
         files: Vec<PathBuf>,
         #[arg(long)]
         out: PathBuf,
+        /// An object mask per frame file (0/1 image in that frame's source pixels, same order):
+        /// adds the in-mask PSNR and SSIM.
+        #[arg(long = "mask")]
+        masks: Vec<PathBuf>,
+        /// auto: preprocessed when the file is a `satd preprocess` FITS or a version's
+        /// frames/*.png, raw otherwise; raw or preprocessed force one.
+        #[arg(long, value_enum, default_value = "auto")]
+        input: commands::eval::EvalInput,
     },
     /// Render novel views and depth from a model.
     Render {
@@ -218,7 +227,9 @@ fn main() -> ExitCode {
         Command::Run => commands::run::run(&globals),
         Command::Reprocess { pass_id, force } => commands::reprocess::run(&globals, &pass_id, force),
         Command::Train { frames, out, cameras } => commands::train::run(&globals, &frames, &out, cameras.as_deref()),
-        Command::Eval { model, files, out } => commands::eval::run(&globals, &model, &files, &out),
+        Command::Eval { model, files, out, masks, input } => {
+            commands::eval::run(&globals, &model, &files, &masks, input, &out)
+        }
         Command::Render { model, out, trajectory } => commands::render::run(&model, &out, trajectory.as_deref()),
         Command::Bench { quick, out, configs, frames, stress, presets } => commands::bench::run_with(
             &globals,

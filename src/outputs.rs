@@ -61,7 +61,12 @@ pub struct RunMetrics {
     pub stop_reason: StopReason,
     pub rollbacks: u32,
     pub mean_samples_per_ray: f64,
-    pub final_val_psnr: Option<f64>,
+    /// PSNR of the last validation render over the held-back training pixels of every frame, peak
+    /// 1 on the pass's intensity scale: what early stopping watches, not an image metric (it
+    /// flatters a pass whose frames differ in brightness; the held-out figures above do not).
+    pub final_val_psnr_pass_peak: Option<f64>,
+    /// How every image metric here is computed (`train::eval::METRIC_CONVENTION`).
+    pub metric_convention: &'static str,
     /// Where the cameras started: "sweep start", "sweep search", "cameras file …", "ephemeris (…)".
     pub pose_source: String,
     /// Per frame, what the ephemeris gave (aspect, phase, range, …), when the cameras started from it.

@@ -25,6 +25,9 @@ use crate::train::eval::{self, EvalConfig};
 use crate::train::{self, Model, TrainConfig, TrainInput, TrainOutcome};
 use crate::truth::PassTruth;
 
+/// The model-file metadata entry holding the pass's `PassPreprocessing` as JSON.
+pub const PREPROCESSING_METADATA_KEY: &str = "preprocessing";
+
 /// What the pipeline needs to know about a pass.
 #[derive(Clone, Debug)]
 pub struct PassInput {
@@ -352,6 +355,10 @@ pub fn process_frames(
     let mut model_metadata = HashMap::new();
     model_metadata.insert("pass_id".to_string(), pass_id.to_string());
     model_metadata.insert("satd_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    // What a later frame must go through to be scored against this model (`satd eval`).
+    if let Ok(record) = serde_json::to_string(&pre.record) {
+        model_metadata.insert(PREPROCESSING_METADATA_KEY.to_string(), record);
+    }
     if let Some(step) = resumed_from {
         model_metadata.insert("resumed_from_step".to_string(), step.to_string());
     }
@@ -528,7 +535,8 @@ pub fn run_metrics(pass_id: &str, outcome: &TrainOutcome, heldout: Vec<HeldoutRe
         stop_reason: outcome.stop_reason,
         rollbacks: outcome.rollbacks,
         mean_samples_per_ray: outcome.mean_samples_per_ray,
-        final_val_psnr: outcome.curve.iter().rev().find_map(|p| p.val_psnr),
+        final_val_psnr_pass_peak: outcome.curve.iter().rev().find_map(|p| p.val_psnr),
+        metric_convention: eval::METRIC_CONVENTION,
         pose_source: String::new(),
         geometry: Vec::new(),
     }

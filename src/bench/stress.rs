@@ -226,7 +226,7 @@ fn check_written(report: &PassReport, dir: &Path) -> Result<(), String> {
         ("mean_heldout_psnr", m.mean_heldout_psnr),
         ("mean_heldout_ssim", m.mean_heldout_ssim),
         ("mean_heldout_psnr_vs_truth", m.mean_heldout_psnr_vs_truth),
-        ("final_val_psnr", m.final_val_psnr),
+        ("final_val_psnr_pass_peak", m.final_val_psnr_pass_peak),
         ("rotation_error_deg", m.rotation_error_deg),
         ("depth_error_rel", m.depth_error_rel),
     ];

@@ -461,7 +461,7 @@ fn search_cosmics(
         }
         all_hits.extend(hits);
     }
-    all_hits.len() + complete_tracks(frame, &all_hits, &mut is_hit, sky)
+    all_hits.len() + complete_tracks(frame, &all_hits, &mut is_hit, sky, noise, k)
 }
 
 /// The sharpness a real image can have. The image is a non-negative scene convolved with the PSF
@@ -620,14 +620,23 @@ fn neighbours_8(i: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {
 /// axis is fitted, and every pixel whose centre lies within 0.65 px of that axis (a diagonal
 /// track's side neighbours are at 0.71), from one pixel before the first hit to one after the
 /// last, is masked and repaired. Returns the pixels added.
-fn complete_tracks(frame: &mut Frame, hits: &[usize], is_hit: &mut [bool], sky: &[f32]) -> usize {
+fn complete_tracks(
+    frame: &mut Frame,
+    hits: &[usize],
+    is_hit: &mut [bool],
+    sky: &[f32],
+    noise: NoiseModel,
+    k_sigma: f32,
+) -> usize {
     let (w, h) = (frame.width, frame.height);
     let mut seen: std::collections::HashSet<usize> = std::collections::HashSet::new();
     let mut added = Vec::new();
+    let mut retouch = Vec::new();
     for &start in hits {
         if !seen.insert(start) {
             continue;
         }
+        let first_added = added.len();
         let mut group = vec![start];
         let mut k = 0;
         while k < group.len() {
@@ -671,14 +680,31 @@ fn complete_tracks(frame: &mut Frame, hits: &[usize], is_hit: &mut [bool], sky: 
                 let t = along(cx, cy);
                 let across = ((cx - mx) * -uy + (cy - my) * ux).abs();
                 let j = y as usize * w + x as usize;
-                if t >= t0 && t <= t1 && across <= 0.65 && !is_hit[j] && frame.valid[j] {
+                if !(t >= t0 && t <= t1) || is_hit[j] || !frame.valid[j] {
+                    continue;
+                }
+                // On the line: always part of the track. Up to 1.6 px off it: the other half of a
+                // track that deposits on two pixel columns (an oblique hit shares its charge
+                // between neighbours), taken when it stands `k_sigma` σ above the sky. Both halves are
+                // sharp together but neither alone breaks the PSF bound by much, and leaving the
+                // second column repaired the first from it: ~1000 ADU ridges stayed behind on a
+                // Mitsuba pass's 2-px-wide tracks.
+                let excess = frame.pixels[j] - sky[j];
+                let stands_above = excess > 0.0 && excess * excess > k_sigma * k_sigma * noise.variance(frame.pixels[j], sky[j]);
+                if across <= 0.65 || (across <= 1.6 && stands_above) {
                     is_hit[j] = true;
                     added.push(j);
                 }
             }
         }
+        if added.len() > first_added {
+            // The group's pixels were repaired from neighbours that are only now known to be
+            // track: repair them again from what is left.
+            retouch.extend(group.iter().copied());
+        }
     }
-    repair(frame, &added, is_hit, sky);
+    retouch.extend(added.iter().copied());
+    repair(frame, &retouch, is_hit, sky);
     added.len()
 }
 

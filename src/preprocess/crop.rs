@@ -30,6 +30,8 @@ pub struct ObjectInfo {
     /// Summed excess over the sky, in data units.
     pub flux: f64,
     pub n_pixels: usize,
+    /// Separate components (bus, wings, antennas) taken together as the object.
+    pub n_parts: usize,
     pub touches_border: bool,
     pub sky: f64,
     pub sky_sigma: f64,
@@ -37,6 +39,11 @@ pub struct ObjectInfo {
 
 /// Find the object. `Err(reason)` when there is none (flat frame, nothing above threshold).
 pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo, String> {
+    detect_silhouette(frame, cfg).map(|(o, _)| o)
+}
+
+/// `detect_object`, with the object's silhouette for registering frames against each other.
+pub fn detect_silhouette(frame: &Frame, cfg: &PreprocessConfig) -> Result<(ObjectInfo, Silhouette), String> {
     let (w, h) = (frame.width, frame.height);
     // 50 000 samples fix the sky level and σ of the detection threshold to ≈ 0.5 % of σ; the
     // κσ-clip over more (this was 200 000) took most of the detection's time.
@@ -55,8 +62,10 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
     if !(peak > sky) {
         return Err(format!("no object: frame is flat at {sky:.3}"));
     }
-    // A noiseless frame (σ = 0) still needs a threshold above the sky: 1 % of the peak excess.
-    let floor = 0.01 * (peak - sky);
+    // A noiseless frame (σ = 0) still needs a threshold above the sky: 0.1 % of the peak excess.
+    // Not more: when a wing glints 130× brighter than the bus, a 1 % floor sits above the whole
+    // bus and the crop keeps the wing alone.
+    let floor = 1e-3 * (peak - sky);
     let bin = (w.min(h) / 128).clamp(1, 4);
     let (bw, bh) = (w.div_ceil(bin), h.div_ceil(bin));
     let mut binned = vec![0.0f32; bw * bh];
@@ -85,9 +94,11 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
             c > 0 && *b > bin_threshold
         })
         .collect();
-    // 8-connected components on the binned mask; keep the brightest compact one.
+    // 8-connected components on the binned mask: the satellite's parts (bus, wings on thin
+    // booms, antennas) are often separate components, so the object is the brightest compact one
+    // together with every compact component near it (`merge_parts`).
     let mut label = vec![u32::MAX; bw * bh];
-    let mut best: Option<(f64, Vec<usize>)> = None;
+    let mut parts: Vec<Part> = Vec::new();
     let mut n_streaks = 0;
     let mut stack = Vec::new();
     for start in 0..bw * bh {
@@ -121,19 +132,18 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
             n_streaks += 1;
             continue;
         }
-        let flux: f64 = members.iter().map(|&i| binned[i] as f64).sum();
-        if best.as_ref().is_none_or(|(f, _)| flux > *f) {
-            best = Some((flux, members));
-        }
+        parts.push(Part::new(members, &binned, bw));
     }
-    let Some((_, members)) = best else {
+    if parts.is_empty() {
         return Err(format!(
             "no object above {:.1}σ (sky {sky:.2}, σ {sigma:.3}){}",
             cfg.detect_sigma,
             if n_streaks > 0 { format!("; {n_streaks} streak-like source(s) ignored") } else { String::new() }
         ));
-    };
-    // Refine at full resolution inside the component's bins (dilated by one bin).
+    }
+    let gap_bins = (cfg.part_gap_px / bin as f64).max(0.0);
+    let (members, n_parts) = merge_parts(parts, gap_bins, cfg.part_gap_fraction);
+    // Refine at full resolution inside the object's bins (dilated by one bin).
     let mut in_region = vec![false; bw * bh];
     for &i in &members {
         let (x, y) = ((i % bw) as isize, (i / bw) as isize);
@@ -148,6 +158,7 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
     }
     let pix_threshold = (3.0 * sigma).max(floor);
     let (mut sx, mut sy, mut sf, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    let mut pixels = Vec::new();
     let (mut xmin, mut xmax, mut ymin, mut ymax) = (usize::MAX, 0usize, usize::MAX, 0usize);
     // Only the region's bounding box is visited (same pixels, same order as a full scan).
     let (bx0, bx1, by0, by1) = in_region
@@ -167,10 +178,15 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
             if !frame.valid[i] || e <= pix_threshold {
                 continue;
             }
-            sx += e * (x as f64 + 0.5);
-            sy += e * (y as f64 + 0.5);
+            // The silhouette's centroid, every pixel of the object counted once: a flux-weighted
+            // centroid follows a glinting wing (up to 19 % of the frame width on a Mitsuba pass
+            // whose wing flashes 130× brighter than the bus) and the pass's frames would be
+            // centred on different parts.
+            sx += x as f64 + 0.5;
+            sy += y as f64 + 0.5;
             sf += e;
             n += 1;
+            pixels.push((x as u32, y as u32));
             (xmin, xmax, ymin, ymax) = (xmin.min(x), xmax.max(x), ymin.min(y), ymax.max(y));
         }
     }
@@ -179,7 +195,233 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
     }
     let extent = ((xmax - xmin + 1).max(ymax - ymin + 1)) as f64;
     let touches_border = xmin == 0 || ymin == 0 || xmax + 1 == w || ymax + 1 == h;
-    Ok(ObjectInfo { cx: sx / sf, cy: sy / sf, extent, flux: sf, n_pixels: n, touches_border, sky, sky_sigma: sigma })
+    let info = ObjectInfo {
+        cx: sx / n as f64,
+        cy: sy / n as f64,
+        extent,
+        flux: sf,
+        n_pixels: n,
+        n_parts,
+        touches_border,
+        sky,
+        sky_sigma: sigma,
+    };
+    let silhouette = Silhouette { pixels, bbox: [xmin as u32, xmax as u32, ymin as u32, ymax as u32] };
+    Ok((info, silhouette))
+}
+
+/// The object's pixels in one frame (full resolution, above the refinement threshold).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Silhouette {
+    /// (x, y) of every object pixel.
+    pub pixels: Vec<(u32, u32)>,
+    /// Inclusive bounding box: x min, x max, y min, y max.
+    pub bbox: [u32; 4],
+}
+
+impl Silhouette {
+    /// The largest distance from (cx, cy) to the far side of the bounding box, along x or y.
+    pub fn reach(&self, cx: f64, cy: f64) -> f64 {
+        let [x0, x1, y0, y1] = self.bbox.map(|v| v as f64);
+        [cx - x0, x1 + 1.0 - cx, cy - y0, y1 + 1.0 - cy].into_iter().fold(0.0, f64::max)
+    }
+}
+
+/// The shift d that best lays silhouette `b` onto silhouette `a`: the point at `a_ref + x` in a's
+/// frame and the point at `b_ref + x + d` in b's are the same part of the object. Found by the
+/// largest overlap of the two masks, first on a coarse grid over ±`max_shift` pixels, then at full
+/// resolution around the coarse peak, with a parabola through the peak and its neighbours for the
+/// subpixel part. Overlap of silhouettes, not of intensities, so a part that glints in one frame
+/// weighs no more than it does in the other, and a part that vanishes (a wing turned away from the
+/// sun) leaves the rest to align.
+/// Also returns the overlap at that shift as a fraction of the smaller silhouette (1 when one lies
+/// wholly inside the other).
+pub fn silhouette_shift(
+    a: &Silhouette,
+    a_ref: (f64, f64),
+    b: &Silhouette,
+    b_ref: (f64, f64),
+    max_shift: f64,
+) -> ((f64, f64), f64) {
+    let extent = |s: &Silhouette| (s.bbox[1] - s.bbox[0] + 1).max(s.bbox[3] - s.bbox[2] + 1) as f64;
+    let coarse = (extent(a).max(extent(b)) / 48.0).floor().max(1.0) as i64;
+    let radius = (max_shift.max(1.0) / coarse as f64).ceil() as i64;
+    // Masks relative to their reference points, on a grid of `q`-pixel cells.
+    let raster = |s: &Silhouette, r: (f64, f64), q: i64, pad: i64| {
+        let rel: Vec<(i64, i64)> = s
+            .pixels
+            .iter()
+            .map(|&(x, y)| (((x as f64 + 0.5 - r.0).floor() as i64).div_euclid(q), ((y as f64 + 0.5 - r.1).floor() as i64).div_euclid(q)))
+            .collect();
+        let (x0, x1, y0, y1) = rel.iter().fold((i64::MAX, i64::MIN, i64::MAX, i64::MIN), |(a, b, c, d), &(x, y)| {
+            (a.min(x), b.max(x), c.min(y), d.max(y))
+        });
+        let (x0, y0) = (x0 - pad, y0 - pad);
+        let (w, h) = ((x1 - x0 + 1 + pad) as usize, (y1 - y0 + 1 + pad) as usize);
+        let mut grid = vec![false; w * h];
+        for &(x, y) in &rel {
+            grid[(y - y0) as usize * w + (x - x0) as usize] = true;
+        }
+        (rel, grid, x0, y0, w, h)
+    };
+    let overlap = |rel: &[(i64, i64)], grid: &[bool], gx0: i64, gy0: i64, gw: usize, gh: usize, dx: i64, dy: i64| {
+        let mut count = 0u32;
+        for &(x, y) in rel {
+            let (u, v) = (x + dx - gx0, y + dy - gy0);
+            if u >= 0 && v >= 0 && (u as usize) < gw && (v as usize) < gh && grid[v as usize * gw + u as usize] {
+                count += 1;
+            }
+        }
+        count
+    };
+    if a.pixels.is_empty() || b.pixels.is_empty() {
+        return ((0.0, 0.0), 0.0);
+    }
+    // Coarse: a's cells shifted onto b's grid.
+    let (ra, _, _, _, _, _) = raster(a, a_ref, coarse, 0);
+    let (_, gb, bx0, by0, bw, bh) = raster(b, b_ref, coarse, 0);
+    // Coarse cells repeat in `ra`: count each once.
+    let mut ra = ra;
+    ra.sort_unstable_by_key(|&(x, y)| (y, x));
+    ra.dedup();
+    let mut best = (0u32, 0i64, 0i64);
+    for dy in -radius..=radius {
+        for dx in -radius..=radius {
+            let c = overlap(&ra, &gb, bx0, by0, bw, bh, dx, dy);
+            // Ties go to the smaller shift.
+            if c > best.0 || (c == best.0 && dx * dx + dy * dy < best.1 * best.1 + best.2 * best.2) {
+                best = (c, dx, dy);
+            }
+        }
+    }
+    // Fine: full resolution within one coarse cell of the coarse peak.
+    let (ra, _, _, _, _, _) = raster(a, a_ref, 1, 0);
+    let (_, gb, bx0, by0, bw, bh) = raster(b, b_ref, 1, 0);
+    let (cx, cy) = (best.1 * coarse, best.2 * coarse);
+    let reach = coarse + 1;
+    let mut scores = std::collections::HashMap::new();
+    let mut fine = (0u32, cx, cy);
+    for dy in cy - reach..=cy + reach {
+        for dx in cx - reach..=cx + reach {
+            let c = overlap(&ra, &gb, bx0, by0, bw, bh, dx, dy);
+            scores.insert((dx, dy), c);
+            let closer = (dx - cx).pow(2) + (dy - cy).pow(2) < (fine.1 - cx).pow(2) + (fine.2 - cy).pow(2);
+            if c > fine.0 || (c == fine.0 && closer) {
+                fine = (c, dx, dy);
+            }
+        }
+    }
+    let mut score = |dx: i64, dy: i64| {
+        *scores.entry((dx, dy)).or_insert_with(|| overlap(&ra, &gb, bx0, by0, bw, bh, dx, dy)) as f64
+    };
+    let vertex = |m: f64, c: f64, p: f64| {
+        let denom = m - 2.0 * c + p;
+        if denom < 0.0 {
+            (0.5 * (m - p) / denom).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        }
+    };
+    let (fx, fy) = (fine.1, fine.2);
+    let c0 = score(fx, fy);
+    let sub_x = vertex(score(fx - 1, fy), c0, score(fx + 1, fy));
+    let sub_y = vertex(score(fx, fy - 1), c0, score(fx, fy + 1));
+    let contained = c0 / a.pixels.len().min(b.pixels.len()) as f64;
+    ((fx as f64 + sub_x, fy as f64 + sub_y), contained)
+}
+
+/// Below this overlap (fraction of the smaller silhouette) a registration is not trusted and the
+/// frame keeps its own centroid: a wrong shift would carry into every later frame of the chain.
+pub const MIN_REGISTRATION_OVERLAP: f64 = 0.5;
+
+/// One centre per frame that follows the same part of the object through the pass: the first
+/// frame's silhouette centroid, then each frame registered onto the one before it in `order` (by
+/// `silhouette_shift`), all moved together so that their mean offset from the centroids is zero.
+/// A frame's centroid alone jumps when a part appears or vanishes between frames (a wing turning
+/// dark once its glint has passed moved it by 20 px on a Mitsuba pass); the registered centre does
+/// not. `objects[i]` is `None` for frames without an object, which get `None`.
+pub fn registered_centres(objects: &[Option<(ObjectInfo, Silhouette)>], order: &[usize]) -> Vec<Option<(f64, f64)>> {
+    let mut centres: Vec<Option<(f64, f64)>> = vec![None; objects.len()];
+    let mut prev: Option<usize> = None;
+    for &i in order {
+        let Some((o, sil)) = &objects[i] else { continue };
+        let c = (o.cx, o.cy);
+        let p = match prev.and_then(|j| objects[j].as_ref().zip(centres[j]).map(|(a, pa)| (a, pa))) {
+            Some(((po, psil), pp)) => {
+                let max_shift = 0.5 * o.extent.max(po.extent);
+                let (d, overlap) = silhouette_shift(psil, (po.cx, po.cy), sil, c, max_shift);
+                if overlap >= MIN_REGISTRATION_OVERLAP {
+                    (c.0 + (pp.0 - po.cx) + d.0, c.1 + (pp.1 - po.cy) + d.1)
+                } else {
+                    (c.0 + (pp.0 - po.cx), c.1 + (pp.1 - po.cy))
+                }
+            }
+            None => c,
+        };
+        centres[i] = Some(p);
+        prev = Some(i);
+    }
+    let offsets: Vec<(f64, f64)> = objects
+        .iter()
+        .zip(&centres)
+        .filter_map(|(o, c)| Some((c.as_ref()?.0 - o.as_ref()?.0.cx, c.as_ref()?.1 - o.as_ref()?.0.cy)))
+        .collect();
+    if !offsets.is_empty() {
+        let n = offsets.len() as f64;
+        let (mx, my) = offsets.iter().fold((0.0, 0.0), |(a, b), &(x, y)| (a + x / n, b + y / n));
+        for c in centres.iter_mut().flatten() {
+            c.0 -= mx;
+            c.1 -= my;
+        }
+    }
+    centres
+}
+
+/// One connected component of the binned detection mask.
+struct Part {
+    members: Vec<usize>,
+    flux: f64,
+    /// Bounding box in bins, inclusive: x0, x1, y0, y1.
+    bbox: [usize; 4],
+}
+
+impl Part {
+    fn new(members: Vec<usize>, binned: &[f32], bw: usize) -> Part {
+        let flux = members.iter().map(|&i| binned[i] as f64).sum();
+        let bbox = members.iter().fold([usize::MAX, 0, usize::MAX, 0], |b, &i| {
+            [b[0].min(i % bw), b[1].max(i % bw), b[2].min(i / bw), b[3].max(i / bw)]
+        });
+        Part { members, flux, bbox }
+    }
+}
+
+/// The object as the brightest part plus every part whose bounding box comes within (Euclidean gap)
+/// max(`min_gap`, `gap_fraction` × the object's extent so far) bins of the object's, repeated
+/// until nothing more joins: a wing on a boom, a dim bus beside a glinting wing, an antenna. Far
+/// sources (another satellite, a star trailing through the field) stay out. Returns the object's
+/// bins and the number of parts.
+fn merge_parts(mut parts: Vec<Part>, min_gap: f64, gap_fraction: f64) -> (Vec<usize>, usize) {
+    parts.sort_by(|a, b| b.flux.total_cmp(&a.flux));
+    let mut rest = parts.split_off(1);
+    let Some(first) = parts.pop() else { return (Vec::new(), 0) };
+    let mut bbox = first.bbox;
+    let mut members = first.members;
+    let mut n_parts = 1;
+    loop {
+        let extent = (bbox[1] - bbox[0] + 1).max(bbox[3] - bbox[2] + 1) as f64;
+        let allowed = min_gap.max(gap_fraction * extent);
+        let gap = |b: &[usize; 4]| {
+            let gx = b[0].saturating_sub(bbox[1]).max(bbox[0].saturating_sub(b[1])) as f64;
+            let gy = b[2].saturating_sub(bbox[3]).max(bbox[2].saturating_sub(b[3])) as f64;
+            gx.hypot(gy)
+        };
+        let Some(k) = rest.iter().position(|p| gap(&p.bbox) <= allowed) else { break };
+        let part = rest.swap_remove(k);
+        bbox = [bbox[0].min(part.bbox[0]), bbox[1].max(part.bbox[1]), bbox[2].min(part.bbox[2]), bbox[3].max(part.bbox[3])];
+        members.extend(part.members);
+        n_parts += 1;
+    }
+    (members, n_parts)
 }
 
 /// √(λmax/λmin) of a component's second moments (1 for a disc, large for a streak).

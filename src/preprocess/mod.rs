@@ -81,6 +81,13 @@ pub struct PreprocessConfig {
     pub min_object_bins: usize,
     /// Components more elongated than this (√ of the moment eigenvalue ratio) are streaks. Default 8.
     pub max_elongation: f64,
+    /// Components join the object (the brightest component) when their bounding boxes come within
+    /// `part_gap_px` pixels, or `part_gap_fraction` of the object's extent when that is larger: a
+    /// satellite's dim bus, wings on booms and antennas are separate components above the
+    /// threshold. Booms are short against the whole object, and a stray source (a cosmic-ray residue
+    /// 14 bins off the object's corner on a Mitsuba pass) joined at 0.5. Defaults 8.0 and 0.25.
+    pub part_gap_px: f64,
+    pub part_gap_fraction: f64,
     /// Warn when object extents in one pass differ by more than this factor. Default 2.0.
     pub size_ratio_warn: f64,
 }
@@ -104,6 +111,8 @@ impl Default for PreprocessConfig {
             detect_sigma: 5.0,
             min_object_bins: 2,
             max_elongation: 8.0,
+            part_gap_px: 8.0,
+            part_gap_fraction: 0.25,
             size_ratio_warn: 2.0,
         }
     }
@@ -174,6 +183,23 @@ pub struct StepTiming {
     pub seconds: f64,
 }
 
+/// What a pass's preprocessing decided for the pass as a whole, so that a later frame (a held-out
+/// frame scored against the model, a frame of the same target arriving afterwards) lands in the
+/// same crop, scale and calibration as the frames the model was trained on (`preprocess_like_pass`).
+/// It travels inside the model file.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct PassPreprocessing {
+    /// The settings the pass ran with, its chain included.
+    pub config: PreprocessConfig,
+    /// The window side `crop_center_resize` chose for the pass, in source pixels (None when the
+    /// chain has no such step or no frame had an object).
+    pub window: Option<f64>,
+    /// The hot pixels voted over the pass (indices into a `detector` frame), repaired in a lone
+    /// frame too, where no vote is possible.
+    pub hot_pixels: Vec<usize>,
+    pub detector: Option<(usize, usize)>,
+}
+
 /// The result of `run_pass`.
 #[derive(Clone, Debug)]
 pub struct PreprocessedPass {
@@ -185,6 +211,8 @@ pub struct PreprocessedPass {
     pub rejected: Vec<(usize, String)>,
     pub decisions: Vec<Decision>,
     pub timings: Vec<StepTiming>,
+    /// The pass-level decisions a later frame must repeat.
+    pub record: PassPreprocessing,
 }
 
 /// One frame travelling through the chain.
@@ -213,7 +241,37 @@ pub fn run_pass(
     calib: &Calibration,
     cfg: &PreprocessConfig,
 ) -> Result<PreprocessedPass, PreprocessError> {
+    run_pass_with(frames, chain, calib, cfg, None)
+}
+
+/// One frame through the preprocessing a pass recorded: the same chain and settings, the pass's
+/// crop window side and hot-pixel map, the object centred by the same rule (its silhouette's
+/// centroid: alone, a frame has no neighbours to be registered against). Returns the processed
+/// frame and its decisions, or `Err(reason)` when the frame is rejected (no object, saturated…).
+pub fn preprocess_like_pass(
+    frame: Frame,
+    record: &PassPreprocessing,
+    calib: &Calibration,
+) -> Result<(Frame, Vec<Decision>), PreprocessError> {
+    let chain = Chain::from_list(&record.config.chain)?;
+    let mut out = run_pass_with(vec![frame], &chain, calib, &record.config, Some(record))?;
+    let frame = out.frames.pop().ok_or_else(|| PreprocessError::NoFramesLeft {
+        n_frames: 1,
+        first_reason: out.rejected.first().map(|r| r.1.clone()).unwrap_or_default(),
+    })?;
+    Ok((frame, out.decisions))
+}
+
+/// `run_pass`, with the pass-level decisions taken from `replay` instead of made from the frames.
+fn run_pass_with(
+    frames: Vec<Frame>,
+    chain: &Chain,
+    calib: &Calibration,
+    cfg: &PreprocessConfig,
+    replay: Option<&PassPreprocessing>,
+) -> Result<PreprocessedPass, PreprocessError> {
     let n_frames = frames.len();
+    let mut record = PassPreprocessing { config: cfg.clone(), window: None, hot_pixels: Vec::new(), detector: None };
     let mut works: Vec<Work> = frames
         .into_iter()
         .enumerate()
@@ -229,9 +287,12 @@ pub fn run_pass(
     for step in &chain.steps {
         let t = Instant::now();
         if let Step::CropCenterResize { size, window, margin } = step {
-            crop_center_resize(&mut works, size.unwrap_or(cfg.size), *window, *margin, cfg, &mut pass_decisions);
+            let window = replay.and_then(|r| r.window).or(window.map(|w| w as f64));
+            record.window =
+                crop_center_resize(&mut works, size.unwrap_or(cfg.size), window, *margin, cfg, &mut pass_decisions);
         } else if let Step::Calibrate = step {
-            calibrate_pass(&mut works, calib, cfg, &mut pass_decisions);
+            let hot = replay.map(|r| (r.hot_pixels.as_slice(), r.detector));
+            (record.hot_pixels, record.detector) = calibrate_pass(&mut works, calib, cfg, hot, &mut pass_decisions);
         } else {
             works.par_iter_mut().filter(|w| w.rejected.is_none()).for_each(|w| apply_step(w, step, cfg));
         }
@@ -259,6 +320,7 @@ pub fn run_pass(
         rejected: Vec::new(),
         decisions: pass_decisions,
         timings,
+        record,
     };
     for w in works {
         out.decisions.extend(w.decisions);
@@ -431,8 +493,16 @@ fn frame_step(f: &mut Frame, idx: usize, step: &Step, cfg: &PreprocessConfig) ->
     one(Outcome::Ran, "applied", vec![])
 }
 
-/// Calibration of the pass: stage 1 per frame, the hot-pixel vote over the pass, stage 2 per frame.
-fn calibrate_pass(works: &mut [Work], calib: &Calibration, cfg: &PreprocessConfig, pass_decisions: &mut Vec<Decision>) {
+/// Calibration of the pass: stage 1 per frame, the hot-pixel vote over the pass (or the recorded
+/// map of `replay`, for frames of that detector size), stage 2 per frame. Returns the hot pixels
+/// used and the detector size they index.
+fn calibrate_pass(
+    works: &mut [Work],
+    calib: &Calibration,
+    cfg: &PreprocessConfig,
+    replay: Option<(&[usize], Option<(usize, usize)>)>,
+    pass_decisions: &mut Vec<Decision>,
+) -> (Vec<usize>, Option<(usize, usize)>) {
     let stage1: Vec<Option<calibrate::Stage1>> = works
         .par_iter_mut()
         .map(|w| {
@@ -456,16 +526,22 @@ fn calibrate_pass(works: &mut [Work], calib: &Calibration, cfg: &PreprocessConfi
         .zip(&stage1)
         .filter_map(|(w, s)| s.as_ref().filter(|_| Some(size_of(w)) == common).map(|s| s.hot_candidates.as_slice()))
         .collect();
-    let hot = common.map(|(cw, ch)| calibrate::hot_pixel_vote(&voters, cw * ch)).unwrap_or_default();
-    let why = if voters.len() < 3 {
-        "fewer than 3 frames: no pass-level hot-pixel vote"
-    } else {
-        "hot pixels voted over the pass"
+    let (hot, outcome, why) = match replay {
+        Some((recorded, detector)) if detector.is_some() && detector == common => {
+            (recorded.to_vec(), Outcome::Ran, "hot pixels as voted over the pass the model was trained on")
+        }
+        Some(_) => (Vec::new(), Outcome::Skipped, "the recorded pass had another detector size: no hot-pixel map"),
+        None if voters.len() < 3 => (Vec::new(), Outcome::Skipped, "fewer than 3 frames: no pass-level hot-pixel vote"),
+        None => (
+            common.map(|(cw, ch)| calibrate::hot_pixel_vote(&voters, cw * ch)).unwrap_or_default(),
+            Outcome::Ran,
+            "hot pixels voted over the pass",
+        ),
     };
     pass_decisions.push(Decision::new(
         None,
         "calibrate.hot_pixels",
-        if voters.len() < 3 { Outcome::Skipped } else { Outcome::Ran },
+        outcome,
         why,
         vec![("n_hot", hot.len() as f64), ("n_voters", voters.len() as f64)],
     ));
@@ -484,6 +560,7 @@ fn calibrate_pass(works: &mut [Work], calib: &Calibration, cfg: &PreprocessConfi
             });
         }
     });
+    (hot, common)
 }
 
 /// The pass-level crop + center + resize: detect every frame's object, pick one window side for
@@ -491,19 +568,19 @@ fn calibrate_pass(works: &mut [Work], calib: &Calibration, cfg: &PreprocessConfi
 fn crop_center_resize(
     works: &mut [Work],
     size: usize,
-    window: Option<usize>,
+    window: Option<f64>,
     margin: f64,
     cfg: &PreprocessConfig,
     pass_decisions: &mut Vec<Decision>,
-) {
+) -> Option<f64> {
     const NAME: &str = "crop_center_resize";
-    let objects: Vec<Option<ObjectInfo>> = works
+    let found: Vec<Option<(ObjectInfo, crop::Silhouette)>> = works
         .par_iter_mut()
         .map(|w| {
             if w.rejected.is_some() {
                 return None;
             }
-            match crop::detect_object(&w.frame, cfg) {
+            match crop::detect_silhouette(&w.frame, cfg) {
                 Ok(o) => Some(o),
                 Err(reason) => {
                     w.reject(NAME, reason);
@@ -512,9 +589,14 @@ fn crop_center_resize(
             }
         })
         .collect();
+    // Registration follows the pass in time (input order where frames carry no time).
+    let mut order: Vec<usize> = (0..works.len()).filter(|&i| found[i].is_some()).collect();
+    order.sort_by(|&a, &b| works[a].frame.meta.time.cmp(&works[b].frame.meta.time).then(a.cmp(&b)));
+    let centres = crop::registered_centres(&found, &order);
+    let objects: Vec<Option<ObjectInfo>> = found.iter().map(|f| f.as_ref().map(|(o, _)| *o)).collect();
     let extents: Vec<f64> = objects.iter().flatten().map(|o| o.extent).collect();
     if extents.is_empty() {
-        return;
+        return None;
     }
     let (min_e, max_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
     if max_e > cfg.size_ratio_warn * min_e {
@@ -526,8 +608,14 @@ fn crop_center_resize(
             vec![("min_extent", min_e), ("max_extent", max_e)],
         ));
     }
-    // One window for the pass: the largest object plus a margin on each side, at least 16 px.
-    let side = window.map(|w| w as f64).unwrap_or_else(|| (max_e * (1.0 + 2.0 * margin)).ceil().max(16.0));
+    // One window for the pass: what reaches farthest from its centre in any frame, plus a margin
+    // of the largest extent on each side, at least 16 px.
+    let reach = found
+        .iter()
+        .zip(&centres)
+        .filter_map(|(f, c)| Some(f.as_ref()?.1.reach(c.as_ref()?.0, c.as_ref()?.1)))
+        .fold(0.0f64, f64::max);
+    let side = window.unwrap_or_else(|| (2.0 * reach + 2.0 * margin * max_e).ceil().max(16.0));
     pass_decisions.push(Decision::new(
         None,
         NAME,
@@ -535,13 +623,16 @@ fn crop_center_resize(
         "window side for the pass",
         vec![("window", side), ("size", size as f64)],
     ));
-    works.par_iter_mut().zip(objects.par_iter()).for_each(|(w, o)| {
-        let Some(o) = o else { return };
-        let (x0, y0) = (o.cx - side / 2.0, o.cy - side / 2.0);
+    works.par_iter_mut().zip(objects.par_iter().zip(centres.par_iter())).for_each(|(w, (o, c))| {
+        let (Some(o), Some((cx, cy))) = (o, c) else { return };
+        let (x0, y0) = (cx - side / 2.0, cy - side / 2.0);
         crop::apply_window(&mut w.frame, x0, y0, side, side, size, size);
         let numbers = vec![
-            ("cx", o.cx),
-            ("cy", o.cy),
+            ("cx", *cx),
+            ("cy", *cy),
+            ("centroid_x", o.cx),
+            ("centroid_y", o.cy),
+            ("n_parts", o.n_parts as f64),
             ("extent", o.extent),
             ("x0", x0),
             ("y0", y0),
@@ -550,8 +641,9 @@ fn crop_center_resize(
         if o.touches_border {
             w.decide(NAME, Outcome::Warning, "object touches the frame border; outside pixels are masked", numbers);
         } else {
-            w.decide(NAME, Outcome::Ran, "cropped around the object centroid", numbers);
+            w.decide(NAME, Outcome::Ran, "cropped around the registered object centre", numbers);
         }
         calibrate::fill_masked(&mut w.frame.pixels, &w.frame.valid, size, size);
     });
+    Some(side)
 }

@@ -10,7 +10,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use super::adam::AdamState;
 use super::camera::CameraKind;
-use super::field::grid::DenseGrid;
+use super::field::grid::{sh_coeffs, DenseGrid};
 use super::field::mlp::{Mlp, MlpSpec};
 use super::field::Field;
 use super::model::{Appearance, CameraSet, Model, OptimState};
@@ -59,7 +59,7 @@ impl Model {
         let mut meta = extra.clone();
         match &self.field {
             Field::Grid(g) => {
-                t.f32("field.grid", vec![g.res, g.res, g.res, 2], g.values.as_flattened());
+                t.f32("field.grid", vec![g.res, g.res, g.res, g.channels], &g.values);
                 meta.insert("field".into(), "grid".into());
                 meta.insert("grid_res".into(), g.res.to_string());
             }
@@ -163,13 +163,17 @@ impl Model {
             "grid" => {
                 let res = num("grid_res")? as usize;
                 let flat = f32s("field.grid")?;
-                if res < 2 || flat.len() != 2 * res * res * res {
+                let n_vertices = res * res * res;
+                // Channels per vertex: 2 (view-independent), 5 or 10 (spherical harmonics of degree 1, 2).
+                let channels = if res >= 2 { flat.len() / n_vertices } else { 0 };
+                let known = [2, 2 + sh_coeffs(1), 2 + sh_coeffs(2)];
+                if res < 2 || flat.len() != channels * n_vertices || !known.contains(&channels) {
                     return Err(CheckpointError::Malformed(
                         "field.grid".into(),
                         format!("{} values for res {res}", flat.len()),
                     ));
                 }
-                Field::Grid(DenseGrid { res, values: flat.chunks_exact(2).map(|c| [c[0], c[1]]).collect() })
+                Field::Grid(DenseGrid { res, channels, values: flat })
             }
             "mlp" => {
                 let parts: Vec<usize> = get("mlp_spec")?.split(',').filter_map(|p| p.parse().ok()).collect();

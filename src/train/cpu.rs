@@ -14,7 +14,7 @@ use super::composite::{
     appearance_backward, apply_appearance, composite_backward, composite_forward, with_median_depth, Composite,
     CompositeScratch,
 };
-use super::field::grid::{DenseGrid, GridEval, GridGradRecord, GridLoc};
+use super::field::grid::{DenseGrid, GridEval, GridGradRecord, GridLoc, ShBasis};
 use super::field::mlp::{Mlp, MlpCache};
 use super::field::Field;
 use super::model::Appearance;
@@ -50,9 +50,29 @@ pub struct MarchParams {
     /// without them a chunk returns no grid records and an empty `mlp_grad`, and the MLP skips its
     /// weight products.
     pub field_grads: bool,
-    /// Silhouette prior: rays whose target is below `bg_threshold` add `bg_alpha_weight · α²`.
+    /// Silhouette prior: rays whose target is below their frame's sky threshold (`sky_below`, else
+    /// `bg_threshold`) add `bg_alpha_weight · α²`.
     pub bg_alpha_weight: f32,
     pub bg_threshold: f32,
+    /// Per frame: the weight of its squared residuals (empty: 1 for every frame; see
+    /// `TrainConfig::photometric_loss`).
+    pub frame_weight: Vec<f32>,
+    /// Per frame: the target below which a pixel is sky for the silhouette prior (empty: `bg_threshold`).
+    pub sky_below: Vec<f32>,
+}
+
+impl MarchParams {
+    /// The weight of frame `f`'s squared residuals.
+    #[inline]
+    pub fn loss_weight(&self, f: usize) -> f32 {
+        self.frame_weight.get(f).copied().unwrap_or(1.0)
+    }
+
+    /// The target below which a pixel of frame `f` is sky.
+    #[inline]
+    pub fn sky_threshold(&self, f: usize) -> f32 {
+        self.sky_below.get(f).copied().unwrap_or(self.bg_threshold)
+    }
 }
 
 /// A camera gradient from one ray, with the appearance gradient of its frame.
@@ -67,7 +87,7 @@ pub struct CamRecord {
 /// What one training chunk produces.
 #[derive(Clone, Debug, Default)]
 pub struct ChunkOut {
-    /// Σ over rays of the squared error.
+    /// Σ over rays of the squared error, each times its frame's loss weight.
     pub sq_err: f64,
     /// Σ over rays of the silhouette prior (the gradient is that of (sq_err + prior) / n_rays).
     pub prior: f64,
@@ -149,9 +169,27 @@ impl RayBuf {
     }
 }
 
+/// The unit direction of a ray, as the grid's view-dependent radiance sees it.
+#[inline]
+fn unit_dir(ray: &Ray) -> [f32; 3] {
+    let n = dot(ray.d, ray.d).sqrt();
+    [(ray.d[0] / n) as f32, (ray.d[1] / n) as f32, (ray.d[2] / n) as f32]
+}
+
+/// The spherical-harmonic basis a grid needs along `ray` (none for a view-independent grid).
+#[inline]
+fn view_basis(grid: &DenseGrid, ray: &Ray) -> ShBasis {
+    if grid.n_view_coeffs() > 0 {
+        ShBasis::at(unit_dir(ray))
+    } else {
+        ShBasis::default()
+    }
+}
+
 /// March one ray through the grid, stopping at the termination threshold; fills `buf`.
 fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchParams, jitter: f32, buf: &mut RayBuf) {
     buf.clear();
+    let sh = view_basis(grid, ray);
     let mut optical_depth = 0.0f32;
     let ln_t_min = -mp.t_min.ln();
     for k in lattice_range(ray, mp.step, jitter) {
@@ -162,7 +200,7 @@ fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchPa
                 continue;
             }
         }
-        let Some((loc, e)) = grid.eval(x) else {
+        let Some((loc, e)) = grid.eval(x, &sh) else {
             continue;
         };
         buf.sigma.push(e.sigma);
@@ -180,8 +218,8 @@ fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchPa
 /// ∂/∂α of the silhouette prior: sky pixels (target below the threshold) should see no matter.
 /// Without it a semi-transparent fog explains the frames from wrong poses and the poses never move.
 #[inline]
-fn silhouette_grad(comp: &Composite, target: f32, mp: &MarchParams, inv_n_rays: f32) -> f32 {
-    if mp.bg_alpha_weight > 0.0 && target < mp.bg_threshold {
+fn silhouette_grad(comp: &Composite, task: &RayTask, mp: &MarchParams, inv_n_rays: f32) -> f32 {
+    if mp.bg_alpha_weight > 0.0 && task.target < mp.sky_threshold(task.frame as usize) {
         2.0 * mp.bg_alpha_weight * comp.alpha * inv_n_rays
     } else {
         0.0
@@ -211,10 +249,11 @@ pub fn grid_train_chunk(
         let app = appearance[f];
         let pred = apply_appearance(comp.intensity, app.log_gain as f32, app.offset as f32);
         let err = pred - task.target;
-        out.sq_err += (err as f64) * (err as f64);
-        let d_pred = 2.0 * err * inv_n_rays;
+        let weight = mp.loss_weight(f);
+        out.sq_err += (weight * err) as f64 * err as f64;
+        let d_pred = 2.0 * weight * err * inv_n_rays;
         let (d_c, d_lg, d_off) = appearance_backward(comp.intensity, app.log_gain as f32, d_pred);
-        let d_alpha = silhouette_grad(&comp, task.target, mp, inv_n_rays);
+        let d_alpha = silhouette_grad(&comp, task, mp, inv_n_rays);
         if d_alpha != 0.0 {
             out.prior += (mp.bg_alpha_weight * comp.alpha * comp.alpha) as f64;
         }
@@ -236,11 +275,14 @@ pub fn grid_train_chunk(
         );
         let mut g0 = [0.0f64; 3];
         let mut g1 = [0.0f64; 3];
+        // ∂L/∂(unit direction) through the view-dependent radiance.
+        let mut g_dir = [0.0f64; 3];
+        let dir = unit_dir(&ray);
         for k in 0..comp.n_used {
             let (loc, e) = buf.evals[k];
             let (ds, dc) = (buf.d_sigma[k], buf.d_radiance[k]);
             if mp.field_grads {
-                out.grid.push(GridGradRecord { loc, d_raw: [ds * e.d_sigma_draw, dc * e.d_radiance_draw] });
+                out.grid.push(GridGradRecord { loc, d_raw: [ds * e.d_sigma_draw, dc * e.d_radiance_draw], dir });
             }
             if mp.camera_grads {
                 let z = buf.z[k] as f64;
@@ -248,7 +290,17 @@ pub fn grid_train_chunk(
                     let gx = (ds * e.d_sigma_dx[a] + dc * e.d_radiance_dx[a]) as f64;
                     g0[a] += gx;
                     g1[a] += z * gx;
+                    g_dir[a] += (dc * e.d_radiance_draw * e.d_pre_ddir[a]) as f64;
                 }
+            }
+        }
+        if mp.camera_grads && grid.n_view_coeffs() > 0 {
+            // The field sees d/|d|: ∂L/∂d = (I − n nᵀ) ∂L/∂n / |d|.
+            let dn = dot(ray.d, ray.d).sqrt();
+            let nrm = [ray.d[0] / dn, ray.d[1] / dn, ray.d[2] / dn];
+            let proj = dot(nrm, g_dir);
+            for a in 0..3 {
+                g1[a] += (g_dir[a] - nrm[a] * proj) / dn;
             }
         }
         let grad =
@@ -372,10 +424,12 @@ pub fn mlp_train_chunk(
         let app = appearance[task.frame as usize];
         let pred = apply_appearance(comp.intensity, app.log_gain as f32, app.offset as f32);
         let err = pred - task.target;
-        out.sq_err += (err as f64) * (err as f64);
-        let (d_c, d_lg, d_off) = appearance_backward(comp.intensity, app.log_gain as f32, 2.0 * err * inv_n_rays);
+        let weight = mp.loss_weight(task.frame as usize);
+        out.sq_err += (weight * err) as f64 * err as f64;
+        let (d_c, d_lg, d_off) =
+            appearance_backward(comp.intensity, app.log_gain as f32, 2.0 * weight * err * inv_n_rays);
         d_app.push((d_lg as f64, d_off as f64));
-        let d_alpha = silhouette_grad(&comp, task.target, mp, inv_n_rays);
+        let d_alpha = silhouette_grad(&comp, task, mp, inv_n_rays);
         if d_alpha != 0.0 {
             out.prior += (mp.bg_alpha_weight * comp.alpha * comp.alpha) as f64;
         }

@@ -1,7 +1,7 @@
 //! Evaluation as the pose-free literature does it: freeze the field, fit each held-out frame's
-//! camera and gain/offset photometrically, then score the render. Also the image metrics (PSNR with
-//! peak 1 on normalised intensities; SSIM after Wang et al. 2004 with an 11×11 Gaussian window,
-//! σ = 1.5, K1 = 0.01, K2 = 0.03, over 'valid' window positions as in the authors' reference code),
+//! camera and gain/offset photometrically, then score the render. Also the image metrics (PSNR and
+//! SSIM after Wang et al. 2004, 11×11 Gaussian window, σ = 1.5, K1 = 0.01, K2 = 0.03, each with the
+//! data range of the reference frame, scikit-image's convention: `METRIC_CONVENTION`),
 //! rotation error after aligning the learned rotations to the truth, and depth error against truth
 //! depth. Pure functions on buffers; the simulator's truth is passed in as plain arrays.
 
@@ -97,8 +97,11 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
     let inv = 1.0 / model.intensity_scale;
     let target_px: Vec<f32> = pixels.iter().map(|&p| ((p as f64 * inv) as f32).clamp(-1.0, 2.0)).collect();
     let px: Vec<u32> = (0..(w * h) as u32).filter(|&i| valid[i as usize]).collect();
-    let mut cam = init;
-    let mut app = Appearance::default();
+    // Start where the render already lines up: the image shift and the gain and offset that fit
+    // the target best from the initial pose. A held-out frame of a glinting pass can be 100×
+    // brighter or dimmer than its neighbours, farther than Adam's steps on ln gain carry in a
+    // few hundred steps, and a frame from outside the pass may sit anywhere in its crop.
+    let (mut cam, mut app) = aligned_start(model, init, &target_px, &valid, w, h);
     let mut mp = render_params(model, w, h);
     mp.camera_grads = true;
     let hp = AdamParams::default();
@@ -174,6 +177,99 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
     HeldoutFit { camera: cam, appearance: app, metrics, render, target: target_px }
 }
 
+/// Least-squares gain and offset of `target ≈ g · render + c` over the valid pixels, with the gain
+/// kept positive (a render with no signal gets the identity).
+pub fn affine_appearance(render: &[f32], target: &[f32], valid: &[bool]) -> Appearance {
+    let (mut n, mut sr, mut st, mut srr, mut srt) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    for ((&r, &t), &ok) in render.iter().zip(target).zip(valid) {
+        if ok {
+            let (r, t) = (r as f64, t as f64);
+            n += 1.0;
+            sr += r;
+            st += t;
+            srr += r * r;
+            srt += r * t;
+        }
+    }
+    if n < 2.0 {
+        return Appearance::default();
+    }
+    let var = srr - sr * sr / n;
+    let cov = srt - sr * st / n;
+    if !(var > 1e-12 * n) || !(cov > 0.0) {
+        return Appearance::default();
+    }
+    let g = cov / var;
+    let c = (st - g * sr) / n;
+    Appearance { log_gain: g.ln().clamp(-5.0, 5.0), offset: c }
+}
+
+/// The integer image shift (pixels, within ±`max_shift`) that best lays `render` onto `target`
+/// after each shift's own least-squares gain and offset: (du, dv) means target(u, v) ≈ render(u − du, v − dv).
+fn best_shift(render: &[f32], target: &[f32], valid: &[bool], w: usize, h: usize, max_shift: i64) -> (i64, i64) {
+    let mut best = (f64::INFINITY, 0i64, 0i64);
+    for dv in -max_shift..=max_shift {
+        for du in -max_shift..=max_shift {
+            let (mut n, mut sr, mut st, mut srr, mut srt, mut stt) = (0.0f64, 0.0, 0.0, 0.0, 0.0, 0.0);
+            for v in 0..h as i64 {
+                let sv = v - dv;
+                for u in 0..w as i64 {
+                    let i = (v * w as i64 + u) as usize;
+                    if !valid[i] {
+                        continue;
+                    }
+                    let su = u - du;
+                    let r = if su >= 0 && sv >= 0 && su < w as i64 && sv < h as i64 {
+                        render[(sv * w as i64 + su) as usize] as f64
+                    } else {
+                        0.0
+                    };
+                    let t = target[i] as f64;
+                    n += 1.0;
+                    sr += r;
+                    st += t;
+                    srr += r * r;
+                    srt += r * t;
+                    stt += t * t;
+                }
+            }
+            if n < 2.0 {
+                continue;
+            }
+            let var_r = srr - sr * sr / n;
+            let cov = srt - sr * st / n;
+            let var_t = stt - st * st / n;
+            // Residual of the affine fit; a shift that anti-correlates fits no better than a constant.
+            let sse = if var_r > 1e-12 && cov > 0.0 { var_t - cov * cov / var_r } else { var_t };
+            let closer = du * du + dv * dv < best.1 * best.1 + best.2 * best.2;
+            if sse < best.0 - 1e-12 * best.0.abs() || (sse <= best.0 && closer) {
+                best = (sse, du, dv);
+            }
+        }
+    }
+    (best.1, best.2)
+}
+
+/// The starting camera and appearance of a held-out fit: `init` shifted in the image plane by the
+/// best whole-pixel shift of its render onto the target (orthographic cameras; a pinhole camera's
+/// shift would need its depth), and the least-squares gain and offset of that render.
+fn aligned_start(model: &Model, init: Camera, target: &[f32], valid: &[bool], w: usize, h: usize) -> (Camera, Appearance) {
+    let view = render_view(model, &init, w, h);
+    let mut cam = init;
+    let mut render = view.intensity;
+    if let Camera::Orthographic(c) = &mut cam {
+        let max_shift = (w.max(h) / 8).max(1) as i64;
+        let (du, dv) = best_shift(&render, target, valid, w, h, max_shift);
+        if (du, dv) != (0, 0) {
+            // Offsets are in half-widths of the frame on both axes (`camera` module).
+            c.offset[0] += 2.0 * du as f64 / w as f64;
+            c.offset[1] += 2.0 * dv as f64 / w as f64;
+            render = render_view(model, &cam, w, h).intensity;
+        }
+    }
+    (cam, affine_appearance(&render, target, valid))
+}
+
 fn camera_to_flat(cam: &Camera) -> Vec<f64> {
     match cam {
         Camera::Orthographic(c) => vec![c.rot[0], c.rot[1], c.rot[2], c.offset[0], c.offset[1], c.log_scale],
@@ -199,25 +295,51 @@ fn camera_from_flat(like: &Camera, f: &[f64]) -> Camera {
     }
 }
 
-/// PSNR with peak 1 over pixels where `mask` is true (all when None); NaN when none is selected.
-/// A thin view of `crate::metrics`, the implementation checked against scikit-image.
-pub fn psnr(a: &[f32], b: &[f32], mask: Option<&[bool]>) -> f64 {
-    match mask {
-        None => metrics::psnr(a, b, 1.0),
-        Some(m) => metrics::psnr_masked(a, b, m, 1.0).unwrap_or(f64::NAN),
+/// The data range of a reference frame, scikit-image's convention for PSNR and SSIM:
+/// `max − min` over the frame (finite values only); 1 for an empty or flat frame, so a metric of
+/// a blank target stays defined.
+pub fn data_range(reference: &[f32]) -> f64 {
+    let (lo, hi) = reference
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v as f64), b.max(v as f64)));
+    if hi > lo {
+        hi - lo
+    } else {
+        1.0
     }
 }
 
-/// SSIM with data range 1 (Wang 2004, 11×11 Gaussian σ = 1.5), averaged over the frame or over
-/// the pixels in `mask`; see `crate::metrics`.
-pub fn ssim(a: &[f32], b: &[f32], w: usize, h: usize, mask: Option<&[bool]>) -> f64 {
+/// PSNR of `render` against `reference` with the reference's own data range as the peak, over the
+/// pixels where `mask` is true (all when None); NaN when none is selected. A thin view of
+/// `crate::metrics`, the implementation checked against scikit-image.
+pub fn psnr(render: &[f32], reference: &[f32], mask: Option<&[bool]>) -> f64 {
+    let range = data_range(reference);
     match mask {
-        None => metrics::ssim(a, b, w, h, 1.0),
-        Some(m) => metrics::ssim_masked(a, b, m, w, h, 1.0).unwrap_or(f64::NAN),
+        None => metrics::psnr(render, reference, range),
+        Some(m) => metrics::psnr_masked(render, reference, m, range).unwrap_or(f64::NAN),
     }
 }
 
-/// PSNR and SSIM on the whole frame and (with a mask) inside it.
+/// SSIM (Wang 2004, 11×11 Gaussian σ = 1.5) with the reference's data range, averaged over the
+/// frame or over the pixels in `mask`; see `crate::metrics`.
+pub fn ssim(render: &[f32], reference: &[f32], w: usize, h: usize, mask: Option<&[bool]>) -> f64 {
+    let range = data_range(reference);
+    match mask {
+        None => metrics::ssim(render, reference, w, h, range),
+        Some(m) => metrics::ssim_masked(render, reference, m, w, h, range).unwrap_or(f64::NAN),
+    }
+}
+
+/// The metric convention every figure satd reports follows, written into manifests and reports.
+pub const METRIC_CONVENTION: &str = "per frame against that frame's reference, scikit-image's \
+convention: PSNR = 10 log10(R^2 / MSE) and SSIM (Gaussian 11x11, sigma 1.5, K1 0.01, K2 0.03, \
+population covariances) with R = max - min of the reference frame; in-mask figures use the same R \
+over the mask's pixels; means are over frames";
+
+/// PSNR and SSIM on the whole frame and (with a mask) inside it, each with the reference frame's
+/// data range (`METRIC_CONVENTION`): a pass whose frames differ 100× in brightness is scored on
+/// each frame's own scale, not on the pass's brightest.
 pub fn image_metrics(render: &[f32], reference: &[f32], mask: Option<&[bool]>, w: usize, h: usize) -> ImageMetrics {
     ImageMetrics {
         psnr: psnr(render, reference, None),

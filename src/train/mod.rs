@@ -94,6 +94,18 @@ pub enum Registration {
     Sequential,
 }
 
+/// The `photometric_loss` setting: how each frame's residuals are weighed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhotometricLoss {
+    /// Squared residuals on the pass's intensity scale (NeRF--): the brightest frames own the loss.
+    Linear,
+    /// Each frame's squared residuals in units of its own peak (weight 1 / peak², mean weight 1),
+    /// the scale the per-frame metrics judge it on. A pass whose wing glints 130× brighter for a
+    /// few frames then still trains on the dim frames and on the dim bus.
+    PerFrame,
+}
+
 /// Settings of the training stage. Every field has a default that meets the acceptance numbers on
 /// the reference pass on 2 CPU cores.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -103,6 +115,12 @@ pub struct TrainConfig {
     pub camera: CameraChoice,
     /// Field: "grid" (dense voxel grid, fast, default) or "mlp" (the paper's 8×256 network).
     pub field: FieldKind,
+    /// "per_frame" (default: each frame's residuals in units of its own peak) or "linear" (plain
+    /// MSE on the pass's scale, NeRF--).
+    pub photometric_loss: PhotometricLoss,
+    /// Grid field: spherical-harmonic degree of the view-dependent radiance (0: one radiance per
+    /// voxel; 1 or 2: a lobe per voxel that lets a panel glint in some frames and not in others).
+    pub sh_degree: usize,
     /// Pose start: "identity" (NeRF--), "sweep" (identity + a learned uniform rotation) or "flyby"
     /// (the default: identity + a learned straight-line pass, whose range change also sets the
     /// scale). A pose prior (ephemeris, a cameras file) replaces it when the input has one.
@@ -239,6 +257,8 @@ impl Default for TrainConfig {
         TrainConfig {
             camera: CameraChoice::Auto,
             field: FieldKind::Grid,
+            photometric_loss: PhotometricLoss::PerFrame,
+            sh_degree: 2,
             pose_init: PoseInit::Flyby,
             poses: PoseMode::Learned,
             train_resolution: 96,
@@ -295,6 +315,7 @@ impl TrainConfig {
         TrainConfig {
             camera: CameraChoice::Pinhole,
             field: FieldKind::Mlp,
+            photometric_loss: PhotometricLoss::Linear,
             pose_init: PoseInit::Identity,
             rays_per_step: 256,
             samples_per_ray: 64,
@@ -353,6 +374,9 @@ impl TrainConfig {
         }
         if self.field == FieldKind::Grid && self.grid_resolution < 8 {
             return bad("grid_resolution must be at least 8");
+        }
+        if self.sh_degree > field::grid::MAX_SH_DEGREE {
+            return bad("sh_degree must be 0, 1 or 2");
         }
         if !(0.0..=1.0).contains(&self.c2f_start)
             || !(0.0..=1.0).contains(&self.c2f_end)

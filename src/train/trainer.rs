@@ -21,7 +21,7 @@ use super::model::{Appearance, CameraSet, Model, OptimState, CAMERA_PARAMS_PER_F
 use super::occupancy::Occupancy;
 use super::rng::{mix, Rng};
 use super::{
-    Control, CurvePoint, PoseInit, PoseMode, Progress, Registration, StopReason, TrainConfig, TrainError, TrainInput,
+    Control, CurvePoint, PhotometricLoss, PoseInit, PoseMode, Progress, Registration, StopReason, TrainConfig, TrainError, TrainInput,
     TrainOutcome,
 };
 use crate::frame::Frame;
@@ -48,6 +48,27 @@ pub struct PreparedFrames {
     pub valid: Vec<Vec<bool>>,
     /// Raw intensity mapped to 1.0.
     pub scale: f64,
+    /// Per frame, its own robust peak (99.9th percentile of its valid pixels, at least 1e-3) in
+    /// normalised units: on a pass whose wing glints, 0.01 in the dim frames and ~1 at the glint.
+    pub frame_peak: Vec<f64>,
+    /// Per frame, the robust σ of its pixels (1.4826 × the median absolute deviation; the sky
+    /// dominates a centred crop) in normalised units.
+    pub frame_noise: Vec<f64>,
+}
+
+/// The 99.9th percentile and the MAD-based σ of a frame's valid pixels (0, 0 without any).
+fn frame_peak_and_noise(pixels: &[f32], valid: &[bool]) -> (f64, f64) {
+    let mut v: Vec<f32> = pixels.iter().zip(valid).filter(|(_, &ok)| ok).map(|(&p, _)| p).collect();
+    if v.is_empty() {
+        return (0.0, 0.0);
+    }
+    let k = ((v.len() - 1) as f64 * 0.999).round() as usize;
+    let peak = *v.select_nth_unstable_by(k, |a, b| a.total_cmp(b)).1 as f64;
+    let mid = v.len() / 2;
+    let median = *v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
+    let mut dev: Vec<f32> = v.iter().map(|&p| (p - median).abs()).collect();
+    let mad = *dev.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1 as f64;
+    (peak, 1.4826 * mad)
 }
 
 /// Area-average resample of one frame to `w` × `h`, counting only valid, finite pixels. An output
@@ -160,7 +181,47 @@ pub fn prepare_frames(
     for p in pixels.iter_mut().flatten() {
         *p = ((*p as f64 * inv) as f32).clamp(-1.0, 2.0);
     }
-    Ok(PreparedFrames { width: w, height: h, pixels, valid, scale: peak })
+    let (frame_peak, frame_noise) = pixels
+        .iter()
+        .zip(&valid)
+        .map(|(p, v)| {
+            let (fp, noise) = frame_peak_and_noise(p, v);
+            (fp.max(MIN_FRAME_PEAK), noise)
+        })
+        .unzip();
+    Ok(PreparedFrames { width: w, height: h, pixels, valid, scale: peak, frame_peak, frame_noise })
+}
+
+/// Smallest per-frame peak (normalised units) the per-frame loss divides by: a frame 1000× dimmer
+/// than the pass's brightest is weighed as if it were only that much dimmer, so a blank frame's
+/// noise is not blown up without bound.
+const MIN_FRAME_PEAK: f64 = 1e-3;
+
+/// Per frame, the weight of its squared residuals and the target below which its pixels are sky,
+/// from the prepared frames and `cfg.photometric_loss`. Per frame: 1 / peak², the peak on the
+/// pass's scale (whose brightest frames peak near 1), so every frame's residuals count as the
+/// brightest frames' do under plain MSE and the priors keep their balance with the data term; a
+/// pass of evenly lit frames trains as with plain MSE. (Normalised to a mean weight of 1 instead,
+/// a pass whose dim frames are 100× dimmer gave the data term 1/3000 of its usual weight against
+/// the priors, and the silhouette prior and fog won.) The sky
+/// threshold is `background_threshold` × the frame's peak, or 3 noise σ when that is lower: on a
+/// pass whose wing glints 130× brighter than the bus, a fixed fraction of the glint frame's peak
+/// lies above the whole bus, and the silhouette prior would empty it.
+fn frame_loss_terms(prep: &PreparedFrames, cfg: &TrainConfig) -> (Vec<f32>, Vec<f32>) {
+    let n = prep.pixels.len();
+    let sky: Vec<f32> = (0..n)
+        .map(|f| match cfg.photometric_loss {
+            PhotometricLoss::Linear => cfg.background_threshold as f32,
+            PhotometricLoss::PerFrame => {
+                (cfg.background_threshold * prep.frame_peak[f]).min(3.0 * prep.frame_noise[f]) as f32
+            }
+        })
+        .collect();
+    let weight = match cfg.photometric_loss {
+        PhotometricLoss::Linear => vec![1.0; n],
+        PhotometricLoss::PerFrame => prep.frame_peak.iter().map(|&p| (1.0 / (p * p)) as f32).collect(),
+    };
+    (weight, sky)
 }
 
 /// τ_i: frame times centred and scaled to [−½, ½] (frame index when the times carry no spread).
@@ -196,10 +257,28 @@ fn sample_step(cfg: &TrainConfig, res: Option<usize>) -> f32 {
     }
 }
 
+/// The raw radiance a fresh grid starts at. Plain MSE: 0 (c = ½). Per-frame loss: c = half the
+/// dimmest training frame's peak, so the faint fog of a fresh grid errs by no more than that
+/// frame's own scale; at c = ½ it was 60× brighter than a glinting pass's dim frames, which the
+/// per-frame weights then emptied of all density before the object formed (1.8 samples per ray,
+/// an empty render).
+fn initial_raw_radiance(cfg: &TrainConfig, prep: &PreparedFrames, training: &[usize]) -> f32 {
+    match cfg.photometric_loss {
+        PhotometricLoss::Linear => 0.0,
+        PhotometricLoss::PerFrame => {
+            let dimmest = training.iter().map(|&f| prep.frame_peak[f]).fold(f64::INFINITY, f64::min);
+            let c = (0.5 * dimmest).clamp(1e-4, 0.5);
+            (c / (1.0 - c)).ln() as f32
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
 fn new_model(
     cfg: &TrainConfig,
     kind: CameraKind,
     prep: &PreparedFrames,
+    training: &[usize],
     tau: Vec<f64>,
     heldout: &[usize],
     pose_prior: Option<&[Mat3]>,
@@ -208,7 +287,12 @@ fn new_model(
 ) -> Model {
     let n_frames = prep.pixels.len();
     let field = match cfg.field {
-        FieldKind::Grid => Field::Grid(DenseGrid::new(grid_res_at(cfg, 0.0))),
+        FieldKind::Grid => {
+            let mut grid = DenseGrid::new(grid_res_at(cfg, 0.0), cfg.sh_degree);
+            let raw_radiance = initial_raw_radiance(cfg, prep, training);
+            grid.values.chunks_exact_mut(grid.channels).for_each(|v| v[1] = raw_radiance);
+            Field::Grid(grid)
+        }
         FieldKind::Mlp => Field::Mlp(Mlp::new(MlpSpec::default(), cfg.seed)),
     };
     let mut cameras = CameraSet::identity(kind, n_frames, tau, prep.width);
@@ -300,7 +384,7 @@ pub(crate) fn refresh_occupancy(
             let r = g.res;
             let hot: Vec<bool> = g
                 .values
-                .iter()
+                .chunks_exact(g.channels)
                 .map(|v| super::field::grid::softplus(v[0]) * super::field::grid::DENSITY_SCALE > sigma_min)
                 .collect();
             let cells = r - 1;
@@ -688,6 +772,9 @@ struct Setup {
     times: Vec<f64>,
     train_px: Vec<(u32, u32)>,
     val_px: Vec<(u32, u32)>,
+    /// Per frame: loss weight and sky threshold (`frame_loss_terms`).
+    frame_weight: Vec<f32>,
+    sky_below: Vec<f32>,
 }
 
 fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
@@ -744,7 +831,14 @@ fn setup(input: &TrainInput, cfg: &TrainConfig) -> Result<Setup, TrainError> {
     if train_px.is_empty() {
         return Err(TrainError::InsufficientData("no valid training pixels".into()));
     }
-    Ok(Setup { prep, training, time_order, times, train_px, val_px })
+    let (frame_weight, sky_below) = frame_loss_terms(&prep, cfg);
+    tracing::debug!(
+        frame_peak = ?prep.frame_peak.iter().map(|p| (p * 1e4).round() / 1e4).collect::<Vec<_>>(),
+        frame_noise = ?prep.frame_noise.iter().map(|p| (p * 1e5).round() / 1e5).collect::<Vec<_>>(),
+        frame_weight = ?frame_weight.iter().map(|p| (p * 1e3).round() / 1e3).collect::<Vec<_>>(),
+        "per-frame loss terms"
+    );
+    Ok(Setup { prep, training, time_order, times, train_px, val_px, frame_weight, sky_below })
 }
 
 /// Orthonormal with determinant +1, to 1e-6.
@@ -801,7 +895,7 @@ fn camera_lrs(
     lr
 }
 
-fn march_params(cfg: &TrainConfig, model: &Model, p: f64, camera_grads: bool) -> MarchParams {
+fn march_params(cfg: &TrainConfig, s: &Setup, model: &Model, p: f64, camera_grads: bool) -> MarchParams {
     let (step, c2f) = match &model.field {
         Field::Grid(g) => (sample_step(cfg, Some(g.res)), Vec::new()),
         Field::Mlp(m) => (sample_step(cfg, None), c2f_weights(m.spec.pos_freqs, p, cfg.c2f_start, cfg.c2f_end)),
@@ -816,10 +910,13 @@ fn march_params(cfg: &TrainConfig, model: &Model, p: f64, camera_grads: bool) ->
         field_grads: true,
         bg_alpha_weight: cfg.background_alpha_weight as f32,
         bg_threshold: cfg.background_threshold as f32,
+        frame_weight: s.frame_weight.clone(),
+        sky_below: s.sky_below.clone(),
     }
 }
 
-/// Mean squared error of the model on a pixel list (appearance applied), rendered without jitter.
+/// Mean squared error of the model on a pixel list (appearance applied, each residual weighted as
+/// in training), rendered without jitter.
 fn pixel_mse(
     model: &Model,
     prep: &PreparedFrames,
@@ -845,7 +942,7 @@ fn pixel_mse(
         let a = model.appearance[t.frame as usize];
         let pred = super::composite::apply_appearance(c.intensity, a.log_gain as f32, a.offset as f32);
         let target = prep.pixels[t.frame as usize][(t.v * w + t.u) as usize];
-        se += ((pred - target) as f64).powi(2);
+        se += mp.loss_weight(t.frame as usize) as f64 * ((pred - target) as f64).powi(2);
     }
     Ok(se / px.len() as f64)
 }
@@ -938,7 +1035,7 @@ fn run_in_pool(
             let prior = input.pose_prior.as_deref();
             let ranges = input.range_prior.as_deref();
             let times = normalised_times(&s.times, n_frames);
-            let mut m = new_model(cfg, kind, &s.prep, times, &input.heldout, prior, ranges, reference);
+            let mut m = new_model(cfg, kind, &s.prep, &s.training, times, &input.heldout, prior, ranges, reference);
             if cfg.searches_sweep() && prior.is_none() {
                 let deadline = Duration::try_from_secs_f64(cfg.time_budget_s * SEARCH_BUDGET_SHARE)
                     .ok()
@@ -994,7 +1091,7 @@ fn run_in_pool(
                 model.field = Field::Grid(finer);
                 model.optim.field = AdamState::new(model.field.n_params());
                 fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
-                let mp = march_params(cfg, &model, p, false);
+                let mp = march_params(cfg, &s, &model, p, false);
                 model.occupancy = if p >= cfg.occupancy_start() {
                     refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, &mp.c2f, mix(cfg.seed ^ step))
                 } else {
@@ -1031,7 +1128,7 @@ fn run_in_pool(
         }
         let ray_pool: &[(u32, u32)] = if schedule.is_some() { &active_px } else { &s.train_px };
         let lr_factor = cfg.lr_final_fraction.powf(p) * model.optim.lr_scale;
-        let mp = march_params(cfg, &model, p, true);
+        let mp = march_params(cfg, &s, &model, p, true);
         let mut rng = Rng::for_step(cfg.seed, step, 1);
         let w = s.prep.width as u32;
         let tasks: Vec<RayTask> = (0..cfg.rays_per_step)
@@ -1203,7 +1300,7 @@ fn run_in_pool(
         let p = step as f64 / cfg.max_steps as f64;
 
         if cfg.occupancy && p >= cfg.occupancy_start() && step % cfg.occupancy_every.max(1) == 0 {
-            let mp = march_params(cfg, &model, p, false);
+            let mp = march_params(cfg, &s, &model, p, false);
             match device.as_mut() {
                 Some(d) => d.refresh_occupancy(cfg.occupancy_threshold, mp.step)?,
                 None => {
@@ -1216,7 +1313,7 @@ fn run_in_pool(
         let mut val_psnr = None;
         let mut stop_early = false;
         if cfg.val_every > 0 && (step % cfg.val_every == 0 || step == cfg.max_steps) && !s.val_px.is_empty() {
-            let mp = march_params(cfg, &model, p, false);
+            let mp = march_params(cfg, &s, &model, p, false);
             let mse = pool.install(|| pixel_mse(&model, &s.prep, &s.val_px, &mp, backend, device.as_mut()))?;
             val_psnr = Some(psnr_from_mse(mse));
             if mse < model.optim.best_val_mse * (1.0 - cfg.min_improvement) {
@@ -1274,12 +1371,12 @@ mod tests {
     #[test]
     fn an_occupancy_refresh_that_finds_nothing_keeps_every_cell() {
         // A field with no density anywhere: culling every cell would stop training for good.
-        let mut grid = DenseGrid::new(9);
-        grid.values.iter_mut().for_each(|v| *v = [-20.0, 0.0]);
+        let mut grid = DenseGrid::new(9, 0);
+        grid.values.chunks_exact_mut(2).for_each(|v| v.copy_from_slice(&[-20.0, 0.0]));
         let occ = refresh_occupancy(&Field::Grid(grid.clone()), 0.01, 0.05, &[], 0);
         assert_eq!(occ, Occupancy::full(8));
         // One hot vertex: its eight cells, dilated by one (a 4³ block at the corner of the box).
-        grid.values[0] = [5.0, 0.0];
+        grid.values[0] = 5.0;
         let occ = refresh_occupancy(&Field::Grid(grid), 0.01, 0.05, &[], 0);
         assert!((occ.fraction() - 8.0 / 512.0).abs() < 1e-9, "{}", occ.fraction());
         // The fresh network is transparent (σ = 0.01 per unit, under the threshold): all kept.

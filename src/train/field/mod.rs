@@ -38,7 +38,7 @@ impl Field {
     /// Number of scalar parameters (for optimiser state and reports).
     pub fn n_params(&self) -> usize {
         match self {
-            Field::Grid(g) => 2 * g.n_vertices(),
+            Field::Grid(g) => g.values.len(),
             Field::Mlp(m) => m.n_params(),
         }
     }
@@ -46,14 +46,14 @@ impl Field {
     /// The flat parameter vector.
     pub fn params_mut(&mut self) -> &mut [f32] {
         match self {
-            Field::Grid(g) => g.values.as_flattened_mut(),
+            Field::Grid(g) => &mut g.values,
             Field::Mlp(m) => &mut m.params,
         }
     }
 
     pub fn params(&self) -> &[f32] {
         match self {
-            Field::Grid(g) => g.values.as_flattened(),
+            Field::Grid(g) => &g.values,
             Field::Mlp(m) => &m.params,
         }
     }

@@ -219,6 +219,9 @@ impl GpuSession {
     }
 
     fn upload_grid(&mut self, grid: &DenseGrid, m: &[f32], v: &[f32], occ: &Occupancy) -> Result<(), GpuError> {
+        if grid.channels != 2 {
+            return Err(GpuError::Runtime("the GPU kernels hold view-independent grids only (sh_degree = 0)".into()));
+        }
         let n = grid.n_vertices();
         if m.len() != 2 * n || v.len() != 2 * n {
             return Err(GpuError::Runtime(format!("Adam state has {} moments for {} grid parameters", m.len(), 2 * n)));
@@ -243,7 +246,7 @@ impl GpuSession {
             self.v = self.paged("adam_v", 8);
             self.snapshot = None;
         }
-        self.write_paged(&self.values, &grid.values, 1);
+        self.write_paged(&self.values, &grid.values, 2);
         self.write_paged(&self.m, m, 2);
         self.write_paged(&self.v, v, 2);
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
@@ -276,7 +279,7 @@ impl GpuSession {
 
     /// Bring the host model's field, Adam moments and occupancy up to date with the device.
     pub fn download_into(&self, model: &mut Model) -> Result<(), GpuError> {
-        let values: Vec<[f32; 2]> = self.read_paged(&self.values, 8)?;
+        let values: Vec<f32> = self.read_paged(&self.values, 8)?;
         let m: Vec<f32> = self.read_paged(&self.m, 8)?;
         let v: Vec<f32> = self.read_paged(&self.v, 8)?;
         let bits: Vec<u64> = self.read(&self.occ, self.occ_words as u64 * 4)?;
@@ -292,7 +295,7 @@ impl GpuSession {
 
     /// The resident grid (for growth, which resamples on the host: twice per run).
     pub fn download_grid(&self) -> Result<DenseGrid, GpuError> {
-        Ok(DenseGrid { res: self.res, values: self.read_paged(&self.values, 8)? })
+        Ok(DenseGrid { res: self.res, channels: 2, values: self.read_paged(&self.values, 8)? })
     }
 
     /// Keep a device copy of the field, moments and occupancy for `restore_snapshot`.
