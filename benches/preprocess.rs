@@ -1,13 +1,13 @@
 //! Preprocessing speed: the recommended chain over a pass of the paper's raw size (32 frames of
-//! 1960×920, 16-bit values), and the heavy steps one at a time on one 512×512 frame, the image that
-//! `scripts/bench_preprocess_peers.py` times OpenCV and Pillow on (written to
-//! `target/bench_preprocess_512.f32`). Run: `cargo bench --bench preprocess` (RAYON_NUM_THREADS
+//! 1960×920, 16-bit values), and the heavy steps one at a time on one 512×512 frame and one raw
+//! frame, the images that `scripts/bench_preprocess_peers.py` times OpenCV and Pillow on (written
+//! to `target/bench_preprocess_512.f32` and `target/bench_preprocess_1960x920.f32`). Run: `cargo bench --bench preprocess` (RAYON_NUM_THREADS
 //! sets the core count; `-- --steps-only` skips the 32-frame chain). Prints seconds; asserts nothing — this is a measurement, not a test.
 
 use std::time::Instant;
 
 use satd::frame::{Frame, FrameMeta, SampleType};
-use satd::preprocess::{calibrate, crop, filters, nlm, run_pass, Calibration, Chain, PreprocessConfig};
+use satd::preprocess::{calibrate, crop, filters, gaussian, nlm, run_pass, Calibration, Chain, PreprocessConfig};
 
 /// A deterministic frame: sky 1000 ADU with ≈ √(signal) noise, a satellite-sized bright object
 /// drifting with the frame index, a few hot pixels and cosmic-ray hits.
@@ -105,12 +105,25 @@ fn main() {
     let (w, h) = (512, 512);
     let p = nlm::NlmParams { h: 3.0, template: 7, search: 21 };
     time("denoise (NLM h=3, 7, 21) 512², 8-bit values", 3, || nlm::nlm_denoise(&img8, w, h, &p));
-    time("gaussian_blur σ=2 512²", 20, || filters::gaussian_blur(&img8, w, h, 2.0));
+    for sigma in [1.5, 2.0] {
+        time(&format!("gaussian_blur σ={sigma} 512²"), 20, || gaussian::gaussian_blur(&img8, w, h, sigma));
+    }
+    time("gaussian_blur box σ=2 512²", 20, || filters::gaussian_blur_box(&img8, w, h, 2.0));
     time("median_filter 3 512²", 20, || filters::median_filter(&img8, w, h, 3));
     time("median_filter 5 512²", 5, || filters::median_filter(&img8, w, h, 5));
     time("max_filter 3 512²", 20, || filters::max_filter(&img8, w, h, 3));
     let raw = synthetic(1960, 920, 0);
-    time("gaussian_blur σ=2 1960×920", 10, || filters::gaussian_blur(&raw.pixels, 1960, 920, 2.0));
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench_preprocess_1960x920.f32");
+    let bytes: Vec<u8> = raw.pixels.iter().flat_map(|v| v.to_le_bytes()).collect();
+    if let Err(e) = std::fs::write(&path, bytes) {
+        eprintln!("{}: {e}", path.display());
+    }
+    for sigma in [1.5, 2.0] {
+        time(&format!("gaussian_blur σ={sigma} 1960×920"), 10, || {
+            gaussian::gaussian_blur(&raw.pixels, 1960, 920, sigma)
+        });
+    }
+    time("gaussian_blur box σ=2 1960×920", 10, || filters::gaussian_blur_box(&raw.pixels, 1960, 920, 2.0));
     time("median_filter 3 1960×920", 10, || filters::median_filter(&raw.pixels, 1960, 920, 3));
 
     // 3. Where the pass-level steps spend their time, on one raw frame (all threads on one frame).

@@ -5,10 +5,10 @@ Run from the repository root with the fixture venv (never needed to build or tes
     python3 -m venv .venv && .venv/bin/pip install numpy pillow opencv-python-headless scikit-image
     .venv/bin/python scripts/make_preprocess_fixtures.py
 
-Writes small headerless little-endian files (u8 images 64x48 row-major, f64 images 64x48) plus
-JSON with scalar values into tests/fixtures/preprocess/ and tests/fixtures/metrics/. The inputs are
-made here from a fixed seed, so rerunning reproduces the committed files byte for byte (given the
-same library versions, which are recorded in versions.json).
+Writes small headerless little-endian files (u8 images 64x48 row-major, f32 and f64 images 64x48
+unless their README row says otherwise) plus JSON with scalar values into tests/fixtures/preprocess/
+and tests/fixtures/metrics/. The inputs are made here from fixed seeds, so rerunning reproduces the
+committed files byte for byte (given the same library versions, which are recorded in versions.json).
 """
 import json
 import os
@@ -48,6 +48,11 @@ def save_u8(dirname, name, arr):
     arr.tofile(os.path.join(dirname, name + ".u8"))
 
 
+def save_f32(dirname, name, arr, shape=(H, W)):
+    assert arr.dtype == np.float32 and arr.shape == shape, (name, arr.dtype, arr.shape)
+    arr.astype("<f4").tofile(os.path.join(dirname, name + ".f32"))
+
+
 def save_f64(dirname, name, arr):
     np.asarray(arr, dtype="<f8").tofile(os.path.join(dirname, name + ".f64"))
 
@@ -76,6 +81,22 @@ save_u8(PRE, "pil_edge_enhance", pil_out(ImageFilter.EDGE_ENHANCE))
 # OpenCV non-local means with its defaults (h=3, template 7, search 21) and a stronger h.
 save_u8(PRE, "cv_nlm_h3", cv2.fastNlMeansDenoising(src, None, h=3, templateWindowSize=7, searchWindowSize=21))
 save_u8(PRE, "cv_nlm_h10", cv2.fastNlMeansDenoising(src, None, h=10, templateWindowSize=7, searchWindowSize=21))
+
+# OpenCV GaussianBlur with sigma given and the kernel size left to it, the reference for satd's exact
+# Gaussian: on uint8 (3-sigma kernel, taps rounded to 1/256, fixed-point sums), on the same image as
+# float32 (4-sigma kernel, float sums), and on a float image with 16-bit-like data values (ADU).
+# The ADU image has its own generator so the draws of the other fixtures stay as they were.
+adu_rng = np.random.default_rng(20260313)
+adu = (1000.0 + 60.0 * src.astype(np.float64) + adu_rng.normal(0, 3.0, size=src.shape)).astype(np.float32)
+save_f32(PRE, "input_adu", adu)
+for sigma in (1.0, 1.5, 2.0, 4.0):
+    save_u8(PRE, f"cv_gauss{sigma:g}", cv2.GaussianBlur(src, (0, 0), sigma))
+    save_f32(PRE, f"cv_gauss{sigma:g}_f32", cv2.GaussianBlur(src.astype(np.float32), (0, 0), sigma))
+    save_f32(PRE, f"cv_gauss{sigma:g}_adu", cv2.GaussianBlur(adu, (0, 0), sigma))
+# A 9x7 crop, narrower than the sigma-4 kernel's reach (16 px), so borders reflect more than once.
+small = np.ascontiguousarray(adu[20:27, 30:39])
+save_f32(PRE, "input_small", small, shape=(7, 9))
+save_f32(PRE, "cv_gauss4_small", cv2.GaussianBlur(small, (0, 0), 4.0), shape=(7, 9))
 
 # scikit-image exposure / util.
 p2, p98 = np.percentile(src, (2, 98))

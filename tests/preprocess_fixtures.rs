@@ -1,4 +1,4 @@
-//! The paper's transforms against the libraries its names point at, on the 64×48 8-bit fixtures in
+//! The paper's transforms against the libraries its names point at, on the 64×48 fixtures in
 //! `tests/fixtures/preprocess/` (made once by `scripts/make_preprocess_fixtures.py` with Pillow 13,
 //! OpenCV 5.1 and scikit-image 0.26; see the README there).
 //!
@@ -8,7 +8,15 @@
 //! f64 at a truncation boundary; measured: exact); ±1 LSB, mean ≤ 0.25 LSB for Pillow's GaussianBlur
 //! (its six 8-bit roundings; measured 0.15–0.21); ±1 LSB, mean ≤ 0.01 for OpenCV's NLM (its integer
 //! fixed-point weights; measured 0.0007 at h = 3).
+//!
+//! The exact Gaussian is checked against OpenCV's GaussianBlur three ways: against its float32
+//! output (on the 8-bit card and on 16-bit-like ADU data) to 10⁻⁵ relative; against its uint8
+//! output before rounding to within 1 level (OpenCV rounds the taps to 1/256; measured ≤ 0.85); and
+//! through a re-enactment of that fixed-point arithmetic on satd's kernel, which must reproduce
+//! OpenCV's uint8 output exactly — so kernel size, taps and border are OpenCV's, and the uint8
+//! difference is OpenCV's quantisation alone.
 
+use satd::preprocess::gaussian::{self, KernelExtent};
 use satd::preprocess::{filters, nlm, noise, transforms};
 
 const W: usize = 64;
@@ -19,6 +27,14 @@ fn load(name: &str) -> Vec<f32> {
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
     assert_eq!(bytes.len(), W * H, "{path}: wrong size");
     bytes.into_iter().map(f32::from).collect()
+}
+
+/// A headerless little-endian f32 fixture of `n` pixels.
+fn load_f32(name: &str, n: usize) -> Vec<f32> {
+    let path = format!("{}/tests/fixtures/preprocess/{name}.f32", env!("CARGO_MANIFEST_DIR"));
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    assert_eq!(bytes.len(), 4 * n, "{path}: wrong size");
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
 }
 
 fn values() -> serde_json::Value {
@@ -91,7 +107,117 @@ fn kernels_match_pillow() {
 fn gaussian_blur_matches_pillow_box_approximation() {
     let src = load("input");
     for (r, name) in [(1.5, "pil_gauss1.5"), (2.0, "pil_gauss2"), (4.0, "pil_gauss4")] {
-        assert_within(name, &filters::gaussian_blur(&src, W, H, r), round8, 1.0, 0.25);
+        assert_within(name, &filters::gaussian_blur_box(&src, W, H, r), round8, 1.0, 0.25);
+    }
+}
+
+/// The sigmas of the OpenCV GaussianBlur fixtures, as their file names write them.
+const GAUSS_SIGMAS: [(f64, &str); 4] = [(1.0, "1"), (1.5, "1.5"), (2.0, "2"), (4.0, "4")];
+
+/// Largest |ours − reference| / |reference|.
+fn max_relative(ours: &[f32], reference: &[f32]) -> f64 {
+    assert_eq!(ours.len(), reference.len());
+    ours.iter().zip(reference).map(|(&a, &b)| ((a as f64 - b as f64) / b as f64).abs()).fold(0.0, f64::max)
+}
+
+#[test]
+fn exact_gaussian_matches_opencv_float32() {
+    // The 8-bit card as float32, 16-bit-like ADU values, and a 9×7 image the σ = 4 kernel (reach
+    // 16 px) overhangs on every side, so its borders reflect more than once.
+    let card = load("input");
+    let adu = load_f32("input_adu", W * H);
+    for (sigma, tag) in GAUSS_SIGMAS {
+        for (input, name) in [(&card, format!("cv_gauss{tag}_f32")), (&adu, format!("cv_gauss{tag}_adu"))] {
+            let worst = max_relative(&gaussian::gaussian_blur(input, W, H, sigma), &load_f32(&name, W * H));
+            eprintln!("{name}: max relative difference {worst:.2e}");
+            assert!(worst <= 1e-5, "{name}: max relative difference {worst:.2e}");
+        }
+    }
+    let small = load_f32("input_small", 9 * 7);
+    let worst = max_relative(&gaussian::gaussian_blur(&small, 9, 7, 4.0), &load_f32("cv_gauss4_small", 9 * 7));
+    eprintln!("cv_gauss4_small: max relative difference {worst:.2e}");
+    assert!(worst <= 1e-5, "cv_gauss4_small: max relative difference {worst:.2e}");
+}
+
+/// OpenCV's uint8 GaussianBlur in its own arithmetic, from satd's kernel: the taps as multiples of
+/// 1/256, rounded from the outside in with the rounding error carried to the next tap and the
+/// centre taking what makes them sum to 256 (`getGaussianKernelFixedPoint_ED`); exact integer sums
+/// along rows, then columns (the products never overflow, so no intermediate rounding); the result
+/// rounded half up from 16 fractional bits.
+fn opencv_u8_fixed_point(src: &[f32], w: usize, h: usize, sigma: f64) -> Vec<f32> {
+    let kernel = gaussian::gaussian_kernel(gaussian::kernel_size(sigma, KernelExtent::EightBit), sigma);
+    let n = kernel.len();
+    let mut taps = vec![0i64; n];
+    let (mut carried, mut side_sum) = (0.0f64, 0i64);
+    for i in 0..n / 2 {
+        let wanted = kernel[i] * 256.0 + carried;
+        let v = wanted.round() as i64;
+        carried = wanted - v as f64;
+        taps[i] = v;
+        taps[n - 1 - i] = v;
+        side_sum += v;
+    }
+    taps[n / 2] = 256 - 2 * side_sum;
+    let r = (n / 2) as isize;
+    let pixel: Vec<i64> = src.iter().map(|&v| v as i64).collect();
+    let mut rows = vec![0i64; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            rows[y * w + x] =
+                (0..n).map(|j| taps[j] * pixel[y * w + gaussian::reflect101(x as isize + j as isize - r, w)]).sum();
+        }
+    }
+    let mut out = vec![0.0f32; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let s: i64 =
+                (0..n).map(|j| taps[j] * rows[gaussian::reflect101(y as isize + j as isize - r, h) * w + x]).sum();
+            out[y * w + x] = ((s + (1 << 15)) >> 16) as f32;
+        }
+    }
+    out
+}
+
+#[test]
+fn exact_gaussian_matches_opencv_uint8_to_its_fixed_point_rounding() {
+    let src = load("input");
+    for (sigma, tag) in GAUSS_SIGMAS {
+        let name = format!("cv_gauss{tag}");
+        let reference = load(&name);
+        let ours = gaussian::gaussian_blur_with(&src, W, H, sigma, KernelExtent::EightBit);
+        let worst = ours.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        let n_off = ours.iter().zip(&reference).filter(|&(&a, &b)| round8(a) != b).count();
+        eprintln!("{name}: max |ours − OpenCV uint8| {worst:.3} levels, {n_off} of {} pixels round differently", W * H);
+        assert!(worst <= 1.0, "{name}: {worst} levels");
+        assert!(n_off * 20 <= W * H, "{name}: {n_off} pixels round differently");
+        assert_within(&name, &opencv_u8_fixed_point(&src, W, H, sigma), round8, 0.0, 0.0);
+    }
+}
+
+#[test]
+fn box_approximation_error_against_exact_gaussian() {
+    // Pillow's box approximation against the exact Gaussian, in 8-bit levels: inside the image
+    // (farther than 4σ + 3 from an edge) and overall, where the box's replicated edge differs from
+    // the reflected one most at the corner hot pixels. The bounds hold the measured values.
+    let src = load("input");
+    for (sigma, inside_bound, overall_bound) in [(1.0, 2.0, 60.0), (1.5, 1.0, 40.0), (2.0, 1.0, 40.0), (4.0, 2.5, 40.0)]
+    {
+        let approx = filters::gaussian_blur_box(&src, W, H, sigma);
+        let exact = gaussian::gaussian_blur(&src, W, H, sigma);
+        let margin = (4.0 * sigma).ceil() as usize + 3;
+        let (mut inside, mut overall, mut sum) = (0.0f32, 0.0f32, 0.0f64);
+        for (i, (a, e)) in approx.iter().zip(&exact).enumerate() {
+            let d = (a - e).abs();
+            let (x, y) = (i % W, i / W);
+            if x >= margin && x < W - margin && y >= margin && y < H - margin {
+                inside = inside.max(d);
+            }
+            overall = overall.max(d);
+            sum += d as f64;
+        }
+        let mean = sum / (W * H) as f64;
+        eprintln!("box σ {sigma}: max |box − exact| {inside:.2} levels inside, {overall:.2} overall, mean {mean:.3}");
+        assert!(inside <= inside_bound && overall <= overall_bound && mean <= 1.0, "box σ {sigma}");
     }
 }
 

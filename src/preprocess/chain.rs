@@ -40,6 +40,38 @@ pub const STEP_NAMES: &[&str] = &[
 /// after calibration.
 pub const RECOMMENDED_CHAIN: &[&str] = &["calibrate", "crop_center_resize", "denoise", "gaussian_blur"];
 
+/// How `gaussian_blur` computes its Gaussian.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BlurMethod {
+    /// A sampled Gaussian kernel: what cv2 `GaussianBlur` computes on float images.
+    Exact,
+    /// Pillow's approximation by three extended box blurs, with replicated edges (what the paper's
+    /// transform ran). On the 8-bit test card it is 0.7–1.9 levels off the exact Gaussian away from
+    /// the edges for σ 1–4, and up to 58 levels at a corner hot pixel, which replication repeats
+    /// (tests/preprocess_fixtures.rs measures both).
+    Box,
+}
+
+impl BlurMethod {
+    /// Every value of `method=`, as written in a chain.
+    pub const NAMES: &'static [&'static str] = &["exact", "box"];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            BlurMethod::Exact => "exact",
+            BlurMethod::Box => "box",
+        }
+    }
+
+    fn from_name(name: &str) -> Option<BlurMethod> {
+        match name {
+            "exact" => Some(BlurMethod::Exact),
+            "box" => Some(BlurMethod::Box),
+            _ => None,
+        }
+    }
+}
+
 /// One step with its parameters resolved. Sizes are in pixels, angles in degrees, `None` means
 /// "from `PreprocessConfig` or measured per frame" as documented on the field.
 #[derive(Clone, Debug, PartialEq)]
@@ -113,9 +145,12 @@ pub enum Step {
     MedianFilter {
         size: usize,
     },
-    /// Pillow `GaussianBlur(radius=sigma)`.
+    /// Gaussian of σ `sigma`: by default exact (a sampled, normalised kernel over ±4σ with
+    /// OpenCV's conventions, `gaussian::gaussian_blur`); `method=box` is Pillow's
+    /// `GaussianBlur(radius=sigma)`, three extended box passes per axis (`filters::gaussian_blur_box`).
     GaussianBlur {
         sigma: f64,
+        method: BlurMethod,
     },
     /// skimage `random_noise(mode="pepper", amount)`, reproducible from `seed` and the frame index.
     PepperNoise {
@@ -198,7 +233,10 @@ impl Step {
             "min_filter" => Step::MinFilter { size: p.odd("size", 3)? },
             "max_filter" => Step::MaxFilter { size: p.odd("size", 3)? },
             "median_filter" => Step::MedianFilter { size: p.odd("size", 3)? },
-            "gaussian_blur" => Step::GaussianBlur { sigma: p.f64("sigma", 2.0)? },
+            "gaussian_blur" => Step::GaussianBlur {
+                sigma: p.f64("sigma", 2.0)?,
+                method: p.choice("method", BlurMethod::Exact, BlurMethod::NAMES, BlurMethod::from_name)?,
+            },
             "pepper_noise" => Step::PepperNoise { amount: p.f64("amount", 0.05)?, seed: p.usize("seed", 0)? as u64 },
             _ => return Err(PreprocessError::UnknownStep { name: name.to_string(), valid: STEP_NAMES.join(", ") }),
         };
@@ -226,7 +264,7 @@ impl Step {
             Step::ContrastStretch { low, high } if !(0.0 <= low && low < high && high <= 100.0) => {
                 bad("low/high", "need 0 ≤ low < high ≤ 100")
             }
-            Step::GaussianBlur { sigma } if !(sigma >= 0.0 && sigma <= 100.0) => bad("sigma", "must be in 0..100"),
+            Step::GaussianBlur { sigma, .. } if !(sigma >= 0.0 && sigma <= 100.0) => bad("sigma", "must be in 0..100"),
             Step::PepperNoise { amount, .. } if !(0.0..=1.0).contains(&amount) => bad("amount", "must be in 0..1"),
             Step::Rotate { angle } if !angle.is_finite() => bad("angle", "must be finite"),
             _ => Ok(()),
@@ -282,7 +320,10 @@ impl fmt::Display for Step {
             Step::MinFilter { size } | Step::MaxFilter { size } | Step::MedianFilter { size } => {
                 opt("size", Some(size.to_string()))
             }
-            Step::GaussianBlur { sigma } => opt("sigma", Some(sigma.to_string())),
+            Step::GaussianBlur { sigma, method } => {
+                opt("sigma", Some(sigma.to_string()));
+                opt("method", Some(method.name().to_string()));
+            }
             Step::PepperNoise { amount, seed } => {
                 opt("amount", Some(amount.to_string()));
                 opt("seed", Some(seed.to_string()));
@@ -343,7 +384,7 @@ impl Chain {
                 Step::Calibrate,
                 Step::CropCenterResize { size: None, window: None, margin: 0.25 },
                 Step::Denoise { h: None, template: 7, search: 21, force: false },
-                Step::GaussianBlur { sigma: 2.0 },
+                Step::GaussianBlur { sigma: 2.0, method: BlurMethod::Exact },
             ],
         }
     }
@@ -425,6 +466,20 @@ impl Params {
         Ok(v)
     }
 
+    /// One of a fixed set of names, `parse` turning a valid one into its value.
+    fn choice<T>(
+        &mut self,
+        key: &'static str,
+        default: T,
+        names: &[&str],
+        parse: fn(&str) -> Option<T>,
+    ) -> Result<T, PreprocessError> {
+        match self.raw(key) {
+            None => Ok(default),
+            Some(v) => parse(&v).ok_or_else(|| self.bad(key, &v, &format!("one of {}", names.join(", ")))),
+        }
+    }
+
     fn bool(&mut self, key: &'static str, default: bool) -> Result<bool, PreprocessError> {
         match self.raw(key) {
             None => Ok(default),
@@ -456,7 +511,7 @@ mod tests {
     fn parses_design_example_and_round_trips() {
         let chain = Chain::parse("calibrate,crop_center_resize(size=512),denoise,gaussian_blur(sigma=1.5)").unwrap();
         assert_eq!(chain.steps.len(), 4);
-        assert_eq!(chain.steps[3], Step::GaussianBlur { sigma: 1.5 });
+        assert_eq!(chain.steps[3], Step::GaussianBlur { sigma: 1.5, method: BlurMethod::Exact });
         assert!(matches!(chain.steps[1], Step::CropCenterResize { size: Some(512), .. }));
         assert_eq!(Chain::parse(&chain.to_text()).unwrap(), chain);
         let list: Vec<String> = RECOMMENDED_CHAIN.iter().map(|s| s.to_string()).collect();
@@ -480,5 +535,23 @@ mod tests {
         assert!(Chain::parse("median_filter(size=4)").is_err());
         assert!(Chain::parse("denoise(h=3").is_err());
         assert!(Chain::parse("denoise(h=abc)").is_err());
+    }
+
+    #[test]
+    fn blur_method_defaults_to_exact_and_rejects_unknown_values() {
+        let exact = Step::parse("gaussian_blur(sigma=1.5)").unwrap();
+        assert_eq!(exact, Step::GaussianBlur { sigma: 1.5, method: BlurMethod::Exact });
+        assert_eq!(exact.to_string(), "gaussian_blur(sigma=1.5, method=exact)");
+        let boxed = Step::parse("gaussian_blur(sigma=1.5, method=box)").unwrap();
+        assert_eq!(boxed, Step::GaussianBlur { sigma: 1.5, method: BlurMethod::Box });
+        assert_eq!(Step::parse(&boxed.to_string()).unwrap(), boxed);
+        let err = Step::parse("gaussian_blur(method=pillow)").unwrap_err().to_string();
+        assert!(
+            err.contains("gaussian_blur")
+                && err.contains("method")
+                && err.contains("pillow")
+                && err.contains("exact, box"),
+            "{err}"
+        );
     }
 }

@@ -6,7 +6,9 @@
 //! - the mode filter counts only in-image pixels of its window, keeps the centre pixel unless the
 //!   most frequent value occurs more than twice, and breaks ties towards the smaller value;
 //! - `GaussianBlur(radius)` is three passes of an extended box blur (Gwosdek et al. 2011) per axis
-//!   with replicated edges, `radius` being the Gaussian's σ;
+//!   with replicated edges, `radius` being the Gaussian's σ: an approximation of the Gaussian
+//!   (`gaussian_blur_box`, the chain's `gaussian_blur(method=box)`); the exact one, which the chain
+//!   runs by default, is `super::gaussian`;
 //! - the 3×3 kernels (SMOOTH, SHARPEN, EDGE_ENHANCE) leave the one-pixel border unchanged.
 //! Pillow rounds to 8 bits after each pass; these work in f32 throughout, so on 8-bit inputs they
 //! agree with Pillow to the rounding of intermediate passes (tests/preprocess_fixtures.rs states the
@@ -18,7 +20,7 @@
 //! the CPU has them (`simd::simd_dispatch!`); bands run in parallel with rayon. Medians of 5×5 and
 //! 7×7 windows use a selection network (`MedianNetwork`): columns are sorted once per row and
 //! shared by the neighbouring windows, then a merge network pruned to the middle rank finds the
-//! median — 142 min/max per pixel for 5×5 instead of a sort. The Gaussian runs all six box passes
+//! median — 142 min/max per pixel for 5×5 instead of a sort. The box Gaussian runs all six passes
 //! of a band of rows in cache, with a halo, instead of six sweeps over the image.
 
 use std::sync::OnceLock;
@@ -611,8 +613,13 @@ pub fn mode_filter_binned(img: &[f32], width: usize, height: usize, size: usize,
     (out, n_changed)
 }
 
-/// Pillow `GaussianBlur(radius)`: σ = `radius`, three extended-box passes per axis.
-pub fn gaussian_blur(img: &[f32], width: usize, height: usize, sigma: f64) -> Vec<f32> {
+/// Pillow `GaussianBlur(radius)`: σ = `radius`, three extended-box passes per axis. The variance is
+/// exactly σ², but the kernel is piecewise quadratic rather than Gaussian and the edges are
+/// replicated rather than reflected: against the exact Gaussian (`super::gaussian::gaussian_blur`)
+/// on the 8-bit test card, 0.7–1.9 levels off away from the edges for σ 1–4 (0.8 at σ = 1.5), and up
+/// to 58 levels at a hot pixel in a corner, which replication repeats (tests/preprocess_fixtures.rs
+/// measures both). Kept because it is what the paper's transform ran.
+pub fn gaussian_blur_box(img: &[f32], width: usize, height: usize, sigma: f64) -> Vec<f32> {
     const PASSES: usize = 3;
     if sigma <= 0.0 {
         return img.to_vec();
@@ -643,8 +650,7 @@ const BLUR_BAND_ROWS: usize = 32;
 /// output), then each vertical pass shrinks the halo by l + 1. Pillow replicates the edge row of
 /// each pass's own input; a band that reaches an image edge holds that edge row at every pass, so
 /// clamping the row index gives exactly that. Taps are direct sums (2l + 3 per pixel and pass), so
-/// no running-sum rounding accumulates. Measured on 512², σ = 2, 2 cores, against OpenCV's f32
-/// GaussianBlur in the same run: see the README's preprocessing table.
+/// no running-sum rounding accumulates.
 pub fn box_blur(img: &[f32], width: usize, height: usize, radius: f64, passes: usize) -> Vec<f32> {
     if width == 0 || height == 0 || passes == 0 || img.len() != width * height {
         return img.to_vec();
@@ -840,7 +846,7 @@ mod tests {
         // Heights cross the 32-row band with its halo; σ 5 makes the halo 15 rows per side.
         for (w, h, sigma) in [(29, 100, 2.0), (40, 70, 5.0), (7, 3, 2.0), (1, 45, 1.2)] {
             let img = test_image(w, h);
-            let got = gaussian_blur(&img, w, h, sigma);
+            let got = gaussian_blur_box(&img, w, h, sigma);
             let want = box_blur_reference(&img, w, h, extended_box_radius(sigma, 3));
             let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(worst < 1e-3, "{w}×{h} σ {sigma}: max difference {worst}");
@@ -889,13 +895,13 @@ mod tests {
     }
 
     #[test]
-    fn blur_preserves_flux_and_constants() {
+    fn box_blur_preserves_flux_and_constants() {
         let (w, h) = (40, 30);
         let flat = vec![3.25f32; w * h];
-        assert!(gaussian_blur(&flat, w, h, 2.0).iter().all(|&v| (v - 3.25).abs() < 1e-5));
+        assert!(gaussian_blur_box(&flat, w, h, 2.0).iter().all(|&v| (v - 3.25).abs() < 1e-5));
         let mut spike = vec![0.0f32; w * h];
         spike[15 * w + 20] = 1000.0;
-        let total: f32 = gaussian_blur(&spike, w, h, 2.0).iter().sum();
+        let total: f32 = gaussian_blur_box(&spike, w, h, 2.0).iter().sum();
         assert!((total - 1000.0).abs() < 1e-2, "flux {total}");
     }
 }

@@ -20,6 +20,7 @@ pub mod calibrate;
 pub mod chain;
 pub mod crop;
 pub mod filters;
+pub mod gaussian;
 mod median25;
 pub mod nlm;
 pub mod noise;
@@ -32,7 +33,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 pub use calibrate::Calibration;
-pub use chain::{Chain, Step, RECOMMENDED_CHAIN, STEP_NAMES};
+pub use chain::{BlurMethod, Chain, Step, RECOMMENDED_CHAIN, STEP_NAMES};
 pub use crop::ObjectInfo;
 
 use crate::frame::Frame;
@@ -43,6 +44,9 @@ use crate::frame::Frame;
 pub struct PreprocessConfig {
     /// The chain, one step per entry (`name` or `name(key=value, ...)`). Default: the paper's
     /// recommendation, `["calibrate", "crop_center_resize", "denoise", "gaussian_blur"]`.
+    /// `gaussian_blur(sigma=2)` is an exact Gaussian (sampled kernel over ±4σ, OpenCV
+    /// GaussianBlur's conventions); `gaussian_blur(sigma=2, method=box)` is Pillow's three-box
+    /// approximation, which the paper's transform used.
     pub chain: Vec<String>,
     /// Output side in pixels of `crop_center_resize` and `resize` when the step gives none (the
     /// paper's control resolution, 512).
@@ -421,7 +425,12 @@ fn frame_step(f: &mut Frame, idx: usize, step: &Step, cfg: &PreprocessConfig) ->
         Step::MinFilter { size } => f.pixels = filters::min_filter(&f.pixels, width, height, *size),
         Step::MaxFilter { size } => f.pixels = filters::max_filter(&f.pixels, width, height, *size),
         Step::MedianFilter { size } => f.pixels = filters::median_filter(&f.pixels, width, height, *size),
-        Step::GaussianBlur { sigma } => f.pixels = filters::gaussian_blur(&f.pixels, width, height, *sigma),
+        Step::GaussianBlur { sigma, method: BlurMethod::Exact } => {
+            f.pixels = gaussian::gaussian_blur(&f.pixels, width, height, *sigma)
+        }
+        Step::GaussianBlur { sigma, method: BlurMethod::Box } => {
+            f.pixels = filters::gaussian_blur_box(&f.pixels, width, height, *sigma)
+        }
         Step::PepperNoise { amount, seed } => {
             // One stream per frame, so frames do not share a noise pattern.
             let n = transforms::pepper_noise(&mut f.pixels, *amount, seed.wrapping_add(idx as u64), 0.0);
