@@ -554,3 +554,43 @@ fn output_is_independent_of_the_thread_count() {
     let several = pool.install(|| simulate(&spec));
     assert_eq!(single, several);
 }
+
+/// SHA-256 of everything a simulated pass produces (frames, header cards, clean renders, depth,
+/// masks and the truth as JSON), in frame order, as lowercase hex.
+fn pass_digest(pass: &satd::sim::SimPass) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for (f, t) in pass.frames.iter().zip(&pass.truth.frames) {
+        h.update(f.adu.iter().flat_map(|a| a.to_le_bytes()).collect::<Vec<u8>>());
+        for c in &f.cards {
+            h.update(format!("{}={};", c.key, c.value.to_text()));
+        }
+        h.update(t.clean.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect::<Vec<u8>>());
+        h.update(t.depth.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect::<Vec<u8>>());
+        h.update(&t.mask);
+    }
+    h.update(serde_json::to_string(&pass.truth).unwrap());
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The reference pass is the acceptance scene and the other presets are benchmarked against it:
+/// their frames and truth are pinned bit for bit, so a new material, preset or drift option
+/// cannot move them.
+#[test]
+fn existing_presets_are_pinned_bit_for_bit() {
+    let mut mismatches = Vec::new();
+    for (preset, pinned) in [
+        (Preset::Reference, "311a2c0be518e2c5c505a0f49c99f35fc1df28bb7a57808a8a1e7cd082396aaf"),
+        (Preset::Wide, "d7ad6d818c16b7e31f152343c6ae48560d225bb56e076b62413296515832edff"),
+        (Preset::Dim, "703d8feba3ac50fe12dfabe173e67480cad5257f3bb86f69949cbce79110c7c5"),
+        (Preset::Tiny, "81d59e368b5293db9c5bbca451f3c6bdaa392829f714b92f3c1d484be165cbc3"),
+        (Preset::Overhead, "de7bcff6443e6fd9f13c4e7622fde330e8dc2f1c2652839a7b4de70556e9c32e"),
+    ] {
+        let digest = pass_digest(&simulate(&SimSpec::preset(preset, 1)));
+        println!("{preset} seed 1: {digest}");
+        if digest != pinned {
+            mismatches.push(format!("{preset}: {digest}"));
+        }
+    }
+    assert!(mismatches.is_empty(), "changed: {mismatches:?}");
+}
