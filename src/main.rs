@@ -144,7 +144,7 @@ enum Command {
     },
     /// The paper's preprocessing study on simulated or given passes.
     Study {
-        /// reference | wide | dim | overhead | tiny
+        /// reference | wide | dim | overhead | tiny | glint | glint-wide
         #[arg(long)]
         preset: Option<String>,
         #[arg(long)]
@@ -172,7 +172,7 @@ enum Command {
 
 #[derive(Args, Debug)]
 struct SimulateArgs {
-    /// reference | wide | dim | overhead | tiny
+    /// reference | wide | dim | overhead | tiny | glint | glint-wide
     #[arg(long)]
     preset: String,
     #[arg(long)]

@@ -257,8 +257,14 @@ fn sky_noise_statistics() {
 /// the truth's rotations are orthonormal, right-handed, with z = view_dir_body.
 #[test]
 fn aspect_sweep_of_the_presets() {
-    for (preset, sweep) in [(Preset::Reference, 30.0), (Preset::Wide, 90.0), (Preset::Dim, 30.0), (Preset::Tiny, 30.0)]
-    {
+    for (preset, sweep) in [
+        (Preset::Reference, 30.0),
+        (Preset::Wide, 90.0),
+        (Preset::Dim, 30.0),
+        (Preset::Tiny, 30.0),
+        (Preset::Glint, 30.0),
+        (Preset::GlintWide, 60.0),
+    ] {
         let spec = SimSpec::preset(preset, 1);
         let g = pass_geometry(&spec);
         let (first, last) = (g[0].view_dir, g[g.len() - 1].view_dir);
@@ -353,7 +359,7 @@ fn same_seed_is_identical_and_another_seed_changes_only_the_noise() {
 
 #[test]
 fn presets_meet_their_brief() {
-    for name in ["reference", "wide", "dim", "tiny", " Reference "] {
+    for name in ["reference", "wide", "dim", "tiny", "overhead", "glint", "glint-wide", " Reference ", "GLINT-wide"] {
         let p: Preset = name.parse().unwrap();
         assert_eq!(p.name(), name.trim().to_ascii_lowercase());
     }
@@ -593,4 +599,221 @@ fn existing_presets_are_pinned_bit_for_bit() {
         }
     }
     assert!(mismatches.is_empty(), "changed: {mismatches:?}");
+}
+
+/// The brightest noise-free object pixel of every frame, ADU above bias and sky.
+fn brightest_pixels(pass: &satd::sim::SimPass) -> Vec<f64> {
+    pass.truth.frames.iter().map(|t| t.clean.iter().map(|&v| v as f64).fold(0.0, f64::max)).collect()
+}
+
+/// Which part (index into `spec.scene.parts`) each pixel centre of each frame sees first (`None`
+/// off the object): the renderer's own rays cast against every part alone, nearest hit wins.
+fn part_labels(spec: &SimSpec) -> Vec<Vec<Option<usize>>> {
+    let parts: Vec<satd::sim::scene::CompiledScene> = spec
+        .scene
+        .parts
+        .iter()
+        .map(|p| satd::sim::scene::CompiledScene::new(&Scene { parts: vec![p.clone()] }))
+        .collect();
+    pass_geometry(spec)
+        .iter()
+        .map(|g| {
+            (0..spec.width * spec.height)
+                .map(|i| {
+                    let (px, py) = ((i % spec.width) as f64 + 0.5, (i / spec.width) as f64 + 0.5);
+                    let (o, d) = g.ray(px, py, 100.0);
+                    let hits = parts
+                        .iter()
+                        .enumerate()
+                        .filter_map(|(k, p)| Some((k, p.intersect(o, d, 0.0, f64::INFINITY)?.t)));
+                    hits.min_by(|a, b| a.1.total_cmp(&b.1)).map(|(k, _)| k)
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// The GGX terms written out for the closed-form checks, independently of the library's own.
+fn ggx_d(alpha: f64, cos_h: f64) -> f64 {
+    let tan2 = (1.0 - cos_h * cos_h) / (cos_h * cos_h);
+    alpha * alpha / (PI * cos_h.powi(4) * (alpha * alpha + tan2).powi(2))
+}
+fn ggx_g1(alpha: f64, c: f64) -> f64 {
+    let tan2 = (1.0 - c * c) / (c * c);
+    2.0 / (1.0 + (1.0 + alpha * alpha * tan2).sqrt())
+}
+fn schlick(f0: f64, c: f64) -> f64 {
+    f0 + (1.0 - f0) * (1.0 - c).powi(5)
+}
+
+/// Clean ADU of the glinting cell material for incidence cosine `cos_l`, viewing cosine `cos_v`,
+/// facet cosine `cos_h` and light-to-facet cosine `cos_d`, Earthshine included.
+fn glint_cell_adu(spec: &SimSpec, cos_l: f64, cos_v: f64, cos_h: f64, cos_d: f64) -> f64 {
+    let m = Material::GLINT_CELL;
+    let lobe = m.microfacet.unwrap();
+    let (a, f0) = (lobe.alpha, lobe.f0);
+    let specular = ggx_d(a, cos_h) * ggx_g1(a, cos_l) * ggx_g1(a, cos_v) * schlick(f0, cos_d) / (4.0 * cos_l * cos_v);
+    let diffuse = m.albedo / PI * (1.0 - schlick(f0, cos_l));
+    let l = &spec.lighting;
+    let radiance =
+        l.sun_irradiance * cos_l * (diffuse + specular) + m.albedo * l.earthshine_irradiance / PI * (1.0 - f0);
+    radiance * spec.sensor.flux_e_per_s * spec.sensor.exposure_s / spec.sensor.gain_e_per_adu
+}
+
+/// A rendered flat panel of polished cells: at the sun's mirror direction every pixel inside it
+/// carries the closed-form GGX value (`D = 1/(πα²)`, Smith G, Schlick F) times the irradiance;
+/// turned 5° off the bisector it carries the closed form there, about 16× fainter.
+#[test]
+fn glinting_panel_renders_the_closed_form_brdf() {
+    let sun_tilt_deg = 40.0;
+    let probe = bench_spec(Scene::default(), sun_tilt_deg);
+    let g = &pass_geometry(&probe)[0];
+    let (sun, to_eye) = (g.sun_dir, -g.view_dir);
+    let bisector = (sun + to_eye).normalize();
+    let mut values = Vec::new();
+    for off_deg in [0.0f64, 5.0] {
+        // The panel's normal turned `off_deg` from the bisector about body y, in the plane of the
+        // sun and the line of sight; u = y and v = n × u keep u × v = n.
+        let n = glam::DMat3::from_axis_angle(DVec3::Y, off_deg.to_radians()) * bisector;
+        let panel = Part {
+            name: "panel".into(),
+            shape: Shape::Plate {
+                center: [0.0; 3],
+                u_axis: [0.0, 1.0, 0.0],
+                v_axis: n.cross(DVec3::Y).to_array(),
+                half_u: 1.0,
+                half_v: 1.0,
+                cells: None,
+            },
+            front: Material::GLINT_CELL,
+            back: Material::GLINT_CELL,
+        };
+        let spec = bench_spec(Scene { parts: vec![panel] }, sun_tilt_deg);
+        let t = &simulate(&spec).truth.frames[0];
+        let h = bisector;
+        let want = glint_cell_adu(&spec, n.dot(sun), n.dot(to_eye), n.dot(h), sun.dot(h));
+        // Pixels well inside the 2 m panel (±8 px of its centre at 10 px/m, foreshortened).
+        for row in 26..38 {
+            for col in 26..38 {
+                let v = t.clean[row * 64 + col] as f64;
+                assert!((v - want).abs() <= 1e-5 * want, "{off_deg}° off: pixel ({col}, {row}) = {v}, want {want}");
+            }
+        }
+        values.push(want);
+    }
+    // At the mirror direction the closed form is F·G₁²/(4πα²cos²i) of the irradiance: ~30×.
+    let c = (0.5 * sun_tilt_deg).to_radians().cos();
+    let lobe = Material::GLINT_CELL.microfacet.unwrap();
+    assert!(
+        (lobe.mirror_brdf(c) - ggx_d(0.05, 1.0) * ggx_g1(0.05, c).powi(2) * schlick(0.9, c) / (4.0 * c * c)).abs()
+            < 1e-9
+    );
+    let fall = values[0] / values[1];
+    assert!((12.0..=20.0).contains(&fall), "5° off the glint is {fall}× fainter");
+}
+
+/// The glint presets: the brightest object pixel changes by at least 50× along the pass with the
+/// peak inside it and a few frames near it much brighter than the rest; the bus stays darker
+/// than the wing; the peak is 25 000 e- and nothing saturates; the drift wanders to ±30 px.
+#[test]
+fn glint_presets_flash_over_a_dim_bus() {
+    for (preset, sweep_deg, min_range) in [(Preset::Glint, 30.0, 50.0), (Preset::GlintWide, 60.0, 50.0)] {
+        let spec = SimSpec::preset(preset, 1);
+        assert!(spec.validate().is_ok(), "{preset}");
+        assert_eq!((spec.n_frames, spec.width, spec.height), (32, 256, 256));
+        let g = pass_geometry(&spec);
+        let sweep = g[0].view_dir.dot(g[31].view_dir).clamp(-1.0, 1.0).acos().to_degrees();
+        assert!((sweep - sweep_deg).abs() < 1e-9, "{preset}: sweep {sweep}°");
+
+        let pass = simulate(&spec);
+        let peaks = brightest_pixels(&pass);
+        let (lo, hi) = (peaks.iter().copied().fold(f64::INFINITY, f64::min), peaks.iter().copied().fold(0.0, f64::max));
+        let peak_frame = peaks.iter().position(|&p| p == hi).unwrap();
+        let range = hi / lo;
+        let bright: Vec<usize> = (0..32).filter(|&k| peaks[k] >= 0.5 * hi).collect();
+        println!("{preset}: brightest pixel {lo:.1} → {hi:.1} ADU, range {range:.1}×, peak in frame {peak_frame}, frames above half the peak {bright:?}");
+        assert!(range >= min_range, "{preset}: glint range {range}×");
+        assert!((2..=29).contains(&peak_frame), "{preset}: the glint peaks in frame {peak_frame}, at the edge");
+        assert!((2..=10).contains(&bright.len()), "{preset}: {} frames above half the peak", bright.len());
+        assert!(bright.windows(2).all(|w| w[1] == w[0] + 1), "{preset}: one glint, not several: {bright:?}");
+
+        // Bus and wing medians per frame, from the clean renders through the pixels each sees.
+        let labels = part_labels(&spec);
+        let part = |name: &str| spec.scene.parts.iter().position(|p| p.name == name).unwrap();
+        let (bus, wing) = (part("bus"), part("wing"));
+        for (k, t) in pass.truth.frames.iter().enumerate() {
+            let median_of = |p: usize| {
+                median(t.clean.iter().zip(&labels[k]).filter(|(_, l)| **l == Some(p)).map(|(&v, _)| v as f64).collect())
+            };
+            let (bus_median, wing_median) = (median_of(bus), median_of(wing));
+            let glinting = peaks[k] >= 0.1 * hi;
+            if glinting {
+                assert!(10.0 * bus_median < wing_median, "{preset} frame {k}: bus {bus_median} vs wing {wing_median}");
+            }
+            // Darker than the wing throughout, even away from the glint.
+            assert!(bus_median < wing_median, "{preset} frame {k}: bus {bus_median} vs wing {wing_median}");
+            if k == peak_frame || k == 0 || k == 31 {
+                println!("  frame {k:2}: bus median {bus_median:.1} ADU, wing median {wing_median:.1} ADU");
+            }
+        }
+
+        let peak_e = pass.truth.frames.iter().map(|t| t.peak_signal_e).fold(0.0, f64::max);
+        assert!((peak_e / 25_000.0 - 1.0).abs() < 0.01, "{preset}: glint peak {peak_e} e-");
+        assert!(pass.frames.iter().all(|f| f.adu.iter().all(|&a| a < 65535)), "{preset}: a pixel saturates");
+
+        let centre = [0.5 * spec.width as f64, 0.5 * spec.height as f64];
+        let excursion = pass
+            .truth
+            .frames
+            .iter()
+            .map(|t| (t.object_center_px[0] - centre[0]).abs().max((t.object_center_px[1] - centre[1]).abs()))
+            .fold(0.0, f64::max);
+        assert!((excursion - 30.0).abs() < 1e-9, "{preset}: drift reaches {excursion} px");
+        // Smooth: a guided mount does not jump.
+        for w in pass.truth.frames.windows(2) {
+            let step = (w[1].object_center_px[0] - w[0].object_center_px[0])
+                .hypot(w[1].object_center_px[1] - w[0].object_center_px[1]);
+            assert!(step < 12.0, "{preset}: the drift jumps {step} px at frame {}", w[1].frame_idx);
+        }
+        // The object stays in the frame: its mask never touches the border.
+        for t in &pass.truth.frames {
+            let (w, h) = (spec.width, spec.height);
+            let border = (0..w).any(|i| t.mask[i] == 1 || t.mask[(h - 1) * w + i] == 1)
+                || (0..h).any(|j| t.mask[j * w] == 1 || t.mask[j * w + w - 1] == 1);
+            assert!(!border, "{preset} frame {}: the object leaves the frame", t.frame_idx);
+        }
+    }
+}
+
+/// Same seed, same bytes; another seed changes the noise and nothing of the truth.
+#[test]
+fn glint_pass_is_deterministic() {
+    let spec = SimSpec::preset(Preset::Glint, 5);
+    let a = simulate(&spec);
+    assert_eq!(pass_digest(&a), pass_digest(&simulate(&spec)));
+    let mut other = spec.clone();
+    other.seed = 6;
+    let b = simulate(&other);
+    let mut truth_b = b.truth.clone();
+    truth_b.spec.seed = 5;
+    assert_eq!(truth_b, a.truth);
+    assert_ne!(a.frames[10].adu, b.frames[10].adu);
+    // The spec, microfacet lobe included, survives JSON.
+    let text = serde_json::to_string(&spec).unwrap();
+    assert!(text.contains("\"microfacet\":{\"alpha\":0.05,\"f0\":0.9}"), "{text}");
+    // (Materials only: serde_json's default float parser may miss the last bit of the computed
+    // wing orientation.)
+    let back = serde_json::from_str::<SimSpec>(&text).unwrap();
+    let materials = |s: &SimSpec| s.scene.parts.iter().map(|p| (p.front, p.back)).collect::<Vec<_>>();
+    assert_eq!(materials(&back), materials(&spec));
+    assert!(back.validate().is_ok());
 }

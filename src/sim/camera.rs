@@ -223,6 +223,24 @@ pub fn sweep_frame(p: &PassSpec) -> (DVec3, DVec3) {
     (v0, axis)
 }
 
+/// The flyby's line of sight (telescope → satellite, body frame) at sweep angle `theta_deg`.
+pub fn flyby_view_dir(p: &PassSpec, theta_deg: f64) -> DVec3 {
+    let (v0, axis) = sweep_frame(p);
+    DMat3::from_axis_angle(axis, theta_deg.to_radians()) * v0
+}
+
+/// The pass fraction (0 = first frame, 1 = last) at which the flyby's line of sight reaches sweep
+/// angle `theta_deg`: the inverse of the sweep law, outside 0..1 for an angle the pass misses.
+pub fn flyby_fraction_at(p: &PassSpec, theta_deg: f64) -> f64 {
+    let ca = p.closest_approach_deg.to_radians();
+    let tau = |deg: f64| (deg.to_radians() - ca).tan();
+    let (tau0, tau1) = (tau(p.sweep_start_deg), tau(p.sweep_end_deg));
+    if tau1 == tau0 {
+        return 0.5;
+    }
+    (tau(theta_deg) - tau0) / (tau1 - tau0)
+}
+
 /// Unit vector toward the sun in the body frame at pass fraction `s` (0 = first frame, 1 = last):
 /// azimuth/elevation about the sweep axis from the reference direction back to the telescope,
 /// turned by the attitude's own rotation. Field rotation turns the camera, not the sky, so it
@@ -239,7 +257,8 @@ fn lerp(a: f64, b: f64, s: f64) -> f64 {
 }
 
 /// Tracking error: a linear drift across the pass plus a random walk on the velocity (smooth in
-/// position), with its mean removed so the object stays about the frame centre.
+/// position; optionally damped, and optionally scaled to a set largest excursion), with its mean
+/// removed so the object stays about the frame centre.
 fn drift_track(spec: &SimSpec) -> Vec<DVec2> {
     let n = spec.n_frames;
     let d = &spec.pass.drift;
@@ -248,16 +267,33 @@ fn drift_track(spec: &SimSpec) -> Vec<DVec2> {
     let mut walk = Vec::with_capacity(n);
     for _ in 0..n {
         walk.push(pos);
+        if d.walk_damping > 0.0 {
+            vel *= 1.0 - d.walk_damping;
+        }
         vel += DVec2::new(rng.normal(), rng.normal()) * d.walk_px;
         pos += vel;
     }
     let mean = if n > 0 { walk.iter().sum::<DVec2>() / n as f64 } else { DVec2::ZERO };
+    // Scaling to a set excursion keeps the walk's shape but fixes how far the object wanders,
+    // whatever the seed draws.
+    let scale = match d.walk_max_px {
+        Some(max_px) => {
+            let largest = walk.iter().map(|w| (*w - mean).abs().max_element()).fold(0.0, f64::max);
+            if largest > 0.0 {
+                max_px / largest
+            } else {
+                0.0
+            }
+        }
+        None => 1.0,
+    };
     let linear = DVec2::from_array(d.linear_px);
     walk.iter()
         .enumerate()
         .map(|(k, w)| {
             let s = if n > 1 { k as f64 / (n - 1) as f64 - 0.5 } else { 0.0 };
-            linear * s + (*w - mean)
+            let wander = *w - mean;
+            linear * s + if d.walk_max_px.is_some() { wander * scale } else { wander }
         })
         .collect()
 }

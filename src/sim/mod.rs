@@ -14,6 +14,14 @@
 //! [`render::render`] (supersampled ray casting with sun shadows, Gaussian seeing) →
 //! [`sensor::expose`] (sky, dark, Poisson, cosmic rays, read noise, gain, bias, clipping).
 //!
+//! Materials are Lambertian plus a normalised Blinn–Phong lobe, and, for the solar wing of the
+//! `glint` and `glint-wide` presets, a GGX rough-conductor lobe ([`brdf`]) that mirrors the sun
+//! into the telescope for a few frames: on the 30° `glint` pass the brightest noise-free object
+//! pixel goes from 304 to 24 996 e- (82×, peak in frames 18–19), on the 60° `glint-wide` pass
+//! from 53 to 24 996 e- (471×, peak at frame 17), while the matte bus stays darker than the wing
+//! in every frame (`satd simulate` prints the range of every pass it writes). Those presets also drift the object in a damped random walk scaled to ±30 px
+//! ([`DriftSpec::walk_max_px`]). Every other preset's output is pinned bit for bit by a test.
+//!
 //! Two pass geometries: the straight-line flyby of [`PassSpec`] past an attitude-fixed satellite
 //! (every preset but one), or, when [`SimSpec::orbit`] is set, a real orbit: the line of sight,
 //! the sun, the field rotation and the range of every frame come from [`crate::ephemeris`] for the
@@ -24,6 +32,7 @@
 //! DATE-OBS; exposures are tens of milliseconds), atmospheric extinction and scintillation,
 //! flat-field and nonlinearity, and the Earth's shadow (an orbit pass is chosen sunlit).
 
+pub mod brdf;
 pub mod camera;
 pub mod presets;
 pub mod render;
@@ -41,16 +50,17 @@ use crate::frame::{Frame, FrameMeta, SampleType, SourceFormat};
 use crate::ingest::{HeaderCard, HeaderValue, ReaderConfig};
 use crate::time::UtcTime;
 
+pub use brdf::Microfacet;
 pub use camera::{pass_geometry, FrameGeometry};
 pub use presets::Preset;
-pub use scene::{CellGrid, Material, Part, SatelliteShape, Scene, Shape};
+pub use scene::{CellGrid, Material, Part, SatelliteShape, Scene, Shape, WingedCylinderShape};
 pub use sensor::HotPixel;
 pub use write::{write_pass, OutputFormat, WrittenPass};
 
 /// Why a simulation could not be set up or written.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    #[error("unknown preset '{0}' (expected reference, wide, dim, tiny or overhead)")]
+    #[error("unknown preset '{0}' (expected reference, wide, dim, tiny, overhead, glint or glint-wide)")]
     UnknownPreset(String),
     #[error("unknown output format '{0}' (expected fits, ser or raw)")]
     UnknownFormat(String),
@@ -90,6 +100,25 @@ pub struct DriftSpec {
     /// Standard deviation of the per-frame change of the drift velocity (px/frame²): a random
     /// walk on velocity, so the path is smooth.
     pub walk_px: f64,
+    /// Fraction of the drift velocity lost each frame (0 keeps it all): a damped walk wanders
+    /// back and forth instead of running away in one direction, as a mount's guiding does.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub walk_damping: f64,
+    /// When set, the walk (mean removed, before the linear drift is added) is scaled so that its
+    /// largest excursion along either image axis is exactly this many pixels.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub walk_max_px: Option<f64>,
+}
+
+impl DriftSpec {
+    /// A linear drift plus an undamped, unscaled random walk of velocity.
+    pub const fn linear_and_walk(linear_px: [f64; 2], walk_px: f64) -> DriftSpec {
+        DriftSpec { linear_px, walk_px, walk_damping: 0.0, walk_max_px: None }
+    }
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// How the line of sight and the sun move through the pass, in the body frame.
@@ -327,6 +356,25 @@ impl SimSpec {
         {
             if !(positive_finite(lo) && positive_finite(hi) && lo <= hi) {
                 return bad(format!("{name} must be a range [low, high] of positive numbers"));
+            }
+        }
+        let d = &self.pass.drift;
+        if !(d.walk_damping.is_finite() && (0.0..=1.0).contains(&d.walk_damping)) {
+            return bad("pass.drift.walk_damping must be between 0 and 1".into());
+        }
+        if d.walk_max_px.is_some_and(|m| !(m.is_finite() && m >= 0.0)) {
+            return bad("pass.drift.walk_max_px must not be negative".into());
+        }
+        for part in &self.scene.parts {
+            for (side, m) in [("front", &part.front), ("back", &part.back)] {
+                if let Some(lobe) = &m.microfacet {
+                    if !lobe.is_physical() || !(0.0..=1.0).contains(&m.albedo) {
+                        return bad(format!(
+                            "part '{}' {side}: a microfacet material needs alpha in 0.001..=1, f0 and albedo in 0..=1",
+                            part.name
+                        ));
+                    }
+                }
             }
         }
         if s.cosmic_rays_per_frame > 10_000.0 {
@@ -614,6 +662,35 @@ mod tests {
         let mut s = SimSpec::preset(Preset::Tiny, 1);
         s.sensor.cosmic_ray_e = [10.0, 1.0];
         assert!(s.validate().unwrap_err().to_string().contains("cosmic_ray_e"));
+    }
+
+    #[test]
+    fn validate_rejects_unphysical_microfacet_materials_and_drift() {
+        let mut s = SimSpec::preset(Preset::Glint, 1);
+        assert!(s.validate().is_ok());
+        let wing = s.scene.parts.iter().position(|p| p.name == "wing").unwrap();
+        s.scene.parts[wing].front.microfacet = Some(Microfacet { alpha: 0.0, f0: 0.9 });
+        assert!(s.validate().unwrap_err().to_string().contains("part 'wing' front"));
+        let mut s = SimSpec::preset(Preset::Glint, 1);
+        s.scene.parts[wing].front.albedo = 1.5;
+        assert!(s.validate().unwrap_err().to_string().contains("microfacet"));
+        let mut s = SimSpec::preset(Preset::Glint, 1);
+        s.pass.drift.walk_damping = 1.5;
+        assert!(s.validate().unwrap_err().to_string().contains("walk_damping"));
+        s.pass.drift.walk_damping = 0.1;
+        s.pass.drift.walk_max_px = Some(-1.0);
+        assert!(s.validate().unwrap_err().to_string().contains("walk_max_px"));
+    }
+
+    #[test]
+    fn specs_without_the_new_fields_still_read() {
+        // A spec written before microfacet lobes and drift scaling existed has neither key, and
+        // the reference spec still writes neither.
+        let text = serde_json::to_string(&SimSpec::preset(Preset::Reference, 1)).unwrap();
+        assert!(!text.contains("microfacet") && !text.contains("walk_damping") && !text.contains("walk_max_px"));
+        let back: SimSpec = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.pass.drift.walk_max_px, None);
+        assert!(back.scene.parts.iter().all(|p| p.front.microfacet.is_none()));
     }
 
     #[test]

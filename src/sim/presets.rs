@@ -1,11 +1,17 @@
-//! The named passes of `satd simulate --preset`: reference, wide, dim, tiny and overhead.
+//! The named passes of `satd simulate --preset`: reference, wide, dim, tiny, overhead, glint and
+//! glint-wide.
 //!
 //! The reference pass is the acceptance scene of DESIGN §8; wide, dim and tiny change one thing
 //! each (sweep, flux, size) so a benchmark can attribute a difference to it. `overhead` is the
 //! reference satellite, sensor and optics flown on a real orbit ([`OVERHEAD_TLE`]) over the
 //! reference site, with the TLE and the site in the headers: the pass the ephemeris start is for.
+//! `glint` and `glint-wide` fly another satellite, a dim bus with one polished solar wing that
+//! mirrors the sun into the telescope for a few frames, over the reference sweep and over twice
+//! it: the brightest pixel changes by two orders of magnitude along the pass, as it does on real
+//! satellites and in physically based renders.
 //! Every number a preset sets is in the spec and therefore in `truth.json`. This module only
-//! builds specs; it renders nothing.
+//! builds specs; it casts no rays (the glint presets evaluate their wing's closed-form radiance
+//! to set the flux).
 
 use std::fmt;
 use std::str::FromStr;
@@ -15,7 +21,8 @@ use serde::{Deserialize, Serialize};
 use glam::DVec3;
 
 use super::camera::{self, sun_direction};
-use super::scene::{SatelliteShape, Scene};
+use super::render;
+use super::scene::{Material, SatelliteShape, Scene, WingedCylinderShape};
 use super::{
     DriftSpec, LightingSpec, OpticsSpec, OrbitSpec, PassSpec, Projection, SensorSpec, SimError, SimSpec, SiteSpec,
     TargetSpec,
@@ -42,10 +49,29 @@ pub enum Preset {
     /// the range goes 1068 → 566 → 1078 km, the phase 67° → 63° → 91°, and the alt-az image rolls
     /// through 190°. TLE and site in the headers; no flyby sweep.
     Overhead,
+    /// 32 frames of 256×256 over the reference's 30° sweep of a different satellite: a dim
+    /// cylindrical bus and one polished solar wing (GGX rough conductor, α = 0.05) that mirrors
+    /// the sun into the telescope past mid-pass (frames 18–19), so the brightest noise-free
+    /// object pixel goes from 304 e- (frame 0) to 25 000 e- (82×); the bus stays darker than the
+    /// wing in every frame. The mount drifts in a damped random walk of up to ±30 px. The
+    /// reference sensor, with the flux set so that the glint peaks at 25 000 e-.
+    Glint,
+    /// The glint pass over a 60° sweep (−20° to 40°): a longer run-up to the glint (peak at
+    /// frame 17) and a longer fall after it; brightest object pixel 53 → 25 000 e- (471×).
+    #[serde(rename = "glint-wide")]
+    GlintWide,
 }
 
 impl Preset {
-    pub const ALL: [Preset; 5] = [Preset::Reference, Preset::Wide, Preset::Dim, Preset::Tiny, Preset::Overhead];
+    pub const ALL: [Preset; 7] = [
+        Preset::Reference,
+        Preset::Wide,
+        Preset::Dim,
+        Preset::Tiny,
+        Preset::Overhead,
+        Preset::Glint,
+        Preset::GlintWide,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -54,6 +80,8 @@ impl Preset {
             Preset::Dim => "dim",
             Preset::Tiny => "tiny",
             Preset::Overhead => "overhead",
+            Preset::Glint => "glint",
+            Preset::GlintWide => "glint-wide",
         }
     }
 }
@@ -88,6 +116,7 @@ const SCENE_SEED: u64 = 0x5A7D_0001;
 pub fn spec(preset: Preset, seed: u64) -> SimSpec {
     let mut s = reference_spec(seed);
     match preset {
+        Preset::Glint | Preset::GlintWide => return glint_spec(preset, seed),
         Preset::Reference => {}
         Preset::Wide => {
             s.name = "wide".into();
@@ -115,7 +144,7 @@ pub fn spec(preset: Preset, seed: u64) -> SimSpec {
             s.optics.pixels_per_metre = 0.4 * 32.0 / SatelliteShape::default().span();
             s.optics.supersample = 3;
             s.optics.psf_fwhm_px = 1.5;
-            s.pass.drift = DriftSpec { linear_px: [2.0, -1.0], walk_px: 0.02 };
+            s.pass.drift = DriftSpec::linear_and_walk([2.0, -1.0], 0.02);
             s.sensor.n_hot_pixels = 2;
             s.sensor.cosmic_rays_per_frame = 0.5;
         }
@@ -143,6 +172,58 @@ pub fn spec(preset: Preset, seed: u64) -> SimSpec {
         None => sun_direction(&s.pass, 0.5),
     };
     s.scene = Scene::satellite(&sun_tracking_shape(sun_mid));
+    s
+}
+
+/// Where the glint falls: the sweep angle at which the wing faces the bisector of the sun and
+/// the telescope. Past mid-pass and off the frames (between frames 18 and 19 of the 30° pass,
+/// just before frame 17 of the 60° one), so the pass has no mirror symmetry and no frame sits
+/// exactly on the peak.
+const GLINT_SWEEP_DEG: f64 = 7.8;
+const GLINT_WIDE_SWEEP_DEG: f64 = 13.0;
+
+/// The brightest noise-free object pixel of a glint pass, electrons above sky: the glint's peak.
+const GLINT_PEAK_E: f64 = 25_000.0;
+
+/// The glint passes: the reference pass's site, sun, sensor and sweep law, a 256×256 frame, the
+/// winged cylinder with its wing turned to mirror the sun at [`GLINT_SWEEP_DEG`], and the flux
+/// set from the wing's closed-form radiance so the glint peaks at [`GLINT_PEAK_E`].
+fn glint_spec(preset: Preset, seed: u64) -> SimSpec {
+    let mut s = reference_spec(seed);
+    s.name = preset.name().into();
+    s.target = TargetSpec { object: "SATD-SIM-2".into(), norad_id: Some(99002) };
+    s.width = 256;
+    s.height = 256;
+    let glint_deg = if preset == Preset::GlintWide {
+        s.pass.sweep_start_deg = -20.0;
+        s.pass.sweep_end_deg = 40.0;
+        s.pass.closest_approach_deg = 10.0;
+        GLINT_WIDE_SWEEP_DEG
+    } else {
+        GLINT_SWEEP_DEG
+    };
+    // A guided mount's error: a damped random walk that wanders to ±30 px and back, no trend.
+    s.pass.drift = DriftSpec { linear_px: [0.0, 0.0], walk_px: 1.0, walk_damping: 0.15, walk_max_px: Some(30.0) };
+
+    // The wing faces the bisector of the sun and the telescope at the glint's sweep angle: the
+    // mirror direction of the sun is the line of sight there.
+    let to_eye = -camera::flyby_view_dir(&s.pass, glint_deg);
+    let sun = sun_direction(&s.pass, camera::flyby_fraction_at(&s.pass, glint_deg));
+    let wing_normal = (sun + to_eye).try_normalize().unwrap_or(to_eye);
+    let shape = WingedCylinderShape { wing_normal: wing_normal.to_array(), ..WingedCylinderShape::default() };
+    // The object spans 45% of the frame at closest approach, leaving room for the ±30 px drift.
+    s.optics.pixels_per_metre = 0.45 * s.width as f64 / shape.span();
+    s.scene = Scene::winged_cylinder(&shape);
+
+    // The flat wing has one radiance per frame, which the blur leaves unchanged inside it: its
+    // brightest frame sets the flux.
+    let peak_radiance = camera::pass_geometry(&s)
+        .iter()
+        .map(|g| render::sunlit_radiance(&Material::GLINT_CELL, wing_normal, -g.view_dir, g.sun_dir, &s.lighting))
+        .fold(0.0, f64::max);
+    if peak_radiance > 0.0 {
+        s.sensor.flux_e_per_s = GLINT_PEAK_E / (s.sensor.exposure_s * peak_radiance);
+    }
     s
 }
 
@@ -214,7 +295,7 @@ fn reference_spec(seed: u64) -> SimSpec {
             sun_elevation_deg: 20.0,
             // A nadir-pointing satellite turns about 4° in a minute.
             sun_rotation_deg: -4.0,
-            drift: DriftSpec { linear_px: [28.0, -16.0], walk_px: 0.12 },
+            drift: DriftSpec::linear_and_walk([28.0, -16.0], 0.12),
         },
         orbit: None,
         optics: OpticsSpec {

@@ -14,7 +14,7 @@ use glam::DVec3;
 use rayon::prelude::*;
 
 use super::camera::FrameGeometry;
-use super::scene::{CompiledScene, Hit};
+use super::scene::{CompiledScene, Hit, Material};
 use super::LightingSpec;
 
 /// FWHM of a Gaussian in units of its σ: 2·sqrt(2·ln 2).
@@ -35,24 +35,48 @@ pub struct Rendered {
 
 /// Radiance leaving `hit` toward the telescope.
 pub fn shade(scene: &CompiledScene, hit: &Hit, to_eye: DVec3, sun: DVec3, light: &LightingSpec) -> f64 {
-    let m = &hit.material;
     let n = hit.normal;
-    // Earthshine as a uniform ambient irradiance: small, unshadowed, diffuse only.
+    if n.dot(sun) <= 0.0 {
+        return ambient_radiance(&hit.material, light);
+    }
+    // The shadow ray starts a micrometre off the surface so it cannot re-hit its own origin.
+    if light.shadows && scene.occluded(hit.point + n * 1e-6, sun, 0.0) {
+        return ambient_radiance(&hit.material, light);
+    }
+    sunlit_radiance(&hit.material, n, to_eye, sun, light)
+}
+
+/// Earthshine as a uniform ambient irradiance: small, unshadowed, diffuse only (and only what a
+/// microfacet coat lets through to the diffuse base).
+fn ambient_radiance(m: &Material, light: &LightingSpec) -> f64 {
     let ambient = m.albedo * light.earthshine_irradiance / PI;
+    match m.microfacet {
+        None => ambient,
+        Some(lobe) => ambient * (1.0 - lobe.f0),
+    }
+}
+
+/// Radiance toward `to_eye` of a surface with unit normal `n` in full sun (unit `sun`), Earthshine
+/// included, no shadow test: the value a flat, unshadowed panel has at every pixel.
+pub fn sunlit_radiance(m: &Material, n: DVec3, to_eye: DVec3, sun: DVec3, light: &LightingSpec) -> f64 {
+    let ambient = ambient_radiance(m, light);
     let cos_i = n.dot(sun);
     if cos_i <= 0.0 {
         return ambient;
     }
-    // The shadow ray starts a micrometre off the surface so it cannot re-hit its own origin.
-    if light.shadows && scene.occluded(hit.point + n * 1e-6, sun, 0.0) {
-        return ambient;
-    }
-    let mut brdf = m.albedo / PI;
+    let mut brdf = match m.microfacet {
+        None => m.albedo / PI,
+        // The base under the coat gets only the light the coat transmits.
+        Some(lobe) => m.albedo / PI * (1.0 - lobe.fresnel(cos_i)),
+    };
     if m.specular > 0.0 {
         if let Some(h) = (sun + to_eye).try_normalize() {
             let c = n.dot(h).max(0.0);
             brdf += m.specular * (m.shininess + 8.0) / (8.0 * PI) * c.powf(m.shininess);
         }
+    }
+    if let Some(lobe) = m.microfacet {
+        brdf += lobe.brdf(n, sun, to_eye);
     }
     ambient + light.sun_irradiance * cos_i * brdf
 }

@@ -11,36 +11,63 @@
 use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
-/// Reflectance of one surface: Lambertian albedo plus a normalised Blinn–Phong lobe.
+use super::brdf::Microfacet;
+
+/// Reflectance of one surface: Lambertian albedo plus a normalised Blinn–Phong lobe, and, for the
+/// materials that glint, a GGX microfacet lobe ([`Microfacet`]).
 ///
 /// Radiance under a directional sun of irradiance E is
 /// `E·cos(i)·(albedo/π + specular·(shininess+8)/(8π)·cos(n,h)^shininess)`; the `(m+8)/(8π)` factor
 /// keeps the lobe's reflected energy roughly independent of its width, so `specular` reads as the
 /// fraction of light reflected specularly.
+///
+/// With a microfacet lobe the surface is a coat over a diffuse base: the coat reflects
+/// `E·cos(i)·f_GGX` and the base receives only what the coat lets through, so its albedo term is
+/// scaled by `1 − F(cos i)` (by `1 − f0` for the Earthshine). The total then stays below the
+/// incident energy for any albedo ≤ 1, which [`super::SimSpec::validate`] checks.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Material {
     pub albedo: f64,
     pub specular: f64,
     pub shininess: f64,
+    /// The glinting lobe of a rough conductor (absent in every material but the glinting ones,
+    /// and in specs written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub microfacet: Option<Microfacet>,
 }
 
 impl Material {
     /// A purely diffuse surface.
     pub const fn lambertian(albedo: f64) -> Material {
-        Material { albedo, specular: 0.0, shininess: 1.0 }
+        Material { albedo, specular: 0.0, shininess: 1.0, microfacet: None }
+    }
+    /// A GGX rough conductor of roughness `alpha` and normal-incidence reflectance `f0` over a
+    /// diffuse base of `albedo`.
+    pub const fn rough_conductor(alpha: f64, f0: f64, albedo: f64) -> Material {
+        Material { albedo, specular: 0.0, shininess: 1.0, microfacet: Some(Microfacet { alpha, f0 }) }
     }
     /// Gold/silver multi-layer insulation: bright, crinkled, a broad moderate lobe.
-    pub const MLI_FOIL: Material = Material { albedo: 0.6, specular: 0.15, shininess: 12.0 };
+    pub const MLI_FOIL: Material = Material { albedo: 0.6, specular: 0.15, shininess: 12.0, microfacet: None };
     /// Solar cells under cover glass: dark blue, a strong narrow glint.
-    pub const SOLAR_CELL: Material = Material { albedo: 0.1, specular: 0.35, shininess: 250.0 };
+    pub const SOLAR_CELL: Material = Material { albedo: 0.1, specular: 0.35, shininess: 250.0, microfacet: None };
     /// Silver interconnect gaps between cells.
-    pub const CELL_GAP: Material = Material { albedo: 0.45, specular: 0.1, shininess: 20.0 };
+    pub const CELL_GAP: Material = Material { albedo: 0.45, specular: 0.1, shininess: 20.0, microfacet: None };
     /// The white-painted back of a solar wing.
-    pub const WING_BACK: Material = Material { albedo: 0.3, specular: 0.05, shininess: 8.0 };
+    pub const WING_BACK: Material = Material { albedo: 0.3, specular: 0.05, shininess: 8.0, microfacet: None };
     /// White paint (antenna reflector).
     pub const WHITE_PAINT: Material = Material::lambertian(0.8);
     /// Bare or anodised metal (booms, mast).
-    pub const METAL: Material = Material { albedo: 0.4, specular: 0.25, shininess: 40.0 };
+    pub const METAL: Material = Material { albedo: 0.4, specular: 0.25, shininess: 40.0, microfacet: None };
+    /// Polished solar cells seen as a physically based renderer models them: a rough conductor
+    /// (GGX α = 0.05, f0 = 0.9) over a dark blue base. Toward the sun's mirror direction its
+    /// radiance is about 30× the sun's irradiance; with the half-way vector 5° off the normal it
+    /// is about 16× fainter, 10° off about 170× (the GGX tail), and the base under the coat adds
+    /// less than 0.003: the glint and the dim wing around it.
+    pub const GLINT_CELL: Material = Material::rough_conductor(0.05, 0.9, 0.08);
+    /// Dark grey thermal paint: a dim, matte bus, darker than a wing even away from its glint.
+    pub const DARK_PAINT: Material = Material::lambertian(0.15);
+    /// Carbon-fibre tubes (booms, antennas): dark and matte, so nothing but the wing glints.
+    pub const CARBON: Material = Material::lambertian(0.2);
 }
 
 /// A regular grid of solar cells on a plate's front, separated by gaps of another material.
@@ -129,6 +156,47 @@ impl SatelliteShape {
     }
 }
 
+/// Dimensions of the glinting satellite of the `glint` presets, in metres: a cylindrical bus along
+/// body z, one solar wing on a boom along +x, and a whip antenna on the bus's top.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WingedCylinderShape {
+    pub bus_radius: f64,
+    pub bus_length: f64,
+    /// From the bus's side to the wing's inner edge.
+    pub boom_length: f64,
+    /// The wing's extent along the boom and across it.
+    pub wing_length: f64,
+    pub wing_width: f64,
+    /// The direction the wing's cells face, body frame (need not be unit length): the wing's
+    /// two-axis drive points it where the glint of the pass is to be. The wing's long edge is the
+    /// boom axis (+x) made perpendicular to it, so a normal with an x component cants the wing
+    /// about its inner edge.
+    pub wing_normal: [f64; 3],
+    pub whip_length: f64,
+}
+
+impl Default for WingedCylinderShape {
+    fn default() -> Self {
+        WingedCylinderShape {
+            bus_radius: 0.7,
+            bus_length: 1.8,
+            boom_length: 0.6,
+            wing_length: 3.4,
+            wing_width: 1.3,
+            wing_normal: [0.0, -1.0, 0.0],
+            whip_length: 1.4,
+        }
+    }
+}
+
+impl WingedCylinderShape {
+    /// From the bus's far side to the wing's tip, along body x, for a wing facing across the
+    /// boom (a canted wing's tip falls short of it).
+    pub fn span(&self) -> f64 {
+        2.0 * self.bus_radius + self.boom_length + self.wing_length
+    }
+}
+
 impl Scene {
     /// The procedural satellite: an MLI-covered bus, two cell-covered wings on booms along ±x,
     /// a white dish on a short stand on the +z face, tilted toward −y, and a thin mast on +z.
@@ -206,6 +274,76 @@ impl Scene {
             front: Material::METAL,
             back: Material::METAL,
         });
+        Scene { parts }
+    }
+}
+
+impl Scene {
+    /// The glinting satellite: a dim, matte cylindrical bus, a carbon boom along +x carrying one
+    /// wing of polished cells ([`Material::GLINT_CELL`], interconnect gaps of
+    /// [`Material::CELL_GAP`]) facing `shape.wing_normal`, and a whip antenna up from the bus's top.
+    /// The body origin is the middle of the span, so the object stays about the frame centre as
+    /// it turns, whichever way the wing points.
+    pub fn winged_cylinder(shape: &WingedCylinderShape) -> Scene {
+        let half_span = 0.5 * shape.span();
+        let bus_x = -half_span + shape.bus_radius;
+        let half_length = 0.5 * shape.bus_length;
+        let normal = DVec3::from_array(shape.wing_normal).try_normalize().unwrap_or(DVec3::NEG_Y);
+        // The wing's long edge follows the boom as closely as its facing allows (u × v = normal),
+        // and its inner edge hangs from the boom's end, where a two-axis drive would hold it.
+        let u = (DVec3::X - normal * normal.x).try_normalize().unwrap_or_else(|| normal.any_orthonormal_vector());
+        let v = normal.cross(u);
+        let boom_end = DVec3::new(half_span - shape.wing_length, 0.0, 0.0);
+        let wing_center = boom_end + u * (0.5 * shape.wing_length);
+        let cells = CellGrid { n_u: 8, n_v: 3, gap_fraction: 0.04, gap: Material::CELL_GAP };
+        let parts = vec![
+            Part {
+                name: "bus".into(),
+                shape: Shape::Cylinder {
+                    base: [bus_x, 0.0, -half_length],
+                    axis: [0.0, 0.0, 1.0],
+                    length: shape.bus_length,
+                    radius: shape.bus_radius,
+                },
+                front: Material::DARK_PAINT,
+                back: Material::DARK_PAINT,
+            },
+            Part {
+                name: "boom".into(),
+                shape: Shape::Cylinder {
+                    base: [bus_x + shape.bus_radius, 0.0, 0.0],
+                    axis: [1.0, 0.0, 0.0],
+                    length: shape.boom_length,
+                    radius: 0.03,
+                },
+                front: Material::CARBON,
+                back: Material::CARBON,
+            },
+            Part {
+                name: "wing".into(),
+                shape: Shape::Plate {
+                    center: wing_center.to_array(),
+                    u_axis: u.to_array(),
+                    v_axis: v.to_array(),
+                    half_u: 0.5 * shape.wing_length,
+                    half_v: 0.5 * shape.wing_width,
+                    cells: Some(cells),
+                },
+                front: Material::GLINT_CELL,
+                back: Material::WING_BACK,
+            },
+            Part {
+                name: "whip".into(),
+                shape: Shape::Cylinder {
+                    base: [bus_x - 0.4 * shape.bus_radius, 0.3 * shape.bus_radius, half_length],
+                    axis: [0.0, 0.0, 1.0],
+                    length: shape.whip_length,
+                    radius: 0.015,
+                },
+                front: Material::CARBON,
+                back: Material::CARBON,
+            },
+        ];
         Scene { parts }
     }
 }
@@ -679,6 +817,31 @@ mod tests {
         assert!((h.t - 5.0).abs() < 1e-12);
         assert!((h.normal - DVec3::Z).length() < 1e-12);
         assert!(s.intersect(DVec3::new(-5.0, 0.0, 2.1), DVec3::X, 0.0, f64::INFINITY).is_none());
+    }
+
+    #[test]
+    fn winged_cylinder_is_centred_and_its_wing_faces_where_asked() {
+        let normal = DVec3::new(0.1, -0.8, 0.3).normalize();
+        let shape = WingedCylinderShape { wing_normal: normal.to_array(), ..WingedCylinderShape::default() };
+        let s = CompiledScene::new(&Scene::winged_cylinder(&shape));
+        let (lo, hi) = s.aabb().unwrap();
+        // The span is centred on the body origin (the wing's cant only shortens it a little).
+        assert!((lo.x + 0.5 * shape.span()).abs() < 1e-12, "bus side at {}", lo.x);
+        assert!(hi.x <= 0.5 * shape.span() + 1e-12 && hi.x > 0.45 * shape.span());
+        // The wing's inner edge meets the boom's end.
+        let boom_end = DVec3::new(0.5 * shape.span() - shape.wing_length, 0.0, 0.0);
+        let u = (DVec3::X - normal * normal.x).normalize();
+        let inner_edge = boom_end + u * 1e-3;
+        let h = s.intersect(inner_edge + normal * 20.0, -normal, 0.0, f64::INFINITY).unwrap();
+        assert!((h.point - inner_edge).length() < 1e-9, "the wing starts at {:?}", h.point);
+        // A ray straight down the wing's normal onto the middle of a cell meets the glinting front.
+        // (8 cells along the wing: its centre is a gap, half a cell pitch along u is a cell.)
+        let cell_middle = boom_end + u * (0.5 * shape.wing_length + 0.5 * shape.wing_length / 8.0);
+        let h = s.intersect(cell_middle + normal * 20.0, -normal, 0.0, f64::INFINITY).unwrap();
+        assert_eq!(h.material, Material::GLINT_CELL);
+        assert!((h.normal - normal).length() < 1e-12);
+        let back = s.intersect(cell_middle - normal * 20.0, normal, 0.0, f64::INFINITY).unwrap();
+        assert_eq!(back.material, Material::WING_BACK);
     }
 
     #[test]
