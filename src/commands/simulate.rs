@@ -35,5 +35,25 @@ pub fn run(preset: &str, out: &Path, seed: u64, format: &str, target: Option<&st
         started.elapsed().as_secs_f64()
     );
     println!("  frames: {}  truth: {}", written.frame_files.len(), written.truth_json.display());
+    if let Some(line) = brightness_range(&pass.truth) {
+        println!("  {line}");
+    }
     Ok(())
+}
+
+/// How much the brightest noise-free object pixel changes along the pass: the figure that tells
+/// a glinting pass from an evenly lit one. `None` for a pass without frames.
+fn brightness_range(truth: &sim::Truth) -> Option<String> {
+    let by_peak = |a: &&sim::TruthFrame, b: &&sim::TruthFrame| a.peak_signal_e.total_cmp(&b.peak_signal_e);
+    let dimmest = truth.frames.iter().min_by(by_peak)?;
+    let brightest = truth.frames.iter().max_by(by_peak)?;
+    let range = if dimmest.peak_signal_e > 0.0 {
+        format!("{:.1}x", brightest.peak_signal_e / dimmest.peak_signal_e)
+    } else {
+        "unbounded (a frame without the object)".to_string()
+    };
+    Some(format!(
+        "brightest object pixel (noise-free): {:.0} e- in frame {} to {:.0} e- in frame {}, range {range}",
+        dimmest.peak_signal_e, dimmest.frame_idx, brightest.peak_signal_e, brightest.frame_idx
+    ))
 }
