@@ -57,11 +57,25 @@ impl AdamState<f32> {
 
     /// Sparse step: only the parameters listed in `touched` (indices into params) change.
     pub fn step_sparse(&mut self, hp: &AdamParams, lr: f64, params: &mut [f32], grads: &[f32], touched: &[u32]) {
+        self.step_sparse_channels(hp, &[lr], params, grads, touched);
+    }
+
+    /// `step_sparse` for parameters interleaved in channels (a grid's vertices): parameter i takes
+    /// the learning rate `channel_lr[i % channel_lr.len()]`.
+    pub fn step_sparse_channels(
+        &mut self,
+        hp: &AdamParams,
+        channel_lr: &[f64],
+        params: &mut [f32],
+        grads: &[f32],
+        touched: &[u32],
+    ) {
         self.t += 1;
         let (b1, b2) = (hp.beta1 as f32, hp.beta2 as f32);
         let bc1 = 1.0 - hp.beta1.powi(self.t.min(i32::MAX as u64) as i32);
         let bc2 = 1.0 - hp.beta2.powi(self.t.min(i32::MAX as u64) as i32);
-        let step = (lr * bc2.sqrt() / bc1) as f32;
+        let steps: Vec<f32> = channel_lr.iter().map(|lr| (lr * bc2.sqrt() / bc1) as f32).collect();
+        let n_ch = steps.len().max(1);
         let eps = (hp.eps * bc2.sqrt()) as f32;
         for &i in touched {
             let i = i as usize;
@@ -70,7 +84,7 @@ impl AdamState<f32> {
             let v = b2 * self.v[i] + (1.0 - b2) * g * g;
             self.m[i] = m;
             self.v[i] = v;
-            params[i] -= step * m / (v.sqrt() + eps);
+            params[i] -= steps[i % n_ch] * m / (v.sqrt() + eps);
         }
     }
 }

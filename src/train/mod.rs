@@ -121,6 +121,10 @@ pub struct TrainConfig {
     /// Grid field: spherical-harmonic degree of the view-dependent radiance (0: one radiance per
     /// voxel; 1 or 2: a lobe per voxel that lets a panel glint in some frames and not in others).
     pub sh_degree: usize,
+    /// The view coefficients' learning rate as a multiple of the field's.
+    pub view_lr_factor: f64,
+    /// Fraction of `max_steps` before the view coefficients start to learn.
+    pub view_start: f64,
     /// Pose start: "identity" (NeRF--), "sweep" (identity + a learned uniform rotation) or "flyby"
     /// (the default: identity + a learned straight-line pass, whose range change also sets the
     /// scale). A pose prior (ephemeris, a cameras file) replaces it when the input has one.
@@ -259,6 +263,8 @@ impl Default for TrainConfig {
             field: FieldKind::Grid,
             photometric_loss: PhotometricLoss::PerFrame,
             sh_degree: 2,
+            view_lr_factor: 0.1,
+            view_start: 0.0,
             pose_init: PoseInit::Flyby,
             poses: PoseMode::Learned,
             train_resolution: 96,

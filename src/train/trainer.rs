@@ -192,6 +192,14 @@ pub fn prepare_frames(
     Ok(PreparedFrames { width: w, height: h, pixels, valid, scale: peak, frame_peak, frame_noise })
 }
 
+/// Learning rate of each grid channel: the field's for density and radiance, and for the view
+/// coefficients `view_lr_factor` times it once training is past `view_start` (0 before: the view
+/// dependence waits for the geometry, or each frame's own residuals become a view lobe).
+fn grid_channel_lrs(cfg: &TrainConfig, channels: usize, lr_field: f64, p: f64) -> Vec<f64> {
+    let view = if p >= cfg.view_start { lr_field * cfg.view_lr_factor } else { 0.0 };
+    (0..channels).map(|c| if c < 2 { lr_field } else { view }).collect()
+}
+
 /// Smallest per-frame peak (normalised units) the per-frame loss divides by: a frame 1000× dimmer
 /// than the pass's brightest is weighed as if it were only that much dimmer, so a blank frame's
 /// noise is not blown up without bound.
@@ -960,6 +968,15 @@ struct FieldGrad {
 }
 
 impl FieldGrad {
+    /// A buffer for `field`'s parameters, stamped per grid vertex (the MLP never stamps).
+    fn for_field(field: &Field) -> FieldGrad {
+        let n_vertices = match field {
+            Field::Grid(g) => g.n_vertices(),
+            Field::Mlp(_) => 0,
+        };
+        FieldGrad::new(field.n_params(), n_vertices)
+    }
+
     fn new(n_params: usize, n_vertices: usize) -> FieldGrad {
         FieldGrad {
             grad: vec![0.0; n_params],
@@ -1060,7 +1077,7 @@ fn run_in_pool(
     let mut active_range = usize::MAX..usize::MAX;
     let mut active_px: Vec<(u32, u32)> = Vec::new();
     let mut is_active = vec![true; n_frames];
-    let mut fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
+    let mut fgrad = FieldGrad::for_field(&model.field);
     let n_cam = model.optim.camera.m.len();
     let mut curve = Vec::new();
     let mut snapshot = model.clone();
@@ -1090,7 +1107,7 @@ fn run_in_pool(
                 };
                 model.field = Field::Grid(finer);
                 model.optim.field = AdamState::new(model.field.n_params());
-                fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
+                fgrad = FieldGrad::for_field(&model.field);
                 let mp = march_params(cfg, &s, &model, p, false);
                 model.occupancy = if p >= cfg.occupancy_start() {
                     refresh_occupancy(&model.field, cfg.occupancy_threshold, mp.step, &mp.c2f, mix(cfg.seed ^ step))
@@ -1193,7 +1210,8 @@ fn run_in_pool(
                     }
                 }
                 g.add_tv_grad(touched_vertices, grad, cfg.tv_density as f32, cfg.tv_radiance as f32);
-                touched_params.extend(touched_vertices.iter().flat_map(|&v| [2 * v, 2 * v + 1]));
+                let nc = g.channels as u32;
+                touched_params.extend(touched_vertices.iter().flat_map(|&v| nc * v..nc * v + nc));
             }
             Field::Mlp(_) => {
                 for c in &chunks {
@@ -1260,7 +1278,7 @@ fn run_in_pool(
             }
             model.optim.n_rollbacks = n_rollbacks;
             model.optim.lr_scale = lr_scale;
-            fgrad = FieldGrad::new(model.field.n_params(), model.field.n_params() / 2);
+            fgrad = FieldGrad::for_field(&model.field);
             tracing::warn!(step, n_rollbacks, lr_scale, "non-finite gradient: rolled back to the last good state");
             continue;
         }
@@ -1270,11 +1288,12 @@ fn run_in_pool(
             model.optim.field.t += 1;
         } else {
             let Model { field, optim, .. } = &mut model;
-            let params = field.params_mut();
-            if field_is_grid {
-                optim.field.step_sparse(&hp, lr_field, params, &fgrad.grad, &fgrad.touched_params);
-            } else {
-                optim.field.step(&hp, lr_field, params, &fgrad.grad);
+            match field {
+                Field::Grid(g) => {
+                    let lrs = grid_channel_lrs(cfg, g.channels, lr_field, p);
+                    optim.field.step_sparse_channels(&hp, &lrs, &mut g.values, &fgrad.grad, &fgrad.touched_params);
+                }
+                Field::Mlp(m) => optim.field.step(&hp, lr_field, &mut m.params, &fgrad.grad),
             }
         }
         if field_is_grid {

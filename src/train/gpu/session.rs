@@ -882,11 +882,11 @@ mod tests {
             }
         };
         // 21³ vertices, 20³ cells = 250 words: four workgroups, the last one partial.
-        let mut grid = DenseGrid::new(21);
+        let mut grid = DenseGrid::new(21, 0);
         for v in 0..grid.n_vertices() {
             let x = grid.vertex_position(v);
             let r2 = x[0] * x[0] + 2.0 * x[1] * x[1] + 0.5 * x[2] * x[2];
-            grid.values[v] = [-9.0 + 10.0 * (-r2 / 0.2).exp() + 0.3 * (7.0 * x[0]).sin(), 0.0];
+            grid.vertex_mut(v).copy_from_slice(&[-9.0 + 10.0 * (-r2 / 0.2).exp() + 0.3 * (7.0 * x[0]).sin(), 0.0]);
         }
         let field = Field::Grid(grid);
         let cam = Camera::Orthographic(Orthographic { rot: [0.0; 3], offset: [0.0; 2], log_scale: 0.0 });
