@@ -13,7 +13,7 @@ use satd::train::composite::{
 };
 use satd::train::cpu::{grid_train_chunk, mlp_train_chunk, MarchParams, RayTask};
 use satd::train::encoding::{c2f_weights, encode, encode_backward, encoded_dim};
-use satd::train::field::grid::{DenseGrid, GridGradRecord};
+use satd::train::field::grid::{DenseGrid, GridGradRecord, ShBasis};
 use satd::train::field::mlp::{Mlp, MlpCache, MlpSpec};
 use satd::train::model::{Appearance, CameraSet};
 use satd::train::rng::Rng;
@@ -115,50 +115,80 @@ fn compositing_terminates_and_its_gradient_is_that_of_the_truncated_sum() {
     }
 }
 
-fn test_grid(res: usize, seed: u64) -> DenseGrid {
-    let mut g = DenseGrid::new(res);
+fn test_grid(res: usize, sh_degree: usize, seed: u64) -> DenseGrid {
+    let mut g = DenseGrid::new(res, sh_degree);
     let mut rng = Rng::for_step(seed, 0, 0);
     for v in g.values.iter_mut() {
-        *v = [rng.next_f32() * 4.0 - 2.0, rng.next_f32() * 4.0 - 2.0];
+        *v = rng.next_f32() * 4.0 - 2.0;
     }
     g
 }
 
+/// Field values, their spatial gradient and the vertex gradient the trainer scatters, against
+/// central differences, for the view-independent grid and for view-dependent radiance of degree 1
+/// and 2 (whose direction gradient is checked too).
 #[test]
 fn grid_interpolation_matches_finite_differences() {
-    let grid = test_grid(6, 3);
-    let x = [0.13f32, -0.41, 0.27];
-    let (w_sigma, w_rad) = (0.6f64, -1.3f64);
-    let loss = |g: &DenseGrid, x: [f32; 3]| {
-        let (_, e) = g.eval(x).unwrap();
-        w_sigma * e.sigma as f64 + w_rad * e.radiance as f64
-    };
-    let (loc, e) = grid.eval(x).unwrap();
-    // Spatial gradient (used for camera gradients).
-    for a in 0..3 {
-        let h = 1e-3f32;
-        let (mut xp, mut xm) = (x, x);
-        xp[a] += h;
-        xm[a] -= h;
-        let num = (loss(&grid, xp) - loss(&grid, xm)) / (2.0 * h as f64);
-        let ana = w_sigma * e.d_sigma_dx[a] as f64 + w_rad * e.d_radiance_dx[a] as f64;
-        assert!(close(ana, num, 1e-3, 2e-3), "d/dx[{a}]: {ana} vs {num}");
-    }
-    // Vertex values through the record + scatter path the trainer uses.
-    let rec = GridGradRecord { loc, d_raw: [(w_sigma as f32) * e.d_sigma_draw, (w_rad as f32) * e.d_radiance_draw] };
-    let mut grad = vec![0.0f32; 2 * grid.n_vertices()];
-    let mut touched = Vec::new();
-    grid.scatter(&rec, &mut grad, |v| touched.push(v));
-    assert_eq!(touched.len(), 8);
-    for &v in &touched {
-        for ch in 0..2 {
-            let h = 1e-2f32;
-            let (mut gp, mut gm) = (grid.clone(), grid.clone());
-            gp.values[v as usize][ch] += h;
-            gm.values[v as usize][ch] -= h;
-            let num = (loss(&gp, x) - loss(&gm, x)) / (2.0 * h as f64);
-            let ana = grad[2 * v as usize + ch] as f64;
-            assert!(close(ana, num, 1e-3, 2e-3), "vertex {v} ch {ch}: {ana} vs {num}");
+    for sh_degree in 0..=2 {
+        let grid = test_grid(6, sh_degree, 3);
+        let x = [0.13f32, -0.41, 0.27];
+        let dir = [0.3f32, -0.2, 0.93];
+        let (w_sigma, w_rad) = (0.6f64, -1.3f64);
+        let loss = |g: &DenseGrid, x: [f32; 3], d: [f32; 3]| {
+            let (_, e) = g.eval(x, &ShBasis::at(d)).unwrap();
+            w_sigma * e.sigma as f64 + w_rad * e.radiance as f64
+        };
+        let (loc, e) = grid.eval(x, &ShBasis::at(dir)).unwrap();
+        // Spatial gradient (used for camera gradients).
+        for a in 0..3 {
+            let h = 1e-3f32;
+            let (mut xp, mut xm) = (x, x);
+            xp[a] += h;
+            xm[a] -= h;
+            let num = (loss(&grid, xp, dir) - loss(&grid, xm, dir)) / (2.0 * h as f64);
+            let ana = w_sigma * e.d_sigma_dx[a] as f64 + w_rad * e.d_radiance_dx[a] as f64;
+            assert!(close(ana, num, 1e-3, 2e-3), "degree {sh_degree} d/dx[{a}]: {ana} vs {num}");
+        }
+        // The radiance's turn with the view direction, along directions on the sphere (the
+        // caller projects the unconstrained gradient onto it).
+        let nd = {
+            let n = (dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]).sqrt();
+            [dir[0] / n, dir[1] / n, dir[2] / n]
+        };
+        for t in [[1.0f32, 0.0, 0.0], [0.0, 1.0, 0.0]] {
+            // A tangent at nd: t minus its component along nd.
+            let k = t[0] * nd[0] + t[1] * nd[1] + t[2] * nd[2];
+            let tan = [t[0] - k * nd[0], t[1] - k * nd[1], t[2] - k * nd[2]];
+            let h = 1e-3f32;
+            let dp = [nd[0] + h * tan[0], nd[1] + h * tan[1], nd[2] + h * tan[2]];
+            let dm = [nd[0] - h * tan[0], nd[1] - h * tan[1], nd[2] - h * tan[2]];
+            let num = (loss(&grid, x, dp) - loss(&grid, x, dm)) / (2.0 * h as f64);
+            let ana: f64 = (0..3)
+                .map(|a| w_rad * (e.d_radiance_draw * e.d_pre_ddir[a]) as f64 * tan[a] as f64)
+                .sum();
+            assert!(close(ana, num, 1e-3, 3e-3), "degree {sh_degree} d/ddir: {ana} vs {num}");
+        }
+        // Vertex values through the record + scatter path the trainer uses.
+        let rec = GridGradRecord {
+            loc,
+            d_raw: [(w_sigma as f32) * e.d_sigma_draw, (w_rad as f32) * e.d_radiance_draw],
+            dir,
+        };
+        let nc = grid.channels;
+        let mut grad = vec![0.0f32; nc * grid.n_vertices()];
+        let mut touched = Vec::new();
+        grid.scatter(&rec, &mut grad, |v| touched.push(v));
+        assert_eq!(touched.len(), 8);
+        for &v in &touched {
+            for ch in 0..nc {
+                let h = 1e-2f32;
+                let (mut gp, mut gm) = (grid.clone(), grid.clone());
+                gp.vertex_mut(v as usize)[ch] += h;
+                gm.vertex_mut(v as usize)[ch] -= h;
+                let num = (loss(&gp, x, dir) - loss(&gm, x, dir)) / (2.0 * h as f64);
+                let ana = grad[nc * v as usize + ch] as f64;
+                assert!(close(ana, num, 1e-3, 2e-3), "degree {sh_degree} vertex {v} ch {ch}: {ana} vs {num}");
+            }
         }
     }
 }
@@ -355,20 +385,27 @@ fn appearance_backward_matches_finite_differences() {
 
 /// A smooth blob well inside the box, so no sample near the box faces matters (the lattice is fixed
 /// per ray, but which samples fall inside the box is not).
-fn blob_grid(res: usize) -> DenseGrid {
-    let mut g = DenseGrid::new(res);
+/// With `sh_degree` > 0 the view coefficients vary smoothly too, so the radiance turns with the
+/// view direction everywhere on the blob.
+fn blob_grid(res: usize, sh_degree: usize) -> DenseGrid {
+    let mut g = DenseGrid::new(res, sh_degree);
     for v in 0..g.n_vertices() {
         let x = g.vertex_position(v);
         let r2 = x[0] * x[0] + 2.0 * x[1] * x[1] + 1.5 * x[2] * x[2];
-        g.values[v] = [3.0 - 20.0 * r2, 2.0 * x[0] - x[1] + 0.5 * x[2]];
+        let vals = g.vertex_mut(v);
+        vals[0] = 3.0 - 20.0 * r2;
+        vals[1] = 2.0 * x[0] - x[1] + 0.5 * x[2];
+        for (j, k) in vals[2..].iter_mut().enumerate() {
+            *k = 0.8 * ((j as f32 + 1.0) * x[0] - 0.5 * x[1] + 0.3 * j as f32).sin();
+        }
     }
     g
 }
 
 #[test]
 fn whole_ray_chain_camera_gradient_matches_finite_differences() {
-    let grid = blob_grid(24);
     let (w, h) = (32, 32);
+    // Frame 0's residuals weigh 3×, its sky threshold 0.2 (the per-frame loss terms).
     let mp = MarchParams {
         step: 0.01,
         t_min: 1e-4,
@@ -378,39 +415,75 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
         camera_grads: true,
         field_grads: true,
         bg_alpha_weight: 0.3,
-        bg_threshold: 0.2,
+        bg_threshold: 0.05,
+        frame_weight: vec![3.0],
+        sky_below: vec![0.2],
     };
     let tasks: Vec<RayTask> = [(14u32, 15u32, 0.4f32), (18, 12, 0.1), (16, 19, 0.7)]
         .iter()
         .map(|&(u, v, t)| RayTask { frame: 0, u, v, target: t, jitter: 0.37 })
         .collect();
     let app = [Appearance { log_gain: 0.1, offset: 0.02 }];
-    let base = Orthographic { rot: [0.2, -0.3, 0.1], offset: [0.02, -0.01], log_scale: 0.1 };
-    let loss =
-        |o: Orthographic| grid_train_chunk(&grid, None, &[Camera::Orthographic(o)], &app, &tasks, &mp, 1.0).total();
-    let out = grid_train_chunk(&grid, None, &[Camera::Orthographic(base)], &app, &tasks, &mp, 1.0);
-    let mut g = [0.0f64; 6];
-    for r in &out.cam {
-        for a in 0..3 {
-            g[a] += r.grad.rot[a];
-        }
-        g[3] += r.grad.trans[0];
-        g[4] += r.grad.trans[1];
-        g[5] += r.grad.scale;
-    }
-    for p in 0..6 {
-        let e = 2e-3;
-        let bump = |s: f64| {
-            let mut o = base;
-            match p {
-                0..=2 => o.rot[p] += s,
-                3 | 4 => o.offset[p - 3] += s,
-                _ => o.log_scale += s,
-            }
-            o
+    // The grid's camera chain, orthographic, with and without view-dependent radiance (its
+    // direction gradient enters through the rotation).
+    for sh_degree in [0, 2] {
+        let grid = blob_grid(24, sh_degree);
+        let base = Orthographic { rot: [0.2, -0.3, 0.1], offset: [0.02, -0.01], log_scale: 0.1 };
+        let loss = |o: Orthographic| {
+            grid_train_chunk(&grid, None, &[Camera::Orthographic(o)], &app, &tasks, &mp, 1.0).total()
         };
-        let num = (loss(bump(e)) - loss(bump(-e))) / (2.0 * e);
-        assert!(close(g[p], num, 2e-3, 3e-2), "camera param {p}: {} vs {num}", g[p]);
+        let out = grid_train_chunk(&grid, None, &[Camera::Orthographic(base)], &app, &tasks, &mp, 1.0);
+        let mut g = [0.0f64; 6];
+        for r in &out.cam {
+            for a in 0..3 {
+                g[a] += r.grad.rot[a];
+            }
+            g[3] += r.grad.trans[0];
+            g[4] += r.grad.trans[1];
+            g[5] += r.grad.scale;
+        }
+        for p in 0..6 {
+            let e = 2e-3;
+            let bump = |s: f64| {
+                let mut o = base;
+                match p {
+                    0..=2 => o.rot[p] += s,
+                    3 | 4 => o.offset[p - 3] += s,
+                    _ => o.log_scale += s,
+                }
+                o
+            };
+            let num = (loss(bump(e)) - loss(bump(-e))) / (2.0 * e);
+            assert!(close(g[p], num, 2e-3, 3e-2), "degree {sh_degree} camera param {p}: {} vs {num}", g[p]);
+        }
+        // The pinhole's per-pixel directions through the view-dependent radiance. Without early
+        // termination: the blob is opaque, and a ray ending one sample sooner or later under a ±h
+        // bump is a jump in the loss central differences would read as a slope.
+        let mp = MarchParams { t_min: 0.0, ..mp.clone() };
+        let pin = Pinhole { rot: [0.05, -0.1, 0.02], trans: [0.02, 0.0, 0.1], focal_px: 30.0 };
+        let loss = |o: Pinhole| grid_train_chunk(&grid, None, &[Camera::Pinhole(o)], &app, &tasks, &mp, 1.0).total();
+        let out = grid_train_chunk(&grid, None, &[Camera::Pinhole(pin)], &app, &tasks, &mp, 1.0);
+        let mut g = [0.0f64; 6];
+        for r in &out.cam {
+            for a in 0..3 {
+                g[a] += r.grad.rot[a];
+                g[3 + a] += r.grad.trans[a];
+            }
+        }
+        for p in 0..5 {
+            let e = 1e-3;
+            let bump = |s: f64| {
+                let mut o = pin;
+                if p < 3 {
+                    o.rot[p] += s
+                } else {
+                    o.trans[p - 3] += s
+                }
+                o
+            };
+            let num = (loss(bump(e)) - loss(bump(-e))) / (2.0 * e);
+            assert!(close(g[p], num, 2e-3, 3e-2), "degree {sh_degree} pinhole param {p}: {} vs {num}", g[p]);
+        }
     }
     // The same chain through the MLP field (pinhole camera, view-dependent radiance).
     let spec = MlpSpec { width: 16, depth: 3, skip: 1, pos_freqs: 2, dir_freqs: 1, head_width: 8 };

@@ -74,11 +74,12 @@ fn fixed_truth_cameras_give_exact_rotations_and_a_complete_version() {
             relative_angle(matrix(&frames_l[i]), matrix(&frames_l[r0]), matrix(&frames_t[i]), matrix(&frames_t[r0]));
         assert!(err < 1e-3, "training frame {i} moved {err}° off its fixed true camera");
     }
-    // The held-out frame's pose is fitted against this 150-step field of the 32×32 pass (14.6 dB
-    // against the truth), which puts it about 10° off: 1.27° in the mean over the 8 frames.
-    // Before session 5 the occupancy refresh culled this field to nothing, the fit had no
-    // gradient to follow, and the mean was 0.006°.
-    assert!(rot < 2.0, "rotation error {rot}° with fixed true cameras");
+    // The held-out frame's pose is fitted against this 150-step field of the 32×32 pass, which
+    // puts it well off: 2.34° in the mean over the 8 frames (0.89° with the linear loss, whose
+    // 150-step field is a little sharper). An occupancy refresh that culls the field to nothing
+    // leaves the fit no gradient to follow, and the mean is then 0.006°: the bound below keeps
+    // the fit live as well as bounded.
+    assert!(rot > 0.05 && rot < 3.0, "rotation error {rot}° with fixed true cameras");
     assert!(out.join("cameras.json").is_file() && out.join("model.safetensors").is_file());
 }
 

@@ -32,7 +32,7 @@ fn sd_box(x: [f32; 3], c: [f32; 3], h: [f32; 3]) -> f32 {
 
 /// The truth field: raw density high inside the bus and panels (smooth edges), radiance textured.
 fn truth_grid(res: usize) -> DenseGrid {
-    let mut g = DenseGrid::new(res);
+    let mut g = DenseGrid::new(res, 0);
     for v in 0..g.n_vertices() {
         let x = g.vertex_position(v);
         let bus = sd_box(x, [0.0, 0.0, 0.0], [0.35, 0.25, 0.25]);
@@ -41,7 +41,7 @@ fn truth_grid(res: usize) -> DenseGrid {
         let d = bus.min(panels);
         let raw_density = -8.0 + 12.0 * sigmoid(-d * 30.0);
         let raw_radiance = 1.2 * (3.0 * x[0]).sin() + 0.8 * (4.0 * x[1]).cos() - 0.5 * x[2];
-        g.values[v] = [raw_density, raw_radiance];
+        g.vertex_mut(v).copy_from_slice(&[raw_density, raw_radiance]);
     }
     g
 }

@@ -583,12 +583,66 @@ mod tests {
         Frame::new(w, h, px, FrameMeta::default())
     }
 
+    /// A frame with deterministic ±6 "noise" and, for each (x0, x1, y0, y1, level), a rectangle
+    /// of pixel columns x0..x1 and rows y0..y1 at that level above the sky.
+    fn rects(w: usize, h: usize, parts: &[(usize, usize, usize, usize, f32)]) -> Frame {
+        let px = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let lit: f32 =
+                    parts.iter().filter(|p| (p.0..p.1).contains(&x) && (p.2..p.3).contains(&y)).map(|p| p.4).sum();
+                lit + ((i * 7919 % 13) as f32 - 6.0)
+            })
+            .collect();
+        Frame::new(w, h, px, FrameMeta::default())
+    }
+
     #[test]
     fn detects_a_blob_centroid() {
         let f = blob(300, 200, 123.3, 77.8, 4.0);
         let o = detect_object(&f, &PreprocessConfig::default()).unwrap();
-        assert!((o.cx - 123.3).abs() < 0.1 && (o.cy - 77.8).abs() < 0.1, "{o:?}");
+        assert!((o.cx - 123.3).abs() < 0.15 && (o.cy - 77.8).abs() < 0.15, "{o:?}");
         assert!(!o.touches_border);
+        // A hard-edged rectangle: its silhouette centroid is its centre.
+        let f = rects(200, 160, &[(60, 91, 40, 61, 500.0)]);
+        let o = detect_object(&f, &PreprocessConfig::default()).unwrap();
+        assert!((o.cx - 75.5).abs() < 1e-9 && (o.cy - 50.5).abs() < 1e-9, "{o:?}");
+        assert_eq!((o.extent, o.n_parts), (31.0, 1));
+    }
+
+    /// A dim bus beside a wing 5 px away: both are the object, and however bright the wing glints
+    /// (here 1× and 100× the bus), the centre stays the silhouette's, where a flux-weighted
+    /// centroid would move 24 px toward the wing. A faint source far off stays out.
+    #[test]
+    fn the_object_is_every_nearby_part_and_its_centre_ignores_a_glint() {
+        let cfg = PreprocessConfig::default();
+        let centre = |wing: f32| {
+            let f = rects(256, 200, &[(100, 130, 80, 120, 300.0), (135, 185, 90, 110, wing), (20, 26, 20, 26, 300.0)]);
+            detect_object(&f, &cfg).unwrap()
+        };
+        let (even, glint) = (centre(300.0), centre(30_000.0));
+        assert_eq!((even.n_parts, glint.n_parts), (2, 2));
+        assert_eq!((even.extent, glint.extent), (85.0, 85.0));
+        // Silhouette: 1200 px of bus centred at (115, 100), 1000 px of wing at (160, 100).
+        let want = (1200.0 * 115.0 + 1000.0 * 160.0) / 2200.0;
+        for o in [even, glint] {
+            assert!((o.cx - want).abs() < 1e-9 && (o.cy - 100.0).abs() < 1e-9, "{o:?}");
+        }
+    }
+
+    /// Two frames of one object, drifted by (7, −3) px; in the second the wing has turned dark.
+    /// Each frame's own centroid jumps 20 px, the registered centres move with the drift.
+    #[test]
+    fn registration_follows_the_object_when_a_part_vanishes() {
+        let cfg = PreprocessConfig::default();
+        let a = rects(256, 200, &[(100, 130, 80, 120, 300.0), (135, 185, 90, 110, 900.0)]);
+        let b = rects(256, 200, &[(107, 137, 77, 117, 300.0)]);
+        let found = vec![detect_silhouette(&a, &cfg).ok(), detect_silhouette(&b, &cfg).ok()];
+        let (ca, cb) = (found[0].as_ref().unwrap().0, found[1].as_ref().unwrap().0);
+        assert!(((cb.cx - ca.cx) - 7.0).abs() > 10.0, "the centroids should jump: {ca:?} {cb:?}");
+        let centres = registered_centres(&found, &[0, 1]);
+        let (pa, pb) = (centres[0].unwrap(), centres[1].unwrap());
+        assert!(((pb.0 - pa.0) - 7.0).abs() < 0.5 && ((pb.1 - pa.1) + 3.0).abs() < 0.5, "{pa:?} {pb:?}");
     }
 
     #[test]

@@ -106,6 +106,29 @@ pub enum PhotometricLoss {
     PerFrame,
 }
 
+/// The `search_probes` setting: which training frames the sweep search leaves out to score its
+/// trials on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SearchProbes {
+    /// Every fourth frame in time: each probe lies between two trained frames.
+    Interleaved,
+    /// The first and last eighth of the pass: the trials train on the middle and predict the
+    /// ends, so a wrong sweep's error grows with the distance it extrapolates.
+    Ends,
+}
+
+/// The `search_score` setting: how a sweep-search trial is judged on its probe frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SearchScore {
+    /// The render's intensity against the probe after a least-squares gain and offset.
+    Photometric,
+    /// The render's opacity against the probe's object mask: indifferent to how bright a part
+    /// glints, which a trial's view-dependent radiance extrapolates poorly.
+    Silhouette,
+}
+
 /// Settings of the training stage. Every field has a default that meets the acceptance numbers on
 /// the reference pass on 2 CPU cores.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -155,6 +178,13 @@ pub struct TrainConfig {
     /// steps every 90° candidate scored within 0.2 dB and the true axis ranked fourth; at 450 it
     /// led by 2 dB.
     pub sweep_search_steps: u64,
+    /// Highest spherical-harmonic degree of the search's trial fields (they only have to tell
+    /// basins apart, and each degree costs per sample).
+    pub search_sh_degree: usize,
+    /// "interleaved" or "ends": the frames each search trial is scored on.
+    pub search_probes: SearchProbes,
+    /// "photometric" or "silhouette": what the search's trials are scored on.
+    pub search_score: SearchScore,
     /// Rays (pixels) per optimisation step.
     pub rays_per_step: usize,
     /// Samples across the box's diagonal at the final grid resolution; sets the sample spacing
@@ -263,7 +293,7 @@ impl Default for TrainConfig {
             field: FieldKind::Grid,
             photometric_loss: PhotometricLoss::PerFrame,
             sh_degree: 2,
-            view_lr_factor: 0.1,
+            view_lr_factor: 1.0,
             view_start: 0.0,
             pose_init: PoseInit::Flyby,
             poses: PoseMode::Learned,
@@ -273,6 +303,9 @@ impl Default for TrainConfig {
             registration_end: 0.4,
             sweep_search_deg: vec![15.0, 30.0, 90.0],
             sweep_search_steps: 450,
+            search_sh_degree: 2,
+            search_probes: SearchProbes::Interleaved,
+            search_score: SearchScore::Photometric,
             rays_per_step: 4096,
             samples_per_ray: 192,
             grid_resolution: 128,
@@ -286,7 +319,7 @@ impl Default for TrainConfig {
             lr_appearance: 2e-3,
             lr_final_fraction: 0.1,
             occupancy: true,
-            occupancy_threshold: 0.01,
+            occupancy_threshold: 0.002,
             occupancy_every: 16,
             occupancy_warmup: 0.05,
             early_termination: 1e-4,

@@ -21,7 +21,7 @@ use super::model::{Appearance, CameraSet, Model, OptimState, CAMERA_PARAMS_PER_F
 use super::occupancy::Occupancy;
 use super::rng::{mix, Rng};
 use super::{
-    Control, CurvePoint, PhotometricLoss, PoseInit, PoseMode, Progress, Registration, StopReason, TrainConfig, TrainError, TrainInput,
+    Control, CurvePoint, PhotometricLoss, PoseInit, SearchProbes, SearchScore, PoseMode, Progress, Registration, StopReason, TrainConfig, TrainError, TrainInput,
     TrainOutcome,
 };
 use crate::frame::Frame;
@@ -542,7 +542,16 @@ fn search_sweep(
     backend: Backend,
     pool: &rayon::ThreadPool,
 ) -> Result<([f64; 3], f64), TrainError> {
-    let probes: Vec<usize> = training.iter().copied().enumerate().filter(|(k, _)| k % 4 == 2).map(|(_, f)| f).collect();
+    let n = training.len();
+    let probes: Vec<usize> = match cfg.search_probes {
+        SearchProbes::Interleaved => {
+            training.iter().copied().enumerate().filter(|(k, _)| k % 4 == 2).map(|(_, f)| f).collect()
+        }
+        SearchProbes::Ends => {
+            let k = (n / 8).max(1);
+            training[..k].iter().chain(&training[n.saturating_sub(k)..]).copied().collect()
+        }
+    };
     if training.len() < 8 || probes.len() < 2 {
         tracing::warn!(n_training = training.len(), "too few frames for a sweep search; starting from no sweep");
         return Ok(([0.0; 3], 0.0));
@@ -629,9 +638,12 @@ impl SweepTrials<'_> {
     }
 
     /// Mean over probes of the MSE of the render from the pose the neighbours imply, after the
-    /// least-squares gain and offset (a probe's own appearance was never learned).
+    /// least-squares gain and offset (a probe's own appearance was never learned), each probe's
+    /// MSE weighted as training weighs its frame (`frame_loss_terms`): under the per-frame loss a
+    /// dim probe counts as much as one at the glint.
     fn probe_mse(&self, model: &Model) -> f64 {
         let (w, h) = (self.targets.width, self.targets.height);
+        let (weight, _) = frame_loss_terms(self.targets, self.cfg);
         let mut total = 0.0;
         for &p in self.probes {
             let cam = super::eval::init_heldout_camera(model, p);
@@ -644,7 +656,23 @@ impl SweepTrials<'_> {
                 .filter(|(_, &ok)| ok)
                 .map(|((&r, &t), _)| (r as f64, t as f64))
                 .collect();
-            total += affine_fit_mse(&pairs);
+            total += match self.cfg.search_score {
+                SearchScore::Photometric => weight[p] as f64 * affine_fit_mse(&pairs),
+                SearchScore::Silhouette => {
+                    // The probe's object mask: what stands well above its sky (a twentieth of its
+                    // own peak, and 5 noise σ), against the render's opacity.
+                    let thr = (0.05 * self.targets.frame_peak[p]).max(5.0 * self.targets.frame_noise[p]) as f32;
+                    let (mut se, mut n) = (0.0f64, 0usize);
+                    for ((&a, &t), &ok) in view.alpha.iter().zip(&self.targets.pixels[p]).zip(&self.targets.valid[p]) {
+                        if ok {
+                            let m = if t > thr { 1.0 } else { 0.0 };
+                            se += (a as f64 - m).powi(2);
+                            n += 1;
+                        }
+                    }
+                    se / n.max(1) as f64
+                }
+            };
         }
         total / self.probes.len() as f64
     }
@@ -675,6 +703,7 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
         occupancy_warmup: cfg.occupancy_warmup.max(60.0 / steps as f64).min(0.5),
         grid_resolution: (cfg.grid_resolution / 2).clamp(16, 48),
         rays_per_step: (cfg.rays_per_step / 2).max(256),
+        sh_degree: cfg.sh_degree.min(cfg.search_sh_degree),
         // No smoothness priors in the trials: with the default tv_density on, the reference pass's
         // seed 2 chose a basin 3.7° off (seeds 1 and 3 unchanged; session 6).
         tv_density: 0.0,
