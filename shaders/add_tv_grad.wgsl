@@ -1,14 +1,15 @@
 // Kernel `add_tv_grad`: the total-variation gradient (squared differences to the 6 neighbours)
-// added at the vertices this step touched, mirroring `DenseGrid::add_tv_grad`. One invocation per
-// vertex; a vertex reads its neighbours' values and writes only its own gradient, so no atomics.
-// Dispatched only when a TV weight is non-zero (the default is off).
+// added at the vertices this step touched, mirroring `DenseGrid::add_tv_grad`: every channel,
+// `w_density` on channel 0 and `w_radiance` on the radiance and every view coefficient. One
+// invocation per vertex; a vertex reads its neighbours' values and writes only its own gradient,
+// so no atomics. Dispatched only when a TV weight is non-zero (the default is off).
 // #include math
 
 struct Tv {
     res: u32,
     page_vertices: u32,
     n_vertices: u32,
-    pad: u32,
+    channels: u32,
     w_density: f32,
     w_radiance: f32,
     pad1: f32,
@@ -16,16 +17,16 @@ struct Tv {
 }
 
 @group(0) @binding(0) var<uniform> p: Tv;
-@group(0) @binding(1) var<storage, read> values_a: array<vec2<f32>>;
-@group(0) @binding(2) var<storage, read> values_b: array<vec2<f32>>;
+@group(0) @binding(1) var<storage, read> values_a: array<f32>;
+@group(0) @binding(2) var<storage, read> values_b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> grad_a: array<f32>;
 @group(0) @binding(4) var<storage, read_write> grad_b: array<f32>;
 
-fn vertex(v: u32) -> vec2<f32> {
+fn value(v: u32, ch: u32) -> f32 {
     if v < p.page_vertices {
-        return values_a[v];
+        return values_a[p.channels * v + ch];
     }
-    return values_b[v - p.page_vertices];
+    return values_b[p.channels * (v - p.page_vertices) + ch];
 }
 
 @compute @workgroup_size(64)
@@ -34,9 +35,11 @@ fn add_tv_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     if v >= p.n_vertices {
         return;
     }
+    // Gradient layout: channels + 1 floats per vertex, the touched flag last.
+    let stride = p.channels + 1u;
     let on_a = v < p.page_vertices;
-    let g = select(3u * (v - p.page_vertices), 3u * v, on_a);
-    let touched = select(grad_b[g + 2u], grad_a[g + 2u], on_a);
+    let g = select(stride * (v - p.page_vertices), stride * v, on_a);
+    let touched = select(grad_b[g + p.channels], grad_a[g + p.channels], on_a);
     if touched == 0.0 {
         return;
     }
@@ -44,32 +47,34 @@ fn add_tv_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     let i = v % r;
     let j = (v / r) % r;
     let k = v / (r * r);
-    let here = vertex(v);
-    var acc = vec2<f32>(0.0);
-    if i > 0u {
-        acc += here - vertex(v - 1u);
-    }
-    if i + 1u < r {
-        acc += here - vertex(v + 1u);
-    }
-    if j > 0u {
-        acc += here - vertex(v - r);
-    }
-    if j + 1u < r {
-        acc += here - vertex(v + r);
-    }
-    if k > 0u {
-        acc += here - vertex(v - r * r);
-    }
-    if k + 1u < r {
-        acc += here - vertex(v + r * r);
-    }
-    let add = vec2<f32>(2.0 * p.w_density * acc.x, 2.0 * p.w_radiance * acc.y);
-    if on_a {
-        grad_a[g] += add.x;
-        grad_a[g + 1u] += add.y;
-    } else {
-        grad_b[g] += add.x;
-        grad_b[g + 1u] += add.y;
+    for (var ch = 0u; ch < p.channels; ch++) {
+        // Neighbours in the CPU's order, so the f32 sum rounds the same way.
+        let here = value(v, ch);
+        var acc = 0.0;
+        if i > 0u {
+            acc += here - value(v - 1u, ch);
+        }
+        if i + 1u < r {
+            acc += here - value(v + 1u, ch);
+        }
+        if j > 0u {
+            acc += here - value(v - r, ch);
+        }
+        if j + 1u < r {
+            acc += here - value(v + r, ch);
+        }
+        if k > 0u {
+            acc += here - value(v - r * r, ch);
+        }
+        if k + 1u < r {
+            acc += here - value(v + r * r, ch);
+        }
+        let w = select(p.w_radiance, p.w_density, ch == 0u);
+        let add = 2.0 * w * acc;
+        if on_a {
+            grad_a[g + ch] += add;
+        } else {
+            grad_b[g + ch] += add;
+        }
     }
 }

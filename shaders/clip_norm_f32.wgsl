@@ -1,14 +1,14 @@
-// Kernel `clip_norm_f32`: the squared L2 norm of the field gradient over the touched vertices,
-// the reduction half of `adam::clip_norm_f32` (the scaling half is applied inside `step_sparse`,
-// which reads the norm from the same statistics buffer, so no round trip to the host is needed
-// between them). Reduced per workgroup, then one atomic add per workgroup.
+// Kernel `clip_norm_f32`: the squared L2 norm of the field gradient over every channel of the
+// touched vertices, the reduction half of `adam::clip_norm_f32` (the scaling half is applied
+// inside `step_sparse`, which reads the norm from the same statistics buffer, so no round trip to
+// the host is needed between them). Reduced per workgroup, then one atomic add per workgroup.
 // #include math
 // #include atomics stats
 
 struct Norm {
     page_vertices: u32,
     n_vertices: u32,
-    pad0: u32,
+    channels: u32,
     pad1: u32,
 }
 
@@ -28,15 +28,22 @@ fn clip_norm_f32(
     let v = flat_index(gid, nwg, 64u);
     var s = 0.0;
     if v < p.n_vertices {
-        var g: vec3<f32>;
+        // Gradient layout: channels + 1 floats per vertex, the touched flag last.
+        let stride = p.channels + 1u;
         if v < p.page_vertices {
-            g = vec3<f32>(grad_a[3u * v], grad_a[3u * v + 1u], grad_a[3u * v + 2u]);
+            let g = stride * v;
+            if grad_a[g + p.channels] != 0.0 {
+                for (var ch = 0u; ch < p.channels; ch++) {
+                    s += grad_a[g + ch] * grad_a[g + ch];
+                }
+            }
         } else {
-            let w = v - p.page_vertices;
-            g = vec3<f32>(grad_b[3u * w], grad_b[3u * w + 1u], grad_b[3u * w + 2u]);
-        }
-        if g.z != 0.0 {
-            s = g.x * g.x + g.y * g.y;
+            let g = stride * (v - p.page_vertices);
+            if grad_b[g + p.channels] != 0.0 {
+                for (var ch = 0u; ch < p.channels; ch++) {
+                    s += grad_b[g + ch] * grad_b[g + ch];
+                }
+            }
         }
     }
     partial[lid] = s;

@@ -9,7 +9,7 @@ struct OccParams {
     cells: u32,
     n_words: u32,
     sigma_min: f32,
-    pad0: f32,
+    channels: u32,
     pad1: f32,
     pad2: f32,
 }

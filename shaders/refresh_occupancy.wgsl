@@ -1,8 +1,9 @@
 // Kernel `refresh_occupancy`: the occupancy bitfield of the grid field before dilation, mirroring
 // the `Field::Grid` arm of `trainer::refresh_occupancy`: a cell is occupied when any of its 8
-// corner vertices has σ = DENSITY_SCALE · softplus(raw) above σ_min (exact for trilinear
-// interpolation of a monotone activation). One invocation per 32-bit word of the bitfield, so each
-// word is written whole and no atomics are needed. `dilated` runs next.
+// corner vertices has σ = DENSITY_SCALE · softplus(raw) above σ_min, raw being channel 0 of the
+// vertex's `channels` values (exact for trilinear interpolation of a monotone activation). One
+// invocation per 32-bit word of the bitfield, so each word is written whole and no atomics are
+// needed. `dilated` runs next.
 // #include math
 
 struct OccParams {
@@ -11,22 +12,22 @@ struct OccParams {
     cells: u32,
     n_words: u32,
     sigma_min: f32,
-    pad0: f32,
+    channels: u32,
     pad1: f32,
     pad2: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: OccParams;
-@group(0) @binding(1) var<storage, read> values_a: array<vec2<f32>>;
-@group(0) @binding(2) var<storage, read> values_b: array<vec2<f32>>;
+@group(0) @binding(1) var<storage, read> values_a: array<f32>;
+@group(0) @binding(2) var<storage, read> values_b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> bits: array<u32>;
 
 fn hot(v: u32) -> bool {
     var raw: f32;
     if v < p.page_vertices {
-        raw = values_a[v].x;
+        raw = values_a[p.channels * v];
     } else {
-        raw = values_b[v - p.page_vertices].x;
+        raw = values_b[p.channels * (v - p.page_vertices)];
     }
     return softplus(raw) * DENSITY_SCALE > p.sigma_min;
 }

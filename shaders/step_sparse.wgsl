@@ -1,43 +1,43 @@
-// Kernel `step_sparse`: the sparse Adam step of the grid, mirroring `AdamState::step_sparse`
-// (PyTorch SparseAdam semantics: only touched vertices move, untouched moments do not decay)
-// after the clipping of `adam::clip_norm_f32` (scale by max_norm / norm when the norm exceeds it).
-// The bias-corrected step size and ε are computed on the host in f64, exactly as the CPU does.
-// When the norm is not finite the parameters are left alone: the host sees the same norm, rolls
-// back to its snapshot and restores the device's. Every touched gradient is cleared for the next
-// step, so the gradient buffer is all zeros between steps.
+// Kernel `step_sparse`: the sparse Adam step of the grid, mirroring
+// `AdamState::step_sparse_channels` (PyTorch SparseAdam semantics: only touched vertices move,
+// untouched moments do not decay; channel ch of every vertex takes its own learning rate) after
+// the clipping of `adam::clip_norm_f32` (scale by max_norm / norm when the norm exceeds it). The
+// bias-corrected step size of each channel and ε are computed on the host in f64, exactly as the
+// CPU does. When the norm is not finite the parameters are left alone: the host sees the same
+// norm, rolls back to its snapshot and restores the device's. Every touched gradient is cleared
+// for the next step, so the gradient buffer is all zeros between steps.
 // #include math
 
 struct Adam {
     page_vertices: u32,
     n_vertices: u32,
+    channels: u32,
     pad0: u32,
-    pad1: u32,
-    step: f32,
     eps: f32,
     beta1: f32,
     beta2: f32,
     max_norm: f32,
-    pad2: f32,
-    pad3: f32,
-    pad4: f32,
+    // Step size of channel ch at steps[ch / 4][ch % 4] (a uniform array's stride is 16 bytes).
+    steps: array<vec4<f32>, 3>,
 }
 
 @group(0) @binding(0) var<uniform> p: Adam;
-@group(0) @binding(1) var<storage, read_write> values_a: array<vec2<f32>>;
-@group(0) @binding(2) var<storage, read_write> values_b: array<vec2<f32>>;
+@group(0) @binding(1) var<storage, read_write> values_a: array<f32>;
+@group(0) @binding(2) var<storage, read_write> values_b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> grad_a: array<f32>;
 @group(0) @binding(4) var<storage, read_write> grad_b: array<f32>;
-@group(0) @binding(5) var<storage, read_write> m_a: array<vec2<f32>>;
-@group(0) @binding(6) var<storage, read_write> m_b: array<vec2<f32>>;
-@group(0) @binding(7) var<storage, read_write> v_a: array<vec2<f32>>;
-@group(0) @binding(8) var<storage, read_write> v_b: array<vec2<f32>>;
+@group(0) @binding(5) var<storage, read_write> m_a: array<f32>;
+@group(0) @binding(6) var<storage, read_write> m_b: array<f32>;
+@group(0) @binding(7) var<storage, read_write> v_a: array<f32>;
+@group(0) @binding(8) var<storage, read_write> v_b: array<f32>;
 @group(0) @binding(9) var<storage, read> stats: array<f32>;
 
-fn adam(g: vec2<f32>, m0: vec2<f32>, v0: vec2<f32>, x0: vec2<f32>) -> array<vec2<f32>, 3> {
+// One parameter: (m, v, x) after the step, in the CPU's order of operations.
+fn adam(g: f32, m0: f32, v0: f32, x0: f32, step: f32) -> vec3<f32> {
     let m = p.beta1 * m0 + (1.0 - p.beta1) * g;
     let v = p.beta2 * v0 + (1.0 - p.beta2) * g * g;
-    let x = x0 - p.step * m / (sqrt(v) + p.eps);
-    return array<vec2<f32>, 3>(m, v, x);
+    let x = x0 - step * m / (sqrt(v) + p.eps);
+    return vec3<f32>(m, v, x);
 }
 
 @compute @workgroup_size(64)
@@ -52,36 +52,41 @@ fn step_sparse(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     if norm > p.max_norm {
         k = p.max_norm / norm;
     }
+    // Values and moments hold `channels` floats per vertex, the gradient one more (touched).
+    let c = p.channels;
+    let stride = c + 1u;
     if i < p.page_vertices {
-        let gi = 3u * i;
-        if grad_a[gi + 2u] == 0.0 {
+        let gi = stride * i;
+        if grad_a[gi + c] == 0.0 {
             return;
         }
-        if update {
-            let g = vec2<f32>(grad_a[gi], grad_a[gi + 1u]) * k;
-            let r = adam(g, m_a[i], v_a[i], values_a[i]);
-            m_a[i] = r[0];
-            v_a[i] = r[1];
-            values_a[i] = r[2];
+        for (var ch = 0u; ch < c; ch++) {
+            if update {
+                let pi = c * i + ch;
+                let r = adam(grad_a[gi + ch] * k, m_a[pi], v_a[pi], values_a[pi], p.steps[ch / 4u][ch % 4u]);
+                m_a[pi] = r.x;
+                v_a[pi] = r.y;
+                values_a[pi] = r.z;
+            }
+            grad_a[gi + ch] = 0.0;
         }
-        grad_a[gi] = 0.0;
-        grad_a[gi + 1u] = 0.0;
-        grad_a[gi + 2u] = 0.0;
+        grad_a[gi + c] = 0.0;
     } else {
         let j = i - p.page_vertices;
-        let gi = 3u * j;
-        if grad_b[gi + 2u] == 0.0 {
+        let gi = stride * j;
+        if grad_b[gi + c] == 0.0 {
             return;
         }
-        if update {
-            let g = vec2<f32>(grad_b[gi], grad_b[gi + 1u]) * k;
-            let r = adam(g, m_b[j], v_b[j], values_b[j]);
-            m_b[j] = r[0];
-            v_b[j] = r[1];
-            values_b[j] = r[2];
+        for (var ch = 0u; ch < c; ch++) {
+            if update {
+                let pi = c * j + ch;
+                let r = adam(grad_b[gi + ch] * k, m_b[pi], v_b[pi], values_b[pi], p.steps[ch / 4u][ch % 4u]);
+                m_b[pi] = r.x;
+                v_b[pi] = r.y;
+                values_b[pi] = r.z;
+            }
+            grad_b[gi + ch] = 0.0;
         }
-        grad_b[gi] = 0.0;
-        grad_b[gi + 1u] = 0.0;
-        grad_b[gi + 2u] = 0.0;
+        grad_b[gi + c] = 0.0;
     }
 }

@@ -13,7 +13,8 @@ struct March {
     width: u32,
     height: u32,
     bg_alpha_weight: f32,
-    bg_threshold: f32,
+    // Values per grid vertex (2, 5 or 10: `DenseGrid::channels`).
+    channels: u32,
     inv_n_rays: f32,
     camera_grads: u32,
     occ_res: u32,
@@ -23,7 +24,8 @@ struct March {
 }
 
 // One frame: its camera as an affine map of the pixel index (ray(u, v) = o0 + u·ou + v·ov,
-// d0 + u·du + v·dv, derived on the host from `Camera::ray` in f64) and its appearance.
+// d0 + u·du + v·dv, derived on the host from `Camera::ray` in f64), its appearance and its loss
+// terms (`MarchParams::loss_weight` and `MarchParams::sky_threshold`, resolved on the host).
 struct Frame {
     o0: vec4<f32>,
     ou: vec4<f32>,
@@ -35,7 +37,10 @@ struct Frame {
     z_far: f32,
     log_gain: f32,
     offset: f32,
-    pad: vec4<f32>,
+    loss_weight: f32,
+    sky_below: f32,
+    pad0: f32,
+    pad1: f32,
 }
 
 // One training or rendering ray before generation (host: `RayTask`).

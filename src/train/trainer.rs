@@ -21,8 +21,8 @@ use super::model::{Appearance, CameraSet, Model, OptimState, CAMERA_PARAMS_PER_F
 use super::occupancy::Occupancy;
 use super::rng::{mix, Rng};
 use super::{
-    Control, CurvePoint, PhotometricLoss, PoseInit, PoseMode, Progress, Registration, StopReason, TrainConfig, TrainError, TrainInput,
-    TrainOutcome,
+    Control, CurvePoint, PhotometricLoss, PoseInit, PoseMode, Progress, Registration, StopReason, TrainConfig,
+    TrainError, TrainInput, TrainOutcome,
 };
 use crate::frame::Frame;
 
@@ -1167,7 +1167,7 @@ fn run_in_pool(
             Some(d) => {
                 // The device runs the whole field step (gradient, TV, clipping, Adam) in place.
                 let fs = FieldStep {
-                    lr: cfg.lr_field_or_default() * lr_factor,
+                    channel_lr: grid_channel_lrs(cfg, d.channels(), cfg.lr_field_or_default() * lr_factor, p),
                     adam_t: model.optim.field.t + 1,
                     hp,
                     max_norm: cfg.grad_clip,

@@ -18,7 +18,8 @@ pub struct MarchUniform {
     pub width: u32,
     pub height: u32,
     pub bg_alpha_weight: f32,
-    pub bg_threshold: f32,
+    /// Values per grid vertex (`DenseGrid::channels`).
+    pub channels: u32,
     pub inv_n_rays: f32,
     pub camera_grads: u32,
     pub occ_res: u32,
@@ -27,7 +28,7 @@ pub struct MarchUniform {
     pub n_frames: u32,
 }
 
-/// `Frame`: a frame's camera as an affine map of the pixel index, and its appearance.
+/// `Frame`: a frame's camera as an affine map of the pixel index, its appearance and its loss terms.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, Pod, Zeroable)]
 pub struct GpuFrame {
@@ -41,7 +42,11 @@ pub struct GpuFrame {
     pub z_far: f32,
     pub log_gain: f32,
     pub offset: f32,
-    pub pad: [f32; 4],
+    /// `MarchParams::loss_weight` of the frame.
+    pub loss_weight: f32,
+    /// `MarchParams::sky_threshold` of the frame.
+    pub sky_below: f32,
+    pub pad: [f32; 2],
 }
 
 /// `Task`: a `RayTask` as the shaders read it.
@@ -82,7 +87,7 @@ pub struct TvUniform {
     pub res: u32,
     pub page_vertices: u32,
     pub n_vertices: u32,
-    pub pad: u32,
+    pub channels: u32,
     pub w_density: f32,
     pub w_radiance: f32,
     pub pad1: [f32; 2],
@@ -94,7 +99,8 @@ pub struct TvUniform {
 pub struct NormUniform {
     pub page_vertices: u32,
     pub n_vertices: u32,
-    pub pad: [u32; 2],
+    pub channels: u32,
+    pub pad: u32,
 }
 
 /// `Adam` of `step_sparse`.
@@ -103,14 +109,19 @@ pub struct NormUniform {
 pub struct AdamUniform {
     pub page_vertices: u32,
     pub n_vertices: u32,
-    pub pad: [u32; 2],
-    pub step: f32,
+    pub channels: u32,
+    pub pad: u32,
     pub eps: f32,
     pub beta1: f32,
     pub beta2: f32,
     pub max_norm: f32,
-    pub pad1: [f32; 3],
+    /// Bias-corrected step size per channel (entries past `channels` unused).
+    pub steps: [f32; ADAM_MAX_CHANNELS],
 }
+
+/// Channels `AdamUniform::steps` has room for (WGSL `array<vec4<f32>, 3>`: a uniform array's
+/// stride is 16 bytes, so the lrs are packed four to a vec4). At least `grid::MAX_CHANNELS`.
+pub const ADAM_MAX_CHANNELS: usize = 12;
 
 /// `OccParams` of `refresh_occupancy` and `dilated`.
 #[repr(C)]
@@ -121,7 +132,8 @@ pub struct OccUniform {
     pub cells: u32,
     pub n_words: u32,
     pub sigma_min: f32,
-    pub pad: [f32; 3],
+    pub channels: u32,
+    pub pad: [f32; 2],
 }
 
 /// Layout of the f32 statistics buffer (`STAT_*` in math.wgsl).
@@ -132,8 +144,11 @@ pub const STAT_GRAD_SQ: usize = 3;
 pub const STAT_FRAMES: usize = 8;
 pub const FRAME_STATS: usize = 20;
 
-/// Floats per vertex in the gradient buffer: ∂raw density, ∂raw radiance, touched flag.
-pub const GRAD_STRIDE: usize = 3;
+/// Floats per vertex in the gradient buffer of a grid with `channels` values per vertex: the
+/// gradient of each channel, then the touched flag.
+pub const fn grad_stride(channels: usize) -> usize {
+    channels + 1
+}
 
 const _: () = {
     assert!(std::mem::size_of::<MarchUniform>() == 64);
@@ -142,6 +157,7 @@ const _: () = {
     assert!(std::mem::size_of::<GpuRay>() == 64);
     assert!(std::mem::size_of::<TvUniform>() == 32);
     assert!(std::mem::size_of::<NormUniform>() == 16);
-    assert!(std::mem::size_of::<AdamUniform>() == 48);
+    assert!(std::mem::size_of::<AdamUniform>() == 80);
+    assert!(ADAM_MAX_CHANNELS >= crate::train::field::grid::MAX_CHANNELS);
     assert!(std::mem::size_of::<OccUniform>() == 32);
 };

@@ -5,7 +5,11 @@
 //! `context` finds an adapter and builds the device and every pipeline once per process;
 //! `session` holds one training run's buffers (field values, gradient, Adam moments, occupancy)
 //! resident on the device across steps and drives the kernels; `shaders` assembles and validates
-//! the WGSL; `layout` holds the `#[repr(C)]` structs shared with it. Only the grid field runs here:
+//! the WGSL; `layout` holds the `#[repr(C)]` structs shared with it. Only the grid field runs here,
+//! at every spherical-harmonic degree (2, 5 or 10 channels per vertex, the channel count a runtime
+//! uniform of each kernel rather than one pipeline per count: the channel loops are uniform across
+//! a dispatch, so they cost no divergence, and the device compiles each kernel once), with the
+//! per-frame loss weights and sky thresholds and the per-channel learning rates of the CPU path;
 //! the MLP field stays on the CPU. Pixel selection, the camera/appearance optimiser (f64, a few
 //! hundred parameters coupled in time by the smoothness prior) and the training schedule stay on
 //! the host, which is why a step sends its rays up and gets back only losses and per-frame camera

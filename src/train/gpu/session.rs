@@ -5,10 +5,16 @@
 //! (`download_into`) only for checkpoints, grid growth and the end of the run; NaN rollback keeps
 //! its snapshot on the device (`snapshot` / `restore_snapshot`).
 //!
+//! Per-vertex arrays hold the grid's `channels` values per vertex (2 view-independent, 5 or 10 with
+//! spherical harmonics of degree 1 or 2): values and the Adam moments 4·C bytes per vertex, the
+//! gradient C floats plus the touched flag. The kernels read C from their uniform.
+//!
 //! Buffers over a binding's cap: every per-vertex array is split into two pages (`Paged`),
 //! vertices [0, page_vertices) and the rest, which the kernels address through one helper; the
-//! per-sample scratch of the train kernel is bounded by dispatching rays in batches. This module
-//! owns no numerics of its own beyond the host half of the camera gradient (`camera_grad`).
+//! page size is set by the widest array, the gradient (a 128³ grid of 10 channels is 88 MiB of
+//! gradient, one page under lavapipe's 128 MiB cap). The per-sample scratch of the train kernel is
+//! bounded by dispatching rays in batches. This module owns no numerics of its own beyond the host
+//! half of the camera gradient (`camera_grad`) and the per-channel bias-corrected step sizes.
 
 use std::sync::mpsc;
 
@@ -21,17 +27,19 @@ use crate::train::adam::AdamParams;
 use crate::train::camera::{Camera, CameraGrad, BOX_HALF_DIAGONAL};
 use crate::train::composite::Composite;
 use crate::train::cpu::{CamRecord, ChunkOut, MarchParams, RayTask};
-use crate::train::field::grid::DenseGrid;
+use crate::train::field::grid::{DenseGrid, MAX_CHANNELS};
 use crate::train::field::Field;
 use crate::train::model::{Appearance, Model};
 use crate::train::occupancy::Occupancy;
 
 const WG: u32 = 64;
 
-/// The host's decisions for one field update (learning rate, Adam step count, clipping, TV).
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The host's decisions for one field update (learning rates, Adam step count, clipping, TV).
+#[derive(Clone, Debug, PartialEq)]
 pub struct FieldStep {
-    pub lr: f64,
+    /// Learning rate of each grid channel, as `AdamState::step_sparse_channels` takes them
+    /// (`trainer::grid_channel_lrs`): one per channel, or a single one for all.
+    pub channel_lr: Vec<f64>,
     /// Adam's step count after this step (bias correction), as `AdamState::t` would be.
     pub adam_t: u64,
     pub hp: AdamParams,
@@ -94,6 +102,8 @@ struct Snapshot {
 pub struct GpuSession {
     ctx: &'static GpuContext,
     res: usize,
+    /// Values per vertex of the resident grid.
+    channels: usize,
     n_vertices: usize,
     page_vertices: usize,
     values: Paged,
@@ -146,6 +156,7 @@ impl GpuSession {
         let mut s = GpuSession {
             ctx,
             res: 0,
+            channels: 0,
             n_vertices: 0,
             page_vertices: 0,
             values: Paged { a: buffer("values", 16, STORAGE), b: buffer("values", 16, STORAGE) },
@@ -188,6 +199,21 @@ impl GpuSession {
         self.page_vertices
     }
 
+    /// Values per vertex of the resident grid.
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Bytes per vertex of the values and of each Adam moment.
+    fn value_stride(&self) -> u64 {
+        4 * self.channels as u64
+    }
+
+    /// Bytes per vertex of the gradient.
+    fn grad_stride_bytes(&self) -> u64 {
+        4 * grad_stride(self.channels) as u64
+    }
+
     /// Replace the device state with the model's (after grid growth, or to start over).
     pub fn upload(&mut self, model: &Model) -> Result<(), GpuError> {
         let Field::Grid(grid) = &model.field else {
@@ -219,36 +245,43 @@ impl GpuSession {
     }
 
     fn upload_grid(&mut self, grid: &DenseGrid, m: &[f32], v: &[f32], occ: &Occupancy) -> Result<(), GpuError> {
-        if grid.channels != 2 {
-            return Err(GpuError::Runtime("the GPU kernels hold view-independent grids only (sh_degree = 0)".into()));
+        let nc = grid.channels;
+        if !(2..=MAX_CHANNELS).contains(&nc) || grid.values.len() % nc != 0 {
+            return Err(GpuError::Unsupported(format!("a grid of {nc} channels per vertex")));
         }
         let n = grid.n_vertices();
-        if m.len() != 2 * n || v.len() != 2 * n {
-            return Err(GpuError::Runtime(format!("Adam state has {} moments for {} grid parameters", m.len(), 2 * n)));
+        if m.len() != nc * n || v.len() != nc * n {
+            return Err(GpuError::Runtime(format!(
+                "Adam state has {} moments for {} grid parameters",
+                m.len(),
+                nc * n
+            )));
         }
-        // The gradient is the widest per-vertex array (3 floats): it sets the page size.
-        let per_page = (self.ctx.page_bytes / (4 * GRAD_STRIDE as u64)) as usize;
+        // The gradient is the widest per-vertex array (C + 1 floats): it sets the page size.
+        let grad_bytes = 4 * grad_stride(nc) as u64;
+        let per_page = (self.ctx.page_bytes / grad_bytes) as usize;
         if n > 2 * per_page {
             return Err(GpuError::TooLarge(format!(
-                "a {}³ grid needs {} MiB per gradient binding in two pages; the adapter allows {} MiB",
+                "a {}³ grid of {nc} channels needs {} MiB per gradient binding in two pages; the adapter allows {} MiB",
                 grid.res,
-                (n * 4 * GRAD_STRIDE).div_ceil(2) >> 20,
+                (n as u64 * grad_bytes).div_ceil(2) >> 20,
                 self.ctx.page_bytes >> 20
             )));
         }
-        if self.res != grid.res {
+        if self.res != grid.res || self.channels != nc {
             self.res = grid.res;
+            self.channels = nc;
             self.n_vertices = n;
             self.page_vertices = n.min(per_page);
-            self.values = self.paged("values", 8);
-            self.grad = self.paged("grad", 4 * GRAD_STRIDE as u64);
-            self.m = self.paged("adam_m", 8);
-            self.v = self.paged("adam_v", 8);
+            self.values = self.paged("values", self.value_stride());
+            self.grad = self.paged("grad", self.grad_stride_bytes());
+            self.m = self.paged("adam_m", self.value_stride());
+            self.v = self.paged("adam_v", self.value_stride());
             self.snapshot = None;
         }
-        self.write_paged(&self.values, &grid.values, 2);
-        self.write_paged(&self.m, m, 2);
-        self.write_paged(&self.v, v, 2);
+        self.write_paged(&self.values, &grid.values, nc);
+        self.write_paged(&self.m, m, nc);
+        self.write_paged(&self.v, v, nc);
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         enc.clear_buffer(&self.grad.a, 0, None);
         enc.clear_buffer(&self.grad.b, 0, None);
@@ -279,12 +312,12 @@ impl GpuSession {
 
     /// Bring the host model's field, Adam moments and occupancy up to date with the device.
     pub fn download_into(&self, model: &mut Model) -> Result<(), GpuError> {
-        let values: Vec<f32> = self.read_paged(&self.values, 8)?;
-        let m: Vec<f32> = self.read_paged(&self.m, 8)?;
-        let v: Vec<f32> = self.read_paged(&self.v, 8)?;
+        let values: Vec<f32> = self.read_paged(&self.values, self.value_stride())?;
+        let m: Vec<f32> = self.read_paged(&self.m, self.value_stride())?;
+        let v: Vec<f32> = self.read_paged(&self.v, self.value_stride())?;
         let bits: Vec<u64> = self.read(&self.occ, self.occ_words as u64 * 4)?;
         match &mut model.field {
-            Field::Grid(g) if g.res == self.res => g.values = values,
+            Field::Grid(g) if g.res == self.res && g.channels == self.channels => g.values = values,
             _ => return Err(GpuError::Runtime("the host model's field no longer matches the device's".into())),
         }
         model.optim.field.m = m;
@@ -295,7 +328,11 @@ impl GpuSession {
 
     /// The resident grid (for growth, which resamples on the host: twice per run).
     pub fn download_grid(&self) -> Result<DenseGrid, GpuError> {
-        Ok(DenseGrid { res: self.res, channels: 2, values: self.read_paged(&self.values, 8)? })
+        Ok(DenseGrid {
+            res: self.res,
+            channels: self.channels,
+            values: self.read_paged(&self.values, self.value_stride())?,
+        })
     }
 
     /// Keep a device copy of the field, moments and occupancy for `restore_snapshot`.
@@ -303,9 +340,9 @@ impl GpuSession {
         let snap = match self.snapshot.take() {
             Some(s) => s,
             None => Snapshot {
-                values: self.paged("snapshot_values", 8),
-                m: self.paged("snapshot_m", 8),
-                v: self.paged("snapshot_v", 8),
+                values: self.paged("snapshot_values", self.value_stride()),
+                m: self.paged("snapshot_m", self.value_stride()),
+                v: self.paged("snapshot_v", self.value_stride()),
                 occ: self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
                     label: Some("snapshot_occupancy"),
                     size: self.occ.size(),
@@ -370,7 +407,7 @@ impl GpuSession {
             width: mp.width as u32,
             height: mp.height as u32,
             bg_alpha_weight: mp.bg_alpha_weight,
-            bg_threshold: mp.bg_threshold,
+            channels: self.channels as u32,
             inv_n_rays: 1.0 / n_rays.max(1) as f32,
             camera_grads: mp.camera_grads as u32,
             occ_res: self.occ_res as u32,
@@ -401,8 +438,19 @@ impl GpuSession {
         if let Some(t) = tasks.iter().find(|t| t.frame as usize >= self.n_frames) {
             return Err(GpuError::Runtime(format!("ray of frame {} in a pass of {}", t.frame, self.n_frames)));
         }
-        let frames: Vec<GpuFrame> =
-            cams.iter().zip(appearance).map(|(c, a)| gpu_frame(c, a, mp.width, mp.height)).collect::<Result<_, _>>()?;
+        // The per-frame loss terms are resolved here (an empty list means 1 and `bg_threshold`).
+        let frames: Vec<GpuFrame> = cams
+            .iter()
+            .zip(appearance)
+            .enumerate()
+            .map(|(f, (c, a))| {
+                Ok(GpuFrame {
+                    loss_weight: mp.loss_weight(f),
+                    sky_below: mp.sky_threshold(f),
+                    ..gpu_frame(c, a, mp.width, mp.height)?
+                })
+            })
+            .collect::<Result<_, GpuError>>()?;
         let gtasks: Vec<GpuTask> = tasks
             .iter()
             .map(|t| GpuTask { frame: t.frame, u: t.u, v: t.v, target: t.target, jitter: t.jitter, pad: [0; 3] })
@@ -510,7 +558,7 @@ impl GpuSession {
             res: self.res as u32,
             page_vertices: self.page_vertices as u32,
             n_vertices: self.n_vertices as u32,
-            pad: 0,
+            channels: self.channels as u32,
             w_density,
             w_radiance,
             pad1: [0.0; 2],
@@ -521,23 +569,38 @@ impl GpuSession {
         self.run(p, &bg, self.n_vertices)
     }
 
-    /// `clip_norm_f32` then `step_sparse`: clip by the norm and update the touched vertices.
+    /// `clip_norm_f32` then `step_sparse`: clip by the norm and update the touched vertices, channel
+    /// ch with the learning rate `step.channel_lr[ch]` (or the single one given).
     pub fn step_sparse(&mut self, step: &FieldStep) -> Result<(), GpuError> {
+        let nc = self.channels;
+        let lrs = &step.channel_lr;
+        if !(lrs.len() == 1 || lrs.len() == nc) {
+            return Err(GpuError::Runtime(format!("{} learning rates for a grid of {nc} channels", lrs.len())));
+        }
         let t = step.adam_t.min(i32::MAX as u64) as i32;
         let bc1 = 1.0 - step.hp.beta1.powi(t);
         let bc2 = 1.0 - step.hp.beta2.powi(t);
-        let nu =
-            NormUniform { page_vertices: self.page_vertices as u32, n_vertices: self.n_vertices as u32, pad: [0; 2] };
+        // `step_sparse_channels`' step sizes, in f64 then rounded, per channel.
+        let mut steps = [0.0f32; ADAM_MAX_CHANNELS];
+        for (ch, s) in steps.iter_mut().enumerate().take(nc) {
+            *s = (lrs[ch % lrs.len()] * bc2.sqrt() / bc1) as f32;
+        }
+        let nu = NormUniform {
+            page_vertices: self.page_vertices as u32,
+            n_vertices: self.n_vertices as u32,
+            channels: nc as u32,
+            pad: 0,
+        };
         let au = AdamUniform {
             page_vertices: self.page_vertices as u32,
             n_vertices: self.n_vertices as u32,
-            pad: [0; 2],
-            step: (step.lr * bc2.sqrt() / bc1) as f32,
+            channels: nc as u32,
+            pad: 0,
             eps: (step.hp.eps * bc2.sqrt()) as f32,
             beta1: step.hp.beta1 as f32,
             beta2: step.hp.beta2 as f32,
             max_norm: step.max_norm as f32,
-            pad1: [0.0; 3],
+            steps,
         };
         let q = &self.ctx.queue;
         q.write_buffer(&self.norm_u, 0, bytemuck::bytes_of(&nu));
@@ -650,7 +713,8 @@ impl GpuSession {
             cells: cells as u32,
             n_words: n_words as u32,
             sigma_min: -(1.0 - threshold).ln() / step,
-            pad: [0.0; 3],
+            channels: self.channels as u32,
+            pad: [0.0; 2],
         };
         self.ctx.queue.write_buffer(&self.occ_u, 0, bytemuck::bytes_of(&u));
         let pr = &self.ctx.pipelines.refresh_occupancy;
@@ -683,21 +747,22 @@ impl GpuSession {
         Ok(Occupancy { res: self.occ_res, bits })
     }
 
-    /// The gradient buffer, 3 floats per vertex [∂raw density, ∂raw radiance, touched ≠ 0].
+    /// The gradient buffer, `channels + 1` floats per vertex [∂ each channel's raw value…,
+    /// touched ≠ 0].
     pub fn download_grad(&self) -> Result<Vec<f32>, GpuError> {
-        self.read_paged(&self.grad, 4 * GRAD_STRIDE as u64)
+        self.read_paged(&self.grad, self.grad_stride_bytes())
     }
 
     /// Overwrite the gradient buffer (same layout as `download_grad`).
     pub fn upload_grad(&self, grad: &[f32]) -> Result<(), GpuError> {
-        if grad.len() != self.n_vertices * GRAD_STRIDE {
+        if grad.len() != self.n_vertices * grad_stride(self.channels) {
             return Err(GpuError::Runtime(format!(
                 "gradient of {} floats for {} vertices",
                 grad.len(),
                 self.n_vertices
             )));
         }
-        self.write_paged(&self.grad, grad, GRAD_STRIDE);
+        self.write_paged(&self.grad, grad, grad_stride(self.channels));
         Ok(())
     }
 
@@ -779,7 +844,8 @@ pub fn max_samples(step: f32) -> u32 {
 /// A frame's camera as the affine pixel→ray map the `ray` kernel evaluates: both camera models
 /// give rays affine in (u, v), so `Camera::ray` at three pixels fixes the map. The far corner is
 /// checked against the map, so a future camera model that is not affine is refused rather than
-/// silently mis-rendered.
+/// silently mis-rendered. The frame's loss terms are left at weight 1 and sky threshold 0: they
+/// come from `MarchParams`, which the caller fills in (`encode_rays` does).
 pub fn gpu_frame(cam: &Camera, app: &Appearance, width: usize, height: usize) -> Result<GpuFrame, GpuError> {
     let r00 = cam.ray(0.0, 0.0, width, height);
     let r10 = cam.ray(1.0, 0.0, width, height);
@@ -813,7 +879,9 @@ pub fn gpu_frame(cam: &Camera, app: &Appearance, width: usize, height: usize) ->
         z_far: r00.z_far as f32,
         log_gain: app.log_gain as f32,
         offset: app.offset as f32,
-        pad: [0.0; 4],
+        loss_weight: 1.0,
+        sky_below: 0.0,
+        pad: [0.0; 2],
     })
 }
 
@@ -881,26 +949,94 @@ mod tests {
                 return;
             }
         };
-        // 21³ vertices, 20³ cells = 250 words: four workgroups, the last one partial.
-        let mut grid = DenseGrid::new(21, 0);
-        for v in 0..grid.n_vertices() {
-            let x = grid.vertex_position(v);
-            let r2 = x[0] * x[0] + 2.0 * x[1] * x[1] + 0.5 * x[2] * x[2];
-            grid.vertex_mut(v).copy_from_slice(&[-9.0 + 10.0 * (-r2 / 0.2).exp() + 0.3 * (7.0 * x[0]).sin(), 0.0]);
+        // 21³ vertices, 20³ cells = 250 words: four workgroups, the last one partial. Degree 0 and
+        // 2 (2 and 10 channels): only channel 0 decides, so the view coefficients are noise here.
+        for sh_degree in [0, 2] {
+            let mut grid = DenseGrid::new(21, sh_degree);
+            for v in 0..grid.n_vertices() {
+                let x = grid.vertex_position(v);
+                let r2 = x[0] * x[0] + 2.0 * x[1] * x[1] + 0.5 * x[2] * x[2];
+                let vals = grid.vertex_mut(v);
+                for (ch, val) in vals.iter_mut().enumerate() {
+                    *val = if ch == 0 {
+                        -9.0 + 10.0 * (-r2 / 0.2).exp() + 0.3 * (7.0 * x[0]).sin()
+                    } else {
+                        // Large enough that reading the wrong channel would flip many cells.
+                        8.0 * (3.0 * x[1] + ch as f32).sin()
+                    };
+                }
+            }
+            let channels = grid.channels;
+            let model = grid_model(grid);
+            let (threshold, step) = (0.01f32, 0.05f32);
+            let want = crate::train::trainer::refresh_occupancy(&model.field, threshold, step, &[], 0);
+            assert!((0.05..0.9).contains(&want.fraction()), "the test needs a partly empty box: {}", want.fraction());
+            let mut s = GpuSession::new(ctx, &model).unwrap();
+            s.refresh_occupancy(threshold, step).unwrap();
+            let got = s.occupancy().unwrap();
+            println!(
+                "refresh_occupancy + dilated ({channels} channels): {:.3} of cells occupied on both",
+                want.fraction()
+            );
+            // Bit-exact: the σ test is far from ties for these values, and the rest is integer logic.
+            assert_eq!(got, want, "{channels} channels");
         }
-        let field = Field::Grid(grid);
+    }
+
+    fn grid_model(grid: DenseGrid) -> Model {
         let cam = Camera::Orthographic(Orthographic { rot: [0.0; 3], offset: [0.0; 2], log_scale: 0.0 });
         let mut set = CameraSet::identity(CameraKind::Orthographic, 1, vec![0.0], 16);
         set.set_camera(0, &cam);
-        let model = Model::with_field(field.clone(), set, 16, 16, TrainConfig::default());
-        let (threshold, step) = (0.01f32, 0.05f32);
-        let want = crate::train::trainer::refresh_occupancy(&field, threshold, step, &[], 0);
-        assert!((0.05..0.9).contains(&want.fraction()), "the test needs a partly empty box: {}", want.fraction());
-        let mut s = GpuSession::new(ctx, &model).unwrap();
-        s.refresh_occupancy(threshold, step).unwrap();
-        let got = s.occupancy().unwrap();
-        println!("refresh_occupancy + dilated: {:.3} of cells occupied on both", want.fraction());
-        // Bit-exact: the σ test is far from ties for these values, and the rest is integer logic.
-        assert_eq!(got, want);
+        Model::with_field(Field::Grid(grid), set, 16, 16, TrainConfig::default())
+    }
+
+    /// The page size follows the widest per-vertex array, the gradient's C + 1 floats: a 128³ grid
+    /// of 10 channels (88 MiB of gradient) is held in one page under a 128 MiB binding cap and its
+    /// far vertices are addressed right (the occupancy kernel reads channel 0 of all of them),
+    /// while a page cap that two pages of a 2-channel grid fit refuses the same grid at 10.
+    #[test]
+    fn pages_follow_the_channel_count() {
+        let adapter = std::env::var("SATD_TEST_ADAPTER").unwrap_or_else(|_| "llvmpipe".to_string());
+        let ctx = match GpuContext::shared(&GpuOptions::named(&adapter)) {
+            Ok(c) => c,
+            Err(e) => {
+                println!("SKIPPED: no adapter for the page test ({e})");
+                return;
+            }
+        };
+        let mut grid = DenseGrid::new(128, 2);
+        let n = grid.n_vertices();
+        for v in 0..n {
+            let x = grid.vertex_position(v);
+            // Matter in the far corner only (the last vertices), view channels that would fill it all.
+            let far = (x[0] + x[1] + x[2] - 2.4).max(-1.0);
+            let vals = grid.vertex_mut(v);
+            vals[0] = -9.0 + 12.0 * far.max(0.0) * 5.0;
+            vals[1..].fill(6.0);
+        }
+        let need = n as u64 * 4 * grad_stride(10) as u64;
+        println!("128³ × 10 channels: {} MiB of gradient; binding cap {} MiB", need >> 20, ctx.page_bytes >> 20);
+        if ctx.page_bytes >= need {
+            let model = grid_model(grid);
+            let mut s = GpuSession::new(ctx, &model).unwrap();
+            assert_eq!(s.page_vertices(), n, "one page holds the whole grid");
+            let (threshold, step) = (0.01f32, 0.02f32);
+            s.refresh_occupancy(threshold, step).unwrap();
+            let want = crate::train::trainer::refresh_occupancy(&model.field, threshold, step, &[], 0);
+            assert!(want.fraction() > 0.0 && want.fraction() < 0.05, "matter in the far corner: {}", want.fraction());
+            assert_eq!(s.occupancy().unwrap(), want);
+        } else {
+            println!("the adapter's binding cap is below one page of this grid; the one-page check is skipped");
+        }
+        // 20³ = 8000 vertices: 94 KiB of gradient at 2 channels, 344 KiB at 10; pages of 64 KiB.
+        let small = GpuContext::shared(&GpuOptions { page_bytes: Some(64 << 10), ..GpuOptions::named(&adapter) })
+            .expect("the same adapter with a page cap");
+        let s = GpuSession::new(small, &grid_model(DenseGrid::new(20, 0))).unwrap();
+        assert_eq!(s.page_vertices(), (64 << 10) / 12, "2 channels: 12 bytes of gradient per vertex");
+        match GpuSession::new(small, &grid_model(DenseGrid::new(20, 2))) {
+            Err(GpuError::TooLarge(msg)) => assert!(msg.contains("10 channels"), "{msg}"),
+            Err(e) => panic!("expected TooLarge, got {e}"),
+            Ok(_) => panic!("a 10-channel 20³ grid cannot fit two 64 KiB pages"),
+        }
     }
 }
