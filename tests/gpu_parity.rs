@@ -275,7 +275,8 @@ fn render_chunk_matches_cpu() {
                 tasks.len()
             );
             // Composites are sums of ≤ 40 f32 terms in [0, 1]; the slack covers the f32-vs-f64 ray
-            // (and direction, which the SH basis normalises once more) and the GPU's own exp/log.
+            // (and direction, which the SH basis normalises once more) and the GPU's own exp/log
+            // (measured on lavapipe: ≤ 3.6e-6, degree 2 through pinholes).
             assert!(worst < 2e-5, "{what}: composite off by {worst}");
             assert!(n_diff * 200 <= tasks.len(), "{what}: {n_diff} rays used a different number of samples");
         }
@@ -391,8 +392,8 @@ fn grid_train_chunk_matches_cpu_for_both_camera_models() {
                 assert!(d_sq < 2e-5 && d_prior < 2e-5, "{what}: loss sums differ ({d_sq}, {d_prior})");
                 assert!(d_n < 1e-3, "{what}: sample counts differ by {d_n}");
                 // Field gradient (relative L2 over all vertices and channels, and over each group
-                // of channels; measured ≤ 1.4e-6) and camera and appearance gradients (f32
-                // per-frame sums finished in f64; measured ≤ 4e-6).
+                // of channels; measured ≤ 1.4e-6 overall, ≤ 2.5e-6 for the density alone) and camera
+                // and appearance gradients (f32 per-frame sums finished in f64; measured ≤ 4e-6).
                 assert!(d_grad < 5e-5, "{what}: field gradient differs by {d_grad}");
                 assert!(
                     d_density < 5e-5 && d_radiance < 5e-5 && d_view < 5e-5,
@@ -608,7 +609,7 @@ fn train_step_matches_cpu_with_view_dependence() {
                 norm, fs.max_norm, d_upd[0], d_upd[1], d_upd[2]
             );
             // As in the kernel tests (losses, norm and camera: f32 sums against f64), and the
-            // updates with Adam's division by √v on top (measured ≤ 1e-5).
+            // updates with Adam's division by √v on top (measured ≤ 3e-5, pinhole radiance).
             assert!(d_loss < 2e-5, "{what}: loss differs by {d_loss}");
             assert!(d_norm < 5e-5, "{what}: gradient norm differs by {d_norm}");
             assert!(d_upd.iter().all(|&d| d < 2e-4), "{what}: parameter updates differ: {d_upd:?}");
@@ -776,8 +777,8 @@ mod training {
         );
         assert!(c1 < 0.5 * c0, "the run must learn something for the comparison to mean anything");
         // f32 rounding compounded over 300 steps of Adam, whose normalised steps amplify tiny
-        // gradient differences on near-zero moments (measured on lavapipe: 6e-5 per step and
-        // 0.000 dB at the end).
+        // gradient differences on near-zero moments (measured on lavapipe at degree 2: 2.1e-5 per
+        // step and 0.000 dB at the end).
         assert!(worst < 2e-3, "loss curves differ by {worst} relative");
         assert!((vc - vg).abs() < 0.02, "validation PSNR {vc} vs {vg}");
         assert_eq!(gpu.model.occupancy.res, cpu.model.occupancy.res);
