@@ -522,9 +522,10 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
     if !(8..=8192).contains(&preprocess.size) {
         return Err(c.invalid("preprocess.size", format!("{} is out of range [8, 8192]", preprocess.size)));
     }
-    for (key, value) in
-        [("preprocess.part_gap_px", preprocess.part_gap_px), ("preprocess.part_gap_fraction", preprocess.part_gap_fraction)]
-    {
+    for (key, value) in [
+        ("preprocess.part_gap_px", preprocess.part_gap_px),
+        ("preprocess.part_gap_fraction", preprocess.part_gap_fraction),
+    ] {
         if !(value >= 0.0 && value.is_finite()) {
             return Err(c.invalid(key, format!("{value} must be a finite non-negative number")));
         }

@@ -163,17 +163,12 @@ fn grid_interpolation_matches_finite_differences() {
             let dp = [nd[0] + h * tan[0], nd[1] + h * tan[1], nd[2] + h * tan[2]];
             let dm = [nd[0] - h * tan[0], nd[1] - h * tan[1], nd[2] - h * tan[2]];
             let num = (loss(&grid, x, dp) - loss(&grid, x, dm)) / (2.0 * h as f64);
-            let ana: f64 = (0..3)
-                .map(|a| w_rad * (e.d_radiance_draw * e.d_pre_ddir[a]) as f64 * tan[a] as f64)
-                .sum();
+            let ana: f64 = (0..3).map(|a| w_rad * (e.d_radiance_draw * e.d_pre_ddir[a]) as f64 * tan[a] as f64).sum();
             assert!(close(ana, num, 1e-3, 3e-3), "degree {sh_degree} d/ddir: {ana} vs {num}");
         }
         // Vertex values through the record + scatter path the trainer uses.
-        let rec = GridGradRecord {
-            loc,
-            d_raw: [(w_sigma as f32) * e.d_sigma_draw, (w_rad as f32) * e.d_radiance_draw],
-            dir,
-        };
+        let rec =
+            GridGradRecord { loc, d_raw: [(w_sigma as f32) * e.d_sigma_draw, (w_rad as f32) * e.d_radiance_draw], dir };
         let nc = grid.channels;
         let mut grad = vec![0.0f32; nc * grid.n_vertices()];
         let mut touched = Vec::new();
@@ -429,9 +424,8 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
     for sh_degree in [0, 2] {
         let grid = blob_grid(24, sh_degree);
         let base = Orthographic { rot: [0.2, -0.3, 0.1], offset: [0.02, -0.01], log_scale: 0.1 };
-        let loss = |o: Orthographic| {
-            grid_train_chunk(&grid, None, &[Camera::Orthographic(o)], &app, &tasks, &mp, 1.0).total()
-        };
+        let loss =
+            |o: Orthographic| grid_train_chunk(&grid, None, &[Camera::Orthographic(o)], &app, &tasks, &mp, 1.0).total();
         let out = grid_train_chunk(&grid, None, &[Camera::Orthographic(base)], &app, &tasks, &mp, 1.0);
         let mut g = [0.0f64; 6];
         for r in &out.cam {

@@ -690,7 +690,8 @@ fn complete_tracks(
                 // second column repaired the first from it: ~1000 ADU ridges stayed behind on a
                 // Mitsuba pass's 2-px-wide tracks.
                 let excess = frame.pixels[j] - sky[j];
-                let stands_above = excess > 0.0 && excess * excess > k_sigma * k_sigma * noise.variance(frame.pixels[j], sky[j]);
+                let stands_above =
+                    excess > 0.0 && excess * excess > k_sigma * k_sigma * noise.variance(frame.pixels[j], sky[j]);
                 if across <= 0.65 || (across <= 1.6 && stands_above) {
                     is_hit[j] = true;
                     added.push(j);

@@ -251,7 +251,12 @@ pub fn silhouette_shift(
         let rel: Vec<(i64, i64)> = s
             .pixels
             .iter()
-            .map(|&(x, y)| (((x as f64 + 0.5 - r.0).floor() as i64).div_euclid(q), ((y as f64 + 0.5 - r.1).floor() as i64).div_euclid(q)))
+            .map(|&(x, y)| {
+                (
+                    ((x as f64 + 0.5 - r.0).floor() as i64).div_euclid(q),
+                    ((y as f64 + 0.5 - r.1).floor() as i64).div_euclid(q),
+                )
+            })
             .collect();
         let (x0, x1, y0, y1) = rel.iter().fold((i64::MAX, i64::MIN, i64::MAX, i64::MIN), |(a, b, c, d), &(x, y)| {
             (a.min(x), b.max(x), c.min(y), d.max(y))
@@ -417,7 +422,12 @@ fn merge_parts(mut parts: Vec<Part>, min_gap: f64, gap_fraction: f64) -> (Vec<us
         };
         let Some(k) = rest.iter().position(|p| gap(&p.bbox) <= allowed) else { break };
         let part = rest.swap_remove(k);
-        bbox = [bbox[0].min(part.bbox[0]), bbox[1].max(part.bbox[1]), bbox[2].min(part.bbox[2]), bbox[3].max(part.bbox[3])];
+        bbox = [
+            bbox[0].min(part.bbox[0]),
+            bbox[1].max(part.bbox[1]),
+            bbox[2].min(part.bbox[2]),
+            bbox[3].max(part.bbox[3]),
+        ];
         members.extend(part.members);
         n_parts += 1;
     }

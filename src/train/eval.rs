@@ -253,7 +253,14 @@ fn best_shift(render: &[f32], target: &[f32], valid: &[bool], w: usize, h: usize
 /// The starting camera and appearance of a held-out fit: `init` shifted in the image plane by the
 /// best whole-pixel shift of its render onto the target (orthographic cameras; a pinhole camera's
 /// shift would need its depth), and the least-squares gain and offset of that render.
-fn aligned_start(model: &Model, init: Camera, target: &[f32], valid: &[bool], w: usize, h: usize) -> (Camera, Appearance) {
+fn aligned_start(
+    model: &Model,
+    init: Camera,
+    target: &[f32],
+    valid: &[bool],
+    w: usize,
+    h: usize,
+) -> (Camera, Appearance) {
     let view = render_view(model, &init, w, h);
     let mut cam = init;
     let mut render = view.intensity;

@@ -225,7 +225,9 @@ pub struct TrainConfig {
     pub lr_final_fraction: f64,
     /// Skip samples in cells the occupancy grid marks empty.
     pub occupancy: bool,
-    /// A cell is occupied when some sample there has α above this (instant-ngp: 0.01).
+    /// A cell is occupied when some sample there has α above this (instant-ngp: 0.01). 0.002: at
+    /// 0.01 the first refresh culled a Mitsuba pass's dim bus before its density had formed, for
+    /// good (known poses: 33.7 → 37.6 dB held-out).
     pub occupancy_threshold: f32,
     /// Steps between occupancy refreshes.
     pub occupancy_every: u64,
@@ -242,8 +244,11 @@ pub struct TrainConfig {
     pub patience: u32,
     /// Relative validation-MSE improvement that counts as progress.
     pub min_improvement: f64,
-    /// Silhouette prior: weight of α² on pixels whose normalised target is below
-    /// `background_threshold` (the sky must be empty; 0 = off).
+    /// Silhouette prior: weight of α² on sky pixels (the sky must be empty; 0 = off). A pixel is
+    /// sky when its target is below `background_threshold` × its frame's peak, or below 3 noise σ
+    /// of its frame when that is lower (`photometric_loss = "per_frame"`; "linear": below
+    /// `background_threshold` × the pass's peak). The noise bound keeps a dim bus beside a
+    /// glinting wing from counting as sky.
     pub background_alpha_weight: f64,
     pub background_threshold: f64,
     /// Weight of the second-difference smoothness prior on poses over time.

@@ -252,6 +252,60 @@ impl DenseGrid {
         (val, grad)
     }
 
+    /// For a view-dependent grid: the trilinear raw density and radiance argument
+    /// raw_c + Σ_j k_j Y_j (with their gradients with respect to the fractional coordinates) and
+    /// ∂(Σ_j k_j Y_j)/∂d. The argument is linear in the vertex values, so it is formed at each
+    /// corner first and interpolated once: two channels' worth of trilinear work instead of one
+    /// per coefficient (the same sums as `raw_at` followed by the basis, up to rounding).
+    #[inline]
+    fn view_raw_at(&self, loc: &GridLoc, sh: &ShBasis) -> ([f32; 2], [[f32; 2]; 3], [f32; 3]) {
+        let r = self.res;
+        let nc = self.channels;
+        let n_view = nc - 2;
+        let b = loc.base as usize;
+        let [fx, fy, fz] = loc.frac;
+        let mut corner = [[0.0f32; 2]; 8];
+        let mut k = [0.0f32; MAX_SH_COEFFS];
+        for (c, slot) in corner.iter_mut().enumerate() {
+            let (dx, dy, dz) = (c & 1, (c >> 1) & 1, c >> 2);
+            let i = (b + dx + r * (dy + r * dz)) * nc;
+            let v = &self.values[i..i + nc];
+            let w = (if dx == 1 { fx } else { 1.0 - fx })
+                * (if dy == 1 { fy } else { 1.0 - fy })
+                * (if dz == 1 { fz } else { 1.0 - fz });
+            let mut pre = v[1];
+            for j in 0..n_view {
+                pre += v[2 + j] * sh.y[j];
+                k[j] += w * v[2 + j];
+            }
+            *slot = [v[0], pre];
+        }
+        let mut val = [0.0f32; 2];
+        let mut grad = [[0.0f32; 2]; 3];
+        for ch in 0..2 {
+            let [c000, c100, c010, c110, c001, c101, c011, c111] = corner.map(|c| c[ch]);
+            let x00 = c000 + fx * (c100 - c000);
+            let x10 = c010 + fx * (c110 - c010);
+            let x01 = c001 + fx * (c101 - c001);
+            let x11 = c011 + fx * (c111 - c011);
+            let y0 = x00 + fy * (x10 - x00);
+            let y1 = x01 + fy * (x11 - x01);
+            val[ch] = y0 + fz * (y1 - y0);
+            let dy0 = (c100 - c000) + fy * ((c110 - c010) - (c100 - c000));
+            let dy1 = (c101 - c001) + fy * ((c111 - c011) - (c101 - c001));
+            grad[0][ch] = dy0 + fz * (dy1 - dy0);
+            grad[1][ch] = (x10 - x00) + fz * ((x11 - x01) - (x10 - x00));
+            grad[2][ch] = y1 - y0;
+        }
+        let mut d_pre_ddir = [0.0f32; 3];
+        for j in 0..n_view {
+            for a in 0..3 {
+                d_pre_ddir[a] += k[j] * sh.dy[j][a];
+            }
+        }
+        (val, grad, d_pre_ddir)
+    }
+
     /// Activated density and radiance at x, seen along the direction whose basis is `sh`, with
     /// spatial gradients; None outside the box. `sh` is ignored by a view-independent grid.
     #[inline]
@@ -263,20 +317,16 @@ impl DenseGrid {
     /// `eval` at a located point.
     #[inline]
     pub fn eval_at(&self, loc: &GridLoc, sh: &ShBasis) -> GridEval {
-        let (raw, graw) = self.raw_at(loc);
-        let scale = 0.5 * (self.res - 1) as f32;
         let n_view = self.n_view_coeffs();
-        let mut pre = raw[1];
-        let mut d_pre = [graw[0][1], graw[1][1], graw[2][1]];
-        let mut d_pre_ddir = [0.0f32; 3];
-        for j in 0..n_view {
-            let k = raw[2 + j];
-            pre += k * sh.y[j];
-            for a in 0..3 {
-                d_pre[a] += graw[a][2 + j] * sh.y[j];
-                d_pre_ddir[a] += k * sh.dy[j][a];
-            }
-        }
+        let (raw, graw, d_pre_ddir) = if n_view == 0 {
+            let (raw, graw) = self.raw_at(loc);
+            ([raw[0], raw[1]], [[graw[0][0], graw[0][1]], [graw[1][0], graw[1][1]], [graw[2][0], graw[2][1]]], [0.0; 3])
+        } else {
+            self.view_raw_at(loc, sh)
+        };
+        let scale = 0.5 * (self.res - 1) as f32;
+        let pre = raw[1];
+        let d_pre = [graw[0][1], graw[1][1], graw[2][1]];
         let sp = softplus(raw[0]);
         let sig = sigmoid(raw[0]);
         let c = sigmoid(pre);
