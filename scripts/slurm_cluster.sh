@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # A throw-away one-node Slurm cluster on localhost, for tests/slurm.rs and for trying the Slurm
-# executor by hand (DESIGN §7 "Scale-out").
+# executor by hand (README "Running on Slurm").
 #
 #   scripts/slurm_cluster.sh install        install Debian's slurm-wlm and munge if missing (root, apt)
 #   scripts/slurm_cluster.sh start DIR      start munged, slurmctld and slurmd with everything under DIR

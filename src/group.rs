@@ -1,7 +1,7 @@
 //! Frames into passes: by target, then by time, with pass ids that are safe to use as paths.
 //!
 //! A pass is the frames of one target whose consecutive timestamps are at most
-//! [`GroupConfig::max_gap_s`] apart (DESIGN §5). [`into_passes`] is a pure function of its input
+//! [`GroupConfig::max_gap_s`] apart. [`into_passes`] is a pure function of its input
 //! *set*: the order in which frames arrived never changes the result, so the daemon can regroup the
 //! whole catalog after every ingest and get the same passes back. Frames that cannot join a pass
 //! (no timestamp, no target, the same content twice) come back as [`Rejected`] values with a reason;

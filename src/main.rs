@@ -1,4 +1,4 @@
-//! The satd command line: parses the contract of DESIGN §7 and hands each subcommand to
+//! The satd command line: parses the subcommands and their arguments and hands each subcommand to
 //! `satd::commands`. Exit codes: 0 done, 1 failed, 2 usage or configuration error, 3 bad input data.
 
 use std::path::PathBuf;

@@ -1,4 +1,4 @@
-//! The files of one version folder (DESIGN §6), written from a trained pass into a folder the
+//! The files of one version folder, written from a trained pass into a folder the
 //! caller owns (a publish staging folder, or `satd train --out`).
 //!
 //! `frames/` (preprocessed training frames, 16-bit PNG), `model.safetensors`, `cameras.json` and

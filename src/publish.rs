@@ -1,4 +1,4 @@
-//! Publishing: a finished version folder moves from staging into the output tree of DESIGN §6,
+//! Publishing: a finished version folder moves from staging into the output tree,
 //! atomically, so a reader of `<output>/<target>/<pass_id>/` sees whole versions or none.
 //!
 //! The protocol, in order: the pipeline fills `<output>/<target>/<pass_id>/.staging-v<N>-<pid>/`
@@ -75,7 +75,7 @@ pub struct ManifestInput {
     pub sha256: String,
 }
 
-/// `manifest.json` of a version (DESIGN §6). `inputs_hash` is the unchanged-pass key: the
+/// `manifest.json` of a version. `inputs_hash` is the unchanged-pass key: the
 /// SHA-256 over the member frames' content and the configuration sections that shape the result,
 /// so a pass whose key equals its latest version's is not processed again.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

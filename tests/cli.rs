@@ -1,5 +1,5 @@
 //! The command-line contract, exercised through the real binary on temporary directories:
-//! validate, inspect, simulate, ingest, status and train-pass, with their exit codes (DESIGN §7).
+//! validate, inspect, simulate, ingest, status and train-pass, with their exit codes.
 
 use std::path::{Path, PathBuf};
 

@@ -1,4 +1,4 @@
-//! The GPU backend against its CPU twin (STYLE #10): every kernel on sizes that cross workgroup
+//! The GPU backend against its CPU twin, the reference: every kernel on sizes that cross workgroup
 //! edges (64 invocations; frames of 37×29 pixels, grids of 13³ vertices, 3219-ray batches), with
 //! the tolerances stated at each assertion, then whole training runs on both backends giving the
 //! same loss curve. Runs on whatever Vulkan adapter `SATD_TEST_ADAPTER` names (default

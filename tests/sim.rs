@@ -388,7 +388,7 @@ fn presets_meet_their_brief() {
         assert!((1.5..=3.5).contains(&t.psf_fwhm_px));
         assert!(reference.frames[t.frame_idx].adu.iter().all(|&a| a < 65535), "nothing saturates");
     }
-    // Sub-arcsecond field: the telescope case of DESIGN §2.
+    // Sub-arcsecond field: the telescope case satd is built for.
     assert!(spec.pixel_scale_arcsec() * spec.width as f64 / 3600.0 < 1.0);
 
     let dim = simulate(&SimSpec::preset(Preset::Dim, 1));

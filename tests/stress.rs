@@ -1,4 +1,4 @@
-//! The numerical stress suite's fast cases (DESIGN §8 robustness): degenerate passes, extreme
+//! The numerical stress suite's fast cases: degenerate passes, extreme
 //! learning rates and f32 edge values through the whole pipeline with a small budget. Each must
 //! end in a model whose every written float is finite, or a clear insufficient-data /
 //! preprocessing refusal; never NaN, never a panic. Run with `--nocapture` for the table.

@@ -76,7 +76,7 @@ pub struct BenchEntry {
     pub preprocess: toml::Table,
     #[serde(default)]
     pub eval: toml::Table,
-    /// For the skip measurements (DESIGN §3): this entry is `skip_of` with the named skip turned
+    /// For the skip measurements: this entry is `skip_of` with the named skip turned
     /// off, so the pair shows the time the skip saves and the error it costs.
     #[serde(default)]
     pub skip_of: Option<String>,

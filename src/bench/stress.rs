@@ -1,4 +1,4 @@
-//! The numerical stress suite (DESIGN §8 robustness): degenerate passes built in memory from the
+//! The numerical stress suite: degenerate passes built in memory from the
 //! tiny simulated preset, extreme learning rates and f32 edge values, each run through the real
 //! `pipeline::process_frames` into a scratch folder with a small budget.
 //!

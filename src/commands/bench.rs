@@ -1,8 +1,8 @@
 //! `satd bench [--quick] [--out DIR]`: trains each configuration of a TOML list
 //! (`config/bench.toml`, `config/bench-quick.toml` with `--quick`, both built in) on simulated
 //! passes and any given folder of frames, and writes time against error as CSV, markdown and PNG
-//! charts, plus the skips table of DESIGN §3. `--stress` runs the numerical stress suite, long
-//! cases included, instead.
+//! charts, plus the skips table (what each skip saves and costs). `--stress` runs the numerical
+//! stress suite, long cases included, instead.
 //!
 //! Settings layer in this order: built-in defaults (or `--config`), `[bench]` of the list, the
 //! configuration's own patch, then the operator's `--set train.*|preprocess.*|eval.*`, so a

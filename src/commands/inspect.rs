@@ -29,7 +29,7 @@ use crate::group::{self, GroupConfig, GroupInput};
 use crate::ingest::{self, InspectReport, ReaderConfig};
 use crate::time::UtcTime;
 
-/// One element of `inspect --json`: the ingest report (DESIGN §7's keys, unchanged) and the
+/// One element of `inspect --json`: the ingest report (`InspectReport`'s keys, unchanged) and the
 /// ephemeris geometry of its frames.
 #[derive(Serialize)]
 struct FileReport<'a> {

@@ -1,8 +1,9 @@
 //! Subcommand implementations: the glue between the command line and the library stages.
 //!
 //! Each submodule turns parsed arguments into calls on the pure stages and the IO edges, and maps
-//! their errors to the exit codes of DESIGN §7 through `Failure`. They may use `anyhow`; the stages
-//! may not. Nothing here holds pipeline logic of its own.
+//! their errors to the exit codes (0 done, 1 failed, 2 usage or configuration, 3 bad input data)
+//! through `Failure`. They may use `anyhow`; the stages may not. Nothing here holds pipeline logic
+//! of its own.
 
 use std::path::PathBuf;
 

@@ -19,10 +19,10 @@ use crate::frame::Frame;
 use crate::ingest::{self, HeaderCard, HeaderValue, ReaderConfig};
 use crate::preprocess::{run_pass, Calibration, Chain, Decision, PreprocessConfig, StepTiming};
 
-/// Arguments of `satd preprocess` (the lead's clap struct converts into this).
+/// Arguments of `satd preprocess` (the clap struct in `main.rs` converts into this).
 #[derive(Clone, Debug, Default)]
 pub struct PreprocessArgs {
-    /// The chain, DESIGN §7 syntax; `None`: the config's (default: the recommended chain).
+    /// The chain, in `Chain::parse` syntax; `None`: the config's (default: the recommended chain).
     pub chain: Option<String>,
     pub files: Vec<PathBuf>,
     pub out: PathBuf,

@@ -1,4 +1,4 @@
-//! Drop-directory watching: which files are complete and may be ingested (DESIGN §4).
+//! Drop-directory watching: which files are complete and may be ingested.
 //!
 //! Two sources of observations feed one [`SettleTracker`]: raw inotify events through `notify`
 //! (for `mode = "watch"` folders) and periodic scans (every folder at the rescan interval as the
@@ -231,7 +231,8 @@ pub fn spawn(opts: WatchOptions, on_settled: impl FnMut(PathBuf) + Send + 'stati
         fs::create_dir_all(&d.path).map_err(|source| WatchError::DropDir { path: d.path.clone(), source })?;
     }
     let (raw_tx, raw_rx) = mpsc::channel();
-    // Close(Write) is wanted (STACK.md), Close(NoWrite) and Open are noise from our own reads.
+    // Close(Write) is wanted (a writer has finished the file); Close(NoWrite) and Open are noise
+    // from our own reads.
     let config = notify::Config::default().with_event_kinds(EventKindMask::CORE | EventKindMask::ACCESS_CLOSE);
     let mut watcher = notify::RecommendedWatcher::new(raw_tx, config)
         .map_err(|source| WatchError::Notify { path: PathBuf::new(), source })?;

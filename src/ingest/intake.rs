@@ -7,7 +7,7 @@
 //! parallel (rayon; decoding is the cost), and writes the results from this one thread in one
 //! transaction per batch of files. A file that
 //! cannot be read is recorded with its reason and *moved* into the quarantine folder with a
-//! `<name>.reason` file beside it (DESIGN §4); every other input file is only ever read. Finally
+//! `<name>.reason` file beside it; every other input file is only ever read. Finally
 //! the whole catalog is regrouped, so passes reflect every frame ever seen.
 //!
 //! This module deliberately does not watch folders or decide when a file being written is

@@ -298,7 +298,8 @@ pub fn check_complete(path: &Path) -> Result<(), IngestError> {
     }
 }
 
-/// What `satd inspect` prints for one file (DESIGN §7), plus `dtype` and `n_frames`.
+/// What `satd inspect` prints for one file: whether it reads and why not, its geometry, pixel
+/// statistics and header metadata, plus `dtype` and `n_frames`.
 ///
 /// One report per file. For a multi-frame file (SER video, FITS cube) `width`/`height`, `hdu` and
 /// `meta` are the first frame's, while `n_masked`, `min`, `max` and `mean` cover all frames.

@@ -1,4 +1,4 @@
-//! The preprocessing chain: a list of named, parameterised steps, parsed from DESIGN §7's syntax.
+//! The preprocessing chain: a list of named, parameterised steps, parsed from one line of text.
 //!
 //! Syntax: `name` or `name(key=value, ...)`, steps separated by commas outside parentheses, e.g.
 //! `calibrate,crop_center_resize(size=512),denoise,gaussian_blur(sigma=1.5)`. Every step and every
@@ -12,7 +12,8 @@ use std::fmt;
 
 use super::PreprocessError;
 
-/// Every step name, in DESIGN §7's order.
+/// Every step name; the transforms among them in the order of the paper's Table 4, which the study
+/// keeps.
 pub const STEP_NAMES: &[&str] = &[
     "calibrate",
     "crop_center_resize",

@@ -1,8 +1,9 @@
 //! The named passes of `satd simulate --preset`: reference, wide, dim, tiny, overhead, glint and
 //! glint-wide.
 //!
-//! The reference pass is the acceptance scene of DESIGN §8; wide, dim and tiny change one thing
-//! each (sweep, flux, size) so a benchmark can attribute a difference to it. `overhead` is the
+//! The reference pass is the acceptance scene (the defaults' quality targets are measured on it);
+//! wide, dim and tiny change one thing each (sweep, flux, size) so a benchmark can attribute a
+//! difference to it. `overhead` is the
 //! reference satellite, sensor and optics flown on a real orbit ([`OVERHEAD_TLE`]) over the
 //! reference site, with the TLE and the site in the headers: the pass the ephemeris start is for.
 //! `glint` and `glint-wide` fly another satellite, a dim bus with one polished solar wing that

@@ -1,4 +1,4 @@
-//! The closed set of compute backends (STYLE #7: candle's `Storage { Cpu, Cuda, Metal }`). `Cpu` is
+//! The closed set of compute backends, an enum like candle's `Storage { Cpu, Cuda, Metal }`. `Cpu` is
 //! the reference: every operation a backend offers is defined by the `cpu` function of the same
 //! name, and `Gpu` (wgpu compute shaders, `gpu`) mirrors those functions kernel by kernel, checked
 //! against them with explicit tolerances in `tests/gpu_parity.rs`.
@@ -158,7 +158,7 @@ impl Backend {
 }
 
 /// Flush denormals to zero on the calling thread (MXCSR FTZ | DAZ). Shrinking gradients late in
-/// training otherwise hit the CPU's microcode path and slow steps 2–3× (STACK.md, nerfmm's peer).
+/// training otherwise hit the CPU's microcode path for subnormals and slow steps 2–3×.
 pub fn flush_denormals() {
     #[cfg(target_arch = "x86_64")]
     #[allow(deprecated)]

@@ -1,6 +1,6 @@
 //! The CPU backend's kernels: march a chunk of rays through the box, evaluate the field, composite,
 //! and (for training) run the whole chain backward to field records and camera gradients. This is
-//! the reference every other backend is checked against (STYLE #7, #10): each public function here
+//! the reference every other backend is checked against: each public function here
 //! is what a GPU kernel of the same name must reproduce.
 //!
 //! Samples sit on a lattice fixed per ray, z_k = z_near + (k + jitter)·step, which does not depend

@@ -416,8 +416,9 @@ pub const MIN_SURFACE_ALPHA: f32 = 0.05;
 ///
 /// Every object pixel counts, not only the opaque ones: the reference pass's dark solar wings come
 /// out semi-transparent (α 0.1–0.2 over about 80 % of the object), and an α > 0.5 filter scored the
-/// bright bus alone (measured in session 6: known poses 2.16 % either way; a searched flyby start
-/// 5.07 % on the bus, 1.99 % over the object, whose wings carry most of its depth range).
+/// bright bus alone (measured on the reference pass: known poses 2.16 % either way; a searched
+/// flyby start 5.07 % on the bus, 1.99 % over the object, whose wings carry most of its depth
+/// range).
 /// Returns None without object pixels or without any surface on them.
 pub fn depth_error(depth: &[f32], alpha: &[f32], truth: &[f32], mask: &[bool], object_size: f64) -> Option<f64> {
     let object: Vec<usize> = (0..depth.len()).filter(|&i| mask[i] && truth[i].is_finite()).collect();

@@ -178,8 +178,9 @@ pub struct TrainConfig {
     /// steps every 90° candidate scored within 0.2 dB and the true axis ranked fourth; at 450 it
     /// led by 2 dB.
     pub sweep_search_steps: u64,
-    /// Highest spherical-harmonic degree of the search's trial fields (they only have to tell
-    /// basins apart, and each degree costs per sample).
+    /// Highest spherical-harmonic degree of the search's trial fields. They only have to tell
+    /// basins apart: at 0 a trial of 450 steps takes 1.65 s against 3.0 s at 2 (2 cores), and the
+    /// reference pass still picks the true basin (0.32° after the run).
     pub search_sh_degree: usize,
     /// "interleaved" or "ends": the frames each search trial is scored on.
     pub search_probes: SearchProbes,
@@ -308,7 +309,7 @@ impl Default for TrainConfig {
             registration_end: 0.4,
             sweep_search_deg: vec![15.0, 30.0, 90.0],
             sweep_search_steps: 450,
-            search_sh_degree: 2,
+            search_sh_degree: 0,
             search_probes: SearchProbes::Interleaved,
             search_score: SearchScore::Photometric,
             rays_per_step: 4096,

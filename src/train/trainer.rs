@@ -562,6 +562,12 @@ fn search_sweep(
     let targets = prepare_frames(&input.frames, cfg.train_resolution, &kept)?;
     let mut probe_base = base.clone();
     probe_base.heldout = probe_input.heldout.clone();
+    // Trials fit at the search's own view-dependent degree: a trial has only to tell basins apart,
+    // and a degree-0 trial step costs about half of a degree-2 one.
+    if let Field::Grid(g) = &probe_base.field {
+        probe_base.field = Field::Grid(g.with_sh_degree(cfg.search_sh_degree));
+        probe_base.optim.field = AdamState::new(probe_base.field.n_params());
+    }
     let trials =
         SweepTrials { input: &probe_input, cfg, base: &probe_base, probes: &probes, targets: &targets, deadline };
 
@@ -576,15 +582,31 @@ fn search_sweep(
     // Round one tells the basins apart; round two re-runs the best three three times longer,
     // because the best are usually a start and its mirror image (orthographic views cannot tell a
     // depth-reversed object turning the other way until self-occlusion and shadows are fitted).
+    // A shorter first round does not thin the field safely: at a third of the steps every trial
+    // still favours the smallest sweeps, and on the reference pass the 30° starts (the truth's)
+    // ranked below all 15° ones and the no-sweep start.
     let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
-    let mut scored = trials.run(&candidates, steps, backend, pool)?;
-    scored.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let finalists: Vec<[f64; 3]> = scored.iter().take(3).map(|(start, _, _)| *start).collect();
-    let mut finals = trials.run(&finalists, steps * 3, backend, pool)?;
-    finals.sort_by(|a, b| a.1.total_cmp(&b.1));
-    // Past the deadline the finals may not have run; the best first-round trial stands in.
-    let best = finals.first().or(scored.first());
-    Ok(best.map(|(_, _, path)| *path).unwrap_or(([0.0; 3], 0.0)))
+    let mut best: Option<([f64; 3], f64, ([f64; 3], f64))> = None;
+    let mut survivors = candidates;
+    for (keep, round_steps) in [(usize::MAX, steps), (3, steps * 3)] {
+        survivors.truncate(keep);
+        if survivors.len() < 2 && best.is_some() {
+            break;
+        }
+        let mut scored = trials.run(&survivors, round_steps, backend, pool)?;
+        scored.sort_by(|a, b| a.1.total_cmp(&b.1));
+        // Past the deadline a round may not have run (or only in part); the best of the last
+        // round that ran stands.
+        if scored.len() < survivors.len().min(2) {
+            if best.is_none() {
+                best = scored.first().copied();
+            }
+            break;
+        }
+        best = scored.first().copied();
+        survivors = scored.iter().map(|(start, _, _)| *start).collect();
+    }
+    Ok(best.map(|(_, _, path)| path).unwrap_or(([0.0; 3], 0.0)))
 }
 
 /// What every sweep trial shares: the input with the probes held out, and the probes' targets.
@@ -697,11 +719,14 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
     // session 5 `refresh_occupancy` itself keeps every cell when it finds none; the stretch stays
     // because a refresh that early still cuts a barely formed field to a few cells (not re-measured
     // without it).
+    let grid_resolution = (cfg.grid_resolution / 2).clamp(16, 48);
     TrainConfig {
         max_steps: steps,
         camera_warmup: 0.5,
         occupancy_warmup: cfg.occupancy_warmup.max(60.0 / steps as f64).min(0.5),
-        grid_resolution: (cfg.grid_resolution / 2).clamp(16, 48),
+        grid_resolution,
+        // The run's samples per grid cell: the sample step follows the trial's coarser grid.
+        samples_per_ray: (cfg.samples_per_ray * grid_resolution / cfg.grid_resolution.max(1)).max(16),
         rays_per_step: (cfg.rays_per_step / 2).max(256),
         sh_degree: cfg.sh_degree.min(cfg.search_sh_degree),
         // No smoothness priors in the trials: with the default tv_density on, the reference pass's

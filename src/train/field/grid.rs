@@ -386,14 +386,21 @@ impl DenseGrid {
     pub fn add_tv_grad(&self, vertices: &[u32], grad: &mut [f32], w_density: f32, w_radiance: f32) {
         let r = self.res;
         let nc = self.channels;
+        // Only the weighted channels: with the radiance's weight at 0 (the default) the density
+        // alone, a tenth of the work on a degree-2 grid.
+        let used = match (w_density == 0.0, w_radiance == 0.0) {
+            (true, true) => return,
+            (false, true) => 1,
+            _ => nc,
+        };
         for &v in vertices {
             let v = v as usize;
             let (i, j, k) = (v % r, (v / r) % r, v / (r * r));
             let here = self.vertex(v);
             let mut acc = [0.0f32; MAX_CHANNELS];
             let mut push = |n: usize| {
-                let there = &self.values[n * nc..(n + 1) * nc];
-                for ch in 0..nc {
+                let there = &self.values[n * nc..n * nc + used];
+                for ch in 0..used {
                     acc[ch] += here[ch] - there[ch];
                 }
             };
@@ -415,7 +422,7 @@ impl DenseGrid {
             if k + 1 < r {
                 push(v + r * r);
             }
-            for ch in 0..nc {
+            for ch in 0..used {
                 let w = if ch == 0 { w_density } else { w_radiance };
                 grad[nc * v + ch] += 2.0 * w * acc[ch];
             }
@@ -447,6 +454,18 @@ impl DenseGrid {
         out
     }
 
+    /// The same field with view dependence of at most degree `sh_degree`: each vertex keeps its
+    /// density, radiance and the lower-degree coefficients (the real basis is orthogonal, so
+    /// dropping the higher degrees is the least-squares truncation over directions).
+    pub fn with_sh_degree(&self, sh_degree: usize) -> DenseGrid {
+        let nc = 2 + sh_coeffs(sh_degree.min(self.sh_degree()));
+        if nc == self.channels {
+            return self.clone();
+        }
+        let values = self.values.chunks_exact(self.channels).flat_map(|v| v[..nc].iter().copied()).collect();
+        DenseGrid { res: self.res, channels: nc, values }
+    }
+
     /// Position of vertex v in box coordinates.
     pub fn vertex_position(&self, v: usize) -> [f32; 3] {
         let r = self.res;
@@ -461,6 +480,24 @@ mod tests {
 
     /// The basis against the closed forms at the axes, and its gradient against central
     /// differences of the basis itself (on unnormalised directions near the sphere).
+    /// Truncating the degree keeps density, radiance and the low coefficients of every vertex, so
+    /// a grid whose high coefficients are zero renders the same.
+    #[test]
+    fn truncating_the_degree_keeps_the_low_coefficients() {
+        let mut g = DenseGrid::new(3, 2);
+        for (i, x) in g.values.iter_mut().enumerate() {
+            *x = i as f32 * 0.01;
+        }
+        let t = g.with_sh_degree(1);
+        assert_eq!((t.channels, t.sh_degree(), t.n_vertices()), (5, 1, 27));
+        for v in 0..27 {
+            assert_eq!(t.vertex(v), &g.vertex(v)[..5]);
+        }
+        assert_eq!(g.with_sh_degree(0).channels, 2);
+        assert_eq!(g.with_sh_degree(2), g);
+        assert_eq!(t.with_sh_degree(2), t, "truncation never adds coefficients");
+    }
+
     #[test]
     fn sh_basis_values_and_gradients() {
         let z = ShBasis::at([0.0, 0.0, 2.0]);
