@@ -151,6 +151,8 @@ def centring(model_dir, pass_dir):
         if dec["frame_idx"] is None:
             window = n.get("window", window)
             continue
+        if "cx" not in n:  # a frame the crop rejected (no object found): nothing was centred
+            continue
         ox, oy = origins[drop[dec["frame_idx"]]]
         d.append((n["cx"] - ox - rw / 2, n["cy"] - oy - rh / 2))
     if not d or not window:
@@ -172,20 +174,26 @@ def truth_cameras_file(pass_dir, path):
     json.dump({"frames": frames}, open(path, "w"))
 
 
-def score_pass(satd, pass_dir, out, extra, known_poses=False):
+def score_pass(satd, pass_dir, out, extra, known_poses=False, reuse=False):
     name = os.path.basename(os.path.normpath(pass_dir))
     work = os.path.join(out, name)
     os.makedirs(work, exist_ok=True)
     model = os.path.join(work, "model")
-    if os.path.exists(model):
-        subprocess.call(["rm", "-rf", model])
-    drop = sorted(glob.glob(os.path.join(pass_dir, "drop", "*.fits")))
+    timing = os.path.join(work, "train_seconds.txt")
     sets = [a for s in extra for a in ("--set", s)]
-    cams = []
-    if known_poses:
-        truth_cameras_file(pass_dir, os.path.join(work, "truth_cameras.json"))
-        cams = ["--cameras", os.path.join(work, "truth_cameras.json")]
-    train_s, rc = run([satd, *sets, "train", *drop, "--out", model, *cams], os.path.join(work, "train.log"))
+    if reuse and os.path.exists(os.path.join(model, "manifest.json")) and os.path.exists(timing):
+        train_s, rc = float(open(timing).read()), 0
+    else:
+        if os.path.exists(model):
+            subprocess.call(["rm", "-rf", model])
+        drop = sorted(glob.glob(os.path.join(pass_dir, "drop", "*.fits")))
+        cams = []
+        if known_poses:
+            truth_cameras_file(pass_dir, os.path.join(work, "truth_cameras.json"))
+            cams = ["--cameras", os.path.join(work, "truth_cameras.json")]
+        train_s, rc = run([satd, *sets, "train", *drop, "--out", model, *cams], os.path.join(work, "train.log"))
+        if rc == 0:
+            open(timing, "w").write(f"{train_s:.3f}\n")
     if rc != 0:
         print(f"{name}: satd train failed (exit {rc}); see {work}/train.log", file=sys.stderr)
         return None
@@ -246,13 +254,15 @@ def main():
     ap.add_argument("--out", required=True)
     ap.add_argument("--satd", default=os.path.join(ROOT, "target", "release", "satd"))
     ap.add_argument("--set", action="append", default=[], help="satd --set override, repeatable")
+    ap.add_argument("--reuse", action="store_true",
+                    help="score the model already in OUT/NAME/model (trained by an earlier run) instead of training")
     ap.add_argument("--known-poses", action="store_true",
                     help="start training from the true rotations (a control: what the field can do given the poses)")
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     results = []
     for p in args.passes:
-        r = score_pass(args.satd, p, args.out, args.set, args.known_poses)
+        r = score_pass(args.satd, p, args.out, args.set, args.known_poses, args.reuse)
         if r is None:
             continue
         results.append(r)

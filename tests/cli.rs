@@ -1,5 +1,5 @@
 //! The command-line contract, exercised through the real binary on temporary directories:
-//! validate, inspect, simulate, ingest, status and train-pass, with their exit codes.
+//! validate, inspect, simulate, ingest, status, train-pass and eval, with their exit codes.
 
 use std::path::{Path, PathBuf};
 
@@ -350,4 +350,90 @@ fn inspect_names_why_there_is_no_geometry_and_uses_the_tle_catalog() {
     let e = &got[0].1;
     assert_eq!(e["reason_code"].as_str(), Some("catalog_unreadable"), "{e:#}");
     assert!(e["reason"].as_str().unwrap().contains("catalog.tle"), "{e:#}");
+}
+
+/// `satd eval` on a frame exactly as it landed (FITS) goes through the model's recorded
+/// preprocessing: it lands on exactly the crop its twin had in training (the registration offset
+/// of the pass at its time included), and is scored under the documented convention. Preprocessed
+/// frames are still accepted. A mask of the wrong size is bad input naming the file (exit 3), and
+/// nothing is written.
+#[test]
+fn eval_scores_raw_frames_through_the_models_preprocessing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, model_dir) = (dir.path().join("sim"), dir.path().join("model"));
+    let o = satd(&["simulate", "--preset", "tiny", "--out", sim.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let mut frames: Vec<PathBuf> = std::fs::read_dir(&sim)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "fits"))
+        .collect();
+    frames.sort();
+    let mut args = vec!["train".to_string()];
+    args.extend(frames.iter().map(|p| p.display().to_string()));
+    args.extend(["--out".into(), model_dir.display().to_string()]);
+    for s in ["train.max_steps=60", "train.train_resolution=32", "train.grid_resolution=16", "eval.steps=10"] {
+        args.extend(["--set".into(), s.into()]);
+    }
+    let o = satd(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let model = model_dir.join("model.safetensors");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(model_dir.join("manifest.json")).unwrap()).unwrap();
+    let eval = |input: &Path, mode: &str, out: &Path| {
+        let o = satd(&[
+            "eval",
+            model.to_str().unwrap(),
+            input.to_str().unwrap(),
+            "--input",
+            mode,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+        m
+    };
+    for k in [1usize, 3, 5] {
+        let raw = &frames[k];
+        let from_raw = eval(raw, "auto", &dir.path().join(format!("eval_raw_{k}")));
+        let f = &from_raw["frames"][0];
+        assert_eq!(f["preprocessed_here"], true, "{from_raw:#}");
+        let trained = manifest["decisions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|d| d["frame_idx"] == k && d["step"] == "crop_center_resize")
+            .unwrap_or_else(|| panic!("frame {k}'s crop decision in {manifest:#}"));
+        let number = |name: &str| {
+            trained["numbers"].as_array().unwrap().iter().find(|p| p[0] == name).unwrap()[1].as_f64().unwrap()
+        };
+        for (key, name) in [("x0", "x0"), ("y0", "y0"), ("scale", "scale")] {
+            let (got, want) = (f["crop"][key].as_f64().unwrap(), number(name));
+            assert!((got - want).abs() < 1e-9, "frame {k} {key}: eval {got} against training {want}");
+        }
+        assert!(from_raw["mean_psnr"].as_f64().unwrap().is_finite());
+        assert!(from_raw["metric_convention"].as_str().unwrap().contains("max - min"), "{from_raw:#}");
+    }
+    let stem = frames[3].file_stem().unwrap().to_string_lossy().into_owned();
+    let png = model_dir.join("frames").join(format!("{stem}.png"));
+    let from_png = eval(&png, "preprocessed", &dir.path().join("eval_png"));
+    assert_eq!(from_png["frames"][0]["preprocessed_here"], false, "{from_png:#}");
+
+    let bad_mask = dir.path().join("mask.png");
+    image::GrayImage::from_raw(3, 2, vec![1, 1, 1, 0, 0, 0]).unwrap().save(&bad_mask).unwrap();
+    let out = dir.path().join("eval_bad");
+    let o = satd(&[
+        "eval",
+        model.to_str().unwrap(),
+        frames[3].to_str().unwrap(),
+        "--mask",
+        bad_mask.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("mask.png"), "the error names the mask: {err}");
+    assert!(!out.join("metrics.json").exists(), "nothing is written for bad input");
 }

@@ -3,7 +3,8 @@
 //! the tolerances stated at each assertion, then whole training runs on both backends giving the
 //! same loss curve. Runs on whatever Vulkan adapter `SATD_TEST_ADAPTER` names (default
 //! "llvmpipe", Mesa's lavapipe, which CI installs); where none exists every test prints
-//! "SKIPPED: no adapter" and returns. Each kernel test runs twice: with native float atomics and
+//! "SKIPPED: no adapter" and returns, unless `SATD_REQUIRE_TOOLS` names `lavapipe` (CI's does),
+//! and then it fails. Each kernel test runs twice: with native float atomics and
 //! one binding's cap as the adapter gives it, and with the compare-exchange fallback and a binding
 //! cap small enough that the grid is split over two pages (one such context per channel count,
 //! since the page holds a fixed number of bytes).
@@ -17,6 +18,8 @@
 //! rounds the sample points), its shader compiler may fuse multiply-adds, and atomics sum in
 //! arrival order. Samples within ~1e-6 of a box face or an occupancy-cell face can therefore
 //! appear on one side only; the bounds below allow for that and nothing more.
+
+mod common;
 
 use satd::train::adam::{clip_norm_f32, AdamParams, AdamState};
 use satd::train::camera::{Camera, CameraGrad, Orthographic, Pinhole, BOX_HALF_DIAGONAL};
@@ -44,7 +47,7 @@ fn contexts(test: &str, channels: usize) -> Option<Vec<(&'static str, &'static G
     let native = match GpuContext::shared(&base) {
         Ok(c) => c,
         Err(e) => {
-            println!("SKIPPED: no adapter for {test} ({e})");
+            common::skip_unless_required("lavapipe", &format!("no adapter for {test} ({e})"));
             return None;
         }
     };
@@ -748,7 +751,7 @@ mod training {
     fn loss_curves_match_between_backends() {
         let adapter = adapter();
         if let Err(e) = GpuContext::shared(&GpuOptions::named(&adapter)) {
-            println!("SKIPPED: no adapter for the training parity run ({e})");
+            common::skip_unless_required("lavapipe", &format!("no adapter for the training parity run ({e})"));
             return;
         }
         let input = input();

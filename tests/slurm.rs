@@ -7,7 +7,8 @@
 //! slurmd with a generated slurm.conf under a temporary folder; `install` first, which needs root
 //! and apt when the packages are missing) and stops it at the end. Tests run one at a time (a
 //! lock), since the clusters would share the machine's CPUs. Where no cluster can start, a test
-//! prints `SKIPPED: <reason>` and returns. The test that needs no cluster (a missing sbatch is a
+//! prints `SKIPPED: <reason>` and returns, unless `SATD_REQUIRE_TOOLS` names `slurm` (CI's does),
+//! and then it fails. The test that needs no cluster (a missing sbatch is a
 //! pass failure naming it) always runs.
 //!
 //! The overhead of the Slurm path against local execution of the same pass is measured by
@@ -101,8 +102,7 @@ macro_rules! cluster_or_skip {
         match Cluster::start() {
             Ok(c) => c,
             Err(reason) => {
-                println!("SKIPPED: {reason}");
-                eprintln!("SKIPPED: {reason}");
+                common::skip_unless_required("slurm", &reason);
                 return;
             }
         }

@@ -3,10 +3,13 @@
 //! properties the daemon relies on (Type=notify, watchdog, SIGTERM stop, hardening).
 //!
 //! The systemd tools are not a build dependency: where they are missing, each test prints a
-//! clear skip line and passes (install them with `apt-get install -y systemd`).
+//! clear skip line and passes (install them with `apt-get install -y systemd`), unless
+//! `SATD_REQUIRE_TOOLS` names `systemd`, as CI's does, and then it fails.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+mod common;
 
 fn systemd_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd")
@@ -20,7 +23,10 @@ fn unit_text() -> String {
 fn have(tool: &str) -> bool {
     let found = Command::new(tool).arg("--version").output().is_ok_and(|o| o.status.success());
     if !found {
-        eprintln!("SKIPPED: `{tool}` is not installed (apt-get install -y systemd); the unit was not verified");
+        common::skip_unless_required(
+            "systemd",
+            &format!("`{tool}` is not installed (apt-get install -y systemd); the unit was not verified"),
+        );
     }
     found
 }

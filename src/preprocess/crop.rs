@@ -339,6 +339,43 @@ pub fn silhouette_shift(
 /// frame keeps its own centroid: a wrong shift would carry into every later frame of the chain.
 pub const MIN_REGISTRATION_OVERLAP: f64 = 0.5;
 
+/// Frames (indices into `objects`, in pass time order `order`) whose detection sits off the
+/// pass's track: farther from the median position of up to two detected neighbours on each side
+/// than half the pass's median extent (at least 8 px). Tracking drift moves the object a few pixels
+/// between frames, so such a jump is a hot-pixel cluster, a streak or a reflection taken for the
+/// object (70 px off on a dim pass whose bus gets 5 e⁻ per pixel). A frame with fewer than two
+/// neighbours is never judged. Each outlier comes with its distance from the track.
+pub fn off_track_detections(objects: &[Option<ObjectInfo>], order: &[usize]) -> Vec<(usize, f64)> {
+    let median = |mut v: Vec<f64>| -> f64 {
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            0.5 * (v[n / 2 - 1] + v[n / 2])
+        }
+    };
+    let seen: Vec<(usize, ObjectInfo)> = order.iter().filter_map(|&i| Some((i, objects[i]?))).collect();
+    if seen.len() < 3 {
+        return Vec::new();
+    }
+    let limit = (0.5 * median(seen.iter().map(|(_, o)| o.extent).collect())).max(8.0);
+    let mut out = Vec::new();
+    for (p, (i, o)) in seen.iter().enumerate() {
+        let near: Vec<&ObjectInfo> =
+            seen[p.saturating_sub(2)..(p + 3).min(seen.len())].iter().filter(|(j, _)| j != i).map(|(_, o)| o).collect();
+        if near.len() < 2 {
+            continue;
+        }
+        let (mx, my) = (median(near.iter().map(|o| o.cx).collect()), median(near.iter().map(|o| o.cy).collect()));
+        let d = (o.cx - mx).hypot(o.cy - my);
+        if d > limit {
+            out.push((*i, d));
+        }
+    }
+    out
+}
+
 /// One centre per frame that follows the same part of the object through the pass: the first
 /// frame's silhouette centroid, then each frame registered onto the one before it in `order` (by
 /// `silhouette_shift`), all moved together so that their mean offset from the centroids is zero.
@@ -581,6 +618,44 @@ pub fn apply_window(frame: &mut Frame, x0: f64, y0: f64, win_w: f64, win_h: f64,
 mod tests {
     use super::*;
     use crate::frame::FrameMeta;
+
+    fn at(cx: f64, cy: f64, extent: f64) -> Option<ObjectInfo> {
+        Some(ObjectInfo {
+            cx,
+            cy,
+            extent,
+            flux: 1.0,
+            n_pixels: 1,
+            n_parts: 1,
+            touches_border: false,
+            sky: 0.0,
+            sky_sigma: 1.0,
+        })
+    }
+
+    /// The dim pass's failure: a hot-pixel cluster 70 px from a drifting object is off the track
+    /// (so is a lone jump mid-pass), a steady drift of 3 px a frame is not, nor is a centroid that
+    /// jumps 22 px when a wing lights up and the extent grows from 37 to 100 px. Missing frames are skipped;
+    /// the order is the pass's time order, not the index order.
+    #[test]
+    fn detections_off_the_drift_track_are_named() {
+        let mut objects: Vec<Option<ObjectInfo>> = (0..12).map(|k| at(180.0 - 3.0 * k as f64, 140.0, 38.0)).collect();
+        objects[0] = at(111.0, 143.0, 10.0);
+        objects[6] = at(104.0, 135.0, 36.0);
+        objects[9] = None;
+        let order: Vec<usize> = (0..12).rev().collect();
+        let mut off = off_track_detections(&objects, &order);
+        off.sort_by_key(|(i, _)| *i);
+        let ids: Vec<usize> = off.iter().map(|(i, _)| *i).collect();
+        assert_eq!(ids, [0, 6], "{off:?}");
+        assert!((off[0].1 - 64.57).abs() < 0.01, "distance from the neighbours' median: {off:?}");
+
+        let wing: Vec<Option<ObjectInfo>> = (0..12)
+            .map(|k| if k < 6 { at(137.0 + k as f64, 114.0, 37.0) } else { at(108.0 + 2.0 * k as f64, 118.0, 100.0) })
+            .collect();
+        assert!(off_track_detections(&wing, &(0..12).collect::<Vec<_>>()).is_empty());
+        assert!(off_track_detections(&objects[..2], &[0, 1]).is_empty(), "two frames are never judged");
+    }
 
     fn blob(w: usize, h: usize, cx: f64, cy: f64, sigma: f64) -> Frame {
         let px = (0..w * h)

@@ -202,6 +202,47 @@ pub struct PassPreprocessing {
     /// frame too, where no vote is possible.
     pub hot_pixels: Vec<usize>,
     pub detector: Option<(usize, usize)>,
+    /// Each cropped frame's registered centre against its own silhouette centroid, in pass time
+    /// order. A lone frame has no neighbour to register against, so it takes the offset of the
+    /// pass's frames about its time (interpolated): it lands where the chain registration would
+    /// have put it, not a registration offset away (5 % of the window on the tiny pass).
+    #[serde(default)]
+    pub registration: Vec<RegistrationOffset>,
+}
+
+/// Where registration moved one frame's crop centre from its silhouette centroid (source pixels).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct RegistrationOffset {
+    /// Frame time (Unix seconds), when the frame had one.
+    pub unix_s: Option<f64>,
+    pub dx: f64,
+    pub dy: f64,
+}
+
+/// The registration offset at `time`: linear between the recorded frames about it, the nearest
+/// one's outside them; the mean where times are unknown (on either side), or zero with no record.
+fn registration_offset_at(record: &[RegistrationOffset], time: Option<f64>) -> (f64, f64) {
+    let mut timed: Vec<(f64, f64, f64)> = record.iter().filter_map(|r| Some((r.unix_s?, r.dx, r.dy))).collect();
+    timed.sort_by(|a, b| a.0.total_cmp(&b.0));
+    match (time, timed.first(), timed.last()) {
+        (Some(t), Some(&first), Some(&last)) => {
+            if t <= first.0 {
+                return (first.1, first.2);
+            }
+            if t >= last.0 {
+                return (last.1, last.2);
+            }
+            let k = timed.partition_point(|r| r.0 <= t);
+            let (a, b) = (timed[k - 1], timed[k]);
+            let f = if b.0 > a.0 { (t - a.0) / (b.0 - a.0) } else { 0.0 };
+            (a.1 + f * (b.1 - a.1), a.2 + f * (b.2 - a.2))
+        }
+        _ if !record.is_empty() => {
+            let n = record.len() as f64;
+            record.iter().fold((0.0, 0.0), |(x, y), r| (x + r.dx / n, y + r.dy / n))
+        }
+        _ => (0.0, 0.0),
+    }
 }
 
 /// The result of `run_pass`.
@@ -275,7 +316,13 @@ fn run_pass_with(
     replay: Option<&PassPreprocessing>,
 ) -> Result<PreprocessedPass, PreprocessError> {
     let n_frames = frames.len();
-    let mut record = PassPreprocessing { config: cfg.clone(), window: None, hot_pixels: Vec::new(), detector: None };
+    let mut record = PassPreprocessing {
+        config: cfg.clone(),
+        window: None,
+        hot_pixels: Vec::new(),
+        detector: None,
+        registration: Vec::new(),
+    };
     let mut works: Vec<Work> = frames
         .into_iter()
         .enumerate()
@@ -292,8 +339,10 @@ fn run_pass_with(
         let t = Instant::now();
         if let Step::CropCenterResize { size, window, margin } = step {
             let window = replay.and_then(|r| r.window).or(window.map(|w| w as f64));
-            record.window =
-                crop_center_resize(&mut works, size.unwrap_or(cfg.size), window, *margin, cfg, &mut pass_decisions);
+            let replayed = replay.map(|r| r.registration.as_slice());
+            let size = size.unwrap_or(cfg.size);
+            (record.window, record.registration) =
+                crop_center_resize(&mut works, size, window, *margin, replayed, cfg, &mut pass_decisions);
         } else if let Step::Calibrate = step {
             let hot = replay.map(|r| (r.hot_pixels.as_slice(), r.detector));
             (record.hot_pixels, record.detector) = calibrate_pass(&mut works, calib, cfg, hot, &mut pass_decisions);
@@ -579,9 +628,10 @@ fn crop_center_resize(
     size: usize,
     window: Option<f64>,
     margin: f64,
+    replayed_registration: Option<&[RegistrationOffset]>,
     cfg: &PreprocessConfig,
     pass_decisions: &mut Vec<Decision>,
-) -> Option<f64> {
+) -> (Option<f64>, Vec<RegistrationOffset>) {
     const NAME: &str = "crop_center_resize";
     let found: Vec<Option<(ObjectInfo, crop::Silhouette)>> = works
         .par_iter_mut()
@@ -599,13 +649,42 @@ fn crop_center_resize(
         })
         .collect();
     // Registration follows the pass in time (input order where frames carry no time).
+    let mut found = found;
     let mut order: Vec<usize> = (0..works.len()).filter(|&i| found[i].is_some()).collect();
     order.sort_by(|&a, &b| works[a].frame.meta.time.cmp(&works[b].frame.meta.time).then(a.cmp(&b)));
-    let centres = crop::registered_centres(&found, &order);
+    // A detection that jumps off the drift track is not the object: the frame is rejected with
+    // its distance rather than cropped around a hot pixel (a lone frame is never judged).
+    let detected: Vec<Option<ObjectInfo>> = found.iter().map(|f| f.as_ref().map(|(o, _)| *o)).collect();
+    for (i, d) in crop::off_track_detections(&detected, &order) {
+        works[i].reject(NAME, format!("detection {d:.0} px off the track of its neighbours in time: not the object"));
+        found[i] = None;
+    }
+    order.retain(|&i| found[i].is_some());
+    let unix_s = |i: usize| works[i].frame.meta.time.map(|t| t.unix_seconds());
+    let centres: Vec<Option<(f64, f64)>> = match replayed_registration {
+        // Frames scored against a trained pass: each at its centroid plus the pass's offset then.
+        Some(record) => found
+            .iter()
+            .enumerate()
+            .map(|(i, f)| {
+                let (o, _) = f.as_ref()?;
+                let (dx, dy) = registration_offset_at(record, unix_s(i));
+                Some((o.cx + dx, o.cy + dy))
+            })
+            .collect(),
+        None => crop::registered_centres(&found, &order),
+    };
+    let registration: Vec<RegistrationOffset> = order
+        .iter()
+        .filter_map(|&i| {
+            let ((o, _), c) = (found[i].as_ref()?, centres[i]?);
+            Some(RegistrationOffset { unix_s: unix_s(i), dx: c.0 - o.cx, dy: c.1 - o.cy })
+        })
+        .collect();
     let objects: Vec<Option<ObjectInfo>> = found.iter().map(|f| f.as_ref().map(|(o, _)| *o)).collect();
     let extents: Vec<f64> = objects.iter().flatten().map(|o| o.extent).collect();
     if extents.is_empty() {
-        return None;
+        return (None, registration);
     }
     let (min_e, max_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
     if max_e > cfg.size_ratio_warn * min_e {
@@ -654,5 +733,30 @@ fn crop_center_resize(
         }
         calibrate::fill_masked(&mut w.frame.pixels, &w.frame.valid, size, size);
     });
-    Some(side)
+    (Some(side), registration)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(unix_s: Option<f64>, dx: f64, dy: f64) -> RegistrationOffset {
+        RegistrationOffset { unix_s, dx, dy }
+    }
+
+    /// Linear between the recorded frames about the time, the nearest end outside them, the mean
+    /// where the time is unknown, nothing without a record.
+    #[test]
+    fn registration_offsets_interpolate_in_time() {
+        let rec = [at(Some(20.0), 3.0, -1.0), at(Some(10.0), 1.0, 1.0), at(Some(30.0), -3.0, 0.0)];
+        assert_eq!(registration_offset_at(&rec, Some(15.0)), (2.0, 0.0));
+        assert_eq!(registration_offset_at(&rec, Some(25.0)), (0.0, -0.5));
+        assert_eq!(registration_offset_at(&rec, Some(20.0)), (3.0, -1.0));
+        assert_eq!(registration_offset_at(&rec, Some(5.0)), (1.0, 1.0));
+        assert_eq!(registration_offset_at(&rec, Some(99.0)), (-3.0, 0.0));
+        let (mx, my) = registration_offset_at(&rec, None);
+        assert!((mx - 1.0 / 3.0).abs() < 1e-12 && my.abs() < 1e-12);
+        assert_eq!(registration_offset_at(&[], Some(3.0)), (0.0, 0.0));
+        assert_eq!(registration_offset_at(&[at(None, 2.0, 4.0)], Some(3.0)), (2.0, 4.0));
+    }
 }

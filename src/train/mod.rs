@@ -168,7 +168,7 @@ pub struct TrainConfig {
     /// rotations over the pass, in degrees, tried about 8 in-plane axes (plus no sweep) in short
     /// runs scored on left-out probe frames; the best three are rerun 3× longer and the best starts
     /// the real run. Gradient descent alone stays in the basin of its start (the field absorbs the
-    /// rest). Empty = off. On by default since session 6, for about 45 s on the reference pass:
+    /// rest). Empty = off. On by default; under the linear loss it took about 45 s on the reference pass:
     /// with the flyby start, [15.0, 30.0, 90.0] gives 0.40–0.46° rotation error and 45.8–45.9 dB
     /// on three seeds of the reference pass (30°), against 7.1° and 44.3 dB from the sweep start
     /// without a search, and 0.39° on the wide pass (90°, no ephemeris; 2.8° with [15, 30, 60]).
@@ -192,9 +192,9 @@ pub struct TrainConfig {
     /// (coarser grid stages use proportionally fewer).
     pub samples_per_ray: usize,
     /// Vertices per axis of the final grid (grid field); growth is final/4 → final/2 → final.
-    /// 128 rather than 96 since session 6 (with the search's trial grids kept at 48): on three seeds
-    /// of the reference pass the searched start's rotation error fell from 0.57–0.61° to
-    /// 0.40–0.46° and PSNR rose from 45.5–45.7 to 45.8–45.9 dB, for a few seconds more training.
+    /// 128 rather than 96 (with the search's trial grids kept at 48): on three seeds of the
+    /// reference pass the searched start's rotation error is 0.40–0.46° against 0.57–0.61° at 96,
+    /// and PSNR 45.8–45.9 dB against 45.5–45.7 dB (linear loss), for a few seconds more training.
     /// With known poses the bus's depth improved (2.14 % → 1.32 %), the whole object's did not
     /// (2.14 % → 2.27 %).
     pub grid_resolution: usize,
@@ -264,10 +264,11 @@ pub struct TrainConfig {
     /// Total-variation weights on the grid's raw density and radiance (0 = off). Adam normalises
     /// the summed gradient, so even 1e-5 outweighs the per-ray data term and blurs the field
     /// (measured: 40 → 21 dB on the tiny scene); keep these ≤ 1e-7 when used. tv_density = 1e-9
-    /// by default since session 6: the dark wings' faint density is otherwise noisy in depth. On
-    /// the reference pass the median depth error fell from 2.27 % to 1.36 % with known poses and
-    /// from 1.96–2.09 % to 0.96–0.98 % on three seeds by default, PSNR unchanged or higher
-    /// (1e-8: 1.56 % but −0.9 dB; 1e-7: 2.47 %, −3.9 dB). The sweep search's trials run without it.
+    /// by default: the dark wings' faint density is otherwise noisy in depth. Measured on the
+    /// reference pass under the linear loss: median depth error 1.36 % against 2.27 % without it
+    /// (known poses), 0.96–0.98 % against 1.96–2.09 % by default on three seeds, PSNR unchanged
+    /// or higher (1e-8: 1.56 % but −0.9 dB; 1e-7: 2.47 %, −3.9 dB). The sweep search's trials run
+    /// without it.
     pub tv_density: f64,
     pub tv_radiance: f64,
     /// Maximum L2 norm of each parameter group's gradient (field, cameras).

@@ -702,8 +702,8 @@ impl SweepTrials<'_> {
 
 /// Share of `time_budget_s` the sweep search may use before it stops starting trials, so the real
 /// run keeps the rest. Before it existed, under a 60 s budget the search took 45–60 s and the real
-/// run got between 1396 steps and one, with the machine's load (session 6 bench). At the default
-/// 170 s budget the reference pass's search (about 45 s) is untouched.
+/// run got between 1396 steps and one, with the machine's load. At the default 170 s budget the
+/// reference pass's search (about 65 s) is untouched.
 const SEARCH_BUDGET_SHARE: f64 = 0.5;
 
 /// The configuration of one sweep-search trial of `steps` steps, derived from the run's own.
@@ -711,12 +711,12 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
     // Half the final grid resolution, at most 48, and half the rays: a trial has only to tell
     // basins apart. A finer trial grid fits the wrong one too well: with a 128 final grid, trials at
     // 64 chose a basin 4.4° off on three seeds of the reference pass (flyby, [15, 30, 60]), at 48
-    // the right one (0.40–0.46°; session 6).
+    // the right one (0.40–0.46°).
     // The occupancy warm-up is stretched to at least 60 steps: at the 5 % default, a 150-step
     // trial refreshed its occupancy after 7 steps, found no cell occupied yet and culled every
     // sample for good, so all first-round trials rendered nothing and tied (measured on the wide
-    // pass: every one scored 22.247 dB and the first three candidates went through). Since
-    // session 5 `refresh_occupancy` itself keeps every cell when it finds none; the stretch stays
+    // pass: every one scored 22.247 dB and the first three candidates went through).
+    // `refresh_occupancy` itself now keeps every cell when it finds none; the stretch stays
     // because a refresh that early still cuts a barely formed field to a few cells (not re-measured
     // without it).
     let grid_resolution = (cfg.grid_resolution / 2).clamp(16, 48);
@@ -730,7 +730,7 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
         rays_per_step: (cfg.rays_per_step / 2).max(256),
         sh_degree: cfg.sh_degree.min(cfg.search_sh_degree),
         // No smoothness priors in the trials: with the default tv_density on, the reference pass's
-        // seed 2 chose a basin 3.7° off (seeds 1 and 3 unchanged; session 6).
+        // seed 2 chose a basin 3.7° off (seeds 1 and 3 unchanged).
         tv_density: 0.0,
         tv_radiance: 0.0,
         val_every: 0,

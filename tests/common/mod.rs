@@ -12,6 +12,18 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+/// A test that cannot run because `tool` is missing: prints `SKIPPED: reason` and returns, unless
+/// `SATD_REQUIRE_TOOLS` (a comma-separated list, which CI sets for every tool it installed) names
+/// the tool, in which case the test fails: a tool CI provides must not be skipped silently.
+pub fn skip_unless_required(tool: &str, reason: &str) {
+    let required = std::env::var("SATD_REQUIRE_TOOLS").unwrap_or_default();
+    if required.split(',').any(|t| t.trim() == tool) {
+        panic!("{tool} is required here (SATD_REQUIRE_TOOLS={required}) but {reason}");
+    }
+    println!("SKIPPED: {reason}");
+    eprintln!("SKIPPED: {reason}");
+}
+
 /// The satd binary under test; `SATD_TEST_BIN` points the suite at another one (e.g. a package).
 pub fn satd_bin() -> PathBuf {
     std::env::var_os("SATD_TEST_BIN").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_satd")))

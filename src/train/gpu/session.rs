@@ -939,13 +939,21 @@ mod tests {
     use crate::train::model::CameraSet;
     use crate::train::TrainConfig;
 
+    /// Without an adapter a test prints why and returns, unless `SATD_REQUIRE_TOOLS` names
+    /// `lavapipe` (CI installs it and sets that), and then it fails.
+    fn skip_unless_lavapipe_required(reason: &str) {
+        let required = std::env::var("SATD_REQUIRE_TOOLS").unwrap_or_default();
+        assert!(!required.split(',').any(|t| t.trim() == "lavapipe"), "lavapipe is required here but {reason}");
+        println!("SKIPPED: {reason}");
+    }
+
     #[test]
     fn refresh_occupancy_matches_the_trainers() {
         let adapter = std::env::var("SATD_TEST_ADAPTER").unwrap_or_else(|_| "llvmpipe".to_string());
         let ctx = match GpuContext::shared(&GpuOptions::named(&adapter)) {
             Ok(c) => c,
             Err(e) => {
-                println!("SKIPPED: no adapter for refresh_occupancy ({e})");
+                skip_unless_lavapipe_required(&format!("no adapter for refresh_occupancy ({e})"));
                 return;
             }
         };
@@ -1000,7 +1008,7 @@ mod tests {
         let ctx = match GpuContext::shared(&GpuOptions::named(&adapter)) {
             Ok(c) => c,
             Err(e) => {
-                println!("SKIPPED: no adapter for the page test ({e})");
+                skip_unless_lavapipe_required(&format!("no adapter for the page test ({e})"));
                 return;
             }
         };
