@@ -84,14 +84,15 @@ pub fn load_model(path: &Path) -> Result<Model, Failure> {
 
 /// The model camera whose render, at a quarter of the resolution, best matches the target after
 /// its own least-squares gain and offset: a start inside the basin of the photometric fit, whatever
-/// frame of the pass the file is and however bright it is.
+/// frame of the pass the file is and however bright it is. Only trained frames' cameras compete:
+/// those of the model's own held-out frames were never fitted.
 fn best_start(model: &Model, target: &[f32], valid: &[bool], w: usize, h: usize) -> usize {
     let (qw, qh) = ((w / 4).max(8), (h / 4).max(8));
     let mut frame = Frame::new(w, h, target.to_vec(), Default::default());
     frame.valid = valid.to_vec();
     let (small, small_valid) = resample_frame(&frame, qw, qh);
     let mut best = (f64::INFINITY, 0);
-    for i in 0..model.cameras.n_frames() {
+    for i in (0..model.cameras.n_frames()).filter(|i| !model.heldout.contains(i)) {
         let cam = model.cameras.camera_at_width(i, qw);
         let view = render_view(model, &cam, qw, qh);
         let a = affine_appearance(&view.intensity, &small, &small_valid);
