@@ -484,7 +484,7 @@ mod bad_input {
     //! never a panic, never NaN in an output.
 
     use satd::frame::{Frame, FrameMeta, SampleType};
-    use satd::preprocess::{run_pass, Calibration, Chain, Outcome, PreprocessConfig};
+    use satd::preprocess::{run_pass, Calibration, Chain, Outcome, PreprocessConfig, PreprocessedPass};
 
     const W: usize = 200;
     const H: usize = 150;
@@ -511,7 +511,6 @@ mod bad_input {
         let mut saturated = frame(100.0, 75.0, 6.0, 3);
         saturated.pixels.iter_mut().for_each(|p| *p = 65535.0);
         frames.push(saturated); // 3: all saturated
-        frames.push(frame(3.0, 70.0, 6.0, 4)); // 4: object on the border
         let mut nan = frame(98.0, 77.0, 6.0, 5);
         for y in 20..40 {
             for x in 30..60 {
@@ -519,25 +518,29 @@ mod bad_input {
             }
         }
         nan.pixels[75 * W + 98] = f32::NAN; // one inside the object too
-        frames.push(nan); // 5: NaN islands
+        frames.push(nan); // 4: NaN islands
         let chain = Chain::parse("calibrate,crop_center_resize(size=64),denoise(force=true),gaussian_blur").unwrap();
         let out = run_pass(frames, &chain, &Calibration::default(), &PreprocessConfig::default()).unwrap();
+        // An object on the border, alone: within a pass a 97 px jump from its neighbours' track
+        // would be rejected as not the object.
+        let border = run_pass(vec![frame(3.0, 70.0, 6.0, 4)], &chain, &Calibration::default(), &Default::default());
+        let border = border.unwrap();
         let rejected: Vec<usize> = out.rejected.iter().map(|r| r.0).collect();
         assert_eq!(rejected, vec![2, 3], "{:?}", out.rejected);
         assert!(out.rejected[0].1.contains("no object"), "{}", out.rejected[0].1);
         assert!(out.rejected[1].1.contains("saturated"), "{}", out.rejected[1].1);
-        assert_eq!(out.frame_idx, vec![0, 1, 4, 5]);
-        for f in &out.frames {
+        assert_eq!(out.frame_idx, vec![0, 1, 4]);
+        for f in out.frames.iter().chain(&border.frames) {
             assert!(f.pixels.iter().all(|p| p.is_finite()));
             assert_eq!((f.width, f.height), (64, 64));
         }
-        let warned = |idx: Option<usize>, step: &str| {
+        let warned = |out: &PreprocessedPass, idx: Option<usize>, step: &str| {
             out.decisions.iter().any(|d| d.frame_idx == idx && d.step == step && d.outcome == Outcome::Warning)
         };
-        assert!(warned(Some(4), "crop_center_resize"), "border warning missing");
-        assert!(warned(Some(5), "sanitize"), "NaN warning missing");
-        assert!(warned(None, "crop_center_resize"), "size-ratio warning missing");
+        assert!(warned(&border, Some(0), "crop_center_resize"), "border warning missing");
+        assert!(warned(&out, Some(4), "sanitize"), "NaN warning missing");
+        assert!(warned(&out, None, "crop_center_resize"), "size-ratio warning missing");
         // The border frame's outside-the-detector pixels are masked.
-        assert!(out.frames[2].valid.iter().any(|v| !v));
+        assert!(border.frames[0].valid.iter().any(|v| !v));
     }
 }

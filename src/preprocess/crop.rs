@@ -44,6 +44,18 @@ pub fn detect_object(frame: &Frame, cfg: &PreprocessConfig) -> Result<ObjectInfo
 
 /// `detect_object`, with the object's silhouette for registering frames against each other.
 pub fn detect_silhouette(frame: &Frame, cfg: &PreprocessConfig) -> Result<(ObjectInfo, Silhouette), String> {
+    detect_silhouette_above(frame, cfg, 0.0)
+}
+
+/// `detect_silhouette` with the sky noise taken as at least `sigma_floor`: a frame scored against
+/// a pass is detected at the pass's threshold. A noise-free twin of a frame (a simulator's clean
+/// render) would otherwise be cut at a tiny multiple of its quantisation noise, take in a faint
+/// bus its noisy twin never showed, and be centred 30 px away from it.
+pub fn detect_silhouette_above(
+    frame: &Frame,
+    cfg: &PreprocessConfig,
+    sigma_floor: f64,
+) -> Result<(ObjectInfo, Silhouette), String> {
     let (w, h) = (frame.width, frame.height);
     // 50 000 samples fix the sky level and σ of the detection threshold to ≈ 0.5 % of σ; the
     // κσ-clip over more (this was 200 000) took most of the detection's time.
@@ -52,6 +64,7 @@ pub fn detect_silhouette(frame: &Frame, cfg: &PreprocessConfig) -> Result<(Objec
         frame.pixels.iter().zip(&frame.valid).step_by(stride).filter(|(_, &v)| v).map(|(&p, _)| p).collect();
     let (sky, sigma) =
         clipped_stats(&mut sample, cfg.sigma_clip, cfg.sigma_clip_iters).ok_or("fewer than 8 valid pixels")?;
+    let sigma = sigma.max(sigma_floor);
     let peak = frame
         .pixels
         .iter()
@@ -344,7 +357,8 @@ pub const MIN_REGISTRATION_OVERLAP: f64 = 0.5;
 /// than half the pass's median extent (at least 8 px). Tracking drift moves the object a few pixels
 /// between frames, so such a jump is a hot-pixel cluster, a streak or a reflection taken for the
 /// object (70 px off on a dim pass whose bus gets 5 e⁻ per pixel). A frame with fewer than two
-/// neighbours is never judged. Each outlier comes with its distance from the track.
+/// neighbours, or whose neighbours do not agree within that distance, is never judged. Each
+/// outlier comes with its distance from the track.
 pub fn off_track_detections(objects: &[Option<ObjectInfo>], order: &[usize]) -> Vec<(usize, f64)> {
     let median = |mut v: Vec<f64>| -> f64 {
         v.sort_by(f64::total_cmp);
@@ -368,6 +382,11 @@ pub fn off_track_detections(objects: &[Option<ObjectInfo>], order: &[usize]) -> 
             continue;
         }
         let (mx, my) = (median(near.iter().map(|o| o.cx).collect()), median(near.iter().map(|o| o.cy).collect()));
+        // Only a track the neighbours agree on can be left: frames scattered anyway (not one
+        // drifting object) judge nothing.
+        if near.iter().any(|n| (n.cx - mx).hypot(n.cy - my) > limit) {
+            continue;
+        }
         let d = (o.cx - mx).hypot(o.cy - my);
         if d > limit {
             out.push((*i, d));
@@ -655,6 +674,8 @@ mod tests {
             .collect();
         assert!(off_track_detections(&wing, &(0..12).collect::<Vec<_>>()).is_empty());
         assert!(off_track_detections(&objects[..2], &[0, 1]).is_empty(), "two frames are never judged");
+        let scattered = [at(10.0, 10.0, 20.0), at(90.0, 15.0, 20.0), at(40.0, 80.0, 20.0), at(70.0, 60.0, 20.0)];
+        assert!(off_track_detections(&scattered, &[0, 1, 2, 3]).is_empty(), "no track, no judgement");
     }
 
     fn blob(w: usize, h: usize, cx: f64, cy: f64, sigma: f64) -> Frame {
@@ -666,6 +687,20 @@ mod tests {
             })
             .collect();
         Frame::new(w, h, px, FrameMeta::default())
+    }
+
+    /// A faint part 40 levels above the sky is found at the frame's own noise (±6), and with it
+    /// the object's extent and centroid; at the noise of a pass with σ = 20 (threshold 100) only
+    /// the bright part is.
+    #[test]
+    fn a_pass_noise_floor_keeps_what_the_pass_could_see() {
+        let f = rects(96, 64, &[(20, 36, 24, 40, 1000.0), (40, 56, 24, 40, 40.0)]);
+        let cfg = PreprocessConfig::default();
+        let (own, _) = detect_silhouette(&f, &cfg).unwrap();
+        let (pass, _) = detect_silhouette_above(&f, &cfg, 20.0).unwrap();
+        assert!(own.extent >= 35.0 && own.n_parts == 2, "{own:?}");
+        assert!(pass.extent <= 17.0 && pass.n_parts == 1 && (pass.cx - 28.0).abs() < 0.5, "{pass:?}");
+        assert_eq!(detect_silhouette_above(&f, &cfg, 0.0).unwrap().0, own);
     }
 
     /// A frame with deterministic ±6 "noise" and, for each (x0, x1, y0, y1, level), a rectangle

@@ -208,6 +208,10 @@ pub struct PassPreprocessing {
     /// have put it, not a registration offset away (5 % of the window on the tiny pass).
     #[serde(default)]
     pub registration: Vec<RegistrationOffset>,
+    /// The median sky noise σ the pass's frames were detected at (data units after calibration);
+    /// a lone frame is detected at no less, so it sees the object its pass saw.
+    #[serde(default)]
+    pub detection_sigma: Option<f64>,
 }
 
 /// Where registration moved one frame's crop centre from its silhouette centroid (source pixels).
@@ -322,6 +326,7 @@ fn run_pass_with(
         hot_pixels: Vec::new(),
         detector: None,
         registration: Vec::new(),
+        detection_sigma: None,
     };
     let mut works: Vec<Work> = frames
         .into_iter()
@@ -339,9 +344,9 @@ fn run_pass_with(
         let t = Instant::now();
         if let Step::CropCenterResize { size, window, margin } = step {
             let window = replay.and_then(|r| r.window).or(window.map(|w| w as f64));
-            let replayed = replay.map(|r| r.registration.as_slice());
+            let replayed = replay.map(|r| (r.registration.as_slice(), r.detection_sigma.unwrap_or(0.0)));
             let size = size.unwrap_or(cfg.size);
-            (record.window, record.registration) =
+            (record.window, record.registration, record.detection_sigma) =
                 crop_center_resize(&mut works, size, window, *margin, replayed, cfg, &mut pass_decisions);
         } else if let Step::Calibrate = step {
             let hot = replay.map(|r| (r.hot_pixels.as_slice(), r.detector));
@@ -628,18 +633,20 @@ fn crop_center_resize(
     size: usize,
     window: Option<f64>,
     margin: f64,
-    replayed_registration: Option<&[RegistrationOffset]>,
+    replayed: Option<(&[RegistrationOffset], f64)>,
     cfg: &PreprocessConfig,
     pass_decisions: &mut Vec<Decision>,
-) -> (Option<f64>, Vec<RegistrationOffset>) {
+) -> (Option<f64>, Vec<RegistrationOffset>, Option<f64>) {
     const NAME: &str = "crop_center_resize";
+    let sigma_floor = replayed.map_or(0.0, |(_, s)| s);
+    let replayed_registration = replayed.map(|(r, _)| r);
     let found: Vec<Option<(ObjectInfo, crop::Silhouette)>> = works
         .par_iter_mut()
         .map(|w| {
             if w.rejected.is_some() {
                 return None;
             }
-            match crop::detect_silhouette(&w.frame, cfg) {
+            match crop::detect_silhouette_above(&w.frame, cfg, sigma_floor) {
                 Ok(o) => Some(o),
                 Err(reason) => {
                     w.reject(NAME, reason);
@@ -682,9 +689,12 @@ fn crop_center_resize(
         })
         .collect();
     let objects: Vec<Option<ObjectInfo>> = found.iter().map(|f| f.as_ref().map(|(o, _)| *o)).collect();
+    let mut sigmas: Vec<f64> = objects.iter().flatten().map(|o| o.sky_sigma).collect();
+    sigmas.sort_by(f64::total_cmp);
+    let detection_sigma = sigmas.get(sigmas.len() / 2).copied();
     let extents: Vec<f64> = objects.iter().flatten().map(|o| o.extent).collect();
     if extents.is_empty() {
-        return (None, registration);
+        return (None, registration, detection_sigma);
     }
     let (min_e, max_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
     if max_e > cfg.size_ratio_warn * min_e {
@@ -733,7 +743,7 @@ fn crop_center_resize(
         }
         calibrate::fill_masked(&mut w.frame.pixels, &w.frame.valid, size, size);
     });
-    (Some(side), registration)
+    (Some(side), registration, detection_sigma)
 }
 
 #[cfg(test)]
