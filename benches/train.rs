@@ -1,4 +1,4 @@
-//! Benchmark of the trainer on the simulator's reference pass (DESIGN §8): simulate, crop around
+//! Benchmark of the trainer on the simulator's reference pass: simulate, crop around
 //! the true object centre with background subtraction and a 3×3 median (hot pixels, cosmic rays),
 //! resample to the training resolution, train, fit the held-out poses with the field frozen, and
 //! print held-out PSNR/SSIM against the clean truth (cropped, resampled and normalised the same

@@ -223,7 +223,7 @@ fn write_results(
     let md = format!(
         "# satd bench ({origin})\n\nTimes are training wall time with held-out evaluations excluded; PSNR/SSIM are held-out \
          frames after the test-time pose fit, against the clean truth (\"truth\") and the noisy frame (\"frame\").\n\n\
-         ## Results\n\n{results}\n## Skips (DESIGN §3)\n\nTime saved = (preprocess + train) without the skip − with it; error cost = PSNR without − PSNR with.\n\n{skips_md}"
+         ## Results\n\n{results}\n## Skips of work a scene does not need\n\nTime saved = (preprocess + train) without the skip − with it; error cost = PSNR without − PSNR with.\n\n{skips_md}"
     );
     let json = serde_json::to_string_pretty(rows).map_err(|e| Failure::failed(anyhow!(e)))?;
     report::write_all(

@@ -640,7 +640,7 @@ fn crop_center_resize(
     const NAME: &str = "crop_center_resize";
     let sigma_floor = replayed.map_or(0.0, |(_, s)| s);
     let replayed_registration = replayed.map(|(r, _)| r);
-    let found: Vec<Option<(ObjectInfo, crop::Silhouette)>> = works
+    let mut found: Vec<Option<(ObjectInfo, crop::Silhouette)>> = works
         .par_iter_mut()
         .map(|w| {
             if w.rejected.is_some() {
@@ -656,15 +656,15 @@ fn crop_center_resize(
         })
         .collect();
     // Registration follows the pass in time (input order where frames carry no time).
-    let mut found = found;
     let mut order: Vec<usize> = (0..works.len()).filter(|&i| found[i].is_some()).collect();
     order.sort_by(|&a, &b| works[a].frame.meta.time.cmp(&works[b].frame.meta.time).then(a.cmp(&b)));
     // A detection that jumps off the drift track is not the object: the frame is rejected with
     // its distance rather than cropped around a hot pixel (a lone frame is never judged).
-    let detected: Vec<Option<ObjectInfo>> = found.iter().map(|f| f.as_ref().map(|(o, _)| *o)).collect();
-    for (i, d) in crop::off_track_detections(&detected, &order) {
+    let mut objects: Vec<Option<ObjectInfo>> = found.iter().map(|f| f.as_ref().map(|(o, _)| *o)).collect();
+    for (i, d) in crop::off_track_detections(&objects, &order) {
         works[i].reject(NAME, format!("detection {d:.0} px off the track of its neighbours in time: not the object"));
         found[i] = None;
+        objects[i] = None;
     }
     order.retain(|&i| found[i].is_some());
     let unix_s = |i: usize| works[i].frame.meta.time.map(|t| t.unix_seconds());
@@ -688,7 +688,6 @@ fn crop_center_resize(
             Some(RegistrationOffset { unix_s: unix_s(i), dx: c.0 - o.cx, dy: c.1 - o.cy })
         })
         .collect();
-    let objects: Vec<Option<ObjectInfo>> = found.iter().map(|f| f.as_ref().map(|(o, _)| *o)).collect();
     let mut sigmas: Vec<f64> = objects.iter().flatten().map(|o| o.sky_sigma).collect();
     sigmas.sort_by(f64::total_cmp);
     let detection_sigma = sigmas.get(sigmas.len() / 2).copied();

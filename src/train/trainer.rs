@@ -586,27 +586,14 @@ fn search_sweep(
     // still favours the smallest sweeps, and on the reference pass the 30° starts (the truth's)
     // ranked below all 15° ones and the no-sweep start.
     let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
-    let mut best: Option<([f64; 3], f64, ([f64; 3], f64))> = None;
-    let mut survivors = candidates;
-    for (keep, round_steps) in [(usize::MAX, steps), (3, steps * 3)] {
-        survivors.truncate(keep);
-        if survivors.len() < 2 && best.is_some() {
-            break;
-        }
-        let mut scored = trials.run(&survivors, round_steps, backend, pool)?;
-        scored.sort_by(|a, b| a.1.total_cmp(&b.1));
-        // Past the deadline a round may not have run (or only in part); the best of the last
-        // round that ran stands.
-        if scored.len() < survivors.len().min(2) {
-            if best.is_none() {
-                best = scored.first().copied();
-            }
-            break;
-        }
-        best = scored.first().copied();
-        survivors = scored.iter().map(|(start, _, _)| *start).collect();
-    }
-    Ok(best.map(|(_, _, path)| path).unwrap_or(([0.0; 3], 0.0)))
+    let mut scored = trials.run(&candidates, steps, backend, pool)?;
+    scored.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let finalists: Vec<[f64; 3]> = scored.iter().take(3).map(|(start, _, _)| *start).collect();
+    let mut finals = trials.run(&finalists, steps * 3, backend, pool)?;
+    finals.sort_by(|a, b| a.1.total_cmp(&b.1));
+    // Past the deadline the finals may not have run; the best first-round trial stands in.
+    let best = finals.first().or(scored.first());
+    Ok(best.map(|(_, _, path)| *path).unwrap_or(([0.0; 3], 0.0)))
 }
 
 /// What every sweep trial shares: the input with the probes held out, and the probes' targets.

@@ -144,6 +144,30 @@ pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
+/// Trilinear interpolation of the 8 corner values (x fastest: c000, c100, c010, c110, c001, c101,
+/// c011, c111) at fractional position f, with its gradient with respect to f. The shaders'
+/// `lib/grid.wgsl` evaluates the same expressions in the same order.
+#[inline]
+fn trilinear(c: [f32; 8], f: [f32; 3]) -> (f32, [f32; 3]) {
+    let [c000, c100, c010, c110, c001, c101, c011, c111] = c;
+    let [fx, fy, fz] = f;
+    let x00 = c000 + fx * (c100 - c000);
+    let x10 = c010 + fx * (c110 - c010);
+    let x01 = c001 + fx * (c101 - c001);
+    let x11 = c011 + fx * (c111 - c011);
+    let y0 = x00 + fy * (x10 - x00);
+    let y1 = x01 + fy * (x11 - x01);
+    let dx00 = c100 - c000;
+    let dx10 = c110 - c010;
+    let dx01 = c101 - c001;
+    let dx11 = c111 - c011;
+    let dy0 = dx00 + fy * (dx10 - dx00);
+    let dy1 = dx01 + fy * (dx11 - dx01);
+    let ey0 = x10 - x00;
+    let ey1 = x11 - x01;
+    (y0 + fz * (y1 - y0), [dy0 + fz * (dy1 - dy0), ey0 + fz * (ey1 - ey0), y1 - y0])
+}
+
 impl DenseGrid {
     /// A fresh grid of `res` vertices per axis with view-dependent radiance of degree `sh_degree`
     /// (0: one radiance per vertex).
@@ -220,7 +244,6 @@ impl DenseGrid {
         let r = self.res;
         let nc = self.channels;
         let b = loc.base as usize;
-        let [fx, fy, fz] = loc.frac;
         let at = |dx: usize, dy: usize, dz: usize| (b + dx + r * (dy + r * dz)) * nc;
         let (i000, i100, i010, i110) = (at(0, 0, 0), at(1, 0, 0), at(0, 1, 0), at(1, 1, 0));
         let (i001, i101, i011, i111) = (at(0, 0, 1), at(1, 0, 1), at(0, 1, 1), at(1, 1, 1));
@@ -228,26 +251,12 @@ impl DenseGrid {
         let mut val = [0.0f32; MAX_CHANNELS];
         let mut grad = [[0.0f32; MAX_CHANNELS]; 3];
         for ch in 0..nc {
-            let (c000, c100, c010, c110) = (v[i000 + ch], v[i100 + ch], v[i010 + ch], v[i110 + ch]);
-            let (c001, c101, c011, c111) = (v[i001 + ch], v[i101 + ch], v[i011 + ch], v[i111 + ch]);
-            let x00 = c000 + fx * (c100 - c000);
-            let x10 = c010 + fx * (c110 - c010);
-            let x01 = c001 + fx * (c101 - c001);
-            let x11 = c011 + fx * (c111 - c011);
-            let y0 = x00 + fy * (x10 - x00);
-            let y1 = x01 + fy * (x11 - x01);
-            val[ch] = y0 + fz * (y1 - y0);
-            let dx00 = c100 - c000;
-            let dx10 = c110 - c010;
-            let dx01 = c101 - c001;
-            let dx11 = c111 - c011;
-            let dy0 = dx00 + fy * (dx10 - dx00);
-            let dy1 = dx01 + fy * (dx11 - dx01);
-            grad[0][ch] = dy0 + fz * (dy1 - dy0);
-            let ey0 = x10 - x00;
-            let ey1 = x11 - x01;
-            grad[1][ch] = ey0 + fz * (ey1 - ey0);
-            grad[2][ch] = y1 - y0;
+            let c = [i000, i100, i010, i110, i001, i101, i011, i111].map(|i| v[i + ch]);
+            let (value, d) = trilinear(c, loc.frac);
+            val[ch] = value;
+            for a in 0..3 {
+                grad[a][ch] = d[a];
+            }
         }
         (val, grad)
     }
@@ -283,19 +292,11 @@ impl DenseGrid {
         let mut val = [0.0f32; 2];
         let mut grad = [[0.0f32; 2]; 3];
         for ch in 0..2 {
-            let [c000, c100, c010, c110, c001, c101, c011, c111] = corner.map(|c| c[ch]);
-            let x00 = c000 + fx * (c100 - c000);
-            let x10 = c010 + fx * (c110 - c010);
-            let x01 = c001 + fx * (c101 - c001);
-            let x11 = c011 + fx * (c111 - c011);
-            let y0 = x00 + fy * (x10 - x00);
-            let y1 = x01 + fy * (x11 - x01);
-            val[ch] = y0 + fz * (y1 - y0);
-            let dy0 = (c100 - c000) + fy * ((c110 - c010) - (c100 - c000));
-            let dy1 = (c101 - c001) + fy * ((c111 - c011) - (c101 - c001));
-            grad[0][ch] = dy0 + fz * (dy1 - dy0);
-            grad[1][ch] = (x10 - x00) + fz * ((x11 - x01) - (x10 - x00));
-            grad[2][ch] = y1 - y0;
+            let (value, d) = trilinear(corner.map(|c| c[ch]), loc.frac);
+            val[ch] = value;
+            for a in 0..3 {
+                grad[a][ch] = d[a];
+            }
         }
         let mut d_pre_ddir = [0.0f32; 3];
         for j in 0..n_view {
