@@ -222,7 +222,14 @@ def score_pass(satd, pass_dir, out, extra, known_poses=False, reuse=False):
     model_hw = (rows["clean"]["model_height"], rows["clean"]["model_width"])
     per = []
     at = lambda kind, p: p if os.path.isabs(p) else os.path.join(work, kind, p)
-    for fr_clean, fr_noisy, (_, m) in zip(rows["clean"]["frames"], rows["noisy"]["frames"], masks):
+    # Eval's frames matched to the held-out list by file name, not by order.
+    by_name = {kind: {os.path.basename(f["path"]): f for f in rows[kind]["frames"]} for kind in rows}
+    for e, (_, m) in zip(index, masks):
+        fr_clean = by_name["clean"].get(os.path.basename(e["clean"]))
+        fr_noisy = by_name["noisy"].get(os.path.basename(e["noisy"]))
+        if fr_clean is None or fr_noisy is None:
+            print(f"{name}: satd eval gave no result for {e['clean']}", file=sys.stderr)
+            return None
         render = fits.getdata(at("clean", fr_clean["render"])).astype(np.float64)
         target = fits.getdata(at("clean", fr_clean["target"])).astype(np.float64)
         mm = map_mask(m, fr_clean["crop"], fr_clean.get("preprocessed_size") or (512, 512), model_hw) \

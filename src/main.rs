@@ -221,7 +221,7 @@ fn main() -> ExitCode {
         Command::Demo { out } => commands::demo::run(&globals, out.as_deref()),
         Command::Preprocess { chain, files, out, size, bias, dark, flat } => {
             let args = commands::preprocess::PreprocessArgs { chain, files, out, size, bias, dark, flat };
-            commands::load_config_or_defaults(&globals)
+            commands::load_config(&globals)
                 .and_then(|c| commands::preprocess::run_with(args, c.preprocess).map_err(Failure::from))
         }
         Command::Run => commands::run::run(&globals),

@@ -436,4 +436,57 @@ fn eval_scores_raw_frames_through_the_models_preprocessing() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("mask.png"), "the error names the mask: {err}");
     assert!(!out.join("metrics.json").exists(), "nothing is written for bad input");
+
+    // A bad frame after a good one: every frame is read before any is fitted, so the good one
+    // leaves no render behind either.
+    let truncated = dir.path().join("truncated.fits");
+    std::fs::write(&truncated, &std::fs::read(&frames[1]).unwrap()[..2880]).unwrap();
+    let out = dir.path().join("eval_truncated");
+    let o = satd(&[
+        "eval",
+        model.to_str().unwrap(),
+        frames[3].to_str().unwrap(),
+        truncated.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("truncated.fits"), "the error names the file: {err}");
+    assert!(!out.exists(), "nothing is written when one frame is bad");
+}
+
+/// Outside an installation (no --config, no $SATD_CONFIG, no file at the default places) every
+/// command runs on the built-in defaults and says so on stderr, rather than failing.
+#[test]
+fn commands_run_on_built_in_defaults_outside_an_installation() {
+    if Path::new("/etc/satd/satd.toml").exists() {
+        eprintln!("SKIPPED: /etc/satd/satd.toml exists, so this machine is an installation");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let pass = dir.path().join("pass");
+    assert!(satd(&["simulate", "--preset", "tiny", "--out", pass.to_str().unwrap()]).status.success());
+    let frame = pass.join("frame_000.fits");
+    let state = dir.path().join("state");
+    let run = |args: &[&str]| {
+        std::process::Command::new(common::satd_bin())
+            .args(["--state-dir", state.to_str().unwrap()])
+            .args(args)
+            .env_remove("SATD_CONFIG")
+            .current_dir(dir.path())
+            .output()
+            .unwrap()
+    };
+    for args in [vec!["status"], vec!["ingest", frame.to_str().unwrap()], vec!["inspect", frame.to_str().unwrap()]] {
+        let o = run(&args);
+        assert_eq!(o.status.code(), Some(0), "{args:?}: {}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("using the built-in defaults"), "{args:?} says where its settings came from: {err}");
+    }
+    assert!(state.join("catalog.sqlite").is_file());
+    // A file that was asked for must exist.
+    let o = run(&["--config", "missing.toml", "status"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("missing.toml"));
 }

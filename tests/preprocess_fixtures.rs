@@ -544,3 +544,63 @@ mod bad_input {
         assert!(border.frames[0].valid.iter().any(|v| !v));
     }
 }
+
+mod lone_frames {
+    //! A lone frame scored against a trained pass goes through that pass's recorded preprocessing;
+    //! one whose object is too faint to detect is placed on the pass's drift track.
+
+    use satd::frame::{Frame, FrameMeta, SampleType};
+    use satd::preprocess::{preprocess_like_pass, run_pass, Calibration, Chain, Outcome, PreprocessConfig};
+    use satd::time::UtcTime;
+
+    const W: usize = 200;
+    const H: usize = 150;
+    const T0_US: i64 = 1_800_000_000_000_000;
+
+    /// Sky 1000 ± 20, a Gaussian object of peak `peak` and σ 6 px at (cx, cy), taken at `t_s`.
+    fn frame(cx: f64, cy: f64, peak: f64, t_s: i64, seed: usize) -> Frame {
+        let px = (0..W * H)
+            .map(|i| {
+                let (x, y) = ((i % W) as f64 + 0.5, (i / W) as f64 + 0.5);
+                let noise = (((i + seed * 7717) * 2654435761) % 41) as f64 - 20.0;
+                (1000.0 + noise + peak * (-((x - cx).powi(2) + (y - cy).powi(2)) / 72.0).exp()) as f32
+            })
+            .collect();
+        let time = Some(UtcTime::from_unix_us(T0_US + t_s * 1_000_000));
+        let meta = FrameMeta { sample_type: Some(SampleType::U16), time, ..Default::default() };
+        Frame::new(W, H, px, meta)
+    }
+
+    #[test]
+    fn an_undetectable_lone_frame_is_cropped_on_the_pass_track() {
+        // The object drifts 4 px right per second; the lone frame at t = 5 s is at the noise level.
+        let pass: Vec<Frame> = (0..4).map(|k| frame(80.0 + 8.0 * k as f64, 70.0, 5000.0, 2 * k, k as usize)).collect();
+        let cfg = PreprocessConfig {
+            chain: vec!["calibrate".into(), "crop_center_resize(size=64)".into()],
+            ..Default::default()
+        };
+        let chain = Chain::from_list(&cfg.chain).unwrap();
+        let out = run_pass(pass, &chain, &Calibration::default(), &cfg).unwrap();
+        let track: Vec<[f64; 2]> = out.record.registration.iter().map(|r| r.centre.unwrap()).collect();
+        assert_eq!(track.len(), 4);
+        let window = out.record.window.unwrap();
+
+        let faint = frame(100.0, 70.0, 3.0, 5, 9);
+        let (f, decisions) = preprocess_like_pass(faint, &out.record, &Calibration::default()).unwrap();
+        assert_eq!((f.width, f.height), (64, 64));
+        let d = decisions.iter().find(|d| d.step == "crop_center_resize" && d.frame_idx == Some(0)).unwrap();
+        assert_eq!(d.outcome, Outcome::Warning, "{d:?}");
+        assert!(d.reason.contains("drift track"), "{}", d.reason);
+        let num = |k: &str| d.numbers.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap();
+        // Halfway between the frames at 4 s and 6 s.
+        let want = [(track[2][0] + track[3][0]) / 2.0, (track[2][1] + track[3][1]) / 2.0];
+        assert!((num("cx") - want[0]).abs() < 1e-9 && (num("cy") - want[1]).abs() < 1e-9, "{d:?} vs {want:?}");
+        assert!((num("x0") - (want[0] - window / 2.0)).abs() < 1e-9);
+
+        // Without a time, a lone frame with nothing detectable is rejected, naming the reason.
+        let mut timeless = frame(100.0, 70.0, 3.0, 5, 9);
+        timeless.meta.time = None;
+        let err = preprocess_like_pass(timeless, &out.record, &Calibration::default()).unwrap_err();
+        assert!(err.to_string().contains("no object"), "{err}");
+    }
+}

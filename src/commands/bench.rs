@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use anyhow::{anyhow, Context};
 
-use super::{load_config_or_defaults, Failure, Globals};
+use super::{load_config, Failure, Globals};
 use crate::bench::configs::{BackendChoice, BenchFile};
 use crate::bench::report::{self, BenchRow, SkipRow};
 use crate::bench::{self, stress, PassData};
@@ -113,7 +113,7 @@ pub fn run_with(globals: &Globals, args: &BenchArgs) -> Result<(), Failure> {
     if args.stress {
         return run_stress(&out);
     }
-    let config = load_config_or_defaults(globals)?;
+    let config = load_config(globals)?;
     let mut base = config.pipeline();
     base.checkpoint_dir = None;
     let overrides = stage_overrides(globals)?;

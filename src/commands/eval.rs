@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Serialize;
 
-use super::{load_config_or_defaults, Failure, Globals};
+use super::{load_config, Failure, Globals};
 use crate::frame::{CropRecord, Frame, SourceFormat};
 use crate::outputs;
 use crate::pipeline::PREPROCESSING_METADATA_KEY;
@@ -46,6 +46,10 @@ struct FrameResult {
     /// Where the scored pixels came from in the source frame (source = x0 + pixel · scale, at the
     /// preprocessed size; the render and target are at the model's resolution, `model_width`).
     crop: Option<CropRecord>,
+    /// Why the crop fell back from the rule the pass used, where it did (for example a frame too
+    /// faint to detect, placed on the pass's drift track).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    crop_note: Option<String>,
     /// The frame's size after preprocessing, the pixels `crop` maps.
     preprocessed_size: (usize, usize),
     initial_camera_from_frame: usize,
@@ -55,6 +59,15 @@ struct FrameResult {
     metrics: ImageMetrics,
     render: String,
     target: String,
+}
+
+/// One input frame, read, preprocessed and masked, waiting to be fitted.
+struct Prepared {
+    path: PathBuf,
+    frame: crate::frame::Frame,
+    preprocessed_here: bool,
+    crop_note: Option<String>,
+    mask: Option<Vec<bool>>,
 }
 
 #[derive(Serialize)]
@@ -169,7 +182,7 @@ pub fn run(
     input: EvalInput,
     out: &Path,
 ) -> Result<(), Failure> {
-    let config = load_config_or_defaults(globals)?;
+    let config = load_config(globals)?;
     let (model, metadata) = load_model_with_metadata(model_path)?;
     let record: Option<PassPreprocessing> = match metadata.get(PREPROCESSING_METADATA_KEY) {
         Some(text) => Some(serde_json::from_str(text).map_err(|e| {
@@ -184,8 +197,9 @@ pub fn run(
             files.len()
         )));
     }
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let mut results = Vec::new();
+    // Every frame is read, preprocessed and given its mask before anything is fitted or written:
+    // a bad file fails the command naming it, with no half-written output folder behind it.
+    let mut prepared = Vec::new();
     for (k, path) in files.iter().enumerate() {
         let frames = crate::ingest::read_frames(path, &config.reader).map_err(Failure::bad_input)?;
         for frame in frames {
@@ -195,13 +209,13 @@ pub fn run(
                 EvalInput::Raw => None,
                 EvalInput::Preprocessed => Some(preprocessed_scale(&frame, &model).unwrap_or(1.0)),
             };
-            let (frame, preprocessed_here) = match as_is {
+            let (frame, preprocessed_here, crop_note) = match as_is {
                 Some(scale) => {
                     let mut f = frame;
                     if scale != 1.0 {
                         f.pixels.iter_mut().for_each(|p| *p = (*p as f64 * scale) as f32);
                     }
-                    (f, false)
+                    (f, false, None)
                 }
                 None => {
                     let record = record.as_ref().ok_or_else(|| {
@@ -211,50 +225,72 @@ pub fn run(
                             model_path.display()
                         ))
                     })?;
-                    let (f, _) = preprocess::preprocess_like_pass(frame, record, &Calibration::default())
+                    let (f, decisions) = preprocess::preprocess_like_pass(frame, record, &Calibration::default())
                         .map_err(|e| Failure::bad_input(anyhow::anyhow!("{}: {e}", path.display())))?;
-                    (f, true)
+                    // A crop that needed a fallback (the pass's drift track, a border) says so.
+                    let note = decisions
+                        .iter()
+                        .find(|d| {
+                            d.step == "crop_center_resize"
+                                && d.frame_idx.is_some()
+                                && d.outcome == preprocess::Outcome::Warning
+                        })
+                        .map(|d| d.reason.clone());
+                    if let Some(note) = &note {
+                        tracing::warn!(file = %path.display(), "{note}");
+                    }
+                    (f, true, note)
                 }
             };
             let (w, h) = (model.width, model.height);
             let crop = frame.meta.crop;
             let preprocessed_size = (frame.width, frame.height);
-            let (pixels, valid) = resample_frame(&frame, w, h);
-            let normalised: Vec<f32> = pixels.iter().map(|&p| (p as f64 / model.intensity_scale) as f32).collect();
-            let start = best_start(&model, &normalised, &valid, w, h);
-            let fit = fit_heldout(&model, &frame, model.camera(start), &config.eval);
             let mask = match masks.get(k) {
                 Some(m) => Some(mask_for(m, &config.reader, crop, preprocessed_size, src_size, (w, h))?),
                 None => None,
             };
-            let metrics = image_metrics(&fit.render, &fit.target, mask.as_deref(), w, h);
-            let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
-            let stem = format!("{}_{:04}", stem.trim_end_matches(".fits"), frame.meta.index_in_file);
-            let render = outputs::write_fits_f32(out, &format!("{stem}_render.fits"), w, h, &fit.render)
-                .map_err(Failure::failed)?;
-            let target = outputs::write_fits_f32(out, &format!("{stem}_target.fits"), w, h, &fit.target)
-                .map_err(Failure::failed)?;
-            let in_mask = metrics.psnr_mask.map(|p| format!(", in mask {p:.2} dB")).unwrap_or_default();
-            println!(
-                "{}: PSNR {:.2} dB{in_mask}, SSIM {:.4} (start: frame {start})",
-                path.display(),
-                metrics.psnr,
-                metrics.ssim
-            );
-            results.push(FrameResult {
-                path: path.clone(),
-                preprocessed_here,
-                crop,
-                preprocessed_size,
-                initial_camera_from_frame: start,
-                camera: fit.camera,
-                log_gain: fit.appearance.log_gain,
-                offset: fit.appearance.offset,
-                metrics,
-                render: render.display().to_string(),
-                target: target.display().to_string(),
-            });
+            prepared.push(Prepared { path: path.clone(), frame, preprocessed_here, crop_note, mask });
         }
+    }
+
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut results = Vec::new();
+    for Prepared { path, frame, preprocessed_here, crop_note, mask } in prepared {
+        let (w, h) = (model.width, model.height);
+        let crop = frame.meta.crop;
+        let preprocessed_size = (frame.width, frame.height);
+        let (pixels, valid) = resample_frame(&frame, w, h);
+        let normalised: Vec<f32> = pixels.iter().map(|&p| (p as f64 / model.intensity_scale) as f32).collect();
+        let start = best_start(&model, &normalised, &valid, w, h);
+        let fit = fit_heldout(&model, &frame, model.camera(start), &config.eval);
+        let metrics = image_metrics(&fit.render, &fit.target, mask.as_deref(), w, h);
+        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
+        let stem = format!("{}_{:04}", stem.trim_end_matches(".fits"), frame.meta.index_in_file);
+        let render =
+            outputs::write_fits_f32(out, &format!("{stem}_render.fits"), w, h, &fit.render).map_err(Failure::failed)?;
+        let target =
+            outputs::write_fits_f32(out, &format!("{stem}_target.fits"), w, h, &fit.target).map_err(Failure::failed)?;
+        let in_mask = metrics.psnr_mask.map(|p| format!(", in mask {p:.2} dB")).unwrap_or_default();
+        println!(
+            "{}: PSNR {:.2} dB{in_mask}, SSIM {:.4} (start: frame {start})",
+            path.display(),
+            metrics.psnr,
+            metrics.ssim
+        );
+        results.push(FrameResult {
+            path,
+            preprocessed_here,
+            crop,
+            crop_note,
+            preprocessed_size,
+            initial_camera_from_frame: start,
+            camera: fit.camera,
+            log_gain: fit.appearance.log_gain,
+            offset: fit.appearance.offset,
+            metrics,
+            render: render.display().to_string(),
+            target: target.display().to_string(),
+        });
     }
     let n = results.len().max(1) as f64;
     let masked: Vec<f64> = results.iter().filter_map(|r| r.metrics.psnr_mask).collect();

@@ -126,13 +126,9 @@ impl FrameGeometry {
 }
 
 pub fn run(globals: &Globals, files: &[PathBuf], json: bool) -> Result<(), Failure> {
-    // The target keywords, grouping and ephemeris settings are configurable, so use the
-    // operator's file when one is found; inspecting a file must not require a daemon
-    // installation, hence the fallback to defaults.
-    let config = match Config::locate(globals.config.as_deref()) {
-        Ok(path) if path.is_file() || globals.config.is_some() => super::load_config(globals)?,
-        _ => Config::defaults(),
-    };
+    // The target keywords, grouping and ephemeris settings are configurable: the operator's file
+    // when one is found, the built-in defaults otherwise.
+    let config = super::load_config(globals)?;
     let reports: Vec<InspectReport> = files.iter().map(|f| ingest::inspect(f, &config.reader)).collect();
     let geometry = ephemeris_reports(&reports, &config);
     if json {

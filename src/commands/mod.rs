@@ -83,27 +83,18 @@ impl From<anyhow::Error> for Failure {
 }
 
 /// Loads the configuration the global flags point at, with `--set` and path overrides applied.
-/// Configuration problems exit 2.
+/// With no `--config`, no `$SATD_CONFIG` and no file at the default places, the built-in defaults
+/// serve (every command works outside an installation) and stderr says so; a file that was asked
+/// for must exist. Configuration problems exit 2.
 pub fn load_config(globals: &Globals) -> Result<Config, Failure> {
     let overrides =
         globals.overrides.iter().map(|s| Override::parse(s)).collect::<Result<Vec<_>, _>>().map_err(Failure::usage)?;
-    let path = Config::locate(globals.config.as_deref()).map_err(Failure::usage)?;
-    let config = Config::load(&path, &overrides).map_err(Failure::usage)?;
+    let config = match Config::locate(globals.config.as_deref()) {
+        Ok(path) => Config::load(&path, &overrides).map_err(Failure::usage)?,
+        Err(not_found) => {
+            eprintln!("satd: {not_found}; using the built-in defaults");
+            Config::from_toml_str("", "built-in defaults", &overrides).map_err(Failure::usage)?
+        }
+    };
     Ok(config.with_paths(globals.state_dir.clone(), globals.output_dir.clone(), &globals.drop_dirs))
-}
-
-/// Like `load_config`, but a command that works without an installation (train, demo) falls back
-/// to the built-in defaults when no file is found and none was asked for.
-pub fn load_config_or_defaults(globals: &Globals) -> Result<Config, Failure> {
-    if globals.config.is_none() && Config::locate(None).is_err() {
-        let overrides = globals
-            .overrides
-            .iter()
-            .map(|s| Override::parse(s))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(Failure::usage)?;
-        let config = Config::from_toml_str("", "built-in defaults", &overrides).map_err(Failure::usage)?;
-        return Ok(config.with_paths(globals.state_dir.clone(), globals.output_dir.clone(), &globals.drop_dirs));
-    }
-    load_config(globals)
 }

@@ -12,7 +12,7 @@ use std::time::Instant;
 use anyhow::anyhow;
 
 use super::bench::{apply_overrides, folder_pass, stage_overrides};
-use super::{load_config_or_defaults, Failure, Globals};
+use super::{load_config, Failure, Globals};
 use crate::bench::configs::patched;
 use crate::bench::report::{self, BenchRow};
 use crate::bench::{self, study};
@@ -37,7 +37,7 @@ pub fn run_with(
     out: Option<PathBuf>,
 ) -> Result<(), Failure> {
     let out = out.unwrap_or_else(|| PathBuf::from("study-results"));
-    let config = load_config_or_defaults(globals)?;
+    let config = load_config(globals)?;
     let mut base = config.pipeline();
     base.checkpoint_dir = None;
     let budget: toml::Table = toml::from_str(STUDY_BUDGET).map_err(|e| Failure::failed(anyhow!(e)))?;

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use super::{load_config_or_defaults, Failure, Globals};
+use super::{load_config, Failure, Globals};
 use crate::config::LogConfig;
 use crate::daemon::logging::init_logging;
 use crate::frame::Frame;
@@ -138,7 +138,7 @@ pub fn print_report(report: &PassReport, out: &Path) {
 }
 
 pub fn run(globals: &Globals, files: &[PathBuf], out: &Path, cameras: Option<&Path>) -> Result<(), Failure> {
-    let config = load_config_or_defaults(globals)?;
+    let config = load_config(globals)?;
     // Warnings (NaN rollbacks, unreadable truth) reach the terminal; RUST_LOG=info shows more.
     init_logging(&LogConfig { format: config.log.format, level: "warn".to_string() });
     let (frames, names) = read_pass_files(files, &config.reader)?;

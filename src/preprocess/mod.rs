@@ -221,32 +221,49 @@ pub struct RegistrationOffset {
     pub unix_s: Option<f64>,
     pub dx: f64,
     pub dy: f64,
+    /// The registered crop centre itself (source pixels): the pass's drift track, which places a
+    /// lone frame whose object is too faint to detect.
+    #[serde(default)]
+    pub centre: Option<[f64; 2]>,
 }
 
 /// The registration offset at `time`: linear between the recorded frames about it, the nearest
 /// one's outside them; the mean where times are unknown (on either side), or zero with no record.
 fn registration_offset_at(record: &[RegistrationOffset], time: Option<f64>) -> (f64, f64) {
-    let mut timed: Vec<(f64, f64, f64)> = record.iter().filter_map(|r| Some((r.unix_s?, r.dx, r.dy))).collect();
-    timed.sort_by(|a, b| a.0.total_cmp(&b.0));
-    match (time, timed.first(), timed.last()) {
-        (Some(t), Some(&first), Some(&last)) => {
-            if t <= first.0 {
-                return (first.1, first.2);
-            }
-            if t >= last.0 {
-                return (last.1, last.2);
-            }
-            let k = timed.partition_point(|r| r.0 <= t);
-            let (a, b) = (timed[k - 1], timed[k]);
-            let f = if b.0 > a.0 { (t - a.0) / (b.0 - a.0) } else { 0.0 };
-            (a.1 + f * (b.1 - a.1), a.2 + f * (b.2 - a.2))
-        }
-        _ if !record.is_empty() => {
-            let n = record.len() as f64;
-            record.iter().fold((0.0, 0.0), |(x, y), r| (x + r.dx / n, y + r.dy / n))
-        }
-        _ => (0.0, 0.0),
+    let timed: Vec<(f64, f64, f64)> = record.iter().filter_map(|r| Some((r.unix_s?, r.dx, r.dy))).collect();
+    if let Some(offset) = time.and_then(|t| interpolate_in_time(timed, t)) {
+        return offset;
     }
+    if record.is_empty() {
+        return (0.0, 0.0);
+    }
+    let n = record.len() as f64;
+    record.iter().fold((0.0, 0.0), |(x, y), r| (x + r.dx / n, y + r.dy / n))
+}
+
+/// The pass's registered crop centre at `time`, on its drift track: linear between the recorded
+/// frames about it, the nearest one's outside them. None without a time or a timed centre.
+fn track_centre_at(record: &[RegistrationOffset], time: Option<f64>) -> Option<(f64, f64)> {
+    let timed: Vec<(f64, f64, f64)> =
+        record.iter().filter_map(|r| Some((r.unix_s?, r.centre?[0], r.centre?[1]))).collect();
+    interpolate_in_time(timed, time?)
+}
+
+/// (x, y) at `t` from samples (time, x, y): linear between the samples about it, the nearest
+/// one's outside them; None without samples.
+fn interpolate_in_time(mut samples: Vec<(f64, f64, f64)>, t: f64) -> Option<(f64, f64)> {
+    samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (first, last) = (*samples.first()?, *samples.last()?);
+    if t <= first.0 {
+        return Some((first.1, first.2));
+    }
+    if t >= last.0 {
+        return Some((last.1, last.2));
+    }
+    let k = samples.partition_point(|r| r.0 <= t);
+    let (a, b) = (samples[k - 1], samples[k]);
+    let f = if b.0 > a.0 { (t - a.0) / (b.0 - a.0) } else { 0.0 };
+    Some((a.1 + f * (b.1 - a.1), a.2 + f * (b.2 - a.2)))
 }
 
 /// The result of `run_pass`.
@@ -640,21 +657,27 @@ fn crop_center_resize(
     const NAME: &str = "crop_center_resize";
     let sigma_floor = replayed.map_or(0.0, |(_, s)| s);
     let replayed_registration = replayed.map(|(r, _)| r);
-    let mut found: Vec<Option<(ObjectInfo, crop::Silhouette)>> = works
+    let unix_s = |w: &Work| w.frame.meta.time.map(|t| t.unix_seconds());
+    // A frame scored against a trained pass whose object is too faint to detect is still placed:
+    // at the pass's drift track about its time. Scoring it is the point of a dim frame; the
+    // held-out camera fit then takes up the track's error as an image-plane offset.
+    let track_fallback = |w: &Work| replayed_registration.and_then(|r| track_centre_at(r, unix_s(w)));
+    let (mut found, undetected): (Vec<Option<(ObjectInfo, crop::Silhouette)>>, Vec<Option<String>>) = works
         .par_iter_mut()
         .map(|w| {
             if w.rejected.is_some() {
-                return None;
+                return (None, None);
             }
             match crop::detect_silhouette_above(&w.frame, cfg, sigma_floor) {
-                Ok(o) => Some(o),
+                Ok(o) => (Some(o), None),
+                Err(reason) if track_fallback(w).is_some() => (None, Some(reason)),
                 Err(reason) => {
                     w.reject(NAME, reason);
-                    None
+                    (None, None)
                 }
             }
         })
-        .collect();
+        .unzip();
     // Registration follows the pass in time (input order where frames carry no time).
     let mut order: Vec<usize> = (0..works.len()).filter(|&i| found[i].is_some()).collect();
     order.sort_by(|&a, &b| works[a].frame.meta.time.cmp(&works[b].frame.meta.time).then(a.cmp(&b)));
@@ -667,16 +690,19 @@ fn crop_center_resize(
         objects[i] = None;
     }
     order.retain(|&i| found[i].is_some());
-    let unix_s = |i: usize| works[i].frame.meta.time.map(|t| t.unix_seconds());
     let centres: Vec<Option<(f64, f64)>> = match replayed_registration {
-        // Frames scored against a trained pass: each at its centroid plus the pass's offset then.
+        // Frames scored against a trained pass: each at its centroid plus the pass's offset then,
+        // or on the pass's track where nothing was detected.
         Some(record) => found
             .iter()
-            .enumerate()
-            .map(|(i, f)| {
-                let (o, _) = f.as_ref()?;
-                let (dx, dy) = registration_offset_at(record, unix_s(i));
-                Some((o.cx + dx, o.cy + dy))
+            .zip(works.iter())
+            .map(|(f, w)| match f {
+                Some((o, _)) => {
+                    let (dx, dy) = registration_offset_at(record, unix_s(w));
+                    Some((o.cx + dx, o.cy + dy))
+                }
+                None if w.rejected.is_none() => track_fallback(w),
+                None => None,
             })
             .collect(),
         None => crop::registered_centres(&found, &order),
@@ -685,18 +711,23 @@ fn crop_center_resize(
         .iter()
         .filter_map(|&i| {
             let ((o, _), c) = (found[i].as_ref()?, centres[i]?);
-            Some(RegistrationOffset { unix_s: unix_s(i), dx: c.0 - o.cx, dy: c.1 - o.cy })
+            Some(RegistrationOffset {
+                unix_s: unix_s(&works[i]),
+                dx: c.0 - o.cx,
+                dy: c.1 - o.cy,
+                centre: Some([c.0, c.1]),
+            })
         })
         .collect();
     let mut sigmas: Vec<f64> = objects.iter().flatten().map(|o| o.sky_sigma).collect();
     sigmas.sort_by(f64::total_cmp);
     let detection_sigma = sigmas.get(sigmas.len() / 2).copied();
     let extents: Vec<f64> = objects.iter().flatten().map(|o| o.extent).collect();
-    if extents.is_empty() {
+    if extents.is_empty() && window.is_none() {
         return (None, registration, detection_sigma);
     }
     let (min_e, max_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
-    if max_e > cfg.size_ratio_warn * min_e {
+    if !extents.is_empty() && max_e > cfg.size_ratio_warn * min_e {
         pass_decisions.push(Decision::new(
             None,
             NAME,
@@ -720,21 +751,30 @@ fn crop_center_resize(
         "window side for the pass",
         vec![("window", side), ("size", size as f64)],
     ));
-    works.par_iter_mut().zip(objects.par_iter().zip(centres.par_iter())).for_each(|(w, (o, c))| {
-        let (Some(o), Some((cx, cy))) = (o, c) else { return };
+    let per_frame = objects.par_iter().zip(centres.par_iter()).zip(undetected.par_iter());
+    works.par_iter_mut().zip(per_frame).for_each(|(w, ((o, c), undetected))| {
+        let Some((cx, cy)) = c else { return };
+        if w.rejected.is_some() {
+            return;
+        }
         let (x0, y0) = (cx - side / 2.0, cy - side / 2.0);
         crop::apply_window(&mut w.frame, x0, y0, side, side, size, size);
-        let numbers = vec![
-            ("cx", *cx),
-            ("cy", *cy),
+        let mut numbers = vec![("cx", *cx), ("cy", *cy)];
+        let geometry = [("x0", x0), ("y0", y0), ("scale", side / size as f64)];
+        let Some(o) = o else {
+            numbers.extend(geometry);
+            let why = undetected.as_deref().unwrap_or("no object");
+            w.decide(NAME, Outcome::Warning, format!("{why}: cropped on the pass's drift track at this time"), numbers);
+            calibrate::fill_masked(&mut w.frame.pixels, &w.frame.valid, size, size);
+            return;
+        };
+        numbers.extend([
             ("centroid_x", o.cx),
             ("centroid_y", o.cy),
             ("n_parts", o.n_parts as f64),
             ("extent", o.extent),
-            ("x0", x0),
-            ("y0", y0),
-            ("scale", side / size as f64),
-        ];
+        ]);
+        numbers.extend(geometry);
         if o.touches_border {
             w.decide(NAME, Outcome::Warning, "object touches the frame border; outside pixels are masked", numbers);
         } else {
@@ -750,7 +790,7 @@ mod tests {
     use super::*;
 
     fn at(unix_s: Option<f64>, dx: f64, dy: f64) -> RegistrationOffset {
-        RegistrationOffset { unix_s, dx, dy }
+        RegistrationOffset { unix_s, dx, dy, centre: Some([100.0 + dx, 50.0 + dy]) }
     }
 
     /// Linear between the recorded frames about the time, the nearest end outside them, the mean

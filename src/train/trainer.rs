@@ -531,7 +531,8 @@ fn flyby_scale_prior(cams: &CameraSet, training: &[usize], weight: f64, grad: &m
 /// that lets the field fit every frame on its own (a wrong, large sweep does that best), whereas a
 /// frame between two others is only predicted by a field and path consistent across views.
 /// Candidate axes lie in the image plane (a straight pass turns the line of sight about an axis
-/// perpendicular to it), both senses, 45° apart; the optimiser refines axis and rate afterwards.
+/// perpendicular to it), 45° apart, each in one sense first and in both for the finalist; the
+/// optimiser refines axis and rate afterwards.
 /// `training` is the training frames in time order (`Setup::time_order`).
 fn search_sweep(
     input: &TrainInput,
@@ -571,24 +572,36 @@ fn search_sweep(
     let trials =
         SweepTrials { input: &probe_input, cfg, base: &probe_base, probes: &probes, targets: &targets, deadline };
 
+    // Round one tries each axis in one sense only: a start and its mirror image (the opposite
+    // sense, a depth-reversed object) score alike until self-occlusion and shadows are fitted
+    // (on the reference pass the 30° pair scored 41.02 and 41.07 dB, the 21° diagonal pair 40.71
+    // and 40.64 dB), so telling them apart is the longer second round's job. Round two re-runs
+    // the best start, its mirror, and the best start of another axis or size three times longer.
+    // A shorter first round does not thin the field safely: at a third of the steps every trial
+    // still favours the smallest sweeps, and on the reference pass the 30° starts (the truth's)
+    // ranked below all 15° ones and the no-sweep start.
     let mut candidates = vec![[0.0; 3]];
     for &deg in &cfg.sweep_search_deg {
         let r = deg.to_radians();
-        for k in 0..8 {
+        for k in 0..4 {
             let phi = k as f64 * std::f64::consts::FRAC_PI_4;
             candidates.push([r * phi.cos(), r * phi.sin(), 0.0]);
         }
     }
-    // Round one tells the basins apart; round two re-runs the best three three times longer,
-    // because the best are usually a start and its mirror image (orthographic views cannot tell a
-    // depth-reversed object turning the other way until self-occlusion and shadows are fitted).
-    // A shorter first round does not thin the field safely: at a third of the steps every trial
-    // still favours the smallest sweeps, and on the reference pass the 30° starts (the truth's)
-    // ranked below all 15° ones and the no-sweep start.
     let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
     let mut scored = trials.run(&candidates, steps, backend, pool)?;
     scored.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let finalists: Vec<[f64; 3]> = scored.iter().take(3).map(|(start, _, _)| *start).collect();
+    let mirror = |a: [f64; 3]| [-a[0], -a[1], a[2]];
+    let mut finalists: Vec<[f64; 3]> = Vec::new();
+    if let Some(&(best, _, _)) = scored.first() {
+        finalists.push(best);
+        if best != [0.0; 3] {
+            finalists.push(mirror(best));
+        }
+    }
+    if let Some(&(other, _, _)) = scored.iter().skip(1).find(|(a, _, _)| !finalists.contains(a)) {
+        finalists.push(other);
+    }
     let mut finals = trials.run(&finalists, steps * 3, backend, pool)?;
     finals.sort_by(|a, b| a.1.total_cmp(&b.1));
     // Past the deadline the finals may not have run; the best first-round trial stands in.
