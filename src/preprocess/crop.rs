@@ -349,7 +349,8 @@ pub fn silhouette_shift(
 }
 
 /// Below this overlap (fraction of the smaller silhouette) a registration is not trusted and the
-/// frame keeps its own centroid: a wrong shift would carry into every later frame of the chain.
+/// frame keeps the centre of the frame before it: a wrong shift would carry into every later frame
+/// of the chain.
 pub const MIN_REGISTRATION_OVERLAP: f64 = 0.5;
 
 /// Frames (indices into `objects`, in pass time order `order`) whose detection sits off the
@@ -400,7 +401,10 @@ pub fn off_track_detections(objects: &[Option<ObjectInfo>], order: &[usize]) -> 
 /// `silhouette_shift`), all moved together so that their mean offset from the centroids is zero.
 /// A frame's centroid alone jumps when a part appears or vanishes between frames (a wing turning
 /// dark once its glint has passed moved it by 20 px on a Mitsuba pass); the registered centre does
-/// not. `objects[i]` is `None` for frames without an object, which get `None`.
+/// not. Where two silhouettes overlap too little to register (the lit part changed wholesale), a
+/// frame keeps the centre of the one before it: drift moves the object a few pixels between
+/// frames, while the centroid jumps from one part to the other. `objects[i]` is `None` for
+/// frames without an object, which get `None`.
 pub fn registered_centres(objects: &[Option<(ObjectInfo, Silhouette)>], order: &[usize]) -> Vec<Option<(f64, f64)>> {
     let mut centres: Vec<Option<(f64, f64)>> = vec![None; objects.len()];
     let mut prev: Option<usize> = None;
@@ -414,7 +418,7 @@ pub fn registered_centres(objects: &[Option<(ObjectInfo, Silhouette)>], order: &
                 if overlap >= MIN_REGISTRATION_OVERLAP {
                     (c.0 + (pp.0 - po.cx) + d.0, c.1 + (pp.1 - po.cy) + d.1)
                 } else {
-                    (c.0 + (pp.0 - po.cx), c.1 + (pp.1 - po.cy))
+                    pp
                 }
             }
             None => c,
@@ -763,6 +767,24 @@ mod tests {
         let centres = registered_centres(&found, &[0, 1]);
         let (pa, pb) = (centres[0].unwrap(), centres[1].unwrap());
         assert!(((pb.0 - pa.0) - 7.0).abs() < 0.5 && ((pb.1 - pa.1) + 3.0).abs() < 0.5, "{pa:?} {pb:?}");
+    }
+
+    /// When the lit part changes wholesale between frames (one wing dark, the other glinting), the
+    /// silhouettes share nothing to register on: the crop stays where the chain had it, since
+    /// tracking drift moves it a few pixels at most, instead of following a centroid that jumped
+    /// from one part to the other (41 px on a Mitsuba pass, 17.6 % of its window).
+    #[test]
+    fn registration_keeps_its_centre_when_the_visible_part_switches() {
+        let cfg = PreprocessConfig::default();
+        // A horizontal wing on the left, then a vertical one on the right: no shift lays one on the other.
+        let left = rects(256, 200, &[(40, 100, 95, 105, 900.0)]);
+        let right = rects(256, 200, &[(170, 180, 70, 130, 900.0)]);
+        let found = vec![detect_silhouette(&left, &cfg).ok(), detect_silhouette(&right, &cfg).ok()];
+        let (ca, cb) = (found[0].as_ref().unwrap().0, found[1].as_ref().unwrap().0);
+        assert!(cb.cx - ca.cx > 80.0, "the centroids jump from part to part: {ca:?} {cb:?}");
+        let centres = registered_centres(&found, &[0, 1]);
+        let (pa, pb) = (centres[0].unwrap(), centres[1].unwrap());
+        assert!((pb.0 - pa.0).abs() < 1e-9 && (pb.1 - pa.1).abs() < 1e-9, "{pa:?} {pb:?}");
     }
 
     #[test]
