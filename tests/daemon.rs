@@ -709,3 +709,43 @@ fn reprocess_follows_the_daemons_running_job_instead_of_running_it_twice() {
     let status = site.status();
     assert_eq!(status["jobs"].as_array().map(Vec::len), Some(1), "one job, run once: {status:#}");
 }
+
+#[test]
+fn a_second_daemon_on_the_same_state_directory_refuses_to_start() {
+    let mut site = Site::new(&[]);
+    let mut first = site.start();
+    first.wait_event("daemon_started", |_| true, Duration::from_secs(20));
+    let mut second = site
+        .command(&["run"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    let exit = loop {
+        if let Some(s) = second.try_wait().unwrap() {
+            break s;
+        }
+        if t.elapsed() > Duration::from_secs(10) {
+            let _ = second.kill();
+            panic!("a second daemon kept running on the same state directory");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut said = String::new();
+    std::io::Read::read_to_string(&mut second.stderr.take().unwrap(), &mut said).unwrap();
+    assert_eq!(exit.code(), Some(1), "{said}");
+    assert!(said.contains("another satd daemon") && said.contains("daemon.lock"), "{said}");
+    assert!(said.contains("daemon@"), "the message names the holder: {said}");
+    // The first one is untouched and still serving.
+    assert!(first.named("daemon_stopped").is_empty(), "{}", first.tail());
+    let a = site.simulate("SAT-A", 1);
+    write_temp_then_rename(&a[0], &site.drop.join(file_name(&a[0])));
+    wait_until("the first daemon still ingests", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 1)]
+    });
+    // The lock goes with its process, however it ends: after a kill -9 a new daemon starts.
+    first.kill9();
+    let third = site.start();
+    third.wait_event("daemon_started", |_| true, Duration::from_secs(20));
+}

@@ -61,7 +61,8 @@ fn unit_has_the_properties_the_daemon_relies_on() {
     assert!(get("ExecStartPre").is_some_and(|v| v.ends_with("satd validate")));
     assert!(get("ExecStart").is_some_and(|v| v.ends_with("satd run")));
     let rw = get("ReadWritePaths").unwrap_or_default();
-    for p in ["/var/lib/satd", "/srv/satd"] {
+    // The state directory must exist (StateDirectory= creates it); the default drop folder may not.
+    for p in ["/var/lib/satd", "-/srv/satd"] {
         assert!(rw.split_whitespace().any(|w| w == p), "ReadWritePaths lacks {p}: {rw}");
     }
     // The daemon pings about once a second and checkpoints on SIGTERM within seconds; both

@@ -73,6 +73,41 @@ pub enum DaemonError {
     Watch(#[from] watch::WatchError),
     #[error("starting the async runtime or signal handlers: {0}")]
     Runtime(std::io::Error),
+    #[error("{}: another satd daemon runs on this state directory ({holder}); one daemon per state directory", .path.display())]
+    AlreadyRunning { path: PathBuf, holder: String },
+    #[error("{}: cannot take the daemon lock: {source}", .path.display())]
+    Lock { path: PathBuf, source: std::io::Error },
+}
+
+/// The name of the lock file in the state directory that one daemon holds while it runs.
+pub const DAEMON_LOCK_FILE: &str = "daemon.lock";
+
+/// Takes the state directory's exclusive daemon lock, or says who holds it: two daemons on one
+/// catalog would both claim and publish the same passes. The lock is an advisory `flock` on the
+/// open file, so it goes with the process however that ends (no stale lock after a kill -9); the
+/// file holds the holder's lease name for the message. One-shot commands (`ingest`, `reprocess`,
+/// `status`) do not take it: they share the catalog with a running daemon by design.
+fn take_daemon_lock(state_dir: &std::path::Path, owner: &str) -> Result<std::fs::File, DaemonError> {
+    use std::io::{Read, Seek, Write};
+    let path = state_dir.join(DAEMON_LOCK_FILE);
+    let lock_err = |source| DaemonError::Lock { path: path.clone(), source };
+    let mut file =
+        std::fs::File::options().read(true).write(true).create(true).truncate(false).open(&path).map_err(lock_err)?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut holder = String::new();
+            let _ = file.read_to_string(&mut holder);
+            let holder =
+                if holder.trim().is_empty() { "holder unknown".to_string() } else { holder.trim().to_string() };
+            return Err(DaemonError::AlreadyRunning { path, holder });
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(lock_err(e)),
+    }
+    file.set_len(0).map_err(lock_err)?;
+    file.rewind().map_err(lock_err)?;
+    writeln!(file, "{owner}").map_err(lock_err)?;
+    Ok(file)
 }
 
 /// Settled files ingested per intake call: bounds the time the loop spends away from other
@@ -139,6 +174,8 @@ async fn run_async(cfg: Config, invocation: Invocation) -> Result<(), DaemonErro
     for dir in [&cfg.paths.state_dir, &cfg.paths.output_dir, &cfg.paths.quarantine_dir] {
         create_dir(dir)?;
     }
+    // Held until this function returns: the daemon's whole life.
+    let _lock = take_daemon_lock(&cfg.paths.state_dir, &scheduler::owner_name("daemon"))?;
     let catalog = Catalog::open(&cfg.paths.state_dir)?;
     for removed in publish::clean_stale_staging(&cfg.paths.output_dir)? {
         tracing::warn!(path = %removed.display(), "stale_staging_removed");
