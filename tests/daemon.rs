@@ -749,3 +749,32 @@ fn a_second_daemon_on_the_same_state_directory_refuses_to_start() {
     let third = site.start();
     third.wait_event("daemon_started", |_| true, Duration::from_secs(20));
 }
+
+#[test]
+fn folders_marked_satd_ignore_are_skipped_by_the_daemon_as_by_ingest() {
+    let mut site = Site::new(&[]);
+    let a = site.simulate("SAT-A", 1);
+    // A marked folder present at start-up (found by the first scan) and one created while running
+    // (found through its events and by the rescan).
+    let before = site.drop.join("truth");
+    fs::create_dir_all(&before).unwrap();
+    fs::write(before.join(".satd-ignore"), "").unwrap();
+    fs::copy(&a[1], before.join(file_name(&a[1]))).unwrap();
+    let daemon = site.start();
+    daemon.wait_event("daemon_started", |_| true, Duration::from_secs(20));
+    let during = site.drop.join("masters");
+    fs::create_dir_all(&during).unwrap();
+    fs::write(during.join(".satd-ignore"), "").unwrap();
+    fs::copy(&a[2], during.join(file_name(&a[2]))).unwrap();
+    write_temp_then_rename(&a[0], &site.drop.join(file_name(&a[0])));
+    wait_until("the unmarked frame", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 1)]
+    });
+    // Two rescan intervals later the marked frames are still not catalogued.
+    std::thread::sleep(Duration::from_secs(5));
+    assert_eq!(n_frames_by_target(&site.status()), [("SAT-A".to_string(), 1)], "{}", daemon.tail());
+    // `satd ingest` of the whole drop folder agrees.
+    let o = site.run(&["ingest", site.drop.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(n_frames_by_target(&site.status()), [("SAT-A".to_string(), 1)]);
+}

@@ -10,8 +10,8 @@
 //! - or, failing the structure check, it has been stable for [`INCOMPLETE_GRACE_FACTOR`] times the
 //!   settle time: then it is a bad file, and intake quarantines it with its reason.
 //!
-//! Temporary and hidden names (`*.part`, `.*`), hidden folders and the quarantine folder are never
-//! considered. Files the catalog already holds with the same size and mtime are not re-settled, so
+//! Temporary and hidden names (`*.part`, `.*`), hidden folders, the quarantine folder and folders
+//! marked with a `.satd-ignore` file (as `satd ingest` skips them) are never considered. Files the catalog already holds with the same size and mtime are not re-settled, so
 //! a restart over a full drop folder costs a `stat` per file, not a header read.
 //!
 //! The watcher runs on its own thread (it does blocking `stat`s and header reads) and reports
@@ -32,6 +32,7 @@ use notify::{EventKind, EventKindMask, RecursiveMode, Watcher};
 
 use crate::catalog::{Catalog, FileStamp};
 use crate::config::{DropDir, DropMode};
+use crate::ingest::intake::IGNORE_MARKER;
 use crate::ingest::{check_complete, is_candidate};
 
 /// A stable file that fails its structure check is handed to intake (and so quarantined) after
@@ -271,12 +272,16 @@ struct Scanner {
 }
 
 impl Scanner {
+    /// A folder that is hidden, the quarantine, or marked with `.satd-ignore` (as `satd ingest`
+    /// skips it: the simulator's `truth/`, calibration masters, scratch).
     fn excluded_dir(&self, dir: &Path) -> bool {
         let hidden = dir.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'));
-        hidden || self.quarantine.as_ref().is_some_and(|q| fs::canonicalize(dir).is_ok_and(|c| &c == q))
+        hidden
+            || dir.join(IGNORE_MARKER).exists()
+            || self.quarantine.as_ref().is_some_and(|q| fs::canonicalize(dir).is_ok_and(|c| &c == q))
     }
 
-    /// Whether any folder between `path` and its drop root is hidden or the quarantine.
+    /// Whether any folder between `path` and its drop root is excluded, or the root is marked.
     fn excluded_path(&self, path: &Path, roots: &[DropDir]) -> bool {
         let Some(root) = roots.iter().find(|r| path.starts_with(&r.path)) else {
             return true;
@@ -284,7 +289,7 @@ impl Scanner {
         let mut dir = path.parent();
         while let Some(d) = dir {
             if d == root.path {
-                return false;
+                return d.join(IGNORE_MARKER).exists();
             }
             if self.excluded_dir(d) {
                 return true;
@@ -304,6 +309,9 @@ impl Scanner {
 
     /// Like [`Scanner::walk`] for a drop folder itself, which may have any name.
     fn walk_root(&self, dir: &Path, out: &mut Vec<PathBuf>) {
+        if dir.join(IGNORE_MARKER).exists() {
+            return;
+        }
         let Ok(entries) = fs::read_dir(dir) else {
             return;
         };
