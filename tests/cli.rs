@@ -490,3 +490,38 @@ fn commands_run_on_built_in_defaults_outside_an_installation() {
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(String::from_utf8_lossy(&o.stderr).contains("missing.toml"));
 }
+
+/// `satd ingest` of a FIFO, or of a link to a device, returns at once with a warning naming the
+/// path, instead of reading forever.
+#[test]
+fn ingest_skips_fifos_and_devices_instead_of_hanging() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("a.fits");
+    assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let zero = dir.path().join("z.fits");
+    std::os::unix::fs::symlink("/dev/zero", &zero).unwrap();
+    let state = dir.path().join("state");
+    let mut child = std::process::Command::new(common::satd_bin())
+        .args(["--state-dir", state.to_str().unwrap(), "ingest", fifo.to_str().unwrap(), zero.to_str().unwrap()])
+        .env_remove("SATD_CONFIG")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t.elapsed() > std::time::Duration::from_secs(20) {
+            let _ = child.kill();
+            panic!("satd ingest of a FIFO and /dev/zero did not return");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    for p in [&fifo, &zero] {
+        let line = err.lines().find(|l| l.contains(p.to_str().unwrap())).unwrap_or_else(|| panic!("{err}"));
+        assert!(line.contains("not a regular file"), "{line}");
+    }
+    assert!(String::from_utf8_lossy(&o.stdout).contains("0 files seen"), "{}", text(&o));
+}

@@ -39,6 +39,11 @@ pub fn run(globals: &Globals, paths: &[PathBuf]) -> Result<(), Failure> {
 }
 
 pub fn print_summary(s: &IntakeSummary) {
+    // What was skipped and why (names that are not frames, FIFOs, unreadable folders) goes to
+    // stderr, one line per path.
+    for w in &s.warnings {
+        eprintln!("satd: warning: {w}");
+    }
     println!(
         "ingested: {} files seen, {} new frames, {} unchanged, {} duplicates, {} rejected",
         s.n_seen, s.n_new_frames, s.n_unchanged, s.n_duplicates, s.n_rejected

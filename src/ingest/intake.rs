@@ -277,6 +277,9 @@ fn collect_files(
         let md = fs::metadata(path).map_err(|source| IntakeError::Input { path: path.clone(), source })?;
         if md.is_dir() {
             walk(path, quarantine, &mut files, warnings);
+        } else if !md.is_file() {
+            // A FIFO or a device (or a link to one) never ends: reading it would hang intake.
+            warnings.push(format!("{}: not a regular file (a FIFO, socket or device); skipped", path.display()));
         } else if is_candidate(path) {
             files.push(path.clone());
         } else {
