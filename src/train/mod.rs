@@ -165,8 +165,9 @@ pub struct TrainConfig {
     /// frames join in pairs (one per side) at evenly spaced steps until then.
     pub registration_end: f64,
     /// Sweep start search (pose_init = "sweep" or "flyby", passes without a pose prior): total
-    /// rotations over the pass, in degrees, tried about 8 in-plane axes (plus no sweep) in short
-    /// runs scored on left-out probe frames; the best three are rerun 3× longer and the best starts
+    /// rotations over the pass, in degrees, tried about 4 in-plane axes 45° apart, each in one
+    /// sense (plus no sweep), in short runs scored on left-out probe frames; the best start, its
+    /// mirror image and the best of another axis or size are rerun 3× longer and the best starts
     /// the real run. Gradient descent alone stays in the basin of its start (the field absorbs the
     /// rest). Empty = off. On by default; under the linear loss it took about 45 s on the reference pass:
     /// with the flyby start, [15.0, 30.0, 90.0] gives 0.40–0.46° rotation error and 45.8–45.9 dB
