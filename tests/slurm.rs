@@ -495,17 +495,30 @@ fn overhead_against_local() {
                     event_time(&published) - done
                 );
             }
-            rows.push((executor, wall));
+            // The same pass, trained with the same settings, is the same model either way.
+            let result = (
+                published["n_training_frames"].as_u64(),
+                published["train_steps"].as_u64(),
+                published["heldout_psnr_db"].as_f64().map(|p| (p * 1e6).round() as i64),
+            );
+            assert!(result.0.is_some() && result.1.is_some(), "{published}");
+            assert_eq!(published["slurm_job_id"].is_string(), executor == "slurm", "{published}");
+            rows.push((executor, wall, result));
         }
     }
+    let results: Vec<_> = rows.iter().map(|r| r.2).collect();
+    assert!(results.windows(2).all(|w| w[0] == w[1]), "runs differ between executors or rounds: {rows:?}");
     let mean = |x: &str| {
         let v: Vec<f64> = rows.iter().filter(|r| r.0 == x).map(|r| r.1).collect();
         v.iter().sum::<f64>() / v.len() as f64
     };
+    let overhead = mean("slurm") - mean("local");
     println!(
-        "mean queued -> published: local {:.2} s, slurm {:.2} s, overhead {:.2} s",
+        "mean queued -> published: local {:.2} s, slurm {:.2} s, overhead {overhead:.2} s",
         mean("local"),
-        mean("slurm"),
-        mean("slurm") - mean("local")
+        mean("slurm")
     );
+    // Measured on the 2-core machine: 1.5 s (queue and job start-up 0.8–2.0 s). Ten times that
+    // means a lost poll or a stuck job, not a slow cluster.
+    assert!(overhead < 15.0, "Slurm adds {overhead:.1} s a pass");
 }
