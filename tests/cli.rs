@@ -508,14 +508,7 @@ fn ingest_skips_fifos_and_devices_instead_of_hanging() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let t = std::time::Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        if t.elapsed() > std::time::Duration::from_secs(20) {
-            let _ = child.kill();
-            panic!("satd ingest of a FIFO and /dev/zero did not return");
-        }
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    common::exit_within(&mut child, std::time::Duration::from_secs(20), "satd ingest of a FIFO and /dev/zero");
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let err = String::from_utf8_lossy(&o.stderr);

@@ -721,17 +721,7 @@ fn a_second_daemon_on_the_same_state_directory_refuses_to_start() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let t = Instant::now();
-    let exit = loop {
-        if let Some(s) = second.try_wait().unwrap() {
-            break s;
-        }
-        if t.elapsed() > Duration::from_secs(10) {
-            let _ = second.kill();
-            panic!("a second daemon kept running on the same state directory");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let exit = common::exit_within(&mut second, Duration::from_secs(10), "a second daemon on the same state directory");
     let mut said = String::new();
     std::io::Read::read_to_string(&mut second.stderr.take().unwrap(), &mut said).unwrap();
     assert_eq!(exit.code(), Some(1), "{said}");

@@ -662,7 +662,10 @@ fn crop_center_resize(
     // at the pass's drift track about its time. Scoring it is the point of a dim frame; the
     // held-out camera fit then takes up the track's error as an image-plane offset.
     let track_fallback = |w: &Work| replayed_registration.and_then(|r| track_centre_at(r, unix_s(w)));
-    let (mut found, undetected): (Vec<Option<(ObjectInfo, crop::Silhouette)>>, Vec<Option<String>>) = works
+    // Per frame: the detection, or for an undetected frame with a track to fall back on, the reason
+    // it was not detected and its centre on the track.
+    type Undetected = Option<(String, (f64, f64))>;
+    let (mut found, undetected): (Vec<Option<(ObjectInfo, crop::Silhouette)>>, Vec<Undetected>) = works
         .par_iter_mut()
         .map(|w| {
             if w.rejected.is_some() {
@@ -670,11 +673,13 @@ fn crop_center_resize(
             }
             match crop::detect_silhouette_above(&w.frame, cfg, sigma_floor) {
                 Ok(o) => (Some(o), None),
-                Err(reason) if track_fallback(w).is_some() => (None, Some(reason)),
-                Err(reason) => {
-                    w.reject(NAME, reason);
-                    (None, None)
-                }
+                Err(reason) => match track_fallback(w) {
+                    Some(centre) => (None, Some((reason, centre))),
+                    None => {
+                        w.reject(NAME, reason);
+                        (None, None)
+                    }
+                },
             }
         })
         .unzip();
@@ -696,13 +701,13 @@ fn crop_center_resize(
         Some(record) => found
             .iter()
             .zip(works.iter())
-            .map(|(f, w)| match f {
+            .zip(&undetected)
+            .map(|((f, w), undetected)| match f {
                 Some((o, _)) => {
                     let (dx, dy) = registration_offset_at(record, unix_s(w));
                     Some((o.cx + dx, o.cy + dy))
                 }
-                None if w.rejected.is_none() => track_fallback(w),
-                None => None,
+                None => undetected.as_ref().map(|(_, centre)| *centre),
             })
             .collect(),
         None => crop::registered_centres(&found, &order),
@@ -754,16 +759,13 @@ fn crop_center_resize(
     let per_frame = objects.par_iter().zip(centres.par_iter()).zip(undetected.par_iter());
     works.par_iter_mut().zip(per_frame).for_each(|(w, ((o, c), undetected))| {
         let Some((cx, cy)) = c else { return };
-        if w.rejected.is_some() {
-            return;
-        }
         let (x0, y0) = (cx - side / 2.0, cy - side / 2.0);
         crop::apply_window(&mut w.frame, x0, y0, side, side, size, size);
         let mut numbers = vec![("cx", *cx), ("cy", *cy)];
         let geometry = [("x0", x0), ("y0", y0), ("scale", side / size as f64)];
         let Some(o) = o else {
             numbers.extend(geometry);
-            let why = undetected.as_deref().unwrap_or("no object");
+            let why = undetected.as_ref().map_or("no object", |(reason, _)| reason.as_str());
             w.decide(NAME, Outcome::Warning, format!("{why}: cropped on the pass's drift track at this time"), numbers);
             calibrate::fill_masked(&mut w.frame.pixels, &w.frame.valid, size, size);
             return;

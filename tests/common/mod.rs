@@ -166,6 +166,22 @@ impl Drop for Daemon {
     }
 }
 
+/// Waits for `child` to exit; past `timeout` kills it and panics with `what`: for commands that
+/// must return, where a bug would make them run forever.
+pub fn exit_within(child: &mut Child, timeout: Duration, what: &str) -> ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            panic!("{what} did not exit within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 /// Polls `cond` until it holds; panics with `what` after `timeout`.
 pub fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
     let start = Instant::now();
