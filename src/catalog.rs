@@ -1121,7 +1121,9 @@ fn frames_for_grouping(conn: &Connection, path: &Path) -> Result<Vec<GroupInput>
                     frame_id: r.get(0)?,
                     sha256: content_key(&r.get::<_, String>(1)?, r.get(2)?),
                     target: r.get(3)?,
-                    time: r.get::<_, Option<i64>>(4)?.map(UtcTime::from_unix_us),
+                    // A time outside the years 0001-9999 (stored by an older reader) is no time:
+                    // the frame is rejected and cannot give a pass an id that does not parse.
+                    time: r.get::<_, Option<i64>>(4)?.and_then(UtcTime::try_from_unix_us),
                 })
             })?
             .collect()
@@ -1275,14 +1277,22 @@ impl CatalogTx<'_> {
         {
             let mut st = self
                 .tx
-                .prepare_cached("UPDATE frames SET status = ?2, reason = ?3 WHERE id = ?1")
+                // A frame without a time carries the header's reason (a time outside the years
+                // 0001-9999, say) in its metadata; the status names it.
+                .prepare_cached(
+                    "UPDATE frames SET status = ?2, reason = ?3 || CASE WHEN ?4
+                         THEN COALESCE(': ' || json_extract(meta_json, '$.time_problem'), '') ELSE '' END
+                     WHERE id = ?1",
+                )
                 .ctx(path, "preparing a frame status update")?;
             for r in &grouping.rejected {
                 let status = match r.reason {
                     RejectReason::Duplicate { .. } => "duplicate",
                     RejectReason::NoTime | RejectReason::NoTarget => "rejected",
                 };
-                st.execute(params![r.frame_id, status, r.reason.to_string()]).ctx(path, "setting a frame status")?;
+                let name_time_problem = r.reason == RejectReason::NoTime;
+                st.execute(params![r.frame_id, status, r.reason.to_string(), name_time_problem])
+                    .ctx(path, "setting a frame status")?;
             }
         }
 
@@ -1324,16 +1334,16 @@ impl CatalogTx<'_> {
             if assigned[i].is_some() {
                 continue;
             }
-            let mut start = p.start;
-            let id = loop {
-                let id = PassId::new(&p.target, start);
-                let taken =
-                    claimed.contains(id.as_str()) || existing.get(id.as_str()).is_some_and(|e| e.target != p.target);
-                if !taken {
-                    break id;
-                }
-                start = start.plus_seconds(1.0);
-            };
+            // The first free stamp at or after the start; at the end of the time range, before it.
+            let later = (0..).map_while(|k: i64| p.start.checked_plus_seconds(k as f64));
+            let earlier = (1..).map_while(|k: i64| p.start.checked_plus_seconds(-(k as f64)));
+            let id = later
+                .chain(earlier)
+                .map(|start| PassId::new(&p.target, start))
+                .find(|id| {
+                    !claimed.contains(id.as_str()) && !existing.get(id.as_str()).is_some_and(|e| e.target != p.target)
+                })
+                .expect("the time range holds more stamps than a catalog holds passes");
             claimed.insert(id.to_string());
             assigned[i] = Some(id.to_string());
         }

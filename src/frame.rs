@@ -131,6 +131,10 @@ pub struct FrameMeta {
     pub time: Option<UtcTime>,
     /// Which keyword(s) the time came from, e.g. "DATE-OBS" or "DATE-OBS+UT".
     pub time_source: Option<String>,
+    /// Why the header's time keywords gave no time, when it had some (a time outside the years
+    /// 0001-9999, a malformed date); the grouping names it when it rejects the frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_problem: Option<String>,
     pub mjd_obs: Option<f64>,
     /// Target string exactly as the header gave it (untrusted: sanitise before using in paths).
     pub target: Option<String>,

@@ -98,7 +98,7 @@ pub enum RejectReason {
 impl fmt::Display for RejectReason {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            RejectReason::NoTime => f.write_str("no observation time in the header"),
+            RejectReason::NoTime => f.write_str("no usable observation time in the header"),
             RejectReason::NoTarget => f.write_str("no target in the header"),
             RejectReason::Duplicate { of } => write!(f, "duplicate of frame {of}"),
         }
@@ -432,7 +432,7 @@ mod tests {
             reasons,
             vec![
                 (3, "no target in the header".to_string()),
-                (4, "no observation time in the header".to_string()),
+                (4, "no usable observation time in the header".to_string()),
                 (5, "no target in the header".to_string()),
                 (6, "duplicate of frame 1".to_string()),
             ]

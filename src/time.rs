@@ -2,7 +2,12 @@
 //!
 //! A `UtcTime` is microseconds since 1970-01-01T00:00:00 UTC on the civil (leap-second-free) axis,
 //! which is what FITS DATE-OBS strings denote. Microseconds are finer than any exposure timestamp
-//! and keep the arithmetic exact in i64. Leap seconds matter only when converting from TAI or TT,
+//! and keep the arithmetic exact in i64. Every `UtcTime` lies in the years 0001–9999: that is
+//! what a four-digit ISO year and a pass id's stamp can spell, so a time that exists as a value
+//! always prints and parses back. Constructors from outside data are checked (`None` or an
+//! error past the range, including a leap second rolling 9999-12-31 over and a TAI/TT shift
+//! moving year 1 into year 0); the few infallible ones, for the crate's own clock readings and
+//! catalog columns, saturate at the ends of the range. Leap seconds matter only when converting from TAI or TT,
 //! so the table of TAI−UTC offsets lives here. Pure functions; no clock is read.
 
 use std::fmt;
@@ -15,6 +20,11 @@ const US_PER_DAY: i64 = 86_400_000_000;
 /// TT − TAI, exact by definition.
 const TT_MINUS_TAI_S: f64 = 32.184;
 
+/// 0001-01-01T00:00:00 UTC, the earliest representable time.
+const MIN_UNIX_US: i64 = -719_162 * US_PER_DAY;
+/// 9999-12-31T23:59:59.999999 UTC, the latest representable time.
+const MAX_UNIX_US: i64 = 2_932_897 * US_PER_DAY - 1;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct UtcTime {
     unix_us: i64,
@@ -26,6 +36,8 @@ pub enum TimeError {
     Unparseable(String),
     #[error("'{0}' names a date or time that does not exist")]
     OutOfRange(String),
+    #[error("'{0}' lies outside the years 0001-9999 that a frame time may have")]
+    OutsideYears(String),
 }
 
 /// The time scale a header's times are written in (FITS TIMESYS).
@@ -37,6 +49,15 @@ pub enum TimeScale {
 }
 
 impl TimeScale {
+    /// The TIMESYS name of the scale.
+    pub fn name(self) -> &'static str {
+        match self {
+            TimeScale::Utc => "UTC",
+            TimeScale::Tai => "TAI",
+            TimeScale::Tt => "TT",
+        }
+    }
+
     /// Parses TIMESYS; `None` for scales this reader does not convert (the caller warns).
     pub fn from_timesys(s: &str) -> Option<TimeScale> {
         match s.trim().to_ascii_uppercase().as_str() {
@@ -119,12 +140,21 @@ fn tai_minus_utc_s(unix_s: i64) -> i64 {
 }
 
 impl UtcTime {
+    /// The earliest representable time, 0001-01-01T00:00:00 UTC.
+    pub const MIN: UtcTime = UtcTime { unix_us: MIN_UNIX_US };
+    /// The latest representable time, 9999-12-31T23:59:59.999999 UTC.
+    pub const MAX: UtcTime = UtcTime { unix_us: MAX_UNIX_US };
+
+    /// A time from microseconds since the Unix epoch, saturating at [`UtcTime::MIN`] and
+    /// [`UtcTime::MAX`]: for the crate's own clock readings and catalog columns it wrote.
+    /// Outside data goes through [`UtcTime::try_from_unix_us`].
     pub fn from_unix_us(unix_us: i64) -> Self {
-        UtcTime { unix_us }
+        UtcTime { unix_us: unix_us.clamp(MIN_UNIX_US, MAX_UNIX_US) }
     }
 
-    pub fn from_unix_seconds(s: f64) -> Self {
-        UtcTime { unix_us: (s * 1e6).round() as i64 }
+    /// A time from microseconds since the Unix epoch; `None` outside the years 0001–9999.
+    pub fn try_from_unix_us(unix_us: i64) -> Option<Self> {
+        (MIN_UNIX_US..=MAX_UNIX_US).contains(&unix_us).then_some(UtcTime { unix_us })
     }
 
     pub fn unix_us(self) -> i64 {
@@ -144,13 +174,23 @@ impl UtcTime {
         if !(0.0..61.0).contains(&s) || !s.is_finite() {
             return None;
         }
+        // The year bound first keeps the day arithmetic far from i64 overflow.
+        if !(1..=9999).contains(&y) {
+            return None;
+        }
         let day_us = days_from_civil(y, mo, d) * US_PER_DAY;
         let tod_us = (h as i64 * 3600 + mi as i64 * 60) * 1_000_000 + (s * 1e6).round() as i64;
-        Some(UtcTime { unix_us: day_us + tod_us })
+        UtcTime::try_from_unix_us(day_us + tod_us)
     }
 
-    pub fn from_mjd(mjd: f64) -> Self {
-        UtcTime { unix_us: ((mjd - MJD_UNIX_EPOCH) * US_PER_DAY as f64).round() as i64 }
+    /// A time from a Modified Julian Date; `None` for NaN, infinities and MJDs outside the years
+    /// 0001–9999.
+    pub fn from_mjd(mjd: f64) -> Option<Self> {
+        let us = (mjd - MJD_UNIX_EPOCH) * US_PER_DAY as f64;
+        if !us.is_finite() || us < MIN_UNIX_US as f64 || us > MAX_UNIX_US as f64 {
+            return None;
+        }
+        UtcTime::try_from_unix_us(us.round() as i64)
     }
 
     pub fn mjd(self) -> f64 {
@@ -162,10 +202,11 @@ impl UtcTime {
         self.mjd() + 2_400_000.5
     }
 
-    /// Converts a time read on another scale to UTC.
-    pub fn from_scale(t: UtcTime, scale: TimeScale) -> UtcTime {
+    /// Converts a time read on another scale to UTC; `None` where the shift leaves the years
+    /// 0001–9999 (a TAI time in the first half-minute of year 1).
+    pub fn from_scale(t: UtcTime, scale: TimeScale) -> Option<UtcTime> {
         let offset_s = match scale {
-            TimeScale::Utc => return t,
+            TimeScale::Utc => return Some(t),
             TimeScale::Tai => 0.0,
             TimeScale::Tt => TT_MINUS_TAI_S,
         };
@@ -173,7 +214,7 @@ impl UtcTime {
         // approximate UTC, which is exact except within a minute of a leap second.
         let approx_tai_us = t.unix_us - (offset_s * 1e6).round() as i64;
         let leap = tai_minus_utc_s(approx_tai_us.div_euclid(1_000_000) - 37);
-        UtcTime { unix_us: approx_tai_us - leap * 1_000_000 }
+        UtcTime::try_from_unix_us(approx_tai_us - leap * 1_000_000)
     }
 
     /// Calendar fields (year, month, day, hour, minute, second, microsecond).
@@ -218,7 +259,15 @@ impl UtcTime {
             Some(tm) => parse_hms_fields(tm).ok_or_else(bad)?,
             None => (0, 0, 0.0),
         };
-        UtcTime::from_civil(y, m as u32, d as u32, h, mi, s).ok_or_else(|| TimeError::OutOfRange(text.to_string()))
+        if !(1..=9999).contains(&y) {
+            return Err(TimeError::OutsideYears(text.to_string()));
+        }
+        if !(1..=12).contains(&m) || d == 0 || d > days_in_month(y, m as u32) as i64 {
+            return Err(TimeError::OutOfRange(text.to_string()));
+        }
+        // Valid fields that still fail can only be the last second of 9999 rolled over by a
+        // leap second (or its rounding).
+        UtcTime::from_civil(y, m as u32, d as u32, h, mi, s).ok_or_else(|| TimeError::OutsideYears(text.to_string()))
     }
 
     /// Parses the pre-1999 FITS date form `DD/MM/YY`, years 1900–1999 as the standard says.
@@ -237,8 +286,12 @@ impl UtcTime {
     }
 
     /// Either accepted date form: ISO first, then `DD/MM/YY`.
+    /// An ISO date that parsed but names no representable time keeps that reason.
     pub fn parse_any_date(text: &str) -> Result<Self, TimeError> {
-        UtcTime::parse_iso(text).or_else(|_| UtcTime::parse_legacy_date(text))
+        match UtcTime::parse_iso(text) {
+            Err(TimeError::Unparseable(_)) => UtcTime::parse_legacy_date(text),
+            iso => iso,
+        }
     }
 
     /// This date's midnight plus a time of day `HH:MM:SS[.fff]` (the UT / TIME-OBS keywords).
@@ -246,7 +299,8 @@ impl UtcTime {
         let (h, mi, s) = parse_hms_fields(hms).ok_or_else(|| TimeError::Unparseable(hms.to_string()))?;
         let midnight = self.unix_us.div_euclid(US_PER_DAY) * US_PER_DAY;
         let tod = (h as i64 * 3600 + mi as i64 * 60) * 1_000_000 + (s * 1e6).round() as i64;
-        Ok(UtcTime { unix_us: midnight + tod })
+        UtcTime::try_from_unix_us(midnight + tod)
+            .ok_or_else(|| TimeError::OutsideYears(format!("{} {hms}", self.to_iso())))
     }
 
     /// Whether the time of day is exactly midnight (a date-only value).
@@ -258,8 +312,19 @@ impl UtcTime {
         (self.unix_us - earlier.unix_us) as f64 * 1e-6
     }
 
+    /// This time plus `s` seconds, saturating at the ends of the range (for leases, cadences
+    /// and other offsets the crate computes itself).
     pub fn plus_seconds(self, s: f64) -> UtcTime {
-        UtcTime { unix_us: self.unix_us + (s * 1e6).round() as i64 }
+        UtcTime::from_unix_us(self.unix_us.saturating_add((s * 1e6).round() as i64))
+    }
+
+    /// This time plus `s` seconds; `None` if that leaves the years 0001–9999.
+    pub fn checked_plus_seconds(self, s: f64) -> Option<UtcTime> {
+        let us = s * 1e6;
+        if !us.is_finite() {
+            return None;
+        }
+        UtcTime::try_from_unix_us(self.unix_us.checked_add(us.round() as i64)?)
     }
 }
 
@@ -308,6 +373,56 @@ impl<'de> Deserialize<'de> for UtcTime {
     }
 }
 
+/// The range invariant: what is refused, what saturates, and that every time prints a stamp.
+#[cfg(test)]
+mod range_tests {
+    use super::*;
+
+    #[test]
+    fn the_range_ends_are_the_first_and_last_microsecond_of_years_1_and_9999() {
+        assert_eq!(UtcTime::MIN.to_iso(), "0001-01-01T00:00:00.000000Z");
+        assert_eq!(UtcTime::MAX.to_iso(), "9999-12-31T23:59:59.999999Z");
+        assert_eq!(UtcTime::MIN.unix_us(), days_from_civil(1, 1, 1) * US_PER_DAY);
+        assert_eq!(UtcTime::MAX.unix_us(), days_from_civil(10000, 1, 1) * US_PER_DAY - 1);
+        assert_eq!(UtcTime::parse_iso(&UtcTime::MAX.to_iso()), Ok(UtcTime::MAX));
+    }
+
+    #[test]
+    fn times_past_the_range_are_refused_with_their_reason() {
+        let leap_rollover = "9999-12-31T23:59:60.5";
+        assert_eq!(UtcTime::parse_iso(leap_rollover), Err(TimeError::OutsideYears(leap_rollover.into())));
+        // 60.9999996 s rounds to the next minute's first second, still inside the range.
+        assert_eq!(
+            UtcTime::parse_iso("2016-12-31T23:59:60.9999996").map(UtcTime::to_iso),
+            Ok("2017-01-01T00:00:01.000000Z".to_string())
+        );
+        assert!(matches!(UtcTime::parse_iso("0000-06-01T00:00:00"), Err(TimeError::OutsideYears(_))));
+        assert!(matches!(UtcTime::parse_iso("9999-02-30T00:00:00"), Err(TimeError::OutOfRange(_))));
+        let first_second_tai = UtcTime::parse_iso("0001-01-01T00:00:05").unwrap();
+        assert_eq!(UtcTime::from_scale(first_second_tai, TimeScale::Tai), None);
+        assert_eq!(UtcTime::from_scale(first_second_tai, TimeScale::Utc), Some(first_second_tai));
+        for mjd in [f64::NAN, f64::INFINITY, -1e300, -678_576.0, 2_973_484.0] {
+            assert_eq!(UtcTime::from_mjd(mjd), None, "MJD {mjd}");
+        }
+        assert_eq!(UtcTime::from_mjd(-678_575.0), Some(UtcTime::MIN));
+        assert_eq!(UtcTime::MAX.checked_plus_seconds(1e-6), None);
+        assert_eq!(UtcTime::MAX.plus_seconds(10.0), UtcTime::MAX);
+        assert_eq!(UtcTime::from_unix_us(i64::MIN), UtcTime::MIN);
+        assert_eq!(UtcTime::try_from_unix_us(i64::MAX), None);
+        let date = UtcTime::parse_iso("9999-12-31").unwrap();
+        assert!(matches!(date.with_time_of_day("23:59:60.5"), Err(TimeError::OutsideYears(_))));
+    }
+
+    #[test]
+    fn every_representable_time_gives_a_compact_stamp_of_four_digit_years() {
+        for t in [UtcTime::MIN, UtcTime::MAX, UtcTime::from_unix_us(0), UtcTime::from_unix_us(-1)] {
+            let stamp = t.to_compact();
+            assert_eq!(stamp.len(), 16, "{stamp}");
+            assert!(stamp.bytes().next().is_some_and(|b| b.is_ascii_digit()), "{stamp}");
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -320,7 +435,7 @@ mod tests {
         // MJD 51544.5 is 2000-01-01T12:00:00 UTC.
         let j2000 = UtcTime::parse_iso("2000-01-01T12:00:00").unwrap();
         assert!((j2000.mjd() - 51544.5).abs() < 1e-9);
-        assert_eq!(UtcTime::from_mjd(51544.5), j2000);
+        assert_eq!(UtcTime::from_mjd(51544.5), Some(j2000));
     }
 
     #[test]
@@ -338,11 +453,11 @@ mod tests {
     #[test]
     fn tai_and_tt_convert_with_leap_seconds() {
         let tai = UtcTime::parse_iso("2020-06-01T00:00:37").unwrap();
-        assert_eq!(UtcTime::from_scale(tai, TimeScale::Tai).to_iso(), "2020-06-01T00:00:00.000000Z");
+        assert_eq!(UtcTime::from_scale(tai, TimeScale::Tai).unwrap().to_iso(), "2020-06-01T00:00:00.000000Z");
         let tt = UtcTime::parse_iso("2020-06-01T00:01:09.184").unwrap();
-        assert_eq!(UtcTime::from_scale(tt, TimeScale::Tt).to_iso(), "2020-06-01T00:00:00.000000Z");
+        assert_eq!(UtcTime::from_scale(tt, TimeScale::Tt).unwrap().to_iso(), "2020-06-01T00:00:00.000000Z");
         let tai_1999 = UtcTime::parse_iso("1999-06-01T00:00:32").unwrap();
-        assert_eq!(UtcTime::from_scale(tai_1999, TimeScale::Tai).to_iso(), "1999-06-01T00:00:00.000000Z");
+        assert_eq!(UtcTime::from_scale(tai_1999, TimeScale::Tai).unwrap().to_iso(), "1999-06-01T00:00:00.000000Z");
     }
 
     #[test]

@@ -518,3 +518,59 @@ fn ingest_skips_fifos_and_devices_instead_of_hanging() {
     }
     assert!(String::from_utf8_lossy(&o.stdout).contains("0 files seen"), "{}", text(&o));
 }
+
+#[test]
+fn frames_with_impossible_times_are_rejected_with_their_reason_and_every_other_pass_forms() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good");
+    let bad = dir.path().join("bad");
+    let state = dir.path().join("state");
+    let o = satd(&["simulate", "--preset", "tiny", "--out", good.to_str().unwrap(), "--seed", "3"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    std::fs::create_dir(&bad).unwrap();
+    // A leap second that rolls the last second of 9999 into year 10000, a TAI time that the
+    // 32 s shift moves into year 0, a year 0, and the last representable second (which is fine).
+    fits_with(&bad.join("leap.fits"), &[("OBJECT", "BAD-SAT"), ("DATE-OBS", "9999-12-31T23:59:60.5")]);
+    fits_with(&bad.join("tai.fits"), &[("OBJECT", "BAD-SAT"), ("DATE-OBS", "0001-01-01T00:00:05"), ("TIMESYS", "TAI")]);
+    fits_with(&bad.join("year0.fits"), &[("OBJECT", "BAD-SAT"), ("DATE-OBS", "0000-06-01T00:00:00")]);
+    fits_with(&bad.join("last.fits"), &[("OBJECT", "LATE-SAT"), ("DATE-OBS", "9999-12-31T23:59:59")]);
+
+    let cfg = shipped_config();
+    let common = ["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap()];
+    // The bad frames land first: the pass that arrives after them must still form.
+    for folder in [&bad, &good] {
+        let mut ingest = common.to_vec();
+        ingest.extend(["ingest", folder.to_str().unwrap()]);
+        let o = satd(&ingest);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    }
+    let mut status = common.to_vec();
+    status.extend(["status", "--json"]);
+    let o = satd(&status);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let passes = s["passes"].as_array().expect("passes array");
+    let good_pass = passes.iter().find(|p| p["target"] != "LATE-SAT").expect("the good pass formed");
+    assert_eq!(good_pass["n_frames"], 8, "{s:#}");
+    let late = passes.iter().find(|p| p["target"] == "LATE-SAT").expect("the last second of 9999 is a time");
+    assert_eq!(late["id"], "LATE-SAT-99991231T235959Z");
+    let reason_of = |name: &str| {
+        s["rejected"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["path"].as_str().is_some_and(|p| p.ends_with(name)))
+            .and_then(|r| r["reason"].as_str().map(str::to_string))
+            .unwrap_or_else(|| panic!("{name} not rejected: {s:#}"))
+    };
+    for (name, why) in [
+        ("leap.fits", "'9999-12-31T23:59:60.5' lies outside the years 0001-9999"),
+        ("tai.fits", "DATE-OBS = 0001-01-01T00:00:05.000000Z in TAI falls before UTC year 0001"),
+        ("year0.fits", "'0000-06-01T00:00:00' lies outside the years 0001-9999"),
+    ] {
+        let reason = reason_of(name);
+        assert!(reason.starts_with("no usable observation time in the header: "), "{name}: {reason}");
+        assert!(reason.contains(why), "{name}: {reason}");
+    }
+    assert_eq!(passes.len(), 2, "{s:#}");
+}

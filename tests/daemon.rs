@@ -18,18 +18,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{satd_bin, site_command, status_json, text, wait_until, Daemon};
-
-/// Settings for training small enough that a tiny pass publishes in seconds.
-const FAST_TRAINING: &[&str] = &[
-    "train.max_steps=150",
-    "train.time_budget_s=20",
-    "train.train_resolution=32",
-    "train.grid_resolution=24",
-    "train.rays_per_step=256",
-    "train.checkpoint_every=10",
-    "train.threads=1",
-];
+use common::{satd_bin, site_command, status_json, text, wait_until, Daemon, FAST_TRAINING};
 
 /// One installation: drop, state and output folders and a config file pointing at them.
 struct Site {
@@ -767,4 +756,60 @@ fn folders_marked_satd_ignore_are_skipped_by_the_daemon_as_by_ingest() {
     let o = site.run(&["ingest", site.drop.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(n_frames_by_target(&site.status()), [("SAT-A".to_string(), 1)]);
+}
+
+#[test]
+fn lines_to_the_journal_stream_carry_their_priority_and_other_stdouts_stay_plain_json() {
+    use std::os::unix::fs::MetadataExt;
+    let site = Site::new(&["group.quiet_period_s=1.0"]);
+    let a = site.simulate("SAT-A", 1);
+    let log = site.dir.path().join("journal-stream.log");
+    let stream = fs::File::create(&log).unwrap();
+    let md = stream.metadata().unwrap();
+    let mut child = site
+        .command(&["run"])
+        .env("JOURNAL_STREAM", format!("{}:{}", md.dev(), md.ino()))
+        .stdout(Stdio::from(stream))
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let lines = || fs::read_to_string(&log).unwrap_or_default().lines().map(str::to_string).collect::<Vec<_>>();
+    let has = |prefix: &str, message: &str| {
+        lines().iter().any(|l| l.starts_with(prefix) && l.contains(&format!("\"message\":\"{message}\"")))
+    };
+    wait_until("daemon_started at info", Duration::from_secs(20), || has("<6>{", "daemon_started"));
+    // A bad file is quarantined (a warning); a pass whose files vanish fails (an error).
+    fs::write(site.drop.join("junk.fits"), b"not a FITS file at all").unwrap();
+    wait_until("file_quarantined at warning", Duration::from_secs(20), || has("<4>{", "file_quarantined"));
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    wait_until("8 frames", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    for f in &a {
+        fs::remove_file(site.drop.join(file_name(f))).unwrap();
+    }
+    wait_until("pass_failed at err", Duration::from_secs(30), || has("<3>{", "pass_failed"));
+    let _ = child.kill();
+    let _ = child.wait();
+    for l in lines() {
+        let (prefix, json) = l.split_at(3);
+        assert!(["<3>", "<4>", "<6>", "<7>"].contains(&prefix), "{l}");
+        let event: Value = serde_json::from_str(json).unwrap_or_else(|e| panic!("{e}: {l}"));
+        let expected = match event["level"].as_str() {
+            Some("ERROR") => "<3>",
+            Some("WARN") => "<4>",
+            Some("INFO") => "<6>",
+            _ => "<7>",
+        };
+        assert_eq!(prefix, expected, "{l}");
+    }
+
+    // The same daemon with its stdout in a file that is not the journal's stream writes plain JSON.
+    let mut site = site;
+    let mut daemon = site.start();
+    let plain = fs::read_to_string(&daemon.log).unwrap();
+    assert!(plain.lines().all(|l| l.starts_with('{')), "{plain}");
+    daemon.stop();
 }

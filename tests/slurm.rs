@@ -23,24 +23,15 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{satd_bin, site_command, status_json, text, wait_until, Daemon};
+use common::{satd_bin, site_command, status_json, text, wait_until, Daemon, FAST_TRAINING};
 
 fn script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/slurm_cluster.sh")
 }
 
-/// Training small enough that a tiny pass trains in seconds.
-const FAST_TRAINING: &[&str] = &[
-    "train.max_steps=150",
-    "train.time_budget_s=20",
-    "train.train_resolution=32",
-    "train.grid_resolution=24",
-    "train.rays_per_step=256",
-    "train.checkpoint_every=10",
-    "train.threads=1",
-    "eval.steps=40",
-    "output.n_views=4",
-];
+/// Training small enough that a tiny pass trains in seconds, with a short evaluation and few
+/// novel views on top.
+const FAST_PUBLISHING: &[&str] = &["eval.steps=40", "output.n_views=4"];
 
 /// One cluster at a time on this machine.
 static ONE_CLUSTER: Mutex<()> = Mutex::new(());
@@ -164,7 +155,7 @@ level = "info"
             drop.display()
         );
         fs::write(&config, text).unwrap();
-        let mut sets: Vec<String> = FAST_TRAINING.iter().map(|s| s.to_string()).collect();
+        let mut sets: Vec<String> = FAST_TRAINING.iter().chain(FAST_PUBLISHING).map(|s| s.to_string()).collect();
         sets.extend(extra.iter().map(|s| s.to_string()));
         Site { dir, drop, state, out, config, sets, slurm_conf: cluster.map(|c| c.conf.clone()), n_starts: 0 }
     }

@@ -72,6 +72,9 @@ fn unit_has_the_properties_the_daemon_relies_on() {
     assert!(secs(get("TimeoutStopSec")).is_some_and(|s| s >= 30), "TimeoutStopSec");
     // GPU hosts need device nodes.
     assert_eq!(get("PrivateDevices"), None);
+    assert_eq!(get("StateDirectoryMode"), Some("0750"));
+    assert_eq!(get("CapabilityBoundingSet"), Some(""));
+    assert_eq!(get("SystemCallErrorNumber"), Some("EPERM"));
 }
 
 #[test]
@@ -88,6 +91,30 @@ fn systemd_analyze_verify_accepts_the_unit() {
     assert!(out.status.success(), "systemd-analyze verify failed:\n{stderr}");
     // verify reports some problems as warnings with exit 0: none may mention our unit.
     assert!(!stderr.contains("satd.service"), "systemd-analyze verify complained:\n{stderr}");
+}
+
+#[test]
+fn systemd_analyze_security_rates_the_unit_at_most_2() {
+    if !have("systemd-analyze") {
+        return;
+    }
+    let out = Command::new("systemd-analyze")
+        .args(["security", "--offline=yes", "--no-pager"])
+        .arg(systemd_dir().join("satd.service"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout.lines().find(|l| l.contains("Overall exposure level")).unwrap_or_else(|| {
+        panic!("no exposure level:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    });
+    let score: f64 = line
+        .split(':')
+        .nth(1)
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("unreadable exposure line: {line}"));
+    println!("{line}");
+    assert!(score <= 2.0, "{line}");
 }
 
 #[test]
@@ -125,8 +152,8 @@ fn sysusers_and_tmpfiles_create_the_user_and_folders() {
     assert!(out.status.success(), "tmpfiles: {stderr}");
     use std::os::unix::fs::MetadataExt;
     for (dir, mode) in [
-        ("var/lib/satd", 0o755),
-        ("var/lib/satd/output", 0o755),
+        ("var/lib/satd", 0o750),
+        ("var/lib/satd/output", 0o750),
         ("var/lib/satd/quarantine", 0o750),
         ("var/lib/satd/checkpoints", 0o750),
         ("srv/satd/drop", 0o2775),
@@ -136,4 +163,188 @@ fn sysusers_and_tmpfiles_create_the_user_and_folders() {
         assert_eq!(md.mode() & 0o7777, mode, "{dir} mode");
         assert_eq!(md.uid(), uid, "{dir} owner");
     }
+}
+
+/// The system calls a systemd syscall-filter set allows, with its nested `@groups` expanded.
+fn syscall_set(group: &str) -> std::collections::BTreeSet<String> {
+    let out = Command::new("systemd-analyze").args(["syscall-filter", group]).output().unwrap();
+    assert!(out.status.success(), "systemd-analyze syscall-filter {group}: {}", String::from_utf8_lossy(&out.stderr));
+    let mut set = std::collections::BTreeSet::new();
+    for line in String::from_utf8_lossy(&out.stdout).lines().skip(1).map(str::trim) {
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        if line.starts_with('@') {
+            set.extend(syscall_set(line));
+        } else {
+            set.insert(line.to_string());
+        }
+    }
+    set
+}
+
+/// The calls the unit's `SystemCallFilter=` lines allow: the allow-list, less every `~` list.
+fn unit_allowed_syscalls() -> std::collections::BTreeSet<String> {
+    let mut allowed = std::collections::BTreeSet::new();
+    for (key, value) in service_settings(&unit_text()) {
+        if key != "SystemCallFilter" {
+            continue;
+        }
+        match value.strip_prefix('~') {
+            Some(denied) => {
+                for g in denied.split_whitespace() {
+                    for call in syscall_set(g) {
+                        allowed.remove(&call);
+                    }
+                }
+            }
+            None => {
+                for g in value.split_whitespace() {
+                    allowed.extend(syscall_set(g));
+                }
+            }
+        }
+    }
+    allowed
+}
+
+/// Names of the system calls in an `strace -c` summary table.
+fn traced_syscalls(summary: &str) -> std::collections::BTreeSet<String> {
+    summary
+        .lines()
+        .filter(|l| !l.starts_with('%') && !l.starts_with('-') && !l.trim().is_empty())
+        .filter_map(|l| l.split_whitespace().last().map(str::to_string))
+        .filter(|name| name != "total")
+        .collect()
+}
+
+#[test]
+fn the_daemon_makes_only_system_calls_the_unit_allows() {
+    use std::os::unix::net::UnixDatagram;
+    use std::time::Duration;
+    if !have("systemd-analyze") {
+        return;
+    }
+    if !Command::new("strace").arg("-V").output().is_ok_and(|o| o.status.success()) {
+        common::skip_unless_required(
+            "strace",
+            "`strace` is not installed (apt-get install -y strace); the syscall filter was not checked",
+        );
+        return;
+    }
+    let allowed = unit_allowed_syscalls();
+    for call in ["read", "openat", "inotify_add_watch", "sendmsg", "renameat2", "futex", "ioctl"] {
+        assert!(allowed.contains(call), "the filter must allow {call}: {allowed:?}");
+    }
+    for call in ["setuid", "chroot", "mount", "reboot"] {
+        assert!(!allowed.contains(call), "the filter must deny {call}");
+    }
+
+    // A site like the installed one: a drop folder, state and output, the daemon notifying a
+    // socket as it would systemd, and one tiny pass that it ingests, trains and publishes.
+    let dir = tempfile::tempdir().unwrap();
+    let (drop_dir, state, out) = (dir.path().join("drop"), dir.path().join("state"), dir.path().join("out"));
+    std::fs::create_dir_all(&drop_dir).unwrap();
+    let config = dir.path().join("satd.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[paths]\nstate_dir = {state:?}\noutput_dir = {out:?}\n\n[[drop]]\npath = {drop_dir:?}\nmode = \"watch\"\n\n\
+             [ingest]\nsettle_s = 0.3\n\n[group]\nquiet_period_s = 1.0\n\n[log]\nformat = \"json\"\n"
+        ),
+    )
+    .unwrap();
+    let sim = dir.path().join("sim");
+    let o = common::satd(&[
+        "simulate",
+        "--preset",
+        "tiny",
+        "--seed",
+        "5",
+        "--target",
+        "SAT-S",
+        "--out",
+        sim.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", common::text(&o));
+    let socket_path = dir.path().join("notify.sock");
+    let socket = UnixDatagram::bind(&socket_path).unwrap();
+    socket.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+    // Read the notifications as systemd would: a full datagram queue would block the daemon.
+    let stop_reading = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let reader = {
+        let stop = stop_reading.clone();
+        std::thread::spawn(move || {
+            let (mut buf, mut seen) = ([0u8; 4096], String::new());
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                if let Ok(n) = socket.recv(&mut buf) {
+                    seen.push_str(&String::from_utf8_lossy(&buf[..n]));
+                    seen.push('\n');
+                }
+            }
+            seen
+        })
+    };
+    let sets: Vec<String> = common::FAST_TRAINING.iter().map(|s| s.to_string()).collect();
+
+    let summary = dir.path().join("strace.txt");
+    let validate_summary = dir.path().join("strace-validate.txt");
+    let validate = Command::new("strace")
+        .args(["-f", "-c", "-o"])
+        .arg(&validate_summary)
+        .arg(common::satd_bin())
+        .args(["--config"])
+        .arg(&config)
+        .arg("validate")
+        .output()
+        .unwrap();
+    assert!(validate.status.success(), "{}", common::text(&validate));
+    let run = common::site_command(&config, &sets, &["run"]);
+    let mut strace = Command::new("strace");
+    strace.args(["-f", "-c", "-o"]).arg(&summary).arg(run.get_program()).args(run.get_args());
+    strace.env_remove("SATD_CONFIG").env_remove("RUST_LOG").env("NOTIFY_SOCKET", &socket_path);
+    strace.env("WATCHDOG_USEC", "2000000");
+    let log = dir.path().join("daemon.log");
+    let mut child = strace
+        .stdout(std::fs::File::create(&log).unwrap())
+        .stderr(std::fs::File::create(dir.path().join("daemon.err")).unwrap())
+        .spawn()
+        .unwrap();
+    for entry in std::fs::read_dir(&sim).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "fits") {
+            let tmp = drop_dir.join(format!(".{}.part", p.file_name().unwrap().to_string_lossy()));
+            std::fs::copy(&p, &tmp).unwrap();
+            std::fs::rename(&tmp, drop_dir.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let published = || std::fs::read_to_string(&log).unwrap_or_default().contains("\"pass_published\"");
+    common::wait_until("the pass to publish under strace", Duration::from_secs(240), || {
+        published() || child.try_wait().is_ok_and(|s| s.is_some())
+    });
+    assert!(published(), "the traced daemon did not publish:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+    // SIGTERM to the daemon itself (strace's child), which then stops cleanly.
+    // The daemon lock names its holder as role@host:pid.
+    let holder = std::fs::read_to_string(state.join("daemon.lock")).unwrap();
+    let daemon_pid = holder.trim().rsplit(':').next().unwrap_or_default().to_string();
+    assert!(daemon_pid.parse::<u32>().is_ok(), "no daemon pid in the lock: {holder}");
+    assert!(Command::new("kill").args(["-TERM", &daemon_pid]).status().unwrap().success());
+    let status = common::exit_within(&mut child, Duration::from_secs(60), "the traced daemon");
+    assert!(status.success(), "the traced daemon exited with {status}");
+    stop_reading.store(true, std::sync::atomic::Ordering::Relaxed);
+    let notified = reader.join().unwrap();
+    assert!(notified.contains("READY=1") && notified.contains("STOPPING=1"), "notifications: {notified}");
+
+    let mut made = traced_syscalls(&std::fs::read_to_string(&summary).unwrap());
+    made.extend(traced_syscalls(&std::fs::read_to_string(&validate_summary).unwrap()));
+    assert!(made.len() > 20 && made.contains("inotify_add_watch"), "the trace parsed: {made:?}");
+    // SQLite gives a new journal file its database's owner with fchown, but only when running as
+    // root (its robustFchown); the unit runs as User=satd, where that call is never made.
+    let as_root = std::fs::read_to_string("/proc/self/status")
+        .is_ok_and(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(2) == Some("0")));
+    if as_root {
+        made.remove("fchown");
+    }
+    let refused: Vec<&String> = made.iter().filter(|c| !allowed.contains(*c)).collect();
+    assert!(refused.is_empty(), "the unit's SystemCallFilter refuses calls the daemon makes: {refused:?}");
 }

@@ -143,6 +143,9 @@ fn fill_time(meta: &mut FrameMeta, h: &Cards, cfg: &ReaderConfig, warnings: &mut
         }),
     };
     let mut date_time: Option<(UtcTime, String)> = None;
+    // Why time keywords that are present gave no time; kept apart from the other warnings so a
+    // rejected frame's status can name them.
+    let mut problems: Vec<String> = Vec::new();
     for key in ["DATE-BEG", "DATE-OBS"] {
         let Some(text) = h.text(key) else { continue };
         match UtcTime::parse_any_date(text) {
@@ -167,14 +170,18 @@ fn fill_time(meta: &mut FrameMeta, h: &Cards, cfg: &ReaderConfig, warnings: &mut
                 }
                 break;
             }
-            Err(e) => warnings.push(format!("{key} unusable: {e}")),
+            Err(e) => problems.push(format!("{key} unusable: {e}")),
         }
     }
     meta.mjd_obs = h.number("MJD-OBS");
     if h.text("MJD-OBS").is_some() && meta.mjd_obs.is_none() {
-        warnings.push(format!("MJD-OBS = '{}' is not a number", h.text("MJD-OBS").unwrap_or("")));
+        problems.push(format!("MJD-OBS = '{}' is not a number", h.text("MJD-OBS").unwrap_or("")));
     }
-    let mjd_time = meta.mjd_obs.filter(|m| (0.0..200_000.0).contains(m)).map(UtcTime::from_mjd);
+    // MJD 0 is 1858 and 200 000 is 2406: anything outside is a placeholder or a typo.
+    let mjd_time = meta.mjd_obs.filter(|m| (0.0..200_000.0).contains(m)).and_then(UtcTime::from_mjd);
+    if let (Some(m), None) = (meta.mjd_obs, mjd_time) {
+        problems.push(format!("MJD-OBS = {m} lies outside MJD 0-200000"));
+    }
     match (date_time, mjd_time) {
         (Some((t, source)), mjd) => {
             if let Some(m) = mjd {
@@ -191,18 +198,28 @@ fn fill_time(meta: &mut FrameMeta, h: &Cards, cfg: &ReaderConfig, warnings: &mut
                     ));
                 }
             }
-            meta.time = Some(UtcTime::from_scale(t, scale));
-            meta.time_source = Some(source);
+            meta.time = UtcTime::from_scale(t, scale);
+            if meta.time.is_none() {
+                problems.push(format!("{source} = {} in {} falls before UTC year 0001", t.to_iso(), scale.name()));
+            }
+            meta.time_source = meta.time.map(|_| source);
         }
         (None, Some(m)) => {
-            meta.time = Some(UtcTime::from_scale(m, scale));
-            meta.time_source = Some("MJD-OBS".to_string());
+            meta.time = UtcTime::from_scale(m, scale);
+            if meta.time.is_none() {
+                problems.push(format!("MJD-OBS = {} in {} falls before UTC year 0001", m.to_iso(), scale.name()));
+            }
+            meta.time_source = meta.time.map(|_| "MJD-OBS".to_string());
         }
         (None, None) => {
             meta.time = None;
             meta.time_source = None;
-            warnings.push(MISSING_TIME_WARNING.to_string());
         }
+    }
+    meta.time_problem = (meta.time.is_none() && !problems.is_empty()).then(|| problems.join("; "));
+    warnings.extend(problems);
+    if meta.time.is_none() {
+        warnings.push(MISSING_TIME_WARNING.to_string());
     }
 }
 

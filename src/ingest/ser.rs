@@ -214,7 +214,7 @@ pub fn ticks_to_utc(ticks: i64) -> Option<UtcTime> {
     if ticks <= 0 {
         return None;
     }
-    let t = UtcTime::from_unix_us((ticks - TICKS_AT_UNIX_EPOCH) / 10);
+    let t = UtcTime::try_from_unix_us((ticks - TICKS_AT_UNIX_EPOCH) / 10)?;
     let year = t.civil().0;
     (1950..=2200).contains(&year).then_some(t)
 }

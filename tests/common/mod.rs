@@ -12,6 +12,17 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+/// Settings for training small enough that a tiny pass publishes in seconds.
+pub const FAST_TRAINING: &[&str] = &[
+    "train.max_steps=150",
+    "train.time_budget_s=20",
+    "train.train_resolution=32",
+    "train.grid_resolution=24",
+    "train.rays_per_step=256",
+    "train.checkpoint_every=10",
+    "train.threads=1",
+];
+
 /// A test that cannot run because `tool` is missing: prints `SKIPPED: reason` and returns, unless
 /// `SATD_REQUIRE_TOOLS` (a comma-separated list, which CI sets for every tool it installed) names
 /// the tool, in which case the test fails: a tool CI provides must not be skipped silently.
