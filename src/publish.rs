@@ -7,8 +7,8 @@
 //! it to `v<N>` (refusing to replace an existing version), fsyncs the pass folder, then points
 //! `latest` at `v<N>` by creating a symlink under a temporary name and renaming it over `latest`
 //! (readers never see `latest` missing or dangling). A crash at any moment leaves at worst a
-//! `.staging-*` or `.latest-*` leftover, which [`clean_stale_staging`] removes at start-up; the
-//! `v<N>` folders are only ever complete.
+//! `.staging-*` or `.latest-*` leftover, or a `latest` one version behind, which
+//! [`recover_output_tree`] puts right at start-up; the `v<N>` folders are only ever complete.
 //!
 //! Every path component comes from a [`PassId`] (sanitised by `group`) and a target that is checked
 //! again here, so a header `OBJECT = '../../x'` cannot name a folder outside the output tree.
@@ -38,7 +38,7 @@ pub const MANIFEST_FILE: &str = "manifest.json";
 pub const MANIFEST_SCHEMA: u32 = 1;
 
 /// Why a publication failed. Nothing half-done is visible after any of these: at worst a staging
-/// folder stays behind for [`clean_stale_staging`].
+/// folder stays behind for [`recover_output_tree`].
 #[derive(Debug, thiserror::Error)]
 pub enum PublishError {
     #[error("target '{0}' is not a safe folder name (expected the sanitised form of the pass id)")]
@@ -124,7 +124,7 @@ pub fn pass_dir(output_dir: &Path, pass_id: &PassId) -> PathBuf {
 
 /// Where version `next_version` of a pass is built: `<output>/<target>/<pass_id>/.staging-vN-<pid>`.
 /// The pid keeps a foreground `satd reprocess` and the daemon apart and tells
-/// [`clean_stale_staging`] whether the builder is still alive.
+/// [`recover_output_tree`] whether the builder is still alive.
 pub fn staging_dir_for(output_dir: &Path, target: &str, pass_id: &PassId, next_version: u32) -> PathBuf {
     output_dir
         .join(target)
@@ -206,10 +206,25 @@ pub fn publish_version(
     drop(f);
     fsync_tree(staging_dir)?;
 
+    crash_point("staging_synced");
     fs::rename(staging_dir, &dest).map_err(io_err(&dest, "renaming the staging folder into place"))?;
     sync_dir(&dir)?;
+    crash_point("version_renamed");
     switch_latest(&dir, manifest.version)?;
     Ok(PublishedVersion { version: manifest.version, path: dest })
+}
+
+/// The environment variable that names a [`crash_point`].
+pub const CRASH_AT_ENV: &str = "SATD_CRASH_AT";
+
+/// A place where the crash-consistency tests stop the process: when `SATD_CRASH_AT` names `point`,
+/// the process aborts there, as a power cut or `kill -9` would stop it, so the tests can check
+/// that a restart puts everything right. Unset, it costs one environment lookup per publication.
+pub fn crash_point(point: &str) {
+    if std::env::var_os(CRASH_AT_ENV).is_some_and(|v| v == point) {
+        eprintln!("satd: {CRASH_AT_ENV}={point}: aborting here");
+        std::process::abort();
+    }
 }
 
 /// Points `<pass_dir>/latest` at `v<version>`: a relative symlink under a temporary name, renamed
@@ -292,48 +307,94 @@ fn leftover_pid(name: &str) -> Option<u32> {
     rest.split('-').next()?.parse().ok()
 }
 
-/// Removes `.staging-*` folders and `.latest-*` links left by crashed builders from every pass
-/// folder under `output_dir`, and returns what was removed. Leftovers of a process that is still
-/// alive (a foreground `satd reprocess` building right now) are kept, unless the pid is our own,
-/// which can only be a pid reused from before a crash.
-pub fn clean_stale_staging(output_dir: &Path) -> Result<Vec<PathBuf>, PublishError> {
-    let mut removed = Vec::new();
+/// What [`recover_output_tree`] found and did.
+#[derive(Debug, Default)]
+pub struct Recovery {
+    /// `.staging-*` folders and `.latest-*` links of dead builders, removed.
+    pub removed: Vec<PathBuf>,
+    /// Pass folders whose `latest` was behind their newest complete version (a crash between the
+    /// version's rename and the link switch), with the version `latest` now names.
+    pub relinked: Vec<(PathBuf, u32)>,
+    /// Folders that could not be listed, with the reason; left alone so that one bad folder does
+    /// not stop the daemon serving every other pass.
+    pub unreadable: Vec<(PathBuf, String)>,
+}
+
+/// Brings every pass folder under `output_dir` back to the published protocol's resting state
+/// after a crash, and reports what it did:
+/// - removes `.staging-*` folders and `.latest-*` links left by crashed builders. Leftovers of a
+///   process that is still alive (a foreground `satd reprocess` building right now) are kept,
+///   unless the pid is our own, which can only be a pid reused from before a crash;
+/// - points `latest` at the newest `v<N>` that holds a manifest, where a crash after the rename
+///   left it on an older one: that version is complete (it was fsynced before its rename), and
+///   with `latest` on it the daemon records it instead of training the pass again into a
+///   duplicate version.
+///
+/// Only an unreadable `output_dir` itself is an error.
+pub fn recover_output_tree(output_dir: &Path) -> Result<Recovery, PublishError> {
+    let mut report = Recovery::default();
     let targets = match fs::read_dir(output_dir) {
         Ok(rd) => rd,
-        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(removed),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(report),
         Err(e) => return Err(io_err(output_dir, "listing the output folder")(e)),
     };
-    let me = std::process::id();
     for target in targets.filter_map(|e| e.ok()) {
         if !target.file_type().is_ok_and(|t| t.is_dir()) {
             continue;
         }
-        let Ok(passes) = fs::read_dir(target.path()) else {
-            continue;
+        let passes = match fs::read_dir(target.path()) {
+            Ok(rd) => rd,
+            Err(e) => {
+                report.unreadable.push((target.path(), e.to_string()));
+                continue;
+            }
         };
         for pass in passes.filter_map(|e| e.ok()) {
             if !pass.file_type().is_ok_and(|t| t.is_dir()) {
                 continue;
             }
             let pass_path = pass.path();
-            let entries = fs::read_dir(&pass_path).map_err(io_err(&pass_path, "listing"))?;
-            for entry in entries.filter_map(|e| e.ok()) {
-                let name = entry.file_name().to_string_lossy().into_owned();
-                let Some(pid) = leftover_pid(&name) else {
-                    continue;
-                };
-                if pid != me && process_alive(pid) {
-                    continue;
-                }
-                let path = entry.path();
-                let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
-                let result = if is_dir { fs::remove_dir_all(&path) } else { fs::remove_file(&path) };
-                result.map_err(io_err(&path, "removing a stale staging leftover"))?;
-                removed.push(path);
+            if let Err(e) = recover_pass_folder(&pass_path, &mut report) {
+                report.unreadable.push((pass_path, e.to_string()));
             }
         }
     }
-    Ok(removed)
+    Ok(report)
+}
+
+fn recover_pass_folder(pass_path: &Path, report: &mut Recovery) -> Result<(), PublishError> {
+    let me = std::process::id();
+    let mut newest_complete = 0u32;
+    let entries = fs::read_dir(pass_path).map_err(io_err(pass_path, "listing"))?;
+    for entry in entries.filter_map(|e| e.ok()) {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let path = entry.path();
+        let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
+        if let Some(n) = name.strip_prefix('v').and_then(|n| n.parse::<u32>().ok()) {
+            if is_dir && format!("v{n}") == name && path.join(MANIFEST_FILE).is_file() {
+                newest_complete = newest_complete.max(n);
+            }
+            continue;
+        }
+        let Some(pid) = leftover_pid(&name) else {
+            continue;
+        };
+        if pid != me && process_alive(pid) {
+            continue;
+        }
+        let result = if is_dir { fs::remove_dir_all(&path) } else { fs::remove_file(&path) };
+        result.map_err(io_err(&path, "removing a stale staging leftover"))?;
+        report.removed.push(path);
+    }
+    let linked = fs::read_link(pass_path.join(LATEST))
+        .ok()
+        .and_then(|t| t.to_str()?.strip_prefix('v')?.parse::<u32>().ok())
+        .unwrap_or(0);
+    if newest_complete > linked {
+        switch_latest(pass_path, newest_complete)?;
+        report.relinked.push((pass_path.to_path_buf(), newest_complete));
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -453,7 +514,8 @@ mod tests {
         // A live foreign builder: pid 1 always exists on Linux.
         let live = dir.join(".staging-v2-1");
         fs::create_dir_all(&live).unwrap();
-        let mut removed = clean_stale_staging(out.path()).unwrap();
+        let report = recover_output_tree(out.path()).unwrap();
+        let mut removed = report.removed.clone();
         removed.sort();
         let mut want = vec![dead, mine, link];
         want.sort();
@@ -461,6 +523,34 @@ mod tests {
         assert!(live.exists());
         assert!(dir.join("v1/manifest.json").exists());
         assert_eq!(fs::read_link(dir.join(LATEST)).unwrap(), PathBuf::from("v1"));
-        assert!(clean_stale_staging(&out.path().join("missing")).unwrap().is_empty());
+        assert!(report.relinked.is_empty() && report.unreadable.is_empty(), "{report:?}");
+        let missing = recover_output_tree(&out.path().join("missing")).unwrap();
+        assert!(missing.removed.is_empty() && missing.relinked.is_empty());
+    }
+
+    #[test]
+    fn a_version_renamed_into_place_before_a_crash_becomes_latest() {
+        let out = tempfile::tempdir().unwrap();
+        let p = pass();
+        let dir = pass_dir(out.path(), &p);
+        let staged = stage(out.path(), 1, "one");
+        publish_version(out.path(), "ISS", &p, &staged, &manifest(1)).unwrap();
+        // Version 2 as the crash left it: complete and renamed, `latest` still on v1. A v3
+        // folder without a manifest is no version (the protocol never makes one) and is ignored.
+        let staged = stage(out.path(), 2, "two");
+        fs::write(staged.join(MANIFEST_FILE), serde_json::to_vec(&manifest(2)).unwrap()).unwrap();
+        fs::rename(&staged, dir.join("v2")).unwrap();
+        fs::create_dir_all(dir.join("v3")).unwrap();
+        assert_eq!(latest_key(out.path(), &p).map(|k| k.version), Some(1));
+        let report = recover_output_tree(out.path()).unwrap();
+        assert_eq!(report.relinked, [(dir.clone(), 2)]);
+        assert_eq!(fs::read_link(dir.join(LATEST)).unwrap(), PathBuf::from("v2"));
+        assert_eq!(latest_key(out.path(), &p).map(|k| k.version), Some(2));
+        // A pass folder holding only a renamed version (the crash hit its first publication).
+        fs::remove_file(dir.join(LATEST)).unwrap();
+        fs::remove_dir_all(dir.join("v1")).unwrap();
+        assert_eq!(recover_output_tree(out.path()).unwrap().relinked, [(dir.clone(), 2)]);
+        // Once right, nothing more to do.
+        assert!(recover_output_tree(out.path()).unwrap().relinked.is_empty());
     }
 }

@@ -813,3 +813,104 @@ fn lines_to_the_journal_stream_carry_their_priority_and_other_stdouts_stay_plain
     assert!(plain.lines().all(|l| l.starts_with('{')), "{plain}");
     daemon.stop();
 }
+
+#[test]
+fn a_crash_at_each_step_of_publishing_publishes_exactly_one_version_after_restart() {
+    // After the staging folder is synced (nothing visible yet) and after its rename into place
+    // (a complete version that `latest` does not name yet): either way the restart ends with one
+    // version, v1, as `latest`, and the catalog knows it.
+    for (point, recovered) in [("staging_synced", false), ("version_renamed", true)] {
+        let mut site = fast_site(&[]);
+        let a = site.simulate("SAT-A", 1);
+        site.n_starts += 1;
+        let mut crashing = site.command(&["run"]);
+        crashing.env("SATD_CRASH_AT", point);
+        let mut daemon = Daemon::spawn(crashing, site.dir.path(), site.n_starts);
+        for f in &a {
+            write_temp_then_rename(f, &site.drop.join(file_name(f)));
+        }
+        let exit = daemon.wait_exit(Duration::from_secs(90));
+        assert!(!exit.success(), "{point}: the daemon was to abort\n{}", daemon.tail());
+        assert!(fs::read_to_string(&daemon.err).unwrap().contains(point), "{point}\n{}", daemon.tail());
+        let id = passes(&site.status())[0]["id"].as_str().unwrap().to_string();
+        let pass_dir = site.out.join("SAT-A").join(&id);
+        let on_disk = versions(&pass_dir);
+        if recovered {
+            assert_eq!(on_disk, ["v1"], "{point}");
+        } else {
+            assert!(on_disk.iter().all(|n| n.starts_with(".staging-")), "{point}: {on_disk:?}");
+        }
+
+        let daemon = site.start();
+        let done = |e: &Value| e["message"] == "pass_published" || e["message"] == "pass_unchanged";
+        // The dead daemon's 15 s job lease lapses before the job is claimed again.
+        wait_until("the pass to be published or recorded", Duration::from_secs(90), || {
+            daemon.events().iter().any(done)
+        });
+        assert_eq!(!daemon.named("latest_recovered").is_empty(), recovered, "{point}\n{}", daemon.tail());
+        assert_eq!(versions(&pass_dir), ["latest", "v1"], "{point}");
+        assert_eq!(fs::read_link(pass_dir.join("latest")).unwrap(), PathBuf::from("v1"));
+        let status = site.status();
+        let p = &passes(&status)[0];
+        assert_eq!((p["status"].as_str(), p["version"].as_u64()), (Some("done"), Some(1)), "{point}: {p}");
+        std::thread::sleep(Duration::from_secs(2));
+        assert!(daemon.named("pass_published").len() + daemon.named("pass_unchanged").len() == 1, "{point}");
+    }
+}
+
+/// Whether this test process runs as root, for whom no folder is unreadable.
+fn running_as_root() -> bool {
+    fs::read_to_string("/proc/self/status")
+        .is_ok_and(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(2) == Some("0")))
+}
+
+/// Makes every folder below `dir` writable and every file readable by everyone.
+fn open_to_everyone(dir: &Path) {
+    use std::os::unix::fs::PermissionsExt;
+    fs::set_permissions(dir, fs::Permissions::from_mode(0o777)).unwrap();
+    for e in fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            open_to_everyone(&p);
+        } else if p.is_file() {
+            fs::set_permissions(&p, fs::Permissions::from_mode(0o666)).unwrap();
+        }
+    }
+}
+
+#[test]
+fn an_unreadable_folder_in_the_output_tree_is_reported_and_every_other_pass_is_served() {
+    use std::os::unix::fs::PermissionsExt;
+    let mut site = fast_site(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let locked = site.out.join("SAT-X").join("SAT-X-20260101T000000Z");
+    fs::create_dir_all(locked.join("v1")).unwrap();
+    // No folder is unreadable to root: as root, the daemon runs as nobody over a site it may write.
+    let as_root = running_as_root();
+    if as_root {
+        open_to_everyone(site.dir.path());
+    }
+    fs::set_permissions(&locked, fs::Permissions::from_mode(0o000)).unwrap();
+    let command = site.command(&["run"]);
+    let run = if as_root {
+        let mut c = Command::new("setpriv");
+        c.args(["--reuid=65534", "--regid=65534", "--clear-groups", "--"]).arg(command.get_program());
+        c.args(command.get_args()).env_remove("SATD_CONFIG").env_remove("NOTIFY_SOCKET").env_remove("RUST_LOG");
+        c
+    } else {
+        command
+    };
+    site.n_starts += 1;
+    let mut daemon = Daemon::spawn(run, site.dir.path(), site.n_starts);
+    let unreadable = daemon.wait_event("output_folder_unreadable", |_| true, Duration::from_secs(10));
+    assert_eq!(unreadable["level"], "ERROR");
+    assert!(unreadable["path"].as_str().is_some_and(|p| p.ends_with("SAT-X-20260101T000000Z")), "{unreadable}");
+    assert!(unreadable["reason"].as_str().is_some_and(|r| r.contains("ermission denied")), "{unreadable}");
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    let published = daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
+    assert_eq!(published["version"], 1);
+    daemon.stop();
+    fs::set_permissions(&locked, fs::Permissions::from_mode(0o755)).unwrap();
+}

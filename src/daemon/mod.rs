@@ -177,8 +177,15 @@ async fn run_async(cfg: Config, invocation: Invocation) -> Result<(), DaemonErro
     // Held until this function returns: the daemon's whole life.
     let _lock = take_daemon_lock(&cfg.paths.state_dir, &scheduler::owner_name("daemon"))?;
     let catalog = Catalog::open(&cfg.paths.state_dir)?;
-    for removed in publish::clean_stale_staging(&cfg.paths.output_dir)? {
+    let recovery = publish::recover_output_tree(&cfg.paths.output_dir)?;
+    for removed in &recovery.removed {
         tracing::warn!(path = %removed.display(), "stale_staging_removed");
+    }
+    for (pass_dir, version) in &recovery.relinked {
+        tracing::warn!(path = %pass_dir.display(), version, "latest_recovered");
+    }
+    for (path, reason) in &recovery.unreadable {
+        tracing::error!(path = %path.display(), reason = %reason, "output_folder_unreadable");
     }
     // Slurm staging folders outlive daemons on purpose; only those of finished jobs go.
     for removed in slurm::clean_orphan_staging(&cfg.paths.output_dir, &catalog) {

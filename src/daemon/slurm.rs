@@ -4,7 +4,7 @@
 //!
 //! A job's life: the daemon claims the catalog job as for local execution (lease + heartbeat),
 //! creates the staging folder `.staging-v<N>-slurm-j<job>` in the pass folder (no pid in the name,
-//! so `publish::clean_stale_staging` keeps it across daemon restarts), writes a batch script under
+//! so `publish::recover_output_tree` keeps it across daemon restarts), writes a batch script under
 //! `<state_dir>/slurm/`, submits it with `sbatch --parsable` and stores the Slurm job id and the
 //! staging folder in the catalog *before* anything else can fail. It then polls `squeue` (all
 //! states, so a job that just ended is still seen), falling back to `sacct`: the job's *state* is
