@@ -189,20 +189,28 @@ impl KnownCameras {
     }
 }
 
-/// Reads the pass's frames from their files (frame `frame_in_file` of each).
+/// Reads the pass's frames from their files (frame `frame_in_file` of each). Each file is decoded
+/// once, however many of the pass's frames it holds (a SER video holds them all).
 pub fn load_frames(input: &PassInput, reader: &ReaderConfig) -> Result<Vec<Frame>, PipelineError> {
+    let mut decoded: std::collections::HashMap<&Path, Vec<Option<Frame>>> = std::collections::HashMap::new();
     let mut frames = Vec::with_capacity(input.frames.len());
     for rec in &input.frames {
-        let mut from_file = ingest::read_frames(&rec.path, reader)
-            .map_err(|e| PipelineError::Read { path: rec.path.clone(), reason: e.to_string() })?;
+        let read_err = |reason: String| PipelineError::Read { path: rec.path.clone(), reason };
+        let from_file = match decoded.entry(rec.path.as_path()) {
+            std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::hash_map::Entry::Vacant(e) => {
+                let all = ingest::read_frames(&rec.path, reader).map_err(|e| read_err(e.to_string()))?;
+                e.insert(all.into_iter().map(Some).collect())
+            }
+        };
         let idx = rec.frame_in_file as usize;
-        if idx >= from_file.len() {
-            return Err(PipelineError::Read {
-                path: rec.path.clone(),
-                reason: format!("catalogued frame {idx} but the file now holds {}", from_file.len()),
-            });
-        }
-        frames.push(from_file.swap_remove(idx));
+        let n_in_file = from_file.len();
+        let frame = from_file
+            .get_mut(idx)
+            .ok_or_else(|| read_err(format!("catalogued frame {idx} but the file now holds {n_in_file}")))?
+            .take()
+            .ok_or_else(|| read_err(format!("frame {idx} is catalogued twice in this pass")))?;
+        frames.push(frame);
     }
     Ok(frames)
 }
@@ -230,7 +238,7 @@ pub fn process_pass(
     announce(progress, "read", 0.0, format!("{} frames", input.frames.len()))?;
     let t = Instant::now();
     let frames = load_frames(input, &cfg.reader)?;
-    let names: Vec<String> = input.frames.iter().map(frame_name).collect();
+    let names = frame_names(&input.frames);
     let read = StageTiming { stage: "read".into(), seconds: t.elapsed().as_secs_f64() };
     let mut report = process_frames(cfg, input.pass_id.as_str(), frames, &names, None, staging, progress)?;
     report.timings.insert(0, read);
@@ -393,11 +401,50 @@ pub fn process_frames(
     })
 }
 
-/// A file-name-safe short name of a catalogued frame: its file stem, plus the frame index for
-/// multi-frame files.
-pub fn frame_name(rec: &FrameRecord) -> String {
-    let multi = rec.frame_in_file > 0 || rec.format.as_deref() == Some("ser");
-    safe_frame_name(&rec.path, rec.frame_in_file, multi)
+/// File-name-safe short names of a pass's catalogued frames: each file stem, plus the frame index
+/// for multi-frame files, made unique and bounded by [`distinct_frame_names`].
+pub fn frame_names(recs: &[FrameRecord]) -> Vec<String> {
+    distinct_frame_names(recs.iter().map(|rec| {
+        let multi = rec.frame_in_file > 0 || rec.format.as_deref() == Some("ser");
+        (rec.path.as_path(), rec.frame_in_file, multi)
+    }))
+}
+
+/// The longest frame name an output file is given: with a prefix and an extension it stays far
+/// below the 255-byte limit of a file name.
+pub const MAX_FRAME_NAME_LEN: usize = 96;
+
+/// Names for the frames (path, frame in file, whether the file holds several), as
+/// [`safe_frame_name`] gives them, except that a name longer than [`MAX_FRAME_NAME_LEN`] is cut
+/// and one that two frames share (same file name in two folders) gets a suffix: `_` and 8 hex
+/// digits of the SHA-256 of the frame's full path and index, so names stay stable between runs
+/// and versions.
+pub fn distinct_frame_names<'p>(frames: impl Iterator<Item = (&'p Path, u32, bool)>) -> Vec<String> {
+    use sha2::Digest;
+    let frames: Vec<(&Path, u32, bool)> = frames.collect();
+    let tag = |path: &Path, idx: u32| {
+        let mut h = sha2::Sha256::new();
+        h.update(path.as_os_str().as_encoded_bytes());
+        h.update(idx.to_le_bytes());
+        h.finalize().iter().take(4).map(|b| format!("{b:02x}")).collect::<String>()
+    };
+    let plain: Vec<String> = frames.iter().map(|&(p, i, multi)| safe_frame_name(p, i, multi)).collect();
+    let mut count: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
+    for n in &plain {
+        *count.entry(n.as_str()).or_default() += 1;
+    }
+    plain
+        .iter()
+        .zip(&frames)
+        .map(|(name, &(path, idx, _))| {
+            if count[name.as_str()] == 1 && name.len() <= MAX_FRAME_NAME_LEN {
+                return name.clone();
+            }
+            // safe_frame_name gives ASCII only, so cutting at a byte is cutting at a character.
+            let keep = name.len().min(MAX_FRAME_NAME_LEN - 9);
+            format!("{}_{}", &name[..keep], tag(path, idx))
+        })
+        .collect()
 }
 
 /// The file stem (without `.fits` of `.fits.gz`/`.fits.fz`) with anything but `[A-Za-z0-9_-]`
@@ -572,4 +619,33 @@ fn save_checkpoint(path: &Path, model: &Model) -> Result<(), PipelineError> {
         std::fs::write(tmp, &bytes).map_err(|e| ingest::IngestError::io(path, "writing", &e))
     })
     .map_err(|e| PipelineError::Write { path: path.to_path_buf(), reason: e.to_string() })
+}
+
+#[cfg(test)]
+mod frame_name_tests {
+    use super::*;
+
+    #[test]
+    fn names_are_unique_bounded_and_stable() {
+        let long = format!("/drop/{}.fits", "x".repeat(245));
+        let paths = [
+            PathBuf::from("/drop/a/frame_000.fits"),
+            PathBuf::from("/drop/b/frame_000.fits"),
+            PathBuf::from("/drop/b/frame_001.fits.gz"),
+            PathBuf::from(&long),
+        ];
+        let names = distinct_frame_names(paths.iter().map(|p| (p.as_path(), 0, false)));
+        assert_eq!(names[2], "frame_001");
+        assert_ne!(names[0], names[1]);
+        for n in &names[..2] {
+            assert!(n.starts_with("frame_000_") && n.len() == "frame_000_".len() + 8, "{n}");
+        }
+        assert_eq!(names[3].len(), MAX_FRAME_NAME_LEN, "{}", names[3]);
+        assert!(names[3].starts_with("xxxx"));
+        // The same frames give the same names in every run.
+        assert_eq!(names, distinct_frame_names(paths.iter().map(|p| (p.as_path(), 0, false))));
+        // Frames of one multi-frame file are told apart by their index, without a tag.
+        let ser = Path::new("/drop/video.ser");
+        assert_eq!(distinct_frame_names([(ser, 0, true), (ser, 1, true)].into_iter()), ["video_0000", "video_0001"]);
+    }
 }

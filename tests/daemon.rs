@@ -914,3 +914,65 @@ fn an_unreadable_folder_in_the_output_tree_is_reported_and_every_other_pass_is_s
     daemon.stop();
     fs::set_permissions(&locked, fs::Permissions::from_mode(0o755)).unwrap();
 }
+
+#[test]
+fn a_frame_arriving_during_training_is_in_the_next_version_not_in_this_ones_manifest() {
+    let mut site = fast_site(&["train.max_steps=3000", "train.time_budget_s=60"]);
+    let a = site.simulate("SAT-A", 1);
+    let mut daemon = site.start();
+    for f in &a[..7] {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    daemon.wait_event("stage_started", |e| e["stage"] == "train", Duration::from_secs(30));
+    write_temp_then_rename(&a[7], &site.drop.join(file_name(&a[7])));
+    daemon.wait_event("pass_reopened", |_| true, Duration::from_secs(20));
+    let v1 = daemon.wait_event("pass_published", |e| e["version"] == 1, Duration::from_secs(120));
+    assert_eq!(v1["n_input_frames"], 7, "{v1}");
+    let pass_dir = PathBuf::from(v1["path"].as_str().unwrap()).parent().unwrap().to_path_buf();
+    let manifest: Value = serde_json::from_slice(&fs::read(pass_dir.join("v1/manifest.json")).unwrap()).unwrap();
+    let listed: Vec<String> =
+        manifest["inputs"].as_array().unwrap().iter().map(|i| i["sha256"].as_str().unwrap().to_string()).collect();
+    let trained: Vec<String> = a[..7].iter().map(|f| sha256_hex(f)).collect();
+    assert_eq!(listed, trained, "v1 lists exactly the frames it was trained on");
+    let v2 = daemon.wait_event("pass_published", |e| e["version"] == 2, Duration::from_secs(120));
+    assert_eq!(v2["n_input_frames"], 8, "{v2}");
+    let manifest: Value = serde_json::from_slice(&fs::read(pass_dir.join("v2/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["inputs"].as_array().map(Vec::len), Some(8));
+    daemon.stop();
+}
+
+#[test]
+fn frames_named_alike_in_two_folders_and_a_245_character_name_publish_under_distinct_bounded_names() {
+    let mut site = fast_site(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let mut daemon = site.start();
+    let (left, right) = (site.drop.join("night-1"), site.drop.join("night-2"));
+    fs::create_dir_all(&left).unwrap();
+    fs::create_dir_all(&right).unwrap();
+    // The same four names in both folders, and one name that fills a 255-byte file name.
+    for (k, f) in a[..7].iter().enumerate() {
+        let dir = if k < 4 { &left } else { &right };
+        write_temp_then_rename(f, &dir.join(format!("img_{}.fits", k % 4)));
+    }
+    let long_name = format!("{}.fits", "L".repeat(245));
+    // Built outside the drop folder (a temporary name would not fit) and moved in whole.
+    let outside = site.outside().join(&long_name);
+    fs::copy(&a[7], &outside).unwrap();
+    fs::rename(&outside, left.join(&long_name)).unwrap();
+    let v1 = daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
+    assert_eq!(v1["n_input_frames"], 8, "{v1}");
+    let version = PathBuf::from(v1["path"].as_str().unwrap());
+    let pngs: Vec<String> = fs::read_dir(version.join("frames"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(pngs.len(), 8, "{pngs:?}");
+    assert!(pngs.iter().all(|n| n.len() <= 100), "{pngs:?}");
+    let cameras: Value = serde_json::from_slice(&fs::read(version.join("cameras.json")).unwrap()).unwrap();
+    let mut names: Vec<&str> =
+        cameras["frames"].as_array().unwrap().iter().map(|f| f["name"].as_str().unwrap()).collect();
+    names.sort();
+    names.dedup();
+    assert_eq!(names.len(), 8, "cameras.json names each frame once: {names:?}");
+    daemon.stop();
+}

@@ -19,16 +19,19 @@ use crate::truth::{load_truth, PassTruth};
 /// Reads every frame of every file, sorted by time (then file order), with file-name-safe names.
 pub fn read_pass_files(files: &[PathBuf], reader: &ingest::ReaderConfig) -> Result<(Vec<Frame>, Vec<String>), Failure> {
     let mut frames = Vec::new();
+    let mut keys = Vec::new();
     for path in files {
         let from_file = ingest::read_frames(path, reader).map_err(Failure::bad_input)?;
         let multi = from_file.len() > 1;
         for f in from_file {
-            let name = pipeline::safe_frame_name(path, f.meta.index_in_file, multi);
-            frames.push((f, name));
+            keys.push((path.as_path(), f.meta.index_in_file, multi));
+            frames.push(f);
         }
     }
-    frames.sort_by(|a, b| a.0.meta.time.cmp(&b.0.meta.time));
-    Ok(frames.into_iter().unzip())
+    let names = pipeline::distinct_frame_names(keys.into_iter());
+    let mut named: Vec<(Frame, String)> = frames.into_iter().zip(names).collect();
+    named.sort_by(|a, b| a.0.meta.time.cmp(&b.0.meta.time));
+    Ok(named.into_iter().unzip())
 }
 
 /// `<target>-<start>` like a catalogued pass, or `pass-<start>` without a target.

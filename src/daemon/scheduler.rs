@@ -301,19 +301,22 @@ pub(crate) fn next_version(ctx: &JobContext, pass: &PassRow) -> u32 {
 }
 
 /// A finished staging folder becomes the next version: manifest, atomic publish, catalog record.
+/// `trained_frames` are the frames the pipeline read, which the manifest lists: frames that
+/// arrived while it ran reopen the pass for the next version and are not this one's.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn publish_staged(
     ctx: &JobContext,
     catalog: &mut Catalog,
     job: &JobRow,
     pass: &PassRow,
+    trained_frames: &[FrameRecord],
     staging: &std::path::Path,
     key: String,
     finished: Finished,
 ) -> Result<Outcome, JobError> {
     let id = &job.pass_id;
-    let frames = catalog.frames_of_pass(id)?;
     let next = next_version(ctx, pass);
-    let manifest = build_manifest(pass, &frames, &finished.summary, next, key, &ctx.pipeline);
+    let manifest = build_manifest(pass, trained_frames, &finished.summary, next, key, &ctx.pipeline);
     let published = publish::publish_version(&ctx.output_dir, id.target(), id, staging, &manifest)?;
     let version = record_publication(catalog, id, pass.version, published.version)?;
     catalog.finish_job(job.id, &ctx.owner, now_utc())?;
@@ -439,7 +442,7 @@ fn try_run_job(
         wall_s: started.elapsed().as_secs_f64(),
         slurm_job_id: None,
     };
-    publish_staged(ctx, &mut catalog, job, &pass, &staging, key, finished)
+    publish_staged(ctx, &mut catalog, job, &pass, &input.frames, &staging, key, finished)
 }
 
 /// Brings the catalog's version count up to `published` (normally one step; more only when the

@@ -684,7 +684,10 @@ fn finish(
                 wall_s: started.elapsed().as_secs_f64().max(result.wall_s),
                 slurm_job_id: Some(slurm_id.to_string()),
             };
-            Ok(scheduler::publish_staged(ctx, catalog, job, &pass, staging, key, finished)?)
+            // The pass's content hash still equals the job's (checked above), so its frames now
+            // are the ones the job was submitted with.
+            let frames = catalog.frames_of_pass(id)?;
+            Ok(scheduler::publish_staged(ctx, catalog, job, &pass, &frames, staging, key, finished)?)
         }
         (_, ResultStatus::Insufficient) => {
             discard();
