@@ -113,6 +113,7 @@ struct RawIngest {
     settle_s: f64,
     rescan_interval_s: f64,
     time_disagreement_warn_s: f64,
+    follow_links_outside: bool,
 }
 
 impl Default for RawIngest {
@@ -123,6 +124,7 @@ impl Default for RawIngest {
             settle_s: 5.0,
             rescan_interval_s: 60.0,
             time_disagreement_warn_s: reader.time_disagreement_warn_s,
+            follow_links_outside: false,
         }
     }
 }
@@ -212,6 +214,8 @@ pub struct PathsConfig {
 pub struct WatchConfig {
     pub settle_s: f64,
     pub rescan_interval_s: f64,
+    /// Whether a symbolic link in a drop folder may lead to a file outside every drop folder.
+    pub follow_links_outside: bool,
 }
 
 /// The daemon's scheduling limits.
@@ -495,6 +499,7 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
     let watch = WatchConfig {
         settle_s: c.range_f64("ingest.settle_s", raw.ingest.settle_s, 0.0, 3600.0)?,
         rescan_interval_s: c.range_f64("ingest.rescan_interval_s", raw.ingest.rescan_interval_s, 1.0, 86_400.0)?,
+        follow_links_outside: raw.ingest.follow_links_outside,
     };
     let group = GroupConfig {
         max_gap_s: c.range_f64("group.max_gap_s", raw.group.max_gap_s, 1.0, 86_400.0)?,

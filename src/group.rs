@@ -222,21 +222,134 @@ fn make_pass(target: &str, run: Vec<(UtcTime, i64)>, cfg: &GroupConfig) -> Pass 
 }
 
 /// The target a frame's passes are filed under: [`sanitize_target`] of the header value, or `None`
-/// for a blank one. A non-blank value of which nothing survives sanitising (say, a name in
-/// Cyrillic) becomes `unknown-<8 hex digits of its SHA-256>` rather than plain `unknown`, so two
-/// such satellites never share a pass.
+/// for a blank one. A value with any non-ASCII character ("Космос-2553") also gets `-` and 8 hex
+/// digits of its SHA-256 ("Kosmos-2553-1f0e5a3c"): transliteration keeps the name readable, the
+/// tag keeps apart satellites whose names differ only where it loses information ("Космос-2553"
+/// and "Союз-2553" once both became "2553"). A value of which nothing survives becomes
+/// `unknown-<tag>`.
 pub fn pass_target(raw: &str) -> Option<String> {
     let raw = raw.trim();
     if raw.is_empty() {
         return None;
     }
     let target = sanitize_target(raw);
-    if target == UNKNOWN_TARGET && raw != UNKNOWN_TARGET {
-        let digest = Sha256::digest(raw.as_bytes());
-        let tag: String = digest[..4].iter().map(|b| format!("{b:02x}")).collect();
-        return Some(format!("{UNKNOWN_TARGET}-{tag}"));
+    if raw.is_ascii() && !(target == UNKNOWN_TARGET && raw != UNKNOWN_TARGET) {
+        return Some(target);
     }
-    Some(target)
+    let digest = Sha256::digest(raw.as_bytes());
+    let tag: String = digest[..4].iter().map(|b| format!("{b:02x}")).collect();
+    // Room for the tag within MAX_TARGET_LEN; only ASCII is left, so any byte is a boundary.
+    let base = target[..target.len().min(MAX_TARGET_LEN - tag.len() - 1)].trim_end_matches(['_', '-']);
+    let base = if base.is_empty() { UNKNOWN_TARGET } else { base };
+    Some(format!("{base}-{tag}"))
+}
+
+/// The Latin spelling of a letter of the Cyrillic, Greek or accented Latin alphabets (as
+/// satellite names in those scripts are usually romanised), or `None` for any other character.
+fn transliterate(c: char) -> Option<&'static str> {
+    const TABLE: &[(char, &str)] = &[
+        ('а', "a"),
+        ('б', "b"),
+        ('в', "v"),
+        ('г', "g"),
+        ('д', "d"),
+        ('е', "e"),
+        ('ё', "e"),
+        ('ж', "zh"),
+        ('з', "z"),
+        ('и', "i"),
+        ('й', "y"),
+        ('к', "k"),
+        ('л', "l"),
+        ('м', "m"),
+        ('н', "n"),
+        ('о', "o"),
+        ('п', "p"),
+        ('р', "r"),
+        ('с', "s"),
+        ('т', "t"),
+        ('у', "u"),
+        ('ф', "f"),
+        ('х', "kh"),
+        ('ц', "ts"),
+        ('ч', "ch"),
+        ('ш', "sh"),
+        ('щ', "shch"),
+        ('ъ', ""),
+        ('ы', "y"),
+        ('ь', ""),
+        ('э', "e"),
+        ('ю', "yu"),
+        ('я', "ya"),
+        ('і', "i"),
+        ('ї', "yi"),
+        ('є', "ye"),
+        ('ґ', "g"),
+        ('α', "a"),
+        ('β', "b"),
+        ('γ', "g"),
+        ('δ', "d"),
+        ('ε', "e"),
+        ('ζ', "z"),
+        ('η', "i"),
+        ('θ', "th"),
+        ('ι', "i"),
+        ('κ', "k"),
+        ('λ', "l"),
+        ('μ', "m"),
+        ('ν', "n"),
+        ('ξ', "x"),
+        ('ο', "o"),
+        ('π', "p"),
+        ('ρ', "r"),
+        ('σ', "s"),
+        ('ς', "s"),
+        ('τ', "t"),
+        ('υ', "y"),
+        ('φ', "f"),
+        ('χ', "ch"),
+        ('ψ', "ps"),
+        ('ω', "o"),
+        ('ά', "a"),
+        ('έ', "e"),
+        ('ή', "i"),
+        ('ί', "i"),
+        ('ό', "o"),
+        ('ύ', "y"),
+        ('ώ', "o"),
+        ('à', "a"),
+        ('á', "a"),
+        ('â', "a"),
+        ('ã', "a"),
+        ('ä', "a"),
+        ('å', "a"),
+        ('æ', "ae"),
+        ('ç', "c"),
+        ('è', "e"),
+        ('é', "e"),
+        ('ê', "e"),
+        ('ë', "e"),
+        ('ì', "i"),
+        ('í', "i"),
+        ('î', "i"),
+        ('ï', "i"),
+        ('ñ', "n"),
+        ('ò', "o"),
+        ('ó', "o"),
+        ('ô', "o"),
+        ('õ', "o"),
+        ('ö', "o"),
+        ('ø', "o"),
+        ('ù', "u"),
+        ('ú', "u"),
+        ('û', "u"),
+        ('ü', "u"),
+        ('ý', "y"),
+        ('ÿ', "y"),
+        ('ß', "ss"),
+    ];
+    let lower = c.to_lowercase().next()?;
+    TABLE.iter().find(|(k, _)| *k == lower).map(|(_, v)| *v)
 }
 
 /// Longest sanitised target, in bytes. Leaves room for the `-YYYYMMDDTHHMMSSZ` suffix and a
@@ -248,14 +361,24 @@ pub const UNKNOWN_TARGET: &str = "unknown";
 
 /// Turns an untrusted header target into a single, safe path component.
 ///
-/// Keeps ASCII letters, digits, `_` and `-`; every other character (`/`, `\`, `.`, spaces, control
-/// characters, NUL, any non-ASCII) becomes `_`; runs of `_` collapse to one; leading and trailing
+/// Keeps ASCII letters, digits, `_` and `-`; spells Cyrillic, Greek and accented Latin letters in
+/// Latin; every other character (`/`, `\`, `.`, spaces, control characters, NUL, other
+/// non-ASCII) becomes `_`; runs of `_` collapse to one; leading and trailing
 /// `_`/`-` are trimmed (a leading `-` would read as a command-line flag); the result is cut to
 /// [`MAX_TARGET_LEN`] bytes. An empty result becomes [`UNKNOWN_TARGET`]. Since `.` never survives,
 /// the result can never be `.`, `..`, an absolute path or contain a separator.
 pub fn sanitize_target(raw: &str) -> String {
     let mut out = String::with_capacity(raw.len().min(MAX_TARGET_LEN * 2));
     for c in raw.chars() {
+        if let Some(latin) = transliterate(c) {
+            // An upper-case letter stays upper case in its first Latin letter ("Космос" → "Kosmos").
+            let mut letters = latin.chars();
+            if let Some(first) = letters.next() {
+                out.push(if c.is_uppercase() { first.to_ascii_uppercase() } else { first });
+                out.extend(letters);
+            }
+            continue;
+        }
         let c = if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' };
         if c == '_' && out.ends_with('_') {
             continue;
@@ -451,7 +574,10 @@ mod tests {
             ("", "unknown"),
             ("\0", "unknown"),
             ("--rm -rf", "rm_-rf"),
-            ("Ünïcødé", "n_c_d"),
+            ("Ünïcødé", "Unicode"),
+            ("Космос-2553", "Kosmos-2553"),
+            ("Союз МС-24", "Soyuz_MS-24"),
+            ("Ωμέγα ☄ 7", "Omega_7"),
             ("a\\b", "a_b"),
         ] {
             assert_eq!(sanitize_target(raw), want, "sanitising {raw:?}");
@@ -467,7 +593,13 @@ mod tests {
         // Tags from Python: hashlib.sha256("Спутник".encode()).hexdigest()[:8], and for "Молния".
         let a = pass_target("Спутник").unwrap();
         let b = pass_target("Молния").unwrap();
-        assert_eq!((a.as_str(), b.as_str()), ("unknown-13e9175c", "unknown-16d12526"));
+        assert_eq!((a.as_str(), b.as_str()), ("Sputnik-13e9175c", "Molniya-16d12526"));
+        // Names that once both became "2553", from hashlib.sha256(name.encode()).hexdigest()[:8].
+        assert_eq!(pass_target("Космос-2553").as_deref(), Some("Kosmos-2553-68944a59"));
+        assert_eq!(pass_target("Союз-2553").as_deref(), Some("Soyuz-2553-fd296391"));
+        assert_eq!(pass_target("☄☄").as_deref(), Some("unknown-f2670bcb"));
+        let long = pass_target(&format!("Ж{}", "x".repeat(200))).unwrap();
+        assert_eq!(long.len(), MAX_TARGET_LEN, "{long}");
         for t in [&a, &b] {
             assert_eq!(&sanitize_target(t), t, "still a sanitised target");
         }

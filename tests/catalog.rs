@@ -425,7 +425,13 @@ fn pixels(width: usize, height: usize, seed: u64) -> Vec<u16> {
 }
 
 fn options(quarantine: &Path) -> IntakeOptions {
-    IntakeOptions { reader: ReaderConfig::default(), group: cfg(), quarantine_dir: quarantine.to_path_buf() }
+    IntakeOptions {
+        reader: ReaderConfig::default(),
+        group: cfg(),
+        quarantine_dir: quarantine.to_path_buf(),
+        link_roots: Vec::new(),
+        follow_links_outside: false,
+    }
 }
 
 fn snapshot(path: &Path) -> (Vec<u8>, std::time::SystemTime) {

@@ -574,3 +574,43 @@ fn frames_with_impossible_times_are_rejected_with_their_reason_and_every_other_p
     }
     assert_eq!(passes.len(), 2, "{s:#}");
 }
+
+#[test]
+fn unicode_targets_that_once_collided_file_two_readable_passes() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = shipped_config();
+    let state = dir.path().join("state");
+    for (k, target) in ["Космос-2553", "Союз-2553"].iter().enumerate() {
+        let out = dir.path().join(format!("raw-{k}"));
+        let o = satd(&[
+            "simulate",
+            "--preset",
+            "tiny",
+            "--format",
+            "raw",
+            "--seed",
+            &k.to_string(),
+            "--target",
+            target,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let o = satd(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "--state-dir",
+            state.to_str().unwrap(),
+            "ingest",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    }
+    let o = satd(&["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap(), "status", "--json"]);
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let mut targets: Vec<&str> =
+        s["passes"].as_array().unwrap().iter().map(|p| p["target"].as_str().unwrap()).collect();
+    targets.sort();
+    // Tags: hashlib.sha256(name.encode()).hexdigest()[:8].
+    assert_eq!(targets, ["Kosmos-2553-68944a59", "Soyuz-2553-fd296391"], "{s:#}");
+}

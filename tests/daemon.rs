@@ -976,3 +976,53 @@ fn frames_named_alike_in_two_folders_and_a_245_character_name_publish_under_dist
     assert_eq!(names.len(), 8, "cameras.json names each frame once: {names:?}");
     daemon.stop();
 }
+
+#[test]
+fn a_link_out_of_the_drop_folder_is_refused_and_links_inside_it_are_followed() {
+    let mut site = fast_site(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let private = site.simulate("PRIVATE", 2);
+    let mut daemon = site.start();
+    // Seven frames through links to files kept inside the drop folder (in a hidden folder, which
+    // is not walked itself), one plain file, and a link to a frame outside every drop folder.
+    let store = site.drop.join(".store");
+    fs::create_dir_all(&store).unwrap();
+    for f in &a[..7] {
+        fs::copy(f, store.join(file_name(f))).unwrap();
+        std::os::unix::fs::symlink(store.join(file_name(f)), site.drop.join(file_name(f))).unwrap();
+    }
+    write_temp_then_rename(&a[7], &site.drop.join(file_name(&a[7])));
+    let link_out = site.drop.join("elsewhere.fits");
+    std::os::unix::fs::symlink(&private[0], &link_out).unwrap();
+    let warning = daemon.wait_event(
+        "ingest_warning",
+        |e| e["warning"].as_str().is_some_and(|w| w.contains("elsewhere.fits") && w.contains("outside")),
+        Duration::from_secs(20),
+    );
+    assert!(warning["warning"].as_str().unwrap().contains("follow_links_outside"), "{warning}");
+    wait_until("8 frames of SAT-A", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    assert!(link_out.exists(), "a refused link is left where it is, not quarantined");
+    daemon.stop();
+}
+
+#[test]
+fn a_drop_folder_deleted_and_made_again_is_watched_again() {
+    // An hour between rescans: only the inotify watches can see the files in time.
+    let mut site = Site::new(&["ingest.rescan_interval_s=3600"]);
+    let a = site.simulate("SAT-A", 1);
+    let daemon = site.start();
+    fs::remove_dir_all(&site.drop).unwrap();
+    daemon.wait_event("drop_folder_missing", |_| true, Duration::from_secs(10));
+    fs::create_dir_all(&site.drop).unwrap();
+    // A file that lands before the new watch is found by the walk that follows it.
+    write_temp_then_rename(&a[0], &site.drop.join(file_name(&a[0])));
+    daemon.wait_event("drop_folder_watched_again", |_| true, Duration::from_secs(10));
+    for f in &a[1..] {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    wait_until("8 frames through the new watch", Duration::from_secs(15), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+}

@@ -15,6 +15,9 @@ pub fn ingest(config: &crate::config::Config, paths: &[PathBuf]) -> anyhow::Resu
         reader: config.reader.clone(),
         group: config.group.clone(),
         quarantine_dir: config.paths.quarantine_dir.clone(),
+        // A file the operator names is taken wherever its link leads; folders confine theirs.
+        link_roots: Vec::new(),
+        follow_links_outside: config.watch.follow_links_outside,
     };
     Ok(ingest_paths(&mut catalog, paths, &opts)?)
 }

@@ -611,6 +611,8 @@ impl Daemon {
             reader: self.cfg.reader.clone(),
             group: self.cfg.group.clone(),
             quarantine_dir: self.cfg.paths.quarantine_dir.clone(),
+            link_roots: self.cfg.drops.iter().map(|d| d.path.clone()).collect(),
+            follow_links_outside: self.cfg.watch.follow_links_outside,
         };
         let paths = batch.clone();
         let joined = tokio::task::spawn_blocking(move || {

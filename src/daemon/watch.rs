@@ -237,22 +237,75 @@ pub fn spawn(opts: WatchOptions, on_settled: impl FnMut(PathBuf) + Send + 'stati
     let config = notify::Config::default().with_event_kinds(EventKindMask::CORE | EventKindMask::ACCESS_CLOSE);
     let mut watcher = notify::RecommendedWatcher::new(raw_tx, config)
         .map_err(|source| WatchError::Notify { path: PathBuf::new(), source })?;
+    let mut watched = Vec::new();
     for d in opts.drops.iter().filter(|d| d.mode == DropMode::Watch) {
         watcher
             .watch(&d.path, RecursiveMode::Recursive)
             .map_err(|source| WatchError::Notify { path: d.path.clone(), source })?;
+        watched.push(WatchedDrop { path: d.path.clone(), identity: folder_identity(&d.path) });
     }
     let stop = Arc::new(AtomicBool::new(false));
     let thread_stop = stop.clone();
     let thread = std::thread::Builder::new()
         .name("satd-watch".into())
         .spawn(move || {
-            // The watcher must live as long as the loop: dropping it removes the inotify watches.
-            let _watcher = watcher;
-            watch_loop(opts, raw_rx, thread_stop, on_settled);
+            // The watcher lives as long as the loop: dropping it removes the inotify watches.
+            let mut watches = Watches { watcher, watched };
+            watch_loop(opts, raw_rx, thread_stop, &mut watches, on_settled);
         })
         .map_err(WatchError::Thread)?;
     Ok(DropWatcher { stop, thread: Some(thread) })
+}
+
+/// A watched drop folder and the (device, inode) its watch was put on.
+struct WatchedDrop {
+    path: PathBuf,
+    identity: Option<(u64, u64)>,
+}
+
+/// The inotify watches and what they were put on. An inotify watch follows its inode: a drop
+/// folder deleted and made again (an operator's `rm -r` and `mkdir`, a remount) is a new inode
+/// without a watch, whose files only a rescan would see.
+struct Watches {
+    watcher: notify::RecommendedWatcher,
+    watched: Vec<WatchedDrop>,
+}
+
+fn folder_identity(path: &Path) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    fs::metadata(path).ok().filter(|m| m.is_dir()).map(|m| (m.dev(), m.ino()))
+}
+
+impl Watches {
+    /// Puts a new watch on every drop folder whose inode changed since its watch was put on,
+    /// and returns those folders (to be walked: files may have landed before the new watch). A
+    /// folder that is gone is reported once and watched again when it comes back.
+    fn renew(&mut self) -> Vec<PathBuf> {
+        let mut renewed = Vec::new();
+        for w in &mut self.watched {
+            let now = folder_identity(&w.path);
+            if now == w.identity {
+                continue;
+            }
+            let _ = self.watcher.unwatch(&w.path);
+            match now {
+                None => tracing::warn!(path = %w.path.display(), "drop_folder_missing"),
+                Some(_) => match self.watcher.watch(&w.path, RecursiveMode::Recursive) {
+                    Ok(()) => {
+                        tracing::info!(path = %w.path.display(), "drop_folder_watched_again");
+                        renewed.push(w.path.clone());
+                    }
+                    Err(e) => {
+                        // Tried again at the next poll.
+                        tracing::warn!(path = %w.path.display(), error = %e, "drop_folder_watch_failed");
+                        continue;
+                    }
+                },
+            }
+            w.identity = now;
+        }
+        renewed
+    }
 }
 
 /// Cached catalog look-ups for "already catalogued with this stamp"; without a readable catalog
@@ -334,6 +387,7 @@ fn watch_loop(
     opts: WatchOptions,
     raw_rx: mpsc::Receiver<notify::Result<notify::Event>>,
     stop: Arc<AtomicBool>,
+    watches: &mut Watches,
     mut on_settled: impl FnMut(PathBuf),
 ) {
     let known = Known { catalog: Catalog::open(&opts.state_dir).ok() };
@@ -400,6 +454,8 @@ fn watch_loop(
         }
         if now >= next_poll {
             scan(&mut tracker, &mut observe, &mut opts.drops.iter().filter(|d| d.mode == DropMode::Poll));
+            let renewed = watches.renew();
+            scan(&mut tracker, &mut observe, &mut opts.drops.iter().filter(|d| renewed.contains(&d.path)));
             next_poll = now + poll;
         }
         if tracker.n_pending() > 0 {

@@ -45,6 +45,40 @@ pub struct IntakeOptions {
     /// Where unreadable files are moved, each with a `<name>.reason` file. Created if missing, and
     /// never walked even when it lies inside an input folder.
     pub quarantine_dir: PathBuf,
+    /// The folders a symbolic link must resolve inside. A link found while walking a folder must
+    /// lead inside that folder; a file named in `paths` that is a link must lead inside one of
+    /// these (the daemon names its drop folders; empty takes a named link wherever it leads, as
+    /// an operator's `satd ingest FILE` means). Links leading elsewhere are skipped with a warning.
+    pub link_roots: Vec<PathBuf>,
+    /// Follow every link wherever it leads (`ingest.follow_links_outside`).
+    pub follow_links_outside: bool,
+}
+
+/// Where links may lead: the canonical folders, or anywhere.
+struct LinkPolicy {
+    roots: Vec<PathBuf>,
+    anywhere: bool,
+}
+
+impl LinkPolicy {
+    /// `None` if `path` is no link or may be followed; otherwise the warning that skips it.
+    fn refusal(&self, path: &Path, walked_root: Option<&Path>) -> Option<String> {
+        if self.anywhere || !fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) {
+            return None;
+        }
+        let target = fs::canonicalize(path).ok()?;
+        let inside = match walked_root {
+            Some(root) => target.starts_with(root),
+            None => self.roots.is_empty() || self.roots.iter().any(|r| target.starts_with(r)),
+        };
+        (!inside).then(|| {
+            format!(
+                "{}: a link to {}, outside the folder it was found in; skipped (ingest.follow_links_outside)",
+                path.display(),
+                target.display()
+            )
+        })
+    }
 }
 
 /// A file rejected in this run.
@@ -137,7 +171,11 @@ pub fn ingest_paths(
     let mut timings = IntakeTimings::default();
     let t_scan = Instant::now();
     let mut warnings = Vec::new();
-    let files = collect_files(paths, &quarantine, &mut warnings)?;
+    let links = LinkPolicy {
+        roots: opts.link_roots.iter().filter_map(|r| fs::canonicalize(r).ok()).collect(),
+        anywhere: opts.follow_links_outside,
+    };
+    let files = collect_files(paths, &quarantine, &links, &mut warnings)?;
     let mut summary = IntakeSummary {
         n_seen: files.len(),
         n_new_frames: 0,
@@ -270,13 +308,17 @@ fn stamp_with_sidecar(path: &Path, md: &fs::Metadata) -> FileStamp {
 fn collect_files(
     paths: &[PathBuf],
     quarantine: &Path,
+    links: &LinkPolicy,
     warnings: &mut Vec<String>,
 ) -> Result<Vec<PathBuf>, IntakeError> {
     let mut files = Vec::new();
     for path in paths {
         let md = fs::metadata(path).map_err(|source| IntakeError::Input { path: path.clone(), source })?;
         if md.is_dir() {
-            walk(path, quarantine, &mut files, warnings);
+            let root = fs::canonicalize(path).map_err(|source| IntakeError::Input { path: path.clone(), source })?;
+            walk(path, &Walk { quarantine, links, root: &root }, &mut files, warnings);
+        } else if let Some(refusal) = links.refusal(path, None) {
+            warnings.push(refusal);
         } else if !md.is_file() {
             // A FIFO or a device (or a link to one) never ends: reading it would hang intake.
             warnings.push(format!("{}: not a regular file (a FIFO, socket or device); skipped", path.display()));
@@ -295,8 +337,16 @@ fn collect_files(
 /// non-observations (the simulator's `truth/`, calibration masters, scratch) this way.
 pub const IGNORE_MARKER: &str = ".satd-ignore";
 
-fn walk(dir: &Path, quarantine: &Path, files: &mut Vec<PathBuf>, warnings: &mut Vec<String>) {
-    if fs::canonicalize(dir).is_ok_and(|c| c == quarantine) || dir.join(IGNORE_MARKER).exists() {
+/// What a folder walk needs besides the folder: what to leave out and where links may lead.
+struct Walk<'a> {
+    quarantine: &'a Path,
+    links: &'a LinkPolicy,
+    /// The canonical folder the walk started at; links must resolve inside it.
+    root: &'a Path,
+}
+
+fn walk(dir: &Path, w: &Walk<'_>, files: &mut Vec<PathBuf>, warnings: &mut Vec<String>) {
+    if fs::canonicalize(dir).is_ok_and(|c| c == w.quarantine) || dir.join(IGNORE_MARKER).exists() {
         return;
     }
     let entries = match fs::read_dir(dir) {
@@ -309,18 +359,21 @@ fn walk(dir: &Path, quarantine: &Path, files: &mut Vec<PathBuf>, warnings: &mut 
     let mut entries: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
     entries.sort();
     for path in entries {
-        // Symbolic links to files are followed; links to folders are not, so a link loop cannot
-        // make the walk endless.
+        // Symbolic links to files are followed (inside the walked folder, unless configured
+        // otherwise); links to folders are not, so a link loop cannot make the walk endless.
         let Ok(lmd) = fs::symlink_metadata(&path) else {
             continue;
         };
         if lmd.is_dir() {
             let hidden = path.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'));
             if !hidden {
-                walk(&path, quarantine, files, warnings);
+                walk(&path, w, files, warnings);
             }
         } else if is_candidate(&path) && fs::metadata(&path).is_ok_and(|m| m.is_file()) {
-            files.push(path);
+            match w.links.refusal(&path, Some(w.root)) {
+                Some(refusal) => warnings.push(refusal),
+                None => files.push(path),
+            }
         }
     }
 }
