@@ -226,10 +226,24 @@ impl FrameRow {
             height: u32::try_from(frame.height).unwrap_or(u32::MAX),
             time: frame.meta.time,
             target: frame.meta.target.clone(),
-            // FrameMeta has only string keys and finite-or-null numbers; "{}" is a safe fallback.
-            meta_json: serde_json::to_string(&frame.meta).unwrap_or_else(|_| "{}".to_string()),
+            meta_json: meta_json(&frame.meta),
         }
     }
+}
+
+/// A frame's metadata as the catalog stores it. Every frame of a multi-frame file has the same
+/// header, so only the file's first frame stores it: a cube of 5000 planes under a header of 1000
+/// cards otherwise filled 290 MB of catalog from a 95 KB file.
+fn meta_json(meta: &crate::frame::FrameMeta) -> String {
+    let text = if meta.index_in_file > 0 && !meta.header.is_empty() {
+        let mut without_header = meta.clone();
+        without_header.header = std::sync::Arc::from([]);
+        serde_json::to_string(&without_header)
+    } else {
+        serde_json::to_string(meta)
+    };
+    // FrameMeta has only string keys and finite-or-null numbers; "{}" is a safe fallback.
+    text.unwrap_or_else(|_| "{}".to_string())
 }
 
 /// What [`CatalogTx::record_frame`] did.

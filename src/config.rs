@@ -114,6 +114,8 @@ struct RawIngest {
     rescan_interval_s: f64,
     time_disagreement_warn_s: f64,
     follow_links_outside: bool,
+    max_frames_per_file: i64,
+    max_header_cards: i64,
 }
 
 impl Default for RawIngest {
@@ -125,6 +127,8 @@ impl Default for RawIngest {
             rescan_interval_s: 60.0,
             time_disagreement_warn_s: reader.time_disagreement_warn_s,
             follow_links_outside: false,
+            max_frames_per_file: reader.limits.max_frames_per_file as i64,
+            max_header_cards: reader.limits.max_header_cards as i64,
         }
     }
 }
@@ -494,6 +498,16 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
             0.0,
             86_400.0,
         )?,
+        limits: crate::ingest::ReadLimits {
+            max_frames_per_file: c.range_int(
+                "ingest.max_frames_per_file",
+                raw.ingest.max_frames_per_file,
+                1,
+                10_000_000,
+            )? as u64,
+            max_header_cards: c.range_int("ingest.max_header_cards", raw.ingest.max_header_cards, 36, 1_000_000)?
+                as usize,
+        },
         ..ReaderConfig::default()
     };
     let watch = WatchConfig {

@@ -157,7 +157,9 @@ pub struct FrameMeta {
     pub gain_e_per_adu: Option<f64>,
     pub read_noise_e: Option<f64>,
     /// Every header card as (keyword, value text), in file order, so outputs can carry them over.
-    pub header: Vec<(String, String)>,
+    /// Shared: every plane of a FITS cube has the same header, and copying it per plane made a
+    /// small file of many planes cost gigabytes.
+    pub header: std::sync::Arc<[(String, String)]>,
     pub warnings: Vec<String>,
     /// Filled by preprocessing's crop + center + resize.
     pub crop: Option<CropRecord>,

@@ -638,3 +638,115 @@ fn cfitsio_traps_are_refused_before_decoding() {
     let p = c.write("hcomp-size.fits.fz", &bytes);
     expect_rejected(&p, &["HCOMPRESS stream claims 1000x"]);
 }
+
+/// Peak resident memory of this process so far, in KiB (Linux `VmHWM`).
+fn peak_rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:"))?.split_whitespace().nth(1)?.parse().ok())
+        .unwrap_or(0)
+}
+
+#[test]
+fn small_files_that_would_cost_gigabytes_are_refused_naming_their_limit() {
+    use std::io::Write;
+    let c = Corpus::new();
+    // A gzip bomb: a 16384x16384 16-bit image of zeros (512 MiB) in about half a megabyte.
+    let header = fits_header(
+        &[
+            "SIMPLE  =                    T",
+            "BITPIX  =                   16",
+            "NAXIS   =                    2",
+            "NAXIS1  =                16384",
+            "NAXIS2  =                16384",
+        ],
+        true,
+    );
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    gz.write_all(&header).unwrap();
+    let zeros = vec![0u8; 1 << 24];
+    for _ in 0..32 {
+        gz.write_all(&zeros).unwrap();
+    }
+    let bomb = c.write("bomb.fits.gz", &gz.finish().unwrap());
+    expect_rejected(&bomb, &["gzip expands to more than", "200 times its", "against gzip bombs"]);
+    assert!(ingest::check_complete(&bomb).is_err(), "the watcher's completeness check inflates no more");
+
+    // A SER of 10 001 frames of 1x1 pixel: 20 KB that would be 10 001 catalogued frames.
+    let p = c.dir.path().join("many.ser");
+    let frames: Vec<Vec<u16>> = (0..10_001).map(|k| vec![k as u16]).collect();
+    ser::write(&p, 1, 1, &frames, None, &SerInfo::default()).unwrap();
+    expect_rejected(&p, &["holds 10001 frames, more than the limit of 10000 (ingest.max_frames_per_file)"]);
+    let roomier = ReaderConfig {
+        limits: ingest::ReadLimits { max_frames_per_file: 20_000, ..Default::default() },
+        ..Default::default()
+    };
+    assert_eq!(ingest::read_frames(&p, &roomier).map(|f| f.len()).ok(), Some(10_001), "the limit is the key's");
+
+    // A FITS header of 2001 cards.
+    let mut cards: Vec<String> = [
+        "SIMPLE  =                    T",
+        "BITPIX  =                   16",
+        "NAXIS   =                    2",
+        "NAXIS1  =                    1",
+        "NAXIS2  =                    1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    cards.extend((0..1996).map(|i| format!("K{i:07}= 'padding'")));
+    let mut bytes = fits_header(&cards, true);
+    bytes.extend(vec![0u8; 2880]);
+    let p = c.write("cards.fits", &bytes);
+    expect_rejected(&p, &["header has 2001 cards, more than the limit of 2000 (ingest.max_header_cards)"]);
+    // Each refusal came without holding the claimed sizes: far below the bomb's 512 MiB.
+    assert!(peak_rss_kib() < 400 * 1024, "peak RSS {} KiB", peak_rss_kib());
+}
+
+#[test]
+fn a_cube_stores_its_header_once_in_the_catalog() {
+    use satd::catalog::Catalog;
+    use satd::ingest::intake::{ingest_paths, IntakeOptions};
+    let c = Corpus::new();
+    let mut cards: Vec<String> = [
+        "SIMPLE  =                    T",
+        "BITPIX  =                   16",
+        "NAXIS   =                    3",
+        "NAXIS1  =                    2",
+        "NAXIS2  =                    2",
+        "NAXIS3  =                  300",
+        "OBJECT  = 'CUBE'",
+        "DATE-OBS= '2026-01-01T00:00:00'",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    cards.extend((0..500).map(|i| format!("K{i:07}= 'a card of a long header, carried by every plane'")));
+    let mut bytes = fits_header(&cards, true);
+    let mut data: Vec<u8> = (0..1200u16).flat_map(|v| (v as i16).to_be_bytes()).collect();
+    data.resize(data.len().div_ceil(2880) * 2880, 0);
+    bytes.extend(data);
+    let p = c.write("cube.fits", &bytes);
+    let state = c.dir.path().join("state");
+    let mut catalog = Catalog::open(&state).unwrap();
+    let opts = IntakeOptions {
+        reader: ReaderConfig::default(),
+        group: Default::default(),
+        quarantine_dir: state.join("quarantine"),
+        link_roots: Vec::new(),
+        follow_links_outside: false,
+    };
+    let summary = ingest_paths(&mut catalog, &[p], &opts).unwrap();
+    assert_eq!(summary.n_new_frames, 300);
+    let pass = &summary.passes[0];
+    let frames = catalog.frames_of_pass(&pass.id).unwrap();
+    assert_eq!(frames.len(), 300);
+    let header_len = |json: &str| -> usize {
+        let v: serde_json::Value = serde_json::from_str(json).unwrap();
+        v["header"].as_array().map_or(0, Vec::len)
+    };
+    assert_eq!(header_len(&frames[0].meta_json), 508, "the first plane carries the header");
+    assert!(frames[1..].iter().all(|f| header_len(&f.meta_json) == 0), "the others do not repeat it");
+    let catalog_bytes = std::fs::metadata(state.join("catalog.sqlite")).unwrap().len();
+    assert!(catalog_bytes < 4 << 20, "catalog of {catalog_bytes} bytes for a {} byte file", bytes.len());
+}

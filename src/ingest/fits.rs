@@ -48,6 +48,10 @@ pub const BLOCK: u64 = 2880;
 const CARD: usize = 80;
 /// Largest decompressed `.gz` we accept (a guard against gzip bombs in a drop folder).
 const MAX_GZ_BYTES: u64 = 8 << 30;
+/// A `.gz` file may inflate to at most this many times its own size (and at least 64 KiB). Real
+/// frames carry sensor noise in every pixel and inflate 1.5-5 times; a file of zeros reaches about
+/// 1000, which is how a 1 MB file claims a gigabyte.
+pub const MAX_GZ_EXPANSION: u64 = 200;
 /// Largest image (pixels, all planes) we decode; a tile-compressed header can claim any size in a
 /// tiny file, and decoding 10^10 pixels would exhaust memory rather than fail cleanly.
 pub const MAX_PIXELS: u64 = 1 << 30;
@@ -511,6 +515,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     let (width, height) = (axes[0], axes[1]);
     let n_planes = axes[2..].iter().try_fold(1u64, |a, &n| a.checked_mul(n)).unwrap_or(u64::MAX);
     check_image_size(image, &axes, path)?;
+    cfg.limits.check_frames(n_planes, path)?;
     // Within MAX_PIXELS, so these fit usize on 64-bit targets.
     let (width, height, n_planes) = (width as usize, height as usize, n_planes as usize);
     let plane_len = width * height;
@@ -522,6 +527,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     mem.move_to(image.index, path)?;
     let sample_type = sample_type(bitpix, image);
     let cards = metadata_cards(&layout, image);
+    cfg.limits.check_header_cards(cards.len(), path)?;
     let mut base = FrameMeta::for_path(path);
     base.format = Some(SourceFormat::Fits);
     base.sample_type = Some(sample_type);
@@ -1005,16 +1011,21 @@ fn load_bytes(path: &Path) -> Result<Vec<u8>, IngestError> {
 }
 
 fn gunzip(raw: &[u8], path: &Path) -> Result<Vec<u8>, IngestError> {
+    let cap = (raw.len() as u64).saturating_mul(MAX_GZ_EXPANSION).clamp(64 << 10, MAX_GZ_BYTES);
     let mut out = Vec::new();
-    let mut dec = flate2::read::MultiGzDecoder::new(raw).take(MAX_GZ_BYTES + 1);
+    let mut dec = flate2::read::MultiGzDecoder::new(raw).take(cap + 1);
     dec.read_to_end(&mut out).map_err(|e| IngestError::Decode {
         path: path.to_path_buf(),
         reason: format!("gzip data cannot be decoded: {e}"),
     })?;
-    if out.len() as u64 > MAX_GZ_BYTES {
+    if out.len() as u64 > cap {
         return Err(IngestError::Unsupported {
             path: path.to_path_buf(),
-            reason: format!("gzip expands to more than {MAX_GZ_BYTES} bytes"),
+            reason: format!(
+                "gzip expands to more than {cap} bytes, {MAX_GZ_EXPANSION} times its {} bytes (the limit on \
+                 inflation, against gzip bombs)",
+                raw.len()
+            ),
         });
     }
     if out.is_empty() {

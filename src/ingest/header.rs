@@ -28,7 +28,7 @@ pub const MISSING_TARGET_PREFIX: &str = "no target keyword";
 /// unquoted) and stores the cards in `meta.header`. Existing warnings are kept.
 pub fn fill_meta(meta: &mut FrameMeta, cards: &[(String, String)], cfg: &ReaderConfig) {
     let h = Cards(cards);
-    meta.header = cards.to_vec();
+    meta.header = cards.to_vec().into();
     let mut warnings = Vec::new();
 
     fill_time(meta, &h, cfg, &mut warnings);

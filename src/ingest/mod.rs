@@ -44,6 +44,8 @@ pub struct ReaderConfig {
     pub time_disagreement_warn_s: f64,
     /// How SER byte order is decided; see [`ser::SerByteOrder`].
     pub ser_byte_order: ser::SerByteOrder,
+    /// How much one file may hold.
+    pub limits: ReadLimits,
 }
 
 impl Default for ReaderConfig {
@@ -52,7 +54,57 @@ impl Default for ReaderConfig {
             target_keys: ["NORAD_ID", "NORADID", "NORAD", "OBJECT", "SATNAME"].iter().map(|s| s.to_string()).collect(),
             time_disagreement_warn_s: 1.0,
             ser_byte_order: ser::SerByteOrder::Auto,
+            limits: ReadLimits::default(),
         }
+    }
+}
+
+/// Caps on what one file may make the reader hold: a small hostile file (a SER of 100 000 1×1
+/// frames, a FITS cube of 5000 planes under a header of 1000 cards) would otherwise cost memory and
+/// catalog space far beyond its size. Each refusal names the limit and its configuration key.
+/// Gzip inflation is capped by [`fits::MAX_GZ_EXPANSION`] and tile decompression by its own ratio.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReadLimits {
+    /// Frames one file (SER video, FITS cube) may hold: `ingest.max_frames_per_file`.
+    pub max_frames_per_file: u64,
+    /// Header cards one FITS image may carry (every frame of a cube keeps them):
+    /// `ingest.max_header_cards`.
+    pub max_header_cards: usize,
+}
+
+impl Default for ReadLimits {
+    fn default() -> Self {
+        // A night's SER video at 10 frames a second for 15 minutes; headers of real cameras
+        // carry a few hundred cards at most.
+        ReadLimits { max_frames_per_file: 10_000, max_header_cards: 2_000 }
+    }
+}
+
+impl ReadLimits {
+    pub fn check_frames(&self, n_frames: u64, path: &Path) -> Result<(), IngestError> {
+        if n_frames > self.max_frames_per_file {
+            return Err(IngestError::Unsupported {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "holds {n_frames} frames, more than the limit of {} (ingest.max_frames_per_file)",
+                    self.max_frames_per_file
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    pub fn check_header_cards(&self, n_cards: usize, path: &Path) -> Result<(), IngestError> {
+        if n_cards > self.max_header_cards {
+            return Err(IngestError::Unsupported {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "its header has {n_cards} cards, more than the limit of {} (ingest.max_header_cards)",
+                    self.max_header_cards
+                ),
+            });
+        }
+        Ok(())
     }
 }
 

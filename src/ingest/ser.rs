@@ -282,6 +282,7 @@ fn decide_little_endian(h: &SerHeader, first_frame: &[u8], mode: SerByteOrder) -
 pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> {
     let bytes = super::read_input(path)?;
     let h = parse_header(&bytes, bytes.len() as u64, path)?;
+    cfg.limits.check_frames(h.frame_count as u64, path)?;
     // parse_header checked that the frames fit in the file, so these slices are in bounds.
     let frame_bytes = h.frame_bytes().unwrap_or(0);
     let data_end = HEADER_LEN + h.frame_count * frame_bytes;
