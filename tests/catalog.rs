@@ -439,7 +439,7 @@ fn snapshot(path: &Path) -> (Vec<u8>, std::time::SystemTime) {
 }
 
 #[test]
-fn intake_catalogues_two_targets_quarantines_bad_files_and_leaves_good_ones_alone() {
+fn intake_catalogues_two_targets_rejects_bad_files_and_leaves_good_ones_alone() {
     let state = tempfile::tempdir().unwrap();
     let drop = tempfile::tempdir().unwrap();
     let night2 = drop.path().join("night2");
@@ -476,8 +476,9 @@ fn intake_catalogues_two_targets_quarantines_bad_files_and_leaves_good_ones_alon
         ]
     );
 
-    // Bad files moved, each with its reason; good files byte- and mtime-identical in place.
-    for (name, original) in [("bad.fits", drop.path().join("bad.fits")), ("empty.fits", night2.join("empty.fits"))] {
+    // The bad file moved with its reason; the empty one (a writer may not have started) recorded
+    // where it is; good files byte- and mtime-identical in place.
+    for (name, original) in [("bad.fits", drop.path().join("bad.fits"))] {
         assert!(!original.exists(), "{} must have been moved", original.display());
         assert!(quarantine.join(name).is_file());
         let reason = std::fs::read_to_string(quarantine.join(format!("{name}.reason"))).unwrap();
@@ -487,7 +488,9 @@ fn intake_catalogues_two_targets_quarantines_bad_files_and_leaves_good_ones_alon
         assert_eq!(recorded.quarantined_to.as_deref(), Some(quarantine.join(name).as_path()));
     }
     let empty = s.rejected.iter().find(|r| r.path.ends_with("empty.fits")).unwrap();
-    assert_eq!(empty.reason, "zero-length file");
+    assert_eq!(empty.reason, "zero-length file; left in place, read again once it changes");
+    assert_eq!(empty.quarantined_to, None);
+    assert!(night2.join("empty.fits").is_file() && !quarantine.join("empty.fits").exists());
     for (p, snap) in good.iter().zip(&before) {
         assert_eq!(&snapshot(p), snap, "{} was modified", p.display());
     }
@@ -504,7 +507,7 @@ fn intake_catalogues_two_targets_quarantines_bad_files_and_leaves_good_ones_alon
     // A second run opens nothing, and a copy of a frame under a new name counts once.
     std::fs::copy(&good[0], drop.path().join("iss_0_copy.fits")).unwrap();
     let s2 = ingest_paths(&mut cat, &[drop.path().to_path_buf()], &options(&quarantine)).unwrap();
-    assert_eq!((s2.n_seen, s2.n_new_frames, s2.n_unchanged, s2.n_rejected, s2.n_duplicates), (7, 1, 6, 0, 1), "{s2:?}");
+    assert_eq!((s2.n_seen, s2.n_new_frames, s2.n_unchanged, s2.n_rejected, s2.n_duplicates), (8, 1, 7, 0, 1), "{s2:?}");
     assert_eq!(s2.passes.iter().map(|p| p.n_frames).collect::<Vec<_>>(), [3, 3]);
 
     // A late frame before the ISS pass's first frame joins it under the same id.

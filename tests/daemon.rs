@@ -230,7 +230,7 @@ fn files_written_every_way_are_taken_once_and_only_when_complete() {
 }
 
 #[test]
-fn two_targets_interleaved_with_bad_files_quarantined_while_good_passes_publish() {
+fn two_targets_interleaved_with_bad_files_rejected_while_good_passes_publish() {
     let mut site = fast_site(&[]);
     let a = site.simulate("SAT-A", 1);
     let b = site.simulate("SAT-B", 2);
@@ -273,16 +273,20 @@ fn two_targets_interleaved_with_bad_files_quarantined_while_good_passes_publish(
     assert_eq!(reasons[1].0, "junk.fits");
     assert_eq!(reasons[2].0, "truncated.fits");
     assert!(reasons[2].1.contains("truncated"), "{reasons:?}");
-    // Moved (not copied) to quarantine with a reason file; the good frames stay where they were.
-    for name in ["empty.fits", "junk.fits", "truncated.fits"] {
-        assert!(!site.drop.join(name).exists(), "{name} still in the drop folder");
-        assert!(site.quarantine().join(name).exists(), "{name} not in quarantine");
-        let reason = fs::read_to_string(site.quarantine().join(format!("{name}.reason"))).unwrap();
-        assert!(reason.starts_with("reason: "), "{reason}");
+    // The bad file is moved (not copied) to quarantine with a reason file. The empty and the
+    // truncated one may still be being written: recorded, left where they are, never moved.
+    assert!(!site.drop.join("junk.fits").exists(), "junk.fits still in the drop folder");
+    assert!(site.quarantine().join("junk.fits").exists(), "junk.fits not in quarantine");
+    let reason = fs::read_to_string(site.quarantine().join("junk.fits.reason")).unwrap();
+    assert!(reason.starts_with("reason: "), "{reason}");
+    for name in ["empty.fits", "truncated.fits"] {
+        assert!(site.drop.join(name).exists(), "{name} was moved");
+        assert!(!site.quarantine().join(name).exists(), "{name} in quarantine");
     }
-    let events = daemon.named("file_quarantined");
-    assert_eq!(events.len(), 3, "{events:#?}");
-    assert_eq!(fs::read_dir(&site.drop).unwrap().count(), 16);
+    assert!(reasons[0].1.contains("left in place") && reasons[2].1.contains("left in place"), "{reasons:?}");
+    assert_eq!(daemon.named("file_quarantined").len(), 1, "{}", daemon.tail());
+    assert_eq!(daemon.named("file_rejected_in_place").len(), 2, "{}", daemon.tail());
+    assert_eq!(fs::read_dir(&site.drop).unwrap().count(), 18);
     // Both good passes publish, one version each.
     wait_until("two publications", Duration::from_secs(90), || daemon.named("pass_published").len() == 2);
     let mut published: Vec<String> =
@@ -1025,4 +1029,71 @@ fn a_drop_folder_deleted_and_made_again_is_watched_again() {
     wait_until("8 frames through the new watch", Duration::from_secs(15), || {
         n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
     });
+}
+
+#[test]
+fn a_writer_that_stalls_past_the_grace_period_loses_nothing() {
+    // settle 0.3 s: the grace period for an incomplete file is 20 x 0.3 = 6 s.
+    let mut site = Site::new(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let daemon = site.start();
+    let bytes = fs::read(&a[0]).unwrap();
+    let dest = site.drop.join(file_name(&a[0]));
+    let mut f = fs::File::create(&dest).unwrap();
+    f.write_all(&bytes[..bytes.len() / 2]).unwrap();
+    f.flush().unwrap();
+    let stalled = daemon.wait_event("file_rejected_in_place", |_| true, Duration::from_secs(20));
+    assert!(stalled["reason"].as_str().is_some_and(|r| r.contains("truncated")), "{stalled}");
+    assert!(dest.exists() && !site.quarantine().join(file_name(&a[0])).exists(), "moved while being written");
+    // The writer resumes and finishes: the whole file is catalogued, where it is.
+    f.write_all(&bytes[bytes.len() / 2..]).unwrap();
+    drop(f);
+    for g in &a[1..] {
+        write_temp_then_rename(g, &site.drop.join(file_name(g)));
+    }
+    wait_until("8 frames, the stalled one among them", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    assert_eq!(fs::read(&dest).unwrap(), bytes);
+    assert!(daemon.named("file_quarantined").is_empty(), "{}", daemon.tail());
+}
+
+#[test]
+fn a_file_that_cannot_be_read_now_is_retried_not_quarantined() {
+    use std::os::unix::fs::PermissionsExt;
+    let mut site = Site::new(&[]);
+    let a = site.simulate("SAT-A", 1);
+    // Root reads every file: as root, the daemon runs as nobody over a site it may write.
+    let as_root = running_as_root();
+    if as_root {
+        open_to_everyone(site.dir.path());
+    }
+    let command = site.command(&["run"]);
+    let run = if as_root {
+        let mut c = Command::new("setpriv");
+        c.args(["--reuid=65534", "--regid=65534", "--clear-groups", "--"]).arg(command.get_program());
+        c.args(command.get_args()).env_remove("SATD_CONFIG").env_remove("NOTIFY_SOCKET").env_remove("RUST_LOG");
+        c
+    } else {
+        command
+    };
+    site.n_starts += 1;
+    let daemon = Daemon::spawn(run, site.dir.path(), site.n_starts);
+    let locked = site.drop.join(file_name(&a[0]));
+    let staged = site.outside().join(file_name(&a[0]));
+    fs::copy(&a[0], &staged).unwrap();
+    fs::set_permissions(&staged, fs::Permissions::from_mode(0o000)).unwrap();
+    fs::rename(&staged, &locked).unwrap();
+    let retry = daemon.wait_event("ingest_retry_scheduled", |_| true, Duration::from_secs(20));
+    assert_eq!(retry["attempt"], 1, "{retry}");
+    assert!(locked.exists() && !site.quarantine().join(file_name(&a[0])).exists());
+    // The operator fixes the permissions (mtime unchanged): the next retry reads it.
+    fs::set_permissions(&locked, fs::Permissions::from_mode(0o644)).unwrap();
+    for g in &a[1..] {
+        write_temp_then_rename(g, &site.drop.join(file_name(g)));
+    }
+    wait_until("8 frames, the once unreadable one among them", Duration::from_secs(30), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    assert!(site.status()["rejected"].as_array().is_some_and(|r| r.is_empty()), "{}", daemon.tail());
 }

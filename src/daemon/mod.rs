@@ -134,6 +134,9 @@ struct Daemon {
     catalog: Option<Catalog>,
     tx: UnboundedSender<Event>,
     pending_files: BTreeSet<PathBuf>,
+    /// Files intake could not read just now (permissions, IO errors), with how often in a row:
+    /// offered again after the rescan interval, doubling up to an hour.
+    unreadable_files: HashMap<PathBuf, u32>,
     running: HashMap<PassId, Running>,
     /// When each failed pass may be tried again.
     retry_at: HashMap<PassId, Instant>,
@@ -207,6 +210,7 @@ async fn run_async(cfg: Config, invocation: Invocation) -> Result<(), DaemonErro
         catalog: Some(catalog),
         tx: tx.clone(),
         pending_files: BTreeSet::new(),
+        unreadable_files: HashMap::new(),
         running: HashMap::new(),
         retry_at: HashMap::new(),
         shutting_down: false,
@@ -649,15 +653,36 @@ impl Daemon {
                     "ingested"
                 );
                 for r in &s.rejected {
-                    tracing::warn!(
-                        path = %r.path.display(),
-                        reason = %r.reason,
-                        quarantined_to = ?r.quarantined_to.as_ref().map(|q| q.display().to_string()),
-                        "file_quarantined"
-                    );
+                    match &r.quarantined_to {
+                        Some(q) => tracing::warn!(
+                            path = %r.path.display(),
+                            reason = %r.reason,
+                            quarantined_to = %q.display(),
+                            "file_quarantined"
+                        ),
+                        // Incomplete (a writer may still finish it) or the quarantine is on
+                        // another filesystem: recorded, left where it is.
+                        None => tracing::warn!(path = %r.path.display(), reason = %r.reason, "file_rejected_in_place"),
+                    }
                 }
                 for w in &s.warnings {
                     tracing::warn!(warning = %w, "ingest_warning");
+                }
+                for p in &batch {
+                    if !s.retry.contains(p) {
+                        self.unreadable_files.remove(p);
+                    }
+                }
+                for p in s.retry {
+                    let n = self.unreadable_files.entry(p.clone()).or_insert(0);
+                    *n += 1;
+                    let delay = (self.cfg.watch.rescan_interval_s * 2f64.powi(*n as i32 - 1)).min(3600.0);
+                    tracing::warn!(path = %p.display(), attempt = *n, retry_in_s = delay, "ingest_retry_scheduled");
+                    let tx = self.tx.clone();
+                    tokio::spawn(async move {
+                        tokio::time::sleep(Duration::from_secs_f64(delay)).await;
+                        let _ = tx.send(Event::FileSettled(p));
+                    });
                 }
                 for u in &s.pass_updates {
                     match u.change {

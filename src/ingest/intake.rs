@@ -5,14 +5,17 @@
 //! are not entered; only names `ingest::is_candidate` accepts are considered). It skips files the
 //! catalog already holds with the same size and modification time, hashes and decodes the rest in
 //! parallel (rayon; decoding is the cost), and writes the results from this one thread in one
-//! transaction per batch of files. A file that
-//! cannot be read is recorded with its reason and *moved* into the quarantine folder with a
-//! `<name>.reason` file beside it; every other input file is only ever read. Finally
-//! the whole catalog is regrouped, so passes reflect every frame ever seen.
+//! transaction per batch of files. A file whose content is wrong is recorded with its reason and
+//! *moved* (renamed, never copied) into the quarantine folder with a `<name>.reason` file beside
+//! it; where the quarantine is on another filesystem it is recorded where it lies. A file that
+//! ends early, is empty or lacks its sidecar is recorded where it lies and never moved: a stalled
+//! writer may still finish it, and a changed file is read again. A file that cannot be opened or
+//! read just now (permissions, IO errors) is not recorded at all and is handed back in
+//! [`IntakeSummary::retry`]. Every other input file is only ever read. Finally the whole catalog
+//! is regrouped, so passes reflect every frame ever seen.
 //!
 //! This module deliberately does not watch folders or decide when a file being written is
-//! complete (the daemon does, with `check_complete` and a settle time): everything handed to it is
-//! taken to be finished, and a truncated file is a bad file.
+//! complete (the daemon does, with `check_complete` and a settle time).
 
 use std::collections::HashSet;
 use std::fs;
@@ -25,7 +28,7 @@ use sha2::{Digest, Sha256};
 
 use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameRow, PassRow, PassUpdate};
 use crate::group::{GroupConfig, RejectReason};
-use crate::ingest::{is_candidate, raw, read_frames, ReaderConfig};
+use crate::ingest::{is_candidate, raw, read_frames, IngestError, ReaderConfig};
 use crate::time::UtcTime;
 
 /// Files decoded in parallel before their results are written in one transaction: enough to keep
@@ -112,6 +115,9 @@ pub struct IntakeSummary {
     /// Problems that did not stop the run: unreadable sub-folders, files that changed while being
     /// read (left for the next run), non-candidate files named explicitly, failed moves.
     pub warnings: Vec<String>,
+    /// Files that could not be read just now (permissions, IO errors): not recorded, to be
+    /// offered again later.
+    pub retry: Vec<PathBuf>,
     /// Where the time went, for the stage's log event and the throughput benchmark.
     pub timings: IntakeTimings,
 }
@@ -150,11 +156,38 @@ enum FileOutcome {
         path: PathBuf,
         stamp: FileStamp,
         reason: String,
+        kind: BadKind,
     },
     /// Size or mtime moved while we read it: still being written; the next run takes it.
     Changed {
         path: PathBuf,
     },
+}
+
+/// What a file that did not read needs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum BadKind {
+    /// Its content is wrong for good: quarantined (moved when the quarantine is on the same
+    /// filesystem, else recorded where it is).
+    Content,
+    /// It ends early, is empty or lacks its sidecar: a writer may not be done with it, so it is
+    /// recorded where it is, never moved, and read again once it (or its sidecar) changes.
+    Incomplete,
+    /// It could not be opened or read just now (permissions, an IO error): not recorded at all,
+    /// and tried again later.
+    Transient,
+}
+
+impl BadKind {
+    fn of(e: &IngestError) -> BadKind {
+        match e {
+            IngestError::Io { .. } => BadKind::Transient,
+            IngestError::Empty { .. } | IngestError::Truncated { .. } | IngestError::Sidecar { .. } => {
+                BadKind::Incomplete
+            }
+            _ => BadKind::Content,
+        }
+    }
 }
 
 /// Ingests files and folders into the catalog, then regroups; see the module documentation.
@@ -186,6 +219,7 @@ pub fn ingest_paths(
         pass_updates: Vec::new(),
         rejected: Vec::new(),
         warnings: Vec::new(),
+        retry: Vec::new(),
         timings: IntakeTimings::default(),
     };
 
@@ -221,7 +255,15 @@ pub fn ingest_paths(
         for outcome in outcomes {
             match outcome {
                 FileOutcome::Frames { path, rows } => good.push((path, rows)),
-                FileOutcome::Bad { path, stamp, reason } => {
+                FileOutcome::Bad { path, reason, kind: BadKind::Transient, .. } => {
+                    warnings.push(format!("{}: cannot be read now ({reason}); tried again later", path.display()));
+                    summary.retry.push(path);
+                }
+                FileOutcome::Bad { path, stamp, reason, kind: BadKind::Incomplete } => {
+                    let reason = format!("{reason}; left in place, read again once it changes");
+                    bad.push((path, stamp, reason, None));
+                }
+                FileOutcome::Bad { path, stamp, reason, kind: BadKind::Content } => {
                     let moved = match quarantine_file(&path, &reason, &opts.quarantine_dir) {
                         Ok(dest) => Some(dest),
                         Err(e) => {
@@ -380,18 +422,18 @@ fn walk(dir: &Path, w: &Walk<'_>, files: &mut Vec<PathBuf>, warnings: &mut Vec<S
 
 /// Hashes and decodes one file. Runs on a rayon worker; touches nothing but the file.
 fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcome {
-    let bad = |reason: String| FileOutcome::Bad { path: path.to_path_buf(), stamp, reason };
+    let bad = |reason: String, kind: BadKind| FileOutcome::Bad { path: path.to_path_buf(), stamp, reason, kind };
     if path.to_str().is_none() {
-        return bad("file name is not valid UTF-8".to_string());
+        return bad("file name is not valid UTF-8".to_string(), BadKind::Content);
     }
     let sha256 = match hash_file(path) {
         Ok(h) => h,
-        Err(e) => return bad(format!("cannot read file: {e}")),
+        Err(e) => return bad(format!("cannot read file: {e}"), BadKind::Transient),
     };
     let frames = match read_frames(path, reader) {
-        Ok(frames) if frames.is_empty() => return bad("no frames in file".to_string()),
+        Ok(frames) if frames.is_empty() => return bad("no frames in file".to_string(), BadKind::Content),
         Ok(frames) => frames,
-        Err(e) => return bad(e.reason()),
+        Err(e) => return bad(e.reason(), BadKind::of(&e)),
     };
     // A file still being written would be recorded with a hash of bytes it no longer has.
     match fs::metadata(path) {
@@ -470,24 +512,40 @@ pub fn quarantine_file(file: &Path, reason: &str, dir: &Path) -> io::Result<Path
     Ok(dest)
 }
 
+/// A rename, never a copy: a copy then unlink across filesystems would lose whatever a writer
+/// added after the copy. A quarantine on another filesystem gets the error, and the caller
+/// records the file where it is.
 fn move_file(from: &Path, to: &Path) -> io::Result<()> {
-    match fs::rename(from, to) {
-        Ok(()) => Ok(()),
-        Err(e) if e.kind() == io::ErrorKind::CrossesDevices => {
-            let copied = fs::copy(from, to).and_then(|_| fs::File::open(to)?.sync_all());
-            if let Err(e) = copied {
-                let _ = fs::remove_file(to);
-                return Err(e);
-            }
-            fs::remove_file(from)
-        }
-        Err(e) => Err(e),
-    }
+    fs::rename(from, to)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_quarantine_on_another_filesystem_moves_nothing() {
+        use std::os::unix::fs::MetadataExt;
+        let drop = tempfile::tempdir().unwrap();
+        // /dev/shm is a tmpfs on Linux hosts and containers alike; the temp folder is not.
+        let Ok(elsewhere) = tempfile::tempdir_in("/dev/shm") else {
+            eprintln!("SKIPPED: no /dev/shm to put a quarantine on another filesystem");
+            return;
+        };
+        let dev = |p: &Path| fs::metadata(p).unwrap().dev();
+        if dev(drop.path()) == dev(elsewhere.path()) {
+            eprintln!("SKIPPED: /dev/shm and the temp folder share a filesystem here");
+            return;
+        }
+        let f = drop.path().join("bad.fits");
+        fs::write(&f, "junk").unwrap();
+        let q = elsewhere.path().join("quarantine");
+        let err = quarantine_file(&f, "not FITS", &q).unwrap_err();
+        assert_eq!(err.kind(), io::ErrorKind::CrossesDevices);
+        // Nothing copied, nothing left half-done: the file is where it was, whole.
+        assert_eq!(fs::read_to_string(&f).unwrap(), "junk");
+        assert_eq!(fs::read_dir(&q).unwrap().count(), 0);
+    }
 
     #[test]
     fn quarantine_picks_free_names_and_writes_reasons() {
@@ -507,21 +565,6 @@ mod tests {
                 "{reason}"
             );
         }
-    }
-
-    #[test]
-    fn quarantine_across_filesystems_copies_then_removes() {
-        // /dev/shm is a tmpfs on Linux, a different filesystem from the temporary folder; where it
-        // is not, this still checks the plain rename.
-        let Ok(shm) = tempfile::tempdir_in("/dev/shm") else {
-            return;
-        };
-        let drop = tempfile::tempdir().unwrap();
-        let f = drop.path().join("x.ser");
-        fs::write(&f, b"not a SER file").unwrap();
-        let dest = quarantine_file(&f, "bad magic", shm.path()).unwrap();
-        assert!(!f.exists());
-        assert_eq!(fs::read(&dest).unwrap(), b"not a SER file");
     }
 
     #[test]
