@@ -227,6 +227,16 @@ pub fn crash_point(point: &str) {
     }
 }
 
+/// A [`crash_point`] for one file: aborts when `SATD_CRASH_AT` is `<point>:<file name>`.
+pub fn crash_point_for(point: &str, file: &Path) {
+    let Some(v) = std::env::var_os(CRASH_AT_ENV) else { return };
+    let name = file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    if v.to_string_lossy() == format!("{point}:{name}") {
+        eprintln!("satd: {CRASH_AT_ENV}={point}:{name}: aborting here");
+        std::process::abort();
+    }
+}
+
 /// Points `<pass_dir>/latest` at `v<version>`: a relative symlink under a temporary name, renamed
 /// over `latest` (rename replaces atomically; readers see the old or the new target).
 fn switch_latest(dir: &Path, version: u32) -> Result<(), PublishError> {

@@ -1097,3 +1097,41 @@ fn a_file_that_cannot_be_read_now_is_retried_not_quarantined() {
     });
     assert!(site.status()["rejected"].as_array().is_some_and(|r| r.is_empty()), "{}", daemon.tail());
 }
+
+#[test]
+fn a_file_that_kills_the_reader_is_quarantined_instead_of_crash_looping() {
+    let mut site = Site::new(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let poison = site.simulate("SAT-P", 2).remove(0);
+    // Every start aborts while decoding poison.fits, as a decoder bug would.
+    let crashing = |site: &mut Site| {
+        site.n_starts += 1;
+        let mut c = site.command(&["run"]);
+        c.env("SATD_CRASH_AT", "decoding:poison.fits");
+        Daemon::spawn(c, site.dir.path(), site.n_starts)
+    };
+    // One batch: the good frames and the poison are there when the daemon starts, and its first
+    // scan settles them together.
+    for f in &a {
+        fs::copy(f, site.drop.join(file_name(f))).unwrap();
+    }
+    fs::copy(&poison, site.drop.join("poison.fits")).unwrap();
+    let mut first = crashing(&mut site);
+    assert!(!first.wait_exit(Duration::from_secs(20)).success(), "{}", first.tail());
+    // The restart reads that batch one file at a time and stops again on the poison alone.
+    let mut second = crashing(&mut site);
+    assert!(!second.wait_exit(Duration::from_secs(20)).success(), "{}", second.tail());
+    // Then the poison is known: quarantined unread, and the daemon stays up.
+    let third = crashing(&mut site);
+    let q = third.wait_event("file_quarantined", |_| true, Duration::from_secs(20));
+    assert!(q["path"].as_str().unwrap().ends_with("poison.fits"), "{q}");
+    assert!(q["reason"].as_str().unwrap().contains("satd stopped while reading this file"), "{q}");
+    wait_until("the 8 good frames", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    assert!(site.quarantine().join("poison.fits").exists());
+    std::thread::sleep(Duration::from_secs(1));
+    let mut third = third;
+    assert!(third.child.try_wait().unwrap().is_none(), "the daemon stayed up\n{}", third.tail());
+    third.stop();
+}

@@ -242,11 +242,49 @@ pub fn ingest_paths(
 
     timings.scan_s = t_scan.elapsed().as_secs_f64();
 
+    // A batch that was being decoded when the process died (a decoder crash, the OOM killer) is
+    // read again one file at a time, and a file that was alone in its batch then is the one that
+    // kills the reader: it is quarantined unread, so a restart cannot stop on it again.
+    let state_dir = catalog.path().parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf);
+    let marker = state_dir.join(format!("{IN_PROGRESS_PREFIX}{}.json", std::process::id()));
+    let (suspects, dead_markers) = read_in_progress(&state_dir);
+    let (suspect_todo, rest): (Vec<_>, Vec<_>) = todo.into_iter().partition(|(p, _)| suspects.contains(p));
+    let mut batches: Vec<&[(PathBuf, FileStamp)]> = Vec::new();
+    let mut poison: Vec<&(PathBuf, FileStamp)> = Vec::new();
+    if suspects.len() == 1 {
+        poison.extend(suspect_todo.iter());
+    } else {
+        batches.extend(suspect_todo.chunks(1));
+    }
+    batches.extend(rest.chunks(BATCH_FILES));
+    if batches.is_empty() && !poison.is_empty() {
+        batches.push(&[]);
+    }
+
+    if batches.is_empty() {
+        // Nothing to read: the suspects are gone or catalogued since.
+        for m in &dead_markers {
+            let _ = fs::remove_file(m);
+        }
+    }
+
     let mut new_ids = HashSet::new();
-    for batch in todo.chunks(BATCH_FILES) {
+    for batch in batches {
         let t_read = Instant::now();
-        let outcomes: Vec<FileOutcome> =
+        write_in_progress(&marker, batch).map_err(|source| IntakeError::Input { path: marker.clone(), source })?;
+        // Our own marker now covers whatever is being read; the dead runs' markers are spent.
+        for m in &dead_markers {
+            let _ = fs::remove_file(m);
+        }
+        let mut outcomes: Vec<FileOutcome> =
             batch.par_iter().map(|(path, stamp)| read_file(path, *stamp, &opts.reader)).collect();
+        outcomes.extend(poison.drain(..).map(|(path, stamp)| FileOutcome::Bad {
+            path: path.clone(),
+            stamp: *stamp,
+            reason:
+                "satd stopped while reading this file, alone, at its last attempt; it is not read again".to_string(),
+            kind: BadKind::Content,
+        }));
         timings.read_s += t_read.elapsed().as_secs_f64();
         let t_write = Instant::now();
         // Moves happen before the transaction so the catalog records where each file went.
@@ -304,6 +342,7 @@ pub fn ingest_paths(
             }
             Ok(())
         })?;
+        let _ = fs::remove_file(&marker);
         summary.n_rejected += bad.len();
         summary.rejected.extend(bad.into_iter().map(|(path, _, reason, quarantined_to)| IntakeRejection {
             path,
@@ -420,6 +459,44 @@ fn walk(dir: &Path, w: &Walk<'_>, files: &mut Vec<PathBuf>, warnings: &mut Vec<S
     }
 }
 
+/// Beside the catalog, `intake-in-progress-<pid>.json`: the files of the batch that process is
+/// decoding now (one per process: `satd ingest` and the daemon may take files at once).
+pub const IN_PROGRESS_PREFIX: &str = "intake-in-progress-";
+
+/// The files that runs which have since died were decoding when they stopped, and their marker
+/// files. A live process's marker (another intake running now) is left alone.
+fn read_in_progress(state_dir: &Path) -> (Vec<PathBuf>, Vec<PathBuf>) {
+    let (mut suspects, mut markers) = (Vec::new(), Vec::new());
+    let Ok(entries) = fs::read_dir(state_dir) else { return (suspects, markers) };
+    for e in entries.filter_map(|e| e.ok()) {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name.strip_prefix(IN_PROGRESS_PREFIX).and_then(|r| r.strip_suffix(".json")) else {
+            continue;
+        };
+        let Ok(pid) = pid.parse::<u32>() else { continue };
+        if pid != std::process::id() && Path::new("/proc").join(pid.to_string()).exists() {
+            continue;
+        }
+        let paths: Vec<PathBuf> =
+            fs::read(e.path()).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+        suspects.extend(paths);
+        markers.push(e.path());
+    }
+    suspects.sort();
+    suspects.dedup();
+    (suspects, markers)
+}
+
+/// Names the batch about to be decoded, durably (a crash right after must find it).
+fn write_in_progress(marker: &Path, batch: &[(PathBuf, FileStamp)]) -> io::Result<()> {
+    let paths: Vec<&PathBuf> = batch.iter().map(|(p, _)| p).collect();
+    let tmp = marker.with_extension("json.tmp");
+    let mut f = fs::File::create(&tmp)?;
+    f.write_all(&serde_json::to_vec(&paths).map_err(io::Error::other)?)?;
+    f.sync_all()?;
+    fs::rename(&tmp, marker)
+}
+
 /// Hashes and decodes one file. Runs on a rayon worker; touches nothing but the file.
 fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcome {
     let bad = |reason: String, kind: BadKind| FileOutcome::Bad { path: path.to_path_buf(), stamp, reason, kind };
@@ -430,6 +507,7 @@ fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcom
         Ok(h) => h,
         Err(e) => return bad(format!("cannot read file: {e}"), BadKind::Transient),
     };
+    crate::publish::crash_point_for("decoding", path);
     let frames = match read_frames(path, reader) {
         Ok(frames) if frames.is_empty() => return bad("no frames in file".to_string(), BadKind::Content),
         Ok(frames) => frames,
