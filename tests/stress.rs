@@ -38,4 +38,21 @@ fn degenerate_passes_end_in_a_finite_model_or_a_clear_refusal() {
     }
     // A pass with no finite pixel holds nothing to learn.
     assert!(matches!(get("NaN-filled"), StressOutcome::Refused(_)), "{:?}", get("NaN-filled"));
+
+    // Each learning-rate case shows that its rates reached the run: against the baseline, whose
+    // loss falls (measured: 1.45e-2 to 5.39e-3 in 60 steps), rates 0 and 1e-12 leave it where
+    // it starts (1.55e-2 to 1.50e-2), and ×1e4 throws the first steps far off (7.8e3) yet ends finite.
+    let losses = |name: &str| match get(name) {
+        StressOutcome::Model { loss_first, loss_last, .. } => (loss_first, loss_last),
+        other => panic!("{name}: {other:?}"),
+    };
+    let (base_first, base_last) = losses("baseline");
+    assert!(base_last < 0.5 * base_first, "the baseline learns: {base_first:.3e} -> {base_last:.3e}");
+    for name in ["learning rates 0", "learning rates 1e-12"] {
+        let (first, last) = losses(name);
+        assert!((last / first - 1.0).abs() < 0.15, "{name}: no learning, yet {first:.3e} -> {last:.3e}");
+        assert!(last > 2.0 * base_last, "{name}: ends at {last:.3e}, as low as the baseline's {base_last:.3e}");
+    }
+    let (first, last) = losses("learning rates ×1e4");
+    assert!(first > 100.0 * base_first && last.is_finite(), "×1e4: {first:.3e} -> {last:.3e}");
 }

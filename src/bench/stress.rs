@@ -30,8 +30,10 @@ pub struct StressCase {
 /// How a case ended.
 #[derive(Clone, Debug, PartialEq)]
 pub enum StressOutcome {
-    /// A model, every float finite; the held-out PSNR when there was one.
-    Model { psnr: Option<f64>, steps: u64 },
+    /// A model, every float finite; the held-out PSNR when there was one, and what training did:
+    /// the mean training loss of its first and last five steps and how often it rolled back from
+    /// a non-finite state, so that a case can show its change reached the run.
+    Model { psnr: Option<f64>, steps: u64, loss_first: f64, loss_last: f64, rollbacks: u32 },
     /// The expected "insufficient data" / preprocessing refusal, with its message.
     Refused(String),
     /// Anything else: a non-finite float, another error, a panic.
@@ -275,10 +277,14 @@ pub fn run(case: &StressCase, scratch: &Path) -> (StressOutcome, f64) {
         })
     }));
     let outcome = match result {
-        Ok(Ok(report)) => match check_written(&report, &dir) {
-            Ok(()) => {
-                StressOutcome::Model { psnr: report.metrics.mean_heldout_psnr, steps: report.metrics.train_steps }
-            }
+        Ok(Ok(report)) => match check_written(&report, &dir).and_then(|()| loss_ends(&dir.join("report/curve.csv"))) {
+            Ok((loss_first, loss_last)) => StressOutcome::Model {
+                psnr: report.metrics.mean_heldout_psnr,
+                steps: report.metrics.train_steps,
+                loss_first,
+                loss_last,
+                rollbacks: report.metrics.rollbacks,
+            },
             Err(why) => StressOutcome::Broken(why),
         },
         Ok(Err(e @ (PipelineError::Insufficient(_) | PipelineError::Preprocess(_)))) => {
@@ -297,13 +303,30 @@ pub fn run(case: &StressCase, scratch: &Path) -> (StressOutcome, f64) {
     (outcome, t.elapsed().as_secs_f64())
 }
 
+/// The mean training loss of the first and of the last five steps of a written `curve.csv`.
+fn loss_ends(curve: &Path) -> Result<(f64, f64), String> {
+    let text = std::fs::read_to_string(curve).map_err(|e| format!("{}: {e}", curve.display()))?;
+    let losses: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(2)?.parse().ok())
+        .filter(|l: &f64| l.is_finite())
+        .collect();
+    if losses.is_empty() {
+        return Err(format!("{}: no training loss recorded", curve.display()));
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let n = losses.len().min(5);
+    Ok((mean(&losses[..n]), mean(&losses[losses.len() - n..])))
+}
+
 /// The outcome as one table cell.
 pub fn describe(o: &StressOutcome) -> String {
     match o {
-        StressOutcome::Model { psnr: Some(p), steps } => format!("model, finite ({steps} steps, held-out {p:.1} dB)"),
-        StressOutcome::Model { psnr: None, steps } => {
-            format!("model, finite ({steps} steps, no held-out frame)")
-        }
+        StressOutcome::Model { psnr, steps, loss_first, loss_last, rollbacks } => format!(
+            "model, finite ({steps} steps, loss {loss_first:.2e} -> {loss_last:.2e}, {rollbacks} rollbacks, {})",
+            psnr.map_or("no held-out frame".to_string(), |p| format!("held-out {p:.1} dB"))
+        ),
         StressOutcome::Refused(why) => format!("refused: {why}"),
         StressOutcome::Broken(why) => format!("BROKEN: {why}"),
     }
