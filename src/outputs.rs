@@ -159,6 +159,12 @@ fn write_frames(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputErr
 struct CameraEntry {
     frame_idx: usize,
     name: String,
+    /// When the frame was taken (UTC, ISO 8601) and as a Modified Julian Date; absent for a frame
+    /// whose header gave no time.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    utc: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mjd: Option<f64>,
     heldout: bool,
     camera: Camera,
     rotation_body_to_camera: Mat3,
@@ -189,9 +195,12 @@ fn cameras_json(v: &VersionInputs) -> CamerasFile {
         frames: (0..m.cameras.n_frames())
             .map(|i| {
                 let cam = m.camera(i);
+                let time = v.frames.get(i).and_then(|f| f.meta.time);
                 CameraEntry {
                     frame_idx: i,
                     name: v.names.get(i).cloned().unwrap_or_else(|| format!("frame_{i:03}")),
+                    utc: time.map(|t| t.to_iso()),
+                    mjd: time.map(|t| t.mjd()),
                     heldout: m.heldout.contains(&i),
                     camera: cam,
                     rotation_body_to_camera: cam.rotation_body_to_camera(),
@@ -206,10 +215,22 @@ fn cameras_json(v: &VersionInputs) -> CamerasFile {
 /// Distance at which an orthographic camera is written as its pinhole limit in transforms.json.
 const ORTHO_AS_PINHOLE_DISTANCE: f64 = 1000.0;
 
+/// One frame of transforms.json, with its own intrinsics: the per-frame focal carries each
+/// frame's learned magnification (nerfstudio and instant-ngp read frame-level `fl_x` … `h`).
 #[derive(Serialize)]
 struct TransformFrame {
     file_path: String,
     transform_matrix: [[f64; 4]; 4],
+    fl_x: f64,
+    fl_y: f64,
+    cx: f64,
+    cy: f64,
+    w: usize,
+    h: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    utc: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mjd: Option<f64>,
 }
 
 #[derive(Serialize)]
@@ -266,18 +287,32 @@ fn camera_to_world(cam: &Camera, width: usize) -> ([[f64; 4]; 4], f64) {
 fn transforms_json(v: &VersionInputs) -> TransformsFile {
     let m = v.model;
     let (w, h) = v.frames.first().map_or((m.width, m.height), |f| (f.width, f.height));
-    let mut focal = 0.0;
-    let frames = (0..m.cameras.n_frames().min(v.names.len()))
+    let frames: Vec<TransformFrame> = (0..m.cameras.n_frames().min(v.names.len()))
         .map(|i| {
             let cam = m.cameras.camera_at_width(i, w);
             let (matrix, f) = camera_to_world(&cam, w);
-            focal = f;
-            TransformFrame { file_path: format!("frames/{}.png", v.names[i]), transform_matrix: matrix }
+            let time = v.frames.get(i).and_then(|f| f.meta.time);
+            TransformFrame {
+                file_path: format!("frames/{}.png", v.names[i]),
+                transform_matrix: matrix,
+                fl_x: f,
+                fl_y: f,
+                cx: w as f64 / 2.0,
+                cy: h as f64 / 2.0,
+                w,
+                h,
+                utc: time.map(|t| t.to_iso()),
+                mjd: time.map(|t| t.mjd()),
+            }
         })
         .collect();
+    // The file-level focal is the median frame's, for loaders that read only that one.
+    let mut focals: Vec<f64> = frames.iter().map(|f| f.fl_x).collect();
+    focals.sort_by(f64::total_cmp);
+    let focal = focals.get(focals.len() / 2).copied().unwrap_or(0.0);
     TransformsFile {
         camera_model: "OPENCV",
-        satd_note: "orthographic cameras are written as their pinhole limit at 1000 box half-widths; per-frame magnification is folded into the camera distance, so fl_x is that of the last frame",
+        satd_note: "orthographic cameras are written as their pinhole limit at 1000 box half-widths; each frame carries its own fl_x/fl_y (its learned magnification); the file-level focal is the median frame's",
         fl_x: focal,
         fl_y: focal,
         cx: w as f64 / 2.0,

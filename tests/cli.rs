@@ -614,3 +614,46 @@ fn unicode_targets_that_once_collided_file_two_readable_passes() {
     // Tags: hashlib.sha256(name.encode()).hexdigest()[:8].
     assert_eq!(targets, ["Kosmos-2553-68944a59", "Soyuz-2553-fd296391"], "{s:#}");
 }
+
+#[test]
+fn cameras_and_transforms_carry_each_frames_time_and_own_focal() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    let o = satd(&["simulate", "--preset", "tiny", "--out", sim.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let mut frames: Vec<String> = std::fs::read_dir(&sim)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "fits"))
+        .map(|p| p.to_string_lossy().into_owned())
+        .collect();
+    frames.sort();
+    let out = dir.path().join("model");
+    let mut args = vec!["--set", "train.max_steps=60", "--set", "train.time_budget_s=20", "train"];
+    args.extend(frames.iter().map(String::as_str));
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let read = |name: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join(name)).unwrap()).unwrap()
+    };
+    let cameras = read("cameras.json");
+    let transforms = read("transforms.json");
+    let cams = cameras["frames"].as_array().unwrap();
+    // The tiny preset starts at 2026-03-14T02:10:00 UTC, one frame every 2 s: MJD 61113 + 7800/86400
+    // (astropy: Time("2026-03-14T02:10:00", scale="utc").mjd = 61113.09027777778).
+    assert_eq!(cams[0]["utc"], "2026-03-14T02:10:00.000000Z", "{}", cams[0]);
+    assert!((num(&cams[0]["mjd"]) - 61113.090_277_777_78).abs() < 1e-9, "{}", cams[0]);
+    assert!((num(&cams[1]["mjd"]) - num(&cams[0]["mjd"]) - 2.0 / 86400.0).abs() < 1e-9);
+    let tf = transforms["frames"].as_array().unwrap();
+    assert_eq!(tf.len(), cams.len());
+    for (t, c) in tf.iter().zip(cams) {
+        assert_eq!(t["utc"], c["utc"]);
+        assert_eq!(t["file_path"], format!("frames/{}.png", c["name"].as_str().unwrap()));
+        // Orthographic: the focal of the pinhole limit is proportional to the frame's magnification.
+        let ratio = num(&t["fl_x"]) / num(&tf[0]["fl_x"]);
+        let scale = |c: &serde_json::Value| num(&c["camera"]["Orthographic"]["log_scale"]).exp();
+        assert!((ratio - scale(c) / scale(&cams[0])).abs() < 1e-9, "{t} vs {c}");
+        assert_eq!(t["w"], transforms["w"]);
+    }
+}
