@@ -142,6 +142,12 @@ pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
 pub enum CatalogError {
     #[error("catalog {}: cannot create the state directory: {source}", .path.display())]
     StateDir { path: PathBuf, source: std::io::Error },
+    #[error(
+        "catalog {}: no catalog here; nothing was ever ingested into this state directory (check \
+         --state-dir or paths.state_dir)",
+        .path.display()
+    )]
+    Missing { path: PathBuf },
     #[error("catalog {}: {context}: {source}", .path.display())]
     Sqlite { path: PathBuf, context: &'static str, source: rusqlite::Error },
     #[error(
@@ -531,6 +537,17 @@ impl Catalog {
         let mut catalog = Catalog { conn, path };
         catalog.migrate()?;
         Ok(catalog)
+    }
+
+    /// Opens the catalog of `state_dir` only if it exists: for commands that only read or
+    /// change what is there (`status`, `cancel`), which must not leave an empty catalog behind
+    /// a mistyped `--state-dir`.
+    pub fn open_existing(state_dir: &Path) -> Result<Catalog, CatalogError> {
+        let path = state_dir.join(CATALOG_FILE);
+        if !path.is_file() {
+            return Err(CatalogError::Missing { path });
+        }
+        Catalog::open(state_dir)
     }
 
     /// The database file.

@@ -151,6 +151,7 @@ fn simulate_inspect_ingest_status_two_targets_two_passes() {
     let o = satd(&status);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let s: serde_json::Value = serde_json::from_slice(&o.stdout).expect("status --json prints JSON");
+    assert_eq!(s["schema"], 1, "{s}");
     let passes = s["passes"].as_array().expect("passes array");
     // truth/ carries the ignore marker: its images are not frames and are not even looked at.
     assert_eq!(s["rejected"].as_array().map(Vec::len), Some(0), "{s}");
@@ -478,7 +479,12 @@ fn commands_run_on_built_in_defaults_outside_an_installation() {
             .output()
             .unwrap()
     };
-    for args in [vec!["status"], vec!["ingest", frame.to_str().unwrap()], vec!["inspect", frame.to_str().unwrap()]] {
+    // A read-only command on a state directory that holds no catalog fails, creating nothing.
+    let o = run(&["status"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no catalog here"), "{}", text(&o));
+    assert!(!state.exists(), "status created {}", state.display());
+    for args in [vec!["ingest", frame.to_str().unwrap()], vec!["status"], vec!["inspect", frame.to_str().unwrap()]] {
         let o = run(&args);
         assert_eq!(o.status.code(), Some(0), "{args:?}: {}", text(&o));
         let err = String::from_utf8_lossy(&o.stderr);

@@ -20,7 +20,7 @@ use crate::group::PassId;
 pub fn run(globals: &Globals, pass_id: &str) -> Result<(), Failure> {
     let id = PassId::parse(pass_id).map_err(Failure::usage)?;
     let config = load_config(globals)?;
-    let mut catalog = Catalog::open(&config.paths.state_dir).map_err(Failure::failed)?;
+    let mut catalog = Catalog::open_existing(&config.paths.state_dir).map_err(Failure::failed)?;
     if catalog.pass(&id).map_err(Failure::failed)?.is_none() {
         return Err(Failure::usage(anyhow!("no pass {id} in the catalog (see `satd status`)")));
     }

@@ -1,14 +1,19 @@
 //! `satd status [--json]`: passes, what is running now (with progress), queued and failed jobs, and
 //! rejected files, from the catalog. The JSON shape is a contract for scripts:
-//! `{"passes": [...], "rejected": [...], "jobs": [...]}` (running jobs carry `progress`).
+//! `{"schema": 1, "passes": [...], "rejected": [...], "jobs": [...]}` (running jobs carry
+//! `progress`). A state directory without a catalog is an error, not an empty report.
 
 use serde::Serialize;
 
 use super::{load_config, Failure, Globals};
 use crate::catalog::{Catalog, JobRow, JobState, PassRow, RejectedRow};
 
+/// Version of the JSON shape; bumped when a field changes meaning or goes.
+const STATUS_SCHEMA: u32 = 1;
+
 #[derive(Serialize)]
 struct StatusReport {
+    schema: u32,
     passes: Vec<PassRow>,
     rejected: Vec<RejectedRow>,
     jobs: Vec<JobRow>,
@@ -16,8 +21,9 @@ struct StatusReport {
 
 pub fn run(globals: &Globals, json: bool) -> Result<(), Failure> {
     let config = load_config(globals)?;
-    let catalog = Catalog::open(&config.paths.state_dir).map_err(Failure::failed)?;
+    let catalog = Catalog::open_existing(&config.paths.state_dir).map_err(Failure::failed)?;
     let report = StatusReport {
+        schema: STATUS_SCHEMA,
         passes: catalog.passes().map_err(Failure::failed)?,
         rejected: catalog.rejected().map_err(Failure::failed)?,
         jobs: catalog.jobs().map_err(Failure::failed)?,
