@@ -58,6 +58,9 @@ pub const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 ///   result computed from frames that changed meanwhile can be recognised. At most one queued or
 ///   running job per pass.
 ///
+/// Version 3 adds `frame_path_history`: the paths a frame had before its file was renamed or
+/// moved (a frame is its content; its path is where the content was last seen).
+///
 /// Version 2 (the Slurm executor) adds to `jobs`: `slurm_job_id`, the batch job running it (set
 /// right after `sbatch`, so a restarted daemon re-attaches instead of submitting twice);
 /// `staging_dir`, the folder that job writes into; and `cancel_requested`, set by `satd cancel`
@@ -131,6 +134,15 @@ CREATE UNIQUE INDEX jobs_one_active_per_pass ON jobs(pass_id) WHERE state IN ('q
 ALTER TABLE jobs ADD COLUMN slurm_job_id TEXT;
 ALTER TABLE jobs ADD COLUMN staging_dir TEXT;
 ALTER TABLE jobs ADD COLUMN cancel_requested INTEGER NOT NULL DEFAULT 0;
+"#,
+    r#"
+CREATE TABLE frame_path_history (
+    frame_id INTEGER NOT NULL REFERENCES frames(id) ON DELETE CASCADE,
+    path     TEXT    NOT NULL,
+    until_us INTEGER NOT NULL
+);
+CREATE INDEX frame_path_history_by_frame ON frame_path_history(frame_id);
+CREATE INDEX frames_by_content ON frames(sha256, frame_in_file);
 "#,
 ];
 
@@ -262,6 +274,9 @@ pub enum FrameChange {
     Unchanged,
     /// The file changed since it was recorded; the row (and its id) now describes the new content.
     Updated,
+    /// The same content under a new path, whose old file is gone (renamed or moved): the row,
+    /// its id and its pass moved with it, and the old path is in its history.
+    Moved,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -1238,23 +1253,59 @@ impl CatalogTx<'_> {
                     .ctx(path, "updating a frame")?;
                 Recorded { id, change: FrameChange::Updated }
             }
-            None => {
-                self.tx
-                    .prepare_cached(
-                        "INSERT INTO frames (path, frame_in_file, size, mtime_ns, sha256, format, width, height, time_us,
-                                             target, meta_json, ingested_at_us)
-                         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
-                    )
-                    .and_then(|mut s| s.execute(values))
-                    .ctx(path, "inserting a frame")?;
-                Recorded { id: self.tx.last_insert_rowid(), change: FrameChange::New }
-            }
+            None => match self.moved_frame(&row.sha256, row.frame_in_file)? {
+                // The same content under a new name, its old file gone: the file was renamed or
+                // moved. The frame keeps its id, and so its pass; the old path goes to history.
+                Some((id, old_path)) => {
+                    self.tx
+                        .prepare_cached("INSERT INTO frame_path_history (frame_id, path, until_us) VALUES (?1, ?2, ?3)")
+                        .and_then(|mut s| s.execute(params![id, old_path, now]))
+                        .ctx(path, "recording a frame's old path")?;
+                    self.tx
+                        .prepare_cached(
+                            "UPDATE frames SET path = ?2, size = ?3, mtime_ns = ?4, meta_json = ?5 WHERE id = ?1",
+                        )
+                        .and_then(|mut s| s.execute(params![id, file, size, row.stamp.mtime_ns, row.meta_json]))
+                        .ctx(path, "moving a frame to its new path")?;
+                    Recorded { id, change: FrameChange::Moved }
+                }
+                None => {
+                    self.tx
+                        .prepare_cached(
+                            "INSERT INTO frames (path, frame_in_file, size, mtime_ns, sha256, format, width, height, time_us,
+                                                 target, meta_json, ingested_at_us)
+                             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
+                        )
+                        .and_then(|mut s| s.execute(values))
+                        .ctx(path, "inserting a frame")?;
+                    Recorded { id: self.tx.last_insert_rowid(), change: FrameChange::New }
+                }
+            },
         };
         self.tx
             .prepare_cached("DELETE FROM rejected_files WHERE path = ?1 AND quarantined_to IS NULL")
             .and_then(|mut s| s.execute([file]))
             .ctx(path, "clearing an old rejection")?;
         Ok(recorded)
+    }
+
+    /// A catalogued frame with this content whose file no longer exists: (its id, its path).
+    fn moved_frame(&mut self, sha256: &str, frame_in_file: u32) -> Result<Option<(i64, String)>, CatalogError> {
+        let candidates: Vec<(i64, String)> = self
+            .tx
+            .prepare_cached("SELECT id, path FROM frames WHERE sha256 = ?1 AND frame_in_file = ?2 ORDER BY id")
+            .and_then(|mut s| s.query_map(params![sha256, frame_in_file], |r| Ok((r.get(0)?, r.get(1)?)))?.collect())
+            .ctx(self.path, "looking up a frame by content")?;
+        Ok(candidates.into_iter().find(|(_, p)| !Path::new(p).exists()))
+    }
+
+    /// The paths a frame had before its current one, oldest first.
+    pub fn path_history(&mut self, frame_id: i64) -> Result<Vec<PathBuf>, CatalogError> {
+        self.tx
+            .prepare_cached("SELECT path FROM frame_path_history WHERE frame_id = ?1 ORDER BY until_us, rowid")
+            .and_then(|mut s| s.query_map([frame_id], |r| r.get::<_, String>(0))?.collect::<Result<Vec<_>, _>>())
+            .map(|v| v.into_iter().map(PathBuf::from).collect())
+            .ctx(self.path, "reading a frame's path history")
     }
 
     /// Forgets frames of `path` with `frame_in_file >= n_frames` (a SER file rewritten shorter).

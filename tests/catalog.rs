@@ -597,3 +597,29 @@ fn ingest_throughput_512() {
         );
     }
 }
+
+#[test]
+fn a_renamed_file_keeps_its_frame_and_the_old_path_goes_to_history() {
+    let state = tempfile::tempdir().unwrap();
+    let drop = tempfile::tempdir().unwrap();
+    let quarantine = state.path().join("quarantine");
+    let first = drop.path().join("a.fits");
+    write_u16(&first, 32, 24, &pixels(32, 24, 1), &cards("ISS (ZARYA)", "2026-01-01T00:00:00"), None).unwrap();
+    let mut cat = Catalog::open(state.path()).unwrap();
+    ingest_paths(&mut cat, std::slice::from_ref(&first), &options(&quarantine)).unwrap();
+    let before = cat.frames_of_pass(&pid("ISS_ZARYA-20260101T000000Z")).unwrap();
+    let moved = drop.path().join("night-1").join("b.fits");
+    std::fs::create_dir_all(moved.parent().unwrap()).unwrap();
+    std::fs::rename(&first, &moved).unwrap();
+    let s = ingest_paths(&mut cat, std::slice::from_ref(&moved), &options(&quarantine)).unwrap();
+    assert_eq!((s.n_new_frames, s.n_rejected), (0, 0), "{s:?}");
+    let after = cat.frames_of_pass(&pid("ISS_ZARYA-20260101T000000Z")).unwrap();
+    assert_eq!((after.len(), after[0].id, after[0].path.as_path()), (1, before[0].id, moved.as_path()));
+    let history = cat.write(|w| w.path_history(after[0].id)).unwrap();
+    assert_eq!(history, [first.clone()]);
+    // A copy whose original still exists is a duplicate, not a move.
+    let copy = drop.path().join("copy.fits");
+    std::fs::copy(&moved, &copy).unwrap();
+    let s = ingest_paths(&mut cat, std::slice::from_ref(&copy), &options(&quarantine)).unwrap();
+    assert_eq!((s.n_new_frames, s.n_duplicates), (1, 1), "{s:?}");
+}

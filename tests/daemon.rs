@@ -1135,3 +1135,60 @@ fn a_file_that_kills_the_reader_is_quarantined_instead_of_crash_looping() {
     assert!(third.child.try_wait().unwrap().is_none(), "the daemon stayed up\n{}", third.tail());
     third.stop();
 }
+
+#[test]
+fn a_frame_renamed_after_ingest_stays_the_same_frame_and_its_pass_still_trains() {
+    let mut site = fast_site(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    let v1 = daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
+    let id = v1["pass_id"].as_str().unwrap().to_string();
+    // An operator renames one frame and moves another into a sub-folder.
+    fs::rename(site.drop.join(file_name(&a[2])), site.drop.join("renamed.fits")).unwrap();
+    fs::create_dir_all(site.drop.join("sorted")).unwrap();
+    fs::rename(site.drop.join(file_name(&a[5])), site.drop.join("sorted").join(file_name(&a[5]))).unwrap();
+    // A moved frame is read at its new path and counted as unchanged content.
+    let moved = || daemon.named("ingested").iter().map(|e| e["n_unchanged"].as_u64().unwrap_or(0)).sum::<u64>();
+    wait_until("both moves read", Duration::from_secs(20), || moved() >= 2);
+    std::thread::sleep(Duration::from_secs(2));
+    let status = site.status();
+    assert_eq!(n_frames_by_target(&status), [("SAT-A".to_string(), 8)], "{status:#}");
+    assert!(status["rejected"].as_array().unwrap().is_empty(), "the moved frames are no duplicates: {status:#}");
+    // Same content, same pass: nothing to publish again.
+    assert_eq!(daemon.named("pass_published").len(), 1, "{}", daemon.tail());
+    drop(daemon);
+    // And the pass trains from the new paths.
+    let o = site.run(&["reprocess", &id, "--force"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("published v2"), "{}", text(&o));
+    let manifest: Value =
+        serde_json::from_slice(&fs::read(site.out.join("SAT-A").join(&id).join("v2/manifest.json")).unwrap()).unwrap();
+    let paths: Vec<&str> = manifest["inputs"].as_array().unwrap().iter().map(|i| i["path"].as_str().unwrap()).collect();
+    assert!(paths.iter().any(|p| p.ends_with("renamed.fits")), "{paths:?}");
+    assert!(paths.iter().any(|p| p.ends_with(&format!("sorted/{}", file_name(&a[5])))), "{paths:?}");
+}
+
+#[test]
+fn frames_recorded_before_a_crash_join_their_pass_at_restart() {
+    let mut site = Site::new(&[]);
+    let a = site.simulate("SAT-A", 1);
+    // All eight are there at start, so the first scan takes them in one intake.
+    for f in &a {
+        fs::copy(f, site.drop.join(file_name(f))).unwrap();
+    }
+    site.n_starts += 1;
+    let mut crashing = site.command(&["run"]);
+    crashing.env("SATD_CRASH_AT", "frames_recorded");
+    let mut daemon = Daemon::spawn(crashing, site.dir.path(), site.n_starts);
+    assert!(!daemon.wait_exit(Duration::from_secs(20)).success(), "{}", daemon.tail());
+    // Recorded, but in no pass: the crash came between the frames' transaction and the regroup.
+    assert!(passes(&site.status()).is_empty(), "{:#}", site.status());
+    let daemon = site.start();
+    wait_until("the pass, with no new file arriving", Duration::from_secs(10), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    assert!(daemon.named("ingested").is_empty(), "nothing was read again: {}", daemon.tail());
+}

@@ -179,7 +179,14 @@ async fn run_async(cfg: Config, invocation: Invocation) -> Result<(), DaemonErro
     }
     // Held until this function returns: the daemon's whole life.
     let _lock = take_daemon_lock(&cfg.paths.state_dir, &scheduler::owner_name("daemon"))?;
-    let catalog = Catalog::open(&cfg.paths.state_dir)?;
+    let mut catalog = Catalog::open(&cfg.paths.state_dir)?;
+    // Frames recorded by an intake that stopped before its regroup (a crash between the two
+    // transactions) join their passes now, not when some later file happens to arrive.
+    for u in catalog.regroup(&cfg.group, scheduler::now_utc())?.updates {
+        if u.change == PassChange::Created {
+            tracing::info!(pass_id = %u.id, "pass_opened");
+        }
+    }
     let recovery = publish::recover_output_tree(&cfg.paths.output_dir)?;
     for removed in &recovery.removed {
         tracing::warn!(path = %removed.display(), "stale_staging_removed");

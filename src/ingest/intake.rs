@@ -324,7 +324,7 @@ pub fn ingest_paths(
                 let mut all_unchanged = true;
                 for row in rows {
                     let rec = w.record_frame(row)?;
-                    if rec.change != FrameChange::Unchanged {
+                    if !matches!(rec.change, FrameChange::Unchanged | FrameChange::Moved) {
                         all_unchanged = false;
                         summary.n_new_frames += 1;
                         new_ids.insert(rec.id);
@@ -352,6 +352,7 @@ pub fn ingest_paths(
         timings.write_s += t_write.elapsed().as_secs_f64();
     }
 
+    crate::publish::crash_point("frames_recorded");
     let t_regroup = Instant::now();
     let regrouped = catalog.regroup(&opts.group, now())?;
     summary.n_duplicates = regrouped
