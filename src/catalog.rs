@@ -1604,9 +1604,9 @@ mod tests {
     }
 
     /// A version-1 catalog with a running job keeps it through the upgrade, with no Slurm job
-    /// and no cancel request.
+    /// and no cancel request, and gains the (empty) path history.
     #[test]
-    fn version_1_catalogs_gain_the_slurm_columns_and_keep_their_jobs() {
+    fn version_1_catalogs_gain_the_slurm_columns_and_path_history_and_keep_their_jobs() {
         let dir = tempfile::tempdir().unwrap();
         let conn = Connection::open(dir.path().join(CATALOG_FILE)).unwrap();
         conn.execute_batch(MIGRATIONS[0]).unwrap();
@@ -1619,7 +1619,9 @@ mod tests {
         .unwrap();
         drop(conn);
         let cat = Catalog::open(dir.path()).unwrap();
-        assert_eq!(cat.schema_version().unwrap(), 2);
+        assert_eq!(cat.schema_version().unwrap(), 3);
+        let history: i64 = cat.conn.query_row("SELECT count(*) FROM frame_path_history", [], |r| r.get(0)).unwrap();
+        assert_eq!(history, 0);
         let jobs = cat.jobs().unwrap();
         assert_eq!(jobs.len(), 1);
         assert_eq!((jobs[0].slurm_job_id.as_deref(), jobs[0].staging_dir.as_deref()), (None, None));
