@@ -1423,7 +1423,7 @@ impl CatalogTx<'_> {
                 .chain(earlier)
                 .map(|start| PassId::new(&p.target, start))
                 .find(|id| {
-                    !claimed.contains(id.as_str()) && !existing.get(id.as_str()).is_some_and(|e| e.target != p.target)
+                    !claimed.contains(id.as_str()) && existing.get(id.as_str()).is_none_or(|e| e.target == p.target)
                 })
                 .expect("the time range holds more stamps than a catalog holds passes");
             claimed.insert(id.to_string());

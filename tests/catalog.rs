@@ -478,15 +478,14 @@ fn intake_catalogues_two_targets_rejects_bad_files_and_leaves_good_ones_alone() 
 
     // The bad file moved with its reason; the empty one (a writer may not have started) recorded
     // where it is; good files byte- and mtime-identical in place.
-    for (name, original) in [("bad.fits", drop.path().join("bad.fits"))] {
-        assert!(!original.exists(), "{} must have been moved", original.display());
-        assert!(quarantine.join(name).is_file());
-        let reason = std::fs::read_to_string(quarantine.join(format!("{name}.reason"))).unwrap();
-        assert!(reason.contains(&format!("original: {}", original.display())), "{reason}");
-        let recorded = s.rejected.iter().find(|r| r.path == original).unwrap();
-        assert!(reason.starts_with(&format!("reason: {}\n", recorded.reason)), "{reason}");
-        assert_eq!(recorded.quarantined_to.as_deref(), Some(quarantine.join(name).as_path()));
-    }
+    let (name, original) = ("bad.fits", drop.path().join("bad.fits"));
+    assert!(!original.exists(), "{} must have been moved", original.display());
+    assert!(quarantine.join(name).is_file());
+    let reason = std::fs::read_to_string(quarantine.join(format!("{name}.reason"))).unwrap();
+    assert!(reason.contains(&format!("original: {}", original.display())), "{reason}");
+    let recorded = s.rejected.iter().find(|r| r.path == original).unwrap();
+    assert!(reason.starts_with(&format!("reason: {}\n", recorded.reason)), "{reason}");
+    assert_eq!(recorded.quarantined_to.as_deref(), Some(quarantine.join(name).as_path()));
     let empty = s.rejected.iter().find(|r| r.path.ends_with("empty.fits")).unwrap();
     assert_eq!(empty.reason, "zero-length file; left in place, read again once it changes");
     assert_eq!(empty.quarantined_to, None);
@@ -616,7 +615,7 @@ fn a_renamed_file_keeps_its_frame_and_the_old_path_goes_to_history() {
     let after = cat.frames_of_pass(&pid("ISS_ZARYA-20260101T000000Z")).unwrap();
     assert_eq!((after.len(), after[0].id, after[0].path.as_path()), (1, before[0].id, moved.as_path()));
     let history = cat.write(|w| w.path_history(after[0].id)).unwrap();
-    assert_eq!(history, [first.clone()]);
+    assert_eq!(history, std::slice::from_ref(&first));
     // A copy whose original still exists is a duplicate, not a move.
     let copy = drop.path().join("copy.fits");
     std::fs::copy(&moved, &copy).unwrap();

@@ -649,7 +649,7 @@ fn cameras_and_transforms_carry_each_frames_time_and_own_focal() {
     // The tiny preset starts at 2026-03-14T02:10:00 UTC, one frame every 2 s: MJD 61113 + 7800/86400
     // (astropy: Time("2026-03-14T02:10:00", scale="utc").mjd = 61113.09027777778).
     assert_eq!(cams[0]["utc"], "2026-03-14T02:10:00.000000Z", "{}", cams[0]);
-    assert!((num(&cams[0]["mjd"]) - 61113.090_277_777_78).abs() < 1e-9, "{}", cams[0]);
+    assert!((num(&cams[0]["mjd"]) - 61_113.090_277_777_78).abs() < 1e-9, "{}", cams[0]);
     assert!((num(&cams[1]["mjd"]) - num(&cams[0]["mjd"]) - 2.0 / 86400.0).abs() < 1e-9);
     let tf = transforms["frames"].as_array().unwrap();
     assert_eq!(tf.len(), cams.len());

@@ -30,7 +30,7 @@ pub fn read_pass_files(files: &[PathBuf], reader: &ingest::ReaderConfig) -> Resu
     }
     let names = pipeline::distinct_frame_names(keys.into_iter());
     let mut named: Vec<(Frame, String)> = frames.into_iter().zip(names).collect();
-    named.sort_by(|a, b| a.0.meta.time.cmp(&b.0.meta.time));
+    named.sort_by_key(|(f, _)| f.meta.time);
     Ok(named.into_iter().unzip())
 }
 
