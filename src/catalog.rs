@@ -1253,40 +1253,55 @@ impl CatalogTx<'_> {
                     .ctx(path, "updating a frame")?;
                 Recorded { id, change: FrameChange::Updated }
             }
-            None => match self.moved_frame(&row.sha256, row.frame_in_file)? {
-                // The same content under a new name, its old file gone: the file was renamed or
-                // moved. The frame keeps its id, and so its pass; the old path goes to history.
-                Some((id, old_path)) => {
-                    self.tx
-                        .prepare_cached("INSERT INTO frame_path_history (frame_id, path, until_us) VALUES (?1, ?2, ?3)")
-                        .and_then(|mut s| s.execute(params![id, old_path, now]))
-                        .ctx(path, "recording a frame's old path")?;
-                    self.tx
-                        .prepare_cached(
-                            "UPDATE frames SET path = ?2, size = ?3, mtime_ns = ?4, meta_json = ?5 WHERE id = ?1",
-                        )
-                        .and_then(|mut s| s.execute(params![id, file, size, row.stamp.mtime_ns, row.meta_json]))
-                        .ctx(path, "moving a frame to its new path")?;
-                    Recorded { id, change: FrameChange::Moved }
-                }
-                None => {
-                    self.tx
-                        .prepare_cached(
-                            "INSERT INTO frames (path, frame_in_file, size, mtime_ns, sha256, format, width, height, time_us,
-                                                 target, meta_json, ingested_at_us)
-                             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
-                        )
-                        .and_then(|mut s| s.execute(values))
-                        .ctx(path, "inserting a frame")?;
-                    Recorded { id: self.tx.last_insert_rowid(), change: FrameChange::New }
-                }
-            },
+            None => {
+                self.tx
+                    .prepare_cached(
+                        "INSERT INTO frames (path, frame_in_file, size, mtime_ns, sha256, format, width, height, time_us,
+                                             target, meta_json, ingested_at_us)
+                         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
+                    )
+                    .and_then(|mut s| s.execute(values))
+                    .ctx(path, "inserting a frame")?;
+                Recorded { id: self.tx.last_insert_rowid(), change: FrameChange::New }
+            }
         };
         self.tx
             .prepare_cached("DELETE FROM rejected_files WHERE path = ?1 AND quarantined_to IS NULL")
             .and_then(|mut s| s.execute([file]))
             .ctx(path, "clearing an old rejection")?;
         Ok(recorded)
+    }
+
+    /// Records `row` as a frame that moved, if it is one: nothing is catalogued at its path, and
+    /// a frame of the same content (and index in its file) is catalogued at a path whose file no
+    /// longer exists, so the file was renamed or moved. That frame keeps its id, and so its pass,
+    /// takes the new path, and its old path goes to its history. `None` (nothing written) for
+    /// any other row, which [`CatalogTx::record_frame`] then records. Intake calls this for files
+    /// it has just read, whose paths exist.
+    pub fn record_moved_frame(&mut self, row: &FrameRow) -> Result<Option<Recorded>, CatalogError> {
+        let path = self.path;
+        let file = path_text(path, &row.path)?;
+        let here: Option<i64> = self
+            .tx
+            .prepare_cached("SELECT id FROM frames WHERE path = ?1 AND frame_in_file = ?2")
+            .and_then(|mut s| s.query_row(params![file, row.frame_in_file], |r| r.get(0)).optional())
+            .ctx(path, "looking up a frame")?;
+        if here.is_some() {
+            return Ok(None);
+        }
+        let Some((id, old_path)) = self.moved_frame(&row.sha256, row.frame_in_file)? else {
+            return Ok(None);
+        };
+        let now = wall_clock().unix_us();
+        self.tx
+            .prepare_cached("INSERT INTO frame_path_history (frame_id, path, until_us) VALUES (?1, ?2, ?3)")
+            .and_then(|mut s| s.execute(params![id, old_path, now]))
+            .ctx(path, "recording a frame's old path")?;
+        self.tx
+            .prepare_cached("UPDATE frames SET path = ?2, size = ?3, mtime_ns = ?4, meta_json = ?5 WHERE id = ?1")
+            .and_then(|mut s| s.execute(params![id, file, to_i64(row.stamp.size), row.stamp.mtime_ns, row.meta_json]))
+            .ctx(path, "moving a frame to its new path")?;
+        Ok(Some(Recorded { id, change: FrameChange::Moved }))
     }
 
     /// A catalogued frame with this content whose file no longer exists: (its id, its path).

@@ -63,7 +63,7 @@ fn migrates_from_empty_and_reopening_is_a_no_op() {
         .collect::<Result<_, _>>()
         .unwrap();
     tables.sort();
-    assert_eq!(tables, ["frames", "jobs", "pass_frames", "passes", "rejected_files"]);
+    assert_eq!(tables, ["frame_path_history", "frames", "jobs", "pass_frames", "passes", "rejected_files"]);
     drop(raw);
 
     let cat = Catalog::open(dir.path()).unwrap();

@@ -323,7 +323,10 @@ pub fn ingest_paths(
             for (path, rows) in &good {
                 let mut all_unchanged = true;
                 for row in rows {
-                    let rec = w.record_frame(row)?;
+                    let rec = match w.record_moved_frame(row)? {
+                        Some(moved) => moved,
+                        None => w.record_frame(row)?,
+                    };
                     if !matches!(rec.change, FrameChange::Unchanged | FrameChange::Moved) {
                         all_unchanged = false;
                         summary.n_new_frames += 1;
