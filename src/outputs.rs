@@ -359,7 +359,7 @@ pub fn write_views_and_depth(dir: &Path, m: &Model, cameras: &[Camera]) -> Resul
         gif_frames.push(view.intensity.clone());
 
         let rel = format!("depth/view_{k:03}.exr");
-        write_depth_exr(&dir.join(&rel), view)?;
+        write_depth_exr(&dir.join(&rel), view, m.cameras.kind)?;
         files.push(PathBuf::from(rel));
         let rel = format!("depth/view_{k:03}.png");
         image16::write_png16(&dir.join(&rel), w, h, &depth_preview(view)).map_err(|e| write_err(&dir.join(&rel), e))?;
@@ -390,19 +390,47 @@ fn depth_preview(view: &RenderedView) -> Vec<u16> {
         .collect()
 }
 
-fn write_depth_exr(path: &Path, view: &RenderedView) -> Result<(), OutputError> {
+/// Alpha at or below which a ray met nothing: the renderer's own threshold for a depth.
+const BACKGROUND_ALPHA: f32 = 1e-4;
+
+/// Writes a depth map as EXR channels Z and A. Background (alpha at or below
+/// [`BACKGROUND_ALPHA`]) has A = 0 and Z = +inf: a depth of 0 is a real surface on the plane
+/// through the box centre, so it cannot mark "nothing". The header says the units and the
+/// convention (`satdDepthUnits`, `satdDepthConvention`, `satdBackground`).
+fn write_depth_exr(
+    path: &Path,
+    view: &RenderedView,
+    kind: crate::train::camera::CameraKind,
+) -> Result<(), OutputError> {
     use exr::prelude::*;
-    let z: Vec<f32> = view.depth.iter().map(|d| if d.is_finite() { *d } else { 0.0 }).collect();
-    let a: Vec<f32> = view.alpha.iter().map(|d| if d.is_finite() { *d } else { 0.0 }).collect();
+    let background: Vec<bool> = view.alpha.iter().map(|a| !a.is_finite() || *a <= BACKGROUND_ALPHA).collect();
+    let z: Vec<f32> = view
+        .depth
+        .iter()
+        .zip(&background)
+        .map(|(d, &bg)| if bg || !d.is_finite() { f32::INFINITY } else { *d })
+        .collect();
+    let a: Vec<f32> = view.alpha.iter().zip(&background).map(|(a, &bg)| if bg { 0.0 } else { *a }).collect();
     let mut channels = SmallVec::<[AnyChannel<FlatSamples>; 4]>::new();
     channels.push(AnyChannel::new("Z", FlatSamples::F32(z)));
     channels.push(AnyChannel::new("A", FlatSamples::F32(a)));
-    let layer = Layer::new(
-        (view.width, view.height),
-        LayerAttributes::named("depth"),
-        Encoding::FAST_LOSSLESS,
-        AnyChannels::sort(channels),
-    );
+    let convention = match kind {
+        crate::train::camera::CameraKind::Orthographic => {
+            "orthographic: median ray-termination depth along the view axis, from the plane through the box centre, positive away from the camera"
+        }
+        crate::train::camera::CameraKind::Pinhole => {
+            "pinhole: median ray-termination depth along the view axis, from the camera centre"
+        }
+    };
+    let mut attributes = LayerAttributes::named("depth");
+    for (key, value) in [
+        ("satdDepthUnits", "box units: the reconstruction volume spans -1 .. 1 on each axis"),
+        ("satdDepthConvention", convention),
+        ("satdBackground", "Z = +inf and A = 0 where the ray met nothing (alpha <= 1e-4)"),
+    ] {
+        attributes.other.insert(Text::from(key), AttributeValue::Text(Text::from(value)));
+    }
+    let layer = Layer::new((view.width, view.height), attributes, Encoding::FAST_LOSSLESS, AnyChannels::sort(channels));
     let image = Image::from_layer(layer);
     write_atomically(path, |tmp| {
         image.write().to_file(tmp).map_err(|e| IngestError::Write { path: path.to_path_buf(), reason: e.to_string() })

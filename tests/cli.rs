@@ -662,4 +662,30 @@ fn cameras_and_transforms_carry_each_frames_time_and_own_focal() {
         assert!((ratio - scale(c) / scale(&cams[0])).abs() < 1e-9, "{t} vs {c}");
         assert_eq!(t["w"], transforms["w"]);
     }
+
+    // Depth: background is Z = +inf with A = 0, the object finite, and the header says so.
+    use exr::prelude::*;
+    let image = read_all_flat_layers_from_file(out.join("depth/view_000.exr")).unwrap();
+    let layer = &image.layer_data[0];
+    let channel = |name: &str| -> Vec<f32> {
+        let ch = layer.channel_data.list.iter().find(|c| c.name.to_string() == name).unwrap();
+        match &ch.sample_data {
+            FlatSamples::F32(v) => v.clone(),
+            other => panic!("{name}: {other:?}"),
+        }
+    };
+    let (z, a) = (channel("Z"), channel("A"));
+    let background = a.iter().filter(|&&x| x == 0.0).count();
+    assert!(background > 0 && background < a.len(), "{background} of {} background pixels", a.len());
+    for (zi, ai) in z.iter().zip(&a) {
+        assert_eq!(*ai == 0.0, *zi == f32::INFINITY, "A {ai} with Z {zi}");
+        assert!(zi.is_finite() || *zi == f32::INFINITY, "Z {zi}");
+    }
+    let attr = |key: &str| match layer.attributes.other.get(&Text::from(key)) {
+        Some(AttributeValue::Text(t)) => t.to_string(),
+        other => panic!("{key}: {other:?}"),
+    };
+    assert!(attr("satdDepthUnits").starts_with("box units"));
+    assert!(attr("satdDepthConvention").starts_with("orthographic"));
+    assert!(attr("satdBackground").contains("+inf"));
 }

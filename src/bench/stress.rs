@@ -202,15 +202,18 @@ fn safetensors_finite(path: &Path) -> Result<(), String> {
     Ok(())
 }
 
-/// Every sample of every channel of an EXR file, checked for finiteness.
+/// Every sample of every channel of an EXR file, checked for finiteness; only depth (Z) may be
+/// +inf, which marks background.
 fn exr_finite(path: &Path) -> Result<(), String> {
     use exr::prelude::*;
     let image = read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
     for layer in &image.layer_data {
         for ch in &layer.channel_data.list {
+            let depth = ch.name.to_string() == "Z";
+            let ok = |x: f32| x.is_finite() || (depth && x == f32::INFINITY);
             let bad = match &ch.sample_data {
-                FlatSamples::F32(v) => v.iter().filter(|x| !x.is_finite()).count(),
-                FlatSamples::F16(v) => v.iter().filter(|x| !x.to_f32().is_finite()).count(),
+                FlatSamples::F32(v) => v.iter().filter(|x| !ok(**x)).count(),
+                FlatSamples::F16(v) => v.iter().filter(|x| !ok(x.to_f32())).count(),
                 FlatSamples::U32(_) => 0,
             };
             if bad > 0 {
