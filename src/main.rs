@@ -40,16 +40,20 @@ enum Command {
     Run,
     /// One-shot ingest of files or folders into the catalog, then grouping.
     Ingest {
+        /// Frame files (FITS, .fits.gz/.fz, SER, raw + TOML sidecar, 16-bit PNG/TIFF) or folders,
+        /// walked recursively.
         #[arg(required = true)]
         paths: Vec<PathBuf>,
     },
     /// Passes, jobs and rejected files in the catalog.
     Status {
+        /// Print JSON ({"schema", "passes", "rejected", "jobs"}) instead of the text summary.
         #[arg(long)]
         json: bool,
     },
     /// Process one pass now, in the foreground.
     Reprocess {
+        /// The pass, as `satd status` names it: <target>-<YYYYMMDDTHHMMSSZ>.
         pass_id: String,
         /// Process even when inputs and configuration are unchanged since the last version.
         #[arg(long)]
@@ -59,8 +63,10 @@ enum Command {
     Validate,
     /// Metadata and pixel statistics of frame files; exit 3 on bad input.
     Inspect {
+        /// Frame files to read.
         #[arg(required = true)]
         files: Vec<PathBuf>,
+        /// Print one JSON report per file instead of text.
         #[arg(long)]
         json: bool,
     },
@@ -71,6 +77,7 @@ enum Command {
         /// Chain steps, e.g. "calibrate,crop_center_resize(size=512),denoise,gaussian_blur(sigma=1.5)".
         #[arg(long)]
         chain: Option<String>,
+        /// Frame files to preprocess.
         #[arg(required = true)]
         files: Vec<PathBuf>,
         #[arg(long)]
@@ -90,6 +97,7 @@ enum Command {
     },
     /// Train one pass from files, without the catalog; same outputs as a publish.
     Train {
+        /// The pass's frame files, in any order (they are sorted by time).
         #[arg(required = true)]
         frames: Vec<PathBuf>,
         #[arg(long)]
@@ -103,7 +111,9 @@ enum Command {
     /// Fit held-out frames' poses with the field frozen; write renders, targets and metrics.
     /// Raw frames (as they landed) go through the model's recorded preprocessing first.
     Eval {
+        /// A model.safetensors of a published version or `satd train` output.
         model: PathBuf,
+        /// Frames to score: raw frames as they landed, or preprocessed PNGs of the model's size.
         #[arg(required = true)]
         files: Vec<PathBuf>,
         #[arg(long)]
@@ -119,6 +129,7 @@ enum Command {
     },
     /// Render novel views and depth from a model.
     Render {
+        /// A model.safetensors of a published version or `satd train` output.
         model: PathBuf,
         #[arg(long)]
         out: PathBuf,
@@ -176,7 +187,10 @@ enum Command {
         spec: Option<PathBuf>,
     },
     /// Stop a pass's queued or running job (scancel for a Slurm job); it is not retried.
-    Cancel { pass_id: String },
+    Cancel {
+        /// The pass, as `satd status` names it: <target>-<YYYYMMDDTHHMMSSZ>.
+        pass_id: String,
+    },
 }
 
 #[derive(Args, Debug)]
