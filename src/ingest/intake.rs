@@ -478,7 +478,7 @@ fn read_in_progress(state_dir: &Path) -> (Vec<PathBuf>, Vec<PathBuf>) {
             continue;
         };
         let Ok(pid) = pid.parse::<u32>() else { continue };
-        if pid != std::process::id() && Path::new("/proc").join(pid.to_string()).exists() {
+        if pid != std::process::id() && process_alive(pid) {
             continue;
         }
         let paths: Vec<PathBuf> =
@@ -489,6 +489,14 @@ fn read_in_progress(state_dir: &Path) -> (Vec<PathBuf>, Vec<PathBuf>) {
     suspects.sort();
     suspects.dedup();
     (suspects, markers)
+}
+
+/// Whether `pid` names a live process. `/proc/<n>` also answers for a thread id of any process,
+/// and thread ids are taken from the same numbers, so a dead intake's pid soon reads as alive
+/// unless the entry is checked to be a process (its thread-group id is itself).
+fn process_alive(pid: u32) -> bool {
+    fs::read_to_string(format!("/proc/{pid}/status"))
+        .is_ok_and(|s| s.lines().any(|l| l.strip_prefix("Tgid:").is_some_and(|t| t.trim() == pid.to_string())))
 }
 
 /// Names the batch about to be decoded, durably (a crash right after must find it).
