@@ -159,17 +159,30 @@ fn write_frames(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputErr
 struct CameraEntry {
     frame_idx: usize,
     name: String,
-    /// When the frame was taken (UTC, ISO 8601) and as a Modified Julian Date; absent for a frame
-    /// whose header gave no time.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    utc: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    mjd: Option<f64>,
+    #[serde(flatten)]
+    time: FrameTime,
     heldout: bool,
     camera: Camera,
     rotation_body_to_camera: Mat3,
     log_gain: f64,
     offset: f64,
+}
+
+/// When a frame was taken, as `utc` (ISO 8601) and `mjd` (Modified Julian Date) fields; both
+/// absent for a frame whose header gave no time.
+#[derive(Serialize)]
+struct FrameTime {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    utc: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mjd: Option<f64>,
+}
+
+impl FrameTime {
+    fn of(v: &VersionInputs, i: usize) -> FrameTime {
+        let time = v.frames.get(i).and_then(|f| f.meta.time);
+        FrameTime { utc: time.map(|t| t.to_iso()), mjd: time.map(|t| t.mjd()) }
+    }
 }
 
 #[derive(Serialize)]
@@ -195,12 +208,10 @@ fn cameras_json(v: &VersionInputs) -> CamerasFile {
         frames: (0..m.cameras.n_frames())
             .map(|i| {
                 let cam = m.camera(i);
-                let time = v.frames.get(i).and_then(|f| f.meta.time);
                 CameraEntry {
                     frame_idx: i,
                     name: v.names.get(i).cloned().unwrap_or_else(|| format!("frame_{i:03}")),
-                    utc: time.map(|t| t.to_iso()),
-                    mjd: time.map(|t| t.mjd()),
+                    time: FrameTime::of(v, i),
                     heldout: m.heldout.contains(&i),
                     camera: cam,
                     rotation_body_to_camera: cam.rotation_body_to_camera(),
@@ -227,10 +238,8 @@ struct TransformFrame {
     cy: f64,
     w: usize,
     h: usize,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    utc: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    mjd: Option<f64>,
+    #[serde(flatten)]
+    time: FrameTime,
 }
 
 #[derive(Serialize)]
@@ -291,7 +300,6 @@ fn transforms_json(v: &VersionInputs) -> TransformsFile {
         .map(|i| {
             let cam = m.cameras.camera_at_width(i, w);
             let (matrix, f) = camera_to_world(&cam, w);
-            let time = v.frames.get(i).and_then(|f| f.meta.time);
             TransformFrame {
                 file_path: format!("frames/{}.png", v.names[i]),
                 transform_matrix: matrix,
@@ -301,8 +309,7 @@ fn transforms_json(v: &VersionInputs) -> TransformsFile {
                 cy: h as f64 / 2.0,
                 w,
                 h,
-                utc: time.map(|t| t.to_iso()),
-                mjd: time.map(|t| t.mjd()),
+                time: FrameTime::of(v, i),
             }
         })
         .collect();

@@ -222,18 +222,21 @@ pub const CRASH_AT_ENV: &str = "SATD_CRASH_AT";
 /// that a restart puts everything right. Unset, it costs one environment lookup per publication.
 pub fn crash_point(point: &str) {
     if std::env::var_os(CRASH_AT_ENV).is_some_and(|v| v == point) {
-        eprintln!("satd: {CRASH_AT_ENV}={point}: aborting here");
-        std::process::abort();
+        abort_at(point);
     }
+}
+
+fn abort_at(point: &str) -> ! {
+    eprintln!("satd: {CRASH_AT_ENV}={point}: aborting here");
+    std::process::abort();
 }
 
 /// A [`crash_point`] for one file: aborts when `SATD_CRASH_AT` is `<point>:<file name>`.
 pub fn crash_point_for(point: &str, file: &Path) {
     let Some(v) = std::env::var_os(CRASH_AT_ENV) else { return };
-    let name = file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    if v.to_string_lossy() == format!("{point}:{name}") {
-        eprintln!("satd: {CRASH_AT_ENV}={point}:{name}: aborting here");
-        std::process::abort();
+    let at = format!("{point}:{}", file.file_name().map(|n| n.to_string_lossy()).unwrap_or_default());
+    if v.to_string_lossy() == at {
+        abort_at(&at);
     }
 }
 

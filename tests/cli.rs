@@ -624,16 +624,7 @@ fn unicode_targets_that_once_collided_file_two_readable_passes() {
 #[test]
 fn cameras_and_transforms_carry_each_frames_time_and_own_focal() {
     let dir = tempfile::tempdir().unwrap();
-    let sim = dir.path().join("sim");
-    let o = satd(&["simulate", "--preset", "tiny", "--out", sim.to_str().unwrap()]);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let mut frames: Vec<String> = std::fs::read_dir(&sim)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "fits"))
-        .map(|p| p.to_string_lossy().into_owned())
-        .collect();
-    frames.sort();
+    let frames = common::simulate_tiny(dir.path());
     let out = dir.path().join("model");
     let mut args = vec!["--set", "train.max_steps=60", "--set", "train.time_budget_s=20", "train"];
     args.extend(frames.iter().map(String::as_str));

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{satd_bin, site_command, status_json, text, wait_until, Daemon, FAST_TRAINING};
+use common::{running_as_root, satd_bin, site_command, status_json, text, wait_until, Daemon, FAST_TRAINING};
 
 /// One installation: drop, state and output folders and a config file pointing at them.
 struct Site {
@@ -862,12 +862,6 @@ fn a_crash_at_each_step_of_publishing_publishes_exactly_one_version_after_restar
     }
 }
 
-/// Whether this test process runs as root, for whom no folder is unreadable.
-fn running_as_root() -> bool {
-    fs::read_to_string("/proc/self/status")
-        .is_ok_and(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(2) == Some("0")))
-}
-
 /// Makes every folder below `dir` writable and every file readable by everyone.
 fn open_to_everyone(dir: &Path) {
     use std::os::unix::fs::PermissionsExt;
@@ -882,20 +876,17 @@ fn open_to_everyone(dir: &Path) {
     }
 }
 
-#[test]
-fn an_unreadable_folder_in_the_output_tree_is_reported_and_every_other_pass_is_served() {
-    use std::os::unix::fs::PermissionsExt;
-    let mut site = fast_site(&[]);
-    let a = site.simulate("SAT-A", 1);
-    let locked = site.out.join("SAT-X").join("SAT-X-20260101T000000Z");
-    fs::create_dir_all(locked.join("v1")).unwrap();
-    // No folder is unreadable to root: as root, the daemon runs as nobody over a site it may write.
+/// `satd run` for the site as a user whom permissions bind: as root (who reads every file) it
+/// runs as nobody, after the site is opened to everyone, so that a mode-0 file or folder is
+/// unreadable to it as it would be to the service user. `lock` runs after the opening and before
+/// the start.
+fn start_unprivileged(site: &mut Site, lock: impl FnOnce()) -> Daemon {
+    let command = site.command(&["run"]);
     let as_root = running_as_root();
     if as_root {
         open_to_everyone(site.dir.path());
     }
-    fs::set_permissions(&locked, fs::Permissions::from_mode(0o000)).unwrap();
-    let command = site.command(&["run"]);
+    lock();
     let run = if as_root {
         let mut c = Command::new("setpriv");
         c.args(["--reuid=65534", "--regid=65534", "--clear-groups", "--"]).arg(command.get_program());
@@ -905,7 +896,19 @@ fn an_unreadable_folder_in_the_output_tree_is_reported_and_every_other_pass_is_s
         command
     };
     site.n_starts += 1;
-    let mut daemon = Daemon::spawn(run, site.dir.path(), site.n_starts);
+    Daemon::spawn(run, site.dir.path(), site.n_starts)
+}
+
+#[test]
+fn an_unreadable_folder_in_the_output_tree_is_reported_and_every_other_pass_is_served() {
+    use std::os::unix::fs::PermissionsExt;
+    let mut site = fast_site(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let locked = site.out.join("SAT-X").join("SAT-X-20260101T000000Z");
+    fs::create_dir_all(locked.join("v1")).unwrap();
+    let mut daemon = start_unprivileged(&mut site, || {
+        fs::set_permissions(&locked, fs::Permissions::from_mode(0o000)).unwrap();
+    });
     let unreadable = daemon.wait_event("output_folder_unreadable", |_| true, Duration::from_secs(10));
     assert_eq!(unreadable["level"], "ERROR");
     assert!(unreadable["path"].as_str().is_some_and(|p| p.ends_with("SAT-X-20260101T000000Z")), "{unreadable}");
@@ -1063,22 +1066,7 @@ fn a_file_that_cannot_be_read_now_is_retried_not_quarantined() {
     use std::os::unix::fs::PermissionsExt;
     let mut site = Site::new(&[]);
     let a = site.simulate("SAT-A", 1);
-    // Root reads every file: as root, the daemon runs as nobody over a site it may write.
-    let as_root = running_as_root();
-    if as_root {
-        open_to_everyone(site.dir.path());
-    }
-    let command = site.command(&["run"]);
-    let run = if as_root {
-        let mut c = Command::new("setpriv");
-        c.args(["--reuid=65534", "--regid=65534", "--clear-groups", "--"]).arg(command.get_program());
-        c.args(command.get_args()).env_remove("SATD_CONFIG").env_remove("NOTIFY_SOCKET").env_remove("RUST_LOG");
-        c
-    } else {
-        command
-    };
-    site.n_starts += 1;
-    let daemon = Daemon::spawn(run, site.dir.path(), site.n_starts);
+    let daemon = start_unprivileged(&mut site, || {});
     let locked = site.drop.join(file_name(&a[0]));
     let staged = site.outside().join(file_name(&a[0]));
     fs::copy(&a[0], &staged).unwrap();

@@ -5,21 +5,7 @@
 use std::path::Path;
 
 mod common;
-use common::{satd, text};
-
-fn simulate_tiny(dir: &Path) -> Vec<String> {
-    let sim = dir.join("sim");
-    let o = satd(&["simulate", "--preset", "tiny", "--out", sim.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", text(&o));
-    let mut frames: Vec<String> = std::fs::read_dir(&sim)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "fits"))
-        .map(|p| p.to_string_lossy().into_owned())
-        .collect();
-    frames.sort();
-    frames
-}
+use common::{satd, simulate_tiny, text};
 
 #[test]
 fn fixed_truth_cameras_give_exact_rotations_and_a_complete_version() {

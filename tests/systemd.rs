@@ -340,9 +340,7 @@ fn the_daemon_makes_only_system_calls_the_unit_allows() {
     assert!(made.len() > 20 && made.contains("inotify_add_watch"), "the trace parsed: {made:?}");
     // SQLite gives a new journal file its database's owner with fchown, but only when running as
     // root (its robustFchown); the unit runs as User=satd, where that call is never made.
-    let as_root = std::fs::read_to_string("/proc/self/status")
-        .is_ok_and(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(2) == Some("0")));
-    if as_root {
+    if common::running_as_root() {
         made.remove("fchown");
     }
     let refused: Vec<&String> = made.iter().filter(|c| !allowed.contains(*c)).collect();

@@ -201,3 +201,24 @@ pub fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool)
         std::thread::sleep(Duration::from_millis(100));
     }
 }
+
+/// Whether this test process runs as root, for whom no file is unreadable.
+pub fn running_as_root() -> bool {
+    fs::read_to_string("/proc/self/status")
+        .is_ok_and(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(2) == Some("0")))
+}
+
+/// `satd simulate --preset tiny` into `dir/sim`; its FITS frames, sorted, as strings for argv.
+pub fn simulate_tiny(dir: &Path) -> Vec<String> {
+    let sim = dir.join("sim");
+    let o = satd(&["simulate", "--preset", "tiny", "--out", sim.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let mut frames: Vec<String> = fs::read_dir(&sim)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "fits"))
+        .map(|p| p.to_string_lossy().into_owned())
+        .collect();
+    frames.sort();
+    frames
+}
