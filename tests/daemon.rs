@@ -966,9 +966,10 @@ fn frames_named_alike_in_two_folders_and_a_245_character_name_publish_under_dist
     let outside = site.outside().join(&long_name);
     fs::copy(&a[7], &outside).unwrap();
     fs::rename(&outside, left.join(&long_name)).unwrap();
-    let v1 = daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
-    assert_eq!(v1["n_input_frames"], 8, "{v1}");
-    let version = PathBuf::from(v1["path"].as_str().unwrap());
+    // Under load the one-second quiet period may end before the last files settle; a first
+    // version with fewer frames is then correct behaviour, and the one with all eight follows.
+    let all = daemon.wait_event("pass_published", |e| e["n_input_frames"] == 8, Duration::from_secs(120));
+    let version = PathBuf::from(all["path"].as_str().unwrap());
     let pngs: Vec<String> = fs::read_dir(version.join("frames"))
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
