@@ -22,6 +22,8 @@ pub mod frame;
 pub mod group;
 /// Frame readers (FITS, SER, raw + sidecar, 16-bit PNG/TIFF), header metadata, format writers.
 pub mod ingest;
+/// The trained field as a triangle surface and point cloud (PLY, glTF binary).
+pub mod mesh;
 /// Image quality metrics: PSNR and SSIM (checked against scikit-image).
 pub mod metrics;
 /// The files of a version folder: frames, model, cameras, views, depth, report.

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::frame::Frame;
-use crate::ingest::{image16, write_atomically, IngestError};
+use crate::ingest::{image16, write_atomically, HeaderCard, HeaderValue, IngestError};
 use crate::plot::{self, Canvas, Series};
 use crate::train::camera::{so3_exp, transpose, Camera, Mat3};
 use crate::train::eval::ImageMetrics;
@@ -89,6 +89,20 @@ pub struct VersionInputs<'a> {
     pub n_views: usize,
 }
 
+/// A header card's value text, by keyword.
+fn header_value(frame: &Frame, key: &str) -> Option<String> {
+    frame.meta.header.iter().find(|(k, _)| k == key).map(|(_, v)| v.trim().to_string()).filter(|v| !v.is_empty())
+}
+
+/// Lower-case hex sha256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// How far the novel-view trajectory runs past each end of the pass, as a fraction of it.
+const NOVEL_EXTEND: f64 = 0.25;
+
 /// Writes the whole version into `dir` (created if missing); returns the files, relative to `dir`.
 pub fn write_version(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError> {
     let mut files = Vec::new();
@@ -100,9 +114,234 @@ pub fn write_version(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, Outp
     files.push(write_bytes(dir, "model.safetensors", &model_bytes)?);
     files.push(write_json(dir, "cameras.json", &cameras_json(v))?);
     files.push(write_json(dir, "transforms.json", &transforms_json(v))?);
-    let trajectory = novel_trajectory(v.model, v.n_views.max(1), 0.25);
-    files.extend(write_views_and_depth(dir, v.model, &trajectory)?);
+    let trajectory = novel_trajectory(v.model, v.n_views.max(1), NOVEL_EXTEND);
+    let (t0, rate) = time_of_tau(v);
+    let provenance = FitsProvenance {
+        target: v.frames.iter().find_map(|f| f.meta.target.clone()),
+        norad_id: v.frames.iter().find_map(|f| header_value(f, "NORAD_ID")),
+        pass_id: Some(v.metrics.pass_id.clone()),
+        model_sha256: Some(sha256_hex(&model_bytes)),
+        view_times: (0..trajectory.len())
+            .map(|k| {
+                let tau = crate::train::render::trajectory_tau(trajectory.len(), k, NOVEL_EXTEND);
+                t0.zip(rate).and_then(|(t0, rate)| t0.checked_plus_seconds(tau * rate))
+            })
+            .collect(),
+    };
+    files.extend(write_views_and_depth(dir, v.model, &trajectory, &provenance)?);
+    files.extend(write_mesh(dir, v)?);
+    files.extend(write_light_curve(dir, v, &trajectory)?);
     files.extend(write_report(dir, v)?);
+    Ok(files)
+}
+
+/// Metres per box unit, where the pass gives both a pixel scale (PIXSCALE, SECPIX or a WCS) and
+/// each frame's range (the ephemeris): an orthographic frame's magnification s maps a box unit to
+/// s · W/2 preprocessed pixels, each `crop.scale` source pixels of `pixel_scale_arcsec` at the
+/// range. The median over the frames that have all of it; `None` otherwise (box units stand).
+pub fn metres_per_box_unit(frames: &[Frame], model: &Model, geometry: &[crate::ephemeris::ViewGeometry]) -> Option<f64> {
+    let mut per_frame: Vec<f64> = (0..frames.len().min(geometry.len()).min(model.cameras.n_frames()))
+        .filter_map(|i| {
+            let f = &frames[i];
+            let (crop, arcsec) = (f.meta.crop?, f.meta.pixel_scale_arcsec?);
+            let Camera::Orthographic(c) = model.camera(i) else { return None };
+            let source_px = c.log_scale.exp() * f.width as f64 / 2.0 * crop.scale;
+            let m = source_px * (arcsec / 3600.0).to_radians() * geometry[i].range_km * 1000.0;
+            (m.is_finite() && m > 0.0).then_some(m)
+        })
+        .collect();
+    if per_frame.is_empty() {
+        return None;
+    }
+    per_frame.sort_by(f64::total_cmp);
+    Some(per_frame[per_frame.len() / 2])
+}
+
+/// The header of `report/lightcurve.csv`; the comment lines above it state the units.
+const LIGHT_CURVE_COLUMNS: &str =
+    "frame,name,heldout,utc,mjd,measured_flux,model_flux,gain,offset,phase_deg,aspect_deg,range_km";
+
+/// `report/lightcurve.csv` (per frame: time, the measured object flux, the model's prediction of
+/// it, the learned gain and offset, and the ephemeris geometry when known),
+/// `report/lightcurve_novel.csv` (the field's flux along the novel-view trajectory, at the
+/// training frames' median gain) and `report/lightcurve.png`.
+///
+/// Flux is the frame's calibrated intensity (above sky) summed over the crop window, in source
+/// pixels: each model pixel counts (crop scale × frame width / model width)² source pixels, so
+/// frames cropped at different scales compare. Measured and predicted are summed over the same
+/// valid pixels; the prediction includes the frame's learned gain and offset, as training fitted.
+fn write_light_curve(dir: &Path, v: &VersionInputs, trajectory: &[Camera]) -> Result<Vec<PathBuf>, OutputError> {
+    let m = v.model;
+    let (w, h) = (m.width, m.height);
+    let source_px = |f: &Frame| f.meta.crop.map_or(1.0, |c| c.scale * f.width as f64 / w as f64);
+    let mut csv = String::from(
+        "# flux: calibrated intensity above sky summed over the crop window, per source pixel (ADU or e- as calibrated)\n\
+         # model_flux: the model's render of the frame with its learned gain and offset; gain = exp(log_gain)\n",
+    );
+    csv.push_str(LIGHT_CURVE_COLUMNS);
+    csv.push('\n');
+    let (mut measured_pts, mut model_pts, mut gains) = (Vec::new(), Vec::new(), Vec::new());
+    let fmt_opt = |x: Option<f64>, digits: usize| x.map(|x| format!("{x:.digits$}")).unwrap_or_default();
+    for (i, frame) in v.frames.iter().enumerate().take(m.cameras.n_frames()) {
+        let (pixels, valid) = crate::train::resample_frame(frame, w, h);
+        let render = render_frame(m, i, w, h);
+        let area = source_px(frame).powi(2);
+        let (mut measured, mut predicted) = (0.0f64, 0.0f64);
+        for ((&p, &ok), &r) in pixels.iter().zip(&valid).zip(&render.intensity) {
+            if ok {
+                measured += p as f64;
+                predicted += r as f64 * m.intensity_scale;
+            }
+        }
+        let (measured, predicted) = (measured * area, predicted * area);
+        let a = m.appearance[i];
+        let heldout = m.heldout.contains(&i);
+        if !heldout {
+            gains.push(a.log_gain.exp());
+        }
+        let time = frame.meta.time;
+        let geo = v.metrics.geometry.get(i);
+        let name = v.names.get(i).map(String::as_str).unwrap_or("");
+        csv.push_str(&format!(
+            "{i},{name},{heldout},{},{},{measured:.6e},{predicted:.6e},{:.6},{:.6e},{},{},{}\n",
+            time.map(|t| t.to_iso()).unwrap_or_default(),
+            fmt_opt(time.map(|t| t.mjd()), 8),
+            a.log_gain.exp(),
+            a.offset * m.intensity_scale,
+            fmt_opt(geo.map(|g| g.phase_angle_deg), 3),
+            fmt_opt(geo.map(|g| g.aspect_angle_deg), 3),
+            fmt_opt(geo.map(|g| g.range_km), 3),
+        ));
+        let x = m.cameras.tau[i];
+        measured_pts.push((x, measured));
+        model_pts.push((x, predicted));
+    }
+    let mut files = vec![write_bytes(dir, "report/lightcurve.csv", csv.as_bytes())?];
+
+    // The novel views: the field alone through each trajectory camera, at the training frames'
+    // median gain (the gain absorbs exposure and transparency, which a novel view has no value of).
+    gains.sort_by(f64::total_cmp);
+    let gain = gains.get(gains.len() / 2).copied().unwrap_or(1.0);
+    let mut scales: Vec<f64> = v.frames.iter().map(|f| source_px(f).powi(2)).collect();
+    scales.sort_by(f64::total_cmp);
+    let area = scales.get(scales.len() / 2).copied().unwrap_or(1.0);
+    let (t0, t_per_tau) = time_of_tau(v);
+    let mut novel = String::from(
+        "# the field's flux through each novel-view camera at the training frames' median gain, summed as in lightcurve.csv\n\
+         view,tau,utc,mjd,model_flux\n",
+    );
+    let mut novel_pts = Vec::new();
+    for (k, cam) in trajectory.iter().enumerate() {
+        let tau = crate::train::render::trajectory_tau(trajectory.len(), k, NOVEL_EXTEND);
+        let view = render_view(m, cam, w, h);
+        let flux = view.intensity.iter().map(|&c| c as f64).sum::<f64>() * m.intensity_scale * gain * area;
+        let time = t0.zip(t_per_tau).and_then(|(t0, rate)| t0.checked_plus_seconds(tau * rate));
+        novel.push_str(&format!(
+            "{k},{tau:.6},{},{},{flux:.6e}\n",
+            time.map(|t| t.to_iso()).unwrap_or_default(),
+            fmt_opt(time.map(|t| t.mjd()), 8)
+        ));
+        novel_pts.push((tau, flux));
+    }
+    files.push(write_bytes(dir, "report/lightcurve_novel.csv", novel.as_bytes())?);
+    let chart = plot::line_chart(
+        &format!("{} light curve", v.metrics.pass_id),
+        "pass time (tau)",
+        "flux",
+        &[
+            Series { label: "measured".into(), points: measured_pts },
+            Series { label: "model".into(), points: model_pts },
+            Series { label: "novel views".into(), points: novel_pts },
+        ],
+        720,
+        420,
+    );
+    write_canvas(&dir.join("report/lightcurve.png"), &chart)?;
+    files.push(PathBuf::from("report/lightcurve.png"));
+    Ok(files)
+}
+
+/// The time at τ = 0 and seconds per unit τ, by least squares over the frames whose header gave a
+/// time (τ is the model's normalised frame time); `None` with fewer than two timed frames.
+fn time_of_tau(v: &VersionInputs) -> (Option<crate::time::UtcTime>, Option<f64>) {
+    let m = v.model;
+    let timed: Vec<(f64, crate::time::UtcTime)> = (0..v.frames.len().min(m.cameras.n_frames()))
+        .filter_map(|i| v.frames[i].meta.time.map(|t| (m.cameras.tau[i], t)))
+        .collect();
+    let Some(&(_, first)) = timed.first() else { return (None, None) };
+    let pts: Vec<(f64, f64)> = timed.iter().map(|&(tau, t)| (tau, t.seconds_since(first))).collect();
+    let n = pts.len() as f64;
+    let (mx, my) = (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n);
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    if pts.len() < 2 || sxx <= 0.0 {
+        return (None, None);
+    }
+    let rate = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum::<f64>() / sxx;
+    (first.checked_plus_seconds(my - rate * mx), Some(rate))
+}
+
+/// What `mesh/mesh.json` says about the surface and point cloud beside it.
+#[derive(Serialize)]
+struct MeshInfo {
+    /// "metre" or "box" (the reconstruction box is [−1, 1]³ in its own frame).
+    unit: &'static str,
+    metres_per_box_unit: Option<f64>,
+    /// Density (per box unit) of the surface and of the points.
+    level_sigma_per_box_unit: f64,
+    level_meaning: &'static str,
+    method: &'static str,
+    lattice_resolution: usize,
+    n_vertices: usize,
+    n_triangles: usize,
+    n_points: usize,
+    /// In the unit above (squared, cubed).
+    surface_area: f64,
+    enclosed_volume: f64,
+    frame: &'static str,
+    colour: &'static str,
+}
+
+/// `mesh/surface.ply`, `mesh/surface.glb`, `mesh/points.ply` and `mesh/mesh.json`: the density
+/// field's half-opaque surface and opaque lattice points, in metres where the pass's scale is
+/// known (`metres_per_box_unit`), box units otherwise.
+fn write_mesh(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError> {
+    fs::create_dir_all(dir.join("mesh")).map_err(|e| write_err(&dir.join("mesh"), e))?;
+    let lattice = crate::mesh::DensityLattice::of_field(&v.model.field);
+    let level = lattice.half_opaque_level();
+    let metres = metres_per_box_unit(v.frames, v.model, &v.metrics.geometry);
+    let factor = metres.unwrap_or(1.0) as f32;
+    let surface = crate::mesh::extract_surface(&lattice, level).scaled(factor);
+    let points = crate::mesh::opaque_points(&lattice, level).scaled(factor);
+    let unit = if metres.is_some() { "metre" } else { "box" };
+    let info = MeshInfo {
+        unit,
+        metres_per_box_unit: metres,
+        level_sigma_per_box_unit: level as f64,
+        level_meaning: "one lattice spacing of this density is half opaque (sigma * spacing = ln 2)",
+        method: "marching tetrahedra (six per lattice cell, Kuhn split) on the field's vertex lattice",
+        lattice_resolution: lattice.res,
+        n_vertices: surface.positions.len(),
+        n_triangles: surface.triangles.len(),
+        n_points: points.positions.len(),
+        surface_area: surface.area(),
+        enclosed_volume: surface.volume(),
+        frame: "the model's body frame: cameras.json's rotation_body_to_camera maps it to each camera",
+        colour: "view-independent radiance on the pass's intensity scale; PLY grey and glTF COLOR_0 scaled to its peak",
+    };
+    let comments = vec![
+        format!("satd {} pass {}", env!("CARGO_PKG_VERSION"), v.metrics.pass_id),
+        format!("unit {unit}{}", metres.map(|m| format!(" ({m:.6} m per box unit)")).unwrap_or_default()),
+        format!("surface sigma = {level} per box unit: one lattice spacing half opaque"),
+    ];
+    let extras = serde_json::to_value(&info).map_err(|e| write_err(&dir.join("mesh/surface.glb"), e))?;
+    let mut files = vec![write_bytes(dir, "mesh/points.ply", &points.to_ply(&comments))?];
+    // A field with nothing that dense (a run stopped early, an empty pass) has no surface; glTF
+    // allows no empty accessor, so then only mesh.json (n_triangles 0) and the points are written.
+    if !surface.triangles.is_empty() {
+        files.push(write_bytes(dir, "mesh/surface.ply", &surface.to_ply(&comments))?);
+        files.push(write_bytes(dir, "mesh/surface.glb", &surface.to_glb(&extras))?);
+    }
+    files.push(write_json(dir, "mesh/mesh.json", &info)?);
     Ok(files)
 }
 
@@ -336,9 +575,52 @@ fn view_size(model: &Model) -> (usize, usize) {
     (model.width * k, model.height * k)
 }
 
-/// Renders `cameras` into `dir/views/` (16-bit PNG + animated GIF) and `dir/depth/` (EXR Z + A,
-/// PNG previews); returns the files relative to `dir`.
-pub fn write_views_and_depth(dir: &Path, m: &Model, cameras: &[Camera]) -> Result<Vec<PathBuf>, OutputError> {
+/// What every FITS product of a version carries: the target, the provenance and, per view, the
+/// time it stands for (a novel view's τ mapped through the pass's frame times).
+#[derive(Clone, Debug, Default)]
+pub struct FitsProvenance {
+    pub target: Option<String>,
+    pub norad_id: Option<String>,
+    pub pass_id: Option<String>,
+    /// sha256 of the model.safetensors the products were rendered from (with the pass id, it
+    /// identifies the published version: the manifest lists each version's model hash).
+    pub model_sha256: Option<String>,
+    pub view_times: Vec<Option<crate::time::UtcTime>>,
+}
+
+impl FitsProvenance {
+    /// Cards common to every product of the version.
+    fn cards(&self) -> Vec<HeaderCard> {
+        let text = |k: &str, v: &str, c: &str| HeaderCard::new(k, HeaderValue::Str(v.to_string())).with_comment(c);
+        let mut cards = vec![text("ORIGIN", "satd", "software that wrote this file"),
+            text("SATDVER", env!("CARGO_PKG_VERSION"), "satd version")];
+        if let Some(t) = &self.target {
+            cards.push(text("OBJECT", t, "target as the frames' headers named it"));
+        }
+        if let Some(n) = &self.norad_id {
+            cards.push(text("NORAD_ID", n, "catalogue number from the frames' headers"));
+        }
+        if let Some(p) = &self.pass_id {
+            cards.push(text("PASSID", p, "satd pass id"));
+        }
+        if let Some(sha) = &self.model_sha256 {
+            // 64 hex digits do not fit one 68-character string value with a comment: two cards.
+            cards.push(text("MODSHA1", &sha[..sha.len().min(32)], "model.safetensors sha256, first half"));
+            cards.push(text("MODSHA2", &sha[sha.len().min(32)..], "model.safetensors sha256, second half"));
+        }
+        cards
+    }
+}
+
+/// Renders `cameras` into `dir/views/` (16-bit PNG + FITS + animated GIF; `views/views.json`
+/// records the PNG scale) and `dir/depth/` (EXR Z + A, FITS, PNG previews); returns the files
+/// relative to `dir`. The PNGs are scaled by the brightest view so a glint is not clipped.
+pub fn write_views_and_depth(
+    dir: &Path,
+    m: &Model,
+    cameras: &[Camera],
+    provenance: &FitsProvenance,
+) -> Result<Vec<PathBuf>, OutputError> {
     for sub in ["views", "depth"] {
         fs::create_dir_all(dir.join(sub)).map_err(|e| write_err(&dir.join(sub), e))?;
     }
@@ -358,12 +640,54 @@ pub fn write_views_and_depth(dir: &Path, m: &Model, cameras: &[Camera]) -> Resul
         .collect();
     let mut files = Vec::new();
     let mut gif_frames = Vec::new();
+    // Full scale of the PNG previews: the brightest pixel of any view (at least the pass's
+    // robust peak, 1.0), so a glint above the robust peak is not clipped.
+    let full_scale = views
+        .iter()
+        .flat_map(|v| v.intensity.iter().copied())
+        .filter(|x| x.is_finite())
+        .fold(1.0f32, f32::max);
+    let common = provenance.cards();
+    let depth_unit = match m.cameras.kind {
+        crate::train::camera::CameraKind::Orthographic => "box half-widths along the view axis from the box centre's plane",
+        crate::train::camera::CameraKind::Pinhole => "box half-widths along the camera axis from the camera",
+    };
     for (k, view) in views.iter().enumerate() {
         let rel = format!("views/view_{k:03}.png");
-        image16::write_png16(&dir.join(&rel), w, h, &to_u16(&view.intensity))
-            .map_err(|e| write_err(&dir.join(&rel), e))?;
+        let scaled: Vec<f32> = view.intensity.iter().map(|&x| x / full_scale).collect();
+        image16::write_png16(&dir.join(&rel), w, h, &to_u16(&scaled)).map_err(|e| write_err(&dir.join(&rel), e))?;
         files.push(PathBuf::from(rel));
-        gif_frames.push(view.intensity.clone());
+        gif_frames.push(scaled);
+
+        let mut cards = common.clone();
+        if let Some(t) = provenance.view_times.get(k).copied().flatten() {
+            // FITS dates carry no zone letter; TIMESYS says the scale.
+            let iso = t.to_iso();
+            cards.push(
+                HeaderCard::new("DATE-OBS", HeaderValue::Str(iso.trim_end_matches('Z').to_string()))
+                    .with_comment("the view's pass time mapped to UTC"),
+            );
+            cards.push(HeaderCard::new("TIMESYS", HeaderValue::Str("UTC".into())).with_comment("time scale of DATE-OBS"));
+            cards.push(HeaderCard::new("MJD-OBS", HeaderValue::Float(t.mjd())).with_comment("the same, as MJD (UTC)"));
+        }
+        cards.push(HeaderCard::new("VIEW", HeaderValue::Int(k as i64)).with_comment("novel-view index"));
+        let rel = format!("views/view_{k:03}.fits");
+        let mut view_cards = cards.clone();
+        view_cards.push(HeaderCard::new("BUNIT", HeaderValue::Str("relative".into())).with_comment("1 = the pass's robust peak"));
+        view_cards.push(
+            HeaderCard::new("INTSCALE", HeaderValue::Float(m.intensity_scale))
+                .with_comment("calibrated units above sky per BUNIT 1"),
+        );
+        write_fits_cards(dir, &rel, w, h, &view.intensity, &view_cards)?;
+        files.push(PathBuf::from(rel));
+        let rel = format!("depth/view_{k:03}.fits");
+        let background = |i: usize| !view.alpha[i].is_finite() || view.alpha[i] <= BACKGROUND_ALPHA;
+        let depth: Vec<f32> = (0..view.depth.len()).map(|i| if background(i) { f32::NAN } else { view.depth[i] }).collect();
+        let mut depth_cards = cards;
+        depth_cards.push(HeaderCard::new("BUNIT", HeaderValue::Str("box".into())).with_comment(depth_unit));
+        depth_cards.push(HeaderCard::new("COMMENT", HeaderValue::Str("NaN = background: no surface along the ray".into())));
+        write_fits_cards(dir, &rel, w, h, &depth, &depth_cards)?;
+        files.push(PathBuf::from(rel));
 
         let rel = format!("depth/view_{k:03}.exr");
         write_depth_exr(&dir.join(&rel), view, m.cameras.kind)?;
@@ -375,7 +699,28 @@ pub fn write_views_and_depth(dir: &Path, m: &Model, cameras: &[Camera]) -> Resul
     let rel = "views/preview.gif";
     write_gif(&dir.join(rel), w, h, &gif_frames)?;
     files.push(PathBuf::from(rel));
+    let scale = serde_json::json!({
+        "png_full_scale": full_scale,
+        "meaning": "a view PNG value of 65535 is this intensity (1 = the pass's robust peak); the GIF uses the same scale",
+        "intensity_scale": m.intensity_scale,
+        "fits": "views/*.fits hold the intensity unscaled (BUNIT relative, INTSCALE calibrated units per 1)",
+    });
+    files.push(write_json(dir, "views/views.json", &scale)?);
     Ok(files)
+}
+
+/// Writes a float32 FITS image with `cards` atomically at `dir/rel`.
+fn write_fits_cards(
+    dir: &Path,
+    rel: &str,
+    width: usize,
+    height: usize,
+    values: &[f32],
+    cards: &[HeaderCard],
+) -> Result<(), OutputError> {
+    let path = dir.join(rel);
+    write_atomically(&path, |tmp| crate::ingest::fits::write_f32(tmp, width, height, values, cards))
+        .map_err(|e| write_err(&path, e))
 }
 
 /// Depth shown near = bright over the pixels the object covers; empty sky is black.

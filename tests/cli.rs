@@ -680,3 +680,69 @@ fn cameras_and_transforms_carry_each_frames_time_and_own_focal() {
     assert!(attr("satdDepthConvention").starts_with("orthographic"));
     assert!(attr("satdBackground").contains("+inf"));
 }
+
+#[test]
+fn a_version_carries_a_mesh_a_light_curve_and_fits_products_with_times_and_provenance() {
+    use sha2::Digest;
+    let dir = tempfile::tempdir().unwrap();
+    let frames = common::simulate_tiny(dir.path());
+    let out = dir.path().join("model");
+    let mut args = vec!["--set", "train.max_steps=150", "--set", "train.time_budget_s=30", "train"];
+    args.extend(frames.iter().map(String::as_str));
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let cameras: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("cameras.json")).unwrap()).unwrap();
+    let cams = cameras["frames"].as_array().unwrap();
+
+    // Light curve: a row per frame with its time and learned gain, a prediction near the
+    // measurement for the trained frames (the model fitted them), and the novel views' curve.
+    let csv = std::fs::read_to_string(out.join("report/lightcurve.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().filter(|l| !l.starts_with('#')).skip(1).map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), cams.len(), "{csv}");
+    for (r, c) in rows.iter().zip(cams) {
+        assert_eq!(r[3], c["utc"].as_str().unwrap());
+        let gain: f64 = r[7].parse().unwrap();
+        assert!((gain - num(&c["log_gain"]).exp()).abs() < 1e-5, "{r:?} vs {c}");
+        let (measured, model): (f64, f64) = (r[5].parse().unwrap(), r[6].parse().unwrap());
+        assert!(measured > 0.0, "{r:?}");
+        if r[2] == "false" {
+            assert!((model / measured - 1.0).abs() < 0.25, "trained frame's flux off: {r:?}");
+        }
+    }
+    let novel = std::fs::read_to_string(out.join("report/lightcurve_novel.csv")).unwrap();
+    let mjds: Vec<f64> = novel.lines().skip(2).map(|l| l.split(',').nth(3).unwrap().parse().unwrap()).collect();
+    assert_eq!(mjds.len(), 24, "one row per novel view: {novel}");
+    assert!(mjds.windows(2).all(|w| w[1] > w[0]), "novel views' times increase: {novel}");
+    assert!(out.join("report/lightcurve.png").is_file());
+
+    // FITS products: the view and its depth with the view's time, the pass, and the model's hash.
+    let sha: String =
+        sha2::Sha256::digest(std::fs::read(out.join("model.safetensors")).unwrap()).iter().map(|b| format!("{b:02x}")).collect();
+    let cfg = satd::ingest::ReaderConfig::default();
+    for rel in ["views/view_000.fits", "depth/view_000.fits"] {
+        let f = &satd::ingest::read_frames(&out.join(rel), &cfg).unwrap()[0];
+        let card = |k: &str| f.meta.header.iter().find(|(key, _)| key == k).map(|(_, v)| v.trim().to_string());
+        assert_eq!(format!("{}{}", card("MODSHA1").unwrap(), card("MODSHA2").unwrap()), sha, "{rel}");
+        assert_eq!(card("PASSID").as_deref(), Some("99001-20260314T021000Z"), "{rel}");
+        assert_eq!(card("TIMESYS").as_deref(), Some("UTC"), "{rel}");
+        // The first view lies a quarter of the pass before its first frame.
+        let date = card("DATE-OBS").unwrap();
+        assert!(date.as_str() < "2026-03-14T02:10:00", "{rel}: {date}");
+        assert!(card("BUNIT").is_some(), "{rel}");
+    }
+    let depth = &satd::ingest::read_frames(&out.join("depth/view_000.fits"), &cfg).unwrap()[0];
+    // satd's reader marks NaN pixels invalid (checked against astropy elsewhere).
+    let nan = depth.valid.iter().filter(|ok| !**ok).count();
+    assert!(nan > 0 && nan < depth.pixels.len(), "background NaN, object finite: {nan} of {}", depth.pixels.len());
+
+    // Mesh: the counts mesh.json states are the files' own.
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("mesh/mesh.json")).unwrap()).unwrap();
+    assert_eq!(info["unit"], "box", "the tiny pass gives no pixel scale and no range");
+    let ply = std::fs::read(out.join("mesh/points.ply")).unwrap();
+    let head = String::from_utf8_lossy(&ply[..ply.windows(10).position(|w| w == b"end_header").unwrap()]).into_owned();
+    assert!(head.contains(&format!("element vertex {}\n", info["n_points"])), "{head}");
+    assert_eq!(out.join("mesh/surface.glb").is_file(), num(&info["n_triangles"]) > 0.0);
+}

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::Context;
 
-use super::{eval::load_model, Failure};
+use super::{eval::load_model_with_metadata, Failure};
 use crate::outputs;
 use crate::train::render::novel_trajectory;
 use crate::train::Camera;
@@ -30,10 +30,16 @@ fn parse_trajectory(spec: &str, model: &crate::train::Model) -> Result<Vec<Camer
 }
 
 pub fn run(model_path: &Path, out: &Path, trajectory: Option<&str>) -> Result<(), Failure> {
-    let model = load_model(model_path)?;
+    let (model, metadata) = load_model_with_metadata(model_path)?;
     let cameras = parse_trajectory(trajectory.unwrap_or("pass"), &model)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let files = outputs::write_views_and_depth(out, &model, &cameras).map_err(Failure::failed)?;
+    let bytes = std::fs::read(model_path).with_context(|| format!("reading {}", model_path.display()))?;
+    let provenance = outputs::FitsProvenance {
+        model_sha256: Some(outputs::sha256_hex(&bytes)),
+        pass_id: metadata.get("pass_id").cloned(),
+        ..Default::default()
+    };
+    let files = outputs::write_views_and_depth(out, &model, &cameras, &provenance).map_err(Failure::failed)?;
     println!("rendered {} views ({} files) into {}", cameras.len(), files.len(), out.display());
     Ok(())
 }

@@ -109,7 +109,7 @@ pub fn novel_trajectory(model: &Model, n_views: usize, extend: f64) -> Vec<Camer
     let n = n_views.max(1);
     (0..n)
         .map(|k| {
-            let t = if n == 1 { 0.0 } else { -0.5 - extend + (1.0 + 2.0 * extend) * k as f64 / (n - 1) as f64 };
+            let t = trajectory_tau(n, k, extend);
             let mut p = [0.0; 6];
             for c in 0..6 {
                 p[c] = coeffs[c][0] + coeffs[c][1] * t + coeffs[c][2] * t * t;
@@ -119,6 +119,16 @@ pub fn novel_trajectory(model: &Model, n_views: usize, extend: f64) -> Vec<Camer
             fitted.camera(0)
         })
         .collect()
+}
+
+/// The normalised pass time τ of view `k` of the `n_views` of `novel_trajectory(…, extend)`:
+/// evenly from −0.5 − extend to 0.5 + extend (the pass itself spans −0.5 … 0.5).
+pub fn trajectory_tau(n_views: usize, k: usize, extend: f64) -> f64 {
+    if n_views <= 1 {
+        0.0
+    } else {
+        -0.5 - extend + (1.0 + 2.0 * extend) * k as f64 / (n_views - 1) as f64
+    }
 }
 
 /// Least-squares y ≈ c0 + c1 t + c2 t² (lower degree when there are too few points).
