@@ -84,8 +84,17 @@ pub fn train_into(
     match result {
         Ok(report) => {
             crate::outputs::write_json(&build, "manifest.json", &report).map_err(Failure::failed)?;
-            if out.exists() {
-                std::fs::remove_dir(out).with_context(|| format!("replacing the empty folder {}", out.display()))?;
+            // Something else filled `out` while this run trained: the finished result is not
+            // thrown away but kept beside it under a name of its own.
+            if out.exists() && std::fs::remove_dir(out).is_err() {
+                let kept = parent.join(format!("{name}.{}", std::process::id()));
+                std::fs::rename(&build, &kept)
+                    .with_context(|| format!("renaming {} to {}", build.display(), kept.display()))?;
+                return Err(Failure::failed(anyhow::anyhow!(
+                    "{} was filled by something else while training ran; this run's result is kept at {}",
+                    out.display(),
+                    kept.display()
+                )));
             }
             std::fs::rename(&build, out)
                 .with_context(|| format!("renaming {} to {}", build.display(), out.display()))?;
