@@ -667,11 +667,45 @@ mod tests {
             for key in keys {
                 let documented = body.lines().any(|l| {
                     let l = l.trim_start_matches('#').trim();
+                    let l = l.strip_prefix("e.g. ").unwrap_or(l);
                     l.starts_with(&format!("{key} =")) || l.starts_with(&format!("{key}="))
                 });
                 assert!(documented, "config/satd.toml [{section}] does not document `{key}`");
             }
         }
+    }
+
+    /// Each commented `# key = value` line of the shipped file, uncommented on its own, is valid
+    /// and leaves the configuration exactly as it was (it shows the built-in default); each
+    /// `# e.g. key = value` line (a key unset by default) is valid.
+    #[test]
+    fn every_commented_default_is_valid_uncommented_and_is_the_default() {
+        let src = include_str!("../config/satd.toml");
+        let shipped = format!("{:?}", Config::from_toml_str(src, "t", &[]).unwrap());
+        let lines: Vec<&str> = src.lines().collect();
+        let (mut defaults, mut examples) = (0, 0);
+        for (i, line) in lines.iter().enumerate() {
+            let (body, example) = match (line.strip_prefix("# e.g. "), line.strip_prefix("# ")) {
+                (Some(b), _) => (b, true),
+                (None, Some(b)) => (b, false),
+                _ => continue,
+            };
+            let Some((key, _)) = body.split_once(" = ") else { continue };
+            if key.is_empty() || !key.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_') {
+                continue;
+            }
+            let mut edited = lines.clone();
+            edited[i] = body;
+            let cfg = Config::from_toml_str(&edited.join("\n"), "t", &[])
+                .unwrap_or_else(|e| panic!("line {}: `{body}` uncommented: {e}", i + 1));
+            if example {
+                examples += 1;
+            } else {
+                assert_eq!(format!("{cfg:?}"), shipped, "line {}: `{body}` is not the default", i + 1);
+                defaults += 1;
+            }
+        }
+        assert!(defaults > 80 && examples >= 4, "{defaults} defaults and {examples} examples found");
     }
 
     #[test]

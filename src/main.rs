@@ -8,10 +8,18 @@ use clap::{Args, Parser, Subcommand};
 
 use satd::commands::{self, Failure, Globals};
 
+/// `satd --version`: the release, the commit it was built from, and what is compiled in.
+const LONG_VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    " (commit ",
+    env!("SATD_GIT_COMMIT"),
+    "; backends: cpu, gpu via wgpu/Vulkan; readers: FITS (cfitsio, Rice/gzip), SER, raw + sidecar, 16-bit PNG/TIFF)"
+);
+
 #[derive(Parser, Debug)]
 #[command(
     name = "satd",
-    version,
+    version = LONG_VERSION,
     about = "Telescope frames of satellite passes in; radiance models, novel views and depth maps out"
 )]
 struct Cli {

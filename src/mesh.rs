@@ -29,6 +29,15 @@ pub struct DensityLattice {
     pub radiance: Vec<f32>,
 }
 
+/// The density of the published surface, per box unit: one box half-width of material at this
+/// density stops 63 % of the light (unit optical depth). The trained fields are soft: on the
+/// simulator's reference pass only 0.1 % of the lattice exceeds σ = 2.3, and the half-opaque
+/// level of one lattice spacing (σ = 44 at 128³) leaves a core of 428 vertices whose Chamfer
+/// distance to the true surface is 9.0 % of the object's size. Against the true surface
+/// (`scripts/check_products.py --truth`, marching cubes at each level) σ = 0.1 / 0.35 / 0.75 /
+/// 1 / 2 / 8 gave 7.8 / 5.6 / 4.9 / 4.9 / 10.1 / 8.7 %.
+pub const SURFACE_SIGMA: f32 = 1.0;
+
 /// Lattice size an MLP field is sampled at: the grid field's final resolution by default.
 pub const MLP_LATTICE_RES: usize = 128;
 
@@ -72,12 +81,6 @@ impl DensityLattice {
         2.0 / (self.res.max(2) - 1) as f32
     }
 
-    /// The density at which one lattice spacing of material is half opaque (σ · spacing = ln 2):
-    /// the surface level the published mesh uses. It follows the lattice so that the same
-    /// physical opacity is meant at every resolution.
-    pub fn half_opaque_level(&self) -> f32 {
-        std::f32::consts::LN_2 / self.spacing()
-    }
 
     fn position(&self, v: usize) -> [f32; 3] {
         let r = self.res;
@@ -366,11 +369,17 @@ fn glb_container(json: &[u8], bin: &[u8]) -> Vec<u8> {
 mod tests {
     use super::*;
 
+    /// The density at which one lattice spacing of material is half opaque (σ · spacing = ln 2):
+    /// a level whose surface sits within one spacing of a sharp edge.
+    fn half_opaque_level(lat: &DensityLattice) -> f32 {
+        std::f32::consts::LN_2 / lat.spacing()
+    }
+
     /// A lattice holding the density of a solid ball of radius `radius` (σ falls linearly across
     /// the level over one spacing, as a trained field's edge does).
     fn ball(res: usize, radius: f32) -> DensityLattice {
         let mut lat = DensityLattice { res, sigma: vec![0.0; res.pow(3)], radiance: vec![0.5; res.pow(3)] };
-        let level = lat.half_opaque_level();
+        let level = half_opaque_level(&lat);
         for v in 0..res.pow(3) {
             let p = lat.position(v);
             let d = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
@@ -386,7 +395,7 @@ mod tests {
     #[test]
     fn a_ball_comes_out_closed_outward_with_its_area_and_volume() {
         let lat = ball(48, 0.6);
-        let mesh = extract_surface(&lat, lat.half_opaque_level());
+        let mesh = extract_surface(&lat, half_opaque_level(&lat));
         let (area, volume) = (mesh.area(), mesh.volume());
         let r = 0.6f64;
         let (want_a, want_v) = (4.0 * std::f64::consts::PI * r * r, 4.0 / 3.0 * std::f64::consts::PI * r.powi(3));
@@ -414,7 +423,7 @@ mod tests {
     #[test]
     fn an_empty_or_full_lattice_has_no_surface_and_points_are_the_opaque_vertices() {
         let lat = ball(16, 0.5);
-        let level = lat.half_opaque_level();
+        let level = half_opaque_level(&lat);
         let empty = DensityLattice { sigma: vec![0.0; lat.sigma.len()], ..lat.clone() };
         assert!(extract_surface(&empty, level).triangles.is_empty());
         let full = DensityLattice { sigma: vec![10.0 * level; lat.sigma.len()], ..lat.clone() };
@@ -429,7 +438,7 @@ mod tests {
     #[test]
     fn ply_and_glb_have_the_sizes_their_headers_announce() {
         let lat = ball(12, 0.5);
-        let mesh = extract_surface(&lat, lat.half_opaque_level());
+        let mesh = extract_surface(&lat, half_opaque_level(&lat));
         let ply = mesh.to_ply(&["unit box".into()]);
         let end = ply.windows(11).position(|w| w == b"end_header\n").expect("header end") + 11;
         let head = std::str::from_utf8(&ply[..end]).unwrap();

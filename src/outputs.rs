@@ -302,12 +302,12 @@ struct MeshInfo {
 }
 
 /// `mesh/surface.ply`, `mesh/surface.glb`, `mesh/points.ply` and `mesh/mesh.json`: the density
-/// field's half-opaque surface and opaque lattice points, in metres where the pass's scale is
+/// field's surface at `mesh::SURFACE_SIGMA` and the lattice points inside it, in metres where the pass's scale is
 /// known (`metres_per_box_unit`), box units otherwise.
 fn write_mesh(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError> {
     fs::create_dir_all(dir.join("mesh")).map_err(|e| write_err(&dir.join("mesh"), e))?;
     let lattice = crate::mesh::DensityLattice::of_field(&v.model.field);
-    let level = lattice.half_opaque_level();
+    let level = crate::mesh::SURFACE_SIGMA;
     let metres = metres_per_box_unit(v.frames, v.model, &v.metrics.geometry);
     let factor = metres.unwrap_or(1.0) as f32;
     let surface = crate::mesh::extract_surface(&lattice, level).scaled(factor);
@@ -317,7 +317,7 @@ fn write_mesh(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError
         unit,
         metres_per_box_unit: metres,
         level_sigma_per_box_unit: level as f64,
-        level_meaning: "one lattice spacing of this density is half opaque (sigma * spacing = ln 2)",
+        level_meaning: "unit optical depth per box unit: one box half-width of this density stops 63 % of the light",
         method: "marching tetrahedra (six per lattice cell, Kuhn split) on the field's vertex lattice",
         lattice_resolution: lattice.res,
         n_vertices: surface.positions.len(),
@@ -331,7 +331,7 @@ fn write_mesh(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError
     let comments = vec![
         format!("satd {} pass {}", env!("CARGO_PKG_VERSION"), v.metrics.pass_id),
         format!("unit {unit}{}", metres.map(|m| format!(" ({m:.6} m per box unit)")).unwrap_or_default()),
-        format!("surface sigma = {level} per box unit: one lattice spacing half opaque"),
+        format!("surface sigma = {level} per box unit (unit optical depth per box half-width)"),
     ];
     let extras = serde_json::to_value(&info).map_err(|e| write_err(&dir.join("mesh/surface.glb"), e))?;
     let mut files = vec![write_bytes(dir, "mesh/points.ply", &points.to_ply(&comments))?];

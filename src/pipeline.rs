@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::catalog::FrameRecord;
 use crate::ephemeris::{self, EphemerisError, EphemerisSettings, EphemerisStart, ViewGeometry};
@@ -108,6 +108,59 @@ pub struct PassReport {
     pub metrics: RunMetrics,
     /// The checkpoint step training resumed from, if it did.
     pub resumed_from_step: Option<u64>,
+    pub provenance: Provenance,
+}
+
+/// What made a version: the build, the machine, the backend that actually trained, and the
+/// settings, as a hash anyone can recompute: the sha256 of `report/config.toml`, the canonical
+/// TOML (sorted keys) of every setting that shapes the result.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    pub satd_version: String,
+    /// `git rev-parse --short=12 HEAD` of the build (`-dirty` with uncommitted changes).
+    pub git_commit: String,
+    pub host: String,
+    /// "cpu (N threads)" or "gpu: ADAPTER (TYPE)".
+    pub backend: String,
+    pub config_sha256: String,
+    pub config_file: String,
+}
+
+/// Where the canonical settings are written inside a version.
+pub const CONFIG_FILE: &str = "report/config.toml";
+
+/// The canonical TOML of the settings that shape a version: `[preprocess]`, `[train]`, `[eval]`,
+/// `[ephemeris]`, the reader's target keys and time tolerance, and `n_views`. Keys are sorted
+/// (toml's tables are ordered maps), so the same settings always give the same text and hash.
+pub fn canonical_config_toml(cfg: &PipelineConfig) -> String {
+    let mut doc = toml::Table::new();
+    let mut put = |key: &str, value: Result<toml::Value, toml::ser::Error>| {
+        if let Ok(v) = value {
+            doc.insert(key.to_string(), v);
+        }
+    };
+    put("preprocess", toml::Value::try_from(&cfg.preprocess));
+    put("train", toml::Value::try_from(&cfg.train));
+    put("eval", toml::Value::try_from(&cfg.eval));
+    put("ephemeris", toml::Value::try_from(&cfg.ephemeris));
+    let mut reader = toml::Table::new();
+    reader.insert(
+        "target_keys".into(),
+        toml::Value::Array(cfg.reader.target_keys.iter().map(|k| toml::Value::String(k.clone())).collect()),
+    );
+    reader.insert("time_disagreement_warn_s".into(), toml::Value::Float(cfg.reader.time_disagreement_warn_s));
+    reader.insert("ser_byte_order".into(), toml::Value::String(format!("{:?}", cfg.reader.ser_byte_order)));
+    doc.insert("reader".into(), toml::Value::Table(reader));
+    doc.insert("output".into(), toml::Value::Table(toml::Table::from_iter([("n_views".to_string(), toml::Value::Integer(cfg.n_views as i64))])));
+    toml::to_string(&doc).unwrap_or_default()
+}
+
+/// This machine's name: the kernel's, else /etc/hostname, else "localhost".
+pub fn host_name() -> String {
+    ["/proc/sys/kernel/hostname", "/etc/hostname"]
+        .iter()
+        .find_map(|p| std::fs::read_to_string(p).ok().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()))
+        .unwrap_or_else(|| "localhost".to_string())
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -383,6 +436,20 @@ pub fn process_frames(
         },
     )
     .map_err(|e| PipelineError::Write { path: staging.to_path_buf(), reason: e.to_string() })?;
+    let mut files = files;
+    let config_text = canonical_config_toml(cfg);
+    files.push(
+        outputs::write_bytes(staging, CONFIG_FILE, config_text.as_bytes())
+            .map_err(|e| PipelineError::Write { path: staging.to_path_buf(), reason: e.to_string() })?,
+    );
+    let provenance = Provenance {
+        satd_version: env!("CARGO_PKG_VERSION").to_string(),
+        git_commit: env!("SATD_GIT_COMMIT").to_string(),
+        host: host_name(),
+        backend: outcome.backend.clone(),
+        config_sha256: outputs::sha256_hex(config_text.as_bytes()),
+        config_file: CONFIG_FILE.to_string(),
+    };
     timings.push(StageTiming { stage: "write".into(), seconds: t.elapsed().as_secs_f64() });
     if let Some(path) = &checkpoint_path {
         // The version's model.safetensors supersedes the working checkpoint.
@@ -398,6 +465,7 @@ pub fn process_frames(
         files,
         metrics,
         resumed_from_step: resumed_from,
+        provenance,
     })
 }
 

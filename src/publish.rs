@@ -107,6 +107,9 @@ pub struct Manifest {
     pub rejected_frames: Vec<(String, String)>,
     /// Files of the version, relative to its folder (manifest.json excluded).
     pub files: Vec<PathBuf>,
+    /// Build, host, backend and settings hash (absent in manifests written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub provenance: Option<crate::pipeline::Provenance>,
 }
 
 /// The part of a manifest the daemon reads back to decide "unchanged".
@@ -437,6 +440,7 @@ mod tests {
             decisions: serde_json::json!([]),
             rejected_frames: vec![],
             files: vec!["frames/000.png".into()],
+            provenance: None,
         }
     }
 

@@ -745,4 +745,20 @@ fn a_version_carries_a_mesh_a_light_curve_and_fits_products_with_times_and_prove
     let head = String::from_utf8_lossy(&ply[..ply.windows(10).position(|w| w == b"end_header").unwrap()]).into_owned();
     assert!(head.contains(&format!("element vertex {}\n", info["n_points"])), "{head}");
     assert_eq!(out.join("mesh/surface.glb").is_file(), num(&info["n_triangles"]) > 0.0);
+
+    // Provenance: the settings hash is recomputable from the version's own config.toml, the
+    // backend is the one that ran, and the commit is the one `--version` names.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    let p = &manifest["provenance"];
+    let config = std::fs::read(out.join(p["config_file"].as_str().unwrap())).unwrap();
+    let config_sha: String = sha2::Sha256::digest(&config).iter().map(|b| format!("{b:02x}")).collect();
+    assert_eq!(p["config_sha256"], config_sha.as_str());
+    let parsed: toml::Table = toml::from_str(std::str::from_utf8(&config).unwrap()).unwrap();
+    assert_eq!(parsed["train"]["max_steps"].as_integer(), Some(150), "the --set value is what config.toml records");
+    assert!(p["backend"].as_str().unwrap().starts_with("cpu ("), "{p}");
+    let version = satd(&["--version"]);
+    let version = String::from_utf8_lossy(&version.stdout).into_owned();
+    assert!(version.contains(&format!("commit {}", p["git_commit"].as_str().unwrap())), "{version} vs {p}");
+    assert!(!p["host"].as_str().unwrap().is_empty());
 }

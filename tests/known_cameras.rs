@@ -2,8 +2,6 @@
 //! keeps the true rotations under `train.poses = "fixed"` (the plain-NeRF control), and a bad
 //! cameras file is refused before any work, naming the file and the reason.
 
-use std::path::Path;
-
 mod common;
 use common::{satd, simulate_tiny, text};
 

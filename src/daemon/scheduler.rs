@@ -160,6 +160,8 @@ pub struct ReportSummary {
     pub files: Vec<PathBuf>,
     pub metrics: serde_json::Value,
     pub resumed_from_step: Option<u64>,
+    #[serde(default)]
+    pub provenance: crate::pipeline::Provenance,
 }
 
 impl ReportSummary {
@@ -174,6 +176,7 @@ impl ReportSummary {
             files: report.files.clone(),
             metrics: to_value(serde_json::to_value(&report.metrics)),
             resumed_from_step: report.resumed_from_step,
+            provenance: report.provenance.clone(),
         }
     }
 
@@ -537,6 +540,7 @@ fn build_manifest(
         decisions: report.decisions.clone(),
         rejected_frames: report.rejected_frames.clone(),
         files: report.files.clone(),
+        provenance: Some(report.provenance.clone()),
     }
 }
 

@@ -552,6 +552,8 @@ pub struct TrainOutcome {
     /// Mean samples evaluated per ray over the run (what occupancy and termination bought).
     pub mean_samples_per_ray: f64,
     pub wall_s: f64,
+    /// The backend that ran the steps: "cpu (N threads)" or "gpu: ADAPTER (TYPE)".
+    pub backend: String,
 }
 
 /// Training failures. `InsufficientData` is the expected answer for degenerate passes.

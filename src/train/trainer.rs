@@ -1434,6 +1434,10 @@ fn run_in_pool(
         stop_reason,
         mean_samples_per_ray: total_samples as f64 / total_rays.max(1) as f64,
         wall_s: start.elapsed().as_secs_f64(),
+        backend: match &backend {
+            Backend::Cpu => format!("cpu ({} threads)", pool.current_num_threads()),
+            Backend::Gpu(ctx) => format!("gpu: {} ({:?})", ctx.adapter_name, ctx.device_type),
+        },
     })
 }
 
