@@ -733,6 +733,13 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
         // seed 2 chose a basin 3.7° off (seeds 1 and 3 unchanged).
         tv_density: 0.0,
         tv_radiance: 0.0,
+        // No silhouette prior in the trials either: it takes every pixel near the sky level for
+        // empty space, and a conductor wing outside its glint is that dark, so the prior carved
+        // the wing out of the dark frames and no pose fitted the glint frames with it. On `b30`
+        // the first-round probe PSNRs rose from 23–27 dB to 30–32 dB without it, and the true
+        // axis led that round. The real run keeps the prior: without it there, floaters in the
+        // sky cost SSIM (b30: 0.921 against 0.988).
+        background_alpha_weight: 0.0,
         val_every: 0,
         checkpoint_every: 0,
         // `sweep_search_deg` stays as it is: it marks the trial's start as informed, so the
