@@ -51,6 +51,16 @@ impl Tensors {
     }
 }
 
+/// A float from model metadata: decimal text, or (files written before decimal text) the
+/// all-digit u64 bit pattern.
+fn metadata_float(text: &str) -> Option<f64> {
+    if !text.is_empty() && text.bytes().all(|b| b.is_ascii_digit()) {
+        text.parse::<u64>().ok().map(f64::from_bits)
+    } else {
+        text.parse::<f64>().ok()
+    }
+}
+
 impl Model {
     /// Serialise to safetensors bytes; `extra` metadata (e.g. pass id, input hashes) is stored beside
     /// the model's own keys (which win on a clash).
@@ -103,10 +113,12 @@ impl Model {
         meta.insert("step".into(), self.optim.step.to_string());
         meta.insert("optim.field.t".into(), self.optim.field.t.to_string());
         meta.insert("optim.camera.t".into(), self.optim.camera.t.to_string());
-        // Floats as their exact bit patterns: best_val_mse may be infinite, which JSON cannot hold.
-        meta.insert("lr_scale".into(), self.optim.lr_scale.to_bits().to_string());
-        meta.insert("best_val_mse".into(), self.optim.best_val_mse.to_bits().to_string());
-        meta.insert("intensity_scale".into(), self.intensity_scale.to_bits().to_string());
+        // Floats as decimal text that reads back to the same bits: Rust's `{:?}` is the shortest
+        // round-trip form and always has a point, an exponent, `inf` or `NaN`, so it never looks
+        // like the all-digit bit patterns older files stored (`metadata_float` reads both).
+        meta.insert("lr_scale".into(), format!("{:?}", self.optim.lr_scale));
+        meta.insert("best_val_mse".into(), format!("{:?}", self.optim.best_val_mse));
+        meta.insert("intensity_scale".into(), format!("{:?}", self.intensity_scale));
         meta.insert("n_rollbacks".into(), self.optim.n_rollbacks.to_string());
         meta.insert("evals_since_best".into(), self.optim.evals_since_best.to_string());
         meta.insert("width".into(), self.width.to_string());
@@ -134,7 +146,9 @@ impl Model {
         let num = |k: &str| -> Result<u64, CheckpointError> {
             get(k)?.parse::<u64>().map_err(|e| CheckpointError::Malformed(k.into(), e.to_string()))
         };
-        let fbits = |k: &str| -> Result<f64, CheckpointError> { Ok(f64::from_bits(num(k)?)) };
+        let fbits = |k: &str| -> Result<f64, CheckpointError> {
+            metadata_float(get(k)?).ok_or_else(|| CheckpointError::Malformed(k.into(), format!("not a number: {}", get(k).map(String::as_str).unwrap_or(""))))
+        };
         if get("format")? != FORMAT {
             return Err(CheckpointError::Format(get("format")?.clone()));
         }
@@ -262,5 +276,25 @@ impl Model {
             config,
         };
         Ok((model, meta))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::metadata_float;
+
+    /// Decimal text reads back to the same bits (infinity included), and an older file's
+    /// all-digit bit pattern still reads as the float it encoded.
+    #[test]
+    fn metadata_floats_round_trip_as_decimal_and_legacy_bit_patterns_still_read() {
+        for v in [1.0, 0.1, 1e-7, 12345.678, f64::INFINITY, f64::MIN_POSITIVE, 0.0] {
+            let text = format!("{v:?}");
+            assert!(!text.bytes().all(|b| b.is_ascii_digit()), "{text} must not look like a bit pattern");
+            assert_eq!(metadata_float(&text).map(f64::to_bits), Some(v.to_bits()), "{text}");
+        }
+        assert_eq!(metadata_float(&1.5f64.to_bits().to_string()), Some(1.5));
+        assert_eq!(metadata_float(&f64::INFINITY.to_bits().to_string()), Some(f64::INFINITY));
+        assert_eq!(metadata_float("soon"), None);
+        assert_eq!(metadata_float(""), None);
     }
 }
