@@ -743,6 +743,12 @@ impl Catalog {
         CatalogError::Corrupt { path: self.path.clone(), what }
     }
 
+    /// Frames recorded (every status).
+    pub fn frame_count(&self) -> Result<u64, CatalogError> {
+        let n: i64 = self.conn.query_row("SELECT count(*) FROM frames", [], |r| r.get(0)).ctx(&self.path, "counting frames")?;
+        Ok(n.max(0) as u64)
+    }
+
     /// Rejected files (newest first) and then frames rejected by grouping (by path).
     pub fn rejected(&self) -> Result<Vec<RejectedRow>, CatalogError> {
         let mut out = self

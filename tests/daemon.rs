@@ -446,9 +446,23 @@ fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
     for (input, f) in inputs.iter().zip(&a[..7]) {
         assert_eq!(input["sha256"].as_str().unwrap(), sha256_hex(f));
     }
-    for key in ["config", "versions", "timings", "metrics", "decisions"] {
+    for key in ["config", "versions", "timings", "metrics", "decisions", "provenance"] {
         assert!(!manifest[key].is_null(), "manifest lacks {key}");
     }
+
+    // The operator's view: a live daemon, the published version's folder and headline figures,
+    // and (within a heartbeat) the Prometheus textfile counting the published pass.
+    let status = site.status();
+    assert_eq!(status["daemon"]["alive"], true, "{status:#}");
+    assert_eq!(status["daemon"]["pid"], daemon.child.id(), "{status:#}");
+    let entry = status["passes"].as_array().unwrap().iter().find(|p| p["id"] == id.as_str()).unwrap().clone();
+    assert_eq!(PathBuf::from(entry["output"].as_str().unwrap()), fs::canonicalize(pass_dir.join("v1")).unwrap());
+    // Seven frames leave none held out: the held-out figures are null, the training ones are there.
+    assert!(entry["metrics"]["train_steps"].as_f64().is_some_and(|s| s > 0.0), "{entry:#}");
+    wait_until("metrics.prom to count the published pass", Duration::from_secs(30), || {
+        fs::read_to_string(site.state.join("metrics.prom"))
+            .is_ok_and(|t| t.contains("satd_passes{state=\"done\"} 1\n") && t.contains("satd_last_success_timestamp_seconds "))
+    });
 
     // The late frame reopens the pass; the next publication is v2, v1 stays as it was.
     let v1_manifest = fs::read(pass_dir.join("v1/manifest.json")).unwrap();

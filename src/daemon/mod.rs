@@ -24,6 +24,7 @@
 //! it calls `ingest::intake`, `catalog`, `daemon::scheduler` (and through it `pipeline` and
 //! `publish`).
 
+pub mod health;
 pub mod logging;
 pub mod scheduler;
 pub mod slurm;
@@ -146,6 +147,9 @@ struct Daemon {
     status_line: String,
     n_published: u64,
     n_failed: u64,
+    started_at: crate::time::UtcTime,
+    /// When the heartbeat and metrics files are next rewritten.
+    next_beat: Instant,
 }
 
 /// Runs the daemon until SIGTERM/SIGINT; see the module docs. Slurm jobs (if configured) run
@@ -226,6 +230,8 @@ async fn run_async(cfg: Config, invocation: Invocation) -> Result<(), DaemonErro
         status_line: String::new(),
         n_published: 0,
         n_failed: 0,
+        started_at: now_utc(),
+        next_beat: Instant::now(),
     };
     daemon.restore_retries()?;
 
@@ -404,6 +410,32 @@ impl Daemon {
             }
         }
         self.update_status();
+        if Instant::now() >= self.next_beat {
+            self.write_heartbeat();
+            self.next_beat = Instant::now() + health::HEARTBEAT_EVERY;
+        }
+    }
+
+    /// Rewrites `heartbeat.json` and `metrics.prom` in the state directory (see `health`).
+    fn write_heartbeat(&mut self) {
+        let beat = health::Heartbeat {
+            pid: std::process::id(),
+            host: crate::pipeline::host_name(),
+            satd_version: env!("CARGO_PKG_VERSION").to_string(),
+            git_commit: env!("SATD_GIT_COMMIT").to_string(),
+            started_at: self.started_at,
+            beat_at: now_utc(),
+            status: self.status_line.clone(),
+        };
+        let cat = self.catalog();
+        let rows = (|| Ok::<_, CatalogError>((cat.passes()?, cat.jobs()?, cat.rejected()?, cat.frame_count()?)))();
+        let metrics = match rows {
+            Ok((passes, jobs, rejected, n_frames)) => health::render_metrics(&beat, &passes, &jobs, &rejected, n_frames),
+            Err(e) => return log_catalog_error("collecting metrics", &e),
+        };
+        if let Err(e) = health::write(&self.ctx.state_dir, &beat, &metrics) {
+            tracing::warn!(error = %e, "heartbeat_write_failed");
+        }
     }
 
     fn on_pass_ready(&mut self, id: &PassId) {
