@@ -762,3 +762,21 @@ fn a_version_carries_a_mesh_a_light_curve_and_fits_products_with_times_and_prove
     assert!(version.contains(&format!("commit {}", p["git_commit"].as_str().unwrap())), "{version} vs {p}");
     assert!(!p["host"].as_str().unwrap().is_empty());
 }
+
+#[test]
+fn frames_ingested_by_a_relative_path_are_catalogued_by_their_absolute_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = common::simulate_tiny(dir.path());
+    let pass_dir = Path::new(&frames[0]).parent().unwrap().to_path_buf();
+    let state = dir.path().join("state");
+    let o = common::satd_in(dir.path(), &["--state-dir", state.to_str().unwrap(), "ingest", pass_dir.file_name().unwrap().to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let conn = rusqlite::Connection::open(state.join("catalog.sqlite")).unwrap();
+    let paths: Vec<String> =
+        conn.prepare("SELECT path FROM frames").unwrap().query_map([], |r| r.get(0)).unwrap().map(Result::unwrap).collect();
+    assert_eq!(paths.len(), frames.len());
+    for p in &paths {
+        assert!(Path::new(p).is_absolute(), "{p}");
+        assert!(Path::new(p).is_file(), "{p} names the file from any working directory");
+    }
+}

@@ -208,7 +208,10 @@ pub fn ingest_paths(
         roots: opts.link_roots.iter().filter_map(|r| fs::canonicalize(r).ok()).collect(),
         anywhere: opts.follow_links_outside,
     };
-    let files = collect_files(paths, &quarantine, &links, &mut warnings)?;
+    // The catalog records absolute paths: a relative one would name another file, or none, for
+    // a daemon or a later command started in another working directory.
+    let paths: Vec<PathBuf> = paths.iter().map(|p| std::path::absolute(p).unwrap_or_else(|_| p.clone())).collect();
+    let files = collect_files(&paths, &quarantine, &links, &mut warnings)?;
     let mut summary = IntakeSummary {
         n_seen: files.len(),
         n_new_frames: 0,
