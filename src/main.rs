@@ -135,13 +135,17 @@ enum Command {
         #[arg(long, value_enum, default_value = "auto")]
         input: commands::eval::EvalInput,
     },
-    /// Render novel views and depth from a model.
+    /// Render novel views, depth maps (EXR, FITS, PNG) and the mesh (PLY, GLB, box units) from a model.
     Render {
         /// A model.safetensors of a published version or `satd train` output.
         model: PathBuf,
-        #[arg(long)]
+        /// Folder to write views/, depth/ and mesh/ into (created if missing).
+        #[arg(long, value_name = "DIR")]
         out: PathBuf,
-        #[arg(long)]
+        /// Which cameras: `pass[:N[:EXTEND]]` (default `pass:48:0.25`), N views on a smooth path
+        /// through the learned poses running EXTEND (a fraction of the pass) beyond each end; or
+        /// `frames`, every frame's learned camera.
+        #[arg(long, value_name = "SPEC")]
         trajectory: Option<String>,
     },
     /// Simulate a pass and process it end to end.

@@ -122,7 +122,10 @@ pub fn extract_surface(lat: &DensityLattice, level: f32) -> Mesh {
         let key = if a < b { (a as u32, b as u32) } else { (b as u32, a as u32) };
         *on_edge.entry(key).or_insert_with(|| {
             let (sa, sb) = (lat.sigma[a], lat.sigma[b]);
-            let t = if (sb - sa).abs() > f32::EPSILON { ((level - sa) / (sb - sa)).clamp(0.0, 1.0) } else { 0.5 };
+            // Kept a thousandth of the edge off its ends: where the level meets a lattice vertex
+            // exactly, the vertices of its several crossed edges would coincide, and triangles of
+            // zero area have no normal to wind them by.
+            let t = if (sb - sa).abs() > f32::EPSILON { ((level - sa) / (sb - sa)).clamp(1e-3, 1.0 - 1e-3) } else { 0.5 };
             let (pa, pb) = (lat.position(a), lat.position(b));
             mesh.positions.push([0, 1, 2].map(|k| pa[k] + t * (pb[k] - pa[k])));
             mesh.radiance.push(lat.radiance[a] + t * (lat.radiance[b] - lat.radiance[a]));
@@ -174,16 +177,14 @@ fn centroid(points: impl Iterator<Item = [f32; 3]>) -> [f32; 3] {
     s.map(|v| v / n.max(1.0))
 }
 
-/// Adds the triangle wound so that its normal points along `outward`; drops a degenerate one (two
-/// corners on the same lattice vertex, where the level meets a vertex exactly).
+/// Adds the triangle wound so that its normal points along `outward`. Every triangle is kept, the
+/// smallest too: its edges are shared with its neighbours, and dropping tiny ones opened holes
+/// (48 open edges on the reference pass's surface).
 fn push_facing(mesh: &mut Mesh, tri: [u32; 3], outward: [f32; 3]) {
     let [a, b, c] = tri.map(|i| mesh.positions[i as usize]);
     let (e1, e2) = ([0, 1, 2].map(|k| b[k] - a[k]), [0, 1, 2].map(|k| c[k] - a[k]));
     let n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
     let d = n[0] * outward[0] + n[1] * outward[1] + n[2] * outward[2];
-    if n.iter().map(|v| v * v).sum::<f32>() <= 1e-20 || tri[0] == tri[1] || tri[1] == tri[2] || tri[0] == tri[2] {
-        return;
-    }
     mesh.triangles.push(if d >= 0.0 { tri } else { [tri[0], tri[2], tri[1]] });
 }
 
@@ -418,6 +419,29 @@ mod tests {
             .map(|p| ((p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() - 0.6).abs())
             .fold(0.0f32, f32::max);
         assert!(worst < 0.1 * lat.spacing(), "worst radial error {worst}");
+    }
+
+    /// A lattice of small integers with the level equal to many vertex values: the surface still
+    /// closes (every undirected edge in exactly two triangles, once each way).
+    #[test]
+    fn a_level_meeting_lattice_vertices_exactly_still_gives_a_closed_surface() {
+        let res = 12;
+        let mut lat = DensityLattice { res, sigma: vec![0.0; res.pow(3)], radiance: vec![0.5; res.pow(3)] };
+        for v in 0..res.pow(3) {
+            let p = lat.position(v);
+            let d = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            lat.sigma[v] = ((1.0 - d) * 4.0).round().max(0.0);
+        }
+        let mesh = extract_surface(&lat, 2.0);
+        assert!(!mesh.triangles.is_empty());
+        let mut edges: HashMap<(u32, u32), i32> = HashMap::new();
+        for t in &mesh.triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                *edges.entry((a.min(b), a.max(b))).or_default() += if a < b { 1 } else { -1 };
+            }
+        }
+        assert!(edges.values().all(|&c| c == 0), "an open or inconsistently wound edge");
     }
 
     #[test]

@@ -305,10 +305,15 @@ struct MeshInfo {
 /// field's surface at `mesh::SURFACE_SIGMA` and the lattice points inside it, in metres where the pass's scale is
 /// known (`metres_per_box_unit`), box units otherwise.
 fn write_mesh(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError> {
-    fs::create_dir_all(dir.join("mesh")).map_err(|e| write_err(&dir.join("mesh"), e))?;
-    let lattice = crate::mesh::DensityLattice::of_field(&v.model.field);
-    let level = crate::mesh::SURFACE_SIGMA;
     let metres = metres_per_box_unit(v.frames, v.model, &v.metrics.geometry);
+    write_mesh_files(dir, v.model, metres, &v.metrics.pass_id)
+}
+
+/// The `mesh/` folder of `model` (see `write_mesh`), in metres when `metres` gives the scale.
+pub fn write_mesh_files(dir: &Path, model: &Model, metres: Option<f64>, pass_id: &str) -> Result<Vec<PathBuf>, OutputError> {
+    fs::create_dir_all(dir.join("mesh")).map_err(|e| write_err(&dir.join("mesh"), e))?;
+    let lattice = crate::mesh::DensityLattice::of_field(&model.field);
+    let level = crate::mesh::SURFACE_SIGMA;
     let factor = metres.unwrap_or(1.0) as f32;
     let surface = crate::mesh::extract_surface(&lattice, level).scaled(factor);
     let points = crate::mesh::opaque_points(&lattice, level).scaled(factor);
@@ -329,7 +334,7 @@ fn write_mesh(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError
         colour: "view-independent radiance on the pass's intensity scale; PLY grey and glTF COLOR_0 scaled to its peak",
     };
     let comments = vec![
-        format!("satd {} pass {}", env!("CARGO_PKG_VERSION"), v.metrics.pass_id),
+        format!("satd {} pass {pass_id}", env!("CARGO_PKG_VERSION")),
         format!("unit {unit}{}", metres.map(|m| format!(" ({m:.6} m per box unit)")).unwrap_or_default()),
         format!("surface sigma = {level} per box unit (unit optical depth per box half-width)"),
     ];

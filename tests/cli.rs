@@ -780,3 +780,34 @@ fn frames_ingested_by_a_relative_path_are_catalogued_by_their_absolute_path() {
         assert!(Path::new(p).is_file(), "{p} names the file from any working directory");
     }
 }
+
+#[test]
+fn render_writes_the_views_depth_and_mesh_of_a_model_and_refuses_a_bad_trajectory() {
+    use sha2::Digest;
+    let dir = tempfile::tempdir().unwrap();
+    let frames = common::simulate_tiny(dir.path());
+    let out = dir.path().join("model");
+    let mut args = vec!["--set", "train.max_steps=60", "--set", "train.time_budget_s=20", "train"];
+    args.extend(frames.iter().map(String::as_str));
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let model = out.join("model.safetensors");
+    let r = dir.path().join("render");
+    let o = satd(&["render", model.to_str().unwrap(), "--out", r.to_str().unwrap(), "--trajectory", "pass:5:0"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    for k in 0..5 {
+        for rel in [format!("views/view_{k:03}.png"), format!("views/view_{k:03}.fits"), format!("depth/view_{k:03}.exr")] {
+            assert!(r.join(&rel).is_file(), "{rel}");
+        }
+    }
+    assert!(!r.join("views/view_005.png").exists(), "five views asked for");
+    assert!(r.join("mesh/mesh.json").is_file() && r.join("mesh/points.ply").is_file());
+    let sha: String = sha2::Sha256::digest(std::fs::read(&model).unwrap()).iter().map(|b| format!("{b:02x}")).collect();
+    let f = &satd::ingest::read_frames(&r.join("views/view_000.fits"), &satd::ingest::ReaderConfig::default()).unwrap()[0];
+    let card = |k: &str| f.meta.header.iter().find(|(key, _)| key == k).map(|(_, v)| v.trim().to_string()).unwrap();
+    assert_eq!(card("MODSHA1") + &card("MODSHA2"), sha);
+    let o = satd(&["render", model.to_str().unwrap(), "--out", r.to_str().unwrap(), "--trajectory", "spiral"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("pass[:N[:EXTEND]]"), "{}", text(&o));
+}

@@ -39,7 +39,10 @@ pub fn run(model_path: &Path, out: &Path, trajectory: Option<&str>) -> Result<()
         pass_id: metadata.get("pass_id").cloned(),
         ..Default::default()
     };
-    let files = outputs::write_views_and_depth(out, &model, &cameras, &provenance).map_err(Failure::failed)?;
+    let mut files = outputs::write_views_and_depth(out, &model, &cameras, &provenance).map_err(Failure::failed)?;
+    // The model file alone gives no pixel scale or range: the mesh is in box units.
+    let pass_id = metadata.get("pass_id").map(String::as_str).unwrap_or("");
+    files.extend(outputs::write_mesh_files(out, &model, None, pass_id).map_err(Failure::failed)?);
     println!("rendered {} views ({} files) into {}", cameras.len(), files.len(), out.display());
     Ok(())
 }
