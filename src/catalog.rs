@@ -745,7 +745,8 @@ impl Catalog {
 
     /// Frames recorded (every status).
     pub fn frame_count(&self) -> Result<u64, CatalogError> {
-        let n: i64 = self.conn.query_row("SELECT count(*) FROM frames", [], |r| r.get(0)).ctx(&self.path, "counting frames")?;
+        let n: i64 =
+            self.conn.query_row("SELECT count(*) FROM frames", [], |r| r.get(0)).ctx(&self.path, "counting frames")?;
         Ok(n.max(0) as u64)
     }
 

@@ -48,11 +48,8 @@ impl DensityLattice {
     pub fn of_field(field: &Field) -> DensityLattice {
         match field {
             Field::Grid(g) => {
-                let (sigma, radiance) = g
-                    .values
-                    .chunks_exact(g.channels)
-                    .map(|v| (DENSITY_SCALE * softplus(v[0]), sigmoid(v[1])))
-                    .unzip();
+                let (sigma, radiance) =
+                    g.values.chunks_exact(g.channels).map(|v| (DENSITY_SCALE * softplus(v[0]), sigmoid(v[1]))).unzip();
                 DensityLattice { res: g.res, sigma, radiance }
             }
             Field::Mlp(m) => {
@@ -64,7 +61,9 @@ impl DensityLattice {
                 // One z-slab at a time keeps the MLP's activation cache to a slab's size.
                 for k in 0..res {
                     let pos: Vec<[f32; 3]> = (0..res * res)
-                        .map(|i| [-1.0 + (i % res) as f32 * step, -1.0 + (i / res) as f32 * step, -1.0 + k as f32 * step])
+                        .map(|i| {
+                            [-1.0 + (i % res) as f32 * step, -1.0 + (i / res) as f32 * step, -1.0 + k as f32 * step]
+                        })
                         .collect();
                     let dirs = vec![[0.0, 0.0, -1.0]; pos.len()];
                     let (s, c) = m.forward(&pos, &dirs, &c2f, &mut cache);
@@ -80,7 +79,6 @@ impl DensityLattice {
     pub fn spacing(&self) -> f32 {
         2.0 / (self.res.max(2) - 1) as f32
     }
-
 
     fn position(&self, v: usize) -> [f32; 3] {
         let r = self.res;
@@ -125,7 +123,8 @@ pub fn extract_surface(lat: &DensityLattice, level: f32) -> Mesh {
             // Kept a thousandth of the edge off its ends: where the level meets a lattice vertex
             // exactly, the vertices of its several crossed edges would coincide, and triangles of
             // zero area have no normal to wind them by.
-            let t = if (sb - sa).abs() > f32::EPSILON { ((level - sa) / (sb - sa)).clamp(1e-3, 1.0 - 1e-3) } else { 0.5 };
+            let t =
+                if (sb - sa).abs() > f32::EPSILON { ((level - sa) / (sb - sa)).clamp(1e-3, 1.0 - 1e-3) } else { 0.5 };
             let (pa, pb) = (lat.position(a), lat.position(b));
             mesh.positions.push([0, 1, 2].map(|k| pa[k] + t * (pb[k] - pa[k])));
             mesh.radiance.push(lat.radiance[a] + t * (lat.radiance[b] - lat.radiance[a]));
@@ -200,10 +199,15 @@ pub fn opaque_points(lat: &DensityLattice, level: f32) -> PointCloud {
     cloud
 }
 
+/// Multiplies every coordinate by `factor` (box units → metres).
+fn scale_positions(positions: &mut [[f32; 3]], factor: f32) {
+    positions.iter_mut().for_each(|p| *p = p.map(|v| v * factor));
+}
+
 impl Mesh {
     /// The mesh with every coordinate multiplied by `factor` (box units → metres).
     pub fn scaled(mut self, factor: f32) -> Mesh {
-        self.positions.iter_mut().for_each(|p| *p = p.map(|v| v * factor));
+        scale_positions(&mut self.positions, factor);
         self
     }
 
@@ -235,8 +239,9 @@ impl Mesh {
 }
 
 impl PointCloud {
+    /// The points with every coordinate multiplied by `factor` (box units → metres).
     pub fn scaled(mut self, factor: f32) -> PointCloud {
-        self.positions.iter_mut().for_each(|p| *p = p.map(|v| v * factor));
+        scale_positions(&mut self.positions, factor);
         self
     }
 }
@@ -370,6 +375,18 @@ fn glb_container(json: &[u8], bin: &[u8]) -> Vec<u8> {
 mod tests {
     use super::*;
 
+    /// A consistently wound closed surface uses each undirected edge once in each direction.
+    fn assert_closed_and_consistently_wound(mesh: &Mesh) {
+        let mut edges: HashMap<(u32, u32), i32> = HashMap::new();
+        for t in &mesh.triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                *edges.entry((a.min(b), a.max(b))).or_default() += if a < b { 1 } else { -1 };
+            }
+        }
+        assert!(edges.values().all(|&c| c == 0), "an open or inconsistently wound edge");
+    }
+
     /// The density at which one lattice spacing of material is half opaque (σ · spacing = ln 2):
     /// a level whose surface sits within one spacing of a sharp edge.
     fn half_opaque_level(lat: &DensityLattice) -> f32 {
@@ -402,16 +419,7 @@ mod tests {
         let (want_a, want_v) = (4.0 * std::f64::consts::PI * r * r, 4.0 / 3.0 * std::f64::consts::PI * r.powi(3));
         assert!((area / want_a - 1.0).abs() < 0.05, "area {area} vs {want_a}");
         assert!((volume / want_v - 1.0).abs() < 0.01, "volume {volume} vs {want_v}");
-        let mut edges: HashMap<(u32, u32), i32> = HashMap::new();
-        for t in &mesh.triangles {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                // A directed edge and its reverse: a consistently wound closed surface uses each
-                // undirected edge once in each direction.
-                *edges.entry((a.min(b), a.max(b))).or_default() += if a < b { 1 } else { -1 };
-            }
-        }
-        assert!(edges.values().all(|&c| c == 0), "every edge used once each way");
+        assert_closed_and_consistently_wound(&mesh);
         // Every vertex lies on the sphere to a fraction of a spacing.
         let worst = mesh
             .positions
@@ -434,14 +442,7 @@ mod tests {
         }
         let mesh = extract_surface(&lat, 2.0);
         assert!(!mesh.triangles.is_empty());
-        let mut edges: HashMap<(u32, u32), i32> = HashMap::new();
-        for t in &mesh.triangles {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                *edges.entry((a.min(b), a.max(b))).or_default() += if a < b { 1 } else { -1 };
-            }
-        }
-        assert!(edges.values().all(|&c| c == 0), "an open or inconsistently wound edge");
+        assert_closed_and_consistently_wound(&mesh);
     }
 
     #[test]
@@ -455,7 +456,10 @@ mod tests {
         let cloud = opaque_points(&lat, level);
         let want = lat.sigma.iter().filter(|&&s| s >= level).count();
         assert_eq!(cloud.positions.len(), want);
-        assert!(cloud.positions.iter().all(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() <= 0.5 + lat.spacing()));
+        assert!(cloud
+            .positions
+            .iter()
+            .all(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() <= 0.5 + lat.spacing()));
     }
 
     /// The PLY header counts what follows, and the body has exactly the bytes it announces.

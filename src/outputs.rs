@@ -89,15 +89,31 @@ pub struct VersionInputs<'a> {
     pub n_views: usize,
 }
 
-/// A header card's value text, by keyword.
-fn header_value(frame: &Frame, key: &str) -> Option<String> {
-    frame.meta.header.iter().find(|(k, _)| k == key).map(|(_, v)| v.trim().to_string()).filter(|v| !v.is_empty())
-}
-
 /// Lower-case hex sha256 of `bytes`.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::Digest;
-    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    crate::catalog::hex(&sha2::Sha256::digest(bytes))
+}
+
+/// One frame at the model's resolution beside the model's render of it (learned camera and
+/// appearance), made once per version for the light curve and the contact sheet.
+struct FrameAndRender {
+    pixels: Vec<f32>,
+    valid: Vec<bool>,
+    render: RenderedView,
+}
+
+fn frames_and_renders(v: &VersionInputs) -> Vec<FrameAndRender> {
+    let m = v.model;
+    v.frames
+        .iter()
+        .enumerate()
+        .take(m.cameras.n_frames())
+        .map(|(i, frame)| {
+            let (pixels, valid) = crate::train::resample_frame(frame, m.width, m.height);
+            FrameAndRender { pixels, valid, render: render_frame(m, i, m.width, m.height) }
+        })
+        .collect()
 }
 
 /// How far the novel-view trajectory runs past each end of the pass, as a fraction of it.
@@ -115,23 +131,28 @@ pub fn write_version(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, Outp
     files.push(write_json(dir, "cameras.json", &cameras_json(v))?);
     files.push(write_json(dir, "transforms.json", &transforms_json(v))?);
     let trajectory = novel_trajectory(v.model, v.n_views.max(1), NOVEL_EXTEND);
+    let view_taus: Vec<f64> = (0..trajectory.len())
+        .map(|k| crate::train::render::trajectory_tau(trajectory.len(), k, NOVEL_EXTEND))
+        .collect();
     let (t0, rate) = time_of_tau(v);
     let provenance = FitsProvenance {
         target: v.frames.iter().find_map(|f| f.meta.target.clone()),
-        norad_id: v.frames.iter().find_map(|f| header_value(f, "NORAD_ID")),
+        norad_id: v
+            .frames
+            .iter()
+            .find_map(|f| f.meta.card("NORAD_ID").map(str::trim).filter(|n| !n.is_empty()).map(String::from)),
         pass_id: Some(v.metrics.pass_id.clone()),
         model_sha256: Some(sha256_hex(&model_bytes)),
-        view_times: (0..trajectory.len())
-            .map(|k| {
-                let tau = crate::train::render::trajectory_tau(trajectory.len(), k, NOVEL_EXTEND);
-                t0.zip(rate).and_then(|(t0, rate)| t0.checked_plus_seconds(tau * rate))
-            })
+        view_times: view_taus
+            .iter()
+            .map(|tau| t0.zip(rate).and_then(|(t0, rate)| t0.checked_plus_seconds(tau * rate)))
             .collect(),
     };
     files.extend(write_views_and_depth(dir, v.model, &trajectory, &provenance)?);
     files.extend(write_mesh(dir, v)?);
-    files.extend(write_light_curve(dir, v, &trajectory)?);
-    files.extend(write_report(dir, v)?);
+    let seen = frames_and_renders(v);
+    files.extend(write_light_curve(dir, v, &seen, &trajectory, &view_taus, &provenance.view_times)?);
+    files.extend(write_report(dir, v, &seen)?);
     Ok(files)
 }
 
@@ -139,7 +160,11 @@ pub fn write_version(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, Outp
 /// each frame's range (the ephemeris): an orthographic frame's magnification s maps a box unit to
 /// s · W/2 preprocessed pixels, each `crop.scale` source pixels of `pixel_scale_arcsec` at the
 /// range. The median over the frames that have all of it; `None` otherwise (box units stand).
-pub fn metres_per_box_unit(frames: &[Frame], model: &Model, geometry: &[crate::ephemeris::ViewGeometry]) -> Option<f64> {
+pub fn metres_per_box_unit(
+    frames: &[Frame],
+    model: &Model,
+    geometry: &[crate::ephemeris::ViewGeometry],
+) -> Option<f64> {
     let mut per_frame: Vec<f64> = (0..frames.len().min(geometry.len()).min(model.cameras.n_frames()))
         .filter_map(|i| {
             let f = &frames[i];
@@ -170,7 +195,14 @@ const LIGHT_CURVE_COLUMNS: &str =
 /// pixels: each model pixel counts (crop scale × frame width / model width)² source pixels, so
 /// frames cropped at different scales compare. Measured and predicted are summed over the same
 /// valid pixels; the prediction includes the frame's learned gain and offset, as training fitted.
-fn write_light_curve(dir: &Path, v: &VersionInputs, trajectory: &[Camera]) -> Result<Vec<PathBuf>, OutputError> {
+fn write_light_curve(
+    dir: &Path,
+    v: &VersionInputs,
+    seen: &[FrameAndRender],
+    trajectory: &[Camera],
+    view_taus: &[f64],
+    view_times: &[Option<crate::time::UtcTime>],
+) -> Result<Vec<PathBuf>, OutputError> {
     let m = v.model;
     let (w, h) = (m.width, m.height);
     let source_px = |f: &Frame| f.meta.crop.map_or(1.0, |c| c.scale * f.width as f64 / w as f64);
@@ -182,12 +214,10 @@ fn write_light_curve(dir: &Path, v: &VersionInputs, trajectory: &[Camera]) -> Re
     csv.push('\n');
     let (mut measured_pts, mut model_pts, mut gains) = (Vec::new(), Vec::new(), Vec::new());
     let fmt_opt = |x: Option<f64>, digits: usize| x.map(|x| format!("{x:.digits$}")).unwrap_or_default();
-    for (i, frame) in v.frames.iter().enumerate().take(m.cameras.n_frames()) {
-        let (pixels, valid) = crate::train::resample_frame(frame, w, h);
-        let render = render_frame(m, i, w, h);
+    for (i, (frame, fr)) in v.frames.iter().zip(seen).enumerate() {
         let area = source_px(frame).powi(2);
         let (mut measured, mut predicted) = (0.0f64, 0.0f64);
-        for ((&p, &ok), &r) in pixels.iter().zip(&valid).zip(&render.intensity) {
+        for ((&p, &ok), &r) in fr.pixels.iter().zip(&fr.valid).zip(&fr.render.intensity) {
             if ok {
                 measured += p as f64;
                 predicted += r as f64 * m.intensity_scale;
@@ -225,17 +255,14 @@ fn write_light_curve(dir: &Path, v: &VersionInputs, trajectory: &[Camera]) -> Re
     let mut scales: Vec<f64> = v.frames.iter().map(|f| source_px(f).powi(2)).collect();
     scales.sort_by(f64::total_cmp);
     let area = scales.get(scales.len() / 2).copied().unwrap_or(1.0);
-    let (t0, t_per_tau) = time_of_tau(v);
     let mut novel = String::from(
         "# the field's flux through each novel-view camera at the training frames' median gain, summed as in lightcurve.csv\n\
          view,tau,utc,mjd,model_flux\n",
     );
     let mut novel_pts = Vec::new();
-    for (k, cam) in trajectory.iter().enumerate() {
-        let tau = crate::train::render::trajectory_tau(trajectory.len(), k, NOVEL_EXTEND);
+    for (k, ((cam, &tau), &time)) in trajectory.iter().zip(view_taus).zip(view_times).enumerate() {
         let view = render_view(m, cam, w, h);
         let flux = view.intensity.iter().map(|&c| c as f64).sum::<f64>() * m.intensity_scale * gain * area;
-        let time = t0.zip(t_per_tau).and_then(|(t0, rate)| t0.checked_plus_seconds(tau * rate));
         novel.push_str(&format!(
             "{k},{tau:.6},{},{},{flux:.6e}\n",
             time.map(|t| t.to_iso()).unwrap_or_default(),
@@ -310,7 +337,12 @@ fn write_mesh(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError
 }
 
 /// The `mesh/` folder of `model` (see `write_mesh`), in metres when `metres` gives the scale.
-pub fn write_mesh_files(dir: &Path, model: &Model, metres: Option<f64>, pass_id: &str) -> Result<Vec<PathBuf>, OutputError> {
+pub fn write_mesh_files(
+    dir: &Path,
+    model: &Model,
+    metres: Option<f64>,
+    pass_id: &str,
+) -> Result<Vec<PathBuf>, OutputError> {
     fs::create_dir_all(dir.join("mesh")).map_err(|e| write_err(&dir.join("mesh"), e))?;
     let lattice = crate::mesh::DensityLattice::of_field(&model.field);
     let level = crate::mesh::SURFACE_SIGMA;
@@ -358,16 +390,18 @@ pub fn write_bytes(dir: &Path, rel: &str, bytes: &[u8]) -> Result<PathBuf, Outpu
     Ok(PathBuf::from(rel))
 }
 
-/// Writes a float32 FITS image atomically at `dir/rel`.
+/// Writes a float32 FITS image with `cards` atomically at `dir/rel`.
 pub fn write_fits_f32(
     dir: &Path,
     rel: &str,
     width: usize,
     height: usize,
     values: &[f32],
+    cards: &[HeaderCard],
 ) -> Result<PathBuf, OutputError> {
     let path = dir.join(rel);
-    crate::ingest::fits::write_f32(&path, width, height, values, &[]).map_err(|e| write_err(&path, e))?;
+    write_atomically(&path, |tmp| crate::ingest::fits::write_f32(tmp, width, height, values, cards))
+        .map_err(|e| write_err(&path, e))?;
     Ok(PathBuf::from(rel))
 }
 
@@ -597,8 +631,10 @@ impl FitsProvenance {
     /// Cards common to every product of the version.
     fn cards(&self) -> Vec<HeaderCard> {
         let text = |k: &str, v: &str, c: &str| HeaderCard::new(k, HeaderValue::Str(v.to_string())).with_comment(c);
-        let mut cards = vec![text("ORIGIN", "satd", "software that wrote this file"),
-            text("SATDVER", env!("CARGO_PKG_VERSION"), "satd version")];
+        let mut cards = vec![
+            text("ORIGIN", "satd", "software that wrote this file"),
+            text("SATDVER", env!("CARGO_PKG_VERSION"), "satd version"),
+        ];
         if let Some(t) = &self.target {
             cards.push(text("OBJECT", t, "target as the frames' headers named it"));
         }
@@ -647,14 +683,13 @@ pub fn write_views_and_depth(
     let mut gif_frames = Vec::new();
     // Full scale of the PNG previews: the brightest pixel of any view (at least the pass's
     // robust peak, 1.0), so a glint above the robust peak is not clipped.
-    let full_scale = views
-        .iter()
-        .flat_map(|v| v.intensity.iter().copied())
-        .filter(|x| x.is_finite())
-        .fold(1.0f32, f32::max);
+    let full_scale =
+        views.iter().flat_map(|v| v.intensity.iter().copied()).filter(|x| x.is_finite()).fold(1.0f32, f32::max);
     let common = provenance.cards();
     let depth_unit = match m.cameras.kind {
-        crate::train::camera::CameraKind::Orthographic => "box half-widths along the view axis from the box centre's plane",
+        crate::train::camera::CameraKind::Orthographic => {
+            "box half-widths along the view axis from the box centre's plane"
+        }
         crate::train::camera::CameraKind::Pinhole => "box half-widths along the camera axis from the camera",
     };
     for (k, view) in views.iter().enumerate() {
@@ -672,27 +707,31 @@ pub fn write_views_and_depth(
                 HeaderCard::new("DATE-OBS", HeaderValue::Str(iso.trim_end_matches('Z').to_string()))
                     .with_comment("the view's pass time mapped to UTC"),
             );
-            cards.push(HeaderCard::new("TIMESYS", HeaderValue::Str("UTC".into())).with_comment("time scale of DATE-OBS"));
+            cards.push(
+                HeaderCard::new("TIMESYS", HeaderValue::Str("UTC".into())).with_comment("time scale of DATE-OBS"),
+            );
             cards.push(HeaderCard::new("MJD-OBS", HeaderValue::Float(t.mjd())).with_comment("the same, as MJD (UTC)"));
         }
         cards.push(HeaderCard::new("VIEW", HeaderValue::Int(k as i64)).with_comment("novel-view index"));
         let rel = format!("views/view_{k:03}.fits");
         let mut view_cards = cards.clone();
-        view_cards.push(HeaderCard::new("BUNIT", HeaderValue::Str("relative".into())).with_comment("1 = the pass's robust peak"));
+        view_cards.push(
+            HeaderCard::new("BUNIT", HeaderValue::Str("relative".into())).with_comment("1 = the pass's robust peak"),
+        );
         view_cards.push(
             HeaderCard::new("INTSCALE", HeaderValue::Float(m.intensity_scale))
                 .with_comment("calibrated units above sky per BUNIT 1"),
         );
-        write_fits_cards(dir, &rel, w, h, &view.intensity, &view_cards)?;
-        files.push(PathBuf::from(rel));
+        files.push(write_fits_f32(dir, &rel, w, h, &view.intensity, &view_cards)?);
         let rel = format!("depth/view_{k:03}.fits");
         let background = |i: usize| !view.alpha[i].is_finite() || view.alpha[i] <= BACKGROUND_ALPHA;
-        let depth: Vec<f32> = (0..view.depth.len()).map(|i| if background(i) { f32::NAN } else { view.depth[i] }).collect();
+        let depth: Vec<f32> =
+            (0..view.depth.len()).map(|i| if background(i) { f32::NAN } else { view.depth[i] }).collect();
         let mut depth_cards = cards;
         depth_cards.push(HeaderCard::new("BUNIT", HeaderValue::Str("box".into())).with_comment(depth_unit));
-        depth_cards.push(HeaderCard::new("COMMENT", HeaderValue::Str("NaN = background: no surface along the ray".into())));
-        write_fits_cards(dir, &rel, w, h, &depth, &depth_cards)?;
-        files.push(PathBuf::from(rel));
+        depth_cards
+            .push(HeaderCard::new("COMMENT", HeaderValue::Str("NaN = background: no surface along the ray".into())));
+        files.push(write_fits_f32(dir, &rel, w, h, &depth, &depth_cards)?);
 
         let rel = format!("depth/view_{k:03}.exr");
         write_depth_exr(&dir.join(&rel), view, m.cameras.kind)?;
@@ -712,20 +751,6 @@ pub fn write_views_and_depth(
     });
     files.push(write_json(dir, "views/views.json", &scale)?);
     Ok(files)
-}
-
-/// Writes a float32 FITS image with `cards` atomically at `dir/rel`.
-fn write_fits_cards(
-    dir: &Path,
-    rel: &str,
-    width: usize,
-    height: usize,
-    values: &[f32],
-    cards: &[HeaderCard],
-) -> Result<(), OutputError> {
-    let path = dir.join(rel);
-    write_atomically(&path, |tmp| crate::ingest::fits::write_f32(tmp, width, height, values, cards))
-        .map_err(|e| write_err(&path, e))
 }
 
 /// Depth shown near = bright over the pixels the object covers; empty sky is black.
@@ -843,7 +868,7 @@ pub fn curve_csv(curve: &[CurvePoint]) -> String {
     s
 }
 
-fn write_report(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError> {
+fn write_report(dir: &Path, v: &VersionInputs, seen: &[FrameAndRender]) -> Result<Vec<PathBuf>, OutputError> {
     let mut files = vec![write_json(dir, "report/metrics.json", v.metrics)?];
     files.push(write_bytes(dir, "report/curve.csv", curve_csv(v.curve).as_bytes())?);
     let val: Vec<(f64, f64)> = v.curve.iter().filter_map(|p| p.val_psnr.map(|q| (p.wall_s, q))).collect();
@@ -859,31 +884,30 @@ fn write_report(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputErr
     );
     write_canvas(&dir.join("report/curve.png"), &chart)?;
     files.push(PathBuf::from("report/curve.png"));
-    write_canvas(&dir.join("report/contact_sheet.png"), &contact_sheet(v))?;
+    write_canvas(&dir.join("report/contact_sheet.png"), &contact_sheet(v, seen))?;
     files.push(PathBuf::from("report/contact_sheet.png"));
     Ok(files)
 }
 
 /// Inputs beside their renders: one cell pair per frame, held-out frames marked with "H".
-fn contact_sheet(v: &VersionInputs) -> Canvas {
+fn contact_sheet(v: &VersionInputs, seen: &[FrameAndRender]) -> Canvas {
     let m = v.model;
     let (w, h) = (m.width, m.height);
     let cols = 4;
-    let n = v.frames.len();
+    let n = seen.len();
     let rows = n.div_ceil(cols);
     let (cell_w, cell_h) = (2 * w + 12, h + 16);
     let mut c = Canvas::new(cols * cell_w + 8, rows * cell_h + 8, [32, 32, 32]);
-    for (i, frame) in v.frames.iter().enumerate() {
+    for (i, fr) in seen.iter().enumerate() {
         let (x, y) = (4 + (i % cols) * cell_w, 4 + (i / cols) * cell_h);
-        let (pixels, valid) = crate::train::resample_frame(frame, w, h);
-        let input: Vec<f32> = pixels
+        let input: Vec<f32> = fr
+            .pixels
             .iter()
-            .zip(&valid)
+            .zip(&fr.valid)
             .map(|(&p, &ok)| if ok { (p as f64 / m.intensity_scale) as f32 } else { 0.0 })
             .collect();
         c.blit_gray(x, y + 12, w, h, &input);
-        let render = render_frame(m, i, w, h);
-        c.blit_gray(x + w + 2, y + 12, w, h, &render.intensity);
+        c.blit_gray(x + w + 2, y + 12, w, h, &fr.render.intensity);
         let label = if m.heldout.contains(&i) { format!("{i} H") } else { format!("{i}") };
         c.text(x as i64, y as i64 + 2, &label, [255, 200, 0], 1);
     }

@@ -151,11 +151,15 @@ pub fn canonical_config_toml(cfg: &PipelineConfig) -> String {
     reader.insert("time_disagreement_warn_s".into(), toml::Value::Float(cfg.reader.time_disagreement_warn_s));
     reader.insert("ser_byte_order".into(), toml::Value::String(format!("{:?}", cfg.reader.ser_byte_order)));
     doc.insert("reader".into(), toml::Value::Table(reader));
-    doc.insert("output".into(), toml::Value::Table(toml::Table::from_iter([("n_views".to_string(), toml::Value::Integer(cfg.n_views as i64))])));
+    doc.insert(
+        "output".into(),
+        toml::Value::Table(toml::Table::from_iter([("n_views".to_string(), toml::Value::Integer(cfg.n_views as i64))])),
+    );
     toml::to_string(&doc).unwrap_or_default()
 }
 
-/// This machine's name: the kernel's, else /etc/hostname, else "localhost".
+/// This machine's name: the kernel's, else /etc/hostname (the unit's ProcSubset=pid hides
+/// /proc/sys), else "localhost".
 pub fn host_name() -> String {
     ["/proc/sys/kernel/hostname", "/etc/hostname"]
         .iter()

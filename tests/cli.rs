@@ -213,6 +213,20 @@ fn inspect_ephemeris(args: &[&str]) -> Vec<(String, serde_json::Value)> {
         .collect()
 }
 
+/// `satd train` on the tiny simulated pass in `dir` with `max_steps` and `time_budget_s`; returns
+/// the output folder.
+fn train_tiny_model(dir: &Path, max_steps: u32, time_budget_s: u32) -> PathBuf {
+    let frames = common::simulate_tiny(dir);
+    let out = dir.join("model");
+    let (steps, budget) = (format!("train.max_steps={max_steps}"), format!("train.time_budget_s={time_budget_s}"));
+    let mut args = vec!["--set", steps.as_str(), "--set", budget.as_str(), "train"];
+    args.extend(frames.iter().map(String::as_str));
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    out
+}
+
 fn num(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
@@ -624,13 +638,7 @@ fn unicode_targets_that_once_collided_file_two_readable_passes() {
 #[test]
 fn cameras_and_transforms_carry_each_frames_time_and_own_focal() {
     let dir = tempfile::tempdir().unwrap();
-    let frames = common::simulate_tiny(dir.path());
-    let out = dir.path().join("model");
-    let mut args = vec!["--set", "train.max_steps=60", "--set", "train.time_budget_s=20", "train"];
-    args.extend(frames.iter().map(String::as_str));
-    args.extend(["--out", out.to_str().unwrap()]);
-    let o = satd(&args);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let out = train_tiny_model(dir.path(), 60, 20);
     let read = |name: &str| -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(out.join(name)).unwrap()).unwrap()
     };
@@ -685,13 +693,7 @@ fn cameras_and_transforms_carry_each_frames_time_and_own_focal() {
 fn a_version_carries_a_mesh_a_light_curve_and_fits_products_with_times_and_provenance() {
     use sha2::Digest;
     let dir = tempfile::tempdir().unwrap();
-    let frames = common::simulate_tiny(dir.path());
-    let out = dir.path().join("model");
-    let mut args = vec!["--set", "train.max_steps=150", "--set", "train.time_budget_s=30", "train"];
-    args.extend(frames.iter().map(String::as_str));
-    args.extend(["--out", out.to_str().unwrap()]);
-    let o = satd(&args);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let out = train_tiny_model(dir.path(), 150, 30);
     let cameras: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("cameras.json")).unwrap()).unwrap();
     let cams = cameras["frames"].as_array().unwrap();
@@ -699,7 +701,8 @@ fn a_version_carries_a_mesh_a_light_curve_and_fits_products_with_times_and_prove
     // Light curve: a row per frame with its time and learned gain, a prediction near the
     // measurement for the trained frames (the model fitted them), and the novel views' curve.
     let csv = std::fs::read_to_string(out.join("report/lightcurve.csv")).unwrap();
-    let rows: Vec<Vec<&str>> = csv.lines().filter(|l| !l.starts_with('#')).skip(1).map(|l| l.split(',').collect()).collect();
+    let rows: Vec<Vec<&str>> =
+        csv.lines().filter(|l| !l.starts_with('#')).skip(1).map(|l| l.split(',').collect()).collect();
     assert_eq!(rows.len(), cams.len(), "{csv}");
     for (r, c) in rows.iter().zip(cams) {
         assert_eq!(r[3], c["utc"].as_str().unwrap());
@@ -718,8 +721,10 @@ fn a_version_carries_a_mesh_a_light_curve_and_fits_products_with_times_and_prove
     assert!(out.join("report/lightcurve.png").is_file());
 
     // FITS products: the view and its depth with the view's time, the pass, and the model's hash.
-    let sha: String =
-        sha2::Sha256::digest(std::fs::read(out.join("model.safetensors")).unwrap()).iter().map(|b| format!("{b:02x}")).collect();
+    let sha: String = sha2::Sha256::digest(std::fs::read(out.join("model.safetensors")).unwrap())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
     let cfg = satd::ingest::ReaderConfig::default();
     for rel in ["views/view_000.fits", "depth/view_000.fits"] {
         let f = &satd::ingest::read_frames(&out.join(rel), &cfg).unwrap()[0];
@@ -769,11 +774,19 @@ fn frames_ingested_by_a_relative_path_are_catalogued_by_their_absolute_path() {
     let frames = common::simulate_tiny(dir.path());
     let pass_dir = Path::new(&frames[0]).parent().unwrap().to_path_buf();
     let state = dir.path().join("state");
-    let o = common::satd_in(dir.path(), &["--state-dir", state.to_str().unwrap(), "ingest", pass_dir.file_name().unwrap().to_str().unwrap()]);
+    let o = common::satd_in(
+        dir.path(),
+        &["--state-dir", state.to_str().unwrap(), "ingest", pass_dir.file_name().unwrap().to_str().unwrap()],
+    );
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let conn = rusqlite::Connection::open(state.join("catalog.sqlite")).unwrap();
-    let paths: Vec<String> =
-        conn.prepare("SELECT path FROM frames").unwrap().query_map([], |r| r.get(0)).unwrap().map(Result::unwrap).collect();
+    let paths: Vec<String> = conn
+        .prepare("SELECT path FROM frames")
+        .unwrap()
+        .query_map([], |r| r.get(0))
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
     assert_eq!(paths.len(), frames.len());
     for p in &paths {
         assert!(Path::new(p).is_absolute(), "{p}");
@@ -785,26 +798,23 @@ fn frames_ingested_by_a_relative_path_are_catalogued_by_their_absolute_path() {
 fn render_writes_the_views_depth_and_mesh_of_a_model_and_refuses_a_bad_trajectory() {
     use sha2::Digest;
     let dir = tempfile::tempdir().unwrap();
-    let frames = common::simulate_tiny(dir.path());
-    let out = dir.path().join("model");
-    let mut args = vec!["--set", "train.max_steps=60", "--set", "train.time_budget_s=20", "train"];
-    args.extend(frames.iter().map(String::as_str));
-    args.extend(["--out", out.to_str().unwrap()]);
-    let o = satd(&args);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let out = train_tiny_model(dir.path(), 60, 20);
     let model = out.join("model.safetensors");
     let r = dir.path().join("render");
     let o = satd(&["render", model.to_str().unwrap(), "--out", r.to_str().unwrap(), "--trajectory", "pass:5:0"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     for k in 0..5 {
-        for rel in [format!("views/view_{k:03}.png"), format!("views/view_{k:03}.fits"), format!("depth/view_{k:03}.exr")] {
+        for rel in
+            [format!("views/view_{k:03}.png"), format!("views/view_{k:03}.fits"), format!("depth/view_{k:03}.exr")]
+        {
             assert!(r.join(&rel).is_file(), "{rel}");
         }
     }
     assert!(!r.join("views/view_005.png").exists(), "five views asked for");
     assert!(r.join("mesh/mesh.json").is_file() && r.join("mesh/points.ply").is_file());
     let sha: String = sha2::Sha256::digest(std::fs::read(&model).unwrap()).iter().map(|b| format!("{b:02x}")).collect();
-    let f = &satd::ingest::read_frames(&r.join("views/view_000.fits"), &satd::ingest::ReaderConfig::default()).unwrap()[0];
+    let f =
+        &satd::ingest::read_frames(&r.join("views/view_000.fits"), &satd::ingest::ReaderConfig::default()).unwrap()[0];
     let card = |k: &str| f.meta.header.iter().find(|(key, _)| key == k).map(|(_, v)| v.trim().to_string()).unwrap();
     assert_eq!(card("MODSHA1") + &card("MODSHA2"), sha);
     let o = satd(&["render", model.to_str().unwrap(), "--out", r.to_str().unwrap(), "--trajectory", "spiral"]);

@@ -460,8 +460,9 @@ fn publishes_then_a_late_frame_publishes_v2_and_unchanged_passes_are_skipped() {
     // Seven frames leave none held out: the held-out figures are null, the training ones are there.
     assert!(entry["metrics"]["train_steps"].as_f64().is_some_and(|s| s > 0.0), "{entry:#}");
     wait_until("metrics.prom to count the published pass", Duration::from_secs(30), || {
-        fs::read_to_string(site.state.join("metrics.prom"))
-            .is_ok_and(|t| t.contains("satd_passes{state=\"done\"} 1\n") && t.contains("satd_last_success_timestamp_seconds "))
+        fs::read_to_string(site.state.join("metrics.prom")).is_ok_and(|t| {
+            t.contains("satd_passes{state=\"done\"} 1\n") && t.contains("satd_last_success_timestamp_seconds ")
+        })
     });
 
     // The late frame reopens the pass; the next publication is v2, v1 stays as it was.

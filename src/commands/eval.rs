@@ -266,10 +266,10 @@ pub fn run(
         let metrics = image_metrics(&fit.render, &fit.target, mask.as_deref(), w, h);
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
         let stem = format!("{}_{:04}", stem.trim_end_matches(".fits"), frame.meta.index_in_file);
-        let render =
-            outputs::write_fits_f32(out, &format!("{stem}_render.fits"), w, h, &fit.render).map_err(Failure::failed)?;
-        let target =
-            outputs::write_fits_f32(out, &format!("{stem}_target.fits"), w, h, &fit.target).map_err(Failure::failed)?;
+        let render = outputs::write_fits_f32(out, &format!("{stem}_render.fits"), w, h, &fit.render, &[])
+            .map_err(Failure::failed)?;
+        let target = outputs::write_fits_f32(out, &format!("{stem}_target.fits"), w, h, &fit.target, &[])
+            .map_err(Failure::failed)?;
         let in_mask = metrics.psnr_mask.map(|p| format!(", in mask {p:.2} dB")).unwrap_or_default();
         println!(
             "{}: PSNR {:.2} dB{in_mask}, SSIM {:.4} (start: frame {start})",

@@ -57,8 +57,14 @@ struct JobEntry {
 }
 
 /// The metrics of a published version that an operator scans for: the rest is in its manifest.
-const HEADLINE_METRICS: [&str; 6] =
-    ["mean_heldout_psnr", "mean_heldout_ssim", "mean_heldout_psnr_vs_truth", "rotation_error_deg", "train_wall_s", "train_steps"];
+const HEADLINE_METRICS: [&str; 6] = [
+    "mean_heldout_psnr",
+    "mean_heldout_ssim",
+    "mean_heldout_psnr_vs_truth",
+    "rotation_error_deg",
+    "train_wall_s",
+    "train_steps",
+];
 
 /// The newest version of `pass` under `output_dir` (its `latest` link) and its headline metrics.
 fn published(output_dir: &Path, pass: &PassRow) -> (Option<PathBuf>, Option<serde_json::Value>) {

@@ -74,14 +74,18 @@ pub fn render_metrics(
         }
     };
     let secs = |t: UtcTime| t.unix_us() as f64 / 1e6;
-    metric("satd_heartbeat_timestamp_seconds", "gauge", "When the daemon last wrote this file.", &[(
-        String::new(),
-        secs(beat.beat_at),
-    )]);
-    metric("satd_start_timestamp_seconds", "gauge", "When the running daemon started.", &[(
-        String::new(),
-        secs(beat.started_at),
-    )]);
+    metric(
+        "satd_heartbeat_timestamp_seconds",
+        "gauge",
+        "When the daemon last wrote this file.",
+        &[(String::new(), secs(beat.beat_at))],
+    );
+    metric(
+        "satd_start_timestamp_seconds",
+        "gauge",
+        "When the running daemon started.",
+        &[(String::new(), secs(beat.started_at))],
+    );
     let mut by_state: BTreeMap<&str, f64> = BTreeMap::new();
     for s in ["open", "ready", "queued", "running", "done", "failed", "insufficient", "superseded"] {
         by_state.insert(s, 0.0);
@@ -112,15 +116,19 @@ pub fn render_metrics(
         .filter(|d| d.is_finite() && *d >= 0.0)
         .collect();
     // A summary's _sum and _count are suffixes of its name (passed here where labels go).
-    metric("satd_job_duration_seconds", "summary", "Wall time of finished jobs, start to publication.", &[
-        ("_sum".to_string(), durations.iter().sum()),
-        ("_count".to_string(), durations.len() as f64),
-    ]);
+    metric(
+        "satd_job_duration_seconds",
+        "summary",
+        "Wall time of finished jobs, start to publication.",
+        &[("_sum".to_string(), durations.iter().sum()), ("_count".to_string(), durations.len() as f64)],
+    );
     if let Some(last) = done.iter().filter_map(|j| j.finished_at).max() {
-        metric("satd_last_success_timestamp_seconds", "gauge", "When the last job finished and published.", &[(
-            String::new(),
-            secs(last),
-        )]);
+        metric(
+            "satd_last_success_timestamp_seconds",
+            "gauge",
+            "When the last job finished and published.",
+            &[(String::new(), secs(last))],
+        );
     }
     out
 }
@@ -201,7 +209,10 @@ mod tests {
             &beat("2026-12-22T01:00:00"),
             &[pass(PassStatus::Done), pass(PassStatus::Done), pass(PassStatus::Open)],
             &[],
-            &[rejected("no usable observation time in the header: DATE-OBS \"x\""), rejected("truncated \"file\": 10 bytes")],
+            &[
+                rejected("no usable observation time in the header: DATE-OBS \"x\""),
+                rejected("truncated \"file\": 10 bytes"),
+            ],
             42,
         );
         assert!(text.contains("satd_passes{state=\"done\"} 2\n"), "{text}");

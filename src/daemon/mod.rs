@@ -430,7 +430,9 @@ impl Daemon {
         let cat = self.catalog();
         let rows = (|| Ok::<_, CatalogError>((cat.passes()?, cat.jobs()?, cat.rejected()?, cat.frame_count()?)))();
         let metrics = match rows {
-            Ok((passes, jobs, rejected, n_frames)) => health::render_metrics(&beat, &passes, &jobs, &rejected, n_frames),
+            Ok((passes, jobs, rejected, n_frames)) => {
+                health::render_metrics(&beat, &passes, &jobs, &rejected, n_frames)
+            }
             Err(e) => return log_catalog_error("collecting metrics", &e),
         };
         if let Err(e) = health::write(&self.ctx.state_dir, &beat, &metrics) {

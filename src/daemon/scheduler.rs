@@ -51,14 +51,7 @@ pub fn now_utc() -> UtcTime {
 
 /// The lease owner name of this process: host and pid, so `satd status` says who runs what.
 pub fn owner_name(role: &str) -> String {
-    // The unit's ProcSubset=pid hides /proc/sys; /etc/hostname then names the host.
-    let host = ["/proc/sys/kernel/hostname", "/etc/hostname"]
-        .iter()
-        .filter_map(|p| std::fs::read_to_string(p).ok())
-        .map(|h| h.trim().to_string())
-        .find(|h| !h.is_empty())
-        .unwrap_or_else(|| "localhost".to_string());
-    format!("{role}@{host}:{}", std::process::id())
+    format!("{role}@{}:{}", crate::pipeline::host_name(), std::process::id())
 }
 
 /// The pipeline settings a job runs with (checkpoints in `<state_dir>/checkpoints`, which

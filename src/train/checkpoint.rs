@@ -147,7 +147,12 @@ impl Model {
             get(k)?.parse::<u64>().map_err(|e| CheckpointError::Malformed(k.into(), e.to_string()))
         };
         let fbits = |k: &str| -> Result<f64, CheckpointError> {
-            metadata_float(get(k)?).ok_or_else(|| CheckpointError::Malformed(k.into(), format!("not a number: {}", get(k).map(String::as_str).unwrap_or(""))))
+            metadata_float(get(k)?).ok_or_else(|| {
+                CheckpointError::Malformed(
+                    k.into(),
+                    format!("not a number: {}", get(k).map(String::as_str).unwrap_or("")),
+                )
+            })
         };
         if get("format")? != FORMAT {
             return Err(CheckpointError::Format(get("format")?.clone()));

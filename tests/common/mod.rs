@@ -52,7 +52,12 @@ pub fn satd(args: &[&str]) -> Output {
 
 /// `satd ARGS` run in `dir` (for relative paths), with no configuration file there.
 pub fn satd_in(dir: &Path, args: &[&str]) -> Output {
-    Command::new(satd_bin()).args(args).env_remove("SATD_CONFIG").current_dir(dir).output().expect("the satd binary runs")
+    Command::new(satd_bin())
+        .args(args)
+        .env_remove("SATD_CONFIG")
+        .current_dir(dir)
+        .output()
+        .expect("the satd binary runs")
 }
 
 /// `satd --config CONFIG [--set S]... ARGS`, isolated from the caller's environment (config,
