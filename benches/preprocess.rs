@@ -69,7 +69,7 @@ fn main() {
     let cfg = PreprocessConfig::default();
     let chain = Chain::recommended();
     let t = Instant::now();
-    let pass = match run_pass(frames, &chain, &Calibration::default(), &cfg) {
+    let pass = match run_pass(frames, &chain, &Calibration::default(), &cfg, &satd::clock::SystemClock::new()) {
         Ok(p) => p,
         Err(e) => {
             eprintln!("run_pass failed: {e}");

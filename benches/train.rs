@@ -173,21 +173,27 @@ fn main() {
         range_prior: None,
     };
     let mut snapshots: Vec<(f64, Model)> = Vec::new();
-    let out = train(&input, &cfg, None, &mut |p| {
-        if let Some(m) = p.checkpoint {
-            snapshots.push((p.wall_s, m.clone()));
-        }
-        if p.step % 250 == 0 {
-            eprintln!(
-                "  step {} {:.1} s loss {:.2e} val {:?}",
-                p.step,
-                p.wall_s,
-                p.loss,
-                p.val_psnr.map(|v| (v * 10.0).round() / 10.0)
-            );
-        }
-        Control::Continue
-    })
+    let out = train(
+        &input,
+        &cfg,
+        None,
+        &mut |p| {
+            if let Some(m) = p.checkpoint {
+                snapshots.push((p.wall_s, m.clone()));
+            }
+            if p.step % 250 == 0 {
+                eprintln!(
+                    "  step {} {:.1} s loss {:.2e} val {:?}",
+                    p.step,
+                    p.wall_s,
+                    p.loss,
+                    p.val_psnr.map(|v| (v * 10.0).round() / 10.0)
+                );
+            }
+            Control::Continue
+        },
+        &satd::clock::SystemClock::new(),
+    )
     .expect("training the reference pass");
     eprintln!(
         "trained {} steps in {:.1} s ({:?}), {:.1} samples/ray, {} rollbacks",

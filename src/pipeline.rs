@@ -320,7 +320,13 @@ pub fn process_frames(
     announce(progress, "preprocess", 0.02, cfg.preprocess.chain.join(", "))?;
     let t = Instant::now();
     let chain = Chain::from_list(&cfg.preprocess.chain)?;
-    let pre = preprocess::run_pass(frames, &chain, &Calibration::default(), &cfg.preprocess)?;
+    let pre = preprocess::run_pass(
+        frames,
+        &chain,
+        &Calibration::default(),
+        &cfg.preprocess,
+        &crate::clock::SystemClock::new(),
+    )?;
     timings.push(StageTiming { stage: "preprocess".into(), seconds: t.elapsed().as_secs_f64() });
     let names: Vec<String> =
         pre.frame_idx.iter().map(|&i| names.get(i).cloned().unwrap_or_else(|| format!("frame_{i:03}"))).collect();
@@ -353,25 +359,31 @@ pub fn process_frames(
     let max_steps = cfg.train.max_steps.max(1);
     let mut stop_requested = false;
     let mut checkpoint_error = None;
-    let outcome = train::train(&train_input, &cfg.train, resume, &mut |p: &train::Progress| {
-        if let (Some(model), Some(path)) = (p.checkpoint, &checkpoint_path) {
-            if let Err(e) = save_checkpoint(path, model) {
-                checkpoint_error = Some(e);
+    let outcome = train::train(
+        &train_input,
+        &cfg.train,
+        resume,
+        &mut |p: &train::Progress| {
+            if let (Some(model), Some(path)) = (p.checkpoint, &checkpoint_path) {
+                if let Err(e) = save_checkpoint(path, model) {
+                    checkpoint_error = Some(e);
+                }
             }
-        }
-        let fraction = 0.05 + 0.85 * (p.step as f64 / max_steps as f64).min(1.0);
-        let message = match p.val_psnr {
-            Some(v) => format!("step {} loss {:.3e} val {:.2} dB", p.step, p.loss, v),
-            None => format!("step {} loss {:.3e}", p.step, p.loss),
-        };
-        match progress(&Progress { stage: "train", fraction, message }) {
-            Control::Continue => train::Control::Continue,
-            Control::Stop => {
-                stop_requested = true;
-                train::Control::Stop
+            let fraction = 0.05 + 0.85 * (p.step as f64 / max_steps as f64).min(1.0);
+            let message = match p.val_psnr {
+                Some(v) => format!("step {} loss {:.3e} val {:.2} dB", p.step, p.loss, v),
+                None => format!("step {} loss {:.3e}", p.step, p.loss),
+            };
+            match progress(&Progress { stage: "train", fraction, message }) {
+                Control::Continue => train::Control::Continue,
+                Control::Stop => {
+                    stop_requested = true;
+                    train::Control::Stop
+                }
             }
-        }
-    })
+        },
+        &crate::clock::SystemClock::new(),
+    )
     .map_err(|e| match e {
         train::TrainError::InsufficientData(why) => PipelineError::Insufficient(why),
         other => PipelineError::Train(other),
@@ -687,10 +699,8 @@ fn save_checkpoint(path: &Path, model: &Model) -> Result<(), PipelineError> {
             .map_err(|e| PipelineError::Write { path: dir.to_path_buf(), reason: e.to_string() })?;
     }
     let bytes = model.to_safetensors_bytes(&HashMap::new());
-    ingest::write_atomically(path, |tmp| {
-        std::fs::write(tmp, &bytes).map_err(|e| ingest::IngestError::io(path, "writing", &e))
-    })
-    .map_err(|e| PipelineError::Write { path: path.to_path_buf(), reason: e.to_string() })
+    crate::durable::write_bytes_atomically(path, &bytes)
+        .map_err(|e| PipelineError::Write { path: path.to_path_buf(), reason: e.to_string() })
 }
 
 #[cfg(test)]

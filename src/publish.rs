@@ -24,6 +24,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::durable::crash_point;
 use crate::group::{sanitize_target, PassId};
 
 /// Prefix of staging folders inside a pass folder; hidden, so nothing lists them as versions.
@@ -215,32 +216,6 @@ pub fn publish_version(
     crash_point("version_renamed");
     switch_latest(&dir, manifest.version)?;
     Ok(PublishedVersion { version: manifest.version, path: dest })
-}
-
-/// The environment variable that names a [`crash_point`].
-pub const CRASH_AT_ENV: &str = "SATD_CRASH_AT";
-
-/// A place where the crash-consistency tests stop the process: when `SATD_CRASH_AT` names `point`,
-/// the process aborts there, as a power cut or `kill -9` would stop it, so the tests can check
-/// that a restart puts everything right. Unset, it costs one environment lookup per publication.
-pub fn crash_point(point: &str) {
-    if std::env::var_os(CRASH_AT_ENV).is_some_and(|v| v == point) {
-        abort_at(point);
-    }
-}
-
-fn abort_at(point: &str) -> ! {
-    eprintln!("satd: {CRASH_AT_ENV}={point}: aborting here");
-    std::process::abort();
-}
-
-/// A [`crash_point`] for one file: aborts when `SATD_CRASH_AT` is `<point>:<file name>`.
-pub fn crash_point_for(point: &str, file: &Path) {
-    let Some(v) = std::env::var_os(CRASH_AT_ENV) else { return };
-    let at = format!("{point}:{}", file.file_name().map(|n| n.to_string_lossy()).unwrap_or_default());
-    if v.to_string_lossy() == at {
-        abort_at(&at);
-    }
 }
 
 /// Points `<pass_dir>/latest` at `v<version>`: a relative symlink under a temporary name, renamed

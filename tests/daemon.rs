@@ -12,41 +12,18 @@
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
 mod common;
-use common::{running_as_root, satd_bin, site_command, status_json, text, wait_until, Daemon, FAST_TRAINING};
+use common::{running_as_root, text, wait_until, Daemon, Site, FAST_TRAINING};
 
-/// One installation: drop, state and output folders and a config file pointing at them.
-struct Site {
-    dir: tempfile::TempDir,
-    drop: PathBuf,
-    state: PathBuf,
-    out: PathBuf,
-    config: PathBuf,
-    sets: Vec<String>,
-    n_starts: usize,
-}
-
-impl Site {
-    /// A site whose passes never go quiet (no training starts) unless `sets` says otherwise.
-    fn new(sets: &[&str]) -> Site {
-        let dir = tempfile::tempdir().unwrap();
-        let drop = dir.path().join("drop");
-        let state = dir.path().join("state");
-        let out = dir.path().join("out");
-        fs::create_dir_all(&drop).unwrap();
-        let config = dir.path().join("satd.toml");
-        let text = format!(
-            r#"[paths]
-state_dir = "{}"
-output_dir = "{}"
-
-[[drop]]
-path = "{}"
+/// The daemon tests' configuration: a watched drop folder, fast settling, and passes that never go
+/// quiet (no training starts) unless a test's `--set` says otherwise.
+const DAEMON_CONFIG: &str = r#"[[drop]]
+path = "{drop}"
 mode = "watch"
 
 [ingest]
@@ -64,61 +41,11 @@ retry_backoff_s = 0.5
 [log]
 format = "json"
 level = "info"
-"#,
-            state.display(),
-            out.display(),
-            drop.display()
-        );
-        fs::write(&config, text).unwrap();
-        Site { dir, drop, state, out, config, sets: sets.iter().map(|s| s.to_string()).collect(), n_starts: 0 }
-    }
+"#;
 
-    fn command(&self, args: &[&str]) -> Command {
-        site_command(&self.config, &self.sets, args)
-    }
-
-    fn run(&self, args: &[&str]) -> Output {
-        self.command(args).output().expect("satd runs")
-    }
-
-    fn status(&self) -> Value {
-        status_json(self.command(&["status", "--json"]))
-    }
-
-    fn start(&mut self) -> Daemon {
-        self.n_starts += 1;
-        Daemon::spawn(self.command(&["run"]), self.dir.path(), self.n_starts)
-    }
-
-    /// A simulated tiny pass (8 FITS frames) of `target`, outside the drop folder.
-    fn simulate(&self, target: &str, seed: u64) -> Vec<PathBuf> {
-        let out = self.dir.path().join(format!("sim-{seed}"));
-        let o = Command::new(satd_bin())
-            .args(["simulate", "--preset", "tiny", "--seed", &seed.to_string(), "--target", target, "--out"])
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "simulate: {}", text(&o));
-        let mut frames: Vec<PathBuf> = fs::read_dir(&out)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .filter(|p| p.extension().is_some_and(|e| e == "fits"))
-            .collect();
-        frames.sort();
-        assert_eq!(frames.len(), 8, "the tiny preset has 8 frames");
-        frames
-    }
-
-    fn quarantine(&self) -> PathBuf {
-        self.state.join("quarantine")
-    }
-
-    /// A folder on the drop's filesystem but outside it, for `mv`-style arrivals.
-    fn outside(&self) -> PathBuf {
-        let p = self.dir.path().join("outside");
-        fs::create_dir_all(&p).unwrap();
-        p
-    }
+/// A site with the daemon tests' configuration and `sets` on every command.
+fn daemon_site(sets: &[&str]) -> Site {
+    Site::with_config(DAEMON_CONFIG, sets.iter().map(|s| s.to_string()).collect())
 }
 
 fn passes(status: &Value) -> Vec<Value> {
@@ -182,7 +109,7 @@ fn sum_field(events: &[Value], field: &str) -> u64 {
 
 #[test]
 fn files_written_every_way_are_taken_once_and_only_when_complete() {
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let frames = site.simulate("SAT-A", 1);
     let daemon = site.start();
     let drop = site.drop.clone();
@@ -300,7 +227,7 @@ fn two_targets_interleaved_with_bad_files_rejected_while_good_passes_publish() {
 
 #[test]
 fn sigterm_exits_cleanly_and_files_dropped_while_down_are_ingested_on_restart() {
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let a = site.simulate("SAT-A", 1);
     let b = site.simulate("SAT-B", 2);
     let mut daemon = site.start();
@@ -336,7 +263,7 @@ fn sigterm_exits_cleanly_and_files_dropped_while_down_are_ingested_on_restart() 
 
 #[test]
 fn kill9_leaves_nothing_half_done_and_restart_cleans_stale_staging() {
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let a = site.simulate("SAT-A", 1);
     let mut daemon = site.start();
     for f in &a {
@@ -362,7 +289,7 @@ fn kill9_leaves_nothing_half_done_and_restart_cleans_stale_staging() {
 #[test]
 fn a_failing_pass_is_retried_with_backoff_then_left_failed_with_its_reason() {
     // The pass goes quiet after 1 s; its files vanish before then, so every attempt fails to read.
-    let mut site = Site::new(&["group.quiet_period_s=1.0"]);
+    let mut site = daemon_site(&["group.quiet_period_s=1.0"]);
     let a = site.simulate("SAT-A", 1);
     let daemon = site.start();
     for f in &a {
@@ -410,7 +337,7 @@ fn fast_site(extra: &[&str]) -> Site {
     let mut sets: Vec<&str> = vec!["group.quiet_period_s=1.0"];
     sets.extend_from_slice(FAST_TRAINING);
     sets.extend_from_slice(extra);
-    Site::new(&sets)
+    daemon_site(&sets)
 }
 
 fn versions(pass_dir: &Path) -> Vec<String> {
@@ -585,9 +512,9 @@ fn a_hostile_target_header_stays_inside_the_output_tree() {
 /// 10,000 small frames dropped at once, ingest and grouping only: every one catalogued.
 /// `cargo test --release --test daemon -- --ignored ten_thousand --nocapture` prints the numbers.
 #[test]
-#[ignore]
+#[ignore = "benchmark: 10 000 files take a minute or more; run by hand for the README figure"]
 fn ten_thousand_frames_dropped_at_once_are_all_catalogued() {
-    let mut site = Site::new(&["ingest.rescan_interval_s=5"]);
+    let mut site = daemon_site(&["ingest.rescan_interval_s=5"]);
     let a = site.simulate("SAT-A", 1);
     let b = site.simulate("SAT-B", 2);
     // Distinct content per file (else they are duplicates): the same frame with a changing
@@ -650,7 +577,7 @@ fn vm_hwm_kb(pid: u32) -> u64 {
 #[test]
 fn tells_systemd_ready_status_watchdog_and_stopping() {
     use std::os::unix::net::UnixDatagram;
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let socket_path = site.dir.path().join("notify.sock");
     let socket = UnixDatagram::bind(&socket_path).unwrap();
     socket.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
@@ -720,7 +647,7 @@ fn reprocess_follows_the_daemons_running_job_instead_of_running_it_twice() {
 
 #[test]
 fn a_second_daemon_on_the_same_state_directory_refuses_to_start() {
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let mut first = site.start();
     first.wait_event("daemon_started", |_| true, Duration::from_secs(20));
     let mut second = site
@@ -750,7 +677,7 @@ fn a_second_daemon_on_the_same_state_directory_refuses_to_start() {
 
 #[test]
 fn folders_marked_satd_ignore_are_skipped_by_the_daemon_as_by_ingest() {
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let a = site.simulate("SAT-A", 1);
     // A marked folder present at start-up (found by the first scan) and one created while running
     // (found through its events and by the rescan).
@@ -780,7 +707,7 @@ fn folders_marked_satd_ignore_are_skipped_by_the_daemon_as_by_ingest() {
 #[test]
 fn lines_to_the_journal_stream_carry_their_priority_and_other_stdouts_stay_plain_json() {
     use std::os::unix::fs::MetadataExt;
-    let site = Site::new(&["group.quiet_period_s=1.0"]);
+    let site = daemon_site(&["group.quiet_period_s=1.0"]);
     let a = site.simulate("SAT-A", 1);
     let log = site.dir.path().join("journal-stream.log");
     let stream = fs::File::create(&log).unwrap();
@@ -1033,7 +960,7 @@ fn a_link_out_of_the_drop_folder_is_refused_and_links_inside_it_are_followed() {
 #[test]
 fn a_drop_folder_deleted_and_made_again_is_watched_again() {
     // An hour between rescans: only the inotify watches can see the files in time.
-    let mut site = Site::new(&["ingest.rescan_interval_s=3600"]);
+    let mut site = daemon_site(&["ingest.rescan_interval_s=3600"]);
     let a = site.simulate("SAT-A", 1);
     let daemon = site.start();
     fs::remove_dir_all(&site.drop).unwrap();
@@ -1053,7 +980,7 @@ fn a_drop_folder_deleted_and_made_again_is_watched_again() {
 #[test]
 fn a_writer_that_stalls_past_the_grace_period_loses_nothing() {
     // settle 0.3 s: the grace period for an incomplete file is 20 x 0.3 = 6 s.
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let a = site.simulate("SAT-A", 1);
     let daemon = site.start();
     let bytes = fs::read(&a[0]).unwrap();
@@ -1080,7 +1007,7 @@ fn a_writer_that_stalls_past_the_grace_period_loses_nothing() {
 #[test]
 fn a_file_that_cannot_be_read_now_is_retried_not_quarantined() {
     use std::os::unix::fs::PermissionsExt;
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let a = site.simulate("SAT-A", 1);
     let daemon = start_unprivileged(&mut site, || {});
     let locked = site.drop.join(file_name(&a[0]));
@@ -1104,7 +1031,7 @@ fn a_file_that_cannot_be_read_now_is_retried_not_quarantined() {
 
 #[test]
 fn a_file_that_kills_the_reader_is_quarantined_instead_of_crash_looping() {
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let a = site.simulate("SAT-A", 1);
     let poison = site.simulate("SAT-P", 2).remove(0);
     // Every start aborts while decoding poison.fits, as a decoder bug would.
@@ -1177,7 +1104,7 @@ fn a_frame_renamed_after_ingest_stays_the_same_frame_and_its_pass_still_trains()
 
 #[test]
 fn frames_recorded_before_a_crash_join_their_pass_at_restart() {
-    let mut site = Site::new(&[]);
+    let mut site = daemon_site(&[]);
     let a = site.simulate("SAT-A", 1);
     // All eight are there at start, so the first scan takes them in one intake.
     for f in &a {

@@ -743,7 +743,8 @@ mod training {
 
     fn run(cfg: &TrainConfig, input: &TrainInput) -> (TrainOutcome, f64) {
         let t = std::time::Instant::now();
-        let out = train(input, cfg, None, &mut |_| Control::Continue).expect("training the tiny pass");
+        let out = train(input, cfg, None, &mut |_| Control::Continue, &satd::clock::SystemClock::new())
+            .expect("training the tiny pass");
         (out, t.elapsed().as_secs_f64())
     }
 
@@ -790,7 +791,9 @@ mod training {
     #[test]
     fn the_mlp_field_is_refused_on_the_gpu_with_a_reason() {
         let cfg = TrainConfig { field: FieldKind::Mlp, ..config(BackendChoice::Gpu, Some(adapter())) };
-        let err = train(&input(), &cfg, None, &mut |_| Control::Continue).unwrap_err().to_string();
+        let err = train(&input(), &cfg, None, &mut |_| Control::Continue, &satd::clock::SystemClock::new())
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("mlp") && err.contains("backend = \"cpu\""), "{err}");
     }
 }

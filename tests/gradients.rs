@@ -9,7 +9,7 @@
 
 use satd::train::camera::{so3_exp, Camera, CameraKind, Orthographic, Pinhole};
 use satd::train::composite::{
-    appearance_backward, apply_appearance, composite_backward, composite_forward, CompositeScratch,
+    appearance_backward, apply_appearance, composite_backward, composite_forward, CompositeScratch, OutputGrad, Samples,
 };
 use satd::train::cpu::{grid_train_chunk, mlp_train_chunk, MarchParams, RayTask};
 use satd::train::encoding::{c2f_weights, encode, encode_backward, encoded_dim};
@@ -60,7 +60,8 @@ fn compositing_matches_finite_differences() {
     let fwd = composite_forward(&sigma, &radiance, &delta, &z, 1e-4, &mut scratch);
     assert_eq!(fwd.n_used, n, "this scene must not terminate early");
     let (mut ds, mut dc) = (vec![0.0; n], vec![0.0; n]);
-    composite_backward(&sigma, &radiance, &delta, &z, &fwd, &scratch, wc, wd, wa, &mut ds, &mut dc);
+    let samples = Samples { sigma: &sigma, radiance: &radiance, delta: &delta, z: &z };
+    composite_backward(samples, &fwd, &scratch, OutputGrad { intensity: wc, depth: wd, alpha: wa }, &mut ds, &mut dc);
     for k in 0..n {
         if sigma[k] == 0.0 {
             continue; // the σ ≥ 0 clamp has a kink at 0
@@ -98,7 +99,15 @@ fn compositing_terminates_and_its_gradient_is_that_of_the_truncated_sum() {
     let od: f64 = (0..fwd.n_used).map(|k| sigma[k] as f64 * 0.02).sum();
     assert!((1.0 - fwd.alpha as f64 - (-od).exp()).abs() < 1e-7);
     let (mut ds, mut dc) = (vec![9.0; n], vec![9.0; n]);
-    composite_backward(&sigma, &radiance, &delta, &z, &fwd, &scratch, 1.0, 0.0, 0.0, &mut ds, &mut dc);
+    let samples = Samples { sigma: &sigma, radiance: &radiance, delta: &delta, z: &z };
+    composite_backward(
+        samples,
+        &fwd,
+        &scratch,
+        OutputGrad { intensity: 1.0, depth: 0.0, alpha: 0.0 },
+        &mut ds,
+        &mut dc,
+    );
     for k in fwd.n_used..n {
         assert_eq!((ds[k], dc[k]), (0.0, 0.0));
     }

@@ -324,11 +324,24 @@ mod reference_pass {
         let pass = sim::simulate(&spec);
         let (w, h) = (spec.width, spec.height);
         let cfg = PreprocessConfig::default();
-        let out = run_pass(frames_of(&pass), &Chain::recommended(), &Calibration::default(), &cfg).unwrap();
+        let out = run_pass(
+            frames_of(&pass),
+            &Chain::recommended(),
+            &Calibration::default(),
+            &cfg,
+            &satd::clock::SystemClock::new(),
+        )
+        .unwrap();
         assert!(out.rejected.is_empty(), "rejected: {:?}", out.rejected);
         assert_eq!(out.frames.len(), 32);
-        let calibrated =
-            run_pass(frames_of(&pass), &Chain::parse("calibrate").unwrap(), &Calibration::default(), &cfg).unwrap();
+        let calibrated = run_pass(
+            frames_of(&pass),
+            &Chain::parse("calibrate").unwrap(),
+            &Calibration::default(),
+            &cfg,
+            &satd::clock::SystemClock::new(),
+        )
+        .unwrap();
         let s = &spec.sensor;
         let mut hot_e = vec![0.0f64; w * h];
         for p in &pass.truth.hot_pixels {
@@ -520,10 +533,23 @@ mod bad_input {
         nan.pixels[75 * W + 98] = f32::NAN; // one inside the object too
         frames.push(nan); // 4: NaN islands
         let chain = Chain::parse("calibrate,crop_center_resize(size=64),denoise(force=true),gaussian_blur").unwrap();
-        let out = run_pass(frames, &chain, &Calibration::default(), &PreprocessConfig::default()).unwrap();
+        let out = run_pass(
+            frames,
+            &chain,
+            &Calibration::default(),
+            &PreprocessConfig::default(),
+            &satd::clock::SystemClock::new(),
+        )
+        .unwrap();
         // An object on the border, alone: within a pass a 97 px jump from its neighbours' track
         // would be rejected as not the object.
-        let border = run_pass(vec![frame(3.0, 70.0, 6.0, 4)], &chain, &Calibration::default(), &Default::default());
+        let border = run_pass(
+            vec![frame(3.0, 70.0, 6.0, 4)],
+            &chain,
+            &Calibration::default(),
+            &Default::default(),
+            &satd::clock::SystemClock::new(),
+        );
         let border = border.unwrap();
         let rejected: Vec<usize> = out.rejected.iter().map(|r| r.0).collect();
         assert_eq!(rejected, vec![2, 3], "{:?}", out.rejected);
@@ -580,7 +606,7 @@ mod lone_frames {
             ..Default::default()
         };
         let chain = Chain::from_list(&cfg.chain).unwrap();
-        let out = run_pass(pass, &chain, &Calibration::default(), &cfg).unwrap();
+        let out = run_pass(pass, &chain, &Calibration::default(), &cfg, &satd::clock::SystemClock::new()).unwrap();
         let track: Vec<[f64; 2]> = out.record.registration.iter().map(|r| r.centre.unwrap()).collect();
         assert_eq!(track.len(), 4);
         let window = out.record.window.unwrap();

@@ -16,14 +16,14 @@
 
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
 mod common;
-use common::{satd_bin, site_command, status_json, text, wait_until, Daemon, FAST_TRAINING};
+use common::{text, wait_until, Site, FAST_TRAINING};
 
 fn script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/slurm_cluster.sh")
@@ -100,33 +100,9 @@ macro_rules! cluster_or_skip {
     };
 }
 
-/// Drop, state and output folders and a config file using the Slurm executor.
-struct Site {
-    dir: tempfile::TempDir,
-    drop: PathBuf,
-    state: PathBuf,
-    out: PathBuf,
-    config: PathBuf,
-    sets: Vec<String>,
-    slurm_conf: Option<PathBuf>,
-    n_starts: usize,
-}
-
-impl Site {
-    fn new(executor: &str, cluster: Option<&Cluster>, extra: &[&str]) -> Site {
-        let dir = tempfile::tempdir().unwrap();
-        let drop = dir.path().join("drop");
-        let state = dir.path().join("state");
-        let out = dir.path().join("out");
-        fs::create_dir_all(&drop).unwrap();
-        let config = dir.path().join("satd.toml");
-        let text = format!(
-            r#"[paths]
-state_dir = "{}"
-output_dir = "{}"
-
-[[drop]]
-path = "{}"
+/// The Slurm tests' configuration, for the executor named at `{executor}`.
+const SLURM_CONFIG: &str = r#"[[drop]]
+path = "{drop}"
 
 [ingest]
 settle_s = 0.3
@@ -149,56 +125,27 @@ poll_interval_s = 0.3
 [log]
 format = "json"
 level = "info"
-"#,
-            state.display(),
-            out.display(),
-            drop.display()
-        );
-        fs::write(&config, text).unwrap();
-        let mut sets: Vec<String> = FAST_TRAINING.iter().chain(FAST_PUBLISHING).map(|s| s.to_string()).collect();
-        sets.extend(extra.iter().map(|s| s.to_string()));
-        Site { dir, drop, state, out, config, sets, slurm_conf: cluster.map(|c| c.conf.clone()), n_starts: 0 }
-    }
+"#;
 
-    fn command(&self, args: &[&str]) -> Command {
-        let mut c = site_command(&self.config, &self.sets, args);
-        if let Some(conf) = &self.slurm_conf {
-            c.env("SLURM_CONF", conf);
-        }
-        c
+/// A site running jobs with `executor` ("slurm" or "local") on `cluster`, fast training and
+/// publishing, and `extra` overrides.
+fn slurm_site(executor: &str, cluster: Option<&Cluster>, extra: &[&str]) -> Site {
+    let mut sets: Vec<String> = FAST_TRAINING.iter().chain(FAST_PUBLISHING).map(|s| s.to_string()).collect();
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    let mut site = Site::with_config(&SLURM_CONFIG.replace("{executor}", executor), sets);
+    if let Some(c) = cluster {
+        site.env.push(("SLURM_CONF".into(), c.conf.clone()));
     }
+    site
+}
 
-    fn run(&self, args: &[&str]) -> Output {
-        self.command(args).output().expect("satd runs")
-    }
-
-    fn status(&self) -> Value {
-        status_json(self.command(&["status", "--json"]))
-    }
-
-    fn start(&mut self) -> Daemon {
-        self.n_starts += 1;
-        Daemon::spawn(self.command(&["run"]), self.dir.path(), self.n_starts)
-    }
-
-    /// A simulated tiny pass of `target` (8 FITS frames), renamed into the drop folder.
-    fn drop_pass(&self, target: &str, seed: u64) {
-        let out = self.dir.path().join(format!("sim-{seed}"));
-        let o = Command::new(satd_bin())
-            .args(["simulate", "--preset", "tiny", "--seed", &seed.to_string(), "--target", target, "--out"])
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "simulate: {}", text(&o));
-        for e in fs::read_dir(&out).unwrap() {
-            let p = e.unwrap().path();
-            if p.extension().is_some_and(|e| e == "fits") {
-                let name = format!("{target}_{}", p.file_name().unwrap().to_string_lossy());
-                let tmp = self.drop.join(format!(".{name}.part"));
-                fs::copy(&p, &tmp).unwrap();
-                fs::rename(&tmp, self.drop.join(name)).unwrap();
-            }
-        }
+/// A simulated tiny pass of `target` (8 FITS frames), renamed into the drop folder.
+fn drop_pass(site: &Site, target: &str, seed: u64) {
+    for p in site.simulate(target, seed) {
+        let name = format!("{target}_{}", p.file_name().unwrap().to_string_lossy());
+        let tmp = site.drop.join(format!(".{name}.part"));
+        fs::copy(&p, &tmp).unwrap();
+        fs::rename(&tmp, site.drop.join(name)).unwrap();
     }
 }
 
@@ -246,9 +193,9 @@ fn check_published(site: &Site, e: &Value) {
 #[test]
 fn without_sbatch_a_pass_fails_with_the_reason_and_is_retried() {
     let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
-    let mut site = Site::new("slurm", None, &["slurm.bin_dir=/nonexistent/slurm/bin", "daemon.max_attempts=2"]);
+    let mut site = slurm_site("slurm", None, &["slurm.bin_dir=/nonexistent/slurm/bin", "daemon.max_attempts=2"]);
     let daemon = site.start();
-    site.drop_pass("SAT-A", 1);
+    drop_pass(&site, "SAT-A", 1);
     let first = daemon.wait_event("pass_failed", |_| true, Duration::from_secs(30));
     assert!(first["error"].as_str().unwrap().contains("/nonexistent/slurm/bin/sbatch"), "{first}");
     assert_eq!(first["final_failure"], false);
@@ -266,9 +213,9 @@ fn cancelling_a_local_job_stops_it_and_it_is_not_retried() {
     // Long enough that the cancel always lands during training: the tiny pass early-stops after
     // about 2 s, so early stopping is off and the step budget is ≈ 15 s of training.
     let mut site =
-        Site::new("local", None, &["train.max_steps=20000", "train.patience=1000000", "train.time_budget_s=60"]);
+        slurm_site("local", None, &["train.max_steps=20000", "train.patience=1000000", "train.time_budget_s=60"]);
     let daemon = site.start();
-    site.drop_pass("SAT-A", 1);
+    drop_pass(&site, "SAT-A", 1);
     let started = daemon.wait_event("stage_started", |e| e["stage"] == "train", Duration::from_secs(30));
     let id = started["pass_id"].as_str().unwrap().to_string();
     let o = site.run(&["cancel", &id]);
@@ -292,11 +239,11 @@ fn two_passes_at_once_run_as_two_slurm_jobs_and_both_publish() {
     let sbatch =
         String::from_utf8(Command::new("bash").args(["-c", "command -v sbatch"]).output().unwrap().stdout).unwrap();
     let bin_dir = Path::new(sbatch.trim()).parent().unwrap().display().to_string();
-    let mut site = Site::new("slurm", Some(&cluster), &[&format!("slurm.bin_dir={bin_dir}")]);
+    let mut site = slurm_site("slurm", Some(&cluster), &[&format!("slurm.bin_dir={bin_dir}")]);
     let daemon = site.start();
     let t0 = Instant::now();
-    site.drop_pass("SAT-A", 1);
-    site.drop_pass("SAT-B", 2);
+    drop_pass(&site, "SAT-A", 1);
+    drop_pass(&site, "SAT-B", 2);
     wait_until("two publications", Duration::from_secs(120), || daemon.named("pass_published").len() == 2);
     let wall = t0.elapsed().as_secs_f64();
     let published = daemon.named("pass_published");
@@ -339,9 +286,9 @@ fn two_passes_at_once_run_as_two_slurm_jobs_and_both_publish() {
 fn a_restarted_daemon_reattaches_to_the_running_job_instead_of_submitting_again() {
     let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
     let cluster = cluster_or_skip!();
-    let mut site = Site::new("slurm", Some(&cluster), &["train.max_steps=2500", "train.time_budget_s=40"]);
+    let mut site = slurm_site("slurm", Some(&cluster), &["train.max_steps=2500", "train.time_budget_s=40"]);
     let mut daemon = site.start();
-    site.drop_pass("SAT-A", 1);
+    drop_pass(&site, "SAT-A", 1);
     let submitted = daemon.wait_event("slurm_job_submitted", |_| true, Duration::from_secs(30));
     let sid = submitted["slurm_job_id"].as_str().unwrap().to_string();
     daemon.wait_event(
@@ -376,9 +323,9 @@ fn a_restarted_daemon_reattaches_to_the_running_job_instead_of_submitting_again(
 fn cancelling_a_pass_cancels_its_slurm_job_and_it_is_not_retried() {
     let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
     let cluster = cluster_or_skip!();
-    let mut site = Site::new("slurm", Some(&cluster), &["train.max_steps=3000", "train.time_budget_s=60"]);
+    let mut site = slurm_site("slurm", Some(&cluster), &["train.max_steps=3000", "train.time_budget_s=60"]);
     let daemon = site.start();
-    site.drop_pass("SAT-A", 1);
+    drop_pass(&site, "SAT-A", 1);
     let submitted = daemon.wait_event("slurm_job_submitted", |_| true, Duration::from_secs(30));
     let sid = submitted["slurm_job_id"].as_str().unwrap().to_string();
     let id = submitted["pass_id"].as_str().unwrap().to_string();
@@ -404,9 +351,9 @@ fn cancelling_a_pass_cancels_its_slurm_job_and_it_is_not_retried() {
 fn a_node_failure_is_retried_within_the_attempt_limit_and_publishes() {
     let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
     let cluster = cluster_or_skip!();
-    let mut site = Site::new("slurm", Some(&cluster), &["train.max_steps=1500", "train.time_budget_s=30"]);
+    let mut site = slurm_site("slurm", Some(&cluster), &["train.max_steps=1500", "train.time_budget_s=30"]);
     let daemon = site.start();
-    site.drop_pass("SAT-A", 1);
+    drop_pass(&site, "SAT-A", 1);
     let first = daemon.wait_event("slurm_job_submitted", |_| true, Duration::from_secs(30));
     let sid = first["slurm_job_id"].as_str().unwrap().to_string();
     daemon.wait_event(
@@ -432,14 +379,14 @@ fn a_node_failure_is_retried_within_the_attempt_limit_and_publishes() {
 /// failed attempt, and the retry resumes from the checkpoint. Ignored by default because
 /// slurmctld enforces time limits on a 30 s tick (a minute or two of wall time).
 #[test]
-#[ignore]
+#[ignore = "slurmctld enforces time limits on a 30 s tick: a minute or two of wall time"]
 fn a_timed_out_job_is_retried_and_resumes_from_its_checkpoint() {
     let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
     let cluster = cluster_or_skip!();
     let sets = ["slurm.time_limit=0:10", "train.max_steps=1000000", "train.time_budget_s=600", "daemon.max_attempts=2"];
-    let mut site = Site::new("slurm", Some(&cluster), &sets);
+    let mut site = slurm_site("slurm", Some(&cluster), &sets);
     let daemon = site.start();
-    site.drop_pass("SAT-A", 1);
+    drop_pass(&site, "SAT-A", 1);
     let failed = daemon.wait_event("pass_failed", |_| true, Duration::from_secs(180));
     assert!(failed["error"].as_str().unwrap().contains("TIMEOUT"), "{failed}");
     assert_eq!(failed["final_failure"], false);
@@ -457,16 +404,16 @@ fn a_timed_out_job_is_retried_and_resumes_from_its_checkpoint() {
 /// The Slurm path's overhead against local execution on the same pass: from `pass_queued` to
 /// `pass_published`, both on this machine.
 #[test]
-#[ignore]
+#[ignore = "benchmark: mean of three runs each way; run by hand for the README figure"]
 fn overhead_against_local() {
     let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
     let cluster = cluster_or_skip!();
     let mut rows = Vec::new();
     for round in 0..3 {
         for executor in ["local", "slurm"] {
-            let mut site = Site::new(executor, Some(&cluster), &["train.threads=2", "slurm.cpus_per_task=2"]);
+            let mut site = slurm_site(executor, Some(&cluster), &["train.threads=2", "slurm.cpus_per_task=2"]);
             let daemon = site.start();
-            site.drop_pass("SAT-A", 1);
+            drop_pass(&site, "SAT-A", 1);
             let published = daemon.wait_event("pass_published", |_| true, Duration::from_secs(180));
             let queued = daemon.wait_event("pass_queued", |_| true, Duration::from_secs(1));
             let wall = event_time(&published) - event_time(&queued);

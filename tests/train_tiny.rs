@@ -109,7 +109,8 @@ fn tiny_config() -> TrainConfig {
 }
 
 fn run(cfg: &TrainConfig, input: &TrainInput, resume: Option<Model>) -> satd::train::TrainOutcome {
-    train(input, cfg, resume, &mut |_| Control::Continue).expect("training the tiny scene")
+    train(input, cfg, resume, &mut |_| Control::Continue, &satd::clock::SystemClock::new())
+        .expect("training the tiny scene")
 }
 
 #[test]
@@ -194,14 +195,20 @@ fn checkpoint_round_trips_and_resume_continues_the_same_curve() {
     let full = run(&cfg, &input, None);
     // Stop at the first checkpoint, as a daemon would on SIGTERM, keeping the bytes it would write.
     let mut bytes = Vec::new();
-    let stopped = train(&input, &cfg, None, &mut |p| {
-        if let Some(m) = p.checkpoint {
-            let meta = std::collections::HashMap::from([("pass_id".to_string(), "test".to_string())]);
-            bytes = m.to_safetensors_bytes(&meta);
-            return Control::Stop;
-        }
-        Control::Continue
-    })
+    let stopped = train(
+        &input,
+        &cfg,
+        None,
+        &mut |p| {
+            if let Some(m) = p.checkpoint {
+                let meta = std::collections::HashMap::from([("pass_id".to_string(), "test".to_string())]);
+                bytes = m.to_safetensors_bytes(&meta);
+                return Control::Stop;
+            }
+            Control::Continue
+        },
+        &satd::clock::SystemClock::new(),
+    )
     .unwrap();
     assert_eq!(stopped.stop_reason, satd::train::StopReason::Caller);
     assert_eq!(stopped.model.optim.step, 100);
@@ -229,7 +236,13 @@ fn degenerate(frames: Vec<Vec<f32>>) -> Result<satd::train::TrainOutcome, TrainE
         pose_prior: None,
         range_prior: None,
     };
-    train(&input, &TrainConfig { max_steps: 60, ..tiny_config() }, None, &mut |_| Control::Continue)
+    train(
+        &input,
+        &TrainConfig { max_steps: 60, ..tiny_config() },
+        None,
+        &mut |_| Control::Continue,
+        &satd::clock::SystemClock::new(),
+    )
 }
 
 fn assert_finite(out: &satd::train::TrainOutcome) {
@@ -314,19 +327,19 @@ fn a_pose_prior_start_beats_the_identity_start() {
 fn fixed_poses_need_a_prior_and_a_prior_must_fit_the_pass() {
     let (mut input, truth_cams, _) = scene();
     let fixed = TrainConfig { poses: PoseMode::Fixed, max_steps: 10, ..tiny_config() };
-    match train(&input, &fixed, None, &mut |_| Control::Continue) {
+    match train(&input, &fixed, None, &mut |_| Control::Continue, &satd::clock::SystemClock::new()) {
         Err(TrainError::Config(msg)) => assert!(msg.contains("fixed"), "{msg}"),
         other => panic!("expected a config error, got {:?}", other.map(|o| o.curve.len())),
     }
     input.pose_prior = Some(truth_cams[..3].iter().map(|c| c.rotation_body_to_camera()).collect());
-    match train(&input, &fixed, None, &mut |_| Control::Continue) {
+    match train(&input, &fixed, None, &mut |_| Control::Continue, &satd::clock::SystemClock::new()) {
         Err(TrainError::BadInput(msg)) => assert!(msg.contains("pose prior"), "{msg}"),
         other => panic!("expected bad input, got {:?}", other.map(|o| o.curve.len())),
     }
     let mut not_rotation = truth_cams.iter().map(|c| c.rotation_body_to_camera()).collect::<Vec<_>>();
     not_rotation[5][0][0] *= 2.0;
     input.pose_prior = Some(not_rotation);
-    match train(&input, &fixed, None, &mut |_| Control::Continue) {
+    match train(&input, &fixed, None, &mut |_| Control::Continue, &satd::clock::SystemClock::new()) {
         Err(TrainError::BadInput(msg)) => assert!(msg.contains("frame 5"), "{msg}"),
         other => panic!("expected bad input, got {:?}", other.map(|o| o.curve.len())),
     }
@@ -351,12 +364,18 @@ fn sequential_registration_adds_every_frame_and_trains() {
     };
     let training: Vec<usize> = (0..N_FRAMES).filter(|i| !input.heldout.contains(i)).collect();
     let mut at_60 = None;
-    let out = train(&input, &cfg, None, &mut |p| {
-        if p.step == 60 {
-            at_60 = p.checkpoint.cloned();
-        }
-        Control::Continue
-    })
+    let out = train(
+        &input,
+        &cfg,
+        None,
+        &mut |p| {
+            if p.step == 60 {
+                at_60 = p.checkpoint.cloned();
+            }
+            Control::Continue
+        },
+        &satd::clock::SystemClock::new(),
+    )
     .expect("sequential training of the tiny scene");
     let at_60 = at_60.expect("a checkpoint at step 60");
     let untouched = |m: &Model, f: usize| {

@@ -137,7 +137,13 @@ fn evaluate(
 pub fn run_case(cfg: &PipelineConfig, pass: &PassData, n_samples: u64) -> Result<CaseResult, PipelineError> {
     let t = Instant::now();
     let chain = Chain::from_list(&cfg.preprocess.chain)?;
-    let pre = preprocess::run_pass(pass.frames.clone(), &chain, &Calibration::default(), &cfg.preprocess)?;
+    let pre = preprocess::run_pass(
+        pass.frames.clone(),
+        &chain,
+        &Calibration::default(),
+        &cfg.preprocess,
+        &crate::clock::SystemClock::new(),
+    )?;
     let preprocess_s = t.elapsed().as_secs_f64();
     let names: Vec<String> =
         pre.frame_idx.iter().map(|&i| pass.names.get(i).cloned().unwrap_or_else(|| format!("frame_{i:03}"))).collect();
@@ -156,18 +162,24 @@ pub fn run_case(cfg: &PipelineConfig, pass: &PassData, n_samples: u64) -> Result
     train_cfg.checkpoint_every = if n_samples > 0 { (train_cfg.max_steps / (n_samples + 1)).max(1) } else { 0 };
     let mut samples = Vec::new();
     let mut eval_total = 0.0;
-    let outcome = train::train(&input, &train_cfg, None, &mut |p: &train::Progress| {
-        if let Some(model) = p.checkpoint {
-            let t = Instant::now();
-            let mut s = evaluate(model, &pre.frames, &names, &source_idx, pass.truth.as_ref(), cfg);
-            s.eval_s = t.elapsed().as_secs_f64();
-            s.step = p.step;
-            s.train_wall_s = p.wall_s - eval_total;
-            eval_total += s.eval_s;
-            samples.push(s);
-        }
-        train::Control::Continue
-    })
+    let outcome = train::train(
+        &input,
+        &train_cfg,
+        None,
+        &mut |p: &train::Progress| {
+            if let Some(model) = p.checkpoint {
+                let t = Instant::now();
+                let mut s = evaluate(model, &pre.frames, &names, &source_idx, pass.truth.as_ref(), cfg);
+                s.eval_s = t.elapsed().as_secs_f64();
+                s.step = p.step;
+                s.train_wall_s = p.wall_s - eval_total;
+                eval_total += s.eval_s;
+                samples.push(s);
+            }
+            train::Control::Continue
+        },
+        &crate::clock::SystemClock::new(),
+    )
     .map_err(|e| match e {
         train::TrainError::InsufficientData(why) => PipelineError::Insufficient(why),
         other => PipelineError::Train(other),

@@ -260,21 +260,6 @@ fn run_stress(out: &Path) -> Result<(), Failure> {
 mod tests {
     use super::*;
 
-    /// The whole quick bench (about 3 minutes): `cargo test --release --lib quick_bench -- --ignored`.
-    /// `SATD_BENCH_OUT` picks the output folder.
-    #[test]
-    #[ignore]
-    fn quick_bench() {
-        let out = std::env::var_os("SATD_BENCH_OUT")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| std::env::temp_dir().join("satd-bench-quick"));
-        let _ = std::fs::remove_dir_all(&out);
-        run(&Globals::default(), true, Some(out.clone())).map_err(|f| f.error).unwrap();
-        for f in ["samples.csv", "results.md", "reference_psnr_truth.png"] {
-            assert!(out.join(f).is_file(), "{f}");
-        }
-    }
-
     #[test]
     fn set_overrides_win_over_the_list_and_typos_are_usage_errors() {
         let globals =

@@ -77,7 +77,7 @@ pub fn run_with(args: PreprocessArgs, mut cfg: PreprocessConfig) -> anyhow::Resu
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create output folder", args.out.display()))?;
     let inputs = frames.clone();
-    let pass = run_pass(frames, &chain, &calib, &cfg)?;
+    let pass = run_pass(frames, &chain, &calib, &cfg, &crate::clock::SystemClock::new())?;
     let chain_text = chain.to_text();
     for (frame, &idx) in pass.frames.iter().zip(&pass.frame_idx) {
         let decisions: Vec<&Decision> = pass.decisions.iter().filter(|d| d.frame_idx == Some(idx)).collect();

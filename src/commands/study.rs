@@ -134,19 +134,6 @@ pub fn run_with(
 mod tests {
     use super::*;
 
-    /// The full study on the reference preset (about 5 minutes on 2 cores):
-    /// `cargo test --release --lib reference_study -- --ignored --nocapture`; `SATD_STUDY_OUT` picks the folder.
-    #[test]
-    #[ignore]
-    fn reference_study() {
-        let out = std::env::var_os("SATD_STUDY_OUT")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| std::env::temp_dir().join("satd-study-reference"));
-        let _ = std::fs::remove_dir_all(&out);
-        run(&Globals::default(), Some("reference".into()), Some(out.clone())).map_err(|f| f.error).unwrap();
-        assert!(out.join("study.md").is_file() && out.join("study.csv").is_file());
-    }
-
     /// The study's quick mode: the tiny preset with a token budget still writes every row.
     #[test]
     fn the_tiny_study_writes_the_table_in_the_papers_layout() {

@@ -16,6 +16,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::catalog::{JobRow, JobState, PassRow, RejectedRow};
+use crate::durable::{write_bytes_atomically, WriteError};
 use crate::time::UtcTime;
 
 /// How often the daemon rewrites its heartbeat and metrics.
@@ -143,10 +144,10 @@ fn job_state(s: JobState) -> &'static str {
 }
 
 /// Writes the heartbeat and metrics files atomically.
-pub fn write(state_dir: &Path, beat: &Heartbeat, metrics: &str) -> Result<(), crate::ingest::IngestError> {
+pub fn write(state_dir: &Path, beat: &Heartbeat, metrics: &str) -> Result<(), WriteError> {
     let json = serde_json::to_vec_pretty(beat).unwrap_or_default();
-    crate::ingest::write_bytes_atomically(&state_dir.join(HEARTBEAT_FILE), &json)?;
-    crate::ingest::write_bytes_atomically(&state_dir.join(METRICS_FILE), metrics.as_bytes())
+    write_bytes_atomically(&state_dir.join(HEARTBEAT_FILE), &json)?;
+    write_bytes_atomically(&state_dir.join(METRICS_FILE), metrics.as_bytes())
 }
 
 /// The heartbeat in `state_dir`, if a daemon ever wrote one and it parses.

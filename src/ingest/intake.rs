@@ -358,7 +358,7 @@ pub fn ingest_paths(
         timings.write_s += t_write.elapsed().as_secs_f64();
     }
 
-    crate::publish::crash_point("frames_recorded");
+    crate::durable::crash_point("frames_recorded");
     let t_regroup = Instant::now();
     let regrouped = catalog.regroup(&opts.group, now())?;
     summary.n_duplicates = regrouped
@@ -522,7 +522,7 @@ fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcom
         Ok(h) => h,
         Err(e) => return bad(format!("cannot read file: {e}"), BadKind::Transient),
     };
-    crate::publish::crash_point_for("decoding", path);
+    crate::durable::crash_point_for("decoding", path);
     let frames = match read_frames(path, reader) {
         Ok(frames) if frames.is_empty() => return bad("no frames in file".to_string(), BadKind::Content),
         Ok(frames) => frames,

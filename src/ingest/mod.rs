@@ -24,11 +24,11 @@ pub mod raw;
 pub mod ser;
 
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use crate::durable::{write_atomically, write_bytes_atomically, WriteError};
 use crate::frame::{Frame, FrameMeta, SampleType};
 
 /// Settings shared by every reader.
@@ -143,6 +143,13 @@ pub enum IngestError {
     Write { path: PathBuf, reason: String },
 }
 
+/// A failed durable write is a write error of the file it was for.
+impl From<WriteError> for IngestError {
+    fn from(e: WriteError) -> IngestError {
+        IngestError::Io { path: e.path, reason: e.reason }
+    }
+}
+
 impl IngestError {
     /// The file the error is about.
     pub fn path(&self) -> &Path {
@@ -217,59 +224,6 @@ impl HeaderCard {
         self.comment = Some(comment.into());
         self
     }
-}
-
-/// The hidden temporary name a writer uses beside `path`: `.<name>.<pid>.part`.
-pub fn temp_path_for(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".to_string());
-    let tmp_name = format!(".{name}.{}.part", std::process::id());
-    match path.parent() {
-        Some(dir) if !dir.as_os_str().is_empty() => dir.join(tmp_name),
-        _ => PathBuf::from(tmp_name),
-    }
-}
-
-/// Runs `write` on a hidden temporary file in `path`'s folder, fsyncs it and renames it onto
-/// `path`, so readers see either the old file or the whole new one. On failure the temporary file
-/// is removed and `path` is untouched.
-pub fn write_atomically<F>(path: &Path, write: F) -> Result<(), IngestError>
-where
-    F: FnOnce(&Path) -> Result<(), IngestError>,
-{
-    let tmp = temp_path_for(path);
-    // A stale temporary from a crashed writer with the same pid would make cfitsio refuse to create.
-    let _ = fs::remove_file(&tmp);
-    let result = write(&tmp).and_then(|()| {
-        let file = fs::OpenOptions::new()
-            .read(true)
-            .open(&tmp)
-            .map_err(|e| IngestError::io(path, "reopening the temporary file", &e))?;
-        file.sync_all().map_err(|e| IngestError::io(path, "fsync", &e))?;
-        fs::rename(&tmp, path).map_err(|e| IngestError::io(path, "renaming the temporary file into place", &e))
-    });
-    match result {
-        Ok(()) => {
-            // Make the rename itself durable; a failure here loses nothing already visible.
-            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-                if let Ok(d) = fs::File::open(dir) {
-                    let _ = d.sync_all();
-                }
-            }
-            Ok(())
-        }
-        Err(e) => {
-            let _ = fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
-}
-
-/// Writes `bytes` to `path` atomically (the helper the SER, raw and sidecar writers share).
-pub fn write_bytes_atomically(path: &Path, bytes: &[u8]) -> Result<(), IngestError> {
-    write_atomically(path, |tmp| {
-        let mut f = fs::File::create(tmp).map_err(|e| IngestError::io(path, "creating the temporary file", &e))?;
-        f.write_all(bytes).map_err(|e| IngestError::io(path, "writing", &e))
-    })
 }
 
 /// The kinds of file this module reads, decided from the name alone.
@@ -477,6 +431,7 @@ pub(crate) fn file_len(path: &Path) -> Result<u64, IngestError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::durable::temp_path_for;
 
     #[test]
     fn candidates_by_name() {
@@ -489,22 +444,6 @@ mod tests {
             assert!(!is_candidate(Path::new(no)), "{no}");
         }
         assert!(!is_candidate(&temp_path_for(Path::new("/x/y.fits"))));
-    }
-
-    #[test]
-    fn atomic_write_leaves_no_temporary_and_keeps_old_file_on_failure() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("f.bin");
-        write_bytes_atomically(&path, b"one").unwrap();
-        assert_eq!(fs::read(&path).unwrap(), b"one");
-        let err = write_atomically(&path, |tmp| {
-            fs::write(tmp, b"half").unwrap();
-            Err(IngestError::Write { path: path.clone(), reason: "simulated".into() })
-        });
-        assert!(err.is_err());
-        assert_eq!(fs::read(&path).unwrap(), b"one");
-        let names: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
-        assert_eq!(names.len(), 1, "{names:?}");
     }
 
     #[test]

@@ -521,7 +521,7 @@ pub fn write(
             out.extend_from_slice(&utc_to_ticks(t).to_le_bytes());
         }
     }
-    write_bytes_atomically(path, &out)
+    Ok(write_bytes_atomically(path, &out)?)
 }
 
 #[cfg(test)]

@@ -27,7 +27,7 @@ pub mod noise;
 mod simd;
 pub mod transforms;
 
-use std::time::Instant;
+use crate::clock::{Clock, ManualClock};
 
 use rayon::prelude::*;
 use serde::Serialize;
@@ -300,14 +300,16 @@ impl Work {
     }
 }
 
-/// Run `chain` over the frames of one pass. Fails only when no frame survives.
+/// Run `chain` over the frames of one pass, timing each step on `clock`. Fails only when no
+/// frame survives.
 pub fn run_pass(
     frames: Vec<Frame>,
     chain: &Chain,
     calib: &Calibration,
     cfg: &PreprocessConfig,
+    clock: &dyn Clock,
 ) -> Result<PreprocessedPass, PreprocessError> {
-    run_pass_with(frames, chain, calib, cfg, None)
+    run_pass_with(frames, chain, calib, cfg, None, clock)
 }
 
 /// One frame through the preprocessing a pass recorded: the same chain and settings, the pass's
@@ -320,7 +322,8 @@ pub fn preprocess_like_pass(
     calib: &Calibration,
 ) -> Result<(Frame, Vec<Decision>), PreprocessError> {
     let chain = Chain::from_list(&record.config.chain)?;
-    let mut out = run_pass_with(vec![frame], &chain, calib, &record.config, Some(record))?;
+    // One frame's step timings are not reported: a clock that stands still serves.
+    let mut out = run_pass_with(vec![frame], &chain, calib, &record.config, Some(record), &ManualClock::at(0.0))?;
     let frame = out.frames.pop().ok_or_else(|| PreprocessError::NoFramesLeft {
         n_frames: 1,
         first_reason: out.rejected.first().map(|r| r.1.clone()).unwrap_or_default(),
@@ -335,6 +338,7 @@ fn run_pass_with(
     calib: &Calibration,
     cfg: &PreprocessConfig,
     replay: Option<&PassPreprocessing>,
+    clock: &dyn Clock,
 ) -> Result<PreprocessedPass, PreprocessError> {
     let n_frames = frames.len();
     let mut record = PassPreprocessing {
@@ -353,12 +357,12 @@ fn run_pass_with(
     let mut pass_decisions = Vec::new();
     let mut timings = Vec::new();
 
-    let t = Instant::now();
+    let t = clock.now_s();
     works.par_iter_mut().for_each(sanitize);
-    timings.push(StepTiming { step: "sanitize".into(), seconds: t.elapsed().as_secs_f64() });
+    timings.push(StepTiming { step: "sanitize".into(), seconds: clock.now_s() - t });
 
     for step in &chain.steps {
-        let t = Instant::now();
+        let t = clock.now_s();
         if let Step::CropCenterResize { size, window, margin } = step {
             let window = replay.and_then(|r| r.window).or(window.map(|w| w as f64));
             let replayed = replay.map(|r| (r.registration.as_slice(), r.detection_sigma.unwrap_or(0.0)));
@@ -371,7 +375,7 @@ fn run_pass_with(
         } else {
             works.par_iter_mut().filter(|w| w.rejected.is_none()).for_each(|w| apply_step(w, step, cfg));
         }
-        timings.push(StepTiming { step: step.to_string(), seconds: t.elapsed().as_secs_f64() });
+        timings.push(StepTiming { step: step.to_string(), seconds: clock.now_s() - t });
     }
 
     // Last line of defence for "never NaN in an output": any non-finite value is masked and zeroed.

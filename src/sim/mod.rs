@@ -70,6 +70,8 @@ pub enum SimError {
     Io { path: PathBuf, reason: String },
     #[error(transparent)]
     Ingest(#[from] crate::ingest::IngestError),
+    #[error(transparent)]
+    Write(#[from] crate::durable::WriteError),
 }
 
 /// Header identity of the simulated target.

@@ -16,7 +16,7 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 
 use super::{SimError, SimPass};
-use crate::ingest::{self, fits, image16, raw, ser, HeaderCard, HeaderValue};
+use crate::ingest::{fits, image16, raw, ser, HeaderCard, HeaderValue};
 
 /// The container the frames are written in.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -119,7 +119,7 @@ pub fn write_pass(pass: &SimPass, out: &Path, format: OutputFormat) -> Result<Wr
                     pass.frames.iter().all(|f| f.cards.iter().any(|c| &c.key == key && &c.value == value))
                 });
                 let toml_path = path.with_extension("toml");
-                ingest::write_bytes_atomically(&toml_path, sc.to_toml().as_bytes())?;
+                crate::durable::write_bytes_atomically(&toml_path, sc.to_toml().as_bytes())?;
                 let adu: Vec<Vec<u16>> = pass.frames.iter().map(|f| f.adu.clone()).collect();
                 let times: Vec<_> = pass.frames.iter().map(|f| f.time).collect();
                 let spec = &pass.truth.spec;
@@ -171,7 +171,7 @@ pub fn write_pass(pass: &SimPass, out: &Path, format: OutputFormat) -> Result<Wr
     let truth_json = truth_dir.join("truth.json");
     let text = serde_json::to_string_pretty(&truth)
         .map_err(|e| SimError::Io { path: truth_json.clone(), reason: format!("cannot serialise the truth: {e}") })?;
-    ingest::write_bytes_atomically(&truth_json, text.as_bytes())?;
+    crate::durable::write_bytes_atomically(&truth_json, text.as_bytes())?;
     Ok(WrittenPass { dir: out.to_path_buf(), frame_files, truth_json, n_frames: pass.frames.len() })
 }
 

@@ -3,27 +3,17 @@
 //! name, and `Gpu` (wgpu compute shaders, `gpu`) mirrors those functions kernel by kernel, checked
 //! against them with explicit tolerances in `tests/gpu_parity.rs`.
 //!
-//! The per-call methods here (`train_rays`, `render_rays`) are the CPU's stateless interface and
-//! run the rayon kernels on either variant: a GPU keeps its field resident, so the trainer drives
-//! it through the `GpuSession` that `Backend::session` opens for a run instead. Held-out pose
-//! fitting and rendering, which call per image, stay on the CPU. `Backend::for_config` resolves
-//! `backend = "auto" | "cpu" | "gpu"` and logs which adapter will run.
+//! A training run drives its backend through one `Session` (`session.rs`), whose CPU and GPU
+//! variants each implement every operation the loop needs. Held-out pose fitting and rendering,
+//! which call per image, use the CPU's batch kernels (`cpu::train_rays`, `cpu::render_rays`)
+//! directly. `Backend::for_config` resolves `backend = "auto" | "cpu" | "gpu"` and logs which
+//! adapter will run.
 
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::camera::Camera;
-use super::composite::Composite;
-use super::cpu::{self, ChunkOut, MarchParams, RayTask};
-use super::field::{Field, FieldKind};
-use super::gpu::{GpuContext, GpuOptions, GpuSession};
-use super::model::{Appearance, Model};
-use super::occupancy::Occupancy;
+use super::field::FieldKind;
+use super::gpu::{GpuContext, GpuOptions};
 use super::{TrainConfig, TrainError};
-
-/// Rays per work item. Fixed (not derived from the thread count) so chunk boundaries, and hence
-/// the order in which gradients are summed, are the same on any machine.
-pub const CHUNK_RAYS: usize = 128;
 
 /// The `backend` setting.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -105,55 +95,6 @@ impl Backend {
             ),
         }
         Ok(backend)
-    }
-
-    /// The device side of a training run: `None` on the CPU, whose state is the host model itself.
-    pub fn session(&self, model: &Model) -> Result<Option<GpuSession>, TrainError> {
-        match self {
-            Backend::Cpu => Ok(None),
-            Backend::Gpu(ctx) => Ok(Some(GpuSession::new(ctx, model)?)),
-        }
-    }
-
-    /// Forward + backward of a batch of training rays, one `ChunkOut` per `CHUNK_RAYS` rays in order
-    /// (the rayon kernels on either variant; see the module doc).
-    pub fn train_rays(
-        &self,
-        field: &Field,
-        occ: Option<&Occupancy>,
-        cams: &[Camera],
-        appearance: &[Appearance],
-        tasks: &[RayTask],
-        mp: &MarchParams,
-    ) -> Vec<ChunkOut> {
-        let inv_n = 1.0 / tasks.len().max(1) as f32;
-        match self {
-            Backend::Cpu | Backend::Gpu(_) => tasks
-                .par_chunks(CHUNK_RAYS)
-                .map(|chunk| match field {
-                    Field::Grid(g) => cpu::grid_train_chunk(g, occ, cams, appearance, chunk, mp, inv_n),
-                    Field::Mlp(m) => cpu::mlp_train_chunk(m, occ, cams, appearance, chunk, mp, inv_n),
-                })
-                .collect(),
-        }
-    }
-
-    /// Composite a batch of rays (no appearance applied), in task order (the rayon kernels on
-    /// either variant).
-    pub fn render_rays(
-        &self,
-        field: &Field,
-        occ: Option<&Occupancy>,
-        cams: &[Camera],
-        tasks: &[RayTask],
-        mp: &MarchParams,
-    ) -> Vec<Composite> {
-        match self {
-            Backend::Cpu | Backend::Gpu(_) => tasks
-                .par_chunks(CHUNK_RAYS)
-                .flat_map_iter(|chunk| cpu::render_chunk(field, occ, cams, chunk, mp))
-                .collect(),
-        }
     }
 }
 

@@ -98,26 +98,39 @@ fn weighted_median(weight: &[f32], z: &[f32], half: f32) -> f32 {
     z[weight.len().saturating_sub(1)]
 }
 
+/// One ray's samples, front to back: density, radiance, spacing and depth of each.
+#[derive(Clone, Copy, Debug)]
+pub struct Samples<'a> {
+    pub sigma: &'a [f32],
+    pub radiance: &'a [f32],
+    pub delta: &'a [f32],
+    pub z: &'a [f32],
+}
+
+/// ∂L/∂ of a ray's composited intensity, depth and alpha.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct OutputGrad {
+    pub intensity: f32,
+    pub depth: f32,
+    pub alpha: f32,
+}
+
 /// Gradients of a loss with respect to each used sample's density and radiance, given ∂L/∂C,
 /// ∂L/∂D and ∂L/∂A of the composited intensity, depth and alpha. Samples past `fwd.n_used` get 0.
 ///
 /// With τ_m = σ_m δ_m: ∂C/∂τ_m = T_{m+1} c_m − Σ_{k>m} w_k c_k, ∂D/∂τ_m likewise with z, and
 /// ∂A/∂τ_m = T_N (the final transmittance). Suffix sums are accumulated back to front so no
 /// difference of two large sums is ever taken.
-#[allow(clippy::too_many_arguments)]
 pub fn composite_backward(
-    sigma: &[f32],
-    radiance: &[f32],
-    delta: &[f32],
-    z: &[f32],
+    samples: Samples,
     fwd: &Composite,
     scratch: &CompositeScratch,
-    d_intensity: f32,
-    d_depth: f32,
-    d_alpha: f32,
+    upstream: OutputGrad,
     d_sigma: &mut [f32],
     d_radiance: &mut [f32],
 ) {
+    let Samples { sigma, radiance, delta, z } = samples;
+    let OutputGrad { intensity: d_intensity, depth: d_depth, alpha: d_alpha } = upstream;
     let n = fwd.n_used;
     let t_final = 1.0 - fwd.alpha;
     let mut suffix_c = 0.0f32;

@@ -12,13 +12,49 @@
 use super::camera::{dot, Camera, CameraGrad, Ray};
 use super::composite::{
     appearance_backward, apply_appearance, composite_backward, composite_forward, with_median_depth, Composite,
-    CompositeScratch,
+    CompositeScratch, OutputGrad, Samples,
 };
 use super::field::grid::{DenseGrid, GridEval, GridGradRecord, GridLoc, ShBasis};
 use super::field::mlp::{Mlp, MlpCache};
 use super::field::Field;
 use super::model::Appearance;
 use super::occupancy::Occupancy;
+use rayon::prelude::*;
+
+/// Rays per work item. Fixed (not derived from the thread count) so chunk boundaries, and hence
+/// the order in which gradients are summed, are the same on any machine.
+pub const CHUNK_RAYS: usize = 128;
+
+/// Forward + backward of a batch of training rays on the calling rayon pool, one `ChunkOut` per
+/// `CHUNK_RAYS` rays in order.
+pub fn train_rays(
+    field: &Field,
+    occ: Option<&Occupancy>,
+    cams: &[Camera],
+    appearance: &[Appearance],
+    tasks: &[RayTask],
+    mp: &MarchParams,
+) -> Vec<ChunkOut> {
+    let inv_n = 1.0 / tasks.len().max(1) as f32;
+    tasks
+        .par_chunks(CHUNK_RAYS)
+        .map(|chunk| match field {
+            Field::Grid(g) => grid_train_chunk(g, occ, cams, appearance, chunk, mp, inv_n),
+            Field::Mlp(m) => mlp_train_chunk(m, occ, cams, appearance, chunk, mp, inv_n),
+        })
+        .collect()
+}
+
+/// Composite a batch of rays (no appearance applied) on the calling rayon pool, in task order.
+pub fn render_rays(
+    field: &Field,
+    occ: Option<&Occupancy>,
+    cams: &[Camera],
+    tasks: &[RayTask],
+    mp: &MarchParams,
+) -> Vec<Composite> {
+    tasks.par_chunks(CHUNK_RAYS).flat_map_iter(|chunk| render_chunk(field, occ, cams, chunk, mp)).collect()
+}
 
 /// One training or rendering ray: a pixel of a frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -261,15 +297,10 @@ pub fn grid_train_chunk(
         buf.d_sigma.resize(n, 0.0);
         buf.d_radiance.resize(n, 0.0);
         composite_backward(
-            &buf.sigma,
-            &buf.radiance,
-            &buf.delta,
-            &buf.z,
+            Samples { sigma: &buf.sigma, radiance: &buf.radiance, delta: &buf.delta, z: &buf.z },
             &comp,
             &buf.scratch,
-            d_c,
-            0.0,
-            d_alpha,
+            OutputGrad { intensity: d_c, depth: 0.0, alpha: d_alpha },
             &mut buf.d_sigma,
             &mut buf.d_radiance,
         );
@@ -434,15 +465,10 @@ pub fn mlp_train_chunk(
             out.prior += (mp.bg_alpha_weight * comp.alpha * comp.alpha) as f64;
         }
         composite_backward(
-            &sigma[s.clone()],
-            &radiance[s.clone()],
-            &delta,
-            &batch.z[s.clone()],
+            Samples { sigma: &sigma[s.clone()], radiance: &radiance[s.clone()], delta: &delta, z: &batch.z[s.clone()] },
             &comp,
             &scratch,
-            d_c,
-            0.0,
-            d_alpha,
+            OutputGrad { intensity: d_c, depth: 0.0, alpha: d_alpha },
             &mut d_sigma[s.clone()],
             &mut d_radiance[s],
         );

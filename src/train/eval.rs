@@ -10,11 +10,10 @@ use serde::{Deserialize, Serialize};
 use super::adam::{AdamParams, AdamState};
 use super::camera::{mat_mul, project_to_so3, rotation_angle_deg, transpose, Camera, Mat3};
 use super::cpu::RayTask;
+use super::frames::resample_frame;
 use super::model::{Appearance, Model};
 use super::render::{render_params, render_view};
 use super::rng::Rng;
-use super::trainer::resample_frame;
-use super::Backend;
 use crate::frame::Frame;
 use crate::metrics;
 
@@ -133,7 +132,7 @@ pub fn fit_heldout(model: &Model, target: &Frame, init: Camera, cfg: &EvalConfig
                     }
                 })
                 .collect();
-            let chunks = Backend::Cpu.train_rays(&model.field, occ, std::slice::from_ref(&cam), &[app], &tasks, &mp);
+            let chunks = super::cpu::train_rays(&model.field, occ, std::slice::from_ref(&cam), &[app], &tasks, &mp);
             let mut g = [0.0f64; 8];
             for c in &chunks {
                 for r in &c.cam {

@@ -7,11 +7,16 @@
 //! frames held out for evaluation never steer training: early stopping watches a validation split
 //! of the *training* pixels. Randomness is a pure function of (seed, step), and gradient chunks are
 //! merged in a fixed order, so a run is bit-identical for a seed whatever the thread count, and a
-//! resumed run continues the same curve. Submodules:
-//! `camera` (pixel → ray and back), `field` (grid, MLP), `encoding` (positional + BARF window),
-//! `composite` (volume rendering), `adam`, `occupancy`, `cpu` (the reference kernels), `backend`
-//! (the closed backend enum), `trainer` (the loop), `checkpoint` (safetensors), `eval` (held-out pose
-//! fit and metrics), `render` (images from a model).
+//! resumed run continues the same curve. Time comes from the caller's `Clock`.
+//!
+//! Submodules, leaves first: `camera` (pixel → ray and back), `field` (grid, MLP), `encoding`
+//! (positional + BARF window), `composite` (volume rendering), `adam`, `rng`, `frames` (frames as
+//! training sees them), `occupancy` (the bitfield and its refresh), `priors` (camera priors),
+//! `registration` (sequential registration), `cpu` (the reference kernels), `gpu` (their wgpu
+//! twins), `backend` (the closed backend enum), `model`, `checkpoint` (safetensors), `render`
+//! (images from a model), `eval` (held-out pose fit and metrics); then the run: `session` (the
+//! backend's state for one run), `setup` (what a run fixes first), `run` (the steps), `search`
+//! (the sweep search, whose trials are runs) and `trainer` (a run end to end).
 
 pub mod adam;
 pub mod backend;
@@ -22,15 +27,23 @@ pub mod cpu;
 pub mod encoding;
 pub mod eval;
 pub mod field;
+pub mod frames;
 pub mod gpu;
 pub mod model;
 pub mod occupancy;
+mod priors;
+mod registration;
 pub mod render;
 pub mod rng;
+mod run;
+mod search;
+mod session;
+mod setup;
 mod trainer;
 
 use serde::{Deserialize, Serialize};
 
+use crate::clock::Clock;
 use crate::frame::Frame;
 
 pub use backend::{Backend, BackendChoice};
@@ -576,14 +589,16 @@ pub enum TrainError {
 }
 
 /// Train a model of one pass. `resume` continues a checkpointed run of the same input and config.
-/// `progress` is called after every step and may stop the run.
+/// `progress` is called after every step and may stop the run. The time budget and the search's
+/// share of it are read on `clock` (`clock::SystemClock` in the product).
 pub fn train(
     input: &TrainInput,
     cfg: &TrainConfig,
     resume: Option<Model>,
     progress: &mut dyn FnMut(&Progress) -> Control,
+    clock: &dyn Clock,
 ) -> Result<TrainOutcome, TrainError> {
-    trainer::run(input, cfg, resume, progress, Backend::for_config(cfg)?)
+    trainer::run(input, cfg, resume, progress, Backend::for_config(cfg)?, clock)
 }
 
-pub use trainer::{prepare_frames, resample_frame, PreparedFrames};
+pub use frames::{prepare_frames, resample_frame, PreparedFrames};

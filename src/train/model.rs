@@ -292,7 +292,7 @@ impl Model {
     pub fn with_field(field: Field, cameras: CameraSet, width: usize, height: usize, config: TrainConfig) -> Model {
         let n_frames = cameras.n_frames();
         let n_cam = cameras.n_params() + 2 * n_frames;
-        let occ_res = super::trainer::occupancy_res(&field);
+        let occ_res = super::occupancy::occupancy_res(&field);
         Model {
             optim: OptimState {
                 field: AdamState::new(field.n_params()),

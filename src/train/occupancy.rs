@@ -3,6 +3,19 @@
 //! resolution). It is rebuilt from the field every few steps, dilated by one cell so a surface moving
 //! with the poses is not cut off, and kept all-occupied during warm-up. It never changes the value of
 //! a render, only which samples are evaluated: a sample in an empty cell has α below the threshold.
+//! `refresh_occupancy` is the CPU twin of `shaders/refresh_occupancy.wgsl`.
+
+use super::field::grid::{softplus, DENSITY_SCALE};
+use super::field::mlp::MlpCache;
+use super::field::Field;
+use super::rng::Rng;
+
+/// Occupancy resolution (cells per axis) for the MLP field, whose refresh costs one network
+/// evaluation per cell: 16³ keeps a refresh near half a second on 2 cores.
+pub const MLP_OCCUPANCY_RES: usize = 16;
+
+/// Jittered probes per MLP occupancy cell: a thin panel between cell centres is found by some.
+const MLP_OCCUPANCY_PROBES: usize = 4;
 
 /// A cubic bitfield of `res`³ cells over [-1, 1]³.
 #[derive(Clone, Debug, PartialEq)]
@@ -104,5 +117,103 @@ impl Occupancy {
         }
         let bits = bytes.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect();
         Some(Occupancy { res, bits })
+    }
+}
+
+/// Cells per axis of the occupancy of `field`: one per grid voxel, `MLP_OCCUPANCY_RES` for the MLP.
+pub fn occupancy_res(field: &Field) -> usize {
+    match field {
+        Field::Grid(g) => g.res - 1,
+        Field::Mlp(_) => MLP_OCCUPANCY_RES,
+    }
+}
+
+/// Rebuild the occupancy bitfield from the field. For the grid the test is exact: trilinear
+/// interpolation cannot exceed the largest corner, and softplus is monotone, so a voxel whose
+/// corners all have α below the threshold has no sample above it. The MLP has no such bound, so each
+/// of its cells is probed at `MLP_OCCUPANCY_PROBES` jittered points (drawn from `probe_seed`),
+/// through the encoding window `c2f` that training uses now: the fully open encoding of a network
+/// still trained on low frequencies is not the field being rendered. The result is dilated by one
+/// cell. A field with no cell above the threshold keeps every cell: an empty bitfield evaluates no
+/// sample, so no gradient could ever bring matter back (the paper MLP on the reference pass was
+/// culled to nothing this way 150 steps in, and its loss rose from then on).
+pub fn refresh_occupancy(field: &Field, threshold: f32, sample_step: f32, c2f: &[f32], probe_seed: u64) -> Occupancy {
+    let sigma_min = -(1.0 - threshold).ln() / sample_step;
+    let occ = match field {
+        Field::Grid(g) => {
+            let r = g.res;
+            let hot: Vec<bool> =
+                g.values.chunks_exact(g.channels).map(|v| softplus(v[0]) * DENSITY_SCALE > sigma_min).collect();
+            let cells = r - 1;
+            let mut occ = Occupancy::empty(cells);
+            for k in 0..cells {
+                for j in 0..cells {
+                    for i in 0..cells {
+                        let any = (0..8).any(|c| hot[(i + (c & 1)) + r * ((j + (c >> 1 & 1)) + r * (k + (c >> 2)))]);
+                        if any {
+                            let cell = (k * cells + j) * cells + i;
+                            occ.bits[cell >> 6] |= 1 << (cell & 63);
+                        }
+                    }
+                }
+            }
+            occ
+        }
+        Field::Mlp(m) => {
+            let r = MLP_OCCUPANCY_RES;
+            let cell = 2.0 / r as f32;
+            let mut rng = Rng::for_step(probe_seed, 0, 0x4F43_43);
+            let mut pts = Vec::with_capacity(r * r * r * MLP_OCCUPANCY_PROBES);
+            for k in 0..r {
+                for j in 0..r {
+                    for i in 0..r {
+                        for _ in 0..MLP_OCCUPANCY_PROBES {
+                            let mut c = |a: usize| -1.0 + (a as f32 + rng.next_f32()) * cell;
+                            pts.push([c(i), c(j), c(k)]);
+                        }
+                    }
+                }
+            }
+            let dirs = vec![[0.0f32, 0.0, 1.0]; pts.len()];
+            let c2f = if c2f.len() == m.spec.pos_freqs { c2f.to_vec() } else { vec![1.0f32; m.spec.pos_freqs] };
+            let mut cache = MlpCache::default();
+            let (sigma, _) = m.forward(&pts, &dirs, &c2f, &mut cache);
+            let mut occ = Occupancy::empty(r);
+            for (x, s) in pts.iter().zip(&sigma) {
+                if *s > sigma_min {
+                    occ.mark(*x);
+                }
+            }
+            occ
+        }
+    };
+    if occ.fraction() == 0.0 {
+        Occupancy::full(occ.res)
+    } else {
+        occ.dilated()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::field::grid::DenseGrid;
+    use crate::train::field::mlp::{Mlp, MlpSpec};
+
+    #[test]
+    fn an_occupancy_refresh_that_finds_nothing_keeps_every_cell() {
+        // A field with no density anywhere: culling every cell would stop training for good.
+        let mut grid = DenseGrid::new(9, 0);
+        grid.values.chunks_exact_mut(2).for_each(|v| v.copy_from_slice(&[-20.0, 0.0]));
+        let occ = refresh_occupancy(&Field::Grid(grid.clone()), 0.01, 0.05, &[], 0);
+        assert_eq!(occ, Occupancy::full(8));
+        // One hot vertex: its eight cells, dilated by one (a 4³ block at the corner of the box).
+        grid.values[0] = 5.0;
+        let occ = refresh_occupancy(&Field::Grid(grid), 0.01, 0.05, &[], 0);
+        assert!((occ.fraction() - 8.0 / 512.0).abs() < 1e-9, "{}", occ.fraction());
+        // The fresh network is transparent (σ = 0.01 per unit, under the threshold): all kept.
+        let mlp = Mlp::new(MlpSpec { width: 16, depth: 3, skip: 1, pos_freqs: 2, dir_freqs: 1, head_width: 8 }, 3);
+        let occ = refresh_occupancy(&Field::Mlp(mlp), 0.01, 0.05, &[0.0, 0.0], 9);
+        assert_eq!(occ, Occupancy::full(MLP_OCCUPANCY_RES));
     }
 }

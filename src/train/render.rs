@@ -13,7 +13,6 @@ use super::cpu::{MarchParams, RayTask};
 use super::encoding::c2f_weights;
 use super::field::Field;
 use super::model::Model;
-use super::Backend;
 
 /// A rendered view, row-major, `width` × `height`.
 #[derive(Clone, Debug, PartialEq)]
@@ -64,7 +63,7 @@ pub fn render_view(model: &Model, camera: &Camera, width: usize, height: usize) 
         .map(|i| RayTask { frame: 0, u: (i % width) as u32, v: (i / width) as u32, target: 0.0, jitter: 0.5 })
         .collect();
     let occ = model.config.occupancy.then_some(&model.occupancy);
-    let comps = Backend::Cpu.render_rays(&model.field, occ, std::slice::from_ref(camera), &tasks, &mp);
+    let comps = super::cpu::render_rays(&model.field, occ, std::slice::from_ref(camera), &tasks, &mp);
     let mut view = RenderedView {
         width,
         height,

@@ -1,6 +1,7 @@
-//! What the daemon tests (`tests/daemon.rs`, `tests/slurm.rs`) share: the binary under test, a
-//! running `satd run` child whose JSON log lines are read back as events, and polling helpers.
-//! Each test file builds its own site (folders, config, executor) around these.
+//! What the daemon tests (`tests/daemon.rs`, `tests/slurm.rs`) share: the binary under test, an
+//! installation (`Site`: drop, state and output folders and a config file), a running `satd run`
+//! child whose JSON log lines are read back as events, and polling helpers. Each test file writes
+//! its own configuration (executor, timings) into its sites.
 
 // Each test crate uses a different subset of these helpers.
 #![allow(dead_code)]
@@ -11,6 +12,94 @@ use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
+
+/// One installation: drop, state and output folders under a temporary root and a config file
+/// pointing at them. Every command it runs gets its `--set` overrides and its environment.
+pub struct Site {
+    pub dir: tempfile::TempDir,
+    pub drop: PathBuf,
+    pub state: PathBuf,
+    pub out: PathBuf,
+    pub config: PathBuf,
+    pub sets: Vec<String>,
+    /// Environment of every command (`SLURM_CONF` for a test cluster).
+    pub env: Vec<(String, PathBuf)>,
+    /// How many daemons this site has started (each start logs to its own file).
+    pub n_starts: usize,
+}
+
+impl Site {
+    /// A site whose config is `[paths]` (state and output folders) followed by `body`, in which
+    /// `{drop}` stands for the drop folder's path.
+    pub fn with_config(body: &str, sets: Vec<String>) -> Site {
+        let dir = tempfile::tempdir().unwrap();
+        let drop = dir.path().join("drop");
+        let state = dir.path().join("state");
+        let out = dir.path().join("out");
+        fs::create_dir_all(&drop).unwrap();
+        let config = dir.path().join("satd.toml");
+        let text = format!(
+            "[paths]\nstate_dir = \"{}\"\noutput_dir = \"{}\"\n\n{}",
+            state.display(),
+            out.display(),
+            body.replace("{drop}", &drop.display().to_string())
+        );
+        fs::write(&config, text).unwrap();
+        Site { dir, drop, state, out, config, sets, env: Vec::new(), n_starts: 0 }
+    }
+
+    pub fn command(&self, args: &[&str]) -> Command {
+        let mut c = site_command(&self.config, &self.sets, args);
+        for (k, v) in &self.env {
+            c.env(k, v);
+        }
+        c
+    }
+
+    pub fn run(&self, args: &[&str]) -> Output {
+        self.command(args).output().expect("satd runs")
+    }
+
+    pub fn status(&self) -> Value {
+        status_json(self.command(&["status", "--json"]))
+    }
+
+    /// `satd run` on this site; each start's log goes to its own file.
+    pub fn start(&mut self) -> Daemon {
+        self.n_starts += 1;
+        Daemon::spawn(self.command(&["run"]), self.dir.path(), self.n_starts)
+    }
+
+    /// A simulated tiny pass (8 FITS frames) of `target`, outside the drop folder.
+    pub fn simulate(&self, target: &str, seed: u64) -> Vec<PathBuf> {
+        let out = self.dir.path().join(format!("sim-{seed}"));
+        let o = Command::new(satd_bin())
+            .args(["simulate", "--preset", "tiny", "--seed", &seed.to_string(), "--target", target, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "simulate: {}", text(&o));
+        let mut frames: Vec<PathBuf> = fs::read_dir(&out)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "fits"))
+            .collect();
+        frames.sort();
+        assert_eq!(frames.len(), 8, "the tiny preset has 8 frames");
+        frames
+    }
+
+    pub fn quarantine(&self) -> PathBuf {
+        self.state.join("quarantine")
+    }
+
+    /// A folder on the drop's filesystem but outside it, for `mv`-style arrivals.
+    pub fn outside(&self) -> PathBuf {
+        let p = self.dir.path().join("outside");
+        fs::create_dir_all(&p).unwrap();
+        p
+    }
+}
 
 /// Settings for training small enough that a tiny pass publishes in seconds.
 pub const FAST_TRAINING: &[&str] = &[

@@ -159,13 +159,13 @@ impl Mlp {
             let layer = self.layers[l];
             let mut out = bias_rows(&self.params[layer.b..layer.b + layer.n_out], n);
             if l == 0 {
-                mm_acc(&mut out, &cache.enc, &self.params[layer.w..], n, pe, s.width, pe, 0);
+                mm_acc(&mut out, &cache.enc, &self.params[layer.w..], (n, pe, s.width));
             } else {
                 let prev = &cache.h[l - 1];
-                mm_acc(&mut out, prev, &self.params[layer.w..], n, s.width, s.width, s.width, 0);
+                mm_acc(&mut out, prev, &self.params[layer.w..], (n, s.width, s.width));
                 if l == s.skip {
                     let w_enc = &self.params[layer.w + s.width * s.width..];
-                    mm_acc(&mut out, &cache.enc, w_enc, n, pe, s.width, pe, 0);
+                    mm_acc(&mut out, &cache.enc, w_enc, (n, pe, s.width));
                 }
             }
             out.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -174,18 +174,18 @@ impl Mlp {
         let last = &cache.h[s.depth - 1];
         let ls = self.layers[s.depth];
         let mut sigma_raw = bias_rows(&self.params[ls.b..ls.b + 1], n);
-        mm_acc(&mut sigma_raw, last, &self.params[ls.w..], n, s.width, 1, s.width, 0);
+        mm_acc(&mut sigma_raw, last, &self.params[ls.w..], (n, s.width, 1));
         let lf = self.layers[s.depth + 1];
         let mut feat = bias_rows(&self.params[lf.b..lf.b + s.width], n);
-        mm_acc(&mut feat, last, &self.params[lf.w..], n, s.width, s.width, s.width, 0);
+        mm_acc(&mut feat, last, &self.params[lf.w..], (n, s.width, s.width));
         let lh = self.layers[s.depth + 2];
         let mut head = bias_rows(&self.params[lh.b..lh.b + s.head_width], n);
-        mm_acc(&mut head, &feat, &self.params[lh.w..], n, s.width, s.head_width, s.width, 0);
-        mm_acc(&mut head, &cache.dir_enc, &self.params[lh.w + s.width * s.head_width..], n, de, s.head_width, de, 0);
+        mm_acc(&mut head, &feat, &self.params[lh.w..], (n, s.width, s.head_width));
+        mm_acc(&mut head, &cache.dir_enc, &self.params[lh.w + s.width * s.head_width..], (n, de, s.head_width));
         head.iter_mut().for_each(|v| *v = v.max(0.0));
         let lr = self.layers[s.depth + 3];
         let mut rad_raw = bias_rows(&self.params[lr.b..lr.b + 1], n);
-        mm_acc(&mut rad_raw, &head, &self.params[lr.w..], n, s.head_width, 1, s.head_width, 0);
+        mm_acc(&mut rad_raw, &head, &self.params[lr.w..], (n, s.head_width, 1));
         let sigma: Vec<f32> = sigma_raw.iter().map(|&r| r.max(0.0)).collect();
         let radiance: Vec<f32> = rad_raw.iter().map(|&r| 1.0 / (1.0 + (-r).exp())).collect();
         cache.sigma_raw = sigma_raw;
@@ -239,18 +239,18 @@ impl Mlp {
         let lr = self.layers[s.depth + 3];
         let mut d_head = vec![0.0f32; n * hw];
         let g_rad = grad.as_deref_mut().map(|g| &mut g[lr.w..lr.b + 1]);
-        mm_back(&mut d_head, g_rad, &cache.head, &d_rad_raw, &self.params[lr.w..], n, hw, 1, hw, 0);
+        mm_back(&mut d_head, g_rad, &cache.head, &d_rad_raw, &self.params[lr.w..], (n, hw, 1));
         relu_mask(&mut d_head, &cache.head);
         // View-dependent layer: input [feat, γ(dir)].
         let lh = self.layers[s.depth + 2];
         let mut d_feat = vec![0.0f32; n * w];
         let mut d_dir_enc = vec![0.0f32; n * de];
-        mm_back_x(&mut d_feat, &d_head, &self.params[lh.w..], n, w, hw, w, 0);
-        mm_back_x(&mut d_dir_enc, &d_head, &self.params[lh.w + w * hw..], n, de, hw, de, 0);
+        mm_back_x(&mut d_feat, &d_head, &self.params[lh.w..], (n, w, hw));
+        mm_back_x(&mut d_dir_enc, &d_head, &self.params[lh.w + w * hw..], (n, de, hw));
         if let Some(grad) = grad.as_deref_mut() {
             let (gw, gb) = split_grad(grad, lh);
-            mm_back_w(&mut gw[..w * hw], &cache.feat, &d_head, n, w, hw, w, 0);
-            mm_back_w(&mut gw[w * hw..], &cache.dir_enc, &d_head, n, de, hw, de, 0);
+            mm_back_w(&mut gw[..w * hw], &cache.feat, &d_head, (n, w, hw));
+            mm_back_w(&mut gw[w * hw..], &cache.dir_enc, &d_head, (n, de, hw));
             add_bias_grad(gb, &d_head, n, hw);
         }
         // Feature and density heads both read the last trunk layer.
@@ -258,11 +258,11 @@ impl Mlp {
         let mut d_h = vec![0.0f32; n * w];
         let lf = self.layers[s.depth + 1];
         let g_feat = grad.as_deref_mut().map(|g| &mut g[lf.w..lf.b + w]);
-        mm_back(&mut d_h, g_feat, last, &d_feat, &self.params[lf.w..], n, w, w, w, 0);
+        mm_back(&mut d_h, g_feat, last, &d_feat, &self.params[lf.w..], (n, w, w));
         let d_sigma_raw: Vec<f32> = (0..n).map(|i| if cache.sigma_raw[i] > 0.0 { d_sigma[i] } else { 0.0 }).collect();
         let ls = self.layers[s.depth];
         let g_sigma = grad.as_deref_mut().map(|g| &mut g[ls.w..ls.b + 1]);
-        mm_back(&mut d_h, g_sigma, last, &d_sigma_raw, &self.params[ls.w..], n, w, 1, w, 0);
+        mm_back(&mut d_h, g_sigma, last, &d_sigma_raw, &self.params[ls.w..], (n, w, 1));
         // Trunk, back to front.
         let mut d_enc = vec![0.0f32; n * pe];
         for l in (0..s.depth).rev() {
@@ -275,19 +275,19 @@ impl Mlp {
             if let Some(grad) = grad.as_deref_mut() {
                 let (gw, gb) = split_grad(grad, layer);
                 add_bias_grad(gb, &d_h, n, w);
-                mm_back_w(&mut gw[..n_in * w], x_in, &d_h, n, n_in, w, n_in, 0);
+                mm_back_w(&mut gw[..n_in * w], x_in, &d_h, (n, n_in, w));
                 if skip {
-                    mm_back_w(&mut gw[w * w..], &cache.enc, &d_h, n, pe, w, pe, 0);
+                    mm_back_w(&mut gw[w * w..], &cache.enc, &d_h, (n, pe, w));
                 }
             }
             if skip {
-                mm_back_x(&mut d_enc, &d_h, &self.params[layer.w + w * w..], n, pe, w, pe, 0);
+                mm_back_x(&mut d_enc, &d_h, &self.params[layer.w + w * w..], (n, pe, w));
             }
             if l == 0 {
-                mm_back_x(&mut d_enc, &d_h, &self.params[layer.w..], n, pe, w, pe, 0);
+                mm_back_x(&mut d_enc, &d_h, &self.params[layer.w..], (n, pe, w));
             } else {
                 let mut d_prev = vec![0.0f32; n * w];
-                mm_back_x(&mut d_prev, &d_h, &self.params[layer.w..], n, w, w, w, 0);
+                mm_back_x(&mut d_prev, &d_h, &self.params[layer.w..], (n, w, w));
                 d_h = d_prev;
             }
         }
@@ -370,62 +370,33 @@ fn gemm_acc(
     }
 }
 
-/// y[b, o] += Σ_i x[b, x_off + i] · w[i, o] for b < n, i < n_in (x rows of stride `x_stride`).
-#[allow(clippy::too_many_arguments)]
-pub fn mm_acc(y: &mut [f32], x: &[f32], w: &[f32], n: usize, n_in: usize, n_out: usize, x_stride: usize, x_off: usize) {
-    gemm_acc((n, n_in, n_out), x.get(x_off..).unwrap_or(&[]), (x_stride, 1), w, (n_out, 1), y, n_out);
+/// The shape of one layer's product over a batch: (rows n, inputs n_in, outputs n_out). Inputs
+/// are rows of n_in values, weights are n_in × n_out row-major.
+type Dims = (usize, usize, usize);
+
+/// y[b, o] += Σ_i x[b, i] · w[i, o] for b < n, i < n_in.
+pub fn mm_acc(y: &mut [f32], x: &[f32], w: &[f32], (n, n_in, n_out): Dims) {
+    gemm_acc((n, n_in, n_out), x, (n_in, 1), w, (n_out, 1), y, n_out);
 }
 
-/// dx[b, dx_off + i] += Σ_o dy[b, o] · w[i, o].
-#[allow(clippy::too_many_arguments)]
-pub fn mm_back_x(
-    dx: &mut [f32],
-    dy: &[f32],
-    w: &[f32],
-    n: usize,
-    n_in: usize,
-    n_out: usize,
-    dx_stride: usize,
-    dx_off: usize,
-) {
-    let Some(dx) = dx.get_mut(dx_off..) else { return };
-    gemm_acc((n, n_out, n_in), dy, (n_out, 1), w, (1, n_out), dx, dx_stride);
+/// dx[b, i] += Σ_o dy[b, o] · w[i, o].
+pub fn mm_back_x(dx: &mut [f32], dy: &[f32], w: &[f32], (n, n_in, n_out): Dims) {
+    gemm_acc((n, n_out, n_in), dy, (n_out, 1), w, (1, n_out), dx, n_in);
 }
 
-/// dw[i, o] += Σ_b x[b, x_off + i] · dy[b, o].
-#[allow(clippy::too_many_arguments)]
-pub fn mm_back_w(
-    dw: &mut [f32],
-    x: &[f32],
-    dy: &[f32],
-    n: usize,
-    n_in: usize,
-    n_out: usize,
-    x_stride: usize,
-    x_off: usize,
-) {
-    gemm_acc((n_in, n, n_out), x.get(x_off..).unwrap_or(&[]), (1, x_stride), dy, (n_out, 1), dw, n_out);
+/// dw[i, o] += Σ_b x[b, i] · dy[b, o].
+pub fn mm_back_w(dw: &mut [f32], x: &[f32], dy: &[f32], (n, n_in, n_out): Dims) {
+    gemm_acc((n_in, n, n_out), x, (1, n_in), dy, (n_out, 1), dw, n_out);
 }
 
 /// Both backward products of a layer whose weights and bias are contiguous in `g` (weights then
 /// bias); only ∂L/∂x without `g`.
-#[allow(clippy::too_many_arguments)]
-fn mm_back(
-    dx: &mut [f32],
-    g: Option<&mut [f32]>,
-    x: &[f32],
-    dy: &[f32],
-    w: &[f32],
-    n: usize,
-    n_in: usize,
-    n_out: usize,
-    x_stride: usize,
-    x_off: usize,
-) {
-    mm_back_x(dx, dy, w, n, n_in, n_out, x_stride, x_off);
+fn mm_back(dx: &mut [f32], g: Option<&mut [f32]>, x: &[f32], dy: &[f32], w: &[f32], dims: Dims) {
+    mm_back_x(dx, dy, w, dims);
     if let Some(g) = g {
+        let (n, n_in, n_out) = dims;
         let (gw, gb) = g.split_at_mut(n_in * n_out);
-        mm_back_w(gw, x, dy, n, n_in, n_out, x_stride, x_off);
+        mm_back_w(gw, x, dy, dims);
         add_bias_grad(gb, dy, n, n_out);
     }
 }

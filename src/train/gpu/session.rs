@@ -38,7 +38,7 @@ const WG: u32 = 64;
 #[derive(Clone, Debug, PartialEq)]
 pub struct FieldStep {
     /// Learning rate of each grid channel, as `AdamState::step_sparse_channels` takes them
-    /// (`trainer::grid_channel_lrs`): one per channel, or a single one for all.
+    /// (`run::grid_channel_lrs`): one per channel, or a single one for all.
     pub channel_lr: Vec<f64>,
     /// Adam's step count after this step (bias correction), as `AdamState::t` would be.
     pub adam_t: u64,
@@ -977,7 +977,7 @@ mod tests {
             let channels = grid.channels;
             let model = grid_model(grid);
             let (threshold, step) = (0.01f32, 0.05f32);
-            let want = crate::train::trainer::refresh_occupancy(&model.field, threshold, step, &[], 0);
+            let want = crate::train::occupancy::refresh_occupancy(&model.field, threshold, step, &[], 0);
             assert!((0.05..0.9).contains(&want.fraction()), "the test needs a partly empty box: {}", want.fraction());
             let mut s = GpuSession::new(ctx, &model).unwrap();
             s.refresh_occupancy(threshold, step).unwrap();
@@ -1030,7 +1030,7 @@ mod tests {
             assert_eq!(s.page_vertices(), n, "one page holds the whole grid");
             let (threshold, step) = (0.01f32, 0.02f32);
             s.refresh_occupancy(threshold, step).unwrap();
-            let want = crate::train::trainer::refresh_occupancy(&model.field, threshold, step, &[], 0);
+            let want = crate::train::occupancy::refresh_occupancy(&model.field, threshold, step, &[], 0);
             assert!(want.fraction() > 0.0 && want.fraction() < 0.05, "matter in the far corner: {}", want.fraction());
             assert_eq!(s.occupancy().unwrap(), want);
         } else {

@@ -1,0 +1,299 @@
+//! The sweep search: which shared rotation (axis and size of the pass's sweep) the cameras start
+//! from, chosen by short training runs from candidate starts, each scored on frames it never
+//! trained on. Its trials are ordinary `Run`s of a cheaper configuration (`trial_config`).
+
+use super::adam::AdamState;
+use super::backend::Backend;
+use super::eval::init_heldout_camera;
+use super::field::Field;
+use super::frames::{frame_loss_terms, prepare_frames, PreparedFrames};
+use super::model::Model;
+use super::render::render_view;
+use super::run::{psnr_from_mse, Run};
+use super::setup::setup;
+use super::{Control, Registration, SearchProbes, SearchScore, TrainConfig, TrainError, TrainInput};
+use crate::clock::Deadline;
+
+/// Try sweep starts in short runs and return the shared path of the one that best predicts
+/// frames it never saw. Each trial leaves out every fourth training frame in time (the probes),
+/// runs the real schedule compressed into `sweep_search_steps` with rotations frozen for the first
+/// half while the field forms, and then renders each probe from the pose its neighbours imply.
+/// Scoring on left-out *frames* is the point: validation pixels of trained frames reward a start
+/// that lets the field fit every frame on its own (a wrong, large sweep does that best), whereas a
+/// frame between two others is only predicted by a field and path consistent across views.
+/// Candidate axes lie in the image plane (a straight pass turns the line of sight about an axis
+/// perpendicular to it), 45° apart, each in one sense first and in both for the finalist; the
+/// optimiser refines axis and rate afterwards.
+/// `training` is the training frames in time order (`Setup::time_order`); no trial starts once
+/// `deadline` has passed.
+pub(super) fn search_sweep(
+    input: &TrainInput,
+    cfg: &TrainConfig,
+    base: &Model,
+    training: &[usize],
+    deadline: Deadline,
+    backend: Backend,
+    pool: &rayon::ThreadPool,
+) -> Result<([f64; 3], f64), TrainError> {
+    let n = training.len();
+    let probes: Vec<usize> = match cfg.search_probes {
+        SearchProbes::Interleaved => {
+            training.iter().copied().enumerate().filter(|(k, _)| k % 4 == 2).map(|(_, f)| f).collect()
+        }
+        SearchProbes::Ends => {
+            let k = (n / 8).max(1);
+            training[..k].iter().chain(&training[n.saturating_sub(k)..]).copied().collect()
+        }
+    };
+    if training.len() < 8 || probes.len() < 2 {
+        tracing::warn!(n_training = training.len(), "too few frames for a sweep search; starting from no sweep");
+        return Ok(([0.0; 3], 0.0));
+    }
+    let mut probe_input = input.clone();
+    probe_input.heldout.extend(&probes);
+    let kept: Vec<usize> = training.iter().copied().filter(|f| !probes.contains(f)).collect();
+    let targets = prepare_frames(&input.frames, cfg.train_resolution, &kept)?;
+    let mut probe_base = base.clone();
+    probe_base.heldout = probe_input.heldout.clone();
+    // Trials fit at the search's own view-dependent degree: a trial has only to tell basins apart,
+    // and a degree-0 trial step costs about half of a degree-2 one.
+    if let Field::Grid(g) = &probe_base.field {
+        probe_base.field = Field::Grid(g.with_sh_degree(cfg.search_sh_degree));
+        probe_base.optim.field = AdamState::new(probe_base.field.n_params());
+    }
+    let trials =
+        SweepTrials { input: &probe_input, cfg, base: &probe_base, probes: &probes, targets: &targets, deadline };
+
+    // Round one tries each axis in one sense only: a start and its mirror image (the opposite
+    // sense, a depth-reversed object) score alike until self-occlusion and shadows are fitted
+    // (on the reference pass the 30° pair scored 41.02 and 41.07 dB, the 21° diagonal pair 40.71
+    // and 40.64 dB), so telling them apart is the longer second round's job. Round two re-runs
+    // the best start, its mirror, and the best start of another axis or size three times longer.
+    // A shorter first round does not thin the field safely: at a third of the steps every trial
+    // still favours the smallest sweeps, and on the reference pass the 30° starts (the truth's)
+    // ranked below all 15° ones and the no-sweep start.
+    let mut candidates = vec![[0.0; 3]];
+    for &deg in &cfg.sweep_search_deg {
+        let r = deg.to_radians();
+        for k in 0..4 {
+            let phi = k as f64 * std::f64::consts::FRAC_PI_4;
+            candidates.push([r * phi.cos(), r * phi.sin(), 0.0]);
+        }
+    }
+    let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
+    let mut scored = trials.run(&candidates, steps, backend, pool)?;
+    scored.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let mirror = |a: [f64; 3]| [-a[0], -a[1], a[2]];
+    let mut finalists: Vec<[f64; 3]> = Vec::new();
+    if let Some(&(best, _, _)) = scored.first() {
+        finalists.push(best);
+        if best != [0.0; 3] {
+            finalists.push(mirror(best));
+        }
+    }
+    if let Some(&(other, _, _)) = scored.iter().skip(1).find(|(a, _, _)| !finalists.contains(a)) {
+        finalists.push(other);
+    }
+    let mut finals = trials.run(&finalists, steps * 3, backend, pool)?;
+    finals.sort_by(|a, b| a.1.total_cmp(&b.1));
+    // Past the deadline the finals may not have run; the best first-round trial stands in.
+    let best = finals.first().or(scored.first());
+    Ok(best.map(|(_, _, path)| *path).unwrap_or(([0.0; 3], 0.0)))
+}
+
+/// What every sweep trial shares: the input with the probes held out, and the probes' targets.
+struct SweepTrials<'a> {
+    input: &'a TrainInput,
+    cfg: &'a TrainConfig,
+    base: &'a Model,
+    probes: &'a [usize],
+    targets: &'a PreparedFrames,
+    /// When the search must stop (a share of the run's time budget): later trials are skipped.
+    deadline: Deadline<'a>,
+}
+
+impl SweepTrials<'_> {
+    /// Short trainings from each start: (start, mean probe MSE, learned (sweep, τ_c)).
+    fn run(
+        &self,
+        starts: &[[f64; 3]],
+        steps: u64,
+        backend: Backend,
+        pool: &rayon::ThreadPool,
+    ) -> Result<Vec<([f64; 3], f64, ([f64; 3], f64))>, TrainError> {
+        let cfg = self.cfg;
+        let trial_cfg = trial_config(cfg, steps);
+        // Every trial trains the same frames with the same pixel split: one setup serves them all.
+        let setup = setup(self.input, &trial_cfg)?;
+        let mut out = Vec::with_capacity(starts.len());
+        for &a in starts {
+            if self.deadline.passed() {
+                tracing::warn!(
+                    tried = out.len(),
+                    skipped = starts.len() - out.len(),
+                    "sweep search stopped at its share of the time budget"
+                );
+                break;
+            }
+            let mut m = self.base.clone();
+            m.cameras.sweep = a;
+            m.config = trial_cfg.clone();
+            let clock = self.deadline.clock;
+            let run = Run::new(self.input, &trial_cfg, &setup, m, backend, pool)?.train(
+                &mut |_| Control::Continue,
+                clock,
+                clock.now_s(),
+            )?;
+            let mse = pool.install(|| self.probe_mse(&run.model));
+            let learned = run.model.cameras.sweep;
+            tracing::info!(
+                steps,
+                start_deg = ?a.map(f64::to_degrees),
+                probe_psnr = psnr_from_mse(mse),
+                learned_deg = ?learned.map(f64::to_degrees),
+                "sweep start trial"
+            );
+            out.push((a, if mse.is_finite() { mse } else { f64::INFINITY }, (learned, run.model.cameras.closest_tau)));
+        }
+        Ok(out)
+    }
+
+    /// Mean over probes of the MSE of the render from the pose the neighbours imply, after the
+    /// least-squares gain and offset (a probe's own appearance was never learned), each probe's
+    /// MSE weighted as training weighs its frame (`frame_loss_terms`): under the per-frame loss a
+    /// dim probe counts as much as one at the glint.
+    fn probe_mse(&self, model: &Model) -> f64 {
+        let (w, h) = (self.targets.width, self.targets.height);
+        let (weight, _) = frame_loss_terms(self.targets, self.cfg);
+        let mut total = 0.0;
+        for &p in self.probes {
+            let cam = init_heldout_camera(model, p);
+            let view = render_view(model, &cam, w, h);
+            let pairs: Vec<(f64, f64)> = view
+                .intensity
+                .iter()
+                .zip(&self.targets.pixels[p])
+                .zip(&self.targets.valid[p])
+                .filter(|(_, &ok)| ok)
+                .map(|((&r, &t), _)| (r as f64, t as f64))
+                .collect();
+            total += match self.cfg.search_score {
+                SearchScore::Photometric => weight[p] as f64 * affine_fit_mse(&pairs),
+                SearchScore::Silhouette => {
+                    // The probe's object mask: what stands well above its sky (a twentieth of its
+                    // own peak, and 5 noise σ), against the render's opacity.
+                    let thr = (0.05 * self.targets.frame_peak[p]).max(5.0 * self.targets.frame_noise[p]) as f32;
+                    let (mut se, mut n) = (0.0f64, 0usize);
+                    for ((&a, &t), &ok) in view.alpha.iter().zip(&self.targets.pixels[p]).zip(&self.targets.valid[p]) {
+                        if ok {
+                            let m = if t > thr { 1.0 } else { 0.0 };
+                            se += (a as f64 - m).powi(2);
+                            n += 1;
+                        }
+                    }
+                    se / n.max(1) as f64
+                }
+            };
+        }
+        total / self.probes.len() as f64
+    }
+}
+
+/// Share of `time_budget_s` the sweep search may use before it stops starting trials, so the real
+/// run keeps the rest. Before it existed, under a 60 s budget the search took 45–60 s and the real
+/// run got between 1396 steps and one, with the machine's load. At the default 170 s budget the
+/// reference pass's search (about 65 s) is untouched.
+pub(super) const SEARCH_BUDGET_SHARE: f64 = 0.5;
+
+/// The configuration of one sweep-search trial of `steps` steps, derived from the run's own.
+fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
+    // Half the final grid resolution, at most 48, and half the rays: a trial has only to tell
+    // basins apart. A finer trial grid fits the wrong one too well: with a 128 final grid, trials at
+    // 64 chose a basin 4.4° off on three seeds of the reference pass (flyby, [15, 30, 60]), at 48
+    // the right one (0.40–0.46°).
+    // The occupancy warm-up is stretched to at least 60 steps: at the 5 % default, a 150-step
+    // trial refreshed its occupancy after 7 steps, found no cell occupied yet and culled every
+    // sample for good, so all first-round trials rendered nothing and tied (measured on the wide
+    // pass: every one scored 22.247 dB and the first three candidates went through).
+    // `refresh_occupancy` itself now keeps every cell when it finds none; the stretch stays
+    // because a refresh that early still cuts a barely formed field to a few cells (not re-measured
+    // without it).
+    let grid_resolution = (cfg.grid_resolution / 2).clamp(16, 48);
+    TrainConfig {
+        max_steps: steps,
+        camera_warmup: 0.5,
+        occupancy_warmup: cfg.occupancy_warmup.max(60.0 / steps as f64).min(0.5),
+        grid_resolution,
+        // The run's samples per grid cell: the sample step follows the trial's coarser grid.
+        samples_per_ray: (cfg.samples_per_ray * grid_resolution / cfg.grid_resolution.max(1)).max(16),
+        rays_per_step: (cfg.rays_per_step / 2).max(256),
+        sh_degree: cfg.sh_degree.min(cfg.search_sh_degree),
+        // No smoothness priors in the trials: with the default tv_density on, the reference pass's
+        // seed 2 chose a basin 3.7° off (seeds 1 and 3 unchanged).
+        tv_density: 0.0,
+        tv_radiance: 0.0,
+        // No silhouette prior in the trials either: it takes every pixel near the sky level for
+        // empty space, and a conductor wing outside its glint is that dark, so the prior carved
+        // the wing out of the dark frames and no pose fitted the glint frames with it. On `b30`
+        // the first-round probe PSNRs rose from 23–27 dB to 30–32 dB without it, and the true
+        // axis led that round. The real run keeps the prior: without it there, floaters in the
+        // sky cost SSIM (b30: 0.921 against 0.988).
+        background_alpha_weight: 0.0,
+        val_every: 0,
+        checkpoint_every: 0,
+        // `sweep_search_deg` stays as it is: it marks the trial's start as informed, so the
+        // warm-up above and the slower residuals apply (with it cleared, as it once was, a trial
+        // never froze its rotations). A trial resumes from its start model, so it never searches.
+        registration: Registration::Joint,
+        time_budget_s: f64::INFINITY,
+        inject_nan_at_step: None,
+        ..cfg.clone()
+    }
+}
+
+/// MSE of t ≈ g·r + c with g, c chosen by least squares.
+fn affine_fit_mse(pairs: &[(f64, f64)]) -> f64 {
+    let n = pairs.len() as f64;
+    if pairs.is_empty() {
+        return f64::INFINITY;
+    }
+    let (sr, st) = pairs.iter().fold((0.0, 0.0), |(a, b), &(r, t)| (a + r, b + t));
+    let (mr, mt) = (sr / n, st / n);
+    let (srr, srt) =
+        pairs.iter().fold((0.0, 0.0), |(a, b), &(r, t)| (a + (r - mr) * (r - mr), b + (r - mr) * (t - mt)));
+    let g = if srr > 1e-20 { srt / srr } else { 0.0 };
+    pairs.iter().map(|&(r, t)| (t - mt - g * (r - mr)).powi(2)).sum::<f64>() / n
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::camera::CameraKind;
+    use crate::train::model::CameraSet;
+    use crate::train::run::{camera_lrs, start_is_informed};
+
+    #[test]
+    fn sweep_search_trials_freeze_their_rotations_during_the_warm_up() {
+        let cfg = TrainConfig { sweep_search_deg: vec![30.0], ..TrainConfig::default() };
+        let trial = trial_config(&cfg, 450);
+        let input = TrainInput {
+            frames: Vec::new(),
+            heldout: Vec::new(),
+            times: Vec::new(),
+            fov_deg: None,
+            pose_prior: None,
+            range_prior: None,
+        };
+        // The trial's start is a searched one, so the warm-up applies (it once did not).
+        let informed = start_is_informed(&input, &trial);
+        assert!(informed);
+        let n = 4;
+        let cams = CameraSet::identity(CameraKind::Orthographic, n, vec![0.0, 0.3, 0.6, 1.0], 64);
+        let frozen = camera_lrs(&trial, &cams, n, 1.0, 0.25, informed, false);
+        assert!((0..n).all(|f| frozen[f * 6..f * 6 + 3].iter().all(|&v| v == 0.0)));
+        assert!(frozen[n * 6..n * 6 + 3].iter().all(|&v| v == 0.0), "the shared sweep moved during the warm-up");
+        let free = camera_lrs(&trial, &cams, n, 1.0, 0.75, informed, false);
+        assert_eq!(free[0], trial.lr_camera * trial.residual_lr_factor);
+        assert_eq!(free[n * 6], trial.lr_camera);
+    }
+}
