@@ -8,9 +8,8 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
-use crate::daemon::slurm::SlurmConfig;
 use crate::ephemeris::EphemerisSettings;
 use crate::group::GroupConfig;
 use crate::ingest::ReaderConfig;
@@ -236,6 +235,73 @@ pub struct DaemonConfig {
 pub struct LogConfig {
     pub format: LogFormat,
     pub level: String,
+}
+
+/// `[slurm]`: how passes are submitted when `daemon.executor = "slurm"`. Every field has a
+/// default; strings left empty are not passed to `sbatch`, so the cluster's defaults apply.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SlurmConfig {
+    /// `--partition`; empty: the cluster's default partition.
+    pub partition: String,
+    /// `--time`, in any Slurm time format ("90", "1:30:00", "1-00:00:00"); empty: the partition's.
+    pub time_limit: String,
+    /// `--gpus`; 0 asks for none.
+    pub gpus: u32,
+    /// `--mem` (e.g. "8G"); empty: the cluster's default.
+    pub mem: String,
+    /// `--cpus-per-task` (training uses them all through rayon).
+    pub cpus_per_task: u32,
+    /// Further `sbatch` arguments, one per element (e.g. ["--account=astro", "--qos=night"]).
+    pub extra_args: Vec<String>,
+    /// Folder holding sbatch, squeue, sacct and scancel; empty: found on PATH.
+    pub bin_dir: PathBuf,
+    /// The satd binary the compute nodes run; empty: the daemon's own executable.
+    pub satd_path: PathBuf,
+    /// Seconds between squeue polls of a running job.
+    pub poll_interval_s: f64,
+}
+
+impl Default for SlurmConfig {
+    fn default() -> Self {
+        SlurmConfig {
+            partition: String::new(),
+            time_limit: "02:00:00".to_string(),
+            gpus: 0,
+            mem: String::new(),
+            cpus_per_task: 2,
+            extra_args: Vec::new(),
+            bin_dir: PathBuf::new(),
+            satd_path: PathBuf::new(),
+            poll_interval_s: 10.0,
+        }
+    }
+}
+
+impl SlurmConfig {
+    /// The first field out of range, with the reason (the config layer adds the line).
+    pub fn check(&self) -> Result<(), (&'static str, String)> {
+        if !(self.poll_interval_s.is_finite() && (0.1..=3600.0).contains(&self.poll_interval_s)) {
+            return Err(("poll_interval_s", format!("{} is out of range [0.1, 3600]", self.poll_interval_s)));
+        }
+        if !(1..=4096).contains(&self.cpus_per_task) {
+            return Err(("cpus_per_task", format!("{} is out of range [1, 4096]", self.cpus_per_task)));
+        }
+        if self.gpus > 64 {
+            return Err(("gpus", format!("{} is out of range [0, 64]", self.gpus)));
+        }
+        let time_ok = self.time_limit.chars().all(|c| c.is_ascii_digit() || c == ':' || c == '-');
+        if !time_ok || self.time_limit.eq_ignore_ascii_case("infinite") {
+            return Err((
+                "time_limit",
+                format!("'{}' is not a Slurm time (minutes, H:MM:SS, D-HH:MM:SS)", self.time_limit),
+            ));
+        }
+        if let Some(bad) = self.extra_args.iter().find(|a| !a.starts_with('-')) {
+            return Err(("extra_args", format!("'{bad}' is not an option (each element is one --flag=value)")));
+        }
+        Ok(())
+    }
 }
 
 /// The resolved configuration. Stages receive their own piece.
@@ -725,5 +791,16 @@ mod tests {
         let cfg = Config::defaults();
         assert_eq!(cfg.paths.quarantine_dir, PathBuf::from("/var/lib/satd/quarantine"));
         assert_eq!(cfg.daemon.max_concurrent_jobs, 1);
+    }
+
+    #[test]
+    fn slurm_defaults_check_and_bad_values_are_named() {
+        assert!(SlurmConfig::default().check().is_ok());
+        let bad = SlurmConfig { time_limit: "two hours".into(), ..SlurmConfig::default() };
+        assert_eq!(bad.check().unwrap_err().0, "time_limit");
+        let bad = SlurmConfig { extra_args: vec!["astro".into()], ..SlurmConfig::default() };
+        assert_eq!(bad.check().unwrap_err().0, "extra_args");
+        let bad = SlurmConfig { poll_interval_s: 0.0, ..SlurmConfig::default() };
+        assert_eq!(bad.check().unwrap_err().0, "poll_interval_s");
     }
 }

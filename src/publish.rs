@@ -139,11 +139,19 @@ pub fn staging_dir_for(output_dir: &Path, target: &str, pass_id: &PassId, next_v
 /// can only be from a dead process whose pid was reused) and returns it.
 pub fn create_staging(output_dir: &Path, pass_id: &PassId, next_version: u32) -> Result<PathBuf, PublishError> {
     let dir = staging_dir_for(output_dir, pass_id.target(), pass_id, next_version);
-    if dir.exists() {
-        fs::remove_dir_all(&dir).map_err(io_err(&dir, "removing an old staging folder"))?;
-    }
-    fs::create_dir_all(&dir).map_err(io_err(&dir, "creating the staging folder"))?;
+    create_staging_at(&dir)?;
     Ok(dir)
+}
+
+/// Makes `dir` an empty staging folder, removing a leftover of the same name first: the step
+/// [`create_staging`] takes, for builders whose staging folder is named by something other than
+/// their pid (a Slurm job's, named by its catalog job).
+pub fn create_staging_at(dir: &Path) -> Result<(), PublishError> {
+    if dir.exists() {
+        fs::remove_dir_all(dir).map_err(io_err(dir, "removing an old staging folder"))?;
+    }
+    fs::create_dir_all(dir).map_err(io_err(dir, "creating the staging folder"))?;
+    Ok(())
 }
 
 fn check_target(target: &str, pass_id: &PassId) -> Result<(), PublishError> {

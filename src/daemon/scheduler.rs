@@ -296,20 +296,27 @@ pub(crate) fn next_version(ctx: &JobContext, pass: &PassRow) -> u32 {
     pass.version.max(publish::highest_version_on_disk(&ctx.output_dir, &pass.id)) + 1
 }
 
+/// A finished staging folder and what [`publish_staged`] records with it.
+pub(crate) struct StagedVersion<'a> {
+    /// The pass as read when the job started.
+    pub(crate) pass: &'a PassRow,
+    /// The frames the pipeline read, which the manifest lists: frames that arrived while it ran
+    /// reopen the pass for the next version and are not this one's.
+    pub(crate) trained_frames: &'a [FrameRecord],
+    pub(crate) staging: &'a std::path::Path,
+    /// The unchanged-pass key the manifest records.
+    pub(crate) key: String,
+    pub(crate) finished: Finished,
+}
+
 /// A finished staging folder becomes the next version: manifest, atomic publish, catalog record.
-/// `trained_frames` are the frames the pipeline read, which the manifest lists: frames that
-/// arrived while it ran reopen the pass for the next version and are not this one's.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn publish_staged(
     ctx: &JobContext,
     catalog: &mut Catalog,
     job: &JobRow,
-    pass: &PassRow,
-    trained_frames: &[FrameRecord],
-    staging: &std::path::Path,
-    key: String,
-    finished: Finished,
+    staged: StagedVersion,
 ) -> Result<Outcome, JobError> {
+    let StagedVersion { pass, trained_frames, staging, key, finished } = staged;
     let id = &job.pass_id;
     let next = next_version(ctx, pass);
     let manifest = build_manifest(pass, trained_frames, &finished.summary, next, key, &ctx.pipeline);
@@ -438,7 +445,8 @@ fn try_run_job(
         wall_s: started.elapsed().as_secs_f64(),
         slurm_job_id: None,
     };
-    publish_staged(ctx, &mut catalog, job, &pass, &input.frames, &staging, key, finished)
+    let staged = StagedVersion { pass: &pass, trained_frames: &input.frames, staging: &staging, key, finished };
+    publish_staged(ctx, &mut catalog, job, staged)
 }
 
 /// Brings the catalog's version count up to `published` (normally one step; more only when the

@@ -23,19 +23,29 @@
 //! This module deliberately does not run the pipeline itself (that is `satd train-pass` on a
 //! compute node), parse Slurm's configuration, or talk to slurmctld other than through its
 //! command-line clients, whose folder `slurm.bin_dir` can name.
+//!
+//! This file holds the executor: submitting, following and finishing a job, and the files it
+//! exchanges with `satd train-pass`. `client` runs sbatch, squeue, sacct and scancel; `parse`
+//! reads what they print. The settings are `crate::config::SlurmConfig`.
+
+mod client;
+mod parse;
 
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
+pub use client::SlurmClient;
+pub use parse::{parse_job_id, parse_squeue, JobState};
+
 use super::scheduler::{
-    self, now_utc, Finished, JobContext, JobError, Outcome, ReportSummary, Shared, Start, CANCELLED,
+    self, now_utc, Finished, JobContext, JobError, Outcome, ReportSummary, Shared, StagedVersion, Start, CANCELLED,
 };
 use crate::catalog::{Catalog, JobRow, PassStatus};
+use crate::config::SlurmConfig;
 use crate::group::PassId;
 use crate::publish;
 
@@ -48,73 +58,6 @@ pub const RESULT_SCHEMA: u32 = 1;
 const STAGING_TAG: &str = "slurm-j";
 /// Consecutive polls in which neither squeue nor sacct knows the job before it counts as lost.
 const LOST_AFTER_POLLS: u32 = 3;
-
-/// `[slurm]`: how passes are submitted when `daemon.executor = "slurm"`. Every field has a
-/// default; strings left empty are not passed to `sbatch`, so the cluster's defaults apply.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SlurmConfig {
-    /// `--partition`; empty: the cluster's default partition.
-    pub partition: String,
-    /// `--time`, in any Slurm time format ("90", "1:30:00", "1-00:00:00"); empty: the partition's.
-    pub time_limit: String,
-    /// `--gpus`; 0 asks for none.
-    pub gpus: u32,
-    /// `--mem` (e.g. "8G"); empty: the cluster's default.
-    pub mem: String,
-    /// `--cpus-per-task` (training uses them all through rayon).
-    pub cpus_per_task: u32,
-    /// Further `sbatch` arguments, one per element (e.g. ["--account=astro", "--qos=night"]).
-    pub extra_args: Vec<String>,
-    /// Folder holding sbatch, squeue, sacct and scancel; empty: found on PATH.
-    pub bin_dir: PathBuf,
-    /// The satd binary the compute nodes run; empty: the daemon's own executable.
-    pub satd_path: PathBuf,
-    /// Seconds between squeue polls of a running job.
-    pub poll_interval_s: f64,
-}
-
-impl Default for SlurmConfig {
-    fn default() -> Self {
-        SlurmConfig {
-            partition: String::new(),
-            time_limit: "02:00:00".to_string(),
-            gpus: 0,
-            mem: String::new(),
-            cpus_per_task: 2,
-            extra_args: Vec::new(),
-            bin_dir: PathBuf::new(),
-            satd_path: PathBuf::new(),
-            poll_interval_s: 10.0,
-        }
-    }
-}
-
-impl SlurmConfig {
-    /// The first field out of range, with the reason (the config layer adds the line).
-    pub fn check(&self) -> Result<(), (&'static str, String)> {
-        if !(self.poll_interval_s.is_finite() && (0.1..=3600.0).contains(&self.poll_interval_s)) {
-            return Err(("poll_interval_s", format!("{} is out of range [0.1, 3600]", self.poll_interval_s)));
-        }
-        if !(1..=4096).contains(&self.cpus_per_task) {
-            return Err(("cpus_per_task", format!("{} is out of range [1, 4096]", self.cpus_per_task)));
-        }
-        if self.gpus > 64 {
-            return Err(("gpus", format!("{} is out of range [0, 64]", self.gpus)));
-        }
-        let time_ok = self.time_limit.chars().all(|c| c.is_ascii_digit() || c == ':' || c == '-');
-        if !time_ok || self.time_limit.eq_ignore_ascii_case("infinite") {
-            return Err((
-                "time_limit",
-                format!("'{}' is not a Slurm time (minutes, H:MM:SS, D-HH:MM:SS)", self.time_limit),
-            ));
-        }
-        if let Some(bad) = self.extra_args.iter().find(|a| !a.starts_with('-')) {
-            return Err(("extra_args", format!("'{bad}' is not an option (each element is one --flag=value)")));
-        }
-        Ok(())
-    }
-}
 
 /// How the daemon was started, so a batch job runs `satd train-pass` with the same configuration:
 /// the same file, the same `--set` overrides and the resolved (absolute) state and output folders.
@@ -137,164 +80,6 @@ pub enum SlurmError {
     BadJobId(String),
     #[error("{}: {what}: {source}", .path.display())]
     Io { path: PathBuf, what: &'static str, source: std::io::Error },
-}
-
-/// A Slurm job's state as the daemon acts on it.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub enum JobState {
-    /// Waiting, with Slurm's reason (`Resources`, `Priority`, `DependencyNeverSatisfied`, ...).
-    Pending(String),
-    /// Running, completing, suspended, requeued, ...: not over yet.
-    Active(String),
-    Completed,
-    /// Ended for a reason worth another attempt (time limit, node failure, preemption, memory).
-    Retryable(String),
-    /// The job's own failure (FAILED, SPECIAL_EXIT) or a state satd does not know.
-    Failed(String),
-    /// Cancelled (by `satd cancel` or by someone else).
-    Cancelled,
-}
-
-impl JobState {
-    /// Classifies a state as squeue (`%T`) or sacct (`State`) prints it; sacct's "CANCELLED by 0"
-    /// and squeue's "PENDING" with a reason both come through here.
-    pub fn parse(state: &str, reason: &str) -> JobState {
-        let base = state.split_whitespace().next().unwrap_or("").trim_end_matches('+').to_ascii_uppercase();
-        match base.as_str() {
-            "PENDING" => JobState::Pending(reason.trim().to_string()),
-            "RUNNING" | "COMPLETING" | "CONFIGURING" | "SUSPENDED" | "REQUEUED" | "REQUEUE_FED" | "REQUEUE_HOLD"
-            | "RESIZING" | "SIGNALING" | "STAGE_OUT" | "STOPPED" | "RESV_DEL_HOLD" => JobState::Active(base),
-            "COMPLETED" => JobState::Completed,
-            "TIMEOUT" | "NODE_FAIL" | "PREEMPTED" | "BOOT_FAIL" | "DEADLINE" | "OUT_OF_MEMORY" => {
-                JobState::Retryable(base)
-            }
-            "CANCELLED" | "REVOKED" => JobState::Cancelled,
-            _ => JobState::Failed(if base.is_empty() { "an empty state".to_string() } else { base }),
-        }
-    }
-
-    /// A pending job that can never start: Slurm keeps it queued forever unless cancelled.
-    pub fn never_starts(&self) -> bool {
-        matches!(self, JobState::Pending(r) if r == "DependencyNeverSatisfied" || r.starts_with("BadConstraints"))
-    }
-}
-
-impl std::fmt::Display for JobState {
-    /// Slurm's own words: `PENDING (Resources)`, `RUNNING`, `TIMEOUT`, ...
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            JobState::Pending(reason) if reason.is_empty() || reason == "None" => write!(f, "PENDING"),
-            JobState::Pending(reason) => write!(f, "PENDING ({reason})"),
-            JobState::Active(s) | JobState::Retryable(s) | JobState::Failed(s) => write!(f, "{s}"),
-            JobState::Completed => write!(f, "COMPLETED"),
-            JobState::Cancelled => write!(f, "CANCELLED"),
-        }
-    }
-}
-
-/// The Slurm command-line clients.
-#[derive(Clone, Debug)]
-pub struct SlurmClient {
-    bin_dir: PathBuf,
-}
-
-impl SlurmClient {
-    pub fn new(cfg: &SlurmConfig) -> SlurmClient {
-        SlurmClient { bin_dir: cfg.bin_dir.clone() }
-    }
-
-    fn program(&self, name: &str) -> PathBuf {
-        if self.bin_dir.as_os_str().is_empty() {
-            PathBuf::from(name)
-        } else {
-            self.bin_dir.join(name)
-        }
-    }
-
-    fn run(&self, name: &str, args: &[OsString]) -> Result<(bool, String, String), SlurmError> {
-        let program = self.program(name);
-        let command = program.display().to_string();
-        let out = Command::new(&program)
-            .args(args)
-            .output()
-            .map_err(|source| SlurmError::Spawn { command: command.clone(), source })?;
-        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-        let stderr = String::from_utf8_lossy(&out.stderr).trim().to_string();
-        if !out.status.success() {
-            // Callers that expect "unknown job" answers look at the text themselves.
-            return Ok((false, stdout, if stderr.is_empty() { out.status.to_string() } else { stderr }));
-        }
-        Ok((true, stdout, stderr))
-    }
-
-    /// `sbatch --parsable ARGS SCRIPT`; returns the job id.
-    pub fn submit(&self, args: &[OsString], script: &Path) -> Result<String, SlurmError> {
-        let mut all = vec![OsString::from("--parsable")];
-        all.extend_from_slice(args);
-        all.push(script.as_os_str().to_os_string());
-        let (ok, stdout, stderr) = self.run("sbatch", &all)?;
-        if !ok {
-            return Err(SlurmError::Command { command: "sbatch".into(), status: "non-zero exit".into(), stderr });
-        }
-        parse_job_id(&stdout)
-    }
-
-    /// The job's state: squeue first (it lists ended jobs for MinJobAge), then sacct; `None` when
-    /// neither knows the job (purged, or accounting disabled).
-    pub fn state(&self, job_id: &str) -> Result<Option<JobState>, SlurmError> {
-        let args: Vec<OsString> = ["--noheader", "--states=all", "--format=%T|%r"]
-            .iter()
-            .map(OsString::from)
-            .chain([format!("--jobs={job_id}").into()])
-            .collect();
-        let (ok, stdout, stderr) = self.run("squeue", &args)?;
-        if ok {
-            if let Some(state) = parse_squeue(&stdout) {
-                return Ok(Some(state));
-            }
-        } else if !stderr.contains("Invalid job id") {
-            return Err(SlurmError::Command { command: "squeue".into(), status: "non-zero exit".into(), stderr });
-        }
-        let args: Vec<OsString> = ["--noheader", "--parsable2", "--allocations", "--format=State"]
-            .iter()
-            .map(OsString::from)
-            .chain([format!("--jobs={job_id}").into()])
-            .collect();
-        match self.run("sacct", &args) {
-            Ok((true, stdout, _)) => {
-                Ok(stdout.lines().map(str::trim).find(|l| !l.is_empty()).map(|l| JobState::parse(l, "")))
-            }
-            // Accounting disabled or sacct missing: only squeue can tell, and it no longer knows.
-            Ok((false, _, _)) | Err(SlurmError::Spawn { .. }) => Ok(None),
-            Err(e) => Err(e),
-        }
-    }
-
-    /// `scancel JOB`.
-    pub fn cancel(&self, job_id: &str) -> Result<(), SlurmError> {
-        let (ok, _, stderr) = self.run("scancel", &[OsString::from(job_id)])?;
-        if !ok && !stderr.contains("Invalid job id") && !stderr.contains("already completing or completed") {
-            return Err(SlurmError::Command { command: "scancel".into(), status: "non-zero exit".into(), stderr });
-        }
-        Ok(())
-    }
-}
-
-/// `sbatch --parsable` prints `id` or `id;cluster`.
-pub fn parse_job_id(stdout: &str) -> Result<String, SlurmError> {
-    let line = stdout.lines().map(str::trim).find(|l| !l.is_empty()).unwrap_or("");
-    let id = line.split(';').next().unwrap_or("").trim();
-    if id.is_empty() || !id.chars().all(|c| c.is_ascii_digit() || c == '_') {
-        return Err(SlurmError::BadJobId(line.to_string()));
-    }
-    Ok(id.to_string())
-}
-
-/// The first `STATE|REASON` line of `squeue --format=%T|%r`.
-pub fn parse_squeue(stdout: &str) -> Option<JobState> {
-    let line = stdout.lines().map(str::trim).find(|l| !l.is_empty())?;
-    let (state, reason) = line.split_once('|').unwrap_or((line, ""));
-    Some(JobState::parse(state, reason))
 }
 
 /// What the daemon hands a batch job besides its command line: the pass and its frames as the
@@ -534,10 +319,7 @@ fn try_run_job(
                 Start::Done(outcome) => return Ok(outcome),
             };
             let staging = staging_dir(&ctx.output_dir, id, scheduler::next_version(ctx, &pass), job.id);
-            if staging.exists() {
-                std::fs::remove_dir_all(&staging).map_err(io_err(&staging, "removing an old staging folder"))?;
-            }
-            std::fs::create_dir_all(&staging).map_err(io_err(&staging, "creating the staging folder"))?;
+            publish::create_staging_at(&staging)?;
             let dir = ctx.state_dir.join("slurm");
             std::fs::create_dir_all(&dir).map_err(io_err(&dir, "creating the batch script folder"))?;
             let spec_path = dir.join(format!("job-{}.json", job.id));
@@ -620,24 +402,30 @@ fn try_run_job(
         ),
         Followed::Ended(state) => {
             let result = read_result(&staging);
-            finish(ctx, &mut catalog, job, &slurm_id, &staging, state, result, started, &log_hint)
+            let ended =
+                EndedJob { slurm_id: &slurm_id, staging: &staging, state, result, started, log_hint: &log_hint };
+            finish(ctx, &mut catalog, job, ended)
         }
     }
 }
 
-/// Publishes or records what an ended job left, according to its state *and* its result file.
-#[allow(clippy::too_many_arguments)]
-fn finish(
-    ctx: &JobContext,
-    catalog: &mut Catalog,
-    job: &JobRow,
-    slurm_id: &str,
-    staging: &Path,
+/// A Slurm job that ended, as [`finish`] receives it.
+struct EndedJob<'a> {
+    slurm_id: &'a str,
+    staging: &'a Path,
+    /// Its final Slurm state.
     state: JobState,
+    /// Its result file, if it wrote one.
     result: Option<JobResult>,
+    /// When the daemon began following it.
     started: Instant,
-    log_hint: &str,
-) -> Result<Outcome, SlurmJobError> {
+    /// Where its log is, for error messages.
+    log_hint: &'a str,
+}
+
+/// Publishes or records what an ended job left, according to its state *and* its result file.
+fn finish(ctx: &JobContext, catalog: &mut Catalog, job: &JobRow, ended: EndedJob) -> Result<Outcome, SlurmJobError> {
+    let EndedJob { slurm_id, staging, state, result, started, log_hint } = ended;
     let id = &job.pass_id;
     let now = now_utc();
     let discard = || {
@@ -687,7 +475,8 @@ fn finish(
             // The pass's content hash still equals the job's (checked above), so its frames now
             // are the ones the job was submitted with.
             let frames = catalog.frames_of_pass(id)?;
-            Ok(scheduler::publish_staged(ctx, catalog, job, &pass, &frames, staging, key, finished)?)
+            let staged = StagedVersion { pass: &pass, trained_frames: &frames, staging, key, finished };
+            Ok(scheduler::publish_staged(ctx, catalog, job, staged)?)
         }
         (_, ResultStatus::Insufficient) => {
             discard();
@@ -792,34 +581,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn states_are_classified_by_what_the_daemon_does_next() {
-        assert_eq!(JobState::parse("PENDING", "Resources"), JobState::Pending("Resources".into()));
-        assert!(JobState::parse("PENDING", "DependencyNeverSatisfied").never_starts());
-        assert!(!JobState::parse("PENDING", "Priority").never_starts());
-        assert_eq!(JobState::parse("RUNNING", "None"), JobState::Active("RUNNING".into()));
-        assert_eq!(JobState::parse("COMPLETING", ""), JobState::Active("COMPLETING".into()));
-        assert_eq!(JobState::parse("COMPLETED", ""), JobState::Completed);
-        for s in ["TIMEOUT", "NODE_FAIL", "PREEMPTED", "BOOT_FAIL", "DEADLINE", "OUT_OF_MEMORY"] {
-            assert_eq!(JobState::parse(s, ""), JobState::Retryable(s.into()), "{s}");
-        }
-        assert_eq!(JobState::parse("CANCELLED by 0", ""), JobState::Cancelled);
-        assert_eq!(JobState::parse("CANCELLED+", ""), JobState::Cancelled);
-        assert_eq!(JobState::parse("FAILED", ""), JobState::Failed("FAILED".into()));
-        assert_eq!(JobState::parse("", ""), JobState::Failed("an empty state".into()));
-    }
-
-    #[test]
-    fn sbatch_and_squeue_answers_parse() {
-        assert_eq!(parse_job_id("1234\n").unwrap(), "1234");
-        assert_eq!(parse_job_id("77;cluster2\n").unwrap(), "77");
-        assert!(parse_job_id("sbatch: error: Batch job submission failed").is_err());
-        assert!(parse_job_id("").is_err());
-        assert_eq!(parse_squeue("RUNNING|None\n"), Some(JobState::Active("RUNNING".into())));
-        assert_eq!(parse_squeue("TIMEOUT|TimeLimit\n"), Some(JobState::Retryable("TIMEOUT".into())));
-        assert_eq!(parse_squeue("\n"), None);
-    }
-
-    #[test]
     fn script_quotes_every_argument_and_staging_names_carry_the_job() {
         assert_eq!(shell_quote("a b"), "'a b'");
         assert_eq!(shell_quote("it's"), r"'it'\''s'");
@@ -898,16 +659,5 @@ mod tests {
              '--state-dir' '/var/lib/satd' '--output-dir' '/srv/out' 'train-pass' '--pass' 'SAT-A-20260101T000000Z' \
              '--staging' '/srv/out/SAT-A/x/.staging-v1-slurm-j7' '--spec' '/s/job-7.json'"
         );
-    }
-
-    #[test]
-    fn config_defaults_check_and_bad_values_are_named() {
-        assert!(SlurmConfig::default().check().is_ok());
-        let bad = SlurmConfig { time_limit: "two hours".into(), ..SlurmConfig::default() };
-        assert_eq!(bad.check().unwrap_err().0, "time_limit");
-        let bad = SlurmConfig { extra_args: vec!["astro".into()], ..SlurmConfig::default() };
-        assert_eq!(bad.check().unwrap_err().0, "extra_args");
-        let bad = SlurmConfig { poll_interval_s: 0.0, ..SlurmConfig::default() };
-        assert_eq!(bad.check().unwrap_err().0, "poll_interval_s");
     }
 }
