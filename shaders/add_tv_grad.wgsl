@@ -4,6 +4,8 @@
 // invocation per vertex; a vertex reads its neighbours' values and writes only its own gradient,
 // so no atomics. Dispatched only when a TV weight is non-zero (the default is off).
 // #include math
+// #include paged
+// #include values
 
 struct Tv {
     res: u32,
@@ -22,24 +24,15 @@ struct Tv {
 @group(0) @binding(3) var<storage, read_write> grad_a: array<f32>;
 @group(0) @binding(4) var<storage, read_write> grad_b: array<f32>;
 
-fn value(v: u32, ch: u32) -> f32 {
-    if v < p.page_vertices {
-        return values_a[p.channels * v + ch];
-    }
-    return values_b[p.channels * (v - p.page_vertices) + ch];
-}
-
 @compute @workgroup_size(64)
 fn add_tv_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let v = flat_index(gid, nwg, 64u);
     if v >= p.n_vertices {
         return;
     }
-    // Gradient layout: channels + 1 floats per vertex, the touched flag last.
-    let stride = p.channels + 1u;
-    let on_a = v < p.page_vertices;
-    let g = select(stride * (v - p.page_vertices), stride * v, on_a);
-    let touched = select(grad_b[g + p.channels], grad_a[g + p.channels], on_a);
+    let row = grad_row(v);
+    let g = row.base;
+    let touched = select(grad_a[g + p.channels], grad_b[g + p.channels], row.in_b);
     if touched == 0.0 {
         return;
     }
@@ -71,10 +64,10 @@ fn add_tv_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
         }
         let w = select(p.w_radiance, p.w_density, ch == 0u);
         let add = 2.0 * w * acc;
-        if on_a {
-            grad_a[g + ch] += add;
-        } else {
+        if row.in_b {
             grad_b[g + ch] += add;
+        } else {
+            grad_a[g + ch] += add;
         }
     }
 }

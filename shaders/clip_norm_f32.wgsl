@@ -3,6 +3,8 @@
 // inside `step_sparse`, which reads the norm from the same statistics buffer, so no round trip to
 // the host is needed between them). Reduced per workgroup, then one atomic add per workgroup.
 // #include math
+// #include paged
+// #include reduce
 // #include atomics stats
 
 struct Norm {
@@ -17,8 +19,6 @@ struct Norm {
 @group(0) @binding(2) var<storage, read> grad_b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> stats: array<AtomicF32>;
 
-var<workgroup> partial: array<f32, 64>;
-
 @compute @workgroup_size(64)
 fn clip_norm_f32(
     @builtin(global_invocation_id) gid: vec3<u32>,
@@ -28,33 +28,24 @@ fn clip_norm_f32(
     let v = flat_index(gid, nwg, 64u);
     var s = 0.0;
     if v < p.n_vertices {
-        // Gradient layout: channels + 1 floats per vertex, the touched flag last.
-        let stride = p.channels + 1u;
-        if v < p.page_vertices {
-            let g = stride * v;
-            if grad_a[g + p.channels] != 0.0 {
-                for (var ch = 0u; ch < p.channels; ch++) {
-                    s += grad_a[g + ch] * grad_a[g + ch];
-                }
-            }
-        } else {
-            let g = stride * (v - p.page_vertices);
+        let row = grad_row(v);
+        let g = row.base;
+        if row.in_b {
             if grad_b[g + p.channels] != 0.0 {
                 for (var ch = 0u; ch < p.channels; ch++) {
                     s += grad_b[g + ch] * grad_b[g + ch];
                 }
             }
+        } else {
+            if grad_a[g + p.channels] != 0.0 {
+                for (var ch = 0u; ch < p.channels; ch++) {
+                    s += grad_a[g + ch] * grad_a[g + ch];
+                }
+            }
         }
     }
-    partial[lid] = s;
-    workgroupBarrier();
-    for (var stride = 32u; stride > 0u; stride >>= 1u) {
-        if lid < stride {
-            partial[lid] += partial[lid + stride];
-        }
-        workgroupBarrier();
-    }
+    let total = workgroup_sum(lid, vec3<f32>(s, 0.0, 0.0));
     if lid == 0u {
-        stats_add(STAT_GRAD_SQ, partial[0]);
+        stats_add(STAT_GRAD_SQ, total.x);
     }
 }

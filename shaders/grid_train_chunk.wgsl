@@ -17,7 +17,11 @@
 // an orthographic frame d is the same for every pixel (du = dv = 0), for a pinhole it varies.
 // Sums by atomics are order-dependent in the last bits; the CPU's fixed-order merge is not.
 // #include math
+// #include paged
+// #include values
 // #include grid
+// #include march
+// #include reduce
 // #include atomics grad_a grad_b stats
 
 @group(0) @binding(0) var<uniform> p: March;
@@ -43,22 +47,21 @@ struct Sample {
     pad: f32,
 }
 
-// Gradient layout: channels + 1 floats per vertex, [∂raw value of each channel…, touched].
 fn grad_add(v: u32, ch: u32, x: f32) {
-    let stride = p.channels + 1u;
-    if v < p.page_vertices {
-        grad_a_add(stride * v + ch, x);
+    let row = grad_row(v);
+    if row.in_b {
+        grad_b_add(row.base + ch, x);
     } else {
-        grad_b_add(stride * (v - p.page_vertices) + ch, x);
+        grad_a_add(row.base + ch, x);
     }
 }
 
 fn grad_touch(v: u32) {
-    let stride = p.channels + 1u;
-    if v < p.page_vertices {
-        grad_a_set(stride * v + p.channels, 1.0);
+    let row = grad_row(v);
+    if row.in_b {
+        grad_b_set(row.base + p.channels, 1.0);
     } else {
-        grad_b_set(stride * (v - p.page_vertices) + p.channels, 1.0);
+        grad_a_set(row.base + p.channels, 1.0);
     }
 }
 
@@ -86,8 +89,6 @@ fn scatter(loc: Loc, d_sigma: f32, d_pre: f32, sh: Sh) {
     }
 }
 
-var<workgroup> partial: array<vec3<f32>, 64>;
-
 @compute @workgroup_size(64)
 fn grid_train_chunk(
     @builtin(global_invocation_id) gid: vec3<u32>,
@@ -103,41 +104,14 @@ fn grid_train_chunk(
         let first = slot * p.max_samples;
         let sh = view_basis(ray.d.xyz);
         // Forward: march and composite together, storing what the backward pass needs.
-        let ln_t_min = -log(p.t_min);
-        var optical_depth = 0.0;
-        var t = 1.0;
-        var intensity = 0.0;
-        var n = 0u;
-        var n_marched = 0u;
-        for (var k = ray.k0; k < ray.k1; k++) {
-            let z = sample_z(ray, k);
-            let x = ray.o.xyz + z * ray.d.xyz;
-            if p.use_occ != 0u && !occupied(x) {
-                continue;
-            }
-            let loc = locate(x);
-            if !loc.ok {
-                continue;
-            }
-            if n >= p.max_samples {
-                break;
-            }
-            let e = grid_eval(loc, sh);
-            n_marched += 1u;
-            let tau = max(e.sigma, 0.0) * p.step;
-            let alpha = -expm1_acc(-tau);
-            let w = t * alpha;
-            optical_depth += tau;
-            let t_next = exp(-optical_depth);
-            samples[first + n] = Sample(loc.base, loc.frac.x, loc.frac.y, loc.frac.z, z, w, t_next, 0.0);
-            intensity += w * e.radiance;
-            t = t_next;
-            n += 1u;
-            if t < p.t_min || optical_depth > ln_t_min {
-                break;
-            }
+        var m = march_start(ray);
+        while march_next(&m, ray, sh, p.max_samples) {
+            let fr = m.loc.frac;
+            samples[first + m.n - 1u] = Sample(m.loc.base, fr.x, fr.y, fr.z, m.z, m.w, m.t, 0.0);
         }
-        let alpha_total = 1.0 - t;
+        let n = m.n;
+        let intensity = m.intensity;
+        let alpha_total = 1.0 - m.t;
         let f = frames[ray.frame];
         let gain = exp(f.log_gain);
         let pred = gain * intensity + f.offset;
@@ -154,7 +128,7 @@ fn grid_train_chunk(
         if d_alpha != 0.0 {
             prior = p.bg_alpha_weight * alpha_total * alpha_total;
         }
-        sums = vec3<f32>(weight * err * err, prior, f32(n_marched));
+        sums = vec3<f32>(weight * err * err, prior, f32(n));
 
         // Backward, back to front with suffix sums (`composite_backward`).
         let t_final = 1.0 - alpha_total;
@@ -209,17 +183,10 @@ fn grid_train_chunk(
         stats_add(fs + 19u, d_pred);
     }
     // Loss sums: one atomic per workgroup instead of one per ray.
-    partial[lid] = sums;
-    workgroupBarrier();
-    for (var stride = 32u; stride > 0u; stride >>= 1u) {
-        if lid < stride {
-            partial[lid] += partial[lid + stride];
-        }
-        workgroupBarrier();
-    }
+    let total = workgroup_sum(lid, sums);
     if lid == 0u {
-        stats_add(STAT_SQ_ERR, partial[0].x);
-        stats_add(STAT_PRIOR, partial[0].y);
-        stats_add(STAT_N_SAMPLES, partial[0].z);
+        stats_add(STAT_SQ_ERR, total.x);
+        stats_add(STAT_PRIOR, total.y);
+        stats_add(STAT_N_SAMPLES, total.z);
     }
 }

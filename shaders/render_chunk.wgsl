@@ -1,10 +1,13 @@
 // Kernel `render_chunk`: composite rays through the dense grid, forward only and without the
 // frame's appearance, mirroring `cpu::render_chunk` for `Field::Grid` (march with occupancy and
-// early termination, the radiance seen along the ray's direction, then `composite_forward`). One invocation per ray; writes the ray's
-// `Composite` as (intensity, depth, alpha, n_used). Used for validation renders, so the trainer
-// never downloads the field to score it.
+// early termination, the radiance seen along the ray's direction, then `composite_forward`; lib
+// `march`). One invocation per ray; writes the ray's `Composite` as (intensity, depth, alpha,
+// n_used). Used for validation renders, so the trainer never downloads the field to score it.
 // #include math
+// #include paged
+// #include values
 // #include grid
+// #include march
 
 @group(0) @binding(0) var<uniform> p: March;
 @group(0) @binding(1) var<storage, read> rays: array<Ray>;
@@ -21,34 +24,10 @@ fn render_chunk(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     }
     let ray = rays[i];
     let sh = view_basis(ray.d.xyz);
-    let ln_t_min = -log(p.t_min);
-    var optical_depth = 0.0;
-    var t = 1.0;
-    var intensity = 0.0;
+    var m = march_start(ray);
     var depth = 0.0;
-    var n = 0u;
-    for (var k = ray.k0; k < ray.k1; k++) {
-        let z = sample_z(ray, k);
-        let x = ray.o.xyz + z * ray.d.xyz;
-        if p.use_occ != 0u && !occupied(x) {
-            continue;
-        }
-        let loc = locate(x);
-        if !loc.ok {
-            continue;
-        }
-        let e = grid_eval(loc, sh);
-        let tau = max(e.sigma, 0.0) * p.step;
-        let alpha = -expm1_acc(-tau);
-        let w = t * alpha;
-        optical_depth += tau;
-        t = exp(-optical_depth);
-        intensity += w * e.radiance;
-        depth += w * z;
-        n += 1u;
-        if t < p.t_min || optical_depth > ln_t_min {
-            break;
-        }
+    while march_next(&m, ray, sh, UNCAPPED) {
+        depth += m.w * m.z;
     }
-    composites[i] = vec4<f32>(intensity, depth, 1.0 - t, f32(n));
+    composites[i] = vec4<f32>(m.intensity, depth, 1.0 - m.t, f32(m.n));
 }

@@ -7,6 +7,7 @@
 // norm, rolls back to its snapshot and restores the device's. Every touched gradient is cleared
 // for the next step, so the gradient buffer is all zeros between steps.
 // #include math
+// #include paged
 
 struct Adam {
     page_vertices: u32,
@@ -52,34 +53,19 @@ fn step_sparse(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     if norm > p.max_norm {
         k = p.max_norm / norm;
     }
-    // Values and moments hold `channels` floats per vertex, the gradient one more (touched).
+    // The values and both moments share one layout (`value_row`), the gradient its own. WGSL
+    // cannot pass a binding to a function, so each page's branch names its bindings.
     let c = p.channels;
-    let stride = c + 1u;
-    if i < p.page_vertices {
-        let gi = stride * i;
-        if grad_a[gi + c] == 0.0 {
-            return;
-        }
-        for (var ch = 0u; ch < c; ch++) {
-            if update {
-                let pi = c * i + ch;
-                let r = adam(grad_a[gi + ch] * k, m_a[pi], v_a[pi], values_a[pi], p.steps[ch / 4u][ch % 4u]);
-                m_a[pi] = r.x;
-                v_a[pi] = r.y;
-                values_a[pi] = r.z;
-            }
-            grad_a[gi + ch] = 0.0;
-        }
-        grad_a[gi + c] = 0.0;
-    } else {
-        let j = i - p.page_vertices;
-        let gi = stride * j;
+    let row = grad_row(i);
+    let gi = row.base;
+    let vi = value_row(i).base;
+    if row.in_b {
         if grad_b[gi + c] == 0.0 {
             return;
         }
         for (var ch = 0u; ch < c; ch++) {
             if update {
-                let pi = c * j + ch;
+                let pi = vi + ch;
                 let r = adam(grad_b[gi + ch] * k, m_b[pi], v_b[pi], values_b[pi], p.steps[ch / 4u][ch % 4u]);
                 m_b[pi] = r.x;
                 v_b[pi] = r.y;
@@ -88,5 +74,20 @@ fn step_sparse(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
             grad_b[gi + ch] = 0.0;
         }
         grad_b[gi + c] = 0.0;
+    } else {
+        if grad_a[gi + c] == 0.0 {
+            return;
+        }
+        for (var ch = 0u; ch < c; ch++) {
+            if update {
+                let pi = vi + ch;
+                let r = adam(grad_a[gi + ch] * k, m_a[pi], v_a[pi], values_a[pi], p.steps[ch / 4u][ch % 4u]);
+                m_a[pi] = r.x;
+                v_a[pi] = r.y;
+                values_a[pi] = r.z;
+            }
+            grad_a[gi + ch] = 0.0;
+        }
+        grad_a[gi + c] = 0.0;
     }
 }

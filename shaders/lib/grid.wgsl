@@ -1,21 +1,14 @@
 // The dense grid as the kernels see it: `p.channels` f32 values per vertex, vertex-major
-// ([raw density, raw radiance, k_1 … k_n], `DenseGrid::values`), split over two storage bindings
-// (`values_a` holds vertices [0, page_vertices), `values_b` the rest) because a large grid
-// exceeds one binding's size cap; the spherical-harmonic basis (`sh_basis`, mirroring
+// ([raw density, raw radiance, k_1 … k_n], `DenseGrid::values`), read through `value` (lib
+// `values`, over the paged bindings); the spherical-harmonic basis (`sh_basis`, mirroring
 // `ShBasis::at`); trilinear lookup (`locate`, `trilinear`, `grid_eval`, mirroring
 // `DenseGrid::locate/raw_at/eval_at`) and the occupancy test (`occupied`, mirroring
-// `Occupancy::occupied`). The including kernel declares `values_a`, `values_b`, `occ` and `p`.
+// `Occupancy::occupied`). Needs `math`, `paged` and `values`; the including kernel declares
+// `values_a`, `values_b`, `occ` and `p`.
 //
 // The channel count is a runtime uniform rather than a per-count pipeline: every invocation of a
 // dispatch takes the same trip count through the channel loops (no divergence), and one pipeline
 // per kernel keeps the device's start-up compile the same for every degree.
-
-fn value(v: u32, ch: u32) -> f32 {
-    if v < p.page_vertices {
-        return values_a[p.channels * v + ch];
-    }
-    return values_b[p.channels * (v - p.page_vertices) + ch];
-}
 
 // `ShBasis`: per view coefficient j, (Y_j(d), ∂Y_j/∂d) at the unit direction, in the order
 // [Y₁₋₁, Y₁₀, Y₁₁, Y₂₋₂, Y₂₋₁, Y₂₀, Y₂₁, Y₂₂] and with the constants of grid.rs.

@@ -1,6 +1,12 @@
 //! The WGSL sources and their assembly. Each kernel file under `shaders/` names the library
-//! files it needs with `// #include NAME` lines (`math`, `grid`) and the storage buffers it adds
-//! to atomically with `// #include atomics BUF…`; the atomics helpers are generated here in one of
+//! files it needs with `// #include NAME` lines (`shaders/lib/NAME.wgsl`: `math`, `paged`,
+//! `values`, `grid`, `march`, `reduce`, `occupancy`), pasted ahead of its text in the order listed;
+//! a library file's header names the library files it needs, which the kernel lists as well.
+//! WGSL cannot pass a storage binding to a function, so library functions refer to module-scope
+//! names the kernel declares (its uniform `p`, bindings such as `values_a`/`values_b`, and
+//! `occupancy`'s `cell_set`); module-scope names resolve regardless of order, and naga rejects a
+//! kernel that lacks one. The kernel names the storage buffers it adds to atomically with
+//! `// #include atomics BUF…`; the atomics helpers are generated here in one of
 //! two forms: `atomic<f32>` with `atomicAdd` where the adapter has float atomics, or `atomic<u32>`
 //! with a compare-exchange loop on the float's bits where it does not (WebGPU's baseline). Every
 //! kernel is validated by naga in both forms by a plain unit test, so a shader error is caught on
@@ -36,9 +42,14 @@ pub const DILATED: Kernel = kernel!("dilated");
 pub const KERNELS: [Kernel; 8] =
     [RAY, GRID_TRAIN_CHUNK, RENDER_CHUNK, ADD_TV_GRAD, CLIP_NORM_F32, STEP_SPARSE, REFRESH_OCCUPANCY, DILATED];
 
-const LIBRARY: [(&str, &str); 2] = [
+const LIBRARY: [(&str, &str); 7] = [
     ("math", include_str!("../../../shaders/lib/math.wgsl")),
+    ("paged", include_str!("../../../shaders/lib/paged.wgsl")),
+    ("values", include_str!("../../../shaders/lib/values.wgsl")),
     ("grid", include_str!("../../../shaders/lib/grid.wgsl")),
+    ("march", include_str!("../../../shaders/lib/march.wgsl")),
+    ("reduce", include_str!("../../../shaders/lib/reduce.wgsl")),
+    ("occupancy", include_str!("../../../shaders/lib/occupancy.wgsl")),
 ];
 
 /// `AtomicF32` and, per named buffer B, `B_add(i, x)` and `B_set(i, x)`.
@@ -147,6 +158,28 @@ mod tests {
         let mut known: Vec<String> = KERNELS.iter().map(|k| format!("{}.wgsl", k.name)).collect();
         known.sort();
         assert_eq!(names, known);
+    }
+
+    #[test]
+    fn every_library_file_is_included_by_a_kernel() {
+        // Naga sees a library file only inside a kernel that includes it.
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/lib");
+        let mut names: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter_map(|e| e.file_name().to_string_lossy().strip_suffix(".wgsl").map(String::from))
+            .collect();
+        names.sort();
+        let mut known: Vec<String> = LIBRARY.iter().map(|(n, _)| n.to_string()).collect();
+        known.sort();
+        assert_eq!(names, known);
+        for (name, _) in &LIBRARY {
+            let line = format!("// #include {name}");
+            assert!(
+                KERNELS.iter().any(|k| k.source.lines().any(|l| l.trim() == line)),
+                "no kernel includes lib/{name}.wgsl"
+            );
+        }
     }
 
     #[test]
