@@ -6,7 +6,9 @@
 //! the renderer. Every shape is intersected in closed form (slabs, planes, quadrics), so a test can
 //! predict a rendered area or depth exactly. This module does no shading and knows nothing of
 //! cameras or pixels; it deliberately has no mesh support and no acceleration structure beyond
-//! per-part bounding spheres (a satellite is a dozen parts).
+//! per-part bounding spheres (a satellite is a dozen parts). The file is long because the two
+//! satellite shapes, their compiled primitives and the closed-form ray intersections are one
+//! geometry: the tests' exact area and depth predictions read all three together.
 
 use glam::DVec3;
 use serde::{Deserialize, Serialize};

@@ -10,9 +10,35 @@ use std::ptr;
 
 use fitsio::sys;
 
-use super::write::{is_reserved_for_writer, ImageToWrite, Samples};
-use super::BLOCK;
+use super::{is_storage_keyword, FitsCompression, BLOCK};
 use crate::ingest::{HeaderCard, HeaderValue, IngestError};
+
+/// The samples of an image to write, in the type they are stored as.
+#[derive(Clone, Copy)]
+pub(super) enum Samples<'a> {
+    /// Unsigned shorts (BITPIX 16, BZERO 32768).
+    U16(&'a [u16]),
+    /// Floats (BITPIX −32).
+    F32(&'a [f32]),
+}
+
+/// One image for [`write_image`]: its size, samples, header cards and tile compression.
+pub(super) struct ImageToWrite<'a> {
+    pub(super) width: usize,
+    pub(super) height: usize,
+    /// `width * height` of them (checked by [`check_len`]).
+    pub(super) samples: Samples<'a>,
+    pub(super) cards: &'a [HeaderCard],
+    pub(super) compress: Option<FitsCompression>,
+}
+
+/// Keywords cfitsio writes itself from the image description; a caller's copy (e.g. cards carried
+/// over from an input frame) would contradict them, so they are skipped.
+pub(super) fn is_reserved_for_writer(key: &str) -> bool {
+    const EXACT: &[&str] =
+        &["SIMPLE", "BITPIX", "NAXIS", "EXTEND", "BZERO", "BSCALE", "BLANK", "END", "XTENSION", "PCOUNT", "GCOUNT"];
+    EXACT.contains(&key) || is_storage_keyword(key)
+}
 
 /// A cfitsio handle on an in-memory copy of the file. The buffer pointer and size live in boxes
 /// because cfitsio keeps pointers to them until the file is closed.

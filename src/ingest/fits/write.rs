@@ -1,31 +1,13 @@
 //! FITS writers: 2-D images as one atomically renamed file, through `ffi`'s cfitsio calls. The
-//! safe half lives here: the argument checks, the cfitsio file name (with its tile-compression
-//! suffix), and which header keywords a caller may not set because cfitsio writes them itself.
+//! safe half lives here: the argument checks and the cfitsio file name (with its tile-compression
+//! suffix); `ffi` holds the image description and which header keywords cfitsio writes itself.
 
 use std::ffi::CString;
 use std::path::Path;
 
-use super::{ffi, is_storage_keyword, FitsCompression};
+use super::ffi::{self, ImageToWrite, Samples};
+use super::FitsCompression;
 use crate::ingest::{write_atomically, HeaderCard, IngestError};
-
-/// The samples of an image to write, in the type they are stored as.
-#[derive(Clone, Copy)]
-pub(super) enum Samples<'a> {
-    /// Unsigned shorts (BITPIX 16, BZERO 32768).
-    U16(&'a [u16]),
-    /// Floats (BITPIX −32).
-    F32(&'a [f32]),
-}
-
-/// One image for [`write_image`]: its size, samples, header cards and tile compression.
-pub(super) struct ImageToWrite<'a> {
-    pub(super) width: usize,
-    pub(super) height: usize,
-    /// `width * height` of them (checked by [`check_len`]).
-    pub(super) samples: Samples<'a>,
-    pub(super) cards: &'a [HeaderCard],
-    pub(super) compress: Option<FitsCompression>,
-}
 
 /// Writes a 16-bit unsigned image (BITPIX 16, BZERO 32768, as cfitsio stores unsigned shorts),
 /// optionally tile-compressed (then the image is HDU 1 behind an empty primary). Rows are written
@@ -77,14 +59,6 @@ fn write_image(path: &Path, image: &ImageToWrite) -> Result<(), IngestError> {
             .map_err(|_| IngestError::Write { path: path.to_path_buf(), reason: "path contains NUL".into() })?;
         ffi::create_image(path, &c_name, image)
     })
-}
-
-/// Keywords cfitsio writes itself from the image description; a caller's copy (e.g. cards carried
-/// over from an input frame) would contradict them, so they are skipped.
-pub(super) fn is_reserved_for_writer(key: &str) -> bool {
-    const EXACT: &[&str] =
-        &["SIMPLE", "BITPIX", "NAXIS", "EXTEND", "BZERO", "BSCALE", "BLANK", "END", "XTENSION", "PCOUNT", "GCOUNT"];
-    EXACT.contains(&key) || is_storage_keyword(key)
 }
 
 #[cfg(test)]

@@ -15,6 +15,8 @@
 //! gradient, one page under lavapipe's 128 MiB cap). The per-sample scratch of the train kernel is
 //! bounded by dispatching rays in batches. This module owns no numerics of its own beyond the host
 //! half of the camera gradient (`camera_grad`) and the per-channel bias-corrected step sizes.
+//! The file is long because it is one type whose methods are the host halves of every kernel
+//! (buffers, uniforms, dispatch, read-back), each beside the others it shares device state with.
 
 use std::sync::mpsc;
 
