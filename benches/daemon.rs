@@ -6,37 +6,9 @@
 use std::fs;
 use std::time::{Duration, Instant};
 
-use serde_json::Value;
-
 #[path = "../tests/common/mod.rs"]
 mod common;
-use common::{wait_until, Site};
-
-/// A watched drop folder, fast settling, and passes that never go quiet: no training starts.
-const CONFIG: &str = r#"[[drop]]
-path = "{drop}"
-mode = "watch"
-
-[ingest]
-settle_s = 0.3
-rescan_interval_s = 2.0
-
-[group]
-quiet_period_s = 3600.0
-
-[daemon]
-max_concurrent_jobs = 1
-max_attempts = 3
-retry_backoff_s = 0.5
-
-[log]
-format = "json"
-level = "info"
-"#;
-
-fn passes(status: &Value) -> Vec<Value> {
-    status["passes"].as_array().cloned().unwrap_or_default()
-}
+use common::{passes, wait_until, Site, WATCHING_CONFIG};
 
 /// Peak resident set (VmHWM) of a process, in KiB.
 fn vm_hwm_kb(pid: u32) -> u64 {
@@ -49,7 +21,7 @@ fn vm_hwm_kb(pid: u32) -> u64 {
 }
 
 fn main() {
-    let mut site = Site::with_config(CONFIG, vec!["ingest.rescan_interval_s=5".to_string()]);
+    let mut site = Site::with_config(WATCHING_CONFIG, vec!["ingest.rescan_interval_s=5".to_string()]);
     let a = site.simulate("SAT-A", 1);
     let b = site.simulate("SAT-B", 2);
     // Distinct content per file (else they are duplicates): the same frame with a changing

@@ -399,30 +399,10 @@ fn a_failed_job_records_its_error_and_fails_the_pass() {
 
 use satd::ingest::fits::{write_u16, FitsCompression};
 use satd::ingest::intake::{ingest_paths, IntakeOptions};
-use satd::ingest::{HeaderCard, HeaderValue, ReaderConfig};
+use satd::ingest::ReaderConfig;
 
-fn cards(target: &str, time: &str) -> Vec<HeaderCard> {
-    vec![
-        HeaderCard::new("DATE-OBS", HeaderValue::Str(time.to_string())),
-        HeaderCard::new("OBJECT", HeaderValue::Str(target.to_string())),
-        HeaderCard::new("EXPTIME", HeaderValue::Float(0.01)),
-    ]
-}
-
-/// A deterministic 16-bit frame: a gradient, a bright "satellite" blob and hash noise, so
-/// every frame (and its compressed form) differs.
-fn pixels(width: usize, height: usize, seed: u64) -> Vec<u16> {
-    (0..width * height)
-        .map(|i| {
-            let (x, y) = ((i % width) as f64, (i / width) as f64);
-            let mut h = (i as u64 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_mul(0xD6E8_FEB8_6659_FD93);
-            h ^= h >> 32;
-            let blob =
-                20_000.0 * (-((x - width as f64 / 2.0).powi(2) + (y - height as f64 / 2.0).powi(2)) / 200.0).exp();
-            (1000.0 + x + y + blob) as u16 + (h % 64) as u16
-        })
-        .collect()
-}
+mod common;
+use common::{frame_cards as cards, frame_pixels as pixels};
 
 fn options(quarantine: &Path) -> IntakeOptions {
     IntakeOptions {

@@ -18,38 +18,11 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{running_as_root, text, wait_until, Daemon, Site, FAST_TRAINING};
-
-/// The daemon tests' configuration: a watched drop folder, fast settling, and passes that never go
-/// quiet (no training starts) unless a test's `--set` says otherwise.
-const DAEMON_CONFIG: &str = r#"[[drop]]
-path = "{drop}"
-mode = "watch"
-
-[ingest]
-settle_s = 0.3
-rescan_interval_s = 2.0
-
-[group]
-quiet_period_s = 3600.0
-
-[daemon]
-max_concurrent_jobs = 1
-max_attempts = 3
-retry_backoff_s = 0.5
-
-[log]
-format = "json"
-level = "info"
-"#;
+use common::{passes, running_as_root, text, wait_until, Daemon, Site, FAST_TRAINING, WATCHING_CONFIG};
 
 /// A site with the daemon tests' configuration and `sets` on every command.
 fn daemon_site(sets: &[&str]) -> Site {
-    Site::with_config(DAEMON_CONFIG, sets.iter().map(|s| s.to_string()).collect())
-}
-
-fn passes(status: &Value) -> Vec<Value> {
-    status["passes"].as_array().cloned().unwrap_or_default()
+    Site::with_config(WATCHING_CONFIG, sets.iter().map(|s| s.to_string()).collect())
 }
 
 fn n_frames_by_target(status: &Value) -> Vec<(String, u64)> {

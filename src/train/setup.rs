@@ -3,14 +3,12 @@
 //! and a fresh model; plus the schedule functions of training progress (grid resolution, sample
 //! step) that both the loop and a fresh model follow.
 
-use super::adam::AdamState;
 use super::camera::{det, mat_mul, transpose, CameraKind, Mat3, BOX_HALF_DIAGONAL};
 use super::field::grid::DenseGrid;
 use super::field::mlp::{Mlp, MlpSpec};
 use super::field::{Field, FieldKind};
 use super::frames::{frame_loss_terms, prepare_frames, PreparedFrames};
-use super::model::{Appearance, CameraSet, Model, OptimState};
-use super::occupancy::{occupancy_res, Occupancy};
+use super::model::{CameraSet, Model};
 use super::priors::{apply_pose_prior, apply_range_prior};
 use super::rng::mix;
 use super::{PhotometricLoss, PoseInit, PoseMode, TrainConfig, TrainError, TrainInput};
@@ -190,26 +188,8 @@ pub(super) fn new_model(cfg: &TrainConfig, kind: CameraKind, s: &Setup, input: &
     if let Some(ranges) = range_prior {
         apply_range_prior(&mut cameras, ranges, reference_frame);
     }
-    let n_cam = cameras.n_params() + 2 * n_frames;
-    let occ_res = occupancy_res(&field);
-    Model {
-        optim: OptimState {
-            field: AdamState::new(field.n_params()),
-            camera: AdamState::new(n_cam),
-            step: 0,
-            lr_scale: 1.0,
-            n_rollbacks: 0,
-            best_val_mse: f64::INFINITY,
-            evals_since_best: 0,
-        },
-        field,
-        cameras,
-        appearance: vec![Appearance::default(); n_frames],
-        occupancy: Occupancy::full(occ_res),
-        width: prep.width,
-        height: prep.height,
-        intensity_scale: prep.scale,
-        heldout: input.heldout.clone(),
-        config: cfg.clone(),
-    }
+    let mut model = Model::with_field(field, cameras, prep.width, prep.height, cfg.clone());
+    model.intensity_scale = prep.scale;
+    model.heldout = input.heldout.clone();
+    model
 }

@@ -101,6 +101,59 @@ impl Site {
     }
 }
 
+/// The daemon tests' configuration (`Site::with_config` body): a watched drop folder, fast
+/// settling, and passes that never go quiet (no training starts) unless a `--set` says otherwise.
+pub const WATCHING_CONFIG: &str = r#"[[drop]]
+path = "{drop}"
+mode = "watch"
+
+[ingest]
+settle_s = 0.3
+rescan_interval_s = 2.0
+
+[group]
+quiet_period_s = 3600.0
+
+[daemon]
+max_concurrent_jobs = 1
+max_attempts = 3
+retry_backoff_s = 0.5
+
+[log]
+format = "json"
+level = "info"
+"#;
+
+/// The passes of a `satd status --json` answer.
+pub fn passes(status: &Value) -> Vec<Value> {
+    status["passes"].as_array().cloned().unwrap_or_default()
+}
+
+/// Header cards of a synthetic frame: time, target, exposure.
+pub fn frame_cards(target: &str, time: &str) -> Vec<satd::ingest::HeaderCard> {
+    use satd::ingest::{HeaderCard, HeaderValue};
+    vec![
+        HeaderCard::new("DATE-OBS", HeaderValue::Str(time.to_string())),
+        HeaderCard::new("OBJECT", HeaderValue::Str(target.to_string())),
+        HeaderCard::new("EXPTIME", HeaderValue::Float(0.01)),
+    ]
+}
+
+/// A deterministic 16-bit frame: a gradient, a bright "satellite" blob and hash noise, so
+/// every frame (and its compressed form) differs.
+pub fn frame_pixels(width: usize, height: usize, seed: u64) -> Vec<u16> {
+    (0..width * height)
+        .map(|i| {
+            let (x, y) = ((i % width) as f64, (i / width) as f64);
+            let mut h = (i as u64 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_mul(0xD6E8_FEB8_6659_FD93);
+            h ^= h >> 32;
+            let blob =
+                20_000.0 * (-((x - width as f64 / 2.0).powi(2) + (y - height as f64 / 2.0).powi(2)) / 200.0).exp();
+            (1000.0 + x + y + blob) as u16 + (h % 64) as u16
+        })
+        .collect()
+}
+
 /// Settings for training small enough that a tiny pass publishes in seconds.
 pub const FAST_TRAINING: &[&str] = &[
     "train.max_steps=150",
