@@ -151,7 +151,7 @@ fn simulate_inspect_ingest_status_two_targets_two_passes() {
     let o = satd(&status);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let s: serde_json::Value = serde_json::from_slice(&o.stdout).expect("status --json prints JSON");
-    assert_eq!(s["schema"], 1, "{s}");
+    assert_eq!(s["schema"], 2, "{s}");
     let passes = s["passes"].as_array().expect("passes array");
     // truth/ carries the ignore marker: its images are not frames and are not even looked at.
     assert_eq!(s["rejected"].as_array().map(Vec::len), Some(0), "{s}");

@@ -441,6 +441,7 @@ fn sigterm_during_training_checkpoints_exits_and_resumes() {
     let status = site.status();
     let jobs = status["jobs"].as_array().unwrap();
     assert!(jobs.iter().any(|j| j["state"] == "queued"), "queued again: {status:#}");
+    assert!(jobs.iter().any(|j| j["state"] == "interrupted"), "the stopped job is interrupted: {status:#}");
 
     // The restart picks it up at once (no lease to wait for) and resumes.
     let daemon = site.start();

@@ -11,81 +11,19 @@
 //! and then it fails. The test that needs no cluster (a missing sbatch is a
 //! pass failure naming it) always runs.
 //!
-//! The overhead of the Slurm path against local execution of the same pass is measured by
-//! `cargo test --release --test slurm -- --ignored --nocapture overhead`.
+//! The overhead of the Slurm path against local execution of the same pass is a benchmark:
+//! `cargo bench --bench slurm`.
 
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
 mod common;
-use common::{text, wait_until, Site, FAST_TRAINING};
-
-fn script() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/slurm_cluster.sh")
-}
-
-/// Training small enough that a tiny pass trains in seconds, with a short evaluation and few
-/// novel views on top.
-const FAST_PUBLISHING: &[&str] = &["eval.steps=40", "output.n_views=4"];
-
-/// One cluster at a time on this machine.
-static ONE_CLUSTER: Mutex<()> = Mutex::new(());
-
-/// A running one-node cluster; stopped (its jobs cancelled first) when dropped.
-struct Cluster {
-    dir: tempfile::TempDir,
-    conf: PathBuf,
-}
-
-impl Cluster {
-    fn start() -> Result<Cluster, String> {
-        // Installing (or failing to) is tried once per test binary, not once per test.
-        static INSTALLED: OnceLock<Result<(), String>> = OnceLock::new();
-        INSTALLED
-            .get_or_init(|| {
-                let o = Command::new("bash").arg(script()).arg("install").output().map_err(|e| e.to_string())?;
-                o.status.success().then_some(()).ok_or_else(|| String::from_utf8_lossy(&o.stderr).trim().to_string())
-            })
-            .clone()?;
-        let dir = tempfile::tempdir().map_err(|e| e.to_string())?;
-        let o = Command::new("bash").arg(script()).arg("start").arg(dir.path()).output().map_err(|e| e.to_string())?;
-        let cluster = Cluster { conf: dir.path().join("slurm.conf"), dir };
-        if !o.status.success() {
-            return Err(format!("the one-node cluster did not start: {}", String::from_utf8_lossy(&o.stderr).trim()));
-        }
-        Ok(cluster)
-    }
-
-    fn command(&self, program: &str) -> Command {
-        let mut c = Command::new(program);
-        c.env("SLURM_CONF", &self.conf);
-        c
-    }
-
-    /// The state squeue reports for a job (all states, so recently ended jobs too).
-    fn job_state(&self, id: &str) -> String {
-        let o = self.command("squeue").args(["--noheader", "--states=all", "--format=%T", "--jobs", id]).output();
-        o.map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string()).unwrap_or_default()
-    }
-
-    fn scontrol(&self, args: &[&str]) {
-        // Only for commands that must succeed.
-        let o = self.command("scontrol").args(args).output().expect("scontrol runs");
-        assert!(o.status.success(), "scontrol {args:?}: {}", String::from_utf8_lossy(&o.stderr));
-    }
-}
-
-impl Drop for Cluster {
-    fn drop(&mut self) {
-        let _ = self.command("scancel").args(["--partition=debug"]).output();
-        let _ = Command::new("bash").arg(script()).arg("stop").arg(self.dir.path()).output();
-    }
-}
+use common::slurm::{drop_pass, event_time, job_log_events, names, slurm_site, Cluster, ONE_CLUSTER};
+use common::{text, wait_until, Site};
 
 /// Starts a cluster or prints why not; the caller returns on `None`.
 macro_rules! cluster_or_skip {
@@ -98,80 +36,6 @@ macro_rules! cluster_or_skip {
             }
         }
     };
-}
-
-/// The Slurm tests' configuration, for the executor named at `{executor}`.
-const SLURM_CONFIG: &str = r#"[[drop]]
-path = "{drop}"
-
-[ingest]
-settle_s = 0.3
-rescan_interval_s = 2.0
-
-[group]
-quiet_period_s = 1.0
-
-[daemon]
-executor = "{executor}"
-max_concurrent_jobs = 2
-max_attempts = 3
-retry_backoff_s = 0.5
-
-[slurm]
-time_limit = "10:00"
-cpus_per_task = 1
-poll_interval_s = 0.3
-
-[log]
-format = "json"
-level = "info"
-"#;
-
-/// A site running jobs with `executor` ("slurm" or "local") on `cluster`, fast training and
-/// publishing, and `extra` overrides.
-fn slurm_site(executor: &str, cluster: Option<&Cluster>, extra: &[&str]) -> Site {
-    let mut sets: Vec<String> = FAST_TRAINING.iter().chain(FAST_PUBLISHING).map(|s| s.to_string()).collect();
-    sets.extend(extra.iter().map(|s| s.to_string()));
-    let mut site = Site::with_config(&SLURM_CONFIG.replace("{executor}", executor), sets);
-    if let Some(c) = cluster {
-        site.env.push(("SLURM_CONF".into(), c.conf.clone()));
-    }
-    site
-}
-
-/// A simulated tiny pass of `target` (8 FITS frames), renamed into the drop folder.
-fn drop_pass(site: &Site, target: &str, seed: u64) {
-    for p in site.simulate(target, seed) {
-        let name = format!("{target}_{}", p.file_name().unwrap().to_string_lossy());
-        let tmp = site.drop.join(format!(".{name}.part"));
-        fs::copy(&p, &tmp).unwrap();
-        fs::rename(&tmp, site.drop.join(name)).unwrap();
-    }
-}
-
-fn names(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = fs::read_dir(dir)
-        .map(|rd| rd.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect())
-        .unwrap_or_default();
-    v.sort();
-    v
-}
-
-/// Seconds since the Unix epoch of an event's ISO timestamp (`2026-12-15T06:01:02.123456Z`).
-fn event_time(e: &Value) -> f64 {
-    let ts = e["timestamp"].as_str().unwrap_or("");
-    let t = ts.split('T').nth(1).unwrap_or("0:0:0Z").trim_end_matches('Z');
-    let parts: Vec<f64> = t.split(':').map(|p| p.parse().unwrap_or(0.0)).collect();
-    parts.first().copied().unwrap_or(0.0) * 3600.0
-        + parts.get(1).copied().unwrap_or(0.0) * 60.0
-        + parts.get(2).copied().unwrap_or(0.0)
-}
-
-/// The JSON lines of a Slurm job's log (the `satd train-pass` output).
-fn job_log_events(state: &Path, slurm_job_id: &str) -> Vec<Value> {
-    let dir = state.join("slurm");
-    let log = names(&dir).into_iter().find(|n| n.ends_with(&format!("-{slurm_job_id}.log"))).expect("a job log");
-    fs::read_to_string(dir.join(log)).unwrap().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
 }
 
 fn check_published(site: &Site, e: &Value) {
@@ -226,6 +90,7 @@ fn cancelling_a_local_job_stops_it_and_it_is_not_retried() {
     assert!(daemon.named("pass_published").is_empty());
     let status = site.status();
     assert_eq!(status["passes"][0]["status"], "failed", "{status:#}");
+    assert_eq!(status["jobs"][0]["state"], "cancelled", "{status:#}");
     // Cancelling again finds nothing to stop.
     let o = site.run(&["cancel", &id]);
     assert!(String::from_utf8_lossy(&o.stdout).contains("nothing queued or running"), "{}", text(&o));
@@ -343,7 +208,7 @@ fn cancelling_a_pass_cancels_its_slurm_job_and_it_is_not_retried() {
     assert_eq!(daemon.named("slurm_job_submitted").len(), 1, "cancelled pass was retried\n{}", daemon.tail());
     let status = site.status();
     assert_eq!(status["passes"][0]["status"], "failed", "{status:#}");
-    assert!(status["jobs"][0]["last_error"].as_str().unwrap().contains("cancelled"), "{status:#}");
+    assert_eq!(status["jobs"][0]["state"], "cancelled", "{status:#}");
     assert!(names(&site.out.join("SAT-A").join(&id)).is_empty(), "staging left behind");
 }
 
@@ -399,64 +264,4 @@ fn a_timed_out_job_is_retried_and_resumes_from_its_checkpoint() {
             .filter(|n| n.ends_with(&format!("-{sid}.log")))
             .any(|n| fs::read_to_string(dir.join(n)).is_ok_and(|t| t.contains("resuming from checkpoint")))
     });
-}
-
-/// The Slurm path's overhead against local execution on the same pass: from `pass_queued` to
-/// `pass_published`, both on this machine.
-#[test]
-#[ignore = "benchmark: mean of three runs each way; run by hand for the README figure"]
-fn overhead_against_local() {
-    let _one = ONE_CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
-    let cluster = cluster_or_skip!();
-    let mut rows = Vec::new();
-    for round in 0..3 {
-        for executor in ["local", "slurm"] {
-            let mut site = slurm_site(executor, Some(&cluster), &["train.threads=2", "slurm.cpus_per_task=2"]);
-            let daemon = site.start();
-            drop_pass(&site, "SAT-A", 1);
-            let published = daemon.wait_event("pass_published", |_| true, Duration::from_secs(180));
-            let queued = daemon.wait_event("pass_queued", |_| true, Duration::from_secs(1));
-            let wall = event_time(&published) - event_time(&queued);
-            let train = published["train_wall_s"].as_f64().unwrap_or(0.0);
-            println!("round {round} {executor}: queued -> published {wall:.2} s (training {train:.2} s)");
-            if executor == "slurm" {
-                // Where the time goes: sbatch, Slurm starting the job, the job, noticing its end.
-                let submitted = daemon.wait_event("slurm_job_submitted", |_| true, Duration::from_secs(1));
-                let job = job_log_events(&site.state, submitted["slurm_job_id"].as_str().unwrap());
-                let at = |m: &str| job.iter().find(|e| e["message"] == m).map(event_time).unwrap();
-                let (started, done) = (at("train_pass_started"), at("train_pass_done"));
-                println!(
-                    "  submit {:.2} s, queue + job start-up {:.2} s, train-pass {:.2} s, end seen + publish {:.2} s",
-                    event_time(&submitted) - event_time(&queued),
-                    started - event_time(&submitted),
-                    done - started,
-                    event_time(&published) - done
-                );
-            }
-            // The same pass, trained with the same settings, is the same model either way.
-            let result = (
-                published["n_training_frames"].as_u64(),
-                published["train_steps"].as_u64(),
-                published["heldout_psnr_db"].as_f64().map(|p| (p * 1e6).round() as i64),
-            );
-            assert!(result.0.is_some() && result.1.is_some(), "{published}");
-            assert_eq!(published["slurm_job_id"].is_string(), executor == "slurm", "{published}");
-            rows.push((executor, wall, result));
-        }
-    }
-    let results: Vec<_> = rows.iter().map(|r| r.2).collect();
-    assert!(results.windows(2).all(|w| w[0] == w[1]), "runs differ between executors or rounds: {rows:?}");
-    let mean = |x: &str| {
-        let v: Vec<f64> = rows.iter().filter(|r| r.0 == x).map(|r| r.1).collect();
-        v.iter().sum::<f64>() / v.len() as f64
-    };
-    let overhead = mean("slurm") - mean("local");
-    println!(
-        "mean queued -> published: local {:.2} s, slurm {:.2} s, overhead {overhead:.2} s",
-        mean("local"),
-        mean("slurm")
-    );
-    // Measured on the 2-core machine: 1.5 s (queue and job start-up 0.8–2.0 s). Ten times that
-    // means a lost poll or a stuck job, not a slow cluster.
-    assert!(overhead < 15.0, "Slurm adds {overhead:.1} s a pass");
 }

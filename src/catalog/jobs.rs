@@ -18,7 +18,11 @@ use crate::time::UtcTime;
 /// A job's row id.
 pub type JobId = i64;
 
-/// The state of a processing job.
+/// The state of a processing job. The three ends that are not `done` are apart because the
+/// daemon treats them differently: a `failed` job counts towards `daemon.max_attempts` and is
+/// retried after a backoff; a `cancelled` one (stopped by `satd cancel`) is not retried until
+/// something new queues its pass; an `interrupted` one (satd stopped under it) neither counts nor
+/// waits: its pass is queued again at once and resumes from its checkpoint.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum JobState {
@@ -26,18 +30,43 @@ pub enum JobState {
     Running,
     Done,
     Failed,
+    Cancelled,
+    Interrupted,
+}
+
+impl JobState {
+    /// Every state, in the order status and metrics list them.
+    pub const ALL: [JobState; 6] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Done,
+        JobState::Failed,
+        JobState::Cancelled,
+        JobState::Interrupted,
+    ];
+
+    /// The name stored in the catalog and shown in `satd status`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Done => "done",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+            JobState::Interrupted => "interrupted",
+        }
+    }
+
+    /// Whether the job has ended (no worker will touch it again).
+    pub fn is_final(self) -> bool {
+        !matches!(self, JobState::Queued | JobState::Running)
+    }
 }
 
 impl FromStr for JobState {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Ok(match s {
-            "queued" => JobState::Queued,
-            "running" => JobState::Running,
-            "done" => JobState::Done,
-            "failed" => JobState::Failed,
-            other => return Err(format!("unknown job state '{other}'")),
-        })
+        JobState::ALL.into_iter().find(|state| state.as_str() == s).ok_or_else(|| format!("unknown job state '{s}'"))
     }
 }
 
@@ -68,7 +97,7 @@ pub struct JobRow {
 /// What [`Catalog::request_cancel`] did.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum CancelRequest {
-    /// The pass had a queued job: it is failed with [`CANCELLED`] at once.
+    /// The pass had a queued job: it is `cancelled` at once.
     Dequeued(JobId),
     /// The pass's job is running: its worker stops it (scancel for Slurm) and records it.
     Requested(JobId),
@@ -76,8 +105,13 @@ pub enum CancelRequest {
     NothingToCancel,
 }
 
-/// The error recorded for a job stopped by `satd cancel`. Not retried.
+/// The note recorded with a job stopped by `satd cancel`, for people reading `satd status`; the
+/// daemon decides on the job's state, never on this text.
 pub const CANCELLED: &str = "cancelled by the operator (satd cancel)";
+
+/// The note recorded with a job that satd stopped under (SIGTERM, a restart); as [`CANCELLED`],
+/// for people only.
+pub const INTERRUPTED: &str = "interrupted: satd stopped; the pass resumes from its checkpoint";
 
 impl Catalog {
     /// Queues a job for a pass and marks the pass `queued`. If the pass already has a queued or
@@ -182,26 +216,57 @@ impl Catalog {
     /// Marks a job failed with its error, and its pass `failed` unless the pass changed (was
     /// reopened) meanwhile. Retrying is the daemon's decision: it enqueues again.
     pub fn fail_job(&mut self, job: JobId, owner: &str, error: &str, now: UtcTime) -> Result<(), CatalogError> {
+        self.end_job(job, owner, JobState::Failed, error, now)
+    }
+
+    /// Marks a running job `cancelled` (its worker stopped it for `satd cancel`), and its pass
+    /// `failed`: the pass has no output, and it stays so until something new queues it.
+    pub fn cancel_job(&mut self, job: JobId, owner: &str, now: UtcTime) -> Result<(), CatalogError> {
+        self.end_job(job, owner, JobState::Cancelled, CANCELLED, now)
+    }
+
+    /// Marks a running job `interrupted` (satd is stopping under it) and, in the same
+    /// transaction, queues its pass again so that the next daemon resumes it; a crash between the
+    /// two could otherwise leave the pass failed with nothing to retry it. A pass that changed
+    /// meanwhile (reopened by new frames) is left to its quiet period instead. Returns the new
+    /// job, if one was queued.
+    pub fn interrupt_job(&mut self, job: JobId, owner: &str, now: UtcTime) -> Result<Option<JobId>, CatalogError> {
         self.write(|w| {
-            let n =
-                w.tx.execute(
-                    "UPDATE jobs SET state = 'failed', last_error = ?3, finished_at_us = ?4, lease_owner = NULL,
-                                     lease_until_us = NULL
-                     WHERE id = ?1 AND lease_owner = ?2 AND state = 'running'",
-                    params![job, owner, error, now.unix_us()],
+            end_leased(&w.tx, w.path, job, owner, JobState::Interrupted, INTERRUPTED, now)?;
+            let pass: (String, String, String) =
+                w.tx.query_row(
+                    "SELECT p.id, p.status, p.inputs_hash FROM passes p JOIN jobs j ON j.pass_id = p.id WHERE j.id = ?1",
+                    [job],
+                    |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
                 )
-                .ctx(w.path, "failing a job")?;
-            if n == 0 {
-                return Err(CatalogError::LeaseLost { path: w.path.to_path_buf(), job, owner: owner.to_string() });
+                .ctx(w.path, "reading an interrupted job's pass")?;
+            let (pass_id, status, hash) = pass;
+            if status != "failed" {
+                return Ok(None);
             }
             w.tx.execute(
-                "UPDATE passes SET status = 'failed', updated_at_us = ?2
-                 WHERE id = (SELECT pass_id FROM jobs WHERE id = ?1) AND status = 'running'",
-                params![job, now.unix_us()],
+                "INSERT INTO jobs (pass_id, inputs_hash, state, created_at_us) VALUES (?1, ?2, 'queued', ?3)",
+                params![pass_id, hash, now.unix_us()],
             )
-            .ctx(w.path, "marking a pass failed")?;
-            Ok(())
+            .ctx(w.path, "queueing an interrupted pass again")?;
+            let again = w.tx.last_insert_rowid();
+            w.tx.execute("UPDATE passes SET status = 'queued', updated_at_us = ?2 WHERE id = ?1", params![pass_id, now.unix_us()])
+                .ctx(w.path, "marking an interrupted pass queued")?;
+            Ok(Some(again))
         })
+    }
+
+    /// Ends a running job leased to `owner` in `state` with `note`, and marks its pass `failed`
+    /// unless the pass changed (was reopened) meanwhile.
+    fn end_job(
+        &mut self,
+        job: JobId,
+        owner: &str,
+        state: JobState,
+        note: &str,
+        now: UtcTime,
+    ) -> Result<(), CatalogError> {
+        self.write(|w| end_leased(&w.tx, w.path, job, owner, state, note, now))
     }
 
     fn update_leased<P: rusqlite::Params>(
@@ -247,9 +312,8 @@ impl Catalog {
         )
     }
 
-    /// Cancels the active job of a pass: a queued one is failed with [`CANCELLED`] here (and the
-    /// pass marked failed); a running one is flagged for its worker, which stops it and records
-    /// the same error.
+    /// Cancels the active job of a pass: a queued one is `cancelled` here (and the pass marked
+    /// failed); a running one is flagged for its worker, which stops it and records the same.
     pub fn request_cancel(&mut self, pass_id: &PassId, now: UtcTime) -> Result<CancelRequest, CatalogError> {
         self.write(|w| {
             let path = w.path;
@@ -265,7 +329,7 @@ impl Catalog {
                 None => Ok(CancelRequest::NothingToCancel),
                 Some((id, state)) if state == "queued" => {
                     w.tx.execute(
-                        "UPDATE jobs SET state = 'failed', last_error = ?2, finished_at_us = ?3 WHERE id = ?1",
+                        "UPDATE jobs SET state = 'cancelled', last_error = ?2, finished_at_us = ?3 WHERE id = ?1",
                         params![id, CANCELLED, now.unix_us()],
                     )
                     .ctx(path, "cancelling a queued job")?;
@@ -307,6 +371,37 @@ impl Catalog {
             .ctx(&self.path, "listing jobs")?;
         ids.into_iter().map(|id| job_by_id(&self.conn, &self.path, id)).collect()
     }
+}
+
+/// The shared part of every end but `done`: the job leaves `running` under our lease, and its
+/// pass, if still `running`, becomes `failed`.
+fn end_leased(
+    tx: &Connection,
+    path: &Path,
+    job: JobId,
+    owner: &str,
+    state: JobState,
+    note: &str,
+    now: UtcTime,
+) -> Result<(), CatalogError> {
+    debug_assert!(state.is_final() && state != JobState::Done);
+    let n = tx
+        .execute(
+            "UPDATE jobs SET state = ?5, last_error = ?3, finished_at_us = ?4, lease_owner = NULL, lease_until_us = NULL
+             WHERE id = ?1 AND lease_owner = ?2 AND state = 'running'",
+            params![job, owner, note, now.unix_us(), state.as_str()],
+        )
+        .ctx(path, "ending a job")?;
+    if n == 0 {
+        return Err(CatalogError::LeaseLost { path: path.to_path_buf(), job, owner: owner.to_string() });
+    }
+    tx.execute(
+        "UPDATE passes SET status = 'failed', updated_at_us = ?2
+         WHERE id = (SELECT pass_id FROM jobs WHERE id = ?1) AND status = 'running'",
+        params![job, now.unix_us()],
+    )
+    .ctx(path, "marking a pass failed")?;
+    Ok(())
 }
 
 fn job_by_id(conn: &Connection, path: &Path, id: JobId) -> Result<JobRow, CatalogError> {
@@ -392,7 +487,7 @@ mod tests {
         let job = cat.enqueue_job(&id, t(1)).unwrap();
         assert_eq!(cat.request_cancel(&id, t(2)).unwrap(), CancelRequest::Dequeued(job));
         let row = cat.job(job).unwrap();
-        assert_eq!((row.state, row.last_error.as_deref()), (JobState::Failed, Some(CANCELLED)));
+        assert_eq!((row.state, row.last_error.as_deref()), (JobState::Cancelled, Some(CANCELLED)));
         assert_eq!(cat.pass(&id).unwrap().unwrap().status, PassStatus::Failed);
         assert_eq!(cat.request_cancel(&id, t(3)).unwrap(), CancelRequest::NothingToCancel);
 
@@ -411,5 +506,23 @@ mod tests {
         assert_eq!(cat.request_cancel(&id, t(7)).unwrap(), CancelRequest::Requested(job));
         assert!(cat.cancel_requested(job).unwrap());
         assert_eq!(cat.job(job).unwrap().state, JobState::Running, "the worker records the end, not cancel");
+
+        // The worker records it, under its lease only; the pass has no output and is failed.
+        assert!(matches!(cat.cancel_job(job, "a", t(8)), Err(CatalogError::LeaseLost { .. })));
+        cat.cancel_job(job, "b", t(8)).unwrap();
+        let row = cat.job(job).unwrap();
+        assert_eq!((row.state, row.lease_owner.as_deref(), row.finished_at), (JobState::Cancelled, None, Some(t(8))));
+        assert_eq!(cat.pass(&id).unwrap().unwrap().status, PassStatus::Failed);
+
+        // An interrupted job is its own end too, and the pass is free to be queued again.
+        let job = cat.enqueue_job(&id, t(9)).unwrap();
+        cat.claim_job("c", lease, t(9)).unwrap();
+        // It is queued again in the same transaction.
+        let again = cat.interrupt_job(job, "c", t(10)).unwrap().expect("queued again");
+        assert_eq!(cat.job(job).unwrap().state, JobState::Interrupted);
+        assert!(cat.job(job).unwrap().state.is_final());
+        assert_eq!(cat.job(again).unwrap().state, JobState::Queued);
+        assert_eq!(cat.pass(&id).unwrap().unwrap().status, PassStatus::Queued);
+        assert_eq!(cat.enqueue_job(&id, t(10)).unwrap(), again);
     }
 }

@@ -36,7 +36,7 @@ mod passes;
 mod schema;
 
 pub use frames::{FileStamp, FrameChange, FrameId, FrameRecord, FrameRow, FrameStatus, Recorded, RejectedRow};
-pub use jobs::{CancelRequest, JobId, JobRow, JobState, CANCELLED};
+pub use jobs::{CancelRequest, JobId, JobRow, JobState, CANCELLED, INTERRUPTED};
 pub use passes::{PassChange, PassRow, PassStatus, PassUpdate, Regrouped};
 pub use schema::{MIGRATIONS, SCHEMA_VERSION};
 

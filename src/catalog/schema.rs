@@ -27,6 +27,11 @@ use super::{Catalog, CatalogError, Ctx};
 ///   result computed from frames that changed meanwhile can be recognised. At most one queued or
 ///   running job per pass.
 ///
+/// Version 4 gives jobs two more end states, `cancelled` (stopped by `satd cancel`) and
+/// `interrupted` (satd stopped under the job), which version 3 recorded as `failed` with a fixed
+/// `last_error` text. SQLite cannot change a CHECK constraint in place, so the table is rebuilt and
+/// those rows take their own state; nothing references `jobs`, so the rebuild is a plain copy.
+///
 /// Version 3 adds `frame_path_history`: the paths a frame had before its file was renamed or
 /// moved (a frame is its content; its path is where the content was last seen).
 ///
@@ -116,6 +121,42 @@ CREATE TABLE frame_path_history (
 CREATE INDEX frame_path_history_by_frame ON frame_path_history(frame_id);
 CREATE INDEX frames_by_content ON frames(sha256, frame_in_file);
 "#,
+    r#"
+CREATE TABLE jobs_v4 (
+    id               INTEGER PRIMARY KEY,
+    pass_id          TEXT    NOT NULL REFERENCES passes(id) ON DELETE CASCADE,
+    inputs_hash      TEXT    NOT NULL,
+    state            TEXT    NOT NULL CHECK (state IN
+                         ('queued', 'running', 'done', 'failed', 'cancelled', 'interrupted')),
+    attempts         INTEGER NOT NULL DEFAULT 0,
+    last_error       TEXT,
+    lease_owner      TEXT,
+    lease_until_us   INTEGER,
+    progress         REAL    NOT NULL DEFAULT 0,
+    created_at_us    INTEGER NOT NULL,
+    started_at_us    INTEGER,
+    finished_at_us   INTEGER,
+    slurm_job_id     TEXT,
+    staging_dir      TEXT,
+    cancel_requested INTEGER NOT NULL DEFAULT 0
+);
+INSERT INTO jobs_v4 (id, pass_id, inputs_hash, state, attempts, last_error, lease_owner, lease_until_us, progress,
+                     created_at_us, started_at_us, finished_at_us, slurm_job_id, staging_dir, cancel_requested)
+SELECT id, pass_id, inputs_hash,
+       CASE
+           WHEN state = 'failed' AND last_error = 'cancelled by the operator (satd cancel)' THEN 'cancelled'
+           WHEN state = 'failed' AND last_error = 'interrupted: satd stopped; the pass resumes from its checkpoint'
+               THEN 'interrupted'
+           ELSE state
+       END,
+       attempts, last_error, lease_owner, lease_until_us, progress, created_at_us, started_at_us, finished_at_us,
+       slurm_job_id, staging_dir, cancel_requested
+FROM jobs;
+DROP TABLE jobs;
+ALTER TABLE jobs_v4 RENAME TO jobs;
+CREATE INDEX jobs_by_state ON jobs(state, id);
+CREATE UNIQUE INDEX jobs_one_active_per_pass ON jobs(pass_id) WHERE state IN ('queued', 'running');
+"#,
 ];
 
 /// The schema version this build writes.
@@ -157,7 +198,7 @@ mod tests {
     use rusqlite::Connection;
 
     use super::super::test_support::{add_pass, PASS};
-    use super::super::CATALOG_FILE;
+    use super::super::{JobState, CATALOG_FILE};
     use super::*;
 
     /// A version-1 catalog with a running job keeps it through the upgrade, with no Slurm job
@@ -176,12 +217,65 @@ mod tests {
         .unwrap();
         drop(conn);
         let cat = Catalog::open(dir.path()).unwrap();
-        assert_eq!(cat.schema_version().unwrap(), 3);
+        assert_eq!(cat.schema_version().unwrap(), SCHEMA_VERSION);
         let history: i64 = cat.conn.query_row("SELECT count(*) FROM frame_path_history", [], |r| r.get(0)).unwrap();
         assert_eq!(history, 0);
         let jobs = cat.jobs().unwrap();
         assert_eq!(jobs.len(), 1);
         assert_eq!((jobs[0].slurm_job_id.as_deref(), jobs[0].staging_dir.as_deref()), (None, None));
         assert!(!jobs[0].cancel_requested);
+    }
+
+    /// A version-3 catalog's cancelled and interrupted jobs, recorded then as `failed` with a
+    /// fixed text, take their own states; a real failure, a done job and a queued one keep
+    /// theirs, and every other column survives the rebuild.
+    #[test]
+    fn version_3_catalogs_give_cancelled_and_interrupted_jobs_their_own_state() {
+        let dir = tempfile::tempdir().unwrap();
+        let conn = Connection::open(dir.path().join(CATALOG_FILE)).unwrap();
+        for sql in &MIGRATIONS[..3] {
+            conn.execute_batch(sql).unwrap();
+        }
+        conn.execute_batch("PRAGMA user_version = 3").unwrap();
+        add_pass(&conn);
+        let rows = [
+            ("failed", Some(super::super::CANCELLED)),
+            ("failed", Some(super::super::INTERRUPTED)),
+            ("failed", Some("exit status 3")),
+            ("done", None),
+            ("queued", None),
+        ];
+        for (i, (state, error)) in rows.iter().enumerate() {
+            conn.execute(
+                "INSERT INTO jobs (pass_id, inputs_hash, state, attempts, last_error, created_at_us, slurm_job_id)
+                 VALUES (?1, 'h1', ?2, ?3, ?4, 5, '77')",
+                rusqlite::params![PASS, state, i as i64 + 1, error],
+            )
+            .unwrap();
+        }
+        drop(conn);
+        let cat = Catalog::open(dir.path()).unwrap();
+        assert_eq!(cat.schema_version().unwrap(), 4);
+        let mut jobs = cat.jobs().unwrap();
+        jobs.reverse();
+        let states: Vec<JobState> = jobs.iter().map(|j| j.state).collect();
+        assert_eq!(
+            states,
+            [JobState::Cancelled, JobState::Interrupted, JobState::Failed, JobState::Done, JobState::Queued]
+        );
+        assert_eq!(jobs.iter().map(|j| j.attempts).collect::<Vec<_>>(), [1, 2, 3, 4, 5]);
+        assert_eq!(jobs[2].last_error.as_deref(), Some("exit status 3"));
+        assert!(jobs.iter().all(|j| j.slurm_job_id.as_deref() == Some("77")));
+        // The rebuilt table still allows one active job per pass, and no unknown state.
+        let second_active = cat.conn.execute(
+            "INSERT INTO jobs (pass_id, inputs_hash, state, created_at_us) VALUES (?1, 'h1', 'running', 6)",
+            [PASS],
+        );
+        assert!(second_active.is_err(), "a second active job was accepted");
+        let unknown = cat.conn.execute(
+            "INSERT INTO jobs (pass_id, inputs_hash, state, created_at_us) VALUES (?1, 'h1', 'paused', 6)",
+            [PASS],
+        );
+        assert!(unknown.is_err(), "an unknown state was accepted");
     }
 }

@@ -77,7 +77,7 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
     loop {
         let job = catalog.job(job_id).map_err(Failure::failed)?;
         match job.state {
-            JobState::Done | JobState::Failed => {
+            state if state.is_final() => {
                 // Someone else (the daemon) ran it to its end.
                 bar.finish_and_clear();
                 return summarise_followed(&mut catalog, &id, &job, started);
@@ -190,8 +190,10 @@ fn summarise_followed(
             );
             Ok(())
         }
-        _ => {
-            Err(Failure::failed(anyhow!("{id}: failed: {}", job.last_error.as_deref().unwrap_or("no reason recorded"))))
-        }
+        _ => Err(Failure::failed(anyhow!(
+            "{id}: {}: {}",
+            job.state.as_str(),
+            job.last_error.as_deref().unwrap_or("no reason recorded")
+        ))),
     }
 }

@@ -1,8 +1,10 @@
 //! `satd status [--json]`: passes, what is running now (with progress), queued and failed jobs, and
 //! rejected files, from the catalog. The JSON shape is a contract for scripts:
-//! `{"schema": 1, "daemon": {...}, "passes": [...], "rejected": [...], "jobs": [...]}`: `daemon` is
+//! `{"schema": 2, "daemon": {...}, "passes": [...], "rejected": [...], "jobs": [...]}`: `daemon` is
 //! its last heartbeat and whether it is recent, a published pass carries its `output` folder and
-//! headline `metrics`, a running job its `progress` and `eta_s`. A state directory without a catalog is an error, not an empty report.
+//! headline `metrics`, a running job its `progress` and `eta_s`. A job's `state` is one of
+//! `queued`, `running`, `done`, `failed`, `cancelled` (by `satd cancel`) or `interrupted` (satd
+//! stopped under it). A state directory without a catalog is an error, not an empty report.
 
 use std::path::{Path, PathBuf};
 
@@ -13,8 +15,10 @@ use crate::catalog::{Catalog, JobRow, JobState, PassRow, RejectedRow};
 use crate::daemon::health;
 use crate::time::UtcTime;
 
-/// Version of the JSON shape; bumped when a field changes meaning or goes.
-const STATUS_SCHEMA: u32 = 1;
+/// Version of the JSON shape; bumped when a field changes meaning or goes. Version 2: jobs
+/// stopped by `satd cancel` or by satd stopping are `cancelled` and `interrupted`, no longer
+/// `failed`.
+const STATUS_SCHEMA: u32 = 2;
 
 #[derive(Serialize)]
 struct StatusReport {
@@ -170,6 +174,10 @@ pub fn run(globals: &Globals, json: bool) -> Result<(), Failure> {
     let queued = report.jobs.iter().filter(|j| j.job.state == JobState::Queued).count();
     if queued > 0 {
         println!("{queued} queued");
+    }
+    let cancelled = report.jobs.iter().filter(|j| j.job.state == JobState::Cancelled).count();
+    if cancelled > 0 {
+        println!("{cancelled} cancelled by the operator");
     }
     let failed: Vec<&JobRow> = report.jobs.iter().map(|j| &j.job).filter(|j| j.state == JobState::Failed).collect();
     if !failed.is_empty() {

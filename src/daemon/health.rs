@@ -96,9 +96,9 @@ pub fn render_metrics(
     }
     let samples: Vec<(String, f64)> = by_state.iter().map(|(s, n)| (format!("{{state=\"{s}\"}}"), *n)).collect();
     metric("satd_passes", "gauge", "Passes in the catalog by state.", &samples);
-    let mut jobs_by: BTreeMap<&str, f64> = BTreeMap::new();
+    let mut jobs_by: BTreeMap<&str, f64> = JobState::ALL.iter().map(|s| (s.as_str(), 0.0)).collect();
     for j in jobs {
-        *jobs_by.entry(job_state(j.state)).or_default() += 1.0;
+        *jobs_by.entry(j.state.as_str()).or_default() += 1.0;
     }
     let samples: Vec<(String, f64)> = jobs_by.iter().map(|(s, n)| (format!("{{state=\"{s}\"}}"), *n)).collect();
     metric("satd_jobs", "gauge", "Jobs in the catalog by state.", &samples);
@@ -132,15 +132,6 @@ pub fn render_metrics(
         );
     }
     out
-}
-
-fn job_state(s: JobState) -> &'static str {
-    match s {
-        JobState::Queued => "queued",
-        JobState::Running => "running",
-        JobState::Done => "done",
-        JobState::Failed => "failed",
-    }
 }
 
 /// Writes the heartbeat and metrics files atomically.

@@ -26,8 +26,7 @@ use sha2::{Digest, Sha256};
 
 use serde::{Deserialize, Serialize};
 
-pub use crate::catalog::CANCELLED;
-use crate::catalog::{hex, Catalog, CatalogError, FrameRecord, JobRow, PassRow, PassStatus};
+use crate::catalog::{hex, Catalog, CatalogError, FrameRecord, JobRow, JobState, PassRow, PassStatus};
 use crate::config::{Config, DaemonConfig};
 use crate::group::PassId;
 use crate::pipeline::{self, Control, PassInput, PassReport, PipelineConfig, PipelineError};
@@ -39,9 +38,6 @@ use crate::time::UtcTime;
 pub const LEASE: Duration = Duration::from_secs(15);
 /// How often the heartbeat renews the lease; several renewals fit in one lease.
 pub const RENEW_EVERY: Duration = Duration::from_secs(3);
-/// The error recorded for a job stopped by SIGTERM. It is not a failure: it does not count
-/// towards `max_attempts`, and the pass is queued again at once.
-pub const INTERRUPTED: &str = "interrupted: satd stopped; the pass resumes from its checkpoint";
 
 /// The wall clock as catalog time.
 pub fn now_utc() -> UtcTime {
@@ -101,15 +97,12 @@ pub fn retry_delay(n_failures: u32, cfg: &DaemonConfig) -> Option<Duration> {
     Some(Duration::from_secs_f64((cfg.retry_backoff_s * factor).min(86_400.0)))
 }
 
-/// Failures of a pass's current content: failed jobs with the pass's inputs hash, except
-/// SIGTERM interruptions. Returns their number and when the last one ended.
+/// Failures of a pass's current content: failed jobs with the pass's inputs hash (interrupted
+/// and cancelled jobs are not failures). Returns their number and when the last one ended.
 pub fn failures(jobs: &[JobRow], pass: &PassRow) -> (u32, Option<UtcTime>) {
-    let mine = jobs.iter().filter(|j| {
-        j.pass_id == pass.id
-            && j.inputs_hash == pass.inputs_hash
-            && j.state == crate::catalog::JobState::Failed
-            && j.last_error.as_deref() != Some(INTERRUPTED)
-    });
+    let mine = jobs
+        .iter()
+        .filter(|j| j.pass_id == pass.id && j.inputs_hash == pass.inputs_hash && j.state == JobState::Failed);
     let mut n = 0;
     let mut last = None;
     for j in mine {
@@ -122,10 +115,7 @@ pub fn failures(jobs: &[JobRow], pass: &PassRow) -> (u32, Option<UtcTime>) {
 /// Whether the pass's newest job was stopped by `satd cancel`: such a pass is not retried until
 /// something new (frames, `satd reprocess`) queues it again.
 pub fn cancelled(jobs: &[JobRow], pass: &PassRow) -> bool {
-    jobs.iter()
-        .filter(|j| j.pass_id == pass.id)
-        .max_by_key(|j| j.id)
-        .is_some_and(|j| j.state == crate::catalog::JobState::Failed && j.last_error.as_deref() == Some(CANCELLED))
+    jobs.iter().filter(|j| j.pass_id == pass.id).max_by_key(|j| j.id).is_some_and(|j| j.state == JobState::Cancelled)
 }
 
 /// Why a job could not even be run or recorded (the catalog or the output tree is in trouble).
@@ -413,12 +403,11 @@ fn try_run_job(
             return Ok(match e {
                 PipelineError::Interrupted if lease_lost => Outcome::LeaseLost,
                 PipelineError::Interrupted if shared.cancelled.load(Ordering::SeqCst) => {
-                    catalog.fail_job(job.id, &ctx.owner, CANCELLED, now)?;
+                    catalog.cancel_job(job.id, &ctx.owner, now)?;
                     Outcome::Cancelled
                 }
                 PipelineError::Interrupted => {
-                    catalog.fail_job(job.id, &ctx.owner, INTERRUPTED, now)?;
-                    catalog.enqueue_job(id, now)?;
+                    catalog.interrupt_job(job.id, &ctx.owner, now)?;
                     Outcome::Interrupted
                 }
                 PipelineError::Insufficient(reason) => {

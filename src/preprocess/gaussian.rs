@@ -136,28 +136,30 @@ fn separable_symmetric(img: &[f32], width: usize, height: usize, kx: &[f32], ky:
     // slowed by other load can hand work over while the halo stays a small share.
     let threads = rayon::current_num_threads().max(1);
     let band_rows = if threads == 1 { height } else { height.div_ceil(2 * threads).max(16) };
-    let wide = wide_blocks();
+    let conv = Separable { img, width, height, kx, ky, pad_map: &pad_map, wide: wide_blocks() };
     let mut out = vec![0.0f32; img.len()];
     out.par_chunks_mut(width * band_rows)
         .enumerate()
-        .for_each(|(band, rows)| gaussian_band(img, width, height, kx, ky, &pad_map, wide, band * band_rows, rows));
+        .for_each(|(band, rows)| gaussian_band(&conv, band * band_rows, rows));
     out
 }
 
+/// One separable convolution, as every band of it reads it: the image, its kernels, where a
+/// padded row reads in the row, and whether to use `WIDE_BLOCK` over `NARROW_BLOCK`.
+struct Separable<'a> {
+    img: &'a [f32],
+    width: usize,
+    height: usize,
+    kx: &'a [f32],
+    ky: &'a [f32],
+    pad_map: &'a [usize],
+    wide: bool,
+}
+
 simd_dispatch! {
-    /// Output rows `y0..` (as many as `rows` holds) of the separable convolution; `wide` picks
-    /// `WIDE_BLOCK` over `NARROW_BLOCK`.
-    fn gaussian_band(
-        img: &[f32],
-        width: usize,
-        height: usize,
-        kx: &[f32],
-        ky: &[f32],
-        pad_map: &[usize],
-        wide: bool,
-        y0: usize,
-        rows: &mut [f32],
-    ) {
+    /// Output rows `y0..` (as many as `rows` holds) of the separable convolution.
+    fn gaussian_band(conv: &Separable, y0: usize, rows: &mut [f32]) {
+        let Separable { img, width, height, kx, ky, pad_map, wide } = *conv;
         let (rx, ry) = (kx.len() / 2, ky.len() / 2);
         // Row-filtered source row y lives in slot y % ring. With ring = 2ry + 1 ≤ height a window
         // needs rows y − ry ..= y + ry only (one reflection reaches no further), which are distinct

@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+pub mod slurm;
+
 /// One installation: drop, state and output folders under a temporary root and a config file
 /// pointing at them. Every command it runs gets its `--set` overrides and its environment.
 pub struct Site {

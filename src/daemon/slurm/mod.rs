@@ -42,7 +42,7 @@ pub use client::SlurmClient;
 pub use parse::{parse_job_id, parse_squeue, JobState};
 
 use super::scheduler::{
-    self, now_utc, Finished, JobContext, JobError, Outcome, ReportSummary, Shared, StagedVersion, Start, CANCELLED,
+    self, now_utc, Finished, JobContext, JobError, Outcome, ReportSummary, Shared, StagedVersion, Start,
 };
 use crate::catalog::{Catalog, JobRow, PassStatus};
 use crate::config::SlurmConfig;
@@ -377,7 +377,7 @@ fn try_run_job(
         Followed::LeaseLost => Ok(Outcome::LeaseLost),
         Followed::Cancelled => {
             let _ = std::fs::remove_dir_all(&staging);
-            catalog.fail_job(job.id, &ctx.owner, CANCELLED, now)?;
+            catalog.cancel_job(job.id, &ctx.owner, now)?;
             Ok(Outcome::Cancelled)
         }
         Followed::Ended(JobState::Retryable(why)) => fail(
@@ -387,7 +387,7 @@ fn try_run_job(
         // `satd cancel` runs scancel itself, so its CANCELLED can arrive before the flag does.
         Followed::Ended(JobState::Cancelled) if catalog.cancel_requested(job.id)? => {
             let _ = std::fs::remove_dir_all(&staging);
-            catalog.fail_job(job.id, &ctx.owner, CANCELLED, now)?;
+            catalog.cancel_job(job.id, &ctx.owner, now)?;
             Ok(Outcome::Cancelled)
         }
         Followed::Ended(JobState::Cancelled) => {

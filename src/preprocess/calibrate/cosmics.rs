@@ -35,7 +35,7 @@ pub(super) fn search_cosmics(
 ) -> usize {
     let (w, h) = (frame.width, frame.height);
     let noise = NoiseModel::new(sky_sigma, gain);
-    let psf = PsfBound::new(cfg.cosmic_psf_fwhm);
+    let psf = PsfBound::new(cfg.cosmic_psf_fwhm, noise);
     let k = cfg.cosmic_sigma as f32;
     let mut all_hits = Vec::new();
     let mut is_hit = vec![false; w * h];
@@ -46,7 +46,7 @@ pub(super) fn search_cosmics(
     let mut region: Option<Vec<usize>> = None;
     for _ in 0..cfg.cosmic_iters.max(1) {
         let px = &frame.pixels;
-        let confirm = |i: usize, k: f32| psf.sharper(px, w, h, i, sky[i], noise, k);
+        let confirm = |i: usize, k: f32| psf.sharper(px, w, h, i, sky[i], k);
         let candidates = match &region {
             None => above_median(px, &frame.valid, &median_filter(px, w, h, 3), sky, noise, k, w),
             Some(near) => near
@@ -97,18 +97,21 @@ pub(super) struct PsfBound {
     /// (c, κ) on the axes and on the diagonals.
     axis: (f32, f32),
     diag: (f32, f32),
+    /// The frame's noise, which an excess over the bound is measured against.
+    noise: NoiseModel,
 }
 
 impl PsfBound {
-    pub(super) fn new(fwhm: f64) -> Self {
+    pub(super) fn new(fwhm: f64, noise: NoiseModel) -> Self {
         let sigma = (fwhm / (8.0 * std::f64::consts::LN_2).sqrt()).max(1e-3);
         let r = |d2: f64| (-d2 / (2.0 * sigma * sigma)).exp();
         let pair = |d2: f64| ((1.0 - r(d2)) as f32, ((1.0 - r(d2)) / (1.0 - r(4.0 * d2))) as f32);
-        PsfBound { axis: pair(1.0), diag: pair(2.0) }
+        PsfBound { axis: pair(1.0), diag: pair(2.0), noise }
     }
 
     /// Whether pixel `i` is sharper than the PSF allows by more than `k` σ in some direction.
-    pub(super) fn sharper(self, px: &[f32], w: usize, h: usize, i: usize, sky: f32, noise: NoiseModel, k: f32) -> bool {
+    pub(super) fn sharper(self, px: &[f32], w: usize, h: usize, i: usize, sky: f32, k: f32) -> bool {
+        let noise = self.noise;
         let (x, y) = ((i % w) as isize, (i / w) as isize);
         let v = px[i];
         let var_v = noise.variance(v, sky);

@@ -380,7 +380,6 @@ impl GpuSession {
 
     /// One whole field step: rays, forward + backward with the gradient scattered on the device,
     /// TV, clipping and the sparse Adam update; returns the loss and camera sums.
-    #[allow(clippy::too_many_arguments)]
     pub fn train_step(
         &mut self,
         cams: &[Camera],
