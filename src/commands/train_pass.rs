@@ -20,13 +20,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{anyhow, Context};
+use anyhow::anyhow;
 
 use super::{load_config, Failure, Globals};
 use crate::catalog::{Catalog, FrameRecord};
 use crate::daemon::logging::init_logging;
 use crate::daemon::scheduler::{self, ReportSummary};
 use crate::daemon::slurm::{self, JobResult, ResultStatus, RESULT_FILE, RESULT_SCHEMA};
+use crate::durable::write_bytes_atomically;
 use crate::group::PassId;
 use crate::pipeline::{self, Control, PassInput, PipelineError};
 use crate::publish;
@@ -157,21 +158,14 @@ fn prepare_staging(output_dir: &Path, id: &PassId, dir: &Path) -> Result<PathBuf
             pass_dir.display()
         )));
     }
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).with_context(|| format!("emptying {}", dir.display()))?;
-    }
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    publish::create_staging_at(&dir).map_err(Failure::failed)?;
     Ok(dir)
 }
 
-/// Writes the result under a temporary name and renames it, so the daemon never reads half of it.
+/// Writes the result atomically, so the daemon never reads half of it.
 fn write_result(staging: &Path, result: &JobResult) -> anyhow::Result<()> {
-    let path = staging.join(RESULT_FILE);
-    let tmp = staging.join(format!("{RESULT_FILE}.part"));
     let bytes = serde_json::to_vec_pretty(result)?;
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).with_context(|| format!("fsync {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("renaming into {}", path.display()))?;
+    write_bytes_atomically(&staging.join(RESULT_FILE), &bytes)?;
     Ok(())
 }
 
