@@ -584,7 +584,6 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
     let group = GroupConfig {
         max_gap_s: c.range_f64("group.max_gap_s", raw.group.max_gap_s, 1.0, 86_400.0)?,
         min_frames: c.range_int("group.min_frames", raw.group.min_frames, 1, 100_000)? as usize,
-        ..GroupConfig::default()
     };
     let daemon = DaemonConfig {
         max_concurrent_jobs: c.range_int("daemon.max_concurrent_jobs", raw.daemon.max_concurrent_jobs, 1, 64)? as usize,

@@ -163,7 +163,7 @@ mod tests {
         let expected = 10.0 * (255.0f64 * 255.0 / 4.0).log10();
         assert!((psnr(&a, &b, 255.0) - expected).abs() < 1e-12);
         assert_eq!(psnr(&a, &a, 255.0), f64::INFINITY);
-        assert_eq!(psnr_masked(&a, &b, &vec![false; 100], 255.0), None);
+        assert_eq!(psnr_masked(&a, &b, &[false; 100], 255.0), None);
     }
 
     #[test]

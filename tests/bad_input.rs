@@ -435,7 +435,7 @@ fn mutate(name: &str, bytes: &[u8], state: &mut u64) -> Vec<u8> {
         // Flip a few bytes, mostly near the start where headers live.
         0 | 1 => {
             for _ in 0..1 + pick(state, 8) {
-                let limit = if splitmix(state) % 2 == 0 { b.len().min(3000) } else { b.len() };
+                let limit = if splitmix(state).is_multiple_of(2) { b.len().min(3000) } else { b.len() };
                 let i = pick(state, limit);
                 if let Some(x) = b.get_mut(i) {
                     *x ^= 1 << pick(state, 8);
@@ -493,13 +493,13 @@ fn run_mutations(seed: u64, iterations: u64, deadline: Option<Instant>) -> (u64,
     while n < iterations && deadline.is_none_or(|d| Instant::now() < d) {
         let (name, bytes, sidecar) = &seeds[(splitmix(&mut state) % seeds.len() as u64) as usize];
         let mut mutated = mutate(name, bytes, &mut state);
-        if splitmix(&mut state) % 4 == 0 {
+        if splitmix(&mut state).is_multiple_of(4) {
             mutated = mutate(name, &mutated, &mut state);
         }
         let path = dir.path().join(format!("m{}-{name}", n % 4));
         std::fs::write(&path, &mutated).unwrap();
         if let Some(sc) = sidecar {
-            let sc_bytes = if splitmix(&mut state) % 3 == 0 {
+            let sc_bytes = if splitmix(&mut state).is_multiple_of(3) {
                 mutate("sidecar.toml", sc.as_bytes(), &mut state)
             } else {
                 sc.clone().into_bytes()

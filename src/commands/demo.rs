@@ -37,7 +37,7 @@ pub fn run(globals: &Globals, out: Option<&Path>) -> Result<(), Failure> {
         started.elapsed().as_secs_f64()
     );
 
-    let summary = super::ingest::ingest(&config, &[drop_dir.clone()]).map_err(Failure::failed)?;
+    let summary = super::ingest::ingest(&config, std::slice::from_ref(&drop_dir)).map_err(Failure::failed)?;
     super::ingest::print_summary(&summary);
     let n_passes = summary.passes.len();
     if n_passes != 1 {

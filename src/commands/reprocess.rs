@@ -46,7 +46,7 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
         .pass(&id)
         .map_err(Failure::failed)?
         .ok_or_else(|| Failure::usage(anyhow!("no pass {id} in the catalog (see `satd status`)")))?;
-    let pipeline = scheduler::pipeline_config(&config);
+    let pipeline = scheduler::pipeline_config(config);
     let key = scheduler::pass_key(&pass.inputs_hash, &pipeline);
     if !force {
         if let Some(latest) = publish::latest_key(&config.paths.output_dir, &id) {

@@ -265,7 +265,7 @@ impl Step {
             Step::ContrastStretch { low, high } if !(0.0 <= low && low < high && high <= 100.0) => {
                 bad("low/high", "need 0 ≤ low < high ≤ 100")
             }
-            Step::GaussianBlur { sigma, .. } if !(sigma >= 0.0 && sigma <= 100.0) => bad("sigma", "must be in 0..100"),
+            Step::GaussianBlur { sigma, .. } if !(0.0..=100.0).contains(&sigma) => bad("sigma", "must be in 0..100"),
             Step::PepperNoise { amount, .. } if !(0.0..=1.0).contains(&amount) => bad("amount", "must be in 0..1"),
             Step::Rotate { angle } if !angle.is_finite() => bad("angle", "must be finite"),
             _ => Ok(()),

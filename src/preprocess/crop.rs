@@ -411,7 +411,7 @@ pub fn registered_centres(objects: &[Option<(ObjectInfo, Silhouette)>], order: &
     for &i in order {
         let Some((o, sil)) = &objects[i] else { continue };
         let c = (o.cx, o.cy);
-        let p = match prev.and_then(|j| objects[j].as_ref().zip(centres[j]).map(|(a, pa)| (a, pa))) {
+        let p = match prev.and_then(|j| objects[j].as_ref().zip(centres[j])) {
             Some(((po, psil), pp)) => {
                 let max_shift = 0.5 * o.extent.max(po.extent);
                 let (d, overlap) = silhouette_shift(psil, (po.cx, po.cy), sil, c, max_shift);

@@ -77,7 +77,7 @@ impl WeightLut {
         loop {
             let dist = weights.len() as f64 * bin / n_t;
             let w = (-dist / h2).exp();
-            if w < WEIGHT_THRESHOLD || weights.len() >= MAX_LUT + 1 {
+            if w < WEIGHT_THRESHOLD || weights.len() > MAX_LUT {
                 break;
             }
             weights.push(w as f32);

@@ -175,7 +175,7 @@ mod tests {
     fn rotate_by_90_permutes_pixels() {
         let (w, h) = (6, 6);
         let img: Vec<f32> = (0..36).map(|i| i as f32).collect();
-        let (out, ok) = rotate(&img, &vec![true; 36], w, h, 90.0);
+        let (out, ok) = rotate(&img, &[true; 36], w, h, 90.0);
         // Output (x, y) samples source (w-1-y, x): the top-right corner lands top-left (CCW).
         for y in 0..h {
             for x in 0..w {

@@ -1,7 +1,7 @@
 //! `model.safetensors`: a `Model` to bytes and back, losslessly (field, cameras, appearance,
 //! occupancy, both optimisers' moments; config, step and bookkeeping as string metadata), so a run
-//! resumed from it continues the same curve. Pure: the caller writes the bytes atomically (temp file
-//! + rename) and reads them back; this module never touches the filesystem. Little-endian tensors,
+//! resumed from it continues the same curve. Pure: the caller writes the bytes atomically (a
+//! temporary file renamed into place) and reads them back; this module never touches the filesystem. Little-endian tensors,
 //! as safetensors specifies.
 
 use std::collections::HashMap;

@@ -29,7 +29,7 @@ impl Occupancy {
     pub fn full(res: usize) -> Occupancy {
         let n = res * res * res;
         let mut bits = vec![u64::MAX; n.div_ceil(64)];
-        if n % 64 != 0 {
+        if !n.is_multiple_of(64) {
             if let Some(last) = bits.last_mut() {
                 *last = (1u64 << (n % 64)) - 1;
             }
@@ -162,7 +162,7 @@ pub fn refresh_occupancy(field: &Field, threshold: f32, sample_step: f32, c2f: &
         Field::Mlp(m) => {
             let r = MLP_OCCUPANCY_RES;
             let cell = 2.0 / r as f32;
-            let mut rng = Rng::for_step(probe_seed, 0, 0x4F43_43);
+            let mut rng = Rng::for_step(probe_seed, 0, 0x004F_4343);
             let mut pts = Vec::with_capacity(r * r * r * MLP_OCCUPANCY_PROBES);
             for k in 0..r {
                 for j in 0..r {

@@ -270,18 +270,18 @@ impl<'a, 'p> Run<'a, 'p> {
             };
             let step = self.model.optim.step;
             let p = step as f64 / cfg.max_steps as f64;
-            if cfg.occupancy && p >= cfg.occupancy_start() && step % cfg.occupancy_every.max(1) == 0 {
+            if cfg.occupancy && p >= cfg.occupancy_start() && step.is_multiple_of(cfg.occupancy_every.max(1)) {
                 let mp = march_params(cfg, self.s, &self.model, p, false);
                 self.session.refresh_occupancy(&mut self.model, cfg.occupancy_threshold, &mp, mix(cfg.seed ^ step))?;
             }
             let (val_psnr, stop_early) = self.validate(step, p)?;
             let wall_s = clock.now_s() - start_s;
             curve.push(CurvePoint { step, wall_s, loss, val_psnr });
-            if step % SNAPSHOT_EVERY == 0 {
+            if step.is_multiple_of(SNAPSHOT_EVERY) {
                 self.session.snapshot();
                 self.snapshot = self.model.clone();
             }
-            let checkpoint_due = cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0;
+            let checkpoint_due = cfg.checkpoint_every > 0 && step.is_multiple_of(cfg.checkpoint_every);
             if checkpoint_due {
                 self.session.sync_to_host(&mut self.model)?;
             }
@@ -546,7 +546,8 @@ impl<'a, 'p> Run<'a, 'p> {
     /// evaluations once the coarse-to-fine schedule is through).
     fn validate(&mut self, step: u64, p: f64) -> Result<(Option<f64>, bool), TrainError> {
         let (cfg, s) = (self.cfg, self.s);
-        if !(cfg.val_every > 0 && (step % cfg.val_every == 0 || step == cfg.max_steps) && !s.val_px.is_empty()) {
+        if !(cfg.val_every > 0 && (step.is_multiple_of(cfg.val_every) || step == cfg.max_steps) && !s.val_px.is_empty())
+        {
             return Ok((None, false));
         }
         let mp = march_params(cfg, s, &self.model, p, false);

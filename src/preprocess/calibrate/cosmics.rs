@@ -88,6 +88,7 @@ pub(super) fn search_cosmics(
 /// - D₁ ≤ c · (I − sky), with c = 1 − r₁ and r_d = e^(−d²/2σ²) the PSF at the neighbour distance;
 /// - D₁ ≤ κ · D₂, with D₂ = I − (I₋₂ + I₊₂) / 2 (the pixels two steps out) and κ = c / (1 − r₂):
 ///   on a bright plateau this is the tight one (D₂ measures how much of I is a peak at all).
+///
 /// Distances are 1 and 2 on the axes, √2 and 2√2 on the diagonals. A cosmic ray or hot pixel is
 /// not convolved with the PSF and breaks the bounds: a single pixel has D₁ ≈ D₂ ≈ its deposit, a
 /// track has D₁ ≈ its deposit across the track. A pixel is taken when its largest excess over the

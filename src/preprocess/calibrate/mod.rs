@@ -17,6 +17,7 @@
 //!   neighbours and masked, so they can never become a "feature".
 //! - Fill: every masked pixel gets the mean of its already-valid or filled neighbours, layer by layer
 //!   from the edge of the masked region, so later filters never see NaN or a saturated plateau.
+//!
 //! Pure: frames in, frames and numbers out. Whether to run is decided by the caller.
 
 use rayon::prelude::*;

@@ -10,6 +10,7 @@
 //!   (`gaussian_blur_box`, the chain's `gaussian_blur(method=box)`); the exact one, which the chain
 //!   runs by default, is `super::gaussian`;
 //! - the 3×3 kernels (SMOOTH, SHARPEN, EDGE_ENHANCE) leave the one-pixel border unchanged.
+//!
 //! Pillow rounds to 8 bits after each pass; these work in f32 throughout, so on 8-bit inputs they
 //! agree with Pillow to the rounding of intermediate passes (tests/preprocess_fixtures.rs states the
 //! tolerances) and they never lose 16-bit precision. Nothing here looks at the validity mask: the

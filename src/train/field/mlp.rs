@@ -100,7 +100,7 @@ impl Mlp {
             off += n_in * n_out + n_out;
         }
         let mut params = vec![0.0f32; off];
-        let mut rng = Rng::for_step(seed, u64::MAX, 0x4D4C_50);
+        let mut rng = Rng::for_step(seed, u64::MAX, 0x004D_4C50);
         for layer in &layers {
             let bound = 1.0 / (layer.n_in as f32).sqrt();
             for p in &mut params[layer.w..layer.b + layer.n_out] {

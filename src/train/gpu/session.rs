@@ -248,7 +248,7 @@ impl GpuSession {
 
     fn upload_grid(&mut self, grid: &DenseGrid, m: &[f32], v: &[f32], occ: &Occupancy) -> Result<(), GpuError> {
         let nc = grid.channels;
-        if !(2..=MAX_CHANNELS).contains(&nc) || grid.values.len() % nc != 0 {
+        if !(2..=MAX_CHANNELS).contains(&nc) || !grid.values.len().is_multiple_of(nc) {
             return Err(GpuError::Unsupported(format!("a grid of {nc} channels per vertex")));
         }
         let n = grid.n_vertices();
