@@ -281,3 +281,60 @@ fn equal_times_order_by_frame_id() {
     let g = into_passes(&frames, &GroupConfig::default());
     assert_eq!(g.passes[0].frame_ids, vec![3, 5, 9]);
 }
+
+/// One batch of intake: (file index, content key, target, time) per frame; a file index seen
+/// before is that file rewritten in place.
+type Batch = Vec<(u8, u8, Option<usize>, Option<i64>)>;
+
+fn batches_strategy() -> impl Strategy<Value = Vec<Batch>> {
+    let frame = (
+        0u8..30,
+        0u8..25,
+        prop::option::weighted(0.9, 0..TARGETS.len()),
+        prop::option::weighted(0.95, (0i64..400).prop_map(|k| k * 10_000_000)),
+    );
+    prop::collection::vec(prop::collection::vec(frame, 1..12), 1..6)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    /// The daemon regroups only around each intake batch; after every batch the catalog holds the
+    /// passes and rejections a regroup of the whole catalog gives, whatever the batches hold
+    /// (files rewritten under other targets or times, shared content, colliding targets).
+    #[test]
+    fn regrouping_around_each_batch_equals_regrouping_everything(batches in batches_strategy()) {
+        use satd::catalog::{Catalog, FileStamp, FrameRow};
+        let dirs = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let mut around = Catalog::open(dirs.0.path()).unwrap();
+        let mut whole = Catalog::open(dirs.1.path()).unwrap();
+        for (b, batch) in batches.iter().enumerate() {
+            let rows: Vec<FrameRow> = batch
+                .iter()
+                .map(|&(file, key, target, dt)| FrameRow {
+                    path: format!("/drop/f{file:02}.fits").into(),
+                    frame_in_file: 0,
+                    stamp: FileStamp { size: 1, mtime_ns: key as i64 },
+                    sha256: format!("{key:064x}"),
+                    format: None,
+                    width: 8,
+                    height: 8,
+                    time: dt.map(|d| UtcTime::from_unix_us(T0_US + d)),
+                    target: target.map(|t| TARGETS[t].to_string()),
+                    meta_json: "{}".to_string(),
+                })
+                .collect();
+            let changed = around.write(|w| rows.iter().map(|r| w.record_frame(r).map(|rec| rec.id)).collect::<Result<Vec<_>, _>>()).unwrap();
+            whole.write(|w| rows.iter().try_for_each(|r| w.record_frame(r).map(drop))).unwrap();
+            let now = UtcTime::from_unix_us(T0_US + 86_400_000_000 + b as i64);
+            around.regroup_around(&cfg(), &changed, now).unwrap();
+            whole.regroup(&cfg(), now).unwrap();
+            prop_assert_eq!(around.passes().unwrap(), whole.passes().unwrap(), "passes after batch {}", b);
+            // Rejections without their ingest time, which is the wall clock's.
+            let rejected = |c: &Catalog| {
+                c.rejected().unwrap().into_iter().map(|r| (r.path, r.reason, r.frame_in_file)).collect::<Vec<_>>()
+            };
+            prop_assert_eq!(rejected(&around), rejected(&whole), "rejections after batch {}", b);
+        }
+    }
+}

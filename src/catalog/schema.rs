@@ -27,6 +27,9 @@ use super::{Catalog, CatalogError, Ctx};
 ///   result computed from frames that changed meanwhile can be recognised. At most one queued or
 ///   running job per pass.
 ///
+/// Version 5 indexes frames and passes by target, and the duplicate frames, for the regroup of
+/// only what a batch of frames can change.
+///
 /// Version 4 gives jobs two more end states, `cancelled` (stopped by `satd cancel`) and
 /// `interrupted` (satd stopped under the job), which version 3 recorded as `failed` with a fixed
 /// `last_error` text. SQLite cannot change a CHECK constraint in place, so the table is rebuilt and
@@ -157,6 +160,11 @@ ALTER TABLE jobs_v4 RENAME TO jobs;
 CREATE INDEX jobs_by_state ON jobs(state, id);
 CREATE UNIQUE INDEX jobs_one_active_per_pass ON jobs(pass_id) WHERE state IN ('queued', 'running');
 "#,
+    r#"
+CREATE INDEX frames_by_target ON frames(target);
+CREATE INDEX frames_duplicates ON frames(id) WHERE status = 'duplicate';
+CREATE INDEX passes_by_target ON passes(target);
+"#,
 ];
 
 /// The schema version this build writes.
@@ -255,7 +263,7 @@ mod tests {
         }
         drop(conn);
         let cat = Catalog::open(dir.path()).unwrap();
-        assert_eq!(cat.schema_version().unwrap(), 4);
+        assert_eq!(cat.schema_version().unwrap(), SCHEMA_VERSION);
         let mut jobs = cat.jobs().unwrap();
         jobs.reverse();
         let states: Vec<JobState> = jobs.iter().map(|j| j.state).collect();

@@ -11,8 +11,10 @@
 //! ends early, is empty or lacks its sidecar is recorded where it lies and never moved: a stalled
 //! writer may still finish it, and a changed file is read again. A file that cannot be opened or
 //! read just now (permissions, IO errors) is not recorded at all and is handed back in
-//! [`IntakeSummary::retry`]. Every other input file is only ever read. Finally the whole catalog
-//! is regrouped, so passes reflect every frame ever seen.
+//! [`IntakeSummary::retry`]. Every other input file is only ever read. Finally the passes the
+//! batch can change are regrouped (`Catalog::regroup_around`: the targets of its frames and of the
+//! passes that lost frames, closed under shared content), with the result a regroup of the whole
+//! catalog would give, at the cost of those targets rather than of the catalog.
 //!
 //! This module deliberately does not watch folders or decide when a file being written is
 //! complete (the daemon does, with `check_complete` and a settle time).
@@ -26,7 +28,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameRow, PassRow, PassUpdate};
+use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameId, FrameRow, PassRow, PassUpdate};
 use crate::group::{GroupConfig, RejectReason};
 use crate::ingest::{is_candidate, raw, read_frames, IngestError, ReaderConfig};
 use crate::time::UtcTime;
@@ -131,7 +133,7 @@ pub struct IntakeTimings {
     pub read_s: f64,
     /// Quarantine moves and catalog transactions.
     pub write_s: f64,
-    /// Regrouping the whole catalog.
+    /// Regrouping the passes the batch can change.
     pub regroup_s: f64,
 }
 
@@ -360,7 +362,8 @@ pub fn ingest_paths(
 
     crate::durable::crash_point("frames_recorded");
     let t_regroup = Instant::now();
-    let regrouped = catalog.regroup(&opts.group, now())?;
+    let changed: Vec<FrameId> = new_ids.iter().copied().collect();
+    let regrouped = catalog.regroup_around(&opts.group, &changed, now())?;
     summary.n_duplicates = regrouped
         .rejected
         .iter()
