@@ -115,6 +115,8 @@ struct RawIngest {
     follow_links_outside: bool,
     max_frames_per_file: i64,
     max_header_cards: i64,
+    max_gz_expansion: i64,
+    max_decompressed_mib: i64,
 }
 
 impl Default for RawIngest {
@@ -128,6 +130,8 @@ impl Default for RawIngest {
             follow_links_outside: false,
             max_frames_per_file: reader.limits.max_frames_per_file as i64,
             max_header_cards: reader.limits.max_header_cards as i64,
+            max_gz_expansion: reader.limits.max_gz_expansion as i64,
+            max_decompressed_mib: (reader.limits.max_decompressed_bytes >> 20) as i64,
         }
     }
 }
@@ -573,6 +577,14 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
             )? as u64,
             max_header_cards: c.range_int("ingest.max_header_cards", raw.ingest.max_header_cards, 36, 1_000_000)?
                 as usize,
+            max_gz_expansion: c.range_int("ingest.max_gz_expansion", raw.ingest.max_gz_expansion, 2, 100_000)? as u64,
+            max_decompressed_bytes: (c.range_int(
+                "ingest.max_decompressed_mib",
+                raw.ingest.max_decompressed_mib,
+                1,
+                1 << 20,
+            )? as u64)
+                << 20,
         },
         ..ReaderConfig::default()
     };

@@ -669,8 +669,45 @@ fn small_files_that_would_cost_gigabytes_are_refused_naming_their_limit() {
         gz.write_all(&zeros).unwrap();
     }
     let bomb = c.write("bomb.fits.gz", &gz.finish().unwrap());
-    expect_rejected(&bomb, &["gzip expands to more than", "200 times its", "against gzip bombs"]);
+    expect_rejected(
+        &bomb,
+        &["gzip expands to more than", "200 times its", "(ingest.max_gz_expansion, against gzip bombs)"],
+    );
     assert!(ingest::check_complete(&bomb).is_err(), "the watcher's completeness check inflates no more");
+    // Both gzip limits are the configuration's: a looser ratio under a 16 MiB ceiling is refused
+    // by the ceiling, and a ratio that allows it reads a small image of zeros the default refuses.
+    let ceiling = ReaderConfig {
+        limits: ingest::ReadLimits {
+            max_gz_expansion: 100_000,
+            max_decompressed_bytes: 16 << 20,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let err = ingest::read_frames(&bomb, &ceiling).err().map(|e| e.reason()).unwrap_or_default();
+    assert!(err.contains("more than 16 MiB (ingest.max_decompressed_mib"), "{err}");
+    let header = fits_header(
+        &[
+            "SIMPLE  =                    T",
+            "BITPIX  =                   16",
+            "NAXIS   =                    2",
+            "NAXIS1  =                 2048",
+            "NAXIS2  =                 2048",
+        ],
+        true,
+    );
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    gz.write_all(&header).unwrap();
+    gz.write_all(&vec![0u8; 2048 * 2048 * 2]).unwrap();
+    let zeros = c.write("zeros.fits.gz", &gz.finish().unwrap());
+    expect_rejected(&zeros, &["(ingest.max_gz_expansion, against gzip bombs)"]);
+    let roomy = ReaderConfig {
+        limits: ingest::ReadLimits { max_gz_expansion: 100_000, ..Default::default() },
+        ..Default::default()
+    };
+    let frames = ingest::read_frames(&zeros, &roomy).expect("read under a roomier ratio");
+    assert_eq!((frames.len(), frames[0].width, frames[0].height), (1, 2048, 2048));
+    drop(frames);
 
     // A SER of 10 001 frames of 1x1 pixel: 20 KB that would be 10 001 catalogued frames.
     let p = c.dir.path().join("many.ser");

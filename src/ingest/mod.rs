@@ -61,22 +61,34 @@ impl Default for ReaderConfig {
 
 /// Caps on what one file may make the reader hold: a small hostile file (a SER of 100 000 1×1
 /// frames, a FITS cube of 5000 planes under a header of 1000 cards) would otherwise cost memory and
-/// catalog space far beyond its size. Each refusal names the limit and its configuration key.
-/// Gzip inflation is capped by [`fits::MAX_GZ_EXPANSION`] and tile decompression by its own ratio.
+/// catalog space far beyond its size, and a 1 MB `.fits.gz` of zeros inflates to a gigabyte.
+/// Each refusal names the limit and its configuration key. Tile decompression inside a FITS file
+/// is capped by the tile sizes its header declares.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ReadLimits {
     /// Frames one file (SER video, FITS cube) may hold: `ingest.max_frames_per_file`.
     pub max_frames_per_file: u64,
-    /// Header cards one FITS image may carry (every frame of a cube keeps them):
-    /// `ingest.max_header_cards`.
+    /// Header cards one FITS image may carry (every frame of a cube keeps them); a card is 80
+    /// bytes, so this caps the header's bytes too: `ingest.max_header_cards`.
     pub max_header_cards: usize,
+    /// How many times its own size a `.fits.gz` may inflate to (at least 64 KiB):
+    /// `ingest.max_gz_expansion`.
+    pub max_gz_expansion: u64,
+    /// The most bytes a `.fits.gz` may inflate to, whatever its size: `ingest.max_decompressed_mib`.
+    pub max_decompressed_bytes: u64,
 }
 
 impl Default for ReadLimits {
     fn default() -> Self {
         // A night's SER video at 10 frames a second for 15 minutes; headers of real cameras
-        // carry a few hundred cards at most.
-        ReadLimits { max_frames_per_file: 10_000, max_header_cards: 2_000 }
+        // carry a few hundred cards at most; real frames carry sensor noise in every pixel and
+        // inflate 1.5-5 times, a file of zeros about 1000 times.
+        ReadLimits {
+            max_frames_per_file: 10_000,
+            max_header_cards: 2_000,
+            max_gz_expansion: 200,
+            max_decompressed_bytes: 8 << 30,
+        }
     }
 }
 

@@ -41,7 +41,7 @@ use std::fs;
 use std::io::Read;
 use std::path::Path;
 
-use super::{header, make_frame, FileKind, IngestError, ReaderConfig};
+use super::{header, make_frame, FileKind, IngestError, ReadLimits, ReaderConfig};
 use crate::frame::{Frame, FrameMeta, SampleType, SourceFormat};
 
 use ffi::MemFits;
@@ -51,12 +51,6 @@ pub use write::{write_f32, write_u16};
 
 /// FITS block size: headers and data are padded to multiples of it.
 pub const BLOCK: u64 = 2880;
-/// Largest decompressed `.gz` we accept (a guard against gzip bombs in a drop folder).
-const MAX_GZ_BYTES: u64 = 8 << 30;
-/// A `.gz` file may inflate to at most this many times its own size (and at least 64 KiB). Real
-/// frames carry sensor noise in every pixel and inflate 1.5-5 times; a file of zeros reaches about
-/// 1000, which is how a 1 MB file claims a gigabyte.
-pub const MAX_GZ_EXPANSION: u64 = 200;
 /// Largest image (pixels, all planes) we decode; a tile-compressed header can claim any size in a
 /// tiny file, and decoding 10^10 pixels would exhaust memory rather than fail cleanly.
 pub const MAX_PIXELS: u64 = 1 << 30;
@@ -145,7 +139,7 @@ fn pad(n: u64) -> u64 {
 
 /// Reads a FITS file (plain, tile-compressed or gzip'd) into frames.
 pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> {
-    let bytes = load_bytes(path)?;
+    let bytes = load_bytes(path, &cfg.limits)?;
     let layout = scan(&bytes, path)?;
     let image = layout.hdus.iter().find(|h| h.has_image_data()).ok_or_else(|| no_image(path, &layout))?;
     let (bitpix, axes) = image.image_shape().ok_or_else(|| no_image(path, &layout))?;
@@ -316,16 +310,17 @@ fn metadata_cards(layout: &FitsLayout, image: &HduLayout) -> Vec<(String, String
     cards
 }
 
-fn load_bytes(path: &Path) -> Result<Vec<u8>, IngestError> {
+fn load_bytes(path: &Path, limits: &ReadLimits) -> Result<Vec<u8>, IngestError> {
     let raw = super::read_input(path)?;
     if super::file_kind(path) != Some(FileKind::FitsGz) {
         return Ok(raw);
     }
-    gunzip(&raw, path)
+    gunzip(&raw, path, limits)
 }
 
-fn gunzip(raw: &[u8], path: &Path) -> Result<Vec<u8>, IngestError> {
-    let cap = (raw.len() as u64).saturating_mul(MAX_GZ_EXPANSION).clamp(64 << 10, MAX_GZ_BYTES);
+fn gunzip(raw: &[u8], path: &Path, limits: &ReadLimits) -> Result<Vec<u8>, IngestError> {
+    let by_ratio = (raw.len() as u64).saturating_mul(limits.max_gz_expansion).max(64 << 10);
+    let cap = by_ratio.min(limits.max_decompressed_bytes);
     let mut out = Vec::new();
     let mut dec = flate2::read::MultiGzDecoder::new(raw).take(cap + 1);
     dec.read_to_end(&mut out).map_err(|e| IngestError::Decode {
@@ -335,11 +330,19 @@ fn gunzip(raw: &[u8], path: &Path) -> Result<Vec<u8>, IngestError> {
     if out.len() as u64 > cap {
         return Err(IngestError::Unsupported {
             path: path.to_path_buf(),
-            reason: format!(
-                "gzip expands to more than {cap} bytes, {MAX_GZ_EXPANSION} times its {} bytes (the limit on \
-                 inflation, against gzip bombs)",
-                raw.len()
-            ),
+            reason: if by_ratio <= limits.max_decompressed_bytes {
+                format!(
+                    "gzip expands to more than {cap} bytes, {} times its {} bytes (ingest.max_gz_expansion, \
+                     against gzip bombs)",
+                    limits.max_gz_expansion,
+                    raw.len()
+                )
+            } else {
+                format!(
+                    "gzip expands to more than {} MiB (ingest.max_decompressed_mib, against gzip bombs)",
+                    limits.max_decompressed_bytes >> 20
+                )
+            },
         });
     }
     if out.is_empty() {
@@ -353,7 +356,9 @@ fn gunzip(raw: &[u8], path: &Path) -> Result<Vec<u8>, IngestError> {
 pub fn check_complete(path: &Path) -> Result<(), IngestError> {
     let incomplete = |reason: String| IngestError::Truncated { path: path.to_path_buf(), reason };
     let (layout, bytes) = if super::file_kind(path) == Some(FileKind::FitsGz) {
-        let bytes = load_bytes(path)?;
+        // The default limits: a file they refuse is never complete here, and after the watcher's
+        // grace period goes to intake, which applies the configured ones and names them.
+        let bytes = load_bytes(path, &ReadLimits::default())?;
         (scan(&bytes, path)?, Some(bytes))
     } else {
         let len = super::file_len(path)?;
