@@ -623,7 +623,9 @@ fn folders_marked_satd_ignore_are_skipped_by_the_daemon_as_by_ingest() {
 #[test]
 fn lines_to_the_journal_stream_carry_their_priority_and_other_stdouts_stay_plain_json() {
     use std::os::unix::fs::MetadataExt;
-    let site = daemon_site(&["group.quiet_period_s=1.0"]);
+    // No presence checks (a rescan interval of an hour): the deleted files below must make the
+    // pass fail, not be forgotten first.
+    let site = daemon_site(&["group.quiet_period_s=1.0", "ingest.rescan_interval_s=3600"]);
     let a = site.simulate("SAT-A", 1);
     let log = site.dir.path().join("journal-stream.log");
     let stream = fs::File::create(&log).unwrap();
@@ -1016,6 +1018,51 @@ fn a_frame_renamed_after_ingest_stays_the_same_frame_and_its_pass_still_trains()
     let paths: Vec<&str> = manifest["inputs"].as_array().unwrap().iter().map(|i| i["path"].as_str().unwrap()).collect();
     assert!(paths.iter().any(|p| p.ends_with("renamed.fits")), "{paths:?}");
     assert!(paths.iter().any(|p| p.ends_with(&format!("sorted/{}", file_name(&a[5])))), "{paths:?}");
+}
+
+/// A file deleted before its pass is processed is forgotten after two presence checks (a rescan
+/// interval apart), recorded as vanished, and the pass trains on the frames still there instead
+/// of failing on the missing one; a file renamed meanwhile stays the same frame. Deleting inputs
+/// of a published pass changes nothing: that pass keeps its record.
+#[test]
+fn a_file_deleted_before_its_pass_is_processed_is_forgotten_and_the_pass_trains_without_it() {
+    // The pass stays open (quiet period) while the files go; presence checks every 2 s.
+    let mut site = fast_site(&["group.quiet_period_s=10.0"]);
+    let a = site.simulate("SAT-A", 1);
+    let daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    wait_until("8 frames", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    fs::remove_file(site.drop.join(file_name(&a[3]))).unwrap();
+    fs::rename(site.drop.join(file_name(&a[6])), site.drop.join("renamed.fits")).unwrap();
+    let vanished = daemon.wait_event("file_vanished", |_| true, Duration::from_secs(15));
+    assert!(vanished["path"].as_str().unwrap().ends_with(&file_name(&a[3])), "{vanished}");
+    let status = site.status();
+    assert_eq!(n_frames_by_target(&status), [("SAT-A".to_string(), 7)], "{status:#}");
+    let rejected = status["rejected"].as_array().unwrap();
+    assert!(rejected.iter().any(|r| r["reason"].as_str().is_some_and(|t| t.starts_with("vanished"))), "{status:#}");
+    let v1 = daemon.wait_event("pass_published", |_| true, Duration::from_secs(60));
+    assert!(daemon.named("pass_failed").is_empty(), "{}", daemon.tail());
+    assert_eq!(daemon.named("file_vanished").len(), 1, "the renamed file was taken for gone\n{}", daemon.tail());
+    let id = v1["pass_id"].as_str().unwrap().to_string();
+    let manifest: Value =
+        serde_json::from_slice(&fs::read(site.out.join("SAT-A").join(&id).join("v1/manifest.json")).unwrap()).unwrap();
+    let paths: Vec<&str> = manifest["inputs"].as_array().unwrap().iter().map(|i| i["path"].as_str().unwrap()).collect();
+    assert_eq!(paths.len(), 7, "{paths:?}");
+    assert!(paths.iter().any(|p| p.ends_with("renamed.fits")), "{paths:?}");
+
+    // Inputs of the published pass go: it keeps its frames and is not reopened.
+    for f in &a[..3] {
+        fs::remove_file(site.drop.join(file_name(f))).unwrap();
+    }
+    std::thread::sleep(Duration::from_secs(6));
+    assert_eq!(daemon.named("file_vanished").len(), 1, "{}", daemon.tail());
+    let status = site.status();
+    assert_eq!(n_frames_by_target(&status), [("SAT-A".to_string(), 7)], "{status:#}");
+    assert_eq!(passes(&status)[0]["status"], "done", "{status:#}");
 }
 
 #[test]

@@ -5,6 +5,7 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::fmt;
+use std::path::PathBuf;
 use std::str::FromStr;
 
 use rusqlite::{params, OptionalExtension};
@@ -141,6 +142,10 @@ enum Scope {
     },
 }
 
+/// A frame `f` whose pass is queued, running or published: its file is that pass's record.
+const HELD_BY_A_PASS: &str = "EXISTS (SELECT 1 FROM pass_frames m JOIN passes p ON p.id = m.pass_id
+     WHERE m.frame_id = f.id AND p.status IN ('queued', 'running', 'done'))";
+
 /// `frames` rows in a [`Scope::Targets`] (parameters ?1 raw targets, ?2 untargeted).
 const FRAME_IN_SCOPE: &str = "(target IN (SELECT value FROM json_each(?1)) OR (?2 AND target IS NULL))";
 
@@ -191,6 +196,57 @@ impl Catalog {
         self.write(|w| {
             let scope = w.scope_around(changed)?;
             w.regroup(cfg, &scope, now)
+        })
+    }
+
+    /// Paths of catalogued frames that no queued, running or published pass holds: frames in no
+    /// pass (rejected, duplicates) or in an open, ready, failed or insufficient one. These are
+    /// the files a pass will still read; the daemon checks that they are still there.
+    pub fn unprocessed_frame_paths(&self) -> Result<Vec<PathBuf>, CatalogError> {
+        let paths: Vec<String> = self
+            .conn
+            .prepare_cached(&format!("SELECT DISTINCT path FROM frames f WHERE NOT {HELD_BY_A_PASS} ORDER BY path"))
+            .and_then(|mut s| s.query_map([], |r| r.get(0))?.collect())
+            .ctx(&self.path, "listing the frames passes still need")?;
+        Ok(paths.into_iter().map(PathBuf::from).collect())
+    }
+
+    /// Forgets the frames of files that are gone (deleted or moved away before their pass was
+    /// processed), records each file as rejected with the reason (not moved, so the same file
+    /// coming back is read again) and regroups what that changes, all in one transaction: the
+    /// passes lose those frames instead of failing on a missing file. A file whose frames a
+    /// queued, running or published pass holds by now is left alone, since that pass's record
+    /// must stay what it read. Returns the paths forgotten and what the regroup did.
+    pub fn forget_vanished(
+        &mut self,
+        paths: &[PathBuf],
+        cfg: &GroupConfig,
+        now: UtcTime,
+    ) -> Result<(Vec<PathBuf>, Regrouped), CatalogError> {
+        self.write(|w| {
+            let mut forgotten = Vec::new();
+            for p in paths {
+                let file = super::path_text(w.path, p)?;
+                let held: bool =
+                    w.tx.query_row(
+                        &format!("SELECT EXISTS (SELECT 1 FROM frames f WHERE f.path = ?1 AND {HELD_BY_A_PASS})"),
+                        [file],
+                        |r| r.get(0),
+                    )
+                    .ctx(w.path, "checking a vanished file's passes")?;
+                if !held {
+                    w.record_rejected(
+                        p,
+                        None,
+                        "vanished: the file is no longer there (its frames were forgotten)",
+                        None,
+                    )?;
+                    forgotten.push(p.clone());
+                }
+            }
+            let scope = w.scope_around(&[])?;
+            let regrouped = w.regroup(cfg, &scope, now)?;
+            Ok((forgotten, regrouped))
         })
     }
 

@@ -150,6 +150,12 @@ struct Daemon {
     started_at: crate::time::UtcTime,
     /// When the heartbeat and metrics files are next rewritten.
     next_beat: Instant,
+    /// When the files of unprocessed passes are next checked for presence.
+    next_presence_check: Instant,
+    /// Files found missing at the last check: forgotten if still missing at the next one, so a
+    /// file renamed within a drop folder is ingested under its new name (and stays the same
+    /// frame) before its old name is taken for gone.
+    missing_once: BTreeSet<PathBuf>,
 }
 
 /// Runs the daemon until SIGTERM/SIGINT; see the module docs. Slurm jobs (if configured) run
@@ -232,6 +238,8 @@ async fn run_async(cfg: Config, invocation: Invocation) -> Result<(), DaemonErro
         n_failed: 0,
         started_at: now_utc(),
         next_beat: Instant::now(),
+        next_presence_check: Instant::now() + Duration::from_secs_f64(cfg.watch.rescan_interval_s),
+        missing_once: BTreeSet::new(),
     };
     daemon.restore_retries()?;
 
@@ -409,10 +417,45 @@ impl Daemon {
                 Err(e) => log_catalog_error("reading a pass to retry", &e),
             }
         }
+        if Instant::now() >= self.next_presence_check && self.catalog.is_some() {
+            self.next_presence_check = Instant::now() + Duration::from_secs_f64(self.cfg.watch.rescan_interval_s);
+            self.check_presence();
+        }
         self.update_status();
         if Instant::now() >= self.next_beat {
             self.write_heartbeat();
             self.next_beat = Instant::now() + health::HEARTBEAT_EVERY;
+        }
+    }
+
+    /// Forgets the frames of files that unprocessed passes need and that are gone at two checks in
+    /// a row (a rescan interval apart): their passes regroup without them instead of failing on
+    /// a missing file later. Only a file that is certainly absent counts; one that cannot be
+    /// examined just now (permissions, IO errors) is left for a later check.
+    fn check_presence(&mut self) {
+        let paths = match self.catalog().unprocessed_frame_paths() {
+            Ok(p) => p,
+            Err(e) => return log_catalog_error("listing the frames passes still need", &e),
+        };
+        let missing: BTreeSet<PathBuf> = paths
+            .into_iter()
+            .filter(|p| std::fs::symlink_metadata(p).is_err_and(|e| e.kind() == std::io::ErrorKind::NotFound))
+            .filter(|p| !self.pending_files.contains(p))
+            .collect();
+        let gone: Vec<PathBuf> = missing.intersection(&self.missing_once).cloned().collect();
+        self.missing_once = missing.difference(&self.missing_once).cloned().collect();
+        if gone.is_empty() {
+            return;
+        }
+        let group = self.cfg.group.clone();
+        match self.catalog().forget_vanished(&gone, &group, now_utc()) {
+            Ok((forgotten, regrouped)) => {
+                for p in &forgotten {
+                    tracing::warn!(path = %p.display(), "file_vanished");
+                }
+                log_pass_updates(&regrouped.updates);
+            }
+            Err(e) => log_catalog_error("forgetting vanished files", &e),
         }
     }
 
@@ -725,18 +768,7 @@ impl Daemon {
                         let _ = tx.send(Event::FileSettled(p));
                     });
                 }
-                for u in &s.pass_updates {
-                    match u.change {
-                        PassChange::Created => tracing::info!(pass_id = %u.id, "pass_opened"),
-                        PassChange::Reopened { was } => {
-                            tracing::info!(pass_id = %u.id, was = %was, "pass_reopened")
-                        }
-                        PassChange::Superseded => {
-                            tracing::info!(pass_id = %u.id, "pass_superseded")
-                        }
-                        PassChange::FramesChanged | PassChange::Unchanged => {}
-                    }
-                }
+                log_pass_updates(&s.pass_updates);
             }
             Err(IntakeError::Input { path, source }) => {
                 // Vanished between the check and intake: retry the rest of the batch without it.
@@ -763,6 +795,18 @@ impl Daemon {
         if line != self.status_line {
             notify_systemd(&[sd_notify::NotifyState::Status(&line)]);
             self.status_line = line;
+        }
+    }
+}
+
+/// One log line per pass a regroup opened, reopened or superseded.
+fn log_pass_updates(updates: &[crate::catalog::PassUpdate]) {
+    for u in updates {
+        match u.change {
+            PassChange::Created => tracing::info!(pass_id = %u.id, "pass_opened"),
+            PassChange::Reopened { was } => tracing::info!(pass_id = %u.id, was = %was, "pass_reopened"),
+            PassChange::Superseded => tracing::info!(pass_id = %u.id, "pass_superseded"),
+            PassChange::FramesChanged | PassChange::Unchanged => {}
         }
     }
 }
