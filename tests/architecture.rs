@@ -238,6 +238,10 @@ fn the_product_speaks_only_of_itself() {
         format!("DESIGN {}", '§'),
         format!("STYLE {}", '#'),
         format!("STACK{}md", '.'),
+        format!("STYLE{}md", '.'),
+        format!("DESIGN{}md", '.'),
+        format!("PAPER{}txt", '.'),
+        format!("/shared{}", '/'),
     ];
     let mut hits = Vec::new();
     let mut files = vec![Path::new(ROOT).join("README.md")];

@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Turn a render folder (from render_pass.py) into a validation pass: the telescope sensor and
-tracking model of /work/shared/validation/README.md, in b30's layout.
+tracking model the b30/b60 validation passes were made with (described in its steps below), in
+b30's layout.
 
 What it does
     1. Electrons: e_obj = s * radiance, with s chosen so that the brightest pixel of the pass after

@@ -9,7 +9,7 @@ What it does
     distance from the camera plane along the view axis), the coverage alpha and the object mask, and
     a part label at the pixel centre.  The camera is orthographic (as in the b30/b60 passes) or a
     pinhole with a stated field of view.  The output folder is what `make_pass.py` turns into a
-    pass (drop/, heldout/, truth/), in the conventions of /work/shared/validation/README.md.
+    pass (drop/, heldout/, truth/), in the layout of the b30/b60 validation passes.
 
     The sun is placed so that the solar panels mirror it toward the telescope at one frame of the
     pass (`--glint-frame`), a little off exact specular (`--glint-deg`), so the brightest object

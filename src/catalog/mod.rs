@@ -19,7 +19,8 @@
 //!
 //! The parts: `schema` holds the DDL and the migrations that upgrade older files; `frames`
 //! records intake (frames, files that moved, files rejected) and reads frames back; `passes`
-//! holds pass rows, their status and the regrouping that keeps pass ids stable; `jobs` holds
+//! holds pass rows and their status; `regroup` turns frames into passes while keeping pass ids
+//! stable (for the whole catalog or a batch's part of it) and forgets vanished files; `jobs` holds
 //! the job queue with its leases and cancel requests. This file holds what they all share: the
 //! [`Catalog`] and [`CatalogTx`] handles, opening, the error type and small helpers.
 
@@ -33,6 +34,7 @@ use crate::time::UtcTime;
 mod frames;
 mod jobs;
 mod passes;
+mod regroup;
 mod schema;
 
 pub use frames::{FileStamp, FrameChange, FrameId, FrameRecord, FrameRow, FrameStatus, Recorded, RejectedRow};

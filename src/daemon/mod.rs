@@ -2,8 +2,8 @@
 //! go quiet, runs their jobs on a bounded pool of worker threads, publishes, and retries failures
 //! with back-off, until SIGTERM.
 //!
-//! Everything the daemon reacts to is one [`Event`], handled by one `match` in [`Daemon::run`]
-//! (STYLE.md #4): files settling (from the watcher thread), passes becoming ready (found on a
+//! Everything the daemon reacts to is one [`Event`], handled by one `match` in [`Daemon::run`]:
+//! files settling (from the watcher thread), passes becoming ready (found on a
 //! tick), jobs finishing (from worker threads), the tick itself, and shutdown (SIGTERM/SIGINT).
 //! The loop's own state is small and rebuilt from the catalog at start-up (queued and leased jobs,
 //! retry times of failed passes), so a restart after `kill -9` resumes where the catalog says,
