@@ -75,6 +75,10 @@ fn unit_has_the_properties_the_daemon_relies_on() {
     assert_eq!(get("StateDirectoryMode"), Some("0750"));
     assert_eq!(get("CapabilityBoundingSet"), Some(""));
     assert_eq!(get("SystemCallErrorNumber"), Some("EPERM"));
+    // A poison file or a runaway pass is stopped by the kernel before it takes the host, with room
+    // for training (about 1.1 GB at the reference pass) and a 10 000-frame intake.
+    let gib = |v: Option<&str>| v.and_then(|v| v.strip_suffix('G')).and_then(|n| n.parse::<u64>().ok());
+    assert!(gib(get("MemoryMax")).is_some_and(|g| (2..=64).contains(&g)), "MemoryMax: {:?}", get("MemoryMax"));
 }
 
 #[test]

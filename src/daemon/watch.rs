@@ -8,7 +8,9 @@
 //! - or it was closed after writing and its own structure checks out (`ingest::check_complete`);
 //! - or its size and mtime have been stable for the settle time and its structure checks out;
 //! - or, failing the structure check, it has been stable for [`INCOMPLETE_GRACE_FACTOR`] times the
-//!   settle time: then it is a bad file, and intake quarantines it with its reason.
+//!   settle time: then intake reads it and records it with its reason (a file whose content is
+//!   wrong is quarantined; one that ends early is recorded where it lies and read again if it
+//!   changes, since a stalled writer may still finish it).
 //!
 //! Temporary and hidden names (`*.part`, `.*`), hidden folders, the quarantine folder and folders
 //! marked with a `.satd-ignore` file (as `satd ingest` skips them) are never considered. Files the catalog already holds with the same size and mtime are not re-settled, so
@@ -35,7 +37,7 @@ use crate::config::{DropDir, DropMode};
 use crate::ingest::intake::IGNORE_MARKER;
 use crate::ingest::{check_complete, is_candidate};
 
-/// A stable file that fails its structure check is handed to intake (and so quarantined) after
+/// A stable file that fails its structure check is handed to intake (which records why) after
 /// this many settle times: long enough for a stalled writer to resume, short enough that a bad
 /// file does not sit unreported.
 pub const INCOMPLETE_GRACE_FACTOR: f64 = 20.0;
@@ -629,7 +631,7 @@ mod tests {
         // The truncated one waits; its check is asked once per content, not at every poll.
         assert!(fs.due(&mut t, t0 + Duration::from_secs(1)).is_empty());
         assert_eq!(fs.checks, 2);
-        // After the grace period (20 × settle) it goes to intake, which quarantines it.
+        // After the grace period (20 × settle) it goes to intake, which records why.
         assert!(fs.due(&mut t, t0 + Duration::from_secs(1199)).is_empty());
         assert_eq!(fs.due(&mut t, t0 + Duration::from_secs(1200)), vec![closed_short]);
     }

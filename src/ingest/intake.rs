@@ -569,8 +569,9 @@ pub fn hash_file(path: &Path) -> io::Result<String> {
 /// reason, the original path and the time. Returns where the file went.
 ///
 /// The `.reason` file is created first with `create_new`, which reserves the name even against
-/// another satd process quarantining a file of the same name at the same moment. Across
-/// filesystems (`EXDEV`) the file is copied, fsynced and only then removed.
+/// another satd process quarantining a file of the same name at the same moment. The move is a
+/// rename only: across filesystems (`EXDEV`) nothing moves, the `.reason` file is removed again
+/// and the error returned, and the caller records the file where it lies.
 pub fn quarantine_file(file: &Path, reason: &str, dir: &Path) -> io::Result<PathBuf> {
     fs::create_dir_all(dir)?;
     let name = file.file_name().map_or_else(|| "file".into(), |n| n.to_string_lossy().into_owned());
