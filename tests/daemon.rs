@@ -403,8 +403,10 @@ fn kill9_mid_training_resumes_from_the_checkpoint_and_publishes_once() {
     }
     daemon.wait_event("stage_started", |e| e["stage"] == "train", Duration::from_secs(30));
     let checkpoints = site.state.join("checkpoints");
+    // A whole one: a checkpoint being written is a hidden temporary until it is renamed.
     wait_until("a checkpoint", Duration::from_secs(30), || {
-        fs::read_dir(&checkpoints).is_ok_and(|mut rd| rd.next().is_some())
+        fs::read_dir(&checkpoints)
+            .is_ok_and(|rd| rd.flatten().any(|e| !e.file_name().to_string_lossy().starts_with('.')))
     });
     daemon.kill9();
     // Killed mid-training: no version is visible, only the staging folder the restart removes.
@@ -1065,11 +1067,14 @@ fn a_file_deleted_before_its_pass_is_processed_is_forgotten_and_the_pass_trains_
     assert_eq!(passes(&status)[0]["status"], "done", "{status:#}");
 }
 
+/// Intake records a batch's frames and the passes they form in one transaction: a crash right
+/// after the first batch finds its frames in their pass already, and the restart reads only the
+/// files no batch recorded.
 #[test]
-fn frames_recorded_before_a_crash_join_their_pass_at_restart() {
+fn frames_recorded_before_a_crash_are_in_their_pass_and_not_read_again() {
     let mut site = daemon_site(&[]);
     let a = site.simulate("SAT-A", 1);
-    // All eight are there at start, so the first scan takes them in one intake.
+    // All eight are there at start; the crash comes after the first intake batch commits.
     for f in &a {
         fs::copy(f, site.drop.join(file_name(f))).unwrap();
     }
@@ -1078,11 +1083,14 @@ fn frames_recorded_before_a_crash_join_their_pass_at_restart() {
     crashing.env("SATD_CRASH_AT", "frames_recorded");
     let mut daemon = Daemon::spawn(crashing, site.dir.path(), site.n_starts);
     assert!(!daemon.wait_exit(Duration::from_secs(20)).success(), "{}", daemon.tail());
-    // Recorded, but in no pass: the crash came between the frames' transaction and the regroup.
-    assert!(passes(&site.status()).is_empty(), "{:#}", site.status());
+    let recorded = match n_frames_by_target(&site.status())[..] {
+        [(ref t, n)] if t == "SAT-A" && n >= 1 => n,
+        _ => panic!("the first batch's frames are not in a pass: {:#}", site.status()),
+    };
     let daemon = site.start();
-    wait_until("the pass, with no new file arriving", Duration::from_secs(10), || {
+    wait_until("the pass, whole", Duration::from_secs(20), || {
         n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
     });
-    assert!(daemon.named("ingested").is_empty(), "nothing was read again: {}", daemon.tail());
+    let read_again: u64 = daemon.named("ingested").iter().map(|e| e["n_new_frames"].as_u64().unwrap_or(0)).sum();
+    assert_eq!(read_again, 8 - recorded, "{}", daemon.tail());
 }

@@ -83,10 +83,7 @@ impl Catalog {
         changed: &[FrameId],
         now: UtcTime,
     ) -> Result<Regrouped, CatalogError> {
-        self.write(|w| {
-            let scope = w.scope_around(changed)?;
-            w.regroup(cfg, &scope, now)
-        })
+        self.write(|w| w.regroup_around(cfg, changed, now))
     }
 
     /// Paths of catalogued frames that no queued, running or published pass holds: frames in no
@@ -154,6 +151,17 @@ impl CatalogTx<'_> {
         let keys: HashMap<i64, String> = frames.into_iter().map(|f| (f.frame_id, f.sha256)).collect();
         let updates = self.apply_scoped(&grouping, scope, &keys, now)?;
         Ok(Regrouped { updates, rejected: grouping.rejected })
+    }
+
+    /// See [`Catalog::regroup_around`]; inside a transaction that also records the frames.
+    pub fn regroup_around(
+        &mut self,
+        cfg: &GroupConfig,
+        changed: &[FrameId],
+        now: UtcTime,
+    ) -> Result<Regrouped, CatalogError> {
+        let scope = self.scope_around(changed)?;
+        self.regroup(cfg, &scope, now)
     }
 
     fn frames_in(&self, scope: &Scope) -> Result<Vec<GroupInput>, CatalogError> {

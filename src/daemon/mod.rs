@@ -190,8 +190,9 @@ async fn run_async(cfg: Config, invocation: Invocation) -> Result<(), DaemonErro
     // Held until this function returns: the daemon's whole life.
     let _lock = take_daemon_lock(&cfg.paths.state_dir, &scheduler::owner_name("daemon"))?;
     let mut catalog = Catalog::open(&cfg.paths.state_dir)?;
-    // Frames recorded by an intake that stopped before its regroup (a crash between the two
-    // transactions) join their passes now, not when some later file happens to arrive.
+    // Intake records frames and regroups in one transaction; the whole catalog is regrouped once
+    // here for what no batch covers: changed `group` settings (`min_frames`, `max_gap_s`) and a
+    // catalog an older satd left.
     for u in catalog.regroup(&cfg.group, scheduler::now_utc())?.updates {
         if u.change == PassChange::Created {
             tracing::info!(pass_id = %u.id, "pass_opened");

@@ -11,15 +11,16 @@
 //! ends early, is empty or lacks its sidecar is recorded where it lies and never moved: a stalled
 //! writer may still finish it, and a changed file is read again. A file that cannot be opened or
 //! read just now (permissions, IO errors) is not recorded at all and is handed back in
-//! [`IntakeSummary::retry`]. Every other input file is only ever read. Finally the passes the
-//! batch can change are regrouped (`Catalog::regroup_around`: the targets of its frames and of the
-//! passes that lost frames, closed under shared content), with the result a regroup of the whole
-//! catalog would give, at the cost of those targets rather than of the catalog.
+//! [`IntakeSummary::retry`]. Every other input file is only ever read. The transaction that
+//! records a batch also regroups the passes the batch can change (`regroup_around`: the targets of
+//! its frames and of the passes that lost frames, closed under shared content), so frames and
+//! passes commit together; the result is what a regroup of the whole catalog would give, at the
+//! cost of those targets rather than of the catalog.
 //!
 //! This module deliberately does not watch folders or decide when a file being written is
 //! complete (the daemon does, with `check_complete` and a settle time).
 
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::fs;
 use std::io::{self, Read, Write};
 use std::path::{Path, PathBuf};
@@ -28,8 +29,8 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameId, FrameRow, PassRow, PassUpdate};
-use crate::group::{GroupConfig, RejectReason};
+use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameRow, PassRow, PassUpdate};
+use crate::group::{GroupConfig, PassId, RejectReason};
 use crate::ingest::{is_candidate, raw, read_frames, IngestError, ReaderConfig};
 use crate::time::UtcTime;
 
@@ -274,7 +275,10 @@ pub fn ingest_paths(
     }
 
     let mut new_ids = HashSet::new();
+    let mut updates: BTreeMap<PassId, PassUpdate> = BTreeMap::new();
+    let mut n_batches = 0;
     for batch in batches {
+        n_batches += 1;
         let t_read = Instant::now();
         write_in_progress(&marker, batch).map_err(|source| IntakeError::Input { path: marker.clone(), source })?;
         // Our own marker now covers whatever is being read; the dead runs' markers are spent.
@@ -324,7 +328,9 @@ pub fn ingest_paths(
                 }
             }
         }
-        catalog.write(|w| {
+        let mut batch_ids = Vec::new();
+        let mut regroup_s = 0.0;
+        let regrouped = catalog.write(|w| {
             for (path, rows) in &good {
                 let mut all_unchanged = true;
                 for row in rows {
@@ -336,6 +342,7 @@ pub fn ingest_paths(
                         all_unchanged = false;
                         summary.n_new_frames += 1;
                         new_ids.insert(rec.id);
+                        batch_ids.push(rec.id);
                     }
                 }
                 // A multi-frame file rewritten shorter must not keep its old tail.
@@ -348,31 +355,43 @@ pub fn ingest_paths(
             for (path, stamp, reason, moved) in &bad {
                 w.record_rejected(path, (moved.is_none()).then_some(*stamp), reason, moved.as_deref())?;
             }
-            Ok(())
+            // The frames and the passes they change commit together: a crash leaves both or
+            // neither.
+            let t_regroup = Instant::now();
+            let regrouped = w.regroup_around(&opts.group, &batch_ids, now())?;
+            regroup_s = t_regroup.elapsed().as_secs_f64();
+            Ok(regrouped)
         })?;
         let _ = fs::remove_file(&marker);
+        summary.n_duplicates += regrouped
+            .rejected
+            .iter()
+            .filter(|r| matches!(r.reason, RejectReason::Duplicate { .. }) && batch_ids.contains(&r.frame_id))
+            .count();
+        for u in regrouped.updates {
+            updates.insert(u.id.clone(), u);
+        }
+        timings.regroup_s += regroup_s;
         summary.n_rejected += bad.len();
         summary.rejected.extend(bad.into_iter().map(|(path, _, reason, quarantined_to)| IntakeRejection {
             path,
             reason,
             quarantined_to,
         }));
-        timings.write_s += t_write.elapsed().as_secs_f64();
+        timings.write_s += t_write.elapsed().as_secs_f64() - regroup_s;
+        crate::durable::crash_point("frames_recorded");
     }
-
-    crate::durable::crash_point("frames_recorded");
-    let t_regroup = Instant::now();
-    let changed: Vec<FrameId> = new_ids.iter().copied().collect();
-    let regrouped = catalog.regroup_around(&opts.group, &changed, now())?;
-    summary.n_duplicates = regrouped
-        .rejected
-        .iter()
-        .filter(|r| matches!(r.reason, RejectReason::Duplicate { .. }) && new_ids.contains(&r.frame_id))
-        .count();
-    summary.pass_updates = regrouped.updates;
+    if n_batches == 0 {
+        // Nothing read: still settle passes that lost frames since (a file rejected elsewhere).
+        let t_regroup = Instant::now();
+        for u in catalog.regroup_around(&opts.group, &[], now())?.updates {
+            updates.insert(u.id.clone(), u);
+        }
+        timings.regroup_s = t_regroup.elapsed().as_secs_f64();
+    }
+    summary.pass_updates = updates.into_values().collect();
     summary.passes = catalog.passes()?;
     summary.warnings = warnings;
-    timings.regroup_s = t_regroup.elapsed().as_secs_f64();
     summary.timings = timings;
     Ok(summary)
 }
