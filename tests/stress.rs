@@ -1,7 +1,9 @@
 //! The numerical stress suite's fast cases: degenerate passes, extreme
 //! learning rates and f32 edge values through the whole pipeline with a small budget. Each must
 //! end in a model whose every written float is finite, or a clear insufficient-data /
-//! preprocessing refusal; never NaN, never a panic. Run with `--nocapture` for the table.
+//! preprocessing refusal; never NaN, never a panic. And each shows that its change reached the
+//! run: a refusal names what the edit did, a model shows it in the training loss or in what
+//! preprocessing measured. Run with `--nocapture` for the table.
 //! The long cases (10× the default steps) are in `satd bench --stress`.
 
 use std::time::Instant;
@@ -55,4 +57,41 @@ fn degenerate_passes_end_in_a_finite_model_or_a_clear_refusal() {
     }
     let (first, last) = losses("learning rates ×1e4");
     assert!(first > 100.0 * base_first && last.is_finite(), "×1e4: {first:.3e} -> {last:.3e}");
+
+    // Each pixel edit shows in what preprocessing measured (the baseline's figures in brackets).
+    let refusal = |name: &str| match get(name) {
+        StressOutcome::Refused(why) => why,
+        other => panic!("{name}: {other:?}"),
+    };
+    assert!(refusal("all black").contains("frame is flat"), "{}", refusal("all black"));
+    assert!(refusal("saturated").contains("100.0% of pixels saturated"), "{}", refusal("saturated"));
+    for name in ["NaN-filled", "half NaN, half Inf"] {
+        assert!(refusal(name).contains("no valid pixel"), "{name}: {}", refusal(name));
+    }
+    // Six extreme values a frame (up to f32::MAX) leave no signal above the background.
+    assert!(refusal("f32 edge values").contains("no signal"), "{}", refusal("f32 edge values"));
+    let model = |name: &str| match get(name) {
+        StressOutcome::Model { n_training_frames, frame_numbers, .. } => (n_training_frames, frame_numbers),
+        other => panic!("{name}: {other:?}"),
+    };
+    let per_frame = |name: &str, key: &str| -> Vec<f64> {
+        model(name).1.iter().filter(|(_, k, _)| k == key).map(|(_, _, v)| *v).collect()
+    };
+    assert_eq!(model("2 frames").0, 2);
+    // Eight copies of one frame: one crop centre (the baseline's move as the object turns).
+    let spread = |v: &[f64]| v.iter().copied().fold(f64::MIN, f64::max) - v.iter().copied().fold(f64::MAX, f64::min);
+    let (cx, base_cx) =
+        (per_frame("duplicated frames", "crop_center_resize.cx"), per_frame("baseline", "crop_center_resize.cx"));
+    assert!(cx.len() == 8 && spread(&cx) == 0.0 && spread(&base_cx) > 0.1, "centres {cx:?} (baseline {base_cx:?})");
+    // 5 % of 1024 pixels at 65535: about 50 a frame found saturated and repaired (0).
+    let hot = per_frame("hot-pixel storm", "calibrate.saturation.n_saturated");
+    assert!(hot.iter().all(|&n| n >= 40.0), "{hot:?}");
+    assert!(per_frame("baseline", "calibrate.saturation.n_saturated").iter().all(|&n| n == 0.0));
+    // The log stretch puts the sky near 1e-2 (about 1130).
+    let sky = per_frame("dynamic range", "calibrate.background.mean_level");
+    assert!(sky.iter().all(|&s| s < 1.0), "{sky:?}");
+    // Exposures ×0.01 to ×10: the sky level spans the same factor of 1000 (the baseline's, 1).
+    let sky = per_frame("exposures", "calibrate.background.mean_level");
+    let ratio = sky.iter().copied().fold(f64::MIN, f64::max) / sky.iter().copied().fold(f64::MAX, f64::min);
+    assert!((500.0..2000.0).contains(&ratio), "sky levels {sky:?}");
 }

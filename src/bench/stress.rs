@@ -32,8 +32,17 @@ pub struct StressCase {
 pub enum StressOutcome {
     /// A model, every float finite; the held-out PSNR when there was one, and what training did:
     /// the mean training loss of its first and last five steps and how often it rolled back from
-    /// a non-finite state, so that a case can show its change reached the run.
-    Model { psnr: Option<f64>, steps: u64, loss_first: f64, loss_last: f64, rollbacks: u32 },
+    /// a non-finite state; the frames it trained on; and every number preprocessing reported per
+    /// frame, as (frame, `step.number`, value): so that a case can show its change reached the run.
+    Model {
+        psnr: Option<f64>,
+        steps: u64,
+        loss_first: f64,
+        loss_last: f64,
+        rollbacks: u32,
+        n_training_frames: usize,
+        frame_numbers: Vec<(usize, String, f64)>,
+    },
     /// The expected "insufficient data" / preprocessing refusal, with its message.
     Refused(String),
     /// Anything else: a non-finite float, another error, a panic.
@@ -287,6 +296,13 @@ pub fn run(case: &StressCase, scratch: &Path) -> (StressOutcome, f64) {
                 loss_first,
                 loss_last,
                 rollbacks: report.metrics.rollbacks,
+                n_training_frames: report.n_training_frames,
+                frame_numbers: report
+                    .decisions
+                    .iter()
+                    .filter_map(|d| Some((d.frame_idx?, d)))
+                    .flat_map(|(i, d)| d.numbers.iter().map(move |(n, v)| (i, format!("{}.{n}", d.step), *v)))
+                    .collect(),
             },
             Err(why) => StressOutcome::Broken(why),
         },
@@ -326,7 +342,7 @@ fn loss_ends(curve: &Path) -> Result<(f64, f64), String> {
 /// The outcome as one table cell.
 pub fn describe(o: &StressOutcome) -> String {
     match o {
-        StressOutcome::Model { psnr, steps, loss_first, loss_last, rollbacks } => format!(
+        StressOutcome::Model { psnr, steps, loss_first, loss_last, rollbacks, .. } => format!(
             "model, finite ({steps} steps, loss {loss_first:.2e} -> {loss_last:.2e}, {rollbacks} rollbacks, {})",
             psnr.map_or("no held-out frame".to_string(), |p| format!("held-out {p:.1} dB"))
         ),
