@@ -68,8 +68,6 @@ fn degenerate_passes_end_in_a_finite_model_or_a_clear_refusal() {
     for name in ["NaN-filled", "half NaN, half Inf"] {
         assert!(refusal(name).contains("no valid pixel"), "{name}: {}", refusal(name));
     }
-    // Six extreme values a frame (up to f32::MAX) leave no signal above the background.
-    assert!(refusal("f32 edge values").contains("no signal"), "{}", refusal("f32 edge values"));
     let model = |name: &str| match get(name) {
         StressOutcome::Model { n_training_frames, frame_numbers, .. } => (n_training_frames, frame_numbers),
         other => panic!("{name}: {other:?}"),
@@ -78,6 +76,18 @@ fn degenerate_passes_end_in_a_finite_model_or_a_clear_refusal() {
         model(name).1.iter().filter(|(_, k, _)| k == key).map(|(_, _, v)| *v).collect()
     };
     assert_eq!(model("2 frames").0, 2);
+    // Six f32 edge values a frame: ±3.4e38 are masked as outside the sensor's range (one above
+    // saturation, one below minus it), the denormals and -0 are read as they are, and the model
+    // scores near the baseline.
+    for key in ["calibrate.saturation.n_saturated", "calibrate.saturation.n_below_range"] {
+        let n = per_frame("f32 edge values", key);
+        assert!(n.len() == 8 && n.iter().all(|&x| x == 1.0), "{key}: {n:?}");
+    }
+    let psnr = |name: &str| match get(name) {
+        StressOutcome::Model { psnr: Some(p), .. } => p,
+        other => panic!("{name}: {other:?}"),
+    };
+    assert!(psnr("f32 edge values") > psnr("baseline") - 3.0, "{} vs {}", psnr("f32 edge values"), psnr("baseline"));
     // Eight copies of one frame: one crop centre (the baseline's move as the object turns).
     let spread = |v: &[f64]| v.iter().copied().fold(f64::MIN, f64::max) - v.iter().copied().fold(f64::MAX, f64::min);
     let (cx, base_cx) =

@@ -85,11 +85,19 @@ pub fn calibrate_stage1(frame: &mut Frame, calib: &Calibration, cfg: &Preprocess
     match saturation_level(&frame.meta) {
         Some((level, source)) => {
             let level = level as f32;
-            let mut n_sat = 0usize;
+            // Below minus the saturation level no sensor reads (an unsigned 16-bit camera reads
+            // nothing below 0, a signed one with BZERO nothing below -32768): such a value is a
+            // defect of the file, and one of them (say -3.4e38 in float data) would otherwise
+            // dominate every filter and statistic after it.
+            let floor = -level.abs();
+            let (mut n_sat, mut n_below) = (0usize, 0usize);
             for (p, v) in frame.pixels.iter().zip(frame.valid.iter_mut()) {
                 if *v && *p >= level {
                     *v = false;
                     n_sat += 1;
+                } else if *v && *p < floor {
+                    *v = false;
+                    n_below += 1;
                 }
             }
             let fraction = n_sat as f64 / n.max(1) as f64;
@@ -97,7 +105,7 @@ pub fn calibrate_stage1(frame: &mut Frame, calib: &Calibration, cfg: &Preprocess
                 "saturation",
                 true,
                 format!("level from {source}"),
-                vec![("level", level as f64), ("n_saturated", n_sat as f64)],
+                vec![("level", level as f64), ("n_saturated", n_sat as f64), ("n_below_range", n_below as f64)],
             );
             if fraction > cfg.max_saturated_fraction {
                 return Err(format!("{:.1}% of pixels saturated (level {level} from {source})", 100.0 * fraction));
