@@ -492,6 +492,71 @@ fn seconds_of_day(ts: &str) -> f64 {
     parts[0] * 3600.0 + parts[1] * 60.0 + parts[2]
 }
 
+/// The watchdog keeps beating while a flood of files is ingested: intake runs in batches of 256
+/// files on a blocking thread, and each batch regroups only its targets, so no gap between
+/// `WATCHDOG=1` reaches `WATCHDOG_USEC` (2 s).
+#[test]
+fn the_watchdog_keeps_beating_while_2000_files_land_at_once() {
+    use std::os::unix::net::UnixDatagram;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::{Arc, Mutex};
+    const N: usize = 2000;
+    let mut site = daemon_site(&["group.quiet_period_s=3600"]);
+    let template = fs::read(&site.simulate("MANY", 1)[0]).unwrap();
+    let stamp_at = template.windows(9).position(|w| w == b"DATE-OBS=").expect("a DATE-OBS card");
+    let staging = site.dir.path().join("many");
+    fs::create_dir(&staging).unwrap();
+    for k in 0..N {
+        let mut bytes = template.clone();
+        let card = format!("DATE-OBS= '2026-03-14T{:02}:{:02}:{:02}'", 2 + k / 3600, (k / 60) % 60, k % 60);
+        bytes[stamp_at..stamp_at + 80].copy_from_slice(format!("{card:<80}").as_bytes());
+        fs::write(staging.join(format!("f{k:05}.fits")), bytes).unwrap();
+    }
+    let socket_path = site.dir.path().join("notify.sock");
+    let socket = UnixDatagram::bind(&socket_path).unwrap();
+    socket.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
+    let beats = Arc::new(Mutex::new(Vec::<Instant>::new()));
+    let done = Arc::new(AtomicBool::new(false));
+    let reader = {
+        let (beats, done) = (beats.clone(), done.clone());
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 4096];
+            while !done.load(Ordering::SeqCst) {
+                if let Ok(n) = socket.recv(&mut buf) {
+                    if String::from_utf8_lossy(&buf[..n]).contains("WATCHDOG=1") {
+                        beats.lock().unwrap().push(Instant::now());
+                    }
+                }
+            }
+        })
+    };
+    site.n_starts += 1;
+    let log = site.dir.path().join("flood.log");
+    let child = site
+        .command(&["run"])
+        .env("NOTIFY_SOCKET", &socket_path)
+        .env("WATCHDOG_USEC", "2000000")
+        .stdout(Stdio::from(fs::File::create(&log).unwrap()))
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let daemon = Daemon { child, log, err: site.dir.path().join("none") };
+    daemon.wait_event("daemon_started", |_| true, Duration::from_secs(20));
+    let t0 = Instant::now();
+    fs::rename(&staging, site.drop.join("many")).unwrap();
+    wait_until("every file catalogued", Duration::from_secs(120), || {
+        n_frames_by_target(&site.status()).iter().map(|(_, n)| n).sum::<u64>() == N as u64
+    });
+    let took = t0.elapsed();
+    done.store(true, Ordering::SeqCst);
+    reader.join().unwrap();
+    let beats: Vec<Instant> = beats.lock().unwrap().iter().copied().filter(|b| *b >= t0).collect();
+    let longest = beats.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(took);
+    println!("{N} files catalogued in {took:?}; {} beats, longest gap {longest:?}", beats.len());
+    // Measured at 1.00 s (the tick) on the 2-core machine; 2 s is where systemd would kill it.
+    assert!(beats.len() >= 2 && longest < Duration::from_secs(2), "longest watchdog gap {longest:?}");
+}
+
 #[test]
 fn tells_systemd_ready_status_watchdog_and_stopping() {
     use std::os::unix::net::UnixDatagram;
