@@ -96,8 +96,15 @@ class Site:
                 self.proc.kill()
 
     def status(self):
-        o = run(self.cmd("status", "--json"))
-        return json.loads(o.stdout)
+        # A status read can meet the catalog mid-migration or a state folder not made yet (the
+        # first moments of a daemon); read again briefly before calling it an error.
+        for _ in range(20):
+            o = run(self.cmd("status", "--json"))
+            try:
+                return json.loads(o.stdout)
+            except ValueError:
+                time.sleep(0.25)
+        raise RuntimeError(f"satd status --json failed: {o.stderr.strip()}")
 
     def frames_of(self, target):
         return sum(p["n_frames"] for p in self.status()["passes"] if p["target"] == target)
@@ -192,6 +199,49 @@ def case_crash(site, point, what):
                   f"{'published' if site.events('pass_published') else 'recorded' if site.events('pass_unchanged') else 'NOT published'}"
                   f"{', latest recovered' if site.events('latest_recovered') else ''}",
             8 - site.frames_of("SAT-A"), len(site.versions("SAT-A")))
+
+
+def case_kill9_training(site):
+    """A real SIGKILL (not an abort point) in the middle of training, then a restart."""
+    a = site.simulate("SAT-A", 1)
+    site.sets += ["train.max_steps=3000", "train.time_budget_s=60"]
+    site.start()
+    drop_in(site, a)
+    ckpt = site.state / "checkpoints"
+    site.wait(lambda: ckpt.is_dir() and any(not p.name.startswith(".") for p in ckpt.iterdir()), 60)
+    site.proc.kill()
+    site.proc.wait(10)
+    site.start()
+    ok = site.wait(lambda: site.events("pass_published"), 120)
+    resumed = ok and (site.events("pass_published")[0].get("resumed_from_step") or 0) > 0
+    time.sleep(1)
+    site.stop()
+    return ("kill -9 mid-training",
+            f"restart {'resumed from its checkpoint and published' if resumed else 'published' if ok else 'did NOT publish'}",
+            8 - site.frames_of("SAT-A"), len(site.versions("SAT-A")))
+
+
+def case_inputs_change(site):
+    """Before processing, one input is deleted and one renamed; after publishing, one renamed."""
+    a = site.simulate("SAT-A", 1)
+    site.sets = [x for x in site.sets if not x.startswith("group.quiet")] + ["group.quiet_period_s=10"]
+    site.start()
+    drop_in(site, a)
+    site.wait(lambda: site.frames_of("SAT-A") == 8, 30)
+    (site.drop / a[3].name).unlink()
+    os.rename(site.drop / a[6].name, site.drop / "renamed.fits")
+    ok = site.wait(lambda: site.events("pass_published"), 90)
+    os.rename(site.drop / a[0].name, site.drop / "renamed-after.fits")
+    time.sleep(6)
+    site.stop()
+    vanished = len(site.events("file_vanished"))
+    manifests = sorted(site.out.glob("SAT-A/*/v1/manifest.json"))
+    inputs = len(json.loads(manifests[0].read_text())["inputs"]) if manifests else 0
+    return ("an input deleted and one renamed before processing; one renamed after publishing",
+            f"{vanished} file forgotten as vanished, the renamed one kept; "
+            f"{'published' if ok else 'NOT published'} with {inputs} inputs (7 there); "
+            f"the late rename published nothing",
+            7 - site.frames_of("SAT-A"), len(site.versions("SAT-A")))
 
 
 def case_poison_decoder(site):
@@ -400,6 +450,9 @@ def main():
         lambda s: [case_time_out_of_range(s)],
         lambda s: [case_stalled_writer(s)],
         lambda s: [case_crash(s, "decoding:frame_003.fits", "kill -9 (abort) while decoding a batch")],
+        lambda s: [case_crash(s, "frames_recorded", "crash right after an intake batch commits")],
+        lambda s: [case_kill9_training(s)],
+        lambda s: [case_inputs_change(s)],
         lambda s: [case_poison_decoder(s)],
         lambda s: [case_crash(s, "staging_synced", "crash after the version is synced, before its rename")],
         lambda s: [case_crash(s, "version_renamed", "crash after the rename, before `latest` moves")],
