@@ -821,3 +821,30 @@ fn render_writes_the_views_depth_and_mesh_of_a_model_and_refuses_a_bad_trajector
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(text(&o).contains("pass[:N[:EXTEND]]"), "{}", text(&o));
 }
+
+/// `satd ingest` applies the current `group` settings to every pass, not only to those its
+/// files touch: run again over unchanged files with a higher `group.min_frames`, the tiny pass
+/// becomes insufficient, and back to open with the default.
+#[test]
+fn ingest_applies_changed_group_settings_to_every_pass() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = common::simulate_tiny(dir.path());
+    let sim = Path::new(&frames[0]).parent().unwrap().to_path_buf();
+    let state = dir.path().join("state");
+    let cfg = shipped_config();
+    let ingest = |sets: &[&str]| {
+        let mut args = vec!["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap()];
+        for s in sets {
+            args.extend(["--set", s]);
+        }
+        args.extend(["ingest", sim.to_str().unwrap()]);
+        let o = satd(&args);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let o = satd(&["--config", cfg.to_str().unwrap(), "--state-dir", state.to_str().unwrap(), "status", "--json"]);
+        let status: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        status["passes"][0]["status"].as_str().unwrap_or("").to_string()
+    };
+    assert_eq!(ingest(&[]), "open");
+    assert_eq!(ingest(&["group.min_frames=20"]), "insufficient");
+    assert_eq!(ingest(&[]), "open");
+}

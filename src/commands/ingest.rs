@@ -1,10 +1,13 @@
 //! `satd ingest PATH...`: read files or folders into the catalog, quarantine bad files, regroup,
-//! and print the passes. Exit 3 when any file was rejected, so scripts notice bad input.
+//! and print the passes. Exit 3 when any file was rejected, so scripts notice bad input. Intake
+//! regroups only what its batches change; the command then regroups the whole catalog once, as
+//! the daemon does at start, so a changed `group` setting reaches every pass (a fraction of a
+//! second at 200 000 frames).
 
 use std::path::PathBuf;
 
 use super::{exit, load_config, Failure, Globals};
-use crate::catalog::Catalog;
+use crate::catalog::{Catalog, PassChange};
 use crate::ingest::intake::{ingest_paths, IntakeOptions, IntakeSummary};
 
 /// Ingests `paths` with the configuration's reader, grouping and quarantine settings.
@@ -19,7 +22,15 @@ pub fn ingest(config: &crate::config::Config, paths: &[PathBuf]) -> anyhow::Resu
         link_roots: Vec::new(),
         follow_links_outside: config.watch.follow_links_outside,
     };
-    Ok(ingest_paths(&mut catalog, paths, &opts)?)
+    let mut summary = ingest_paths(&mut catalog, paths, &opts)?;
+    let whole = catalog.regroup(&config.group, crate::daemon::scheduler::now_utc())?;
+    for u in whole.updates.into_iter().filter(|u| u.change != PassChange::Unchanged) {
+        if !summary.pass_updates.iter().any(|known| known.id == u.id) {
+            summary.pass_updates.push(u);
+        }
+    }
+    summary.passes = catalog.passes()?;
+    Ok(summary)
 }
 
 pub fn run(globals: &Globals, paths: &[PathBuf]) -> Result<(), Failure> {
