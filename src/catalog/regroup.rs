@@ -585,7 +585,14 @@ mod tests {
     }
 
     /// Everything a regroup decides: passes, their members and every frame's status.
-    fn state(cat: &Catalog) -> (Vec<PassRow>, Vec<(String, i64)>, Vec<(i64, String, Option<String>)>) {
+    #[derive(Debug, PartialEq)]
+    struct Decided {
+        passes: Vec<PassRow>,
+        members: Vec<(String, i64)>,
+        statuses: Vec<(i64, String, Option<String>)>,
+    }
+
+    fn state(cat: &Catalog) -> Decided {
         let members = cat
             .conn
             .prepare("SELECT pass_id, frame_id FROM pass_frames ORDER BY pass_id, frame_id")
@@ -605,7 +612,7 @@ mod tests {
         let superseded = cat.query_passes("WHERE status = 'superseded' ORDER BY id", []).unwrap();
         let mut passes = cat.passes().unwrap();
         passes.extend(superseded);
-        (passes, members, statuses)
+        Decided { passes, members, statuses }
     }
 
     /// Batch after batch, regrouping only around each batch's frames leaves the catalog exactly
@@ -664,7 +671,7 @@ mod tests {
         around.regroup_around(&cfg, &[], now).unwrap();
         whole.regroup(&cfg, now).unwrap();
         assert_eq!(state(&around), state(&whole), "after a rejection");
-        let (passes, _, _) = state(&around);
+        let passes = state(&around).passes;
         assert!(passes.iter().any(|p| p.target == "SAT-A" && p.n_frames == 2 && p.status != PassStatus::Superseded));
         assert!(passes.iter().any(|p| p.target == "SAT-E" && p.n_frames == 2));
     }

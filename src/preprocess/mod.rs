@@ -577,6 +577,10 @@ fn frame_step(f: &mut Frame, idx: usize, step: &Step, cfg: &PreprocessConfig) ->
     one(Outcome::Ran, "applied", vec![])
 }
 
+/// The detector size (width, height) a hot-pixel map indexes: that of the first frame through
+/// calibration's first stage; `None` when no frame got through it.
+type DetectorSize = Option<(usize, usize)>;
+
 /// Calibration of the pass: stage 1 per frame, the hot-pixel vote over the pass (or the recorded
 /// map of `replay`, for frames of that detector size), stage 2 per frame. Returns the hot pixels
 /// used and the detector size they index.
@@ -584,9 +588,9 @@ fn calibrate_pass(
     works: &mut [Work],
     calib: &Calibration,
     cfg: &PreprocessConfig,
-    replay: Option<(&[usize], Option<(usize, usize)>)>,
+    replay: Option<(&[usize], DetectorSize)>,
     pass_decisions: &mut Vec<Decision>,
-) -> (Vec<usize>, Option<(usize, usize)>) {
+) -> (Vec<usize>, DetectorSize) {
     let stage1: Vec<Option<calibrate::Stage1>> = works
         .par_iter_mut()
         .map(|w| {
@@ -633,14 +637,14 @@ fn calibrate_pass(
         let Some(s1) = s1 else { return };
         let hot_here: &[usize] = if Some(size_of(w)) == common { &hot } else { &[] };
         let report = calibrate::calibrate_stage2(&mut w.frame, s1, hot_here, cfg);
-        for (sub, ran, why, numbers) in report.entries {
-            let outcome = if ran { Outcome::Ran } else { Outcome::Skipped };
+        for e in report.entries {
+            let outcome = if e.ran { Outcome::Ran } else { Outcome::Skipped };
             w.decisions.push(Decision {
                 frame_idx: Some(w.idx),
-                step: format!("calibrate.{sub}"),
+                step: format!("calibrate.{}", e.step),
                 outcome,
-                reason: why,
-                numbers,
+                reason: e.why,
+                numbers: e.numbers,
             });
         }
     });

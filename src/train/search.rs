@@ -82,23 +82,23 @@ pub(super) fn search_sweep(
     }
     let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
     let mut scored = trials.run(&candidates, steps, backend, pool)?;
-    scored.sort_by(|a, b| a.1.total_cmp(&b.1));
+    scored.sort_by(|a, b| a.probe_mse.total_cmp(&b.probe_mse));
     let mirror = |a: [f64; 3]| [-a[0], -a[1], a[2]];
     let mut finalists: Vec<[f64; 3]> = Vec::new();
-    if let Some(&(best, _, _)) = scored.first() {
+    if let Some(best) = scored.first().map(|t| t.start) {
         finalists.push(best);
         if best != [0.0; 3] {
             finalists.push(mirror(best));
         }
     }
-    if let Some(&(other, _, _)) = scored.iter().skip(1).find(|(a, _, _)| !finalists.contains(a)) {
+    if let Some(other) = scored.iter().skip(1).map(|t| t.start).find(|a| !finalists.contains(a)) {
         finalists.push(other);
     }
     let mut finals = trials.run(&finalists, steps * 3, backend, pool)?;
-    finals.sort_by(|a, b| a.1.total_cmp(&b.1));
+    finals.sort_by(|a, b| a.probe_mse.total_cmp(&b.probe_mse));
     // Past the deadline the finals may not have run; the best first-round trial stands in.
     let best = finals.first().or(scored.first());
-    Ok(best.map(|(_, _, path)| *path).unwrap_or(([0.0; 3], 0.0)))
+    Ok(best.map(|t| t.learned).unwrap_or(([0.0; 3], 0.0)))
 }
 
 /// What every sweep trial shares: the input with the probes held out, and the probes' targets.
@@ -112,15 +112,24 @@ struct SweepTrials<'a> {
     deadline: Deadline<'a>,
 }
 
+/// One short training from a sweep start: where it began, how well it predicts the probe frames
+/// (mean MSE, infinite when not finite), and the sweep and τ_c it learned.
+#[derive(Clone, Copy, Debug)]
+struct Trial {
+    start: [f64; 3],
+    probe_mse: f64,
+    learned: ([f64; 3], f64),
+}
+
 impl SweepTrials<'_> {
-    /// Short trainings from each start: (start, mean probe MSE, learned (sweep, τ_c)).
+    /// Short trainings from each start, in order, until the deadline.
     fn run(
         &self,
         starts: &[[f64; 3]],
         steps: u64,
         backend: Backend,
         pool: &rayon::ThreadPool,
-    ) -> Result<Vec<([f64; 3], f64, ([f64; 3], f64))>, TrainError> {
+    ) -> Result<Vec<Trial>, TrainError> {
         let cfg = self.cfg;
         let trial_cfg = trial_config(cfg, steps);
         // Every trial trains the same frames with the same pixel split: one setup serves them all.
@@ -153,7 +162,11 @@ impl SweepTrials<'_> {
                 learned_deg = ?learned.map(f64::to_degrees),
                 "sweep start trial"
             );
-            out.push((a, if mse.is_finite() { mse } else { f64::INFINITY }, (learned, run.model.cameras.closest_tau)));
+            out.push(Trial {
+                start: a,
+                probe_mse: if mse.is_finite() { mse } else { f64::INFINITY },
+                learned: (learned, run.model.cameras.closest_tau),
+            });
         }
         Ok(out)
     }

@@ -38,22 +38,31 @@ pub struct Calibration {
     pub flat: Option<Frame>,
 }
 
-/// What calibration did to one frame: (sub-step, ran?, why, numbers) entries for the decision log.
+/// What calibration did to one frame, sub-step by sub-step, for the decision log.
 #[derive(Clone, Debug, Default)]
 pub struct CalibrationReport {
-    pub entries: Vec<(String, bool, String, Vec<(String, f64)>)>,
+    pub entries: Vec<CalibrationEntry>,
     /// Robust σ of the sky after subtraction, in data units.
     pub sky_sigma: f64,
 }
 
+/// One sub-step of calibration (`bias`, `cosmics`, ...): whether it ran, why, and its numbers.
+#[derive(Clone, Debug)]
+pub struct CalibrationEntry {
+    pub step: String,
+    pub ran: bool,
+    pub why: String,
+    pub numbers: Vec<(String, f64)>,
+}
+
 impl CalibrationReport {
     fn push(&mut self, step: &str, ran: bool, why: impl Into<String>, numbers: Vec<(&str, f64)>) {
-        self.entries.push((
-            step.into(),
+        self.entries.push(CalibrationEntry {
+            step: step.into(),
             ran,
-            why.into(),
-            numbers.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
-        ));
+            why: why.into(),
+            numbers: numbers.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+        });
     }
 }
 
