@@ -262,7 +262,8 @@ fn kill9_leaves_nothing_half_done_and_restart_cleans_stale_staging() {
 #[test]
 fn a_failing_pass_is_retried_with_backoff_then_left_failed_with_its_reason() {
     // The pass goes quiet after 1 s; its files vanish before then, so every attempt fails to read.
-    let mut site = daemon_site(&["group.quiet_period_s=1.0"]);
+    // No presence checks (a rescan interval of an hour), which would forget the vanished files.
+    let mut site = daemon_site(&["group.quiet_period_s=1.0", "ingest.rescan_interval_s=3600"]);
     let a = site.simulate("SAT-A", 1);
     let daemon = site.start();
     for f in &a {

@@ -313,21 +313,24 @@ impl Catalog {
 }
 
 pub(super) fn frames_for_grouping(conn: &Connection, path: &Path) -> Result<Vec<GroupInput>, CatalogError> {
-    conn.prepare_cached("SELECT id, sha256, frame_in_file, target, time_us FROM frames ORDER BY id")
-        .and_then(|mut s| {
-            s.query_map([], |r| {
-                Ok(GroupInput {
-                    frame_id: r.get(0)?,
-                    sha256: content_key(&r.get::<_, String>(1)?, r.get(2)?),
-                    target: r.get(3)?,
-                    // A time outside the years 0001-9999 (stored by an older reader) is no time:
-                    // the frame is rejected and cannot give a pass an id that does not parse.
-                    time: r.get::<_, Option<i64>>(4)?.and_then(UtcTime::try_from_unix_us),
-                })
-            })?
-            .collect()
-        })
+    conn.prepare_cached(&format!("SELECT {GROUP_INPUT_COLUMNS} FROM frames ORDER BY id"))
+        .and_then(|mut s| s.query_map([], group_input)?.collect())
         .ctx(path, "reading frames for grouping")
+}
+
+/// The columns [`group_input`] reads, in its order.
+pub(super) const GROUP_INPUT_COLUMNS: &str = "id, sha256, frame_in_file, target, time_us";
+
+/// A frame as grouping wants it, from a row of [`GROUP_INPUT_COLUMNS`].
+pub(super) fn group_input(r: &rusqlite::Row<'_>) -> rusqlite::Result<GroupInput> {
+    Ok(GroupInput {
+        frame_id: r.get(0)?,
+        sha256: content_key(&r.get::<_, String>(1)?, r.get(2)?),
+        target: r.get(3)?,
+        // A time outside the years 0001-9999 (stored by an older reader) is no time: the frame
+        // is rejected and cannot give a pass an id that does not parse.
+        time: r.get::<_, Option<i64>>(4)?.and_then(UtcTime::try_from_unix_us),
+    })
 }
 
 impl CatalogTx<'_> {

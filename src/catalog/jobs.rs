@@ -216,13 +216,13 @@ impl Catalog {
     /// Marks a job failed with its error, and its pass `failed` unless the pass changed (was
     /// reopened) meanwhile. Retrying is the daemon's decision: it enqueues again.
     pub fn fail_job(&mut self, job: JobId, owner: &str, error: &str, now: UtcTime) -> Result<(), CatalogError> {
-        self.end_job(job, owner, JobState::Failed, error, now)
+        self.write(|w| end_leased(&w.tx, w.path, job, owner, JobState::Failed, error, now))
     }
 
     /// Marks a running job `cancelled` (its worker stopped it for `satd cancel`), and its pass
     /// `failed`: the pass has no output, and it stays so until something new queues it.
     pub fn cancel_job(&mut self, job: JobId, owner: &str, now: UtcTime) -> Result<(), CatalogError> {
-        self.end_job(job, owner, JobState::Cancelled, CANCELLED, now)
+        self.write(|w| end_leased(&w.tx, w.path, job, owner, JobState::Cancelled, CANCELLED, now))
     }
 
     /// Marks a running job `interrupted` (satd is stopping under it) and, in the same
@@ -254,19 +254,6 @@ impl Catalog {
                 .ctx(w.path, "marking an interrupted pass queued")?;
             Ok(Some(again))
         })
-    }
-
-    /// Ends a running job leased to `owner` in `state` with `note`, and marks its pass `failed`
-    /// unless the pass changed (was reopened) meanwhile.
-    fn end_job(
-        &mut self,
-        job: JobId,
-        owner: &str,
-        state: JobState,
-        note: &str,
-        now: UtcTime,
-    ) -> Result<(), CatalogError> {
-        self.write(|w| end_leased(&w.tx, w.path, job, owner, state, note, now))
     }
 
     fn update_leased<P: rusqlite::Params>(

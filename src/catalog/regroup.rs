@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use rusqlite::{params, OptionalExtension};
 use sha2::{Digest, Sha256};
 
-use super::frames::{content_key, frames_for_grouping, FrameId};
+use super::frames::{content_key, frames_for_grouping, group_input, FrameId, GROUP_INPUT_COLUMNS};
 use super::passes::{PassChange, PassStatus, PassUpdate, Regrouped};
 use super::{hex, Catalog, CatalogError, CatalogTx, Ctx};
 use crate::group::{into_passes, pass_target, GroupConfig, GroupInput, Grouping, Pass, PassId, RejectReason};
@@ -169,20 +169,8 @@ impl CatalogTx<'_> {
             return frames_for_grouping(&self.tx, self.path);
         };
         self.tx
-            .prepare_cached(&format!(
-                "SELECT id, sha256, frame_in_file, target, time_us FROM frames WHERE {FRAME_IN_SCOPE} ORDER BY id"
-            ))
-            .and_then(|mut s| {
-                s.query_map(params![raw_targets, untargeted], |r| {
-                    Ok(GroupInput {
-                        frame_id: r.get(0)?,
-                        sha256: content_key(&r.get::<_, String>(1)?, r.get(2)?),
-                        target: r.get(3)?,
-                        time: r.get::<_, Option<i64>>(4)?.and_then(UtcTime::try_from_unix_us),
-                    })
-                })?
-                .collect()
-            })
+            .prepare_cached(&format!("SELECT {GROUP_INPUT_COLUMNS} FROM frames WHERE {FRAME_IN_SCOPE} ORDER BY id"))
+            .and_then(|mut s| s.query_map(params![raw_targets, untargeted], group_input)?.collect())
             .ctx(self.path, "reading frames for grouping")
     }
 

@@ -29,7 +29,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameRow, PassRow, PassUpdate};
+use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameId, FrameRow, PassRow, PassUpdate};
 use crate::group::{GroupConfig, PassId, RejectReason};
 use crate::ingest::{is_candidate, raw, read_frames, IngestError, ReaderConfig};
 use crate::time::UtcTime;
@@ -274,7 +274,6 @@ pub fn ingest_paths(
         }
     }
 
-    let mut new_ids = HashSet::new();
     let mut updates: BTreeMap<PassId, PassUpdate> = BTreeMap::new();
     let mut n_batches = 0;
     for batch in batches {
@@ -328,7 +327,7 @@ pub fn ingest_paths(
                 }
             }
         }
-        let mut batch_ids = Vec::new();
+        let mut batch_ids = HashSet::new();
         let mut regroup_s = 0.0;
         let regrouped = catalog.write(|w| {
             for (path, rows) in &good {
@@ -341,8 +340,7 @@ pub fn ingest_paths(
                     if !matches!(rec.change, FrameChange::Unchanged | FrameChange::Moved) {
                         all_unchanged = false;
                         summary.n_new_frames += 1;
-                        new_ids.insert(rec.id);
-                        batch_ids.push(rec.id);
+                        batch_ids.insert(rec.id);
                     }
                 }
                 // A multi-frame file rewritten shorter must not keep its old tail.
@@ -358,7 +356,8 @@ pub fn ingest_paths(
             // The frames and the passes they change commit together: a crash leaves both or
             // neither.
             let t_regroup = Instant::now();
-            let regrouped = w.regroup_around(&opts.group, &batch_ids, now())?;
+            let changed: Vec<FrameId> = batch_ids.iter().copied().collect();
+            let regrouped = w.regroup_around(&opts.group, &changed, now())?;
             regroup_s = t_regroup.elapsed().as_secs_f64();
             Ok(regrouped)
         })?;
