@@ -356,7 +356,6 @@ pub fn process_frames(
     let resumed_from = resume.as_ref().map(|m| m.optim.step);
 
     let t = Instant::now();
-    let max_steps = cfg.train.max_steps.max(1);
     let mut stop_requested = false;
     let mut checkpoint_error = None;
     let outcome = train::train(
@@ -369,12 +368,8 @@ pub fn process_frames(
                     checkpoint_error = Some(e);
                 }
             }
-            let fraction = 0.05 + 0.85 * (p.step as f64 / max_steps as f64).min(1.0);
-            let message = match p.val_psnr {
-                Some(v) => format!("step {} loss {:.3e} val {:.2} dB", p.step, p.loss, v),
-                None => format!("step {} loss {:.3e}", p.step, p.loss),
-            };
-            match progress(&Progress { stage: "train", fraction, message }) {
+            let (stage, fraction, message) = training_progress(&cfg.train, p);
+            match progress(&Progress { stage, fraction, message }) {
                 Control::Continue => train::Control::Continue,
                 Control::Stop => {
                     stop_requested = true;
@@ -393,7 +388,9 @@ pub fn process_frames(
         return Err(e);
     }
     if stop_requested {
-        if let Some(path) = &checkpoint_path {
+        // Stopped during the pose search the model has taken no step: a checkpoint of it would
+        // make the next attempt resume without searching, so the next attempt searches again.
+        if let Some(path) = checkpoint_path.as_ref().filter(|_| outcome.model.optim.step > 0) {
             save_checkpoint(path, &outcome.model)?;
         }
         return Err(PipelineError::Interrupted);
@@ -648,6 +645,44 @@ fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
+/// The pipeline's view of one training report: the stage ("search" for a pose-search trial,
+/// "train" for the real run), the pass fraction and a line for the operator. Training spans
+/// 0.05–0.90 of the pass, and its share is the larger of the steps taken and the time budget
+/// spent: the search takes no step of the real run, and early stopping can end it at any step, so
+/// neither alone says how much is left, while both only ever grow.
+fn training_progress(cfg: &TrainConfig, p: &train::Progress) -> (&'static str, f64, String) {
+    let budget =
+        if cfg.time_budget_s.is_finite() && cfg.time_budget_s > 0.0 { p.wall_s / cfg.time_budget_s } else { 0.0 };
+    let steps = match p.search {
+        Some(_) => 0.0,
+        None => p.step as f64 / p.max_steps.max(1) as f64,
+    };
+    let fraction = 0.05 + 0.85 * steps.max(budget).clamp(0.0, 1.0);
+    match p.search {
+        Some(s) => {
+            let [x, y, _] = s.start_deg;
+            let (angle, axis) = (x.hypot(y), y.atan2(x).to_degrees());
+            let start = if angle > 0.0 { format!("{angle:.0}° about {axis:.0}°") } else { "no sweep".to_string() };
+            let message = format!(
+                "pose search trial {}/{} (round {}, {start}) step {}/{}",
+                s.trial + 1,
+                s.planned,
+                s.round,
+                p.step,
+                p.max_steps
+            );
+            ("search", fraction, message)
+        }
+        None => {
+            let message = match p.val_psnr {
+                Some(v) => format!("step {} loss {:.3e} val {:.2} dB", p.step, p.loss, v),
+                None => format!("step {} loss {:.3e}", p.step, p.loss),
+            };
+            ("train", fraction, message)
+        }
+    }
+}
+
 /// The report's metrics from a training outcome and held-out results.
 pub fn run_metrics(pass_id: &str, outcome: &TrainOutcome, heldout: Vec<HeldoutResult>, n_frames: usize) -> RunMetrics {
     RunMetrics {
@@ -670,6 +705,7 @@ pub fn run_metrics(pass_id: &str, outcome: &TrainOutcome, heldout: Vec<HeldoutRe
         metric_convention: eval::METRIC_CONVENTION,
         pose_source: String::new(),
         geometry: Vec::new(),
+        pose_search: outcome.search.clone(),
     }
 }
 

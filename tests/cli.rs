@@ -654,12 +654,29 @@ fn cameras_and_transforms_carry_each_frames_time_and_own_focal() {
     assert_eq!(tf.len(), cams.len());
     for (t, c) in tf.iter().zip(cams) {
         assert_eq!(t["utc"], c["utc"]);
-        assert_eq!(t["file_path"], format!("frames/{}.png", c["name"].as_str().unwrap()));
+        let name = c["name"].as_str().unwrap();
+        assert_eq!(t["file_path"], format!("frames_srgb8/{name}.png"));
         // Orthographic: the focal of the pinhole limit is proportional to the frame's magnification.
         let ratio = num(&t["fl_x"]) / num(&tf[0]["fl_x"]);
         let scale = |c: &serde_json::Value| num(&c["camera"]["Orthographic"]["log_scale"]).exp();
         assert!((ratio - scale(c) / scale(&cams[0])).abs() < 1e-9, "{t} vs {c}");
-        assert_eq!(t["w"], transforms["w"]);
+        // The 8-bit frame nerfstudio reads is the sRGB encoding of the 16-bit linear one.
+        let linear = image::open(out.join(format!("frames/{name}.png"))).unwrap().into_luma16();
+        let srgb = image::open(out.join(format!("frames_srgb8/{name}.png"))).unwrap();
+        assert_eq!(srgb.color(), image::ColorType::L8, "{name}: nerfstudio needs 8 bits");
+        let srgb = srgb.into_luma8();
+        assert_eq!((t["w"].as_u64(), t["h"].as_u64()), (Some(srgb.width() as u64), Some(srgb.height() as u64)));
+        for (l, e) in linear.pixels().zip(srgb.pixels()) {
+            let v = l.0[0] as f64 / 65535.0;
+            let want = if v <= 0.0031308 { 12.92 * v } else { 1.055 * v.powf(1.0 / 2.4) - 0.055 } * 255.0;
+            // Half a level of rounding, plus the 16-bit file's own rounding through the steepest
+            // part of the curve (12.92 × 255 / 65535 / 2 = 0.025 levels).
+            assert!((e.0[0] as f64 - want).abs() <= 0.526, "{name}: {} for {want}", e.0[0]);
+        }
+    }
+    // A file-level focal would override every frame's in nerfstudio's loader.
+    for key in ["fl_x", "fl_y", "cx", "cy", "w", "h"] {
+        assert!(transforms.get(key).is_none(), "file-level {key} in transforms.json");
     }
 
     // Depth: background is Z = +inf with A = 0, the object finite, and the header says so.

@@ -452,6 +452,48 @@ fn sigterm_during_training_checkpoints_exits_and_resumes() {
     assert!(published["resumed_from_step"].as_u64().is_some_and(|s| s > 0), "{published}");
 }
 
+/// The pose search answers the stop flag like training does: SIGTERM during a search trial
+/// stops the daemon within seconds, leaves no checkpoint (a model that has taken no step would
+/// make the restart skip the search), and after the restart `satd cancel` stops the search again.
+#[test]
+fn sigterm_and_cancel_during_the_pose_search_stop_it_within_seconds() {
+    // A first search trial of 100 000 steps: minutes, so both stops land inside the search. The
+    // reference preset's 32 frames, since a search needs 8 training frames.
+    let mut site =
+        fast_site(&["train.max_steps=400000", "train.sweep_search_steps=100000", "train.time_budget_s=3600"]);
+    let a = site.simulate_preset("reference", "SAT-A", 1);
+    let mut daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    let started = daemon.wait_event("stage_started", |e| e["stage"] == "search", Duration::from_secs(30));
+    let id = started["pass_id"].as_str().unwrap().to_string();
+    assert!(started["detail"].as_str().is_some_and(|d| d.starts_with("pose search trial 1/")), "{started}");
+    std::thread::sleep(Duration::from_millis(500));
+    let t = Instant::now();
+    daemon.signal("TERM");
+    let exit = daemon.wait_exit(Duration::from_secs(30));
+    assert!(exit.success(), "{exit:?}\n{}", daemon.tail());
+    assert!(t.elapsed() < Duration::from_secs(10), "stop during the search took {:?}", t.elapsed());
+    daemon.wait_event("job_interrupted", |_| true, Duration::from_secs(1));
+    assert!(daemon.named("stage_started").iter().all(|e| e["stage"] != "train"), "{}", daemon.tail());
+    let checkpoints = site.state.join("checkpoints");
+    let kept: Vec<String> = fs::read_dir(&checkpoints)
+        .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect())
+        .unwrap_or_default();
+    assert!(kept.is_empty(), "a checkpoint of an unsearched model: {kept:?}");
+
+    let daemon = site.start();
+    daemon.wait_event("stage_started", |e| e["stage"] == "search", Duration::from_secs(30));
+    let t = Instant::now();
+    let o = site.run(&["cancel", &id]);
+    assert!(o.status.success(), "{}", text(&o));
+    daemon.wait_event("pass_cancelled", |e| e["pass_id"] == id.as_str(), Duration::from_secs(10));
+    assert!(t.elapsed() < Duration::from_secs(10), "cancel during the search took {:?}", t.elapsed());
+    let status = site.status();
+    assert!(status["jobs"].as_array().unwrap().iter().any(|j| j["state"] == "cancelled"), "{status:#}");
+}
+
 #[test]
 fn a_hostile_target_header_stays_inside_the_output_tree() {
     let mut site = fast_site(&[]);

@@ -322,12 +322,14 @@ pub fn run(case: &StressCase, scratch: &Path) -> (StressOutcome, f64) {
     (outcome, t.elapsed().as_secs_f64())
 }
 
-/// The mean training loss of the first and of the last five steps of a written `curve.csv`.
+/// The mean training loss of the first and of the last five steps of the real run in a written
+/// `curve.csv` (the pose search's rows are left out: each trial starts afresh).
 fn loss_ends(curve: &Path) -> Result<(f64, f64), String> {
     let text = std::fs::read_to_string(curve).map_err(|e| format!("{}: {e}", curve.display()))?;
     let losses: Vec<f64> = text
         .lines()
         .skip(1)
+        .filter(|l| l.split(',').nth(4) == Some("train"))
         .filter_map(|l| l.split(',').nth(2)?.parse().ok())
         .filter(|l: &f64| l.is_finite())
         .collect();

@@ -16,6 +16,7 @@ pub mod eval;
 pub mod ingest;
 pub mod inspect;
 pub mod preprocess;
+pub mod progress;
 pub mod render;
 pub mod reprocess;
 pub mod run;

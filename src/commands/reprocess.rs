@@ -17,18 +17,16 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::anyhow;
-use indicatif::{ProgressBar, ProgressStyle};
 
+use super::progress::PassProgress;
 use super::{exit, load_config, Failure, Globals};
 use crate::catalog::{Catalog, JobState};
 use crate::config::LogConfig;
 use crate::daemon::logging::init_logging;
 use crate::daemon::scheduler::{self, now_utc, JobContext, Outcome, LEASE};
 use crate::group::PassId;
+use crate::pipeline::Progress;
 use crate::publish;
-
-/// Progress bar resolution: per mille of the pass.
-const BAR_LEN: u64 = 1000;
 
 pub fn run(globals: &Globals, pass_id: &str, force: bool) -> Result<(), Failure> {
     let id = PassId::parse(pass_id).map_err(Failure::usage)?;
@@ -67,11 +65,7 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
         force,
     };
     let job_id = catalog.enqueue_job(&id, now_utc()).map_err(Failure::failed)?;
-    let bar = ProgressBar::new(BAR_LEN);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {percent:>3}% {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let mut bar = PassProgress::on_stderr();
     let started = Instant::now();
     let stop = AtomicBool::new(false);
     loop {
@@ -79,12 +73,12 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
         match job.state {
             state if state.is_final() => {
                 // Someone else (the daemon) ran it to its end.
-                bar.finish_and_clear();
+                bar.finish();
                 return summarise_followed(&mut catalog, &id, &job, started);
             }
             JobState::Running if job.lease_until.is_some_and(|t| t.unix_us() > now_utc().unix_us()) => {
-                bar.set_position((job.progress * BAR_LEN as f64) as u64);
-                bar.set_message(format!("run by {}", job.lease_owner.as_deref().unwrap_or("another worker")));
+                let owner = job.lease_owner.as_deref().unwrap_or("another worker");
+                bar.update(&Progress { stage: "running", fraction: job.progress, message: format!("run by {owner}") });
                 std::thread::sleep(Duration::from_millis(250));
             }
             // Queued, or leased by a worker that stopped renewing: claim it.
@@ -96,7 +90,7 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
                 if let Some(sid) = &claimed.slurm_job_id {
                     // Submitted by a Slurm-configured daemon: only a daemon follows batch jobs.
                     catalog.release_lease(claimed.id, &ctx.owner, now_utc()).map_err(Failure::failed)?;
-                    bar.finish_and_clear();
+                    bar.finish();
                     return Err(Failure::failed(anyhow!(
                         "pass {} runs as Slurm job {sid}; start `satd run` to follow and publish it, or `satd cancel` it",
                         claimed.pass_id
@@ -108,12 +102,9 @@ pub fn run_with_config(config: &crate::config::Config, id: &PassId, force: bool)
                         claimed.pass_id, claimed.id
                     ));
                 }
-                let outcome = scheduler::run_job(&ctx, &claimed, &stop, &mut |p| {
-                    bar.set_position((p.fraction.clamp(0.0, 1.0) * BAR_LEN as f64) as u64);
-                    bar.set_message(format!("{}: {}", p.stage, p.message));
-                });
+                let outcome = scheduler::run_job(&ctx, &claimed, &stop, &mut |p| bar.update(p));
                 if claimed.id == job_id {
-                    bar.finish_and_clear();
+                    bar.finish();
                     return summarise(&id, outcome, started);
                 }
                 bar.println(format!("  {}: {}", claimed.pass_id, describe(&outcome)));

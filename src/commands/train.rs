@@ -3,10 +3,10 @@
 //! either does not exist or is complete.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::Context;
 
+use super::progress::PassProgress;
 use super::{load_config, Failure, Globals};
 use crate::config::LogConfig;
 use crate::daemon::logging::init_logging;
@@ -44,22 +44,6 @@ pub fn pass_id_of(frames: &[Frame]) -> String {
     }
 }
 
-/// A progress printer for terminals: one line per stage change and every few seconds of training.
-pub fn terminal_progress() -> impl FnMut(&Progress) -> Control {
-    let started = Instant::now();
-    let mut last_stage = "";
-    let mut last_print = 0.0f64;
-    move |p: &Progress| {
-        let now = started.elapsed().as_secs_f64();
-        if p.stage != last_stage || now - last_print > 5.0 {
-            eprintln!("[{now:6.1} s] {:>3.0}% {:<10} {}", p.fraction * 100.0, p.stage, p.message);
-            last_stage = p.stage;
-            last_print = now;
-        }
-        Control::Continue
-    }
-}
-
 /// Runs the pipeline into a sibling build folder, then renames it onto `out`.
 pub fn train_into(
     cfg: &PipelineConfig,
@@ -80,7 +64,12 @@ pub fn train_into(
     let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
     let build = parent.join(format!(".{name}.{}.partial", std::process::id()));
     let _ = std::fs::remove_dir_all(&build);
-    let result = pipeline::process_frames(cfg, pass_id, frames, names, truth, &build, &mut terminal_progress());
+    let mut display = PassProgress::on_stderr();
+    let result = pipeline::process_frames(cfg, pass_id, frames, names, truth, &build, &mut |p: &Progress| {
+        display.update(p);
+        Control::Continue
+    });
+    display.finish();
     match result {
         Ok(report) => {
             crate::outputs::write_json(&build, "manifest.json", &report).map_err(Failure::failed)?;

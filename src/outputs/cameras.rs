@@ -94,17 +94,16 @@ pub(super) struct TransformFrame {
     time: FrameTime,
 }
 
+/// The file: no file-level intrinsics, because nerfstudio lets a file-level `fl_x` override
+/// every frame's (it would collapse the per-frame magnification to one focal).
 #[derive(Serialize)]
 pub(super) struct TransformsFile {
     camera_model: &'static str,
     /// satd's own note on the convention, ignored by nerfstudio/instant-ngp loaders.
     satd_note: &'static str,
-    fl_x: f64,
-    fl_y: f64,
-    cx: f64,
-    cy: f64,
-    w: usize,
-    h: usize,
+    /// The linear value that the 8-bit frames' level 255 stands for, in the units of
+    /// `frames/` (the model's intensity scale is 1).
+    satd_frames_8bit_scale: f64,
     frames: Vec<TransformFrame>,
 }
 
@@ -153,7 +152,7 @@ pub(super) fn transforms_json(v: &VersionInputs) -> TransformsFile {
             let cam = m.cameras.camera_at_width(i, w);
             let (matrix, f) = camera_to_world(&cam, w);
             TransformFrame {
-                file_path: format!("frames/{}.png", v.names[i]),
+                file_path: format!("{}/{}.png", super::FRAMES_8BIT_DIR, v.names[i]),
                 transform_matrix: matrix,
                 fl_x: f,
                 fl_y: f,
@@ -165,19 +164,10 @@ pub(super) fn transforms_json(v: &VersionInputs) -> TransformsFile {
             }
         })
         .collect();
-    // The file-level focal is the median frame's, for loaders that read only that one.
-    let mut focals: Vec<f64> = frames.iter().map(|f| f.fl_x).collect();
-    focals.sort_by(f64::total_cmp);
-    let focal = focals.get(focals.len() / 2).copied().unwrap_or(0.0);
     TransformsFile {
         camera_model: "OPENCV",
-        satd_note: "orthographic cameras are written as their pinhole limit at 1000 box half-widths; each frame carries its own fl_x/fl_y (its learned magnification); the file-level focal is the median frame's",
-        fl_x: focal,
-        fl_y: focal,
-        cx: w as f64 / 2.0,
-        cy: h as f64 / 2.0,
-        w,
-        h,
+        satd_note: "orthographic cameras are written as their pinhole limit at 1000 box half-widths; each frame carries its own fl_x/fl_y (its learned magnification), cx/cy and w/h; file_path names 8-bit greyscale PNGs whose levels are the sRGB encoding of frames/ (16-bit, linear) divided by satd_frames_8bit_scale",
+        satd_frames_8bit_scale: 1.0,
         frames,
     }
 }

@@ -23,7 +23,7 @@ use crate::plot::{self, Canvas, Series};
 use crate::train::camera::Camera;
 use crate::train::eval::ImageMetrics;
 use crate::train::render::{novel_trajectory, render_frame, RenderedView};
-use crate::train::{CurvePoint, Model, StopReason};
+use crate::train::{CurvePoint, Model, SearchTrial, StopReason};
 
 mod cameras;
 mod lightcurve;
@@ -84,6 +84,9 @@ pub struct RunMetrics {
     /// Per frame, what the ephemeris gave (aspect, phase, range, …), when the cameras started from it.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub geometry: Vec<crate::ephemeris::ViewGeometry>,
+    /// The pose search's trials in the order they ran: start, steps, probe PSNR, learned sweep
+    /// and their times on the training clock (their curves are in `curve.csv`).
+    pub pose_search: Vec<SearchTrial>,
 }
 
 /// What a version folder is made from.
@@ -93,6 +96,7 @@ pub struct VersionInputs<'a> {
     /// A short name per frame (`frame_000`), used for file names.
     pub names: &'a [String],
     pub model: &'a Model,
+    /// The real run's training curve.
     pub curve: &'a [CurvePoint],
     pub metrics: &'a RunMetrics,
     /// Extra safetensors metadata (pass id, input hashes, satd version).
@@ -307,6 +311,30 @@ fn normalised(frame: &Frame, scale: f64) -> Vec<f32> {
     frame.pixels.iter().zip(&frame.valid).map(|(&p, &ok)| if ok { (p as f64 * inv) as f32 } else { 0.0 }).collect()
 }
 
+/// Where `transforms.json` points: 8-bit copies of the training frames. nerfstudio's loader casts
+/// every image to uint8, so a 16-bit PNG wraps modulo 256 there; 8-bit greyscale it repeats into
+/// three channels exactly, as instant-ngp does.
+pub(super) const FRAMES_8BIT_DIR: &str = "frames_srgb8";
+
+/// The sRGB transfer function of a linear value in 0..1: 8 bits then still resolve a frame 100×
+/// dimmer than the pass's brightest (linear 8 bits would leave it two or three levels).
+fn srgb_encode(v: f32) -> f32 {
+    let v = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
+    if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// Linear values in 0..1 as sRGB-encoded 8-bit levels.
+fn to_srgb8(values: &[f32]) -> Vec<u8> {
+    values.iter().map(|&v| (srgb_encode(v) * 255.0).round() as u8).collect()
+}
+
+/// `frames/NAME.png` (16-bit, linear, on the model's intensity scale: satd's own record, which
+/// `satd eval` reads back) and `frames_srgb8/NAME.png` (the same values, sRGB-encoded to 8 bits,
+/// for nerfstudio and instant-ngp).
 fn write_frames(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputError> {
     let mut files = Vec::new();
     for (frame, name) in v.frames.iter().zip(v.names) {
@@ -315,8 +343,30 @@ fn write_frames(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputErr
         image16::write_png16(&dir.join(&rel), frame.width, frame.height, &to_u16(&values))
             .map_err(|e| write_err(&dir.join(&rel), e))?;
         files.push(PathBuf::from(rel));
+        let rel = format!("{FRAMES_8BIT_DIR}/{name}.png");
+        write_gray8(&dir.join(&rel), frame.width, frame.height, &to_srgb8(&values))?;
+        files.push(PathBuf::from(rel));
     }
     Ok(files)
+}
+
+/// Writes an 8-bit greyscale PNG, atomically.
+fn write_gray8(path: &Path, width: usize, height: usize, levels: &[u8]) -> Result<(), OutputError> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
+    }
+    write_atomically::<WriteError, _>(path, |tmp| {
+        image::save_buffer_with_format(
+            tmp,
+            levels,
+            width as u32,
+            height as u32,
+            image::ExtendedColorType::L8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| WriteError { path: path.to_path_buf(), reason: e.to_string() })
+    })
+    .map_err(|e| write_err(path, e))
 }
 
 /// Writes an RGB canvas as PNG, atomically.
@@ -335,29 +385,52 @@ pub fn write_canvas(path: &Path, canvas: &Canvas) -> Result<(), OutputError> {
     .map_err(|e| write_err(path, e))
 }
 
-/// The training curve as CSV text: step, wall_s, loss, val_psnr (empty when not validated).
-pub fn curve_csv(curve: &[CurvePoint]) -> String {
-    let mut s = String::from("step,wall_s,loss,val_psnr\n");
-    for p in curve {
+/// The training curve as CSV text: step, wall_s, loss, val_psnr (empty when not validated),
+/// phase ("search" or "train") and the search trial's number (empty for the real run). The
+/// pose search's trials come first, each with its own steps; every `wall_s` is on one clock, from
+/// the start of training.
+pub fn curve_csv(search: &[SearchTrial], curve: &[CurvePoint]) -> String {
+    let mut s = String::from("step,wall_s,loss,val_psnr,phase,trial\n");
+    let row = |s: &mut String, p: &CurvePoint, phase: &str, trial: String| {
         let val = p.val_psnr.map_or(String::new(), |v| format!("{v:.4}"));
-        s.push_str(&format!("{},{:.4},{:.6e},{}\n", p.step, p.wall_s, p.loss, val));
+        s.push_str(&format!("{},{:.4},{:.6e},{val},{phase},{trial}\n", p.step, p.wall_s, p.loss));
+    };
+    for (k, t) in search.iter().enumerate() {
+        for p in &t.curve {
+            row(&mut s, p, "search", k.to_string());
+        }
+    }
+    for p in curve {
+        row(&mut s, p, "train", String::new());
     }
     s
 }
 
 fn write_report(dir: &Path, v: &VersionInputs, seen: &[FrameAndRender]) -> Result<Vec<PathBuf>, OutputError> {
     let mut files = vec![write_json(dir, "report/metrics.json", v.metrics)?];
-    files.push(write_bytes(dir, "report/curve.csv", curve_csv(v.curve).as_bytes())?);
+    let search = &v.metrics.pose_search;
+    files.push(write_bytes(dir, "report/curve.csv", curve_csv(search, v.curve).as_bytes())?);
     let val: Vec<(f64, f64)> = v.curve.iter().filter_map(|p| p.val_psnr.map(|q| (p.wall_s, q))).collect();
-    let loss: Vec<(f64, f64)> =
-        v.curve.iter().filter(|p| p.loss > 0.0).map(|p| (p.wall_s, -10.0 * p.loss.log10())).collect();
+    let batch_psnr = |p: &CurvePoint| (p.loss > 0.0).then(|| (p.wall_s, -10.0 * p.loss.log10()));
+    let loss: Vec<(f64, f64)> = v.curve.iter().filter_map(batch_psnr).collect();
+    // Each trial is its own short run: a break between trials keeps them apart on one series.
+    let trials: Vec<(f64, f64)> = search
+        .iter()
+        .flat_map(|t| t.curve.iter().filter_map(batch_psnr).chain(std::iter::once((f64::NAN, f64::NAN))))
+        .collect();
+    let mut series = Vec::new();
+    if !search.is_empty() {
+        series.push(Series { label: format!("pose search, {} trials (batch)", search.len()), points: trials });
+    }
+    series.push(Series { label: "train batch".into(), points: loss });
+    series.push(Series { label: "validation".into(), points: val });
     let chart = plot::line_chart(
         &format!("{} training", v.metrics.pass_id),
-        "wall time s",
-        "PSNR dB",
-        &[Series { label: "train batch".into(), points: loss }, Series { label: "validation".into(), points: val }],
-        720,
-        420,
+        "wall time since training started (s)",
+        "PSNR (dB)",
+        &series,
+        760,
+        440,
     );
     write_canvas(&dir.join("report/curve.png"), &chart)?;
     files.push(PathBuf::from("report/curve.png"));
@@ -386,7 +459,7 @@ fn contact_sheet(v: &VersionInputs, seen: &[FrameAndRender]) -> Canvas {
         c.blit_gray(x, y + 12, w, h, &input);
         c.blit_gray(x + w + 2, y + 12, w, h, &fr.render.intensity);
         let label = if m.heldout.contains(&i) { format!("{i} H") } else { format!("{i}") };
-        c.text(x as i64, y as i64 + 2, &label, [255, 200, 0], 1);
+        c.text(x as i32, y as i32, &label, [255, 200, 0], 11);
     }
     c
 }

@@ -525,13 +525,50 @@ pub struct Progress<'a> {
     pub val_psnr: Option<f64>,
     /// Set every `checkpoint_every` steps: the model to save (then resume from with `train`).
     pub checkpoint: Option<&'a Model>,
+    /// Set while the step belongs to a pose-search trial rather than the real run: which trial.
+    /// `step` and `max_steps` are then the trial's own, `wall_s` is on the run's clock.
+    pub search: Option<SearchStage>,
+}
+
+/// Where the pose search is: the trial running, out of the trials it plans.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SearchStage {
+    /// 1 for the short first round, 2 for the finals.
+    pub round: u8,
+    /// 0-based over the whole search.
+    pub trial: usize,
+    /// Trials planned: round one's, plus at most three finals.
+    pub planned: usize,
+    /// The trial's start: total sweep rotation (axis × angle) in degrees.
+    pub start_deg: [f64; 3],
+}
+
+/// One pose-search trial as it ran, for the report and `curve.csv`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SearchTrial {
+    pub round: u8,
+    pub start_deg: [f64; 3],
+    pub steps: u64,
+    /// PSNR of the probe frames it never trained on (what chose the start); absent when the
+    /// trial was stopped before it finished.
+    pub probe_psnr: Option<f64>,
+    /// The sweep it had learned when it ended, degrees.
+    pub learned_deg: [f64; 3],
+    /// Seconds on the run's clock (the same axis as `CurvePoint::wall_s`).
+    pub started_s: f64,
+    pub ended_s: f64,
+    /// Its training curve, `wall_s` on the run's clock.
+    #[serde(skip)]
+    pub curve: Vec<CurvePoint>,
 }
 
 /// The caller's answer to a `Progress`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Control {
     Continue,
-    /// Stop now (e.g. SIGTERM): `train` returns the model as it is, with `stopped_by_caller` set.
+    /// Stop now (e.g. SIGTERM): `train` returns the model as it is, with `StopReason::Caller`.
+    /// Stopped during the pose search, that model has taken no step (`optim.step == 0`) and
+    /// is no start to resume from: a resumed run would skip the search.
     Stop,
 }
 
@@ -558,7 +595,10 @@ pub enum StopReason {
 #[derive(Clone, Debug)]
 pub struct TrainOutcome {
     pub model: Model,
+    /// The real run's curve, `wall_s` counted from the start of training (the search included).
     pub curve: Vec<CurvePoint>,
+    /// The pose search's trials in the order they ran (empty when none ran).
+    pub search: Vec<SearchTrial>,
     pub stop_reason: StopReason,
     /// NaN/Inf events recovered from by rolling back.
     pub rollbacks: u32,

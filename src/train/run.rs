@@ -286,7 +286,15 @@ impl<'a, 'p> Run<'a, 'p> {
                 self.session.sync_to_host(&mut self.model)?;
             }
             let checkpoint = checkpoint_due.then_some(&self.model);
-            let ctl = progress(&Progress { step, max_steps: cfg.max_steps, wall_s, loss, val_psnr, checkpoint });
+            let ctl = progress(&Progress {
+                step,
+                max_steps: cfg.max_steps,
+                wall_s,
+                loss,
+                val_psnr,
+                checkpoint,
+                search: None,
+            });
             if ctl == Control::Stop {
                 stop_reason = StopReason::Caller;
                 break;
@@ -306,6 +314,7 @@ impl<'a, 'p> Run<'a, 'p> {
             backend: self.session.describe(),
             model: self.model,
             curve,
+            search: Vec::new(),
             stop_reason,
             mean_samples_per_ray: self.total_samples as f64 / self.total_rays.max(1) as f64,
             wall_s: clock.now_s() - start_s,

@@ -11,7 +11,10 @@ use super::model::Model;
 use super::render::render_view;
 use super::run::{psnr_from_mse, Run};
 use super::setup::setup;
-use super::{Control, Registration, SearchProbes, SearchScore, TrainConfig, TrainError, TrainInput};
+use super::{
+    Control, Progress, Registration, SearchProbes, SearchScore, SearchStage, SearchTrial, StopReason, TrainConfig,
+    TrainError, TrainInput,
+};
 use crate::clock::Deadline;
 
 /// Try sweep starts in short runs and return the shared path of the one that best predicts
@@ -25,16 +28,18 @@ use crate::clock::Deadline;
 /// perpendicular to it), 45° apart, each in one sense first and in both for the finalist; the
 /// optimiser refines axis and rate afterwards.
 /// `training` is the training frames in time order (`Setup::time_order`); no trial starts once
-/// `deadline` has passed.
+/// `deadline` has passed. Every trial step is reported to `progress` (with `Progress::search`
+/// set, `wall_s` counted from `start_s` like the real run's), and its `Control::Stop` ends the
+/// search at once.
 pub(super) fn search_sweep(
     input: &TrainInput,
     cfg: &TrainConfig,
     base: &Model,
     training: &[usize],
-    deadline: Deadline,
+    control: SearchControl,
     backend: Backend,
     pool: &rayon::ThreadPool,
-) -> Result<([f64; 3], f64), TrainError> {
+) -> Result<SearchOutcome, TrainError> {
     let n = training.len();
     let probes: Vec<usize> = match cfg.search_probes {
         SearchProbes::Interleaved => {
@@ -47,7 +52,7 @@ pub(super) fn search_sweep(
     };
     if training.len() < 8 || probes.len() < 2 {
         tracing::warn!(n_training = training.len(), "too few frames for a sweep search; starting from no sweep");
-        return Ok(([0.0; 3], 0.0));
+        return Ok(SearchOutcome { start: ([0.0; 3], 0.0), trials: Vec::new(), stopped: false });
     }
     let mut probe_input = input.clone();
     probe_input.heldout.extend(&probes);
@@ -61,8 +66,16 @@ pub(super) fn search_sweep(
         probe_base.field = Field::Grid(g.with_sh_degree(cfg.search_sh_degree));
         probe_base.optim.field = AdamState::new(probe_base.field.n_params());
     }
-    let trials =
-        SweepTrials { input: &probe_input, cfg, base: &probe_base, probes: &probes, targets: &targets, deadline };
+    let mut trials = SweepTrials {
+        input: &probe_input,
+        cfg,
+        base: &probe_base,
+        probes: &probes,
+        targets: &targets,
+        control,
+        records: Vec::new(),
+        stopped: false,
+    };
 
     // Round one tries each axis in one sense only: a start and its mirror image (the opposite
     // sense, a depth-reversed object) score alike until self-occlusion and shadows are fitted
@@ -81,7 +94,9 @@ pub(super) fn search_sweep(
         }
     }
     let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
-    let mut scored = trials.run(&candidates, steps, backend, pool)?;
+    // Round two reruns at most three starts.
+    let planned = candidates.len() + 3;
+    let mut scored = trials.run(1, &candidates, steps, planned, backend, pool)?;
     scored.sort_by(|a, b| a.probe_mse.total_cmp(&b.probe_mse));
     let mirror = |a: [f64; 3]| [-a[0], -a[1], a[2]];
     let mut finalists: Vec<[f64; 3]> = Vec::new();
@@ -94,22 +109,46 @@ pub(super) fn search_sweep(
     if let Some(other) = scored.iter().skip(1).map(|t| t.start).find(|a| !finalists.contains(a)) {
         finalists.push(other);
     }
-    let mut finals = trials.run(&finalists, steps * 3, backend, pool)?;
+    let planned = candidates.len() + finalists.len();
+    let mut finals = trials.run(2, &finalists, steps * 3, planned, backend, pool)?;
     finals.sort_by(|a, b| a.probe_mse.total_cmp(&b.probe_mse));
     // Past the deadline the finals may not have run; the best first-round trial stands in.
     let best = finals.first().or(scored.first());
-    Ok(best.map(|t| t.learned).unwrap_or(([0.0; 3], 0.0)))
+    let start = best.map(|t| t.learned).unwrap_or(([0.0; 3], 0.0));
+    Ok(SearchOutcome { start, stopped: trials.stopped, trials: trials.records })
 }
 
-/// What every sweep trial shares: the input with the probes held out, and the probes' targets.
-struct SweepTrials<'a> {
+/// What the search answers to: when it must stop starting trials, the run's origin its trials'
+/// times are counted from, and the caller's progress callback, which may stop it.
+pub(super) struct SearchControl<'c> {
+    pub deadline: Deadline<'c>,
+    pub start_s: f64,
+    pub progress: &'c mut dyn FnMut(&Progress) -> Control,
+}
+
+/// What the search found and did.
+pub(super) struct SearchOutcome {
+    /// The chosen shared sweep and τ_c (no sweep when nothing ran).
+    pub start: ([f64; 3], f64),
+    /// Every trial in the order it ran.
+    pub trials: Vec<SearchTrial>,
+    /// The caller stopped it: `start` is then no finished choice.
+    pub stopped: bool,
+}
+
+/// What every sweep trial shares: the input with the probes held out, and the probes' targets;
+/// what the search answers to, and what the trials so far recorded.
+struct SweepTrials<'a, 'c> {
     input: &'a TrainInput,
     cfg: &'a TrainConfig,
     base: &'a Model,
     probes: &'a [usize],
     targets: &'a PreparedFrames,
-    /// When the search must stop (a share of the run's time budget): later trials are skipped.
-    deadline: Deadline<'a>,
+    /// Its deadline is a share of the run's time budget: later trials are skipped.
+    control: SearchControl<'c>,
+    records: Vec<SearchTrial>,
+    /// The caller answered `Control::Stop`: no further trial starts.
+    stopped: bool,
 }
 
 /// One short training from a sweep start: where it began, how well it predicts the probe frames
@@ -121,12 +160,15 @@ struct Trial {
     learned: ([f64; 3], f64),
 }
 
-impl SweepTrials<'_> {
-    /// Short trainings from each start, in order, until the deadline.
+impl SweepTrials<'_, '_> {
+    /// Short trainings of round `round` from each start, in order, until the deadline or the
+    /// caller's stop; `planned` is the whole search's trial count, for the progress report.
     fn run(
-        &self,
+        &mut self,
+        round: u8,
         starts: &[[f64; 3]],
         steps: u64,
+        planned: usize,
         backend: Backend,
         pool: &rayon::ThreadPool,
     ) -> Result<Vec<Trial>, TrainError> {
@@ -135,8 +177,12 @@ impl SweepTrials<'_> {
         // Every trial trains the same frames with the same pixel split: one setup serves them all.
         let setup = setup(self.input, &trial_cfg)?;
         let mut out = Vec::with_capacity(starts.len());
+        let clock = self.control.deadline.clock;
         for &a in starts {
-            if self.deadline.passed() {
+            if self.stopped {
+                break;
+            }
+            if self.control.deadline.passed() {
                 tracing::warn!(
                     tried = out.len(),
                     skipped = starts.len() - out.len(),
@@ -147,14 +193,36 @@ impl SweepTrials<'_> {
             let mut m = self.base.clone();
             m.cameras.sweep = a;
             m.config = trial_cfg.clone();
-            let clock = self.deadline.clock;
+            let stage = SearchStage { round, trial: self.records.len(), planned, start_deg: a.map(f64::to_degrees) };
+            let started_s = clock.now_s() - self.control.start_s;
+            let progress = &mut *self.control.progress;
             let run = Run::new(self.input, &trial_cfg, &setup, m, backend, pool)?.train(
-                &mut |_| Control::Continue,
+                &mut |p| progress(&Progress { checkpoint: None, search: Some(stage), ..*p }),
                 clock,
-                clock.now_s(),
+                self.control.start_s,
             )?;
-            let mse = pool.install(|| self.probe_mse(&run.model));
             let learned = run.model.cameras.sweep;
+            let mut record = SearchTrial {
+                round,
+                start_deg: stage.start_deg,
+                steps: run.model.optim.step,
+                probe_psnr: None,
+                learned_deg: learned.map(f64::to_degrees),
+                started_s,
+                ended_s: clock.now_s() - self.control.start_s,
+                curve: run.curve,
+            };
+            if run.stop_reason == StopReason::Caller {
+                tracing::info!(trial = stage.trial, "pose search stopped by the caller");
+                self.stopped = true;
+                self.records.push(record);
+                break;
+            }
+            let (cfg, probes, targets) = (self.cfg, self.probes, self.targets);
+            let mse = pool.install(|| probe_mse(cfg, probes, targets, &run.model));
+            record.probe_psnr = Some(psnr_from_mse(mse)).filter(|v| v.is_finite());
+            record.ended_s = clock.now_s() - self.control.start_s;
+            self.records.push(record);
             tracing::info!(
                 steps,
                 start_deg = ?a.map(f64::to_degrees),
@@ -170,46 +238,46 @@ impl SweepTrials<'_> {
         }
         Ok(out)
     }
+}
 
-    /// Mean over probes of the MSE of the render from the pose the neighbours imply, after the
-    /// least-squares gain and offset (a probe's own appearance was never learned), each probe's
-    /// MSE weighted as training weighs its frame (`frame_loss_terms`): under the per-frame loss a
-    /// dim probe counts as much as one at the glint.
-    fn probe_mse(&self, model: &Model) -> f64 {
-        let (w, h) = (self.targets.width, self.targets.height);
-        let (weight, _) = frame_loss_terms(self.targets, self.cfg);
-        let mut total = 0.0;
-        for &p in self.probes {
-            let cam = init_heldout_camera(model, p);
-            let view = render_view(model, &cam, w, h);
-            let pairs: Vec<(f64, f64)> = view
-                .intensity
-                .iter()
-                .zip(&self.targets.pixels[p])
-                .zip(&self.targets.valid[p])
-                .filter(|(_, &ok)| ok)
-                .map(|((&r, &t), _)| (r as f64, t as f64))
-                .collect();
-            total += match self.cfg.search_score {
-                SearchScore::Photometric => weight[p] as f64 * affine_fit_mse(&pairs),
-                SearchScore::Silhouette => {
-                    // The probe's object mask: what stands well above its sky (a twentieth of its
-                    // own peak, and 5 noise σ), against the render's opacity.
-                    let thr = (0.05 * self.targets.frame_peak[p]).max(5.0 * self.targets.frame_noise[p]) as f32;
-                    let (mut se, mut n) = (0.0f64, 0usize);
-                    for ((&a, &t), &ok) in view.alpha.iter().zip(&self.targets.pixels[p]).zip(&self.targets.valid[p]) {
-                        if ok {
-                            let m = if t > thr { 1.0 } else { 0.0 };
-                            se += (a as f64 - m).powi(2);
-                            n += 1;
-                        }
+/// Mean over probes of the MSE of the render from the pose the neighbours imply, after the
+/// least-squares gain and offset (a probe's own appearance was never learned), each probe's
+/// MSE weighted as training weighs its frame (`frame_loss_terms`): under the per-frame loss a
+/// dim probe counts as much as one at the glint.
+fn probe_mse(cfg: &TrainConfig, probes: &[usize], targets: &PreparedFrames, model: &Model) -> f64 {
+    let (w, h) = (targets.width, targets.height);
+    let (weight, _) = frame_loss_terms(targets, cfg);
+    let mut total = 0.0;
+    for &p in probes {
+        let cam = init_heldout_camera(model, p);
+        let view = render_view(model, &cam, w, h);
+        let pairs: Vec<(f64, f64)> = view
+            .intensity
+            .iter()
+            .zip(&targets.pixels[p])
+            .zip(&targets.valid[p])
+            .filter(|(_, &ok)| ok)
+            .map(|((&r, &t), _)| (r as f64, t as f64))
+            .collect();
+        total += match cfg.search_score {
+            SearchScore::Photometric => weight[p] as f64 * affine_fit_mse(&pairs),
+            SearchScore::Silhouette => {
+                // The probe's object mask: what stands well above its sky (a twentieth of its
+                // own peak, and 5 noise σ), against the render's opacity.
+                let thr = (0.05 * targets.frame_peak[p]).max(5.0 * targets.frame_noise[p]) as f32;
+                let (mut se, mut n) = (0.0f64, 0usize);
+                for ((&a, &t), &ok) in view.alpha.iter().zip(&targets.pixels[p]).zip(&targets.valid[p]) {
+                    if ok {
+                        let m = if t > thr { 1.0 } else { 0.0 };
+                        se += (a as f64 - m).powi(2);
+                        n += 1;
                     }
-                    se / n.max(1) as f64
                 }
-            };
-        }
-        total / self.probes.len() as f64
+                se / n.max(1) as f64
+            }
+        };
     }
+    total / probes.len() as f64
 }
 
 /// Share of `time_budget_s` the sweep search may use before it stops starting trials, so the real

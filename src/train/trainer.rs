@@ -7,9 +7,9 @@
 use super::backend::{flush_denormals, Backend, DenormalGuard};
 use super::model::Model;
 use super::run::Run;
-use super::search::{search_sweep, SEARCH_BUDGET_SHARE};
+use super::search::{search_sweep, SearchControl, SEARCH_BUDGET_SHARE};
 use super::setup::{new_model, setup};
-use super::{Control, Progress, TrainConfig, TrainError, TrainInput, TrainOutcome};
+use super::{Control, Progress, StopReason, TrainConfig, TrainError, TrainInput, TrainOutcome};
 use crate::clock::{Clock, Deadline};
 
 /// The run's rayon pool, with denormals flushed on every worker.
@@ -39,6 +39,7 @@ pub(crate) fn run(
     let s = setup(input, cfg)?;
     let kind = cfg.camera_kind(input.fov_deg);
     let n_frames = input.frames.len();
+    let mut search = Vec::new();
     let model = match resume {
         Some(m) => {
             if m.field.kind() != cfg.field || m.cameras.kind != kind {
@@ -60,11 +61,28 @@ pub(crate) fn run(
             let mut m = new_model(cfg, kind, &s, input);
             if cfg.searches_sweep() && input.pose_prior.is_none() {
                 let deadline = Deadline { clock, at_s: start_s + cfg.time_budget_s * SEARCH_BUDGET_SHARE };
-                (m.cameras.sweep, m.cameras.closest_tau) =
-                    search_sweep(input, cfg, &m, &s.time_order, deadline, backend, &pool)?;
+                let control = SearchControl { deadline, start_s, progress: &mut *progress };
+                let found = search_sweep(input, cfg, &m, &s.time_order, control, backend, &pool)?;
+                search = found.trials;
+                if found.stopped {
+                    // The fresh model, untrained: the caller must not keep it as a checkpoint.
+                    return Ok(TrainOutcome {
+                        curve: Vec::new(),
+                        search,
+                        stop_reason: StopReason::Caller,
+                        rollbacks: 0,
+                        mean_samples_per_ray: 0.0,
+                        wall_s: clock.now_s() - start_s,
+                        backend: backend.name().to_string(),
+                        model: m,
+                    });
+                }
+                (m.cameras.sweep, m.cameras.closest_tau) = found.start;
             }
             m
         }
     };
-    Run::new(input, cfg, &s, model, backend, &pool)?.train(progress, clock, start_s)
+    let mut outcome = Run::new(input, cfg, &s, model, backend, &pool)?.train(progress, clock, start_s)?;
+    outcome.search = search;
+    Ok(outcome)
 }

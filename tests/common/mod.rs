@@ -74,9 +74,16 @@ impl Site {
 
     /// A simulated tiny pass (8 FITS frames) of `target`, outside the drop folder.
     pub fn simulate(&self, target: &str, seed: u64) -> Vec<PathBuf> {
-        let out = self.dir.path().join(format!("sim-{seed}"));
+        let frames = self.simulate_preset("tiny", target, seed);
+        assert_eq!(frames.len(), 8, "the tiny preset has 8 frames");
+        frames
+    }
+
+    /// The frames of `satd simulate --preset PRESET` for `target`, sorted.
+    pub fn simulate_preset(&self, preset: &str, target: &str, seed: u64) -> Vec<PathBuf> {
+        let out = self.dir.path().join(format!("sim-{preset}-{seed}"));
         let o = Command::new(satd_bin())
-            .args(["simulate", "--preset", "tiny", "--seed", &seed.to_string(), "--target", target, "--out"])
+            .args(["simulate", "--preset", preset, "--seed", &seed.to_string(), "--target", target, "--out"])
             .arg(&out)
             .output()
             .unwrap();
@@ -87,7 +94,6 @@ impl Site {
             .filter(|p| p.extension().is_some_and(|e| e == "fits"))
             .collect();
         frames.sort();
-        assert_eq!(frames.len(), 8, "the tiny preset has 8 frames");
         frames
     }
 
