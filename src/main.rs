@@ -88,7 +88,8 @@ enum Command {
         /// Frame files to preprocess.
         #[arg(required = true)]
         files: Vec<PathBuf>,
-        #[arg(long)]
+        /// Folder to write the preprocessed frames, `decisions.json` and the contact sheet into.
+        #[arg(long, value_name = "DIR")]
         out: PathBuf,
         /// Output size of crop_center_resize (overrides the chain's and the config's).
         #[arg(long)]
@@ -108,7 +109,9 @@ enum Command {
         /// The pass's frame files, in any order (they are sorted by time).
         #[arg(required = true)]
         frames: Vec<PathBuf>,
-        #[arg(long)]
+        /// Folder for the version (built beside it and renamed into place; must not exist or be
+        /// empty).
+        #[arg(long, value_name = "DIR")]
         out: PathBuf,
         /// Known cameras (a `cameras.json` from an earlier run, or a simulated pass's
         /// `truth/truth.json`): training starts from these rotations; with `train.poses = "fixed"`
@@ -124,7 +127,8 @@ enum Command {
         /// Frames to score: raw frames as they landed, or preprocessed PNGs of the model's size.
         #[arg(required = true)]
         files: Vec<PathBuf>,
-        #[arg(long)]
+        /// Folder for each frame's render, target and `metrics.json` (created if missing).
+        #[arg(long, value_name = "DIR")]
         out: PathBuf,
         /// An object mask per frame file (0/1 image in that frame's source pixels, same order):
         /// adds the in-mask PSNR and SSIM.
@@ -150,7 +154,8 @@ enum Command {
     },
     /// Simulate a pass and process it end to end.
     Demo {
-        #[arg(long)]
+        /// Folder for the demo's drop/, state/ and output/ [default: ./satd-demo].
+        #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
     },
     /// Run time against error: train configurations and write CSV + plots.
@@ -158,7 +163,9 @@ enum Command {
         /// The short list (config/bench-quick.toml): under 3 minutes on 2 cores.
         #[arg(long)]
         quick: bool,
-        #[arg(long)]
+        /// Folder for the CSV, markdown and PNG charts [default: ./bench-results, ./bench-stress
+        /// with --stress].
+        #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
         /// A configuration list of your own instead of the built-in one.
         #[arg(long, value_name = "FILE")]
@@ -179,7 +186,8 @@ enum Command {
         /// reference | wide | dim | overhead | tiny | glint | glint-wide
         #[arg(long)]
         preset: Option<String>,
-        #[arg(long)]
+        /// Folder for the study's CSV, markdown and charts [default: ./study-results].
+        #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
         /// A folder of frames to study besides (or instead of) the preset (repeatable).
         #[arg(long, value_name = "DIR")]
@@ -188,6 +196,7 @@ enum Command {
     /// Preprocess + train one catalogued pass into its staging folder (what a Slurm job runs);
     /// the daemon publishes it. Exit 0 ready, 3 insufficient data, 1 failed or stopped.
     TrainPass {
+        /// The catalogued pass to train, as `satd status` names it.
         #[arg(long)]
         pass: String,
         /// The `.staging-*` folder inside the pass's output folder to fill [default: a new one].
@@ -210,8 +219,10 @@ struct SimulateArgs {
     /// reference | wide | dim | overhead | tiny | glint | glint-wide
     #[arg(long)]
     preset: String,
-    #[arg(long)]
+    /// Folder for the frames and truth/ (created if missing).
+    #[arg(long, value_name = "DIR")]
     out: PathBuf,
+    /// Seed of the noise, drift and hot pixels: the same seed gives the same files.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// fits | ser | raw
@@ -275,5 +286,31 @@ fn main() -> ExitCode {
             }
             ExitCode::from(failure.code)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    use super::Cli;
+
+    /// Every argument of every subcommand says what it is in `--help`.
+    #[test]
+    fn every_argument_has_help_text() {
+        let cli = Cli::command();
+        let mut missing = Vec::new();
+        for sub in cli.get_subcommands() {
+            if sub.get_about().is_none() {
+                missing.push(format!("{} (the subcommand)", sub.get_name()));
+            }
+            for arg in sub.get_arguments() {
+                let id = arg.get_id().as_str();
+                if id != "help" && id != "version" && arg.get_help().is_none() && arg.get_long_help().is_none() {
+                    missing.push(format!("{} {id}", sub.get_name()));
+                }
+            }
+        }
+        assert!(missing.is_empty(), "arguments without help text: {missing:?}");
     }
 }

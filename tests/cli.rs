@@ -231,6 +231,67 @@ fn num(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
 
+/// A pass whose frames carry a plate scale (PIXSCALE) and an ephemeris (TLE + site) gets its
+/// mesh in metres: the point cloud's diameter matches the simulated object's 5.2 m span, which
+/// box units (the box spans 2) could not.
+#[test]
+fn a_pass_with_a_plate_scale_and_an_ephemeris_gets_its_mesh_in_metres() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("ovh");
+    let o = satd(&["simulate", "--preset", "overhead", "--out", sim.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let truth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(sim.join("truth/truth.json")).unwrap()).unwrap();
+    let span_m = num(&truth["object_size_m"]);
+    let mut files: Vec<String> = std::fs::read_dir(&sim)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "fits"))
+        .map(|p| p.to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    let out = dir.path().join("model");
+    let mut args = vec![];
+    for set in [
+        "train.max_steps=400",
+        "train.time_budget_s=60",
+        "train.train_resolution=64",
+        "train.grid_resolution=48",
+        "train.rays_per_step=1024",
+    ] {
+        args.extend(["--set", set]);
+    }
+    args.push("train");
+    args.extend(files.iter().map(String::as_str));
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("mesh/mesh.json")).unwrap()).unwrap();
+    assert_eq!(info["unit"], "metre", "{info}");
+    let metres_per_box = num(&info["metres_per_box_unit"]);
+    // points.ply: binary little-endian vertices of x, y, z (float), r, g, b (uchar), radiance (float).
+    let ply = std::fs::read(out.join("mesh/points.ply")).unwrap();
+    let body = ply.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+    let points: Vec<[f32; 3]> = ply[body..]
+        .chunks_exact(19)
+        .map(|v| {
+            let f = |k: usize| f32::from_le_bytes(v[4 * k..4 * k + 4].try_into().unwrap());
+            [f(0), f(1), f(2)]
+        })
+        .collect();
+    assert_eq!(points.len() as f64, num(&info["n_points"]));
+    let diameter = points
+        .iter()
+        .flat_map(|a| points.iter().map(move |b| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>()))
+        .fold(0.0f32, f32::max)
+        .sqrt() as f64;
+    assert!(
+        (diameter / span_m - 1.0).abs() < 0.25,
+        "point cloud diameter {diameter:.2} m against the object's {span_m} m ({metres_per_box:.3} m per box unit)"
+    );
+}
+
 #[test]
 fn inspect_json_gives_the_overhead_pass_geometry_that_pass_ephemeris_computes() {
     use satd::ephemeris::{pass_ephemeris, EphemerisConfig};
