@@ -1057,6 +1057,45 @@ fn a_file_that_cannot_be_read_now_is_retried_not_quarantined() {
     assert!(site.status()["rejected"].as_array().is_some_and(|r| r.is_empty()), "{}", daemon.tail());
 }
 
+/// A disk that fails a read (EIO) is a transient fault like a permission: the file is retried,
+/// never quarantined, and catalogued once reads work again. The fault is real at the system-call
+/// boundary: `tests/fixtures/eio_shim.c`, preloaded into the daemon, fails every read(2) of that
+/// one file while a flag file exists.
+#[test]
+fn a_file_whose_reads_fail_with_eio_is_retried_not_quarantined() {
+    let mut site = daemon_site(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let shim = site.dir.path().join("eio_shim.so");
+    let source = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/eio_shim.c");
+    // cc is the linker cargo itself needs, so it is there wherever this test builds.
+    let o = Command::new("cc").args(["-shared", "-fPIC", "-O2", "-o"]).arg(&shim).arg(&source).arg("-ldl").output();
+    let o = o.expect("cc (the linker cargo uses) runs");
+    assert!(o.status.success(), "building the EIO shim: {}", text(&o));
+    let flag = site.dir.path().join("disk-failing");
+    fs::write(&flag, b"").unwrap();
+    let failing = file_name(&a[0]);
+    let mut c = site.command(&["run"]);
+    c.env("LD_PRELOAD", &shim).env("SATD_EIO_NAME", &failing).env("SATD_EIO_FLAG", &flag);
+    site.n_starts += 1;
+    let daemon = Daemon::spawn(c, site.dir.path(), site.n_starts);
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    let retry = daemon.wait_event("ingest_retry_scheduled", |_| true, Duration::from_secs(20));
+    assert!(retry.to_string().contains("Input/output error"), "{retry}");
+    wait_until("the 7 readable frames", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 7)]
+    });
+    assert!(site.drop.join(&failing).exists() && !site.quarantine().join(&failing).exists());
+    assert!(daemon.named("file_quarantined").is_empty(), "{}", daemon.tail());
+    // The disk recovers: the next retry reads the file.
+    fs::remove_file(&flag).unwrap();
+    wait_until("all 8 frames", Duration::from_secs(30), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 8)]
+    });
+    assert!(site.status()["rejected"].as_array().is_some_and(|r| r.is_empty()), "{}", daemon.tail());
+}
+
 #[test]
 fn a_file_that_kills_the_reader_is_quarantined_instead_of_crash_looping() {
     let mut site = daemon_site(&[]);

@@ -41,7 +41,7 @@ use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
 use crate::catalog::{Catalog, CatalogError, PassChange, PassStatus};
 use crate::config::{Config, Executor};
 use crate::group::PassId;
-use crate::ingest::intake::{ingest_paths, IntakeError, IntakeOptions};
+use crate::ingest::intake::{ingest_paths, IntakeError, IntakeOptions, RetryLater};
 use crate::publish;
 pub use scheduler::Outcome;
 use scheduler::{now_utc, JobContext, LEASE};
@@ -754,15 +754,15 @@ impl Daemon {
                     tracing::warn!(warning = %w, "ingest_warning");
                 }
                 for p in &batch {
-                    if !s.retry.contains(p) {
+                    if !s.retry.iter().any(|r| &r.path == p) {
                         self.unreadable_files.remove(p);
                     }
                 }
-                for p in s.retry {
+                for RetryLater { path: p, reason } in s.retry {
                     let n = self.unreadable_files.entry(p.clone()).or_insert(0);
                     *n += 1;
                     let delay = (self.cfg.watch.rescan_interval_s * 2f64.powi(*n as i32 - 1)).min(3600.0);
-                    tracing::warn!(path = %p.display(), attempt = *n, retry_in_s = delay, "ingest_retry_scheduled");
+                    tracing::warn!(path = %p.display(), %reason, attempt = *n, retry_in_s = delay, "ingest_retry_scheduled");
                     let tx = self.tx.clone();
                     tokio::spawn(async move {
                         tokio::time::sleep(Duration::from_secs_f64(delay)).await;

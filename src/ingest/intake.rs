@@ -120,7 +120,7 @@ pub struct IntakeSummary {
     pub warnings: Vec<String>,
     /// Files that could not be read just now (permissions, IO errors): not recorded, to be
     /// offered again later.
-    pub retry: Vec<PathBuf>,
+    pub retry: Vec<RetryLater>,
     /// Where the time went, for the stage's log event and the throughput benchmark.
     pub timings: IntakeTimings,
 }
@@ -165,6 +165,13 @@ enum FileOutcome {
     Changed {
         path: PathBuf,
     },
+}
+
+/// A file that could not be read just now, and why (the OS error).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RetryLater {
+    pub path: PathBuf,
+    pub reason: String,
 }
 
 /// What a file that did not read needs.
@@ -303,7 +310,7 @@ pub fn ingest_paths(
                 FileOutcome::Frames { path, rows } => good.push((path, rows)),
                 FileOutcome::Bad { path, reason, kind: BadKind::Transient, .. } => {
                     warnings.push(format!("{}: cannot be read now ({reason}); tried again later", path.display()));
-                    summary.retry.push(path);
+                    summary.retry.push(RetryLater { path, reason });
                 }
                 FileOutcome::Bad { path, stamp, reason, kind: BadKind::Incomplete } => {
                     let reason = format!("{reason}; left in place, read again once it changes");
