@@ -618,6 +618,11 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
     if !(8..=8192).contains(&preprocess.size) {
         return Err(c.invalid("preprocess.size", format!("{} is out of range [8, 8192]", preprocess.size)));
     }
+    if !(8..=100_000).contains(&preprocess.max_frames) {
+        return Err(
+            c.invalid("preprocess.max_frames", format!("{} is out of range [8, 100000]", preprocess.max_frames))
+        );
+    }
     for (key, value) in [
         ("preprocess.part_gap_px", preprocess.part_gap_px),
         ("preprocess.part_gap_fraction", preprocess.part_gap_fraction),

@@ -272,6 +272,21 @@ pub fn load_frames(input: &PassInput, reader: &ReaderConfig) -> Result<Vec<Frame
     Ok(frames)
 }
 
+/// At most `max` of `items` (a pass's frames in time order), evenly spaced from the first to the
+/// last, so the pass's whole time span is kept; all of them when there are no more than `max`.
+pub fn evenly_spaced<T>(items: Vec<T>, max: usize) -> Vec<T> {
+    let n = items.len();
+    if n <= max || max == 0 {
+        return items;
+    }
+    let keep: std::collections::BTreeSet<usize> = if max == 1 {
+        [0].into()
+    } else {
+        (0..max).map(|k| ((k * (n - 1)) as f64 / (max - 1) as f64).round() as usize).collect()
+    };
+    items.into_iter().enumerate().filter(|(i, _)| keep.contains(i)).map(|(_, t)| t).collect()
+}
+
 /// Tells the caller a stage starts; its `Control::Stop` becomes `PipelineError::Interrupted`.
 fn announce(
     progress: &mut dyn FnMut(&Progress) -> Control,
@@ -765,5 +780,24 @@ mod frame_name_tests {
         // Frames of one multi-frame file are told apart by their index, without a tag.
         let ser = Path::new("/drop/video.ser");
         assert_eq!(distinct_frame_names([(ser, 0, true), (ser, 1, true)].into_iter()), ["video_0000", "video_0001"]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::evenly_spaced;
+
+    #[test]
+    fn evenly_spaced_keeps_the_ends_and_spreads_the_rest() {
+        let v: Vec<usize> = (0..10).collect();
+        assert_eq!(evenly_spaced(v.clone(), 20), v);
+        assert_eq!(evenly_spaced(v.clone(), 10), v);
+        assert_eq!(evenly_spaced(v.clone(), 4), [0, 3, 6, 9]);
+        assert_eq!(evenly_spaced(v.clone(), 2), [0, 9]);
+        assert_eq!(evenly_spaced(v, 1), [0]);
+        let long: Vec<usize> = (0..10_000).collect();
+        let kept = evenly_spaced(long, 128);
+        assert_eq!((kept.len(), kept[0], kept[127]), (128, 0, 9_999));
+        assert!(kept.windows(2).all(|w| (78..=80).contains(&(w[1] - w[0]))), "{kept:?}");
     }
 }

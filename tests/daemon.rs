@@ -494,6 +494,39 @@ fn sigterm_and_cancel_during_the_pose_search_stop_it_within_seconds() {
     assert!(status["jobs"].as_array().unwrap().iter().any(|j| j["state"] == "cancelled"), "{status:#}");
 }
 
+/// A pass longer than `preprocess.max_frames` is read and trained on that many frames, evenly
+/// spaced over its whole time span, and the manifest lists exactly those: memory follows the cap,
+/// not the pass.
+#[test]
+fn a_pass_longer_than_max_frames_trains_on_evenly_spaced_frames_and_lists_them() {
+    let mut site = fast_site(&["preprocess.max_frames=12"]);
+    let a = site.simulate_preset("reference", "SAT-A", 1);
+    assert_eq!(a.len(), 32);
+    let daemon = site.start();
+    for f in &a {
+        write_temp_then_rename(f, &site.drop.join(file_name(f)));
+    }
+    let subsampled = daemon.wait_event("pass_frames_subsampled", |_| true, Duration::from_secs(30));
+    assert_eq!((subsampled["n_frames"].as_u64(), subsampled["max_frames"].as_u64()), (Some(32), Some(12)));
+    let published = daemon.wait_event("pass_published", |_| true, Duration::from_secs(120));
+    let manifest: Value = serde_json::from_str(
+        &fs::read_to_string(Path::new(published["path"].as_str().unwrap()).join("manifest.json")).unwrap(),
+    )
+    .unwrap();
+    let mut names: Vec<String> = manifest["inputs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| file_name(Path::new(i["path"].as_str().unwrap())))
+        .collect();
+    names.sort();
+    // Frames 0, 3, 6, 8, …, 31: round(k · 31 / 11) for k = 0…11, first and last kept.
+    let want: Vec<String> =
+        (0..12).map(|k| format!("frame_{:03}.fits", (k as f64 * 31.0 / 11.0).round() as usize)).collect();
+    assert_eq!(names, want, "{manifest:#}");
+    assert_eq!(passes(&site.status())[0]["n_frames"], 32, "the catalogued pass keeps every frame");
+}
+
 #[test]
 fn a_hostile_target_header_stays_inside_the_output_tree() {
     let mut site = fast_site(&[]);

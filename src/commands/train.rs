@@ -143,6 +143,14 @@ pub fn run(globals: &Globals, files: &[PathBuf], out: &Path, cameras: Option<&Pa
     // Warnings (NaN rollbacks, unreadable truth) reach the terminal; RUST_LOG=info shows more.
     init_logging(&LogConfig { format: config.log.format, level: "warn".to_string() });
     let (frames, names) = read_pass_files(files, &config.reader)?;
+    let n_read = frames.len();
+    let (frames, names): (Vec<Frame>, Vec<String>) =
+        pipeline::evenly_spaced(frames.into_iter().zip(names).collect(), config.preprocess.max_frames)
+            .into_iter()
+            .unzip();
+    if frames.len() < n_read {
+        eprintln!("{n_read} frames read; training on {} evenly spaced in time (preprocess.max_frames)", frames.len());
+    }
     let pass_id = pass_id_of(&frames);
     let mut cfg = config.pipeline();
     if let Some(path) = cameras {

@@ -73,7 +73,8 @@ pub fn run(globals: &Globals, pass_id: &str, staging: Option<&Path>, spec: Optio
     spawn_signal_watch(stop.clone());
 
     let started = Instant::now();
-    let input = PassInput { pass_id: id.clone(), target: pass.target.clone(), frames: pass.frames };
+    let frames = scheduler::pass_frames_to_use(pass.frames, &pipeline, &id);
+    let input = PassInput { pass_id: id.clone(), target: pass.target.clone(), frames };
     tracing::info!(pass_id = %id, staging = %staging.display(), n_frames = input.frames.len(), "train_pass_started");
     let mut stage = "";
     let result = pipeline::process_pass(&pipeline, &input, &staging, &mut |p| {

@@ -355,6 +355,17 @@ pub(crate) fn record_failure(ctx: &JobContext, job: &JobRow, error: String) -> O
     Outcome::Failed { error, attempt: job.attempts }
 }
 
+/// The frames of a pass that are read and trained on: all of them, or `preprocess.max_frames`
+/// evenly spaced in time when the pass is longer (logged, since the manifest then lists fewer
+/// frames than the pass has).
+pub(crate) fn pass_frames_to_use(frames: Vec<FrameRecord>, pipeline: &PipelineConfig, id: &PassId) -> Vec<FrameRecord> {
+    let (n, max) = (frames.len(), pipeline.preprocess.max_frames);
+    if n > max {
+        tracing::info!(pass_id = %id, n_frames = n, max_frames = max, "pass_frames_subsampled");
+    }
+    pipeline::evenly_spaced(frames, max)
+}
+
 fn try_run_job(
     ctx: &JobContext,
     job: &JobRow,
@@ -368,7 +379,7 @@ fn try_run_job(
         Start::Done(outcome) => return Ok(outcome),
     };
     let staging = publish::create_staging(&ctx.output_dir, id, next_version(ctx, &pass))?;
-    let frames = catalog.frames_of_pass(id)?;
+    let frames = pass_frames_to_use(catalog.frames_of_pass(id)?, &ctx.pipeline, id);
     let input = PassInput { pass_id: id.clone(), target: pass.target.clone(), frames };
     let started = Instant::now();
     let shared = Shared::new();

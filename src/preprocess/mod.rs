@@ -94,6 +94,10 @@ pub struct PreprocessConfig {
     pub part_gap_fraction: f64,
     /// Warn when object extents in one pass differ by more than this factor. Default 2.0.
     pub size_ratio_warn: f64,
+    /// Most frames of one pass that are read and trained on; a longer pass (a video of thousands
+    /// of frames) uses this many, evenly spaced in time (`pipeline::evenly_spaced`), so memory
+    /// is bounded by the cap and not by the pass. Default 128 (a pass is about 32 frames).
+    pub max_frames: usize,
 }
 
 impl Default for PreprocessConfig {
@@ -118,6 +122,7 @@ impl Default for PreprocessConfig {
             part_gap_px: 8.0,
             part_gap_fraction: 0.25,
             size_ratio_warn: 2.0,
+            max_frames: 128,
         }
     }
 }

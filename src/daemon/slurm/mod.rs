@@ -474,7 +474,7 @@ fn finish(ctx: &JobContext, catalog: &mut Catalog, job: &JobRow, ended: EndedJob
             };
             // The pass's content hash still equals the job's (checked above), so its frames now
             // are the ones the job was submitted with.
-            let frames = catalog.frames_of_pass(id)?;
+            let frames = scheduler::pass_frames_to_use(catalog.frames_of_pass(id)?, &ctx.pipeline, id);
             let staged = StagedVersion { pass: &pass, trained_frames: &frames, staging, key, finished };
             Ok(scheduler::publish_staged(ctx, catalog, job, staged)?)
         }
