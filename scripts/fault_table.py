@@ -117,6 +117,17 @@ def run(args):
     return subprocess.run(args, capture_output=True, text=True)
 
 
+def unprivileged(site):
+    """As root (who reads every file) the daemon runs as nobody, so a permission binds it."""
+    if os.geteuid() != 0:
+        return ()
+    for d, _, files in os.walk(site.root):
+        os.chmod(d, 0o777)
+        for f in files:
+            os.chmod(os.path.join(d, f), 0o666)
+    return ("setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--")
+
+
 def drop_in(site, frames, names=None):
     for k, f in enumerate(frames):
         name = names[k] if names else f.name
@@ -270,13 +281,7 @@ def case_unreadable_output(site):
     a = site.simulate("SAT-A", 1)
     locked = site.out / "SAT-X" / "SAT-X-20260101T000000Z"
     (locked / "v1").mkdir(parents=True)
-    wrap = ()
-    if os.geteuid() == 0:
-        for d, _, files in os.walk(site.root):
-            os.chmod(d, 0o777)
-            for f in files:
-                os.chmod(os.path.join(d, f), 0o666)
-        wrap = ("setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--")
+    wrap = unprivileged(site)
     os.chmod(locked, 0)
     site.start(wrap=wrap)
     err = site.wait(lambda: site.events("output_folder_unreadable"), 15)
@@ -440,6 +445,74 @@ def case_watchdog(site):
              10000 - site.frames_of("MANY"), 0)]
 
 
+def case_unreadable_file(site):
+    a = site.simulate("SAT-A", 1)
+    wrap = unprivileged(site)
+    site.start(wrap=wrap)
+    staged = site.root / f".locked-{a[0].name}"
+    shutil.copy(a[0], staged)
+    os.chmod(staged, 0)
+    os.rename(staged, site.drop / a[0].name)
+    drop_in(site, a[1:])
+    retried = site.wait(lambda: site.events("ingest_retry_scheduled"), 20)
+    quarantined = bool(site.events("file_quarantined"))
+    os.chmod(site.drop / a[0].name, 0o644)
+    ok = site.wait(lambda: site.frames_of("SAT-A") == 8, 40)
+    site.stop()
+    return ("a frame unreadable (EACCES) when it lands, readable later",
+            f"{'retried' if retried else 'NOT retried'}, {'QUARANTINED' if quarantined else 'never moved'}; "
+            f"{'catalogued once readable' if ok else 'NOT catalogued'}",
+            8 - site.frames_of("SAT-A"), 0)
+
+
+def case_eio(site):
+    a = site.simulate("SAT-A", 1)
+    shim = site.root / "eio_shim.so"
+    source = Path(__file__).resolve().parent.parent / "tests/fixtures/eio_shim.c"
+    run(["cc", "-shared", "-fPIC", "-O2", "-o", str(shim), str(source), "-ldl"])
+    flag = site.root / "disk-failing"
+    flag.write_text("")
+    site.start(env={"LD_PRELOAD": str(shim), "SATD_EIO_NAME": a[0].name, "SATD_EIO_FLAG": str(flag)})
+    drop_in(site, a)
+    retried = site.wait(lambda: site.events("ingest_retry_scheduled"), 20)
+    site.wait(lambda: site.frames_of("SAT-A") == 7, 20)
+    quarantined = bool(site.events("file_quarantined"))
+    flag.unlink()
+    ok = site.wait(lambda: site.frames_of("SAT-A") == 8, 40)
+    site.stop()
+    return ("every read of a frame fails with EIO, then the disk recovers",
+            f"{'retried' if retried else 'NOT retried'}, {'QUARANTINED' if quarantined else 'never moved'}; "
+            f"{'catalogued once reads work' if ok else 'NOT catalogued'}",
+            8 - site.frames_of("SAT-A"), 0)
+
+
+def case_cross_fs_quarantine(site):
+    """The state folder (and its quarantine) on tmpfs, the drop on the disk: a bad file stays."""
+    shm = Path(tempfile.mkdtemp(dir="/dev/shm"))
+    try:
+        if os.stat(shm).st_dev == os.stat(site.drop).st_dev:
+            return ("quarantine on another filesystem than the drop", "not run: /dev/shm is the drop's filesystem", 0, 0)
+        site.sets.append(f'paths.state_dir="{shm}"')
+        site.state = shm
+        a = site.simulate("SAT-A", 1)
+        site.start()
+        bad = site.root / ".bad.fits"
+        bad.write_bytes(b"SIMPLE  = not a FITS file" + b" " * 3000)
+        os.rename(bad, site.drop / "bad.fits")
+        drop_in(site, a)
+        ok = site.wait(lambda: site.frames_of("SAT-A") == 8, 30)
+        site.wait(lambda: site.events("file_rejected_in_place") or site.events("file_quarantined"), 10)
+        in_place = (site.drop / "bad.fits").exists()
+        moved = any(shm.rglob("bad.fits"))
+        site.stop()
+        return ("a bad file when the quarantine is on another filesystem",
+                f"{'recorded in place, left in the drop' if in_place and not moved else 'MOVED or lost'}; "
+                f"the pass {'complete' if ok else 'incomplete'}",
+                8 - site.frames_of("SAT-A"), 0)
+    finally:
+        shutil.rmtree(shm, ignore_errors=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--bin", default=str(Path(__file__).resolve().parent.parent / "target/release/satd"))
@@ -460,6 +533,9 @@ def main():
         lambda s: [case_drop_recreated(Site(s.root / "r", s.bin, rescan_s=3600.0))],
         lambda s: [case_names(s)],
         lambda s: [case_link_out(s)],
+        lambda s: [case_unreadable_file(s)],
+        lambda s: [case_eio(s)],
+        lambda s: [case_cross_fs_quarantine(s)],
         case_poison_files,
         case_watchdog,
     ]
