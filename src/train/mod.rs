@@ -322,7 +322,7 @@ impl Default for TrainConfig {
             registration: Registration::Joint,
             registration_seed_frames: 4,
             registration_end: 0.4,
-            sweep_search_deg: vec![15.0, 30.0, 90.0],
+            sweep_search_deg: vec![30.0, 15.0, 90.0],
             sweep_search_steps: 450,
             search_sh_degree: 0,
             search_probes: SearchProbes::Interleaved,

@@ -85,7 +85,11 @@ pub(super) fn search_sweep(
     // A shorter first round does not thin the field safely: at a third of the steps every trial
     // still favours the smallest sweeps, and on the reference pass the 30° starts (the truth's)
     // ranked below all 15° ones and the no-sweep start.
-    let mut candidates = vec![[0.0; 3]];
+    // Trials run in the list's order of sizes, each size about every axis, and the no-sweep
+    // start last: a budget that cuts round one short cuts the least likely starts, and without
+    // any trial the run starts from no sweep anyway. At a budget that lets every trial run the
+    // order changes nothing (each trial starts from the same model and seed).
+    let mut candidates = Vec::new();
     for &deg in &cfg.sweep_search_deg {
         let r = deg.to_radians();
         for k in 0..4 {
@@ -93,6 +97,7 @@ pub(super) fn search_sweep(
             candidates.push([r * phi.cos(), r * phi.sin(), 0.0]);
         }
     }
+    candidates.push([0.0; 3]);
     let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
     // Round two reruns at most three starts.
     let planned = candidates.len() + 3;
