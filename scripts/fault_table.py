@@ -445,6 +445,21 @@ def case_watchdog(site):
              10000 - site.frames_of("MANY"), 0)]
 
 
+def retried_then_recovered(site, recover, case, once):
+    """The row of a transient fault on one of 8 frames: a retry is scheduled, the other 7 are
+    catalogued, nothing is quarantined; `recover()` ends the fault and the 8th must follow."""
+    retried = site.wait(lambda: site.events("ingest_retry_scheduled"), 20)
+    site.wait(lambda: site.frames_of("SAT-A") == 7, 20)
+    quarantined = bool(site.events("file_quarantined"))
+    recover()
+    ok = site.wait(lambda: site.frames_of("SAT-A") == 8, 40)
+    site.stop()
+    return (case,
+            f"{'retried' if retried else 'NOT retried'}, {'QUARANTINED' if quarantined else 'never moved'}; "
+            f"{f'catalogued once {once}' if ok else 'NOT catalogued'}",
+            8 - site.frames_of("SAT-A"), 0)
+
+
 def case_unreadable_file(site):
     a = site.simulate("SAT-A", 1)
     wrap = unprivileged(site)
@@ -454,15 +469,8 @@ def case_unreadable_file(site):
     os.chmod(staged, 0)
     os.rename(staged, site.drop / a[0].name)
     drop_in(site, a[1:])
-    retried = site.wait(lambda: site.events("ingest_retry_scheduled"), 20)
-    quarantined = bool(site.events("file_quarantined"))
-    os.chmod(site.drop / a[0].name, 0o644)
-    ok = site.wait(lambda: site.frames_of("SAT-A") == 8, 40)
-    site.stop()
-    return ("a frame unreadable (EACCES) when it lands, readable later",
-            f"{'retried' if retried else 'NOT retried'}, {'QUARANTINED' if quarantined else 'never moved'}; "
-            f"{'catalogued once readable' if ok else 'NOT catalogued'}",
-            8 - site.frames_of("SAT-A"), 0)
+    return retried_then_recovered(site, lambda: os.chmod(site.drop / a[0].name, 0o644),
+                                  "a frame unreadable (EACCES) when it lands, readable later", "readable")
 
 
 def case_eio(site):
@@ -474,16 +482,8 @@ def case_eio(site):
     flag.write_text("")
     site.start(env={"LD_PRELOAD": str(shim), "SATD_EIO_NAME": a[0].name, "SATD_EIO_FLAG": str(flag)})
     drop_in(site, a)
-    retried = site.wait(lambda: site.events("ingest_retry_scheduled"), 20)
-    site.wait(lambda: site.frames_of("SAT-A") == 7, 20)
-    quarantined = bool(site.events("file_quarantined"))
-    flag.unlink()
-    ok = site.wait(lambda: site.frames_of("SAT-A") == 8, 40)
-    site.stop()
-    return ("every read of a frame fails with EIO, then the disk recovers",
-            f"{'retried' if retried else 'NOT retried'}, {'QUARANTINED' if quarantined else 'never moved'}; "
-            f"{'catalogued once reads work' if ok else 'NOT catalogued'}",
-            8 - site.frames_of("SAT-A"), 0)
+    return retried_then_recovered(site, flag.unlink, "every read of a frame fails with EIO, then the disk recovers",
+                                  "reads work")
 
 
 def case_cross_fs_quarantine(site):

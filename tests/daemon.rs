@@ -568,6 +568,23 @@ fn seconds_of_day(ts: &str) -> f64 {
     parts[0] * 3600.0 + parts[1] * 60.0 + parts[2]
 }
 
+/// `satd run` notifying `socket` as it would systemd, with a 2 s watchdog, logging to `log_name`.
+/// Not [`Daemon::spawn`]: that waits for `daemon_started`, and these tests read the socket
+/// from the start.
+fn spawn_notifying(site: &mut Site, socket: &Path, log_name: &str) -> Daemon {
+    site.n_starts += 1;
+    let log = site.dir.path().join(log_name);
+    let child = site
+        .command(&["run"])
+        .env("NOTIFY_SOCKET", socket)
+        .env("WATCHDOG_USEC", "2000000")
+        .stdout(Stdio::from(fs::File::create(&log).unwrap()))
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    Daemon { child, log, err: site.dir.path().join("none") }
+}
+
 /// The watchdog keeps beating while a flood of files is ingested: intake runs in batches of 256
 /// files on a blocking thread, and each batch regroups only its targets, so no gap between
 /// `WATCHDOG=1` reaches `WATCHDOG_USEC` (2 s).
@@ -606,17 +623,7 @@ fn the_watchdog_keeps_beating_while_2000_files_land_at_once() {
             }
         })
     };
-    site.n_starts += 1;
-    let log = site.dir.path().join("flood.log");
-    let child = site
-        .command(&["run"])
-        .env("NOTIFY_SOCKET", &socket_path)
-        .env("WATCHDOG_USEC", "2000000")
-        .stdout(Stdio::from(fs::File::create(&log).unwrap()))
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let daemon = Daemon { child, log, err: site.dir.path().join("none") };
+    let daemon = spawn_notifying(&mut site, &socket_path, "flood.log");
     daemon.wait_event("daemon_started", |_| true, Duration::from_secs(20));
     let t0 = Instant::now();
     fs::rename(&staging, site.drop.join("many")).unwrap();
@@ -640,17 +647,7 @@ fn tells_systemd_ready_status_watchdog_and_stopping() {
     let socket_path = site.dir.path().join("notify.sock");
     let socket = UnixDatagram::bind(&socket_path).unwrap();
     socket.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    site.n_starts += 1;
-    let log = site.dir.path().join("notify.log");
-    let child = site
-        .command(&["run"])
-        .env("NOTIFY_SOCKET", &socket_path)
-        .env("WATCHDOG_USEC", "2000000")
-        .stdout(Stdio::from(fs::File::create(&log).unwrap()))
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut daemon = Daemon { child, log, err: site.dir.path().join("none") };
+    let mut daemon = spawn_notifying(&mut site, &socket_path, "notify.log");
     let mut seen = Vec::new();
     let mut buf = [0u8; 4096];
     let want = |seen: &[String], s: &str| seen.iter().any(|m| m.lines().any(|l| l.starts_with(s)));

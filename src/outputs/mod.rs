@@ -344,45 +344,33 @@ fn write_frames(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, OutputErr
             .map_err(|e| write_err(&dir.join(&rel), e))?;
         files.push(PathBuf::from(rel));
         let rel = format!("{FRAMES_8BIT_DIR}/{name}.png");
-        write_gray8(&dir.join(&rel), frame.width, frame.height, &to_srgb8(&values))?;
+        write_png8(&dir.join(&rel), frame.width, frame.height, &to_srgb8(&values), image::ExtendedColorType::L8)?;
         files.push(PathBuf::from(rel));
     }
     Ok(files)
 }
 
-/// Writes an 8-bit greyscale PNG, atomically.
-fn write_gray8(path: &Path, width: usize, height: usize, levels: &[u8]) -> Result<(), OutputError> {
+/// Writes 8-bit samples (`color`: L8 or Rgb8) as a PNG, atomically, making its folder if needed.
+fn write_png8(
+    path: &Path,
+    width: usize,
+    height: usize,
+    samples: &[u8],
+    color: image::ExtendedColorType,
+) -> Result<(), OutputError> {
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
     }
     write_atomically::<WriteError, _>(path, |tmp| {
-        image::save_buffer_with_format(
-            tmp,
-            levels,
-            width as u32,
-            height as u32,
-            image::ExtendedColorType::L8,
-            image::ImageFormat::Png,
-        )
-        .map_err(|e| WriteError { path: path.to_path_buf(), reason: e.to_string() })
+        image::save_buffer_with_format(tmp, samples, width as u32, height as u32, color, image::ImageFormat::Png)
+            .map_err(|e| WriteError { path: path.to_path_buf(), reason: e.to_string() })
     })
     .map_err(|e| write_err(path, e))
 }
 
 /// Writes an RGB canvas as PNG, atomically.
 pub fn write_canvas(path: &Path, canvas: &Canvas) -> Result<(), OutputError> {
-    write_atomically::<WriteError, _>(path, |tmp| {
-        image::save_buffer_with_format(
-            tmp,
-            &canvas.rgb,
-            canvas.width as u32,
-            canvas.height as u32,
-            image::ExtendedColorType::Rgb8,
-            image::ImageFormat::Png,
-        )
-        .map_err(|e| WriteError { path: path.to_path_buf(), reason: e.to_string() })
-    })
-    .map_err(|e| write_err(path, e))
+    write_png8(path, canvas.width, canvas.height, &canvas.rgb, image::ExtendedColorType::Rgb8)
 }
 
 /// The training curve as CSV text: step, wall_s, loss, val_psnr (empty when not validated),

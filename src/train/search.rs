@@ -177,6 +177,9 @@ impl SweepTrials<'_, '_> {
         backend: Backend,
         pool: &rayon::ThreadPool,
     ) -> Result<Vec<Trial>, TrainError> {
+        if self.stopped {
+            return Ok(Vec::new());
+        }
         let cfg = self.cfg;
         let trial_cfg = trial_config(cfg, steps);
         // Every trial trains the same frames with the same pixel split: one setup serves them all.
@@ -184,9 +187,6 @@ impl SweepTrials<'_, '_> {
         let mut out = Vec::with_capacity(starts.len());
         let clock = self.control.deadline.clock;
         for &a in starts {
-            if self.stopped {
-                break;
-            }
             if self.control.deadline.passed() {
                 tracing::warn!(
                     tried = out.len(),
