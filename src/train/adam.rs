@@ -70,22 +70,51 @@ impl AdamState<f32> {
         grads: &[f32],
         touched: &[u32],
     ) {
-        self.t += 1;
-        let (b1, b2) = (hp.beta1 as f32, hp.beta2 as f32);
-        let bc1 = 1.0 - hp.beta1.powi(self.t.min(i32::MAX as u64) as i32);
-        let bc2 = 1.0 - hp.beta2.powi(self.t.min(i32::MAX as u64) as i32);
-        let steps: Vec<f32> = channel_lr.iter().map(|lr| (lr * bc2.sqrt() / bc1) as f32).collect();
-        let n_ch = steps.len().max(1);
-        let eps = (hp.eps * bc2.sqrt()) as f32;
+        let sizes = self.next_sparse_step(hp, channel_lr);
+        let n_ch = sizes.steps.len().max(1);
         for &i in touched {
             let i = i as usize;
-            let g = grads[i];
-            let m = b1 * self.m[i] + (1.0 - b1) * g;
-            let v = b2 * self.v[i] + (1.0 - b2) * g * g;
-            self.m[i] = m;
-            self.v[i] = v;
-            params[i] -= steps[i % n_ch] * m / (v.sqrt() + eps);
+            sizes.update(&mut params[i], &mut self.m[i], &mut self.v[i], grads[i], i % n_ch);
         }
+    }
+
+    /// Count one more step and return its bias-corrected step sizes, one per channel: what a sparse
+    /// step applies to each touched parameter (`SparseStepSizes::update`). For callers that walk
+    /// the touched parameters themselves, such as the grid's parallel update over slabs.
+    pub fn next_sparse_step(&mut self, hp: &AdamParams, channel_lr: &[f64]) -> SparseStepSizes {
+        self.t += 1;
+        let bc1 = 1.0 - hp.beta1.powi(self.t.min(i32::MAX as u64) as i32);
+        let bc2 = 1.0 - hp.beta2.powi(self.t.min(i32::MAX as u64) as i32);
+        SparseStepSizes {
+            beta1: hp.beta1 as f32,
+            beta2: hp.beta2 as f32,
+            steps: channel_lr.iter().map(|lr| (lr * bc2.sqrt() / bc1) as f32).collect(),
+            eps: (hp.eps * bc2.sqrt()) as f32,
+        }
+    }
+}
+
+/// One sparse Adam step's constants, in f32 with the bias correction folded into the step size
+/// and ε (the form the GPU kernel uses too).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SparseStepSizes {
+    pub beta1: f32,
+    pub beta2: f32,
+    /// Step size per channel.
+    pub steps: Vec<f32>,
+    pub eps: f32,
+}
+
+impl SparseStepSizes {
+    /// Adam's update of one parameter with gradient `g`, in channel `channel`.
+    #[inline]
+    pub fn update(&self, param: &mut f32, m: &mut f32, v: &mut f32, g: f32, channel: usize) {
+        let (b1, b2) = (self.beta1, self.beta2);
+        let m_new = b1 * *m + (1.0 - b1) * g;
+        let v_new = b2 * *v + (1.0 - b2) * g * g;
+        *m = m_new;
+        *v = v_new;
+        *param -= self.steps[channel] * m_new / (v_new.sqrt() + self.eps);
     }
 }
 

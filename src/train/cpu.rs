@@ -228,11 +228,16 @@ fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchPa
     let sh = view_basis(grid, ray);
     let mut optical_depth = 0.0f32;
     let ln_t_min = -mp.t_min.ln();
-    for k in lattice_range(ray, mp.step, jitter) {
+    let lattice = lattice_range(ray, mp.step, jitter);
+    let mut next = lattice.start;
+    while next < lattice.end {
+        let k = next;
+        next += 1;
         let z = ray.z_near + (k as f64 + jitter as f64) * mp.step as f64;
         let x = point(ray, z);
         if let Some(o) = occ {
             if !o.occupied(x) {
+                next = o.next_after_empty(ray, x, k, mp.step, jitter);
                 continue;
             }
         }

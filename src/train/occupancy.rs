@@ -1,10 +1,12 @@
 //! The occupancy bitfield: which cells of the box may hold matter, so ray marching skips the empty
-//! sky at the cost of one bit test per sample (instant-ngp's 128³ bitfield, here at the field's own
-//! resolution). It is rebuilt from the field every few steps, dilated by one cell so a surface moving
+//! sky (instant-ngp's 128³ bitfield, here at the field's own resolution). A sample in an empty
+//! cell whose whole 8³-cell block is empty sends the march to the block's far side, so the sky
+//! costs one test per block rather than one per sample. It is rebuilt from the field every few steps, dilated by one cell so a surface moving
 //! with the poses is not cut off, and kept all-occupied during warm-up. It never changes the value of
 //! a render, only which samples are evaluated: a sample in an empty cell has α below the threshold.
 //! `refresh_occupancy` is the CPU twin of `shaders/refresh_occupancy.wgsl`.
 
+use super::camera::Ray;
 use super::field::grid::{softplus, DENSITY_SCALE};
 use super::field::mlp::MlpCache;
 use super::field::Field;
@@ -17,14 +19,85 @@ pub const MLP_OCCUPANCY_RES: usize = 16;
 /// Jittered probes per MLP occupancy cell: a thin panel between cell centres is found by some.
 const MLP_OCCUPANCY_PROBES: usize = 4;
 
-/// A cubic bitfield of `res`³ cells over [-1, 1]³.
+/// Cells per axis of one block of the coarse summary a march skips empty space with.
+const BLOCK: usize = 8;
+
+/// How far inside a block (box units) a point must be for the march to skip to the block's far
+/// side: far above the f32 rounding of a sample's position (about 5·10⁻⁷), so a skipped sample
+/// is always one the cell test would have found in the same empty block.
+const BLOCK_MARGIN: f64 = 1e-5;
+
+/// A cubic bitfield of `res`³ cells over [-1, 1]³, with a summary of `BLOCK`³-cell blocks (a
+/// block is marked when any of its cells is) that lets a march cross empty space a block at a
+/// time instead of testing every sample.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Occupancy {
     pub res: usize,
     pub bits: Vec<u64>,
+    blocks: Vec<bool>,
+}
+
+/// Whether any of bits `lo..hi` is set.
+fn any_bit(bits: &[u64], lo: usize, hi: usize) -> bool {
+    (lo..hi).any(|c| bits[c >> 6] >> (c & 63) & 1 == 1)
 }
 
 impl Occupancy {
+    /// The occupancy of the given bitfield (`res`³ bits, x fastest).
+    pub fn from_bits(res: usize, bits: Vec<u64>) -> Occupancy {
+        let nb = res.div_ceil(BLOCK);
+        let mut blocks = vec![false; nb * nb * nb];
+        for k in 0..res {
+            for j in 0..res {
+                let row = (k * res + j) * res;
+                for bi in 0..nb {
+                    let (lo, hi) = (row + bi * BLOCK, row + ((bi + 1) * BLOCK).min(res));
+                    if any_bit(&bits, lo, hi) {
+                        blocks[((k / BLOCK) * nb + j / BLOCK) * nb + bi] = true;
+                    }
+                }
+            }
+        }
+        Occupancy { res, bits, blocks }
+    }
+
+    /// The lattice index to test after sample `k` (position `x` on `ray`, z = z_near + (k + jitter)
+    /// · step) fell in an empty cell: past every later sample inside the same block when the whole
+    /// block is empty, else k + 1. It only skips samples the cell test would reject, so a march
+    /// that uses it evaluates exactly the samples of one that tests every sample.
+    #[inline]
+    pub fn next_after_empty(&self, ray: &Ray, x: [f32; 3], k: i64, step: f32, jitter: f32) -> i64 {
+        let (r, nb) = (self.res, self.res.div_ceil(BLOCK));
+        let Some(cell) = self.cell_coords(x) else { return k + 1 };
+        let b = cell.map(|c| c / BLOCK);
+        if self.blocks[(b[2] * nb + b[1]) * nb + b[0]] {
+            return k + 1;
+        }
+        let (step, jitter) = (step as f64, jitter as f64);
+        let z = ray.z_near + (k as f64 + jitter) * step;
+        let mut t_exit = f64::INFINITY;
+        for a in 0..3 {
+            let lo = 2.0 * (b[a] * BLOCK) as f64 / r as f64 - 1.0 + BLOCK_MARGIN;
+            let hi = 2.0 * ((b[a] + 1) * BLOCK).min(r) as f64 / r as f64 - 1.0 - BLOCK_MARGIN;
+            let p = ray.o[a] + z * ray.d[a];
+            if !(p >= lo && p <= hi) {
+                return k + 1;
+            }
+            if ray.d[a] > 0.0 {
+                t_exit = t_exit.min((hi - ray.o[a]) / ray.d[a]);
+            } else if ray.d[a] < 0.0 {
+                t_exit = t_exit.min((lo - ray.o[a]) / ray.d[a]);
+            }
+        }
+        // Samples k + 1 ..= last lie between this point and the shrunken block's far side.
+        let last = ((t_exit - ray.z_near) / step - jitter).floor();
+        if last.is_finite() {
+            (last as i64 + 1).max(k + 1)
+        } else {
+            k + 1
+        }
+    }
+
     /// Every cell occupied (the state before the first refresh).
     pub fn full(res: usize) -> Occupancy {
         let n = res * res * res;
@@ -34,15 +107,16 @@ impl Occupancy {
                 *last = (1u64 << (n % 64)) - 1;
             }
         }
-        Occupancy { res, bits }
+        Occupancy::from_bits(res, bits)
     }
 
     pub fn empty(res: usize) -> Occupancy {
-        Occupancy { res, bits: vec![0; (res * res * res).div_ceil(64)] }
+        Occupancy::from_bits(res, vec![0; (res * res * res).div_ceil(64)])
     }
 
+    /// The cell holding x, per axis (None outside the box).
     #[inline]
-    fn cell_of(&self, x: [f32; 3]) -> Option<usize> {
+    fn cell_coords(&self, x: [f32; 3]) -> Option<[usize; 3]> {
         let r = self.res as f32;
         let mut c = [0usize; 3];
         for a in 0..3 {
@@ -52,7 +126,12 @@ impl Occupancy {
             }
             c[a] = (g as usize).min(self.res - 1);
         }
-        Some((c[2] * self.res + c[1]) * self.res + c[0])
+        Some(c)
+    }
+
+    #[inline]
+    fn cell_of(&self, x: [f32; 3]) -> Option<usize> {
+        self.cell_coords(x).map(|c| (c[2] * self.res + c[1]) * self.res + c[0])
     }
 
     /// Whether the cell holding x may hold matter (false outside the box).
@@ -66,8 +145,12 @@ impl Occupancy {
 
     /// Mark the cell holding x.
     pub fn mark(&mut self, x: [f32; 3]) {
-        if let Some(i) = self.cell_of(x) {
+        if let Some(c) = self.cell_coords(x) {
+            let i = (c[2] * self.res + c[1]) * self.res + c[0];
             self.bits[i >> 6] |= 1 << (i & 63);
+            let nb = self.res.div_ceil(BLOCK);
+            let b = c.map(|c| c / BLOCK);
+            self.blocks[(b[2] * nb + b[1]) * nb + b[0]] = true;
         }
     }
 
@@ -79,7 +162,7 @@ impl Occupancy {
     /// Grow occupied cells by one cell in every direction (26-neighbourhood).
     pub fn dilated(&self) -> Occupancy {
         let r = self.res;
-        let mut out = Occupancy::empty(r);
+        let mut bits = vec![0u64; self.bits.len()];
         for k in 0..r {
             for j in 0..r {
                 for i in 0..r {
@@ -90,14 +173,14 @@ impl Occupancy {
                         for dj in j.saturating_sub(1)..(j + 2).min(r) {
                             for di in i.saturating_sub(1)..(i + 2).min(r) {
                                 let c = (dk * r + dj) * r + di;
-                                out.bits[c >> 6] |= 1 << (c & 63);
+                                bits[c >> 6] |= 1 << (c & 63);
                             }
                         }
                     }
                 }
             }
         }
-        out
+        Occupancy::from_bits(r, bits)
     }
 
     /// Fraction of cells marked occupied.
@@ -116,7 +199,7 @@ impl Occupancy {
             return None;
         }
         let bits = bytes.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect();
-        Some(Occupancy { res, bits })
+        Some(Occupancy::from_bits(res, bits))
     }
 }
 
@@ -145,19 +228,19 @@ pub fn refresh_occupancy(field: &Field, threshold: f32, sample_step: f32, c2f: &
             let hot: Vec<bool> =
                 g.values.chunks_exact(g.channels).map(|v| softplus(v[0]) * DENSITY_SCALE > sigma_min).collect();
             let cells = r - 1;
-            let mut occ = Occupancy::empty(cells);
+            let mut bits = vec![0u64; (cells * cells * cells).div_ceil(64)];
             for k in 0..cells {
                 for j in 0..cells {
                     for i in 0..cells {
                         let any = (0..8).any(|c| hot[(i + (c & 1)) + r * ((j + (c >> 1 & 1)) + r * (k + (c >> 2)))]);
                         if any {
                             let cell = (k * cells + j) * cells + i;
-                            occ.bits[cell >> 6] |= 1 << (cell & 63);
+                            bits[cell >> 6] |= 1 << (cell & 63);
                         }
                     }
                 }
             }
-            occ
+            Occupancy::from_bits(cells, bits)
         }
         Field::Mlp(m) => {
             let r = MLP_OCCUPANCY_RES;
@@ -215,5 +298,70 @@ mod tests {
         let mlp = Mlp::new(MlpSpec { width: 16, depth: 3, skip: 1, pos_freqs: 2, dir_freqs: 1, head_width: 8 }, 3);
         let occ = refresh_occupancy(&Field::Mlp(mlp), 0.01, 0.05, &[0.0, 0.0], 9);
         assert_eq!(occ, Occupancy::full(MLP_OCCUPANCY_RES));
+    }
+
+    /// Lattice indices of the samples on `ray` that fall in occupied cells, testing every sample
+    /// (`skip` false) or jumping over empty blocks as the march does. Positions as the march
+    /// computes them: z in f64, the point rounded to f32.
+    fn occupied_samples(occ: &Occupancy, ray: &Ray, step: f32, jitter: f32, skip: bool) -> (Vec<i64>, usize) {
+        let Some((t0, t1)) = crate::train::cpu::box_interval(ray) else { return (Vec::new(), 0) };
+        let (s, j) = (step as f64, jitter as f64);
+        let (k0, k1) =
+            (((t0 - ray.z_near) / s - j).ceil().max(0.0) as i64, ((t1 - ray.z_near) / s - j).floor() as i64 + 1);
+        let (mut found, mut tests) = (Vec::new(), 0);
+        let mut k = k0;
+        while k < k1 {
+            tests += 1;
+            let z = ray.z_near + (k as f64 + j) * s;
+            let x = [0, 1, 2].map(|a| (ray.o[a] + z * ray.d[a]) as f32);
+            if occ.occupied(x) {
+                found.push(k);
+                k += 1;
+            } else {
+                k = if skip { occ.next_after_empty(ray, x, k, step, jitter) } else { k + 1 };
+            }
+        }
+        (found, tests)
+    }
+
+    #[test]
+    fn skipping_empty_blocks_keeps_exactly_the_samples_that_testing_every_sample_finds() {
+        let mut rng = Rng::for_step(5, 0, 0);
+        // 37 cells (blocks do not divide it): a ball, a few single cells and a thin slab, the
+        // shapes where a skip could overshoot an occupied cell at a block's edge.
+        let res = 37;
+        let mut occ = Occupancy::empty(res);
+        let centre = |a: usize| -1.0 + (a as f32 + 0.5) * 2.0 / res as f32;
+        for k in 0..res {
+            for j in 0..res {
+                for i in 0..res {
+                    let x = [centre(i), centre(j), centre(k)];
+                    let ball = (x[0] - 0.2).powi(2) + x[1].powi(2) + (x[2] + 0.1).powi(2) < 0.12;
+                    if ball || i == 30 && j > 5 || rng.next_f32() < 0.0003 {
+                        occ.mark(x);
+                    }
+                }
+            }
+        }
+        assert_eq!(occ, Occupancy::from_bits(res, occ.bits.clone()), "mark keeps the block summary");
+        let (mut tests_all, mut tests_fast) = (0, 0);
+        for n in 0..2000 {
+            let mut d = [0; 3].map(|_| rng.next_f32() as f64 * 2.0 - 1.0);
+            // Every tenth ray runs along a cell face's direction: d has an exact zero.
+            if n % 10 == 0 {
+                d[n % 3] = 0.0;
+            }
+            let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-9);
+            let d = d.map(|c| c / len);
+            let o = [0; 3].map(|_| rng.next_f32() as f64 * 0.4 - 0.2);
+            let o = [o[0] - 3.0 * d[0], o[1] - 3.0 * d[1], o[2] - 3.0 * d[2]];
+            let ray = Ray { o, d, z_near: 0.0, z_far: 6.0 };
+            let (step, jitter) = (0.004 + 0.03 * rng.next_f32(), rng.next_f32());
+            let (all, n_all) = occupied_samples(&occ, &ray, step, jitter, false);
+            let (fast, n_fast) = occupied_samples(&occ, &ray, step, jitter, true);
+            assert_eq!(all, fast, "ray {n}: {ray:?}, step {step}, jitter {jitter}");
+            (tests_all, tests_fast) = (tests_all + n_all, tests_fast + n_fast);
+        }
+        assert!(tests_fast * 3 < tests_all * 2, "{tests_fast} cell tests with skipping, {tests_all} without");
     }
 }

@@ -11,6 +11,8 @@ use super::camera::{Camera, CameraKind};
 use super::composite::apply_appearance;
 use super::cpu::{MarchParams, RayTask};
 use super::encoding::c2f_weights;
+use super::field::grid::GridGradRecord;
+use super::field::grid_step::GridGrad;
 use super::field::Field;
 use super::frames::PreparedFrames;
 use super::gpu::FieldStep;
@@ -133,41 +135,35 @@ pub(super) fn psnr_from_mse(mse: f64) -> f64 {
     -10.0 * mse.max(1e-20).log10()
 }
 
-/// Dense gradient buffer of the field with the list of entries a step touched.
-struct FieldGrad {
-    grad: Vec<f32>,
-    stamp: Vec<u64>,
-    touched_vertices: Vec<u32>,
-    touched_params: Vec<u32>,
+/// The field's gradient on the host between a step's rays and its optimiser update.
+pub(super) enum FieldGrad {
+    /// A grid's: the records scattered onto the vertices, the touched ones tracked per slab.
+    Grid(GridGrad),
+    /// The MLP's dense gradient, clipped in place.
+    Mlp(Vec<f32>),
 }
 
 impl FieldGrad {
-    /// A buffer for `field`'s parameters, stamped per grid vertex (the MLP never stamps).
     fn for_field(field: &Field) -> FieldGrad {
-        let n_vertices = match field {
-            Field::Grid(g) => g.n_vertices(),
-            Field::Mlp(_) => 0,
-        };
-        FieldGrad::new(field.n_params(), n_vertices)
-    }
-
-    fn new(n_params: usize, n_vertices: usize) -> FieldGrad {
-        FieldGrad {
-            grad: vec![0.0; n_params],
-            stamp: vec![u64::MAX; n_vertices],
-            touched_vertices: Vec::new(),
-            touched_params: Vec::new(),
+        match field {
+            Field::Grid(g) => FieldGrad::Grid(GridGrad::for_grid(g)),
+            Field::Mlp(_) => FieldGrad::Mlp(vec![0.0; field.n_params()]),
         }
     }
 
-    fn clear(&mut self) {
-        for &i in &self.touched_params {
-            self.grad[i as usize] = 0.0;
+    /// Makes the gradient non-finite (the NaN-injection hook).
+    fn poison(&mut self) {
+        match self {
+            FieldGrad::Grid(g) => g.poison(),
+            FieldGrad::Mlp(g) => {
+                if let Some(g) = g.first_mut() {
+                    *g = f32::NAN;
+                }
+            }
         }
-        self.touched_vertices.clear();
-        self.touched_params.clear();
     }
 }
+
 /// Steps between in-memory snapshots that a NaN rolls back to.
 const SNAPSHOT_EVERY: u64 = 50;
 
@@ -430,30 +426,20 @@ impl<'a, 'p> Run<'a, 'p> {
             }
         }
         self.total_rays += tasks.len() as u64;
-        match &model.field {
-            Field::Grid(g) => {
-                let FieldGrad { grad, stamp, touched_vertices, touched_params } = &mut self.fgrad;
-                for c in &rays.chunks {
-                    for rec in &c.grid {
-                        g.scatter(rec, grad, |v| {
-                            if stamp[v as usize] != step {
-                                stamp[v as usize] = step;
-                                touched_vertices.push(v);
-                            }
-                        });
-                    }
-                }
-                g.add_tv_grad(touched_vertices, grad, cfg.tv_density as f32, cfg.tv_radiance as f32);
-                let nc = g.channels as u32;
-                touched_params.extend(touched_vertices.iter().flat_map(|&v| nc * v..nc * v + nc));
+        match (&model.field, &mut self.fgrad) {
+            (Field::Grid(g), FieldGrad::Grid(gg)) => {
+                let records: Vec<&[GridGradRecord]> = rays.chunks.iter().map(|c| c.grid.as_slice()).collect();
+                let tv = [cfg.tv_density as f32, cfg.tv_radiance as f32];
+                self.session.pool().install(|| gg.accumulate(g, &records, step, tv));
             }
-            Field::Mlp(_) => {
+            (Field::Mlp(_), FieldGrad::Mlp(grad)) => {
                 for c in &rays.chunks {
-                    for (g, d) in self.fgrad.grad.iter_mut().zip(&c.mlp_grad) {
+                    for (g, d) in grad.iter_mut().zip(&c.mlp_grad) {
                         *g += d;
                     }
                 }
             }
+            _ => unreachable!("the gradient buffer is made for the run's field"),
         }
         let mut loss = sq_err / tasks.len() as f64;
         // Frames not yet registered are outside every prior: their cameras wait, untouched, for
@@ -482,15 +468,18 @@ impl<'a, 'p> Run<'a, 'p> {
         if cfg.inject_nan_at_step == Some(step) && !self.injected {
             self.injected = true;
             loss = f64::NAN;
-            if let Some(g) = self.fgrad.grad.first_mut() {
-                *g = f32::NAN;
-            }
+            self.fgrad.poison();
         }
-        let field_is_grid = matches!(model.field, Field::Grid(_));
-        let idx = field_is_grid.then_some(self.fgrad.touched_params.as_slice());
-        let field_norm = match rays.device_field_norm {
-            Some(norm) => norm,
-            None => clip_norm_f32(&mut self.fgrad.grad, idx, cfg.grad_clip),
+        let field_norm = match (rays.device_field_norm, &mut self.fgrad) {
+            (Some(norm), _) => norm,
+            (None, FieldGrad::Grid(gg)) => self.session.pool().install(|| gg.norm()),
+            (None, FieldGrad::Mlp(grad)) => clip_norm_f32(grad, None, cfg.grad_clip),
+        };
+        // The grid's clipping is folded into its Adam step (the MLP's is done above, in place).
+        let clip_scale = if field_norm > cfg.grad_clip && field_norm.is_finite() {
+            (cfg.grad_clip / field_norm) as f32
+        } else {
+            1.0
         };
         let cam_norm = clip_norm_f64(&mut cam_grad, cfg.grad_clip);
         if !(loss.is_finite() && field_norm.is_finite() && cam_norm.is_finite() && prior.is_finite()) {
@@ -498,20 +487,14 @@ impl<'a, 'p> Run<'a, 'p> {
             return Ok(StepEnd::RolledBack);
         }
         let lr_field = cfg.lr_field_or_default() * lr_factor;
-        let FieldGrad { grad, touched_params, .. } = &self.fgrad;
         self.session.apply_field_update(
             model,
             &hp,
             lr_field,
             |channels| grid_channel_lrs(cfg, channels, lr_field, p),
-            grad,
-            touched_params,
+            &mut self.fgrad,
+            clip_scale,
         );
-        if field_is_grid {
-            self.fgrad.clear();
-        } else {
-            self.fgrad.grad.iter_mut().for_each(|g| *g = 0.0);
-        }
         let has_prior = self.input.pose_prior.is_some();
         let lrs = camera_lrs(cfg, &model.cameras, n_frames, lr_factor, p, self.informed_start, has_prior);
         let mut flat = Vec::with_capacity(n_cam);

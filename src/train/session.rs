@@ -15,6 +15,7 @@ use super::field::Field;
 use super::gpu::{FieldStep, GpuSession};
 use super::model::Model;
 use super::occupancy::refresh_occupancy;
+use super::run::FieldGrad;
 use super::TrainError;
 
 /// The backend state of one training run.
@@ -89,7 +90,8 @@ impl<'p> Session<'p> {
         }
     }
 
-    /// The field's Adam update from the merged, clipped host gradient (the CPU), or only the step
+    /// The field's Adam update from the merged host gradient (the CPU; the grid's gradient times
+    /// `clip_scale`, the MLP's already clipped), which leaves the buffer cleared, or only the step
     /// count (the GPU took the step in `train_rays`). `channel_lrs` gives a grid's per-channel
     /// learning rates for its channel count; the MLP takes `lr_field` for all its parameters.
     pub(super) fn apply_field_update(
@@ -98,20 +100,32 @@ impl<'p> Session<'p> {
         hp: &AdamParams,
         lr_field: f64,
         channel_lrs: impl FnOnce(usize) -> Vec<f64>,
-        grad: &[f32],
-        touched: &[u32],
+        grad: &mut FieldGrad,
+        clip_scale: f32,
     ) {
         match self {
-            Session::Cpu { .. } => {
+            Session::Cpu { pool } => {
                 let Model { field, optim, .. } = model;
-                match field {
-                    Field::Grid(g) => {
-                        optim.field.step_sparse_channels(hp, &channel_lrs(g.channels), &mut g.values, grad, touched)
+                match (field, grad) {
+                    (Field::Grid(g), FieldGrad::Grid(gg)) => {
+                        let lrs = channel_lrs(g.channels);
+                        pool.install(|| gg.apply_adam(&mut g.values, &mut optim.field, hp, &lrs, clip_scale))
                     }
-                    Field::Mlp(m) => optim.field.step(hp, lr_field, &mut m.params, grad),
+                    (Field::Mlp(m), FieldGrad::Mlp(grad)) => {
+                        optim.field.step(hp, lr_field, &mut m.params, grad);
+                        grad.fill(0.0);
+                    }
+                    _ => unreachable!("the gradient buffer is made for the run's field"),
                 }
             }
             Session::Gpu { .. } => model.optim.field.t += 1,
+        }
+    }
+
+    /// The run's thread pool, for host-side work between kernels.
+    pub(super) fn pool(&self) -> &'p rayon::ThreadPool {
+        match self {
+            Session::Cpu { pool } | Session::Gpu { pool, .. } => pool,
         }
     }
 

@@ -351,7 +351,20 @@ impl DenseGrid {
     /// Add a record's raw gradient to the 8 corners of a dense gradient buffer (`channels` floats
     /// per vertex), calling `touch` for each corner so the caller can run a sparse optimiser step.
     #[inline]
-    pub fn scatter(&self, rec: &GridGradRecord, grad: &mut [f32], mut touch: impl FnMut(u32)) {
+    pub fn scatter(&self, rec: &GridGradRecord, grad: &mut [f32], touch: impl FnMut(u32)) {
+        self.scatter_into_part(rec, grad, 0, touch)
+    }
+
+    /// `scatter` into the part of a gradient buffer that starts at vertex `first_vertex` (the
+    /// corners must lie in it); `touch` still gets whole-grid vertex indices.
+    #[inline]
+    pub fn scatter_into_part(
+        &self,
+        rec: &GridGradRecord,
+        grad: &mut [f32],
+        first_vertex: usize,
+        mut touch: impl FnMut(u32),
+    ) {
         let r = self.res;
         let nc = self.channels;
         let n_view = self.n_view_coeffs();
@@ -372,8 +385,9 @@ impl DenseGrid {
                     let wx = if dx == 1 { fx } else { 1.0 - fx };
                     let w = wx * wy * wz;
                     let v = b + dx + r * (dy + r * dz);
-                    for ch in 0..nc {
-                        grad[nc * v + ch] += w * d[ch];
+                    let local = &mut grad[nc * (v - first_vertex)..nc * (v - first_vertex + 1)];
+                    for (g, d) in local.iter_mut().zip(&d) {
+                        *g += w * d;
                     }
                     touch(v as u32);
                 }
@@ -385,6 +399,19 @@ impl DenseGrid {
     /// only: the regulariser follows the data term's sparsity instead of sweeping the whole grid.
     /// `w_radiance` applies to every radiance channel, the view coefficients included.
     pub fn add_tv_grad(&self, vertices: &[u32], grad: &mut [f32], w_density: f32, w_radiance: f32) {
+        self.add_tv_grad_into_part(vertices, grad, 0, w_density, w_radiance)
+    }
+
+    /// `add_tv_grad` into the part of a gradient buffer that starts at vertex `first_vertex` (the
+    /// vertices, whole-grid indices, must lie in it).
+    pub fn add_tv_grad_into_part(
+        &self,
+        vertices: &[u32],
+        grad: &mut [f32],
+        first_vertex: usize,
+        w_density: f32,
+        w_radiance: f32,
+    ) {
         let r = self.res;
         let nc = self.channels;
         // Only the weighted channels: with the radiance's weight at 0 (the default) the density
@@ -425,7 +452,7 @@ impl DenseGrid {
             }
             for ch in 0..used {
                 let w = if ch == 0 { w_density } else { w_radiance };
-                grad[nc * v + ch] += 2.0 * w * acc[ch];
+                grad[nc * (v - first_vertex) + ch] += 2.0 * w * acc[ch];
             }
         }
     }

@@ -3,6 +3,7 @@
 //! termination; the MLP in batches) and the set of fields is part of the configuration contract.
 
 pub mod grid;
+pub mod grid_step;
 pub mod mlp;
 
 use serde::{Deserialize, Serialize};

@@ -324,7 +324,7 @@ impl GpuSession {
         }
         model.optim.field.m = m;
         model.optim.field.v = v;
-        model.occupancy = Occupancy { res: self.occ_res, bits };
+        model.occupancy = Occupancy::from_bits(self.occ_res, bits);
         Ok(())
     }
 
@@ -745,7 +745,7 @@ impl GpuSession {
     /// The device's occupancy bitfield.
     pub fn occupancy(&self) -> Result<Occupancy, GpuError> {
         let bits: Vec<u64> = self.read(&self.occ, self.occ_words as u64 * 4)?;
-        Ok(Occupancy { res: self.occ_res, bits })
+        Ok(Occupancy::from_bits(self.occ_res, bits))
     }
 
     /// The gradient buffer, `channels + 1` floats per vertex [∂ each channel's raw value…,
