@@ -196,6 +196,13 @@ pub struct TrainConfig {
     /// basins apart: at 0 a trial of 450 steps takes 1.65 s against 3.0 s at 2 (2 cores), and the
     /// reference pass still picks the true basin (0.32° after the run).
     pub search_sh_degree: usize,
+    /// Occupancy threshold of the search's trials; `None` takes the run's `occupancy_threshold`.
+    /// Trials run without the silhouette prior, so on a noisy pass they grow a faint fog over the
+    /// sky that the run's 0.002 keeps: 26.5 samples per ray on `b30` against 6.9 on the
+    /// simulator's reference pass. 0.01 skips it (a trial 3× faster on `b30`) and brings the
+    /// whole `satd train` under 90 s on `b30`, `b60` and bw30, but moved `b60`'s rotation error
+    /// from 8.5° to 16.4° and bw30dim's PSNR down 0.5 dB (0.005: 0.7 dB), so it is not the default.
+    pub search_occupancy_threshold: Option<f32>,
     /// "interleaved" or "ends": the frames each search trial is scored on.
     pub search_probes: SearchProbes,
     /// "photometric" or "silhouette": what the search's trials are scored on.
@@ -325,6 +332,7 @@ impl Default for TrainConfig {
             sweep_search_deg: vec![30.0, 15.0, 90.0],
             sweep_search_steps: 450,
             search_sh_degree: 0,
+            search_occupancy_threshold: None,
             search_probes: SearchProbes::Interleaved,
             search_score: SearchScore::Photometric,
             rays_per_step: 4096,

@@ -325,6 +325,8 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
         // axis led that round. The real run keeps the prior: without it there, floaters in the
         // sky cost SSIM (b30: 0.921 against 0.988).
         background_alpha_weight: 0.0,
+        // See `search_occupancy_threshold` for what the trials' fog costs.
+        occupancy_threshold: cfg.search_occupancy_threshold.unwrap_or(cfg.occupancy_threshold),
         val_every: 0,
         checkpoint_every: 0,
         // `sweep_search_deg` stays as it is: it marks the trial's start as informed, so the
@@ -357,6 +359,15 @@ mod tests {
     use crate::train::camera::CameraKind;
     use crate::train::model::CameraSet;
     use crate::train::run::{camera_lrs, start_is_informed};
+
+    #[test]
+    fn the_trials_take_the_search_occupancy_threshold_or_else_the_runs() {
+        let run = TrainConfig { occupancy_threshold: 0.003, ..TrainConfig::default() };
+        assert_eq!(trial_config(&run, 450).occupancy_threshold, 0.003);
+        let set = TrainConfig { search_occupancy_threshold: Some(0.01), ..run };
+        assert_eq!(trial_config(&set, 450).occupancy_threshold, 0.01);
+        assert_eq!(set.occupancy_threshold, 0.003, "the run keeps its own");
+    }
 
     #[test]
     fn sweep_search_trials_freeze_their_rotations_during_the_warm_up() {
