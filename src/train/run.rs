@@ -12,7 +12,6 @@ use super::composite::apply_appearance;
 use super::cpu::{MarchParams, RayTask};
 use super::encoding::c2f_weights;
 use super::field::grid::GridGradRecord;
-use super::field::grid_step::GridGrad;
 use super::field::Field;
 use super::frames::PreparedFrames;
 use super::gpu::FieldStep;
@@ -21,7 +20,7 @@ use super::occupancy::{occupancy_res, refresh_occupancy, Occupancy};
 use super::priors::{appearance_prior, flyby_scale_prior, pose_anchor_prior, prior_anchor, smoothness_prior};
 use super::registration::{register_frame, RegistrationSchedule};
 use super::rng::{mix, Rng};
-use super::session::Session;
+use super::session::{FieldGrad, Session};
 use super::setup::{grid_res_at, sample_step, Setup};
 use super::{
     Control, CurvePoint, PoseInit, PoseMode, Progress, Registration, StopReason, TrainConfig, TrainError, TrainInput,
@@ -133,35 +132,6 @@ fn pixel_mse(
 /// PSNR in dB of a mean squared error on the normalised scale (peak 1).
 pub(super) fn psnr_from_mse(mse: f64) -> f64 {
     -10.0 * mse.max(1e-20).log10()
-}
-
-/// The field's gradient on the host between a step's rays and its optimiser update.
-pub(super) enum FieldGrad {
-    /// A grid's: the records scattered onto the vertices, the touched ones tracked per slab.
-    Grid(GridGrad),
-    /// The MLP's dense gradient, clipped in place.
-    Mlp(Vec<f32>),
-}
-
-impl FieldGrad {
-    fn for_field(field: &Field) -> FieldGrad {
-        match field {
-            Field::Grid(g) => FieldGrad::Grid(GridGrad::for_grid(g)),
-            Field::Mlp(_) => FieldGrad::Mlp(vec![0.0; field.n_params()]),
-        }
-    }
-
-    /// Makes the gradient non-finite (the NaN-injection hook).
-    fn poison(&mut self) {
-        match self {
-            FieldGrad::Grid(g) => g.poison(),
-            FieldGrad::Mlp(g) => {
-                if let Some(g) = g.first_mut() {
-                    *g = f32::NAN;
-                }
-            }
-        }
-    }
 }
 
 /// Steps between in-memory snapshots that a NaN rolls back to.

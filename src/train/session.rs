@@ -11,11 +11,11 @@ use super::camera::Camera;
 use super::composite::Composite;
 use super::cpu::{self, ChunkOut, MarchParams, RayTask};
 use super::field::grid::DenseGrid;
+use super::field::grid_step::GridGrad;
 use super::field::Field;
 use super::gpu::{FieldStep, GpuSession};
 use super::model::Model;
 use super::occupancy::refresh_occupancy;
-use super::run::FieldGrad;
 use super::TrainError;
 
 /// The backend state of one training run.
@@ -34,6 +34,35 @@ pub(super) struct StepRays {
     pub chunks: Vec<ChunkOut>,
     /// The field gradient's norm before clipping, when the device clipped it itself.
     pub device_field_norm: Option<f64>,
+}
+
+/// The field's gradient on the host between a step's rays and its optimiser update.
+pub(super) enum FieldGrad {
+    /// A grid's: the records scattered onto the vertices, the touched ones tracked per slab.
+    Grid(GridGrad),
+    /// The MLP's dense gradient, clipped in place.
+    Mlp(Vec<f32>),
+}
+
+impl FieldGrad {
+    pub(super) fn for_field(field: &Field) -> FieldGrad {
+        match field {
+            Field::Grid(g) => FieldGrad::Grid(GridGrad::for_grid(g)),
+            Field::Mlp(_) => FieldGrad::Mlp(vec![0.0; field.n_params()]),
+        }
+    }
+
+    /// Makes the gradient non-finite (the NaN-injection hook).
+    pub(super) fn poison(&mut self) {
+        match self {
+            FieldGrad::Grid(g) => g.poison(),
+            FieldGrad::Mlp(g) => {
+                if let Some(g) = g.first_mut() {
+                    *g = f32::NAN;
+                }
+            }
+        }
+    }
 }
 
 impl<'p> Session<'p> {
