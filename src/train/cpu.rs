@@ -235,11 +235,9 @@ fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchPa
         next += 1;
         let z = ray.z_near + (k as f64 + jitter as f64) * mp.step as f64;
         let x = point(ray, z);
-        if let Some(o) = occ {
-            if !o.occupied(x) {
-                next = o.next_after_empty(ray, x, k, mp.step, jitter);
-                continue;
-            }
+        if let Some(skip_to) = occ.and_then(|o| o.next_if_empty(ray, x, k, mp.step, jitter)) {
+            next = skip_to;
+            continue;
         }
         let Some((loc, e)) = grid.eval(x, &sh) else {
             continue;

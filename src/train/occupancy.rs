@@ -1,8 +1,9 @@
 //! The occupancy bitfield: which cells of the box may hold matter, so ray marching skips the empty
 //! sky (instant-ngp's 128³ bitfield, here at the field's own resolution). A sample in an empty
 //! cell whose whole 8³-cell block is empty sends the march to the block's far side, so the sky
-//! costs one test per block rather than one per sample. It is rebuilt from the field every few steps, dilated by one cell so a surface moving
-//! with the poses is not cut off, and kept all-occupied during warm-up. It never changes the value of
+//! costs one test per block rather than one per sample. It is rebuilt from the field every few
+//! steps, dilated by one cell so a surface moving with the poses is not cut off, and kept
+//! all-occupied during warm-up. It never changes the value of
 //! a render, only which samples are evaluated: a sample in an empty cell has α below the threshold.
 //! `refresh_occupancy` is the CPU twin of `shaders/refresh_occupancy.wgsl`.
 
@@ -46,42 +47,62 @@ impl Occupancy {
     /// The occupancy of the given bitfield (`res`³ bits, x fastest).
     pub fn from_bits(res: usize, bits: Vec<u64>) -> Occupancy {
         let nb = res.div_ceil(BLOCK);
-        let mut blocks = vec![false; nb * nb * nb];
+        let mut occ = Occupancy { res, bits, blocks: vec![false; nb * nb * nb] };
         for k in 0..res {
             for j in 0..res {
                 let row = (k * res + j) * res;
                 for bi in 0..nb {
                     let (lo, hi) = (row + bi * BLOCK, row + ((bi + 1) * BLOCK).min(res));
-                    if any_bit(&bits, lo, hi) {
-                        blocks[((k / BLOCK) * nb + j / BLOCK) * nb + bi] = true;
+                    if any_bit(&occ.bits, lo, hi) {
+                        let b = occ.block_of([bi * BLOCK, j, k]);
+                        occ.blocks[b] = true;
                     }
                 }
             }
         }
-        Occupancy { res, bits, blocks }
+        occ
     }
 
-    /// The lattice index to test after sample `k` (position `x` on `ray`, z = z_near + (k + jitter)
-    /// · step) fell in an empty cell: past every later sample inside the same block when the whole
-    /// block is empty, else k + 1. It only skips samples the cell test would reject, so a march
+    /// Index of the block holding a cell.
+    #[inline]
+    fn block_of(&self, cell: [usize; 3]) -> usize {
+        let nb = self.res.div_ceil(BLOCK);
+        let b = cell.map(|c| c / BLOCK);
+        (b[2] * nb + b[1]) * nb + b[0]
+    }
+
+    /// Index of a cell in the bitfield.
+    #[inline]
+    fn index_of(&self, cell: [usize; 3]) -> usize {
+        (cell[2] * self.res + cell[1]) * self.res + cell[0]
+    }
+
+    /// For the march, which tests the sample at lattice index `k` (position `x` on `ray`, z =
+    /// z_near + (k + jitter) · step): None when its cell may hold matter (evaluate it), else the
+    /// next index worth testing, past every later sample inside the same block when the whole
+    /// block is empty, k + 1 otherwise. It only skips samples whose cells are empty, so a march
     /// that uses it evaluates exactly the samples of one that tests every sample.
     #[inline]
-    pub fn next_after_empty(&self, ray: &Ray, x: [f32; 3], k: i64, step: f32, jitter: f32) -> i64 {
-        let (r, nb) = (self.res, self.res.div_ceil(BLOCK));
-        let Some(cell) = self.cell_coords(x) else { return k + 1 };
-        let b = cell.map(|c| c / BLOCK);
-        if self.blocks[(b[2] * nb + b[1]) * nb + b[0]] {
-            return k + 1;
+    pub fn next_if_empty(&self, ray: &Ray, x: [f32; 3], k: i64, step: f32, jitter: f32) -> Option<i64> {
+        let Some(cell) = self.cell_coords(x) else { return Some(k + 1) };
+        let i = self.index_of(cell);
+        if self.bits[i >> 6] >> (i & 63) & 1 == 1 {
+            return None;
         }
+        if self.blocks[self.block_of(cell)] {
+            return Some(k + 1);
+        }
+        let r = self.res as f64;
         let (step, jitter) = (step as f64, jitter as f64);
         let z = ray.z_near + (k as f64 + jitter) * step;
         let mut t_exit = f64::INFINITY;
         for a in 0..3 {
-            let lo = 2.0 * (b[a] * BLOCK) as f64 / r as f64 - 1.0 + BLOCK_MARGIN;
-            let hi = 2.0 * ((b[a] + 1) * BLOCK).min(r) as f64 / r as f64 - 1.0 - BLOCK_MARGIN;
+            let b = cell[a] / BLOCK;
+            let lo = 2.0 * (b * BLOCK) as f64 / r - 1.0 + BLOCK_MARGIN;
+            let hi = 2.0 * ((b + 1) * BLOCK).min(self.res) as f64 / r - 1.0 - BLOCK_MARGIN;
             let p = ray.o[a] + z * ray.d[a];
             if !(p >= lo && p <= hi) {
-                return k + 1;
+                return Some(k + 1);
             }
             if ray.d[a] > 0.0 {
                 t_exit = t_exit.min((hi - ray.o[a]) / ray.d[a]);
@@ -91,11 +112,7 @@ impl Occupancy {
         }
         // Samples k + 1 ..= last lie between this point and the shrunken block's far side.
         let last = ((t_exit - ray.z_near) / step - jitter).floor();
-        if last.is_finite() {
-            (last as i64 + 1).max(k + 1)
-        } else {
-            k + 1
-        }
+        Some(if last.is_finite() { (last as i64 + 1).max(k + 1) } else { k + 1 })
     }
 
     /// Every cell occupied (the state before the first refresh).
@@ -131,7 +148,7 @@ impl Occupancy {
 
     #[inline]
     fn cell_of(&self, x: [f32; 3]) -> Option<usize> {
-        self.cell_coords(x).map(|c| (c[2] * self.res + c[1]) * self.res + c[0])
+        self.cell_coords(x).map(|c| self.index_of(c))
     }
 
     /// Whether the cell holding x may hold matter (false outside the box).
@@ -146,11 +163,9 @@ impl Occupancy {
     /// Mark the cell holding x.
     pub fn mark(&mut self, x: [f32; 3]) {
         if let Some(c) = self.cell_coords(x) {
-            let i = (c[2] * self.res + c[1]) * self.res + c[0];
+            let (i, b) = (self.index_of(c), self.block_of(c));
             self.bits[i >> 6] |= 1 << (i & 63);
-            let nb = self.res.div_ceil(BLOCK);
-            let b = c.map(|c| c / BLOCK);
-            self.blocks[(b[2] * nb + b[1]) * nb + b[0]] = true;
+            self.blocks[b] = true;
         }
     }
 
@@ -318,7 +333,7 @@ mod tests {
                 found.push(k);
                 k += 1;
             } else {
-                k = if skip { occ.next_after_empty(ray, x, k, step, jitter) } else { k + 1 };
+                k = if skip { occ.next_if_empty(ray, x, k, step, jitter).expect("an empty cell") } else { k + 1 };
             }
         }
         (found, tests)

@@ -50,6 +50,12 @@ impl Slabs {
         self.bounds[s] * plane..(self.bounds[s + 1] + 1).min(self.res) * plane
     }
 
+    /// The slabs that work at once in `phase` (0: the even ones, 1: the odd ones), with the
+    /// vertices each writes.
+    fn phase(&self, phase: usize) -> Vec<(usize, std::ops::Range<usize>)> {
+        (phase..self.len()).step_by(2).map(|s| (s, self.written_vertices(s))).collect()
+    }
+
     fn of_record(&self, rec: &GridGradRecord) -> usize {
         self.slab_of_plane[rec.loc.base as usize / (self.res * self.res)] as usize
     }
@@ -135,29 +141,28 @@ impl GridGrad {
         let GridGrad { grad, channels, stamp, touched, slabs } = self;
         let buckets: Vec<ChunkBuckets> = chunks.par_iter().map(|c| ChunkBuckets::new(c, slabs)).collect();
         for phase in 0..2 {
-            let ids: Vec<usize> = (phase..slabs.len()).step_by(2).collect();
-            let grads = split_ranges_mut(grad, ids.iter().map(|&s| slabs.written_vertices(s)), *channels);
-            let stamps = split_ranges_mut(stamp, ids.iter().map(|&s| slabs.written_vertices(s)), 1);
-            let lists = touched.iter_mut().skip(phase).step_by(2);
-            ids.par_iter().zip(grads).zip(stamps).zip(lists.collect::<Vec<_>>()).for_each(
-                |(((&s, grad), stamp), list)| {
-                    let first = slabs.written_vertices(s).start;
-                    for (records, b) in chunks.iter().zip(&buckets) {
-                        for &i in b.of_slab(s) {
-                            grid.scatter_into_part(&records[i as usize], grad, first, |v| {
-                                let slot = &mut stamp[v as usize - first];
-                                if *slot != step {
-                                    *slot = step;
-                                    list.push(v);
-                                }
-                            });
-                        }
+            let slabs_now = slabs.phase(phase);
+            let ranges = || slabs_now.iter().map(|(_, r)| r.clone());
+            let grads = split_ranges_mut(grad, ranges(), *channels);
+            let stamps = split_ranges_mut(stamp, ranges(), 1);
+            let lists: Vec<&mut Vec<u32>> = touched.iter_mut().skip(phase).step_by(2).collect();
+            slabs_now.par_iter().zip(grads).zip(stamps).zip(lists).for_each(|((((s, written), grad), stamp), list)| {
+                let (s, first) = (*s, written.start);
+                for (records, b) in chunks.iter().zip(&buckets) {
+                    for &i in b.of_slab(s) {
+                        grid.scatter_into_part(&records[i as usize], grad, first, |v| {
+                            let slot = &mut stamp[v as usize - first];
+                            if *slot != step {
+                                *slot = step;
+                                list.push(v);
+                            }
+                        });
                     }
-                    // TV reads only the values: a vertex's term can go in before the odd phase's
-                    // records add to the same vertex.
-                    grid.add_tv_grad_into_part(list, grad, first, tv[0], tv[1]);
-                },
-            );
+                }
+                // TV reads only the values: a vertex's term can go in before the odd phase's
+                // records add to the same vertex.
+                grid.add_tv_grad_into_part(list, grad, first, tv[0], tv[1]);
+            });
         }
     }
 
@@ -194,28 +199,25 @@ impl GridGrad {
         channel_lr: &[f64],
         scale: f32,
     ) {
-        let sizes = adam.next_sparse_step(hp, channel_lr);
         let nc = self.channels;
-        let n_ch = sizes.steps.len().max(1);
+        assert_eq!(channel_lr.len(), nc, "one learning rate per grid channel");
+        let sizes = adam.next_sparse_step(hp, channel_lr);
         let GridGrad { grad, touched, slabs, .. } = self;
         for phase in 0..2 {
-            let ids: Vec<usize> = (phase..slabs.len()).step_by(2).collect();
-            let ranges = || ids.iter().map(|&s| slabs.written_vertices(s));
+            let slabs_now = slabs.phase(phase);
+            let ranges = || slabs_now.iter().map(|(_, r)| r.clone());
             let grads = split_ranges_mut(grad, ranges(), nc);
             let params = split_ranges_mut(values, ranges(), nc);
             let ms = split_ranges_mut(&mut adam.m, ranges(), nc);
             let vs = split_ranges_mut(&mut adam.v, ranges(), nc);
             let lists: Vec<&mut Vec<u32>> = touched.iter_mut().skip(phase).step_by(2).collect();
-            let parts = grads.into_iter().zip(params).zip(ms).zip(vs).zip(lists).zip(&ids);
-            parts.collect::<Vec<_>>().into_par_iter().for_each(|(((((grad, params), m), v), list), &s)| {
-                let first = slabs.written_vertices(s).start;
+            let parts = grads.into_iter().zip(params).zip(ms).zip(vs).zip(lists).zip(&slabs_now);
+            parts.collect::<Vec<_>>().into_par_iter().for_each(|(((((grad, params), m), v), list), (_, written))| {
                 for &vertex in list.iter() {
-                    let base = (vertex as usize - first) * nc;
+                    let base = (vertex as usize - written.start) * nc;
                     for ch in 0..nc {
                         let i = base + ch;
-                        // The global parameter index's channel, as `step_sparse_channels` takes it.
-                        let channel = (vertex as usize * nc + ch) % n_ch;
-                        sizes.update(&mut params[i], &mut m[i], &mut v[i], grad[i] * scale, channel);
+                        sizes.update(&mut params[i], &mut m[i], &mut v[i], grad[i] * scale, ch);
                         grad[i] = 0.0;
                     }
                 }
