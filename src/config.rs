@@ -115,6 +115,7 @@ struct RawIngest {
     follow_links_outside: bool,
     max_frames_per_file: i64,
     max_header_cards: i64,
+    max_header_kib: i64,
     max_gz_expansion: i64,
     max_decompressed_mib: i64,
 }
@@ -130,6 +131,7 @@ impl Default for RawIngest {
             follow_links_outside: false,
             max_frames_per_file: reader.limits.max_frames_per_file as i64,
             max_header_cards: reader.limits.max_header_cards as i64,
+            max_header_kib: (reader.limits.max_header_bytes >> 10) as i64,
             max_gz_expansion: reader.limits.max_gz_expansion as i64,
             max_decompressed_mib: (reader.limits.max_decompressed_bytes >> 20) as i64,
         }
@@ -577,6 +579,7 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
             )? as u64,
             max_header_cards: c.range_int("ingest.max_header_cards", raw.ingest.max_header_cards, 36, 1_000_000)?
                 as usize,
+            max_header_bytes: (c.range_int("ingest.max_header_kib", raw.ingest.max_header_kib, 4, 1 << 20)? as u64) << 10,
             max_gz_expansion: c.range_int("ingest.max_gz_expansion", raw.ingest.max_gz_expansion, 2, 100_000)? as u64,
             max_decompressed_bytes: (c.range_int(
                 "ingest.max_decompressed_mib",

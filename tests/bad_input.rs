@@ -736,6 +736,42 @@ fn small_files_that_would_cost_gigabytes_are_refused_naming_their_limit() {
     bytes.extend(vec![0u8; 2880]);
     let p = c.write("cards.fits", &bytes);
     expect_rejected(&p, &["header has 2001 cards, more than the limit of 2000 (ingest.max_header_cards)"]);
+    // The same header's 1996 padding cards hold 31 936 bytes of keywords and values: within the
+    // default byte limit, beyond a 16 KiB one once the card count is no longer what refuses it.
+    let bytes_only = ReaderConfig {
+        limits: ingest::ReadLimits { max_header_cards: 1_000_000, max_header_bytes: 16 << 10, ..Default::default() },
+        ..Default::default()
+    };
+    let err = ingest::read_frames(&p, &bytes_only).err().map(|e| e.reason()).unwrap_or_default();
+    assert!(err.contains("more than the limit of 16 KiB (ingest.max_header_kib)"), "{err}");
+    // A sidecar's values may be of any length: a raw frame whose sidecar carries one 300 KiB
+    // value, and a SER video's, are refused by the byte limit, not held in every frame.
+    let long = format!("width = 1\nheight = 1\nNOTES = \"{}\"\n", "x".repeat(300 << 10));
+    let raw_frame = c.write("long.raw", &[0u8, 0]);
+    c.write("long.toml", long.as_bytes());
+    expect_rejected(&raw_frame, &["sidecar", "long.toml", "larger than the header limit of 256 KiB (ingest.max_header_kib)"]);
+    let video = c.dir.path().join("video.ser");
+    ser::write(&video, 1, 1, &[vec![1u16], vec![2u16]], None, &SerInfo::default()).unwrap();
+    c.write("video.ser.toml", format!("NOTES = \"{}\"\n", "x".repeat(300 << 10)).as_bytes());
+    expect_rejected(&video, &["video.ser.toml", "larger than the header limit of 256 KiB (ingest.max_header_kib)"]);
+    // The limit is the key's: 40 values of 4 KiB each (a 160 KiB sidecar) are read under a
+    // 200 KiB limit into every frame, and refused under 150 KiB.
+    let many: String = (0..40).map(|i| format!("K{i} = \"{}\"\n", "y".repeat(4 << 10))).collect();
+    c.write("video.ser.toml", many.as_bytes());
+    let roomy = ReaderConfig {
+        limits: ingest::ReadLimits { max_header_bytes: 200 << 10, ..Default::default() },
+        ..Default::default()
+    };
+    let frames = ingest::read_frames(&video, &roomy).expect("within 200 KiB");
+    assert_eq!(frames.len(), 2);
+    assert_eq!(frames[1].meta.header.iter().find(|(k, _)| k == "K39").map(|(_, v)| v.len()), Some(4 << 10));
+    drop(frames);
+    let tight = ReaderConfig {
+        limits: ingest::ReadLimits { max_header_bytes: 150 << 10, ..Default::default() },
+        ..Default::default()
+    };
+    let err = ingest::read_frames(&video, &tight).err().map(|e| e.reason()).unwrap_or_default();
+    assert!(err.contains("larger than the header limit of 150 KiB"), "{err}");
     // Each refusal came without holding the claimed sizes: far below the bomb's 512 MiB.
     assert!(peak_rss_kib() < 400 * 1024, "peak RSS {} KiB", peak_rss_kib());
 }

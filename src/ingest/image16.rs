@@ -38,7 +38,7 @@ fn decode(path: &Path) -> Result<DynamicImage, IngestError> {
 
 /// Reads a PNG or TIFF frame (and its optional sidecar).
 pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> {
-    let sidecar = raw::optional_sidecar(path)?;
+    let sidecar = raw::optional_sidecar(path, &cfg.limits)?;
     let img = decode(path)?;
     let (width, height) = (img.width() as usize, img.height() as usize);
     let mut warnings = Vec::new();
@@ -61,7 +61,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
                     reason: format!("sidecar says {}x{}, image is {width}x{height}", sc.width, sc.height),
                 });
             }
-            sc.fill_meta(&mut meta, cfg);
+            sc.fill_meta(&mut meta, cfg, path)?;
         }
         None => super::header::fill_meta(&mut meta, &[], cfg),
     }

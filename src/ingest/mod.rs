@@ -68,9 +68,13 @@ impl Default for ReaderConfig {
 pub struct ReadLimits {
     /// Frames one file (SER video, FITS cube) may hold: `ingest.max_frames_per_file`.
     pub max_frames_per_file: u64,
-    /// Header cards one FITS image may carry (every frame of a cube keeps them); a card is 80
-    /// bytes, so this caps the header's bytes too: `ingest.max_header_cards`.
+    /// Header cards one frame may carry (every frame of a cube or a video keeps them):
+    /// `ingest.max_header_cards`.
     pub max_header_cards: usize,
+    /// Bytes of keywords and values one frame's header may hold, and the most a sidecar file may
+    /// be: `ingest.max_header_kib`. The card count alone does not bound them, since a sidecar's
+    /// values (and a FITS string continued over CONTINUE cards) may be of any length.
+    pub max_header_bytes: u64,
     /// How many times its own size a `.fits.gz` may inflate to (at least 64 KiB):
     /// `ingest.max_gz_expansion`.
     pub max_gz_expansion: u64,
@@ -86,6 +90,7 @@ impl Default for ReadLimits {
         ReadLimits {
             max_frames_per_file: 10_000,
             max_header_cards: 2_000,
+            max_header_bytes: 256 << 10,
             max_gz_expansion: 200,
             max_decompressed_bytes: 8 << 30,
         }
@@ -106,13 +111,26 @@ impl ReadLimits {
         Ok(())
     }
 
-    pub fn check_header_cards(&self, n_cards: usize, path: &Path) -> Result<(), IngestError> {
-        if n_cards > self.max_header_cards {
+    /// Refuses a header of more cards or more keyword and value bytes than the limits allow.
+    pub fn check_header(&self, cards: &[(String, String)], path: &Path) -> Result<(), IngestError> {
+        if cards.len() > self.max_header_cards {
             return Err(IngestError::Unsupported {
                 path: path.to_path_buf(),
                 reason: format!(
-                    "its header has {n_cards} cards, more than the limit of {} (ingest.max_header_cards)",
+                    "its header has {} cards, more than the limit of {} (ingest.max_header_cards)",
+                    cards.len(),
                     self.max_header_cards
+                ),
+            });
+        }
+        let bytes: u64 = cards.iter().map(|(k, v)| (k.len() + v.len()) as u64).sum();
+        if bytes > self.max_header_bytes {
+            return Err(IngestError::Unsupported {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "its header holds {bytes} bytes of keywords and values, more than the limit of {} KiB \
+                     (ingest.max_header_kib)",
+                    self.max_header_bytes >> 10
                 ),
             });
         }

@@ -16,9 +16,12 @@
 //! size is the only structural evidence of a complete frame. This module does not guess shapes from
 //! sizes and never reads a raw file without its sidecar.
 
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use super::{header, make_frame, write_atomically, write_bytes_atomically, HeaderValue, IngestError, ReaderConfig};
+use super::{
+    header, make_frame, write_atomically, write_bytes_atomically, HeaderValue, IngestError, ReadLimits, ReaderConfig,
+};
 use crate::frame::{Frame, FrameMeta, SampleType, SourceFormat};
 use crate::time::UtcTime;
 
@@ -173,8 +176,9 @@ impl RawSidecar {
     }
 
     /// Fills a frame's metadata from the sidecar: extra keys and time/exposure as header cards,
-    /// parsed like any header, then the explicit `target` (which wins over header keys).
-    pub fn fill_meta(&self, meta: &mut FrameMeta, cfg: &ReaderConfig) {
+    /// parsed like any header, then the explicit `target` (which wins over header keys). Cards
+    /// beyond the header limits refuse the frame (`path` names it).
+    pub fn fill_meta(&self, meta: &mut FrameMeta, cfg: &ReaderConfig, path: &Path) -> Result<(), IngestError> {
         let mut cards: Vec<(String, String)> =
             self.extra.iter().map(|(k, v)| (k.to_ascii_uppercase(), v.to_text())).collect();
         if let Some(t) = self.time {
@@ -183,6 +187,7 @@ impl RawSidecar {
         if let Some(x) = self.exposure_s {
             cards.push(("EXPTIME".into(), format!("{x:?}")));
         }
+        cfg.limits.check_header(&cards, path)?;
         header::fill_meta(meta, &cards, cfg);
         if self.time.is_some() {
             meta.time_source = Some("sidecar time".to_string());
@@ -190,6 +195,7 @@ impl RawSidecar {
         if let Some(target) = self.target.as_ref().filter(|t| !t.trim().is_empty()) {
             header::set_target(meta, target.trim(), "sidecar target");
         }
+        Ok(())
     }
 }
 
@@ -205,26 +211,44 @@ pub fn find_sidecar(path: &Path) -> Option<PathBuf> {
     full.is_file().then_some(full)
 }
 
-fn load_sidecar(path: &Path, require_shape: bool) -> Result<Option<RawSidecar>, IngestError> {
+fn load_sidecar(path: &Path, require_shape: bool, limits: &ReadLimits) -> Result<Option<RawSidecar>, IngestError> {
     let Some(sc_path) = find_sidecar(path) else {
         return Ok(None);
     };
-    let text = std::fs::read_to_string(&sc_path).map_err(|e| IngestError::Sidecar {
+    let unreadable = |e: std::io::Error| IngestError::Sidecar {
         path: path.to_path_buf(),
         reason: format!("sidecar {} cannot be read: {e}", sc_path.display()),
-    })?;
+    };
+    // Read through a cap rather than by its stated length, so that a sidecar still growing (or a
+    // link to an endless file) cannot make the reader hold more than the header limit.
+    let mut text = String::new();
+    std::fs::File::open(&sc_path)
+        .map_err(unreadable)?
+        .take(limits.max_header_bytes + 1)
+        .read_to_string(&mut text)
+        .map_err(unreadable)?;
+    if text.len() as u64 > limits.max_header_bytes {
+        return Err(IngestError::Unsupported {
+            path: path.to_path_buf(),
+            reason: format!(
+                "sidecar {} is larger than the header limit of {} KiB (ingest.max_header_kib)",
+                sc_path.display(),
+                limits.max_header_bytes >> 10
+            ),
+        });
+    }
     RawSidecar::parse(&text, &sc_path, require_shape)
         .map(Some)
         .map_err(|e| IngestError::Sidecar { path: path.to_path_buf(), reason: e.reason() })
 }
 
-/// The optional sidecar of an image frame (PNG/TIFF).
-pub(crate) fn optional_sidecar(path: &Path) -> Result<Option<RawSidecar>, IngestError> {
-    load_sidecar(path, false)
+/// The optional sidecar of an image frame (PNG/TIFF) or a SER video.
+pub(crate) fn optional_sidecar(path: &Path, limits: &ReadLimits) -> Result<Option<RawSidecar>, IngestError> {
+    load_sidecar(path, false, limits)
 }
 
-fn required_sidecar(path: &Path) -> Result<RawSidecar, IngestError> {
-    load_sidecar(path, true)?.ok_or_else(|| {
+fn required_sidecar(path: &Path, limits: &ReadLimits) -> Result<RawSidecar, IngestError> {
+    load_sidecar(path, true, limits)?.ok_or_else(|| {
         let stem = path.with_extension("toml");
         IngestError::Sidecar {
             path: path.to_path_buf(),
@@ -253,7 +277,7 @@ fn size_error(path: &Path, sc: &RawSidecar, len: u64) -> IngestError {
 
 /// Reads a raw frame using its sidecar.
 pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> {
-    let sc = required_sidecar(path)?;
+    let sc = required_sidecar(path, &cfg.limits)?;
     let len = super::file_len(path)?;
     if Some(len) != sc.data_len() {
         return Err(size_error(path, &sc, len));
@@ -270,14 +294,15 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     let mut meta = FrameMeta::for_path(path);
     meta.format = Some(SourceFormat::Raw);
     meta.sample_type = Some(if sc.bit_depth == 8 { SampleType::U8 } else { SampleType::U16 });
-    sc.fill_meta(&mut meta, cfg);
+    sc.fill_meta(&mut meta, cfg, path)?;
     let n = sc.width * sc.height;
     Ok(vec![make_frame(path, sc.width, sc.height, pixels, vec![true; n], meta)?])
 }
 
-/// The raw file's size matches its sidecar.
+/// The raw file's size matches its sidecar. A completeness hint for the watcher, so it reads the
+/// sidecar under the default limits; the read itself applies the configured ones.
 pub fn check_complete(path: &Path) -> Result<(), IngestError> {
-    let sc = required_sidecar(path)?;
+    let sc = required_sidecar(path, &ReadLimits::default())?;
     let len = super::file_len(path)?;
     if Some(len) != sc.data_len() {
         return Err(size_error(path, &sc, len));

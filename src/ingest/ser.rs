@@ -323,7 +323,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
         ("BITDEPTH".into(), h.depth.to_string()),
     ];
     // The sidecar's cards go before the header's strings: the first card of a keyword wins.
-    let sidecar = super::raw::optional_sidecar(path)?;
+    let sidecar = super::raw::optional_sidecar(path, &cfg.limits)?;
     if let Some(sc) = &sidecar {
         check_sidecar_shape(sc, &h, path)?;
         cards.extend(sidecar_cards(sc, path, &mut warnings));
@@ -339,6 +339,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     let mut base = FrameMeta::for_path(path);
     base.format = Some(SourceFormat::Ser);
     base.sample_type = Some(if h.bytes_per_pixel() == 1 { SampleType::U8 } else { SampleType::U16 });
+    cfg.limits.check_header(&cards, path)?;
     header::fill_meta(&mut base, &cards, cfg);
     if header_time.is_some() {
         base.time_source = Some("SER DateTimeUTC".to_string());

@@ -165,7 +165,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
     mem.move_to(image.index, path)?;
     let sample_type = sample_type(bitpix, image);
     let cards = metadata_cards(&layout, image);
-    cfg.limits.check_header_cards(cards.len(), path)?;
+    cfg.limits.check_header(&cards, path)?;
     let mut base = FrameMeta::for_path(path);
     base.format = Some(SourceFormat::Fits);
     base.sample_type = Some(sample_type);
