@@ -120,13 +120,16 @@ fn grid_train_chunk(
         let d_pred = 2.0 * weight * err * p.inv_n_rays;
         let d_c = gain * d_pred;
         let d_lg = gain * intensity * d_pred;
+        // The α priors (`cpu::alpha_priors`).
         var d_alpha = 0.0;
         var prior = 0.0;
         if p.bg_alpha_weight > 0.0 && ray.target_value < f.sky_below {
             d_alpha = 2.0 * p.bg_alpha_weight * alpha_total * p.inv_n_rays;
-        }
-        if d_alpha != 0.0 {
             prior = p.bg_alpha_weight * alpha_total * alpha_total;
+        }
+        if p.opacity_weight > 0.0 {
+            d_alpha += p.opacity_weight * (1.0 - 2.0 * alpha_total) * p.inv_n_rays;
+            prior += p.opacity_weight * alpha_total * (1.0 - alpha_total);
         }
         sums = vec3<f32>(weight * err * err, prior, f32(n));
 

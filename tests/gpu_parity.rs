@@ -158,6 +158,7 @@ fn march_params(camera_grads: bool, per_frame: bool) -> MarchParams {
         field_grads: true,
         bg_alpha_weight: 0.1,
         bg_threshold: 0.05,
+        opacity_weight: 0.05,
         frame_weight,
         sky_below,
     }

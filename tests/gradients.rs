@@ -420,6 +420,7 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
         field_grads: true,
         bg_alpha_weight: 0.3,
         bg_threshold: 0.05,
+        opacity_weight: 0.2,
         frame_weight: vec![3.0],
         sky_below: vec![0.2],
     };

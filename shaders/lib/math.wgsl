@@ -21,6 +21,11 @@ struct March {
     use_occ: u32,
     page_vertices: u32,
     n_frames: u32,
+    // Opacity prior α(1 − α) on every ray (host: `MarchParams::opacity_weight`), then padding.
+    opacity_weight: f32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 }
 
 // One frame: its camera as an affine map of the pixel index (ray(u, v) = o0 + u·ou + v·ov,

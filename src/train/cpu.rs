@@ -90,6 +90,8 @@ pub struct MarchParams {
     /// `bg_threshold`) add `bg_alpha_weight · α²`.
     pub bg_alpha_weight: f32,
     pub bg_threshold: f32,
+    /// Opacity prior: every ray adds `opacity_weight · α(1 − α)` (`TrainConfig::opacity_prior_weight`).
+    pub opacity_weight: f32,
     /// Per frame: the weight of its squared residuals (empty: 1 for every frame; see
     /// `TrainConfig::photometric_loss`).
     pub frame_weight: Vec<f32>,
@@ -254,15 +256,23 @@ fn march_grid(grid: &DenseGrid, occ: Option<&Occupancy>, ray: &Ray, mp: &MarchPa
     }
 }
 
-/// ∂/∂α of the silhouette prior: sky pixels (target below the threshold) should see no matter.
-/// Without it a semi-transparent fog explains the frames from wrong poses and the poses never move.
+/// The α priors of one ray, value and ∂/∂α (already divided by the ray count): the silhouette
+/// prior (sky pixels, target below the threshold, should see no matter; without it a
+/// semi-transparent fog explains the frames from wrong poses and the poses never move) and the
+/// opacity prior α(1 − α) on every ray.
 #[inline]
-fn silhouette_grad(comp: &Composite, task: &RayTask, mp: &MarchParams, inv_n_rays: f32) -> f32 {
+fn alpha_priors(comp: &Composite, task: &RayTask, mp: &MarchParams, inv_n_rays: f32) -> (f32, f32) {
+    let a = comp.alpha;
+    let (mut value, mut d_alpha) = (0.0, 0.0);
     if mp.bg_alpha_weight > 0.0 && task.target < mp.sky_threshold(task.frame as usize) {
-        2.0 * mp.bg_alpha_weight * comp.alpha * inv_n_rays
-    } else {
-        0.0
+        value += mp.bg_alpha_weight * a * a;
+        d_alpha += 2.0 * mp.bg_alpha_weight * a * inv_n_rays;
     }
+    if mp.opacity_weight > 0.0 {
+        value += mp.opacity_weight * a * (1.0 - a);
+        d_alpha += mp.opacity_weight * (1.0 - 2.0 * a) * inv_n_rays;
+    }
+    (value, d_alpha)
 }
 
 /// Forward and backward of a chunk of training rays through a grid field.
@@ -292,10 +302,8 @@ pub fn grid_train_chunk(
         out.sq_err += (weight * err) as f64 * err as f64;
         let d_pred = 2.0 * weight * err * inv_n_rays;
         let (d_c, d_lg, d_off) = appearance_backward(comp.intensity, app.log_gain as f32, d_pred);
-        let d_alpha = silhouette_grad(&comp, task, mp, inv_n_rays);
-        if d_alpha != 0.0 {
-            out.prior += (mp.bg_alpha_weight * comp.alpha * comp.alpha) as f64;
-        }
+        let (prior, d_alpha) = alpha_priors(&comp, task, mp, inv_n_rays);
+        out.prior += prior as f64;
         let n = buf.sigma.len();
         buf.d_sigma.resize(n, 0.0);
         buf.d_radiance.resize(n, 0.0);
@@ -463,10 +471,8 @@ pub fn mlp_train_chunk(
         let (d_c, d_lg, d_off) =
             appearance_backward(comp.intensity, app.log_gain as f32, 2.0 * weight * err * inv_n_rays);
         d_app.push((d_lg as f64, d_off as f64));
-        let d_alpha = silhouette_grad(&comp, task, mp, inv_n_rays);
-        if d_alpha != 0.0 {
-            out.prior += (mp.bg_alpha_weight * comp.alpha * comp.alpha) as f64;
-        }
+        let (prior, d_alpha) = alpha_priors(&comp, task, mp, inv_n_rays);
+        out.prior += prior as f64;
         composite_backward(
             Samples { sigma: &sigma[s.clone()], radiance: &radiance[s.clone()], delta: &delta, z: &batch.z[s.clone()] },
             &comp,

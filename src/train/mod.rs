@@ -273,6 +273,14 @@ pub struct TrainConfig {
     /// glinting wing from counting as sky.
     pub background_alpha_weight: f64,
     pub background_threshold: f64,
+    /// Opacity prior: weight of α(1 − α) on every ray (0 = off), pushing each pixel's accumulated
+    /// opacity towards empty or opaque, so that a semi-transparent fog cannot explain the frames
+    /// from wrong poses. Unlike the silhouette prior it does not carve a dark surface away: black
+    /// matter in front of black sky is as cheap as empty space.
+    pub opacity_prior_weight: f64,
+    /// The opacity prior's weight in the sweep search's trials (they run without the silhouette
+    /// prior, see `search::trial_config`).
+    pub search_opacity_prior_weight: f64,
     /// Weight of the second-difference smoothness prior on poses over time.
     pub smoothness_weight: f64,
     /// pose_init = "flyby": weight of the prior holding each frame's residual ln-scale at the pass
@@ -358,6 +366,8 @@ impl Default for TrainConfig {
             min_improvement: 2e-3,
             background_alpha_weight: 0.1,
             background_threshold: 0.01,
+            opacity_prior_weight: 0.0,
+            search_opacity_prior_weight: 0.0,
             smoothness_weight: 1e-2,
             flyby_scale_weight: 1.0,
             c2f_start: 0.1,
@@ -469,6 +479,13 @@ impl TrainConfig {
         }
         if !(self.flyby_scale_weight >= 0.0 && self.flyby_scale_weight.is_finite()) {
             return bad("flyby_scale_weight must be a finite non-negative number");
+        }
+        for (name, w) in
+            [("opacity_prior_weight", self.opacity_prior_weight), ("search_opacity_prior_weight", self.search_opacity_prior_weight)]
+        {
+            if !(w >= 0.0 && w.is_finite()) {
+                return Err(TrainError::Config(format!("{name} must be a finite non-negative number")));
+            }
         }
         if !(0.0..0.5).contains(&self.val_fraction) {
             return bad("val_fraction must be in [0, 0.5)");

@@ -50,6 +50,7 @@ pub fn render_params(model: &Model, width: usize, height: usize) -> MarchParams 
         field_grads: false,
         bg_alpha_weight: 0.0,
         bg_threshold: 0.0,
+        opacity_weight: 0.0,
         frame_weight: Vec::new(),
         sky_below: Vec::new(),
     }

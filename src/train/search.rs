@@ -325,6 +325,7 @@ fn trial_config(cfg: &TrainConfig, steps: u64) -> TrainConfig {
         // axis led that round. The real run keeps the prior: without it there, floaters in the
         // sky cost SSIM (b30: 0.921 against 0.988).
         background_alpha_weight: 0.0,
+        opacity_prior_weight: cfg.search_opacity_prior_weight,
         // See `search_occupancy_threshold` for what the trials' fog costs.
         occupancy_threshold: cfg.search_occupancy_threshold.unwrap_or(cfg.occupancy_threshold),
         val_every: 0,

@@ -26,6 +26,9 @@ pub struct MarchUniform {
     pub use_occ: u32,
     pub page_vertices: u32,
     pub n_frames: u32,
+    /// `MarchParams::opacity_weight`; then padding to the uniform's 16-byte multiple.
+    pub opacity_weight: f32,
+    pub pad: [u32; 3],
 }
 
 /// `Frame`: a frame's camera as an affine map of the pixel index, its appearance and its loss terms.
@@ -151,7 +154,7 @@ pub const fn grad_stride(channels: usize) -> usize {
 }
 
 const _: () = {
-    assert!(std::mem::size_of::<MarchUniform>() == 64);
+    assert!(std::mem::size_of::<MarchUniform>() == 80);
     assert!(std::mem::size_of::<GpuFrame>() == 128);
     assert!(std::mem::size_of::<GpuTask>() == 32);
     assert!(std::mem::size_of::<GpuRay>() == 64);

@@ -408,6 +408,7 @@ impl GpuSession {
             width: mp.width as u32,
             height: mp.height as u32,
             bg_alpha_weight: mp.bg_alpha_weight,
+            opacity_weight: mp.opacity_weight,
             channels: self.channels as u32,
             inv_n_rays: 1.0 / n_rays.max(1) as f32,
             camera_grads: mp.camera_grads as u32,
@@ -415,6 +416,7 @@ impl GpuSession {
             use_occ: use_occupancy as u32,
             page_vertices: self.page_vertices as u32,
             n_frames: self.n_frames as u32,
+            pad: [0; 3],
         }
     }
 
