@@ -579,7 +579,8 @@ fn resolve(raw: RawConfig, c: &Checker, origin: &str) -> Result<Config, ConfigEr
             )? as u64,
             max_header_cards: c.range_int("ingest.max_header_cards", raw.ingest.max_header_cards, 36, 1_000_000)?
                 as usize,
-            max_header_bytes: (c.range_int("ingest.max_header_kib", raw.ingest.max_header_kib, 4, 1 << 20)? as u64) << 10,
+            max_header_bytes: (c.range_int("ingest.max_header_kib", raw.ingest.max_header_kib, 4, 1 << 20)? as u64)
+                << 10,
             max_gz_expansion: c.range_int("ingest.max_gz_expansion", raw.ingest.max_gz_expansion, 2, 100_000)? as u64,
             max_decompressed_bytes: (c.range_int(
                 "ingest.max_decompressed_mib",

@@ -21,6 +21,20 @@ pub struct Frame {
     pub meta: FrameMeta,
 }
 
+/// A frame's shape and metadata without its pixels: what the catalog records of each frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameInfo {
+    pub width: usize,
+    pub height: usize,
+    pub meta: FrameMeta,
+}
+
+impl From<Frame> for FrameInfo {
+    fn from(frame: Frame) -> FrameInfo {
+        FrameInfo { width: frame.width, height: frame.height, meta: frame.meta }
+    }
+}
+
 impl Frame {
     /// A frame with every pixel valid.
     pub fn new(width: usize, height: usize, pixels: Vec<f32>, meta: FrameMeta) -> Self {

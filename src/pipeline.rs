@@ -246,30 +246,39 @@ impl KnownCameras {
     }
 }
 
-/// Reads the pass's frames from their files (frame `frame_in_file` of each). Each file is decoded
-/// once, however many of the pass's frames it holds (a SER video holds them all).
+/// Reads the pass's frames from their files (frame `frame_in_file` of each). Each file is opened
+/// once, however many of the pass's frames it holds, and only those frames are decoded: a SER
+/// video of a whole night holds thousands, of which a pass keeps at most `preprocess.max_frames`.
 pub fn load_frames(input: &PassInput, reader: &ReaderConfig) -> Result<Vec<Frame>, PipelineError> {
-    let mut decoded: std::collections::HashMap<&Path, Vec<Option<Frame>>> = std::collections::HashMap::new();
-    let mut frames = Vec::with_capacity(input.frames.len());
+    let read_err = |path: &Path, reason: String| PipelineError::Read { path: path.to_path_buf(), reason };
+    // Files in the order of the pass's first frame in each, so that an error names the earliest.
+    let mut files: Vec<(&Path, std::collections::BTreeSet<u32>)> = Vec::new();
+    let mut file_of: HashMap<&Path, usize> = HashMap::new();
     for rec in &input.frames {
-        let read_err = |reason: String| PipelineError::Read { path: rec.path.clone(), reason };
-        let from_file = match decoded.entry(rec.path.as_path()) {
-            std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-            std::collections::hash_map::Entry::Vacant(e) => {
-                let all = ingest::read_frames(&rec.path, reader).map_err(|e| read_err(e.to_string()))?;
-                e.insert(all.into_iter().map(Some).collect())
-            }
-        };
-        let idx = rec.frame_in_file as usize;
-        let n_in_file = from_file.len();
-        let frame = from_file
-            .get_mut(idx)
-            .ok_or_else(|| read_err(format!("catalogued frame {idx} but the file now holds {n_in_file}")))?
-            .take()
-            .ok_or_else(|| read_err(format!("frame {idx} is catalogued twice in this pass")))?;
-        frames.push(frame);
+        let k = *file_of.entry(rec.path.as_path()).or_insert_with(|| {
+            files.push((rec.path.as_path(), Default::default()));
+            files.len() - 1
+        });
+        if !files[k].1.insert(rec.frame_in_file) {
+            return Err(read_err(&rec.path, format!("frame {} is catalogued twice in this pass", rec.frame_in_file)));
+        }
     }
-    Ok(frames)
+    let mut decoded: HashMap<&Path, HashMap<u32, Frame>> = HashMap::with_capacity(files.len());
+    for (path, indices) in &files {
+        let frames = ingest::read_frames_at(path, reader, indices).map_err(|e| read_err(path, e.to_string()))?;
+        decoded.insert(path, frames.into_iter().map(|f| (f.meta.index_in_file, f)).collect());
+    }
+    input
+        .frames
+        .iter()
+        .map(|rec| {
+            let idx = rec.frame_in_file;
+            decoded
+                .get_mut(rec.path.as_path())
+                .and_then(|from_file| from_file.remove(&idx))
+                .ok_or_else(|| read_err(&rec.path, format!("catalogued frame {idx} but the file no longer holds it")))
+        })
+        .collect()
 }
 
 /// At most `max` of `items` (a pass's frames in time order), evenly spaced from the first to the
@@ -785,7 +794,51 @@ mod frame_name_tests {
 
 #[cfg(test)]
 mod tests {
-    use super::evenly_spaced;
+    use super::{evenly_spaced, load_frames, PassInput, PipelineError};
+    use crate::catalog::{FrameRecord, FrameStatus};
+    use crate::group::PassId;
+    use crate::ingest::{self, ser, ReaderConfig};
+    use crate::time::UtcTime;
+
+    #[test]
+    fn a_pass_reads_its_own_frames_of_a_video_in_pass_order_and_names_what_is_missing() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("night.ser");
+        let frames: Vec<Vec<u16>> = (0..6).map(|k| (0..40).map(|i| (100 * k + i) as u16).collect()).collect();
+        ser::write(&path, 8, 5, &frames, None, &ser::SerInfo::default()).unwrap();
+        let t0 = UtcTime::parse_iso("2026-12-11T14:40:00").unwrap();
+        let input = |indices: &[u32]| PassInput {
+            pass_id: PassId::new("99001", t0),
+            target: "99001".into(),
+            frames: indices
+                .iter()
+                .map(|&k| FrameRecord {
+                    id: i64::from(k),
+                    path: path.clone(),
+                    frame_in_file: k,
+                    sha256: String::new(),
+                    format: None,
+                    width: 8,
+                    height: 5,
+                    time: None,
+                    target: None,
+                    status: FrameStatus::Ok,
+                    reason: None,
+                    meta_json: String::new(),
+                })
+                .collect(),
+        };
+        let reader = ReaderConfig::default();
+        let all = ingest::read_frames(&path, &reader).unwrap();
+        let some = load_frames(&input(&[5, 1, 3]), &reader).unwrap();
+        assert_eq!(some, vec![all[5].clone(), all[1].clone(), all[3].clone()]);
+        let reason = |r: Result<_, PipelineError>| match r {
+            Err(PipelineError::Read { reason, .. }) => reason,
+            other => panic!("{:?}", other.map(|f: Vec<_>| f.len())),
+        };
+        assert_eq!(reason(load_frames(&input(&[2, 4, 2]), &reader)), "frame 2 is catalogued twice in this pass");
+        assert_eq!(reason(load_frames(&input(&[0, 9]), &reader)), "catalogued frame 9 but the file no longer holds it");
+    }
 
     #[test]
     fn evenly_spaced_keeps_the_ends_and_spreads_the_rest() {

@@ -749,7 +749,10 @@ fn small_files_that_would_cost_gigabytes_are_refused_naming_their_limit() {
     let long = format!("width = 1\nheight = 1\nNOTES = \"{}\"\n", "x".repeat(300 << 10));
     let raw_frame = c.write("long.raw", &[0u8, 0]);
     c.write("long.toml", long.as_bytes());
-    expect_rejected(&raw_frame, &["sidecar", "long.toml", "larger than the header limit of 256 KiB (ingest.max_header_kib)"]);
+    expect_rejected(
+        &raw_frame,
+        &["sidecar", "long.toml", "larger than the header limit of 256 KiB (ingest.max_header_kib)"],
+    );
     let video = c.dir.path().join("video.ser");
     ser::write(&video, 1, 1, &[vec![1u16], vec![2u16]], None, &SerInfo::default()).unwrap();
     c.write("video.ser.toml", format!("NOTES = \"{}\"\n", "x".repeat(300 << 10)).as_bytes());

@@ -926,3 +926,42 @@ fn ingest_applies_changed_group_settings_to_every_pass() {
     assert_eq!(ingest(&["group.min_frames=20"]), "insufficient");
     assert_eq!(ingest(&[]), "open");
 }
+
+/// A night's SER video is catalogued from its header and timestamp trailer: the reader holds
+/// neither the whole file nor its decoded frames (5 bytes a pixel each), so `satd ingest` of a
+/// 4000-frame video (131 MB of pixels, about 460 MB read and decoded at once) runs in an address
+/// space of 256 MiB.
+#[test]
+fn a_long_ser_video_is_catalogued_without_holding_its_frames() {
+    use satd::ingest::ser::{self, SerInfo};
+    use satd::time::UtcTime;
+    let dir = tempfile::tempdir().unwrap();
+    let video = dir.path().join("night.ser");
+    let (w, h, n) = (128usize, 128usize, 4000usize);
+    let frames: Vec<Vec<u16>> =
+        (0..n).map(|k| (0..w * h).map(|i| (400 + (i * 7 + k) % 900) as u16).collect()).collect();
+    let t0 = UtcTime::parse_iso("2026-12-11T14:40:00").unwrap();
+    let times: Vec<UtcTime> = (0..n).map(|k| t0.plus_seconds(k as f64 * 0.1)).collect();
+    ser::write(&video, w, h, &frames, Some(&times), &SerInfo::default()).unwrap();
+    drop(frames);
+    std::fs::write(dir.path().join("night.toml"), "target = \"99001\"\n").unwrap();
+    let state = dir.path().join("state");
+    // One malloc arena and thread pool per core would reserve address space the frames do not need.
+    let o = std::process::Command::new("sh")
+        .arg("-c")
+        .arg("ulimit -v 262144 && exec \"$0\" \"$@\"")
+        .arg(common::satd_bin())
+        .args(["--state-dir", state.to_str().unwrap(), "ingest", video.to_str().unwrap()])
+        .env_remove("SATD_CONFIG")
+        .env("MALLOC_ARENA_MAX", "2")
+        .env("RAYON_NUM_THREADS", "2")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("4000 new frames"), "{}", text(&o));
+    let o = satd(&["--state-dir", state.to_str().unwrap(), "status", "--json"]);
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let passes = s["passes"].as_array().unwrap();
+    assert_eq!(passes.len(), 1, "{s}");
+    assert_eq!(passes[0]["n_frames"], 4000, "{s}");
+}

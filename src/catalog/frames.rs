@@ -11,7 +11,7 @@ use rusqlite::{params, Connection, OptionalExtension};
 use serde::{Deserialize, Serialize};
 
 use super::{path_text, to_i64, wall_clock, Catalog, CatalogError, CatalogTx, Ctx};
-use crate::frame::{Frame, SourceFormat};
+use crate::frame::{FrameInfo, SourceFormat};
 use crate::group::{GroupInput, PassId};
 use crate::time::UtcTime;
 
@@ -57,7 +57,7 @@ pub struct FrameRow {
 
 impl FrameRow {
     /// The row for a frame read from a file with the given stamp and hash.
-    pub fn from_frame(frame: &Frame, stamp: FileStamp, sha256: &str) -> FrameRow {
+    pub fn from_info(frame: &FrameInfo, stamp: FileStamp, sha256: &str) -> FrameRow {
         FrameRow {
             path: frame.meta.path.clone(),
             frame_in_file: frame.meta.index_in_file,

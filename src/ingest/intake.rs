@@ -31,7 +31,7 @@ use sha2::{Digest, Sha256};
 
 use crate::catalog::{hex, Catalog, CatalogError, FileStamp, FrameChange, FrameId, FrameRow, PassRow, PassUpdate};
 use crate::group::{GroupConfig, PassId, RejectReason};
-use crate::ingest::{is_candidate, raw, read_frames, IngestError, ReaderConfig};
+use crate::ingest::{is_candidate, raw, read_frame_infos, IngestError, ReaderConfig};
 use crate::time::UtcTime;
 
 /// Files decoded in parallel before their results are written in one transaction: enough to keep
@@ -551,7 +551,7 @@ fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcom
         Err(e) => return bad(format!("cannot read file: {e}"), BadKind::Transient),
     };
     crate::durable::crash_point_for("decoding", path);
-    let frames = match read_frames(path, reader) {
+    let frames = match read_frame_infos(path, reader) {
         Ok(frames) if frames.is_empty() => return bad("no frames in file".to_string(), BadKind::Content),
         Ok(frames) => frames,
         Err(e) => return bad(e.reason(), BadKind::of(&e)),
@@ -564,7 +564,7 @@ fn read_file(path: &Path, stamp: FileStamp, reader: &ReaderConfig) -> FileOutcom
     let rows = frames
         .iter()
         .map(|f| {
-            let mut row = FrameRow::from_frame(f, stamp, &sha256);
+            let mut row = FrameRow::from_info(f, stamp, &sha256);
             // The catalog's key is the path we were given, whatever the reader put in the meta.
             row.path = path.to_path_buf();
             row

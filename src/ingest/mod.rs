@@ -23,13 +23,14 @@ pub mod intake;
 pub mod raw;
 pub mod ser;
 
+use std::collections::BTreeSet;
 use std::fs;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
 use crate::durable::{write_atomically, write_bytes_atomically, WriteError};
-use crate::frame::{Frame, FrameMeta, SampleType};
+use crate::frame::{Frame, FrameInfo, FrameMeta, SampleType};
 
 /// Settings shared by every reader.
 #[derive(Clone, Debug, PartialEq)]
@@ -315,6 +316,27 @@ pub fn read_frames(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, Ingest
             reason: "unknown file extension (expected .fits/.fit/.fts/.fz[.gz], .ser, .raw, .png, .tif/.tiff)"
                 .to_string(),
         }),
+    }
+}
+
+/// Every frame's shape and metadata (what the catalog records). A SER video reads no pixels but
+/// its first frame's (for the byte order); the other formats decode each frame, which is what
+/// checks their content, and keep only its shape.
+pub fn read_frame_infos(path: &Path, cfg: &ReaderConfig) -> Result<Vec<FrameInfo>, IngestError> {
+    match file_kind(path) {
+        Some(FileKind::Ser) => ser::read_infos(path, cfg),
+        _ => Ok(read_frames(path, cfg)?.into_iter().map(FrameInfo::from).collect()),
+    }
+}
+
+/// The frames of a file whose index in it is in `wanted`, in index order; an index the file does
+/// not hold is left out, for the caller to name. A SER video reads only those frames' pixels, so
+/// a pass that keeps a few hundred frames of a night's video never holds the rest; the other
+/// formats decode the file and drop the frames not asked for.
+pub fn read_frames_at(path: &Path, cfg: &ReaderConfig, wanted: &BTreeSet<u32>) -> Result<Vec<Frame>, IngestError> {
+    match file_kind(path) {
+        Some(FileKind::Ser) => ser::read_selected(path, cfg, wanted),
+        _ => Ok(read_frames(path, cfg)?.into_iter().filter(|f| wanted.contains(&f.meta.index_in_file)).collect()),
     }
 }
 

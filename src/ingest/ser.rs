@@ -44,10 +44,13 @@
 //! site (OBSGEO-X/Y/Z, SITELAT/SITELONG) that is given but unusable. Editing the sidecar gets the
 //! video read again by the daemon (its modification time counts as the video's).
 
+use std::collections::BTreeSet;
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
 use std::path::Path;
 
 use super::{header, make_frame, write_bytes_atomically, IngestError, ReaderConfig};
-use crate::frame::{Frame, FrameMeta, SampleType, SourceFormat};
+use crate::frame::{Frame, FrameInfo, FrameMeta, SampleType, SourceFormat};
 use crate::time::UtcTime;
 
 pub const HEADER_LEN: usize = 178;
@@ -278,104 +281,165 @@ fn decide_little_endian(h: &SerHeader, first_frame: &[u8], mode: SerByteOrder) -
     }
 }
 
-/// Reads every frame of a SER video.
-pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> {
-    let bytes = super::read_input(path)?;
-    let h = parse_header(&bytes, bytes.len() as u64, path)?;
-    cfg.limits.check_frames(h.frame_count as u64, path)?;
-    // parse_header checked that the frames fit in the file, so these slices are in bounds.
-    let frame_bytes = h.frame_bytes().unwrap_or(0);
-    let data_end = HEADER_LEN + h.frame_count * frame_bytes;
-    let trailer = &bytes[data_end..];
-    let mut warnings = Vec::new();
-    let times: Option<Vec<Option<UtcTime>>> = if trailer.len() >= 8 * h.frame_count {
-        if trailer.len() > 8 * h.frame_count {
-            warnings.push(format!("{} bytes after the timestamp trailer ignored", trailer.len() - 8 * h.frame_count));
-        }
-        Some(trailer.chunks_exact(8).take(h.frame_count).map(|c| ticks_to_utc(i64_at(c, 0))).collect())
-    } else {
-        if !trailer.is_empty() {
-            warnings
-                .push(format!("{} bytes after the frames are too few for a timestamp trailer; ignored", trailer.len()));
-        }
-        None
-    };
-    let header_time = ticks_to_utc(h.date_time_utc);
-    if times.is_none() && h.frame_count > 1 {
-        warnings.push("no per-frame timestamp trailer: every frame carries the header start time".to_string());
-    }
-    if (8..=19).contains(&h.color_id) {
-        warnings.push(format!("raw Bayer SER (ColorID {}) read as grayscale without demosaicing", h.color_id));
-    }
-    let first = &bytes[HEADER_LEN..HEADER_LEN + frame_bytes];
-    let little = if h.bytes_per_pixel() == 2 {
-        let (little, note) = decide_little_endian(&h, first, cfg.ser_byte_order);
-        warnings.extend(note);
-        little
-    } else {
-        true
-    };
+/// An open SER video: its header, frame times and the metadata its frames share, with pixels read
+/// from the file only for the frames asked for. A night's video holds thousands of frames and a
+/// pass trains on at most `preprocess.max_frames` of them, while the catalog needs none: holding
+/// the whole file and every decoded frame at once (5 bytes a pixel for each) would cost gigabytes.
+struct SerVideo {
+    file: File,
+    header: SerHeader,
+    frame_bytes: usize,
+    little: bool,
+    times: Option<Vec<Option<UtcTime>>>,
+    base: FrameMeta,
+}
 
-    let mut cards: Vec<(String, String)> = vec![
-        ("SER-LUID".into(), h.lu_id.to_string()),
-        ("SER-COLORID".into(), h.color_id.to_string()),
-        ("SER-ENDIANFLAG".into(), h.little_endian_flag.to_string()),
-        ("BITDEPTH".into(), h.depth.to_string()),
-    ];
-    // The sidecar's cards go before the header's strings: the first card of a keyword wins.
-    let sidecar = super::raw::optional_sidecar(path, &cfg.limits)?;
-    if let Some(sc) = &sidecar {
-        check_sidecar_shape(sc, &h, path)?;
-        cards.extend(sidecar_cards(sc, path, &mut warnings));
-    }
-    for (k, v) in [("OBSERVER", &h.observer), ("INSTRUME", &h.instrument), ("TELESCOP", &h.telescope)] {
-        if !v.is_empty() && !cards.iter().any(|(c, _)| c.eq_ignore_ascii_case(k)) {
-            cards.push((k.into(), v.clone()));
-        }
-    }
-    if let Some(t) = header_time {
-        cards.push(("DATE-OBS".into(), t.to_iso().trim_end_matches('Z').to_string()));
-    }
-    let mut base = FrameMeta::for_path(path);
-    base.format = Some(SourceFormat::Ser);
-    base.sample_type = Some(if h.bytes_per_pixel() == 1 { SampleType::U8 } else { SampleType::U16 });
-    cfg.limits.check_header(&cards, path)?;
-    header::fill_meta(&mut base, &cards, cfg);
-    if header_time.is_some() {
-        base.time_source = Some("SER DateTimeUTC".to_string());
-    }
-    if let Some(sc) = &sidecar {
-        check_sidecar_ephemeris(sc, &base, path)?;
-        if let Some(target) = sc.target.as_ref().filter(|t| !t.trim().is_empty()) {
-            header::set_target(&mut base, target.trim(), "sidecar target");
-        }
-        if sc.exposure_s.is_some() {
-            base.exposure_s = sc.exposure_s;
-        }
-    }
-    base.warnings.extend(warnings);
-
-    let n = h.width * h.height;
-    let mut frames = Vec::with_capacity(h.frame_count);
-    for i in 0..h.frame_count {
-        let raw = &bytes[HEADER_LEN + i * frame_bytes..HEADER_LEN + (i + 1) * frame_bytes];
-        let pixels: Vec<f32> = if h.bytes_per_pixel() == 1 {
-            raw.iter().map(|&b| f32::from(b)).collect()
-        } else if little {
-            raw.chunks_exact(2).map(|c| f32::from(u16::from_le_bytes([c[0], c[1]]))).collect()
+impl SerVideo {
+    fn open(path: &Path, cfg: &ReaderConfig) -> Result<SerVideo, IngestError> {
+        let len = super::file_len(path)?;
+        let mut file = File::open(path).map_err(|e| IngestError::io(path, "cannot open file", &e))?;
+        let mut head = Vec::with_capacity(HEADER_LEN);
+        (&mut file)
+            .take(HEADER_LEN as u64)
+            .read_to_end(&mut head)
+            .map_err(|e| IngestError::io(path, "cannot read file", &e))?;
+        let h = parse_header(&head, len, path)?;
+        cfg.limits.check_frames(h.frame_count as u64, path)?;
+        // parse_header checked that the frames fit in the file, so this does not underflow.
+        let frame_bytes = h.frame_bytes().unwrap_or(0);
+        let data_end = HEADER_LEN as u64 + (h.frame_count * frame_bytes) as u64;
+        let trailer_len = len - data_end;
+        let trailer_need = 8 * h.frame_count as u64;
+        let mut warnings = Vec::new();
+        let times: Option<Vec<Option<UtcTime>>> = if trailer_len >= trailer_need {
+            if trailer_len > trailer_need {
+                warnings.push(format!("{} bytes after the timestamp trailer ignored", trailer_len - trailer_need));
+            }
+            let mut trailer = vec![0u8; 8 * h.frame_count];
+            read_exact_at(&mut file, data_end, &mut trailer, path)?;
+            Some(trailer.chunks_exact(8).map(|c| ticks_to_utc(i64_at(c, 0))).collect())
         } else {
-            raw.chunks_exact(2).map(|c| f32::from(u16::from_be_bytes([c[0], c[1]]))).collect()
+            if trailer_len > 0 {
+                warnings
+                    .push(format!("{trailer_len} bytes after the frames are too few for a timestamp trailer; ignored"));
+            }
+            None
         };
-        let mut meta = base.clone();
+        let header_time = ticks_to_utc(h.date_time_utc);
+        if times.is_none() && h.frame_count > 1 {
+            warnings.push("no per-frame timestamp trailer: every frame carries the header start time".to_string());
+        }
+        if (8..=19).contains(&h.color_id) {
+            warnings.push(format!("raw Bayer SER (ColorID {}) read as grayscale without demosaicing", h.color_id));
+        }
+        let little = if h.bytes_per_pixel() == 2 {
+            let mut first = vec![0u8; frame_bytes];
+            read_exact_at(&mut file, HEADER_LEN as u64, &mut first, path)?;
+            let (little, note) = decide_little_endian(&h, &first, cfg.ser_byte_order);
+            warnings.extend(note);
+            little
+        } else {
+            true
+        };
+
+        let mut cards: Vec<(String, String)> = vec![
+            ("SER-LUID".into(), h.lu_id.to_string()),
+            ("SER-COLORID".into(), h.color_id.to_string()),
+            ("SER-ENDIANFLAG".into(), h.little_endian_flag.to_string()),
+            ("BITDEPTH".into(), h.depth.to_string()),
+        ];
+        // The sidecar's cards go before the header's strings: the first card of a keyword wins.
+        let sidecar = super::raw::optional_sidecar(path, &cfg.limits)?;
+        if let Some(sc) = &sidecar {
+            check_sidecar_shape(sc, &h, path)?;
+            cards.extend(sidecar_cards(sc, path, &mut warnings));
+        }
+        for (k, v) in [("OBSERVER", &h.observer), ("INSTRUME", &h.instrument), ("TELESCOP", &h.telescope)] {
+            if !v.is_empty() && !cards.iter().any(|(c, _)| c.eq_ignore_ascii_case(k)) {
+                cards.push((k.into(), v.clone()));
+            }
+        }
+        if let Some(t) = header_time {
+            cards.push(("DATE-OBS".into(), t.to_iso().trim_end_matches('Z').to_string()));
+        }
+        let mut base = FrameMeta::for_path(path);
+        base.format = Some(SourceFormat::Ser);
+        base.sample_type = Some(if h.bytes_per_pixel() == 1 { SampleType::U8 } else { SampleType::U16 });
+        cfg.limits.check_header(&cards, path)?;
+        header::fill_meta(&mut base, &cards, cfg);
+        if header_time.is_some() {
+            base.time_source = Some("SER DateTimeUTC".to_string());
+        }
+        if let Some(sc) = &sidecar {
+            check_sidecar_ephemeris(sc, &base, path)?;
+            if let Some(target) = sc.target.as_ref().filter(|t| !t.trim().is_empty()) {
+                header::set_target(&mut base, target.trim(), "sidecar target");
+            }
+            if sc.exposure_s.is_some() {
+                base.exposure_s = sc.exposure_s;
+            }
+        }
+        base.warnings.extend(warnings);
+        header::derive_fov(&mut base, h.width, h.height);
+        Ok(SerVideo { file, header: h, frame_bytes, little, times, base })
+    }
+
+    /// Frame `i`'s metadata: the shared one with its index and, from the trailer, its own time.
+    fn meta(&self, i: usize) -> FrameMeta {
+        let mut meta = self.base.clone();
         meta.index_in_file = i as u32;
-        if let Some(t) = times.as_ref().and_then(|ts| ts[i]) {
+        if let Some(t) = self.times.as_ref().and_then(|ts| ts[i]) {
             meta.time = Some(t);
             meta.time_source = Some("SER trailer".to_string());
             meta.warnings.retain(|w| w != header::MISSING_TIME_WARNING);
         }
-        frames.push(make_frame(path, h.width, h.height, pixels, vec![true; n], meta)?);
+        meta
     }
-    Ok(frames)
+
+    /// Frame `i` (below the frame count), its pixels read from the file.
+    fn frame(&mut self, i: usize, path: &Path) -> Result<Frame, IngestError> {
+        let h = &self.header;
+        let mut raw = vec![0u8; self.frame_bytes];
+        read_exact_at(&mut self.file, (HEADER_LEN + i * self.frame_bytes) as u64, &mut raw, path)?;
+        let pixels: Vec<f32> = if h.bytes_per_pixel() == 1 {
+            raw.iter().map(|&b| f32::from(b)).collect()
+        } else if self.little {
+            raw.chunks_exact(2).map(|c| f32::from(u16::from_le_bytes([c[0], c[1]]))).collect()
+        } else {
+            raw.chunks_exact(2).map(|c| f32::from(u16::from_be_bytes([c[0], c[1]]))).collect()
+        };
+        let n = h.width * h.height;
+        make_frame(path, h.width, h.height, pixels, vec![true; n], self.meta(i))
+    }
+}
+
+/// Reads `buf.len()` bytes at `offset`; a file that shrank since its size was read gets an I/O
+/// error, as any other failed read (the caller sees the file change and reads it again).
+fn read_exact_at(file: &mut File, offset: u64, buf: &mut [u8], path: &Path) -> Result<(), IngestError> {
+    file.seek(SeekFrom::Start(offset))
+        .and_then(|_| file.read_exact(buf))
+        .map_err(|e| IngestError::io(path, "cannot read file", &e))
+}
+
+/// Reads every frame of a SER video.
+pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> {
+    let mut video = SerVideo::open(path, cfg)?;
+    (0..video.header.frame_count).map(|i| video.frame(i, path)).collect()
+}
+
+/// Reads the frames of a SER video whose index is in `wanted`, in index order, reading only their
+/// pixels from the file; indices past the video's end are left out.
+pub fn read_selected(path: &Path, cfg: &ReaderConfig, wanted: &BTreeSet<u32>) -> Result<Vec<Frame>, IngestError> {
+    let mut video = SerVideo::open(path, cfg)?;
+    let n = video.header.frame_count;
+    wanted.iter().map(|&i| i as usize).filter(|&i| i < n).map(|i| video.frame(i, path)).collect()
+}
+
+/// Every frame's shape and metadata, reading no pixels but the first frame's (for its byte order).
+pub fn read_infos(path: &Path, cfg: &ReaderConfig) -> Result<Vec<FrameInfo>, IngestError> {
+    let video = SerVideo::open(path, cfg)?;
+    let (width, height) = (video.header.width, video.header.height);
+    Ok((0..video.header.frame_count).map(|i| FrameInfo { width, height, meta: video.meta(i) }).collect())
 }
 
 /// Keys of a sidecar that would set a time: a SER video's times are its own (module docs).
@@ -452,7 +516,6 @@ fn check_sidecar_ephemeris(sc: &super::raw::RawSidecar, meta: &FrameMeta, video:
 
 /// Size check only: 178 + N·frame bytes, plus nothing or a complete 8·N-byte trailer.
 pub fn check_complete(path: &Path) -> Result<(), IngestError> {
-    use std::io::Read;
     let len = super::file_len(path)?;
     let mut head = Vec::with_capacity(HEADER_LEN);
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, "cannot open", &e))?;
@@ -557,6 +620,38 @@ mod tests {
             assert_eq!(f.meta.sample_type, Some(SampleType::U16));
             assert!(!f.meta.warnings.iter().any(|w| w.contains("endian")), "{:?}", f.meta.warnings);
         }
+    }
+
+    #[test]
+    fn selected_frames_and_infos_match_the_whole_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("night.ser");
+        let frames = video(11, 5, 9);
+        let t0 = UtcTime::parse_iso("2026-12-15T03:00:00").unwrap();
+        let times: Vec<UtcTime> = (0..9).map(|i| t0.plus_seconds(i as f64 * 0.1)).collect();
+        write(&path, 11, 5, &frames, Some(&times), &SerInfo::default()).unwrap();
+        let cfg = ReaderConfig::default();
+        let all = read(&path, &cfg).unwrap();
+        // Out-of-order and out-of-range indices: frames come back in index order, 12 left out.
+        let wanted: BTreeSet<u32> = [7, 0, 12, 3].into();
+        let some = read_selected(&path, &cfg, &wanted).unwrap();
+        assert_eq!(some, vec![all[0].clone(), all[3].clone(), all[7].clone()]);
+        let infos = read_infos(&path, &cfg).unwrap();
+        assert_eq!(infos, all.into_iter().map(FrameInfo::from).collect::<Vec<_>>());
+        assert_eq!(infos[4].meta.time, Some(times[4]));
+    }
+
+    #[test]
+    fn a_selected_read_of_a_video_that_shrank_is_an_io_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("short.ser");
+        write(&path, 8, 8, &video(8, 8, 3), None, &SerInfo::default()).unwrap();
+        let mut video = SerVideo::open(&path, &ReaderConfig::default()).unwrap();
+        let len = std::fs::metadata(&path).unwrap().len();
+        std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(len - 64).unwrap();
+        let err = video.frame(2, &path).unwrap_err();
+        assert!(matches!(err, IngestError::Io { .. }), "{err}");
+        assert!(video.frame(1, &path).is_ok());
     }
 
     #[test]

@@ -480,9 +480,10 @@ impl TrainConfig {
         if !(self.flyby_scale_weight >= 0.0 && self.flyby_scale_weight.is_finite()) {
             return bad("flyby_scale_weight must be a finite non-negative number");
         }
-        for (name, w) in
-            [("opacity_prior_weight", self.opacity_prior_weight), ("search_opacity_prior_weight", self.search_opacity_prior_weight)]
-        {
+        for (name, w) in [
+            ("opacity_prior_weight", self.opacity_prior_weight),
+            ("search_opacity_prior_weight", self.search_opacity_prior_weight),
+        ] {
             if !(w >= 0.0 && w.is_finite()) {
                 return Err(TrainError::Config(format!("{name} must be a finite non-negative number")));
             }
