@@ -18,20 +18,54 @@ use crate::truth::{load_truth, PassTruth};
 
 /// Reads every frame of every file, sorted by time (then file order), with file-name-safe names.
 pub fn read_pass_files(files: &[PathBuf], reader: &ingest::ReaderConfig) -> Result<(Vec<Frame>, Vec<String>), Failure> {
-    let mut frames = Vec::new();
+    read_pass_files_at_most(files, reader, usize::MAX).map(|(frames, names, _)| (frames, names))
+}
+
+/// At most `max` frames of the files, evenly spaced in time over all of them (see
+/// [`pipeline::evenly_spaced`]), sorted by time (then file order), with the file-name-safe names
+/// they have among all the files' frames. The files' headers are read first and only the kept
+/// frames' pixels after, so a night's SER video costs the frames kept, not the frames it holds.
+/// The third value is how many frames the files hold.
+pub fn read_pass_files_at_most(
+    files: &[PathBuf],
+    reader: &ingest::ReaderConfig,
+    max: usize,
+) -> Result<(Vec<Frame>, Vec<String>, usize), Failure> {
     let mut keys = Vec::new();
+    let mut times = Vec::new();
     for path in files {
-        let from_file = ingest::read_frames(path, reader).map_err(Failure::bad_input)?;
-        let multi = from_file.len() > 1;
-        for f in from_file {
-            keys.push((path.as_path(), f.meta.index_in_file, multi));
-            frames.push(f);
+        let infos = ingest::read_frame_infos(path, reader).map_err(Failure::bad_input)?;
+        let multi = infos.len() > 1;
+        for info in infos {
+            keys.push((path.as_path(), info.meta.index_in_file, multi));
+            times.push(info.meta.time);
         }
     }
-    let names = pipeline::distinct_frame_names(keys.into_iter());
-    let mut named: Vec<(Frame, String)> = frames.into_iter().zip(names).collect();
-    named.sort_by_key(|(f, _)| f.meta.time);
-    Ok(named.into_iter().unzip())
+    let names = pipeline::distinct_frame_names(keys.iter().copied());
+    let mut order: Vec<usize> = (0..keys.len()).collect();
+    order.sort_by_key(|&k| times[k]);
+    let kept = pipeline::evenly_spaced(order, max);
+    let mut wanted: std::collections::BTreeMap<&Path, std::collections::BTreeSet<u32>> = Default::default();
+    for &k in &kept {
+        wanted.entry(keys[k].0).or_default().insert(keys[k].1);
+    }
+    let mut decoded: std::collections::HashMap<(&Path, u32), Frame> = Default::default();
+    for (path, indices) in &wanted {
+        for frame in ingest::read_frames_at(path, reader, indices).map_err(Failure::bad_input)? {
+            decoded.insert((*path, frame.meta.index_in_file), frame);
+        }
+    }
+    let mut frames = Vec::with_capacity(kept.len());
+    let mut kept_names = Vec::with_capacity(kept.len());
+    for k in kept {
+        let (path, idx, _) = keys[k];
+        let frame = decoded.remove(&(path, idx)).ok_or_else(|| {
+            Failure::bad_input(anyhow::anyhow!("{}: frame {idx} changed while it was read", path.display()))
+        })?;
+        frames.push(frame);
+        kept_names.push(names[k].clone());
+    }
+    Ok((frames, kept_names, keys.len()))
 }
 
 /// `<target>-<start>` like a catalogued pass, or `pass-<start>` without a target.
@@ -142,14 +176,12 @@ pub fn run(globals: &Globals, files: &[PathBuf], out: &Path, cameras: Option<&Pa
     let config = load_config(globals)?;
     // Warnings (NaN rollbacks, unreadable truth) reach the terminal; RUST_LOG=info shows more.
     init_logging(&LogConfig { format: config.log.format, level: "warn".to_string() });
-    let (frames, names) = read_pass_files(files, &config.reader)?;
-    let n_read = frames.len();
-    let (frames, names): (Vec<Frame>, Vec<String>) =
-        pipeline::evenly_spaced(frames.into_iter().zip(names).collect(), config.preprocess.max_frames)
-            .into_iter()
-            .unzip();
-    if frames.len() < n_read {
-        eprintln!("{n_read} frames read; training on {} evenly spaced in time (preprocess.max_frames)", frames.len());
+    let (frames, names, n_in_files) = read_pass_files_at_most(files, &config.reader, config.preprocess.max_frames)?;
+    if frames.len() < n_in_files {
+        eprintln!(
+            "{n_in_files} frames in the files; training on {} evenly spaced in time (preprocess.max_frames)",
+            frames.len()
+        );
     }
     let pass_id = pass_id_of(&frames);
     let mut cfg = config.pipeline();
@@ -172,4 +204,41 @@ pub fn run(globals: &Globals, files: &[PathBuf], out: &Path, cameras: Option<&Pa
     let report = train_into(&cfg, &pass_id, frames, &names, truth.as_ref(), out)?;
     print_report(&report, out);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{read_pass_files, read_pass_files_at_most};
+    use crate::ingest::{fits, ser, HeaderCard, HeaderValue, ReaderConfig};
+    use crate::time::UtcTime;
+
+    #[test]
+    fn at_most_n_frames_are_kept_evenly_in_time_across_a_video_and_single_frames() {
+        let dir = tempfile::tempdir().unwrap();
+        let t0 = UtcTime::parse_iso("2026-12-11T14:40:00").unwrap();
+        // A video of frames 1..=7 s and two single frames at 0 s and 8 s, named out of time order.
+        let video = dir.path().join("a.ser");
+        let frames: Vec<Vec<u16>> = (0..7).map(|k| vec![100 + k as u16; 12]).collect();
+        let times: Vec<UtcTime> = (1..=7).map(|k| t0.plus_seconds(f64::from(k))).collect();
+        ser::write(&video, 4, 3, &frames, Some(&times), &ser::SerInfo::default()).unwrap();
+        let single = |name: &str, at: f64| {
+            let p = dir.path().join(name);
+            let cards = [HeaderCard::new("DATE-OBS", HeaderValue::Str(t0.plus_seconds(at).to_iso()))];
+            fits::write_u16(&p, 4, 3, &[7; 12], &cards, None).unwrap();
+            p
+        };
+        let files = vec![single("z_last.fits", 8.0), video, single("b_first.fits", 0.0)];
+        let reader = ReaderConfig::default();
+        let (all, all_names) = read_pass_files(&files, &reader).unwrap();
+        assert_eq!(all.len(), 9);
+        let (kept, names, n) = read_pass_files_at_most(&files, &reader, 5).unwrap();
+        assert_eq!(n, 9);
+        // Evenly spaced over the 9 in time order: 0, 2, 4, 6 and 8 s.
+        let at: Vec<f64> = kept.iter().map(|f| f.meta.time.unwrap().seconds_since(t0)).collect();
+        assert_eq!(at, [0.0, 2.0, 4.0, 6.0, 8.0]);
+        let expected = [0, 2, 4, 6, 8];
+        assert_eq!(kept, expected.iter().map(|&k| all[k].clone()).collect::<Vec<_>>());
+        assert_eq!(names, expected.iter().map(|&k| all_names[k].clone()).collect::<Vec<_>>());
+        assert_eq!(names[1], "a_0001");
+    }
 }
