@@ -8,6 +8,11 @@
 //! itself before any decoder sees the bytes, because decoder error messages ("error reading from
 //! FITS file") do not tell an operator what to fix.
 //!
+//! A file can be read whole ([`read_frames`]), for its frames' shapes and metadata only
+//! ([`read_frame_infos`], what the catalog records), or for some of its frames
+//! ([`read_frames_at`], what a pass reads): a SER video of a whole night holds thousands of frames,
+//! and the last two read only the pixels they need from it.
+//!
 //! Writers (used by the simulator, preprocessing and publishing) are atomic: they write a hidden
 //! `.<name>.<pid>.part` file in the destination folder, fsync it and rename it into place, so a
 //! watcher never sees half a file ([`is_candidate`] ignores such names).
