@@ -794,51 +794,7 @@ mod frame_name_tests {
 
 #[cfg(test)]
 mod tests {
-    use super::{evenly_spaced, load_frames, PassInput, PipelineError};
-    use crate::catalog::{FrameRecord, FrameStatus};
-    use crate::group::PassId;
-    use crate::ingest::{self, ser, ReaderConfig};
-    use crate::time::UtcTime;
-
-    #[test]
-    fn a_pass_reads_its_own_frames_of_a_video_in_pass_order_and_names_what_is_missing() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("night.ser");
-        let frames: Vec<Vec<u16>> = (0..6).map(|k| (0..40).map(|i| (100 * k + i) as u16).collect()).collect();
-        ser::write(&path, 8, 5, &frames, None, &ser::SerInfo::default()).unwrap();
-        let t0 = UtcTime::parse_iso("2026-12-11T14:40:00").unwrap();
-        let input = |indices: &[u32]| PassInput {
-            pass_id: PassId::new("99001", t0),
-            target: "99001".into(),
-            frames: indices
-                .iter()
-                .map(|&k| FrameRecord {
-                    id: i64::from(k),
-                    path: path.clone(),
-                    frame_in_file: k,
-                    sha256: String::new(),
-                    format: None,
-                    width: 8,
-                    height: 5,
-                    time: None,
-                    target: None,
-                    status: FrameStatus::Ok,
-                    reason: None,
-                    meta_json: String::new(),
-                })
-                .collect(),
-        };
-        let reader = ReaderConfig::default();
-        let all = ingest::read_frames(&path, &reader).unwrap();
-        let some = load_frames(&input(&[5, 1, 3]), &reader).unwrap();
-        assert_eq!(some, vec![all[5].clone(), all[1].clone(), all[3].clone()]);
-        let reason = |r: Result<_, PipelineError>| match r {
-            Err(PipelineError::Read { reason, .. }) => reason,
-            other => panic!("{:?}", other.map(|f: Vec<_>| f.len())),
-        };
-        assert_eq!(reason(load_frames(&input(&[2, 4, 2]), &reader)), "frame 2 is catalogued twice in this pass");
-        assert_eq!(reason(load_frames(&input(&[0, 9]), &reader)), "catalogued frame 9 but the file no longer holds it");
-    }
+    use super::evenly_spaced;
 
     #[test]
     fn evenly_spaced_keeps_the_ends_and_spreads_the_rest() {

@@ -537,3 +537,43 @@ fn a_renamed_file_keeps_its_frame_and_the_old_path_goes_to_history() {
     let s = ingest_paths(&mut cat, std::slice::from_ref(&copy), &options(&quarantine)).unwrap();
     assert_eq!((s.n_new_frames, s.n_duplicates), (1, 1), "{s:?}");
 }
+
+/// A pass of a SER video reads the catalogued frames it holds, in pass order, and only those; a
+/// frame catalogued twice or gone from the file is named.
+#[test]
+fn a_pass_reads_its_own_frames_of_a_video_in_pass_order_and_names_what_is_missing() {
+    use satd::ingest::ser::{self, SerInfo};
+    use satd::pipeline::{load_frames, PassInput, PipelineError};
+    use satd::time::UtcTime;
+    let state = tempfile::tempdir().unwrap();
+    let drop = tempfile::tempdir().unwrap();
+    let video = drop.path().join("night.ser");
+    let frames: Vec<Vec<u16>> = (0..6).map(|k| (0..40).map(|i| (100 * k + i) as u16).collect()).collect();
+    let t0 = UtcTime::parse_iso("2026-12-11T14:40:00").unwrap();
+    let times: Vec<UtcTime> = (0..6).map(|k| t0.plus_seconds(f64::from(k))).collect();
+    ser::write(&video, 8, 5, &frames, Some(&times), &SerInfo::default()).unwrap();
+    std::fs::write(drop.path().join("night.toml"), "target = \"99001\"\n").unwrap();
+    let mut cat = Catalog::open(state.path()).unwrap();
+    let s = ingest_paths(&mut cat, &[drop.path().to_path_buf()], &options(&drop.path().join("q"))).unwrap();
+    assert_eq!(s.n_new_frames, 6, "{s:?}");
+    let id = s.passes[0].id.clone();
+    let records = cat.frames_of_pass(&id).unwrap();
+    assert_eq!(records.iter().map(|r| r.frame_in_file).collect::<Vec<_>>(), [0, 1, 2, 3, 4, 5]);
+    let input = |order: &[usize]| PassInput {
+        pass_id: id.clone(),
+        target: "99001".into(),
+        frames: order.iter().map(|&k| records[k].clone()).collect(),
+    };
+    let reader = ReaderConfig::default();
+    let all = satd::ingest::read_frames(&video, &reader).unwrap();
+    let some = load_frames(&input(&[5, 1, 3]), &reader).unwrap();
+    assert_eq!(some, vec![all[5].clone(), all[1].clone(), all[3].clone()]);
+    let reason = |r: Result<Vec<satd::frame::Frame>, PipelineError>| match r {
+        Err(PipelineError::Read { reason, .. }) => reason,
+        other => panic!("{:?}", other.map(|f| f.len())),
+    };
+    assert_eq!(reason(load_frames(&input(&[2, 4, 2]), &reader)), "frame 2 is catalogued twice in this pass");
+    let mut gone = input(&[0]);
+    gone.frames[0].frame_in_file = 9;
+    assert_eq!(reason(load_frames(&gone, &reader)), "catalogued frame 9 but the file no longer holds it");
+}
