@@ -344,6 +344,7 @@ pub fn process_frames(
     announce(progress, "preprocess", 0.02, cfg.preprocess.chain.join(", "))?;
     let t = Instant::now();
     let chain = Chain::from_list(&cfg.preprocess.chain)?;
+    let source_side = frames.iter().map(|f| f.width.max(f.height)).max().unwrap_or(0);
     let pre = preprocess::run_pass(
         frames,
         &chain,
@@ -358,6 +359,7 @@ pub fn process_frames(
         pre.rejected.iter().map(|(i, why)| (input_paths.get(*i).cloned().unwrap_or_default(), why.clone())).collect();
 
     let mut train_input = training_input(&pre.frames)?;
+    train_input.fov_deg = train::crop_fov_deg(train_input.fov_deg, pre.record.window, source_side);
     let mut geometry = Vec::new();
     let pose_source = if let Some(known) = &cfg.known_cameras {
         train_input.pose_prior = Some(known.for_frames(&names)?);

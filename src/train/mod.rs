@@ -59,7 +59,7 @@ pub enum CameraChoice {
     Orthographic,
     /// NeRF-- as published: shared learned focal, per-frame rotation + translation.
     Pinhole,
-    /// Orthographic when the header's field of view is below 1°, else pinhole.
+    /// Orthographic unless the training crop spans at least [`AUTO_PINHOLE_MIN_FOV_DEG`].
     Auto,
 }
 
@@ -147,7 +147,7 @@ pub enum SearchScore {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Camera model: "orthographic", "pinhole" (NeRF--) or "auto" (from the header's FOV).
+    /// Camera model: "orthographic", "pinhole" (NeRF--) or "auto" (from the crop's field of view).
     pub camera: CameraChoice,
     /// Field: "grid" (dense voxel grid, fast, default) or "mlp" (the paper's 8×256 network).
     pub field: FieldKind,
@@ -429,13 +429,14 @@ impl TrainConfig {
         })
     }
 
-    /// Resolve `camera = "auto"` from a field of view in degrees.
+    /// Resolve `camera = "auto"` from the training frames' field of view in degrees (see
+    /// [`AUTO_PINHOLE_MIN_FOV_DEG`]).
     pub fn camera_kind(&self, fov_deg: Option<f64>) -> CameraKind {
         match self.camera {
             CameraChoice::Orthographic => CameraKind::Orthographic,
             CameraChoice::Pinhole => CameraKind::Pinhole,
             CameraChoice::Auto => match fov_deg {
-                Some(f) if f >= 1.0 => CameraKind::Pinhole,
+                Some(f) if f >= AUTO_PINHOLE_MIN_FOV_DEG => CameraKind::Pinhole,
                 _ => CameraKind::Orthographic,
             },
         }
@@ -510,6 +511,24 @@ impl TrainConfig {
     }
 }
 
+/// `camera = "auto"` takes the pinhole model only for training frames at least this wide in angle.
+/// The orthographic model, with its per-frame scale and the flyby start (which is orthographic
+/// only), beats satd's pinhole, whose learned focal starts at a 53° field (f = W), on crops 27°
+/// wide: on Mitsuba pinhole passes rendered at a 20° field of view, 41.3 against 28.5 dB held-out
+/// (a 30° pass) and 36.5 against 26.7 dB (a 60° pass). A telescope's crop spans arcminutes.
+pub const AUTO_PINHOLE_MIN_FOV_DEG: f64 = 45.0;
+
+/// The field of view of the training frames in degrees: `fov_deg` across a source frame whose
+/// longer side is `source_side` pixels (what a header's FOV describes), cut to the `window`
+/// source pixels the crop kept; the whole frame's without a crop.
+pub fn crop_fov_deg(fov_deg: Option<f64>, window: Option<f64>, source_side: usize) -> Option<f64> {
+    let fov = fov_deg?;
+    match window {
+        Some(w) if source_side > 0 && w > 0.0 => Some(fov * w / source_side as f64),
+        _ => Some(fov),
+    }
+}
+
 /// The frames of one pass, preprocessed (background ≈ 0, object positive, linear units, all the
 /// same size).
 #[derive(Clone, Debug)]
@@ -519,7 +538,8 @@ pub struct TrainInput {
     pub heldout: Vec<usize>,
     /// Seconds from the pass start, per frame (smoothness prior and sweep).
     pub times: Vec<f64>,
-    /// Field of view from the header, degrees (for camera = "auto").
+    /// Field of view of the training frames (the crop, see [`crop_fov_deg`]), degrees, for
+    /// camera = "auto".
     pub fov_deg: Option<f64>,
     /// Known body-to-camera rotations per frame (camera x right, y down, z along the line of sight),
     /// in any common body frame: from ephemeris or a cameras file. Cameras start here instead of at
@@ -668,3 +688,23 @@ pub fn train(
 }
 
 pub use frames::{prepare_frames, resample_frame, PreparedFrames};
+
+#[cfg(test)]
+mod tests {
+    use super::{crop_fov_deg, CameraChoice, CameraKind, TrainConfig, AUTO_PINHOLE_MIN_FOV_DEG};
+
+    #[test]
+    fn auto_takes_the_pinhole_only_for_a_wide_crop() {
+        // A 38.85° frame of 256 px cropped to a 179 px window spans 27.2°.
+        let crop = crop_fov_deg(Some(38.85), Some(179.0), 256).unwrap();
+        assert!((crop - 27.1646).abs() < 1e-3, "{crop}");
+        assert_eq!(crop_fov_deg(Some(2.0), None, 256), Some(2.0), "no crop: the whole frame");
+        assert_eq!(crop_fov_deg(None, Some(100.0), 256), None);
+        let auto = TrainConfig { camera: CameraChoice::Auto, ..TrainConfig::default() };
+        assert_eq!(auto.camera_kind(Some(crop)), CameraKind::Orthographic);
+        assert_eq!(auto.camera_kind(None), CameraKind::Orthographic);
+        assert_eq!(auto.camera_kind(Some(AUTO_PINHOLE_MIN_FOV_DEG)), CameraKind::Pinhole);
+        let pinhole = TrainConfig { camera: CameraChoice::Pinhole, ..TrainConfig::default() };
+        assert_eq!(pinhole.camera_kind(Some(0.01)), CameraKind::Pinhole);
+    }
+}
