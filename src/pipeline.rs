@@ -251,32 +251,17 @@ impl KnownCameras {
 /// video of a whole night holds thousands, of which a pass keeps at most `preprocess.max_frames`.
 pub fn load_frames(input: &PassInput, reader: &ReaderConfig) -> Result<Vec<Frame>, PipelineError> {
     let read_err = |path: &Path, reason: String| PipelineError::Read { path: path.to_path_buf(), reason };
-    // Files in the order of the pass's first frame in each, so that an error names the earliest.
-    let mut files: Vec<(&Path, std::collections::BTreeSet<u32>)> = Vec::new();
-    let mut file_of: HashMap<&Path, usize> = HashMap::new();
-    for rec in &input.frames {
-        let k = *file_of.entry(rec.path.as_path()).or_insert_with(|| {
-            files.push((rec.path.as_path(), Default::default()));
-            files.len() - 1
-        });
-        if !files[k].1.insert(rec.frame_in_file) {
-            return Err(read_err(&rec.path, format!("frame {} is catalogued twice in this pass", rec.frame_in_file)));
-        }
+    let list: Vec<(&Path, u32)> = input.frames.iter().map(|rec| (rec.path.as_path(), rec.frame_in_file)).collect();
+    let mut seen = std::collections::HashSet::with_capacity(list.len());
+    if let Some(&(path, idx)) = list.iter().find(|key| !seen.insert(**key)) {
+        return Err(read_err(path, format!("frame {idx} is catalogued twice in this pass")));
     }
-    let mut decoded: HashMap<&Path, HashMap<u32, Frame>> = HashMap::with_capacity(files.len());
-    for (path, indices) in &files {
-        let frames = ingest::read_frames_at(path, reader, indices).map_err(|e| read_err(path, e.to_string()))?;
-        decoded.insert(path, frames.into_iter().map(|f| (f.meta.index_in_file, f)).collect());
-    }
-    input
-        .frames
-        .iter()
-        .map(|rec| {
-            let idx = rec.frame_in_file;
-            decoded
-                .get_mut(rec.path.as_path())
-                .and_then(|from_file| from_file.remove(&idx))
-                .ok_or_else(|| read_err(&rec.path, format!("catalogued frame {idx} but the file no longer holds it")))
+    let frames = ingest::read_listed_frames(&list, reader).map_err(|e| read_err(e.path(), e.to_string()))?;
+    frames
+        .into_iter()
+        .zip(&list)
+        .map(|(frame, &(path, idx))| {
+            frame.ok_or_else(|| read_err(path, format!("catalogued frame {idx} but the file no longer holds it")))
         })
         .collect()
 }
@@ -358,8 +343,7 @@ pub fn process_frames(
     let rejected_frames: Vec<(String, String)> =
         pre.rejected.iter().map(|(i, why)| (input_paths.get(*i).cloned().unwrap_or_default(), why.clone())).collect();
 
-    let mut train_input = training_input(&pre.frames)?;
-    train_input.fov_deg = train::crop_fov_deg(train_input.fov_deg, pre.record.window, source_side);
+    let mut train_input = training_input(&pre, source_side)?;
     let mut geometry = Vec::new();
     let pose_source = if let Some(known) = &cfg.known_cameras {
         train_input.pose_prior = Some(known.for_frames(&names)?);
@@ -611,8 +595,10 @@ pub fn ephemeris_views(
     }
 }
 
-/// The trainer's input from preprocessed frames: one in eight held out, times from the headers.
-pub fn training_input(frames: &[Frame]) -> Result<TrainInput, PipelineError> {
+/// The trainer's input from a preprocessed pass: one in eight held out, times from the headers,
+/// the field of view that of the crop (`source_side`: the longer side of the frames as read).
+pub fn training_input(pre: &preprocess::PreprocessedPass, source_side: usize) -> Result<TrainInput, PipelineError> {
+    let frames = &pre.frames;
     if frames.len() < 2 {
         return Err(PipelineError::Insufficient(format!(
             "{} usable frame(s) after preprocessing; at least 2 are needed",
@@ -631,7 +617,7 @@ pub fn training_input(frames: &[Frame]) -> Result<TrainInput, PipelineError> {
     Ok(TrainInput {
         heldout: train::heldout_one_in_eight(frames.len()),
         times,
-        fov_deg: frames.iter().find_map(|f| f.meta.fov_deg),
+        fov_deg: train::crop_fov_deg(frames.iter().find_map(|f| f.meta.fov_deg), pre.record.window, source_side),
         pose_prior: None,
         range_prior: None,
         frames: frames.to_vec(),

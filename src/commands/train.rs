@@ -45,26 +45,15 @@ pub fn read_pass_files_at_most(
     let mut order: Vec<usize> = (0..keys.len()).collect();
     order.sort_by_key(|&k| times[k]);
     let kept = pipeline::evenly_spaced(order, max);
-    let mut wanted: std::collections::BTreeMap<&Path, std::collections::BTreeSet<u32>> = Default::default();
-    for &k in &kept {
-        wanted.entry(keys[k].0).or_default().insert(keys[k].1);
-    }
-    let mut decoded: std::collections::HashMap<(&Path, u32), Frame> = Default::default();
-    for (path, indices) in &wanted {
-        for frame in ingest::read_frames_at(path, reader, indices).map_err(Failure::bad_input)? {
-            decoded.insert((*path, frame.meta.index_in_file), frame);
-        }
-    }
+    let list: Vec<(&Path, u32)> = kept.iter().map(|&k| (keys[k].0, keys[k].1)).collect();
+    let read = ingest::read_listed_frames(&list, reader).map_err(Failure::bad_input)?;
     let mut frames = Vec::with_capacity(kept.len());
-    let mut kept_names = Vec::with_capacity(kept.len());
-    for k in kept {
-        let (path, idx, _) = keys[k];
-        let frame = decoded.remove(&(path, idx)).ok_or_else(|| {
+    for (frame, (path, idx)) in read.into_iter().zip(list) {
+        frames.push(frame.ok_or_else(|| {
             Failure::bad_input(anyhow::anyhow!("{}: frame {idx} changed while it was read", path.display()))
-        })?;
-        frames.push(frame);
-        kept_names.push(names[k].clone());
+        })?);
     }
+    let kept_names = kept.iter().map(|&k| names[k].clone()).collect();
     Ok((frames, kept_names, keys.len()))
 }
 

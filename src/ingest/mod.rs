@@ -28,7 +28,7 @@ pub mod intake;
 pub mod raw;
 pub mod ser;
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeSet, HashMap};
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -343,6 +343,29 @@ pub fn read_frames_at(path: &Path, cfg: &ReaderConfig, wanted: &BTreeSet<u32>) -
         Some(FileKind::Ser) => ser::read_selected(path, cfg, wanted),
         _ => Ok(read_frames(path, cfg)?.into_iter().filter(|f| wanted.contains(&f.meta.index_in_file)).collect()),
     }
+}
+
+/// The listed frames (a file and the frame's index in it), in list order. Each file is read once
+/// with [`read_frames_at`], for all its listed frames, files in the order of their first listed
+/// frame (so an error names the earliest). A frame its file does not hold is `None`, for the
+/// caller to name, and so is a frame listed a second time.
+pub fn read_listed_frames(list: &[(&Path, u32)], cfg: &ReaderConfig) -> Result<Vec<Option<Frame>>, IngestError> {
+    let mut files: Vec<(&Path, BTreeSet<u32>)> = Vec::new();
+    let mut file_of: HashMap<&Path, usize> = HashMap::new();
+    for &(path, idx) in list {
+        let k = *file_of.entry(path).or_insert_with(|| {
+            files.push((path, BTreeSet::new()));
+            files.len() - 1
+        });
+        files[k].1.insert(idx);
+    }
+    let mut decoded: HashMap<(&Path, u32), Frame> = HashMap::with_capacity(list.len());
+    for (path, indices) in &files {
+        for frame in read_frames_at(path, cfg, indices)? {
+            decoded.insert((*path, frame.meta.index_in_file), frame);
+        }
+    }
+    Ok(list.iter().map(|key| decoded.remove(key)).collect())
 }
 
 /// Cheap structural completeness check, without decoding every pixel: FITS sizes are a multiple of

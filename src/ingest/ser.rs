@@ -47,7 +47,7 @@
 use std::collections::BTreeSet;
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use super::{header, make_frame, write_bytes_atomically, IngestError, ReaderConfig};
 use crate::frame::{Frame, FrameInfo, FrameMeta, SampleType, SourceFormat};
@@ -108,6 +108,12 @@ impl SerHeader {
         } else {
             2
         }
+    }
+
+    /// Where the frames end and the optional timestamp trailer begins. Only for a header
+    /// `parse_header` accepted, which checked that the frames fit in the file.
+    fn data_end(&self) -> u64 {
+        HEADER_LEN as u64 + (self.frame_count * self.frame_bytes().unwrap_or(0)) as u64
     }
 
     /// Bytes per frame; `None` on overflow.
@@ -286,6 +292,7 @@ fn decide_little_endian(h: &SerHeader, first_frame: &[u8], mode: SerByteOrder) -
 /// pass trains on at most `preprocess.max_frames` of them, while the catalog needs none: holding
 /// the whole file and every decoded frame at once (5 bytes a pixel for each) would cost gigabytes.
 struct SerVideo {
+    path: PathBuf,
     file: File,
     header: SerHeader,
     frame_bytes: usize,
@@ -296,18 +303,10 @@ struct SerVideo {
 
 impl SerVideo {
     fn open(path: &Path, cfg: &ReaderConfig) -> Result<SerVideo, IngestError> {
-        let len = super::file_len(path)?;
-        let mut file = File::open(path).map_err(|e| IngestError::io(path, "cannot open file", &e))?;
-        let mut head = Vec::with_capacity(HEADER_LEN);
-        (&mut file)
-            .take(HEADER_LEN as u64)
-            .read_to_end(&mut head)
-            .map_err(|e| IngestError::io(path, "cannot read file", &e))?;
-        let h = parse_header(&head, len, path)?;
+        let (mut file, len, h) = open_header(path)?;
         cfg.limits.check_frames(h.frame_count as u64, path)?;
-        // parse_header checked that the frames fit in the file, so this does not underflow.
         let frame_bytes = h.frame_bytes().unwrap_or(0);
-        let data_end = HEADER_LEN as u64 + (h.frame_count * frame_bytes) as u64;
+        let data_end = h.data_end();
         let trailer_len = len - data_end;
         let trailer_need = 8 * h.frame_count as u64;
         let mut warnings = Vec::new();
@@ -381,7 +380,7 @@ impl SerVideo {
         }
         base.warnings.extend(warnings);
         header::derive_fov(&mut base, h.width, h.height);
-        Ok(SerVideo { file, header: h, frame_bytes, little, times, base })
+        Ok(SerVideo { path: path.to_path_buf(), file, header: h, frame_bytes, little, times, base })
     }
 
     /// Frame `i`'s metadata: the shared one with its index and, from the trailer, its own time.
@@ -397,10 +396,10 @@ impl SerVideo {
     }
 
     /// Frame `i` (below the frame count), its pixels read from the file.
-    fn frame(&mut self, i: usize, path: &Path) -> Result<Frame, IngestError> {
+    fn frame(&mut self, i: usize) -> Result<Frame, IngestError> {
         let h = &self.header;
         let mut raw = vec![0u8; self.frame_bytes];
-        read_exact_at(&mut self.file, (HEADER_LEN + i * self.frame_bytes) as u64, &mut raw, path)?;
+        read_exact_at(&mut self.file, (HEADER_LEN + i * self.frame_bytes) as u64, &mut raw, &self.path)?;
         let pixels: Vec<f32> = if h.bytes_per_pixel() == 1 {
             raw.iter().map(|&b| f32::from(b)).collect()
         } else if self.little {
@@ -409,8 +408,21 @@ impl SerVideo {
             raw.chunks_exact(2).map(|c| f32::from(u16::from_be_bytes([c[0], c[1]]))).collect()
         };
         let n = h.width * h.height;
-        make_frame(path, h.width, h.height, pixels, vec![true; n], self.meta(i))
+        make_frame(&self.path, h.width, h.height, pixels, vec![true; n], self.meta(i))
     }
+}
+
+/// Opens a SER file and reads its header: the file, its length and the checked header.
+fn open_header(path: &Path) -> Result<(File, u64, SerHeader), IngestError> {
+    let len = super::file_len(path)?;
+    let mut file = File::open(path).map_err(|e| IngestError::io(path, "cannot open file", &e))?;
+    let mut head = Vec::with_capacity(HEADER_LEN);
+    (&mut file)
+        .take(HEADER_LEN as u64)
+        .read_to_end(&mut head)
+        .map_err(|e| IngestError::io(path, "cannot read file", &e))?;
+    let h = parse_header(&head, len, path)?;
+    Ok((file, len, h))
 }
 
 /// Reads `buf.len()` bytes at `offset`; a file that shrank since its size was read gets an I/O
@@ -424,7 +436,7 @@ fn read_exact_at(file: &mut File, offset: u64, buf: &mut [u8], path: &Path) -> R
 /// Reads every frame of a SER video.
 pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> {
     let mut video = SerVideo::open(path, cfg)?;
-    (0..video.header.frame_count).map(|i| video.frame(i, path)).collect()
+    (0..video.header.frame_count).map(|i| video.frame(i)).collect()
 }
 
 /// Reads the frames of a SER video whose index is in `wanted`, in index order, reading only their
@@ -432,7 +444,7 @@ pub fn read(path: &Path, cfg: &ReaderConfig) -> Result<Vec<Frame>, IngestError> 
 pub fn read_selected(path: &Path, cfg: &ReaderConfig, wanted: &BTreeSet<u32>) -> Result<Vec<Frame>, IngestError> {
     let mut video = SerVideo::open(path, cfg)?;
     let n = video.header.frame_count;
-    wanted.iter().map(|&i| i as usize).filter(|&i| i < n).map(|i| video.frame(i, path)).collect()
+    wanted.iter().map(|&i| i as usize).filter(|&i| i < n).map(|i| video.frame(i)).collect()
 }
 
 /// Every frame's shape and metadata, reading no pixels but the first frame's (for its byte order).
@@ -516,13 +528,8 @@ fn check_sidecar_ephemeris(sc: &super::raw::RawSidecar, meta: &FrameMeta, video:
 
 /// Size check only: 178 + N·frame bytes, plus nothing or a complete 8·N-byte trailer.
 pub fn check_complete(path: &Path) -> Result<(), IngestError> {
-    let len = super::file_len(path)?;
-    let mut head = Vec::with_capacity(HEADER_LEN);
-    let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, "cannot open", &e))?;
-    file.take(HEADER_LEN as u64).read_to_end(&mut head).map_err(|e| IngestError::io(path, "reading", &e))?;
-    let h = parse_header(&head, len, path)?;
-    let data_end = HEADER_LEN as u64 + (h.frame_count * h.frame_bytes().unwrap_or(0)) as u64;
-    let rest = len - data_end;
+    let (_, len, h) = open_header(path)?;
+    let rest = len - h.data_end();
     if rest != 0 && rest < 8 * h.frame_count as u64 {
         return Err(IngestError::Truncated {
             path: path.to_path_buf(),
@@ -649,9 +656,9 @@ mod tests {
         let mut video = SerVideo::open(&path, &ReaderConfig::default()).unwrap();
         let len = std::fs::metadata(&path).unwrap().len();
         std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(len - 64).unwrap();
-        let err = video.frame(2, &path).unwrap_err();
+        let err = video.frame(2).unwrap_err();
         assert!(matches!(err, IngestError::Io { .. }), "{err}");
-        assert!(video.frame(1, &path).is_ok());
+        assert!(video.frame(1).is_ok());
     }
 
     #[test]

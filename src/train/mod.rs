@@ -478,10 +478,8 @@ impl TrainConfig {
         if !(0.0..1.0).contains(&self.camera_warmup) {
             return bad("camera_warmup must be in [0, 1)");
         }
-        if !(self.flyby_scale_weight >= 0.0 && self.flyby_scale_weight.is_finite()) {
-            return bad("flyby_scale_weight must be a finite non-negative number");
-        }
         for (name, w) in [
+            ("flyby_scale_weight", self.flyby_scale_weight),
             ("opacity_prior_weight", self.opacity_prior_weight),
             ("search_opacity_prior_weight", self.search_opacity_prior_weight),
         ] {
