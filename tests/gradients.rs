@@ -7,7 +7,7 @@
 //! Camera math is f64 and is checked to 1e-7 relative; the per-sample kernels are f32, checked with
 //! a step of 1e-2..1e-3 against f64-accumulated differences and the tolerances stated per test.
 
-use satd::train::camera::{so3_exp, Camera, CameraKind, Orthographic, Pinhole};
+use satd::train::camera::{so3_exp, Camera, CameraKind, Orthographic, Pinhole, PINHOLE_INIT_DISTANCE};
 use satd::train::composite::{
     appearance_backward, apply_appearance, composite_backward, composite_forward, CompositeScratch, OutputGrad, Samples,
 };
@@ -503,7 +503,13 @@ fn whole_ray_chain_camera_gradient_matches_finite_differences() {
     // sooner or later under a ±h bump makes a jump of up to t_min in the loss, which central
     // differences read as a slope of t_min / 2h (0.05 at h = 1e-3).
     mp.t_min = 0.0;
-    let base = Pinhole { rot: [0.05, -0.1, 0.02], trans: [0.02, 0.0, 0.1], focal_px: 30.0 };
+    // The camera centre at (0.02, 0, 0.1 + D), off the orbit its rotation implies: rays that
+    // cross this network's ReLU kinks nowhere near a ±1e-2 bump of its parameters.
+    let rot = [0.05, -0.1, 0.02];
+    let r = so3_exp(rot);
+    let d = PINHOLE_INIT_DISTANCE;
+    let trans = [0.02 - r[0][2] * d, -r[1][2] * d, 0.1 + d - r[2][2] * d];
+    let base = Pinhole { rot, trans, focal_px: 30.0 };
     let loss = |o: Pinhole| mlp_train_chunk(&mlp, None, &[Camera::Pinhole(o)], &app, &tasks, &mp, 1.0).total();
     let out = mlp_train_chunk(&mlp, None, &[Camera::Pinhole(base)], &app, &tasks, &mp, 1.0);
     let mut g = [0.0f64; 6];

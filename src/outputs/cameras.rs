@@ -132,7 +132,7 @@ pub(super) fn camera_to_world(cam: &Camera, width: usize) -> ([[f64; 4]; 4], f64
         }
         Camera::Pinhole(c) => {
             let r = so3_exp(c.rot);
-            let centre = [c.trans[0], c.trans[1], c.trans[2] + crate::train::camera::PINHOLE_INIT_DISTANCE];
+            let centre = c.centre();
             let m = [
                 [r[0][0], r[0][1], r[0][2], centre[0]],
                 [r[1][0], r[1][1], r[1][2], centre[1]],

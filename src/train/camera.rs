@@ -4,7 +4,10 @@
 //! Two models. `Orthographic` is the telescope camera: a satellite 500–2000 km away seen through a
 //! field of arcseconds projects orthographically, so a frame has a rotation about the object centre,
 //! an image-plane offset and a scale (the range), and no focal. `Pinhole` is NeRF-- as published: a
-//! camera-to-world rotation and translation per frame and one focal. Rotations are axis-angle
+//! camera-to-world rotation and translation per frame and one focal. Its translation is counted
+//! from the point its rotation orbits the camera to (`Pinhole::centre`): the same poses as
+//! NeRF--'s free translation, but a rotation alone keeps the box in view, so a shared sweep turns
+//! the camera about the object as it turns an orthographic one. Rotations are axis-angle
 //! vectors (`so3_exp`), the parametrisation NeRF-- uses. The math here runs in f64 because it is
 //! per ray, not per sample, and so cheap; the hot per-sample loop gets f32 rays. This module does
 //! not sample along rays or touch the field: it only maps pixels to rays and back.
@@ -19,9 +22,10 @@ use serde::{Deserialize, Serialize};
 /// distance of the point where the ray passes the box centre.
 pub const BOX_HALF_DIAGONAL: f64 = 1.732_050_807_568_877_2;
 
-/// Distance from the box centre at which a pinhole camera sits at its identity pose, looking down
-/// its −z axis at the box (nerfmm's OpenGL convention). At the initial focal (f = W) the field of
-/// view is 53°, so the unit box fills the frame from here.
+/// Distance from the box centre at which a pinhole camera sits (before its translation), looking
+/// down its −z axis at the box (nerfmm's OpenGL convention). At NeRF--'s start f = W (a 53° field)
+/// the frame spans 1.5 box half-widths at the box centre; a narrower known field of view starts
+/// the focal longer (`setup::initial_focal_a`), and the frame then covers less of the box.
 pub const PINHOLE_INIT_DISTANCE: f64 = 3.0;
 
 /// A 3×3 matrix, rows first.
@@ -46,7 +50,10 @@ pub struct Orthographic {
 }
 
 /// Pinhole projection in nerfmm's convention: camera-to-world rotation R, camera centre
-/// `trans + (0, 0, PINHOLE_INIT_DISTANCE)`, ray direction R · ((u − W/2)/f, −(v − H/2)/f, −1).
+/// `R · (0, 0, PINHOLE_INIT_DISTANCE) + trans`, ray direction R · ((u − W/2)/f, −(v − H/2)/f, −1).
+/// With `trans` = 0 the camera sits on a sphere about the box centre, looking at it: a rotation
+/// alone orbits the object instead of turning the camera away from it, which is what a pass's
+/// shared sweep and the pose search's starts mean.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pinhole {
     /// Axis-angle of the camera-to-world rotation.
@@ -55,6 +62,15 @@ pub struct Pinhole {
     pub trans: [f64; 3],
     /// Focal length in pixels of the frame being rendered.
     pub focal_px: f64,
+}
+
+impl Pinhole {
+    /// The camera centre in box coordinates.
+    pub fn centre(&self) -> [f64; 3] {
+        let r = so3_exp(self.rot);
+        let d = PINHOLE_INIT_DISTANCE;
+        [r[0][2] * d + self.trans[0], r[1][2] * d + self.trans[1], r[2][2] * d + self.trans[2]]
+    }
 }
 
 /// A ray in box coordinates: points o + z·d for z in [z_near, z_far]. For the orthographic camera
@@ -110,9 +126,7 @@ impl Camera {
                 // rotation_body_to_camera = flip · c2wᵀ, so c2w = b2cᵀ · flip (flip is its own inverse).
                 let flip = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]];
                 let c2w = mat_mul(&transpose(b2c), &flip);
-                let d = PINHOLE_INIT_DISTANCE;
-                let centre = [c2w[0][2] * d, c2w[1][2] * d, c2w[2][2] * d];
-                Camera::Pinhole(Pinhole { rot: so3_log(&c2w), trans: [centre[0], centre[1], centre[2] - d], ..c })
+                Camera::Pinhole(Pinhole { rot: so3_log(&c2w), trans: [0.0; 3], ..c })
             }
         }
     }
@@ -163,7 +177,7 @@ impl Camera {
                 let r = so3_exp(c.rot);
                 let dc = pinhole_dir_camera(u, v, w, h, c.focal_px);
                 let d = mat_vec(&r, dc);
-                let o = [c.trans[0], c.trans[1], c.trans[2] + PINHOLE_INIT_DISTANCE];
+                let o = c.centre();
                 // Depth range that covers the box from any pose near the initial one; samples outside
                 // the box are culled by the caller, so a loose range costs nothing.
                 let dist = norm(o).max(BOX_HALF_DIAGONAL);
@@ -201,9 +215,12 @@ impl Camera {
             Camera::Pinhole(c) => {
                 let r = so3_exp(c.rot);
                 let dc = pinhole_dir_camera(u, v, w, h, c.focal_px);
-                // d(Rv)/dω = −R[v]× J_r(ω), so ∂L/∂ω = J_rᵀ (v × Rᵀg).
+                // d(Rv)/dω = −R[v]× J_r(ω), so ∂L/∂ω = J_rᵀ (v × Rᵀg), for the direction R·dc and
+                // for the orbiting centre R·(0, 0, D) alike.
                 let rtg = mat_t_vec(&r, grad_d);
-                let rot = mat_t_vec(&right_jacobian(c.rot), cross(dc, rtg));
+                let orbit = [0.0, 0.0, PINHOLE_INIT_DISTANCE];
+                let x = add(cross(dc, rtg), cross(orbit, mat_t_vec(&r, grad_o)));
+                let rot = mat_t_vec(&right_jacobian(c.rot), x);
                 let f = c.focal_px;
                 let scale = rtg[0] * (-dc[0] / f) + rtg[1] * (-dc[1] / f);
                 CameraGrad { rot, trans: grad_o, scale }

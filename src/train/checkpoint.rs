@@ -18,7 +18,11 @@ use super::occupancy::Occupancy;
 use super::TrainConfig;
 
 /// Value of the `format` metadata key; bumped when the layout changes.
-pub const FORMAT: &str = "satd-model-2";
+pub const FORMAT: &str = "satd-model-3";
+
+/// The format before the pinhole translation was counted from the orbiting centre
+/// (`camera::Pinhole::centre`): read, with its pinhole translations converted.
+const FORMAT_FIXED_CENTRE: &str = "satd-model-2";
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -30,6 +34,20 @@ pub enum CheckpointError {
     Missing(String),
     #[error("checkpoint field {0} is malformed: {1}")]
     Malformed(String, String),
+}
+
+/// Pinhole translations of `FORMAT_FIXED_CENTRE` to the current convention: the centre was
+/// trans + (0, 0, D) and is now R·(0, 0, D) + trans, so each frame keeps its camera.
+fn convert_fixed_centre(cameras: &mut CameraSet) {
+    let d = super::camera::PINHOLE_INIT_DISTANCE;
+    for i in 0..cameras.n_frames() {
+        let p = cameras.effective_params(i);
+        let r = super::camera::so3_exp([p[0], p[1], p[2]]);
+        let t = &mut cameras.per_frame[i];
+        t[3] -= r[0][2] * d;
+        t[4] -= r[1][2] * d;
+        t[5] += d - r[2][2] * d;
+    }
 }
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
@@ -154,7 +172,8 @@ impl Model {
                 )
             })
         };
-        if get("format")? != FORMAT {
+        let fixed_centre = get("format")? == FORMAT_FIXED_CENTRE;
+        if get("format")? != FORMAT && !fixed_centre {
             return Err(CheckpointError::Format(get("format")?.clone()));
         }
         let tensor = |name: &str, dt: Dtype| -> Result<TensorView, CheckpointError> {
@@ -234,7 +253,7 @@ impl Model {
         if flyby.len() != 2 {
             return Err(CheckpointError::Malformed("cameras.flyby".into(), "size".into()));
         }
-        let cameras = CameraSet {
+        let mut cameras = CameraSet {
             kind,
             per_frame,
             sweep: [sweep[0], sweep[1], sweep[2]],
@@ -244,6 +263,9 @@ impl Model {
             tau,
             width: num("camera_width")? as usize,
         };
+        if fixed_centre && kind == CameraKind::Pinhole {
+            convert_fixed_centre(&mut cameras);
+        }
         let occ_res = num("occupancy_res")? as usize;
         let occupancy = Occupancy::from_bytes(occ_res, tensor("occupancy", Dtype::U8)?.data())
             .ok_or_else(|| CheckpointError::Malformed("occupancy".into(), "size".into()))?;
@@ -286,7 +308,41 @@ impl Model {
 
 #[cfg(test)]
 mod tests {
-    use super::metadata_float;
+    use super::{convert_fixed_centre, metadata_float};
+    use crate::train::camera::{Camera, CameraKind, PINHOLE_INIT_DISTANCE};
+    use crate::train::model::CameraSet;
+
+    /// A pinhole camera set written with the fixed-centre convention (centre = trans + (0, 0, D))
+    /// reads back with the same centres, rotations and rays, its shared sweep included.
+    #[test]
+    fn fixed_centre_pinhole_translations_convert_to_the_same_cameras() {
+        let mut cams = CameraSet::identity(CameraKind::Pinhole, 3, vec![-1.0, 0.0, 1.0], 64);
+        cams.sweep = [0.2, -0.1, 0.05];
+        cams.per_frame = vec![
+            [0.01, 0.02, -0.03, 0.1, -0.2, 0.3],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [-0.02, 0.01, 0.0, -0.05, 0.04, -0.1],
+        ];
+        let old_centres: Vec<[f64; 3]> = (0..3)
+            .map(|i| {
+                let p = cams.per_frame[i];
+                [p[3], p[4], p[5] + PINHOLE_INIT_DISTANCE]
+            })
+            .collect();
+        let before: Vec<Camera> = (0..3).map(|i| cams.camera(i)).collect();
+        convert_fixed_centre(&mut cams);
+        for i in 0..3 {
+            let (Camera::Pinhole(a), Camera::Pinhole(b)) = (before[i], cams.camera(i)) else { unreachable!() };
+            assert_eq!(a.rot, b.rot, "frame {i}: the rotation is untouched");
+            for k in 0..3 {
+                assert!((b.centre()[k] - old_centres[i][k]).abs() < 1e-12, "frame {i}: {:?}", b.centre());
+            }
+            let ray = cams.camera(i).ray(10.0, 50.0, 64, 64);
+            for k in 0..3 {
+                assert!((ray.o[k] - old_centres[i][k]).abs() < 1e-12);
+            }
+        }
+    }
 
     /// Decimal text reads back to the same bits (infinity included), and an older file's
     /// all-digit bit pattern still reads as the float it encoded.

@@ -509,12 +509,14 @@ impl TrainConfig {
     }
 }
 
-/// `camera = "auto"` takes the pinhole model only for training frames at least this wide in angle.
-/// The orthographic model, with its per-frame scale and the flyby start (which is orthographic
-/// only), beats satd's pinhole, whose learned focal starts at a 53° field (f = W), on crops 27°
-/// wide: on Mitsuba pinhole passes rendered at a 20° field of view, 41.3 against 28.5 dB held-out
-/// (a 30° pass) and 36.5 against 26.7 dB (a 60° pass). A telescope's crop spans arcminutes.
-pub const AUTO_PINHOLE_MIN_FOV_DEG: f64 = 45.0;
+/// `camera = "auto"` takes the pinhole model only for training frames at least this wide in angle
+/// (the crop, see [`crop_fov_deg`]); narrower frames are orthographic to within their perspective.
+/// On Mitsuba pinhole passes rendered at a 20° field of view (crops 27° wide), satd's pinhole,
+/// its focal started at the crop's field and its cameras orbiting the box, against the
+/// orthographic model: held-out 39.11 against 41.32 dB and rotation error 1.9° against 18.1° (a
+/// 30° pass), 39.92 against 36.50 dB and 5.2° against 16.7° (a 60° pass). A telescope's crop spans
+/// arcminutes, so a real pass stays orthographic.
+pub const AUTO_PINHOLE_MIN_FOV_DEG: f64 = 20.0;
 
 /// The field of view of the training frames in degrees: `fov_deg` across a source frame whose
 /// longer side is `source_side` pixels (what a header's FOV describes), cut to the `window`
@@ -693,13 +695,15 @@ mod tests {
 
     #[test]
     fn auto_takes_the_pinhole_only_for_a_wide_crop() {
+        assert_eq!(AUTO_PINHOLE_MIN_FOV_DEG, 20.0);
         // A 38.85° frame of 256 px cropped to a 179 px window spans 27.2°.
         let crop = crop_fov_deg(Some(38.85), Some(179.0), 256).unwrap();
         assert!((crop - 27.1646).abs() < 1e-3, "{crop}");
         assert_eq!(crop_fov_deg(Some(2.0), None, 256), Some(2.0), "no crop: the whole frame");
         assert_eq!(crop_fov_deg(None, Some(100.0), 256), None);
         let auto = TrainConfig { camera: CameraChoice::Auto, ..TrainConfig::default() };
-        assert_eq!(auto.camera_kind(Some(crop)), CameraKind::Orthographic);
+        assert_eq!(auto.camera_kind(Some(crop)), CameraKind::Pinhole);
+        assert_eq!(auto.camera_kind(Some(19.9)), CameraKind::Orthographic);
         assert_eq!(auto.camera_kind(None), CameraKind::Orthographic);
         assert_eq!(auto.camera_kind(Some(AUTO_PINHOLE_MIN_FOV_DEG)), CameraKind::Pinhole);
         let pinhole = TrainConfig { camera: CameraChoice::Pinhole, ..TrainConfig::default() };

@@ -11,7 +11,7 @@ use super::frames::{frame_loss_terms, prepare_frames, PreparedFrames};
 use super::model::{CameraSet, Model};
 use super::priors::{apply_pose_prior, apply_range_prior};
 use super::rng::mix;
-use super::{PhotometricLoss, PoseInit, PoseMode, TrainConfig, TrainError, TrainInput};
+use super::{PhotometricLoss, PoseInit, PoseMode, TrainConfig, TrainError, TrainInput, AUTO_PINHOLE_MIN_FOV_DEG};
 
 /// Everything fixed for the run, derived from the input.
 pub(super) struct Setup {
@@ -162,6 +162,23 @@ fn initial_raw_radiance(cfg: &TrainConfig, prep: &PreparedFrames, training: &[us
 /// A fresh model for the run: the field at its coarsest resolution (a grid starts at
 /// `initial_raw_radiance`), identity cameras on the pass's time axis, and the input's pose and
 /// range priors applied around the reference frame.
+/// The pinhole's starting focal parameter a (f = a²·W): the training frames' own field of view
+/// when the header gives one, else NeRF--'s f = W (53°), which the run then learns. The start is
+/// kept between `AUTO_PINHOLE_MIN_FOV_DEG` (20°) and 53°: from `PINHOLE_INIT_DISTANCE` a wider
+/// field would make the frame wider than the box, so the object, which the crop makes fill the
+/// frame, would stick out of it; a narrower one would leave the object in less than half the
+/// box's width, and the grid's resolution with it (the run learns the rest of the focal).
+pub(super) fn initial_focal_a(fov_deg: Option<f64>) -> f64 {
+    let widest = 2.0 * 0.5f64.atan().to_degrees();
+    match fov_deg {
+        Some(fov) if fov.is_finite() && fov > 0.0 => {
+            let fov = fov.clamp(AUTO_PINHOLE_MIN_FOV_DEG, widest);
+            (0.5 / (0.5 * fov).to_radians().tan()).sqrt()
+        }
+        _ => 1.0,
+    }
+}
+
 pub(super) fn new_model(cfg: &TrainConfig, kind: CameraKind, s: &Setup, input: &TrainInput) -> Model {
     let (prep, training) = (&s.prep, s.training.as_slice());
     let pose_prior = input.pose_prior.as_deref();
@@ -179,6 +196,9 @@ pub(super) fn new_model(cfg: &TrainConfig, kind: CameraKind, s: &Setup, input: &
         FieldKind::Mlp => Field::Mlp(Mlp::new(MlpSpec::default(), cfg.seed)),
     };
     let mut cameras = CameraSet::identity(kind, n_frames, tau, prep.width);
+    if kind == CameraKind::Pinhole {
+        cameras.focal_a = initial_focal_a(input.fov_deg);
+    }
     // A pose prior gives each frame's rotation and range itself; a flyby path on top would only
     // pull those ranges toward its own (its scale prior holds residual scales at the pass mean).
     cameras.flyby = cfg.pose_init == PoseInit::Flyby && kind == CameraKind::Orthographic && pose_prior.is_none();
@@ -192,4 +212,24 @@ pub(super) fn new_model(cfg: &TrainConfig, kind: CameraKind, s: &Setup, input: &
     model.intensity_scale = prep.scale;
     model.heldout = input.heldout.clone();
     model
+}
+
+#[cfg(test)]
+mod tests {
+    use super::initial_focal_a;
+
+    /// f = a²·W puts the frame's edge at half the field of view: tan(fov / 2) = (W / 2) / f.
+    #[test]
+    fn the_pinhole_focal_starts_at_the_frames_field_of_view_between_20_and_53_degrees() {
+        let field = |a: f64| 2.0 * (0.5 / (a * a)).atan().to_degrees();
+        for fov in [20.0f64, 27.2, 45.0, 53.0] {
+            let got = field(initial_focal_a(Some(fov)));
+            assert!((got - fov).abs() < 1e-9, "{fov}° gave {got}°");
+        }
+        assert!((field(initial_focal_a(Some(2.0))) - 20.0).abs() < 1e-9, "narrower than 20°: 20°");
+        assert_eq!(initial_focal_a(Some(90.0)), 1.0, "wider than 53°: f = W");
+        assert_eq!(initial_focal_a(None), 1.0, "no field of view: NeRF--'s f = W");
+        assert_eq!(initial_focal_a(Some(0.0)), 1.0);
+        assert_eq!(initial_focal_a(Some(f64::NAN)), 1.0);
+    }
 }
