@@ -6,8 +6,8 @@ scripts/score_validation.py) and are scored the same way, by this script:
   - training-view PSNR, the metric nerfmm reports: each training frame at its learned camera
     against the frame it trained on, both as clip(x / P)^(1/2.2) with P that frame's brightest
     target pixel (peak 1), scikit-image's PSNR with data_range = 1, averaged over the frames. Each
-    frame has its own peak because the pass's glint is 100× brighter than its other frames: on the
-    pass's peak those are nearly black, and nerfmm's MLP, trained on them, stays an empty render.
+    frame has its own peak, as satd's per-frame metrics do: the pass's glint is 100× brighter than
+    its other frames, which on the pass's peak are nearly black.
     nerfmm is scored on 512 fixed random pixels of every frame (its MLP renders a whole frame in
     tens of seconds on a CPU); satd on every pixel of each frame as `satd eval` renders it after
     fitting that frame's camera with the field frozen (its 200 steps are not counted as training);
@@ -214,7 +214,10 @@ def main():
     ap.add_argument("--samples", type=int, default=64)
     ap.add_argument("--eval-every-s", type=float, default=120.0)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--seed", type=int, default=17)
+    # With nerfmm's own default seed (17), and with 2, it stays an empty render on fs30p: 15.5 dB,
+    # flat for 6 minutes, its poses unmoved. With seed 1 it learns (22.5 dB after 33 s, 24.9 after
+    # 63 s).
+    ap.add_argument("--seed", type=int, default=1, help="nerfmm's seed (and its pixel sample's)")
     args = ap.parse_args()
     args.budgets = [float(b) for b in args.budgets.split(",")]
     args.rays = [int(v) for v in args.rays.split("x")]
