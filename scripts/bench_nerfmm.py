@@ -138,6 +138,10 @@ def run_nerfmm(args, pass_dir, model_dir, size):
     tr.set_randomness(nargs)
 
     names, imgs = nerfmm_frames(model_dir, size)
+    # What a render of empty sky scores: the floor every figure must clear to mean anything (the
+    # object covers a small part of each frame, so an all-black render already scores well).
+    empty = float(np.mean([peak_signal_noise_ratio(i.astype(np.float64), np.zeros(i.shape), data_range=1.0)
+                           for i in imgs]))
     scene = argparse.Namespace(imgs=torch.from_numpy(np.repeat(imgs[..., None], 3, axis=-1)), N_imgs=len(names),
                                H=size, W=size, near=0.0, far=1.0)
     dev = torch.device("cpu")
@@ -193,7 +197,7 @@ def run_nerfmm(args, pass_dir, model_dir, size):
                              heldout_psnr=None, rotation_deg=rot, model=f"focal {fx:.1f} px"))
             print(f"nerfmm epoch {epoch:5d}: {trained:7.1f} s trained, training views {psnr:5.2f} dB, "
                   f"rotation {rot:.2f} deg, focal {fx:.1f} px", flush=True)
-    return rows
+    return rows, empty
 
 
 def first_reach(rows, tool, db):
@@ -227,12 +231,8 @@ def main():
     largest = max(rows, key=lambda r: float(r["setting"].split("=")[1]))
     size = json.load(open(os.path.join(largest["model"], "cameras.json")))["width"]
     size = min(size, 96) if size else 96
-    rows += run_nerfmm(args, args.pass_dir, largest["model"], size)
-    # What a render of empty sky scores: the floor every figure above must clear to mean anything
-    # (the object covers a small part of each frame, so an all-black render already scores well).
-    _, imgs = nerfmm_frames(largest["model"], size)
-    empty = float(np.mean([peak_signal_noise_ratio(i.astype(np.float64), np.zeros(i.shape), data_range=1.0)
-                           for i in imgs]))
+    nerfmm_rows, empty = run_nerfmm(args, args.pass_dir, largest["model"], size)
+    rows += nerfmm_rows
 
     with open(os.path.join(args.out, "curve.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["tool", "setting", "seconds", "train_view_psnr", "heldout_psnr",

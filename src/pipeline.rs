@@ -329,7 +329,7 @@ pub fn process_frames(
     announce(progress, "preprocess", 0.02, cfg.preprocess.chain.join(", "))?;
     let t = Instant::now();
     let chain = Chain::from_list(&cfg.preprocess.chain)?;
-    let source_side = frames.iter().map(|f| f.width.max(f.height)).max().unwrap_or(0);
+    let source_side = source_side(&frames);
     let pre = preprocess::run_pass(
         frames,
         &chain,
@@ -593,6 +593,11 @@ pub fn ephemeris_views(
             Ok(None)
         }
     }
+}
+
+/// The longer side of the frames as read, the extent a header's field of view describes.
+pub fn source_side(frames: &[Frame]) -> usize {
+    frames.iter().map(|f| f.width.max(f.height)).max().unwrap_or(0)
 }
 
 /// The trainer's input from a preprocessed pass: one in eight held out, times from the headers,

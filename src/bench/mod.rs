@@ -156,8 +156,7 @@ pub fn run_case(cfg: &PipelineConfig, pass: &PassData, n_samples: u64) -> Result
             .collect(),
         None => Vec::new(),
     };
-    let source_side = pass.frames.iter().map(|f| f.width.max(f.height)).max().unwrap_or(0);
-    let input = pipeline::training_input(&pre, source_side)?;
+    let input = pipeline::training_input(&pre, pipeline::source_side(&pass.frames))?;
 
     let mut train_cfg = cfg.train.clone();
     train_cfg.checkpoint_every = if n_samples > 0 { (train_cfg.max_steps / (n_samples + 1)).max(1) } else { 0 };

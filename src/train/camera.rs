@@ -67,7 +67,11 @@ pub struct Pinhole {
 impl Pinhole {
     /// The camera centre in box coordinates.
     pub fn centre(&self) -> [f64; 3] {
-        let r = so3_exp(self.rot);
+        self.centre_at(&so3_exp(self.rot))
+    }
+
+    /// The centre for the camera-to-world rotation `r = so3_exp(self.rot)`, which the caller has.
+    fn centre_at(&self, r: &Mat3) -> [f64; 3] {
         let d = PINHOLE_INIT_DISTANCE;
         [r[0][2] * d + self.trans[0], r[1][2] * d + self.trans[1], r[2][2] * d + self.trans[2]]
     }
@@ -177,7 +181,7 @@ impl Camera {
                 let r = so3_exp(c.rot);
                 let dc = pinhole_dir_camera(u, v, w, h, c.focal_px);
                 let d = mat_vec(&r, dc);
-                let o = c.centre();
+                let o = c.centre_at(&r);
                 // Depth range that covers the box from any pose near the initial one; samples outside
                 // the box are culled by the caller, so a loose range costs nothing.
                 let dist = norm(o).max(BOX_HALF_DIAGONAL);

@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use super::adam::AdamState;
-use super::camera::CameraKind;
+use super::camera::{Camera, CameraKind, Pinhole, PINHOLE_INIT_DISTANCE};
 use super::field::grid::{sh_coeffs, DenseGrid};
 use super::field::mlp::{Mlp, MlpSpec};
 use super::field::Field;
@@ -37,16 +37,15 @@ pub enum CheckpointError {
 }
 
 /// Pinhole translations of `FORMAT_FIXED_CENTRE` to the current convention: the centre was
-/// trans + (0, 0, D) and is now R·(0, 0, D) + trans, so each frame keeps its camera.
+/// trans + (0, 0, D) and is now the orbit point plus trans, so each frame keeps its camera.
 fn convert_fixed_centre(cameras: &mut CameraSet) {
-    let d = super::camera::PINHOLE_INIT_DISTANCE;
     for i in 0..cameras.n_frames() {
-        let p = cameras.effective_params(i);
-        let r = super::camera::so3_exp([p[0], p[1], p[2]]);
+        let Camera::Pinhole(cam) = cameras.camera(i) else { continue };
+        let orbit = Pinhole { trans: [0.0; 3], ..cam }.centre();
         let t = &mut cameras.per_frame[i];
-        t[3] -= r[0][2] * d;
-        t[4] -= r[1][2] * d;
-        t[5] += d - r[2][2] * d;
+        t[3] -= orbit[0];
+        t[4] -= orbit[1];
+        t[5] += PINHOLE_INIT_DISTANCE - orbit[2];
     }
 }
 
@@ -172,9 +171,10 @@ impl Model {
                 )
             })
         };
-        let fixed_centre = get("format")? == FORMAT_FIXED_CENTRE;
-        if get("format")? != FORMAT && !fixed_centre {
-            return Err(CheckpointError::Format(get("format")?.clone()));
+        let format = get("format")?;
+        let fixed_centre = format == FORMAT_FIXED_CENTRE;
+        if format != FORMAT && !fixed_centre {
+            return Err(CheckpointError::Format(format.clone()));
         }
         let tensor = |name: &str, dt: Dtype| -> Result<TensorView, CheckpointError> {
             let v = st.tensor(name).map_err(|_| CheckpointError::Missing(format!("tensor {name}")))?;
@@ -308,9 +308,7 @@ impl Model {
 
 #[cfg(test)]
 mod tests {
-    use super::{convert_fixed_centre, metadata_float};
-    use crate::train::camera::{Camera, CameraKind, PINHOLE_INIT_DISTANCE};
-    use crate::train::model::CameraSet;
+    use super::{convert_fixed_centre, metadata_float, Camera, CameraKind, CameraSet, PINHOLE_INIT_DISTANCE};
 
     /// A pinhole camera set written with the fixed-centre convention (centre = trans + (0, 0, D))
     /// reads back with the same centres, rotations and rays, its shared sweep included.

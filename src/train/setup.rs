@@ -159,9 +159,6 @@ fn initial_raw_radiance(cfg: &TrainConfig, prep: &PreparedFrames, training: &[us
     }
 }
 
-/// A fresh model for the run: the field at its coarsest resolution (a grid starts at
-/// `initial_raw_radiance`), identity cameras on the pass's time axis, and the input's pose and
-/// range priors applied around the reference frame.
 /// The pinhole's starting focal parameter a (f = a²·W): the training frames' own field of view
 /// when the header gives one, else NeRF--'s f = W (53°), which the run then learns. The start is
 /// kept between `AUTO_PINHOLE_MIN_FOV_DEG` (20°) and 53°: from `PINHOLE_INIT_DISTANCE` a wider
@@ -179,6 +176,9 @@ pub(super) fn initial_focal_a(fov_deg: Option<f64>) -> f64 {
     }
 }
 
+/// A fresh model for the run: the field at its coarsest resolution (a grid starts at
+/// `initial_raw_radiance`), identity cameras on the pass's time axis, and the input's pose and
+/// range priors applied around the reference frame.
 pub(super) fn new_model(cfg: &TrainConfig, kind: CameraKind, s: &Setup, input: &TrainInput) -> Model {
     let (prep, training) = (&s.prep, s.training.as_slice());
     let pose_prior = input.pose_prior.as_deref();
