@@ -21,6 +21,8 @@ Every figure below is then computed here, independently of satd's own metrics:
     on its own by satd's rule, so a subpixel misalignment lowers it slightly).
   - rotation error: satd's learned body-to-camera rotations of the training frames against the
     truth, after the best common body rotation (and the orthographic depth reversal), in degrees.
+  - axis estimate: satd's sweep-axis estimate from the frames (manifest metrics.pose_search_axis)
+    against the image-plane axis the true camera turns about, first frame to last, in degrees.
   - centring: where satd's crop centre sits against the projection of the body origin, over the
     training frames: the worst deviation from its mean offset (the mean is a fixed point of the
     object other than its origin, which the learned offsets absorb), as % of the crop window.
@@ -135,6 +137,27 @@ def rotation_error(model_dir, pass_dir):
     return min(solve(true), solve([flip @ t @ flip for t in true]))
 
 
+def true_axis_deg(pass_dir):
+    """Image-plane direction (degrees in [0, 180), 0 along x, 90 along y downwards) of the axis the
+    true camera turns about from the first to the last frame, as satd's axis estimate reports it."""
+    truth = json.load(open(os.path.join(pass_dir, "truth", "cameras.json")))["frames"]
+    flip = np.diag([1.0, -1.0, -1.0])  # OpenGL -> x right, y down, z forward
+    r0, r1 = (flip @ np.array(t["c2w_opengl"], dtype=float)[:3, :3].T for t in (truth[0], truth[-1]))
+    rel = r1 @ r0.T  # camera-frame rotation from the first view to the last
+    axis = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+    return float(np.degrees(np.arctan2(axis[1], axis[0])) % 180.0)
+
+
+def axis_error_deg(manifest, pass_dir):
+    """Angle between satd's sweep-axis estimate (manifest metrics.pose_search_axis) and the true
+    axis, over the half turn (the estimate has no sense); None when satd made no estimate."""
+    est = manifest["metrics"].get("pose_search_axis")
+    if not est:
+        return None
+    d = (est["angle_deg"] - true_axis_deg(pass_dir)) % 180.0
+    return float(min(d, 180.0 - d))
+
+
 def centring(model_dir, pass_dir):
     """Worst deviation of satd's crop centre from the body origin's projection, about its mean
     offset, as a fraction of the window, over the frames satd trained on."""
@@ -246,7 +269,8 @@ def score_pass(satd, pass_dir, out, extra, known_poses=False, reuse=False):
     mean = lambda k: float(np.mean([r[k] for r in per if r[k] is not None])) if any(r[k] is not None for r in per) else None
     return dict(pass_name=name, psnr=mean("psnr"), ssim=mean("ssim"), psnr_mask=mean("psnr_mask"),
                 psnr_min=min(r["psnr"] for r in per), noise_floor=mean("floor"), satd_psnr=mean("satd_psnr"),
-                satd_psnr_mask=mean("satd_psnr_mask"), rotation_deg=rot, centring=centre, window=window,
+                satd_psnr_mask=mean("satd_psnr_mask"), rotation_deg=rot, axis_error_deg=axis_error_deg(manifest, pass_dir),
+                centring=centre, window=window,
                 train_s=train_s, train_wall_s=metrics["train_wall_s"], steps=metrics["train_steps"],
                 stop=metrics["stop_reason"], per_frame=[round(r["psnr"], 2) for r in per])
 
@@ -274,22 +298,23 @@ def main():
             continue
         results.append(r)
         print(f"{r['pass_name']}: PSNR {r['psnr']:.2f} dB (in mask {fmt(r['psnr_mask'], '%.2f')}), SSIM {r['ssim']:.4f}, "
-              f"per frame {r['per_frame']}, rotation {fmt(r['rotation_deg'], '%.3f')}°, train {r['train_s']:.1f} s",
+              f"per frame {r['per_frame']}, rotation {fmt(r['rotation_deg'], '%.3f')}°, "
+              f"axis estimate {fmt(r['axis_error_deg'], '%.1f')}° off, train {r['train_s']:.1f} s",
               flush=True)
     keys = ["pass_name", "psnr", "ssim", "psnr_mask", "psnr_min", "noise_floor", "satd_psnr", "satd_psnr_mask",
-            "rotation_deg", "centring", "window", "train_s", "train_wall_s", "steps", "stop"]
+            "rotation_deg", "axis_error_deg", "centring", "window", "train_s", "train_wall_s", "steps", "stop"]
     with open(os.path.join(args.out, "scores.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(keys)
         for r in results:
             w.writerow([r[k] for k in keys])
     print()
-    print("| pass | PSNR | SSIM | PSNR in mask | worst frame | noise floor | rotation | centring | satd train |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| pass | PSNR | SSIM | PSNR in mask | worst frame | noise floor | rotation | axis estimate | centring | satd train |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in results:
         print(f"| {r['pass_name']} | {r['psnr']:.2f} | {r['ssim']:.4f} | {fmt(r['psnr_mask'], '%.2f')} | "
               f"{r['psnr_min']:.2f} | {fmt(r['noise_floor'], '%.2f')} | {fmt(r['rotation_deg'], '%.2f°')} | "
-              f"{fmt(None if r['centring'] is None else 100 * r['centring'], '%.1f %%')} | {r['train_s']:.1f} s |")
+              f"{fmt(r['axis_error_deg'], '%.1f°')} | {fmt(None if r['centring'] is None else 100 * r['centring'], '%.1f %%')} | {r['train_s']:.1f} s |")
     if args.set:
         print("\nwith " + " ".join(f"--set '{s}'" for s in args.set))
 

@@ -723,6 +723,7 @@ pub fn run_metrics(pass_id: &str, outcome: &TrainOutcome, heldout: Vec<HeldoutRe
         pose_source: String::new(),
         geometry: Vec::new(),
         pose_search: outcome.search.clone(),
+        pose_search_axis: outcome.search_axis,
     }
 }
 

@@ -227,6 +227,55 @@ fn train_tiny_model(dir: &Path, max_steps: u32, time_budget_s: u32) -> PathBuf {
     out
 }
 
+/// With `search_axes = "estimate"` the search's first round tries one axis, the one the frames
+/// give, at each size, and no sweep; the estimate is in the manifest.
+#[test]
+fn the_searched_axis_comes_from_the_frames_when_asked() {
+    // The reference pass (32 frames; the tiny one has too few to search), trained small and short.
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    let o = satd(&["simulate", "--preset", "reference", "--out", sim.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let mut frames: Vec<String> = std::fs::read_dir(&sim)
+        .unwrap()
+        .map(|e| e.unwrap().path().to_string_lossy().into_owned())
+        .filter(|p| p.ends_with(".fits"))
+        .collect();
+    frames.sort();
+    let out = dir.path().join("model");
+    let mut args = vec![
+        "--set",
+        "train.max_steps=60",
+        "--set",
+        "train.train_resolution=48",
+        "--set",
+        "train.grid_resolution=32",
+        "--set",
+        "train.search_axes=\"estimate\"",
+        "train",
+    ];
+    args.extend(frames.iter().map(String::as_str));
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    let metrics = &manifest["metrics"];
+    let axis = &metrics["pose_search_axis"];
+    let angle = num(&axis["angle_deg"]);
+    assert!((0.0..180.0).contains(&angle), "{axis}");
+    assert!(num(&axis["contrast"]) >= 1.0 && num(&axis["frame_pairs"]) >= 1.0, "{axis}");
+    let first: Vec<&serde_json::Value> =
+        metrics["pose_search"].as_array().unwrap().iter().filter(|t| t["round"] == 1).collect();
+    assert_eq!(first.len(), 4, "three sizes about one axis and no sweep: {first:?}");
+    let (s, c) = angle.to_radians().sin_cos();
+    for t in &first[..3] {
+        let d: Vec<f64> = t["start_deg"].as_array().unwrap().iter().map(num).collect();
+        // On the estimated axis: the start is a multiple of (cos θ, sin θ, 0).
+        assert!((d[0] * s - d[1] * c).abs() < 1e-6 && d[2] == 0.0, "{t}");
+    }
+}
+
 fn num(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }

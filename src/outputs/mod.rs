@@ -87,6 +87,10 @@ pub struct RunMetrics {
     /// The pose search's trials in the order they ran: start, steps, probe PSNR, learned sweep
     /// and their times on the training clock (their curves are in `curve.csv`).
     pub pose_search: Vec<SearchTrial>,
+    /// The sweep axis the search estimated from the frames (image-plane direction, degrees), when
+    /// it did.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pose_search_axis: Option<crate::train::SearchAxisRecord>,
 }
 
 /// What a version folder is made from.

@@ -19,6 +19,7 @@
 //! (the sweep search, whose trials are runs) and `trainer` (a run end to end).
 
 pub mod adam;
+pub mod axis;
 pub mod backend;
 pub mod camera;
 pub mod checkpoint;
@@ -131,6 +132,17 @@ pub enum SearchProbes {
     Ends,
 }
 
+/// The `search_axes` setting: which in-plane axes the sweep search's first round tries.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SearchAxes {
+    /// The axis the frames' own motion gives (`axis::estimate_sweep_axis`), at every size, and
+    /// the no-sweep start; the four fixed axes when the frames give none.
+    Estimate,
+    /// Four fixed axes 45° apart (x, the diagonals, y), each at every size.
+    Grid,
+}
+
 /// The `search_score` setting: how a sweep-search trial is judged on its probe frames.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -205,6 +217,12 @@ pub struct TrainConfig {
     pub search_occupancy_threshold: Option<f32>,
     /// "interleaved" or "ends": the frames each search trial is scored on.
     pub search_probes: SearchProbes,
+    /// "grid" or "estimate": the axes of the search's first round (see `SearchAxes`). "grid" by
+    /// default: the estimate took the Mitsuba passes' rotation errors down 2-3× where the grid had
+    /// chosen a wrong axis and cut their `satd train` by 10-45 %, but it has no model of a turn
+    /// about the line of sight, and on the simulator's reference pass (4.5° of field rotation) it
+    /// was 26° off and the run ended 2.54° off against 0.30° (`axis::N_COLS`).
+    pub search_axes: SearchAxes,
     /// "photometric" or "silhouette": what the search's trials are scored on.
     pub search_score: SearchScore,
     /// Rays (pixels) per optimisation step.
@@ -342,6 +360,7 @@ impl Default for TrainConfig {
             search_sh_degree: 0,
             search_occupancy_threshold: None,
             search_probes: SearchProbes::Interleaved,
+            search_axes: SearchAxes::Grid,
             search_score: SearchScore::Photometric,
             rays_per_step: 4096,
             samples_per_ray: 192,
@@ -608,6 +627,19 @@ pub struct SearchTrial {
     pub curve: Vec<CurvePoint>,
 }
 
+/// The axis estimate the search started from, for the report.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SearchAxisRecord {
+    /// Image-plane direction of the axis, degrees in [0, 180): 0 along x (columns), 90 along y
+    /// (rows, downwards).
+    pub angle_deg: f64,
+    /// Worst over best score of the directions (1: the frames did not tell them apart).
+    pub contrast: f64,
+    pub frame_pairs: usize,
+    /// Wall time of the estimate.
+    pub seconds: f64,
+}
+
 /// The caller's answer to a `Progress`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Control {
@@ -645,6 +677,8 @@ pub struct TrainOutcome {
     pub curve: Vec<CurvePoint>,
     /// The pose search's trials in the order they ran (empty when none ran).
     pub search: Vec<SearchTrial>,
+    /// The sweep axis the search estimated from the frames, when it did.
+    pub search_axis: Option<SearchAxisRecord>,
     pub stop_reason: StopReason,
     /// NaN/Inf events recovered from by rolling back.
     pub rollbacks: u32,

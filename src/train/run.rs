@@ -282,6 +282,7 @@ impl<'a, 'p> Run<'a, 'p> {
             model: self.model,
             curve,
             search: Vec::new(),
+            search_axis: None,
             stop_reason,
             mean_samples_per_ray: self.total_samples as f64 / self.total_rays.max(1) as f64,
             wall_s: clock.now_s() - start_s,

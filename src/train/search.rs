@@ -3,6 +3,7 @@
 //! trained on. Its trials are ordinary `Run`s of a cheaper configuration (`trial_config`).
 
 use super::adam::AdamState;
+use super::axis::estimate_sweep_axis;
 use super::backend::Backend;
 use super::eval::init_heldout_camera;
 use super::field::Field;
@@ -12,8 +13,8 @@ use super::render::render_view;
 use super::run::{psnr_from_mse, Run};
 use super::setup::setup;
 use super::{
-    Control, Progress, Registration, SearchProbes, SearchScore, SearchStage, SearchTrial, StopReason, TrainConfig,
-    TrainError, TrainInput,
+    Control, Progress, Registration, SearchAxes, SearchAxisRecord, SearchProbes, SearchScore, SearchStage, SearchTrial,
+    StopReason, TrainConfig, TrainError, TrainInput,
 };
 use crate::clock::Deadline;
 
@@ -25,8 +26,9 @@ use crate::clock::Deadline;
 /// that lets the field fit every frame on its own (a wrong, large sweep does that best), whereas a
 /// frame between two others is only predicted by a field and path consistent across views.
 /// Candidate axes lie in the image plane (a straight pass turns the line of sight about an axis
-/// perpendicular to it), 45° apart, each in one sense first and in both for the finalist; the
-/// optimiser refines axis and rate afterwards.
+/// perpendicular to it): four 45° apart, or with `search_axes = "estimate"` the one the frames'
+/// own motion gives (`axis`); each in one sense first and in both for the finalist. The optimiser refines axis and
+/// rate afterwards.
 /// `training` is the training frames in time order (`Setup::time_order`); no trial starts once
 /// `deadline` has passed. Every trial step is reported to `progress` (with `Progress::search`
 /// set, `wall_s` counted from `start_s` like the real run's), and its `Control::Stop` ends the
@@ -52,7 +54,7 @@ pub(super) fn search_sweep(
     };
     if training.len() < 8 || probes.len() < 2 {
         tracing::warn!(n_training = training.len(), "too few frames for a sweep search; starting from no sweep");
-        return Ok(SearchOutcome { start: ([0.0; 3], 0.0), trials: Vec::new(), stopped: false });
+        return Ok(SearchOutcome { start: ([0.0; 3], 0.0), trials: Vec::new(), axis: None, stopped: false });
     }
     let mut probe_input = input.clone();
     probe_input.heldout.extend(&probes);
@@ -89,11 +91,49 @@ pub(super) fn search_sweep(
     // start last: a budget that cuts round one short cuts the least likely starts, and without
     // any trial the run starts from no sweep anyway. At a budget that lets every trial run the
     // order changes nothing (each trial starts from the same model and seed).
+    // With `search_axes = "estimate"`, the axis the frames' own motion gives: on the 11 Mitsuba
+    // passes (orthographic and pinhole, 30-90°) it came within 0.4-5.2° of the truth's, and round
+    // one then tries that axis at each size instead of four axes, a third of the trials.
+    let clock = trials.control.deadline.clock;
+    let axis = match cfg.search_axes {
+        SearchAxes::Grid => None,
+        SearchAxes::Estimate => {
+            let t0 = clock.now_s();
+            let frames: Vec<&[f32]> = training.iter().map(|&f| targets.pixels[f].as_slice()).collect();
+            let valid: Vec<&[bool]> = training.iter().map(|&f| targets.valid[f].as_slice()).collect();
+            let est = pool.install(|| estimate_sweep_axis(&frames, &valid, targets.width, targets.height));
+            let seconds = clock.now_s() - t0;
+            match est {
+                Some(e) => {
+                    tracing::info!(
+                        angle_deg = e.angle_rad.to_degrees(),
+                        contrast = e.contrast,
+                        pairs = e.pairs,
+                        seconds,
+                        "sweep axis estimated from the frames"
+                    );
+                    Some(SearchAxisRecord {
+                        angle_deg: e.angle_rad.to_degrees(),
+                        contrast: e.contrast,
+                        frame_pairs: e.pairs,
+                        seconds,
+                    })
+                }
+                None => {
+                    tracing::warn!("the frames give no sweep axis; the search tries four fixed axes");
+                    None
+                }
+            }
+        }
+    };
+    let axes: Vec<f64> = match &axis {
+        Some(a) => vec![a.angle_deg.to_radians()],
+        None => (0..4).map(|k| k as f64 * std::f64::consts::FRAC_PI_4).collect(),
+    };
     let mut candidates = Vec::new();
     for &deg in &cfg.sweep_search_deg {
         let r = deg.to_radians();
-        for k in 0..4 {
-            let phi = k as f64 * std::f64::consts::FRAC_PI_4;
+        for &phi in &axes {
             candidates.push([r * phi.cos(), r * phi.sin(), 0.0]);
         }
     }
@@ -120,7 +160,7 @@ pub(super) fn search_sweep(
     // Past the deadline the finals may not have run; the best first-round trial stands in.
     let best = finals.first().or(scored.first());
     let start = best.map(|t| t.learned).unwrap_or(([0.0; 3], 0.0));
-    Ok(SearchOutcome { start, stopped: trials.stopped, trials: trials.records })
+    Ok(SearchOutcome { start, stopped: trials.stopped, trials: trials.records, axis })
 }
 
 /// What the search answers to: when it must stop starting trials, the run's origin its trials'
@@ -137,6 +177,8 @@ pub(super) struct SearchOutcome {
     pub start: ([f64; 3], f64),
     /// Every trial in the order it ran.
     pub trials: Vec<SearchTrial>,
+    /// The axis estimated from the frames, when the search used one.
+    pub axis: Option<SearchAxisRecord>,
     /// The caller stopped it: `start` is then no finished choice.
     pub stopped: bool,
 }

@@ -40,6 +40,7 @@ pub(crate) fn run(
     let kind = cfg.camera_kind(input.fov_deg);
     let n_frames = input.frames.len();
     let mut search = Vec::new();
+    let mut search_axis = None;
     let model = match resume {
         Some(m) => {
             if m.field.kind() != cfg.field || m.cameras.kind != kind {
@@ -64,11 +65,13 @@ pub(crate) fn run(
                 let control = SearchControl { deadline, start_s, progress: &mut *progress };
                 let found = search_sweep(input, cfg, &m, &s.time_order, control, backend, &pool)?;
                 search = found.trials;
+                search_axis = found.axis;
                 if found.stopped {
                     // The fresh model, untrained: the caller must not keep it as a checkpoint.
                     return Ok(TrainOutcome {
                         curve: Vec::new(),
                         search,
+                        search_axis,
                         stop_reason: StopReason::Caller,
                         rollbacks: 0,
                         mean_samples_per_ray: 0.0,
@@ -84,5 +87,6 @@ pub(crate) fn run(
     };
     let mut outcome = Run::new(input, cfg, &s, model, backend, &pool)?.train(progress, clock, start_s)?;
     outcome.search = search;
+    outcome.search_axis = search_axis;
     Ok(outcome)
 }
