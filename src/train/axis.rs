@@ -37,8 +37,8 @@ const BLUR_SIGMA: f64 = 1.0;
 /// Columns of the motion model: shift along `a`, brightness, and the motion along `b` as a
 /// quadratic in the image coordinates (a depth map that is smooth over the object). A turn of the
 /// image about the line of sight (an alt-az mount's field rotation) is not in it: with a turn
-/// column, a wrong direction explains a flat object's motion as well as the right one (on the
-/// Mitsuba passes, whose faces tilt across the axis, the estimates then fell 50-130° off), and
+/// column, a wrong direction explains a flat object's motion as well as the right one (9 of the
+/// 11 Mitsuba passes' estimates then fell 17-68° off), and
 /// without one the simulator's reference pass, which rolls 4.5° while it turns 30°, is estimated
 /// 26° off. Hence `SearchAxes::Grid` by default.
 const N_COLS: usize = 8;
