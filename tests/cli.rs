@@ -233,15 +233,7 @@ fn train_tiny_model(dir: &Path, max_steps: u32, time_budget_s: u32) -> PathBuf {
 fn the_searched_axis_comes_from_the_frames_when_asked() {
     // The reference pass (32 frames; the tiny one has too few to search), trained small and short.
     let dir = tempfile::tempdir().unwrap();
-    let sim = dir.path().join("sim");
-    let o = satd(&["simulate", "--preset", "reference", "--out", sim.to_str().unwrap()]);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let mut frames: Vec<String> = std::fs::read_dir(&sim)
-        .unwrap()
-        .map(|e| e.unwrap().path().to_string_lossy().into_owned())
-        .filter(|p| p.ends_with(".fits"))
-        .collect();
-    frames.sort();
+    let frames = common::simulate(dir.path(), "reference");
     let out = dir.path().join("model");
     let mut args = vec![
         "--set",

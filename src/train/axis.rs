@@ -121,6 +121,7 @@ fn pair_residuals(
         return None;
     }
     let inv = 1.0 / total;
+    let mean: Vec<f64> = a.iter().zip(b).map(|(&x, &y)| 0.5 * (x as f64 + y as f64) * inv).collect();
     // Per interior pixel whose 4-neighbourhood is valid in both frames: the central-difference
     // gradients of the pair's mean, the mean itself, the difference, and the coordinates.
     struct Px {
@@ -131,7 +132,6 @@ fn pair_residuals(
         x: f64,
         y: f64,
     }
-    let mean = |p: usize| 0.5 * (a[p] as f64 + b[p] as f64) * inv;
     let mut pixels = Vec::new();
     let (hw, hh) = (0.5 * w as f64, 0.5 * h as f64);
     for v in 1..h - 1 {
@@ -141,9 +141,9 @@ fn pair_residuals(
                 continue;
             }
             pixels.push(Px {
-                gx: 0.5 * (mean(p + 1) - mean(p - 1)),
-                gy: 0.5 * (mean(p + w) - mean(p - w)),
-                m: mean(p),
+                gx: 0.5 * (mean[p + 1] - mean[p - 1]),
+                gy: 0.5 * (mean[p + w] - mean[p - w]),
+                m: mean[p],
                 d: (b[p] as f64 - a[p] as f64) * inv,
                 x: (u as f64 + 0.5 - hw) / hw,
                 y: (v as f64 + 0.5 - hh) / hh,

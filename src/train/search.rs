@@ -27,8 +27,8 @@ use crate::clock::Deadline;
 /// frame between two others is only predicted by a field and path consistent across views.
 /// Candidate axes lie in the image plane (a straight pass turns the line of sight about an axis
 /// perpendicular to it): four 45° apart, or with `search_axes = "estimate"` the one the frames'
-/// own motion gives (`axis`); each in one sense first and in both for the finalist. The optimiser refines axis and
-/// rate afterwards.
+/// own motion gives (`axis`); each in one sense first and in both for the finalist. The optimiser
+/// refines axis and rate afterwards.
 /// `training` is the training frames in time order (`Setup::time_order`); no trial starts once
 /// `deadline` has passed. Every trial step is reported to `progress` (with `Progress::search`
 /// set, `wall_s` counted from `start_s` like the real run's), and its `Control::Stop` ends the
@@ -94,37 +94,9 @@ pub(super) fn search_sweep(
     // With `search_axes = "estimate"`, the axis the frames' own motion gives: on the 11 Mitsuba
     // passes (orthographic and pinhole, 30-90°) it came within 0.4-5.2° of the truth's, and round
     // one then tries that axis at each size instead of four axes, a third of the trials.
-    let clock = trials.control.deadline.clock;
     let axis = match cfg.search_axes {
         SearchAxes::Grid => None,
-        SearchAxes::Estimate => {
-            let t0 = clock.now_s();
-            let frames: Vec<&[f32]> = training.iter().map(|&f| targets.pixels[f].as_slice()).collect();
-            let valid: Vec<&[bool]> = training.iter().map(|&f| targets.valid[f].as_slice()).collect();
-            let est = pool.install(|| estimate_sweep_axis(&frames, &valid, targets.width, targets.height));
-            let seconds = clock.now_s() - t0;
-            match est {
-                Some(e) => {
-                    tracing::info!(
-                        angle_deg = e.angle_rad.to_degrees(),
-                        contrast = e.contrast,
-                        pairs = e.pairs,
-                        seconds,
-                        "sweep axis estimated from the frames"
-                    );
-                    Some(SearchAxisRecord {
-                        angle_deg: e.angle_rad.to_degrees(),
-                        contrast: e.contrast,
-                        frame_pairs: e.pairs,
-                        seconds,
-                    })
-                }
-                None => {
-                    tracing::warn!("the frames give no sweep axis; the search tries four fixed axes");
-                    None
-                }
-            }
-        }
+        SearchAxes::Estimate => frame_axis(&targets, training, trials.control.deadline.clock, pool),
     };
     let axes: Vec<f64> = match &axis {
         Some(a) => vec![a.angle_deg.to_radians()],
@@ -161,6 +133,37 @@ pub(super) fn search_sweep(
     let best = finals.first().or(scored.first());
     let start = best.map(|t| t.learned).unwrap_or(([0.0; 3], 0.0));
     Ok(SearchOutcome { start, stopped: trials.stopped, trials: trials.records, axis })
+}
+
+/// The sweep axis of the `training` frames (time order) as `axis::estimate_sweep_axis` gives it,
+/// logged and timed for the report; `None` (and a warning) when the frames give none.
+fn frame_axis(
+    targets: &PreparedFrames,
+    training: &[usize],
+    clock: &dyn crate::clock::Clock,
+    pool: &rayon::ThreadPool,
+) -> Option<SearchAxisRecord> {
+    let t0 = clock.now_s();
+    let frames: Vec<&[f32]> = training.iter().map(|&f| targets.pixels[f].as_slice()).collect();
+    let valid: Vec<&[bool]> = training.iter().map(|&f| targets.valid[f].as_slice()).collect();
+    let Some(e) = pool.install(|| estimate_sweep_axis(&frames, &valid, targets.width, targets.height)) else {
+        tracing::warn!("the frames give no sweep axis; the search tries four fixed axes");
+        return None;
+    };
+    let record = SearchAxisRecord {
+        angle_deg: e.angle_rad.to_degrees(),
+        contrast: e.contrast,
+        frame_pairs: e.pairs,
+        seconds: clock.now_s() - t0,
+    };
+    tracing::info!(
+        angle_deg = record.angle_deg,
+        contrast = record.contrast,
+        pairs = record.frame_pairs,
+        seconds = record.seconds,
+        "sweep axis estimated from the frames"
+    );
+    Some(record)
 }
 
 /// What the search answers to: when it must stop starting trials, the run's origin its trials'

@@ -370,8 +370,13 @@ pub fn running_as_root() -> bool {
 
 /// `satd simulate --preset tiny` into `dir/sim`; its FITS frames, sorted, as strings for argv.
 pub fn simulate_tiny(dir: &Path) -> Vec<String> {
+    simulate(dir, "tiny")
+}
+
+/// `satd simulate --preset PRESET` into `dir/sim`; its FITS frames, sorted, as strings for argv.
+pub fn simulate(dir: &Path, preset: &str) -> Vec<String> {
     let sim = dir.join("sim");
-    let o = satd(&["simulate", "--preset", "tiny", "--out", sim.to_str().unwrap()]);
+    let o = satd(&["simulate", "--preset", preset, "--out", sim.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o));
     let mut frames: Vec<String> = fs::read_dir(&sim)
         .unwrap()
