@@ -760,6 +760,34 @@ fn folders_marked_satd_ignore_are_skipped_by_the_daemon_as_by_ingest() {
     assert_eq!(n_frames_by_target(&site.status()), [("SAT-A".to_string(), 1)]);
 }
 
+/// A folder marked while its frame is still being written: the frame was seen before the marker
+/// existed, and it is still not catalogued once it is complete and settled, nor at the rescans.
+#[test]
+fn a_folder_marked_while_its_frame_is_being_written_is_skipped() {
+    let mut site = daemon_site(&[]);
+    let a = site.simulate("SAT-A", 1);
+    let daemon = site.start();
+    daemon.wait_event("daemon_started", |_| true, Duration::from_secs(20));
+    let scratch = site.drop.join("scratch");
+    fs::create_dir_all(&scratch).unwrap();
+    let bytes = fs::read(&a[1]).unwrap();
+    let mut f = fs::File::create(scratch.join(file_name(&a[1]))).unwrap();
+    f.write_all(&bytes[..bytes.len() / 2]).unwrap();
+    f.flush().unwrap();
+    // Past the settle time (0.3 s): the half-written file is pending, an incomplete FITS.
+    std::thread::sleep(Duration::from_millis(1000));
+    fs::write(scratch.join(".satd-ignore"), "").unwrap();
+    f.write_all(&bytes[bytes.len() / 2..]).unwrap();
+    drop(f);
+    write_temp_then_rename(&a[0], &site.drop.join(file_name(&a[0])));
+    wait_until("the unmarked frame", Duration::from_secs(20), || {
+        n_frames_by_target(&site.status()) == [("SAT-A".to_string(), 1)]
+    });
+    // Two rescan intervals later the marked frame is still not catalogued.
+    std::thread::sleep(Duration::from_secs(5));
+    assert_eq!(n_frames_by_target(&site.status()), [("SAT-A".to_string(), 1)], "{}", daemon.tail());
+}
+
 #[test]
 fn lines_to_the_journal_stream_carry_their_priority_and_other_stdouts_stay_plain_json() {
     use std::os::unix::fs::MetadataExt;

@@ -370,7 +370,12 @@ impl Scanner {
         let Ok(entries) = fs::read_dir(dir) else {
             return;
         };
-        for entry in entries.filter_map(|e| e.ok()) {
+        // The listing is later than the check above: a marker written in between shows here.
+        let entries: Vec<fs::DirEntry> = entries.filter_map(|e| e.ok()).collect();
+        if entries.iter().any(|e| e.file_name() == IGNORE_MARKER) {
+            return;
+        }
+        for entry in entries {
             let path = entry.path();
             match entry.file_type() {
                 Ok(t) if t.is_dir() => self.walk(&path, out),
@@ -462,8 +467,16 @@ fn watch_loop(
         }
         if tracker.n_pending() > 0 {
             let ready = tracker.due(Instant::now(), &mut |p| stamp_of(p), &mut |p| check_complete(p).is_ok());
+            // A folder can be marked after its file was first seen (an operator marks it at
+            // once, and the file's first event may come before the marker is written): the mark
+            // counts as of the hand-over. Forgotten rather than taken, so that removing the
+            // marker later brings the file in at the next scan.
             for path in ready {
-                on_settled(path);
+                if scanner.excluded_path(&path, &opts.drops) {
+                    tracker.forget(&path);
+                } else {
+                    on_settled(path);
+                }
             }
         }
     }
