@@ -256,7 +256,7 @@ pub fn load_frames(input: &PassInput, reader: &ReaderConfig) -> Result<Vec<Frame
     if let Some(&(path, idx)) = list.iter().find(|key| !seen.insert(**key)) {
         return Err(read_err(path, format!("frame {idx} is catalogued twice in this pass")));
     }
-    let frames = ingest::read_listed_frames(&list, reader).map_err(|e| read_err(e.path(), e.to_string()))?;
+    let frames = ingest::read_listed_frames(&list, reader).map_err(|e| read_err(e.path(), e.reason()))?;
     frames
         .into_iter()
         .zip(&list)

@@ -825,6 +825,12 @@ fn lines_to_the_journal_stream_carry_their_priority_and_other_stdouts_stay_plain
     wait_until("pass_failed at err", Duration::from_secs(30), || has("<3>{", "pass_failed"));
     let _ = child.kill();
     let _ = child.wait();
+    // The failure names the vanished file once, with the reason.
+    let failed = lines().into_iter().find(|l| l.contains("\"message\":\"pass_failed\"")).unwrap();
+    let event: Value = serde_json::from_str(&failed[3..]).unwrap();
+    let error = event["error"].as_str().unwrap_or_default();
+    assert_eq!(error.matches(site.drop.to_str().unwrap()).count(), 1, "{error}");
+    assert!(error.contains("cannot read file"), "{error}");
     for l in lines() {
         let (prefix, json) = l.split_at(3);
         assert!(["<3>", "<4>", "<6>", "<7>"].contains(&prefix), "{l}");

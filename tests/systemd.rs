@@ -1,6 +1,7 @@
 //! The shipped systemd files: `systemd-analyze verify` accepts the unit, `systemd-sysusers` and
 //! `systemd-tmpfiles` create the user and folders in a scratch root, and the unit keeps the
-//! properties the daemon relies on (Type=notify, watchdog, SIGTERM stop, hardening).
+//! properties the daemon relies on (Type=notify, watchdog, SIGTERM stop, hardening); and the unit
+//! runs the daemon under a real systemd booted in a namespace (`scripts/systemd_boot_check.sh`).
 //!
 //! The systemd tools are not a build dependency: where they are missing, each test prints a
 //! clear skip line and passes (install them with `apt-get install -y systemd`), unless
@@ -349,4 +350,57 @@ fn the_daemon_makes_only_system_calls_the_unit_allows() {
     }
     let refused: Vec<&String> = made.iter().filter(|c| !allowed.contains(*c)).collect();
     assert!(refused.is_empty(), "the unit's SystemCallFilter refuses calls the daemon makes: {refused:?}");
+}
+
+/// The unit as shipped, under a real systemd: `scripts/systemd_boot_check.sh` boots systemd as
+/// PID 1 of a private PID + mount namespace (so it runs where PID 1 is not systemd, as on CI),
+/// starts `satd.service` there with every hardening setting, drops a simulated pass in and
+/// reads the results back: the unit comes up (READY=1), publishes the pass without a restart,
+/// logs a vanished pass's failure at journald's error priority, rates at most 2.0 in the live
+/// `systemd-analyze security`, and stops cleanly on SIGTERM.
+///
+/// Needs root (unshare, mount) besides systemd; without either it is skipped, unless
+/// `SATD_REQUIRE_TOOLS` names `systemd-boot`, as CI's does.
+#[test]
+fn the_unit_runs_the_daemon_under_a_real_systemd() {
+    let tools = ["unshare", "nsenter"].iter().all(|t| Command::new(t).arg("--version").output().is_ok());
+    if !common::running_as_root() || !tools || !Path::new("/lib/systemd/systemd").exists() {
+        common::skip_unless_required(
+            "systemd-boot",
+            "booting systemd in a namespace needs root, unshare, nsenter and /lib/systemd/systemd",
+        );
+        return;
+    }
+    // Outside /tmp: the namespace mounts its own /tmp, and the scratch files are bind-mounted in.
+    let scratch = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/systemd_boot_check.sh");
+    let out = Command::new("bash")
+        .arg(&script)
+        .arg(scratch.path())
+        .env("SATD_BIN", common::satd_bin())
+        .output()
+        .expect("bash runs the boot check");
+    let log = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{log}");
+    let results = std::fs::read_to_string(scratch.path().join("results.tsv")).unwrap();
+    let get = |check: &str| -> String {
+        results
+            .lines()
+            .find_map(|l| l.strip_prefix(check).and_then(|r| r.strip_prefix('\t')))
+            .unwrap_or_else(|| panic!("no `{check}` in the results:\n{log}"))
+            .to_string()
+    };
+    assert_eq!(get("systemctl start satd"), "ok", "{log}");
+    assert_eq!(get("unit state after start"), "active/running", "{log}");
+    assert!(get("simulated pass published").ends_with("/latest"), "{log}");
+    assert_eq!(get("restarts (NRestarts)"), "0", "{log}");
+    assert!(get("journalctl -u satd -p err lines").parse::<u32>().is_ok_and(|n| n >= 1), "{log}");
+    assert_eq!(get("journalctl -u satd -p info lines with daemon_started"), "1", "{log}");
+    let exposure: f64 = get("systemd-analyze security satd")
+        .split_whitespace()
+        .next()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no exposure figure:\n{log}"));
+    assert!(exposure <= 2.0, "exposure {exposure}:\n{log}");
+    assert_eq!(get("systemctl stop (SIGTERM)"), "success/inactive", "{log}");
 }
