@@ -228,44 +228,65 @@ fn train_tiny_model(dir: &Path, max_steps: u32, time_budget_s: u32) -> PathBuf {
 }
 
 /// With `search_axes = "estimate"` the search's first round tries one axis, the one the frames
-/// give, at each size, and no sweep; the estimate is in the manifest.
+/// give, at each size, and no sweep; with "both" also the four fixed axes at the first size. The
+/// estimate is in the manifest.
 #[test]
 fn the_searched_axis_comes_from_the_frames_when_asked() {
     // The reference pass (32 frames; the tiny one has too few to search), trained small and short.
     let dir = tempfile::tempdir().unwrap();
     let frames = common::simulate(dir.path(), "reference");
-    let out = dir.path().join("model");
-    let mut args = vec![
-        "--set",
-        "train.max_steps=60",
-        "--set",
-        "train.train_resolution=48",
-        "--set",
-        "train.grid_resolution=32",
-        "--set",
-        "train.search_axes=\"estimate\"",
-        "train",
-    ];
-    args.extend(frames.iter().map(String::as_str));
-    args.extend(["--out", out.to_str().unwrap()]);
-    let o = satd(&args);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let manifest: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
-    let metrics = &manifest["metrics"];
-    let axis = &metrics["pose_search_axis"];
-    let angle = num(&axis["angle_deg"]);
-    assert!((0.0..180.0).contains(&angle), "{axis}");
-    assert!(num(&axis["contrast"]) >= 1.0 && num(&axis["frame_pairs"]) >= 1.0, "{axis}");
-    let first: Vec<&serde_json::Value> =
-        metrics["pose_search"].as_array().unwrap().iter().filter(|t| t["round"] == 1).collect();
+    let first_round = |setting: &str| {
+        let out = dir.path().join(format!("model-{setting}"));
+        let axes = format!("train.search_axes=\"{setting}\"");
+        let mut args = vec![
+            "--set",
+            "train.max_steps=60",
+            "--set",
+            "train.train_resolution=48",
+            "--set",
+            "train.grid_resolution=32",
+            "--set",
+            &axes,
+            "train",
+        ];
+        args.extend(frames.iter().map(String::as_str));
+        args.extend(["--out", out.to_str().unwrap()]);
+        let o = satd(&args);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let manifest: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+        let metrics = &manifest["metrics"];
+        let axis = &metrics["pose_search_axis"];
+        let angle = num(&axis["angle_deg"]);
+        assert!((0.0..180.0).contains(&angle), "{axis}");
+        assert!(num(&axis["contrast"]) >= 1.0 && num(&axis["frame_pairs"]) >= 1.0, "{axis}");
+        let starts: Vec<Vec<f64>> = metrics["pose_search"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|t| t["round"] == 1)
+            .map(|t| t["start_deg"].as_array().unwrap().iter().map(num).collect())
+            .collect();
+        (angle, starts)
+    };
+    // On an axis at θ: the start is a multiple of (cos θ, sin θ, 0).
+    let on_axis = |d: &[f64], theta_deg: f64| {
+        let (s, c) = theta_deg.to_radians().sin_cos();
+        (d[0] * s - d[1] * c).abs() < 1e-6 && d[2] == 0.0
+    };
+    let (angle, first) = first_round("estimate");
     assert_eq!(first.len(), 4, "three sizes about one axis and no sweep: {first:?}");
-    let (s, c) = angle.to_radians().sin_cos();
-    for t in &first[..3] {
-        let d: Vec<f64> = t["start_deg"].as_array().unwrap().iter().map(num).collect();
-        // On the estimated axis: the start is a multiple of (cos θ, sin θ, 0).
-        assert!((d[0] * s - d[1] * c).abs() < 1e-6 && d[2] == 0.0, "{t}");
+    assert!(first[..3].iter().all(|d| on_axis(d, angle)), "{first:?}");
+    assert_eq!(first[3], [0.0; 3]);
+
+    let (angle_both, first) = first_round("both");
+    assert_eq!(angle_both, angle, "the same frames give the same axis");
+    assert_eq!(first.len(), 8, "three sizes about the estimate, four axes at 30°, no sweep: {first:?}");
+    assert!(first[..3].iter().all(|d| on_axis(d, angle)), "{first:?}");
+    for (d, grid) in first[3..7].iter().zip([0.0, 45.0, 90.0, 135.0]) {
+        assert!(on_axis(d, grid) && (d[0].hypot(d[1]) - 30.0).abs() < 1e-6, "{grid}°: {d:?}");
     }
+    assert_eq!(first[7], [0.0; 3]);
 }
 
 fn num(v: &serde_json::Value) -> f64 {

@@ -141,6 +141,10 @@ pub enum SearchAxes {
     Estimate,
     /// Four fixed axes 45° apart (x, the diagonals, y), each at every size.
     Grid,
+    /// The estimated axis at every size and the four fixed axes at the first size, so that the
+    /// probe scores choose between the estimate and the grid where the frames' motion misleads
+    /// (a turn about the line of sight): 8 first-round trials instead of 13.
+    Both,
 }
 
 /// The `search_score` setting: how a sweep-search trial is judged on its probe frames.
@@ -217,7 +221,7 @@ pub struct TrainConfig {
     pub search_occupancy_threshold: Option<f32>,
     /// "interleaved" or "ends": the frames each search trial is scored on.
     pub search_probes: SearchProbes,
-    /// "grid" or "estimate": the axes of the search's first round (see `SearchAxes`). "grid" by
+    /// "grid", "estimate" or "both": the axes of the search's first round (see `SearchAxes`). "grid" by
     /// default: the estimate took the Mitsuba passes' rotation errors down 2-3× where the grid had
     /// chosen a wrong axis and cut their `satd train` by 10-45 %, but it has no model of a turn
     /// about the line of sight, and on the simulator's reference pass (4.5° of field rotation) it

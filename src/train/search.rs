@@ -93,20 +93,31 @@ pub(super) fn search_sweep(
     // order changes nothing (each trial starts from the same model and seed).
     // With `search_axes = "estimate"`, the axis the frames' own motion gives: on the 11 Mitsuba
     // passes (orthographic and pinhole, 30-90°) it came within 0.4-5.2° of the truth's, and round
-    // one then tries that axis at each size instead of four axes, a third of the trials.
+    // one then tries that axis at each size instead of four axes, a third of the trials. With
+    // "both", the estimate at each size and the four axes at the first size: where the frames'
+    // motion misleads (the simulator's reference pass rolls 4.5° while it turns), the probe scores
+    // take the grid's start instead.
     let axis = match cfg.search_axes {
         SearchAxes::Grid => None,
-        SearchAxes::Estimate => frame_axis(&targets, training, trials.control.deadline.clock, pool),
+        SearchAxes::Estimate | SearchAxes::Both => frame_axis(&targets, training, trials.control.deadline.clock, pool),
     };
-    let axes: Vec<f64> = match &axis {
-        Some(a) => vec![a.angle_deg.to_radians()],
-        None => (0..4).map(|k| k as f64 * std::f64::consts::FRAC_PI_4).collect(),
-    };
+    let grid: Vec<f64> = (0..4).map(|k| k as f64 * std::f64::consts::FRAC_PI_4).collect();
+    let start = |deg: f64, phi: f64| [deg.to_radians() * phi.cos(), deg.to_radians() * phi.sin(), 0.0];
     let mut candidates = Vec::new();
-    for &deg in &cfg.sweep_search_deg {
-        let r = deg.to_radians();
-        for &phi in &axes {
-            candidates.push([r * phi.cos(), r * phi.sin(), 0.0]);
+    match &axis {
+        Some(a) => {
+            let phi = a.angle_deg.to_radians();
+            candidates.extend(cfg.sweep_search_deg.iter().map(|&deg| start(deg, phi)));
+            if cfg.search_axes == SearchAxes::Both {
+                if let Some(&first) = cfg.sweep_search_deg.first() {
+                    candidates.extend(grid.iter().map(|&g| start(first, g)));
+                }
+            }
+        }
+        None => {
+            for &deg in &cfg.sweep_search_deg {
+                candidates.extend(grid.iter().map(|&g| start(deg, g)));
+            }
         }
     }
     candidates.push([0.0; 3]);
