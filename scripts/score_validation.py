@@ -21,6 +21,8 @@ Every figure below is then computed here, independently of satd's own metrics:
     on its own by satd's rule, so a subpixel misalignment lowers it slightly).
   - rotation error: satd's learned body-to-camera rotations of the training frames against the
     truth, after the best common body rotation (and the orthographic depth reversal), in degrees.
+  - sweep learned / true: the camera's total turn from the first training frame to the last, in
+    satd's learned rotations and in the truth.
   - axis estimate: satd's sweep-axis estimate from the frames (manifest metrics.pose_search_axis)
     against the image-plane axis the true camera turns about, first frame to last, in degrees.
   - centring: where satd's crop centre sits against the projection of the body origin, over the
@@ -102,8 +104,21 @@ def score_frame(render, target, mask):
     return psnr, ssim, psnr_mask
 
 
-def rotation_error(model_dir, pass_dir):
-    """Mean angle between learned and true body-to-camera rotations of the frames satd trained on."""
+def sweep_deg(model_dir, pass_dir):
+    """(learned, true) total turn of the camera from the first training frame to the last, in
+    degrees: the sweep's size, which orthographic frames carry only in second order (their
+    foreshortening across the axis), so a run can end at its start's size with the rest absorbed
+    by the field."""
+    pairs = trained_rotations(model_dir, pass_dir)
+    if len(pairs[0]) < 2:
+        return None, None
+    angle = lambda a, b: float(np.degrees(np.arccos(np.clip((np.trace(b @ a.T) - 1) / 2, -1, 1))))
+    return tuple(angle(rs[0], rs[-1]) for rs in pairs)
+
+
+def trained_rotations(model_dir, pass_dir):
+    """Learned and true body-to-camera rotations (x right, y down, z forward) of the frames satd
+    trained on, in cameras.json's order (time order)."""
     cams = json.load(open(os.path.join(model_dir, "cameras.json")))
     truth = json.load(open(os.path.join(pass_dir, "truth", "cameras.json")))
     meta = json.load(open(os.path.join(pass_dir, "truth", "meta.json")))
@@ -120,6 +135,12 @@ def rotation_error(model_dir, pass_dir):
         if t is not None:
             learned.append(np.array(e["rotation_body_to_camera"], dtype=float))
             true.append(t)
+    return learned, true
+
+
+def rotation_error(model_dir, pass_dir):
+    """Mean angle between learned and true body-to-camera rotations of the frames satd trained on."""
+    learned, true = trained_rotations(model_dir, pass_dir)
     if not learned:
         return None
 
@@ -265,11 +286,13 @@ def score_pass(satd, pass_dir, out, extra, known_poses=False, reuse=False):
     manifest = json.load(open(os.path.join(model, "manifest.json")))
     metrics = manifest["metrics"]
     rot = rotation_error(model, pass_dir)
+    sweep, true_sweep = sweep_deg(model, pass_dir)
     centre, window = centring(model, pass_dir)
     mean = lambda k: float(np.mean([r[k] for r in per if r[k] is not None])) if any(r[k] is not None for r in per) else None
     return dict(pass_name=name, psnr=mean("psnr"), ssim=mean("ssim"), psnr_mask=mean("psnr_mask"),
                 psnr_min=min(r["psnr"] for r in per), noise_floor=mean("floor"), satd_psnr=mean("satd_psnr"),
-                satd_psnr_mask=mean("satd_psnr_mask"), rotation_deg=rot, axis_error_deg=axis_error_deg(manifest, pass_dir),
+                satd_psnr_mask=mean("satd_psnr_mask"), rotation_deg=rot, sweep_deg=sweep, true_sweep_deg=true_sweep,
+                axis_error_deg=axis_error_deg(manifest, pass_dir),
                 centring=centre, window=window,
                 train_s=train_s, train_wall_s=metrics["train_wall_s"], steps=metrics["train_steps"],
                 stop=metrics["stop_reason"], per_frame=[round(r["psnr"], 2) for r in per])
@@ -302,18 +325,19 @@ def main():
               f"axis estimate {fmt(r['axis_error_deg'], '%.1f')}° off, train {r['train_s']:.1f} s",
               flush=True)
     keys = ["pass_name", "psnr", "ssim", "psnr_mask", "psnr_min", "noise_floor", "satd_psnr", "satd_psnr_mask",
-            "rotation_deg", "axis_error_deg", "centring", "window", "train_s", "train_wall_s", "steps", "stop"]
+            "rotation_deg", "sweep_deg", "true_sweep_deg", "axis_error_deg", "centring", "window", "train_s", "train_wall_s", "steps", "stop"]
     with open(os.path.join(args.out, "scores.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(keys)
         for r in results:
             w.writerow([r[k] for k in keys])
     print()
-    print("| pass | PSNR | SSIM | PSNR in mask | worst frame | noise floor | rotation | axis estimate | centring | satd train |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| pass | PSNR | SSIM | PSNR in mask | worst frame | noise floor | rotation | sweep learned / true | axis estimate | centring | satd train |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in results:
         print(f"| {r['pass_name']} | {r['psnr']:.2f} | {r['ssim']:.4f} | {fmt(r['psnr_mask'], '%.2f')} | "
               f"{r['psnr_min']:.2f} | {fmt(r['noise_floor'], '%.2f')} | {fmt(r['rotation_deg'], '%.2f°')} | "
+              f"{fmt(r['sweep_deg'], '%.1f')} / {fmt(r['true_sweep_deg'], '%.1f°')} | "
               f"{fmt(r['axis_error_deg'], '%.1f°')} | {fmt(None if r['centring'] is None else 100 * r['centring'], '%.1f %%')} | {r['train_s']:.1f} s |")
     if args.set:
         print("\nwith " + " ".join(f"--set '{s}'" for s in args.set))
