@@ -115,8 +115,7 @@ for _ in $(seq 1 100); do
 done
 echo "systemd in the namespace: $state"
 
-rows=()
-row() { rows+=("| $1 | $2 |"); printf '%s\t%s\n' "$1" "$2" >>"$scratch/results.tsv"; echo "  $1: $2"; }
+row() { printf '%s\t%s\n' "$1" "$2" >>"$scratch/results.tsv"; echo "  $1: $2"; }
 : >"$scratch/results.tsv"
 ns systemctl daemon-reload
 if ns systemctl start satd; then row "systemctl start satd" "ok"; else row "systemctl start satd" "FAILED"; fi
@@ -169,6 +168,6 @@ row "systemctl stop (SIGTERM)" "$(ns systemctl show satd -p Result -p ActiveStat
 echo
 echo "| check | result |"
 echo "|---|---|"
-printf '%s\n' "${rows[@]}"
+awk -F '\t' '{ print "| " $1 " | " $2 " |" }' "$scratch/results.tsv"
 ns journalctl -u satd -o short-monotonic --no-pager >"$scratch/satd.journal" 2>/dev/null || true
 echo "journal of the unit: $scratch/satd.journal"

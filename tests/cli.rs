@@ -238,17 +238,11 @@ fn the_searched_axis_comes_from_the_frames_when_asked() {
     let first_round = |setting: &str| {
         let out = dir.path().join(format!("model-{setting}"));
         let axes = format!("train.search_axes=\"{setting}\"");
-        let mut args = vec![
-            "--set",
-            "train.max_steps=60",
-            "--set",
-            "train.train_resolution=48",
-            "--set",
-            "train.grid_resolution=32",
-            "--set",
-            &axes,
-            "train",
-        ];
+        let mut args = vec![];
+        for set in ["train.max_steps=60", "train.train_resolution=48", "train.grid_resolution=32", &axes] {
+            args.extend(["--set", set]);
+        }
+        args.push("train");
         args.extend(frames.iter().map(String::as_str));
         args.extend(["--out", out.to_str().unwrap()]);
         let o = satd(&args);

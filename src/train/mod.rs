@@ -225,7 +225,8 @@ pub struct TrainConfig {
     /// default: the estimate took the Mitsuba passes' rotation errors down 2-3× where the grid had
     /// chosen a wrong axis and cut their `satd train` by 10-45 %, but it has no model of a turn
     /// about the line of sight, and on the simulator's reference pass (4.5° of field rotation) it
-    /// was 26° off and the run ended 2.54° off against 0.30° (`axis::N_COLS`).
+    /// was 26° off and the run ended 2.54° off against 0.30° (`axis::N_COLS`). "both" keeps the
+    /// reference pass's model but doubled the glint preset's depth error (11.2 % → 28.3 %).
     pub search_axes: SearchAxes,
     /// "photometric" or "silhouette": what the search's trials are scored on.
     pub search_score: SearchScore,

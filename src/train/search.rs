@@ -101,24 +101,20 @@ pub(super) fn search_sweep(
         SearchAxes::Grid => None,
         SearchAxes::Estimate | SearchAxes::Both => frame_axis(&targets, training, trials.control.deadline.clock, pool),
     };
-    let grid: Vec<f64> = (0..4).map(|k| k as f64 * std::f64::consts::FRAC_PI_4).collect();
+    let grid = [0.0, 1.0, 2.0, 3.0].map(|k| k * std::f64::consts::FRAC_PI_4);
+    // Axes tried at every size, then axes tried at the first size only.
+    let (every_size, first_size): (Vec<f64>, &[f64]) = match &axis {
+        None => (grid.to_vec(), &[]),
+        Some(a) if cfg.search_axes == SearchAxes::Both => (vec![a.angle_deg.to_radians()], &grid),
+        Some(a) => (vec![a.angle_deg.to_radians()], &[]),
+    };
     let start = |deg: f64, phi: f64| [deg.to_radians() * phi.cos(), deg.to_radians() * phi.sin(), 0.0];
     let mut candidates = Vec::new();
-    match &axis {
-        Some(a) => {
-            let phi = a.angle_deg.to_radians();
-            candidates.extend(cfg.sweep_search_deg.iter().map(|&deg| start(deg, phi)));
-            if cfg.search_axes == SearchAxes::Both {
-                if let Some(&first) = cfg.sweep_search_deg.first() {
-                    candidates.extend(grid.iter().map(|&g| start(first, g)));
-                }
-            }
-        }
-        None => {
-            for &deg in &cfg.sweep_search_deg {
-                candidates.extend(grid.iter().map(|&g| start(deg, g)));
-            }
-        }
+    for &deg in &cfg.sweep_search_deg {
+        candidates.extend(every_size.iter().map(|&phi| start(deg, phi)));
+    }
+    if let Some(&first) = cfg.sweep_search_deg.first() {
+        candidates.extend(first_size.iter().map(|&phi| start(first, phi)));
     }
     candidates.push([0.0; 3]);
     let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
