@@ -630,3 +630,129 @@ mod lone_frames {
         assert!(err.to_string().contains("no object"), "{err}");
     }
 }
+
+mod dim_parts {
+    //! A satellite whose bus is too dim for any one frame (a few e⁻ per pixel between two bright
+    //! wings): each frame detects one wing, the pass's registered stack shows the whole object,
+    //! and the window is centred on and sized for that. The same pass with a bright bus is
+    //! cropped as before.
+
+    use satd::frame::{Frame, FrameMeta, SampleType};
+    use satd::preprocess::{preprocess_like_pass, run_pass, Calibration, Chain, PreprocessConfig, PreprocessedPass};
+    use satd::time::UtcTime;
+
+    const W: usize = 256;
+    const H: usize = 256;
+    const T0_US: i64 = 1_800_000_000_000_000;
+
+    /// Gaussian noise from a 64-bit LCG (Box–Muller), the same on every run.
+    struct Noise(u64);
+    impl Noise {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        }
+        fn gauss(&mut self) -> f64 {
+            (-2.0 * self.uniform().ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
+        }
+    }
+
+    /// Sky 500 with σ 10; the bus's left edge at `x`: bus 20 × 20 px at `bus` above the sky,
+    /// 4 px booms, then two 36 × 12 wings at 400 (the right wing at 500, so each frame's brightest
+    /// part is the right wing).
+    fn frame(x: f64, y: f64, bus: f64, k: usize, noise: &mut Noise) -> Frame {
+        let px = (0..W * H)
+            .map(|i| {
+                let (px, py) = ((i % W) as f64 + 0.5, (i / W) as f64 + 0.5);
+                let inside =
+                    |x0: f64, w: f64, y0: f64, h: f64| (x0..x0 + w).contains(&px) && (y0..y0 + h).contains(&py);
+                let level = if inside(x, 20.0, y, 20.0) {
+                    bus
+                } else if inside(x + 24.0, 36.0, y + 4.0, 12.0) {
+                    500.0
+                } else if inside(x - 40.0, 36.0, y + 4.0, 12.0) {
+                    400.0
+                } else {
+                    0.0
+                };
+                (500.0 + level + 10.0 * noise.gauss()) as f32
+            })
+            .collect();
+        let time = Some(UtcTime::from_unix_us(T0_US + k as i64 * 1_000_000));
+        let meta = FrameMeta { sample_type: Some(SampleType::U16), time, ..Default::default() };
+        Frame::new(W, H, px, meta)
+    }
+
+    fn pass(bus: f64) -> (PreprocessedPass, PreprocessConfig) {
+        let mut noise = Noise(11);
+        // Drifting 1.5 px right and 0.5 px down per frame, as a tracked satellite does.
+        let frames: Vec<Frame> =
+            (0..24).map(|k| frame(110.0 + 1.5 * k as f64, 110.0 + 0.5 * k as f64, bus, k, &mut noise)).collect();
+        let cfg = PreprocessConfig {
+            chain: vec!["calibrate".into(), "crop_center_resize(size=64)".into()],
+            ..Default::default()
+        };
+        let chain = Chain::from_list(&cfg.chain).unwrap();
+        (run_pass(frames, &chain, &Calibration::default(), &cfg, &satd::clock::SystemClock::new()).unwrap(), cfg)
+    }
+
+    fn number(d: &satd::preprocess::Decision, key: &str) -> f64 {
+        d.numbers.iter().find(|(n, _)| n == key).map(|(_, v)| *v).unwrap_or_else(|| panic!("no {key} in {d:?}"))
+    }
+
+    #[test]
+    fn a_bus_no_single_frame_shows_is_found_in_the_stack() {
+        // Bus at 8 (0.8σ per pixel, 1.6σ in the detection's 2 × 2 bins, 6σ in the median of 24
+        // such frames): each frame finds the right wing alone, 36 px wide. The wings' 4 px booms keep the left wing 28 px from the right:
+        // out of the per-frame object.
+        let (out, _) = pass(8.0);
+        let per_frame: Vec<_> = out
+            .decisions
+            .iter()
+            .filter(|d| {
+                d.step == "crop_center_resize" && d.frame_idx.is_some() && d.numbers.iter().any(|(n, _)| n == "extent")
+            })
+            .collect();
+        assert_eq!(per_frame.len(), 24);
+        for d in &per_frame {
+            assert!(number(d, "extent") <= 40.0, "{d:?}");
+        }
+        let stacked = out
+            .decisions
+            .iter()
+            .find(|d| d.frame_idx.is_none() && d.reason.contains("stacked frames"))
+            .expect("the stack's decision");
+        // The object spans 100 px (x − 40 .. x + 60) and its centre is 10 px right of the bus's
+        // left edge; the right wing's centre is at x + 42, so the stack moves the centre 32 px left.
+        assert!((number(stacked, "stack_extent") - 100.0).abs() <= 4.0, "{stacked:?}");
+        assert!((number(stacked, "stack_offset_x") + 32.0).abs() <= 2.0, "{stacked:?}");
+        let window = out.record.window.unwrap();
+        // Reach 50 plus the 0.25 margin of the 100 px extent on each side.
+        assert!((window - 150.0).abs() <= 5.0, "window {window}");
+        // Every frame's centre sits on the object's, not on the wing's.
+        for (k, r) in out.record.registration.iter().enumerate() {
+            let c = r.centre.unwrap();
+            let want = (110.0 + 1.5 * k as f64 + 10.0, 110.0 + 0.5 * k as f64 + 10.0);
+            assert!((c[0] - want.0).abs() <= 2.5 && (c[1] - want.1).abs() <= 2.5, "frame {k}: {c:?} vs {want:?}");
+        }
+        // A held-out frame goes through the same crop: its wing is found and moved by the pass's
+        // offset, so its crop lands on the object too.
+        let mut noise = Noise(99);
+        let held = frame(110.0 + 1.5 * 12.5, 110.0 + 0.5 * 12.5, 8.0, 0, &mut noise);
+        let mut held = held;
+        held.meta.time = Some(UtcTime::from_unix_us(T0_US + 12_500_000));
+        let (_, decisions) = preprocess_like_pass(held, &out.record, &Calibration::default()).unwrap();
+        let d = decisions.iter().find(|d| d.step == "crop_center_resize" && d.frame_idx == Some(0)).unwrap();
+        let want = 110.0 + 1.5 * 12.5 + 10.0;
+        assert!((number(d, "cx") - want).abs() <= 2.5, "{d:?} vs {want}");
+    }
+
+    #[test]
+    fn a_bus_every_frame_shows_keeps_the_frames_window() {
+        // Bus at 100 (10σ): every frame's object is bus and wings, the stack adds nothing.
+        let (out, _) = pass(100.0);
+        assert!(out.decisions.iter().all(|d| !d.reason.contains("stacked frames")));
+        let window = out.record.window.unwrap();
+        assert!((window - 150.0).abs() <= 5.0, "window {window}");
+    }
+}

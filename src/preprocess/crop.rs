@@ -12,7 +12,8 @@
 //! an output pixel is the weighted mean of the valid source pixels under it and is valid when at
 //! least half its weight came from valid, in-frame pixels (outside the frame counts as invalid and
 //! reads as 0, the subtracted sky). This module does not decide the window for a pass; `run_pass`
-//! does, from every frame's `ObjectInfo`.
+//! does, from every frame's `ObjectInfo` and the footprint in the pass's registered stack
+//! (`stack`), which shows parts too dim for any one frame.
 
 use rayon::prelude::*;
 
@@ -110,43 +111,7 @@ pub fn detect_silhouette_above(
     // 8-connected components on the binned mask: the satellite's parts (bus, wings on thin
     // booms, antennas) are often separate components, so the object is the brightest compact one
     // together with every compact component near it (`merge_parts`).
-    let mut label = vec![u32::MAX; bw * bh];
-    let mut parts: Vec<Part> = Vec::new();
-    let mut n_streaks = 0;
-    let mut stack = Vec::new();
-    for start in 0..bw * bh {
-        if !above[start] || label[start] != u32::MAX {
-            continue;
-        }
-        let mut members = Vec::new();
-        label[start] = start as u32;
-        stack.push(start);
-        while let Some(i) = stack.pop() {
-            members.push(i);
-            let (x, y) = ((i % bw) as isize, (i / bw) as isize);
-            for dy in -1..=1isize {
-                for dx in -1..=1isize {
-                    let (nx, ny) = (x + dx, y + dy);
-                    if nx < 0 || ny < 0 || nx >= bw as isize || ny >= bh as isize {
-                        continue;
-                    }
-                    let j = ny as usize * bw + nx as usize;
-                    if above[j] && label[j] == u32::MAX {
-                        label[j] = start as u32;
-                        stack.push(j);
-                    }
-                }
-            }
-        }
-        if members.len() < cfg.min_object_bins {
-            continue;
-        }
-        if elongation(&members, bw) > cfg.max_elongation {
-            n_streaks += 1;
-            continue;
-        }
-        parts.push(Part::new(members, &binned, bw));
-    }
+    let (parts, n_streaks) = compact_parts(&above, &binned, bw, bh, cfg);
     if parts.is_empty() {
         return Err(format!(
             "no object above {:.1}σ (sky {sky:.2}, σ {sigma:.3}){}",
@@ -442,8 +407,58 @@ pub fn registered_centres(objects: &[Option<(ObjectInfo, Silhouette)>], order: &
     centres
 }
 
+/// The 8-connected components of `above` (a `bw × bh` grid of bins) with at least
+/// `cfg.min_object_bins` bins, each with its flux in `values`; components more elongated than
+/// `cfg.max_elongation` are streaks (cosmic rays, trailing stars) and only counted.
+pub(super) fn compact_parts(
+    above: &[bool],
+    values: &[f32],
+    bw: usize,
+    bh: usize,
+    cfg: &PreprocessConfig,
+) -> (Vec<Part>, usize) {
+    let mut label = vec![false; bw * bh];
+    let mut parts: Vec<Part> = Vec::new();
+    let mut n_streaks = 0;
+    let mut stack = Vec::new();
+    for start in 0..bw * bh {
+        if !above[start] || label[start] {
+            continue;
+        }
+        let mut members = Vec::new();
+        label[start] = true;
+        stack.push(start);
+        while let Some(i) = stack.pop() {
+            members.push(i);
+            let (x, y) = ((i % bw) as isize, (i / bw) as isize);
+            for dy in -1..=1isize {
+                for dx in -1..=1isize {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx < 0 || ny < 0 || nx >= bw as isize || ny >= bh as isize {
+                        continue;
+                    }
+                    let j = ny as usize * bw + nx as usize;
+                    if above[j] && !label[j] {
+                        label[j] = true;
+                        stack.push(j);
+                    }
+                }
+            }
+        }
+        if members.len() < cfg.min_object_bins {
+            continue;
+        }
+        if elongation(&members, bw) > cfg.max_elongation {
+            n_streaks += 1;
+            continue;
+        }
+        parts.push(Part::new(members, values, bw));
+    }
+    (parts, n_streaks)
+}
+
 /// One connected component of the binned detection mask.
-struct Part {
+pub(super) struct Part {
     members: Vec<usize>,
     flux: f64,
     /// Bounding box in bins, inclusive: x0, x1, y0, y1.
@@ -465,7 +480,7 @@ impl Part {
 /// until nothing more joins: a wing on a boom, a dim bus beside a glinting wing, an antenna. Far
 /// sources (another satellite, a star trailing through the field) stay out. Returns the object's
 /// bins and the number of parts.
-fn merge_parts(mut parts: Vec<Part>, min_gap: f64, gap_fraction: f64) -> (Vec<usize>, usize) {
+pub(super) fn merge_parts(mut parts: Vec<Part>, min_gap: f64, gap_fraction: f64) -> (Vec<usize>, usize) {
     parts.sort_by(|a, b| b.flux.total_cmp(&a.flux));
     let mut rest = parts.split_off(1);
     let Some(first) = parts.pop() else { return (Vec::new(), 0) };

@@ -25,6 +25,7 @@ mod median25;
 pub mod nlm;
 pub mod noise;
 mod simd;
+pub mod stack;
 pub mod transforms;
 
 use crate::clock::{Clock, ManualClock};
@@ -656,6 +657,14 @@ fn calibrate_pass(
     (hot, common)
 }
 
+/// The stack is searched over this many times the frames' reach about their centres: the far
+/// wing of a satellite whose frames each showed one wing lies about 3.5 reaches away.
+const STACK_SEARCH_REACHES: f64 = 5.0;
+/// The stack's footprint replaces the frames' when it reaches this much farther: a median of the
+/// frames reaches less far than their union wherever every part shows in single frames, so a
+/// larger stack means parts no single frame showed.
+const STACK_GAIN: f64 = 1.2;
+
 /// The pass-level crop + center + resize: detect every frame's object, pick one window side for
 /// the pass, crop each frame around its own centroid and resize to `size`.
 fn crop_center_resize(
@@ -725,6 +734,52 @@ fn crop_center_resize(
             .collect(),
         None => crop::registered_centres(&found, &order),
     };
+    let reach_about = |centres: &[Option<(f64, f64)>]| {
+        found
+            .iter()
+            .zip(centres)
+            .filter_map(|(f, c)| Some(f.as_ref()?.1.reach(c.as_ref()?.0, c.as_ref()?.1)))
+            .fold(0.0f64, f64::max)
+    };
+    let mut centres = centres;
+    let mut reach = reach_about(&centres);
+    let mut max_e = objects.iter().flatten().map(|o| o.extent).fold(0.0f64, f64::max);
+    // A part too dim for any one frame (a bus at a few e⁻ per pixel between bright wings) shows in
+    // the stack of them all; then the window is centred on, and sized for, the stack's footprint
+    // rather than the part each frame saw. Only when training: a replay keeps the trained window
+    // and registration, and a configured window is the user's.
+    if replayed.is_none() && window.is_none() {
+        let inputs: Vec<stack::StackInput> = order
+            .iter()
+            .filter_map(|&i| {
+                let (o, _) = found[i].as_ref()?;
+                Some(stack::StackInput { frame: &works[i].frame, centre: centres[i]?, sky: o.sky, sigma: o.sky_sigma })
+            })
+            .collect();
+        let footprint = stack::stacked_footprint(&inputs, STACK_SEARCH_REACHES * reach.max(0.5 * max_e), cfg);
+        if let Some(fp) = footprint.filter(|fp| fp.reach() > STACK_GAIN * reach) {
+            for c in centres.iter_mut().flatten() {
+                c.0 += fp.offset.0;
+                c.1 += fp.offset.1;
+            }
+            pass_decisions.push(Decision::new(
+                None,
+                NAME,
+                Outcome::Ran,
+                "the stacked frames show more of the object than any one frame: centred on the stack's footprint",
+                vec![
+                    ("frames_reach", reach),
+                    ("stack_extent", fp.extent()),
+                    ("stack_offset_x", fp.offset.0),
+                    ("stack_offset_y", fp.offset.1),
+                    ("stack_frames", fp.n_frames as f64),
+                    ("stack_parts", fp.n_parts as f64),
+                ],
+            ));
+            reach = reach_about(&centres).max(fp.reach());
+            max_e = max_e.max(fp.extent());
+        }
+    }
     let registration: Vec<RegistrationOffset> = order
         .iter()
         .filter_map(|&i| {
@@ -744,23 +799,18 @@ fn crop_center_resize(
     if extents.is_empty() && window.is_none() {
         return (None, registration, detection_sigma);
     }
-    let (min_e, max_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
-    if !extents.is_empty() && max_e > cfg.size_ratio_warn * min_e {
+    let (min_e, max_frame_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
+    if !extents.is_empty() && max_frame_e > cfg.size_ratio_warn * min_e {
         pass_decisions.push(Decision::new(
             None,
             NAME,
             Outcome::Warning,
-            format!("object extents differ {:.1}× across the pass; window sized for the largest", max_e / min_e),
-            vec![("min_extent", min_e), ("max_extent", max_e)],
+            format!("object extents differ {:.1}× across the pass; window sized for the largest", max_frame_e / min_e),
+            vec![("min_extent", min_e), ("max_extent", max_frame_e)],
         ));
     }
-    // One window for the pass: what reaches farthest from its centre in any frame, plus a margin
-    // of the largest extent on each side, at least 16 px.
-    let reach = found
-        .iter()
-        .zip(&centres)
-        .filter_map(|(f, c)| Some(f.as_ref()?.1.reach(c.as_ref()?.0, c.as_ref()?.1)))
-        .fold(0.0f64, f64::max);
+    // One window for the pass: what reaches farthest from its centre in any frame (or in the
+    // stack), plus a margin of the largest extent on each side, at least 16 px.
     let side = window.unwrap_or_else(|| (2.0 * reach + 2.0 * margin * max_e).ceil().max(16.0));
     pass_decisions.push(Decision::new(
         None,
