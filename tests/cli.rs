@@ -228,18 +228,21 @@ fn train_tiny_model(dir: &Path, max_steps: u32, time_budget_s: u32) -> PathBuf {
 }
 
 /// With `search_axes = "estimate"` the search's first round tries one axis, the one the frames
-/// give, at each size, and no sweep; with "both" also the four fixed axes at the first size. The
-/// estimate is in the manifest.
+/// give, at each size, and no sweep; with "both" (the default) also the four fixed axes at the
+/// first size; with "grid" the four fixed axes at each size. The estimate is in the manifest.
 #[test]
 fn the_searched_axis_comes_from_the_frames_when_asked() {
     // The reference pass (32 frames; the tiny one has too few to search), trained small and short.
     let dir = tempfile::tempdir().unwrap();
     let frames = common::simulate(dir.path(), "reference");
-    let first_round = |setting: &str| {
-        let out = dir.path().join(format!("model-{setting}"));
-        let axes = format!("train.search_axes=\"{setting}\"");
+    let first_round = |setting: Option<&str>| {
+        let out = dir.path().join(format!("model-{}", setting.unwrap_or("default")));
+        let axes = setting.map(|s| format!("train.search_axes=\"{s}\""));
         let mut args = vec![];
-        for set in ["train.max_steps=60", "train.train_resolution=48", "train.grid_resolution=32", &axes] {
+        for set in ["train.max_steps=60", "train.train_resolution=48", "train.grid_resolution=32"]
+            .into_iter()
+            .chain(axes.as_deref())
+        {
             args.extend(["--set", set]);
         }
         args.push("train");
@@ -251,9 +254,11 @@ fn the_searched_axis_comes_from_the_frames_when_asked() {
             serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
         let metrics = &manifest["metrics"];
         let axis = &metrics["pose_search_axis"];
-        let angle = num(&axis["angle_deg"]);
-        assert!((0.0..180.0).contains(&angle), "{axis}");
-        assert!(num(&axis["contrast"]) >= 1.0 && num(&axis["frame_pairs"]) >= 1.0, "{axis}");
+        let angle = (!axis.is_null()).then(|| num(&axis["angle_deg"]));
+        if let Some(angle) = angle {
+            assert!((0.0..180.0).contains(&angle), "{axis}");
+            assert!(num(&axis["contrast"]) >= 1.0 && num(&axis["frame_pairs"]) >= 1.0, "{axis}");
+        }
         let starts: Vec<Vec<f64>> = metrics["pose_search"]
             .as_array()
             .unwrap()
@@ -268,19 +273,30 @@ fn the_searched_axis_comes_from_the_frames_when_asked() {
         let (s, c) = theta_deg.to_radians().sin_cos();
         (d[0] * s - d[1] * c).abs() < 1e-6 && d[2] == 0.0
     };
-    let (angle, first) = first_round("estimate");
+    let (angle, first) = first_round(Some("estimate"));
+    let angle = angle.expect("the estimate in the manifest");
     assert_eq!(first.len(), 4, "three sizes about one axis and no sweep: {first:?}");
     assert!(first[..3].iter().all(|d| on_axis(d, angle)), "{first:?}");
     assert_eq!(first[3], [0.0; 3]);
 
-    let (angle_both, first) = first_round("both");
-    assert_eq!(angle_both, angle, "the same frames give the same axis");
+    let (angle_both, first) = first_round(None);
+    assert_eq!(angle_both, Some(angle), "the same frames give the same axis");
     assert_eq!(first.len(), 8, "three sizes about the estimate, four axes at 30°, no sweep: {first:?}");
     assert!(first[..3].iter().all(|d| on_axis(d, angle)), "{first:?}");
     for (d, grid) in first[3..7].iter().zip([0.0, 45.0, 90.0, 135.0]) {
         assert!(on_axis(d, grid) && (d[0].hypot(d[1]) - 30.0).abs() < 1e-6, "{grid}°: {d:?}");
     }
     assert_eq!(first[7], [0.0; 3]);
+    assert_eq!(first_round(Some("both")).1, first, "\"both\" is the default");
+
+    let (angle_grid, first) = first_round(Some("grid"));
+    assert_eq!(angle_grid, None, "the grid estimates no axis");
+    assert_eq!(first.len(), 13, "four axes at each of three sizes and no sweep: {first:?}");
+    for (k, d) in first[..12].iter().enumerate() {
+        let size = [30.0, 15.0, 90.0][k / 4];
+        let grid = [0.0, 45.0, 90.0, 135.0][k % 4];
+        assert!(on_axis(d, grid) && (d[0].hypot(d[1]) - size).abs() < 1e-6, "{size}° about {grid}°: {d:?}");
+    }
 }
 
 fn num(v: &serde_json::Value) -> f64 {

@@ -639,28 +639,17 @@ mod dim_parts {
 
     use satd::frame::{Frame, FrameMeta, SampleType};
     use satd::preprocess::{preprocess_like_pass, run_pass, Calibration, Chain, PreprocessConfig, PreprocessedPass};
+    use satd::sim::rng::Rng;
     use satd::time::UtcTime;
 
     const W: usize = 256;
     const H: usize = 256;
     const T0_US: i64 = 1_800_000_000_000_000;
 
-    /// Gaussian noise from a 64-bit LCG (Box–Muller), the same on every run.
-    struct Noise(u64);
-    impl Noise {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        fn gauss(&mut self) -> f64 {
-            (-2.0 * self.uniform().ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
-        }
-    }
-
     /// Sky 500 with σ 10; the bus's left edge at `x`: bus 20 × 20 px at `bus` above the sky,
     /// 4 px booms, then two 36 × 12 wings at 400 (the right wing at 500, so each frame's brightest
     /// part is the right wing).
-    fn frame(x: f64, y: f64, bus: f64, k: usize, noise: &mut Noise) -> Frame {
+    fn frame(x: f64, y: f64, bus: f64, k: usize, noise: &mut Rng) -> Frame {
         let px = (0..W * H)
             .map(|i| {
                 let (px, py) = ((i % W) as f64 + 0.5, (i / W) as f64 + 0.5);
@@ -675,7 +664,7 @@ mod dim_parts {
                 } else {
                     0.0
                 };
-                (500.0 + level + 10.0 * noise.gauss()) as f32
+                (500.0 + level + 10.0 * noise.normal()) as f32
             })
             .collect();
         let time = Some(UtcTime::from_unix_us(T0_US + k as i64 * 1_000_000));
@@ -684,7 +673,7 @@ mod dim_parts {
     }
 
     fn pass(bus: f64) -> (PreprocessedPass, PreprocessConfig) {
-        let mut noise = Noise(11);
+        let mut noise = Rng::seed_from_u64(11);
         // Drifting 1.5 px right and 0.5 px down per frame, as a tracked satellite does.
         let frames: Vec<Frame> =
             (0..24).map(|k| frame(110.0 + 1.5 * k as f64, 110.0 + 0.5 * k as f64, bus, k, &mut noise)).collect();
@@ -737,7 +726,7 @@ mod dim_parts {
         }
         // A held-out frame goes through the same crop: its wing is found and moved by the pass's
         // offset, so its crop lands on the object too.
-        let mut noise = Noise(99);
+        let mut noise = Rng::seed_from_u64(99);
         let held = frame(110.0 + 1.5 * 12.5, 110.0 + 0.5 * 12.5, 8.0, 0, &mut noise);
         let mut held = held;
         held.meta.time = Some(UtcTime::from_unix_us(T0_US + 12_500_000));
@@ -752,7 +741,9 @@ mod dim_parts {
         // Bus at 100 (10σ): every frame's object is bus and wings, the stack adds nothing.
         let (out, _) = pass(100.0);
         assert!(out.decisions.iter().all(|d| !d.reason.contains("stacked frames")));
+        // The same object as the dim-bus pass's stack: its 100 px with the margin, plus the few
+        // pixels the noise adds to the farthest frame's silhouette.
         let window = out.record.window.unwrap();
-        assert!((window - 150.0).abs() <= 5.0, "window {window}");
+        assert!((145.0..=165.0).contains(&window), "window {window}");
     }
 }

@@ -155,25 +155,13 @@ fn binned_sigma_units(input: &StackInput, half: f64, bin: usize, nb: usize) -> V
 mod tests {
     use super::*;
     use crate::preprocess::crop::detect_silhouette_above;
-
-    /// Deterministic Gaussian noise (Box–Muller on a 64-bit LCG), so the test's frames are the
-    /// same on every run.
-    struct Noise(u64);
-    impl Noise {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        fn gauss(&mut self) -> f64 {
-            (-2.0 * self.uniform().ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
-        }
-    }
+    use crate::sim::rng::Rng;
 
     /// A 256² frame, σ = 1 sky, with a bright 30×12 wing whose left edge is at `x`, and a dim
     /// 20×20 bus 6 px to the wing's left (a boom's gap) at 0.8σ per pixel: the bus is below 5σ
     /// even in 2×2 bins (1.6σ there), and 30 frames stacked show it at about 7σ of the stack's
     /// noise.
-    fn frame_with_dim_bus(x: usize, y: usize, noise: &mut Noise) -> Frame {
+    fn frame_with_dim_bus(x: usize, y: usize, noise: &mut Rng) -> Frame {
         let (w, h) = (256, 256);
         let mut pixels = vec![0.0f32; w * h];
         for (i, p) in pixels.iter_mut().enumerate() {
@@ -187,7 +175,7 @@ mod tests {
             } else {
                 0.0
             };
-            *p = (level + noise.gauss()) as f32;
+            *p = (level + noise.normal()) as f32;
         }
         Frame::new(w, h, pixels, crate::frame::FrameMeta::default())
     }
@@ -195,7 +183,7 @@ mod tests {
     #[test]
     fn the_stack_finds_a_bus_no_single_frame_shows() {
         let cfg = PreprocessConfig::default();
-        let mut noise = Noise(7);
+        let mut noise = Rng::seed_from_u64(7);
         // The object drifts 1 px per frame, as a tracked satellite does.
         let frames: Vec<Frame> = (0..30).map(|k| frame_with_dim_bus(120 + k, 110 + k / 2, &mut noise)).collect();
         let detections: Vec<_> = frames.iter().map(|f| detect_silhouette_above(f, &cfg, 0.0).unwrap()).collect();
@@ -222,7 +210,7 @@ mod tests {
     #[test]
     fn a_few_frames_or_an_empty_sky_give_no_footprint() {
         let cfg = PreprocessConfig::default();
-        let mut noise = Noise(3);
+        let mut noise = Rng::seed_from_u64(3);
         let frames: Vec<Frame> =
             (0..MIN_STACKED_FRAMES + 2).map(|_| frame_with_dim_bus(120, 110, &mut noise)).collect();
         fn at(frame: &Frame, centre: (f64, f64)) -> StackInput<'_> {

@@ -40,7 +40,7 @@ const BLUR_SIGMA: f64 = 1.0;
 /// column, a wrong direction explains a flat object's motion as well as the right one (9 of the
 /// 11 Mitsuba passes' estimates then fell 17-68° off), and
 /// without one the simulator's reference pass, which rolls 4.5° while it turns 30°, is estimated
-/// 26° off. Hence `SearchAxes::Grid` by default.
+/// 26° off. Hence the search tries the four fixed axes beside the estimate (`SearchAxes::Both`).
 const N_COLS: usize = 8;
 
 /// The in-plane axis the frames turn about.

@@ -194,10 +194,10 @@ pub struct TrainConfig {
     /// frames join in pairs (one per side) at evenly spaced steps until then.
     pub registration_end: f64,
     /// Sweep start search (pose_init = "sweep" or "flyby", passes without a pose prior): total
-    /// rotations over the pass, in degrees, tried about 4 in-plane axes 45° apart, each in one
-    /// sense (plus no sweep), in short runs scored on left-out probe frames; the best start, its
-    /// mirror image and the best of another axis or size are rerun 3× longer and the best starts
-    /// the real run. Gradient descent alone stays in the basin of its start (the field absorbs the
+    /// rotations over the pass, in degrees, tried about the in-plane axes `search_axes` names, each
+    /// in one sense (plus no sweep), in short runs scored on left-out probe frames; the best start,
+    /// its mirror image and the runner-up (unless it is the best start again) are rerun 3× longer
+    /// and the best starts the real run. Gradient descent alone stays in the basin of its start (the field absorbs the
     /// rest). Empty = off. On by default; under the linear loss it took about 45 s on the reference pass:
     /// with the flyby start, [15.0, 30.0, 90.0] gives 0.40–0.46° rotation error and 45.8–45.9 dB
     /// on three seeds of the reference pass (30°), against 7.1° and 44.3 dB from the sweep start
@@ -221,12 +221,13 @@ pub struct TrainConfig {
     pub search_occupancy_threshold: Option<f32>,
     /// "interleaved" or "ends": the frames each search trial is scored on.
     pub search_probes: SearchProbes,
-    /// "grid", "estimate" or "both": the axes of the search's first round (see `SearchAxes`). "grid" by
-    /// default: the estimate took the Mitsuba passes' rotation errors down 2-3× where the grid had
-    /// chosen a wrong axis and cut their `satd train` by 10-45 %, but it has no model of a turn
-    /// about the line of sight, and on the simulator's reference pass (4.5° of field rotation) it
-    /// was 26° off and the run ended 2.54° off against 0.30° (`axis::N_COLS`). "both" keeps the
-    /// reference pass's model but doubled the glint preset's depth error (11.2 % → 28.3 %).
+    /// "both", "grid" or "estimate": the axes of the search's first round (see `SearchAxes`).
+    /// "both" by default: the estimate took the Mitsuba passes' rotation errors down 2-3.6× where
+    /// the grid had chosen a wrong axis, and its 8 first-round trials against the grid's 13 cut
+    /// `satd train` by 20-45 %; the grid's axes beside it keep the simulator's reference pass
+    /// (4.5° of field rotation, which the estimate has no model of: `axis::N_COLS`) at its model.
+    /// Its price: the simulator's glint pass's depth error (11.2 % → 28.3 %, with the rotation
+    /// error 22.4° → 6.7°), and 0.8-1.3 dB on `b30` and bw90.
     pub search_axes: SearchAxes,
     /// "photometric" or "silhouette": what the search's trials are scored on.
     pub search_score: SearchScore,
@@ -365,7 +366,7 @@ impl Default for TrainConfig {
             search_sh_degree: 0,
             search_occupancy_threshold: None,
             search_probes: SearchProbes::Interleaved,
-            search_axes: SearchAxes::Grid,
+            search_axes: SearchAxes::Both,
             search_score: SearchScore::Photometric,
             rays_per_step: 4096,
             samples_per_ray: 192,

@@ -83,7 +83,8 @@ pub(super) fn search_sweep(
     // sense, a depth-reversed object) score alike until self-occlusion and shadows are fitted
     // (on the reference pass the 30° pair scored 41.02 and 41.07 dB, the 21° diagonal pair 40.71
     // and 40.64 dB), so telling them apart is the longer second round's job. Round two re-runs
-    // the best start, its mirror, and the best start of another axis or size three times longer.
+    // the best start, its mirror, and the runner-up (when it is another start) three times
+    // longer (`finalists`).
     // A shorter first round does not thin the field safely: at a third of the steps every trial
     // still favours the smallest sweeps, and on the reference pass the 30° starts (the truth's)
     // ranked below all 15° ones and the no-sweep start.
@@ -122,17 +123,8 @@ pub(super) fn search_sweep(
     let planned = candidates.len() + 3;
     let mut scored = trials.run(1, &candidates, steps, planned, backend, pool)?;
     scored.sort_by(|a, b| a.probe_mse.total_cmp(&b.probe_mse));
-    let mirror = |a: [f64; 3]| [-a[0], -a[1], a[2]];
-    let mut finalists: Vec<[f64; 3]> = Vec::new();
-    if let Some(best) = scored.first().map(|t| t.start) {
-        finalists.push(best);
-        if best != [0.0; 3] {
-            finalists.push(mirror(best));
-        }
-    }
-    if let Some(other) = scored.iter().skip(1).map(|t| t.start).find(|a| !finalists.contains(a)) {
-        finalists.push(other);
-    }
+    let ranked: Vec<[f64; 3]> = scored.iter().map(|t| t.start).collect();
+    let finalists = finalists(&ranked);
     let planned = candidates.len() + finalists.len();
     let mut finals = trials.run(2, &finalists, steps * 3, planned, backend, pool)?;
     finals.sort_by(|a, b| a.probe_mse.total_cmp(&b.probe_mse));
@@ -140,6 +132,36 @@ pub(super) fn search_sweep(
     let best = finals.first().or(scored.first());
     let start = best.map(|t| t.learned).unwrap_or(([0.0; 3], 0.0));
     Ok(SearchOutcome { start, stopped: trials.stopped, trials: trials.records, axis })
+}
+
+/// Starts whose rotation vectors lie closer than this are one start: with `search_axes = "both"`
+/// the estimated axis and a fixed one can coincide (0.01-0.9° apart at 30° on three of the 11
+/// Mitsuba passes), and a first-round trial moves its start by 1-4° anyway.
+const SAME_START_DEG: f64 = 3.0;
+
+/// Round two's starts from round one's, best first: the best start, its mirror image (unless it is
+/// the no-sweep start) and the runner-up of round one, unless the runner-up is the best start again
+/// under another name (`SAME_START_DEG`): rerunning it would tell nothing and cost a third of the
+/// finals.
+fn finalists(ranked: &[[f64; 3]]) -> Vec<[f64; 3]> {
+    let mirror = |a: [f64; 3]| [-a[0], -a[1], a[2]];
+    let same = |a: &[f64; 3], b: &[f64; 3]| {
+        let d = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+        d.to_degrees() < SAME_START_DEG
+    };
+    let mut out: Vec<[f64; 3]> = Vec::new();
+    if let Some(&best) = ranked.first() {
+        out.push(best);
+        if best != [0.0; 3] {
+            out.push(mirror(best));
+        }
+    }
+    if let Some(other) = ranked.iter().skip(1).find(|a| !out.contains(a)) {
+        if !out.iter().any(|f| same(f, other)) {
+            out.push(*other);
+        }
+    }
+    out
 }
 
 /// The sweep axis of the `training` frames (time order) as `axis::estimate_sweep_axis` gives it,
@@ -412,6 +434,30 @@ mod tests {
     use crate::train::camera::CameraKind;
     use crate::train::model::CameraSet;
     use crate::train::run::{camera_lrs, start_is_informed};
+
+    #[test]
+    fn round_two_reruns_the_best_its_mirror_and_a_runner_up_that_is_another_start() {
+        let d = |x: f64, y: f64| [x.to_radians(), y.to_radians(), 0.0];
+        // The runner-up is another axis: three finals.
+        assert_eq!(
+            finalists(&[d(30.0, 0.0), d(21.2, 21.2), d(0.0, 30.0)]),
+            vec![d(30.0, 0.0), d(-30.0, 0.0), d(21.2, 21.2)]
+        );
+        // The estimate's 30° start and the fixed 0° axis's, 0.1° apart: the runner-up is the best
+        // again, so two finals (the diagonal third in round one is not promoted in its place).
+        let est = d(29.99995, 0.05);
+        assert_eq!(finalists(&[est, d(30.0, 0.0), d(21.2, 21.2)]), vec![est, [-est[0], -est[1], 0.0]]);
+        // 5° apart is another start.
+        assert_eq!(finalists(&[d(30.0, 0.0), d(29.6, 5.2)]).len(), 3);
+        // The no-sweep start has no mirror; the runner-up is its one rival.
+        assert_eq!(finalists(&[[0.0; 3], d(-21.2, 21.2)]), vec![[0.0; 3], d(-21.2, 21.2)]);
+        // The runner-up that is the best's mirror is already a finalist: the next one is taken.
+        assert_eq!(
+            finalists(&[d(30.0, 0.0), d(-30.0, 0.0), d(90.0, 0.0)]),
+            vec![d(30.0, 0.0), d(-30.0, 0.0), d(90.0, 0.0)]
+        );
+        assert!(finalists(&[]).is_empty());
+    }
 
     #[test]
     fn the_trials_take_the_search_occupancy_threshold_or_else_the_runs() {
