@@ -282,9 +282,14 @@ fn the_searched_axis_comes_from_the_frames_when_asked() {
     let (angle_both, first) = first_round(None);
     assert_eq!(angle_both, Some(angle), "the same frames give the same axis");
     assert_eq!(first.len(), 8, "three sizes about the estimate, four axes at 30°, no sweep: {first:?}");
-    assert!(first[..3].iter().all(|d| on_axis(d, angle)), "{first:?}");
-    for (d, grid) in first[3..7].iter().zip([0.0, 45.0, 90.0, 135.0]) {
-        assert!(on_axis(d, grid) && (d[0].hypot(d[1]) - 30.0).abs() < 1e-6, "{grid}°: {d:?}");
+    // Size by size: the estimate and the four axes at 30°, then the estimate at 15° and 90°.
+    let size = |d: &Vec<f64>| d[0].hypot(d[1]);
+    assert!(on_axis(&first[0], angle) && (size(&first[0]) - 30.0).abs() < 1e-6, "{first:?}");
+    for (d, grid) in first[1..5].iter().zip([0.0, 45.0, 90.0, 135.0]) {
+        assert!(on_axis(d, grid) && (size(d) - 30.0).abs() < 1e-6, "{grid}°: {d:?}");
+    }
+    for (d, deg) in first[5..7].iter().zip([15.0, 90.0]) {
+        assert!(on_axis(d, angle) && (size(d) - deg).abs() < 1e-6, "{deg}°: {d:?}");
     }
     assert_eq!(first[7], [0.0; 3]);
     assert_eq!(first_round(Some("both")).1, first, "\"both\" is the default");

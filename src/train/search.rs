@@ -110,12 +110,15 @@ pub(super) fn search_sweep(
         Some(a) => (vec![a.angle_deg.to_radians()], &[]),
     };
     let start = |deg: f64, phi: f64| [deg.to_radians() * phi.cos(), deg.to_radians() * phi.sin(), 0.0];
+    // Size by size, so that a short budget cuts the least likely sizes and not the fixed axes:
+    // with "both" at `time_budget_s = 15` on the simulator's reference pass, the estimate at every
+    // size first (26° off there) left no time for the fixed axes and the run ended 3.35° off.
     let mut candidates = Vec::new();
-    for &deg in &cfg.sweep_search_deg {
+    for (k, &deg) in cfg.sweep_search_deg.iter().enumerate() {
         candidates.extend(every_size.iter().map(|&phi| start(deg, phi)));
-    }
-    if let Some(&first) = cfg.sweep_search_deg.first() {
-        candidates.extend(first_size.iter().map(|&phi| start(first, phi)));
+        if k == 0 {
+            candidates.extend(first_size.iter().map(|&phi| start(deg, phi)));
+        }
     }
     candidates.push([0.0; 3]);
     let steps = cfg.sweep_search_steps.min(cfg.max_steps / 4).max(8);
