@@ -1042,3 +1042,45 @@ fn a_long_ser_video_is_catalogued_without_holding_its_frames() {
     assert_eq!(passes.len(), 1, "{s}");
     assert_eq!(passes[0]["n_frames"], 4000, "{s}");
 }
+
+/// `satd demo`, the README's first command, runs the embedded default job end to end in its own
+/// folder: a simulated pass ingested, trained (shortened here by `--set`, which the demo applies
+/// on top of the shipped defaults) and published; a second run finds the pass unchanged.
+#[test]
+fn the_demo_publishes_the_simulated_pass_and_a_second_run_skips_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("demo");
+    let args = [
+        "--set",
+        "train.max_steps=60",
+        "--set",
+        "train.train_resolution=48",
+        "--set",
+        "train.grid_resolution=32",
+        "--set",
+        "train.sweep_search_deg=[]",
+        "demo",
+        "--out",
+        root.to_str().unwrap(),
+    ];
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let out = text(&o);
+    let latest = out
+        .lines()
+        .find_map(|l| l.split("the published version is ").nth(1))
+        .unwrap_or_else(|| panic!("no published version in: {out}"));
+    let latest = Path::new(latest.trim());
+    assert!(latest.starts_with(&root), "{}", latest.display());
+    for product in ["manifest.json", "model.safetensors", "report/metrics.json"] {
+        assert!(latest.join(product).is_file(), "{product} missing in {}", latest.display());
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(latest.join("manifest.json")).unwrap()).unwrap();
+    assert!(num(&manifest["metrics"]["mean_heldout_psnr"]) > 20.0, "{}", manifest["metrics"]);
+
+    let again = satd(&args);
+    assert_eq!(again.status.code(), Some(0), "{}", text(&again));
+    let versions = std::fs::read_dir(latest.parent().unwrap()).unwrap().count();
+    assert_eq!(versions, 2, "v1 and `latest`, nothing republished: {}", text(&again));
+}
