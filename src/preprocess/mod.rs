@@ -24,6 +24,7 @@ pub mod gaussian;
 mod median25;
 pub mod nlm;
 pub mod noise;
+mod parts;
 mod simd;
 pub mod stack;
 pub mod transforms;

@@ -14,7 +14,7 @@
 
 use rayon::prelude::*;
 
-use super::crop::{compact_parts, merge_parts};
+use super::parts::{compact_parts, detection_bin, merge_parts};
 use super::PreprocessConfig;
 use crate::frame::Frame;
 
@@ -65,10 +65,9 @@ pub fn stacked_footprint(frames: &[StackInput], half: f64, cfg: &PreprocessConfi
     if frames.len() < MIN_STACKED_FRAMES || !(half >= 1.0) {
         return None;
     }
-    let first = frames[0].frame;
     // The detection's binning, so a stack cell is a detection bin and `min_object_bins` and the
     // part gap mean the same here.
-    let bin = (first.width.min(first.height) / 128).clamp(1, 4);
+    let bin = detection_bin(frames[0].frame.width, frames[0].frame.height);
     let nb = ((2.0 * half) / bin as f64).ceil() as usize;
     // Each frame's bins in σ units, NaN where fewer than half of a bin's pixels are valid, in frame.
     let layers: Vec<Vec<f32>> = frames.par_iter().map(|f| binned_sigma_units(f, half, bin, nb)).collect();
@@ -97,10 +96,7 @@ pub fn stacked_footprint(frames: &[StackInput], half: f64, cfg: &PreprocessConfi
         return None;
     }
     let gap_bins = (cfg.part_gap_px / bin as f64).max(0.0);
-    let (members, n_parts) = merge_parts(parts, gap_bins, cfg.part_gap_fraction);
-    let [x0, x1, y0, y1] = members.iter().fold([usize::MAX, 0, usize::MAX, 0], |b, &i| {
-        [b[0].min(i % nb), b[1].max(i % nb), b[2].min(i / nb), b[3].max(i / nb)]
-    });
+    let (_, n_parts, [x0, x1, y0, y1]) = merge_parts(parts, gap_bins, cfg.part_gap_fraction);
     // Bin edges relative to the centre: bin i spans [i·bin − half, (i+1)·bin − half).
     let edge = |i: usize| (i * bin) as f64 - half;
     let (left, right, top, bottom) = (edge(x0), edge(x1 + 1), edge(y0), edge(y1 + 1));

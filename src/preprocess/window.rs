@@ -69,7 +69,7 @@ pub(super) fn crop_center_resize(
         objects[i] = None;
     }
     order.retain(|&i| found[i].is_some());
-    let centres: Vec<Option<(f64, f64)>> = match replayed_registration {
+    let mut centres: Vec<Option<(f64, f64)>> = match replayed_registration {
         // Frames scored against a trained pass: each at its centroid plus the pass's offset then,
         // or on the pass's track where nothing was detected.
         Some(record) => found
@@ -93,9 +93,10 @@ pub(super) fn crop_center_resize(
             .filter_map(|(f, c)| Some(f.as_ref()?.1.reach(c.as_ref()?.0, c.as_ref()?.1)))
             .fold(0.0f64, f64::max)
     };
-    let mut centres = centres;
+    let extents: Vec<f64> = objects.iter().flatten().map(|o| o.extent).collect();
+    let (min_e, max_frame_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
     let mut reach = reach_about(&centres);
-    let mut max_e = objects.iter().flatten().map(|o| o.extent).fold(0.0f64, f64::max);
+    let mut max_e = max_frame_e;
     // A part too dim for any one frame (a bus at a few e⁻ per pixel between bright wings) shows in
     // the stack of them all; then the window is centred on, and sized for, the stack's footprint
     // rather than the part each frame saw. Only when training: a replay keeps the trained window
@@ -147,11 +148,9 @@ pub(super) fn crop_center_resize(
     let mut sigmas: Vec<f64> = objects.iter().flatten().map(|o| o.sky_sigma).collect();
     sigmas.sort_by(f64::total_cmp);
     let detection_sigma = sigmas.get(sigmas.len() / 2).copied();
-    let extents: Vec<f64> = objects.iter().flatten().map(|o| o.extent).collect();
     if extents.is_empty() && window.is_none() {
         return (None, registration, detection_sigma);
     }
-    let (min_e, max_frame_e) = extents.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &e| (a.min(e), b.max(e)));
     if !extents.is_empty() && max_frame_e > cfg.size_ratio_warn * min_e {
         pass_decisions.push(Decision::new(
             None,
