@@ -226,6 +226,43 @@ fn checkpoint_round_trips_and_resume_continues_the_same_curve() {
     assert!(Model::from_safetensors_bytes(b"not a checkpoint").is_err());
 }
 
+/// The published model leaves out the field's Adam moments: smaller by exactly those two copies
+/// of the field, it reads back with the same field, cameras, appearance and occupancy (so it
+/// renders the same pixels), its metadata says what it lacks, and its moments read as zeros.
+#[test]
+fn the_published_model_drops_the_field_moments_and_renders_the_same() {
+    let (input, _, _) = scene();
+    let out = run(&TrainConfig { max_steps: 120, ..tiny_config() }, &input, None);
+    let meta = std::collections::HashMap::from([("pass_id".to_string(), "test".to_string())]);
+    let full = out.model.to_safetensors_bytes(&meta);
+    let published = out.model.to_published_bytes(&meta);
+    let n = out.model.field.n_params();
+    assert!(out.model.optim.field.m.iter().any(|&m| m != 0.0), "a trained field has moments to drop");
+    // Two f32 tensors of n values, less the few header bytes that name them.
+    let saved = full.len() - published.len();
+    assert!(saved >= 2 * 4 * n && saved < 2 * 4 * n + 256, "saved {saved} bytes of {}", 2 * 4 * n);
+    let (restored, read_meta) = Model::from_safetensors_bytes(&published).unwrap();
+    assert!(satd::train::checkpoint::field_moments_omitted(&read_meta));
+    let (_, full_meta) = Model::from_safetensors_bytes(&full).unwrap();
+    assert!(!satd::train::checkpoint::field_moments_omitted(&full_meta));
+    assert_eq!(read_meta.get("pass_id").map(String::as_str), Some("test"));
+    assert_eq!(restored.field, out.model.field);
+    assert_eq!(restored.cameras, out.model.cameras);
+    assert_eq!(restored.appearance, out.model.appearance);
+    assert_eq!(restored.occupancy, out.model.occupancy);
+    assert_eq!(restored.optim.camera, out.model.optim.camera);
+    assert_eq!(restored.optim.field.t, out.model.optim.field.t);
+    assert!(
+        restored.optim.field.m.len() == n
+            && restored.optim.field.m.iter().chain(&restored.optim.field.v).all(|&x| x == 0.0)
+    );
+    for f in 0..input.frames.len() {
+        let (a, b) = (render_frame(&restored, f, W, W), render_frame(&out.model, f, W, W));
+        assert_eq!(a.intensity, b.intensity, "frame {f}");
+        assert_eq!(a.depth, b.depth, "frame {f}");
+    }
+}
+
 fn degenerate(frames: Vec<Vec<f32>>) -> Result<satd::train::TrainOutcome, TrainError> {
     let n = frames.len();
     let input = TrainInput {

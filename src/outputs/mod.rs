@@ -146,7 +146,9 @@ pub fn write_version(dir: &Path, v: &VersionInputs) -> Result<Vec<PathBuf>, Outp
         fs::create_dir_all(dir.join(sub)).map_err(|e| write_err(&dir.join(sub), e))?;
     }
     files.extend(write_frames(dir, v)?);
-    let model_bytes = v.model.to_safetensors_bytes(&v.model_metadata);
+    // Without the field's Adam moments: two thirds of the file, and nothing downstream reads
+    // them (resuming is from the daemon's own checkpoints).
+    let model_bytes = v.model.to_published_bytes(&v.model_metadata);
     files.push(write_bytes(dir, "model.safetensors", &model_bytes)?);
     files.push(write_json(dir, "cameras.json", &cameras_json(v))?);
     files.push(write_json(dir, "transforms.json", &transforms_json(v))?);

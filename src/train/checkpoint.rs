@@ -78,10 +78,34 @@ fn metadata_float(text: &str) -> Option<f64> {
     }
 }
 
+/// Metadata key that marks a file written without the field's Adam moments
+/// (`Model::to_published_bytes`).
+pub const FIELD_MOMENTS_KEY: &str = "optim.field";
+const FIELD_MOMENTS_OMITTED: &str = "omitted";
+
+/// Whether `meta` (as `from_safetensors_bytes` returns it) is that of a file without the field's
+/// Adam moments: such a model renders and evaluates exactly, but a run resumed from it would
+/// restart the field's optimiser.
+pub fn field_moments_omitted(meta: &HashMap<String, String>) -> bool {
+    meta.get(FIELD_MOMENTS_KEY).is_some_and(|v| v == FIELD_MOMENTS_OMITTED)
+}
+
 impl Model {
-    /// Serialise to safetensors bytes; `extra` metadata (e.g. pass id, input hashes) is stored beside
-    /// the model's own keys (which win on a clash).
+    /// Serialise to safetensors bytes, everything a resumed run needs; `extra` metadata (e.g. pass
+    /// id, input hashes) is stored beside the model's own keys (which win on a clash).
     pub fn to_safetensors_bytes(&self, extra: &HashMap<String, String>) -> Vec<u8> {
+        self.serialise(extra, true)
+    }
+
+    /// Serialise a finished model for publishing: as `to_safetensors_bytes`, less the field's Adam
+    /// moments. Those are two more copies of the field (on a 128³ grid of degree 2, 168 MB of the
+    /// 252 MB) and only a resumed run reads them; rendering, evaluation and meshing do not, and
+    /// the daemon resumes from its own checkpoints.
+    pub fn to_published_bytes(&self, extra: &HashMap<String, String>) -> Vec<u8> {
+        self.serialise(extra, false)
+    }
+
+    fn serialise(&self, extra: &HashMap<String, String>, field_moments: bool) -> Vec<u8> {
         let mut t = Tensors(Vec::new());
         let mut meta = extra.clone();
         match &self.field {
@@ -114,8 +138,12 @@ impl Model {
         t.f64("appearance", vec![n, 2], &app);
         let occ = self.occupancy.to_bytes();
         t.0.push(("occupancy".into(), Dtype::U8, vec![occ.len()], occ));
-        t.f32("optim.field.m", vec![self.optim.field.m.len()], &self.optim.field.m);
-        t.f32("optim.field.v", vec![self.optim.field.v.len()], &self.optim.field.v);
+        if field_moments {
+            t.f32("optim.field.m", vec![self.optim.field.m.len()], &self.optim.field.m);
+            t.f32("optim.field.v", vec![self.optim.field.v.len()], &self.optim.field.v);
+        } else {
+            meta.insert(FIELD_MOMENTS_KEY.into(), FIELD_MOMENTS_OMITTED.into());
+        }
         t.f64("optim.camera.m", vec![self.optim.camera.m.len()], &self.optim.camera.m);
         t.f64("optim.camera.v", vec![self.optim.camera.v.len()], &self.optim.camera.v);
         meta.insert("format".into(), FORMAT.into());
@@ -154,7 +182,9 @@ impl Model {
         safetensors::serialize(views, Some(meta)).unwrap_or_default()
     }
 
-    /// Parse bytes written by `to_safetensors_bytes`. Returns the model and all metadata.
+    /// Parse bytes written by `to_safetensors_bytes` or `to_published_bytes` (whose field moments
+    /// read as zeros, at the file's Adam step; `field_moments_omitted` tells them apart by the
+    /// metadata). Returns the model and all metadata.
     pub fn from_safetensors_bytes(bytes: &[u8]) -> Result<(Model, HashMap<String, String>), CheckpointError> {
         let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| CheckpointError::Parse(e.to_string()))?;
         let meta = header.metadata().clone().unwrap_or_default();
@@ -269,7 +299,11 @@ impl Model {
         let occ_res = num("occupancy_res")? as usize;
         let occupancy = Occupancy::from_bytes(occ_res, tensor("occupancy", Dtype::U8)?.data())
             .ok_or_else(|| CheckpointError::Malformed("occupancy".into(), "size".into()))?;
-        let field_state = AdamState { m: f32s("optim.field.m")?, v: f32s("optim.field.v")?, t: num("optim.field.t")? };
+        let field_state = if field_moments_omitted(&meta) {
+            AdamState { t: num("optim.field.t")?, ..AdamState::new(field.n_params()) }
+        } else {
+            AdamState { m: f32s("optim.field.m")?, v: f32s("optim.field.v")?, t: num("optim.field.t")? }
+        };
         let camera_state =
             AdamState { m: f64s("optim.camera.m")?, v: f64s("optim.camera.v")?, t: num("optim.camera.t")? };
         if field_state.m.len() != field.n_params() || field_state.v.len() != field.n_params() {
