@@ -304,6 +304,46 @@ fn the_searched_axis_comes_from_the_frames_when_asked() {
     }
 }
 
+/// The search and the model do not depend on the thread count: the CPU merges ray chunks and grid
+/// slabs in a fixed order, so one thread and two give the same trials, bit for bit, and the same
+/// cameras.
+#[test]
+fn one_thread_and_two_give_the_same_search_and_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = common::simulate(dir.path(), "reference");
+    let train = |threads: u32| {
+        let out = dir.path().join(format!("model-{threads}"));
+        let threads = format!("train.threads={threads}");
+        let mut args = vec![];
+        for set in ["train.max_steps=60", "train.train_resolution=48", "train.grid_resolution=32", threads.as_str()] {
+            args.extend(["--set", set]);
+        }
+        args.push("train");
+        args.extend(frames.iter().map(String::as_str));
+        args.extend(["--out", out.to_str().unwrap()]);
+        let o = satd(&args);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let manifest: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+        let trials: Vec<(u64, Vec<f64>, f64, Vec<f64>)> = manifest["metrics"]["pose_search"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| {
+                let v = |key: &str| t[key].as_array().unwrap().iter().map(num).collect::<Vec<f64>>();
+                (t["round"].as_u64().unwrap(), v("start_deg"), num(&t["probe_psnr"]), v("learned_deg"))
+            })
+            .collect();
+        let cameras = std::fs::read_to_string(out.join("cameras.json")).unwrap();
+        (trials, cameras)
+    };
+    let (one, cameras_one) = train(1);
+    let (two, cameras_two) = train(2);
+    assert!(one.len() >= 10, "8 first-round trials and 2-3 finals: {one:?}");
+    assert_eq!(two, one);
+    assert_eq!(cameras_two, cameras_one);
+}
+
 fn num(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
