@@ -731,13 +731,7 @@ pub fn run_metrics(pass_id: &str, outcome: &TrainOutcome, heldout: Vec<HeldoutRe
 /// settings; anything else starts afresh (and says why in the log).
 fn load_checkpoint(path: &Path, train_cfg: &TrainConfig) -> Option<Model> {
     let bytes = std::fs::read(path).ok()?;
-    match Model::from_safetensors_bytes(&bytes) {
-        Ok((_, meta)) if crate::train::checkpoint::field_moments_omitted(&meta) => {
-            // A published model in the checkpoint's place: resuming would restart the field's
-            // optimiser mid-run and give another model than an uninterrupted run.
-            tracing::warn!(checkpoint = %path.display(), "checkpoint lacks the field's optimiser moments; starting afresh");
-            None
-        }
+    match Model::from_checkpoint_bytes(&bytes) {
         Ok((model, _)) if model.config == *train_cfg => {
             tracing::info!(checkpoint = %path.display(), step = model.optim.step, "resuming from checkpoint");
             Some(model)

@@ -344,6 +344,52 @@ fn one_thread_and_two_give_the_same_search_and_model() {
     assert_eq!(cameras_two, cameras_one);
 }
 
+/// A search trial whose pace says it would end past the search's share of the budget is cut
+/// after its first steps, and with no trial finished the run starts from the first candidate,
+/// the frames' own axis at 30°, rather than from no sweep: the real run gets the budget.
+#[test]
+fn a_trial_that_cannot_finish_in_the_share_is_cut_and_the_run_starts_from_the_estimate() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = common::simulate(dir.path(), "reference");
+    let out = dir.path().join("model");
+    let mut args = vec![];
+    // Trials of 100 000 steps: minutes each, against a share of 3 s.
+    for set in [
+        "train.max_steps=400000",
+        "train.sweep_search_steps=100000",
+        "train.time_budget_s=6",
+        "train.train_resolution=48",
+        "train.grid_resolution=32",
+    ] {
+        args.extend(["--set", set]);
+    }
+    args.push("train");
+    args.extend(frames.iter().map(String::as_str));
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    let metrics = &manifest["metrics"];
+    let trials = metrics["pose_search"].as_array().unwrap();
+    assert_eq!(trials.len(), 1, "the cut trial ends the search: {trials:?}");
+    assert!(trials[0]["probe_psnr"].is_null(), "a cut trial is not scored: {:?}", trials[0]);
+    assert!(num(&trials[0]["steps"]) <= 25.0, "cut after its first steps: {:?}", trials[0]);
+    assert!(num(&trials[0]["ended_s"]) < 3.0, "cut before the share ended: {:?}", trials[0]);
+    assert_eq!(metrics["stop_reason"], "time_budget", "{metrics}");
+    assert!(num(&metrics["train_wall_s"]) < 8.0, "{metrics}");
+    assert!(num(&metrics["train_steps"]) > 50.0, "the real run got the budget: {metrics}");
+    // The run started from the estimate's axis at 30°; its warm-up keeps the rotations frozen
+    // for the first half, and the budget ends it before it can move far.
+    let angle = num(&metrics["pose_search_axis"]["angle_deg"]);
+    let bytes = std::fs::read(out.join("model.safetensors")).unwrap();
+    let (model, _) = satd::train::Model::from_safetensors_bytes(&bytes).unwrap();
+    let [x, y, _] = model.cameras.sweep.map(f64::to_degrees);
+    let size = x.hypot(y);
+    let off = ((y.atan2(x).to_degrees() - angle).rem_euclid(180.0) + 90.0).rem_euclid(180.0) - 90.0;
+    assert!((size - 30.0).abs() < 3.0 && off.abs() < 5.0, "sweep {x:.2}, {y:.2} against the estimate's {angle:.1}°");
+}
+
 fn num(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }

@@ -246,6 +246,10 @@ fn the_published_model_drops_the_field_moments_and_renders_the_same() {
     let (_, full_meta) = Model::from_safetensors_bytes(&full).unwrap();
     assert!(!satd::train::checkpoint::field_moments_omitted(&full_meta));
     assert_eq!(read_meta.get("pass_id").map(String::as_str), Some("test"));
+    // It is no checkpoint to resume from; the full file is.
+    let refused = Model::from_checkpoint_bytes(&published).unwrap_err().to_string();
+    assert!(refused.contains("optimiser moments"), "{refused}");
+    assert!(Model::from_checkpoint_bytes(&full).is_ok());
     assert_eq!(restored.field, out.model.field);
     assert_eq!(restored.cameras, out.model.cameras);
     assert_eq!(restored.appearance, out.model.appearance);

@@ -182,6 +182,17 @@ impl Model {
         safetensors::serialize(views, Some(meta)).unwrap_or_default()
     }
 
+    /// Parse a checkpoint to resume from: as `from_safetensors_bytes`, but a published model (no
+    /// field moments) is an error, since resuming from it would restart the field's optimiser
+    /// mid-run and give another model than an uninterrupted run.
+    pub fn from_checkpoint_bytes(bytes: &[u8]) -> Result<(Model, HashMap<String, String>), CheckpointError> {
+        let (model, meta) = Model::from_safetensors_bytes(bytes)?;
+        if field_moments_omitted(&meta) {
+            return Err(CheckpointError::Missing("the field's optimiser moments (it is a published model)".into()));
+        }
+        Ok((model, meta))
+    }
+
     /// Parse bytes written by `to_safetensors_bytes` or `to_published_bytes` (whose field moments
     /// read as zeros, at the file's Adam step; `field_moments_omitted` tells them apart by the
     /// metadata). Returns the model and all metadata.

@@ -77,6 +77,8 @@ pub(super) fn search_sweep(
         control,
         records: Vec::new(),
         stopped: false,
+        cut: false,
+        pace_s_per_step: None,
     };
 
     // Round one tries each axis in one sense only: a start and its mirror image (the opposite
@@ -89,9 +91,9 @@ pub(super) fn search_sweep(
     // still favours the smallest sweeps, and on the reference pass the 30° starts (the truth's)
     // ranked below all 15° ones and the no-sweep start.
     // Trials run in the list's order of sizes, each size about every axis, and the no-sweep
-    // start last: a budget that cuts round one short cuts the least likely starts, and without
-    // any trial the run starts from no sweep anyway. At a budget that lets every trial run the
-    // order changes nothing (each trial starts from the same model and seed).
+    // start last: a budget that cuts round one short cuts the least likely starts, and where no
+    // trial could finish the run starts from the first candidate untried. At a budget that lets
+    // every trial run the order changes nothing (each trial starts from the same model and seed).
     // With `search_axes = "estimate"`, the axis the frames' own motion gives: on the 11 Mitsuba
     // passes (orthographic and pinhole, 30-90°) it came within 0.4-5.2° of the truth's, and round
     // one then tries that axis at each size instead of four axes, a third of the trials. With
@@ -131,9 +133,12 @@ pub(super) fn search_sweep(
     let planned = candidates.len() + finalists.len();
     let mut finals = trials.run(2, &finalists, steps * 3, planned, backend, pool)?;
     finals.sort_by(|a, b| a.probe_mse.total_cmp(&b.probe_mse));
-    // Past the deadline the finals may not have run; the best first-round trial stands in.
+    // Past the deadline the finals may not have run; the best first-round trial stands in. With
+    // no trial finished, the first candidate does: the likeliest start (the frames' own axis at
+    // the first size), or no sweep where the frames gave no axis.
     let best = finals.first().or(scored.first());
-    let start = best.map(|t| t.learned).unwrap_or(([0.0; 3], 0.0));
+    let untried = if axis.is_some() { candidates[0] } else { [0.0; 3] };
+    let start = best.map(|t| t.learned).unwrap_or((untried, base.cameras.closest_tau));
     Ok(SearchOutcome { start, stopped: trials.stopped, trials: trials.records, axis })
 }
 
@@ -231,6 +236,27 @@ struct SweepTrials<'a, 'c> {
     records: Vec<SearchTrial>,
     /// The caller answered `Control::Stop`: no further trial starts.
     stopped: bool,
+    /// A trial was cut at the search's deadline (`ends_past`), or the next one would not have
+    /// ended before it: no further trial starts.
+    cut: bool,
+    /// Seconds per step of the last finished trial, scoring included: what the next trial's
+    /// length is predicted from.
+    pace_s_per_step: Option<f64>,
+}
+
+/// Steps a trial runs before its end is projected from its pace.
+const PACE_STEPS: u64 = 20;
+
+/// Whether the trial that began at `started_s` and reports `p` would, at its pace so far, end
+/// after `deadline_s` (both on the run's clock). Such a trial is cut at once instead of running on
+/// into the real run's share: under `time_budget_s = 6` a trial of 4–6 s used to leave the real
+/// run 1–148 steps on `b30`.
+fn ends_past(started_s: f64, p: &Progress, deadline_s: f64) -> bool {
+    if p.step < PACE_STEPS || p.step >= p.max_steps {
+        return false;
+    }
+    let per_step = (p.wall_s - started_s) / p.step as f64;
+    started_s + per_step * p.max_steps as f64 > deadline_s
 }
 
 /// One short training from a sweep start: where it began, how well it predicts the probe frames
@@ -254,7 +280,7 @@ impl SweepTrials<'_, '_> {
         backend: Backend,
         pool: &rayon::ThreadPool,
     ) -> Result<Vec<Trial>, TrainError> {
-        if self.stopped {
+        if self.stopped || self.cut {
             return Ok(Vec::new());
         }
         let cfg = self.cfg;
@@ -264,6 +290,17 @@ impl SweepTrials<'_, '_> {
         let mut out = Vec::with_capacity(starts.len());
         let clock = self.control.deadline.clock;
         for &a in starts {
+            // A trial that the last one's pace says cannot end in the share is not started.
+            let expected_end = clock.now_s() + self.pace_s_per_step.unwrap_or(0.0) * steps as f64;
+            if self.pace_s_per_step.is_some() && expected_end > self.control.deadline.at_s {
+                tracing::warn!(
+                    tried = out.len(),
+                    skipped = starts.len() - out.len(),
+                    "sweep search stopped: the next trial would end past its share of the time budget"
+                );
+                self.cut = true;
+                break;
+            }
             if self.control.deadline.passed() {
                 tracing::warn!(
                     tried = out.len(),
@@ -278,10 +315,18 @@ impl SweepTrials<'_, '_> {
             let stage = SearchStage { round, trial: self.records.len(), planned, start_deg: a.map(f64::to_degrees) };
             let started_s = clock.now_s() - self.control.start_s;
             let progress = &mut *self.control.progress;
+            let (deadline, origin) = (self.control.deadline, self.control.start_s);
+            let mut cut = false;
             let run = Run::new(self.input, &trial_cfg, &setup, m, backend, pool)?.train(
-                &mut |p| progress(&Progress { checkpoint: None, search: Some(stage), ..*p }),
+                &mut |p| {
+                    if ends_past(started_s, p, deadline.at_s - origin) {
+                        cut = true;
+                        return Control::Stop;
+                    }
+                    progress(&Progress { checkpoint: None, search: Some(stage), ..*p })
+                },
                 clock,
-                self.control.start_s,
+                origin,
             )?;
             let learned = run.model.cameras.sweep;
             let mut record = SearchTrial {
@@ -294,6 +339,17 @@ impl SweepTrials<'_, '_> {
                 ended_s: clock.now_s() - self.control.start_s,
                 curve: run.curve,
             };
+            if cut {
+                // The later trials of this round are as long, and the next round's longer.
+                tracing::warn!(
+                    trial = stage.trial,
+                    steps = record.steps,
+                    "sweep search trial cut: it would end past the search's share of the time budget"
+                );
+                self.records.push(record);
+                self.cut = true;
+                break;
+            }
             if run.stop_reason == StopReason::Caller {
                 tracing::info!(trial = stage.trial, "pose search stopped by the caller");
                 self.stopped = true;
@@ -304,6 +360,7 @@ impl SweepTrials<'_, '_> {
             let mse = pool.install(|| probe_mse(cfg, probes, targets, &run.model));
             record.probe_psnr = Some(psnr_from_mse(mse)).filter(|v| v.is_finite());
             record.ended_s = clock.now_s() - self.control.start_s;
+            self.pace_s_per_step = Some((record.ended_s - record.started_s) / steps.max(1) as f64);
             self.records.push(record);
             tracing::info!(
                 steps,
