@@ -67,7 +67,12 @@ pub struct Deadline<'a> {
 
 impl Deadline<'_> {
     pub fn passed(&self) -> bool {
-        self.clock.now_s() >= self.at_s
+        self.passed_after(0.0)
+    }
+
+    /// Whether work of `seconds` started now would end at or past the deadline.
+    pub fn passed_after(&self, seconds: f64) -> bool {
+        self.clock.now_s() + seconds >= self.at_s
     }
 }
 
@@ -80,6 +85,7 @@ mod tests {
         let clock = ManualClock::at(10.0);
         let deadline = Deadline { clock: &clock, at_s: 12.5 };
         assert!(!deadline.passed());
+        assert!(!deadline.passed_after(2.4) && deadline.passed_after(2.5));
         clock.set(12.5);
         assert!(deadline.passed());
         let never = Deadline { clock: &clock, at_s: f64::INFINITY };

@@ -238,20 +238,11 @@ fn the_searched_axis_comes_from_the_frames_when_asked() {
     let first_round = |setting: Option<&str>| {
         let out = dir.path().join(format!("model-{}", setting.unwrap_or("default")));
         let axes = setting.map(|s| format!("train.search_axes=\"{s}\""));
-        let mut args = vec![];
-        for set in ["train.max_steps=60", "train.train_resolution=48", "train.grid_resolution=32"]
+        let sets: Vec<&str> = ["train.max_steps=60", "train.train_resolution=48", "train.grid_resolution=32"]
             .into_iter()
             .chain(axes.as_deref())
-        {
-            args.extend(["--set", set]);
-        }
-        args.push("train");
-        args.extend(frames.iter().map(String::as_str));
-        args.extend(["--out", out.to_str().unwrap()]);
-        let o = satd(&args);
-        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-        let manifest: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+            .collect();
+        let manifest = train_with(&frames, &sets, &out);
         let metrics = &manifest["metrics"];
         let axis = &metrics["pose_search_axis"];
         let angle = (!axis.is_null()).then(|| num(&axis["angle_deg"]));
@@ -314,17 +305,8 @@ fn one_thread_and_two_give_the_same_search_and_model() {
     let train = |threads: u32| {
         let out = dir.path().join(format!("model-{threads}"));
         let threads = format!("train.threads={threads}");
-        let mut args = vec![];
-        for set in ["train.max_steps=60", "train.train_resolution=48", "train.grid_resolution=32", threads.as_str()] {
-            args.extend(["--set", set]);
-        }
-        args.push("train");
-        args.extend(frames.iter().map(String::as_str));
-        args.extend(["--out", out.to_str().unwrap()]);
-        let o = satd(&args);
-        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-        let manifest: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+        let sets = ["train.max_steps=60", "train.train_resolution=48", "train.grid_resolution=32", threads.as_str()];
+        let manifest = train_with(&frames, &sets, &out);
         let trials: Vec<(u64, Vec<f64>, f64, Vec<f64>)> = manifest["metrics"]["pose_search"]
             .as_array()
             .unwrap()
@@ -352,24 +334,15 @@ fn a_trial_that_cannot_finish_in_the_share_is_cut_and_the_run_starts_from_the_es
     let dir = tempfile::tempdir().unwrap();
     let frames = common::simulate(dir.path(), "reference");
     let out = dir.path().join("model");
-    let mut args = vec![];
     // Trials of 100 000 steps: minutes each, against a share of 3 s.
-    for set in [
+    let sets = [
         "train.max_steps=400000",
         "train.sweep_search_steps=100000",
         "train.time_budget_s=6",
         "train.train_resolution=48",
         "train.grid_resolution=32",
-    ] {
-        args.extend(["--set", set]);
-    }
-    args.push("train");
-    args.extend(frames.iter().map(String::as_str));
-    args.extend(["--out", out.to_str().unwrap()]);
-    let o = satd(&args);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let manifest: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    ];
+    let manifest = train_with(&frames, &sets, &out);
     let metrics = &manifest["metrics"];
     let trials = metrics["pose_search"].as_array().unwrap();
     assert_eq!(trials.len(), 1, "the cut trial ends the search: {trials:?}");
@@ -388,6 +361,20 @@ fn a_trial_that_cannot_finish_in_the_share_is_cut_and_the_run_starts_from_the_es
     let size = x.hypot(y);
     let off = ((y.atan2(x).to_degrees() - angle).rem_euclid(180.0) + 90.0).rem_euclid(180.0) - 90.0;
     assert!((size - 30.0).abs() < 3.0 && off.abs() < 5.0, "sweep {x:.2}, {y:.2} against the estimate's {angle:.1}°");
+}
+
+/// `satd --set SET... train FRAMES --out OUT`, which must succeed; returns its manifest.
+fn train_with(frames: &[String], sets: &[&str], out: &Path) -> serde_json::Value {
+    let mut args = vec![];
+    for set in sets {
+        args.extend(["--set", set]);
+    }
+    args.push("train");
+    args.extend(frames.iter().map(String::as_str));
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = satd(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap()
 }
 
 fn num(v: &serde_json::Value) -> f64 {
@@ -414,21 +401,14 @@ fn a_pass_with_a_plate_scale_and_an_ephemeris_gets_its_mesh_in_metres() {
         .collect();
     files.sort();
     let out = dir.path().join("model");
-    let mut args = vec![];
-    for set in [
+    let sets = [
         "train.max_steps=400",
         "train.time_budget_s=60",
         "train.train_resolution=64",
         "train.grid_resolution=48",
         "train.rays_per_step=1024",
-    ] {
-        args.extend(["--set", set]);
-    }
-    args.push("train");
-    args.extend(files.iter().map(String::as_str));
-    args.extend(["--out", out.to_str().unwrap()]);
-    let o = satd(&args);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    ];
+    train_with(&files, &sets, &out);
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("mesh/mesh.json")).unwrap()).unwrap();
     assert_eq!(info["unit"], "metre", "{info}");

@@ -80,7 +80,7 @@ fn metadata_float(text: &str) -> Option<f64> {
 
 /// Metadata key that marks a file written without the field's Adam moments
 /// (`Model::to_published_bytes`).
-pub const FIELD_MOMENTS_KEY: &str = "optim.field";
+const FIELD_MOMENTS_KEY: &str = "optim.field";
 const FIELD_MOMENTS_OMITTED: &str = "omitted";
 
 /// Whether `meta` (as `from_safetensors_bytes` returns it) is that of a file without the field's

@@ -236,8 +236,8 @@ struct SweepTrials<'a, 'c> {
     records: Vec<SearchTrial>,
     /// The caller answered `Control::Stop`: no further trial starts.
     stopped: bool,
-    /// A trial was cut at the search's deadline (`ends_past`), or the next one would not have
-    /// ended before it: no further trial starts.
+    /// The share is spent: a trial was cut at it (`ends_past`), or the next one would have ended
+    /// past it. No further trial starts.
     cut: bool,
     /// Seconds per step of the last finished trial, scoring included: what the next trial's
     /// length is predicted from.
@@ -288,11 +288,14 @@ impl SweepTrials<'_, '_> {
         // Every trial trains the same frames with the same pixel split: one setup serves them all.
         let setup = setup(self.input, &trial_cfg)?;
         let mut out = Vec::with_capacity(starts.len());
-        let clock = self.control.deadline.clock;
+        let (deadline, origin) = (self.control.deadline, self.control.start_s);
+        let clock = deadline.clock;
+        // The share's end on the run's clock, which the trials report on.
+        let share_end_s = deadline.at_s - origin;
         for &a in starts {
-            // A trial that the last one's pace says cannot end in the share is not started.
-            let expected_end = clock.now_s() + self.pace_s_per_step.unwrap_or(0.0) * steps as f64;
-            if self.pace_s_per_step.is_some() && expected_end > self.control.deadline.at_s {
+            // No trial starts past the share, nor one that the last finished trial's pace says
+            // would end past it (before any has finished, the share's end alone decides).
+            if deadline.passed_after(self.pace_s_per_step.unwrap_or(0.0) * steps as f64) {
                 tracing::warn!(
                     tried = out.len(),
                     skipped = starts.len() - out.len(),
@@ -301,25 +304,16 @@ impl SweepTrials<'_, '_> {
                 self.cut = true;
                 break;
             }
-            if self.control.deadline.passed() {
-                tracing::warn!(
-                    tried = out.len(),
-                    skipped = starts.len() - out.len(),
-                    "sweep search stopped at its share of the time budget"
-                );
-                break;
-            }
             let mut m = self.base.clone();
             m.cameras.sweep = a;
             m.config = trial_cfg.clone();
             let stage = SearchStage { round, trial: self.records.len(), planned, start_deg: a.map(f64::to_degrees) };
-            let started_s = clock.now_s() - self.control.start_s;
+            let started_s = clock.now_s() - origin;
             let progress = &mut *self.control.progress;
-            let (deadline, origin) = (self.control.deadline, self.control.start_s);
             let mut cut = false;
             let run = Run::new(self.input, &trial_cfg, &setup, m, backend, pool)?.train(
                 &mut |p| {
-                    if ends_past(started_s, p, deadline.at_s - origin) {
+                    if ends_past(started_s, p, share_end_s) {
                         cut = true;
                         return Control::Stop;
                     }
@@ -336,7 +330,7 @@ impl SweepTrials<'_, '_> {
                 probe_psnr: None,
                 learned_deg: learned.map(f64::to_degrees),
                 started_s,
-                ended_s: clock.now_s() - self.control.start_s,
+                ended_s: clock.now_s() - origin,
                 curve: run.curve,
             };
             if cut {
@@ -359,7 +353,7 @@ impl SweepTrials<'_, '_> {
             let (cfg, probes, targets) = (self.cfg, self.probes, self.targets);
             let mse = pool.install(|| probe_mse(cfg, probes, targets, &run.model));
             record.probe_psnr = Some(psnr_from_mse(mse)).filter(|v| v.is_finite());
-            record.ended_s = clock.now_s() - self.control.start_s;
+            record.ended_s = clock.now_s() - origin;
             self.pace_s_per_step = Some((record.ended_s - record.started_s) / steps.max(1) as f64);
             self.records.push(record);
             tracing::info!(
